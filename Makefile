@@ -1,0 +1,54 @@
+# grainforge: two commands do all the set-up on a fresh Debian 12 machine (as root):
+#   make demo   the whole pipeline on the bundled snow scan, into out/snow
+#   make test   the test suite (runs YADE and LIGGGHTS for real)
+# Both install what is missing: Debian's yade and liggghts (and python3-venv), then a virtual
+# environment in .venv with grainforge installed editable with all its extras.
+
+SHELL  := /bin/bash
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.grainforge-installed
+DEBIAN_PACKAGES := yade liggghts
+
+.PHONY: demo test test-all bench setup system clean
+
+demo: setup
+	$(BIN)/grainforge run examples/snow.toml
+
+test: setup
+	$(BIN)/python -m pytest
+
+test-all: setup
+	$(BIN)/python -m pytest -m ""
+
+bench: setup
+	$(BIN)/python benchmarks/run.py
+
+setup: system $(STAMP)
+
+# Debian packages, installed only when missing; a clear message when that needs root.
+system:
+	@missing=""; \
+	command -v yade >/dev/null 2>&1 || missing="$$missing yade"; \
+	command -v liggghts >/dev/null 2>&1 || missing="$$missing liggghts"; \
+	$(PYTHON) -c 'import venv, ensurepip' >/dev/null 2>&1 || missing="$$missing python3-venv"; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" != 0 ]; then \
+	    echo "grainforge needs the Debian packages:$$missing. Run make as root, or first: sudo apt-get install$$missing" >&2; \
+	    exit 1; \
+	  fi; \
+	  echo "installing Debian packages:$$missing"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	else \
+	  echo "Debian packages present: $(DEBIAN_PACKAGES)"; \
+	fi
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[all,test]'
+	touch $(STAMP)
+
+clean:
+	rm -rf out .pytest_cache

@@ -1,0 +1,100 @@
+"""Command line: ``grainforge run SCENE``, ``grainforge plan SCENE``, ``grainforge info IMAGE``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from .errors import GrainforgeError
+
+
+def _cmd_run(args) -> int:
+    from .scene import parse_scene, plan, run
+
+    scene = parse_scene(args.scene, output=args.output)
+    steps = plan(scene)
+    print(f"plan for {args.scene} -> {scene.output}")
+    for s in steps:
+        print(f"  {s}")
+    summary = run(scene, progress=not args.quiet)
+    print(f"wrote {', '.join(summary['files'])} in {scene.output}")
+    for s in steps:
+        info = summary[s.stage]
+        print(f"  {s.stage:<10} {info['seconds']:8.2f} s  {'(cached)' if info['cached'] else ''}")
+    if "sample" in summary:
+        smp = summary["sample"]
+        print(f"  sample: {smp['grains']} grains ({smp['border_grains']} at the border), "
+              f"solid fraction {smp['solid_fraction']:.4f}")
+    return 0
+
+
+def _cmd_plan(args) -> int:
+    from .scene import parse_scene, plan
+
+    scene = parse_scene(args.scene, output=args.output)
+    for s in plan(scene):
+        print(s)
+    return 0
+
+
+def _cmd_info(args) -> int:
+    import numpy as np
+
+    from .io.images import read_image
+
+    img = read_image(args.image, spacing=args.spacing, shape=args.shape, dtype=args.dtype,
+                     byte_order=args.byte_order)
+    d = img.data
+    info = {"source": img.source, "shape": list(d.shape), "dtype": str(d.dtype), "spacing": list(img.spacing),
+            "min": float(d.min()), "max": float(d.max()), "mean": float(d.mean()), "binary": img.is_binary}
+    if not img.is_binary and d.min() < d.max():
+        from skimage.filters import threshold_otsu
+
+        t = float(threshold_otsu(d))
+        info["otsu_threshold"] = t
+        info["otsu_solid_fraction"] = float(np.mean(d > t))
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="grainforge", description=__doc__)
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run a scene file: only the stages its outputs need")
+    r.add_argument("scene")
+    r.add_argument("-o", "--output", help="output folder (overrides the scene's)")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_cmd_run)
+
+    pl = sub.add_parser("plan", help="say which stages a scene would run and which are cached")
+    pl.add_argument("scene")
+    pl.add_argument("-o", "--output")
+    pl.set_defaults(func=_cmd_plan)
+
+    i = sub.add_parser("info", help="shape, dtype, spacing and grey range of an image")
+    i.add_argument("image")
+    i.add_argument("--spacing", type=float, nargs="+")
+    i.add_argument("--shape", type=int, nargs="+", help=".raw only, z y x")
+    i.add_argument("--dtype", help=".raw only")
+    i.add_argument("--byte-order", default="little", help=".raw only: little or big")
+    i.set_defaults(func=_cmd_info)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)]
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except GrainforgeError as exc:
+        print(f"grainforge: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

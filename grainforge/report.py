@@ -1,0 +1,102 @@
+"""Report stage: pictures a person reads instead of tables.
+
+For now: one figure of a segmented sample (the grey slice's labels, border grains marked, and the
+histograms of the shape descriptors). matplotlib is imported here only (extra ``render``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import require
+from .io.atomic import atomic_path
+
+
+def _label_colours(n: int, rng=0) -> np.ndarray:
+    """n + 1 RGB colours: black for void, then shuffled distinct hues so neighbours differ."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["hsv"]
+    hues = np.random.default_rng(rng).permutation(n) / max(n, 1)
+    colours = np.zeros((n + 1, 3))
+    colours[1:] = cmap(hues)[:, :3] * 0.85 + 0.15
+    return colours
+
+
+def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | None = None, dpi: int = 110) -> Path:
+    """Write a PNG: a slice (axis 0) of the scan and of its labels, and histograms of grain shape.
+
+    Grains cut by the image border are drawn darker; histograms use the distribution's grains
+    (border-cut ones left out unless the sample includes them).
+
+    Parameters
+    ----------
+    sample : grainforge.sample.Sample
+    path : path-like
+        Where the PNG goes (written atomically).
+    image : grainforge.io.Image or ndarray, optional
+        The grey scan, shown beside the labels when given.
+    index : int, optional
+        Slice along axis 0 for 3D samples; the middle one by default.
+    """
+    require("matplotlib", "render")
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    labels = sample.labels
+    grey = None if image is None else np.asarray(getattr(image, "data", image))
+    if labels.ndim == 3:
+        index = labels.shape[0] // 2 if index is None else int(index)
+        if not 0 <= index < labels.shape[0]:
+            raise ValueError(f"slice index {index} outside 0..{labels.shape[0] - 1}")
+        sl = labels[index]
+        grey = None if grey is None else grey[index]
+        where = f"slice z={index}"
+    else:
+        sl = labels
+        where = "image"
+    n = int(labels.max())
+    colours = _label_colours(n)
+    border = np.zeros(n + 1, bool)
+    border[sample.table["label"]] = sample.table["border"]
+    colours[border] *= 0.45
+    rgb = colours[sl]
+
+    panels = ["equivalent_diameter"] + [nm for nm in sample.shape_names if nm not in ("volume", "area")]
+    ncol = max(len(panels), 2)
+    fig = plt.figure(figsize=(2.9 * ncol, 8.2), constrained_layout=True)
+    grid = fig.add_gridspec(2, ncol, height_ratios=[1.9, 1])
+    sp = sample.spacing[-2:]
+    extent = (0, sl.shape[1] * sp[1], sl.shape[0] * sp[0], 0)
+    half = ncol // 2
+    if grey is not None:
+        ax = fig.add_subplot(grid[0, :half])
+        ax.imshow(grey, cmap="gray", interpolation="nearest", extent=extent)
+        ax.set_title(f"scan, {where}", fontsize=10)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax = fig.add_subplot(grid[0, half:])
+    else:
+        ax = fig.add_subplot(grid[0, :])
+    ax.imshow(rgb, interpolation="nearest", extent=extent)
+    ax.set_title(f"labels, {where}: {sample.n_grains} grains, "
+                 f"{sample.border_grains} cut by the border (darker)", fontsize=10)
+    ax.set_xlabel("x")
+    rows = sample.distribution_rows
+    for j, name in enumerate(panels):
+        ax = fig.add_subplot(grid[1, j])
+        v = np.asarray(sample.table[name], float)[rows]
+        v = v[np.isfinite(v)]
+        ax.hist(v, bins=min(30, max(5, len(v) // 6)), color="#4a7ab5", edgecolor="white", linewidth=0.5)
+        ax.axvline(np.median(v), color="#c0392b", lw=1)
+        ax.set_title(f"{name.replace('_', ' ')}\nmedian {np.median(v):.3g}, n={len(v)}", fontsize=9)
+        ax.tick_params(labelsize=8)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    return Path(path)

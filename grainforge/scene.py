@@ -1,0 +1,412 @@
+"""Scene file -> stage plan (a DAG) -> run. The one place that wires the stages together.
+
+A scene is a TOML file::
+
+    output = "out/snow"                  # folder, relative to the scene file
+    outputs = ["labels", "descriptors", "figure"]
+    [input]
+    path = "grainforge:snow"             # or a file/folder, relative to the scene file
+    spacing = 1.0
+    [segment]
+    h = 0.5
+
+The planner walks back from the requested outputs to the stages that make them and runs only
+those, importing only what those stages need. Each stage's artefacts live in
+``OUTPUT/.cache/STAGE-HASH/``, where HASH covers the stage's parameters, its code version and the
+hashes of the stages it reads (the input stage hashes the file contents), so a rerun with one changed
+parameter redoes only what depends on it. Every run writes ``OUTPUT/summary.json``: per stage its
+wall seconds, whether it was cached, and its error metrics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from . import __version__
+from .errors import InputError, SceneError
+from .io.atomic import atomic_path, write_json
+
+log = logging.getLogger(__name__)
+
+BUNDLED = {"grainforge:snow": "snow"}
+
+
+# ----------------------------------------------------------------------------------------------
+# stage definitions
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Param:
+    default: Any
+    types: tuple[type, ...]
+    doc: str
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage: what it reads, its parameters, how to run it and how to load what it made."""
+
+    name: str
+    needs: tuple[str, ...]
+    params: dict[str, Param]
+    run: Callable  # (params, inputs: {stage: artefact}, workdir, ctx) -> (metrics, artefact)
+    load: Callable | None  # (workdir, params, ctx) -> artefact, for a cached stage another one reads
+    version: str = "1"
+    files: dict[str, str] = field(default_factory=dict)  # output name -> file name in workdir
+
+
+@dataclass(frozen=True)
+class Context:
+    scene_dir: Path
+    progress: bool = False
+
+
+NUM = (int, float)
+
+
+def _resolve_input(params: dict, ctx: Context) -> Path:
+    p = params["path"]
+    if p in BUNDLED:
+        from . import data
+
+        return data.snow_path()
+    path = Path(p)
+    return path if path.is_absolute() else (ctx.scene_dir / path)
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    files = sorted(path.rglob("*")) if path.is_dir() else [path]
+    for f in files:
+        if f.is_file():
+            h.update(f.name.encode())
+            with open(f, "rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(chunk)
+    return h.hexdigest()
+
+
+def _read_input(params: dict, ctx: Context):
+    from .io.images import read_image
+
+    raw = {k: params[k] for k in ("shape", "dtype", "byte_order", "offset") if params.get(k) is not None}
+    return read_image(_resolve_input(params, ctx), spacing=params["spacing"], ndim=params["ndim"], **raw)
+
+
+def _run_input(params, inputs, workdir, ctx):
+    img = _read_input(params, ctx)
+    return {"input": {"shape": list(img.shape), "dtype": str(img.data.dtype), "spacing": list(img.spacing),
+                      "binary": img.is_binary}}, img
+
+
+def _load_input(workdir, params, ctx):
+    return _read_input(params, ctx)  # the cache keeps only the content hash, not a copy of the scan
+
+
+def _run_segment(params, inputs, workdir, ctx):
+    from .io.images import write_tiff
+    from .sample import from_segmentation
+    from .segment import segment
+
+    image = inputs["input"]
+    kw = {k: v for k, v in params.items() if k != "include_border"}
+    seg = segment(image, **kw)
+    sample = from_segmentation(seg, include_border=params["include_border"], progress=ctx.progress,
+                               meta={"source": image.source, "params": params})
+    sample.save(workdir / "sample.npz")
+    write_tiff(workdir / "labels.tif", seg.labels, spacing=seg.spacing)
+    write_tiff(workdir / "binary.tif", seg.binary, spacing=seg.spacing)
+    return {"sample": {"grains": sample.n_grains, "solid_fraction": sample.solid_fraction,
+                       "border_grains": sample.border_grains, "threshold": seg.threshold,
+                       "distribution_grains": int(sample.distribution_rows.sum())}}, sample
+
+
+def _load_segment(workdir, params, ctx):
+    from .sample import Sample
+
+    return Sample.load(workdir / "sample.npz")
+
+
+def _run_report(params, inputs, workdir, ctx):
+    from .report import plot_sample
+
+    path = plot_sample(inputs["segment"], workdir / "sample.png", image=inputs["input"], index=params["slice"])
+    return {}, path
+
+
+STAGES: dict[str, Stage] = {
+    s.name: s
+    for s in [
+        Stage(
+            "input", (),
+            {
+                "path": Param(None, (str,), "image file or folder, relative to the scene; 'grainforge:snow' for the bundled scan"),
+                "spacing": Param(1.0, (int, float, list), "voxel size per axis (z, y, x), or one number"),
+                "ndim": Param(None, (int,), "expected dimension, 2 or 3"),
+                "shape": Param(None, (list,), ".raw only: shape (z, y, x)"),
+                "dtype": Param(None, (str,), ".raw only: numpy dtype, e.g. 'uint16'"),
+                "byte_order": Param("little", (str,), ".raw only: 'little' or 'big'"),
+                "offset": Param(0, (int,), ".raw only: header bytes to skip"),
+            },
+            _run_input, _load_input,
+        ),
+        Stage(
+            "segment", ("input",),
+            {
+                "threshold": Param("otsu", (str, int, float), "'otsu' or a grey value"),
+                "denoise": Param(3, (int,), "median filter size before thresholding, 0 for none"),
+                "invert": Param(False, (bool,), "solid is the dark phase"),
+                "fill_pores": Param(True, (bool,), "fill pores enclosed in the solid"),
+                "min_size": Param(32, (int,), "smallest speck and grain kept, in voxels"),
+                "h": Param(0.5, NUM, "watershed seed depth in voxels: lower splits more, higher merges more"),
+                "sigma": Param(1.0, NUM, "smoothing of the distance transform before seeding, voxels"),
+                "include_border": Param(False, (bool,), "let border-cut grains into the distributions"),
+            },
+            _run_segment, _load_segment,
+            files={"labels": "labels.tif", "binary": "binary.tif", "descriptors": "sample.csv",
+                   "sample": "sample.npz"},
+        ),
+        Stage(
+            "report", ("input", "segment"),
+            {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default")},
+            _run_report, None,
+            files={"figure": "sample.png"},
+        ),
+    ]
+}
+
+#: output name -> (stage, file name in OUTPUT)
+OUTPUTS: dict[str, tuple[str, str]] = {
+    "labels": ("segment", "labels.tif"),
+    "binary": ("segment", "binary.tif"),
+    "descriptors": ("segment", "grains.csv"),
+    "sample": ("segment", "sample.npz"),
+    "figure": ("report", "sample.png"),
+    "summary": ("", "summary.json"),
+}
+
+#: stages named by the design that later versions add; a scene naming them gets a clear error
+PLANNED = ("generate", "mismatch", "refine", "bodies", "settle", "check", "export")
+
+TOP_KEYS = {"output", "outputs", "seed", *STAGES}
+
+
+# ----------------------------------------------------------------------------------------------
+# scene parsing and validation
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Scene:
+    path: Path | None
+    output: Path
+    outputs: tuple[str, ...]
+    params: dict[str, dict]  # stage -> full parameter dict (defaults filled in)
+
+    @property
+    def scene_dir(self) -> Path:
+        return self.path.parent if self.path else Path.cwd()
+
+
+def _check_type(stage: str, key: str, value, spec: Param):
+    ok = isinstance(value, spec.types) and not (isinstance(value, bool) and bool not in spec.types)
+    if not ok:
+        names = " or ".join(t.__name__ for t in spec.types)
+        raise SceneError(f"[{stage}] {key} = {value!r}: expected {names} ({spec.doc})")
+
+
+def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike | None = None) -> Scene:
+    """Read and validate a scene (a TOML file path or an already parsed dict).
+
+    Raises
+    ------
+    SceneError
+        Unknown top-level key, stage, parameter or output (the message names it and lists the allowed
+        ones), a wrong value type, a missing input path or output folder.
+    """
+    if isinstance(source, dict):
+        raw, path = source, None
+    else:
+        path = Path(source)
+        try:
+            raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise SceneError(f"{path}: no such scene file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise SceneError(f"{path}: cannot be read ({exc})") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise SceneError(f"{path}: not valid TOML ({exc})") from exc
+    where = f"{path}: " if path else ""
+    for key in raw:
+        if key in PLANNED:
+            raise SceneError(f"{where}stage [{key}] is not available in grainforge {__version__}; "
+                             f"available stages: {', '.join(STAGES)}")
+        if key not in TOP_KEYS:
+            raise SceneError(f"{where}unknown key or stage {key!r}; allowed: {', '.join(sorted(TOP_KEYS))}")
+    outputs = raw.get("outputs", ["summary"])
+    if not isinstance(outputs, list) or not all(isinstance(o, str) for o in outputs):
+        raise SceneError(f"{where}outputs must be a list of names, got {outputs!r}")
+    for o in outputs:
+        if o not in OUTPUTS:
+            raise SceneError(f"{where}unknown output {o!r}; allowed: {', '.join(OUTPUTS)}")
+    params: dict[str, dict] = {}
+    for name, stage in STAGES.items():
+        table = raw.get(name, {})
+        if not isinstance(table, dict):
+            raise SceneError(f"{where}[{name}] must be a table of keys, got {table!r}")
+        for key, value in table.items():
+            if key not in stage.params:
+                raise SceneError(f"{where}unknown key {key!r} in [{name}]; allowed: {', '.join(stage.params)}")
+            _check_type(name, key, value, stage.params[key])
+        params[name] = {k: table.get(k, p.default) for k, p in stage.params.items()}
+    if params["input"]["path"] is None:
+        raise SceneError(f"{where}[input] path is required (a file, a folder, or 'grainforge:snow')")
+    out = output if output is not None else raw.get("output")
+    if not isinstance(out, (str, os.PathLike)):
+        raise SceneError(f"{where}output (the output folder) is required, got {out!r}")
+    out = Path(out)
+    if not out.is_absolute():
+        out = (path.parent if path else Path.cwd()) / out
+    out = out.resolve()
+    return Scene(path=path, output=out, outputs=tuple(dict.fromkeys(outputs)), params=params)
+
+
+# ----------------------------------------------------------------------------------------------
+# planning
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Step:
+    stage: str
+    key: str  # content hash
+    workdir: Path
+    cached: bool
+
+    def __str__(self) -> str:
+        return f"{self.stage:<10} {self.key[:12]}  {'cached' if self.cached else 'run'}"
+
+
+def _needed(outputs) -> list[str]:
+    """Stages the outputs need, in dependency order."""
+    order: list[str] = []
+
+    def visit(name):
+        if name in order or not name:
+            return
+        for dep in STAGES[name].needs:
+            visit(dep)
+        order.append(name)
+
+    for o in outputs:
+        visit(OUTPUTS[o][0])
+    if not order:  # a scene that asks only for the summary still reads and segments
+        visit("segment")
+    return order
+
+
+def plan(scene: Scene) -> list[Step]:
+    """The stages ``scene`` needs, in run order, with their content hashes and cache state."""
+    ctx = Context(scene.scene_dir)
+    keys: dict[str, str] = {}
+    steps = []
+    for name in _needed(scene.outputs):
+        stage = STAGES[name]
+        blob: dict[str, Any] = {"stage": name, "version": stage.version, "params": scene.params[name],
+                                "needs": {d: keys[d] for d in stage.needs}}
+        if name == "input":
+            src = _resolve_input(scene.params["input"], ctx)
+            if not src.exists():
+                raise InputError(f"{src}: no such file or folder (from [input] path)")
+            blob["content"] = _file_digest(src)
+        key = hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
+        keys[name] = key
+        workdir = scene.output / ".cache" / f"{name}-{key[:16]}"
+        steps.append(Step(name, key, workdir, (workdir / "done.json").is_file()))
+    return steps
+
+
+# ----------------------------------------------------------------------------------------------
+# running
+# ----------------------------------------------------------------------------------------------
+def _copy_atomic(src: Path, dst: Path):
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
+
+
+def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None) -> dict:
+    """Run the stages a scene needs (cached ones are loaded, not rerun) and write its outputs.
+
+    Returns
+    -------
+    dict
+        The summary also written to ``OUTPUT/summary.json``.
+    """
+    if not isinstance(scene, Scene):
+        scene = parse_scene(scene, output=output)
+    steps = plan(scene)
+    ctx = Context(scene.scene_dir, progress=progress)
+    scene.output.mkdir(parents=True, exist_ok=True)
+    artefacts: dict[str, Any] = {}
+    summary: dict[str, Any] = {"grainforge": __version__, "scene": str(scene.path) if scene.path else None,
+                               "output": str(scene.output), "plan": [s.stage for s in steps]}
+    by_name = {s.stage: s for s in steps}
+
+    def get(name):
+        if name not in artefacts:
+            step = by_name[name]
+            stage = STAGES[name]
+            artefacts[name] = stage.load(step.workdir, scene.params[name], ctx)
+        return artefacts[name]
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(steps), desc="grainforge", unit="stage")
+    try:
+        for step in steps:
+            stage = STAGES[step.stage]
+            if bar is not None:
+                bar.set_postfix_str(f"{step.stage} ({'cached' if step.cached else 'running'})")
+            if step.cached:
+                done = json.loads((step.workdir / "done.json").read_text())
+            else:
+                inputs = {d: get(d) for d in stage.needs}
+                tmpdir = step.workdir.with_name(step.workdir.name + ".partial")
+                shutil.rmtree(tmpdir, ignore_errors=True)
+                tmpdir.mkdir(parents=True)
+                t0 = time.perf_counter()
+                metrics, value = stage.run(scene.params[step.stage], inputs, tmpdir, ctx)
+                seconds = time.perf_counter() - t0
+                done = {"stage": step.stage, "key": step.key, "seconds": seconds, "metrics": metrics,
+                        "params": scene.params[step.stage], "grainforge": __version__}
+                write_json(tmpdir / "done.json", done)
+                shutil.rmtree(step.workdir, ignore_errors=True)
+                os.replace(tmpdir, step.workdir)  # the whole stage appears at once, or not at all
+                artefacts[step.stage] = value  # in memory: a later stage need not read it back
+                log.info("%s: %.2f s", step.stage, seconds)
+            summary[step.stage] = {"seconds": done["seconds"], "cached": step.cached, "key": step.key[:16]}
+            for group, values in done["metrics"].items():
+                summary.setdefault(group, {}).update(values)
+            if bar is not None:
+                bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+
+    written = []
+    for name in scene.outputs:
+        stage_name, filename = OUTPUTS[name]
+        if not stage_name:
+            continue
+        src_name = STAGES[stage_name].files[name]
+        _copy_atomic(by_name[stage_name].workdir / src_name, scene.output / filename)
+        written.append(filename)
+    summary["files"] = written + ["summary.json"]
+    write_json(scene.output / "summary.json", summary)
+    return summary
