@@ -3,7 +3,7 @@
 3D, per grain: volume (voxel count times voxel volume), equivalent diameter, surface area of a
 marching-cubes surface smoothed by Taubin's shrink-free lambda/mu filter, Wadell sphericity,
 principal lengths L >= I >= S of the ellipsoid with the grain's second moments, elongation I/L,
-flatness S/I, convexity (surface volume over its convex hull's volume), centroid and the direction
+flatness S/I, convexity (volume over convex-hull volume, of a slightly blurred level set), centroid and the direction
 of the major axis. 2D analogues: area, perimeter (smoothed marching-squares contour), circularity
 4 pi A / P^2, major and minor lengths, aspect ratio minor/major, convexity (area over hull area),
 centroid and orientation of the major axis.
@@ -43,7 +43,9 @@ COLUMNS_2D = (
 SHAPE_3D = ("volume", "sphericity", "elongation", "flatness", "convexity")
 SHAPE_2D = ("area", "circularity", "aspect_ratio", "convexity")
 
-TAUBIN = dict(lamb=0.5, nu=0.53, iterations=20)
+TAUBIN = dict(lamb=0.5, nu=0.53, iterations=50)
+MAX_SMOOTH_DRIFT = 0.03
+CONVEXITY_SIGMA = 1.0  # voxels of the finest axis
 
 
 @dataclass(frozen=True, repr=False, eq=False)
@@ -145,8 +147,12 @@ def _moments(coords: np.ndarray, spacing: np.ndarray):
     return c, evals, evecs * signs
 
 
-def grain_mesh(mask: np.ndarray, spacing, *, smooth: bool = True):
-    """Closed, outward-oriented triangle mesh of one grain's voxel mask (marching cubes + Taubin).
+def grain_mesh(mask: np.ndarray, spacing, *, smooth: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Closed, outward-oriented surface of one grain's voxel mask: marching cubes, then Taubin.
+
+    Taubin smoothing removes the voxel staircase without shrinking the grain, but on a grain of a few
+    voxels every vertex is a corner and it collapses: the most iterations of (50, 20, 5) that keep the
+    enclosed volume within `MAX_SMOOTH_DRIFT` of the raw surface's are used, else none.
 
     Parameters
     ----------
@@ -156,22 +162,38 @@ def grain_mesh(mask: np.ndarray, spacing, *, smooth: bool = True):
 
     Returns
     -------
-    trimesh.Trimesh in the mask's (z, y, x) physical coordinates, offset by the one-voxel pad
-    removed (vertex ``v`` sits at index ``v / spacing`` of ``mask``).
+    verts : ndarray (V, 3)
+        Physical (z, y, x) coordinates; vertex ``v`` sits at index ``v / spacing`` of ``mask``.
+    faces : ndarray (F, 3)
     """
-    import trimesh
+    from .geometry import signed_volume, taubin, voxel_surface
+
+    verts, faces = voxel_surface(mask, spacing)
+    if smooth:
+        raw_volume = signed_volume(verts, faces)
+        for iterations in (TAUBIN["iterations"], 20, 5):
+            trial = taubin(verts, faces, lamb=TAUBIN["lamb"], nu=TAUBIN["nu"], iterations=iterations)
+            if abs(signed_volume(trial, faces) / raw_volume - 1.0) < MAX_SMOOTH_DRIFT:
+                return trial, faces
+    return verts, faces
+
+
+def _convexity_3d(mask: np.ndarray, spacing: np.ndarray) -> float:
+    """Volume over convex-hull volume of the 0.5 level set of the mask blurred by a unit Gaussian.
+
+    A Gaussian blur of a convex body's indicator has convex level sets (both are log-concave), so a
+    voxelised convex grain measures 1 up to marching-cubes error, while concavities larger than the
+    blur are kept. Taubin-smoothed surfaces bend at sharp edges and read a cube as 0.96.
+    """
     from skimage.measure import marching_cubes
 
-    sp = np.asarray(spacing, dtype=float)
-    padded = np.pad(mask.astype(np.float32), 1)
-    verts, faces, _, _ = marching_cubes(padded, 0.5, spacing=tuple(sp), gradient_direction="ascent")
-    mesh = trimesh.Trimesh(verts - sp, faces, process=True)
-    if smooth and len(mesh.faces) >= 8:
-        trimesh.smoothing.filter_taubin(mesh, **TAUBIN)
-    # marching cubes on (z, y, x) axes flips handedness: make the normals point outward
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
+    from .geometry import hull_volume, signed_volume
+
+    field = ndi.gaussian_filter(np.pad(mask.astype(np.float32), 3), CONVEXITY_SIGMA / spacing * spacing.min())
+    level = min(0.5, 0.5 * float(field.max()))  # a one-voxel plate blurs below 0.5
+    verts, faces, _, _ = marching_cubes(field, level, spacing=tuple(spacing), gradient_direction="ascent")
+    hull = hull_volume(verts)
+    return min(1.0, abs(signed_volume(verts, faces)) / hull) if hull > 0 else float("nan")
 
 
 def _describe_3d(mask, offset, spacing):
@@ -181,13 +203,11 @@ def _describe_3d(mask, offset, spacing):
     volume = len(idx) * float(np.prod(sp))
     centroid, evals, evecs = _moments(coords, sp)
     L, I, S = 2.0 * np.sqrt(5.0 * evals)
-    mesh = grain_mesh(mask, sp)
-    area = float(mesh.area)
-    try:
-        hull_volume = float(mesh.convex_hull.volume)
-        convexity = min(1.0, abs(float(mesh.volume)) / hull_volume) if hull_volume > 0 else np.nan
-    except Exception:  # qhull on a degenerate point set
-        convexity = np.nan
+    from .geometry import area as mesh_area
+
+    verts, faces = grain_mesh(mask, sp)
+    area = mesh_area(verts, faces)
+    convexity = _convexity_3d(mask, sp)
     d_eq = (6.0 * volume / np.pi) ** (1.0 / 3.0)
     return {
         "n_voxels": len(idx),

@@ -1,0 +1,82 @@
+"""Small triangle-mesh helpers on bare (vertices, faces) arrays: surface of a voxel mask,
+Taubin smoothing, area, enclosed volume, convex-hull volume.
+
+Written on numpy/scipy rather than trimesh because ``import trimesh`` also imports python-fcl, and
+measuring grains must not pull in the collision library (scenes that only want a descriptor table
+stay light). Stages that build DEM bodies use trimesh itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+
+
+def voxel_surface(mask: np.ndarray, spacing) -> tuple[np.ndarray, np.ndarray]:
+    """Marching-cubes surface (level 0.5) of a 3D boolean mask, outward oriented.
+
+    Returns
+    -------
+    verts : ndarray (V, 3), physical (z, y, x), vertex at index ``verts / spacing`` of ``mask``.
+    faces : ndarray (F, 3) of int
+    """
+    from skimage.measure import marching_cubes
+
+    sp = np.asarray(spacing, dtype=float)
+    padded = np.pad(mask.astype(np.float32), 1)
+    verts, faces, _, _ = marching_cubes(padded, 0.5, spacing=tuple(sp), gradient_direction="ascent")
+    verts = verts - sp
+    if signed_volume(verts, faces) < 0:
+        faces = faces[:, ::-1]
+    return verts, faces
+
+
+def umbrella(n_vertices: int, faces: np.ndarray) -> sparse.csr_matrix:
+    """Row-normalised vertex adjacency W, so that ``W @ v - v`` is the umbrella Laplacian."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    a = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
+    a.data[:] = 1.0  # duplicate edges (two faces per edge) count once
+    deg = np.asarray(a.sum(axis=1)).ravel()
+    deg[deg == 0] = 1.0
+    return sparse.diags(1.0 / deg) @ a
+
+
+def taubin(verts: np.ndarray, faces: np.ndarray, *, lamb: float = 0.5, nu: float = 0.53,
+           iterations: int = 50) -> np.ndarray:
+    """Taubin's lambda/mu smoothing (1995): a shrink step then an inflate step, per iteration.
+
+    The pair is a low-pass filter that removes voxel staircase without the shrinkage of plain
+    Laplacian smoothing. Returns new vertices; ``faces`` are unchanged.
+    """
+    w = umbrella(len(verts), faces)
+    v = np.array(verts, dtype=float, copy=True)
+    for _ in range(int(iterations)):
+        v += lamb * (w @ v - v)
+        v -= nu * (w @ v - v)
+    return v
+
+
+def area(verts: np.ndarray, faces: np.ndarray) -> float:
+    tri = verts[faces]
+    return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
+
+
+def signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume by the divergence theorem; positive for an outward-oriented closed surface.
+
+    Computed relative to the centroid of the vertices, so the result does not lose digits far from
+    the origin. The (z, y, x) axis order flips handedness, which the sign convention absorbs.
+    """
+    tri = verts[faces] - verts.mean(axis=0)
+    return float(-np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
+
+
+def hull_volume(points: np.ndarray) -> float:
+    """Volume of the convex hull of 3D points (NaN when qhull finds them degenerate)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return float(ConvexHull(points).volume)
+    except (QhullError, ValueError):
+        return float("nan")

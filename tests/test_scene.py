@@ -1,0 +1,156 @@
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from grainforge.errors import InputError, SceneError
+from grainforge.scene import parse_scene, plan, run
+
+
+def write_scene(tmp_path, text, name="scene.toml"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+@pytest.fixture()
+def descriptors_scene(tmp_path, small_snow_npy):
+    return write_scene(tmp_path, f"""
+        output = "out"
+        outputs = ["descriptors"]
+        [input]
+        path = "{small_snow_npy.name}"
+        spacing = [1.0, 1.0, 1.0]
+    """)
+
+
+def test_descriptors_only_runs_input_and_segment_without_pyvista_or_fcl(descriptors_scene):
+    code = textwrap.dedent(f"""
+        import json, sys
+        from grainforge.scene import run
+        s = run({str(descriptors_scene)!r})
+        print(json.dumps({{"plan": s["plan"], "mods": [m for m in ("pyvista", "fcl", "matplotlib", "vtk")
+                                                      if m in sys.modules]}}))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["plan"] == ["input", "segment"]
+    assert res["mods"] == []
+    outdir = descriptors_scene.parent / "out"
+    assert sorted(p.name for p in outdir.iterdir() if not p.name.startswith(".")) == ["grains.csv", "summary.json"]
+
+
+def test_second_run_is_all_cached_and_one_changed_parameter_reruns_what_depends_on_it(tmp_path, small_snow_npy):
+    scene = write_scene(tmp_path, f"""
+        output = "out"
+        outputs = ["labels", "descriptors", "figure"]
+        [input]
+        path = "{small_snow_npy.name}"
+    """)
+    first = run(scene)
+    assert [first[s]["cached"] for s in first["plan"]] == [False, False, False]
+    assert first["plan"] == ["input", "segment", "report"]
+    second = run(scene)
+    assert all(second[s]["cached"] for s in second["plan"])
+    assert second["sample"] == first["sample"]
+    assert all(s.cached for s in plan(parse_scene(scene)))
+
+    scene.write_text(scene.read_text() + "\n[segment]\nh = 1.0\n")
+    third = run(scene)
+    assert third["input"]["cached"] and not third["segment"]["cached"] and not third["report"]["cached"]
+    assert third["sample"]["grains"] < first["sample"]["grains"]
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["sample"]["grains"] == third["sample"]["grains"]
+    for key in ("grains", "solid_fraction", "border_grains"):
+        assert key in summary["sample"]
+    for stage in ("input", "segment", "report"):
+        assert summary[stage]["seconds"] > 0
+    assert (tmp_path / "out" / "sample.png").stat().st_size > 10_000
+
+
+def test_changed_input_file_invalidates_the_cache(tmp_path, small_snow_npy):
+    import numpy as np
+
+    scene = write_scene(tmp_path, f"""
+        output = "out"
+        outputs = ["descriptors"]
+        [input]
+        path = "{small_snow_npy.name}"
+    """)
+    run(scene)
+    data = np.load(small_snow_npy)
+    np.save(small_snow_npy, data[:, :, ::-1].copy())
+    steps = plan(parse_scene(scene))
+    assert [s.cached for s in steps] == [False, False]
+
+
+def test_failed_stage_leaves_no_cache_entry_and_no_outputs(tmp_path, small_snow_npy):
+    scene = write_scene(tmp_path, f"""
+        output = "out"
+        outputs = ["labels"]
+        [input]
+        path = "{small_snow_npy.name}"
+        [segment]
+        threshold = 1e9
+    """)
+    with pytest.raises(InputError, match="empty: no solid voxel"):
+        run(scene)
+    cache = tmp_path / "out" / ".cache"
+    assert not any(p.name.startswith("segment") and (p / "done.json").exists() for p in cache.iterdir())
+    assert not (tmp_path / "out" / "labels.tif").exists()
+    assert not (tmp_path / "out" / "summary.json").exists()
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('outputs = ["labels"]\n[input]\npath = "x.npy"\n[segmnet]\nh = 1', r"unknown key or stage 'segmnet'; allowed:.*segment"),
+        ('output = "o"\n[input]\npath = "x.npy"\n[segment]\nthreshhold = 3', r"unknown key 'threshhold' in \[segment\]; allowed: threshold"),
+        ('output = "o"\noutputs = ["lables"]\n[input]\npath = "x.npy"', r"unknown output 'lables'; allowed: labels"),
+        ('output = "o"\n[input]\npath = "x.npy"\n[segment]\nh = "high"', r"\[segment\] h = 'high': expected int or float"),
+        ('output = "o"\n[input]\npath = "x.npy"\n[segment]\ndenoise = true', r"\[segment\] denoise = True: expected int"),
+        ('output = "o"\n[input]\nspacing = 1.0', r"\[input\] path is required"),
+        ('[input]\npath = "x.npy"', r"output \(the output folder\) is required"),
+        ('output = "o"\n[input]\npath = "x.npy"\n[generate]\nshape = [1, 2]', r"stage \[generate\] is not available"),
+        ('output = "o"\n[input\npath = 1', r"not valid TOML"),
+    ],
+)
+def test_scene_errors_name_the_problem(tmp_path, text, message):
+    path = write_scene(tmp_path, text)
+    with pytest.raises(SceneError, match=message):
+        parse_scene(path)
+
+
+def test_missing_scene_and_missing_input(tmp_path):
+    with pytest.raises(SceneError, match="no such scene file"):
+        parse_scene(tmp_path / "nope.toml")
+    scene = write_scene(tmp_path, 'output = "o"\n[input]\npath = "missing.tif"\n')
+    with pytest.raises(InputError, match="missing.tif: no such file"):
+        plan(parse_scene(scene))
+
+
+def test_cli_plan_run_and_errors(tmp_path, descriptors_scene, small_snow_npy):
+    exe = [sys.executable, "-m", "grainforge.cli"]
+    p = subprocess.run(exe + ["plan", str(descriptors_scene)], capture_output=True, text=True)
+    assert p.returncode == 0 and "input" in p.stdout and "run" in p.stdout
+    r = subprocess.run(exe + ["run", "-q", str(descriptors_scene)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "grains.csv" in r.stdout and "solid fraction" in r.stdout
+    p = subprocess.run(exe + ["plan", str(descriptors_scene)], capture_output=True, text=True)
+    assert p.stdout.count("cached") == 2
+    bad = write_scene(tmp_path, 'output = "o"\n[input]\npath = "x.npy"\n[segment]\nhh = 1\n', "bad.toml")
+    e = subprocess.run(exe + ["run", str(bad)], capture_output=True, text=True)
+    assert e.returncode == 2 and "unknown key 'hh' in [segment]" in e.stderr
+    i = subprocess.run(exe + ["info", str(small_snow_npy)], capture_output=True, text=True)
+    info = json.loads(i.stdout)
+    assert info["shape"] == [60, 60, 60] and 0.4 < info["otsu_solid_fraction"] < 0.8
+
+
+def test_example_scene_is_valid():
+    from pathlib import Path
+
+    scene = parse_scene(Path(__file__).parent.parent / "examples" / "snow.toml")
+    assert set(scene.outputs) == {"labels", "descriptors", "sample", "figure"}
+    assert [s for s in ("input", "segment", "report")] == [st.stage for st in plan(scene)]

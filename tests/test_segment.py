@@ -1,0 +1,129 @@
+import numpy as np
+import pytest
+from scipy import ndimage as ndi
+from skimage.filters import threshold_otsu
+
+from grainforge.errors import InputError
+from grainforge.segment import binarize, border_flags, clean, segment
+from shapes import ball
+
+
+def test_snow_defaults_meet_the_targets(snow, snow_segmentation):
+    seg = snow_segmentation
+    med = ndi.median_filter(snow.data, size=3)
+    otsu_fraction = float(np.mean(med > threshold_otsu(med)))
+    assert abs(seg.solid_fraction - otsu_fraction) < 0.03
+    assert 250 <= seg.n_grains <= 450
+    sizes = np.bincount(seg.labels.ravel())[1:]
+    assert sizes.size == seg.n_grains and sizes.min() >= 32  # no grain below the speck size
+    assert seg.labels.max() == seg.n_grains  # sequential labels
+    assert seg.threshold == pytest.approx(threshold_otsu(med))
+
+
+def test_border_flags_match_a_brute_force_check(snow_segmentation):
+    lab = snow_segmentation.labels
+    faces = np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(),
+                            lab[:, :, 0].ravel(), lab[:, :, -1].ravel()])
+    expected = np.zeros(lab.max() + 1, bool)
+    expected[faces] = True
+    assert np.array_equal(snow_segmentation.border, expected[1:])
+    assert 0 < snow_segmentation.border.sum() < snow_segmentation.n_grains
+
+
+def test_h_trades_over_against_under_segmentation(snow):
+    counts = [segment(snow, h=h).n_grains for h in (0.3, 0.5, 1.0, 2.0)]
+    assert counts == sorted(counts, reverse=True) and counts[0] > counts[-1] * 1.5
+
+
+def _two_touching_balls(r=8, gap=0.8):
+    b = ball(r)
+    n = b.shape[0]
+    img = np.zeros((n, n, int(n + 2 * r * gap)), bool)
+    img[:, :, :n] |= b
+    img[:, :, -n:] |= b
+    return img
+
+
+def test_two_touching_balls_are_split_and_one_is_one():
+    seg = segment(_two_touching_balls())
+    assert seg.n_grains == 2
+    sizes = np.bincount(seg.labels.ravel())[1:]
+    assert abs(sizes[0] - sizes[1]) < 0.05 * sizes.mean()  # split at the neck, not off-centre
+    assert segment(np.pad(ball(8), 2)).n_grains == 1
+
+
+def test_grey_input_with_noise_and_invert():
+    rng = np.random.default_rng(1)
+    truth = _two_touching_balls()
+    grey = np.where(truth, 1000.0, 3000.0) + rng.normal(0, 150, truth.shape)  # dark grains
+    seg = segment(grey, invert=True)
+    assert seg.n_grains == 2
+    assert np.mean(seg.binary == truth) > 0.99
+
+
+def test_binary_input_is_used_as_is():
+    b = np.pad(ball(6), 3)
+    out, t = binarize(b.astype(np.uint8))
+    assert t is None and np.array_equal(out, b)
+
+
+def test_fill_pores_and_drop_specks():
+    b = np.pad(ball(8), 4)
+    c = np.array(b.shape) // 2
+    b[tuple(c)] = False  # an enclosed pore
+    b[1, 1, 1] = True  # a speck
+    out = clean(b, min_size=32)
+    assert out[tuple(c)] and not out[1, 1, 1]
+    assert not clean(b, fill_pores=False)[tuple(c)]
+
+
+def test_small_watershed_regions_are_merged_not_kept():
+    seg = segment(_two_touching_balls(r=6), min_size=200)
+    sizes = np.bincount(seg.labels.ravel())[1:]
+    assert sizes.min() >= 200
+
+
+def test_two_dimensional_slice(snow):
+    seg = segment(snow.data[50], spacing=0.1)
+    assert seg.labels.ndim == 2 and 20 < seg.n_grains < 150
+    assert seg.spacing == (0.1, 0.1)
+
+
+def test_border_flags_2d():
+    lab = np.zeros((6, 6), int)
+    lab[0, 2] = 1
+    lab[3, 3] = 2
+    lab[2, 5] = 3
+    assert border_flags(lab).tolist() == [True, False, True]
+
+
+def test_empty_image_is_an_error():
+    with pytest.raises(InputError, match="empty: no solid voxel"):
+        segment(np.zeros((10, 10, 10), np.uint8))
+
+
+def test_full_image_is_an_error():
+    with pytest.raises(InputError, match="full: every voxel is solid"):
+        segment(np.ones((10, 10, 10), np.uint8))
+
+
+def test_constant_grey_image_is_an_error():
+    with pytest.raises(InputError, match="single grey value"):
+        segment(np.full((10, 10, 10), 500, np.uint16))
+
+
+def test_only_specks_is_an_error():
+    img = np.zeros((10, 10, 10), np.uint8)
+    img[5, 5, 5] = 1
+    with pytest.raises(InputError, match="no grain of at least min_size"):
+        segment(img)
+
+
+def test_bad_parameters():
+    img = np.pad(ball(5), 2)
+    with pytest.raises(InputError, match="threshold must be 'otsu'"):
+        segment(img.astype(float) * 7 + 1, threshold="mean")
+    with pytest.raises(InputError, match="h must be finite and positive"):
+        segment(img, h=0)
+    with pytest.raises(InputError, match="spacing"):
+        segment(img, spacing=-1)
