@@ -1,4 +1,4 @@
-"""Command line: ``grainforge run SCENE``, ``grainforge plan SCENE``, ``grainforge info IMAGE``."""
+"""Command line: ``grainforge run SCENE``, ``plan SCENE``, ``info IMAGE``, ``doctor``."""
 
 from __future__ import annotations
 
@@ -59,6 +59,27 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _cmd_doctor(args) -> int:
+    import tempfile
+
+    from .engines import check_liggghts, check_yade
+
+    failed = 0
+    with tempfile.TemporaryDirectory(prefix="grainforge-doctor-") as tmp:
+        for name, check in (("yade", check_yade), ("liggghts", check_liggghts)):
+            try:
+                r = check(f"{tmp}/{name}")
+            except GrainforgeError as exc:
+                print(f"{name:<9} FAILED: {exc}")
+                failed += 1
+                continue
+            ok = r["ok"]
+            failed += not ok
+            print(f"{name:<9} {r['version']:<22} free fall over {r['t']:.3f} s: drop error "
+                  f"{r['drop_rel_error']:.1e} {'ok' if ok else 'WRONG'} ({r['seconds']:.1f} s)")
+    return 1 if failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="grainforge", description=__doc__)
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -82,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--dtype", help=".raw only")
     i.add_argument("--byte-order", default="little", help=".raw only: little or big")
     i.set_defaults(func=_cmd_info)
+    d = sub.add_parser("doctor", help="check that YADE and LIGGGHTS are installed and integrate correctly")
+    d.set_defaults(func=_cmd_doctor)
     return p
 
 

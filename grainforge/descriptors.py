@@ -196,21 +196,26 @@ def _convexity_3d(mask: np.ndarray, spacing: np.ndarray) -> float:
     return min(1.0, abs(signed_volume(verts, faces)) / hull) if hull > 0 else float("nan")
 
 
-def _describe_3d(mask, offset, spacing):
+def _voxel_moments(mask, offset, spacing):
+    """Voxel count, size (volume or area), centroid, principal variances and axes of a grain crop."""
     sp = np.asarray(spacing)
     idx = np.argwhere(mask)
-    coords = (idx + offset) * sp
-    volume = len(idx) * float(np.prod(sp))
-    centroid, evals, evecs = _moments(coords, sp)
-    L, I, S = 2.0 * np.sqrt(5.0 * evals)
+    centroid, evals, evecs = _moments((idx + offset) * sp, sp)
+    return len(idx), len(idx) * float(np.prod(sp)), centroid, evals, evecs
+
+
+def _describe_3d(mask, offset, spacing):
     from .geometry import area as mesh_area
 
+    sp = np.asarray(spacing)
+    n_voxels, volume, centroid, evals, evecs = _voxel_moments(mask, offset, sp)
+    L, I, S = 2.0 * np.sqrt(5.0 * evals)
     verts, faces = grain_mesh(mask, sp)
     area = mesh_area(verts, faces)
     convexity = _convexity_3d(mask, sp)
     d_eq = (6.0 * volume / np.pi) ** (1.0 / 3.0)
     return {
-        "n_voxels": len(idx),
+        "n_voxels": n_voxels,
         "volume": volume,
         "equivalent_diameter": d_eq,
         "surface_area": area,
@@ -238,10 +243,7 @@ def _describe_2d(mask, offset, spacing):
     from skimage.measure import find_contours
 
     sp = np.asarray(spacing)
-    idx = np.argwhere(mask)
-    coords = (idx + offset) * sp
-    area = len(idx) * float(np.prod(sp))
-    centroid, evals, evecs = _moments(coords, sp)
+    n_voxels, area, centroid, evals, evecs = _voxel_moments(mask, offset, sp)
     major, minor = 4.0 * np.sqrt(evals)
     perimeter = 0.0
     signed_area = 0.0
@@ -263,7 +265,7 @@ def _describe_2d(mask, offset, spacing):
     convexity = min(1.0, abs(signed_area) / hull_area) if np.isfinite(hull_area) and hull_area > 0 else np.nan
     vy, vx = evecs[0, 0], evecs[1, 0]
     return {
-        "n_voxels": len(idx),
+        "n_voxels": n_voxels,
         "area": area,
         "equivalent_diameter": 2.0 * np.sqrt(area / np.pi),
         "perimeter": perimeter,

@@ -124,3 +124,80 @@ def run_liggghts(deck: str | os.PathLike, *, workdir, mpi_ranks: int = 1, execut
     if mpi_ranks > 1:
         cmd = [find_engine("mpirun"), "--allow-run-as-root", "-np", str(int(mpi_ranks)), *cmd]
     return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "liggghts.log"), **kw)
+
+
+# ----------------------------------------------------------------------------------------------
+# scripts and templates shipped beside the package, and a check that each engine really works
+# ----------------------------------------------------------------------------------------------
+def resource(folder: str, name: str) -> Path:
+    """Path of a file in ``yade_scripts/`` or ``liggghts_templates/`` of the grainforge checkout."""
+    path = Path(__file__).resolve().parent.parent / folder / name
+    if not path.is_file():
+        raise EngineError(f"{path} is missing: grainforge must be installed from its checkout "
+                          "(pip install -e .), which holds yade_scripts/ and liggghts_templates/")
+    return path
+
+
+def fill_template(name: str, dest: str | os.PathLike, **values) -> Path:
+    """Fill ``liggghts_templates/NAME`` (``@{key}`` placeholders) and write it to ``dest`` atomically."""
+
+    from .io.atomic import write_text
+
+    text = resource("liggghts_templates", name).read_text()
+    try:
+        filled = _Template(text).substitute({k: _num(v) for k, v in values.items()})
+    except KeyError as exc:
+        raise EngineError(f"template {name} needs a value for {exc}") from None
+    return write_text(dest, filled)
+
+
+class _Template(__import__("string").Template):
+    delimiter = "@"  # LIGGGHTS uses ${name} for its own variables
+
+
+def _num(v) -> str:
+    return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+GRAVITY = 9.81
+
+
+def check_yade(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=None) -> dict:
+    """Run a one-sphere free fall in YADE; return its result and the analytic drop's error."""
+    import json
+
+    workdir = Path(workdir)
+    run = run_yade(resource("yade_scripts", "freefall.py"), "freefall.json", steps, dt, workdir=workdir,
+                   executable=executable, expect=["freefall.json"], timeout=300)
+    res = json.loads((workdir / "freefall.json").read_text())
+    return _freefall_result("yade", res["z0"], res["z"], res["t"], run, version=res["version"], steps=steps)
+
+
+def check_liggghts(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=None, mpi_ranks: int = 1) -> dict:
+    """Run a one-sphere free fall in LIGGGHTS; return its result and the analytic drop's error."""
+    import re
+
+    workdir = Path(workdir)
+    z0 = 0.5
+    deck = fill_template("freefall.in", workdir / "freefall.in", dt=dt, steps=steps, z0=z0, zmax=1.0)
+    run = run_liggghts(deck, workdir=workdir, executable=executable, mpi_ranks=mpi_ranks, timeout=300)
+    text = run.log_text()
+    m = re.search(r"grainforge-result z=(\S+) t=(\S+)", text)
+    if m is None:
+        raise EngineError(f"LIGGGHTS printed no result line; log: {run.log}")
+    version = re.search(r"LIGGGHTS \(Version ([^,)]+)", text)
+    return _freefall_result("liggghts", z0, float(m.group(1)), float(m.group(2)), run,
+                            version=version.group(1) if version else "unknown", steps=steps)
+
+
+def _freefall_result(engine, z0, z, t, run: EngineRun, *, version, steps) -> dict:
+    """Compare with z0 - g t^2 / 2. A leapfrog started from rest at t = -dt/2 (YADE) drops
+    g dt^2 n (n + 1) / 2 in n steps, a relative offset of 1/n; velocity Verlet (LIGGGHTS) is exact.
+    The tolerance allows twice that offset."""
+    expected = z0 - 0.5 * GRAVITY * t * t
+    drop = z0 - expected
+    err = abs((z0 - z) - drop) / drop
+    tol = 2.0 / steps
+    return {"engine": engine, "version": version, "z": z, "z_expected": expected, "t": t, "steps": steps,
+            "drop_rel_error": err, "tolerance": tol, "ok": bool(err < tol), "seconds": run.seconds,
+            "log": str(run.log)}

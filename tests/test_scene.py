@@ -15,15 +15,15 @@ def write_scene(tmp_path, text, name="scene.toml"):
     return path
 
 
+def npy_scene(tmp_path, npy, outputs, extra=""):
+    """A scene reading ``npy`` (beside the scene) into ``tmp_path/out``."""
+    return write_scene(tmp_path, f'output = "out"\noutputs = {json.dumps(outputs)}\n'
+                                 f'[input]\npath = "{npy.name}"\nspacing = [1.0, 1.0, 1.0]\n{extra}')
+
+
 @pytest.fixture()
 def descriptors_scene(tmp_path, small_snow_npy):
-    return write_scene(tmp_path, f"""
-        output = "out"
-        outputs = ["descriptors"]
-        [input]
-        path = "{small_snow_npy.name}"
-        spacing = [1.0, 1.0, 1.0]
-    """)
+    return npy_scene(tmp_path, small_snow_npy, ["descriptors"])
 
 
 def test_descriptors_only_runs_input_and_segment_without_pyvista_or_fcl(descriptors_scene):
@@ -43,12 +43,7 @@ def test_descriptors_only_runs_input_and_segment_without_pyvista_or_fcl(descript
 
 
 def test_second_run_is_all_cached_and_one_changed_parameter_reruns_what_depends_on_it(tmp_path, small_snow_npy):
-    scene = write_scene(tmp_path, f"""
-        output = "out"
-        outputs = ["labels", "descriptors", "figure"]
-        [input]
-        path = "{small_snow_npy.name}"
-    """)
+    scene = npy_scene(tmp_path, small_snow_npy, ["labels", "descriptors", "figure"])
     first = run(scene)
     assert [first[s]["cached"] for s in first["plan"]] == [False, False, False]
     assert first["plan"] == ["input", "segment", "report"]
@@ -73,12 +68,7 @@ def test_second_run_is_all_cached_and_one_changed_parameter_reruns_what_depends_
 def test_changed_input_file_invalidates_the_cache(tmp_path, small_snow_npy):
     import numpy as np
 
-    scene = write_scene(tmp_path, f"""
-        output = "out"
-        outputs = ["descriptors"]
-        [input]
-        path = "{small_snow_npy.name}"
-    """)
+    scene = npy_scene(tmp_path, small_snow_npy, ["descriptors"])
     run(scene)
     data = np.load(small_snow_npy)
     np.save(small_snow_npy, data[:, :, ::-1].copy())
@@ -87,14 +77,7 @@ def test_changed_input_file_invalidates_the_cache(tmp_path, small_snow_npy):
 
 
 def test_failed_stage_leaves_no_cache_entry_and_no_outputs(tmp_path, small_snow_npy):
-    scene = write_scene(tmp_path, f"""
-        output = "out"
-        outputs = ["labels"]
-        [input]
-        path = "{small_snow_npy.name}"
-        [segment]
-        threshold = 1e9
-    """)
+    scene = npy_scene(tmp_path, small_snow_npy, ["labels"], "[segment]\nthreshold = 1e9\n")
     with pytest.raises(InputError, match="empty: no solid voxel"):
         run(scene)
     cache = tmp_path / "out" / ".cache"
