@@ -1,0 +1,646 @@
+"""Generate stage: pattern-based conditional simulation of a large pack from a segmented scan.
+
+The simulation grid (a box, or a boolean mask of any shape: a cylinder, a voxelised STL) is visited
+patch by patch along a path. For each patch, the voxels already simulated in its window are the
+data; the masked sum of squared differences between those data and every window of the training
+image is computed at once as an FFT cross-correlation; one of the best candidates is picked at
+random and pasted through a minimum-error graph cut of the overlap. Whole grains come with their
+neighbours and contacts, because patches are pieces of the real arrangement.
+
+Cost per patch: one real FFT of the kernel and one inverse FFT per training-image transform at the
+coarsest search level (the training image's spectra are computed once), plus a max-flow on the
+overlap voxels. Memory: the grid's labels (int32), its solid mask, and the seam map (float32).
+
+Labels: each pasted training grain gets a new id; where a new grain and an old one occupy mostly the
+same voxels of the overlap they are the same grain and are merged (union-find), so a grain assembled
+from two patches has one label. A grain that loses part of itself to the cut without being continued
+is flagged as cut by a seam; one that touches the container wall, as cut by the wall.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import fft
+from scipy import ndimage as ndi
+
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+#: an old and a new grain are the same grain when their shared overlap voxels are at least this
+#: fraction of each one's overlap voxels (mutual, so a grain touching another is not merged into it)
+MERGE_FRACTION = 0.5
+#: a grain counts as cut by a seam when it loses at least this fraction of its overlap voxels
+CUT_FRACTION = 0.1
+#: cost of cutting through solid where old and new agree, against 1 for a disagreeing voxel:
+#: seams then run through the pore space where they can
+CUT_SOLID_COST = 0.25
+
+
+@dataclass(frozen=True, repr=False, eq=False)
+class Pack:
+    """A generated pack.
+
+    Attributes
+    ----------
+    labels : ndarray of int32, grid shape
+        0 void (and everything outside the mask), 1..n grains.
+    mask : ndarray of bool
+        The container: where the pack is.
+    spacing : tuple of float
+    seam : ndarray of float32
+        Minimum-cut cost per voxel: nonzero where a seam passes between disagreeing patches.
+    disagreement : ndarray of uint8
+        How many pastes disagreed (solid against void) with what was there before, per voxel.
+    seam_cut, wall_cut : ndarray of bool, shape (n,)
+        Per grain (index label - 1): cut by a patch seam, touching the container wall.
+    patches : int
+        Patches pasted.
+    hard_mismatch : float or None
+        Fraction of hard-data voxels whose phase the simulation got wrong and that were then set to
+        the hard value (None without hard data). The pack honours every hard voxel.
+    """
+
+    labels: np.ndarray
+    mask: np.ndarray
+    spacing: tuple[float, ...]
+    seam: np.ndarray
+    disagreement: np.ndarray
+    seam_cut: np.ndarray
+    wall_cut: np.ndarray
+    patches: int
+    hard_mismatch: float | None = None
+
+    @property
+    def n_grains(self) -> int:
+        return int(self.seam_cut.size)
+
+    @property
+    def porosity(self) -> float:
+        return float(np.count_nonzero((self.labels == 0) & self.mask) / np.count_nonzero(self.mask))
+
+    def __repr__(self) -> str:
+        return (f"Pack(shape={self.labels.shape}, grains={self.n_grains}, porosity={self.porosity:.4f}, "
+                f"seam_cut={int(self.seam_cut.sum())}, wall_cut={int(self.wall_cut.sum())}, "
+                f"patches={self.patches})")
+
+
+# ----------------------------------------------------------------------------------------------
+# the training image, its transforms and their spectra
+# ----------------------------------------------------------------------------------------------
+def transforms(ndim: int, symmetry: str):
+    """Functions (label array -> label array) for the symmetry option.
+
+    ``"none"``: the image itself. ``"flips"``: every combination of axis flips (4 in 2D, 8 in 3D).
+    ``"rotations"``: the flips, each also turned 90 degrees in the last two axes (the (y, x) plane),
+    which keeps the first axis (gravity, in a deposited sample) where it is.
+    """
+    if symmetry not in ("none", "flips", "rotations"):
+        raise InputError(f"symmetry must be 'none', 'flips' or 'rotations', got {symmetry!r}")
+    if symmetry == "none":
+        return [lambda a: a]
+    out = []
+    for bits in range(2**ndim):
+        axes = tuple(ax for ax in range(ndim) if bits >> ax & 1)
+        out.append(lambda a, axes=axes: np.flip(a, axes) if axes else a)
+        if symmetry == "rotations":
+            out.append(lambda a, axes=axes: np.rot90(np.flip(a, axes) if axes else a, 1, axes=(-2, -1)))
+    return out
+
+
+def _block_mean(a: np.ndarray, f: int) -> np.ndarray:
+    """Mean over f^d blocks (the array is cropped to a multiple of f)."""
+    if f == 1:
+        return a.astype(np.float64)
+    shape = tuple(s // f for s in a.shape)
+    crop = a[tuple(slice(0, s * f) for s in shape)].astype(np.float64)
+    new = []
+    for s in shape:
+        new += [s, f]
+    return crop.reshape(new).mean(axis=tuple(range(1, 2 * a.ndim, 2)))
+
+
+class _Level:
+    """One search level of one training-image transform: its spectra and the valid window origins."""
+
+    def __init__(self, ti: np.ndarray, template: tuple[int, ...]):
+        self.shape = ti.shape
+        self.template = template
+        self.valid = tuple(s - t + 1 for s, t in zip(ti.shape, template))
+        if min(self.valid) < 1:
+            raise InputError(f"template {template} is larger than the training image {ti.shape}")
+        self.size = tuple(fft.next_fast_len(s, real=True) for s in ti.shape)
+        self.f_ti = fft.rfftn(ti, s=self.size)
+        self.f_ti2 = fft.rfftn(ti * ti, s=self.size)
+
+    def corr(self, spectrum: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+        """sum_x A(u + x) K(x) for every valid window origin u (A has the given spectrum)."""
+        fk = fft.rfftn(kernel, s=self.size)
+        c = fft.irfftn(spectrum * np.conj(fk), s=self.size)
+        return c[tuple(slice(0, v) for v in self.valid)]
+
+    def ssd(self, weight: np.ndarray, data: np.ndarray) -> np.ndarray:
+        """Masked SSD sum_x w(x) (TI(u + x) - D(x))^2 for every valid origin u, never negative."""
+        out = self.corr(self.f_ti2, weight) - 2.0 * self.corr(self.f_ti, weight * data)
+        out += float(np.sum(weight * data * data))
+        return np.maximum(out, 0.0)
+
+
+def ssd_brute_force(ti: np.ndarray, weight: np.ndarray, data: np.ndarray) -> np.ndarray:
+    """The masked SSD by direct summation: the reference `_Level.ssd` is tested against."""
+    t = weight.shape
+    valid = tuple(s - k + 1 for s, k in zip(ti.shape, t))
+    out = np.empty(valid)
+    for u in np.ndindex(*valid):
+        win = ti[tuple(slice(a, a + k) for a, k in zip(u, t))].astype(float)
+        out[u] = np.sum(weight * (win - data) ** 2)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the minimum-error cut
+# ----------------------------------------------------------------------------------------------
+def min_cut(region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost: np.ndarray) -> np.ndarray:
+    """Minimum graph cut of ``region`` between voxels tied to the old content and to the new one.
+
+    Parameters
+    ----------
+    region : ndarray of bool
+        Voxels that may go either way (the overlap).
+    old_side, new_side : ndarray of bool
+        Region voxels that must keep the old content / take the new one.
+    cost : ndarray of float
+        Per-voxel error between old and new content; cutting between neighbours x and y costs
+        cost[x] + cost[y] (plus a small constant, so among equal cuts the smallest is taken).
+
+    Returns
+    -------
+    ndarray of bool: region voxels that take the new content.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, maximum_flow
+
+    idx = -np.ones(region.shape, np.int64)
+    n = int(region.sum())
+    if n == 0:
+        return np.zeros(region.shape, bool)
+    idx[region] = np.arange(n)
+    src, snk = n, n + 1
+    c = np.rint(1000.0 * (cost + 0.01)).astype(np.int64)
+    rows, cols, caps = [], [], []
+    for axis in range(region.ndim):
+        a = [slice(None)] * region.ndim
+        b = [slice(None)] * region.ndim
+        a[axis], b[axis] = slice(0, -1), slice(1, None)
+        both = region[tuple(a)] & region[tuple(b)]
+        i, j = idx[tuple(a)][both], idx[tuple(b)][both]
+        w = c[tuple(a)][both] + c[tuple(b)][both]
+        rows += [i, j]
+        cols += [j, i]
+        caps += [w, w]
+    big = int(np.sum(c) * 2 + 1)
+    new_only = new_side & region
+    old_only = old_side & region & ~new_only  # a voxel tied to both goes new
+    rows += [np.full(int(old_only.sum()), src), idx[new_only]]
+    cols += [idx[old_only], np.full(int(new_only.sum()), snk)]
+    caps += [np.full(int(old_only.sum()), big), np.full(int(new_only.sum()), big)]
+    rows, cols, caps = np.concatenate(rows), np.concatenate(cols), np.concatenate(caps)
+    if not old_only.any():
+        return region.copy()
+    graph = coo_matrix((caps, (rows, cols)), shape=(n + 2, n + 2)).tocsr()
+    graph.sum_duplicates()
+    flow = maximum_flow(graph, src, snk, method="dinic").flow
+    residual = (graph - flow).tocsr()
+    residual.data = np.where(residual.data > 0, 1, 0)
+    residual.eliminate_zeros()
+    reached = breadth_first_order(residual, src, directed=True, return_predecessors=False)
+    keep_old = np.zeros(n + 2, bool)
+    keep_old[reached] = True
+    out = np.zeros(region.shape, bool)
+    out[region] = ~keep_old[:n]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# contacts between grains
+# ----------------------------------------------------------------------------------------------
+def contacts(labels: np.ndarray):
+    """Pairs of touching grains (a < b) and the number of voxel faces they share."""
+    found = []
+    for axis in range(labels.ndim):
+        a = np.moveaxis(labels, axis, 0)
+        x, y = a[:-1].ravel(), a[1:].ravel()
+        sel = (x != y) & (x > 0) & (y > 0)
+        found.append(np.stack([np.minimum(x[sel], y[sel]), np.maximum(x[sel], y[sel])], axis=1))
+    allp = np.concatenate(found)
+    if not len(allp):
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+    pairs, counts = np.unique(allp, axis=0, return_counts=True)
+    return pairs.astype(np.int64), counts
+
+
+def contact_limit(labels: np.ndarray, *, quantile: float = 0.95) -> float:
+    """The ``quantile`` of relative contact size between touching grains of a labelled image:
+    shared faces over the smaller grain's voxel count^((d-1)/d). Grains split by a straight cut share
+    a whole cross-section, wider than most real contacts (which the watershed placed at necks)."""
+    pairs, faces = contacts(labels)
+    if not len(pairs):
+        return np.inf
+    size = np.bincount(labels.ravel())
+    rel = faces / np.minimum(size[pairs[:, 0]], size[pairs[:, 1]]) ** ((labels.ndim - 1) / labels.ndim)
+    return float(np.quantile(rel, quantile))
+
+
+# ----------------------------------------------------------------------------------------------
+# union-find over provisional grain ids
+# ----------------------------------------------------------------------------------------------
+class _Grains:
+    def __init__(self):
+        self.parent = [0]
+
+    def new(self, k: int) -> np.ndarray:
+        start = len(self.parent)
+        self.parent.extend(range(start, start + k))
+        return np.arange(start, start + k)
+
+    def find(self, i: int) -> int:
+        p = self.parent
+        root = i
+        while p[root] != root:
+            root = p[root]
+        while p[i] != root:
+            p[i], i = root, p[i]
+        return root
+
+    def union(self, a: int, b: int):
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[max(ra, rb)] = min(ra, rb)
+
+    def roots(self) -> np.ndarray:
+        return np.array([self.find(i) for i in range(len(self.parent))], np.int64)
+
+
+# ----------------------------------------------------------------------------------------------
+# the simulation
+# ----------------------------------------------------------------------------------------------
+def _as_tuple(v, ndim, name):
+    t = tuple(int(x) for x in np.broadcast_to(np.asarray(v), (ndim,)))
+    if any(x < 1 for x in t):
+        raise InputError(f"{name} must be positive, got {v!r}")
+    return t
+
+
+def _starts(n: int, t: int, step: int) -> list[int]:
+    s = list(range(0, max(n - t, 0) + 1, step))
+    if s[-1] != n - t:
+        s.append(n - t)
+    return s
+
+
+def _training_labels(training):
+    labels = getattr(training, "labels", training)
+    labels = np.asarray(labels)
+    if labels.dtype == bool or not np.issubdtype(labels.dtype, np.integer):
+        raise InputError(f"training image must be integer grain labels (0 void), got dtype {labels.dtype}")
+    if labels.ndim not in (2, 3):
+        raise InputError(f"training image must be 2D or 3D, got {labels.ndim}D")
+    if not (labels > 0).any():
+        raise InputError("training image has no grain (every voxel is 0)")
+    if (labels > 0).all():
+        raise InputError("training image has no void: patches cannot be matched on the pore space")
+    return labels
+
+
+def _enforce_hard(labels: np.ndarray, hard: np.ndarray, mask: np.ndarray):
+    """Set the phase at every hard-data voxel: void where it says void, the nearest grain's label
+    where it says solid. Returns the labels and the fraction of hard voxels that had to be changed."""
+    hm = (hard >= 0) & mask
+    if not hm.any():
+        return labels, None
+    wrong = float(np.mean((labels[hm] > 0) != (hard[hm] == 1)))
+    labels[hm & (hard == 0)] = 0
+    need = hm & (hard == 1) & (labels == 0)
+    if need.any() and labels.any():
+        _, ind = ndi.distance_transform_edt(labels == 0, return_indices=True)
+        labels[need] = labels[tuple(i[need] for i in ind)]
+    return labels, wrong
+
+
+def _one_piece_per_label(labels: np.ndarray, flags: np.ndarray):
+    """Give every disconnected piece of a label its own label; the pieces split off a grain (all but
+    its largest) are flagged like cut grains. Returns new labels and flags."""
+    out = labels.copy()
+    flags = list(flags)
+    nxt = int(labels.max()) + 1
+    struct = ndi.generate_binary_structure(labels.ndim, 1)
+    for g, sl in enumerate(ndi.find_objects(labels), start=1):
+        if sl is None:
+            continue
+        pieces, k = ndi.label(labels[sl] == g, structure=struct)
+        if k < 2:
+            continue
+        sizes = np.bincount(pieces.ravel())[1:]
+        keep = int(np.argmax(sizes)) + 1
+        view = out[sl]
+        flags[g - 1] = True
+        for piece in range(1, k + 1):
+            if piece != keep:
+                view[pieces == piece] = nxt
+                flags.append(True)
+                nxt += 1
+    return out, np.asarray(flags, bool)
+
+
+def generate(
+    training,
+    grid,
+    *,
+    template=24,
+    overlap=8,
+    k: int = 4,
+    tol: float | None = None,
+    path: str = "raster",
+    levels: int = 2,
+    symmetry: str = "none",
+    hard=None,
+    hard_weight: float = 100.0,
+    wall: str = "keep",
+    contact_quantile: float = 0.95,
+    spacing=None,
+    rng=None,
+    progress: bool = False,
+) -> Pack:
+    """Simulate a new labelled pack from a training image on a grid of any shape.
+
+    Parameters
+    ----------
+    training : Sample or ndarray of int
+        The segmented scan: grain labels, 0 for void. Its spacing is the pack's unless given.
+    grid : tuple of int or ndarray of bool
+        The grid's shape (a full box), or a boolean mask of the container (True: inside).
+    template : int or tuple
+        Patch size, voxels per axis. About two grain diameters keeps contacts and interlocking.
+    overlap : int or tuple
+        Overlap between consecutive patches, voxels; must be smaller than the template.
+    k : int
+        Pick among the ``k`` best candidates (uniformly), unless ``tol`` is given.
+    tol : float, optional
+        Pick among all candidates with SSD <= (1 + tol) * best (the ImageQuilting.jl rule).
+    path : {"raster", "random"}
+        Order in which the patches are visited.
+    levels : int
+        Search levels: 1 searches every window at full resolution; L > 1 first searches a 2^(L-1)
+        times coarser copy, then re-ranks the best coarse candidates at full resolution.
+    symmetry : {"none", "flips", "rotations"}
+        Transforms of the training image added to the pattern pool (see `transforms`).
+    hard : ndarray of int8, optional
+        Hard data on the grid: 1 solid, 0 void, -1 unknown. Matched with ``hard_weight`` per voxel.
+    wall : {"keep", "remove"}
+        Grains cut by the container wall are kept (and flagged) or removed.
+    contact_quantile : float
+        Two pieces from different patches that share a face wider than this quantile of the scan's
+        own grain contacts (face area over the smaller grain's size^(2/3)) are one grain.
+    rng : None, int or numpy.random.Generator
+        Same seed, same pack, bit for bit.
+    progress : bool
+        A progress bar over the patches.
+
+    Returns
+    -------
+    Pack
+    """
+    t_start = time.perf_counter()
+    rng = np.random.default_rng(rng)
+    ti_labels = _training_labels(training)
+    ndim = ti_labels.ndim
+    sp = spacing if spacing is not None else getattr(training, "spacing", None)
+    from .io.images import check_spacing
+
+    sp = check_spacing(sp, ndim)
+
+    if isinstance(grid, np.ndarray) and grid.dtype == bool:
+        mask = grid
+    else:
+        shape = tuple(int(s) for s in np.atleast_1d(grid))
+        if len(shape) != ndim or min(shape) < 1:
+            raise InputError(f"grid must be a {ndim}D shape or a boolean mask, got {grid!r}")
+        mask = np.ones(shape, bool)
+    if mask.ndim != ndim:
+        raise InputError(f"grid is {mask.ndim}D, the training image {ndim}D")
+    if not mask.any():
+        raise InputError("grid mask has no true voxel: nothing to fill")
+    T = _as_tuple(template, ndim, "template")
+    O = tuple(int(x) for x in np.broadcast_to(np.asarray(overlap), (ndim,)))
+    if any(o < 1 or o >= t for o, t in zip(O, T)):
+        raise InputError(f"overlap {overlap!r} must be at least 1 and smaller than the template {T}")
+    if any(g < t for g, t in zip(mask.shape, T)):
+        raise InputError(f"grid {mask.shape} is smaller than the template {T} along some axis")
+    if any(s < t for s, t in zip(ti_labels.shape, T)):
+        raise InputError(f"template {T} is larger than the training image {ti_labels.shape}")
+    if path not in ("raster", "random"):
+        raise InputError(f"path must be 'raster' or 'random', got {path!r}")
+    if wall not in ("keep", "remove"):
+        raise InputError(f"wall must be 'keep' or 'remove', got {wall!r}")
+    if int(k) < 1:
+        raise InputError(f"k must be at least 1, got {k!r}")
+    if tol is not None and not (np.isfinite(tol) and tol >= 0):
+        raise InputError(f"tol must be finite and non-negative, got {tol!r}")
+    levels = int(levels)
+    factor = 2 ** (levels - 1)
+    if levels < 1 or any(t // factor < 2 for t in T):
+        raise InputError(f"levels={levels} coarsens the template {T} below 2 voxels")
+    if hard is not None:
+        hard = np.asarray(hard)
+        if hard.shape != mask.shape:
+            raise InputError(f"hard data shape {hard.shape} differs from the grid {mask.shape}")
+        if not np.isin(hard, (-1, 0, 1)).all():
+            raise InputError("hard data must hold only -1 (unknown), 0 (void) and 1 (solid)")
+
+    # the pattern pool: transformed training images, their spectra at the coarse level
+    pool_labels = [np.ascontiguousarray(f(ti_labels)) for f in transforms(ndim, symmetry)]
+    pool_solid = [(lab > 0).astype(np.float64) for lab in pool_labels]
+    Tc = tuple(t // factor for t in T)
+    coarse = [_Level(_block_mean(s, factor), Tc) for s in pool_solid]
+
+    labels = np.zeros(mask.shape, np.int64)  # provisional ids
+    filled = np.zeros(mask.shape, bool)
+    seam = np.zeros(mask.shape, np.float32)
+    disagreement = np.zeros(mask.shape, np.uint8)
+    grains = _Grains()
+    losses = []  # (grain, ids that took its voxels, their counts, threshold): judged once merges are known
+    patch_of = [-1]  # provisional grain id -> patch number
+
+    steps = [t - o for t, o in zip(T, O)]
+    origins = list(np.ndindex(*[len(_starts(n, t, s)) for n, t, s in zip(mask.shape, T, steps)]))
+    starts = [_starts(n, t, s) for n, t, s in zip(mask.shape, T, steps)]
+    origins = [tuple(starts[a][i] for a, i in enumerate(o)) for o in origins]
+    origins = [o for o in origins if mask[tuple(slice(a, a + t) for a, t in zip(o, T))].any()]
+    if path == "random":
+        origins = [origins[i] for i in rng.permutation(len(origins))]
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(origins), desc="generate", unit="patch")
+    n_cand = max(4 * int(k), 16)
+    pasted = 0
+    for origin in origins:
+        win = tuple(slice(a, a + t) for a, t in zip(origin, T))
+        inside = mask[win]
+        known = filled[win] & inside
+        todo = inside & ~filled[win]
+        if bar is not None:
+            bar.update()
+        if not todo.any():
+            continue
+        data = (labels[win] > 0).astype(np.float64)
+        weight = known.astype(np.float64)
+        if hard is not None:
+            hw = hard[win]
+            hk = (hw >= 0) & inside & ~known
+            weight[hk] = hard_weight
+            data[hk] = hw[hk]
+        # ---- search
+        if weight.sum() == 0:
+            which = int(rng.integers(len(pool_labels)))
+            valid = tuple(s - t + 1 for s, t in zip(pool_labels[which].shape, T))
+            pos = tuple(int(rng.integers(v)) for v in valid)
+        else:
+            wc = _block_mean(weight, factor) * factor**ndim
+            dc = np.divide(_block_mean(weight * data, factor) * factor**ndim, wc, out=np.zeros_like(wc),
+                           where=wc > 0)
+            cands = []  # (ssd, transform, position)
+            for j, lev in enumerate(coarse):
+                s = lev.ssd(wc, dc).ravel()
+                take = min(n_cand, s.size)
+                best = np.argpartition(s, take - 1)[:take]
+                for b in best:
+                    cands.append((s[b], j, np.unravel_index(b, lev.valid)))
+            cands.sort(key=lambda c: (c[0], c[1], c[2]))
+            cands = cands[:n_cand]
+            # re-rank at full resolution over the factor^d offsets of each coarse candidate
+            scored = []
+            for _, j, pc in cands:
+                ti = pool_solid[j]
+                lim = tuple(s - t for s, t in zip(ti.shape, T))
+                for off in np.ndindex(*([factor] * ndim)):
+                    p = tuple(min(c * factor + o, m) for c, o, m in zip(pc, off, lim))
+                    w_ti = ti[tuple(slice(a, a + t) for a, t in zip(p, T))]
+                    scored.append((float(np.sum(weight * (w_ti - data) ** 2)), j, p))
+            scored = sorted(set(scored), key=lambda c: (c[0], c[1], c[2]))
+            best = scored[0][0]
+            if tol is not None:
+                pick = [c for c in scored if c[0] <= (1.0 + tol) * best + 1e-9]
+            else:
+                pick = scored[: int(k)]
+            _, which, pos = pick[int(rng.integers(len(pick)))]
+        cand = pool_labels[which][tuple(slice(a, a + t) for a, t in zip(pos, T))]
+        new_solid = cand > 0
+        # ---- cut
+        old_solid = labels[win] > 0
+        if known.any():
+            face = np.zeros(known.shape, bool)
+            for axis in range(ndim):
+                sl = [slice(None)] * ndim
+                for end in (0, -1):
+                    sl[axis] = end
+                    face[tuple(sl)] = True
+            todo_neighbour = ndi.binary_dilation(todo) & known
+            cost = (old_solid != new_solid) + CUT_SOLID_COST * (old_solid | new_solid)
+            old_tie, new_tie = known & face & ~todo_neighbour, todo_neighbour
+            if hard is not None:  # a hard voxel stays with the side that agrees with it
+                hv = hard[win]
+                agree_old = (hv >= 0) & known & (old_solid == (hv == 1)) & (new_solid != (hv == 1))
+                agree_new = (hv >= 0) & known & (new_solid == (hv == 1)) & (old_solid != (hv == 1))
+                old_tie, new_tie = (old_tie | agree_old) & ~agree_new, (new_tie & ~agree_old) | agree_new
+            take_new = min_cut(known, old_tie, new_tie, cost)
+            # the seam: known voxels on either side of the cut
+            cut_edge = (ndi.binary_dilation(take_new) & known & ~take_new) | \
+                       (ndi.binary_dilation(known & ~take_new) & take_new)
+            seam[win][cut_edge] += cost[cut_edge].astype(np.float32) + 0.0
+            disagreement[win][known & (old_solid != new_solid)] += 1
+        else:
+            take_new = np.zeros(known.shape, bool)
+        take = (take_new | todo) & inside
+        # ---- labels: new ids for the candidate's grains, merges across the overlap
+        cand_ids = np.unique(cand[new_solid])
+        ids = grains.new(len(cand_ids))
+        patch_of.extend([pasted] * len(ids))
+        lut = np.zeros(int(cand.max()) + 1, np.int64)
+        lut[cand_ids] = ids
+        new_lab = lut[cand]
+        old_lab = labels[win]
+        if known.any():
+            ov = known & old_solid & new_solid
+            pairs, counts = np.unique(np.stack([old_lab[ov], new_lab[ov]]), axis=1, return_counts=True)
+            old_n = dict(zip(*np.unique(old_lab[known & old_solid], return_counts=True)))
+            new_n = dict(zip(*np.unique(new_lab[known & new_solid], return_counts=True)))
+            for (a, b), c in zip(pairs.T, counts):
+                if c >= MERGE_FRACTION * max(old_n[a], new_n[b]):
+                    grains.union(int(a), int(b))
+            lost_old = known & old_solid & take  # old voxels the new patch overwrites
+            lost_new = known & new_solid & ~take & inside  # new voxels the old content keeps
+            for lost, mine, other, sizes in ((lost_old, old_lab, new_lab, old_n), (lost_new, new_lab, old_lab, new_n)):
+                for g in np.unique(mine[lost]):
+                    here = lost & (mine == g)
+                    repl, cnt = np.unique(other[here], return_counts=True)
+                    losses.append((int(g), repl, cnt, max(3.0, CUT_FRACTION * sizes[g])))
+        view = labels[win]
+        view[take] = new_lab[take]
+        filled[win] |= inside
+        pasted += 1
+    if bar is not None:
+        bar.close()
+
+    # ---- grains split by a seam: two pieces from different patches whose shared face is wider than
+    # any contact between two real grains of the scan are one grain cut in two
+    labels[~mask] = 0
+    limit = contact_limit(ti_labels, quantile=contact_quantile)
+    pairs, faces = contacts(labels)
+    if len(pairs):
+        size = np.bincount(labels.ravel())
+        rel = faces / np.minimum(size[pairs[:, 0]], size[pairs[:, 1]]) ** ((ndim - 1) / ndim)
+        patch = np.asarray(patch_of)
+        for (a, b), r in zip(pairs, rel):
+            if patch[a] != patch[b] and r > limit:
+                grains.union(int(a), int(b))
+    # ---- final labels: union-find roots, sequential, outside the mask void
+    roots = grains.roots()
+    final = roots[labels]
+    from skimage.segmentation import relabel_sequential
+
+    final, fw, _ = relabel_sequential(final)
+    n = int(final.max())
+    seam_cut = np.zeros(n, bool)
+    for g, repl, cnt, thr in losses:
+        r = roots[g]
+        continued = cnt[(repl > 0) & (roots[repl] == r)].sum()
+        if cnt.sum() - continued >= thr and fw[r] > 0:
+            seam_cut[fw[r] - 1] = True
+    hard_mismatch = None
+    if hard is not None:
+        final, hard_mismatch = _enforce_hard(final, hard, mask)
+    final, seam_cut = _one_piece_per_label(final, seam_cut)
+    n = int(final.max())
+    # wall: grains with a voxel next to the outside of the mask or on the grid's faces
+    outside = ~np.pad(mask, 1, constant_values=False)
+    near_wall = ndi.binary_dilation(outside)[tuple(slice(1, -1) for _ in range(ndim))]
+    wall_cut = np.zeros(n + 1, bool)
+    wall_cut[np.unique(final[near_wall & (final > 0)])] = True
+    wall_cut = wall_cut[1:]
+    if wall == "remove" and wall_cut.any():
+        drop = np.concatenate([[False], wall_cut])
+        final[drop[final]] = 0
+        final, _, _ = relabel_sequential(final)
+        keep = ~wall_cut
+        seam_cut, wall_cut = seam_cut[keep], np.zeros(int(keep.sum()), bool)
+    pack = Pack(labels=final.astype(np.int32), mask=mask, spacing=sp, seam=seam, disagreement=disagreement,
+                seam_cut=seam_cut, wall_cut=wall_cut, patches=pasted, hard_mismatch=hard_mismatch)
+    log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
+    return pack

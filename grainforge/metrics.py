@@ -1,0 +1,140 @@
+"""Statistics that say whether two granular images are alike: porosity, two-point correlation S2,
+lineal path, chord lengths, and Kolmogorov-Smirnov distances between grain descriptor distributions.
+
+All directional statistics are along the grid axes and honour an optional mask (a container of any
+shape): only pairs, segments and chords lying wholly inside the mask count. That is why they are
+written here on numpy/scipy.fft instead of taken from porespy, whose estimators are radial and
+assume the whole box is sample. Lags and lengths are in voxels; multiply by the spacing of the axis
+for physical units.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+
+def _check(binary, mask):
+    b = np.asarray(binary)
+    if b.dtype != bool:
+        b = b > 0
+    if mask is None:
+        m = np.ones(b.shape, bool)
+    else:
+        m = np.asarray(mask, bool)
+        if m.shape != b.shape:
+            raise InputError(f"mask shape {m.shape} differs from image shape {b.shape}")
+        if not m.any():
+            raise InputError("mask has no true voxel")
+    return b, m
+
+
+def porosity(binary, mask=None) -> float:
+    """Void fraction (``binary`` False) inside ``mask``."""
+    b, m = _check(binary, mask)
+    return float(np.count_nonzero(~b & m) / np.count_nonzero(m))
+
+
+def two_point(binary, *, axis: int, max_lag: int, mask=None, phase: bool = True) -> np.ndarray:
+    """Two-point probability S2(r) along ``axis``: both ends of a lag-r pair in ``phase``.
+
+    Computed as a masked autocorrelation by FFT along the axis (zero padded, so no wrap-around):
+    S2(r) = sum_x I(x) I(x + r) / sum_x M(x) M(x + r) with I = phase & mask.
+
+    Returns
+    -------
+    ndarray, shape (max_lag + 1,), S2 at r = 0 .. max_lag voxels (S2(0) is the phase fraction).
+    """
+    from scipy import fft
+
+    b, m = _check(binary, mask)
+    n = b.shape[axis]
+    max_lag = int(min(max_lag, n - 1))
+    ind = ((b if phase else ~b) & m).astype(np.float64)
+    size = fft.next_fast_len(n + max_lag + 1, real=True)
+
+    def autocorr(a):
+        f = fft.rfft(a, n=size, axis=axis)
+        c = fft.irfft(f * np.conj(f), n=size, axis=axis)
+        c = np.moveaxis(c, axis, 0)[: max_lag + 1]
+        return c.reshape(max_lag + 1, -1).sum(axis=1)
+
+    num = autocorr(ind)
+    den = autocorr(m.astype(np.float64))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s2 = np.where(den > 0.5, np.rint(num) / np.rint(den), np.nan)
+    return s2
+
+
+def _runs(state: np.ndarray, axis: int, edge: int):
+    """Runs of equal values along ``axis`` of an int8 array, the image edge padded with ``edge``.
+
+    Returns the value of each run, its length, and the values just before and after it.
+    """
+    a = np.moveaxis(state, axis, -1).reshape(-1, state.shape[axis])
+    pad = np.full((a.shape[0], 1), edge, np.int8)
+    p = np.concatenate([pad, a, pad], axis=1)
+    li, pos = np.nonzero(p[:, 1:] != p[:, :-1])  # a boundary between padded positions pos and pos + 1
+    same = li[1:] == li[:-1]  # consecutive boundaries on one line delimit one run
+    starts, ends, line = pos[:-1][same], pos[1:][same], li[:-1][same]
+    return p[line, starts + 1], ends - starts, p[line, starts], p[line, ends + 1]
+
+
+def chord_lengths(binary, *, axis: int, phase: bool = True, mask=None) -> np.ndarray:
+    """Lengths (voxels) of the chords of ``phase`` along ``axis``: runs bounded on both ends by the
+    other phase inside the mask. Runs cut by the image edge or by the mask are left out."""
+    b, m = _check(binary, mask)
+    state = np.where(m, np.where(b == phase, 1, 0), 2).astype(np.int8)  # 2: outside the mask
+    value, length, before, after = _runs(state, axis, edge=2)
+    return length[(value == 1) & (before == 0) & (after == 0)]
+
+
+def lineal_path(binary, *, axis: int, max_length: int, phase: bool = False, mask=None) -> np.ndarray:
+    """Lineal path L(r): probability that r consecutive voxels along ``axis`` all lie in ``phase``.
+
+    Counted from runs: a run of l voxels holds l - r + 1 segments of r voxels; the denominator is the
+    same count over runs of the mask. L(1) is the phase fraction.
+
+    Returns
+    -------
+    ndarray, shape (max_length,), L at r = 1 .. max_length voxels.
+    """
+    b, m = _check(binary, mask)
+    r = np.arange(1, int(max_length) + 1)
+
+    def segments(indicator):
+        values, lengths, _, _ = _runs(indicator.astype(np.int8), axis, edge=-1)
+        ls = lengths[values == 1]
+        counts = np.bincount(ls, minlength=r[-1] + 1).astype(np.float64)
+        # number of r-segments = sum_l count(l) * max(l - r + 1, 0)
+        ell = np.arange(counts.size)
+        return np.array([np.sum(counts[k:] * (ell[k:] - k + 1)) for k in r])
+
+    num = segments((b == phase) & m)
+    den = segments(m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / den, np.nan)
+
+
+def ks_distance(a, b) -> float:
+    """Two-sample Kolmogorov-Smirnov statistic between two sets of values (NaN dropped)."""
+    from scipy.stats import ks_2samp
+
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    if a.size == 0 or b.size == 0:
+        return float("nan")
+    return float(ks_2samp(a, b).statistic)
+
+
+def s2_max_abs_error(a, b, *, max_lag: int, mask_a=None, mask_b=None, phase: bool = True) -> float:
+    """Largest |S2_a(r) - S2_b(r)| over every axis and lags 0 .. max_lag."""
+    worst = 0.0
+    for axis in range(np.ndim(a)):
+        sa = two_point(a, axis=axis, max_lag=max_lag, mask=mask_a, phase=phase)
+        sb = two_point(b, axis=axis, max_lag=max_lag, mask=mask_b, phase=phase)
+        k = min(len(sa), len(sb))
+        worst = max(worst, float(np.nanmax(np.abs(sa[:k] - sb[:k]))))
+    return worst

@@ -1,0 +1,197 @@
+import numpy as np
+import pytest
+
+from grainforge.errors import InputError
+from grainforge.generate import _Level, contacts, generate, min_cut, ssd_brute_force, transforms
+from grainforge.segment import segment
+
+
+@pytest.fixture(scope="module")
+def ti3(snow_segmentation):
+    return snow_segmentation.labels[:60, :60, :60].copy()
+
+
+@pytest.fixture(scope="module")
+def ti2(snow_segmentation):
+    from skimage.segmentation import relabel_sequential
+
+    return relabel_sequential(snow_segmentation.labels[50])[0].astype(np.int32)
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_fft_ssd_equals_brute_force_and_is_never_negative(ndim):
+    rng = np.random.default_rng(ndim)
+    ti = (rng.random((14,) * ndim) < 0.55).astype(float)
+    t = (5,) * ndim
+    weight = (rng.random(t) < 0.6).astype(float)
+    weight[rng.random(t) < 0.2] = 10.0  # hard-data weights
+    data = (rng.random(t) < 0.5).astype(float)
+    lev = _Level(ti, t)
+    fast = lev.ssd(weight, data)
+    slow = ssd_brute_force(ti, weight, data)
+    np.testing.assert_allclose(fast, slow, atol=1e-8)
+    assert fast.min() >= 0.0
+    # a window copied from the training image matches itself exactly: the rounding must not go below 0
+    u = (3,) * ndim
+    exact = ti[tuple(slice(a, a + k) for a, k in zip(u, t))]
+    s = lev.ssd(np.ones(t), exact)
+    assert s[u] == 0.0 and s.min() >= 0.0
+
+
+def test_transforms_count_and_keep_content():
+    a = np.arange(24).reshape(2, 3, 4)
+    assert len(transforms(3, "none")) == 1
+    flips = transforms(3, "flips")
+    rots = transforms(3, "rotations")
+    assert len(flips) == 8 and len(rots) == 16
+    outs = {f(a).tobytes() + bytes(f(a).shape) for f in rots}
+    assert len(outs) == 16  # all distinct
+    for f in rots:
+        assert sorted(f(a).ravel()) == list(range(24))
+    assert len(transforms(2, "flips")) == 4
+    with pytest.raises(InputError, match="symmetry"):
+        transforms(3, "mirror")
+
+
+def test_min_cut_follows_the_cheap_path():
+    region = np.ones((6, 10), bool)
+    old = np.zeros_like(region)
+    old[:, 0] = True
+    new = np.zeros_like(region)
+    new[:, -1] = True
+    cost = np.ones(region.shape)
+    cost[:, 6] = 0.0  # a free column: the cut must pass next to it
+    take_new = min_cut(region, old, new, cost)
+    assert take_new[:, 7:].all() and not take_new[:, :6].any()
+    assert take_new[old].sum() == 0 and take_new[new].all()
+
+
+def test_contacts_counts_shared_faces():
+    lab = np.zeros((4, 4), int)
+    lab[:, :2] = 1
+    lab[:, 2:] = 2
+    pairs, faces = contacts(lab)
+    assert pairs.tolist() == [[1, 2]] and faces.tolist() == [4]
+
+
+@pytest.mark.parametrize("fixture, grid, template, overlap, tol",
+                         [("ti2", (150, 130), 24, 8, 0.04), ("ti3", (70, 70, 70), 20, 6, 0.03)])
+def test_generation_2d_and_3d_keeps_porosity_and_grains(request, fixture, grid, template, overlap, tol):
+    ti = request.getfixturevalue(fixture)
+    from scipy import ndimage as ndi
+
+    # k=1: picking at random among several best candidates drifts towards solid by 0.01 to 0.03
+    # (README, known limits); the best candidate does not
+    packs = [generate(ti, grid, template=template, overlap=overlap, k=1, rng=seed) for seed in range(3)]
+    # windows sample the training image's middle more than its edges: the porosity to expect is the
+    # mean over every window; one small 2D realization fluctuates by about 0.03, so three are averaged
+    void = ndi.uniform_filter((ti == 0).astype(float), size=template, mode="constant")
+    half = template // 2
+    expected = void[tuple(slice(half, s - template + half + 1) for s in ti.shape)].mean()
+    assert abs(np.mean([p.porosity for p in packs]) - expected) < tol
+    pack = packs[0]
+    lab = pack.labels
+    assert lab.shape == grid and lab.dtype == np.int32
+    # every grain has one label: labels are sequential and each label is one connected piece
+    from scipy import ndimage as ndi
+
+    assert lab.max() == pack.n_grains == len(np.unique(lab)) - 1
+    pieces = [ndi.label(lab == g)[1] for g in range(1, pack.n_grains + 1)]
+    assert all(p == 1 for p in pieces)
+    assert pack.seam.max() > 0 and pack.patches > 4
+
+
+def test_grain_from_two_patches_is_one_grain():
+    # a training image of one long bar along x (plus void): the pack's bar crosses every x seam
+    ti = np.zeros((12, 12, 60), np.int32)
+    ti[4:8, 4:8, :] = 1
+    pack = generate(ti, (12, 12, 100), template=(12, 12, 20), overlap=(4, 4, 6), k=1, levels=1, rng=0)
+    assert pack.n_grains == 1
+    assert np.all(pack.labels[4:8, 4:8, :] == 1)
+
+
+def test_two_touching_grains_across_a_seam_stay_two():
+    # cubes of 6 voxels stacked along x with one-voxel necks: real contacts, not cuts
+    ti = np.zeros((10, 10, 64), np.int32)
+    for i in range(8):
+        ti[2:8, 2:8, i * 8:i * 8 + 7] = i + 1
+        ti[4:6, 4:6, i * 8 + 7] = i + 1  # the neck, part of grain i
+    pack = generate(ti, (10, 10, 64), template=(10, 10, 20), overlap=(3, 3, 6), k=1, levels=1, rng=0)
+    assert 7 <= pack.n_grains <= 9
+
+
+def test_same_seed_same_pack_bit_for_bit(ti3):
+    a = generate(ti3, (50, 50, 50), template=20, overlap=6, rng=42, path="random", symmetry="flips")
+    b = generate(ti3, (50, 50, 50), template=20, overlap=6, rng=42, path="random", symmetry="flips")
+    c = generate(ti3, (50, 50, 50), template=20, overlap=6, rng=43, path="random", symmetry="flips")
+    assert np.array_equal(a.labels, b.labels) and np.array_equal(a.seam, b.seam)
+    assert not np.array_equal(a.labels, c.labels)
+
+
+def test_mask_container_and_wall_option(ti3):
+    z, y, x = np.mgrid[:40, :60, :60]
+    cyl = (y - 29.5) ** 2 + (x - 29.5) ** 2 <= 28**2
+    keep = generate(ti3, cyl, template=20, overlap=6, rng=1)
+    assert not keep.labels[~cyl].any()  # outside is void
+    assert keep.wall_cut.any()
+    # wall-cut grains are exactly those with a voxel next to the outside
+    from scipy import ndimage as ndi
+
+    near = ndi.binary_dilation(~np.pad(cyl, 1))[1:-1, 1:-1, 1:-1]
+    touching = np.unique(keep.labels[near & (keep.labels > 0)])
+    assert set(touching.tolist()) == set((np.flatnonzero(keep.wall_cut) + 1).tolist())
+    removed = generate(ti3, cyl, template=20, overlap=6, rng=1, wall="remove")
+    assert removed.n_grains == keep.n_grains - keep.wall_cut.sum()
+    assert not removed.labels[near].any()
+
+
+def test_hard_data_is_honoured(ti3):
+    hard = -np.ones((50, 50, 50), np.int8)
+    rng = np.random.default_rng(0)
+    pts = tuple(rng.integers(0, 50, size=(3, 400)))
+    truth = generate(ti3, (50, 50, 50), template=20, overlap=6, rng=7).labels > 0
+    hard[pts] = truth[pts]
+    with_hard = generate(ti3, (50, 50, 50), template=20, overlap=6, rng=3, hard=hard)
+    without = generate(ti3, (50, 50, 50), template=20, overlap=6, rng=3)
+    assert np.array_equal(with_hard.labels[pts] > 0, truth[pts])  # every hard voxel honoured
+    # matching on the hard data leaves fewer voxels to force than a simulation that ignores them
+    miss_without = np.mean((without.labels[pts] > 0) != truth[pts])
+    assert with_hard.hard_mismatch < 0.75 * miss_without
+
+
+def test_tolerance_rule_and_levels(ti3):
+    a = generate(ti3, (40, 40, 40), template=20, overlap=6, tol=0.05, levels=1, rng=0)
+    b = generate(ti3, (40, 40, 40), template=20, overlap=6, k=2, levels=3, rng=0)
+    assert a.n_grains > 0 and b.n_grains > 0
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(grid=(10, 80, 80)), "smaller than the template"),
+        (dict(template=70, grid=(80, 80, 80)), "larger than the training image"),
+        (dict(overlap=20), "smaller than the template"),
+        (dict(overlap=0), "at least 1"),
+        (dict(grid=np.zeros((40, 40, 40), bool)), "no true voxel"),
+        (dict(path="spiral"), "path must be"),
+        (dict(wall="cut"), "wall must be"),
+        (dict(levels=5), "coarsens the template"),
+        (dict(tol=-1.0), "tol must be"),
+        (dict(hard=np.full((40, 40, 40), 3, np.int8)), "hard data must hold"),
+    ],
+)
+def test_bad_input(ti3, kwargs, message):
+    args = dict(grid=(40, 40, 40), template=20, overlap=6)
+    args.update(kwargs)
+    grid = args.pop("grid")
+    with pytest.raises(InputError, match=message):
+        generate(ti3, grid, **args)
+
+
+def test_bad_training_images():
+    with pytest.raises(InputError, match="no grain"):
+        generate(np.zeros((30, 30, 30), np.int32), (40, 40, 40), template=10, overlap=3)
+    with pytest.raises(InputError, match="no void"):
+        generate(np.ones((30, 30, 30), np.int32), (40, 40, 40), template=10, overlap=3)
+    with pytest.raises(InputError, match="integer grain labels"):
+        generate(np.ones((30, 30, 30), bool), (40, 40, 40), template=10, overlap=3)
