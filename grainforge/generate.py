@@ -83,6 +83,34 @@ class Pack:
     def porosity(self) -> float:
         return float(np.count_nonzero((self.labels == 0) & self.mask) / np.count_nonzero(self.mask))
 
+    def save(self, path) -> "Path":
+        """Write every array and flag to one compressed .npz, atomically."""
+        from pathlib import Path
+
+        from .io.atomic import atomic_path
+
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(
+                    f, labels=self.labels, mask=self.mask, spacing=np.asarray(self.spacing), seam=self.seam,
+                    disagreement=self.disagreement, seam_cut=self.seam_cut, wall_cut=self.wall_cut,
+                    patches=np.asarray(self.patches),
+                    hard_mismatch=np.asarray(np.nan if self.hard_mismatch is None else self.hard_mismatch))
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Pack":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                hm = float(z["hard_mismatch"])
+                return cls(labels=z["labels"], mask=z["mask"], spacing=tuple(float(v) for v in z["spacing"]),
+                           seam=z["seam"], disagreement=z["disagreement"], seam_cut=z["seam_cut"],
+                           wall_cut=z["wall_cut"], patches=int(z["patches"]),
+                           hard_mismatch=None if np.isnan(hm) else hm)
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"{path}: not a grainforge pack file ({type(exc).__name__}: {exc})") from exc
+
     def __repr__(self) -> str:
         return (f"Pack(shape={self.labels.shape}, grains={self.n_grains}, porosity={self.porosity:.4f}, "
                 f"seam_cut={int(self.seam_cut.sum())}, wall_cut={int(self.wall_cut.sum())}, "
@@ -317,18 +345,30 @@ def _training_labels(training):
 
 
 def _enforce_hard(labels: np.ndarray, hard: np.ndarray, mask: np.ndarray):
-    """Set the phase at every hard-data voxel: void where it says void, the nearest grain's label
-    where it says solid. Returns the labels and the fraction of hard voxels that had to be changed."""
+    """Set the phase at every hard-data voxel: void where it says void; solid where it says solid (for
+    labels, the nearest grain's label). Returns the array and the fraction of hard voxels changed."""
     hm = (hard >= 0) & mask
     if not hm.any():
         return labels, None
     wrong = float(np.mean((labels[hm] > 0) != (hard[hm] == 1)))
+    if labels.dtype == bool:
+        labels[hm] = hard[hm] == 1
+        return labels, wrong
     labels[hm & (hard == 0)] = 0
     need = hm & (hard == 1) & (labels == 0)
     if need.any() and labels.any():
         _, ind = ndi.distance_transform_edt(labels == 0, return_indices=True)
         labels[need] = labels[tuple(i[need] for i in ind)]
     return labels, wrong
+
+
+def seam_flags(labels: np.ndarray, seam: np.ndarray, *, min_voxels: int = 3) -> np.ndarray:
+    """Per grain: True when a seam through disagreeing content (cost >= 1) crosses it in at least
+    ``min_voxels`` voxels."""
+    n = int(labels.max())
+    bad = (seam >= 1.0) & (labels > 0)
+    counts = np.bincount(labels[bad], minlength=n + 1)[1:]
+    return counts >= min_voxels
 
 
 def _one_piece_per_label(labels: np.ndarray, flags: np.ndarray):
@@ -356,6 +396,20 @@ def _one_piece_per_label(labels: np.ndarray, flags: np.ndarray):
     return out, np.asarray(flags, bool)
 
 
+def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
+    """A cylinder along axis 0 inscribed in ``shape`` (z, y, x), or of ``radius`` voxels, centred."""
+    shape = tuple(int(v) for v in shape)
+    if len(shape) != 3:
+        raise InputError(f"a cylinder needs a 3D shape, got {shape}")
+    r = min(shape[1], shape[2]) / 2.0 if radius is None else float(radius)
+    if not (np.isfinite(r) and r > 0) or 2 * r > min(shape[1], shape[2]) + 1e-9:
+        raise InputError(f"cylinder radius {radius!r} must be positive and fit the grid {shape}")
+    y = np.arange(shape[1]) - (shape[1] - 1) / 2.0
+    x = np.arange(shape[2]) - (shape[2] - 1) / 2.0
+    disc = y[:, None] ** 2 + x[None, :] ** 2 <= r * r
+    return np.broadcast_to(disc, shape).copy()
+
+
 def generate(
     training,
     grid,
@@ -370,6 +424,9 @@ def generate(
     hard=None,
     hard_weight: float = 100.0,
     wall: str = "keep",
+    match: bool = True,
+    relabel: str = "resegment",
+    split: dict | None = None,
     contact_quantile: float = 0.95,
     spacing=None,
     rng=None,
@@ -402,9 +459,20 @@ def generate(
         Hard data on the grid: 1 solid, 0 void, -1 unknown. Matched with ``hard_weight`` per voxel.
     wall : {"keep", "remove"}
         Grains cut by the container wall are kept (and flagged) or removed.
+    match : bool
+        False pastes uniformly random windows (still through the cut): the baseline that shows
+        what matching buys.
+    relabel : {"resegment", "pasted"}
+        How the pack's grains are named. ``"resegment"`` (default) splits the pack's solid phase with
+        the scan's own watershed (``split``), so pack and scan grains are defined alike; seams through
+        disagreeing content flag the grains they cross. ``"pasted"`` keeps the training grains' labels,
+        merging pieces that coincide in an overlap or share a face wider than ``contact_quantile``.
+    split : dict, optional
+        Keywords of `grainforge.segment.split_grains` (h, sigma, min_size); by default those the
+        training Sample was segmented with, else that function's defaults.
     contact_quantile : float
-        Two pieces from different patches that share a face wider than this quantile of the scan's
-        own grain contacts (face area over the smaller grain's size^(2/3)) are one grain.
+        ``"pasted"`` only: two pieces from different patches that share a face wider than this
+        quantile of the scan's own grain contacts (face over the smaller grain's size^(2/3)) are one.
     rng : None, int or numpy.random.Generator
         Same seed, same pack, bit for bit.
     progress : bool
@@ -442,6 +510,11 @@ def generate(
         raise InputError(f"grid {mask.shape} is smaller than the template {T} along some axis")
     if any(s < t for s, t in zip(ti_labels.shape, T)):
         raise InputError(f"template {T} is larger than the training image {ti_labels.shape}")
+    if relabel not in ("resegment", "pasted"):
+        raise InputError(f"relabel must be 'resegment' or 'pasted', got {relabel!r}")
+    if split is None:
+        used = getattr(training, "meta", {}).get("params", {}) or {}
+        split = {k: used[k] for k in ("h", "sigma", "min_size") if k in used}
     if path not in ("raster", "random"):
         raise InputError(f"path must be 'raster' or 'random', got {path!r}")
     if wall not in ("keep", "remove"):
@@ -507,7 +580,7 @@ def generate(
             weight[hk] = hard_weight
             data[hk] = hw[hk]
         # ---- search
-        if weight.sum() == 0:
+        if weight.sum() == 0 or not match:
             which = int(rng.integers(len(pool_labels)))
             valid = tuple(s - t + 1 for s, t in zip(pool_labels[which].shape, T))
             pos = tuple(int(rng.integers(v)) for v in valid)
@@ -576,7 +649,7 @@ def generate(
         lut[cand_ids] = ids
         new_lab = lut[cand]
         old_lab = labels[win]
-        if known.any():
+        if known.any() and relabel == "pasted":
             ov = known & old_solid & new_solid
             pairs, counts = np.unique(np.stack([old_lab[ov], new_lab[ov]]), axis=1, return_counts=True)
             old_n = dict(zip(*np.unique(old_lab[known & old_solid], return_counts=True)))
@@ -598,34 +671,43 @@ def generate(
     if bar is not None:
         bar.close()
 
-    # ---- grains split by a seam: two pieces from different patches whose shared face is wider than
-    # any contact between two real grains of the scan are one grain cut in two
     labels[~mask] = 0
-    limit = contact_limit(ti_labels, quantile=contact_quantile)
-    pairs, faces = contacts(labels)
-    if len(pairs):
-        size = np.bincount(labels.ravel())
-        rel = faces / np.minimum(size[pairs[:, 0]], size[pairs[:, 1]]) ** ((ndim - 1) / ndim)
-        patch = np.asarray(patch_of)
-        for (a, b), r in zip(pairs, rel):
-            if patch[a] != patch[b] and r > limit:
-                grains.union(int(a), int(b))
-    # ---- final labels: union-find roots, sequential, outside the mask void
-    roots = grains.roots()
-    final = roots[labels]
+    hard_mismatch = None
     from skimage.segmentation import relabel_sequential
 
-    final, fw, _ = relabel_sequential(final)
-    n = int(final.max())
-    seam_cut = np.zeros(n, bool)
-    for g, repl, cnt, thr in losses:
-        r = roots[g]
-        continued = cnt[(repl > 0) & (roots[repl] == r)].sum()
-        if cnt.sum() - continued >= thr and fw[r] > 0:
-            seam_cut[fw[r] - 1] = True
-    hard_mismatch = None
-    if hard is not None:
-        final, hard_mismatch = _enforce_hard(final, hard, mask)
+    if relabel == "pasted":
+        # grains split by a seam: two pieces from different patches whose shared face is wider than
+        # any contact between two real grains of the scan are one grain cut in two
+        limit = contact_limit(ti_labels, quantile=contact_quantile)
+        pairs, faces = contacts(labels)
+        if len(pairs):
+            size = np.bincount(labels.ravel())
+            rel = faces / np.minimum(size[pairs[:, 0]], size[pairs[:, 1]]) ** ((ndim - 1) / ndim)
+            patch = np.asarray(patch_of)
+            for (a, b), r in zip(pairs, rel):
+                if patch[a] != patch[b] and r > limit:
+                    grains.union(int(a), int(b))
+        roots = grains.roots()
+        final, fw, _ = relabel_sequential(roots[labels])
+        seam_cut = np.zeros(int(final.max()), bool)
+        for g, repl, cnt, thr in losses:
+            r = roots[g]
+            continued = cnt[(repl > 0) & (roots[repl] == r)].sum()
+            if cnt.sum() - continued >= thr and fw[r] > 0:
+                seam_cut[fw[r] - 1] = True
+        if hard is not None:
+            final, hard_mismatch = _enforce_hard(final, hard, mask)
+    else:
+        # the pack's solid phase split into grains exactly as the scan's was
+        from .segment import split_grains
+
+        solid = labels > 0
+        if hard is not None:
+            solid, hard_mismatch = _enforce_hard(solid, hard, mask)
+        final = split_grains(solid, **split) if solid.any() else np.zeros(mask.shape, np.int32)
+        if hard is not None:  # an isolated hard solid voxel is a speck to the watershed: put it back
+            final, _ = _enforce_hard(final, hard, mask)
+        seam_cut = seam_flags(final, seam)
     final, seam_cut = _one_piece_per_label(final, seam_cut)
     n = int(final.max())
     # wall: grains with a voxel next to the outside of the mask or on the grid's faces

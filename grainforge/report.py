@@ -100,3 +100,49 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
         fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     return Path(path)
+
+
+def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
+    """Write a PNG: slices of the scan and of the generated pack side by side (horizontal and
+    vertical), and the pack's seam map with the grains cut by seams or the wall outlined."""
+    require("matplotlib", "render")
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    from skimage.segmentation import find_boundaries
+
+    scan, lab = sample.labels, pack.labels
+    if lab.ndim == 2:
+        views = [("image", lambda a: a)]
+    else:
+        views = [("z = middle", lambda a: a[a.shape[0] // 2]), ("y = middle", lambda a: a[:, a.shape[1] // 2])]
+    fig, axes = plt.subplots(len(views), 3, figsize=(14, 4.6 * len(views)), squeeze=False, constrained_layout=True)
+    cs = _label_colours(int(scan.max()), rng=1)
+    cp = _label_colours(int(lab.max()), rng=2)
+    flagged = np.concatenate([[False], pack.seam_cut | pack.wall_cut])
+    for row, (name, cut) in enumerate(views):
+        a = axes[row]
+        a[0].imshow(cs[cut(scan)], interpolation="nearest")
+        a[0].set_title(f"scan {scan.shape}, {name}", fontsize=10)
+        sl = cut(lab)
+        rgb = cp[sl]
+        outside = ~cut(pack.mask)
+        rgb[outside] = (0.93, 0.93, 0.93)
+        a[1].imshow(rgb, interpolation="nearest")
+        a[1].set_title(f"pack {lab.shape}, {name}: {pack.n_grains} grains", fontsize=10)
+        seam = cut(pack.seam).astype(float)
+        a[2].imshow(seam, cmap="magma", interpolation="nearest", vmin=0, vmax=max(float(pack.seam.max()), 1e-9))
+        edges = find_boundaries(np.where(flagged[sl], sl, 0), mode="inner")
+        over = np.zeros(sl.shape + (4,))
+        over[edges] = (0.2, 0.8, 1.0, 1.0)
+        a[2].imshow(over, interpolation="nearest")
+        a[2].set_title(f"seam cost; cut grains outlined ({int(pack.seam_cut.sum())} by seams, "
+                       f"{int(pack.wall_cut.sum())} by the wall)", fontsize=9)
+        for ax in a:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    return Path(path)

@@ -61,6 +61,7 @@ class Stage:
     load: Callable | None  # (workdir, params, ctx) -> artefact, for a cached stage another one reads
     version: str = "1"
     files: dict[str, str] = field(default_factory=dict)  # output name -> file name in workdir
+    optional: dict[str, str] = field(default_factory=dict)  # output name -> extra stage it needs
 
 
 @dataclass(frozen=True)
@@ -135,10 +136,85 @@ def _load_segment(workdir, params, ctx):
     return Sample.load(workdir / "sample.npz")
 
 
+def _grid(params, ctx: Context, ndim: int):
+    """The generation grid from [generate]: a mask file, or a shape with a container."""
+    import numpy as np
+
+    from .generate import cylinder_mask
+
+    if params["mask"] is not None:
+        from .io.images import read_image
+
+        p = Path(params["mask"])
+        img = read_image(p if p.is_absolute() else ctx.scene_dir / p, ndim=ndim)
+        return img.data > 0
+    shape = params["shape"]
+    if shape is None or len(shape) != ndim or not all(isinstance(v, int) and v > 0 for v in shape):
+        raise SceneError(f"[generate] shape must be {ndim} positive integers (voxels), got {shape!r}")
+    if params["container"] == "box":
+        return np.ones(tuple(shape), bool)
+    if params["container"] == "cylinder":
+        return cylinder_mask(shape, radius=params["radius"])
+    raise SceneError(f"[generate] container must be 'box' or 'cylinder', got {params['container']!r}")
+
+
+def _run_generate(params, inputs, workdir, ctx):
+    import time as _time
+
+    import numpy as np
+
+    from . import metrics
+    from .descriptors import describe
+    from .generate import generate
+    from .io.images import write_tiff
+
+    sample = inputs["segment"]
+    grid = _grid(params, ctx, sample.ndim)
+    hard = None
+    if params["hard"] is not None:
+        from .io.images import read_image
+
+        hp = Path(params["hard"])
+        hard = read_image(hp if hp.is_absolute() else ctx.scene_dir / hp, ndim=sample.ndim).data.astype(np.int8)
+    keys = ("template", "overlap", "k", "tol", "path", "levels", "symmetry", "wall", "contact_quantile")
+    t0 = _time.perf_counter()
+    pack = generate(sample, grid, rng=params["seed"], hard=hard, progress=ctx.progress,
+                    **{k: params[k] for k in keys})
+    sim_seconds = _time.perf_counter() - t0
+    pack.save(workdir / "pack.npz")
+    write_tiff(workdir / "pack_labels.tif", pack.labels, spacing=pack.spacing)
+    write_tiff(workdir / "seams.tif", pack.seam, spacing=pack.spacing)
+    # error of the pack against the scan
+    t1 = _time.perf_counter()
+    scan_solid = sample.labels > 0
+    d_med = float(np.median(sample.values("equivalent_diameter")))
+    max_lag = int(np.ceil(3 * d_med / min(sample.spacing)))
+    s2_err = metrics.s2_max_abs_error(scan_solid, pack.labels > 0, max_lag=max_lag, mask_b=pack.mask)
+    table = describe(pack.labels, spacing=pack.spacing, progress=ctx.progress)
+    inner = ~pack.wall_cut
+    ks = {name: metrics.ks_distance(table[name][inner], sample.values(name)) for name in sample.shape_names}
+    return {
+        "pack": {"grains": pack.n_grains, "porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
+                 "s2_max_abs_error": s2_err, "s2_max_lag": max_lag, "ks": ks,
+                 "seam_cut": int(pack.seam_cut.sum()), "wall_cut": int(pack.wall_cut.sum()),
+                 "hard_mismatch": pack.hard_mismatch},
+        "generate": {"patches": pack.patches, "simulation_seconds": sim_seconds,
+                     "metrics_seconds": _time.perf_counter() - t1},
+    }, pack
+
+
+def _load_generate(workdir, params, ctx):
+    from .generate import Pack
+
+    return Pack.load(workdir / "pack.npz")
+
+
 def _run_report(params, inputs, workdir, ctx):
-    from .report import plot_sample
+    from .report import plot_pack, plot_sample
 
     path = plot_sample(inputs["segment"], workdir / "sample.png", image=inputs["input"], index=params["slice"])
+    if "generate" in inputs:
+        plot_pack(inputs["segment"], inputs["generate"], workdir / "pack.png")
     return {}, path
 
 
@@ -175,10 +251,34 @@ STAGES: dict[str, Stage] = {
                    "sample": "sample.npz"},
         ),
         Stage(
+            "generate", ("segment",),
+            {
+                "shape": Param(None, (list,), "grid size in voxels (z, y, x)"),
+                "container": Param("box", (str,), "'box' or 'cylinder' (along z, inscribed unless radius)"),
+                "radius": Param(None, NUM, "cylinder radius in voxels"),
+                "mask": Param(None, (str,), "container as a voxel mask file (.npy, .tif), instead of shape"),
+                "template": Param(32, (int, list), "patch size, voxels"),
+                "overlap": Param(8, (int, list), "overlap between patches, voxels"),
+                "k": Param(4, (int,), "pick among the k best candidates"),
+                "tol": Param(None, NUM, "or among all within (1 + tol) of the best"),
+                "path": Param("raster", (str,), "'raster' or 'random'"),
+                "levels": Param(2, (int,), "search levels (coarse-to-fine)"),
+                "symmetry": Param("none", (str,), "'none', 'flips' or 'rotations' of the scan"),
+                "wall": Param("keep", (str,), "grains cut by the container wall: 'keep' or 'remove'"),
+                "contact_quantile": Param(0.95, NUM, "seam pieces sharing a wider face than this quantile "
+                                                     "of the scan's contacts are one grain"),
+                "hard": Param(None, (str,), "hard data file on the grid: 1 solid, 0 void, -1 unknown"),
+                "seed": Param(0, (int,), "random seed: same seed, same pack"),
+            },
+            _run_generate, _load_generate,
+            files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
+        ),
+        Stage(
             "report", ("input", "segment"),
             {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default")},
             _run_report, None,
-            files={"figure": "sample.png"},
+            files={"figure": "sample.png", "pack_figure": "pack.png"},
+            optional={"pack_figure": "generate"},
         ),
     ]
 }
@@ -190,13 +290,17 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "descriptors": ("segment", "grains.csv"),
     "sample": ("segment", "sample.npz"),
     "figure": ("report", "sample.png"),
+    "pack": ("generate", "pack_labels.tif"),
+    "pack_data": ("generate", "pack.npz"),
+    "seams": ("generate", "seams.tif"),
+    "pack_figure": ("report", "pack.png"),
     "summary": ("", "summary.json"),
 }
 
 #: stages named by the design that later versions add; a scene naming them gets a clear error
-PLANNED = ("generate", "mismatch", "refine", "bodies", "settle", "check", "export")
+PLANNED = ("mismatch", "refine", "bodies", "settle", "check", "export")
 
-TOP_KEYS = {"output", "outputs", "seed", *STAGES}
+TOP_KEYS = {"output", "outputs", *STAGES}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -291,6 +395,13 @@ class Step:
         return f"{self.stage:<10} {self.key[:12]}  {'cached' if self.cached else 'run'}"
 
 
+def _needs(name: str, outputs) -> tuple[str, ...]:
+    """What stage ``name`` reads for these outputs: its fixed needs, and optional ones some output asks for."""
+    stage = STAGES[name]
+    extra = tuple(dep for out, dep in stage.optional.items() if out in outputs)
+    return stage.needs + tuple(d for d in extra if d not in stage.needs)
+
+
 def _needed(outputs) -> list[str]:
     """Stages the outputs need, in dependency order."""
     order: list[str] = []
@@ -298,7 +409,7 @@ def _needed(outputs) -> list[str]:
     def visit(name):
         if name in order or not name:
             return
-        for dep in STAGES[name].needs:
+        for dep in _needs(name, outputs):
             visit(dep)
         order.append(name)
 
@@ -317,7 +428,7 @@ def plan(scene: Scene) -> list[Step]:
     for name in _needed(scene.outputs):
         stage = STAGES[name]
         blob: dict[str, Any] = {"stage": name, "version": stage.version, "params": scene.params[name],
-                                "needs": {d: keys[d] for d in stage.needs}}
+                                "needs": {d: keys[d] for d in _needs(name, scene.outputs)}}
         if name == "input":
             src = _resolve_input(scene.params["input"], ctx)
             if not src.exists():
@@ -376,7 +487,7 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
             if step.cached:
                 done = json.loads((step.workdir / "done.json").read_text())
             else:
-                inputs = {d: get(d) for d in stage.needs}
+                inputs = {d: get(d) for d in _needs(step.stage, scene.outputs)}
                 tmpdir = step.workdir.with_name(step.workdir.name + ".partial")
                 shutil.rmtree(tmpdir, ignore_errors=True)
                 tmpdir.mkdir(parents=True)

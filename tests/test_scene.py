@@ -96,7 +96,7 @@ def test_failed_stage_leaves_no_cache_entry_and_no_outputs(tmp_path, small_snow_
         ('output = "o"\n[input]\npath = "x.npy"\n[segment]\ndenoise = true', r"\[segment\] denoise = True: expected int"),
         ('output = "o"\n[input]\nspacing = 1.0', r"\[input\] path is required"),
         ('[input]\npath = "x.npy"', r"output \(the output folder\) is required"),
-        ('output = "o"\n[input]\npath = "x.npy"\n[generate]\nshape = [1, 2]', r"stage \[generate\] is not available"),
+        ('output = "o"\n[input]\npath = "x.npy"\n[refine]\nsteps = 3', r"stage \[refine\] is not available"),
         ('output = "o"\n[input\npath = 1', r"not valid TOML"),
     ],
 )
@@ -135,5 +135,44 @@ def test_example_scene_is_valid():
     from pathlib import Path
 
     scene = parse_scene(Path(__file__).parent.parent / "examples" / "snow.toml")
-    assert set(scene.outputs) == {"labels", "descriptors", "sample", "figure"}
-    assert [s for s in ("input", "segment", "report")] == [st.stage for st in plan(scene)]
+    assert set(scene.outputs) == {"labels", "descriptors", "sample", "figure", "pack", "seams", "pack_figure"}
+    assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report"]
+    only = parse_scene(Path(__file__).parent.parent / "examples" / "describe_only.toml")
+    assert [st.stage for st in plan(only)] == ["input", "segment"]
+
+
+def test_generate_scene_in_a_cylinder(tmp_path, small_snow_npy):
+    import numpy as np
+    import tifffile
+
+    extra = ('[generate]\nshape = [40, 50, 50]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n')
+    scene = npy_scene(tmp_path, small_snow_npy, ["pack", "seams", "pack_figure"], extra)
+    first = run(scene)
+    assert first["plan"] == ["input", "segment", "generate", "report"]
+    for key in ("grains", "porosity", "s2_max_abs_error", "ks"):
+        assert key in first["pack"]
+    assert set(first["pack"]["ks"]) == {"volume", "sphericity", "elongation", "flatness", "convexity"}
+    assert first["generate"]["patches"] > 0 and first["generate"]["seconds"] > 0
+    assert abs(first["pack"]["porosity"] - first["pack"]["scan_porosity"]) < 0.06
+    out = tmp_path / "out"
+    labels = tifffile.imread(out / "pack_labels.tif")
+    assert labels.shape == (40, 50, 50) and labels.max() == first["pack"]["grains"]
+    assert labels[:, 0, 0].max() == 0  # the corners are outside the cylinder
+    assert (out / "pack.png").stat().st_size > 20_000 and (out / "seams.tif").is_file()
+    assert not (out / "labels.tif").exists()  # not asked for
+    # a changed generation parameter reruns generation (and the figure), not segmentation
+    scene.write_text(scene.read_text().replace("seed = 3", "seed = 4"))
+    second = run(scene)
+    assert second["segment"]["cached"] and not second["generate"]["cached"]
+    assert not np.array_equal(tifffile.imread(out / "pack_labels.tif"), labels)
+    third = run(scene)
+    assert all(third[s]["cached"] for s in third["plan"])
+
+
+def test_generate_scene_errors(tmp_path, small_snow_npy):
+    scene = npy_scene(tmp_path, small_snow_npy, ["pack"], '[generate]\nshape = [40, 50]\n')
+    with pytest.raises(SceneError, match=r"\[generate\] shape must be 3 positive integers"):
+        run(scene)
+    scene = npy_scene(tmp_path, small_snow_npy, ["pack"], '[generate]\nshape = [40, 50, 50]\ncontainer = "sphere"\n')
+    with pytest.raises(SceneError, match="container must be 'box' or 'cylinder'"):
+        run(scene)
