@@ -371,6 +371,22 @@ def seam_flags(labels: np.ndarray, seam: np.ndarray, *, min_voxels: int = 3) -> 
     return counts >= min_voxels
 
 
+def _sdf(solid: np.ndarray) -> np.ndarray:
+    """Signed distance (voxels) to the solid's surface: negative inside, +-0.5 on the boundary voxels."""
+    inside = ndi.distance_transform_edt(solid)
+    outside = ndi.distance_transform_edt(~solid)
+    return np.where(solid, 0.5 - inside, outside - 0.5)
+
+
+def _ramp(take: np.ndarray, width: float) -> np.ndarray:
+    """Weight of the new content: 0 far on the old side of the cut, 1 far on the new side, a linear
+    ramp ``width`` voxels wide across it."""
+    d_new = ndi.distance_transform_edt(take)  # inside the new side: distance to the old side
+    d_old = ndi.distance_transform_edt(~take)
+    signed = np.where(take, d_new - 0.5, 0.5 - d_old)
+    return np.clip(0.5 + signed / (2.0 * width), 0.0, 1.0)
+
+
 def _one_piece_per_label(labels: np.ndarray, flags: np.ndarray):
     """Give every disconnected piece of a label its own label; the pieces split off a grain (all but
     its largest) are flagged like cut grains. Returns new labels and flags."""
@@ -425,6 +441,7 @@ def generate(
     hard_weight: float = 100.0,
     wall: str = "keep",
     match: bool = True,
+    blend: float = 4.0,
     relabel: str = "resegment",
     split: dict | None = None,
     contact_quantile: float = 0.95,
@@ -462,6 +479,9 @@ def generate(
     match : bool
         False pastes uniformly random windows (still through the cut): the baseline that shows
         what matching buys.
+    blend : float
+        Width (voxels) over which old and new content are blended across the cut, as signed distance
+        functions, so grain surfaces run on smoothly through a seam; 0 for a hard cut.
     relabel : {"resegment", "pasted"}
         How the pack's grains are named. ``"resegment"`` (default) splits the pack's solid phase with
         the scan's own watershed (``split``), so pack and scan grains are defined alike; seams through
@@ -510,6 +530,8 @@ def generate(
         raise InputError(f"grid {mask.shape} is smaller than the template {T} along some axis")
     if any(s < t for s, t in zip(ti_labels.shape, T)):
         raise InputError(f"template {T} is larger than the training image {ti_labels.shape}")
+    if not (np.isfinite(blend) and blend >= 0):
+        raise InputError(f"blend must be finite and non-negative, got {blend!r}")
     if relabel not in ("resegment", "pasted"):
         raise InputError(f"relabel must be 'resegment' or 'pasted', got {relabel!r}")
     if split is None:
@@ -665,7 +687,18 @@ def generate(
                     repl, cnt = np.unique(other[here], return_counts=True)
                     losses.append((int(g), repl, cnt, max(3.0, CUT_FRACTION * sizes[g])))
         view = labels[win]
-        view[take] = new_lab[take]
+        if blend > 0 and known.any() and take_new.any():
+            alpha = _ramp(take, blend)
+            alpha[todo] = 1.0
+            alpha[~inside] = 0.0
+            mixed = (1.0 - alpha) * _sdf(old_solid) + alpha * _sdf(new_solid)
+            prefer_new = alpha >= 0.5
+            lab_b = np.where(prefer_new, np.where(new_solid, new_lab, old_lab), np.where(old_solid, old_lab, new_lab))
+            lab_b[mixed >= 0] = 0
+            touched = inside & (alpha > 0)
+            view[touched] = lab_b[touched]
+        else:
+            view[take] = new_lab[take]
         filled[win] |= inside
         pasted += 1
     if bar is not None:

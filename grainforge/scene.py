@@ -176,7 +176,8 @@ def _run_generate(params, inputs, workdir, ctx):
 
         hp = Path(params["hard"])
         hard = read_image(hp if hp.is_absolute() else ctx.scene_dir / hp, ndim=sample.ndim).data.astype(np.int8)
-    keys = ("template", "overlap", "k", "tol", "path", "levels", "symmetry", "wall", "contact_quantile")
+    keys = ("template", "overlap", "k", "tol", "path", "levels", "symmetry", "wall", "blend", "relabel",
+            "contact_quantile")
     t0 = _time.perf_counter()
     pack = generate(sample, grid, rng=params["seed"], hard=hard, progress=ctx.progress,
                     **{k: params[k] for k in keys})
@@ -265,6 +266,8 @@ STAGES: dict[str, Stage] = {
                 "levels": Param(2, (int,), "search levels (coarse-to-fine)"),
                 "symmetry": Param("none", (str,), "'none', 'flips' or 'rotations' of the scan"),
                 "wall": Param("keep", (str,), "grains cut by the container wall: 'keep' or 'remove'"),
+                "blend": Param(4.0, NUM, "width (voxels) of the signed-distance blend across seams; 0: hard cut"),
+                "relabel": Param("resegment", (str,), "'resegment' (the scan's watershed) or 'pasted'"),
                 "contact_quantile": Param(0.95, NUM, "seam pieces sharing a wider face than this quantile "
                                                      "of the scan's contacts are one grain"),
                 "hard": Param(None, (str,), "hard data file on the grid: 1 solid, 0 void, -1 unknown"),
