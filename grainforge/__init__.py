@@ -13,12 +13,16 @@ import importlib
 __version__ = "0.1.0"
 
 _SUBMODULES = {
+    "bodies",
     "cli",
     "data",
     "descriptors",
     "engines",
     "errors",
+    "generate",
+    "geometry",
     "io",
+    "metrics",
     "report",
     "sample",
     "scene",
