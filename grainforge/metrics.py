@@ -138,3 +138,23 @@ def s2_max_abs_error(a, b, *, max_lag: int, mask_a=None, mask_b=None, phase: boo
         k = min(len(sa), len(sb))
         worst = max(worst, float(np.nanmax(np.abs(sa[:k] - sb[:k]))))
     return worst
+
+
+def ks_between_halves(table, names, *, rows=None) -> dict:
+    """KS distance between the grains of the two halves of a sample, per descriptor: the scan's own
+    spread, the scale against which a generated pack's KS distance is read.
+
+    The grains are split at the median centroid along each axis in turn; the value is the mean over
+    the axes.
+    """
+    t = table if rows is None else table.select(rows)
+    axes = [k for k in ("centroid_z", "centroid_y", "centroid_x") if k in t]
+    out = {}
+    for name in names:
+        vals = []
+        for ax in axes:
+            c = np.asarray(t[ax], float)
+            low = c < np.median(c)
+            vals.append(ks_distance(np.asarray(t[name])[low], np.asarray(t[name])[~low]))
+        out[name] = float(np.nanmean(vals)) if vals else float("nan")
+    return out

@@ -59,7 +59,7 @@ class Stage:
     params: dict[str, Param]
     run: Callable  # (params, inputs: {stage: artefact}, workdir, ctx) -> (metrics, artefact)
     load: Callable | None  # (workdir, params, ctx) -> artefact, for a cached stage another one reads
-    version: str = "1"
+    version: str = "1"  # bump when the stage's results change: the cache key includes it
     files: dict[str, str] = field(default_factory=dict)  # output name -> file name in workdir
     optional: dict[str, str] = field(default_factory=dict)  # output name -> extra stage it needs
 
@@ -197,6 +197,8 @@ def _run_generate(params, inputs, workdir, ctx):
     return {
         "pack": {"grains": pack.n_grains, "porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
                  "s2_max_abs_error": s2_err, "s2_max_lag": max_lag, "ks": ks,
+                 "ks_scan_halves": metrics.ks_between_halves(sample.table, sample.shape_names,
+                                                             rows=sample.distribution_rows),
                  "seam_cut": int(pack.seam_cut.sum()), "wall_cut": int(pack.wall_cut.sum()),
                  "hard_mismatch": pack.hard_mismatch},
         "generate": {"patches": pack.patches, "simulation_seconds": sim_seconds,
@@ -247,7 +249,7 @@ STAGES: dict[str, Stage] = {
                 "sigma": Param(1.0, NUM, "smoothing of the distance transform before seeding, voxels"),
                 "include_border": Param(False, (bool,), "let border-cut grains into the distributions"),
             },
-            _run_segment, _load_segment,
+            _run_segment, _load_segment, version="2",
             files={"labels": "labels.tif", "binary": "binary.tif", "descriptors": "sample.csv",
                    "sample": "sample.npz"},
         ),
@@ -430,7 +432,8 @@ def plan(scene: Scene) -> list[Step]:
     steps = []
     for name in _needed(scene.outputs):
         stage = STAGES[name]
-        blob: dict[str, Any] = {"stage": name, "version": stage.version, "params": scene.params[name],
+        blob: dict[str, Any] = {"stage": name, "version": stage.version, "grainforge": __version__,
+                                "params": scene.params[name],
                                 "needs": {d: keys[d] for d in _needs(name, scene.outputs)}}
         if name == "input":
             src = _resolve_input(scene.params["input"], ctx)

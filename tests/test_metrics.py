@@ -95,3 +95,16 @@ def test_s2_max_abs_error():
     assert metrics.s2_max_abs_error(a, a, max_lag=10) == 0.0
     b = stripes(10, 5)
     assert metrics.s2_max_abs_error(a, b, max_lag=10) == pytest.approx(0.1, abs=0.01)
+
+
+def test_ks_between_halves_of_a_uniform_sample_is_small():
+    from grainforge.descriptors import GrainTable
+
+    rng = np.random.default_rng(4)
+    n = 2000
+    t = GrainTable({"centroid_z": rng.random(n), "centroid_y": rng.random(n), "centroid_x": rng.random(n),
+                    "v": rng.random(n), "w": np.arange(n) / n})
+    out = metrics.ks_between_halves(t, ["v", "w"])
+    assert out["v"] < 0.06  # the same distribution in both halves
+    t2 = GrainTable({"centroid_z": np.arange(n) / n, "v": np.arange(n) / n})
+    assert metrics.ks_between_halves(t2, ["v"])["v"] == 1.0  # v grows with z: halves apart
