@@ -154,7 +154,10 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small grids, one seed, no memory run")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--memory-grid", type=int, default=400)
+    p.add_argument("--parts", default="sweep,brute,target,memory",
+                   help="comma-separated: sweep, brute, target, memory")
     args = p.parse_args(argv)
+    parts = set(args.parts.split(","))
 
     sample = _sample()
     floor = _fft_floor(sample)
@@ -175,21 +178,27 @@ def main(argv=None):
     ]
     if args.quick:
         configs = configs[:3]
-    print(f"## sweep on a {grid} box (seed 1); first row: random patches, no matching\n")
-    _table(sweep(sample, grid, floor, configs),
-           ["config", "grains", "patches", "seconds", "per_patch/fft", "porosity_err", "s2_err",
-            "ks_volume", "ks_sphericity"])
+    if "sweep" in parts:
+        print(f"## sweep on a {grid} box (seed 1); first row: random patches, no matching\n")
+        _table(sweep(sample, grid, floor, configs),
+               ["config", "grains", "patches", "seconds", "per_patch/fft", "porosity_err", "s2_err",
+                "ks_volume", "ks_sphericity"])
+    if "brute" in parts:
+        print("## FFT search against brute force\n")
+        _table([brute_force_ratio()], ["case", "brute_force_s", "fft_s", "speed_up", "max_abs_diff"])
+    if "target" in parts:
+        # about 12.7 million voxels in the cylinder: 3000 grains or more
+        shape = (120, 140, 140) if args.quick else (240, 260, 260)
+        seeds = [1] if args.quick else list(range(1, args.seeds + 1))
+        print(f"## target: cylinder in a {shape} grid, defaults, seeds {seeds}\n")
+        from grainforge.metrics import ks_between_halves
 
-    print("## FFT search against brute force\n")
-    _table([brute_force_ratio()], ["case", "brute_force_s", "fft_s", "speed_up", "max_abs_diff"])
-
-    shape = (120, 140, 140) if args.quick else (200, 220, 220)
-    seeds = [1] if args.quick else list(range(1, args.seeds + 1))
-    print(f"## target: cylinder in a {shape} grid, defaults, seeds {seeds}\n")
-    _table(target_runs(sample, shape, seeds),
-           ["seed", "grains", "seconds", "porosity_err", "s2_err", "ks_volume", "ks_sphericity"])
-
-    if not args.quick:
+        halves = ks_between_halves(sample.table, ["volume", "sphericity"], rows=sample.distribution_rows)
+        print(f"KS between two halves of the scan: volume {halves['volume']:.3f}, "
+              f"sphericity {halves['sphericity']:.3f}\n")
+        _table(target_runs(sample, shape, seeds),
+               ["seed", "grains", "seconds", "porosity_err", "s2_err", "ks_volume", "ks_sphericity"])
+    if "memory" in parts and not args.quick:
         print("## peak memory\n")
         _table([peak_memory(args.memory_grid)], ["grid", "grains", "seconds", "peak_MiB", "before_MiB"])
 

@@ -362,13 +362,15 @@ def _enforce_hard(labels: np.ndarray, hard: np.ndarray, mask: np.ndarray):
     return labels, wrong
 
 
-def seam_flags(labels: np.ndarray, seam: np.ndarray, *, min_voxels: int = 3) -> np.ndarray:
-    """Per grain: True when a seam through disagreeing content (cost >= 1) crosses it in at least
-    ``min_voxels`` voxels."""
+def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = 0.05, min_voxels: int = 3) -> np.ndarray:
+    """Per grain: True when a seam through disagreeing content (cost >= 1) runs through at least
+    ``fraction`` of its voxels (and ``min_voxels``). On the snow demo the median grain has 4 % of its
+    voxels on such a seam: the flag marks the grains most touched, for the mismatch stage to judge."""
     n = int(labels.max())
     bad = (seam >= 1.0) & (labels > 0)
     counts = np.bincount(labels[bad], minlength=n + 1)[1:]
-    return counts >= min_voxels
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
+    return (counts >= min_voxels) & (counts >= fraction * sizes)
 
 
 def _sdf(solid: np.ndarray) -> np.ndarray:
