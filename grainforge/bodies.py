@@ -238,6 +238,7 @@ class ClumpErrors:
     volume_error: float
     inertia_error: float
     hausdorff_over_deq: float
+    centroid_offset_over_deq: float
     spheres: int
     rmin_over_req: float
 
@@ -261,9 +262,12 @@ def clump_errors(mask, body: Clump, *, spacing=None) -> ClumpErrors:
     vol_err = abs(n_c - n_g) / n_g
     inertia_err = (np.linalg.norm(union_mp.inertia - body.mass.inertia) / np.linalg.norm(body.mass.inertia)
                    if union_mp else 1.0)
+    # an engine that takes the clump's centre of mass from its spheres puts it here, not at the grain's
+    offset = np.linalg.norm(union_mp.centroid - shift - body.mass.centroid) if union_mp else np.inf
     surf_g = np.argwhere(mp_ & ~ndi.binary_erosion(mp_)) * sp
     surf_c = np.argwhere(cov & ~ndi.binary_erosion(cov)) * sp if n_c else surf_g[:1] * np.inf
     h = max(cKDTree(surf_c).query(surf_g)[0].max(), cKDTree(surf_g).query(surf_c)[0].max())
     return ClumpErrors(precision=float(precision), dice=float(dice), volume_error=float(vol_err),
                        inertia_error=float(inertia_err), hausdorff_over_deq=float(h / (2 * body.mass.equivalent_radius)),
+                       centroid_offset_over_deq=float(offset / (2 * body.mass.equivalent_radius)),
                        spheres=body.n_spheres, rmin_over_req=body.rmin_over_req)

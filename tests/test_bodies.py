@@ -36,6 +36,7 @@ def test_clump_precision_and_dem_cost_on_an_ellipsoid():
     assert e.precision > 0.943 and e.spheres <= 30
     assert e.rmin_over_req >= 0.3
     assert e.dice > 0.97 and e.volume_error < 0.05 and e.hausdorff_over_deq < 0.1
+    assert e.centroid_offset_over_deq < 0.01
 
 
 def test_more_spheres_never_lower_precision():
