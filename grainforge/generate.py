@@ -9,7 +9,8 @@ neighbours and contacts, because patches are pieces of the real arrangement.
 
 Cost per patch: one real FFT of the kernel and one inverse FFT per training-image transform at the
 coarsest search level (the training image's spectra are computed once), plus a max-flow on the
-overlap voxels. Memory: the grid's labels (int32), its solid mask, and the seam map (float32).
+overlap voxels (PyMaxflow). Memory: provisional labels (int64), solid and filled masks, the seam map
+(float32) and the disagreement counts (uint8) over the grid.
 
 Labels: each pasted training grain gets a new id; where a new grain and an old one occupy mostly the
 same voxels of the overlap they are the same grain and are merged (union-find), so a grain assembled
@@ -195,62 +196,50 @@ def ssd_brute_force(ti: np.ndarray, weight: np.ndarray, data: np.ndarray) -> np.
 def min_cut(region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost: np.ndarray) -> np.ndarray:
     """Minimum graph cut of ``region`` between voxels tied to the old content and to the new one.
 
+    Boykov-Kolmogorov max-flow on the voxel grid (PyMaxflow), the standard solver for grid cuts.
+
     Parameters
     ----------
     region : ndarray of bool
         Voxels that may go either way (the overlap).
     old_side, new_side : ndarray of bool
-        Region voxels that must keep the old content / take the new one.
+        Region voxels that must keep the old content / take the new one (a voxel tied to both goes new).
     cost : ndarray of float
         Per-voxel error between old and new content; cutting between neighbours x and y costs
-        cost[x] + cost[y] (plus a small constant, so among equal cuts the smallest is taken).
+        cost[x] + cost[y] + 0.02, so among equal cuts the smallest is taken.
 
     Returns
     -------
     ndarray of bool: region voxels that take the new content.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import breadth_first_order, maximum_flow
+    import maxflow
 
-    idx = -np.ones(region.shape, np.int64)
-    n = int(region.sum())
-    if n == 0:
+    if not region.any():
         return np.zeros(region.shape, bool)
-    idx[region] = np.arange(n)
-    src, snk = n, n + 1
-    c = np.rint(1000.0 * (cost + 0.01)).astype(np.int64)
-    rows, cols, caps = [], [], []
+    new_only = new_side & region
+    old_only = old_side & region & ~new_only
+    if not old_only.any():
+        return region.copy()
+    c = np.where(region, cost + 0.01, 0.0)
+    g = maxflow.Graph[float]()
+    ids = g.add_grid_nodes(region.shape)
+    centre = (1,) * region.ndim
     for axis in range(region.ndim):
+        struct = np.zeros((3,) * region.ndim)
+        nb = list(centre)
+        nb[axis] = 2
+        struct[tuple(nb)] = 1
         a = [slice(None)] * region.ndim
         b = [slice(None)] * region.ndim
         a[axis], b[axis] = slice(0, -1), slice(1, None)
+        w = np.zeros(region.shape)
         both = region[tuple(a)] & region[tuple(b)]
-        i, j = idx[tuple(a)][both], idx[tuple(b)][both]
-        w = c[tuple(a)][both] + c[tuple(b)][both]
-        rows += [i, j]
-        cols += [j, i]
-        caps += [w, w]
-    big = int(np.sum(c) * 2 + 1)
-    new_only = new_side & region
-    old_only = old_side & region & ~new_only  # a voxel tied to both goes new
-    rows += [np.full(int(old_only.sum()), src), idx[new_only]]
-    cols += [idx[old_only], np.full(int(new_only.sum()), snk)]
-    caps += [np.full(int(old_only.sum()), big), np.full(int(new_only.sum()), big)]
-    rows, cols, caps = np.concatenate(rows), np.concatenate(cols), np.concatenate(caps)
-    if not old_only.any():
-        return region.copy()
-    graph = coo_matrix((caps, (rows, cols)), shape=(n + 2, n + 2)).tocsr()
-    graph.sum_duplicates()
-    flow = maximum_flow(graph, src, snk, method="dinic").flow
-    residual = (graph - flow).tocsr()
-    residual.data = np.where(residual.data > 0, 1, 0)
-    residual.eliminate_zeros()
-    reached = breadth_first_order(residual, src, directed=True, return_predecessors=False)
-    keep_old = np.zeros(n + 2, bool)
-    keep_old[reached] = True
-    out = np.zeros(region.shape, bool)
-    out[region] = ~keep_old[:n]
-    return out
+        w[tuple(a)] = np.where(both, c[tuple(a)] + c[tuple(b)], 0.0)
+        g.add_grid_edges(ids, weights=w, structure=struct, symmetric=True)
+    big = float(c.sum() * 2.0 + 1.0)
+    g.add_grid_tedges(ids, np.where(old_only, big, 0.0), np.where(new_only, big, 0.0))
+    g.maxflow()
+    return g.get_grid_segments(ids) & region
 
 
 # ----------------------------------------------------------------------------------------------
