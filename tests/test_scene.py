@@ -176,3 +176,15 @@ def test_generate_scene_errors(tmp_path, small_snow_npy):
     scene = npy_scene(tmp_path, small_snow_npy, ["pack"], '[generate]\nshape = [40, 50, 50]\ncontainer = "sphere"\n')
     with pytest.raises(SceneError, match="container must be 'box' or 'cylinder'"):
         run(scene)
+
+
+def test_readme_scene_example_is_a_valid_scene():
+    import re
+    import tomllib
+    from pathlib import Path
+
+    text = (Path(__file__).parent.parent / "README.md").read_text()
+    block = re.search(r"## Scene files.*?```toml\n(.*?)```", text, re.S).group(1)
+    scene = parse_scene(tomllib.loads(block), output=Path("/nonexistent/out"))
+    assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report"]
+    assert scene.params["generate"]["container"] == "cylinder"
