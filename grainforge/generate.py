@@ -421,7 +421,7 @@ def generate(
     training,
     grid,
     *,
-    template=24,
+    template=32,
     overlap=8,
     k: int = 4,
     tol: float | None = None,
