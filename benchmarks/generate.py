@@ -33,20 +33,11 @@ def _sample():
 
 
 def _errors(sample, pack):
-    from grainforge import metrics
-    from grainforge.descriptors import describe
+    from grainforge.metrics import pack_errors
 
-    d_med = float(np.median(sample.values("equivalent_diameter")))
-    lag = int(np.ceil(3 * d_med))
-    s2 = metrics.s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=lag, mask_b=pack.mask)
-    table = describe(pack.labels, spacing=pack.spacing)
-    inner = ~pack.wall_cut
-    return {
-        "porosity_err": pack.porosity - (1 - sample.solid_fraction),
-        "s2_err": s2,
-        "ks_volume": metrics.ks_distance(table["volume"][inner], sample.values("volume")),
-        "ks_sphericity": metrics.ks_distance(table["sphericity"][inner], sample.values("sphericity")),
-    }
+    e = pack_errors(sample, pack)
+    return {"porosity_err": e["porosity"] - e["scan_porosity"], "s2_err": e["s2_max_abs_error"],
+            "ks_volume": e["ks"]["volume"], "ks_sphericity": e["ks"]["sphericity"]}
 
 
 def _fft_floor(sample, repeats=5):

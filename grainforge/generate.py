@@ -20,9 +20,11 @@ is flagged as cut by a seam; one that touches the container wall, as cut by the 
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy import fft
@@ -84,10 +86,8 @@ class Pack:
     def porosity(self) -> float:
         return float(np.count_nonzero((self.labels == 0) & self.mask) / np.count_nonzero(self.mask))
 
-    def save(self, path) -> "Path":
+    def save(self, path) -> Path:
         """Write every array and flag to one compressed .npz, atomically."""
-        from pathlib import Path
-
         from .io.atomic import atomic_path
 
         path = Path(path)
@@ -562,10 +562,11 @@ def generate(
     patch_of = [-1]  # provisional grain id -> patch number
 
     steps = [t - o for t, o in zip(T, O)]
-    origins = list(np.ndindex(*[len(_starts(n, t, s)) for n, t, s in zip(mask.shape, T, steps)]))
     starts = [_starts(n, t, s) for n, t, s in zip(mask.shape, T, steps)]
-    origins = [tuple(starts[a][i] for a, i in enumerate(o)) for o in origins]
-    origins = [o for o in origins if mask[tuple(slice(a, a + t) for a, t in zip(o, T))].any()]
+    origins = [o for o in itertools.product(*starts) if mask[tuple(slice(a, a + t) for a, t in zip(o, T))].any()]
+    # the window's faces: overlap voxels there border old content outside the window and stay old
+    face = np.ones(T, bool)
+    face[tuple(slice(1, -1) for _ in T)] = False
     if path == "random":
         origins = [origins[i] for i in rng.permutation(len(origins))]
 
@@ -631,12 +632,6 @@ def generate(
         # ---- cut
         old_solid = labels[win] > 0
         if known.any():
-            face = np.zeros(known.shape, bool)
-            for axis in range(ndim):
-                sl = [slice(None)] * ndim
-                for end in (0, -1):
-                    sl[axis] = end
-                    face[tuple(sl)] = True
             todo_neighbour = ndi.binary_dilation(todo) & known
             cost = (old_solid != new_solid) + CUT_SOLID_COST * (old_solid | new_solid)
             old_tie, new_tie = known & face & ~todo_neighbour, todo_neighbour
@@ -649,7 +644,7 @@ def generate(
             # the seam: known voxels on either side of the cut
             cut_edge = (ndi.binary_dilation(take_new) & known & ~take_new) | \
                        (ndi.binary_dilation(known & ~take_new) & take_new)
-            seam[win][cut_edge] += cost[cut_edge].astype(np.float32) + 0.0
+            seam[win][cut_edge] += cost[cut_edge].astype(np.float32)
             disagreement[win][known & (old_solid != new_solid)] += 1
         else:
             take_new = np.zeros(known.shape, bool)

@@ -158,3 +158,25 @@ def ks_between_halves(table, names, *, rows=None) -> dict:
             vals.append(ks_distance(np.asarray(t[name])[low], np.asarray(t[name])[~low]))
         out[name] = float(np.nanmean(vals)) if vals else float("nan")
     return out
+
+
+def pack_errors(sample, pack, *, progress: bool = False) -> dict:
+    """A generated pack's error against its scan: porosity of both, the largest S2 difference over
+    lags up to three median grain diameters, and the KS distance of each shape descriptor between
+    the pack's grains away from the wall and the scan's distribution grains.
+
+    Parameters
+    ----------
+    sample : grainforge.sample.Sample
+    pack : grainforge.generate.Pack
+    """
+    from .descriptors import describe
+
+    d_med = float(np.median(sample.values("equivalent_diameter")))
+    max_lag = int(np.ceil(3 * d_med / min(sample.spacing)))
+    s2 = s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_b=pack.mask)
+    table = describe(pack.labels, spacing=pack.spacing, progress=progress)
+    inner = ~pack.wall_cut
+    ks = {name: ks_distance(table[name][inner], sample.values(name)) for name in sample.shape_names}
+    return {"porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
+            "s2_max_abs_error": s2, "s2_max_lag": max_lag, "ks": ks}

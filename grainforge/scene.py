@@ -73,14 +73,19 @@ class Context:
 NUM = (int, float)
 
 
+def _scene_path(p: str, ctx: Context) -> Path:
+    """A path from the scene file: relative ones are relative to the scene's folder."""
+    path = Path(p)
+    return path if path.is_absolute() else (ctx.scene_dir / path)
+
+
 def _resolve_input(params: dict, ctx: Context) -> Path:
     p = params["path"]
     if p in BUNDLED:
         from . import data
 
         return data.snow_path()
-    path = Path(p)
-    return path if path.is_absolute() else (ctx.scene_dir / path)
+    return _scene_path(p, ctx)
 
 
 def _file_digest(path: Path) -> str:
@@ -145,8 +150,7 @@ def _grid(params, ctx: Context, ndim: int):
     if params["mask"] is not None:
         from .io.images import read_image
 
-        p = Path(params["mask"])
-        img = read_image(p if p.is_absolute() else ctx.scene_dir / p, ndim=ndim)
+        img = read_image(_scene_path(params["mask"], ctx), ndim=ndim)
         return img.data > 0
     shape = params["shape"]
     if shape is None or len(shape) != ndim or not all(isinstance(v, int) and v > 0 for v in shape):
@@ -164,7 +168,6 @@ def _run_generate(params, inputs, workdir, ctx):
     import numpy as np
 
     from . import metrics
-    from .descriptors import describe
     from .generate import generate
     from .io.images import write_tiff
 
@@ -174,8 +177,7 @@ def _run_generate(params, inputs, workdir, ctx):
     if params["hard"] is not None:
         from .io.images import read_image
 
-        hp = Path(params["hard"])
-        hard = read_image(hp if hp.is_absolute() else ctx.scene_dir / hp, ndim=sample.ndim).data.astype(np.int8)
+        hard = read_image(_scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
     keys = ("template", "overlap", "k", "tol", "path", "levels", "symmetry", "wall", "blend", "relabel",
             "contact_quantile")
     t0 = _time.perf_counter()
@@ -187,16 +189,9 @@ def _run_generate(params, inputs, workdir, ctx):
     write_tiff(workdir / "seams.tif", pack.seam, spacing=pack.spacing)
     # error of the pack against the scan
     t1 = _time.perf_counter()
-    scan_solid = sample.labels > 0
-    d_med = float(np.median(sample.values("equivalent_diameter")))
-    max_lag = int(np.ceil(3 * d_med / min(sample.spacing)))
-    s2_err = metrics.s2_max_abs_error(scan_solid, pack.labels > 0, max_lag=max_lag, mask_b=pack.mask)
-    table = describe(pack.labels, spacing=pack.spacing, progress=ctx.progress)
-    inner = ~pack.wall_cut
-    ks = {name: metrics.ks_distance(table[name][inner], sample.values(name)) for name in sample.shape_names}
+    errors = metrics.pack_errors(sample, pack, progress=ctx.progress)
     return {
-        "pack": {"grains": pack.n_grains, "porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
-                 "s2_max_abs_error": s2_err, "s2_max_lag": max_lag, "ks": ks,
+        "pack": {"grains": pack.n_grains, **errors,
                  "ks_scan_halves": metrics.ks_between_halves(sample.table, sample.shape_names,
                                                              rows=sample.distribution_rows),
                  "seam_cut": int(pack.seam_cut.sum()), "wall_cut": int(pack.wall_cut.sum()),

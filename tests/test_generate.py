@@ -3,7 +3,6 @@ import pytest
 
 from grainforge.errors import InputError
 from grainforge.generate import _Level, contacts, generate, min_cut, ssd_brute_force, transforms
-from grainforge.segment import segment
 
 
 @pytest.fixture(scope="module")
