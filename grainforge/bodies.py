@@ -15,7 +15,9 @@ them into the engines' (x, y, z).
 
 from __future__ import annotations
 
+import itertools
 import logging
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -200,7 +202,7 @@ def clump(mask, *, spacing=None, spheres: int = 20, precision: float | None = No
         tree = cKDTree(points)
         lists = tree.query_ball_point(c_pts, c_rad - 1e-9)
         rows = np.repeat(np.arange(len(lists)), [len(l) for l in lists])
-        cols = np.fromiter((j for l in lists for j in l), int, count=len(rows))
+        cols = np.fromiter(itertools.chain.from_iterable(lists), np.intp, count=len(rows))
         return sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(c_pts), len(points)))
 
     a_in, a_out = incidence(in_pts), incidence(out_pts)
@@ -271,3 +273,418 @@ def clump_errors(mask, body: Clump, *, spacing=None) -> ClumpErrors:
                        inertia_error=float(inertia_err), hausdorff_over_deq=float(h / (2 * body.mass.equivalent_radius)),
                        centroid_offset_over_deq=float(offset / (2 * body.mass.equivalent_radius)),
                        spheres=body.n_spheres, rmin_over_req=body.rmin_over_req)
+
+
+# ----------------------------------------------------------------------------------------------
+# DEM bodies in the engines' (x, y, z) frame: one per grain, with a mesh, a clump and exact mass
+# ----------------------------------------------------------------------------------------------
+#: marching cubes on the voxels, Taubin-smoothed (see descriptors.grain_mesh), then quadric decimation
+MESH_FACES = 600
+
+
+def _to_xyz(v: np.ndarray) -> np.ndarray:
+    """(z, y, x) rows -> (x, y, z) rows: the same points written in the engines' axis order."""
+    return np.ascontiguousarray(np.asarray(v, float)[..., ::-1])
+
+
+def _tensor_to_xyz(t: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(t, float)[::-1, ::-1])
+
+
+def _trimesh(vertices, faces):
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=True, validate=False)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def _decimate(mesh, faces: int):
+    """Quadric decimation (fast-simplification) to about ``faces`` faces, kept watertight.
+
+    The decimator now and then pinches an edge into four faces; a slightly different target count
+    avoids it, so a few targets within +-20 % are tried, then a gentler aggressiveness (which may stop
+    above the target), and the undecimated mesh is kept when none stays watertight and consistently wound.
+    """
+    import fast_simplification
+    import trimesh
+
+    if faces <= 0 or len(mesh.faces) <= faces:
+        return mesh
+    pts0, tri0 = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    tries = [(int(faces * f), 7) for f in (1.0, 0.97, 1.04, 0.93, 1.1, 0.87, 1.2)] + [(int(faces), 3)]
+    for target, agg in tries:
+        if target >= len(tri0):
+            continue
+        pts, tri = fast_simplification.simplify(pts0, tri0, target_count=target, agg=agg)
+        small = trimesh.Trimesh(pts, tri, process=True)
+        if small.is_watertight and small.is_winding_consistent and small.volume > 0:
+            return small
+    log.debug("decimation broke the mesh; kept at %d faces", len(mesh.faces))
+    return mesh
+
+
+def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0, 0.0, 0.0)):
+    """Watertight, outward-oriented triangle mesh of a voxel grain, in the engines' (x, y, z) frame.
+
+    Marching cubes on the padded mask (closed by construction), Taubin smoothing without shrinkage
+    (`grainforge.descriptors.grain_mesh`), quadric decimation to about ``faces`` faces.
+
+    Parameters
+    ----------
+    mask : ndarray of bool, 3D, indexed (z, y, x)
+    spacing : float or sequence of 3 float
+    faces : int
+        Target face count; 0 keeps every face.
+    offset : sequence of 3 float
+        Physical (z, y, x) position of ``mask[0, 0, 0]``.
+
+    Returns
+    -------
+    trimesh.Trimesh
+    """
+    from .descriptors import grain_mesh
+
+    m = _check_mask(mask)
+    sp = np.asarray(check_spacing(spacing, 3))
+    verts, tri = grain_mesh(m, sp)
+    mesh = _decimate(_trimesh(_to_xyz(verts + np.asarray(offset, float)), tri), faces)
+    if not mesh.is_watertight:
+        raise InputError(f"the mesh of a grain of {int(m.sum())} voxels is not watertight")  # pragma: no cover
+    return mesh
+
+
+@dataclass(frozen=True, repr=False)
+class Body:
+    """One DEM body in the engines' (x, y, z) frame, lengths in the pack's physical units.
+
+    Attributes
+    ----------
+    label : int
+        The grain's label in the pack (or 1 for a single mesh).
+    centers, radii : ndarray (n, 3), (n,)
+        Member spheres of the clump.
+    volume : float
+    centroid : ndarray (3,)
+    inertia : ndarray (3, 3)
+        About the centroid, per unit density: of the grain itself, not of the spheres.
+    vertices, faces : ndarray
+        Watertight mesh (may be empty when meshes were not asked for).
+    errors : dict
+        `ClumpErrors` fields and mesh errors.
+    """
+
+    label: int
+    centers: np.ndarray
+    radii: np.ndarray
+    volume: float
+    centroid: np.ndarray
+    inertia: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    errors: dict
+
+    @property
+    def equivalent_radius(self) -> float:
+        return float((3.0 * self.volume / (4.0 * np.pi)) ** (1.0 / 3.0))
+
+    @property
+    def n_spheres(self) -> int:
+        return int(self.radii.size)
+
+    def mesh(self):
+        """The body's mesh as a `trimesh.Trimesh`."""
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+    def principal(self):
+        """Principal moments (ascending) and axes (columns, right-handed), per unit density."""
+        return _principal(self.inertia)
+
+    def __repr__(self) -> str:
+        return (f"Body(label={self.label}, spheres={self.n_spheres}, volume={self.volume:.6g}, "
+                f"faces={len(self.faces)}, precision={self.errors.get('precision', float('nan')):.3f})")
+
+
+def _body_from_mask(label, mask, spacing, offset, *, spheres, precision, min_radius, mesh_faces,
+                    errors=True) -> Body:
+    sp = np.asarray(spacing, float)
+    off = np.asarray(offset, float)
+    c = clump(mask, spacing=sp, spheres=spheres, precision=precision, min_radius=min_radius)
+    err = clump_errors(mask, c, spacing=sp).__dict__.copy() if errors else {}
+    if mesh_faces is not None:
+        mesh = grain_body_mesh(mask, spacing=sp, faces=mesh_faces, offset=off)
+        verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+        err["mesh_faces"] = int(len(faces))
+        err["mesh_volume_error"] = float(abs(mesh.volume - c.mass.volume) / c.mass.volume)
+    else:
+        verts, faces = np.zeros((0, 3)), np.zeros((0, 3), int)
+    return Body(label=int(label), centers=_to_xyz(c.centers + off), radii=np.asarray(c.radii, float),
+                volume=c.mass.volume, centroid=_to_xyz(c.mass.centroid + off),
+                inertia=_tensor_to_xyz(c.mass.inertia), vertices=verts, faces=faces, errors=err)
+
+
+def body_from_mask(mask, *, spacing=None, label: int = 1, offset=(0.0, 0.0, 0.0), spheres: int = 20,
+                   precision: float | None = None, min_radius: float = 0.3,
+                   mesh_faces: int | None = MESH_FACES) -> Body:
+    """One grain's voxel mask -> `Body` (clump, mesh, exact mass properties, errors).
+
+    ``offset`` is the physical (z, y, x) position of ``mask[0, 0, 0]``; ``mesh_faces=None`` skips the mesh.
+    """
+    m = _check_mask(mask)
+    sp = np.asarray(check_spacing(spacing, 3))
+    return _body_from_mask(label, m, sp, offset, spheres=spheres, precision=precision,
+                           min_radius=min_radius, mesh_faces=mesh_faces)
+
+
+def load_mesh(source):
+    """A watertight triangle mesh from a file (STL, OBJ, PLY, ...) or a `trimesh.Trimesh`.
+
+    Raises
+    ------
+    InputError
+        Unreadable file, no triangles, not watertight (open edges named), or zero volume.
+    """
+    import trimesh
+
+    if isinstance(source, trimesh.Trimesh):
+        mesh, name = source.copy(), "the mesh"
+    else:
+        name = str(source)
+        try:
+            mesh = trimesh.load(source, force="mesh")
+        except Exception as exc:  # noqa: BLE001 - trimesh raises many types for bad files
+            raise InputError(f"{name}: cannot be read as a triangle mesh ({exc})") from exc
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"{name}: holds no triangles")
+    mesh.merge_vertices()
+    if not mesh.is_watertight:
+        from collections import Counter
+
+        edges = Counter(map(tuple, np.sort(mesh.edges, axis=1).tolist()))
+        open_edges = sum(1 for v in edges.values() if v != 2)
+        raise InputError(f"{name}: not watertight ({open_edges} edges not shared by exactly two faces); "
+                         "a grain's volume and inertia need a closed surface")
+    if not mesh.is_winding_consistent:
+        mesh.fix_normals()
+    if mesh.volume < 0:
+        mesh.invert()
+    if not mesh.volume > 0:
+        raise InputError(f"{name}: encloses no volume")
+    return mesh
+
+
+def body_from_mesh(source, *, spheres: int = 20, precision: float | None = None, min_radius: float = 0.3,
+                   resolution: int = 40, label: int = 1) -> Body:
+    """A user's grain mesh (an STL of a scanned grain, say) -> `Body`.
+
+    Mass properties are the mesh's own (exact for the polyhedron); the clump is built on a voxelisation
+    with ``resolution`` voxels across the equivalent diameter (at least 6 across the thinnest extent),
+    and its errors are measured on that voxelisation.
+    """
+    from trimesh.voxel import creation
+
+    mesh = load_mesh(source)
+    d_eq = 2.0 * (3.0 * mesh.volume / (4.0 * np.pi)) ** (1.0 / 3.0)
+    pitch = min(d_eq / int(resolution), float(mesh.extents.min()) / 6.0)
+    grid = creation.voxelize(mesh, pitch=pitch).fill()
+    mask = np.asarray(grid.matrix, bool)  # indexed (x, y, z): the clump is built in xyz directly
+    origin = np.asarray(grid.transform[:3, 3], float)
+    c = clump(mask, spacing=pitch, spheres=spheres, precision=precision, min_radius=min_radius)
+    err = clump_errors(mask, c, spacing=pitch).__dict__.copy()
+    err["voxel_pitch"] = float(pitch)
+    err["mesh_faces"] = int(len(mesh.faces))
+    err["mesh_volume_error"] = float(abs(c.mass.volume - mesh.volume) / mesh.volume)  # of the voxelisation
+    return Body(label=int(label), centers=c.centers + origin, radii=np.asarray(c.radii, float),
+                volume=float(mesh.volume), centroid=np.asarray(mesh.center_mass, float),
+                inertia=np.asarray(mesh.moment_inertia, float) / 1.0, vertices=np.asarray(mesh.vertices, float),
+                faces=np.asarray(mesh.faces), errors=err)
+
+
+# ----------------------------------------------------------------------------------------------
+# all grains of a labelled image
+# ----------------------------------------------------------------------------------------------
+ERROR_COLUMNS = ("precision", "dice", "volume_error", "inertia_error", "hausdorff_over_deq",
+                 "centroid_offset_over_deq", "spheres", "rmin_over_req", "mesh_faces", "mesh_volume_error")
+
+
+@dataclass(repr=False)
+class BodySet:
+    """The bodies of a pack, in the engines' (x, y, z) frame (lengths in the pack's units).
+
+    Stored flat: sphere ``j`` belongs to body ``sphere_body[j]`` (an index into the arrays, not a label);
+    mesh ``i`` is ``vertices[vert_start[i]:vert_start[i+1]]`` and ``faces[face_start[i]:face_start[i+1]]``
+    (face indices local to the body's vertices).
+    """
+
+    labels: np.ndarray
+    volume: np.ndarray
+    centroid: np.ndarray
+    inertia: np.ndarray
+    sphere_body: np.ndarray
+    centers: np.ndarray
+    radii: np.ndarray
+    vert_start: np.ndarray
+    vertices: np.ndarray
+    face_start: np.ndarray
+    faces: np.ndarray
+    errors: dict
+    spacing: tuple
+    meta: dict
+
+    def __len__(self) -> int:
+        return int(self.labels.size)
+
+    def __getitem__(self, i: int) -> Body:
+        s = self.sphere_body == i
+        v0, v1 = self.vert_start[i], self.vert_start[i + 1]
+        f0, f1 = self.face_start[i], self.face_start[i + 1]
+        return Body(label=int(self.labels[i]), centers=self.centers[s], radii=self.radii[s],
+                    volume=float(self.volume[i]), centroid=self.centroid[i], inertia=self.inertia[i],
+                    vertices=self.vertices[v0:v1], faces=self.faces[f0:f1],
+                    errors={k: float(v[i]) for k, v in self.errors.items()})
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def __repr__(self) -> str:
+        return f"BodySet({len(self)} bodies, {self.radii.size} spheres, {len(self.faces)} faces)"
+
+    @property
+    def equivalent_radius(self) -> np.ndarray:
+        return (3.0 * self.volume / (4.0 * np.pi)) ** (1.0 / 3.0)
+
+    @classmethod
+    def from_bodies(cls, bodies, *, spacing=(1.0, 1.0, 1.0), meta=None) -> "BodySet":
+        bodies = list(bodies)
+        if not bodies:
+            raise InputError("no bodies: the pack holds no grains")
+        nv = np.cumsum([0] + [len(b.vertices) for b in bodies])
+        nf = np.cumsum([0] + [len(b.faces) for b in bodies])
+        keys = [k for k in ERROR_COLUMNS if all(k in b.errors for b in bodies)]
+        return cls(
+            labels=np.array([b.label for b in bodies], np.int64),
+            volume=np.array([b.volume for b in bodies]),
+            centroid=np.array([b.centroid for b in bodies]).reshape(-1, 3),
+            inertia=np.array([b.inertia for b in bodies]).reshape(-1, 3, 3),
+            sphere_body=np.concatenate([np.full(b.n_spheres, i) for i, b in enumerate(bodies)]),
+            centers=np.concatenate([b.centers for b in bodies]).reshape(-1, 3),
+            radii=np.concatenate([b.radii for b in bodies]),
+            vert_start=nv, vertices=np.concatenate([b.vertices for b in bodies]).reshape(-1, 3),
+            face_start=nf, faces=np.concatenate([b.faces for b in bodies]).reshape(-1, 3).astype(np.int64),
+            errors={k: np.array([b.errors[k] for b in bodies], float) for k in keys},
+            spacing=tuple(float(s) for s in spacing), meta=dict(meta or {}),
+        )
+
+    def save(self, path) -> None:
+        """One ``.npz`` (written atomically)."""
+        import json
+
+        from .io.atomic import atomic_path
+
+        arrays = {k: getattr(self, k) for k in ("labels", "volume", "centroid", "inertia", "sphere_body",
+                                                "centers", "radii", "vert_start", "vertices", "face_start",
+                                                "faces")}
+        arrays.update({f"error_{k}": v for k, v in self.errors.items()})
+        arrays["spacing"] = np.asarray(self.spacing)
+        arrays["meta"] = np.array(json.dumps(self.meta, default=str))
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, **arrays)
+
+    @classmethod
+    def load(cls, path) -> "BodySet":
+        import json
+
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+        errors = {k[6:]: d.pop(k) for k in list(d) if k.startswith("error_")}
+        return cls(**{k: d[k] for k in ("labels", "volume", "centroid", "inertia", "sphere_body", "centers",
+                                        "radii", "vert_start", "vertices", "face_start", "faces")},
+                   errors=errors, spacing=tuple(d["spacing"].tolist()), meta=json.loads(str(d["meta"])))
+
+    def summary(self) -> dict:
+        """The summary.json ``bodies`` group."""
+        prec = self.errors.get("precision", np.array([np.nan]))
+        counts = np.bincount(self.sphere_body, minlength=len(self))
+        rmin = np.array([self.radii[self.sphere_body == i].min() for i in range(len(self))])
+        return {"count": len(self), "spheres_total": int(self.radii.size),
+                "precision_median": float(np.median(prec)), "precision_p05": float(np.percentile(prec, 5)),
+                "spheres_mean": float(counts.mean()),
+                "rmin_over_req_min": float((rmin / self.equivalent_radius).min()),
+                "faces_mean": float(np.diff(self.face_start).mean())}
+
+
+def _grain_task(args):
+    label, crop, spacing, offset, kw = args
+    return _body_from_mask(label, crop, spacing, offset, **kw)
+
+
+def build_bodies(labels, *, spacing=None, spheres: int = 20, precision: float | None = None,
+                 min_radius: float = 0.3, mesh_faces: int | None = MESH_FACES, min_voxels: int = 1,
+                 workers: int | None = None, progress: bool = False, meta=None) -> BodySet:
+    """Every grain of a labelled 3D image -> `BodySet`.
+
+    Parameters
+    ----------
+    labels : ndarray of int, 3D (0 is void)
+    spacing : float or sequence of 3 float
+    spheres, precision, min_radius : see `clump`
+    mesh_faces : int or None
+        Target faces per mesh (0 keeps all, None makes no meshes).
+    min_voxels : int
+        Grains smaller than this are left out (and counted in ``meta['skipped']``).
+    workers : int, optional
+        Processes (default: the CPUs available, at most 8); 1 runs in this process.
+    """
+    lab = np.asarray(labels)
+    if lab.ndim != 3:
+        raise InputError(f"bodies need a 3D labelled image, got {lab.ndim}D")
+    if not np.issubdtype(lab.dtype, np.integer):
+        raise InputError(f"labels must be integers, got dtype {lab.dtype}")
+    sp = np.asarray(check_spacing(spacing, 3))
+    objects = ndi.find_objects(lab)
+    sizes = np.bincount(lab.ravel())
+    kw = dict(spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces)
+    tasks, skipped = [], 0
+    for i, sl in enumerate(objects):
+        if sl is None:
+            continue
+        if sizes[i + 1] < min_voxels:
+            skipped += 1
+            continue
+        tasks.append((i + 1, lab[sl] == i + 1, sp, np.array([s.start for s in sl]) * sp, kw))
+    if not tasks:
+        raise InputError("the labelled image holds no grains" + (f" of at least {min_voxels} voxels"
+                                                                 if skipped else ""))
+    if workers is None:
+        workers = min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
+    workers = max(1, min(int(workers), len(tasks)))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(tasks), desc="bodies", unit="grain")
+    out = []
+    try:
+        if workers == 1:
+            for t in tasks:
+                out.append(_grain_task(t))
+                if bar is not None:
+                    bar.update()
+        else:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(workers) as pool:
+                for b in pool.map(_grain_task, tasks, chunksize=max(1, len(tasks) // (8 * workers))):
+                    out.append(b)
+                    if bar is not None:
+                        bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+    meta = dict(meta or {}, skipped=skipped, spheres=spheres, precision=precision, min_radius=min_radius,
+                mesh_faces=mesh_faces)
+    return BodySet.from_bodies(out, spacing=sp, meta=meta)

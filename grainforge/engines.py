@@ -123,6 +123,9 @@ def run_liggghts(deck: str | os.PathLike, *, workdir, mpi_ranks: int = 1, execut
     cmd = [exe, "-in", str(Path(deck).resolve()), "-log", "none"]
     if mpi_ranks > 1:
         cmd = [find_engine("mpirun"), "--allow-run-as-root", "-np", str(int(mpi_ranks)), *cmd]
+    stdbuf = shutil.which("stdbuf")
+    if stdbuf:  # line-buffered: an ERROR line reaches the log before MPI_ABORT kills the process
+        cmd = [stdbuf, "-oL", "-eL", *cmd]
     return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "liggghts.log"), **kw)
 
 
@@ -201,3 +204,99 @@ def _freefall_result(engine, z0, z, t, run: EngineRun, *, version, steps) -> dic
     return {"engine": engine, "version": version, "z": z, "z_expected": expected, "t": t, "steps": steps,
             "drop_rel_error": err, "tolerance": tol, "ok": bool(err < tol), "seconds": run.seconds,
             "log": str(run.log)}
+
+
+# ----------------------------------------------------------------------------------------------
+# do the engines integrate the bodies grainforge wrote with the grain's own mass and inertia?
+# ----------------------------------------------------------------------------------------------
+def _tensor_error(a, b) -> float:
+    import numpy as np
+
+    return float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / np.linalg.norm(b))
+
+
+def yade_body_check(bodies, workdir, *, density: float = 2650.0, steps: int = 10, balance: bool = True,
+                    executable=None) -> list[dict]:
+    """Write ``bodies`` for YADE, load them with ``yade_scripts/grainforge_yade.py`` and step without
+    gravity; per body: YADE's mass, centre and global inertia against grainforge's (relative errors)."""
+    import json
+
+    import numpy as np
+
+    from .io.dem import write_body_table, write_yade_clumps
+
+    workdir = Path(workdir)
+    write_yade_clumps(workdir / "clumps.txt", bodies)
+    write_body_table(workdir / "bodies.csv", bodies)
+    args = [workdir, "check.json", density, steps] + ([] if balance else ["plain"])
+    run_yade(resource("yade_scripts", "check_bodies.py"), *args, workdir=workdir, executable=executable,
+             expect=["check.json"], timeout=600)
+    res = json.loads((workdir / "check.json").read_text())
+    out = []
+    for i, c in enumerate(res["clumps"]):
+        d_eq = 2.0 * float(bodies.equivalent_radius[i])
+        out.append({"mass": c["mass"], "mass_error": abs(c["mass"] / (density * bodies.volume[i]) - 1.0),
+                    "inertia_error": _tensor_error(c["inertia"], density * bodies.inertia[i]),
+                    "centre_offset_over_deq": float(np.linalg.norm(np.array(c["pos"]) - bodies.centroid[i]) / d_eq),
+                    "dropped_offdiagonal": c["dropped_offdiagonal"], "members": c["members"]})
+    return out
+
+
+def liggghts_body_check(bodies, workdir, *, density: float = 2650.0, steps: int = 10, executable=None) -> list[dict]:
+    """Write ``bodies`` as LIGGGHTS multisphere templates, insert each once, step without gravity and
+    dump what LIGGGHTS integrates; per body: mass and inertia tensor errors against grainforge's."""
+    import numpy as np
+
+    from .io.dem import write_liggghts_templates
+
+    workdir = Path(workdir)
+    write_liggghts_templates(workdir / "liggghts", bodies, density=density)
+    reach = float(np.max(np.linalg.norm(bodies.centers - bodies.centroid[bodies.sphere_body], axis=1)
+                         + bodies.radii))
+    half = 4.0 * reach * max(1, len(bodies)) ** (1 / 3) + 2 * reach
+    deck = fill_template("bodies_check.in", workdir / "in.check", templates="liggghts/templates.in",
+                         n=len(bodies), lo=-half, hi=half, radius=half - 1.5 * reach, dt=1e-7, steps=steps,
+                         dump="props.txt", skin=0.1 * float(bodies.radii.min()))
+    run = run_liggghts(deck, workdir=workdir, executable=executable, expect=["props.txt"], timeout=600)
+    lines = (workdir / "props.txt").read_text().strip().splitlines()
+    start = max(i for i, l in enumerate(lines) if l.startswith("ITEM: ENTRIES")) + 1
+    rows = np.array([[float(v) for v in l.split()] for l in lines[start:]])
+    if len(rows) != len(bodies):
+        raise EngineError(f"LIGGGHTS inserted {len(rows)} of {len(bodies)} bodies; log: {run.log}")
+    out = []
+    for r in rows[np.argsort(rows[:, 0])]:
+        i = int(r[0]) - 1  # multisphere type i + 1 is body i
+        axes = r[5:14].reshape(3, 3).T  # columns ex, ey, ez
+        tensor = axes @ np.diag(r[2:5]) @ axes.T
+        out.append({"mass": r[1], "mass_error": abs(r[1] / (density * bodies.volume[i]) - 1.0),
+                    "inertia_error": _tensor_error(tensor, density * bodies.inertia[i])})
+    return out
+
+
+def yade_frame_errors(bodies) -> dict:
+    """What YADE will integrate for each body, predicted without running it: the member-density
+    balance and YADE's sphere-sum frame of ``yade_scripts/grainforge_yade.py`` replayed in numpy.
+
+    Returns arrays ``inertia_error`` (relative, Frobenius) and ``centre_offset_over_deq``.
+    """
+    import importlib.util
+
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("grainforge_yade", resource("yade_scripts", "grainforge_yade.py"))
+    gy = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gy)
+    inertia_err, offset = [], []
+    for i in range(len(bodies)):
+        s = bodies.sphere_body == i
+        c0, t0, v = bodies.centroid[i], bodies.inertia[i], bodies.volume[i]
+        rho = gy.member_densities(bodies.centers[s], bodies.radii[s], c0, t0, 1.0)
+        c, t = gy.sphere_sum_tensor(bodies.centers[s], bodies.radii[s], rho)
+        _, axes = np.linalg.eigh(t)
+        d = c - c0
+        about = t0 + v * (d @ d * np.eye(3) - np.outer(d, d))
+        local = axes.T @ about @ axes
+        kept = axes @ np.diag(np.diag(local)) @ axes.T
+        inertia_err.append(_tensor_error(kept, t0))
+        offset.append(float(np.linalg.norm(d) / (2.0 * bodies.equivalent_radius[i])))
+    return {"inertia_error": np.array(inertia_err), "centre_offset_over_deq": np.array(offset)}

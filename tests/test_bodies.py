@@ -92,3 +92,173 @@ def test_precision_target_stops_early():
     m = ellipsoid(12, 8, 6)
     c = clump(m, spheres=60, precision=0.9)
     assert c.n_spheres < 30 and clump_errors(m, c).precision >= 0.9
+
+
+# ----------------------------------------------------------------------------------------------
+# meshes, mesh input, bodies of a labelled image, writers
+# ----------------------------------------------------------------------------------------------
+import trimesh  # noqa: E402
+
+from grainforge.bodies import BodySet, body_from_mask, body_from_mesh, build_bodies, grain_body_mesh, load_mesh  # noqa: E402
+from grainforge.io import dem  # noqa: E402
+
+
+def _torus(R=10, r=4):
+    n = R + r + 3
+    z, y, x = np.mgrid[-r - 3:r + 4, -n:n + 1, -n:n + 1]
+    return (np.hypot(x, y) - R) ** 2 + z**2 <= r * r
+
+
+EXTREME = {
+    "needle": lambda: ellipsoid(30, 3, 3),
+    "flake": lambda: ellipsoid(3, 30, 30),
+    "plate": lambda: np.pad(np.ones((1, 12, 12), bool), 3),
+    "through_hole": _torus,
+    "eight_voxels": lambda: np.pad(np.ones((2, 2, 2), bool), 3),
+    "cube": lambda: box(12, 12, 12),
+}
+
+
+@pytest.mark.parametrize("name", list(EXTREME))
+def test_extreme_grains_give_watertight_meshes_and_valid_clumps(name):
+    m = EXTREME[name]()
+    b = body_from_mask(m, spacing=0.5, spheres=20)
+    mesh = b.mesh()
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+    assert b.n_spheres >= 2 and np.all(b.radii > 0) and np.all(np.isfinite(b.centers))
+    assert b.volume == pytest.approx(m.sum() * 0.125)  # exact: voxels of 0.5
+    # the mesh encloses about the grain's volume (thin shapes lose most to the smooth surface)
+    assert b.errors["mesh_volume_error"] < (0.5 if name in ("plate", "eight_voxels") else 0.12)
+    if name == "through_hole":
+        assert mesh.euler_number == 0  # genus 1: the hole stays open
+    if name == "cube":
+        assert b.n_spheres >= 8
+
+
+def test_mesh_is_decimated_to_the_target_and_stays_close():
+    m = ellipsoid(16, 11, 8)
+    full = grain_body_mesh(m, faces=0)
+    small = grain_body_mesh(m, faces=500)
+    assert len(full.faces) > 2000 and len(small.faces) <= 520
+    assert small.is_watertight and small.is_winding_consistent
+    assert small.volume == pytest.approx(full.volume, rel=0.01)
+    exact = 4 / 3 * np.pi * 16 * 11 * 8
+    assert small.volume == pytest.approx(exact, rel=0.03)
+
+
+def test_engine_frame_is_the_same_points_in_x_y_z_order():
+    m = ellipsoid(12, 4, 4)  # long along z (axis 0)
+    b = body_from_mask(m, spacing=(2.0, 1.0, 1.0), offset=(100.0, 0.0, 0.0))
+    lo, hi = b.vertices.min(0), b.vertices.max(0)
+    ext = hi - lo
+    assert ext[2] > 2 * ext[0]  # z is the third engine coordinate
+    assert b.centroid[2] == pytest.approx(100.0 + (m.shape[0] - 1) / 2 * 2.0, abs=0.3)
+    w, axes = b.principal()
+    assert abs(axes[2, 0]) > 0.99  # the smallest moment is about the long (z) axis
+
+
+def test_mesh_input_uses_the_mesh_mass_properties(tmp_path):
+    box_mesh = trimesh.creation.box(extents=(2.0, 4.0, 8.0))
+    box_mesh.apply_translation((1.0, 2.0, 3.0))
+    path = tmp_path / "grain.stl"
+    box_mesh.export(path)
+    b = body_from_mesh(path, spheres=30)
+    assert b.volume == pytest.approx(64.0)
+    np.testing.assert_allclose(b.centroid, (1.0, 2.0, 3.0), atol=1e-9)
+    np.testing.assert_allclose(np.diag(b.inertia), 64 / 12 * np.array([16 + 64, 4 + 64, 4 + 16]), rtol=1e-9)
+    # spheres sit inside the box's span along each axis, and cover it
+    assert np.all(b.centers.min(0) > (0.0, 0.0, -1.0)) and np.all(b.centers.max(0) < (2.0, 4.0, 7.0))
+    assert b.errors["precision"] > 0.8 and b.n_spheres <= 30
+
+
+def test_bad_meshes_are_named(tmp_path):
+    open_mesh = trimesh.creation.icosphere(2)
+    open_mesh.update_faces(np.arange(len(open_mesh.faces)) > 3)
+    p = tmp_path / "open.stl"
+    open_mesh.export(p)
+    with pytest.raises(InputError, match="not watertight .*edges"):
+        load_mesh(p)
+    empty = tmp_path / "empty.stl"
+    empty.write_text("solid empty\nendsolid empty\n")
+    with pytest.raises(InputError, match="empty.stl"):
+        load_mesh(empty)
+    junk = tmp_path / "junk.stl"
+    junk.write_bytes(b"\x00\x01 not a mesh")
+    with pytest.raises(InputError, match="junk.stl"):
+        load_mesh(junk)
+    with pytest.raises(InputError, match="at least 2 spheres"):
+        body_from_mesh(trimesh.creation.icosphere(2), spheres=1)
+
+
+def _two_grains():
+    lab = np.zeros((30, 30, 50), np.int32)
+    lab[ellipsoid(10, 6, 5, pad=0).nonzero()[0] + 4, ellipsoid(10, 6, 5, pad=0).nonzero()[1] + 8,
+        ellipsoid(10, 6, 5, pad=0).nonzero()[2] + 5] = 1
+    lab[5:15, 5:20, 30:45] = 2
+    return lab
+
+
+def test_build_bodies_is_the_same_in_parallel_and_round_trips(tmp_path):
+    lab = _two_grains()
+    one = build_bodies(lab, spacing=0.1, workers=1)
+    two = build_bodies(lab, spacing=0.1, workers=2)
+    assert len(one) == 2 and list(one.labels) == [1, 2]
+    for k in ("centers", "radii", "vertices", "faces", "inertia"):
+        np.testing.assert_array_equal(getattr(one, k), getattr(two, k))
+    assert one.volume[1] == pytest.approx(10 * 15 * 15 * 1e-3)
+    one.save(tmp_path / "b.npz")
+    back = BodySet.load(tmp_path / "b.npz")
+    np.testing.assert_array_equal(back.centers, one.centers)
+    assert back[1].errors["precision"] == one[1].errors["precision"]
+    s = back.summary()
+    assert s["count"] == 2 and s["rmin_over_req_min"] >= 0.3 - 1e-9 and 0.5 < s["precision_median"] <= 1
+
+
+def test_build_bodies_bad_input():
+    with pytest.raises(InputError, match="3D"):
+        build_bodies(np.zeros((5, 5), int))
+    with pytest.raises(InputError, match="integers"):
+        build_bodies(np.zeros((5, 5, 5), float))
+    with pytest.raises(InputError, match="no grains"):
+        build_bodies(np.zeros((5, 5, 5), int))
+
+
+def test_writers(tmp_path):
+    bodies = build_bodies(_two_grains(), spacing=0.1, workers=1)
+    dem.write_yade_clumps(tmp_path / "clumps.txt", bodies)
+    rows = np.loadtxt(tmp_path / "clumps.txt", comments="#")
+    assert rows.shape == (bodies.radii.size, 5)
+    ids = rows[:, 4].astype(int)
+    assert np.all(np.diff(ids) >= 0)  # one clump's lines consecutive
+    np.testing.assert_allclose(rows[:, :3], bodies.centers, rtol=1e-15)
+    dem.write_body_table(tmp_path / "bodies.csv", bodies)
+    t = np.loadtxt(tmp_path / "bodies.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(t[:, 2], bodies.volume, rtol=1e-15)
+    np.testing.assert_allclose(t[:, 6], bodies.inertia[:, 0, 0], rtol=1e-15)
+
+    dem.write_liggghts_templates(tmp_path / "lig", bodies, density=2500.0)
+    for i in range(len(bodies)):
+        t = np.loadtxt(tmp_path / "lig" / dem.template_name(i), ndmin=2)
+        assert t.shape == ((bodies.sphere_body == i).sum(), 4)
+        # relative to the grain's centroid
+        np.testing.assert_allclose(t[:, :3] + bodies.centroid[i], bodies.centers[bodies.sphere_body == i], atol=1e-12)
+    text = (tmp_path / "lig" / "templates.in").read_text()
+    assert text.count("particletemplate/multisphere") == 2 and "use_density" in text
+    assert f"nspheres {int((bodies.sphere_body == 0).sum())} " in text
+    assert f"mass {float(2500.0 * bodies.volume[0]):.17g} " in text
+
+    dem.write_stl_meshes(tmp_path / "stl", bodies)
+    for i in range(len(bodies)):
+        m = trimesh.load(tmp_path / "stl" / f"body_{i:05d}.stl")
+        assert m.is_watertight and m.volume == pytest.approx(bodies[i].mesh().volume, rel=1e-6)
+
+
+def test_vtk_writer(tmp_path):
+    pv = pytest.importorskip("pyvista", reason="pyvista is the render extra")
+    bodies = build_bodies(_two_grains(), spacing=0.1, workers=1)
+    spheres, meshes = dem.write_vtk(tmp_path, bodies)
+    s = pv.read(spheres)
+    assert s.n_points == bodies.radii.size
+    np.testing.assert_allclose(s["radius"], bodies.radii)
+    m = pv.read(meshes)
+    assert m.n_cells == len(bodies.faces) and set(np.unique(m["body"])) == {0, 1}

@@ -47,7 +47,7 @@ def test_liggghts_bad_deck_is_an_error(tmp_path):
     require_engine("liggghts")
     deck = tmp_path / "bad.in"
     deck.write_text("atom_style granular\nthis_is_not_a_command 1 2 3\n")
-    with pytest.raises(EngineError, match=r"liggghts.*log: .*liggghts\.log"):
+    with pytest.raises(EngineError, match=r"liggghts.*log: .*liggghts\.log[\s\S]*ERROR"):
         run_liggghts(deck, workdir=tmp_path)
 
 

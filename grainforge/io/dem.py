@@ -1,0 +1,144 @@
+"""Writers of DEM bodies: YADE clump text, LIGGGHTS multisphere templates, STL meshes, VTK for ParaView.
+
+Every writer takes a `grainforge.bodies.BodySet` (the engines' (x, y, z) frame) and writes atomically.
+Formats:
+
+- ``clumps.txt`` (YADE, ``ymport.textClumps`` and ``yade_scripts/grainforge_yade.py``): ``x y z r id``
+  per member sphere, one clump's lines consecutive, ``#`` header lines, no blank lines.
+- ``bodies.csv``: per body its index (the clump id), grain label, volume, centroid and inertia tensor
+  about the centroid, per unit density: the exact values an engine must be given.
+- ``liggghts/body_NNNNN.txt`` (LIGGGHTS ``particletemplate/multisphere ... spheres file``): ``x y z r``
+  relative to the grain's centroid, exactly the body's sphere count (at least 2);
+  ``liggghts/templates.in`` holds the matching ``fix particletemplate/multisphere`` commands with the
+  grain's own mass and inertia tensor, and a ``particledistribution/discrete`` over them.
+- ``meshes/body_NNNNN.stl`` binary STL; ``spheres.vtp`` (points with ``radius`` and ``body`` arrays) and
+  ``meshes.vtp`` (faces with a ``body`` cell array), read by ParaView (glyph the spheres by radius).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_dir, atomic_path, write_text
+
+FMT = "%.17g"  # round-trip floats: poses and quaternions must survive the text
+
+
+def _g(v) -> str:
+    return FMT % float(v)
+
+
+def write_yade_clumps(path, bodies) -> Path:
+    """``x y z r id`` lines, one clump's spheres consecutive (YADE ``ymport.textClumps``)."""
+    lines = ["# grainforge clumps: x y z r clumpId (engine frame, pack units); masses in bodies.csv"]
+    for j in range(bodies.radii.size):
+        c = bodies.centers[j]
+        lines.append(f"{_g(c[0])} {_g(c[1])} {_g(c[2])} {_g(bodies.radii[j])} {int(bodies.sphere_body[j])}")
+    return write_text(path, "\n".join(lines) + "\n")
+
+
+BODY_COLUMNS = ("id", "label", "volume", "cx", "cy", "cz", "Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz")
+
+
+def write_body_table(path, bodies) -> Path:
+    """``bodies.csv``: exact volume, centroid and inertia (about the centroid, per unit density)."""
+    rows = [",".join(BODY_COLUMNS)]
+    for i in range(len(bodies)):
+        c, t = bodies.centroid[i], bodies.inertia[i]
+        vals = [bodies.volume[i], *c, t[0, 0], t[1, 1], t[2, 2], t[0, 1], t[0, 2], t[1, 2]]
+        rows.append(f"{i},{int(bodies.labels[i])}," + ",".join(_g(v) for v in vals))
+    return write_text(path, "\n".join(rows) + "\n")
+
+
+def _primes_above(start: int, n: int) -> list[int]:
+    """The first ``n`` primes above ``start``: LIGGGHTS wants a prime seed above 10000 per fix."""
+    out, k = [], start + 1
+    while len(out) < n:
+        if k > 1 and all(k % d for d in range(2, int(k**0.5) + 1)):
+            out.append(k)
+        k += 1
+    return out
+
+
+def liggghts_template_commands(bodies, *, density: float, folder: str = ".", atom_type: int = 1,
+                               ntry: int = 100000, seed: int = 10000) -> str:
+    """``fix particletemplate/multisphere`` lines for every body with its exact mass and inertia tensor
+    (``use_density``: the body volume is mass over density), and one ``particledistribution/discrete``
+    ``pdd`` over them with equal weights. ``folder`` is how the deck reaches the template files."""
+    n = len(bodies)
+    primes = _primes_above(seed, n + 1)
+    lines = [f"# grainforge: {n} multisphere templates with exact mass and inertia (density {density:g})"]
+    counts = np.bincount(bodies.sphere_body, minlength=n)
+    for i in range(n):
+        m = density * bodies.volume[i]
+        t = density * bodies.inertia[i]
+        lines.append(
+            f"fix tmpl{i} all particletemplate/multisphere {primes[i]} atom_type {atom_type} density constant "
+            f"{_g(density)} nspheres {int(counts[i])} ntry {int(ntry)} spheres file {folder}/{template_name(i)} "
+            f"scale 1.0 type {i + 1} mass {_g(m)} inertia_tensor {_g(t[0, 0])} {_g(t[0, 1])} {_g(t[0, 2])} "
+            f"{_g(t[1, 1])} {_g(t[1, 2])} {_g(t[2, 2])} use_density")
+    weights = " ".join(f"tmpl{i} {1.0 / n:.17g}" for i in range(n))
+    lines.append(f"fix pdd all particledistribution/discrete {primes[n]} {n} {weights}")
+    return "\n".join(lines) + "\n"
+
+
+def template_name(i: int) -> str:
+    return f"body_{i:05d}.txt"
+
+
+def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, **kw) -> Path:
+    """One ``x y z r`` file per body (relative to its centroid) and ``templates.in`` (see the module)."""
+    folder = Path(folder)
+    with atomic_dir(folder) as tmp:
+        for i in range(len(bodies)):
+            s = bodies.sphere_body == i
+            if s.sum() < 2:
+                raise ValueError(f"body {i} has {int(s.sum())} sphere(s); a LIGGGHTS template needs at least 2")
+            rel = bodies.centers[s] - bodies.centroid[i]
+            text = "\n".join(f"{_g(x)} {_g(y)} {_g(z)} {_g(r)}" for (x, y, z), r in zip(rel, bodies.radii[s]))
+            (tmp / template_name(i)).write_text(text + "\n")
+        (tmp / "templates.in").write_text(liggghts_template_commands(bodies, density=density, folder=kw.pop(
+            "deck_folder", str(folder.name)), **kw))
+    return folder
+
+
+def write_stl_meshes(folder, bodies) -> Path:
+    """``body_NNNNN.stl`` (binary) per body mesh."""
+    import trimesh
+
+    folder = Path(folder)
+    with atomic_dir(folder) as tmp:
+        for i, b in enumerate(bodies):
+            if len(b.faces) == 0:
+                raise ValueError(f"body {i} has no mesh (the bodies were built with mesh_faces=None)")
+            trimesh.Trimesh(b.vertices, b.faces, process=False).export(tmp / f"body_{i:05d}.stl")
+    return folder
+
+
+def write_vtk(folder, bodies) -> list[Path]:
+    """``spheres.vtp`` and ``meshes.vtp`` for ParaView (pyvista, the ``render`` extra)."""
+    from ..errors import require
+
+    pv = require("pyvista", "render")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    pts = pv.PolyData(np.asarray(bodies.centers, float))
+    pts["radius"] = np.asarray(bodies.radii, float)
+    pts["body"] = np.asarray(bodies.sphere_body, np.int64)
+    out = [folder / "spheres.vtp"]
+    with atomic_path(out[0]) as tmp:
+        pts.save(str(tmp))
+    if len(bodies.faces):
+        nf = np.diff(bodies.face_start)
+        shift = np.repeat(bodies.vert_start[:-1], nf)
+        faces = bodies.faces + shift[:, None]
+        cells = np.hstack([np.full((len(faces), 1), 3), faces]).ravel()
+        mesh = pv.PolyData(np.asarray(bodies.vertices, float), cells)
+        mesh.cell_data["body"] = np.repeat(np.arange(len(bodies)), nf)
+        out.append(folder / "meshes.vtp")
+        with atomic_path(out[1]) as tmp:
+            mesh.save(str(tmp))
+    return out

@@ -1,0 +1,210 @@
+"""Load grainforge bodies into a YADE scene: ``import grainforge_yade as gy; gy.add_bodies(FOLDER)``.
+
+Runs under YADE's own Python (Debian's python3 with its numpy; nothing from grainforge's environment).
+FOLDER holds what grainforge writes for YADE:
+
+- ``clumps.txt``: ``x y z r id`` per member sphere, one clump's lines consecutive;
+- ``bodies.csv``: per clump ``id,label,volume,cx,cy,cz,Ixx,Iyy,Izz,Ixy,Ixz,Iyz``: the grain's exact volume,
+  centroid and inertia tensor about the centroid, per unit density, in the same frame.
+
+YADE computes a clump's centre and frame from its member spheres (volume times the member's material
+density, overlaps counted twice), not from the grain. `add_bodies` makes that computation land on the
+grain's own centre of mass and principal axes: it gives each member sphere a density (between 0.2 and 5
+times the material's, shared materials in 0.5 % steps) chosen by bounded least squares so that the
+members' first moment about the grain's centroid and the off-diagonal terms of their inertia in the
+grain's principal frame vanish. Then it overwrites the clump's mass and inertia with the grain's exact
+values, rotated into the frame YADE picked. What that leaves (centre offset, off-diagonal part YADE's
+diagonal inertia cannot hold) is returned per clump. Member densities only enter YADE's clump sums and
+``utils.PWaveTimeStep`` (which then errs on the small side); contacts do not use density.
+
+Usage in a YADE script::
+
+    import sys; sys.path.insert(0, "/path/to/grainforge/yade_scripts")
+    import grainforge_yade as gy
+    mat = O.materials.append(FrictMat(density=2650, young=5e7, poisson=0.3, frictionAngle=0.5))
+    ids = gy.add_bodies("out/snow/yade", material=mat)
+"""
+import os
+
+import numpy as np
+
+try:  # the balancing arithmetic below also runs outside YADE (grainforge's tests use it)
+    from yade import O, Vector3, utils
+except ImportError:  # pragma: no cover - outside YADE
+    O = Vector3 = utils = None
+
+COLUMNS = ("id", "label", "volume", "cx", "cy", "cz", "Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz")
+
+
+def read_clumps(path):
+    """{clump id: array (n, 4) of x y z r}, in file order."""
+    data = np.loadtxt(path, comments="#", ndmin=2)
+    if data.shape[1] != 5:
+        raise ValueError("%s: expected 5 columns (x y z r id), got %d" % (path, data.shape[1]))
+    out = {}
+    for row in data:
+        out.setdefault(int(row[4]), []).append(row[:4])
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def read_bodies(path):
+    """Rows of ``bodies.csv`` as dicts with the volume, the centroid and the 3x3 inertia tensor."""
+    with open(path) as fh:
+        header = fh.readline().strip().split(",")
+    if tuple(header) != COLUMNS:
+        raise ValueError("%s: header %s, expected %s" % (path, ",".join(header), ",".join(COLUMNS)))
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    rows = []
+    for r in data:
+        d = dict(zip(COLUMNS, r))
+        t = np.array([[d["Ixx"], d["Ixy"], d["Ixz"]], [d["Ixy"], d["Iyy"], d["Iyz"]], [d["Ixz"], d["Iyz"], d["Izz"]]])
+        rows.append({"id": int(d["id"]), "label": int(d["label"]), "volume": d["volume"],
+                     "centroid": np.array([d["cx"], d["cy"], d["cz"]]), "inertia": t})
+    return rows
+
+
+def matrix(m3):
+    """A YADE Matrix3 as a numpy array."""
+    return np.array([[m3[i, j] for j in range(3)] for i in range(3)])
+
+
+def set_exact_mass(clump_id, volume, centroid, inertia, density):
+    """Give clump ``clump_id`` the grain's mass and inertia (per unit density values times ``density``),
+    rotated into the clump's frame (moved by parallel axes to the clump's centre first).
+
+    Returns (centre offset, relative size of the off-diagonal part YADE's diagonal inertia drops).
+    """
+    b = O.bodies[clump_id]
+    pos = np.array(b.state.pos)
+    d = pos - np.asarray(centroid)
+    about_pos = np.asarray(inertia) + volume * (d.dot(d) * np.eye(3) - np.outer(d, d))  # parallel axes
+    R = matrix(b.state.ori.toRotationMatrix())  # body frame -> global
+    local = density * R.T.dot(about_pos).dot(R)
+    b.state.mass = density * volume
+    b.state.inertia = Vector3(local[0, 0], local[1, 1], local[2, 2])
+    off = local - np.diag(np.diag(local))
+    return float(np.linalg.norm(d)), float(np.linalg.norm(off) / np.linalg.norm(local))
+
+
+#: member densities relative to the material's, and the step between shared materials
+DENSITY_BOUNDS = (0.05, 20.0)
+DENSITY_STEP = 0.005
+RATIO_WEIGHT = 0.01
+
+
+def sphere_sum_tensor(centers, radii, densities):
+    """Centre and inertia tensor YADE's ``appendClumped(..., discretization=0)`` computes from member
+    spheres: each a solid ball of its material's density, overlaps counted twice."""
+    centers, radii = np.asarray(centers, float), np.asarray(radii, float)
+    m = np.asarray(densities, float) * 4.0 / 3.0 * np.pi * radii**3
+    c = (m[:, None] * centers).sum(0) / m.sum()
+    d = centers - c
+    t = (0.4 * m * radii**2).sum() * np.eye(3)
+    t += (m[:, None, None] * ((d * d).sum(1)[:, None, None] * np.eye(3) - d[:, :, None] * d[:, None, :])).sum(0)
+    return c, t
+
+
+def member_densities(centers, radii, centroid, inertia, density):
+    """Densities per member sphere that put the members' centre of mass on ``centroid`` and their
+    principal axes and moment ratios on those of ``inertia`` (bounded least squares,
+    `scipy.optimize.lsq_linear`): the centre and off-diagonal rows first, the moment ratios (which keep
+    YADE's eigen-solver from picking arbitrary axes when two moments are close) with a smaller weight."""
+    from scipy.optimize import lsq_linear
+
+    centers, radii = np.asarray(centers, float), np.asarray(radii, float)
+    vol = 4.0 / 3.0 * np.pi * radii**3
+    lam, axes = np.linalg.eigh(np.asarray(inertia))
+    d = (centers - np.asarray(centroid)).dot(axes)  # member offsets in the grain's principal frame
+    scale = max(float(np.abs(d).max()), float(radii.max()))
+    d, r = d / scale, radii / scale
+    share = vol / vol.sum()  # weight of each member at the material's density
+    # per unit weight, member i adds diag_a = 0.4 r^2 + |d|^2 - d_a^2 to the moment about axis a
+    diag = 0.4 * r[:, None] ** 2 + (d * d).sum(1)[:, None] - d * d
+    target = lam / lam.sum()
+    ratio_rows = [diag[:, a] - target[a] * diag.sum(1) for a in range(3)]  # diag_a / trace = target_a
+    rows = [d[:, 0], d[:, 1], d[:, 2], d[:, 0] * d[:, 1], d[:, 0] * d[:, 2], d[:, 1] * d[:, 2]]
+    weights = [1.0] * 6 + [RATIO_WEIGHT] * 3 + [1.0]
+    a = np.array(rows + ratio_rows + [np.ones(len(radii))]) * np.array(weights)[:, None]
+    b = np.zeros(len(a))
+    b[-1] = 1.0
+    lo, hi = DENSITY_BOUNDS
+    w = lsq_linear(a, b, bounds=(lo * share, hi * share), method="bvls").x
+    rel = w / share
+    step = np.log1p(DENSITY_STEP)
+    rel = np.exp(np.round(np.log(rel) / step) * step)  # shared materials: a 0.5 % grid of densities
+    return density * rel
+
+
+def _material_with_density(material, rho, cache):
+    key = (material.id, round(float(rho), 9))
+    if key not in cache:
+        attrs = material.dict()
+        attrs.pop("id", None)
+        attrs["density"] = float(rho)
+        attrs["label"] = ""
+        mat = type(material)(**attrs)
+        O.materials.append(mat)
+        cache[key] = mat
+    return cache[key]
+
+
+def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies="bodies.csv",
+               poses=None, balance=True):
+    """Append every grainforge body in ``folder`` to ``O.bodies`` as a clump with its exact mass.
+
+    Parameters
+    ----------
+    material : int or Material, optional
+        YADE material (its density is used unless ``density`` is given); default ``O.materials[-1]``
+        or a new ``FrictMat`` of density 2650.
+    poses : dict, optional
+        {clump id: (translation (3,), Quaternion)} applied to the members before clumping.
+    balance : bool
+        Member densities that put YADE's clump centre and frame on the grain's (see the module); with
+        False every member has the material's density and YADE's frame is the spheres'.
+
+    Returns
+    -------
+    list of (clump id, member ids, centre offset, dropped off-diagonal fraction)
+    """
+    sph = read_clumps(os.path.join(folder, clumps))
+    rows = read_bodies(os.path.join(folder, bodies))
+    if material is None:
+        if len(O.materials) == 0:
+            from yade.wrapper import FrictMat
+
+            O.materials.append(FrictMat(density=2650.0, young=5e7, poisson=0.3, frictionAngle=0.5))
+        material = O.materials[-1]
+    if isinstance(material, int):
+        material = O.materials[material]
+    rho = float(density if density is not None else material.density)
+    out, cache = [], {}
+    for row in rows:
+        members = sph.get(row["id"])
+        if members is None or len(members) < 1:
+            raise ValueError("%s: clump %d has no spheres" % (clumps, row["id"]))
+        centroid, inertia = row["centroid"], row["inertia"]
+        if poses is not None and row["id"] in poses:
+            t, q = poses[row["id"]]
+            Rq = matrix(q.toRotationMatrix())
+            xyz = (members[:, :3] - centroid).dot(Rq.T) + np.asarray(t)
+            members = np.column_stack([xyz, members[:, 3]])
+            inertia = Rq.dot(inertia).dot(Rq.T)
+            centroid = np.asarray(t, float)
+        if balance and len(members) > 1:
+            rhos = member_densities(members[:, :3], members[:, 3], centroid, inertia, float(material.density))
+            mats = [_material_with_density(material, r, cache) for r in rhos]
+        else:
+            mats = [material] * len(members)
+        balls = [utils.sphere(Vector3(*m[:3]), float(m[3]), material=mt) for m, mt in zip(members, mats)]
+        cid, mids = O.bodies.appendClumped(balls, discretization=0)
+        offset, dropped = set_exact_mass(cid, row["volume"], centroid, inertia, rho)
+        out.append((cid, mids, offset, dropped))
+    return out
+
+
+def global_inertia(clump_id):
+    """The clump's inertia tensor in the global frame about its centre, as YADE integrates it."""
+    b = O.bodies[clump_id]
+    R = matrix(b.state.ori.toRotationMatrix())
+    return R.dot(np.diag(np.array(b.state.inertia))).dot(R.T)
