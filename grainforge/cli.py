@@ -1,4 +1,4 @@
-"""Command line: ``grainforge run SCENE``, ``plan SCENE``, ``info IMAGE``, ``doctor``."""
+"""Command line: ``grainforge run SCENE``, ``plan SCENE``, ``info IMAGE``, ``clump GRAIN``, ``doctor``."""
 
 from __future__ import annotations
 
@@ -80,6 +80,35 @@ def _cmd_doctor(args) -> int:
     return 1 if failed else 0
 
 
+def _cmd_clump(args) -> int:
+    from pathlib import Path
+
+    from .bodies import BodySet, body_from_mask, body_from_mesh
+    from .io import dem
+
+    src = Path(args.grain)
+    if src.suffix.lower() in (".npy", ".tif", ".tiff"):
+        from .io.images import read_image
+
+        img = read_image(src, spacing=args.spacing, ndim=3)
+        body = body_from_mask(img.data > 0, spacing=img.spacing, spheres=args.spheres, precision=args.precision,
+                              min_radius=args.min_radius)
+    else:
+        body = body_from_mesh(src, spheres=args.spheres, precision=args.precision, min_radius=args.min_radius,
+                              resolution=args.resolution)
+    out = Path(args.output) if args.output else src.with_name(src.stem + "_clump")
+    bodies = BodySet.from_bodies([body], meta={"source": str(src)})
+    dem.write_yade_clumps(out / "clumps.txt", bodies)
+    dem.write_body_table(out / "bodies.csv", bodies)
+    dem.write_liggghts_templates(out / "liggghts", bodies, density=args.density)
+    e = body.errors
+    print(f"{src.name}: {body.n_spheres} spheres, precision {e['precision']:.4f}, Dice {e['dice']:.4f}, "
+          f"volume error {e['volume_error']:.4f}, inertia error {e['inertia_error']:.4f}, "
+          f"Hausdorff/d_eq {e['hausdorff_over_deq']:.4f}, r_min/r_eq {e['rmin_over_req']:.3f}")
+    print(f"wrote {out}/clumps.txt (YADE), bodies.csv (exact mass properties), liggghts/ (template)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="grainforge", description=__doc__)
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -103,6 +132,16 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--dtype", help=".raw only")
     i.add_argument("--byte-order", default="little", help=".raw only: little or big")
     i.set_defaults(func=_cmd_info)
+    c = sub.add_parser("clump", help="one grain (STL/OBJ/PLY mesh, or a .npy/.tif voxel mask) -> a multi-sphere clump")
+    c.add_argument("grain")
+    c.add_argument("--spheres", type=int, default=20, help="member spheres (the most, with --precision)")
+    c.add_argument("--precision", type=float, help="stop at this voxel precision")
+    c.add_argument("--min-radius", type=float, default=0.3, help="smallest sphere over the equivalent radius")
+    c.add_argument("--resolution", type=int, default=40, help="mesh input: voxels across the equivalent diameter")
+    c.add_argument("--spacing", type=float, nargs="+", help="voxel input: voxel size")
+    c.add_argument("--density", type=float, default=2650.0, help="for the LIGGGHTS template's mass")
+    c.add_argument("-o", "--output", help="output folder (default: GRAIN_clump beside the grain)")
+    c.set_defaults(func=_cmd_clump)
     d = sub.add_parser("doctor", help="check that YADE and LIGGGHTS are installed and integrate correctly")
     d.set_defaults(func=_cmd_doctor)
     return p

@@ -62,6 +62,8 @@ class Stage:
     version: str = "1"  # bump when the stage's results change: the cache key includes it
     files: dict[str, str] = field(default_factory=dict)  # output name -> file name in workdir
     optional: dict[str, str] = field(default_factory=dict)  # output name -> extra stage it needs
+    needs_from: Callable | None = None  # (params) -> extra stages chosen by a parameter
+    folders: tuple[str, ...] = ()  # outputs that are folders
 
 
 @dataclass(frozen=True)
@@ -216,6 +218,59 @@ def _run_report(params, inputs, workdir, ctx):
     return {}, path
 
 
+def _run_bodies(params, inputs, workdir, ctx):
+    import numpy as np
+
+    from .bodies import build_bodies
+    from .engines import yade_frame_errors
+    from .io import dem
+
+    if params["source"] == "pack":
+        labels, spacing, what = inputs["generate"].labels, inputs["generate"].spacing, "pack"
+    else:
+        sample = inputs["segment"]
+        labels, spacing, what = sample.labels, sample.spacing, "scan"
+    if labels.ndim != 3:
+        raise SceneError(f"[bodies] DEM bodies need a 3D {what}, got a {labels.ndim}D one")
+    bodies = build_bodies(labels, spacing=spacing, spheres=params["spheres"], precision=params["precision"],
+                          min_radius=params["min_radius"], mesh_faces=params["mesh_faces"],
+                          min_voxels=params["min_voxels"], workers=params["workers"], progress=ctx.progress,
+                          meta={"source": what})
+    bodies.save(workdir / "bodies.npz")
+    dem.write_yade_clumps(workdir / "yade" / "clumps.txt", bodies)
+    dem.write_body_table(workdir / "yade" / "bodies.csv", bodies)
+    dem.write_liggghts_templates(workdir / "liggghts", bodies, density=params["density"])
+    if params["mesh_faces"] is not None:
+        dem.write_stl_meshes(workdir / "meshes", bodies)
+    else:
+        (workdir / "meshes").mkdir()
+    yade = yade_frame_errors(bodies)
+    cols = {"label": bodies.labels, **bodies.errors, "yade_inertia_error": yade["inertia_error"],
+            "yade_centre_offset_over_deq": yade["centre_offset_over_deq"]}
+    from .io.atomic import write_text
+
+    lines = [",".join(cols)] + [",".join(f"{v[i]:.6g}" for v in cols.values()) for i in range(len(bodies))]
+    write_text(workdir / "body_errors.csv", "\n".join(lines) + "\n")
+    summary = bodies.summary()
+    summary.update({"source": what, "skipped_small": int(bodies.meta.get("skipped", 0)),
+                    "yade_inertia_error_median": float(np.median(yade["inertia_error"])),
+                    "yade_inertia_error_p95": float(np.percentile(yade["inertia_error"], 95)),
+                    "yade_within_1pct": float(np.mean(yade["inertia_error"] < 0.01))})
+    return {"bodies": summary}, bodies
+
+
+def _load_bodies(workdir, params, ctx):
+    from .bodies import BodySet
+
+    return BodySet.load(workdir / "bodies.npz")
+
+
+def _bodies_source(params):
+    if params["source"] not in ("pack", "scan"):
+        raise SceneError(f"[bodies] source must be 'pack' (the generated pack) or 'scan', got {params['source']!r}")
+    return ("generate",) if params["source"] == "pack" else ()
+
+
 STAGES: dict[str, Stage] = {
     s.name: s
     for s in [
@@ -274,6 +329,23 @@ STAGES: dict[str, Stage] = {
             files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
         ),
         Stage(
+            "bodies", ("segment",),
+            {
+                "source": Param("pack", (str,), "'pack' (the generated pack) or 'scan' (the scan's own grains)"),
+                "spheres": Param(20, (int,), "member spheres per clump (the most, with precision)"),
+                "precision": Param(None, NUM, "stop each clump at this voxel precision (cheapest clump for it)"),
+                "min_radius": Param(0.3, NUM, "smallest member sphere over the equivalent radius (sets the timestep)"),
+                "mesh_faces": Param(600, (int,), "target faces per mesh (0: no decimation)"),
+                "min_voxels": Param(8, (int,), "grains smaller than this get no body"),
+                "density": Param(2650.0, NUM, "kg/m^3, for the LIGGGHTS templates' mass and inertia"),
+                "workers": Param(None, (int,), "processes (default: the CPUs available)"),
+            },
+            _run_bodies, _load_bodies, needs_from=_bodies_source,
+            files={"bodies": "bodies.npz", "clumps": "yade", "templates": "liggghts", "meshes": "meshes",
+                   "body_errors": "body_errors.csv"},
+            folders=("clumps", "templates", "meshes"),
+        ),
+        Stage(
             "report", ("input", "segment"),
             {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default")},
             _run_report, None,
@@ -294,11 +366,16 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "pack_data": ("generate", "pack.npz"),
     "seams": ("generate", "seams.tif"),
     "pack_figure": ("report", "pack.png"),
+    "bodies": ("bodies", "bodies.npz"),
+    "clumps": ("bodies", "yade"),
+    "templates": ("bodies", "liggghts"),
+    "meshes": ("bodies", "meshes"),
+    "body_errors": ("bodies", "body_errors.csv"),
     "summary": ("", "summary.json"),
 }
 
 #: stages named by the design that later versions add; a scene naming them gets a clear error
-PLANNED = ("mismatch", "refine", "bodies", "settle", "check", "export")
+PLANNED = ("mismatch", "refine", "settle", "check", "export")
 
 TOP_KEYS = {"output", "outputs", *STAGES}
 
@@ -395,21 +472,24 @@ class Step:
         return f"{self.stage:<10} {self.key[:12]}  {'cached' if self.cached else 'run'}"
 
 
-def _needs(name: str, outputs) -> tuple[str, ...]:
-    """What stage ``name`` reads for these outputs: its fixed needs, and optional ones some output asks for."""
+def _needs(name: str, outputs, params=None) -> tuple[str, ...]:
+    """What stage ``name`` reads: its fixed needs, optional ones some output asks for, and ones a
+    parameter chooses (``bodies.source``)."""
     stage = STAGES[name]
     extra = tuple(dep for out, dep in stage.optional.items() if out in outputs)
-    return stage.needs + tuple(d for d in extra if d not in stage.needs)
+    if stage.needs_from is not None and params is not None:
+        extra += tuple(stage.needs_from(params[name]))
+    return tuple(dict.fromkeys(stage.needs + extra))
 
 
-def _needed(outputs) -> list[str]:
+def _needed(outputs, params=None) -> list[str]:
     """Stages the outputs need, in dependency order."""
     order: list[str] = []
 
     def visit(name):
         if name in order or not name:
             return
-        for dep in _needs(name, outputs):
+        for dep in _needs(name, outputs, params):
             visit(dep)
         order.append(name)
 
@@ -425,11 +505,11 @@ def plan(scene: Scene) -> list[Step]:
     ctx = Context(scene.scene_dir)
     keys: dict[str, str] = {}
     steps = []
-    for name in _needed(scene.outputs):
+    for name in _needed(scene.outputs, scene.params):
         stage = STAGES[name]
         blob: dict[str, Any] = {"stage": name, "version": stage.version, "grainforge": __version__,
                                 "params": scene.params[name],
-                                "needs": {d: keys[d] for d in _needs(name, scene.outputs)}}
+                                "needs": {d: keys[d] for d in _needs(name, scene.outputs, scene.params)}}
         if name == "input":
             src = _resolve_input(scene.params["input"], ctx)
             if not src.exists():
@@ -448,6 +528,13 @@ def plan(scene: Scene) -> list[Step]:
 def _copy_atomic(src: Path, dst: Path):
     with atomic_path(dst) as tmp:
         shutil.copyfile(src, tmp)
+
+
+def _copy_tree_atomic(src: Path, dst: Path):
+    from .io.atomic import atomic_dir
+
+    with atomic_dir(dst) as tmp:
+        shutil.copytree(src, tmp, dirs_exist_ok=True)
 
 
 def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None) -> dict:
@@ -488,7 +575,7 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
             if step.cached:
                 done = json.loads((step.workdir / "done.json").read_text())
             else:
-                inputs = {d: get(d) for d in _needs(step.stage, scene.outputs)}
+                inputs = {d: get(d) for d in _needs(step.stage, scene.outputs, scene.params)}
                 tmpdir = step.workdir.with_name(step.workdir.name + ".partial")
                 shutil.rmtree(tmpdir, ignore_errors=True)
                 tmpdir.mkdir(parents=True)
@@ -516,9 +603,14 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
         stage_name, filename = OUTPUTS[name]
         if not stage_name:
             continue
-        src_name = STAGES[stage_name].files[name]
-        _copy_atomic(by_name[stage_name].workdir / src_name, scene.output / filename)
-        written.append(filename)
+        stage = STAGES[stage_name]
+        src = by_name[stage_name].workdir / stage.files[name]
+        if name in stage.folders:
+            _copy_tree_atomic(src, scene.output / filename)
+            written.append(filename + "/")
+        else:
+            _copy_atomic(src, scene.output / filename)
+            written.append(filename)
     summary["files"] = written + ["summary.json"]
     write_json(scene.output / "summary.json", summary)
     return summary

@@ -262,3 +262,23 @@ def test_vtk_writer(tmp_path):
     np.testing.assert_allclose(s["radius"], bodies.radii)
     m = pv.read(meshes)
     assert m.n_cells == len(bodies.faces) and set(np.unique(m["body"])) == {0, 1}
+
+
+def test_cli_clump_of_an_stl(tmp_path):
+    import subprocess
+    import sys
+
+    mesh = trimesh.creation.capsule(height=4.0, radius=1.0)
+    stl = tmp_path / "grain.stl"
+    mesh.export(stl)
+    out = subprocess.run([sys.executable, "-m", "grainforge.cli", "clump", str(stl), "--spheres", "30"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "precision" in out.stdout
+    rows = np.loadtxt(tmp_path / "grain_clump" / "clumps.txt", comments="#", ndmin=2)
+    assert 2 <= len(rows) <= 30
+    t = np.loadtxt(tmp_path / "grain_clump" / "bodies.csv", delimiter=",", skiprows=1)
+    assert t[2] == pytest.approx(mesh.volume, rel=1e-6)  # STL stores float32 vertices
+    bad = subprocess.run([sys.executable, "-m", "grainforge.cli", "clump", str(tmp_path / "none.stl")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "none.stl" in bad.stderr

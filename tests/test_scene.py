@@ -188,3 +188,33 @@ def test_readme_scene_example_is_a_valid_scene():
     scene = parse_scene(tomllib.loads(block), output=Path("/nonexistent/out"))
     assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report"]
     assert scene.params["generate"]["container"] == "cylinder"
+
+
+def test_bodies_scene_from_the_scan_writes_engine_files_and_summary(tmp_path, small_snow_npy):
+    scene = npy_scene(tmp_path, small_snow_npy, ["clumps", "templates", "meshes", "body_errors", "summary"],
+                      '[bodies]\nsource = "scan"\nspheres = 10\nmesh_faces = 300\nworkers = 1\n')
+    s = run(scene)
+    assert s["plan"] == ["input", "segment", "bodies"]  # the scan's grains: no generation
+    out = tmp_path / "out"
+    n = s["bodies"]["count"]
+    assert n == s["sample"]["grains"] or n == s["sample"]["grains"] - s["bodies"]["skipped_small"]
+    for key in ("count", "precision_median", "precision_p05", "spheres_mean", "rmin_over_req_min", "seconds"):
+        assert key in s["bodies"]
+    assert s["bodies"]["spheres_mean"] <= 10 and s["bodies"]["rmin_over_req_min"] >= 0.3 - 1e-9
+    assert len(list((out / "liggghts").glob("body_*.txt"))) == n
+    assert len(list((out / "meshes").glob("body_*.stl"))) == n
+    ids = [int(l.split()[4]) for l in (out / "yade" / "clumps.txt").read_text().splitlines() if not l.startswith("#")]
+    assert sorted(set(ids)) == list(range(n))
+    rows = (out / "body_errors.csv").read_text().splitlines()
+    assert rows[0].startswith("label,precision") and len(rows) == n + 1
+    # a second run with one more sphere redoes only the bodies
+    scene2 = npy_scene(tmp_path, small_snow_npy, ["clumps"], '[bodies]\nsource = "scan"\nspheres = 11\n')
+    assert [st.cached for st in plan(parse_scene(scene2))] == [True, True, False]
+
+
+def test_bodies_from_the_pack_need_generation(tmp_path, small_snow_npy):
+    scene = npy_scene(tmp_path, small_snow_npy, ["bodies"], '[generate]\nshape = [40, 40, 40]\n')
+    assert [st.stage for st in plan(parse_scene(scene))] == ["input", "segment", "generate", "bodies"]
+    bad = npy_scene(tmp_path, small_snow_npy, ["bodies"], '[bodies]\nsource = "pile"\n')
+    with pytest.raises(SceneError, match="source must be 'pack'"):
+        plan(parse_scene(bad))
