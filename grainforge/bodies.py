@@ -134,17 +134,20 @@ class Clump:
 
 
 def _covered(shape, spacing, centers, radii, offset=0.0) -> np.ndarray:
-    """Voxels whose centres lie strictly inside at least one sphere (radius + offset)."""
-    from scipy.spatial import cKDTree
-
-    grid = np.stack(np.meshgrid(*[np.arange(s) * h for s, h in zip(shape, spacing)], indexing="ij"), -1)
-    pts = grid.reshape(-1, 3)
-    out = np.zeros(len(pts), bool)
-    tree = cKDTree(pts)
-    for c, r in zip(centers, radii):
-        idx = tree.query_ball_point(c, r + offset - 1e-9)  # open ball, as the greedy counts it
-        out[idx] = True
-    return out.reshape(shape)
+    """Voxels whose centres lie strictly inside at least one sphere (radius + offset); each sphere
+    only visits its bounding box."""
+    sp = np.asarray(spacing, float)
+    out = np.zeros(shape, bool)
+    shape_a = np.asarray(shape)
+    for c, r in zip(np.asarray(centers, float), np.asarray(radii, float) + offset):
+        lo = np.maximum(np.floor((c - r) / sp).astype(int), 0)
+        hi = np.minimum(np.ceil((c + r) / sp).astype(int) + 1, shape_a)
+        if np.any(hi <= lo):
+            continue
+        axes = [(np.arange(a, b) * h - x) ** 2 for a, b, h, x in zip(lo, hi, sp, c)]
+        d2 = axes[0][:, None, None] + axes[1][None, :, None] + axes[2][None, None, :]
+        out[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] |= d2 < (r - 1e-9) ** 2  # open ball, as the greedy counts
+    return out
 
 
 def clump(mask, *, spacing=None, spheres: int = 20, precision: float | None = None,

@@ -158,7 +158,8 @@ def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies=
         YADE material (its density is used unless ``density`` is given); default ``O.materials[-1]``
         or a new ``FrictMat`` of density 2650.
     poses : dict, optional
-        {clump id: (translation (3,), Quaternion)} applied to the members before clumping.
+        {clump id: (t, q)}: the grain is turned by q (a Quaternion or a 3x3 rotation matrix) about its
+        centroid, which goes to t; applied to the members before clumping.
     balance : bool
         Member densities that put YADE's clump centre and frame on the grain's (see the module); with
         False every member has the material's density and YADE's frame is the spheres'.
@@ -186,7 +187,7 @@ def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies=
         centroid, inertia = row["centroid"], row["inertia"]
         if poses is not None and row["id"] in poses:
             t, q = poses[row["id"]]
-            Rq = matrix(q.toRotationMatrix())
+            Rq = np.asarray(q, float) if np.ndim(q) == 2 else matrix(q.toRotationMatrix())
             xyz = (members[:, :3] - centroid).dot(Rq.T) + np.asarray(t)
             members = np.column_stack([xyz, members[:, 3]])
             inertia = Rq.dot(inertia).dot(Rq.T)

@@ -1,0 +1,304 @@
+"""Settle: DEM bodies fall under gravity into a container, in a real engine; poses read back.
+
+grainforge places the bodies in a loose cloud (`cloud`: layers of non-overlapping bounding spheres,
+random orientations) inside the container and above it, writes the engine's inputs, runs YADE
+(``yade -n -x yade_scripts/settle.py CONFIG``) or LIGGGHTS (``liggghts -in DECK`` from
+``liggghts_templates/settle.in``) as a subprocess, and reads back every body's final pose.
+
+The timestep: the Rayleigh time of the smallest member sphere, t_R = pi r sqrt(rho / G) /
+(0.1631 nu + 0.8766), G = E / (2 (1 + nu)), times ``dt_factor`` (0.2 by default; common practice is
+0.1 to 0.2). A requested ``dt`` above ``MAX_DT_FACTOR`` t_R is capped, with a warning, unless
+``unsafe_dt=True`` (kept for the test that shows what the cap prevents).
+
+Poses: ``poses[i] = (x, y, z, qw, qx, qy, qz)`` maps body ``i`` from where `grainforge.bodies` built it
+to where the engine left it: a point p of the grain goes to R(q) (p - centroid_i) + (x, y, z).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import EngineError, InputError
+
+log = logging.getLogger(__name__)
+
+GRAVITY = 9.81
+MAX_DT_FACTOR = 0.3
+
+
+@dataclass(frozen=True)
+class Material:
+    """Contact material. ``young`` in Pa, ``density`` in kg/m^3, ``friction`` the coefficient (tan of the angle)."""
+
+    young: float = 1e7
+    poisson: float = 0.3
+    density: float = 2650.0
+    friction: float = 0.5
+    restitution: float = 0.5
+
+    def __post_init__(self):
+        for k in ("young", "density"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"material {k} must be a positive number, got {v!r}")
+        if not (0 <= self.poisson < 0.5):
+            raise InputError(f"material poisson must be in [0, 0.5), got {self.poisson!r}")
+        if not (0 <= self.friction and math.isfinite(self.friction)):
+            raise InputError(f"material friction must be >= 0, got {self.friction!r}")
+        if not (0 < self.restitution <= 1):
+            raise InputError(f"material restitution must be in (0, 1], got {self.restitution!r}")
+
+
+def rayleigh_time(radius: float, material: Material) -> float:
+    """Rayleigh time of a sphere of ``radius`` (metres) of ``material``."""
+    g = material.young / (2.0 * (1.0 + material.poisson))
+    return math.pi * radius * math.sqrt(material.density / g) / (0.1631 * material.poisson + 0.8766)
+
+
+def safe_timestep(r_min: float, material: Material, *, dt_factor: float = 0.2, dt: float | None = None,
+                  unsafe_dt: bool = False) -> tuple[float, str | None]:
+    """The timestep to use and a message when a requested one was capped."""
+    t_r = rayleigh_time(r_min, material)
+    if dt is None:
+        if not (0 < dt_factor <= MAX_DT_FACTOR) and not unsafe_dt:
+            raise InputError(f"dt_factor {dt_factor!r} must be in (0, {MAX_DT_FACTOR}] of the Rayleigh time")
+        return dt_factor * t_r, None
+    if dt > MAX_DT_FACTOR * t_r and not unsafe_dt:
+        msg = (f"requested dt {dt:.3g} s is {dt / t_r:.2f} of the Rayleigh time of the smallest member sphere "
+               f"({t_r:.3g} s, r = {r_min:.3g} m); capped to {MAX_DT_FACTOR} t_R = {MAX_DT_FACTOR * t_r:.3g} s "
+               "(a larger step lets spheres tunnel through walls and each other)")
+        log.warning(msg)
+        return MAX_DT_FACTOR * t_r, msg
+    return float(dt), None
+
+
+# ----------------------------------------------------------------------------------------------
+# rotations and moving bodies
+# ----------------------------------------------------------------------------------------------
+def quat_to_matrix(q) -> np.ndarray:
+    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def matrix_to_quat(r) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(np.asarray(r, float)).as_quat()
+    q = np.array([w, x, y, z])
+    return q if q[0] >= 0 else -q
+
+
+def random_rotations(n: int, rng) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.random(n, random_state=rng).as_matrix()
+
+
+def moved(bodies, poses):
+    """The bodies at ``poses`` (see the module): spheres, meshes, centroids and inertia tensors moved."""
+    from dataclasses import replace
+
+    poses = np.asarray(poses, float)
+    if poses.shape != (len(bodies), 7):
+        raise InputError(f"poses must be ({len(bodies)}, 7), got {poses.shape}")
+    rots = np.array([quat_to_matrix(q) for q in poses[:, 3:]])
+    c0 = bodies.centroid
+    sb = bodies.sphere_body
+    centers = np.einsum("nij,nj->ni", rots[sb], bodies.centers - c0[sb]) + poses[sb, :3]
+    vb = np.repeat(np.arange(len(bodies)), np.diff(bodies.vert_start))
+    verts = (np.einsum("nij,nj->ni", rots[vb], bodies.vertices - c0[vb]) + poses[vb, :3]
+             if len(vb) else bodies.vertices)
+    inertia = np.einsum("nij,njk,nlk->nil", rots, bodies.inertia, rots)
+    return replace(bodies, centroid=poses[:, :3].copy(), centers=centers, vertices=verts, inertia=inertia)
+
+
+def bounding_radii(bodies) -> np.ndarray:
+    """Per body: the radius about its centroid that holds all its member spheres (and its mesh)."""
+    sb = bodies.sphere_body
+    reach = np.linalg.norm(bodies.centers - bodies.centroid[sb], axis=1) + bodies.radii
+    out = np.zeros(len(bodies))
+    np.maximum.at(out, sb, reach)
+    if len(bodies.vertices):
+        vb = np.repeat(np.arange(len(bodies)), np.diff(bodies.vert_start))
+        np.maximum.at(out, vb, np.linalg.norm(bodies.vertices - bodies.centroid[vb], axis=1))
+    return out
+
+
+def cloud(bodies, container, *, gap: float = 0.05, rng=None) -> tuple[np.ndarray, float]:
+    """A loose cloud: bodies in layers of a square lattice inside the container's footprint, from its
+    floor up, largest first, each in a cell of twice the layer's largest bounding radius (plus ``gap``),
+    so no two bodies can touch; random orientations. Returns (poses, top of the cloud)."""
+    rng = np.random.default_rng(rng)
+    rb = bounding_radii(bodies)
+    container.check_fits(2 * rb.max(), "body (bounding sphere)")
+    order = np.argsort(-rb, kind="stable")
+    lo, hi = container.bounds
+    poses = np.zeros((len(bodies), 7))
+    rots = random_rotations(len(bodies), rng)
+    z_floor, k = lo[2], 0
+    while k < len(order):
+        cell = 2.0 * rb[order[k]] * (1.0 + gap)
+        half = cell / 2
+        mid = (lo[:2] + hi[:2]) / 2  # a lattice centred on the footprint (a cell on the axis)
+        nx, ny = (np.floor((hi[:2] - lo[:2]) / cell / 2) + 1).astype(int)
+        xs, ys = mid[0] + cell * np.arange(-nx, nx + 1), mid[1] + cell * np.arange(-ny, ny + 1)
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        z = z_floor + half
+        pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])
+        probe = pts.copy()
+        probe[:, 2] = min(max(z, lo[2] + half * 1.002), hi[2] - half * 1.002)  # above it: the footprint at its top
+        ok = container.contains(probe, margin=half * 1.001, top=np.inf)
+        pts = pts[ok]
+        if not len(pts):
+            raise InputError(f"no room in {container!r} for a body of bounding diameter {cell:.4g}")
+        take = order[k:k + len(pts)]
+        pts = pts[rng.permutation(len(pts))[:len(take)]]
+        poses[take, :3] = pts
+        k += len(take)
+        z_floor += cell
+    poses[:, 3:] = np.array([matrix_to_quat(r) for r in rots])
+    return poses, float(z_floor)
+
+
+# ----------------------------------------------------------------------------------------------
+# the engines
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class SettleResult:
+    engine: str
+    poses: np.ndarray
+    settled: bool
+    steps: int
+    seconds: float
+    dt: float
+    escaped: np.ndarray  # indices of bodies the engine lost or that left the container
+    history: dict = field(default_factory=dict)
+    messages: list = field(default_factory=list)
+    log: str = ""
+    unit: float = 1.0
+
+    def summary(self) -> dict:
+        return {"engine": self.engine, "settled": bool(self.settled), "steps": int(self.steps),
+                "dt": self.dt, "escaped": int(len(self.escaped)), "engine_seconds": self.seconds,
+                "messages": self.messages}
+
+
+def _write_poses(path, poses):
+    from .io.atomic import write_text
+
+    lines = ["id,x,y,z,qw,qx,qy,qz"] + [f"{i}," + ",".join(f"{v:.17g}" for v in p) for i, p in enumerate(poses)]
+    return write_text(path, "\n".join(lines) + "\n")
+
+
+def read_poses(path) -> np.ndarray:
+    a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return a[np.argsort(a[:, 0]), 1:]
+
+
+def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.0, material: Material = Material(),
+           damping: float = 0.4, dt_factor: float = 0.2, dt: float | None = None, unsafe_dt: bool = False,
+           max_steps: int = 200000, check_every: int = 1000, unbalanced: float = 0.01, kinetic: float = 1e-5,
+           threads: int = 1, rng=None, timeout: float | None = None, executable=None) -> SettleResult:
+    """Settle ``bodies`` into ``container`` with a real DEM engine.
+
+    Parameters
+    ----------
+    bodies : BodySet
+        In the pack's length unit; ``unit`` metres per length unit (the engine runs in SI).
+    container : Container
+        In the same unit.
+    engine : 'yade' or 'liggghts'
+    damping : float
+        YADE's numerical (non-viscous) damping; LIGGGHTS uses the restitution coefficient instead.
+    unbalanced, kinetic : float
+        Settled when YADE's unbalanced force ratio is below ``unbalanced`` and the kinetic energy over
+        (total mass x g x mean equivalent diameter) below ``kinetic``, at two checks in a row.
+    max_steps : int
+        A run that reaches it is reported as not settled (``settled = False``), never an error.
+    """
+    from .io.dem import write_body_table, write_yade_clumps
+    from .io.stl import write_stl
+
+    if engine not in ("yade", "liggghts"):
+        raise InputError(f"engine must be 'yade' or 'liggghts', got {engine!r}")
+    if not (isinstance(unit, (int, float)) and math.isfinite(unit) and unit > 0):
+        raise InputError(f"unit (metres per length unit) must be a positive number, got {unit!r}")
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    poses0, top = cloud(bodies, container, rng=rng)
+    r_min = float(bodies.radii.min()) * unit
+    step, msg = safe_timestep(r_min, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
+    messages = [msg] if msg else []
+    # everything in metres from here
+    si = _scaled(bodies, unit)
+    wall_v, wall_f = container.walls(top=top + 0.5 * float(bounding_radii(bodies).max()))
+    write_stl(workdir / "walls.stl", wall_v * unit, wall_f)
+    poses_si = poses0.copy()
+    poses_si[:, :3] *= unit
+    _write_poses(workdir / "poses_init.csv", poses_si)
+    mean_d = float(2 * si.equivalent_radius.mean())
+    config = {"material": material.__dict__, "gravity": GRAVITY, "dt": step, "damping": damping,
+              "max_steps": int(max_steps), "check_every": int(check_every), "unbalanced": unbalanced,
+              "kinetic": kinetic, "mean_diameter": mean_d, "floor": float(container.bounds[0, 2] * unit),
+              "poses_init": "poses_init.csv", "walls": "walls.stl", "out": "result.json"}
+    t0 = time.perf_counter()
+    if engine == "yade":
+        from .engines import resource, run_yade
+
+        write_yade_clumps(workdir / "clumps.txt", si)
+        write_body_table(workdir / "bodies.csv", si)
+        (workdir / "config.json").write_text(json.dumps(config, indent=1))
+        run = run_yade(resource("yade_scripts", "settle.py"), "config.json", workdir=workdir, threads=threads,
+                       expect=["result.json"], timeout=timeout, executable=executable)
+        res = json.loads((workdir / "result.json").read_text())
+        poses = _compose_yade(res, poses_si)
+    else:
+        from .liggghts import run_settle
+
+        res, run = run_settle(si, workdir, poses_si, config, material, timeout=timeout, executable=executable)
+        poses = res["poses"]
+    seconds = time.perf_counter() - t0
+    if not np.all(np.isfinite(poses)):
+        bad = np.flatnonzero(~np.all(np.isfinite(poses), axis=1))
+        raise EngineError(f"{engine} returned non-finite poses for {len(bad)} bodies (first: {bad[:5].tolist()}); "
+                          f"log: {run.log}")
+    poses[:, :3] /= unit
+    lost = set(res.get("lost", []))
+    outside = ~container.contains(poses[:, :3], top=np.inf)
+    escaped = np.array(sorted(lost | set(np.flatnonzero(outside).tolist())), int)
+    _write_poses(workdir / "poses.csv", poses)
+    return SettleResult(engine=engine, poses=poses, settled=bool(res["settled"]), steps=int(res["steps"]),
+                        seconds=seconds, dt=step, escaped=escaped, history=res.get("history", {}),
+                        messages=messages, log=str(run.log), unit=unit)
+
+
+def _scaled(bodies, unit):
+    from dataclasses import replace
+
+    return replace(bodies, centroid=bodies.centroid * unit, centers=bodies.centers * unit, radii=bodies.radii * unit,
+                   vertices=bodies.vertices * unit, volume=bodies.volume * unit**3, inertia=bodies.inertia * unit**5)
+
+
+def _compose_yade(res, poses_init) -> np.ndarray:
+    """Grain poses from YADE's clump frames at creation (p0, R0) and at the end (p1, R1): a grain point
+    p goes to R_init (p - c) + t_init at creation, then to p1 + R1 R0^T (that - p0)."""
+    out = np.zeros((len(res["clumps"]), 7))
+    for c in res["clumps"]:
+        i = int(c["id"])
+        r0, r1 = np.array(c["R0"]), np.array(c["R1"])
+        p0, p1 = np.array(c["p0"]), np.array(c["p1"])
+        r_init = quat_to_matrix(poses_init[i, 3:])
+        rot = r1 @ r0.T @ r_init
+        t = p1 + r1 @ r0.T @ (poses_init[i, :3] - p0)
+        out[i, :3] = t
+        out[i, 3:] = matrix_to_quat(rot)
+    return out

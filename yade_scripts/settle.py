@@ -1,0 +1,83 @@
+"""Settle grainforge bodies under gravity into a container of facets; write every clump's frame.
+
+Usage: yade -n -x settle.py CONFIG.json   (run in the folder that holds the files CONFIG names)
+CONFIG: material {young, poisson, density, friction}, gravity, dt, damping, max_steps, check_every,
+unbalanced, kinetic, mean_diameter, poses_init (CSV id,x,y,z,qw,qx,qy,qz), walls (STL, facets), out.
+The folder also holds clumps.txt and bodies.csv (see grainforge_yade). Everything is in SI units.
+OUT (JSON): per clump its frame just after creation (p0, R0) and at the end (p1, R1); steps, settled,
+the unbalanced-force and kinetic-energy history, and the ids of clumps that became non-finite (lost).
+"""
+import json
+import math
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(sys.argv[0])))  # __file__ is /usr/bin/yade here
+import numpy as np  # noqa: E402
+
+import grainforge_yade as gy  # noqa: E402
+from yade import O, Quaternion, utils, ymport  # noqa: E402
+from yade.wrapper import (Bo1_Facet_Aabb, Bo1_Sphere_Aabb, ForceResetter, FrictMat,  # noqa: E402
+                          Ig2_Facet_Sphere_ScGeom, Ig2_Sphere_Sphere_ScGeom, InsertionSortCollider,
+                          InteractionLoop, Ip2_FrictMat_FrictMat_FrictPhys,
+                          Law2_ScGeom_FrictPhys_CundallStrack, NewtonIntegrator)
+
+cfg = json.load(open(sys.argv[1]))
+m = cfg["material"]
+mat = O.materials.append(FrictMat(young=m["young"], poisson=m["poisson"], density=m["density"],
+                                  frictionAngle=math.atan(m["friction"])))
+init = np.loadtxt(cfg["poses_init"], delimiter=",", skiprows=1, ndmin=2)
+poses = {int(r[0]): (r[1:4], gy.matrix(Quaternion(r[4], r[5], r[6], r[7]).toRotationMatrix())) for r in init}
+added = gy.add_bodies(".", material=mat, poses=poses)
+clumps = [cid for cid, _, _, _ in added]
+frames0 = [(list(O.bodies[c].state.pos), gy.matrix(O.bodies[c].state.ori.toRotationMatrix()).tolist()) for c in clumps]
+walls = O.bodies.append(ymport.stl(cfg["walls"], material=mat, fixed=True))  # stl() returns bodies, not ids
+O.engines = [
+    ForceResetter(),
+    InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb()]),
+    InteractionLoop([Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom()], [Ip2_FrictMat_FrictMat_FrictPhys()],
+                    [Law2_ScGeom_FrictPhys_CundallStrack()]),
+    NewtonIntegrator(gravity=(0, 0, -cfg["gravity"]), damping=cfg["damping"]),
+]
+O.dt = cfg["dt"]
+print("grainforge: %d clumps, %d facets, dt %.4g s (PWaveTimeStep %.4g s)"
+      % (len(clumps), len(walls), O.dt, utils.PWaveTimeStep()), flush=True)
+mass = sum(O.bodies[c].state.mass for c in clumps)
+scale = mass * cfg["gravity"] * cfg["mean_diameter"]
+
+
+def kinetic():
+    e = 0.0
+    for c in clumps:
+        s = O.bodies[c].state
+        w = np.array(s.angVel)
+        R = gy.matrix(s.ori.toRotationMatrix())
+        e += 0.5 * s.mass * s.vel.squaredNorm() + 0.5 * w.dot(R.dot(np.diag(np.array(s.inertia))).dot(R.T)).dot(w)
+    return e
+
+
+history = {"step": [], "unbalanced": [], "kinetic": []}
+settled, calm = False, 0
+while O.iter < cfg["max_steps"]:
+    O.run(cfg["check_every"], True)
+    ub, ke = utils.unbalancedForce(), kinetic() / scale  # ub is NaN while nothing touches
+    history["step"].append(O.iter)
+    history["unbalanced"].append(ub if math.isfinite(ub) else None)
+    history["kinetic"].append(ke if math.isfinite(ke) else None)
+    print("grainforge: step %d unbalanced %.3g kinetic %.3g" % (O.iter, ub, ke), flush=True)
+    if not math.isfinite(ke):
+        break
+    calm = calm + 1 if (ub < cfg["unbalanced"] and ke < cfg["kinetic"]) else 0
+    if calm >= 2:
+        settled = True
+        break
+out = {"steps": O.iter, "settled": settled, "history": history, "clumps": [], "lost": []}
+for i, c in enumerate(clumps):
+    s = O.bodies[c].state
+    p1 = list(s.pos)
+    if not all(math.isfinite(v) for v in p1):
+        out["lost"].append(i)
+    out["clumps"].append({"id": i, "p0": frames0[i][0], "R0": frames0[i][1], "p1": p1,
+                          "R1": gy.matrix(s.ori.toRotationMatrix()).tolist()})
+with open(cfg["out"], "w") as f:
+    json.dump(out, f)
