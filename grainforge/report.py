@@ -146,3 +146,61 @@ def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
         fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     return Path(path)
+
+
+def plot_settled(voxels, container, spacing, path: str | os.PathLike, *, history=None, title: str = "",
+                 dpi: int = 110) -> Path:
+    """Write a PNG of a settled pack: a vertical slice through the container's axis and a horizontal
+    one at a third of the pack's height (grains coloured, the container's walls drawn), and the
+    engine's unbalanced force and kinetic energy against steps."""
+    require("matplotlib", "render")
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    sp = np.broadcast_to(np.asarray(spacing, float), (3,))
+    lo = container.bounds[0]
+    n = voxels.shape
+    colours = _label_colours(int(voxels.max()), rng=3)
+    filled = np.flatnonzero(voxels.any(axis=(1, 2)))
+    z_top = (filled.max() + 1) * sp[0] if filled.size else sp[0]
+    ncols = 3 if history else 2
+    fig, ax = plt.subplots(1, ncols, figsize=(5.2 * ncols, 5.6), constrained_layout=True)
+    ext_v = (lo[0], lo[0] + n[2] * sp[2], lo[2], lo[2] + n[0] * sp[0])
+    ax[0].imshow(colours[voxels[:, n[1] // 2, :]], origin="lower", extent=ext_v, interpolation="nearest")
+    h = container.height
+    if container.kind == "cylinder":
+        cx, r = container.origin[0], container.size[0]
+        ax[0].plot([cx - r, cx - r, cx + r, cx + r], [lo[2] + h, lo[2], lo[2], lo[2] + h], "k-", lw=1.5)
+    else:
+        b = container.bounds
+        ax[0].plot([b[0, 0], b[0, 0], b[1, 0], b[1, 0]], [b[1, 2], b[0, 2], b[0, 2], b[1, 2]], "k-", lw=1.5)
+    ax[0].set_ylim(lo[2] - 0.02 * h, max(lo[2] + h, lo[2] + z_top) * 1.05)
+    ax[0].set_title("vertical slice through the axis", fontsize=10)
+    ax[0].set_xlabel("x")
+    ax[0].set_ylabel("z")
+    k = int(min(n[0] - 1, max(0, min(z_top, container.height) / 3 / sp[0])))
+    ext_h = (lo[0], lo[0] + n[2] * sp[2], lo[1], lo[1] + n[1] * sp[1])
+    ax[1].imshow(colours[voxels[k]], origin="lower", extent=ext_h, interpolation="nearest")
+    if container.kind == "cylinder":
+        t = np.linspace(0, 2 * np.pi, 200)
+        ax[1].plot(container.origin[0] + container.size[0] * np.cos(t), container.origin[1] + container.size[0] * np.sin(t),
+                   "k-", lw=1.5)
+    ax[1].set_title(f"horizontal slice at z = {lo[2] + (k + 0.5) * sp[0]:.3g}", fontsize=10)
+    ax[1].set_aspect("equal")
+    if history:
+        steps = np.asarray(history.get("step", []), float)
+        for key, style in (("unbalanced", "-"), ("kinetic", "--")):
+            vals = np.array([np.nan if v is None else v for v in history.get(key, [])], float)
+            if vals.size:
+                ax[2].semilogy(steps[:vals.size], vals, style, label=key)
+        ax[2].set_xlabel("step")
+        ax[2].set_title("settling: unbalanced force, kinetic energy / (M g d)", fontsize=10)
+        ax[2].legend(fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    return Path(path)

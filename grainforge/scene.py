@@ -62,7 +62,7 @@ class Stage:
     version: str = "1"  # bump when the stage's results change: the cache key includes it
     files: dict[str, str] = field(default_factory=dict)  # output name -> file name in workdir
     optional: dict[str, str] = field(default_factory=dict)  # output name -> extra stage it needs
-    needs_from: Callable | None = None  # (params) -> extra stages chosen by a parameter
+    needs_from: Callable | None = None  # (scene params) -> extra stages chosen by parameters
     folders: tuple[str, ...] = ()  # outputs that are folders
 
 
@@ -70,6 +70,7 @@ class Stage:
 class Context:
     scene_dir: Path
     progress: bool = False
+    params: dict = field(default_factory=dict)  # every stage's parameters (the container of 'auto' reads them)
 
 
 NUM = (int, float)
@@ -266,9 +267,113 @@ def _load_bodies(workdir, params, ctx):
 
 
 def _bodies_source(params):
-    if params["source"] not in ("pack", "scan"):
-        raise SceneError(f"[bodies] source must be 'pack' (the generated pack) or 'scan', got {params['source']!r}")
-    return ("generate",) if params["source"] == "pack" else ()
+    src = params["bodies"]["source"]
+    if src not in ("pack", "scan"):
+        raise SceneError(f"[bodies] source must be 'pack' (the generated pack) or 'scan', got {src!r}")
+    return ("generate",) if src == "pack" else ()
+
+
+def _labels_of(inputs, source):
+    """The labelled image the bodies were built from, and its spacing."""
+    if source == "pack":
+        return inputs["generate"].labels, inputs["generate"].spacing
+    return inputs["segment"].labels, inputs["segment"].spacing
+
+
+def _container(params, scene_params, ctx: Context):
+    """The settle container from [settle], or 'auto': the generation grid's container in physical units."""
+    from . import containers
+
+    kind = params["container"]
+    if kind == "auto":
+        g = scene_params["generate"]
+        if scene_params["bodies"]["source"] != "pack" or g["shape"] is None:
+            raise SceneError("[settle] container = 'auto' takes the generation grid's container; with bodies "
+                             "from the scan or a mask grid, give container = 'cylinder', 'box' or 'mesh'")
+        sp = scene_params["input"]["spacing"]
+        sp = [float(sp)] * 3 if isinstance(sp, (int, float)) else [float(v) for v in sp]
+        nz, ny, nx = g["shape"]
+        if g["container"] == "cylinder":
+            r = (g["radius"] if g["radius"] is not None else min(ny, nx) / 2.0) * sp[2]
+            return containers.cylinder(r, nz * sp[0], centre=(r, r))
+        return containers.box(nx * sp[2], ny * sp[1], nz * sp[0])
+    if kind == "cylinder":
+        if params["radius"] is None or params["height"] is None:
+            raise SceneError("[settle] container = 'cylinder' needs radius and height (the pack's length unit)")
+        return containers.cylinder(params["radius"], params["height"], centre=(params["radius"], params["radius"]))
+    if kind == "box":
+        size = params["size"]
+        if not (isinstance(size, list) and len(size) == 3):
+            raise SceneError(f"[settle] container = 'box' needs size = [lx, ly, lz], got {size!r}")
+        return containers.box(*[float(v) for v in size])
+    if kind == "mesh":
+        if params["mesh"] is None:
+            raise SceneError("[settle] container = 'mesh' needs mesh = 'container.stl' (a watertight STL)")
+        return containers.from_mesh(_scene_path(params["mesh"], ctx))
+    raise SceneError(f"[settle] container must be 'auto', 'cylinder', 'box' or 'mesh', got {kind!r}")
+
+
+def _run_settle(params, inputs, workdir, ctx):
+    import numpy as np
+
+    from .settle import Material, moved, settle, settled_porosity, voxelize
+    from .io.images import write_tiff
+
+    bodies = inputs["bodies"]
+    scene_params = ctx.params
+    container = _container(params, scene_params, ctx)
+    material = Material(young=params["young"], poisson=params["poisson"], density=params["density"],
+                        friction=params["friction"])
+    res = settle(bodies, container, workdir=workdir / "engine", engine=params["engine"], unit=params["unit"],
+                 material=material, damping=params["damping"], dt_factor=params["dt_factor"], dt=params["dt"],
+                 max_steps=params["max_steps"], check_every=params["check_every"], unbalanced=params["unbalanced"],
+                 kinetic=params["kinetic"], threads=params["threads"], rng=params["seed"])
+    final = moved(bodies, res.poses)
+    final.meta.update({"container": repr(container)})
+    final.save(workdir / "settled.npz")
+    np.savez(workdir / "container.npz", kind=container.kind, vertices=container.vertices, faces=container.faces,
+             size=np.asarray(container.size, float), origin=container.origin)
+    labels, spacing = _labels_of(inputs, scene_params["bodies"]["source"])
+    vox = voxelize(labels, spacing, bodies, res.poses, container)
+    write_tiff(workdir / "settled_labels.tif", vox, spacing=spacing)
+    tops = res.poses[:, 2] + 0.5 * 2 * final.equivalent_radius
+    level = float(np.percentile(tops, 90) - container.bounds[0, 2]) - float(2 * final.equivalent_radius.mean())
+    porosity = settled_porosity(vox, container, spacing, below=max(level, spacing[0]))
+    shutil.copyfile(res.log, workdir / "settle.log")
+    (workdir / "history.json").write_text(json.dumps(res.history))
+    from .report import plot_settled
+
+    plot_settled(vox, container, spacing, workdir / "settled.png", history=res.history,
+                 title=f"{len(bodies)} grains settled with {res.engine} ({res.steps} steps, "
+                       f"{'settled' if res.settled else 'NOT settled'})")
+    summary = res.summary()
+    summary.update({"grains": len(bodies), "porosity": porosity, "porosity_below": level,
+                    "container": repr(container), "pack_height": float(np.max(tops) - container.bounds[0, 2])})
+    return {"settle": summary}, (final, container)
+
+
+def _load_settle(workdir, params, ctx):
+    import numpy as np
+
+    from .bodies import BodySet
+    from .containers import Container
+
+    with np.load(workdir / "container.npz") as z:
+        c = Container(str(z["kind"]), z["vertices"], z["faces"], tuple(z["size"].tolist()), z["origin"])
+    return BodySet.load(workdir / "settled.npz"), c
+
+
+def _run_check(params, inputs, workdir, ctx):
+    from .check import check
+
+    final, container = inputs["settle"]
+    res = check(final, container, tolerance=params["tolerance"])
+    rows = {"pairs": res.pairs.tolist(), "depth_over_deq": res.depth_over_deq.tolist(),
+            "outside": res.outside.tolist(), **res.summary()}
+    from .io.atomic import write_json
+
+    write_json(workdir / "check.json", rows)
+    return {"check": res.summary()}, res
 
 
 STAGES: dict[str, Stage] = {
@@ -346,6 +451,39 @@ STAGES: dict[str, Stage] = {
             folders=("clumps", "templates", "meshes"),
         ),
         Stage(
+            "settle", ("bodies", "segment"),
+            {
+                "engine": Param("yade", (str,), "'yade' or 'liggghts'"),
+                "container": Param("auto", (str,), "'auto' (the generation grid's), 'cylinder', 'box' or 'mesh'"),
+                "radius": Param(None, NUM, "cylinder radius (the pack's length unit)"),
+                "height": Param(None, NUM, "cylinder height"),
+                "size": Param(None, (list,), "box [lx, ly, lz]"),
+                "mesh": Param(None, (str,), "container STL (watertight; its top is opened)"),
+                "unit": Param(1e-4, NUM, "metres per length unit of the pack (the engine runs in SI)"),
+                "young": Param(1e6, NUM, "Young's modulus, Pa (soft contacts settle in fewer steps)"),
+                "poisson": Param(0.3, NUM, "Poisson's ratio"),
+                "density": Param(2650.0, NUM, "kg/m^3"),
+                "friction": Param(0.5, NUM, "friction coefficient"),
+                "damping": Param(0.4, NUM, "YADE's numerical damping"),
+                "dt_factor": Param(0.2, NUM, "timestep over the Rayleigh time of the smallest member sphere"),
+                "dt": Param(None, NUM, "a fixed timestep, s (capped at 0.3 of the Rayleigh time)"),
+                "max_steps": Param(200000, (int,), "step limit: reaching it reports settled = false"),
+                "check_every": Param(2000, (int,), "steps between settling checks"),
+                "unbalanced": Param(0.01, NUM, "settled below this unbalanced force ratio"),
+                "kinetic": Param(1e-5, NUM, "and below this kinetic energy over (M g d_eq)"),
+                "threads": Param(2, (int,), "YADE OpenMP threads"),
+                "seed": Param(0, (int,), "orientations of the loose cloud"),
+            },
+            _run_settle, _load_settle, needs_from=_bodies_source,
+            files={"settled": "settled.npz", "settled_pack": "settled_labels.tif", "settle_log": "settle.log",
+                   "settled_figure": "settled.png"},
+        ),
+        Stage(
+            "check", ("settle",),
+            {"tolerance": Param(0.01, NUM, "allowed penetration over the smaller equivalent diameter")},
+            _run_check, None, files={"check": "check.json"},
+        ),
+        Stage(
             "report", ("input", "segment"),
             {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default")},
             _run_report, None,
@@ -371,11 +509,16 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "templates": ("bodies", "liggghts"),
     "meshes": ("bodies", "meshes"),
     "body_errors": ("bodies", "body_errors.csv"),
+    "settled": ("settle", "settled.npz"),
+    "settled_pack": ("settle", "settled_labels.tif"),
+    "settled_figure": ("settle", "settled.png"),
+    "settle_log": ("settle", "settle.log"),
+    "check": ("check", "check.json"),
     "summary": ("", "summary.json"),
 }
 
 #: stages named by the design that later versions add; a scene naming them gets a clear error
-PLANNED = ("mismatch", "refine", "settle", "check", "export")
+PLANNED = ("mismatch", "refine", "export")
 
 TOP_KEYS = {"output", "outputs", *STAGES}
 
@@ -478,7 +621,7 @@ def _needs(name: str, outputs, params=None) -> tuple[str, ...]:
     stage = STAGES[name]
     extra = tuple(dep for out, dep in stage.optional.items() if out in outputs)
     if stage.needs_from is not None and params is not None:
-        extra += tuple(stage.needs_from(params[name]))
+        extra += tuple(stage.needs_from(params))
     return tuple(dict.fromkeys(stage.needs + extra))
 
 
@@ -502,7 +645,7 @@ def _needed(outputs, params=None) -> list[str]:
 
 def plan(scene: Scene) -> list[Step]:
     """The stages ``scene`` needs, in run order, with their content hashes and cache state."""
-    ctx = Context(scene.scene_dir)
+    ctx = Context(scene.scene_dir, params=scene.params)
     keys: dict[str, str] = {}
     steps = []
     for name in _needed(scene.outputs, scene.params):
@@ -515,6 +658,11 @@ def plan(scene: Scene) -> list[Step]:
             if not src.exists():
                 raise InputError(f"{src}: no such file or folder (from [input] path)")
             blob["content"] = _file_digest(src)
+        for key in ("mask", "hard", "mesh"):  # files a stage reads: their contents are part of its key
+            f = scene.params[name].get(key)
+            if isinstance(f, str) and name in ("generate", "settle"):
+                fp = _scene_path(f, ctx)
+                blob.setdefault("files", {})[key] = _file_digest(fp) if fp.exists() else "missing"
         key = hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
         keys[name] = key
         workdir = scene.output / ".cache" / f"{name}-{key[:16]}"
@@ -548,7 +696,7 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
     if not isinstance(scene, Scene):
         scene = parse_scene(scene, output=output)
     steps = plan(scene)
-    ctx = Context(scene.scene_dir, progress=progress)
+    ctx = Context(scene.scene_dir, progress=progress, params=scene.params)
     scene.output.mkdir(parents=True, exist_ok=True)
     artefacts: dict[str, Any] = {}
     summary: dict[str, Any] = {"grainforge": __version__, "scene": str(scene.path) if scene.path else None,

@@ -133,40 +133,44 @@ def bounding_radii(bodies) -> np.ndarray:
     return out
 
 
-def cloud(bodies, container, *, gap: float = 0.05, rng=None) -> tuple[np.ndarray, float]:
-    """A loose cloud: bodies in layers of a square lattice inside the container's footprint, from its
-    floor up, largest first, each in a cell of twice the layer's largest bounding radius (plus ``gap``),
-    so no two bodies can touch; random orientations. Returns (poses, top of the cloud)."""
+def cloud(bodies, container, *, gap: float = 0.05, tries: int = 48, rng=None) -> tuple[np.ndarray, float]:
+    """A loose cloud: each body's bounding sphere (``gap`` larger) dropped, largest first, at the lowest
+    of ``tries`` random spots of the container's footprint where it touches no sphere placed before
+    (a ballistic deposition without rolling), so no two bodies can touch; random orientations.
+    Returns (poses, top of the cloud)."""
     rng = np.random.default_rng(rng)
-    rb = bounding_radii(bodies)
+    rb = bounding_radii(bodies) * (1.0 + gap)
     container.check_fits(2 * rb.max(), "body (bounding sphere)")
     order = np.argsort(-rb, kind="stable")
     lo, hi = container.bounds
+    placed = np.zeros((len(bodies), 3))
+    placed_r = np.zeros(len(bodies))
+    count = 0
+    for i in order:
+        r = rb[i]
+        # candidate spots inside the footprint, with the sphere's margin (tested at the container's top
+        # when the container narrows downward; the deposition then fills it from above)
+        xy = rng.uniform(lo[:2] + r, hi[:2] - r, size=(tries * 4, 2))
+        probe = np.column_stack([xy, np.full(len(xy), min(max(lo[2] + r * 1.002, hi[2] - r * 1.002), hi[2]))])
+        ok = container.contains(probe, margin=r * 1.001, top=np.inf)
+        xy = xy[ok][:tries]
+        if not len(xy):
+            raise InputError(f"no room in {container!r} for a body of bounding diameter {2 * r:.4g}")
+        z = np.full(len(xy), lo[2] + r)
+        if count:
+            p, pr = placed[:count], placed_r[:count]
+            dh2 = ((xy[:, None, :] - p[None, :, :2]) ** 2).sum(-1)
+            reach2 = (r + pr[None, :]) ** 2
+            lift = np.where(dh2 < reach2, p[None, :, 2] + np.sqrt(np.maximum(reach2 - dh2, 0.0)), -np.inf)
+            z = np.maximum(z, lift.max(axis=1))
+        k = int(np.argmin(z))
+        placed[count] = (xy[k, 0], xy[k, 1], z[k])
+        placed_r[count] = r
+        count += 1
     poses = np.zeros((len(bodies), 7))
-    rots = random_rotations(len(bodies), rng)
-    z_floor, k = lo[2], 0
-    while k < len(order):
-        cell = 2.0 * rb[order[k]] * (1.0 + gap)
-        half = cell / 2
-        mid = (lo[:2] + hi[:2]) / 2  # a lattice centred on the footprint (a cell on the axis)
-        nx, ny = (np.floor((hi[:2] - lo[:2]) / cell / 2) + 1).astype(int)
-        xs, ys = mid[0] + cell * np.arange(-nx, nx + 1), mid[1] + cell * np.arange(-ny, ny + 1)
-        gx, gy = np.meshgrid(xs, ys, indexing="ij")
-        z = z_floor + half
-        pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])
-        probe = pts.copy()
-        probe[:, 2] = min(max(z, lo[2] + half * 1.002), hi[2] - half * 1.002)  # above it: the footprint at its top
-        ok = container.contains(probe, margin=half * 1.001, top=np.inf)
-        pts = pts[ok]
-        if not len(pts):
-            raise InputError(f"no room in {container!r} for a body of bounding diameter {cell:.4g}")
-        take = order[k:k + len(pts)]
-        pts = pts[rng.permutation(len(pts))[:len(take)]]
-        poses[take, :3] = pts
-        k += len(take)
-        z_floor += cell
-    poses[:, 3:] = np.array([matrix_to_quat(r) for r in rots])
-    return poses, float(z_floor)
+    poses[order, :3] = placed
+    poses[:, 3:] = np.array([matrix_to_quat(m) for m in random_rotations(len(bodies), rng)])
+    return poses, float((placed[:, 2] + placed_r).max())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -302,3 +306,64 @@ def _compose_yade(res, poses_init) -> np.ndarray:
         out[i, :3] = t
         out[i, 3:] = matrix_to_quat(rot)
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the settled pack as voxels, and its porosity
+# ----------------------------------------------------------------------------------------------
+def voxelize(labels, spacing, bodies, poses, container, *, top: float | None = None) -> np.ndarray:
+    """The settled pack as a label image (z, y, x) on the container's box, voxel i centred at
+    ``lower corner + (i + 0.5) * spacing``: each grain's own voxels (from ``labels``, the image its bodies
+    were built from) moved to its pose by nearest-neighbour sampling. Label k + 1 is body k.
+    ``top`` (default: the highest grain's top) bounds the grid from above."""
+    from scipy import ndimage as ndi
+
+    lab = np.asarray(labels)
+    sp = np.broadcast_to(np.asarray(spacing, float), (3,))  # (z, y, x)
+    sp_xyz = sp[::-1]
+    rb = bounding_radii(bodies)
+    lo = container.bounds[0].copy()
+    hi = container.bounds[1].copy()
+    hi[2] = float(top) if top is not None else max(hi[2], float((poses[:, 2] + rb).max()))
+    n = np.maximum(np.ceil((hi - lo) / sp_xyz).astype(int), 1)  # (x, y, z) counts
+    out = np.zeros(tuple(n[::-1]), np.int32)
+    objects = ndi.find_objects(lab)
+    for i in range(len(bodies)):
+        sl = objects[int(bodies.labels[i]) - 1]
+        if sl is None:
+            continue
+        crop = lab[sl] == bodies.labels[i]
+        start = np.array([s.start for s in sl]) * sp  # physical (z, y, x) of crop[0, 0, 0]
+        rot = quat_to_matrix(poses[i, 3:])
+        t = poses[i, :3]
+        pts = (np.argwhere(crop) * sp + start)[:, ::-1]  # the grain's voxel centres, (x, y, z)
+        reach = float(np.linalg.norm(pts - bodies.centroid[i], axis=1).max() + np.linalg.norm(sp) / 2)
+        a = np.maximum(np.floor((t - reach - lo) / sp_xyz).astype(int), 0)
+        b = np.minimum(np.ceil((t + reach - lo) / sp_xyz).astype(int) + 1, n)
+        if np.any(b <= a):
+            continue
+        gx, gy, gz = (lo[k] + (np.arange(a[k], b[k]) + 0.5) * sp_xyz[k] for k in range(3))
+        X, Y, Z = np.meshgrid(gx, gy, gz, indexing="ij")
+        p = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+        orig = (p - t) @ rot + bodies.centroid[i]  # R^T (p - t) + c, written row-wise
+        idx = (orig[:, ::-1] - start) / sp
+        hit = ndi.map_coordinates(crop, idx.T, order=0, mode="constant", cval=0).astype(bool)
+        if not hit.any():
+            continue
+        hx, hy, hz = (np.arange(a[k], b[k]) for k in range(3))
+        px, py, pz = np.meshgrid(hx, hy, hz, indexing="ij")  # the points' own indices, same order
+        zi, yi, xi = pz.ravel()[hit], py.ravel()[hit], px.ravel()[hit]
+        free = out[zi, yi, xi] == 0
+        out[zi[free], yi[free], xi[free]] = i + 1
+    return out
+
+
+def settled_porosity(voxels, container, spacing, *, below: float) -> float:
+    """1 - solid / container volume, counted in the container's voxels below height ``below``
+    (measured from the floor): a cell's porosity, wall effects included."""
+    sp = np.broadcast_to(np.asarray(spacing, float), (3,))
+    mask = container.voxel_mask(sp)
+    nz = min(mask.shape[0], voxels.shape[0], max(1, int(below / sp[0])))
+    m = mask[:nz]
+    v = voxels[:nz, :m.shape[1], :m.shape[2]] > 0
+    return float(1.0 - np.count_nonzero(v & m) / max(1, np.count_nonzero(m)))

@@ -1,0 +1,132 @@
+"""Check: no two DEM bodies inside each other, none through the container, proved with python-fcl.
+
+Bodies are what the engines simulate: clumps of member spheres. Every member sphere is an
+``fcl.Sphere`` in one ``DynamicAABBTreeCollisionManager`` (the broad phase); its self-collision runs with
+a callback that records every overlapping pair and never stops early (fcl's default callback stops after
+``num_max_contacts`` and drops pairs). For two spheres the penetration depth is exact:
+r1 + r2 - |c1 - c2|, so a sphere wholly inside another is found with its true depth. A body pair's
+penetration is the largest over its sphere pairs, reported over the smaller body's equivalent diameter.
+Against the container each sphere's reach through the walls is exact for boxes and cylinders and a
+point-triangle distance for meshes (`grainforge.containers.Container.penetration`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class CheckResult:
+    pairs: np.ndarray  # (k, 2) body index pairs that overlap at all
+    depth: np.ndarray  # (k,) largest penetration of each pair, length units
+    depth_over_deq: np.ndarray  # (k,) over the smaller equivalent diameter
+    wall_over_deq: np.ndarray  # (n,) per body: reach through the container walls over its d_eq
+    outside: np.ndarray  # (m,) bodies whose centroid is outside the container
+    tolerance: float
+    seconds: float
+    candidates: int = 0  # sphere pairs the broad phase reported
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def pairs_over_tolerance(self) -> int:
+        return int(np.count_nonzero(self.depth_over_deq > self.tolerance))
+
+    @property
+    def max_penetration_over_deq(self) -> float:
+        return float(self.depth_over_deq.max()) if self.depth_over_deq.size else 0.0
+
+    @property
+    def walls_over_tolerance(self) -> int:
+        return int(np.count_nonzero(self.wall_over_deq > self.tolerance))
+
+    def summary(self) -> dict:
+        return {"pairs_over_tolerance": self.pairs_over_tolerance, "pairs_touching": int(len(self.pairs)),
+                "max_penetration_over_deq": self.max_penetration_over_deq,
+                "walls_over_tolerance": self.walls_over_tolerance,
+                "max_wall_penetration_over_deq": float(self.wall_over_deq.max()) if self.wall_over_deq.size else 0.0,
+                "outside_container": int(len(self.outside)), "tolerance": self.tolerance,
+                "check_seconds": self.seconds}
+
+
+def sphere_pairs(centers, radii, groups, *, slack: float = 0.0):
+    """All pairs of spheres of different groups that overlap (fcl broad phase, exact narrow phase).
+
+    Returns (i, j, depth) arrays with i < j sphere indices and depth = r_i + r_j - |c_i - c_j| > -slack.
+    """
+    import fcl
+
+    centers = np.asarray(centers, float)
+    radii = np.asarray(radii, float)
+    groups = np.asarray(groups)
+    objs = []
+    index: dict[tuple, list[int]] = {}
+    for k, (c, r) in enumerate(zip(centers, radii)):
+        objs.append(fcl.CollisionObject(fcl.Sphere(float(r) + slack / 2), fcl.Transform(c)))
+        # the callback gets new Python wrappers of the objects, with no way back to their geometry:
+        # map back by the exact translation (doubles pass through fcl unchanged)
+        index.setdefault(tuple(c), []).append(k)
+    manager = fcl.DynamicAABBTreeCollisionManager()
+    manager.registerObjects(objs)
+    manager.setup()
+    found: list[tuple[int, int]] = []
+    errors: list[BaseException] = []
+
+    def callback(o1, o2, data):
+        try:
+            for a in index[tuple(o1.getTranslation())]:
+                for b in index[tuple(o2.getTranslation())]:
+                    if a != b and groups[a] != groups[b]:
+                        found.append((a, b) if a < b else (b, a))
+        except BaseException as exc:  # fcl would swallow it and drop the pair: keep it for later
+            errors.append(exc)
+        return False  # never stop: every pair
+
+    manager.collide(None, callback)
+    if errors:
+        raise RuntimeError(f"the fcl callback failed on {len(errors)} pairs") from errors[0]
+    if not found:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    ij = np.array(sorted(set(found)))
+    i, j = ij[:, 0], ij[:, 1]
+    depth = radii[i] + radii[j] - np.linalg.norm(centers[i] - centers[j], axis=1)
+    keep = depth > -slack
+    return i[keep], j[keep], depth[keep]
+
+
+def check(bodies, container=None, *, tolerance: float = 0.01) -> CheckResult:
+    """Every body pair and every body against the container (see the module).
+
+    Parameters
+    ----------
+    bodies : BodySet
+        At their final poses (`grainforge.settle.moved`).
+    container : Container, optional
+    tolerance : float
+        Allowed penetration over the (smaller) equivalent diameter.
+    """
+    t0 = time.perf_counter()
+    sb = bodies.sphere_body
+    i, j, depth = sphere_pairs(bodies.centers, bodies.radii, sb)
+    deq = 2.0 * bodies.equivalent_radius
+    if len(i):
+        bi, bj = sb[i], sb[j]
+        key = np.minimum(bi, bj) * len(bodies) + np.maximum(bi, bj)
+        uniq, inv = np.unique(key, return_inverse=True)
+        best = np.full(len(uniq), -np.inf)
+        np.maximum.at(best, inv, depth)
+        pairs = np.column_stack([uniq // len(bodies), uniq % len(bodies)])
+        rel = best / np.minimum(deq[pairs[:, 0]], deq[pairs[:, 1]])
+    else:
+        pairs, best, rel = np.zeros((0, 2), int), np.zeros(0), np.zeros(0)
+    wall = np.zeros(len(bodies))
+    outside = np.zeros(0, int)
+    if container is not None:
+        pen = container.penetration(bodies.centers, bodies.radii, top=None)
+        np.maximum.at(wall, sb, pen)
+        wall /= deq
+        outside = np.flatnonzero(~container.contains(bodies.centroid, top=np.inf))
+    return CheckResult(pairs=pairs, depth=best, depth_over_deq=rel, wall_over_deq=wall, outside=outside,
+                       tolerance=float(tolerance), seconds=time.perf_counter() - t0, candidates=int(len(i)))
