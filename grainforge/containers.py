@@ -144,10 +144,10 @@ class Container:
         pts = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
         return self.contains(pts).reshape(z.shape)
 
-    def check_fits(self, diameters, what: str = "grain") -> None:
-        """A container narrower or lower than the largest grain is an error."""
+    def check_fits(self, diameters, what: str = "grain", *, height: bool = True) -> None:
+        """A container narrower (or, with ``height``, lower) than the largest grain is an error."""
         d = float(np.max(diameters))
-        w = min(self.inner_width(), self.height)
+        w = min(self.inner_width(), self.height) if height else self.inner_width()
         if d >= w:
             raise InputError(f"{self!r} is smaller than the largest {what} (diameter {d:.6g} against the "
                              f"container's smallest inner dimension {w:.6g})")

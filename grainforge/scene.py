@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import __version__
-from .errors import InputError, SceneError
+from .errors import EngineError, InputError, SceneError
 from .io.atomic import atomic_path, write_json
 
 log = logging.getLogger(__name__)
@@ -328,6 +328,9 @@ def _run_settle(params, inputs, workdir, ctx):
                  material=material, damping=params["damping"], dt_factor=params["dt_factor"], dt=params["dt"],
                  max_steps=params["max_steps"], check_every=params["check_every"], unbalanced=params["unbalanced"],
                  kinetic=params["kinetic"], threads=params["threads"], rng=params["seed"])
+    if len(res.lost):
+        raise EngineError(f"{res.engine} lost {len(res.lost)} of {len(bodies)} bodies (non-finite positions: the run "
+                          f"was unstable; a smaller dt_factor or softer contacts help); log: {res.log}")
     final = moved(bodies, res.poses)
     final.meta.update({"container": repr(container)})
     final.save(workdir / "settled.npz")
@@ -460,7 +463,7 @@ STAGES: dict[str, Stage] = {
                 "size": Param(None, (list,), "box [lx, ly, lz]"),
                 "mesh": Param(None, (str,), "container STL (watertight; its top is opened)"),
                 "unit": Param(1e-4, NUM, "metres per length unit of the pack (the engine runs in SI)"),
-                "young": Param(1e6, NUM, "Young's modulus, Pa (soft contacts settle in fewer steps)"),
+                "young": Param(5e6, NUM, "Young's modulus, Pa (soft contacts settle in fewer steps; 5e6 is LIGGGHTS' SI floor)"),
                 "poisson": Param(0.3, NUM, "Poisson's ratio"),
                 "density": Param(2650.0, NUM, "kg/m^3"),
                 "friction": Param(0.5, NUM, "friction coefficient"),

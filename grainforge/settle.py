@@ -140,7 +140,7 @@ def cloud(bodies, container, *, gap: float = 0.05, tries: int = 48, rng=None) ->
     Returns (poses, top of the cloud)."""
     rng = np.random.default_rng(rng)
     rb = bounding_radii(bodies) * (1.0 + gap)
-    container.check_fits(2 * rb.max(), "body (bounding sphere)")
+    container.check_fits(2 * rb.max(), "body (bounding sphere)", height=False)  # the cloud may rise above it
     order = np.argsort(-rb, kind="stable")
     lo, hi = container.bounds
     placed = np.zeros((len(bodies), 3))
@@ -189,11 +189,12 @@ class SettleResult:
     messages: list = field(default_factory=list)
     log: str = ""
     unit: float = 1.0
+    lost: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # bodies the engine lost (non-finite)
 
     def summary(self) -> dict:
         return {"engine": self.engine, "settled": bool(self.settled), "steps": int(self.steps),
-                "dt": self.dt, "escaped": int(len(self.escaped)), "engine_seconds": self.seconds,
-                "messages": self.messages}
+                "dt": self.dt, "escaped": int(len(self.escaped)), "lost": int(len(self.lost)),
+                "engine_seconds": self.seconds, "messages": self.messages}
 
 
 def _write_poses(path, poses):
@@ -211,7 +212,8 @@ def read_poses(path) -> np.ndarray:
 def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.0, material: Material = Material(),
            damping: float = 0.4, dt_factor: float = 0.2, dt: float | None = None, unsafe_dt: bool = False,
            max_steps: int = 200000, check_every: int = 1000, unbalanced: float = 0.01, kinetic: float = 1e-5,
-           threads: int = 1, rng=None, timeout: float | None = None, executable=None) -> SettleResult:
+           threads: int = 1, v0: float = 0.0, rng=None, timeout: float | None = None,
+           executable=None) -> SettleResult:
     """Settle ``bodies`` into ``container`` with a real DEM engine.
 
     Parameters
@@ -228,6 +230,11 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         (total mass x g x mean equivalent diameter) below ``kinetic``, at two checks in a row.
     max_steps : int
         A run that reaches it is reported as not settled (``settled = False``), never an error.
+    v0 : float
+        Initial downward speed of the cloud, m/s (a shorter pour; 0 drops it from rest).
+
+    Bodies the engine loses (non-finite state) get NaN poses and are listed in ``escaped`` with those
+    that left the container; `SettleResult.lost` names the first kind.
     """
     from .io.dem import write_body_table, write_yade_clumps
     from .io.stl import write_stl
@@ -253,7 +260,11 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     config = {"material": material.__dict__, "gravity": GRAVITY, "dt": step, "damping": damping,
               "max_steps": int(max_steps), "check_every": int(check_every), "unbalanced": unbalanced,
               "kinetic": kinetic, "mean_diameter": mean_d, "floor": float(container.bounds[0, 2] * unit),
-              "poses_init": "poses_init.csv", "walls": "walls.stl", "out": "result.json"}
+              "poses_init": "poses_init.csv", "walls": "walls.stl", "out": "result.json", "v0": float(v0),
+              "cloud_top": top * unit, "container_bounds": (container.bounds * unit).tolist(),
+              "container_kind": container.kind,
+              "container_axis": [float(container.origin[0] * unit), float(container.origin[1] * unit),
+                                 float(container.size[0] * unit)] if container.kind == "cylinder" else None}
     t0 = time.perf_counter()
     if engine == "yade":
         from .engines import resource, run_yade
@@ -271,18 +282,17 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         res, run = run_settle(si, workdir, poses_si, config, material, timeout=timeout, executable=executable)
         poses = res["poses"]
     seconds = time.perf_counter() - t0
-    if not np.all(np.isfinite(poses)):
-        bad = np.flatnonzero(~np.all(np.isfinite(poses), axis=1))
-        raise EngineError(f"{engine} returned non-finite poses for {len(bad)} bodies (first: {bad[:5].tolist()}); "
-                          f"log: {run.log}")
+    lost = set(res.get("lost", [])) | set(np.flatnonzero(~np.all(np.isfinite(poses), axis=1)).tolist())
+    poses[sorted(lost)] = np.nan
     poses[:, :3] /= unit
-    lost = set(res.get("lost", []))
-    outside = ~container.contains(poses[:, :3], top=np.inf)
+    with np.errstate(invalid="ignore"):
+        outside = ~container.contains(np.nan_to_num(poses[:, :3], nan=np.inf), top=np.inf)
     escaped = np.array(sorted(lost | set(np.flatnonzero(outside).tolist())), int)
     _write_poses(workdir / "poses.csv", poses)
-    return SettleResult(engine=engine, poses=poses, settled=bool(res["settled"]), steps=int(res["steps"]),
-                        seconds=seconds, dt=step, escaped=escaped, history=res.get("history", {}),
-                        messages=messages, log=str(run.log), unit=unit)
+    return SettleResult(engine=engine, poses=poses, settled=bool(res["settled"]) and not lost,
+                        steps=int(res["steps"]), seconds=seconds, dt=step, escaped=escaped,
+                        history=res.get("history", {}), messages=messages, log=str(run.log), unit=unit,
+                        lost=np.array(sorted(lost), int))
 
 
 def _scaled(bodies, unit):
@@ -298,8 +308,11 @@ def _compose_yade(res, poses_init) -> np.ndarray:
     out = np.zeros((len(res["clumps"]), 7))
     for c in res["clumps"]:
         i = int(c["id"])
-        r0, r1 = np.array(c["R0"]), np.array(c["R1"])
-        p0, p1 = np.array(c["p0"]), np.array(c["p1"])
+        r0, r1 = np.array(c["R0"], float), np.array(c["R1"], float)
+        p0, p1 = np.array(c["p0"], float), np.array(c["p1"], float)
+        if not (np.all(np.isfinite(r1)) and np.all(np.isfinite(p1))):
+            out[i] = np.nan  # lost by the engine
+            continue
         r_init = quat_to_matrix(poses_init[i, 3:])
         rot = r1 @ r0.T @ r_init
         t = p1 + r1 @ r0.T @ (poses_init[i, :3] - p0)

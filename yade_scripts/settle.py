@@ -30,6 +30,8 @@ init = np.loadtxt(cfg["poses_init"], delimiter=",", skiprows=1, ndmin=2)
 poses = {int(r[0]): (r[1:4], gy.matrix(Quaternion(r[4], r[5], r[6], r[7]).toRotationMatrix())) for r in init}
 added = gy.add_bodies(".", material=mat, poses=poses)
 clumps = [cid for cid, _, _, _ in added]
+for c in clumps:
+    O.bodies[c].state.vel = (0, 0, -cfg.get("v0", 0.0))
 frames0 = [(list(O.bodies[c].state.pos), gy.matrix(O.bodies[c].state.ori.toRotationMatrix()).tolist()) for c in clumps]
 walls = O.bodies.append(ymport.stl(cfg["walls"], material=mat, fixed=True))  # stl() returns bodies, not ids
 O.engines = [
@@ -66,6 +68,7 @@ while O.iter < cfg["max_steps"]:
     history["kinetic"].append(ke if math.isfinite(ke) else None)
     print("grainforge: step %d unbalanced %.3g kinetic %.3g" % (O.iter, ub, ke), flush=True)
     if not math.isfinite(ke):
+        print("grainforge: kinetic energy is not finite: the run blew up", flush=True)
         break
     calm = calm + 1 if (ub < cfg["unbalanced"] and ke < cfg["kinetic"]) else 0
     if calm >= 2:
@@ -75,9 +78,10 @@ out = {"steps": O.iter, "settled": settled, "history": history, "clumps": [], "l
 for i, c in enumerate(clumps):
     s = O.bodies[c].state
     p1 = list(s.pos)
-    if not all(math.isfinite(v) for v in p1):
+    R1 = gy.matrix(s.ori.toRotationMatrix())
+    if not (all(math.isfinite(v) for v in p1) and np.all(np.isfinite(R1))):
         out["lost"].append(i)
-    out["clumps"].append({"id": i, "p0": frames0[i][0], "R0": frames0[i][1], "p1": p1,
-                          "R1": gy.matrix(s.ori.toRotationMatrix()).tolist()})
+        p1, R1 = [float("nan")] * 3, np.full((3, 3), float("nan"))
+    out["clumps"].append({"id": i, "p0": frames0[i][0], "R0": frames0[i][1], "p1": p1, "R1": R1.tolist()})
 with open(cfg["out"], "w") as f:
-    json.dump(out, f)
+    json.dump(out, f)  # NaN is written as NaN, which Python's json reads back
