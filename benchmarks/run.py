@@ -5,7 +5,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ["segment.py", "generate.py", "bodies.py"]
+BENCHMARKS = ["segment.py", "generate.py", "bodies.py", "settle.py"]
 
 if __name__ == "__main__":
     for name in BENCHMARKS:

@@ -66,6 +66,7 @@ def run_engine(
     expect: Sequence[str] = (),
     timeout: float | None = None,
     env: dict | None = None,
+    progress: tuple | None = None,
 ) -> EngineRun:
     """Run an engine command in ``workdir``, its stdout and stderr going to ``workdir/log_name``.
 
@@ -77,6 +78,8 @@ def run_engine(
         Files (relative to ``workdir``) the run must leave; a missing one is an error.
     timeout : float, optional
         Seconds before the engine is killed (an error).
+    progress : (regex, total, description), optional
+        A progress bar fed by the last match of ``regex`` (one integer group, e.g. the step) in the log.
     """
     import time
 
@@ -92,12 +95,20 @@ def run_engine(
     t0 = time.perf_counter()
     with open(log_path, "wb") as fh:
         try:
-            proc = subprocess.run(cmd, cwd=workdir, stdout=fh, stderr=subprocess.STDOUT,
-                                  stdin=subprocess.DEVNULL, timeout=timeout, env=run_env)
+            proc = subprocess.Popen(cmd, cwd=workdir, stdout=fh, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=run_env)
         except FileNotFoundError as exc:
             raise EngineError(f"cannot start {cmd[0]!r}: {exc}") from exc
+        try:
+            _wait(proc, log_path, t0, timeout, progress)
         except subprocess.TimeoutExpired as exc:
+            proc.kill()
+            proc.wait()
             raise EngineError(f"{' '.join(cmd)} ran past {timeout} s and was stopped; log: {log_path}") from exc
+        except BaseException:
+            proc.kill()  # Ctrl-C or an error here must not leave the engine running
+            proc.wait()
+            raise
     seconds = time.perf_counter() - t0
     result = EngineRun(cmd, proc.returncode, log_path, workdir, seconds)
     if proc.returncode != 0:
@@ -108,6 +119,37 @@ def run_engine(
     if missing:
         raise EngineError(f"{' '.join(cmd)} finished but wrote no {', '.join(missing)}; log: {log_path}")
     return result
+
+
+def _wait(proc, log_path, t0, timeout, progress):
+    """Wait for ``proc``; with ``progress``, poll the log once a second to move a tqdm bar."""
+    import re
+    import time
+
+    if progress is None:
+        proc.wait(timeout=timeout)
+        return
+    from tqdm.auto import tqdm
+
+    pattern, total, desc = progress
+    rx = re.compile(pattern.encode())
+    with tqdm(total=total, desc=desc, unit="step", unit_scale=True) as bar:
+        while True:
+            try:
+                proc.wait(timeout=1.0)
+                break
+            except subprocess.TimeoutExpired:
+                if timeout is not None and time.perf_counter() - t0 > timeout:
+                    raise
+            try:
+                with open(log_path, "rb") as fh:
+                    fh.seek(max(0, log_path.stat().st_size - 4096))
+                    hits = rx.findall(fh.read())
+            except OSError:
+                hits = []
+            if hits:
+                bar.n = min(total, int(hits[-1]))
+                bar.refresh()
 
 
 def run_yade(script: str | os.PathLike, *args, workdir, threads: int = 1, executable=None, **kw) -> EngineRun:

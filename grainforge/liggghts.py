@@ -47,7 +47,7 @@ def write_ascii_stl(path, vertices, faces):
     return write_text(path, "\n".join(lines) + "\n")
 
 
-def run_settle(bodies, workdir, poses_init, config, material, *, timeout=None, executable=None):
+def run_settle(bodies, workdir, poses_init, config, material, *, timeout=None, executable=None, progress=False):
     """Write and run the LIGGGHTS settling deck in ``workdir`` (bodies and poses in metres)."""
     import trimesh
 
@@ -96,8 +96,9 @@ def run_settle(bodies, workdir, poses_init, config, material, *, timeout=None, e
         atoms_dump="atoms.txt", mass=float(material.density * bodies.volume.sum()),
         soft=("soft_particles yes" if material.young < 5e6 else "hard_particles yes" if material.young > 1e9
               else "# 5e6 <= E <= 1e9 Pa: LIGGGHTS' own stiffness check stays on"))
+    bar = (r"grainforge-check step=(\d+)", int(config["max_steps"]), "settle (liggghts)") if progress else None
     run = run_liggghts(deck, workdir=workdir, executable=executable, expect=["atoms.txt"],
-                       timeout=timeout)
+                       timeout=timeout, progress=bar)
     text = run.log_text()
     hist = [(int(a), float(b)) for a, b in re.findall(r"grainforge-check step=(\d+) kinetic=(\S+)", text)]
     done = re.search(r"grainforge-done step=(\d+) kinetic=(\S+)", text)

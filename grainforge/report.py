@@ -172,10 +172,10 @@ def plot_settled(voxels, container, spacing, path: str | os.PathLike, *, history
     h = container.height
     if container.kind == "cylinder":
         cx, r = container.origin[0], container.size[0]
-        ax[0].plot([cx - r, cx - r, cx + r, cx + r], [lo[2] + h, lo[2], lo[2], lo[2] + h], "k-", lw=1.5)
+        ax[0].plot([cx - r, cx - r, cx + r, cx + r], [lo[2] + h, lo[2], lo[2], lo[2] + h], "w-", lw=1.5)
     else:
         b = container.bounds
-        ax[0].plot([b[0, 0], b[0, 0], b[1, 0], b[1, 0]], [b[1, 2], b[0, 2], b[0, 2], b[1, 2]], "k-", lw=1.5)
+        ax[0].plot([b[0, 0], b[0, 0], b[1, 0], b[1, 0]], [b[1, 2], b[0, 2], b[0, 2], b[1, 2]], "w-", lw=1.5)
     ax[0].set_ylim(lo[2] - 0.02 * h, max(lo[2] + h, lo[2] + z_top) * 1.05)
     ax[0].set_title("vertical slice through the axis", fontsize=10)
     ax[0].set_xlabel("x")
@@ -186,7 +186,7 @@ def plot_settled(voxels, container, spacing, path: str | os.PathLike, *, history
     if container.kind == "cylinder":
         t = np.linspace(0, 2 * np.pi, 200)
         ax[1].plot(container.origin[0] + container.size[0] * np.cos(t), container.origin[1] + container.size[0] * np.sin(t),
-                   "k-", lw=1.5)
+                   "w-", lw=1.5)
     ax[1].set_title(f"horizontal slice at z = {lo[2] + (k + 0.5) * sp[0]:.3g}", fontsize=10)
     ax[1].set_aspect("equal")
     if history:

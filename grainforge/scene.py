@@ -327,13 +327,20 @@ def _run_settle(params, inputs, workdir, ctx):
     res = settle(bodies, container, workdir=workdir / "engine", engine=params["engine"], unit=params["unit"],
                  material=material, damping=params["damping"], dt_factor=params["dt_factor"], dt=params["dt"],
                  max_steps=params["max_steps"], check_every=params["check_every"], unbalanced=params["unbalanced"],
-                 kinetic=params["kinetic"], threads=params["threads"], rng=params["seed"])
+                 kinetic=params["kinetic"], threads=params["threads"], rng=params["seed"], progress=ctx.progress)
     if len(res.lost):
         raise EngineError(f"{res.engine} lost {len(res.lost)} of {len(bodies)} bodies (non-finite positions: the run "
                           f"was unstable; a smaller dt_factor or softer contacts help); log: {res.log}")
     final = moved(bodies, res.poses)
     final.meta.update({"container": repr(container)})
     final.save(workdir / "settled.npz")
+    from .io import dem
+
+    dem.write_yade_clumps(workdir / "yade_settled" / "clumps.txt", final)  # what a YADE script loads
+    dem.write_body_table(workdir / "yade_settled" / "bodies.csv", final)
+    from .io.stl import write_stl
+
+    write_stl(workdir / "yade_settled" / "container.stl", *container.walls())
     np.savez(workdir / "container.npz", kind=container.kind, vertices=container.vertices, faces=container.faces,
              size=np.asarray(container.size, float), origin=container.origin)
     labels, spacing = _labels_of(inputs, scene_params["bodies"]["source"])
@@ -479,7 +486,8 @@ STAGES: dict[str, Stage] = {
             },
             _run_settle, _load_settle, needs_from=_bodies_source,
             files={"settled": "settled.npz", "settled_pack": "settled_labels.tif", "settle_log": "settle.log",
-                   "settled_figure": "settled.png"},
+                   "settled_figure": "settled.png", "settled_clumps": "yade_settled"},
+            folders=("settled_clumps",),
         ),
         Stage(
             "check", ("settle",),
@@ -516,6 +524,7 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "settled_pack": ("settle", "settled_labels.tif"),
     "settled_figure": ("settle", "settled.png"),
     "settle_log": ("settle", "settle.log"),
+    "settled_clumps": ("settle", "yade_settled"),
     "check": ("check", "check.json"),
     "summary": ("", "summary.json"),
 }

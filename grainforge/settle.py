@@ -16,6 +16,7 @@ to where the engine left it: a point p of the grain goes to R(q) (p - centroid_i
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -133,44 +134,78 @@ def bounding_radii(bodies) -> np.ndarray:
     return out
 
 
-def cloud(bodies, container, *, gap: float = 0.05, tries: int = 48, rng=None) -> tuple[np.ndarray, float]:
-    """A loose cloud: each body's bounding sphere (``gap`` larger) dropped, largest first, at the lowest
-    of ``tries`` random spots of the container's footprint where it touches no sphere placed before
-    (a ballistic deposition without rolling), so no two bodies can touch; random orientations.
-    Returns (poses, top of the cloud)."""
+def cloud(bodies, container, *, gap: float = 0.05, tries: int = 24, rng=None) -> tuple[np.ndarray, float]:
+    """A loose cloud: the bodies, in random order and orientation, each dropped straight down at the best
+    of ``tries`` random spots of the container's footprint onto those placed before, and stopped where
+    its first member sphere would touch one (a ballistic deposition of the clumps themselves, without
+    rolling), ``gap`` times the smallest member radius apart. No two bodies touch; the cloud is a few
+    times the settled pack's height, so the engine's pour is short. Returns (poses, top of the cloud)."""
     rng = np.random.default_rng(rng)
-    rb = bounding_radii(bodies) * (1.0 + gap)
+    n = len(bodies)
+    rb = bounding_radii(bodies)
     container.check_fits(2 * rb.max(), "body (bounding sphere)", height=False)  # the cloud may rise above it
-    order = np.argsort(-rb, kind="stable")
+    clearance = gap * float(bodies.radii.min())
+    rots = random_rotations(n, rng)
     lo, hi = container.bounds
-    placed = np.zeros((len(bodies), 3))
-    placed_r = np.zeros(len(bodies))
-    count = 0
-    for i in order:
-        r = rb[i]
-        # candidate spots inside the footprint, with the sphere's margin (tested at the container's top
-        # when the container narrows downward; the deposition then fills it from above)
-        xy = rng.uniform(lo[:2] + r, hi[:2] - r, size=(tries * 4, 2))
-        probe = np.column_stack([xy, np.full(len(xy), min(max(lo[2] + r * 1.002, hi[2] - r * 1.002), hi[2]))])
-        ok = container.contains(probe, margin=r * 1.001, top=np.inf)
+    sb = bodies.sphere_body
+    starts = np.concatenate([[0], np.cumsum(np.bincount(sb, minlength=n))])
+    placed_c = np.zeros((bodies.radii.size, 3))
+    placed_r = np.zeros(bodies.radii.size)
+    m = 0
+    poses = np.zeros((n, 7))
+    top = lo[2]
+    tree, tree_m = None, 0
+    for i in rng.permutation(n):
+        sl = slice(starts[i], starts[i + 1])
+        local = (bodies.centers[sl] - bodies.centroid[i]) @ rots[i].T  # member offsets, turned
+        rad = bodies.radii[sl] + clearance / 2
+        xy = rng.uniform(lo[:2], hi[:2], size=(tries * 8, 2))
+        z_probe = min(max(lo[2] + rb[i] * 1.002, hi[2] - rb[i] * 1.002), hi[2])
+        ok = np.ones(len(xy), bool)
+        for k in range(len(local)):  # every member sphere inside the footprint
+            pts = np.column_stack([xy + local[k, :2], np.full(len(xy), z_probe)])
+            ok &= container.contains(pts, margin=float(rad[k]) * 1.001, top=np.inf)
         xy = xy[ok][:tries]
         if not len(xy):
-            raise InputError(f"no room in {container!r} for a body of bounding diameter {2 * r:.4g}")
-        z = np.full(len(xy), lo[2] + r)
-        if count:
-            p, pr = placed[:count], placed_r[:count]
-            dh2 = ((xy[:, None, :] - p[None, :, :2]) ** 2).sum(-1)
-            reach2 = (r + pr[None, :]) ** 2
-            lift = np.where(dh2 < reach2, p[None, :, 2] + np.sqrt(np.maximum(reach2 - dh2, 0.0)), -np.inf)
-            z = np.maximum(z, lift.max(axis=1))
+            raise InputError(f"no room in {container!r} for body {i} (bounding diameter {2 * rb[i]:.4g})")
+        # lowest centroid height: the floor, or resting on a placed sphere (a 2D tree of the placed
+        # spheres, rebuilt every dozen bodies; the ones placed since are checked directly)
+        z = np.full(len(xy), lo[2]) - (local[:, 2] - rad).min()
+        if m:
+            if tree is None or m - tree_m > 12 * len(local):
+                from scipy.spatial import cKDTree
+
+                tree, tree_m = cKDTree(placed_c[:m, :2]), m
+            sx = (xy[:, None, :] + local[None, :, :2]).reshape(-1, 2)  # every member at every try
+            reach = float(rad.max() + placed_r[:m].max())
+            lists = tree.query_ball_point(sx, reach)
+            rows = np.repeat(np.arange(len(sx)), [len(l) for l in lists])
+            cols = np.fromiter(itertools.chain.from_iterable(lists), np.intp, count=len(rows))
+            recent = np.arange(tree_m, m)
+            if len(recent):
+                box = np.all(np.abs(placed_c[recent, None, :2] - xy[None]) <= rb[i] + reach, axis=2).any(axis=1)
+                recent = recent[box]
+            if len(recent):
+                rows = np.concatenate([rows, np.repeat(np.arange(len(sx)), len(recent))])
+                cols = np.concatenate([cols, np.tile(recent, len(sx))])
+            if len(rows):
+                member = rows % len(local)
+                dh2 = ((sx[rows] - placed_c[cols, :2]) ** 2).sum(1)
+                reach2 = (rad[member] + placed_r[cols]) ** 2
+                hit = dh2 < reach2
+                lift = placed_c[cols[hit], 2] + np.sqrt(reach2[hit] - dh2[hit]) - local[member[hit], 2]
+                best = np.full(len(sx), -np.inf)
+                np.maximum.at(best, rows[hit], lift)
+                z = np.maximum(z, best.reshape(len(xy), len(local)).max(axis=1))
         k = int(np.argmin(z))
-        placed[count] = (xy[k, 0], xy[k, 1], z[k])
-        placed_r[count] = r
-        count += 1
-    poses = np.zeros((len(bodies), 7))
-    poses[order, :3] = placed
-    poses[:, 3:] = np.array([matrix_to_quat(m) for m in random_rotations(len(bodies), rng)])
-    return poses, float((placed[:, 2] + placed_r).max())
+        centre = np.array([xy[k, 0], xy[k, 1], z[k]])
+        placed_c[m:m + len(local)] = centre + local
+        placed_r[m:m + len(local)] = rad
+        m += len(local)
+        poses[i, :3] = centre
+        poses[i, 3:] = matrix_to_quat(rots[i])
+        top = max(top, float((centre[2] + local[:, 2] + rad).max()))
+    return poses, top
 
 
 # ----------------------------------------------------------------------------------------------
@@ -213,7 +248,7 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
            damping: float = 0.4, dt_factor: float = 0.2, dt: float | None = None, unsafe_dt: bool = False,
            max_steps: int = 200000, check_every: int = 1000, unbalanced: float = 0.01, kinetic: float = 1e-5,
            threads: int = 1, v0: float = 0.0, rng=None, timeout: float | None = None,
-           executable=None) -> SettleResult:
+           executable=None, progress: bool = False) -> SettleResult:
     """Settle ``bodies`` into ``container`` with a real DEM engine.
 
     Parameters
@@ -272,14 +307,16 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         write_yade_clumps(workdir / "clumps.txt", si)
         write_body_table(workdir / "bodies.csv", si)
         (workdir / "config.json").write_text(json.dumps(config, indent=1))
+        bar = (r"grainforge: step (\d+)", int(max_steps), "settle (yade)") if progress else None
         run = run_yade(resource("yade_scripts", "settle.py"), "config.json", workdir=workdir, threads=threads,
-                       expect=["result.json"], timeout=timeout, executable=executable)
+                       expect=["result.json"], timeout=timeout, executable=executable, progress=bar)
         res = json.loads((workdir / "result.json").read_text())
         poses = _compose_yade(res, poses_si)
     else:
         from .liggghts import run_settle
 
-        res, run = run_settle(si, workdir, poses_si, config, material, timeout=timeout, executable=executable)
+        res, run = run_settle(si, workdir, poses_si, config, material, timeout=timeout, executable=executable,
+                              progress=progress)
         poses = res["poses"]
     seconds = time.perf_counter() - t0
     lost = set(res.get("lost", [])) | set(np.flatnonzero(~np.all(np.isfinite(poses), axis=1)).tolist())

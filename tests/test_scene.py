@@ -218,3 +218,34 @@ def test_bodies_from_the_pack_need_generation(tmp_path, small_snow_npy):
     bad = npy_scene(tmp_path, small_snow_npy, ["bodies"], '[bodies]\nsource = "pile"\n')
     with pytest.raises(SceneError, match="source must be 'pack'"):
         plan(parse_scene(bad))
+
+
+@pytest.mark.engine
+def test_settle_and_check_scene_then_a_yade_user_script_loads_the_pack(tmp_path, small_snow_npy):
+    from conftest import ROOT, require_engine
+
+    require_engine("yade")
+    scene = npy_scene(tmp_path, small_snow_npy,
+                      ["settled_clumps", "settled_figure", "settled_pack", "check", "summary"],
+                      '[bodies]\nsource = "scan"\nspheres = 8\nmesh_faces = 200\n'
+                      '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nmax_steps = 60000\n'
+                      'check_every = 2500\n')
+    s = run(scene)
+    assert s["plan"] == ["input", "segment", "bodies", "settle", "check"]
+    st, ck = s["settle"], s["check"]
+    for key in ("engine", "grains", "settled", "escaped", "porosity", "seconds", "steps"):
+        assert key in st
+    for key in ("pairs_over_tolerance", "max_penetration_over_deq", "outside_container", "seconds"):
+        assert key in ck
+    assert st["engine"] == "yade" and st["settled"] and st["escaped"] == 0
+    assert 0.3 < st["porosity"] < 0.8
+    assert ck["pairs_over_tolerance"] == 0 and ck["outside_container"] == 0
+    out = tmp_path / "out"
+    assert (out / "settled.png").stat().st_size > 10_000
+    # a user's YADE script pulls the settled pack in with one call
+    import subprocess
+
+    res = subprocess.run(["yade", "-n", "-x", str(ROOT / "examples" / "yade_load_pack.py"), str(out / "yade_settled"),
+                          "200"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    assert f"loaded {st['grains']} clumps" in res.stdout

@@ -1,0 +1,136 @@
+"""Settling and the overlap check at scale: about 3000 clumped snow grains into a cylinder.
+
+A pack generated from the snow scan in a 240 x 260 x 260 cylinder (about 3000 grains), 10-sphere clumps
+and 300-face meshes, settled with YADE (2 threads) and with LIGGGHTS (serial: multisphere is serial in
+LIGGGHTS-PUBLIC) into the same cylinder, 0.1 mm voxels, E = 5 MPa. Reported: steps, seconds,
+sphere-steps per second, settled, escaped, final porosity; then grainforge's check (fcl, spheres) of the
+settled pack, and for the mesh bodies fcl's manager against ``trimesh.collision.CollisionManager`` on the
+same meshes at the same poses, timed in the same run (the ratio is the number that holds on a noisy machine).
+
+Run:  python benchmarks/settle.py [--quick] [--engines yade liggghts]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def _mesh_checks(final, repeats=3):
+    """Seconds of every-pair mesh collision: fcl's DynamicAABBTree manager vs trimesh's manager."""
+    import fcl
+    import trimesh
+
+    meshes = [final[i].mesh() for i in range(len(final))]
+
+    def with_fcl():
+        objs = []
+        for m in meshes:
+            bvh = fcl.BVHModel()
+            bvh.beginModel(len(m.vertices), len(m.faces))
+            bvh.addSubModel(np.asarray(m.vertices, float), np.asarray(m.faces, np.int32))
+            bvh.endModel()
+            objs.append(fcl.CollisionObject(bvh, fcl.Transform()))
+        man = fcl.DynamicAABBTreeCollisionManager()
+        man.registerObjects(objs)
+        man.setup()
+        hits = []
+
+        def cb(o1, o2, data):
+            req = fcl.CollisionRequest()
+            res = fcl.CollisionResult()
+            if fcl.collide(o1, o2, req, res):
+                hits.append(1)
+            return False
+
+        man.collide(None, cb)
+        return len(hits)
+
+    def with_trimesh():
+        cm = trimesh.collision.CollisionManager()
+        for i, m in enumerate(meshes):
+            cm.add_object(str(i), m)
+        _, names = cm.in_collision_internal(return_names=True)
+        return len(names)
+
+    out = {}
+    for name, fn in (("fcl manager", with_fcl), ("trimesh CollisionManager", with_trimesh)):
+        times, n = [], 0
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            n = fn()
+            times.append(time.perf_counter() - t0)
+        out[name] = (statistics.median(times), n)
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="a 120 x 130 x 130 cylinder (about 400 grains)")
+    p.add_argument("--engines", nargs="+", default=["yade", "liggghts"])
+    p.add_argument("--max-steps", type=int, default=300000)
+    args = p.parse_args(argv)
+
+    import tempfile
+
+    import grainforge.data
+    from grainforge import containers
+    from grainforge.bodies import build_bodies
+    from grainforge.check import check
+    from grainforge.generate import cylinder_mask, generate
+    from grainforge.sample import from_segmentation
+    from grainforge.segment import segment
+    from grainforge.settle import Material, moved, settle, settled_porosity, voxelize
+
+    shape = (120, 130, 130) if args.quick else (240, 260, 260)
+    sample = from_segmentation(segment(grainforge.data.snow()))
+    t0 = time.perf_counter()
+    pack = generate(sample, cylinder_mask(shape), rng=1)
+    t_gen = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=10, mesh_faces=300)
+    t_bod = time.perf_counter() - t0
+    r = shape[1] / 2
+    cyl = containers.cylinder(r, shape[0], centre=(r, r))
+    print(f"pack: {len(bodies)} grains, {bodies.radii.size} spheres (generate {t_gen:.0f} s, bodies {t_bod:.0f} s)",
+          flush=True)
+    print("\n| engine | grains | spheres | steps | seconds | sphere-steps/s | settled | escaped | porosity | "
+          "pairs > 1 % | max penetration / d_eq | walls > 1 % | check s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    final_for_meshes = None
+    for engine in args.engines:
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                res = settle(bodies, cyl, workdir=tmp, engine=engine, unit=1e-4, material=Material(young=5e6),
+                             max_steps=args.max_steps, check_every=2500, threads=2, rng=1, timeout=4 * 3600)
+            except Exception as exc:  # noqa: BLE001 - a benchmark row says what failed
+                print(f"| {engine} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
+                continue
+        ok = np.all(np.isfinite(res.poses), axis=1)
+        final = moved(bodies, np.where(ok[:, None], res.poses, np.c_[bodies.centroid, np.tile([1, 0, 0, 0], (len(bodies), 1))]))
+        chk = check(final, cyl)
+        vox = voxelize(pack.labels, pack.spacing, bodies, res.poses, cyl)
+        level = float(np.percentile(res.poses[ok, 2], 90) - 2 * final.equivalent_radius.mean())
+        por = settled_porosity(vox, cyl, pack.spacing, below=level)
+        sps = bodies.radii.size * res.steps / res.seconds
+        print(f"| {engine} | {len(bodies)} | {bodies.radii.size} | {res.steps} | {res.seconds:.0f} | {sps:.3g} | "
+              f"{res.settled} | {len(res.escaped)} | {por:.3f} | {chk.pairs_over_tolerance} | "
+              f"{chk.max_penetration_over_deq:.4f} | {chk.walls_over_tolerance} | {chk.seconds:.2f} |", flush=True)
+        if final_for_meshes is None and res.settled:
+            final_for_meshes = final
+    if final_for_meshes is not None:
+        times = _mesh_checks(final_for_meshes)
+        (tf, nf), (tt, nt) = times["fcl manager"], times["trimesh CollisionManager"]
+        print(f"\nmesh bodies, every pair, medians of 3: fcl manager {tf:.2f} s ({nf} touching pairs), "
+              f"trimesh CollisionManager {tt:.2f} s ({nt}); trimesh / fcl = {tt / tf:.1f}")
+
+
+if __name__ == "__main__":
+    main()
