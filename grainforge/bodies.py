@@ -294,10 +294,10 @@ def _tensor_to_xyz(t: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(t, float)[::-1, ::-1])
 
 
-def _trimesh(vertices, faces):
+def _trimesh(vertices, faces, process=True):
     import trimesh
 
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=True, validate=False)
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=process, validate=False)
     if mesh.volume < 0:
         mesh.invert()
     return mesh
@@ -351,11 +351,15 @@ def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0,
 
     m = _check_mask(mask)
     sp = np.asarray(check_spacing(spacing, 3))
-    verts, tri = grain_mesh(m, sp)
-    mesh = _decimate(_trimesh(_to_xyz(verts + np.asarray(offset, float)), tri), faces)
-    if not mesh.is_watertight:
-        raise InputError(f"the mesh of a grain of {int(m.sum())} voxels is not watertight")  # pragma: no cover
-    return mesh
+    # smoothing can fold a thin part onto itself, and merging coincident vertices can pinch a surface
+    # where two voxels touch along an edge: then the raw marching-cubes surface, its vertices unmerged
+    for smooth, process in ((True, True), (False, False)):
+        verts, tri = grain_mesh(m, sp, smooth=smooth)
+        mesh = _decimate(_trimesh(_to_xyz(verts + np.asarray(offset, float)), tri, process=process), faces)
+        if mesh.is_watertight and mesh.is_winding_consistent:
+            return mesh
+        log.debug("grain of %d voxels: %s mesh not watertight", int(m.sum()), "smoothed" if smooth else "raw")
+    raise InputError(f"no watertight mesh for a grain of {int(m.sum())} voxels")
 
 
 @dataclass(frozen=True, repr=False)

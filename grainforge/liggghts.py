@@ -5,7 +5,7 @@ LIGGGHTS has no command that places a body at a given pose, and a region small e
 in grainforge's cloud is one whose volume LIGGGHTS cannot estimate ("Unable to calculate region volume",
 seen at 25 um in a 5 cm domain). So LIGGGHTS pours its own cloud: each body gets its own
 ``particledistribution/discrete`` and ``insert/pack`` (one body, random orientation, no overlap) into one
-region over the container's footprint, as tall as one and a half times grainforge's cloud. It computes each template's centre of mass by Monte Carlo over the
+region over the container's footprint, four times as tall as grainforge's cloud. It computes each template's centre of mass by Monte Carlo over the
 spheres, so the body's reported centre is not the grain's centroid (and its ``clumptype`` and
 ``masstotal`` properties read back as garbage at the end of a run in 3.8.0); the final pose is therefore
 fitted (Kabsch) to the member spheres' final positions: each body's atoms carry consecutive ids in
@@ -63,11 +63,11 @@ def run_settle(bodies, workdir, poses_init, config, material, *, timeout=None, e
     write_ascii_stl(workdir / "walls_ascii.stl", walls.vertices, walls.faces)
     rb = bounding_radii(bodies)
     seeds = _primes_above(20_000_000, 2 * n)
-    # the cloud region: the container's footprint from the floor to half again above grainforge's own
+    # the cloud region: the container's footprint from the floor to four times the height of grainforge's own
     # cloud; LIGGGHTS places each body wholly inside it (all_in yes) at random, without overlap
     lo_c, hi_c = np.asarray(config["container_bounds"], float)
     m = 0.01 * float(rb.max())
-    ztop = lo_c[2] + 1.5 * (float(config["cloud_top"]) - lo_c[2])
+    ztop = lo_c[2] + 4.0 * (float(config["cloud_top"]) - lo_c[2])  # its random pour is looser than ours
     if config["container_kind"] == "cylinder":
         cx, cy, rad = config["container_axis"]
         region = f"region cloud cylinder z {cx:.17g} {cy:.17g} {rad - m:.17g} {lo_c[2] + m:.17g} {ztop:.17g} units box"

@@ -135,8 +135,9 @@ def test_example_scene_is_valid():
     from pathlib import Path
 
     scene = parse_scene(Path(__file__).parent.parent / "examples" / "snow.toml")
-    assert set(scene.outputs) == {"labels", "descriptors", "sample", "figure", "pack", "seams", "pack_figure"}
-    assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report"]
+    # the demo: the whole pipeline as it exists
+    assert {"labels", "descriptors", "pack", "clumps", "templates", "settled_pack", "check"} <= set(scene.outputs)
+    assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report", "bodies", "settle", "check"]
     only = parse_scene(Path(__file__).parent.parent / "examples" / "describe_only.toml")
     assert [st.stage for st in plan(only)] == ["input", "segment"]
 
@@ -186,8 +187,11 @@ def test_readme_scene_example_is_a_valid_scene():
     text = (Path(__file__).parent.parent / "README.md").read_text()
     block = re.search(r"## Scene files.*?```toml\n(.*?)```", text, re.S).group(1)
     scene = parse_scene(tomllib.loads(block), output=Path("/nonexistent/out"))
-    assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report"]
+    stages = [st.stage for st in plan(scene)]
+    assert set(stages) == {"input", "segment", "generate", "report", "bodies", "settle", "check"}
+    assert stages.index("settle") < stages.index("check") and stages.index("bodies") < stages.index("settle")
     assert scene.params["generate"]["container"] == "cylinder"
+    assert scene.params["settle"]["engine"] == "yade" and scene.params["bodies"]["source"] == "pack"
 
 
 def test_bodies_scene_from_the_scan_writes_engine_files_and_summary(tmp_path, small_snow_npy):
@@ -228,7 +232,7 @@ def test_settle_and_check_scene_then_a_yade_user_script_loads_the_pack(tmp_path,
     scene = npy_scene(tmp_path, small_snow_npy,
                       ["settled_clumps", "settled_figure", "settled_pack", "check", "summary"],
                       '[bodies]\nsource = "scan"\nspheres = 8\nmesh_faces = 200\n'
-                      '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nmax_steps = 60000\n'
+                      '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nunit = 1e-3\nmax_steps = 60000\n'
                       'check_every = 2500\n')
     s = run(scene)
     assert s["plan"] == ["input", "segment", "bodies", "settle", "check"]
