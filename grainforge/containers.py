@@ -133,7 +133,7 @@ class Container:
         return np.maximum(0.0, r - d)
 
     def voxel_mask(self, spacing) -> np.ndarray:
-        """Voxels (indexed z, y, x, voxel i at i * spacing from the lower corner) whose centres are inside."""
+        """Voxels (indexed z, y, x; voxel i centred at the lower corner + (i + 0.5) * spacing) whose centres are inside."""
         sp = np.broadcast_to(np.asarray(spacing, float), (3,))[::-1]  # (x, y, z) spacing
         lo, hi = self.bounds
         n = np.floor((hi - lo) / sp + 1e-9).astype(int)

@@ -151,9 +151,18 @@ def _grid(params, ctx: Context, ndim: int):
     from .generate import cylinder_mask
 
     if params["mask"] is not None:
+        path = _scene_path(params["mask"], ctx)
+        if path.suffix.lower() in (".stl", ".obj", ".ply"):
+            # a container mesh, in the scan's length unit: voxelised at the scan's spacing
+            from . import containers
+
+            if ndim != 3:
+                raise SceneError(f"[generate] mask {path.name}: a mesh container needs a 3D scan")
+            sp = ctx.params.get("input", {}).get("spacing", 1.0)
+            return containers.from_mesh(path).voxel_mask(sp)
         from .io.images import read_image
 
-        img = read_image(_scene_path(params["mask"], ctx), ndim=ndim)
+        img = read_image(path, ndim=ndim)
         return img.data > 0
     shape = params["shape"]
     if shape is None or len(shape) != ndim or not all(isinstance(v, int) and v > 0 for v in shape):
@@ -424,7 +433,7 @@ STAGES: dict[str, Stage] = {
                 "shape": Param(None, (list,), "grid size in voxels (z, y, x)"),
                 "container": Param("box", (str,), "'box' or 'cylinder' (along z, inscribed unless radius)"),
                 "radius": Param(None, NUM, "cylinder radius in voxels"),
-                "mask": Param(None, (str,), "container as a voxel mask file (.npy, .tif), instead of shape"),
+                "mask": Param(None, (str,), "container as a voxel mask (.npy, .tif) or a watertight mesh (.stl), instead of shape"),
                 "template": Param(32, (int, list), "patch size, voxels"),
                 "overlap": Param(8, (int, list), "overlap between patches, voxels"),
                 "k": Param(4, (int,), "pick among the k best candidates"),

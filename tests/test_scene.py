@@ -253,3 +253,20 @@ def test_settle_and_check_scene_then_a_yade_user_script_loads_the_pack(tmp_path,
                           "200"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     assert f"loaded {st['grains']} clumps" in res.stdout
+
+
+def test_generate_in_an_stl_container(tmp_path, small_snow_npy):
+    import numpy as np
+    import tifffile
+    import trimesh
+
+    cup = trimesh.creation.cylinder(radius=20.0, height=30.0, sections=64)
+    cup.apply_translation((20.0, 20.0, 15.0))
+    cup.export(tmp_path / "cup.stl")
+    scene = npy_scene(tmp_path, small_snow_npy, ["pack"], '[generate]\nmask = "cup.stl"\ntemplate = 16\noverlap = 4\n')
+    run(scene)
+    lab = tifffile.imread(tmp_path / "out" / "pack_labels.tif")
+    assert lab.shape == (30, 40, 40)
+    # nothing outside the cylinder: the corners of every slice are void
+    assert not lab[:, 0, 0].any() and not lab[:, -1, -1].any()
+    assert 0.3 < np.mean(lab[:, 20, :] > 0) < 0.9
