@@ -33,6 +33,7 @@ system:
 	command -v yade >/dev/null 2>&1 || missing="$$missing yade"; \
 	command -v liggghts >/dev/null 2>&1 || missing="$$missing liggghts"; \
 	$(PYTHON) -c 'import venv, ensurepip' >/dev/null 2>&1 || missing="$$missing python3-venv"; \
+	/usr/bin/python3 -c 'import numpy, scipy.optimize' >/dev/null 2>&1 || missing="$$missing python3-numpy python3-scipy"; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" != 0 ]; then \
 	    echo "grainforge needs the Debian packages:$$missing. Run make as root, or first: sudo apt-get install$$missing" >&2; \
@@ -41,7 +42,7 @@ system:
 	  echo "installing Debian packages:$$missing"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
 	else \
-	  echo "Debian packages present: $(DEBIAN_PACKAGES)"; \
+	  echo "Debian packages present: $(DEBIAN_PACKAGES) (and YADE's python3 has numpy and scipy)"; \
 	fi
 
 $(STAMP): pyproject.toml
