@@ -2,7 +2,7 @@
 
 A pack generated from the snow scan in a 240 x 260 x 260 cylinder (about 3000 grains), 10-sphere clumps
 and 300-face meshes, settled with YADE (2 threads) and with LIGGGHTS (serial: multisphere is serial in
-LIGGGHTS-PUBLIC) into the same cylinder, 0.1 mm voxels, E = 5 MPa. Reported: steps, seconds,
+LIGGGHTS-PUBLIC) into the same cylinder, 1 mm voxels (as the demo), E = 5 MPa. Reported: steps, seconds,
 sphere-steps per second, settled, escaped, final porosity; then grainforge's check (fcl, spheres) of the
 settled pack, and for the mesh bodies fcl's manager against ``trimesh.collision.CollisionManager`` on the
 same meshes at the same poses, timed in the same run (the ratio is the number that holds on a noisy machine).
@@ -108,7 +108,7 @@ def main(argv=None):
     for engine in args.engines:
         with tempfile.TemporaryDirectory() as tmp:
             try:
-                res = settle(bodies, cyl, workdir=tmp, engine=engine, unit=1e-4, material=Material(young=5e6),
+                res = settle(bodies, cyl, workdir=tmp, engine=engine, unit=1e-3, material=Material(young=5e6),
                              max_steps=args.max_steps, check_every=2500, threads=2, rng=1, timeout=4 * 3600)
             except Exception as exc:  # noqa: BLE001 - a benchmark row says what failed
                 print(f"| {engine} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
@@ -124,12 +124,13 @@ def main(argv=None):
               f"{res.settled} | {len(res.escaped)} | {por:.3f} | {chk.pairs_over_tolerance} | "
               f"{chk.max_penetration_over_deq:.4f} | {chk.walls_over_tolerance} | {chk.seconds:.2f} |", flush=True)
         if final_for_meshes is None and res.settled:
+            # right after the first settled pack, so a run stopped later still has it
             final_for_meshes = final
-    if final_for_meshes is not None:
-        times = _mesh_checks(final_for_meshes)
-        (tf, nf), (tt, nt) = times["fcl manager"], times["trimesh CollisionManager"]
-        print(f"\nmesh bodies, every pair, medians of 3: fcl manager {tf:.2f} s ({nf} touching pairs), "
-              f"trimesh CollisionManager {tt:.2f} s ({nt}); trimesh / fcl = {tt / tf:.1f}")
+            times = _mesh_checks(final)
+            (tf, nf), (tt, nt) = times["fcl manager"], times["trimesh CollisionManager"]
+            print(f"\n{engine}'s settled pack, mesh bodies, every pair, medians of 3: fcl manager {tf:.2f} s "
+                  f"({nf} touching pairs), trimesh CollisionManager {tt:.2f} s ({nt}); trimesh / fcl = {tt / tf:.1f}\n",
+                  flush=True)
 
 
 if __name__ == "__main__":
