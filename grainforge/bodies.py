@@ -506,7 +506,7 @@ def body_from_mesh(source, *, spheres: int = 20, precision: float | None = None,
     err["mesh_volume_error"] = float(abs(c.mass.volume - mesh.volume) / mesh.volume)  # of the voxelisation
     return Body(label=int(label), centers=c.centers + origin, radii=np.asarray(c.radii, float),
                 volume=float(mesh.volume), centroid=np.asarray(mesh.center_mass, float),
-                inertia=np.asarray(mesh.moment_inertia, float) / 1.0, vertices=np.asarray(mesh.vertices, float),
+                inertia=np.asarray(mesh.moment_inertia, float), vertices=np.asarray(mesh.vertices, float),
                 faces=np.asarray(mesh.faces), errors=err)
 
 

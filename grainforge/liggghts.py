@@ -32,35 +32,16 @@ def _kabsch(a, b):
     return r, cb - r @ ca
 
 
-def write_ascii_stl(path, vertices, faces):
-    from .io.atomic import write_text
-
-    tri = np.asarray(vertices, float)[np.asarray(faces)]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-300
-    lines = ["solid walls"]
-    for nn, t in zip(n, tri):
-        lines.append(f"facet normal {nn[0]:.9g} {nn[1]:.9g} {nn[2]:.9g}\n outer loop")
-        lines += [f"  vertex {v[0]:.12g} {v[1]:.12g} {v[2]:.12g}" for v in t]
-        lines.append(" endloop\nendfacet")
-    lines.append("endsolid walls")
-    return write_text(path, "\n".join(lines) + "\n")
-
-
 def run_settle(bodies, workdir, poses_init, config, material, *, timeout=None, executable=None, progress=False):
     """Write and run the LIGGGHTS settling deck in ``workdir`` (bodies and poses in metres)."""
-    import trimesh
-
     from .engines import fill_template, run_liggghts
     from .io.atomic import write_text
     from .io.dem import _primes_above, write_liggghts_templates
-    from .settle import bounding_radii, quat_to_matrix
+    from .settle import bounding_radii
 
     workdir = Path(workdir)
     n = len(bodies)
     write_liggghts_templates(workdir / "templates", bodies, density=material.density, deck_folder="templates")
-    walls = trimesh.load(workdir / config["walls"])  # binary, written for YADE: LIGGGHTS reads ASCII
-    write_ascii_stl(workdir / "walls_ascii.stl", walls.vertices, walls.faces)
     rb = bounding_radii(bodies)
     seeds = _primes_above(20_000_000, 2 * n)
     # the cloud region: the container's footprint from the floor to four times the height of grainforge's own
@@ -81,7 +62,7 @@ def run_settle(bodies, workdir, poses_init, config, material, *, timeout=None, e
                      f"overlapcheck yes all_in yes orientation random vel constant 0 0 {-config.get('v0', 0.0):.17g} "
                      f"region cloud particles_in_region {i + 1} ntry_mc 10000")  # a target count in the region
     write_text(workdir / "inserts.in", "\n".join(lines) + "\n")
-    v = walls.vertices
+    v = np.asarray(config["walls_bounds"], float)  # the walls' box, written by settle() with the STL
     pad = 2 * float(rb.max())
     lo = np.minimum(v.min(0), poses_init[:, :3].min(0) - rb.max()) - pad
     hi = np.maximum(v.max(0), poses_init[:, :3].max(0) + rb.max()) + pad

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import EngineError, InputError
+from .errors import InputError
 
 log = logging.getLogger(__name__)
 
@@ -287,7 +287,9 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     # everything in metres from here
     si = _scaled(bodies, unit)
     wall_v, wall_f = container.walls(top=top + 0.5 * float(bounding_radii(bodies).max()))
-    write_stl(workdir / "walls.stl", wall_v * unit, wall_f)
+    write_stl(workdir / "walls.stl", wall_v * unit, wall_f)  # YADE
+    if engine == "liggghts":
+        write_stl(workdir / "walls_ascii.stl", wall_v * unit, wall_f, name="walls", ascii=True)
     poses_si = poses0.copy()
     poses_si[:, :3] *= unit
     _write_poses(workdir / "poses_init.csv", poses_si)
@@ -296,7 +298,7 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
               "max_steps": int(max_steps), "check_every": int(check_every), "unbalanced": unbalanced,
               "kinetic": kinetic, "mean_diameter": mean_d, "floor": float(container.bounds[0, 2] * unit),
               "poses_init": "poses_init.csv", "walls": "walls.stl", "out": "result.json", "v0": float(v0),
-              "cloud_top": top * unit, "container_bounds": (container.bounds * unit).tolist(),
+              "cloud_top": top * unit, "walls_bounds": [(wall_v.min(0) * unit).tolist(), (wall_v.max(0) * unit).tolist()], "container_bounds": (container.bounds * unit).tolist(),
               "container_kind": container.kind,
               "container_axis": [float(container.origin[0] * unit), float(container.origin[1] * unit),
                                  float(container.size[0] * unit)] if container.kind == "cylinder" else None}

@@ -1,4 +1,5 @@
-"""Binary STL writing from bare (vertices, faces), atomically (no trimesh import needed)."""
+"""STL writing from bare (vertices, faces), atomically (no trimesh import needed): binary for YADE
+and the meshes, ASCII for LIGGGHTS, whose mesh/surface reader takes ASCII only."""
 
 from __future__ import annotations
 
@@ -7,12 +8,23 @@ import numpy as np
 from .atomic import atomic_path
 
 
-def write_stl(path, vertices, faces, *, name: str = "grainforge") -> None:
+def write_stl(path, vertices, faces, *, name: str = "grainforge", ascii: bool = False) -> None:
     v = np.asarray(vertices, float)
     f = np.asarray(faces, int)
     tri = v[f]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-300
+    if ascii:
+        from .atomic import write_text
+
+        lines = [f"solid {name}"]
+        for nn, t in zip(n, tri):
+            lines.append(f"facet normal {nn[0]:.9g} {nn[1]:.9g} {nn[2]:.9g}\n outer loop")
+            lines += [f"  vertex {x[0]:.17g} {x[1]:.17g} {x[2]:.17g}" for x in t]
+            lines.append(" endloop\nendfacet")
+        lines.append(f"endsolid {name}")
+        write_text(path, "\n".join(lines) + "\n")
+        return
     rec = np.zeros(len(f), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
     rec["n"], rec["v"] = n, tri
     header = name.encode()[:80].ljust(80, b" ")
