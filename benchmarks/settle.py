@@ -2,7 +2,8 @@
 
 A pack generated from the snow scan in a 240 x 260 x 260 cylinder (about 3000 grains), 10-sphere clumps
 and 300-face meshes, settled with YADE (2 threads) and with LIGGGHTS (serial: multisphere is serial in
-LIGGGHTS-PUBLIC) into the same cylinder, 1 mm voxels (as the demo), E = 5 MPa. Reported: steps, seconds,
+LIGGGHTS-PUBLIC) into the same cylinder, 1 mm voxels (as the demo), E chosen by `contact_young` (the scene's
+``young = "auto"``: the softest that keeps overlaps under 0.5 % of d_eq under the pack's weight) or ``--young``. Reported: steps, seconds,
 sphere-steps per second, settled, escaped, final porosity; then grainforge's check (fcl, spheres) of the
 settled pack, and for the mesh bodies fcl's manager against ``trimesh.collision.CollisionManager`` on the
 same meshes at the same poses, timed in the same run (the ratio is the number that holds on a noisy machine).
@@ -75,6 +76,7 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="a 120 x 130 x 130 cylinder (about 400 grains)")
     p.add_argument("--engines", nargs="+", default=["yade", "liggghts"])
     p.add_argument("--max-steps", type=int, default=300000)
+    p.add_argument("--young", type=float, default=None, help="Pa (default: contact_young, as young = 'auto')")
     args = p.parse_args(argv)
 
     import tempfile
@@ -86,7 +88,7 @@ def main(argv=None):
     from grainforge.generate import cylinder_mask, generate
     from grainforge.sample import from_segmentation
     from grainforge.segment import segment
-    from grainforge.settle import Material, moved, settle, settled_porosity, voxelize
+    from grainforge.settle import Material, contact_young, moved, settle, settled_porosity, voxelize
 
     shape = (120, 130, 130) if args.quick else (240, 260, 260)
     sample = from_segmentation(segment(grainforge.data.snow()))
@@ -98,8 +100,9 @@ def main(argv=None):
     t_bod = time.perf_counter() - t0
     r = shape[1] / 2
     cyl = containers.cylinder(r, shape[0], centre=(r, r))
-    print(f"pack: {len(bodies)} grains, {bodies.radii.size} spheres (generate {t_gen:.0f} s, bodies {t_bod:.0f} s)",
-          flush=True)
+    young = args.young or contact_young(bodies, cyl, density=2650.0, unit=1e-3)
+    print(f"pack: {len(bodies)} grains, {bodies.radii.size} spheres (generate {t_gen:.0f} s, bodies {t_bod:.0f} s); "
+          f"E = {young:.3g} Pa", flush=True)
     print("\n| engine | grains | spheres | steps | seconds | sphere-steps/s | settled | escaped | porosity | "
           "pairs > 1 % | max penetration / d_eq | walls > 1 % | check s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -107,7 +110,7 @@ def main(argv=None):
     for engine in args.engines:
         with tempfile.TemporaryDirectory() as tmp:
             try:
-                res = settle(bodies, cyl, workdir=tmp, engine=engine, unit=1e-3, material=Material(young=5e6),
+                res = settle(bodies, cyl, workdir=tmp, engine=engine, unit=1e-3, material=Material(young=young),
                              max_steps=args.max_steps, check_every=2500, threads=2, rng=1, timeout=4 * 3600)
             except Exception as exc:  # noqa: BLE001 - a benchmark row says what failed
                 print(f"| {engine} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")

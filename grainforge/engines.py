@@ -257,7 +257,7 @@ def _tensor_error(a, b) -> float:
     return float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / np.linalg.norm(b))
 
 
-def yade_body_check(bodies, workdir, *, density: float = 2650.0, steps: int = 10, balance: bool = True,
+def yade_body_check(bodies, workdir, *, density: float = 2650.0, steps: int = 10, frame: str = "exact",
                     executable=None) -> list[dict]:
     """Write ``bodies`` for YADE, load them with ``yade_scripts/grainforge_yade.py`` and step without
     gravity; per body: YADE's mass, centre and global inertia against grainforge's (relative errors)."""
@@ -270,7 +270,7 @@ def yade_body_check(bodies, workdir, *, density: float = 2650.0, steps: int = 10
     workdir = Path(workdir)
     write_yade_clumps(workdir / "clumps.txt", bodies)
     write_body_table(workdir / "bodies.csv", bodies)
-    args = [workdir, "check.json", density, steps] + ([] if balance else ["plain"])
+    args = [workdir, "check.json", density, steps, frame]  # the loader's frame option
     run_yade(resource("yade_scripts", "check_bodies.py"), *args, workdir=workdir, executable=executable,
              expect=["check.json"], timeout=600)
     res = json.loads((workdir / "check.json").read_text())
@@ -315,9 +315,10 @@ def liggghts_body_check(bodies, workdir, *, density: float = 2650.0, steps: int 
     return out
 
 
-def yade_frame_errors(bodies) -> dict:
-    """What YADE will integrate for each body, predicted without running it: the member-density
-    balance and YADE's sphere-sum frame of ``yade_scripts/grainforge_yade.py`` replayed in numpy.
+def yade_frame_errors(bodies, frame: str = "exact") -> dict:
+    """What YADE will integrate for each body, predicted without running it: the loader's frame option
+    (``'exact'``: ghost members; ``'balance'``: member densities; ``'spheres'``: none) and YADE's sphere-sum
+    frame of ``yade_scripts/grainforge_yade.py`` replayed in numpy.
 
     Returns arrays ``inertia_error`` (relative, Frobenius) and ``centre_offset_over_deq``.
     """
@@ -332,8 +333,15 @@ def yade_frame_errors(bodies) -> dict:
     for i in range(len(bodies)):
         s = bodies.sphere_body == i
         c0, t0, v = bodies.centroid[i], bodies.inertia[i], bodies.volume[i]
-        rho = gy.member_densities(bodies.centers[s], bodies.radii[s], c0, t0, 1.0)
-        c, t = gy.sphere_sum_tensor(bodies.centers[s], bodies.radii[s], rho)
+        centers, radii = bodies.centers[s], bodies.radii[s]
+        rho = (gy.member_densities(centers, radii, c0, t0, 1.0) if frame == "balance"
+               else np.ones(len(radii)))
+        if frame == "exact":
+            gpos, g_r, g_rho = gy.ghost_members(centers, radii, rho, c0, t0)
+            centers = np.vstack([centers, gpos])
+            radii = np.concatenate([radii, np.full(len(gpos), g_r)])
+            rho = np.concatenate([rho, np.full(len(gpos), g_rho)])
+        c, t = gy.sphere_sum_tensor(centers, radii, rho)
         _, axes = np.linalg.eigh(t)
         d = c - c0
         about = t0 + v * (d @ d * np.eye(3) - np.outer(d, d))

@@ -322,17 +322,29 @@ def _container(params, scene_params, ctx: Context):
     raise SceneError(f"[settle] container must be 'auto', 'cylinder', 'box' or 'mesh', got {kind!r}")
 
 
+def _material(params, bodies, container, scene_params):
+    """The [settle] material; ``young = 'auto'`` is `grainforge.settle.contact_young` for these bodies."""
+    from .settle import Material, contact_young
+
+    young = params["young"]
+    if young == "auto":
+        tol = scene_params.get("check", {}).get("tolerance", 0.01)
+        young = contact_young(bodies, container, density=params["density"], unit=params["unit"], tolerance=tol)
+    elif isinstance(young, str):
+        raise SceneError(f"[settle] young must be a number (Pa) or 'auto', got {young!r}")
+    return Material(young=young, poisson=params["poisson"], density=params["density"], friction=params["friction"])
+
+
 def _run_settle(params, inputs, workdir, ctx):
     import numpy as np
 
-    from .settle import Material, moved, settle, settled_porosity, voxelize
+    from .settle import moved, settle, settled_porosity, voxelize
     from .io.images import write_tiff
 
     bodies = inputs["bodies"]
     scene_params = ctx.params
     container = _container(params, scene_params, ctx)
-    material = Material(young=params["young"], poisson=params["poisson"], density=params["density"],
-                        friction=params["friction"])
+    material = _material(params, bodies, container, scene_params)
     res = settle(bodies, container, workdir=workdir / "engine", engine=params["engine"], unit=params["unit"],
                  material=material, damping=params["damping"], dt_factor=params["dt_factor"], dt=params["dt"],
                  max_steps=params["max_steps"], check_every=params["check_every"], unbalanced=params["unbalanced"],
@@ -366,7 +378,7 @@ def _run_settle(params, inputs, workdir, ctx):
                  title=f"{len(bodies)} grains settled with {res.engine} ({res.steps} steps, "
                        f"{'settled' if res.settled else 'NOT settled'})")
     summary = res.summary()
-    summary.update({"grains": len(bodies), "porosity": porosity, "porosity_below": level,
+    summary.update({"grains": len(bodies), "porosity": porosity, "young": float(material.young), "porosity_below": level,
                     "container": repr(container), "pack_height": float(np.max(tops) - container.bounds[0, 2])})
     return {"settle": summary}, (final, container)
 
@@ -393,6 +405,37 @@ def _run_check(params, inputs, workdir, ctx):
 
     write_json(workdir / "check.json", rows)
     return {"check": res.summary()}, res
+
+
+EXPORT_OUTPUTS = {"yade_deck": "yade", "liggghts_deck": "liggghts", "vtk": "vtk"}
+
+
+def _export_source(params):
+    src = params["export"]["source"]
+    if src not in ("settled", "bodies"):
+        raise SceneError(f"[export] source must be 'settled' (the settled pack) or 'bodies' (the bodies where "
+                         f"they were built), got {src!r}")
+    return ("settle",) if src == "settled" else _bodies_source(params)
+
+
+def _run_export(params, inputs, workdir, ctx):
+    from .export import export
+
+    sp = ctx.params["settle"]
+    if params["source"] == "settled":
+        bodies, container = inputs["settle"]
+    else:
+        bodies = inputs["bodies"]
+        container = _container(sp, ctx.params, ctx)
+    material = _material(sp, bodies, container, ctx.params)
+    study = {"study": params["study"], "steps": params["steps"], "gravity": params["gravity"],
+             "dt_factor": sp["dt_factor"], "dt": sp["dt"], "strain": params["strain"],
+             "strain_rate": params["strain_rate"]}
+    written = export(bodies, container, workdir, formats=tuple(params["formats"]), material=material,
+                     unit=sp["unit"], **study)
+    files = sum(1 for d in written.values() for f in Path(d).rglob("*") if f.is_file())
+    return {"export": {"formats": sorted(written), "files": files, "bodies": len(bodies),
+                       "young": float(material.young)}}, written
 
 
 STAGES: dict[str, Stage] = {
@@ -479,7 +522,9 @@ STAGES: dict[str, Stage] = {
                 "size": Param(None, (list,), "box [lx, ly, lz]"),
                 "mesh": Param(None, (str,), "container STL (watertight; its top is opened)"),
                 "unit": Param(1e-4, NUM, "metres per length unit of the pack (the engine runs in SI)"),
-                "young": Param(5e6, NUM, "Young's modulus, Pa (soft contacts settle in fewer steps; 5e6 is LIGGGHTS' SI floor)"),
+                "young": Param("auto", (str, int, float),
+                               "Young's modulus, Pa, or 'auto': the softest that keeps overlaps under half the "
+                               "check's tolerance under the pack's weight (softer settles in fewer steps)"),
                 "poisson": Param(0.3, NUM, "Poisson's ratio"),
                 "density": Param(2650.0, NUM, "kg/m^3"),
                 "friction": Param(0.5, NUM, "friction coefficient"),
@@ -502,6 +547,22 @@ STAGES: dict[str, Stage] = {
             "check", ("settle",),
             {"tolerance": Param(0.01, NUM, "allowed penetration over the smaller equivalent diameter")},
             _run_check, None, files={"check": "check.json"},
+        ),
+        Stage(
+            "export", ("bodies",),
+            {
+                "formats": Param("auto", (str, list), "'auto' (the deck outputs the scene asks for) or a list of "
+                                 "'yade', 'liggghts', 'vtk'"),
+                "source": Param("settled", (str,), "'settled' (the settled pack) or 'bodies' (where they were built)"),
+                "study": Param("settle", (str,), "the YADE deck's study: 'settle' or 'compression'"),
+                "steps": Param(100000, (int,), "step limit of the decks' runs"),
+                "gravity": Param(9.81, NUM, "m/s^2 (0 for none)"),
+                "strain": Param(0.02, NUM, "compression: axial strain to reach"),
+                "strain_rate": Param(0.5, NUM, "compression: plate speed over the pack height, 1/s"),
+            },
+            _run_export, None, needs_from=_export_source,
+            files={"yade_deck": "yade_deck", "liggghts_deck": "liggghts_deck", "vtk": "vtk"},
+            folders=("yade_deck", "liggghts_deck", "vtk"),
         ),
         Stage(
             "report", ("input", "segment"),
@@ -535,11 +596,14 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "settle_log": ("settle", "settle.log"),
     "settled_clumps": ("settle", "yade_settled"),
     "check": ("check", "check.json"),
+    "yade_deck": ("export", "yade_deck"),
+    "liggghts_deck": ("export", "liggghts_deck"),
+    "vtk": ("export", "vtk"),
     "summary": ("", "summary.json"),
 }
 
 #: stages named by the design that later versions add; a scene naming them gets a clear error
-PLANNED = ("mismatch", "refine", "export")
+PLANNED = ("mismatch", "refine")
 
 TOP_KEYS = {"output", "outputs", *STAGES}
 
@@ -610,6 +674,21 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
                 raise SceneError(f"{where}unknown key {key!r} in [{name}]; allowed: {', '.join(stage.params)}")
             _check_type(name, key, value, stage.params[key])
         params[name] = {k: table.get(k, p.default) for k, p in stage.params.items()}
+    fmts = params["export"]["formats"]
+    asked = [EXPORT_OUTPUTS[o] for o in outputs if o in EXPORT_OUTPUTS]
+    if fmts == "auto":
+        params["export"]["formats"] = asked or ["yade", "liggghts", "vtk"]
+    else:
+        from .export import FORMATS
+
+        if isinstance(fmts, str) or not fmts or any(f not in FORMATS for f in fmts):
+            raise SceneError(f"{where}[export] formats must be 'auto' or a list of {', '.join(FORMATS)}, got {fmts!r}")
+        missing = [f"{o} (format {EXPORT_OUTPUTS[o]!r})" for o in outputs
+                   if o in EXPORT_OUTPUTS and EXPORT_OUTPUTS[o] not in fmts]
+        if missing:
+            raise SceneError(f"{where}outputs ask for {', '.join(missing)} that [export] formats = {fmts!r} leaves out")
+    if params["export"]["study"] not in ("settle", "compression"):
+        raise SceneError(f"{where}[export] study must be 'settle' or 'compression', got {params['export']['study']!r}")
     if params["input"]["path"] is None:
         raise SceneError(f"{where}[input] path is required (a file, a folder, or 'grainforge:snow')")
     out = output if output is not None else raw.get("output")

@@ -80,6 +80,26 @@ def safe_timestep(r_min: float, material: Material, *, dt_factor: float = 0.2, d
     return float(dt), None
 
 
+#: measured: the deepest body-pair overlap over d_eq at rest is about OVERLAP_COEFF * rho g H / E
+#: (linear contacts of grainforge clumps; 0.0088 at E = 5 MPa, H = 0.14 m and 0.0224 at H = 0.24 m,
+#: 700 and 3000 snow grains, density 2650)
+OVERLAP_COEFF = 18.0
+
+
+def contact_young(bodies, container, *, density: float, unit: float = 1.0, tolerance: float = 0.01,
+                  safety: float = 2.0, floor: float = 1e6) -> float:
+    """The softest Young's modulus (Pa) that keeps the deepest overlap of the settled pack below
+    ``tolerance / safety`` of d_eq: softer contacts allow a longer timestep (dt ~ 1 / sqrt(E)), but the
+    weight of the pack above presses them in (overlap ~ rho g H / E). H is the expected height of the
+    settled pack (the grains' volume at a solid fraction of 0.55 over the container's mean cross-section,
+    at most the container's height)."""
+    v_grains = float(bodies.volume.sum()) * unit**3
+    h_box = float(container.height) * unit
+    area = float(container.volume) * unit**3 / h_box
+    h = min(h_box, v_grains / (0.55 * area))
+    return max(floor, safety * OVERLAP_COEFF * density * GRAVITY * h / tolerance)
+
+
 # ----------------------------------------------------------------------------------------------
 # rotations and moving bodies
 # ----------------------------------------------------------------------------------------------

@@ -29,36 +29,49 @@ def snow_bodies(snow_segmentation):
 
 def test_yade_integrates_the_exact_mass_and_inertia(snow_bodies, tmp_path):
     require_engine("yade")
-    res = yade_body_check(snow_bodies, tmp_path / "balanced", density=2650.0)
+    res = yade_body_check(snow_bodies, tmp_path / "exact", density=2650.0)
     predicted = yade_frame_errors(snow_bodies)
     assert len(res) == len(snow_bodies)
     for i, (r, n) in enumerate(zip(res, np.bincount(snow_bodies.sphere_body))):
-        assert r["members"] == n
+        assert r["members"] == n  # the grain's spheres; the six ghosts are not counted
         assert r["mass_error"] < 1e-9
-        # grainforge predicts what YADE integrates (reported per body by the bodies stage)
+        # the ghost members put YADE's frame on the grain's: its own inertia and centre, every grain
+        assert r["inertia_error"] < 1e-6 and r["centre_offset_over_deq"] < 1e-9
+        assert predicted["inertia_error"][i] < 1e-9
+
+
+def test_yade_balanced_members_are_predicted_and_exact_for_a_large_grain(snow_bodies, tmp_path):
+    require_engine("yade")
+    res = yade_body_check(snow_bodies, tmp_path / "balanced", density=2650.0, frame="balance")
+    predicted = yade_frame_errors(snow_bodies, frame="balance")
+    for i, r in enumerate(res):
+        assert r["mass_error"] < 1e-9
+        # grainforge predicts what YADE integrates
         assert r["inertia_error"] == pytest.approx(predicted["inertia_error"][i], abs=2e-3)
         assert r["centre_offset_over_deq"] == pytest.approx(predicted["centre_offset_over_deq"][i], abs=2e-3)
     # the largest grain, a clump whose members span it: the grain's own inertia and centre
     assert res[-1]["inertia_error"] < 0.01 and res[-1]["centre_offset_over_deq"] < 0.01
 
 
-def test_yade_frame_is_the_grains_for_most_snow_grains(snow_segmentation):
-    """The prediction over every snow grain: a clump whose member spheres cannot be weighted to put
-    their centre on the grain's (members clustered in its thick part) keeps an error; measured 19 of 312."""
+@pytest.mark.parametrize("spheres", [8, 20])
+def test_yade_frame_is_the_grains_for_every_snow_grain(snow_segmentation, spheres):
+    """The prediction over every snow grain: with ghost members every clump's frame is the grain's; the
+    density balance alone leaves an error where members cluster in a grain's thick part."""
     from grainforge.bodies import build_bodies
 
-    bodies = build_bodies(snow_segmentation.labels, spacing=1.0, mesh_faces=None)
-    pred = yade_frame_errors(bodies)
-    assert np.median(pred["inertia_error"]) < 1e-3
-    assert np.mean(pred["inertia_error"] < 0.01) > 0.9
-    assert np.mean(pred["centre_offset_over_deq"] < 0.01) > 0.9
+    bodies = build_bodies(snow_segmentation.labels, spacing=1.0, spheres=spheres, mesh_faces=None)
+    exact = yade_frame_errors(bodies)
+    assert exact["inertia_error"].max() < 1e-8 and exact["centre_offset_over_deq"].max() < 1e-9
+    bal = yade_frame_errors(bodies, frame="balance")
+    assert np.median(bal["inertia_error"]) < 0.01
+    assert bal["inertia_error"].max() > 0.01  # why the ghosts are the default
 
 
 def test_yade_without_balanced_members_puts_the_clump_frame_off_the_grain(snow_bodies, tmp_path):
-    """Why add_bodies balances member densities: YADE's own frame (the spheres') misplaces the centre
-    and leaves an inertia error of several percent on real grains."""
+    """Why add_bodies corrects the frame: YADE's own (the spheres') misplaces the centre and leaves an
+    inertia error of several percent on real grains."""
     require_engine("yade")
-    plain = yade_body_check(snow_bodies, tmp_path / "plain", balance=False)
+    plain = yade_body_check(snow_bodies, tmp_path / "plain", frame="spheres")
     assert max(r["inertia_error"] for r in plain) > 0.01
     assert max(r["centre_offset_over_deq"] for r in plain) > 0.01
     assert all(r["mass_error"] < 1e-9 for r in plain)  # the mass itself is set either way

@@ -1,7 +1,7 @@
 """Load grainforge bodies with grainforge_yade, step without gravity, report what YADE integrates.
 
-Usage: yade -n -x check_bodies.py FOLDER OUT.json DENSITY STEPS [plain]
-(plain: members at the material's density, YADE's own clump frame)
+Usage: yade -n -x check_bodies.py FOLDER OUT.json DENSITY STEPS [exact|balance|spheres]
+(the loader's frame option; spheres: members at the material's density, YADE's own clump frame)
 Writes per clump: mass, position, the global inertia tensor, and the off-diagonal fraction dropped.
 """
 import json
@@ -17,7 +17,7 @@ from yade.wrapper import (ForceResetter, FrictMat, InsertionSortCollider, Bo1_Sp
 
 folder, out, density, steps = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
 mat = O.materials.append(FrictMat(density=density, young=5e7, poisson=0.3, frictionAngle=0.5))
-added = gy.add_bodies(folder, material=mat, balance=len(sys.argv) < 6 or sys.argv[5] != 'plain')
+added = gy.add_bodies(folder, material=mat, frame=sys.argv[5] if len(sys.argv) > 5 else 'exact')
 O.engines = [
     ForceResetter(),
     InsertionSortCollider([Bo1_Sphere_Aabb()]),

@@ -68,6 +68,27 @@ def matrix(m3):
     return np.array([[m3[i, j] for j in range(3)] for i in range(3)])
 
 
+def quaternion_of(rot):
+    """(w, x, y, z) of a 3x3 rotation matrix, w >= 0 (Shepperd's method: stable for every angle)."""
+    r = np.asarray(rot, float)
+    tr = np.trace(r)
+    k = int(np.argmax([tr, r[0, 0], r[1, 1], r[2, 2]]))
+    if k == 0:
+        w = 0.5 * np.sqrt(1.0 + tr)
+        q = [w, (r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w)]
+    else:
+        i = k - 1
+        j, m = (i + 1) % 3, (i + 2) % 3
+        a = 0.5 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[m, m])
+        v = [0.0, 0.0, 0.0]
+        v[i] = a
+        v[j] = (r[j, i] + r[i, j]) / (4 * a)
+        v[m] = (r[m, i] + r[i, m]) / (4 * a)
+        q = [(r[m, j] - r[j, m]) / (4 * a)] + v
+    q = np.array(q) / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
 def set_exact_mass(clump_id, volume, centroid, inertia, density):
     """Give clump ``clump_id`` the grain's mass and inertia (per unit density values times ``density``),
     rotated into the clump's frame (moved by parallel axes to the clump's centre first).
@@ -135,6 +156,51 @@ def member_densities(centers, radii, centroid, inertia, density):
     return density * rel
 
 
+#: ghost members: groupMask 0 (they touch nothing), radius the largest member's, total mass this share
+GHOST_MASS = 0.5
+
+
+def ghost_members(centers, radii, densities, centroid, inertia, step=DENSITY_STEP):
+    """Six contact-free member spheres that complete a clump so that YADE's sphere sums put its centre on
+    the grain's ``centroid`` and its frame on the principal axes of the grain's ``inertia`` exactly.
+
+    The real members (``densities`` each) give mass M, centre c and tensor T. Three pairs of ghosts of
+    equal mass (radius the largest member's, one density rounded to a ``step`` grid so materials are
+    shared) sit symmetrically about p = centroid + (M / M_g) (centroid - c), which moves the centre onto
+    the centroid; the pairs lie along the eigenvectors of G = a I_grain - A (A: everything else about the
+    centroid), at distances that make the pairs' tensor exactly G, for the smallest a (in steps of 25 %) at which
+    G is a valid inertia tensor (each moment at most the sum of the other two). The sum is then a I_grain:
+    the grain's own axes, whatever its shape. Returns (positions (6, 3), radius, density).
+    """
+    centers, radii = np.asarray(centers, float), np.asarray(radii, float)
+    centroid, target = np.asarray(centroid, float), np.asarray(inertia, float)
+    m = np.asarray(densities, float) * 4.0 / 3.0 * np.pi * radii**3
+    c, t = sphere_sum_tensor(centers, radii, densities)
+    r_g = float(radii.max())
+    v_g = 4.0 / 3.0 * np.pi * r_g**3
+    rho_g = GHOST_MASS * m.sum() / (6.0 * v_g)
+    rho_g = np.exp(np.round(np.log(rho_g) / np.log1p(step)) * np.log1p(step))
+    m_g = 6.0 * rho_g * v_g  # all six
+    p = centroid + (m.sum() / m_g) * (centroid - c)
+
+    def pa(v):
+        return v.dot(v) * np.eye(3) - np.outer(v, v)
+
+    a_rest = t + m.sum() * pa(c - centroid) + m_g * pa(p - centroid) + 0.4 * m_g * r_g**2 * np.eye(3)
+    alpha = max(1.0, 1.01 * np.trace(a_rest) / np.trace(target))
+    for _ in range(400):
+        g_vals, g_vecs = np.linalg.eigh(alpha * target - a_rest)
+        w = 0.5 * g_vals.sum() - g_vals  # pair k contributes w_k (I - f_k f_k^T)
+        if w.min() >= 1e-9 * g_vals.sum() and g_vals.min() > 0:
+            break
+        alpha *= 1.25
+    else:  # pragma: no cover - a grain of zero thickness
+        raise ValueError("no ghost members complete this clump (a degenerate inertia tensor?)")
+    d = np.sqrt(np.maximum(w, 0.0) / (m_g / 3.0))  # two ghosts of m_g / 6 at distance d: (m_g / 3) d^2
+    pos = np.array([p + sgn * d[k] * g_vecs[:, k] for k in range(3) for sgn in (1.0, -1.0)])
+    return pos, r_g, float(rho_g)
+
+
 def _material_with_density(material, rho, cache):
     key = (material.id, round(float(rho), 9))
     if key not in cache:
@@ -149,7 +215,7 @@ def _material_with_density(material, rho, cache):
 
 
 def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies="bodies.csv",
-               poses=None, balance=True):
+               poses=None, frame="exact"):
     """Append every grainforge body in ``folder`` to ``O.bodies`` as a clump with its exact mass.
 
     Parameters
@@ -160,14 +226,19 @@ def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies=
     poses : dict, optional
         {clump id: (t, q)}: the grain is turned by q (a Quaternion or a 3x3 rotation matrix) about its
         centroid, which goes to t; applied to the members before clumping.
-    balance : bool
-        Member densities that put YADE's clump centre and frame on the grain's (see the module); with
-        False every member has the material's density and YADE's frame is the spheres'.
+    frame : 'exact', 'balance' or 'spheres'
+        'exact' (the default): six contact-free ghost members (`ghost_members`, ``groupMask = 0``) put
+        YADE's clump centre and frame on the grain's own; 'balance': member densities that come close
+        without extra members (see the module); 'spheres': every member at the material's density, YADE's
+        frame is the spheres'.
 
     Returns
     -------
-    list of (clump id, member ids, centre offset, dropped off-diagonal fraction)
+    list of (clump id, member ids (the grain's spheres, not the ghosts), centre offset, dropped
+    off-diagonal fraction)
     """
+    if frame not in ("exact", "balance", "spheres"):
+        raise ValueError("frame must be 'exact', 'balance' or 'spheres', got %r" % (frame,))
     sph = read_clumps(os.path.join(folder, clumps))
     rows = read_bodies(os.path.join(folder, bodies))
     if material is None:
@@ -192,13 +263,22 @@ def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies=
             members = np.column_stack([xyz, members[:, 3]])
             inertia = Rq.dot(inertia).dot(Rq.T)
             centroid = np.asarray(t, float)
-        if balance and len(members) > 1:
+        if frame == "balance" and len(members) > 1:
             rhos = member_densities(members[:, :3], members[:, 3], centroid, inertia, float(material.density))
             mats = [_material_with_density(material, r, cache) for r in rhos]
         else:
             mats = [material] * len(members)
         balls = [utils.sphere(Vector3(*m[:3]), float(m[3]), material=mt) for m, mt in zip(members, mats)]
+        if frame == "exact":
+            gpos, g_r, g_rho = ghost_members(members[:, :3], members[:, 3], [mt.density for mt in mats],
+                                             centroid, inertia)
+            g_mat = _material_with_density(material, g_rho, cache)
+            for x in gpos:
+                ghost = utils.sphere(Vector3(*x), g_r, material=g_mat)
+                ghost.groupMask = 0  # collides with nothing
+                balls.append(ghost)
         cid, mids = O.bodies.appendClumped(balls, discretization=0)
+        mids = list(mids)[:len(members)]
         offset, dropped = set_exact_mass(cid, row["volume"], centroid, inertia, rho)
         out.append((cid, mids, offset, dropped))
     return out
