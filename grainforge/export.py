@@ -49,6 +49,14 @@ def _check_pack(bodies, container, unit):
         raise InputError(f"unit (metres per length unit) must be a positive number, got {unit!r}")
     if not np.all(np.isfinite(bodies.centers)) or not np.all(np.isfinite(bodies.centroid)):
         raise InputError("the bodies have non-finite positions (bodies an engine lost?): nothing exported")
+    depth = container.penetration(bodies.centers, bodies.radii)
+    on_wall = depth >= bodies.radii * (1 - 1e-9)
+    if on_wall.any():
+        nb = len(np.unique(bodies.sphere_body[on_wall]))
+        raise InputError(f"{int(on_wall.sum())} member spheres of {nb} bodies have their centre on or outside the "
+                         f"container's walls ({container!r}); the engines cannot resolve such a contact (the first "
+                         "step gives NaN): export the settled pack ([export] source = 'settled') or a container "
+                         "that holds the bodies")
     counts = np.bincount(bodies.sphere_body, minlength=len(bodies))
     if counts.min() < 2:
         raise InputError(f"body {int(np.argmin(counts))} has {int(counts.min())} member sphere(s): the decks need "

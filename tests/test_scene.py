@@ -225,34 +225,68 @@ def test_bodies_from_the_pack_need_generation(tmp_path, small_snow_npy):
 
 
 @pytest.mark.engine
-def test_settle_and_check_scene_then_a_yade_user_script_loads_the_pack(tmp_path, small_snow_npy):
+def test_settle_check_and_yade_deck_scene_then_a_yade_user_script_loads_the_pack(tmp_path, small_snow_npy):
+    """Settle, check and export only the YADE deck: no other format written, pyvista never imported; the
+    deck runs as it is and a user's YADE script loads the settled pack with one call."""
     from conftest import ROOT, require_engine
 
     require_engine("yade")
     scene = npy_scene(tmp_path, small_snow_npy,
-                      ["settled_clumps", "settled_figure", "settled_pack", "check", "summary"],
+                      ["settled_clumps", "settled_figure", "settled_pack", "check", "yade_deck", "summary"],
                       '[bodies]\nsource = "scan"\nspheres = 8\nmesh_faces = 200\n'
                       '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nunit = 1e-3\nmax_steps = 60000\n'
                       'check_every = 2500\n')
-    s = run(scene)
-    assert s["plan"] == ["input", "segment", "bodies", "settle", "check"]
-    st, ck = s["settle"], s["check"]
-    for key in ("engine", "grains", "settled", "escaped", "porosity", "seconds", "steps"):
+    code = textwrap.dedent(f"""
+        import json, sys
+        from grainforge.scene import run
+        s = run({str(scene)!r})
+        print(json.dumps({{"summary": s, "pyvista": "pyvista" in sys.modules}}))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    s = res["summary"]
+    assert not res["pyvista"]
+    assert s["plan"] == ["input", "segment", "bodies", "settle", "check", "export"]
+    st, ck, ex = s["settle"], s["check"], s["export"]
+    for key in ("engine", "grains", "settled", "escaped", "porosity", "seconds", "steps", "young"):
         assert key in st
     for key in ("pairs_over_tolerance", "max_penetration_over_deq", "outside_container", "seconds"):
         assert key in ck
     assert st["engine"] == "yade" and st["settled"] and st["escaped"] == 0
     assert 0.3 < st["porosity"] < 0.8
     assert ck["pairs_over_tolerance"] == 0 and ck["outside_container"] == 0
+    assert ex["formats"] == ["yade"] and ex["files"] == 6 and ex["seconds"] > 0 and ex["bodies"] == st["grains"]
     out = tmp_path / "out"
     assert (out / "settled.png").stat().st_size > 10_000
+    assert not (out / "liggghts_deck").exists() and not (out / "vtk").exists()
+    stage = next(out.glob(".cache/export-*"))
+    assert sorted(p.name for p in stage.iterdir()) == ["done.json", "yade_deck"]
+    # the deck runs as it is
+    run_deck = subprocess.run(["yade", "-n", "-x", str(out / "yade_deck" / "run.py"), "steps=200"],
+                              capture_output=True, text=True, timeout=600)
+    assert run_deck.returncode == 0, run_deck.stdout[-2000:] + run_deck.stderr[-2000:]
+    assert "grainforge deck: done at step 200" in run_deck.stdout
     # a user's YADE script pulls the settled pack in with one call
-    import subprocess
-
     res = subprocess.run(["yade", "-n", "-x", str(ROOT / "examples" / "yade_load_pack.py"), str(out / "yade_settled"),
                           "200"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     assert f"loaded {st['grains']} clumps" in res.stdout
+
+
+def test_export_scene_errors(tmp_path, small_snow_npy):
+    bad = npy_scene(tmp_path, small_snow_npy, ["yade_deck"], '[export]\nformats = ["liggghts"]\n')
+    with pytest.raises(SceneError, match="yade_deck .*leaves out"):
+        parse_scene(bad)
+    bad = npy_scene(tmp_path, small_snow_npy, ["yade_deck"], '[export]\nformats = ["abaqus"]\n')
+    with pytest.raises(SceneError, match="formats must be"):
+        parse_scene(bad)
+    bad = npy_scene(tmp_path, small_snow_npy, ["yade_deck"], '[export]\nstudy = "shear"\n')
+    with pytest.raises(SceneError, match="study must be"):
+        parse_scene(bad)
+    both = parse_scene(npy_scene(tmp_path, small_snow_npy, ["yade_deck", "vtk"]))
+    assert both.params["export"]["formats"] == ["yade", "vtk"]
+    assert [st.stage for st in plan(both)][-2:] == ["settle", "export"]
 
 
 def test_generate_in_an_stl_container(tmp_path, small_snow_npy):

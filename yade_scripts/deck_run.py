@@ -104,7 +104,8 @@ if cfg["study"] == "settle":
             settled = True
             break
 elif cfg["study"] == "compression":
-    tops = [O.bodies[b].state.pos[2] + O.bodies[b].shape.radius for c in clumps for b in O.bodies[c].shape.members.keys()]
+    tops = [O.bodies[b].state.pos[2] + O.bodies[b].shape.radius for c in clumps for b in O.bodies[c].shape.members.keys()
+            if O.bodies[b].groupMask != 0]  # not the loader's contact-free ghost members
     z0 = max(tops)
     plate = O.bodies.append(utils.wall(z0, axis=2, sense=-1, material=mat))
     h0 = z0 - cfg["floor"]

@@ -8,14 +8,16 @@ FOLDER holds what grainforge writes for YADE:
   centroid and inertia tensor about the centroid, per unit density, in the same frame.
 
 YADE computes a clump's centre and frame from its member spheres (volume times the member's material
-density, overlaps counted twice), not from the grain. `add_bodies` makes that computation land on the
-grain's own centre of mass and principal axes: it gives each member sphere a density (between 0.2 and 5
-times the material's, shared materials in 0.5 % steps) chosen by bounded least squares so that the
-members' first moment about the grain's centroid and the off-diagonal terms of their inertia in the
-grain's principal frame vanish. Then it overwrites the clump's mass and inertia with the grain's exact
-values, rotated into the frame YADE picked. What that leaves (centre offset, off-diagonal part YADE's
-diagonal inertia cannot hold) is returned per clump. Member densities only enter YADE's clump sums and
-``utils.PWaveTimeStep`` (which then errs on the small side); contacts do not use density.
+density, overlaps counted twice), not from the grain, and keeps a diagonal inertia in that frame.
+`add_bodies` makes that computation land on the grain's own centre of mass and principal axes exactly:
+it adds to each clump six contact-free "ghost" members (``groupMask = 0``: they touch nothing, not even
+facets or walls; radius the largest member's, one shared density) placed by `ghost_members` so that the
+sums have the grain's centre and the grain's axes. Then it overwrites the clump's mass and inertia with
+the grain's exact values in the frame YADE picked, which is now the grain's: nothing is dropped.
+Ghosts lie up to a few equivalent radii from the grain's centre; skip members with ``groupMask == 0``
+when you measure the spheres (their tops, a porosity). ``frame='balance'`` (member densities, no extra
+members, close for most grains) and ``frame='spheres'`` (YADE's own frame) are kept for comparison.
+Member densities only enter YADE's clump sums and ``utils.PWaveTimeStep``; contacts do not use density.
 
 Usage in a YADE script::
 
