@@ -35,11 +35,49 @@ from .errors import EngineError, InputError
 FORMATS = ("yade", "liggghts", "vtk")
 STUDIES = ("settle", "compression")
 GRAVITY = 9.81
-MICRO_LENGTH = 1e6  # um per metre
-MICRO_PRESSURE = 1e3  # Pa per micro pressure unit (pg / (um us^2))
-MICRO_DENSITY = 1e3  # kg/m^3 per pg/um^3
-MICRO_ACCEL = 1e6  # m/s^2 per um/us^2
-MICRO_TIME = 1e6  # us per second
+#: LAMMPS unit systems a deck may use: units per metre, per kilogram, per second
+UNIT_SYSTEMS = {"micro": (1e6, 1e15, 1e6), "cgs": (1e2, 1e3, 1.0), "si": (1.0, 1.0, 1.0)}
+#: the largest coordinate (in the deck's units) a LIGGGHTS deck is given: LIGGGHTS' mesh-wall contact
+#: test misfires beyond (measured: micro units at 4e7 um put walls in contact 9 cm away, cgs at 8e3 cm not)
+MAX_COORDINATE = 1e6
+
+
+class Units:
+    """A LAMMPS unit system and the factors from SI to it."""
+
+    def __init__(self, name: str):
+        if name not in UNIT_SYSTEMS:
+            raise InputError(f"units must be one of {', '.join(UNIT_SYSTEMS)}, got {name!r}")
+        self.name = name
+        self.length, self.mass, self.time = UNIT_SYSTEMS[name]
+        self.density = self.mass / self.length**3
+        self.pressure = self.mass / (self.length * self.time**2)
+        self.accel = self.length / self.time**2
+        self.velocity = self.length / self.time
+        self.energy = self.mass * self.length**2 / self.time**2
+        self.inertia = self.mass * self.length**2
+
+    @classmethod
+    def for_extent(cls, extent_m: float) -> "Units":
+        """The finest system whose coordinates stay below `MAX_COORDINATE` for a pack of this extent: LIGGGHTS
+        refuses insertion regions under 1e-10 volume units, so finer units place bodies closer (a region of
+        1e-3 um in micro, 10 um in cgs, 0.5 mm in SI)."""
+        for name in ("micro", "cgs", "si"):
+            if extent_m * UNIT_SYSTEMS[name][0] < MAX_COORDINATE:
+                return cls(name)
+        return cls("si")
+
+    @property
+    def region(self) -> float:
+        """Radius of the sphere region each body is inserted into, in these units (volume > 1e-10)."""
+        return {"micro": 1e-3, "cgs": 1e-3, "si": 5e-4}[self.name]
+
+    def describe(self) -> str:
+        return {"micro": "length um (1e-6 m), mass pg (1e-15 kg), time us (1e-6 s), pressure 1e3 Pa, density "
+                         "1e3 kg/m^3, acceleration 1e6 m/s^2 (g = 9.81e-6), force 1e-9 N, energy 1e-15 J",
+                "cgs": "length cm, mass g, time s, pressure 0.1 Pa (dyn/cm^2), density 1e3 kg/m^3 (g/cm^3), "
+                       "acceleration 0.01 m/s^2 (g = 981), force 1e-5 N (dyn), energy 1e-7 J (erg)",
+                "si": "SI: m, kg, s"}[self.name]
 
 
 def _check_pack(bodies, container, unit):
@@ -70,10 +108,11 @@ def _walls(bodies, container):
     return container.walls(top=top)
 
 
-def _timestep(bodies, material, unit, dt, dt_factor):
+def _timestep(bodies, material, unit, dt, dt_factor, unsafe_dt=False):
     from .settle import safe_timestep
 
-    step, _ = safe_timestep(float(bodies.radii.min()) * unit, material, dt_factor=dt_factor, dt=dt)
+    step, _ = safe_timestep(float(bodies.radii.min()) * unit, material, dt_factor=dt_factor, dt=dt,
+                            unsafe_dt=unsafe_dt)
     return step
 
 
@@ -112,7 +151,8 @@ def write_yade_deck(folder, bodies, container, *, material, unit: float = 1.0, s
 
 def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.0, gravity: float = GRAVITY,
                         steps: int = 100000, dt: float | None = None, dt_factor: float = 0.2,
-                        every: int = 1000) -> Path:
+                        every: int = 1000, kinetic: float = 1e-5, v0: float = 0.0, unsafe_dt: bool = False,
+                        units: str = "auto") -> Path:
     """The LIGGGHTS deck folder (see the module); returns it. ``liggghts -in FOLDER/in.pack`` runs it."""
     from .engines import fill_template
     from .io.atomic import atomic_dir, write_text
@@ -121,20 +161,26 @@ def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.
     from .settle import _scaled, bounding_radii
 
     _check_pack(bodies, container, unit)
-    um = _scaled(bodies, unit * MICRO_LENGTH)
     wall_v, wall_f = _walls(bodies, container)
-    wall_v = wall_v * unit * MICRO_LENGTH
-    rho = material.density / MICRO_DENSITY
-    young = material.young / MICRO_PRESSURE
+    extent = float(max(np.abs(wall_v).max(), np.abs(bodies.centers).max() + bodies.radii.max())) * unit * 3
+    u = Units.for_extent(extent) if units == "auto" else Units(units)
+    um = _scaled(bodies, unit * u.length)
+    wall_v = wall_v * unit * u.length
+    rho = material.density * u.density
+    young = material.young * u.pressure
     n = len(um)
     seeds = _primes_above(20_000_000, 2 * n)
-    lines = ["# grainforge: every body at its exported centroid (a 1e-3 um region), template orientation"]
+    lines = [f"# grainforge: every body at its exported centroid (a region of {u.region:g} length units), "
+             "template orientation"]
     for i, c in enumerate(um.centroid):
-        lines.append(f"region r{i} sphere {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} 1e-3 units box")
+        lines.append(f"region r{i} sphere {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {u.region:g} units box")
         lines.append(f"fix pd{i} all particledistribution/discrete {seeds[2 * i]} 1 tmpl{i} 1.0")
         lines.append(f"fix in{i} all insert/pack seed {seeds[2 * i + 1]} distributiontemplate pd{i} insert_every once "
-                     f"overlapcheck no all_in no orientation constant 1.0 0.0 0.0 0.0 region r{i} "
+                     f"overlapcheck no all_in no orientation constant 1.0 0.0 0.0 0.0 vel constant 0.0 0.0 "
+                     f"{-float(v0) * u.velocity:.17g} region r{i} "
                      f"particles_in_region 1 ntry_mc 10000")
+    si_volume = float(bodies.volume.sum()) * unit**3
+    mean_d = float(2 * bodies.equivalent_radius.mean()) * unit
     rb = float(bounding_radii(um).max())
     lo = np.minimum(wall_v.min(0), um.centers.min(0)) - 2 * rb
     hi = np.maximum(wall_v.max(0), um.centers.max(0)) + 2 * rb
@@ -142,13 +188,17 @@ def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.
     with atomic_dir(folder) as tmp:
         write_liggghts_templates(tmp / "templates", um, density=rho, deck_folder="templates")
         write_text(tmp / "place.in", "\n".join(lines) + "\n")
+        write_text(tmp / "units.json", json.dumps({"units": u.name, "length_per_m": u.length, "mass_per_kg": u.mass,
+                                                    "time_per_s": u.time}) + "\n")
         write_stl(tmp / "container.stl", wall_v, wall_f, name="container", ascii=True)
         fill_template(
-            "pack.in", tmp / "in.pack", n=n, young_pa=f"{material.young:.6g}", steps=int(steps),
-            gravity=float(gravity) / MICRO_ACCEL, every=int(every), xlo=lo[0], xhi=hi[0], ylo=lo[1], yhi=hi[1],
+            "pack.in", tmp / "in.pack", n=n, young_pa=f"{material.young:.6g}", steps=int(steps), kinetic=float(kinetic),
+            mgd=float(material.density * si_volume * GRAVITY * mean_d) * u.energy, units=u.name,
+            conversions=u.describe(), region=f"{u.region:g}",
+            gravity=float(gravity) * u.accel, every=int(every), xlo=lo[0], xhi=hi[0], ylo=lo[1], yhi=hi[1],
             zlo=lo[2], zhi=hi[2], skin=0.2 * float(um.radii.min()), young=young, poisson=material.poisson,
             restitution=material.restitution, friction=material.friction,
-            dt=_timestep(bodies, material, unit, dt, dt_factor) * MICRO_TIME,
+            dt=_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt) * u.time,
             # LIGGGHTS checks E against 5e6 .. 1e9 in the deck's own units (its SI window)
             soft=("soft_particles yes" if young < 5e6 else "hard_particles yes" if young > 1e9
                   else "# 5e6 <= E <= 1e9 (micro units): LIGGGHTS' own stiffness check stays on"))
@@ -207,7 +257,8 @@ def run_yade_deck(deck, *overrides: str, threads: int = 1, timeout: float | None
                     timeout=timeout, executable=executable, log_name="yade_deck.log")
 
 
-def run_liggghts_deck(deck, *, variables: dict | None = None, timeout: float | None = None, executable=None):
+def run_liggghts_deck(deck, *, variables: dict | None = None, timeout: float | None = None, executable=None,
+                      progress: tuple | None = None):
     """``liggghts -in DECK/in.pack -var k v ...`` in DECK; an `EngineError` naming the log if it fails."""
     from .engines import find_engine, run_engine
 
@@ -221,7 +272,7 @@ def run_liggghts_deck(deck, *, variables: dict | None = None, timeout: float | N
     if stdbuf:
         cmd = [stdbuf, "-oL", "-eL", *cmd]
     run = run_engine(cmd, workdir=deck, log_name="liggghts_deck.log", expect=["atoms.txt", "bodies.txt"],
-                     timeout=timeout)
+                     timeout=timeout, progress=progress)
     if "grainforge-deck-done" not in run.log_text():
         raise EngineError(f"LIGGGHTS did not reach the end of {deck / 'in.pack'}; log: {run.log}")
     return run
@@ -243,33 +294,54 @@ def read_yade_result(deck) -> dict:
 
 def read_liggghts_result(deck, bodies, unit: float = 1.0) -> dict:
     """What a LIGGGHTS deck run left, for the exported ``bodies`` (pack units, ``unit`` metres each):
-    ``poses`` (n, 7, metres: each body's centroid and turn, fitted to its member spheres), ``mass`` (kg),
-    ``inertia`` (n, 3, 3, kg m^2, world frame), matched to the bodies by their centres."""
+    ``poses`` (n, 7, metres: each body's centroid and turn, fitted to its member spheres; NaN for a body
+    whose spheres LIGGGHTS lost), ``lost`` (their indices), ``mass`` (kg), ``inertia`` (n, 3, 3, kg m^2,
+    world frame) matched to the bodies by their centres, ``steps`` and the ``history`` of the checks."""
+    import re
+
     from scipy.spatial import cKDTree
 
     from .liggghts import _kabsch, _last_block
     from .settle import _scaled, matrix_to_quat
 
     deck = Path(deck)
+    u = Units(json.loads((deck / "units.json").read_text())["units"])
     si = _scaled(bodies, unit)
     atoms = _last_block(deck / "atoms.txt", 5)
-    atoms = atoms[np.argsort(atoms[:, 0])]
-    if len(atoms) != si.radii.size:
-        raise EngineError(f"{deck / 'atoms.txt'}: {len(atoms)} member spheres, the deck has {si.radii.size}")
-    xyz = atoms[:, 1:4] / MICRO_LENGTH
+    by_id = {int(r[0]): r for r in atoms}
+    counts = np.bincount(si.sphere_body, minlength=len(si))
+    first = np.concatenate([[0], np.cumsum(counts)])
     poses = np.full((len(si), 7), np.nan)
+    lost = []
     for i in range(len(si)):
+        # one insert/pack per body, in order: body i's atoms carry ids first[i] + 1 ... in its template's order
+        rows = [by_id.get(k) for k in range(first[i] + 1, first[i + 1] + 1)]
         s = si.sphere_body == i
-        rot, t = _kabsch(si.centers[s] - si.centroid[i], xyz[s])
+        if any(r is None for r in rows) or not np.all(np.isfinite(np.array(rows)[:, 1:4])):
+            lost.append(i)
+            continue
+        rows = np.array(rows)
+        if not np.allclose(rows[:, 4] / u.length, si.radii[s], rtol=1e-9, atol=0):
+            raise EngineError(f"{deck / 'atoms.txt'}: atoms {first[i] + 1}-{first[i + 1]} do not have body {i}'s "
+                              "radii (the insertion order is not the deck's)")
+        rot, t = _kabsch(si.centers[s] - si.centroid[i], rows[:, 1:4] / u.length)
         poses[i, :3] = t
         poses[i, 3:] = matrix_to_quat(rot)
+    ok = np.flatnonzero(np.all(np.isfinite(poses), axis=1))
     props = _last_block(deck / "bodies.txt", 16)
-    xcm = props[:, 13:16] / MICRO_LENGTH
-    _, idx = cKDTree(xcm).query(poses[:, :3])  # LIGGGHTS' body order is its own
-    props = props[idx]
-    mass = props[:, 0] * 1e-15
-    inertia = []
-    for r in props:
-        axes = r[4:13].reshape(3, 3).T  # columns ex, ey, ez
-        inertia.append(axes @ np.diag(r[1:4]) @ axes.T * 1e-15 / MICRO_LENGTH**2)
-    return {"poses": poses, "mass": mass, "inertia": np.array(inertia), "body_centre": xcm[idx]}
+    mass, inertia = np.full(len(si), np.nan), np.full((len(si), 3, 3), np.nan)
+    centre = np.full((len(si), 3), np.nan)
+    if len(ok) and len(props):
+        xcm = props[:, 13:16] / u.length
+        _, idx = cKDTree(xcm).query(poses[ok, :3])  # LIGGGHTS' body order is its own
+        for i, j in zip(ok, idx):
+            r = props[j]
+            axes = r[4:13].reshape(3, 3).T  # columns ex, ey, ez
+            mass[i] = r[0] / u.mass
+            inertia[i] = axes @ np.diag(r[1:4]) @ axes.T / u.inertia
+            centre[i] = xcm[j]
+    text = "\n".join(f.read_text(errors="replace") for f in deck.glob("*.log"))
+    hist = [(int(a), float(b)) for a, b in re.findall(r"grainforge-check step=(\d+) kinetic=(\S+)", text)]
+    return {"poses": poses, "lost": lost, "mass": mass, "inertia": inertia, "body_centre": centre,
+            "steps": hist[-1][0] if hist else 0,
+            "history": {"step": [h[0] for h in hist], "kinetic": [h[1] for h in hist]}}

@@ -1,9 +1,10 @@
 """Settle: DEM bodies fall under gravity into a container, in a real engine; poses read back.
 
-grainforge places the bodies in a loose cloud (`cloud`: layers of non-overlapping bounding spheres,
-random orientations) inside the container and above it, writes the engine's inputs, runs YADE
-(``yade -n -x yade_scripts/settle.py CONFIG``) or LIGGGHTS (``liggghts -in DECK`` from
-``liggghts_templates/settle.in``) as a subprocess, and reads back every body's final pose.
+grainforge places the bodies in a loose cloud (`cloud`: the clumps deposited ballistically, random order
+and orientation, no contact) inside the container and above it, writes the engine's inputs, runs YADE
+(``yade -n -x yade_scripts/settle.py CONFIG``) or LIGGGHTS (the cloud exported as a deck by
+`grainforge.export.write_liggghts_deck`, ``liggghts -in in.pack``) as a subprocess, and reads back every
+body's final pose. Both engines start from the same cloud.
 
 The timestep: the Rayleigh time of the smallest member sphere, t_R = pi r sqrt(rho / G) /
 (0.1631 nu + 0.8766), G = E / (2 (1 + nu)), times ``dt_factor`` (0.2 by default; common practice is
@@ -308,8 +309,6 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     si = _scaled(bodies, unit)
     wall_v, wall_f = container.walls(top=top + 0.5 * float(bounding_radii(bodies).max()))
     write_stl(workdir / "walls.stl", wall_v * unit, wall_f)  # YADE
-    if engine == "liggghts":
-        write_stl(workdir / "walls_ascii.stl", wall_v * unit, wall_f, name="walls", ascii=True)
     poses_si = poses0.copy()
     poses_si[:, :3] *= unit
     _write_poses(workdir / "poses_init.csv", poses_si)
@@ -317,11 +316,7 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     config = {"material": material.__dict__, "gravity": GRAVITY, "dt": step, "damping": damping,
               "max_steps": int(max_steps), "check_every": int(check_every), "unbalanced": unbalanced,
               "kinetic": kinetic, "mean_diameter": mean_d, "floor": float(container.bounds[0, 2] * unit),
-              "poses_init": "poses_init.csv", "walls": "walls.stl", "out": "result.json", "v0": float(v0),
-              "cloud_top": top * unit, "walls_bounds": [(wall_v.min(0) * unit).tolist(), (wall_v.max(0) * unit).tolist()], "container_bounds": (container.bounds * unit).tolist(),
-              "container_kind": container.kind,
-              "container_axis": [float(container.origin[0] * unit), float(container.origin[1] * unit),
-                                 float(container.size[0] * unit)] if container.kind == "cylinder" else None}
+              "poses_init": "poses_init.csv", "walls": "walls.stl", "out": "result.json", "v0": float(v0)}
     t0 = time.perf_counter()
     if engine == "yade":
         from .engines import resource, run_yade
@@ -337,8 +332,9 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     else:
         from .liggghts import run_settle
 
-        res, run = run_settle(si, workdir, poses_si, config, material, timeout=timeout, executable=executable,
-                              progress=progress)
+        res, run = run_settle(bodies, container, poses0, unit, workdir, material=material, dt=step,
+                              max_steps=max_steps, check_every=check_every, kinetic=kinetic, v0=v0,
+                              unsafe_dt=unsafe_dt, timeout=timeout, executable=executable, progress=progress)
         poses = res["poses"]
     seconds = time.perf_counter() - t0
     lost = set(res.get("lost", [])) | set(np.flatnonzero(~np.all(np.isfinite(poses), axis=1)).tolist())

@@ -6,6 +6,8 @@ exported ones (poses within 1e-6 of the equivalent diameter, mass and inertia wi
 pack, exported and run on with gravity, stays at rest.
 """
 
+import json
+
 import numpy as np
 import pytest
 
@@ -110,7 +112,7 @@ def test_settled_pack_stays_at_rest_in_liggghts(settled, tmp_path):
     require_engine("liggghts")
     bodies, cyl = settled
     deck = ex.write_liggghts_deck(tmp_path / "liggghts_deck", bodies, cyl, material=Material(young=1e7), unit=UNIT)
-    run = ex.run_liggghts_deck(deck, variables={"steps": 3000, "every": 500})
+    run = ex.run_liggghts_deck(deck, variables={"steps": 3000, "every": 500, "kinetic": 0})  # all 3000 steps
     res = ex.read_liggghts_result(deck, bodies, unit=UNIT)
     pos, _, _, _ = _errors(res, bodies, 2650.0)
     assert np.all(np.isfinite(res["poses"]))
@@ -118,12 +120,14 @@ def test_settled_pack_stays_at_rest_in_liggghts(settled, tmp_path):
     # the spheres sink 0.2 mm on average, the most moved grain by 2.9 % of d_eq), then all is at rest
     assert pos.max() < 0.05
     assert cyl.contains(res["poses"][:, :3] / UNIT, top=np.inf).all()
-    # thermo: step, atoms, ke (micro units); every atom kept, the kinetic energy small against M g d_eq
+    # thermo: step, atoms, ke (the deck's units); every atom kept, the kinetic energy small against M g d_eq
     rows = [l.split() for l in run.log_text().splitlines() if l.split()[:1] and l.split()[0].isdigit()
             and len(l.split()) == 3]
     assert int(rows[0][0]) == 0 and all(int(r[1]) == bodies.radii.size for r in rows[1:])  # inserted at step 1
     si = _scaled(bodies, UNIT)
-    scale = 2650.0 * si.volume.sum() * 9.81 * 2 * si.equivalent_radius.mean() / 1e-15  # J -> micro energy
+    units = ex.Units(json.loads((deck / "units.json").read_text())["units"])
+    assert units.name == "micro"  # a 8 cm cylinder: coordinates below 1e6 um
+    scale = 2650.0 * si.volume.sum() * 9.81 * 2 * si.equivalent_radius.mean() * units.energy
     ke = np.array([float(r[2]) for r in rows[1:]]) / scale
     assert ke.max() < 1e-3 and ke[-1] < 1e-8 and ke[-1] < ke.max() * 1e-3
 

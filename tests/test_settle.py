@@ -163,7 +163,9 @@ def test_liggghts_stability(case, snow_bodies, tmp_path):
     else:
         bodies, cont, mat, unit, v0 = (_tiny_sphere_bodies(), containers.box(40.0, 40.0, 40.0),
                                        Material(young=1e7), 1e-3, 0.3)
-    # LIGGGHTS pours its own cloud, taller than grainforge's: a longer run reaches the floor
-    res = settle(bodies, cont, workdir=tmp_path, engine="liggghts", unit=unit, material=mat, max_steps=30000,
-                 check_every=3000, v0=v0, rng=2)
+    # the same cloud as YADE's; the tiny spheres' timestep (0.9 us) needs 100 000 steps for the 5 mm balls to
+    # land and come to rest (30 000 end mid-bounce, 1 % of d_eq into the floor during the impact)
+    steps = 30000 if case == "stiff_70GPa" else 120000
+    res = settle(bodies, cont, workdir=tmp_path, engine="liggghts", unit=unit, material=mat, max_steps=steps,
+                 check_every=steps // 10, v0=v0, rng=2)
     _assert_stable(res, bodies, cont)
