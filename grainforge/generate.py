@@ -553,7 +553,7 @@ def generate(
     Tc = tuple(t // factor for t in T)
     coarse = [_Level(_block_mean(s, factor), Tc) for s in pool_solid]
 
-    labels = np.zeros(mask.shape, np.int64)  # provisional ids
+    labels = np.zeros(mask.shape, np.int32)  # provisional ids (int32: 4 bytes a voxel)
     filled = np.zeros(mask.shape, bool)
     seam = np.zeros(mask.shape, np.float32)
     disagreement = np.zeros(mask.shape, np.uint8)

@@ -130,22 +130,43 @@ def clean(binary: np.ndarray, *, fill_pores: bool = True, min_size: int = 32) ->
 
 
 def _merge_small(labels: np.ndarray, min_size: int) -> np.ndarray:
-    """Merge regions smaller than ``min_size`` into the neighbour sharing most faces; drop isolated ones."""
+    """Merge regions smaller than ``min_size`` into the neighbour sharing most faces; drop isolated ones.
+
+    Smallest first (its neighbour may itself be small), each region worked on inside its bounding box, the
+    sizes and boxes kept up to date as regions merge: the cost is the small regions' boxes, not the image
+    per region."""
+    import heapq
+
     struct = ndi.generate_binary_structure(labels.ndim, 1)
-    while True:
-        sizes = np.bincount(labels.ravel())
-        small = [i for i in np.flatnonzero(sizes[1:] < min_size) + 1 if sizes[i] > 0]
-        if not small:
-            return labels
-        i = min(small, key=lambda k: sizes[k])  # smallest first: its neighbour may itself be small
-        region = labels == i
+    sizes = np.bincount(labels.ravel()).astype(np.int64)
+    objs = ndi.find_objects(labels)
+    boxes = {i + 1: [[sl.start, sl.stop] for sl in o] for i, o in enumerate(objs) if o is not None}
+    heap = [(int(sizes[i]), i) for i in boxes if sizes[i] < min_size]
+    heapq.heapify(heap)
+    while heap:
+        size, i = heapq.heappop(heap)
+        if sizes[i] != size or size == 0:
+            continue  # stale: the region grew or was merged away
+        box = boxes[i]
+        sl = tuple(slice(max(a - 1, 0), min(b + 1, n)) for (a, b), n in zip(box, labels.shape))
+        crop = labels[sl]  # a view: writing it writes the labels
+        region = crop == i
         ring = ndi.binary_dilation(region, struct) & ~region
-        neigh = labels[ring]
+        neigh = crop[ring]
         neigh = neigh[neigh > 0]
-        labels[region] = np.bincount(neigh).argmax() if neigh.size else 0
+        target = int(np.bincount(neigh).argmax()) if neigh.size else 0
+        crop[region] = target
+        if target:
+            sizes[target] += sizes[i]
+            boxes[target] = [[min(a, c), max(b, d)] for (a, b), (c, d) in zip(boxes[target], box)]
+            if sizes[target] < min_size:
+                heapq.heappush(heap, (int(sizes[target]), target))
+        sizes[i] = 0
+    return labels
 
 
-def split_grains(binary: np.ndarray, *, h: float = 0.5, sigma: float = 1.0, min_size: int = 32) -> np.ndarray:
+def split_grains(binary: np.ndarray, *, h: float = 0.5, sigma: float = 1.0, min_size: int = 32,
+                 block: int | None = None) -> np.ndarray:
     """Split touching grains by a marker watershed on the distance transform.
 
     Parameters
@@ -158,6 +179,9 @@ def split_grains(binary: np.ndarray, *, h: float = 0.5, sigma: float = 1.0, min_
         Gaussian smoothing of the distance transform before seeding, in voxels (0 for none).
     min_size : int
         Regions with fewer voxels are merged into their largest-contact neighbour.
+    block : int, optional
+        Work in blocks of this many voxels a side (`_split_blockwise`); by default images over
+        ``BLOCK_VOXELS`` voxels are, in blocks of ``BLOCK``.
 
     Returns
     -------
@@ -168,11 +192,76 @@ def split_grains(binary: np.ndarray, *, h: float = 0.5, sigma: float = 1.0, min_
 
     if h <= 0 or not np.isfinite(h):
         raise InputError(f"h must be finite and positive, got {h!r}")
+    if block is None and binary.size > BLOCK_VOXELS:
+        block = BLOCK
+    if block:
+        return _split_blockwise(binary, h=h, sigma=sigma, min_size=min_size, block=int(block))
     edt = ndi.distance_transform_edt(binary)
     if sigma:
         edt = ndi.gaussian_filter(edt, sigma)
     markers, _ = ndi.label(h_maxima(edt, h) & binary)
     labels = watershed(-edt, markers, mask=binary).astype(np.int32)
+    labels = _merge_small(labels, min_size)
+    labels, _, _ = relabel_sequential(labels)
+    return labels.astype(np.int32)
+
+
+#: images above this many voxels are split block by block (`split_grains`)
+BLOCK_VOXELS = 2**24
+BLOCK = 128
+#: the margin each block reads around its core, voxels: grains and their catchment basins are smaller
+MARGIN = 24
+
+
+def _blocks(shape, block, margin):
+    """(core slices, read slices, core within read) for a grid of blocks."""
+    import itertools
+
+    starts = [range(0, n, block) for n in shape]
+    for corner in itertools.product(*starts):
+        core = tuple(slice(c, min(c + block, n)) for c, n in zip(corner, shape))
+        read = tuple(slice(max(c.start - margin, 0), min(c.stop + margin, n)) for c, n in zip(core, shape))
+        inner = tuple(slice(c.start - r.start, c.stop - r.start) for c, r in zip(core, read))
+        yield core, read, inner
+
+
+def _split_blockwise(binary, *, h, sigma, min_size, block):
+    """`split_grains` in overlapping blocks, for images too large for whole-image h-maxima (skimage's
+    reconstruction holds several float64 and int64 copies of the image): the distance transform, its
+    smoothing and the h-maxima of each block with a margin of `MARGIN` voxels (a block whose distances
+    reach the margin is redone with a wider one, so the distance transform is exact), the seeds labelled
+    once over the whole image, then the watershed of each block from those global seeds, so a grain that
+    crosses blocks keeps one label. Peak memory is the image's labels and its float32 relief plus one
+    block's working set, against about 40 bytes per voxel for the whole-image path."""
+    from skimage.morphology import h_maxima
+    from skimage.segmentation import relabel_sequential, watershed
+
+    binary = np.asarray(binary, bool)
+    relief = np.zeros(binary.shape, np.float32)
+    seeds = np.zeros(binary.shape, bool)
+    for core, read, inner in _blocks(binary.shape, block, MARGIN):
+        margin = MARGIN
+        while True:
+            rd = tuple(slice(max(c.start - margin, 0), min(c.stop + margin, n)) for c, n in zip(core, binary.shape))
+            sub = binary[rd]
+            edt = ndi.distance_transform_edt(sub)
+            inn = tuple(slice(c.start - r.start, c.stop - r.start) for c, r in zip(core, rd))
+            whole = all(r.start == 0 and r.stop == n for r, n in zip(rd, binary.shape))
+            if whole or edt[inn].max(initial=0) + 4 * sigma + 2 < margin:
+                break
+            margin *= 2  # a distance as deep as the margin may come from beyond it
+        if sigma:
+            edt = ndi.gaussian_filter(edt, sigma)
+        relief[core] = edt[inn]
+        seeds[core] = (h_maxima(edt, h).astype(bool) & sub)[inn]
+    markers, _ = ndi.label(seeds)
+    del seeds
+    markers = markers.astype(np.int32)
+    labels = np.zeros(binary.shape, np.int32)
+    for core, read, inner in _blocks(binary.shape, block, MARGIN):
+        ws = watershed(-relief[read], markers[read], mask=binary[read])
+        labels[core] = ws[inner]
+    del markers, relief
     labels = _merge_small(labels, min_size)
     labels, _, _ = relabel_sequential(labels)
     return labels.astype(np.int32)

@@ -127,3 +127,34 @@ def test_bad_parameters():
         segment(img, h=0)
     with pytest.raises(InputError, match="spacing"):
         segment(img, spacing=-1)
+
+
+def test_blockwise_split_matches_the_whole_image_split(snow_segmentation):
+    """Large images are split block by block (bounded memory); the grains are the same."""
+    from grainforge.segment import split_grains
+
+    b = snow_segmentation.binary
+    whole = split_grains(b, block=0)
+    blocks = split_grains(b, block=40)  # 3 x 3 x 3 blocks, grains crossing every block face
+    assert blocks.max() == whole.max()
+    m = whole > 0
+    assert np.array_equal(m, blocks > 0)
+    pairs, counts = np.unique(np.stack([whole[m], blocks[m]]), axis=1, return_counts=True)
+    best = np.zeros(int(whole.max()) + 1)
+    np.maximum.at(best, pairs[0], counts)
+    assert best.sum() / m.sum() > 0.999  # each grain's voxels in one block-split grain
+    # measured: 99.995 % on the snow scan mirrored to 200^3 (2198 grains both ways)
+
+
+def test_merging_small_regions_keeps_the_smallest_first_rule():
+    from grainforge.segment import _merge_small
+
+    lab = np.zeros((1, 1, 12), np.int32)
+    lab[0, 0, :] = [1, 1, 1, 1, 1, 2, 3, 3, 4, 4, 4, 4]  # 2 (one voxel) joins 1 or 3: 3 shares as many faces
+    out = _merge_small(lab.copy(), 3)
+    sizes = np.bincount(out.ravel())
+    assert (sizes[sizes > 0] >= 3).all()
+    assert out[0, 0, 0] == 1 and out[0, 0, -1] == 4
+    iso = np.zeros((3, 3, 3), np.int32)
+    iso[1, 1, 1] = 5  # isolated and small: dropped
+    assert _merge_small(iso, 2).max() == 0
