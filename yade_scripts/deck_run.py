@@ -75,13 +75,7 @@ scale = mass * 9.81 * cfg["mean_diameter"]
 
 
 def kinetic():
-    e = 0.0
-    for c in clumps:
-        s = O.bodies[c].state
-        w = np.array(s.angVel)
-        R = gy.matrix(s.ori.toRotationMatrix())
-        e += 0.5 * s.mass * s.vel.squaredNorm() + 0.5 * w.dot(R.dot(np.diag(np.array(s.inertia))).dot(R.T)).dot(w)
-    return e / scale
+    return gy.kinetic_energy(clumps) / scale
 
 
 history = {"step": [], "unbalanced": [], "kinetic": []}

@@ -286,6 +286,17 @@ def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies=
     return out
 
 
+def kinetic_energy(clump_ids):
+    """Translational plus rotational kinetic energy of the clumps, J (each with its own inertia)."""
+    e = 0.0
+    for c in clump_ids:
+        s = O.bodies[c].state
+        w = np.array(s.angVel)
+        R = matrix(s.ori.toRotationMatrix())
+        e += 0.5 * s.mass * s.vel.squaredNorm() + 0.5 * w.dot(R.dot(np.diag(np.array(s.inertia))).dot(R.T)).dot(w)
+    return e
+
+
 def global_inertia(clump_id):
     """The clump's inertia tensor in the global frame about its centre, as YADE integrates it."""
     b = O.bodies[clump_id]

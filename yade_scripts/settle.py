@@ -49,13 +49,7 @@ scale = mass * cfg["gravity"] * cfg["mean_diameter"]
 
 
 def kinetic():
-    e = 0.0
-    for c in clumps:
-        s = O.bodies[c].state
-        w = np.array(s.angVel)
-        R = gy.matrix(s.ori.toRotationMatrix())
-        e += 0.5 * s.mass * s.vel.squaredNorm() + 0.5 * w.dot(R.dot(np.diag(np.array(s.inertia))).dot(R.T)).dot(w)
-    return e
+    return gy.kinetic_energy(clumps)
 
 
 history = {"step": [], "unbalanced": [], "kinetic": []}
