@@ -492,7 +492,7 @@ STAGES: dict[str, Stage] = {
                 "hard": Param(None, (str,), "hard data file on the grid: 1 solid, 0 void, -1 unknown"),
                 "seed": Param(0, (int,), "random seed: same seed, same pack"),
             },
-            _run_generate, _load_generate,
+            _run_generate, _load_generate, version="2",  # 2: blockwise split of large packs
             files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
         ),
         Stage(
@@ -507,7 +507,7 @@ STAGES: dict[str, Stage] = {
                 "density": Param(2650.0, NUM, "kg/m^3, for the LIGGGHTS templates' mass and inertia"),
                 "workers": Param(None, (int,), "processes (default: the CPUs available)"),
             },
-            _run_bodies, _load_bodies, needs_from=_bodies_source,
+            _run_bodies, _load_bodies, needs_from=_bodies_source, version="2",  # 2: ghost-member YADE frame
             files={"bodies": "bodies.npz", "clumps": "yade", "templates": "liggghts", "meshes": "meshes",
                    "body_errors": "body_errors.csv"},
             folders=("clumps", "templates", "meshes"),
