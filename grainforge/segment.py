@@ -213,16 +213,19 @@ BLOCK = 128
 MARGIN = 24
 
 
-def _blocks(shape, block, margin):
-    """(core slices, read slices, core within read) for a grid of blocks."""
+def _blocks(shape, block):
+    """The core slices of a grid of blocks."""
     import itertools
 
-    starts = [range(0, n, block) for n in shape]
-    for corner in itertools.product(*starts):
-        core = tuple(slice(c, min(c + block, n)) for c, n in zip(corner, shape))
-        read = tuple(slice(max(c.start - margin, 0), min(c.stop + margin, n)) for c, n in zip(core, shape))
-        inner = tuple(slice(c.start - r.start, c.stop - r.start) for c, r in zip(core, read))
-        yield core, read, inner
+    for corner in itertools.product(*[range(0, n, block) for n in shape]):
+        yield tuple(slice(c, min(c + block, n)) for c, n in zip(corner, shape))
+
+
+def _around(core, margin, shape):
+    """The slices that read ``core`` with ``margin`` voxels around it, and the core within them."""
+    read = tuple(slice(max(c.start - margin, 0), min(c.stop + margin, n)) for c, n in zip(core, shape))
+    inner = tuple(slice(c.start - r.start, c.stop - r.start) for c, r in zip(core, read))
+    return read, inner
 
 
 def _split_blockwise(binary, *, h, sigma, min_size, block):
@@ -239,26 +242,26 @@ def _split_blockwise(binary, *, h, sigma, min_size, block):
     binary = np.asarray(binary, bool)
     relief = np.zeros(binary.shape, np.float32)
     seeds = np.zeros(binary.shape, bool)
-    for core, read, inner in _blocks(binary.shape, block, MARGIN):
+    for core in _blocks(binary.shape, block):
         margin = MARGIN
         while True:
-            rd = tuple(slice(max(c.start - margin, 0), min(c.stop + margin, n)) for c, n in zip(core, binary.shape))
-            sub = binary[rd]
+            read, inner = _around(core, margin, binary.shape)
+            sub = binary[read]
             edt = ndi.distance_transform_edt(sub)
-            inn = tuple(slice(c.start - r.start, c.stop - r.start) for c, r in zip(core, rd))
-            whole = all(r.start == 0 and r.stop == n for r, n in zip(rd, binary.shape))
-            if whole or edt[inn].max(initial=0) + 4 * sigma + 2 < margin:
+            whole = all(r.start == 0 and r.stop == n for r, n in zip(read, binary.shape))
+            if whole or edt[inner].max(initial=0) + 4 * sigma + 2 < margin:
                 break
             margin *= 2  # a distance as deep as the margin may come from beyond it
         if sigma:
             edt = ndi.gaussian_filter(edt, sigma)
-        relief[core] = edt[inn]
-        seeds[core] = (h_maxima(edt, h).astype(bool) & sub)[inn]
+        relief[core] = edt[inner]
+        seeds[core] = (h_maxima(edt, h).astype(bool) & sub)[inner]
     markers, _ = ndi.label(seeds)
     del seeds
     markers = markers.astype(np.int32)
     labels = np.zeros(binary.shape, np.int32)
-    for core, read, inner in _blocks(binary.shape, block, MARGIN):
+    for core in _blocks(binary.shape, block):
+        read, inner = _around(core, MARGIN, binary.shape)
         ws = watershed(-relief[read], markers[read], mask=binary[read])
         labels[core] = ws[inner]
     del markers, relief
