@@ -9,12 +9,13 @@ in the pack's length unit, ``unit`` metres per length unit, and writes one folde
   builds exactly the pack and runs the study (``settle`` or ``compression``), then writes ``poses.csv``
   and ``result.json``.
 - **LIGGGHTS** (`write_liggghts_deck`): ``templates/`` (one multisphere template per body, already turned,
-  with the grain's exact mass and inertia tensor), ``place.in`` (one ``insert/pack`` per body into a sphere
-  region of 1e-3 um around its centroid: every body lands within about 1e-7 of its equivalent diameter),
-  ``container.stl`` (ASCII) and ``in.pack`` (from ``liggghts_templates/pack.in``): ``liggghts -in in.pack``.
-  LIGGGHTS-PUBLIC has no command that sets a body's pose and refuses insertion regions smaller than 1e-10
-  volume units (a 0.3 mm sphere in SI), so the deck runs in LAMMPS ``units micro`` (um, pg, us), where that
-  floor is a 3e-4 um sphere; the conversions are written at the top of the deck.
+  with the grain's exact mass and inertia tensor), ``place.in`` (one ``insert/pack`` per body into a tiny
+  sphere region around its centroid: every body lands within about 1e-7 of its equivalent diameter),
+  ``container.stl`` (ASCII), ``units.json`` and ``in.pack`` (from ``liggghts_templates/pack.in``):
+  ``liggghts -in in.pack``. LIGGGHTS-PUBLIC has no command that sets a body's pose and refuses insertion
+  regions smaller than 1e-10 volume units (a 0.3 mm sphere in SI), so the deck runs in the finest LAMMPS
+  unit system that keeps its coordinates under `MAX_COORDINATE` (`Units`: ``micro`` (um, pg, us) or
+  ``cgs``); the conversions are written at the top of the deck.
 - **VTK** (`write_vtk_deck`): ``spheres.vtp`` (points with ``radius`` and ``body``), ``meshes.vtp``,
   ``container.vtp`` (pyvista, imported only here).
 
@@ -31,10 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from .errors import EngineError, InputError
+from .settle import GRAVITY
 
 FORMATS = ("yade", "liggghts", "vtk")
 STUDIES = ("settle", "compression")
-GRAVITY = 9.81
 #: LAMMPS unit systems a deck may use: units per metre, per kilogram, per second
 UNIT_SYSTEMS = {"micro": (1e6, 1e15, 1e6), "cgs": (1e2, 1e3, 1.0), "si": (1.0, 1.0, 1.0)}
 #: the largest coordinate (in the deck's units) a LIGGGHTS deck is given: LIGGGHTS' mesh-wall contact
@@ -201,7 +202,7 @@ def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.
             dt=_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt) * u.time,
             # LIGGGHTS checks E against 5e6 .. 1e9 in the deck's own units (its SI window)
             soft=("soft_particles yes" if young < 5e6 else "hard_particles yes" if young > 1e9
-                  else "# 5e6 <= E <= 1e9 (micro units): LIGGGHTS' own stiffness check stays on"))
+                  else f"# 5e6 <= E <= 1e9 ({u.name} units): LIGGGHTS' own stiffness check stays on"))
     return folder
 
 

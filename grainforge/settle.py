@@ -305,22 +305,22 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     r_min = float(bodies.radii.min()) * unit
     step, msg = safe_timestep(r_min, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
     messages = [msg] if msg else []
-    # everything in metres from here
-    si = _scaled(bodies, unit)
-    wall_v, wall_f = container.walls(top=top + 0.5 * float(bounding_radii(bodies).max()))
-    write_stl(workdir / "walls.stl", wall_v * unit, wall_f)  # YADE
-    poses_si = poses0.copy()
-    poses_si[:, :3] *= unit
-    _write_poses(workdir / "poses_init.csv", poses_si)
-    mean_d = float(2 * si.equivalent_radius.mean())
-    config = {"material": material.__dict__, "gravity": GRAVITY, "dt": step, "damping": damping,
-              "max_steps": int(max_steps), "check_every": int(check_every), "unbalanced": unbalanced,
-              "kinetic": kinetic, "mean_diameter": mean_d, "floor": float(container.bounds[0, 2] * unit),
-              "poses_init": "poses_init.csv", "walls": "walls.stl", "out": "result.json", "v0": float(v0)}
     t0 = time.perf_counter()
     if engine == "yade":
         from .engines import resource, run_yade
 
+        # everything in metres from here
+        si = _scaled(bodies, unit)
+        wall_v, wall_f = container.walls(top=top + 0.5 * float(bounding_radii(bodies).max()))
+        write_stl(workdir / "walls.stl", wall_v * unit, wall_f)
+        poses_si = poses0.copy()
+        poses_si[:, :3] *= unit
+        _write_poses(workdir / "poses_init.csv", poses_si)
+        config = {"material": material.__dict__, "gravity": GRAVITY, "dt": step, "damping": damping,
+                  "max_steps": int(max_steps), "check_every": int(check_every), "unbalanced": unbalanced,
+                  "kinetic": kinetic, "mean_diameter": float(2 * si.equivalent_radius.mean()),
+                  "floor": float(container.bounds[0, 2] * unit), "poses_init": "poses_init.csv", "walls": "walls.stl",
+                  "out": "result.json", "v0": float(v0)}
         write_yade_clumps(workdir / "clumps.txt", si)
         write_body_table(workdir / "bodies.csv", si)
         (workdir / "config.json").write_text(json.dumps(config, indent=1))
@@ -329,7 +329,7 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
                        expect=["result.json"], timeout=timeout, executable=executable, progress=bar)
         res = json.loads((workdir / "result.json").read_text())
         poses = _compose_yade(res, poses_si)
-    else:
+    else:  # the cloud as a LIGGGHTS deck (grainforge.export), in the deck's own units
         from .liggghts import run_settle
 
         res, run = run_settle(bodies, container, poses0, unit, workdir, material=material, dt=step,

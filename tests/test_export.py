@@ -48,6 +48,13 @@ def _errors(res, bodies, density):
     return pos, rot, mass, inertia
 
 
+def _assert_as_exported(res, bodies, density):
+    """Poses within 1e-6 of d_eq (and of a turn), mass and inertia within 1 %."""
+    pos, rot, mass, inertia = _errors(res, bodies, density)
+    assert pos.max() < 1e-6 and rot.max() < 1e-6
+    assert mass.max() < 0.01 and inertia.max() < 0.01
+
+
 @pytest.mark.engine
 def test_yade_deck_round_trip_without_gravity(loose, tmp_path):
     require_engine("yade")
@@ -59,9 +66,7 @@ def test_yade_deck_round_trip_without_gravity(loose, tmp_path):
     ex.run_yade_deck(deck, "steps=300", "gravity=0")
     res = ex.read_yade_result(deck)
     assert res["steps"] == 300
-    pos, rot, mass, inertia = _errors(res, bodies, mat.density)
-    assert pos.max() < 1e-6 and rot.max() < 1e-6
-    assert mass.max() < 0.01 and inertia.max() < 0.01
+    _assert_as_exported(res, bodies, mat.density)
 
 
 @pytest.mark.engine
@@ -74,9 +79,7 @@ def test_liggghts_deck_round_trip_without_gravity(loose, tmp_path):
     assert len(list((deck / "templates").glob("body_*.txt"))) == len(bodies)
     ex.run_liggghts_deck(deck, variables={"steps": 300, "gravity": 0})
     res = ex.read_liggghts_result(deck, bodies, unit=UNIT)
-    pos, rot, mass, inertia = _errors(res, bodies, mat.density)
-    assert pos.max() < 1e-6 and rot.max() < 1e-6
-    assert mass.max() < 0.01 and inertia.max() < 0.01
+    _assert_as_exported(res, bodies, mat.density)
     # LIGGGHTS' own body centre is the grain's centroid (use_density: no Monte-Carlo centre)
     si = _scaled(bodies, UNIT)
     assert np.abs(res["body_centre"] - si.centroid).max() / (2 * si.equivalent_radius.min()) < 1e-6
