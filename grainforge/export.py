@@ -41,6 +41,10 @@ UNIT_SYSTEMS = {"micro": (1e6, 1e15, 1e6), "cgs": (1e2, 1e3, 1.0), "si": (1.0, 1
 #: the largest coordinate (in the deck's units) a LIGGGHTS deck is given: LIGGGHTS' mesh-wall contact
 #: test misfires beyond (measured: micro units at 4e7 um put walls in contact 9 cm away, cgs at 8e3 cm not)
 MAX_COORDINATE = 1e6
+#: bodies a LIGGGHTS deck inserts per batch (templates live only for their batch: LIGGGHTS 3.8's per-run template
+#: set-up grows with the cube of the templates present; measured 50: 0.8 s, 200: 10 s, 708: about 40 min at once;
+#: 708 in batches of 50: 10 s with 2000 steps)
+INSERT_BATCH = 50
 
 
 class Units:
@@ -153,11 +157,12 @@ def write_yade_deck(folder, bodies, container, *, material, unit: float = 1.0, s
 def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.0, gravity: float = GRAVITY,
                         steps: int = 100000, dt: float | None = None, dt_factor: float = 0.2,
                         every: int = 1000, kinetic: float = 1e-5, v0: float = 0.0, unsafe_dt: bool = False,
-                        units: str = "auto") -> Path:
-    """The LIGGGHTS deck folder (see the module); returns it. ``liggghts -in FOLDER/in.pack`` runs it."""
+                        units: str = "auto", insert_batch: int = INSERT_BATCH) -> Path:
+    """The LIGGGHTS deck folder (see the module); returns it. ``liggghts -in FOLDER/in.pack`` runs it.
+    ``insert_batch`` bodies are inserted per step (`INSERT_BATCH`)."""
     from .engines import fill_template
     from .io.atomic import atomic_dir, write_text
-    from .io.dem import _primes_above, write_liggghts_templates
+    from .io.dem import _primes_above, liggghts_template_line, write_liggghts_templates
     from .io.stl import write_stl
     from .settle import _scaled, bounding_radii
 
@@ -171,15 +176,26 @@ def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.
     young = material.young * u.pressure
     n = len(um)
     seeds = _primes_above(20_000_000, 2 * n)
-    lines = [f"# grainforge: every body at its exported centroid (a region of {u.region:g} length units), "
-             "template orientation"]
-    for i, c in enumerate(um.centroid):
-        lines.append(f"region r{i} sphere {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {u.region:g} units box")
-        lines.append(f"fix pd{i} all particledistribution/discrete {seeds[2 * i]} 1 tmpl{i} 1.0")
-        lines.append(f"fix in{i} all insert/pack seed {seeds[2 * i + 1]} distributiontemplate pd{i} insert_every once "
-                     f"overlapcheck no all_in no orientation constant 1.0 0.0 0.0 0.0 vel constant 0.0 0.0 "
-                     f"{-float(v0) * u.velocity:.17g} region r{i} "
-                     f"particles_in_region 1 ntry_mc 10000")
+    tseeds = _primes_above(10_000, n)
+    lines = [f"# grainforge: every body at its exported centroid (a region of {u.region:g} length units), template",
+             f"# orientation, inserted {insert_batch} at a time: each batch's templates are defined, inserted in one",
+             "# step (the run's first steps) and removed again (LIGGGHTS 3.8 re-initialises every template present at each",
+             "# run, at a cost growing with the cube of their number: 708 templates at once took about 40 minutes)."]
+    if int(insert_batch) < 1:
+        raise InputError(f"insert_batch must be at least 1, got {insert_batch}")
+    for b0 in range(0, n, int(insert_batch)):
+        batch = range(b0, min(n, b0 + int(insert_batch)))
+        lines += [liggghts_template_line(um, i, density=rho, seed=tseeds[i], folder="templates", body_type=i - b0 + 1)
+                  for i in batch]
+        for i, c in zip(batch, um.centroid[b0:b0 + len(batch)]):
+            lines.append(f"region r{i} sphere {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {u.region:g} units box")
+            lines.append(f"fix pd{i} all particledistribution/discrete {seeds[2 * i]} 1 tmpl{i} 1.0")
+            lines.append(f"fix in{i} all insert/pack seed {seeds[2 * i + 1]} distributiontemplate pd{i} "
+                         f"insert_every once overlapcheck no all_in no orientation constant 1.0 0.0 0.0 0.0 "
+                         f"vel constant 0.0 0.0 {-float(v0) * u.velocity:.17g} region r{i} "
+                         f"particles_in_region 1 ntry_mc 10000")
+        lines.append(f"run 1  # inserts bodies {b0} to {batch[-1]}")
+        lines += [f"unfix {kind}{i}" for kind in ("in", "pd", "tmpl") for i in batch]
     si_volume = float(bodies.volume.sum()) * unit**3
     mean_d = float(2 * bodies.equivalent_radius.mean()) * unit
     rb = float(bounding_radii(um).max())
@@ -187,7 +203,7 @@ def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.
     hi = np.maximum(wall_v.max(0), um.centers.max(0)) + 2 * rb
     folder = Path(folder)
     with atomic_dir(folder) as tmp:
-        write_liggghts_templates(tmp / "templates", um, density=rho, deck_folder="templates")
+        write_liggghts_templates(tmp / "templates", um, density=rho, commands=False)
         write_text(tmp / "place.in", "\n".join(lines) + "\n")
         write_text(tmp / "units.json", json.dumps({"units": u.name, "length_per_m": u.length, "mass_per_kg": u.mass,
                                                     "time_per_s": u.time}) + "\n")
@@ -222,11 +238,14 @@ def write_vtk_deck(folder, bodies, container) -> Path:
     return folder
 
 
-def export(bodies, container, folder, *, formats=FORMATS, material, unit: float = 1.0, **study) -> dict:
+def export(bodies, container, folder, *, formats=FORMATS, material, liggghts_material=None, unit: float = 1.0,
+           **study) -> dict:
     """Write the decks of ``formats`` into ``folder`` (``yade_deck/``, ``liggghts_deck/``, ``vtk/``).
 
     ``study`` keywords go to the YADE deck (``study``, ``steps``, ``strain``, ...) and, where they apply
-    (``steps``, ``gravity``, ``dt``, ``dt_factor``), to the LIGGGHTS deck. Returns {format: folder}.
+    (``steps``, ``gravity``, ``dt``, ``dt_factor``), to the LIGGGHTS deck. ``liggghts_material`` (default
+    ``material``) is the LIGGGHTS deck's: its Hertz contacts need a stiffer E for the same overlaps as YADE's
+    linear ones (`grainforge.settle.contact_young` with ``law='hertz'``). Returns {format: folder}.
     """
     unknown = [f for f in formats if f not in FORMATS]
     if unknown or not formats:
@@ -237,8 +256,8 @@ def export(bodies, container, folder, *, formats=FORMATS, material, unit: float 
         out["yade"] = write_yade_deck(folder / "yade_deck", bodies, container, material=material, unit=unit, **study)
     if "liggghts" in formats:
         kw = {k: v for k, v in study.items() if k in ("steps", "gravity", "dt", "dt_factor")}
-        out["liggghts"] = write_liggghts_deck(folder / "liggghts_deck", bodies, container, material=material,
-                                              unit=unit, **kw)
+        out["liggghts"] = write_liggghts_deck(folder / "liggghts_deck", bodies, container,
+                                              material=liggghts_material or material, unit=unit, **kw)
     if "vtk" in formats:
         out["vtk"] = write_vtk_deck(folder / "vtk", bodies, container)
     return out

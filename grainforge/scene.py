@@ -322,14 +322,17 @@ def _container(params, scene_params, ctx: Context):
     raise SceneError(f"[settle] container must be 'auto', 'cylinder', 'box' or 'mesh', got {kind!r}")
 
 
-def _material(params, bodies, container, scene_params):
-    """The [settle] material; ``young = 'auto'`` is `grainforge.settle.contact_young` for these bodies."""
+def _material(params, bodies, container, scene_params, engine=None):
+    """The [settle] material for ``engine`` (default the settle engine); ``young = 'auto'`` is
+    `grainforge.settle.contact_young` for these bodies and that engine's contact law."""
     from .settle import Material, contact_young
 
     young = params["young"]
     if young == "auto":
         tol = scene_params.get("check", {}).get("tolerance", 0.01)
-        young = contact_young(bodies, container, density=params["density"], unit=params["unit"], tolerance=tol)
+        law = "hertz" if (engine or params["engine"]) == "liggghts" else "linear"
+        young = contact_young(bodies, container, density=params["density"], unit=params["unit"], tolerance=tol,
+                              law=law, poisson=params["poisson"])
     elif isinstance(young, str):
         raise SceneError(f"[settle] young must be a number (Pa) or 'auto', got {young!r}")
     return Material(young=young, poisson=params["poisson"], density=params["density"], friction=params["friction"])
@@ -427,15 +430,16 @@ def _run_export(params, inputs, workdir, ctx):
     else:
         bodies = inputs["bodies"]
         container = _container(sp, ctx.params, ctx)
-    material = _material(sp, bodies, container, ctx.params)
+    material = _material(sp, bodies, container, ctx.params, engine="yade")
+    lig_material = _material(sp, bodies, container, ctx.params, engine="liggghts")
     study = {"study": params["study"], "steps": params["steps"], "gravity": params["gravity"],
              "dt_factor": sp["dt_factor"], "dt": sp["dt"], "strain": params["strain"],
              "strain_rate": params["strain_rate"]}
     written = export(bodies, container, workdir, formats=tuple(params["formats"]), material=material,
-                     unit=sp["unit"], **study)
+                     liggghts_material=lig_material, unit=sp["unit"], **study)
     files = sum(1 for d in written.values() for f in Path(d).rglob("*") if f.is_file())
     return {"export": {"formats": sorted(written), "files": files, "bodies": len(bodies),
-                       "young": float(material.young)}}, written
+                       "young": float(material.young), "liggghts_young": float(lig_material.young)}}, written
 
 
 STAGES: dict[str, Stage] = {
@@ -560,7 +564,7 @@ STAGES: dict[str, Stage] = {
                 "strain": Param(0.02, NUM, "compression: axial strain to reach"),
                 "strain_rate": Param(0.5, NUM, "compression: plate speed over the pack height, 1/s"),
             },
-            _run_export, None, needs_from=_export_source,
+            _run_export, None, needs_from=_export_source, version="2",  # 2: LIGGGHTS batches, Hertz E
             files={"yade_deck": "yade_deck", "liggghts_deck": "liggghts_deck", "vtk": "vtk"},
             folders=("yade_deck", "liggghts_deck", "vtk"),
         ),

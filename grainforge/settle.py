@@ -88,17 +88,38 @@ OVERLAP_COEFF = 18.0
 
 
 def contact_young(bodies, container, *, density: float, unit: float = 1.0, tolerance: float = 0.01,
-                  safety: float = 2.0, floor: float = 1e6) -> float:
+                  safety: float = 2.0, floor: float = 1e6, law: str = "linear", poisson: float = 0.3) -> float:
     """The softest Young's modulus (Pa) that keeps the deepest overlap of the settled pack below
     ``tolerance / safety`` of d_eq: softer contacts allow a longer timestep (dt ~ 1 / sqrt(E)), but the
     weight of the pack above presses them in (overlap ~ rho g H / E). H is the expected height of the
     settled pack (the grains' volume at a solid fraction of 0.55 over the container's mean cross-section,
-    at most the container's height)."""
+    at most the container's height).
+
+    ``law`` is the engine's contact: ``"linear"`` (YADE's, k_n = E r) or ``"hertz"`` (LIGGGHTS'): the Hertz
+    modulus `hertz_young` whose contacts carry the same force at that overlap (Hertz contacts are much
+    softer at small overlaps: the same E in LIGGGHTS compacted the demo's YADE-settled pack by 17 % of d_eq)."""
+    if law not in ("linear", "hertz"):
+        raise ValueError(f"law must be 'linear' or 'hertz', got {law!r}")
     v_grains = float(bodies.volume.sum()) * unit**3
     h_box = float(container.height) * unit
     area = float(container.volume) * unit**3 / h_box
     h = min(h_box, v_grains / (0.55 * area))
-    return max(floor, safety * OVERLAP_COEFF * density * GRAVITY * h / tolerance)
+    young = max(floor, safety * OVERLAP_COEFF * density * GRAVITY * h / tolerance)
+    if law == "hertz":
+        young = hertz_young(young, bodies, overlap=tolerance / safety, poisson=poisson)
+    return young
+
+
+def hertz_young(young: float, bodies, *, overlap: float = 0.005, poisson: float = 0.3) -> float:
+    """The Hertz Young's modulus whose contact of two median member spheres (radius R) carries the same
+    normal force as YADE's linear contact of modulus ``young`` (k_n = E R) at an overlap of ``overlap``
+    times the median d_eq: E R d = 4/3 E_h / (2 (1 - nu^2)) sqrt(R/2) d^(3/2), so
+    E_h = E (1 - nu^2) 3 / sqrt(2) sqrt(R / d). Scale-free: R and d in the same unit."""
+    r = float(np.median(bodies.radii))
+    d = float(overlap) * float(np.median(2 * bodies.equivalent_radius))
+    if not (r > 0 and d > 0):
+        raise ValueError(f"hertz_young needs positive sphere radii and overlap, got R={r}, d={d}")
+    return float(young) * (1 - poisson**2) * 3 / np.sqrt(2) * np.sqrt(r / d)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -70,13 +70,18 @@ def test_yade_deck_round_trip_without_gravity(loose, tmp_path):
 
 
 @pytest.mark.engine
-def test_liggghts_deck_round_trip_without_gravity(loose, tmp_path):
+@pytest.mark.parametrize("batch", [ex.INSERT_BATCH, 5])
+def test_liggghts_deck_round_trip_without_gravity(loose, tmp_path, batch):
+    """All 16 bodies inserted in one step, or 5 per step (4 batches, the last of one body): LIGGGHTS sees only
+    one batch's templates at a time, their multisphere types restarting at 1."""
     require_engine("liggghts")
     bodies, box = loose
     mat = Material(young=1e7)
-    deck = ex.write_liggghts_deck(tmp_path / "liggghts_deck", bodies, box, material=mat, unit=UNIT)
+    deck = ex.write_liggghts_deck(tmp_path / "liggghts_deck", bodies, box, material=mat, unit=UNIT, insert_batch=batch)
     assert {"in.pack", "place.in", "container.stl", "templates"} <= {p.name for p in deck.iterdir()}
     assert len(list((deck / "templates").glob("body_*.txt"))) == len(bodies)
+    place = (deck / "place.in").read_text()
+    assert place.count("\nrun 1") == -(-len(bodies) // batch) and place.count("unfix tmpl") == len(bodies)
     ex.run_liggghts_deck(deck, variables={"steps": 300, "gravity": 0})
     res = ex.read_liggghts_result(deck, bodies, unit=UNIT)
     _assert_as_exported(res, bodies, mat.density)
@@ -126,7 +131,9 @@ def test_settled_pack_stays_at_rest_in_liggghts(settled, tmp_path):
     # thermo: step, atoms, ke (the deck's units); every atom kept, the kinetic energy small against M g d_eq
     rows = [l.split() for l in run.log_text().splitlines() if l.split()[:1] and l.split()[0].isdigit()
             and len(l.split()) == 3]
-    assert int(rows[0][0]) == 0 and all(int(r[1]) == bodies.radii.size for r in rows[1:])  # inserted at step 1
+    # the bodies are inserted one step per batch before the loop's first thermo line: every atom there
+    assert int(rows[0][0]) == -(-len(bodies) // ex.INSERT_BATCH)
+    assert all(int(r[1]) == bodies.radii.size for r in rows)
     si = _scaled(bodies, UNIT)
     units = ex.Units(json.loads((deck / "units.json").read_text())["units"])
     assert units.name == "micro"  # a 8 cm cylinder: coordinates below 1e6 um

@@ -14,7 +14,8 @@ from grainforge import containers
 from grainforge.bodies import Body, BodySet, build_bodies, body_from_mask
 from grainforge.check import check
 from grainforge.errors import InputError
-from grainforge.settle import Material, cloud, moved, rayleigh_time, safe_timestep, settle
+from grainforge.settle import (OVERLAP_COEFF, Material, cloud, contact_young, moved, rayleigh_time,
+                               safe_timestep, settle)
 from shapes import ellipsoid
 
 pytestmark = pytest.mark.engine
@@ -51,6 +52,24 @@ def test_cloud_has_no_overlaps_and_stays_inside(snow_bodies):
     assert len(r.pairs) == 0 and r.walls_over_tolerance == 0
     assert cyl.contains(poses[:, :3], top=np.inf).all()
     assert top > cyl.height  # 40 grains of about 16 voxels do not fit below the rim as a loose cloud
+
+
+def test_auto_young_for_linear_and_hertz_contacts(snow_bodies):
+    """young = 'auto': linear (YADE) from the pack's weight; Hertz (LIGGGHTS) carries the same force as that
+    linear contact of two median member spheres at the overlap aimed at (half the tolerance of d_eq)."""
+    cyl = containers.cylinder(45.0, 40.0)
+    lin = contact_young(snow_bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01)
+    assert lin == pytest.approx(2 * OVERLAP_COEFF * 2650.0 * 9.81 * min(
+        40.0e-3, snow_bodies.volume.sum() * 1e-9 / (0.55 * cyl.volume * 1e-9 / 40e-3)) / 0.01)
+    hz = contact_young(snow_bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law="hertz", poisson=0.25)
+    r = np.median(snow_bodies.radii)
+    d = 0.005 * np.median(2 * snow_bodies.equivalent_radius)
+    f_linear = lin * r * d
+    f_hertz = 4 / 3 * hz / (2 * (1 - 0.25**2)) * np.sqrt(r / 2) * d**1.5
+    assert f_hertz == pytest.approx(f_linear, rel=1e-12)
+    assert hz > 5 * lin  # Hertz contacts are much softer at overlaps of a fraction of a percent
+    with pytest.raises(ValueError, match="law"):
+        contact_young(snow_bodies, cyl, density=2650.0, law="hooke")
 
 
 def test_timestep_is_capped_with_a_message():

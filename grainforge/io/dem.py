@@ -62,23 +62,32 @@ def _primes_above(start: int, n: int) -> list[int]:
     return out
 
 
+def liggghts_template_line(bodies, i: int, *, density: float, seed: int, folder: str = ".", body_type: int | None = None,
+                           atom_type: int = 1, ntry: int = 100000) -> str:
+    """The ``fix tmpl{i} particletemplate/multisphere`` command of body ``i``: its exact mass and inertia tensor
+    (``use_density``: the body volume is mass over density), multisphere type ``body_type`` (default ``i + 1``;
+    LIGGGHTS wants the types of the templates present to run 1, 2, ...), ``seed`` a prime above 10000."""
+    s = int(np.count_nonzero(bodies.sphere_body == i))
+    m = density * bodies.volume[i]
+    t = density * bodies.inertia[i]
+    return (f"fix tmpl{i} all particletemplate/multisphere {seed} atom_type {atom_type} density constant "
+            f"{_g(density)} nspheres {s} ntry {int(ntry)} spheres file {folder}/{template_name(i)} "
+            f"scale 1.0 type {i + 1 if body_type is None else int(body_type)} mass {_g(m)} inertia_tensor "
+            f"{_g(t[0, 0])} {_g(t[0, 1])} {_g(t[0, 2])} {_g(t[1, 1])} {_g(t[1, 2])} {_g(t[2, 2])} use_density")
+
+
 def liggghts_template_commands(bodies, *, density: float, folder: str = ".", atom_type: int = 1,
                                ntry: int = 100000, seed: int = 10000) -> str:
-    """``fix particletemplate/multisphere`` lines for every body with its exact mass and inertia tensor
-    (``use_density``: the body volume is mass over density), and one ``particledistribution/discrete``
-    ``pdd`` over them with equal weights. ``folder`` is how the deck reaches the template files."""
+    """``fix particletemplate/multisphere`` lines for every body (`liggghts_template_line`), and one
+    ``particledistribution/discrete`` ``pdd`` over them with equal weights. ``folder`` is how the deck
+    reaches the template files. LIGGGHTS 3.8 re-initialises every template at each ``run`` at a cost that
+    grows with the cube of the number of templates (measured: 200 templates 10 s, 708 about 40 minutes), so
+    for hundreds of bodies insert them in batches (`grainforge.export` does) rather than include all of these."""
     n = len(bodies)
     primes = _primes_above(seed, n + 1)
     lines = [f"# grainforge: {n} multisphere templates with exact mass and inertia (density {density:g})"]
-    counts = np.bincount(bodies.sphere_body, minlength=n)
-    for i in range(n):
-        m = density * bodies.volume[i]
-        t = density * bodies.inertia[i]
-        lines.append(
-            f"fix tmpl{i} all particletemplate/multisphere {primes[i]} atom_type {atom_type} density constant "
-            f"{_g(density)} nspheres {int(counts[i])} ntry {int(ntry)} spheres file {folder}/{template_name(i)} "
-            f"scale 1.0 type {i + 1} mass {_g(m)} inertia_tensor {_g(t[0, 0])} {_g(t[0, 1])} {_g(t[0, 2])} "
-            f"{_g(t[1, 1])} {_g(t[1, 2])} {_g(t[2, 2])} use_density")
+    lines += [liggghts_template_line(bodies, i, density=density, seed=primes[i], folder=folder, atom_type=atom_type,
+                                     ntry=ntry) for i in range(n)]
     weights = " ".join(f"tmpl{i} {1.0 / n:.17g}" for i in range(n))
     lines.append(f"fix pdd all particledistribution/discrete {primes[n]} {n} {weights}")
     return "\n".join(lines) + "\n"
@@ -88,8 +97,9 @@ def template_name(i: int) -> str:
     return f"body_{i:05d}.txt"
 
 
-def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, **kw) -> Path:
-    """One ``x y z r`` file per body (relative to its centroid) and ``templates.in`` (see the module)."""
+def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, commands: bool = True, **kw) -> Path:
+    """One ``x y z r`` file per body (relative to its centroid) and, with ``commands``, ``templates.in``
+    (see the module)."""
     folder = Path(folder)
     with atomic_dir(folder) as tmp:
         for i in range(len(bodies)):
@@ -99,8 +109,9 @@ def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, **kw) -
             rel = bodies.centers[s] - bodies.centroid[i]
             text = "\n".join(f"{_g(x)} {_g(y)} {_g(z)} {_g(r)}" for (x, y, z), r in zip(rel, bodies.radii[s]))
             (tmp / template_name(i)).write_text(text + "\n")
-        (tmp / "templates.in").write_text(liggghts_template_commands(bodies, density=density, folder=kw.pop(
-            "deck_folder", str(folder.name)), **kw))
+        if commands:
+            (tmp / "templates.in").write_text(liggghts_template_commands(bodies, density=density, folder=kw.pop(
+                "deck_folder", str(folder.name)), **kw))
     return folder
 
 
