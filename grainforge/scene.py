@@ -228,6 +228,40 @@ def _run_report(params, inputs, workdir, ctx):
     return {}, path
 
 
+def _run_flow(params, inputs, workdir, ctx):
+    """Permeability per axis of the scan and of the generated pack (the largest box inside its container),
+    in m^2, and the spread of the scan's own sub-volumes (`grainforge.flow`)."""
+    import json
+
+    import numpy as np
+
+    from .flow import METHOD, inscribed_box, permeability, subvolume_spread
+    from .io.atomic import write_text
+
+    sample, pack = inputs["segment"], inputs["generate"]
+    if sample.labels.ndim != 3 or pack.labels.ndim != 3:
+        raise SceneError("[flow] permeability needs a 3D scan and pack")
+    unit = float(params["unit"])
+    sp_scan = np.asarray(sample.spacing, float) * unit
+    sp_pack = np.asarray(pack.spacing, float) * unit
+    box = inscribed_box(pack.mask)
+    k_scan = permeability(sample.labels == 0, spacing=sp_scan)
+    k_pack = permeability(pack.labels[box] == 0, spacing=sp_pack)
+    size = params["subvolume"]
+    spread = subvolume_spread(sample.labels == 0, size, spacing=sp_scan) if size else None
+    rel = {a: (k_pack.k[a] / k_scan.k[a] - 1) if k_scan.k[a] > 0 else None for a in k_scan.k}
+    out = {"method": METHOD, "unit_m": unit, "k_scan": k_scan.k, "k_pack": k_pack.k, "k_rel_error": rel,
+           "porosity_scan": k_scan.porosity, "porosity_pack": k_pack.porosity,
+           "pack_box": [s.stop - s.start for s in box], "scan_shape": list(sample.labels.shape),
+           "pores_scan": k_scan.pores, "pores_pack": k_pack.pores}
+    if spread is not None:
+        out["k_scan_subvolumes"] = {"size": int(size), **spread}
+        out["k_scan_cv"] = {a: v["cv"] for a, v in spread.items()}
+    write_text(workdir / "flow.json", json.dumps(out, indent=1) + "\n")
+    summary = {k: v for k, v in out.items() if k != "k_scan_subvolumes"}
+    return {"flow": summary}, out
+
+
 def _run_bodies(params, inputs, workdir, ctx):
     import numpy as np
 
@@ -569,6 +603,15 @@ STAGES: dict[str, Stage] = {
             folders=("yade_deck", "liggghts_deck", "vtk"),
         ),
         Stage(
+            "flow", ("segment", "generate"),
+            {
+                "unit": Param("settle", (str, int, float), "metres per length unit of the scan ('settle': [settle] unit)"),
+                "subvolume": Param(64, (int,), "side, voxels, of the scan's 8 corner sub-volumes whose spread of k "
+                                   "is the scale the pack is judged against (0: none)"),
+            },
+            _run_flow, None, files={"flow": "flow.json"},
+        ),
+        Stage(
             "report", ("input", "segment"),
             {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default")},
             _run_report, None,
@@ -600,6 +643,7 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "settle_log": ("settle", "settle.log"),
     "settled_clumps": ("settle", "yade_settled"),
     "check": ("check", "check.json"),
+    "flow": ("flow", "flow.json"),
     "yade_deck": ("export", "yade_deck"),
     "liggghts_deck": ("export", "liggghts_deck"),
     "vtk": ("export", "vtk"),
@@ -691,6 +735,10 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
                    if o in EXPORT_OUTPUTS and EXPORT_OUTPUTS[o] not in fmts]
         if missing:
             raise SceneError(f"{where}outputs ask for {', '.join(missing)} that [export] formats = {fmts!r} leaves out")
+    if params["flow"]["unit"] == "settle":
+        params["flow"]["unit"] = params["settle"]["unit"]
+    elif isinstance(params["flow"]["unit"], str):
+        raise SceneError(f"{where}[flow] unit must be a number (metres) or 'settle', got {params['flow']['unit']!r}")
     if params["export"]["study"] not in ("settle", "compression"):
         raise SceneError(f"{where}[export] study must be 'settle' or 'compression', got {params['export']['study']!r}")
     if params["input"]["path"] is None:
