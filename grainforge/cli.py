@@ -1,4 +1,5 @@
-"""Command line: ``grainforge run SCENE``, ``plan SCENE``, ``info IMAGE``, ``clump GRAIN``, ``doctor``."""
+"""Command line: ``grainforge run SCENE``, ``plan SCENE``, ``report OUTPUT``, ``info IMAGE``, ``clump GRAIN``,
+``doctor``."""
 
 from __future__ import annotations
 
@@ -27,6 +28,31 @@ def _cmd_run(args) -> int:
         smp = summary["sample"]
         print(f"  sample: {smp['grains']} grains ({smp['border_grains']} at the border), "
               f"solid fraction {smp['solid_fraction']:.4f}")
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from dataclasses import replace
+    from pathlib import Path
+
+    from .errors import InputError
+    from .scene import parse_scene, plan, run
+
+    out = Path(args.output).resolve()
+    f = out / "summary.json"
+    if not f.is_file():
+        raise InputError(f"{out}: no summary.json there (not a grainforge output folder)")
+    scene_path = json.loads(f.read_text()).get("scene")
+    if not scene_path or not Path(scene_path).is_file():
+        raise InputError(f"{f}: the scene that made it ({scene_path}) is not there to rebuild the report from")
+    scene = parse_scene(scene_path, output=out)
+    scene = replace(scene, outputs=tuple(dict.fromkeys(scene.outputs + ("report",))))
+    stale = [s.stage for s in plan(scene) if not s.cached]
+    if stale and not args.rerun:
+        raise InputError(f"{out}: stages {', '.join(stale)} are not cached (the scene or grainforge changed since); "
+                         "pass --rerun to run them, or `grainforge run` the scene")
+    summary = run(scene, progress=not args.quiet)
+    print(f"wrote {summary['report']['path']}")
     return 0
 
 
@@ -124,6 +150,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("scene")
     pl.add_argument("-o", "--output")
     pl.set_defaults(func=_cmd_plan)
+
+    rp = sub.add_parser("report", help="rebuild OUTPUT/report.md from the cached artefacts of the scene that made it")
+    rp.add_argument("output")
+    rp.add_argument("--rerun", action="store_true", help="run the stages that are not cached")
+    rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    rp.set_defaults(func=_cmd_report)
 
     i = sub.add_parser("info", help="shape, dtype, spacing and grey range of an image")
     i.add_argument("image")

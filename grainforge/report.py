@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import require
+from .errors import MissingDependencyError, require
 from .io.atomic import atomic_path
 
 
@@ -204,3 +204,250 @@ def plot_settled(voxels, container, spacing, path: str | os.PathLike, *, history
         fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     return Path(path)
+
+
+# ----------------------------------------------------------------------------------------------
+# the report page
+# ----------------------------------------------------------------------------------------------
+#: per stage: the summary keys shown as its error in the report's table (group, key, label)
+STAGE_ERRORS = {
+    "segment": [("sample", "grains", "grains"), ("sample", "solid_fraction", "solid fraction")],
+    "generate": [("pack", "grains", "grains"), ("pack", "s2_max_abs_error", "largest S2 difference"),
+                 ("pack", "ks", "KS volume / sphericity")],
+    "bodies": [("bodies", "precision_median", "clump precision (median)"),
+               ("bodies", "yade_inertia_error_p95", "YADE inertia error p95")],
+    "settle": [("settle", "settled", "settled"), ("settle", "escaped", "escaped"), ("settle", "porosity", "porosity")],
+    "check": [("check", "pairs_over_tolerance", "pairs over tolerance"),
+              ("check", "max_penetration_over_deq", "deepest overlap / d_eq")],
+    "mismatch": [("mismatch", "defective", "defective share"), ("mismatch", "shape", "shape"),
+                 ("mismatch", "fused", "fused"), ("mismatch", "fragment", "fragments")],
+    "flow": [("flow", "k_rel_error", "k_pack / k_scan - 1:")],
+    "export": [("export", "files", "files")],
+}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    if isinstance(v, dict):
+        if "volume" in v and "sphericity" in v:
+            return f"{v['volume']:.3f} / {v['sphericity']:.3f}"
+        if set(v) <= {"z", "y", "x"}:  # per axis, in the arrays' order whatever order a JSON file kept
+            return ", ".join(f"{a} {_fmt(v[a])}" for a in ("z", "y", "x") if a in v)
+        return ", ".join(_fmt(x) for x in v.values())
+    return str(v)
+
+
+def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
+    """Write a PNG of the scan's and the packs' two-point probability S2(r) of the solid, lineal path L(r)
+    of the void and chord-length distributions of both phases, along each axis averaged; with several
+    packs, their band (min to max) and mean."""
+    require("matplotlib", "render")
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    from .metrics import chord_lengths, lineal_path, two_point
+
+    scan = sample.labels > 0
+    d_med = float(np.median(sample.values("equivalent_diameter"))) / min(sample.spacing)
+    lag = int(np.ceil(3 * d_med))
+    axes = range(scan.ndim)
+
+    def curves(binary, mask=None):
+        s2 = np.nanmean([two_point(binary, axis=a, max_lag=lag, mask=mask) for a in axes], axis=0)
+        lp = np.nanmean([lineal_path(binary, axis=a, max_length=lag, mask=mask) for a in axes], axis=0)
+        ch = [np.concatenate([chord_lengths(binary, axis=a, phase=ph, mask=mask) for a in axes]) for ph in (True, False)]
+        return s2, lp, ch
+
+    ref = curves(scan)
+    got = [curves(p.labels > 0, p.mask) for p in packs]
+    fig, ax = plt.subplots(1, 4, figsize=(18, 4.2), constrained_layout=True)
+    r = np.arange(lag + 1)
+    for k, (name, x) in enumerate((("S2(r), solid", r), ("L(r), void", r[1:]))):
+        ax[k].plot(x, ref[k], "k-", lw=2, label="scan")
+        if got:
+            vals = np.array([g[k][: x.size] for g in got])
+            if len(got) > 1:
+                ax[k].fill_between(x, vals.min(0), vals.max(0), color="C1", alpha=0.3, label=f"{len(got)} packs")
+            ax[k].plot(x, vals.mean(0), "-", color="C1", lw=1.5, label="pack" if len(got) == 1 else "packs' mean")
+        ax[k].set_xlabel("r, voxels")
+        ax[k].set_title(name, fontsize=10)
+        ax[k].legend(fontsize=8)
+    for k, phase in ((2, "solid"), (3, "void")):
+        i = 0 if phase == "solid" else 1
+        top = max([ref[2][i].max(initial=1)] + [g[2][i].max(initial=1) for g in got])
+        bins = np.arange(1, top + 2) - 0.5
+        ax[k].hist(ref[2][i], bins=bins, density=True, histtype="step", color="k", lw=2, label="scan")
+        for j, g in enumerate(got):
+            ax[k].hist(g[2][i], bins=bins, density=True, histtype="step", color="C1", lw=1,
+                       label="pack" if j == 0 else None)
+        ax[k].set_xlabel("chord length, voxels")
+        ax[k].set_title(f"chord lengths, {phase}", fontsize=10)
+        ax[k].legend(fontsize=8)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_grains(sample, packs, path, *, dpi: int = 100) -> Path:
+    """Write a PNG of histograms of each shape descriptor: the scan's distribution grains against the
+    packs' grains away from the container wall."""
+    require("matplotlib", "render")
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    from .descriptors import describe
+
+    names = sample.shape_names
+    tables = [(describe(p.labels, spacing=p.spacing), ~p.wall_cut) for p in packs]
+    fig, ax = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), constrained_layout=True)
+    for a, name in zip(np.atleast_1d(ax), names):
+        ref = sample.values(name)
+        vals = [t[name][inner] for t, inner in tables]
+        lo = min([ref.min()] + [v.min() for v in vals if v.size])
+        hi = max([ref.max()] + [v.max() for v in vals if v.size])
+        bins = np.linspace(lo, hi, 25)
+        a.hist(ref, bins=bins, density=True, histtype="stepfilled", color="0.75", label=f"scan ({ref.size})")
+        for j, v in enumerate(vals):
+            a.hist(v, bins=bins, density=True, histtype="step", color="C1", lw=1.5,
+                   label=f"pack ({v.size})" if j == 0 else None)
+        a.set_title(name, fontsize=10)
+        a.legend(fontsize=8)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_defects(pack, defects, path, *, dpi: int = 100) -> Path:
+    """Write a PNG: middle slices of the pack with its defective grains coloured by reason (shape: red,
+    fused: blue, fragment: yellow; the others grey) beside the mismatch error map."""
+    require("matplotlib", "render")
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    lab = pack.labels
+    colour = np.full((int(lab.max()) + 1, 3), 0.72)
+    colour[0] = 1.0
+    for name, rgb in (("fragment", (0.95, 0.8, 0.1)), ("fused", (0.15, 0.35, 0.9)), ("shape", (0.85, 0.15, 0.1))):
+        colour[defects.labels[getattr(defects, name)]] = rgb
+    views = [("z = middle", lambda a: a[a.shape[0] // 2]), ("y = middle", lambda a: a[:, a.shape[1] // 2])]
+    fig, ax = plt.subplots(2, 2, figsize=(10, 9.5), constrained_layout=True)
+    s = defects.summary()
+    for row, (name, cut) in enumerate(views):
+        rgb = colour[cut(lab)]
+        rgb[~cut(pack.mask)] = 0.93
+        ax[row, 0].imshow(rgb, interpolation="nearest")
+        ax[row, 0].set_title(f"{name}: shape (red) {s['shape']}, fused (blue) {s['fused']}, fragments (yellow) "
+                             f"{s['fragment']} of {s['grains']}", fontsize=9)
+        im = ax[row, 1].imshow(cut(defects.error_map), cmap="magma", vmin=0, vmax=1, interpolation="nearest")
+        ax[row, 1].set_title(f"{name}: error map (seam cost, disagreeing pastes)", fontsize=9)
+        for a in ax[row]:
+            a.set_xticks([])
+            a.set_yticks([])
+    fig.colorbar(im, ax=ax[:, 1], shrink=0.6)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    return Path(path)
+
+
+def render_settled(bodies, container, path, *, window=(900, 900)) -> Path:
+    """Write a PNG of the settled pack in 3D (pyvista off screen): every member sphere coloured by its
+    body, the container's walls as a wireframe."""
+    pv = require("pyvista", "render")
+    pts = pv.PolyData(np.asarray(bodies.centers, float))
+    pts["radius"] = np.asarray(bodies.radii, float)
+    rng = np.random.default_rng(5)
+    pts["body"] = rng.permutation(len(bodies))[np.asarray(bodies.sphere_body)].astype(float)
+    glyphs = pts.glyph(scale="radius", geom=pv.Sphere(radius=1.0, theta_resolution=12, phi_resolution=12),
+                       orient=False)
+    faces = np.hstack([np.full((len(container.faces), 1), 3), container.faces]).ravel()
+    walls = pv.PolyData(np.asarray(container.vertices, float), faces)
+    plot = pv.Plotter(off_screen=True, window_size=window)
+    plot.set_background("white")
+    plot.add_mesh(glyphs, scalars="body", cmap="tab20", show_scalar_bar=False, smooth_shading=True)
+    plot.add_mesh(walls, style="wireframe", color="gray", opacity=0.25)
+    plot.camera_position = "xz"
+    plot.camera.elevation = 20
+    plot.camera.azimuth = 30
+    plot.reset_camera()
+    with atomic_path(path) as tmp:
+        plot.screenshot(str(tmp) + ".png")
+        os.replace(str(tmp) + ".png", tmp)
+    plot.close()
+    return Path(path)
+
+
+def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, flow=None, defects=None) -> Path:
+    """Write ``folder/report.md`` and its pictures in ``folder/report/``: what the scene ran, every stage's
+    error and seconds, statistics and grain shapes of scan and packs, the error map, permeability, the
+    settled pack in 3D. Parts whose stage did not run are left out (the page says so). Returns the page."""
+    from .io.atomic import atomic_dir, write_text
+
+    folder = Path(folder)
+    figs: list[tuple[str, str, str]] = []  # (title, file, caption)
+    with atomic_dir(folder / "report") as tmp:
+        if sample is not None and sample.labels.ndim == 3:
+            if packs:
+                plot_statistics(sample, packs, tmp / "statistics.png")
+                figs.append(("Statistics of scan and pack", "statistics.png",
+                             "Two-point probability of the solid, lineal path of the void and chord lengths of both "
+                             "phases, averaged over the three axes, up to three median grain diameters."))
+                plot_grains(sample, packs, tmp / "grains.png")
+                figs.append(("Grain sizes and shapes", "grains.png",
+                             "The scan's distribution grains (grey) against the pack's grains away from the wall."))
+                plot_pack(sample, packs[0], tmp / "pack.png")
+                figs.append(("Scan and pack", "pack.png",
+                             "Scan, pack and the seam cost of the pack (where patches disagreed), grains cut by a "
+                             "seam or the wall outlined."))
+                if defects is not None:
+                    plot_defects(packs[0], defects, tmp / "error_map.png")
+                    figs.append(("Error map and defective grains", "error_map.png",
+                                 "The mismatch stage's defective grains by reason and its error map. There is no "
+                                 "refinement stage yet: no 'after' map."))
+        if settled is not None:
+            bodies, container = settled
+            try:
+                render_settled(bodies, container, tmp / "settled_3d.png")
+                figs.append(("The settled pack", "settled_3d.png",
+                             f"{len(bodies)} bodies as their member spheres, in the container (wireframe)."))
+            except (RuntimeError, OSError, MissingDependencyError) as exc:  # no off-screen OpenGL, or no pyvista
+                figs.append(("The settled pack", "", f"not rendered: {type(exc).__name__}: {exc}"))
+    lines = [f"# grainforge report: {Path(summary.get('scene') or 'scene').name}", "",
+             f"grainforge {summary.get('grainforge')}; stages run: {', '.join(summary.get('plan', []))}.", "",
+             "## Every stage: its error and its seconds", "", "| stage | seconds | cached | error |",
+             "|---|---|---|---|"]
+    for stage in summary.get("plan", []):
+        s = summary.get(stage, {})
+        errs = [f"{label} {_fmt(summary.get(g, {}).get(k))}" for g, k, label in STAGE_ERRORS.get(stage, [])
+                if k in summary.get(g, {})]
+        lines.append(f"| {stage} | {s.get('seconds', float('nan')):.1f} | {s.get('cached')} | {'; '.join(errs)} |")
+    if flow is not None:
+        lines += ["", "## Permeability", "", f"Method: {flow['method']}; voxels of {flow['unit_m']:g} m; the pack's "
+                  f"largest box inside its container, {' x '.join(map(str, flow['pack_box']))} voxels, against the "
+                  f"whole scan, {' x '.join(map(str, flow['scan_shape']))}.", "",
+                  "| axis | k scan, m^2 | k pack, m^2 | pack / scan - 1 | spread of the scan's sub-volumes (cv) |",
+                  "|---|---|---|---|---|"]
+        for a in [a for a in ("z", "y", "x") if a in flow["k_scan"]]:
+            cv = flow.get("k_scan_cv", {}).get(a)
+            lines.append(f"| {a} | {flow['k_scan'][a]:.3g} | {flow['k_pack'][a]:.3g} | "
+                         f"{_fmt(flow['k_rel_error'][a])} | {'' if cv is None else f'{cv:.3f}'} |")
+    for title, name, caption in figs:
+        lines += ["", f"## {title}", ""]
+        if name:
+            lines.append(f"![{title}](report/{name})")
+            lines.append("")
+        lines.append(caption)
+    return write_text(folder / "report.md", "\n".join(lines) + "\n")

@@ -228,6 +228,24 @@ def _run_report(params, inputs, workdir, ctx):
     return {}, path
 
 
+def _run_mismatch(params, inputs, workdir, ctx):
+    from .io.images import write_tiff
+    from .mismatch import find_defects
+
+    sample, pack = inputs["segment"], inputs["generate"]
+    d = find_defects(sample, pack, quantile=params["quantile"])
+    d.to_csv(workdir / "defects.csv")
+    d.save(workdir / "defects.npz")
+    write_tiff(workdir / "error_map.tif", d.error_map)
+    return {"mismatch": d.summary()}, d
+
+
+def _load_mismatch(workdir, params, ctx):
+    from .mismatch import Defects
+
+    return Defects.load(workdir / "defects.npz")
+
+
 def _run_flow(params, inputs, workdir, ctx):
     """Permeability per axis of the scan and of the generated pack (the largest box inside its container),
     in m^2, and the spread of the scan's own sub-volumes (`grainforge.flow`)."""
@@ -603,6 +621,12 @@ STAGES: dict[str, Stage] = {
             folders=("yade_deck", "liggghts_deck", "vtk"),
         ),
         Stage(
+            "mismatch", ("segment", "generate"),
+            {"quantile": Param(0.05, NUM, "false-alarm rate on real grains: a pack grain is a shape outlier below this "
+                               "quantile of the scan's own log densities, fused beyond its waist-depth quantile")},
+            _run_mismatch, _load_mismatch, files={"defects": "defects.csv", "error_map": "error_map.tif"},
+        ),
+        Stage(
             "flow", ("segment", "generate"),
             {
                 "unit": Param("settle", (str, int, float), "metres per length unit of the scan ('settle': [settle] unit)"),
@@ -644,14 +668,17 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "settled_clumps": ("settle", "yade_settled"),
     "check": ("check", "check.json"),
     "flow": ("flow", "flow.json"),
+    "defects": ("mismatch", "defects.csv"),
+    "error_map": ("mismatch", "error_map.tif"),
     "yade_deck": ("export", "yade_deck"),
     "liggghts_deck": ("export", "liggghts_deck"),
     "vtk": ("export", "vtk"),
     "summary": ("", "summary.json"),
+    "report": ("", "report.md"),  # the page, written after every stage (with report/ of its pictures)
 }
 
 #: stages named by the design that later versions add; a scene naming them gets a clear error
-PLANNED = ("mismatch", "refine")
+PLANNED = ("refine",)
 
 TOP_KEYS = {"output", "outputs", *STAGES}
 
@@ -911,6 +938,19 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
         else:
             _copy_atomic(src, scene.output / filename)
             written.append(filename)
+    if "report" in scene.outputs:
+        from .report import write_report
+
+        t0 = time.perf_counter()
+        flow = None
+        if "flow" in by_name:
+            flow = artefacts.get("flow") or json.loads((by_name["flow"].workdir / "flow.json").read_text())
+        page = write_report(scene.output, summary, sample=get("segment") if "segment" in by_name else None,
+                            packs=[get("generate")] if "generate" in by_name else [],
+                            settled=get("settle") if "settle" in by_name else None, flow=flow,
+                            defects=get("mismatch") if "mismatch" in by_name else None)
+        summary.setdefault("report", {}).update({"path": str(page), "page_seconds": time.perf_counter() - t0})
+        written += ["report.md", "report/"]
     summary["files"] = written + ["summary.json"]
     write_json(scene.output / "summary.json", summary)
     return summary

@@ -1,0 +1,104 @@
+"""Validation ensemble: N realizations of a 3000-grain pack from the snow scan against the scan itself.
+
+Per realization (a seed): generate in the 240 x 260 x 260 cylinder (defaults), then porosity, largest S2
+difference, KS of every shape descriptor (grains away from the wall against the scan's) and permeability
+along z, y, x (`grainforge.flow`, the largest box inside the cylinder). Printed: one row per
+realization, then per metric the scan's value, the packs' mean and spread, the target and whether the
+mean meets it; and for scale the spread of the scan's own 8 corner sub-volumes of 64^3 (porosity, k).
+
+Run:  python benchmarks/validate.py [--n 50] [--quick] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from generate import _sample, _table
+
+SHAPES = ("volume", "sphericity", "elongation", "flatness", "convexity")
+
+
+def realization(sample, shape, seed, unit):
+    from grainforge.flow import inscribed_box, permeability
+    from grainforge.generate import cylinder_mask, generate
+    from grainforge.metrics import pack_errors
+
+    t0 = time.perf_counter()
+    pack = generate(sample, cylinder_mask(shape), rng=seed)
+    t_gen = time.perf_counter() - t0
+    e = pack_errors(sample, pack)
+    box = inscribed_box(pack.mask)
+    k = permeability(pack.labels[box] == 0, spacing=np.asarray(pack.spacing) * unit)
+    row = {"seed": seed, "grains": pack.n_grains, "generate_s": t_gen, "flow_s": k.seconds,
+           "porosity": e["porosity"], "s2_err": e["s2_max_abs_error"]}
+    row.update({f"ks_{n}": e["ks"][n] for n in SHAPES})
+    row.update({f"k_{a}": v for a, v in k.k.items()})
+    return row
+
+
+def main(argv=None):
+    from grainforge.flow import permeability, subvolume_spread
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=50, help="realizations (seeds 1..n)")
+    p.add_argument("--quick", action="store_true", help="a 120 x 140 x 140 cylinder, 2 realizations")
+    p.add_argument("--unit", type=float, default=1e-3, help="metres per voxel (the demo's 1 mm)")
+    p.add_argument("--json", help="write every row and the summary here")
+    args = p.parse_args(argv)
+    shape = (120, 140, 140) if args.quick else (240, 260, 260)
+    n = 2 if args.quick else args.n
+
+    sample = _sample()
+    pore = sample.labels == 0
+    sp = np.asarray(sample.spacing) * args.unit
+    k_scan = permeability(pore, spacing=sp)
+    sub = subvolume_spread(pore, 64, spacing=sp)
+    sub_por = [float(pore[tuple(slice(s, s + 64) for s in (a, b, c))].mean())
+               for a in (0, 36) for b in (0, 36) for c in (0, 36)]
+    print(f"scan: porosity {pore.mean():.4f}, k (m^2) " + ", ".join(f"{a} {v:.3g}" for a, v in k_scan.k.items()))
+    print("scan's 8 sub-volumes of 64^3: porosity std %.4f; k cv %s\n" % (
+        np.std(sub_por, ddof=1), ", ".join(f"{a} {v['cv']:.3f}" for a, v in sub.items())))
+
+    rows = []
+    for seed in range(1, n + 1):
+        rows.append(realization(sample, shape, seed, args.unit))
+        r = rows[-1]
+        print(f"seed {seed}: {r['grains']} grains, generate {r['generate_s']:.0f} s, flow {r['flow_s']:.0f} s",
+              flush=True)
+    print(f"\n## {n} realizations in a {shape} cylinder\n")
+    cols = ["seed", "grains", "generate_s", "flow_s", "porosity", "s2_err", "ks_volume", "ks_sphericity",
+            "k_z", "k_y", "k_x"]
+    _table(rows, cols)
+
+    scan_por = float(pore.mean())
+    summary = []
+
+    def add(metric, scan, values, target, met):
+        v = np.asarray(values, float)
+        summary.append({"metric": metric, "scan": scan, "packs_mean": float(v.mean()),
+                        "packs_std": float(v.std(ddof=1)) if v.size > 1 else 0.0, "target": target,
+                        "met": "yes" if met(v.mean()) else "NO"})
+
+    add("porosity", scan_por, [r["porosity"] for r in rows], "within 0.02", lambda m: abs(m - scan_por) <= 0.02)
+    add("s2_max_abs_error", 0.0, [r["s2_err"] for r in rows], "<= 0.02", lambda m: m <= 0.02)
+    for name in SHAPES:
+        target = "< 0.1" if name in ("volume", "sphericity") else "(none)"
+        add(f"ks_{name}", 0.0, [r[f"ks_{name}"] for r in rows], target,
+            (lambda m: m < 0.1) if name in ("volume", "sphericity") else (lambda m: True))
+    for a in ("z", "y", "x"):
+        tol = max(0.15, sub[a]["cv"])
+        add(f"k_{a} (m^2)", k_scan.k[a], [r[f"k_{a}"] for r in rows], f"within {tol:.0%}",
+            lambda m, a=a, tol=tol: abs(m / k_scan.k[a] - 1) <= tol)
+    print(f"\n## the ensemble against the scan\n")
+    _table(summary, ["metric", "scan", "packs_mean", "packs_std", "target", "met"])
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"rows": rows, "summary": summary, "scan_k": k_scan.k, "scan_subvolumes": sub}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

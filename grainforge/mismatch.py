@@ -1,0 +1,219 @@
+"""Mismatch: where the generation went wrong. A per-voxel error map and the defective grains with reasons.
+
+- **Error map** (float32, the pack's grid): the larger of the seam cost (the minimum cut's cost where
+  patches met, over its largest value) and the share of pastes that disagreed with what was there
+  (solid against void), both in [0, 1]. Zero where patches agreed.
+- **Defective grains**, each with its reasons:
+  - ``shape``: the grain's joint descriptors (volume, sphericity, elongation, flatness, convexity) are
+    unlikely under the scan's joint distribution: its log density (`grainforge.sample.Sample.logpdf`, a
+    kernel density in a transformed space that keeps the descriptors' correlations) is below the
+    ``quantile`` of the scan's own grains' leave-one-out log densities. By construction about
+    ``quantile`` of real grains would be flagged too: that is the test's false-alarm rate.
+  - ``fused``: the grain's distance transform has a second maximum behind a waist deeper than all but
+    ``quantile`` of the scan's own grains have (`waist_depth`, `waist_threshold`): two grains a seam joined.
+  - ``fragment``: fewer voxels than the scan's smallest distribution grain.
+  Context flags, not defects by themselves: ``seam`` (a patch seam cuts the grain) and ``wall`` (the
+  container wall cuts it).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from .errors import InputError
+
+REASONS = ("shape", "fused", "fragment")
+
+
+@dataclass(frozen=True)
+class Defects:
+    """Per pack grain (row i is label ``labels[i]``): the log density of its shape under the scan's
+    distribution, its flags and reasons; the error map; the log-density threshold used."""
+
+    labels: np.ndarray
+    logpdf: np.ndarray
+    waist: np.ndarray
+    shape: np.ndarray
+    fused: np.ndarray
+    fragment: np.ndarray
+    seam: np.ndarray
+    wall: np.ndarray
+    error_map: np.ndarray
+    threshold: float
+    waist_limit: float
+    seconds: float
+
+    @property
+    def defective(self) -> np.ndarray:
+        return self.shape | self.fused | self.fragment
+
+    def reasons(self, i: int) -> str:
+        return "+".join(r for r in REASONS if getattr(self, r)[i])
+
+    def summary(self) -> dict:
+        n = len(self.labels)
+        out = {"grains": n, "defective": float(self.defective.mean()) if n else 0.0,
+               "defective_count": int(self.defective.sum()), "threshold_logpdf": self.threshold, "waist_limit": self.waist_limit,
+               "seam_cut": int(self.seam.sum()), "wall_cut": int(self.wall.sum()),
+               "defective_among_seam_cut": float(self.defective[self.seam].mean()) if self.seam.any() else 0.0,
+               "defective_among_uncut": float(self.defective[~self.seam & ~self.wall].mean())
+               if (~self.seam & ~self.wall).any() else 0.0}
+        out.update({r: int(getattr(self, r).sum()) for r in REASONS})
+        return out
+
+    def save(self, path):
+        """All of it as one .npz (atomically); `load` reads it back."""
+        from dataclasses import fields
+
+        from .io.atomic import atomic_path
+
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, **{fl.name: np.asarray(getattr(self, fl.name)) for fl in fields(self)})
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Defects":
+        from dataclasses import fields
+
+        with np.load(path) as z:
+            kw = {fl.name: z[fl.name] for fl in fields(cls)}
+        for name in ("threshold", "waist_limit", "seconds"):
+            kw[name] = float(kw[name])
+        return cls(**kw)
+
+    def to_csv(self, path):
+        from .io.atomic import write_text
+
+        rows = ["label,logpdf,waist,defective,reasons,seam,wall"]
+        for i in range(len(self.labels)):
+            rows.append(f"{int(self.labels[i])},{self.logpdf[i]:.6g},{self.waist[i]:.4g},{int(self.defective[i])},"
+                        f"{self.reasons(i)},"
+                        f"{int(self.seam[i])},{int(self.wall[i])}")
+        return write_text(path, "\n".join(rows) + "\n")
+
+
+def shape_threshold(sample, quantile: float = 0.05) -> float:
+    """The ``quantile`` of the scan's distribution grains' leave-one-out log densities (each grain under
+    the kernel density of all the others): a pack grain below it is a shape outlier."""
+    from scipy.stats import gaussian_kde
+
+    from .sample import _forward
+
+    if not 0 < quantile < 1:
+        raise InputError(f"quantile must be in (0, 1), got {quantile}")
+    names = sample.shape_names
+    Y = _forward(sample.table.matrix(names)[sample.distribution_rows], names)
+    if len(Y) <= len(names) + 2:
+        raise InputError(f"the scan has {len(Y)} distribution grains: too few for a density of {len(names)} descriptors")
+    bw = sample._kde().factor  # the full sample's bandwidth factor, so the held-out density is the same estimator
+    loo = np.empty(len(Y))
+    for i in range(len(Y)):
+        rest = np.delete(Y, i, axis=0)
+        loo[i] = gaussian_kde(rest.T, bw_method=bw).logpdf(Y[i][:, None])[0]
+    return float(np.quantile(loo, quantile))
+
+
+def count_maxima(mask, *, waist: float = 0.3) -> int:
+    """Maxima of the distance transform of one grain (bool) that rise more than ``waist`` times its
+    largest inscribed radius above the saddle joining them to a higher one (h-maxima): 1 for a convex
+    grain, 2 or more for two grains joined by a neck."""
+    from skimage.morphology import h_maxima
+
+    dt = _dt(mask)
+    top = float(dt.max())
+    if top <= 0:
+        return 0
+    st = np.ones((3,) * dt.ndim)
+    peaks = h_maxima(dt, max(waist * top, 0.5), footprint=st)
+    return int(ndi.label(peaks, structure=st)[1])
+
+
+def _dt(mask):
+    return ndi.distance_transform_edt(np.pad(np.asarray(mask, bool), 1))
+
+
+def waist_depth(mask) -> float:
+    """How deep the deepest waist of one grain (bool) is: the prominence of its distance transform's
+    second peak (how far the lower of two lobes rises above the level at which they join), over the
+    largest inscribed radius. 0 for one peak (a convex grain); near 1 for two balls touching at a point.
+
+    Computed exactly on the superlevel sets {dt > t}, t over the distance transform's distinct values:
+    at each level, the second-highest maximum among the set's components (full connectivity) less t.
+    """
+    dt = _dt(mask)
+    top = float(dt.max())
+    if top <= 0:
+        return 0.0
+    st = np.ones((3,) * dt.ndim)
+    best = 0.0
+    for level in np.unique(dt[dt > 0])[:-1]:
+        lab, n = ndi.label(dt > level, structure=st)
+        if n > 1:
+            peaks = np.sort(ndi.maximum(dt, lab, index=np.arange(1, n + 1)))
+            best = max(best, float(peaks[-2] - level))
+    return best / top
+
+
+def error_map(pack) -> np.ndarray:
+    """The larger of the seam cost over its maximum and the disagreeing share of pastes, float32 in [0, 1]."""
+    seam = np.asarray(pack.seam, np.float32)
+    top = float(seam.max())
+    seam = seam / top if top > 0 else seam
+    dis = np.asarray(pack.disagreement, np.float32)
+    dtop = float(dis.max())
+    dis = dis / dtop if dtop > 0 else dis
+    out = np.maximum(seam, dis)
+    out[~pack.mask] = 0
+    return out
+
+
+def waist_threshold(sample, quantile: float = 0.05) -> float:
+    """The ``1 - quantile`` quantile of the scan's distribution grains' `waist_depth`: a pack grain with a
+    deeper waist than all but ``quantile`` of the real grains is taken for two grains fused (real grains
+    have waists too: 12 % of the snow scan's have a second maximum at a third of the inscribed radius)."""
+    labs = np.asarray(sample.table["label"])[sample.distribution_rows]
+    objs = ndi.find_objects(sample.labels)
+    depth = [waist_depth(sample.labels[objs[lab - 1]] == lab) for lab in labs]
+    return float(np.quantile(depth, 1 - quantile))
+
+
+def find_defects(sample, pack, *, quantile: float = 0.05, table=None) -> Defects:
+    """The defective grains of a generated ``pack`` against the scan's ``sample`` (see the module).
+
+    ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`).
+    """
+    from .descriptors import describe
+
+    t0 = time.perf_counter()
+    if pack.labels.ndim != sample.labels.ndim:
+        raise InputError(f"pack is {pack.labels.ndim}D and the scan {sample.labels.ndim}D")
+    if table is None:
+        table = describe(pack.labels, spacing=pack.spacing)
+    labels = np.asarray(table["label"], np.int64)
+    X = table.matrix(sample.shape_names)
+    finite = np.all(np.isfinite(X), axis=1) & np.all(X[:, :1] > 0, axis=1)
+    logpdf = np.full(len(labels), -np.inf)
+    if finite.any():
+        logpdf[finite] = sample.logpdf(X[finite])
+    threshold = shape_threshold(sample, quantile)
+    smallest = float(sample.values("volume" if sample.ndim == 3 else "area")[0])
+    size = np.asarray(table["volume" if sample.ndim == 3 else "area"], float)
+    fragment = size < smallest * (1 - 1e-9)
+    waist_limit = waist_threshold(sample, quantile)
+    objs = ndi.find_objects(pack.labels)
+    depth = np.zeros(len(labels))
+    for i, lab in enumerate(labels):
+        sl = objs[lab - 1]
+        if sl is not None and not fragment[i]:
+            depth[i] = waist_depth(pack.labels[sl] == lab)
+    fused = depth > waist_limit
+    shape = (logpdf < threshold) & ~fragment
+    return Defects(labels=labels, logpdf=logpdf, waist=depth, shape=shape, fused=fused, fragment=fragment,
+                   seam=np.asarray(pack.seam_cut)[labels - 1], wall=np.asarray(pack.wall_cut)[labels - 1],
+                   error_map=error_map(pack), threshold=threshold, waist_limit=waist_limit,
+                   seconds=time.perf_counter() - t0)
