@@ -81,14 +81,13 @@ def main(argv=None):
         v = np.asarray(values, float)
         summary.append({"metric": metric, "scan": scan, "packs_mean": float(v.mean()),
                         "packs_std": float(v.std(ddof=1)) if v.size > 1 else 0.0, "target": target,
-                        "met": "yes" if met(v.mean()) else "NO"})
+                        "met": "-" if target == "(none)" else "yes" if met(v.mean()) else "NO"})
 
     add("porosity", scan_por, [r["porosity"] for r in rows], "within 0.02", lambda m: abs(m - scan_por) <= 0.02)
     add("s2_max_abs_error", 0.0, [r["s2_err"] for r in rows], "<= 0.02", lambda m: m <= 0.02)
     for name in SHAPES:
         target = "< 0.1" if name in ("volume", "sphericity") else "(none)"
-        add(f"ks_{name}", 0.0, [r[f"ks_{name}"] for r in rows], target,
-            (lambda m: m < 0.1) if name in ("volume", "sphericity") else (lambda m: True))
+        add(f"ks_{name}", 0.0, [r[f"ks_{name}"] for r in rows], target, lambda m: m < 0.1)
     for a in ("z", "y", "x"):
         tol = max(0.15, sub[a]["cv"])
         add(f"k_{a} (m^2)", k_scan.k[a], [r[f"k_{a}"] for r in rows], f"within {tol:.0%}",

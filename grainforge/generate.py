@@ -351,6 +351,23 @@ def _enforce_hard(labels: np.ndarray, hard: np.ndarray, mask: np.ndarray):
     return labels, wrong
 
 
+def wall_flags(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per grain: True when it has a voxel next to the outside of the mask or on the grid's faces."""
+    outside = ~np.pad(mask, 1, constant_values=False)
+    near_wall = ndi.binary_dilation(outside)[tuple(slice(1, -1) for _ in range(mask.ndim))]
+    flags = np.zeros(int(labels.max()) + 1, bool)
+    flags[np.unique(labels[near_wall & (labels > 0)])] = True
+    return flags[1:]
+
+
+def with_labels(pack, labels) -> "Pack":
+    """The pack with new grain labels (same grid, mask and maps), its seam and wall flags recomputed."""
+    from dataclasses import replace
+
+    labels = np.asarray(labels, np.int32)
+    return replace(pack, labels=labels, seam_cut=seam_flags(labels, pack.seam), wall_cut=wall_flags(labels, pack.mask))
+
+
 def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = 0.05, min_voxels: int = 3) -> np.ndarray:
     """Per grain: True when a seam through disagreeing content (cost >= 1) runs through at least
     ``fraction`` of its voxels (and ``min_voxels``). On the snow demo the median grain has 4 % of its
@@ -728,13 +745,7 @@ def generate(
             final, _ = _enforce_hard(final, hard, mask)
         seam_cut = seam_flags(final, seam)
     final, seam_cut = _one_piece_per_label(final, seam_cut)
-    n = int(final.max())
-    # wall: grains with a voxel next to the outside of the mask or on the grid's faces
-    outside = ~np.pad(mask, 1, constant_values=False)
-    near_wall = ndi.binary_dilation(outside)[tuple(slice(1, -1) for _ in range(ndim))]
-    wall_cut = np.zeros(n + 1, bool)
-    wall_cut[np.unique(final[near_wall & (final > 0)])] = True
-    wall_cut = wall_cut[1:]
+    wall_cut = wall_flags(final, mask)
     if wall == "remove" and wall_cut.any():
         drop = np.concatenate([[False], wall_cut])
         final[drop[final]] = 0

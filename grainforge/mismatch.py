@@ -137,6 +137,27 @@ def _dt(mask):
     return ndi.distance_transform_edt(np.pad(np.asarray(mask, bool), 1))
 
 
+def _deepest_waist(mask):
+    """(waist depth, level, labelled superlevel set at that level, the two lobes' component ids)."""
+    dt = _dt(mask)
+    top = float(dt.max())
+    if top <= 0:
+        return 0.0, None, None, None, dt
+    st = np.ones((3,) * dt.ndim)
+    best, found = 0.0, None
+    for level in np.unique(dt[dt > 0])[:-1]:
+        lab, n = ndi.label(dt > level, structure=st)
+        if n > 1:
+            peaks = ndi.maximum(dt, lab, index=np.arange(1, n + 1))
+            order = np.argsort(peaks)
+            if peaks[order[-2]] - level > best:
+                best = float(peaks[order[-2]] - level)
+                found = (level, lab, (order[-1] + 1, order[-2] + 1))
+    if found is None:
+        return 0.0, None, None, None, dt
+    return best / top, found[0], found[1], found[2], dt
+
+
 def waist_depth(mask) -> float:
     """How deep the deepest waist of one grain (bool) is: the prominence of its distance transform's
     second peak (how far the lower of two lobes rises above the level at which they join), over the
@@ -145,18 +166,20 @@ def waist_depth(mask) -> float:
     Computed exactly on the superlevel sets {dt > t}, t over the distance transform's distinct values:
     at each level, the second-highest maximum among the set's components (full connectivity) less t.
     """
-    dt = _dt(mask)
-    top = float(dt.max())
-    if top <= 0:
-        return 0.0
-    st = np.ones((3,) * dt.ndim)
-    best = 0.0
-    for level in np.unique(dt[dt > 0])[:-1]:
-        lab, n = ndi.label(dt > level, structure=st)
-        if n > 1:
-            peaks = np.sort(ndi.maximum(dt, lab, index=np.arange(1, n + 1)))
-            best = max(best, float(peaks[-2] - level))
-    return best / top
+    return _deepest_waist(mask)[0]
+
+
+def lobes(mask) -> np.ndarray:
+    """Markers (1, 2; 0 elsewhere, the mask's shape) of the two lobes on either side of the grain's deepest
+    waist: the two highest components of the distance transform's superlevel set where they part."""
+    depth, level, lab, ids, dt = _deepest_waist(mask)
+    out = np.zeros(np.asarray(mask).shape, np.int32)
+    if ids is None:
+        return out
+    inner = tuple(slice(1, -1) for _ in range(out.ndim))  # _dt pads by one voxel
+    out[lab[inner] == ids[0]] = 1
+    out[lab[inner] == ids[1]] = 2
+    return out
 
 
 def error_map(pack) -> np.ndarray:

@@ -221,6 +221,8 @@ STAGE_ERRORS = {
               ("check", "max_penetration_over_deq", "deepest overlap / d_eq")],
     "mismatch": [("mismatch", "defective", "defective share"), ("mismatch", "shape", "shape"),
                  ("mismatch", "fused", "fused"), ("mismatch", "fragment", "fragments")],
+    "refine": [("refine", "defective_before", "defective before"), ("refine", "defective_after", "after"),
+               ("refine", "converged", "repairs converged")],
     "flow": [("flow", "k_rel_error", "k_pack / k_scan - 1:")],
     "export": [("export", "files", "files")],
 }
@@ -256,7 +258,7 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
 
     scan = sample.labels > 0
     d_med = float(np.median(sample.values("equivalent_diameter"))) / min(sample.spacing)
-    lag = int(np.ceil(3 * d_med))
+    lag = int(min(np.ceil(3 * d_med), min(min(scan.shape), *[min(p.labels.shape) for p in packs]) - 1))
     axes = range(scan.ndim)
 
     def curves(binary, mask=None):
@@ -390,7 +392,8 @@ def render_settled(bodies, container, path, *, window=(900, 900)) -> Path:
     return Path(path)
 
 
-def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, flow=None, defects=None) -> Path:
+def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, flow=None, defects=None,
+                 refined=None) -> Path:
     """Write ``folder/report.md`` and its pictures in ``folder/report/``: what the scene ran, every stage's
     error and seconds, statistics and grain shapes of scan and packs, the error map, permeability, the
     settled pack in 3D. Parts whose stage did not run are left out (the page says so). Returns the page."""
@@ -415,8 +418,12 @@ def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, 
                 if defects is not None:
                     plot_defects(packs[0], defects, tmp / "error_map.png")
                     figs.append(("Error map and defective grains", "error_map.png",
-                                 "The mismatch stage's defective grains by reason and its error map. There is no "
-                                 "refinement stage yet: no 'after' map."))
+                                 "The mismatch stage's defective grains by reason and its error map, before "
+                                 "refinement." + ("" if refined else " No refine stage ran: no 'after' map.")))
+                if refined is not None:
+                    plot_defects(refined[0], refined[1], tmp / "error_map_after.png")
+                    figs.append(("After refinement", "error_map_after.png",
+                                 "The refined pack's defective grains by reason (the same tests as before)."))
         if settled is not None:
             bodies, container = settled
             try:

@@ -246,6 +246,37 @@ def _load_mismatch(workdir, params, ctx):
     return Defects.load(workdir / "defects.npz")
 
 
+def _run_refine(params, inputs, workdir, ctx):
+    import json
+
+    from .generate import with_labels
+    from .io.atomic import write_text
+    from .io.images import write_tiff
+    from .mismatch import find_defects
+    from .refine import refine
+
+    sample, pack, before = inputs["segment"], inputs["generate"], inputs["mismatch"]
+    res = refine(sample, pack, before, rng=params["seed"], tol=params["tolerance"], max_steps=params["max_steps"],
+                 subdivisions=params["subdivisions"], progress=ctx.progress)
+    refined = with_labels(pack, res.labels)
+    after = find_defects(sample, refined, quantile=ctx.params["mismatch"]["quantile"])
+    refined.save(workdir / "pack.npz")
+    after.save(workdir / "defects_after.npz")
+    write_tiff(workdir / "refined_labels.tif", refined.labels, spacing=refined.spacing)
+    write_text(workdir / "repairs.json", json.dumps(res.repairs, indent=1, default=float) + "\n")
+    s = res.summary()
+    s.update({"defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
+              "grains_before": len(before.labels), "grains_after": int(refined.labels.max()),
+              "after": {r: int(getattr(after, r).sum()) for r in ("shape", "fused", "fragment")}})
+    return {"refine": s}, refined
+
+
+def _load_refine(workdir, params, ctx):
+    from .generate import Pack
+
+    return Pack.load(workdir / "pack.npz")
+
+
 def _run_flow(params, inputs, workdir, ctx):
     """Permeability per axis of the scan and of the generated pack (the largest box inside its container),
     in m^2, and the spread of the scan's own sub-volumes (`grainforge.flow`)."""
@@ -287,11 +318,8 @@ def _run_bodies(params, inputs, workdir, ctx):
     from .engines import yade_frame_errors
     from .io import dem
 
-    if params["source"] == "pack":
-        labels, spacing, what = inputs["generate"].labels, inputs["generate"].spacing, "pack"
-    else:
-        sample = inputs["segment"]
-        labels, spacing, what = sample.labels, sample.spacing, "scan"
+    what = params["source"]
+    labels, spacing = _labels_of(inputs, what)
     if labels.ndim != 3:
         raise SceneError(f"[bodies] DEM bodies need a 3D {what}, got a {labels.ndim}D one")
     bodies = build_bodies(labels, spacing=spacing, spheres=params["spheres"], precision=params["precision"],
@@ -327,17 +355,22 @@ def _load_bodies(workdir, params, ctx):
     return BodySet.load(workdir / "bodies.npz")
 
 
+BODY_SOURCES = {"pack": "generate", "refined": "refine", "scan": None}
+
+
 def _bodies_source(params):
     src = params["bodies"]["source"]
-    if src not in ("pack", "scan"):
-        raise SceneError(f"[bodies] source must be 'pack' (the generated pack) or 'scan', got {src!r}")
-    return ("generate",) if src == "pack" else ()
+    if src not in BODY_SOURCES:
+        raise SceneError(f"[bodies] source must be 'pack' (the generated pack), 'refined' (the pack after refine) "
+                         f"or 'scan', got {src!r}")
+    return (BODY_SOURCES[src],) if BODY_SOURCES[src] else ()
 
 
 def _labels_of(inputs, source):
     """The labelled image the bodies were built from, and its spacing."""
-    if source == "pack":
-        return inputs["generate"].labels, inputs["generate"].spacing
+    if BODY_SOURCES.get(source):
+        pack = inputs[BODY_SOURCES[source]]
+        return pack.labels, pack.spacing
     return inputs["segment"].labels, inputs["segment"].spacing
 
 
@@ -554,7 +587,8 @@ STAGES: dict[str, Stage] = {
         Stage(
             "bodies", ("segment",),
             {
-                "source": Param("pack", (str,), "'pack' (the generated pack) or 'scan' (the scan's own grains)"),
+                "source": Param("pack", (str,), "'pack' (the generated pack), 'refined' (the pack after refine) or "
+                                "'scan' (the scan's own grains)"),
                 "spheres": Param(20, (int,), "member spheres per clump (the most, with precision)"),
                 "precision": Param(None, NUM, "stop each clump at this voxel precision (cheapest clump for it)"),
                 "min_radius": Param(0.3, NUM, "smallest member sphere over the equivalent radius (sets the timestep)"),
@@ -627,6 +661,17 @@ STAGES: dict[str, Stage] = {
             _run_mismatch, _load_mismatch, files={"defects": "defects.csv", "error_map": "error_map.tif"},
         ),
         Stage(
+            "refine", ("segment", "generate", "mismatch"),
+            {
+                "tolerance": Param(0.03, NUM, "a repaired grain is done when sphericity, elongation and flatness are "
+                                   "this close to its drawn targets"),
+                "max_steps": Param(300, (int,), "evolution step limit per grain"),
+                "subdivisions": Param(3, (int,), "icosphere subdivisions (3: 642 vertices)"),
+                "seed": Param(0, (int,), "the targets' draws"),
+            },
+            _run_refine, _load_refine, files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
+        ),
+        Stage(
             "flow", ("segment", "generate"),
             {
                 "unit": Param("settle", (str, int, float), "metres per length unit of the scan ('settle': [settle] unit)"),
@@ -670,6 +715,8 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "flow": ("flow", "flow.json"),
     "defects": ("mismatch", "defects.csv"),
     "error_map": ("mismatch", "error_map.tif"),
+    "refined_pack": ("refine", "refined_labels.tif"),
+    "repairs": ("refine", "repairs.json"),
     "yade_deck": ("export", "yade_deck"),
     "liggghts_deck": ("export", "liggghts_deck"),
     "vtk": ("export", "vtk"),
@@ -678,7 +725,7 @@ OUTPUTS: dict[str, tuple[str, str]] = {
 }
 
 #: stages named by the design that later versions add; a scene naming them gets a clear error
-PLANNED = ("refine",)
+PLANNED: tuple[str, ...] = ()
 
 TOP_KEYS = {"output", "outputs", *STAGES}
 
@@ -945,10 +992,15 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
         flow = None
         if "flow" in by_name:
             flow = artefacts.get("flow") or json.loads((by_name["flow"].workdir / "flow.json").read_text())
+        refined = None
+        if "refine" in by_name:
+            from .mismatch import Defects
+
+            refined = (get("refine"), Defects.load(by_name["refine"].workdir / "defects_after.npz"))
         page = write_report(scene.output, summary, sample=get("segment") if "segment" in by_name else None,
                             packs=[get("generate")] if "generate" in by_name else [],
                             settled=get("settle") if "settle" in by_name else None, flow=flow,
-                            defects=get("mismatch") if "mismatch" in by_name else None)
+                            defects=get("mismatch") if "mismatch" in by_name else None, refined=refined)
         summary.setdefault("report", {}).update({"path": str(page), "page_seconds": time.perf_counter() - t0})
         written += ["report.md", "report/"]
     summary["files"] = written + ["summary.json"]

@@ -1,0 +1,393 @@
+"""Refine: repair the defective grains the mismatch stage found, without touching their neighbours.
+
+1. **Fused grains are split** in two along their deepest waist (a watershed of the distance transform
+   from the two lobes `grainforge.mismatch.lobes` finds), **fragments** are merged into the neighbour
+   they share most faces with, or removed when they touch none.
+2. **Each shape outlier is repaired on a spherical mesh.** An icosphere around the grain is shrunk onto
+   it: every vertex moves along the normal with speed -phi (phi the grain's signed distance, a level-set
+   step) and an umbrella-Laplacian step (rate 0.2) that keeps the sheet regular; the speed toward phi = 0
+   outweighs its shrinkage except on arms under about 4 voxels across (a needle 3 voxels wide keeps 77 % of
+   its volume before the offset below). The mesh moves along the
+   level set's gradient, not along rays from the centroid, so grains that are not star-shaped about their
+   centroid (dented, bent) fit too. Where the shrinking sheet would pass through itself (the mouth of a
+   C-shaped grain), a balloon blown up from the grain's deepest point is tried; the fit is offset along
+   its normals to the grain's volume, and used only when the voxels it holds cover the grain (Dice >= 0.85);
+   otherwise the grain is left as it is and reported (``kept``).
+   Then the mesh evolves toward target descriptors drawn from the scan's joint distribution conditioned on
+   the grain's volume (`grainforge.sample.Sample.draw`): a volume-keeping affine step along the principal
+   axes moves elongation and flatness, an umbrella-Laplacian step raises sphericity (and convexity), a
+   step back toward the fitted surface (carried along by the same affine map) lowers it; the volume is
+   rescaled to the grain's own at every step.
+3. **Stability.** Every vertex's step is at most half the mesh's shortest edge; a step that flips a face
+   (its normal turns by more than 90 degrees) is refused and the rates are halved; the volume drift per
+   step is measured before the rescale and reported. Topology never changes, so the mesh stays a closed
+   2-manifold; face flips are the self-intersections the check catches (not a full intersection test).
+4. **Written back** by rasterising the mesh (winding number at voxel centres) into the voxels that are void
+   or the grain's own and inside the container: neighbours keep every voxel, nothing leaves the mask.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from .errors import InputError
+
+SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
+
+
+# ----------------------------------------------------------------------------------------------
+# meshes
+# ----------------------------------------------------------------------------------------------
+def _oriented(verts, faces):
+    """Faces turned so the surface's normals point outward (positive trimesh volume)."""
+    import trimesh
+
+    if trimesh.Trimesh(verts, faces, process=False).volume < 0:
+        faces = faces[:, ::-1].copy()
+    return faces
+
+
+def mesh_descriptors(verts, faces) -> dict:
+    """Volume, sphericity, elongation I/L, flatness S/I and convexity of a closed outward mesh, the
+    lengths from the ellipsoid with the solid's second moments (as `grainforge.descriptors`)."""
+    import trimesh
+
+    from .geometry import hull_volume
+
+    tm = trimesh.Trimesh(verts, faces, process=False)
+    vol = float(tm.volume)
+    a = float(tm.area)
+    if not (vol > 0 and a > 0):  # an inverted or collapsed surface
+        return dict.fromkeys(("volume", "sphericity", "elongation", "flatness", "convexity"), float("nan"))
+    inertia = np.asarray(tm.moment_inertia, float)  # unit density, about the centre of mass
+    cov = (np.trace(inertia) / 2 * np.eye(3) - inertia) / vol
+    lam = np.sort(np.clip(np.linalg.eigvalsh(cov), 0, None))[::-1]
+    big, mid, small = 2 * np.sqrt(5 * lam)
+    return {"volume": vol, "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
+            "elongation": float(mid / big), "flatness": float(small / mid),
+            "convexity": float(vol / hull_volume(verts))}
+
+
+def _principal(verts, faces):
+    import trimesh
+
+    tm = trimesh.Trimesh(verts, faces, process=False)
+    inertia = np.asarray(tm.moment_inertia, float)
+    cov = np.trace(inertia) / 2 * np.eye(3) - inertia
+    w, vec = np.linalg.eigh(cov)
+    order = np.argsort(w)[::-1]
+    return np.asarray(tm.center_mass, float), vec[:, order]
+
+
+def _normals(verts, faces):
+    n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    vn = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], n)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12), n
+
+
+def _edges(verts, faces):
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return np.linalg.norm(verts[e[:, 0]] - verts[e[:, 1]], axis=1)
+
+
+def _bounded(step, verts, faces, share=0.5):
+    """The step, each vertex's displacement clipped to ``share`` of the shortest edge."""
+    cap = share * float(_edges(verts, faces).min())
+    norm = np.linalg.norm(step, axis=1, keepdims=True)
+    return step * np.minimum(1.0, cap / np.maximum(norm, 1e-300))
+
+
+def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, steps: int = 150,
+                    smooth: float = 0.2, start: str = "outside") -> tuple[np.ndarray, np.ndarray, float]:
+    """An icosphere fitted onto the grain ``mask`` (bool, (z, y, x)) by level-set steps: shrunk from its
+    bounding sphere (``start='outside'``) or blown up from its deepest point (``'inside'``). Coordinates in
+    physical units relative to the mask's corner. Returns (vertices, faces, mean |phi| at the vertices, voxels)."""
+    if start not in ("outside", "inside"):
+        raise ValueError(f"start must be 'outside' or 'inside', got {start!r}")
+    import trimesh
+
+    from .geometry import umbrella
+
+    sp = np.asarray(spacing, float)
+    m = np.pad(np.asarray(mask, bool), 2)
+    if not m.any():
+        raise InputError("fit_sphere_mesh: the grain mask is empty")
+    inner = ndi.distance_transform_edt(m, sampling=sp)
+    phi = ndi.distance_transform_edt(~m, sampling=sp) - inner
+    if start == "outside":
+        idx = np.argwhere(m) * sp
+        centre = idx.mean(0)
+        radius = float(np.linalg.norm(idx - centre, axis=1).max()) + 2 * sp.max()
+        clip = (-0.5 * sp.min(), 2 * sp.max())  # phi > 0 outside: move in fast, back out slowly
+    else:
+        centre = np.asarray(np.unravel_index(np.argmax(inner), m.shape), float) * sp
+        radius = 0.7 * float(inner.max())
+        clip = (-2 * sp.max(), 0.5 * sp.min())
+    ico = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v = centre + radius * np.asarray(ico.vertices, float)
+    f = _oriented(v, np.asarray(ico.faces, np.int64))
+    w = umbrella(len(v), f)
+
+    def sample(p):
+        return ndi.map_coordinates(phi, (p / sp).T, order=1, mode="nearest")
+
+    for _ in range(int(steps)):
+        n, _ = _normals(v, f)
+        d = sample(v)
+        step = -np.clip(d, *clip)[:, None] * n + smooth * (w @ v - v)
+        v = v + _bounded(step, v, f, share=0.45)
+        if np.abs(d).mean() < 0.15 * sp.min():
+            break
+    resid = float(np.abs(sample(v)).mean() / sp.min())
+    # the smoothing shrinks thin arms a little: offset the surface along its normals to the grain's volume
+    target = float(np.asarray(mask, bool).sum() * sp.prod())
+    n, _ = _normals(v, f)
+    lo, hi = -1.0 * sp.min(), 2.0 * sp.max()
+    for _ in range(20):
+        mid = (lo + hi) / 2
+        vol = mesh_descriptors(v + mid * n, f)["volume"]
+        if not np.isfinite(vol) or vol > target:
+            hi = mid
+        else:
+            lo = mid
+    v = v + lo * n
+    return v - 2 * sp, f, resid
+
+
+@dataclass
+class Evolution:
+    verts: np.ndarray
+    steps: int
+    converged: bool
+    refused: int
+    max_volume_drift: float
+    history: list = field(default_factory=list)
+
+
+def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 300, rate: float = 0.3) -> Evolution:
+    """Move the mesh toward ``target`` (sphericity, elongation, flatness; volume) within ``tol`` (see the
+    module). ``rate`` is the Laplacian / blending rate and the affine step's exponent, halved on a refused step."""
+    from .geometry import umbrella
+
+    v = np.array(verts, float)
+    f = faces
+    w = umbrella(len(v), f)
+    rough = v.copy()  # the fitted surface, carried by the same affine maps: where roughness comes back from
+    vol_t = float(target["volume"])
+    _, face_n0 = _normals(v, f)
+    refused, drift, hist = 0, 0.0, []
+    r = float(rate)
+    for step in range(int(max_steps)):
+        d = mesh_descriptors(v, f)
+        hist.append({k: d[k] for k in ("sphericity", "elongation", "flatness", "convexity", "volume")})
+        if not all(np.isfinite(d[k]) and d[k] > 0 for k in ("volume",) + SHAPE_TARGETS):
+            break  # a degenerate mesh (a sheet, a needle of zero width): stop, not converged
+        err = {k: target[k] - d[k] for k in SHAPE_TARGETS}
+        if all(abs(e) <= tol for e in err.values()):
+            return Evolution(v, step, True, refused, drift, hist)
+        c, axes = _principal(v, f)
+        # axis scales: long axis 1, middle elong_t / elong, short (elong_t flat_t) / (elong flat); volume kept
+        s = np.array([1.0, target["elongation"] / d["elongation"],
+                      target["elongation"] * target["flatness"] / (d["elongation"] * d["flatness"])])
+        s = (s / np.cbrt(s.prod())) ** r
+        aff = axes @ np.diag(s) @ axes.T
+        new = c + (v - c) @ aff.T
+        rough = c + (rough - c) @ aff.T
+        if err["sphericity"] > tol:
+            new = new + r * (w @ new - new)
+        elif err["sphericity"] < -tol:
+            new = new + r * (rough - new)
+        cand = v + _bounded(new - v, v, f)
+        _, fn = _normals(cand, f)
+        _, fprev = _normals(v, f)
+        if np.any(np.einsum("ij,ij->i", fn, fprev) <= 0):  # a face turned over: refuse, go slower
+            refused += 1
+            r *= 0.5
+            if r < 1e-3:
+                break
+            continue
+        vol = float(abs(mesh_descriptors(cand, f)["volume"]))
+        drift = max(drift, abs(vol / d["volume"] - 1))
+        cc = cand.mean(0)
+        v = cc + (cand - cc) * np.cbrt(vol_t / vol)
+    d = mesh_descriptors(v, f)
+    ok = all(np.isfinite(d[k]) and abs(target[k] - d[k]) <= tol for k in SHAPE_TARGETS)
+    return Evolution(v, len(hist), ok, refused, drift, hist)
+
+
+def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
+    """Voxels of a box of ``shape`` (voxel i's centre at i * spacing) whose centres the closed, outward mesh
+    holds. Near the surface (a shell: the voxels of dense surface samples, dilated by one) a voxel is inside
+    when its centre lies behind the nearest surface sample's face normal; the voxels the shell encloses
+    are inside, the rest outside (much faster than a winding number at every voxel, the same away from
+    edges sharper than a voxel)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    sp = np.asarray(spacing, float)
+    shape = tuple(int(s) for s in shape)
+    out = np.zeros(shape, bool)
+    tm = trimesh.Trimesh(verts, faces, process=False)
+    n = int(np.clip(tm.area / (0.25 * sp.min()) ** 2, 2000, 400000))
+    pts, fi = trimesh.sample.sample_surface(tm, n, seed=0)
+    normals = np.asarray(tm.face_normals)[fi]
+    idx = np.rint(pts / sp).astype(int)
+    idx = idx[np.all((idx >= 0) & (idx < shape), axis=1)]
+    shell = np.zeros(shape, bool)
+    shell[tuple(idx.T)] = True
+    shell = ndi.binary_dilation(shell, structure=np.ones((3, 3, 3), bool))
+    out[ndi.binary_fill_holes(shell) & ~shell] = True
+    cand = np.argwhere(shell)
+    if len(cand):
+        c = cand * sp
+        _, j = cKDTree(pts).query(c)
+        inside = np.einsum("ij,ij->i", c - pts[j], normals[j]) < 0
+        out[tuple(cand[inside].T)] = True
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the pack
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Refined:
+    """The refined pack's labels and what was done: grains split, merged, removed, repaired (one dict per
+    repaired grain: label, before, target, after, steps, converged, refused, volume drift, voxels)."""
+
+    labels: np.ndarray
+    split: int
+    merged: int
+    removed: int
+    repairs: list
+    seconds: float
+
+    def summary(self) -> dict:
+        reps = self.repairs
+        conv = [r["converged"] for r in reps]
+        return {"split": self.split, "merged": self.merged, "removed": self.removed, "repaired": len(reps),
+                "converged": float(np.mean(conv)) if reps else 0.0,
+                "max_volume_drift_per_step": max([r["volume_drift"] for r in reps], default=0.0),
+                "refused_steps": int(sum(r["refused"] for r in reps)),
+                "steps_median": float(np.median([r["steps"] for r in reps])) if reps else 0.0}
+
+
+def _split(labels, lab, sl, next_label):
+    from skimage.segmentation import watershed
+
+    from .mismatch import lobes
+
+    m = labels[sl] == lab
+    markers = lobes(m)
+    if markers.max() < 2:
+        return 0
+    dt = ndi.distance_transform_edt(m)
+    parts = watershed(-dt, markers, mask=m)
+    sub = labels[sl]
+    for k in range(2, int(parts.max()) + 1):
+        sub[parts == k] = next_label + k - 2
+    return int(parts.max()) - 1
+
+
+def _absorb(labels, lab, sl):
+    """Merge grain ``lab`` into the neighbour it shares most faces with; remove it when it touches none."""
+    big = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
+    sub = labels[big]
+    m = sub == lab
+    ring = ndi.binary_dilation(m, structure=ndi.generate_binary_structure(m.ndim, 1)) & ~m
+    neigh = sub[ring]
+    neigh = neigh[neigh > 0]
+    if neigh.size:
+        sub[m] = np.bincount(neigh).argmax()
+        return "merged"
+    sub[m] = 0
+    return "removed"
+
+
+def _fits(mask, verts, faces, spacing) -> tuple[bool, float]:
+    """A fit is used when the voxels it holds cover the grain: Dice >= 0.85 (a sheet that passed through
+    itself, or a balloon that did not reach a grain's ends, falls below). Returns (used, Dice)."""
+    if not np.isfinite(mesh_descriptors(verts, faces)["volume"]):
+        return False, 0.0
+    got = rasterize(verts, faces, mask.shape, spacing=spacing)
+    dice = 2 * np.count_nonzero(got & mask) / max(int(got.sum() + mask.sum()), 1)
+    return bool(dice >= 0.85), float(dice)
+
+
+def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 300, subdivisions: int = 3,
+           progress: bool = False) -> Refined:
+    """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
+
+    Returns the refined labels (relabelled 1..n) with a record of every change.
+    """
+    from skimage.segmentation import relabel_sequential
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(rng)
+    if pack.labels.ndim != 3:
+        raise InputError("refine works on 3D packs")
+    labels = pack.labels.astype(np.int64, copy=True)
+    sp = np.asarray(pack.spacing, float)
+    objs = ndi.find_objects(labels)
+    nxt = int(labels.max()) + 1
+    split = merged = removed = 0
+    for lab in defects.labels[defects.fused]:
+        n = _split(labels, int(lab), objs[lab - 1], nxt)
+        nxt += n
+        split += int(n > 0)
+    for lab in defects.labels[defects.fragment]:
+        kind = _absorb(labels, int(lab), objs[lab - 1])
+        merged += kind == "merged"
+        removed += kind == "removed"
+    todo = [int(lab) for lab in defects.labels[defects.shape]]
+    if progress:
+        from tqdm.auto import tqdm
+
+        todo = tqdm(todo, desc="refine", unit="grain")
+    objs = ndi.find_objects(labels)
+    repairs = []
+    for lab in todo:
+        sl = objs[lab - 1] if lab - 1 < len(objs) else None
+        if sl is None or not (labels[sl] == lab).any():
+            continue
+        margin = 3
+        big = tuple(slice(max(s.start - margin, 0), min(s.stop + margin, n)) for s, n in zip(sl, labels.shape))
+        sub = labels[big]
+        mask = sub == lab
+        vol = float(mask.sum() * sp.prod())
+        for start in ("outside", "inside"):
+            v, f, resid = fit_sphere_mesh(mask, spacing=sp, subdivisions=subdivisions, start=start)
+            before = mesh_descriptors(v, f)
+            ok, dice = _fits(mask, v, f, sp)
+            if ok:
+                break
+        if not ok:  # neither sheet covers it (a C-shaped grain): leave the grain be
+            repairs.append({"label": lab, "before": before, "target": None, "after": None, "steps": 0,
+                            "converged": False, "refused": 0, "volume_drift": 0.0, "voxels": int(mask.sum()),
+                            "kept": True, "fit_residual": resid, "fit_dice": dice})
+            continue
+        drawn = sample.draw(1, size=vol, rng=rng)
+        target = {"volume": vol, **{k: float(drawn[k][0]) for k in SHAPE_TARGETS + ("convexity",)}}
+        ev = evolve(v, f, target, tol=tol, max_steps=max_steps)
+        inside = rasterize(ev.verts, f, mask.shape, spacing=sp)
+        allowed = ((sub == 0) | mask) & pack.mask[big]
+        new = inside & allowed
+        if new.sum() < 0.5 * mask.sum():  # the repaired grain would lose half of itself to its neighbours
+            repairs.append({"label": lab, "before": before, "target": target, "after": None, "steps": ev.steps,
+                            "converged": False, "refused": ev.refused, "volume_drift": ev.max_volume_drift,
+                            "voxels": int(mask.sum()), "kept": True, "fit_residual": resid})
+            continue
+        sub[mask & ~new] = 0
+        sub[new] = lab
+        repairs.append({"label": lab, "before": before, "target": target, "after": mesh_descriptors(ev.verts, f),
+                        "steps": ev.steps, "converged": ev.converged, "refused": ev.refused,
+                        "volume_drift": ev.max_volume_drift, "voxels": int(new.sum()), "kept": False,
+                        "voxels_before": int(mask.sum()), "fit_residual": resid, "fit_dice": dice})
+    out = relabel_sequential(labels)[0].astype(np.int32)
+    return Refined(labels=out, split=split, merged=merged, removed=removed, repairs=repairs,
+                   seconds=time.perf_counter() - t0)

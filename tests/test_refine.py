@@ -1,0 +1,175 @@
+"""Refine (the refinement issue, part 2): split, merge, and repair defective grains on a spherical mesh."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import trimesh
+
+from grainforge.generate import Pack, cylinder_mask, generate, with_labels
+from grainforge.mismatch import find_defects
+from grainforge.refine import _fits, evolve, fit_sphere_mesh, mesh_descriptors, rasterize, refine
+from shapes import ellipsoid
+
+
+def test_rasterize_matches_the_exact_inside_test():
+    from grainforge.containers import _winding_number
+
+    torus = trimesh.creation.torus(major_radius=9.0, minor_radius=3.5, major_sections=48, minor_sections=24)
+    v = np.asarray(torus.vertices) + 14.0
+    f = np.asarray(torus.faces)
+    shape = (28, 28, 28)
+    got = rasterize(v, f, shape)
+    grid = np.argwhere(np.ones(shape, bool)).astype(float)
+    exact = (np.abs(_winding_number(v, f, grid)) > 0.5).reshape(shape)
+    assert exact.sum() > 1000 and not got[14, 14, 14]  # the hole of a torus: a grain not star-shaped
+    assert np.count_nonzero(got != exact) <= 0.005 * exact.sum()
+
+
+def _box(mask, pad=3):
+    return np.pad(mask, pad)
+
+
+def _bent():
+    """Three quarters of a thick ring: a grain whose centroid lies outside it (not star-shaped)."""
+    z, y, x = np.mgrid[-6:7, -15:16, -15:16].astype(float)
+    return _box(((np.sqrt(x**2 + y**2) - 9.5) ** 2 + z**2 < 16) & ~((x < 0) & (y < 0)))
+
+
+@pytest.mark.parametrize("name, mask", [
+    ("needle 10:1:1", _box(ellipsoid(15.0, 1.6, 1.6))),
+    ("flake 10:1:10", _box(ellipsoid(12.0, 1.3, 12.0))),
+    ("cube", _box(np.ones((10, 10, 10), bool))),
+])
+def test_the_sphere_mesh_wraps_extreme_grains(name, mask):
+    v, f, resid = fit_sphere_mesh(mask)
+    tm = trimesh.Trimesh(v, f, process=False)
+    assert tm.is_watertight and tm.is_winding_consistent and tm.volume > 0
+    assert resid < 0.35, name  # mean |phi| at the vertices before the volume offset, voxels
+    d = mesh_descriptors(v, f)
+    assert d["volume"] / mask.sum() == pytest.approx(1.0, abs=1e-3), name  # offset to the grain's volume
+    ok, dice = _fits(mask, v, f, (1.0, 1.0, 1.0))
+    assert ok and dice >= 0.85, name
+
+
+def test_a_bent_grain_is_repaired_or_left_exactly_as_it_is(snow_sample):
+    """A bent grain (its centroid outside it, not star-shaped): refine uses a fit only when it covers the
+    grain (Dice >= 0.85), else keeps the grain voxel for voxel."""
+    mask = _bent()
+    c = np.argwhere(mask).mean(0).round().astype(int)
+    assert not mask[tuple(c)]
+    fits = []
+    for s in ("outside", "inside"):
+        v, f, _ = fit_sphere_mesh(mask, start=s)
+        fits.append(_fits(mask, v, f, (1.0, 1.0, 1.0))[0])
+    shape = tuple(np.array(mask.shape) + 4)
+    lab = np.zeros(shape, np.int32)
+    lab[2:-2, 2:-2, 2:-2][mask] = 1
+    pack = Pack(labels=lab, mask=np.ones(shape, bool), spacing=(1.0, 1.0, 1.0), seam=np.zeros(shape, np.float32),
+                disagreement=np.zeros(shape, np.uint8), seam_cut=np.zeros(1, bool), wall_cut=np.zeros(1, bool),
+                patches=0)
+    d = replace(find_defects(snow_sample, pack), shape=np.ones(1, bool))
+    res = refine(snow_sample, pack, d, rng=0)
+    (rep,) = res.repairs
+    assert rep["kept"] == (not any(fits))
+    if rep["kept"]:
+        assert np.array_equal(res.labels, lab)  # left exactly as it was
+    else:
+        assert rep["fit_dice"] >= 0.85 and (res.labels > 0).sum() > 0.5 * mask.sum()
+
+
+def test_evolution_reaches_its_targets_stably():
+    mask = _box(np.ones((10, 10, 10), bool))  # a cube: sphericity 0.8, elongation and flatness 1
+    v, f, _ = fit_sphere_mesh(mask)
+    vol = float(mask.sum())
+    target = {"volume": vol, "sphericity": 0.9, "elongation": 0.7, "flatness": 0.6}
+    ev = evolve(v, f, target, tol=0.03)
+    assert ev.converged and ev.steps < 300
+    d = mesh_descriptors(ev.verts, f)
+    for k in ("sphericity", "elongation", "flatness"):
+        assert abs(d[k] - target[k]) <= 0.03
+    assert d["volume"] == pytest.approx(vol, rel=1e-6)  # rescaled to the grain's own volume every step
+    assert ev.max_volume_drift < 0.05  # before the rescale: at most 5 % per step
+    tm = trimesh.Trimesh(ev.verts, f, process=False)
+    assert tm.is_watertight and tm.is_winding_consistent and tm.volume > 0
+    edges = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)
+    assert edges.min() > 0
+
+
+@pytest.fixture(scope="module")
+def generated(snow_sample):
+    pack = generate(snow_sample, cylinder_mask((60, 80, 80)), rng=2)
+    return pack, find_defects(snow_sample, pack)
+
+
+def test_refine_repairs_without_touching_neighbours(snow_sample, generated):
+    pack, before = generated
+    res = refine(snow_sample, pack, before, rng=1)
+    s = res.summary()
+    assert s["repaired"] == before.shape.sum() and s["split"] > 0
+    new = res.labels
+    assert not new[~pack.mask].any()  # nothing leaves the container
+    touched = np.concatenate([[False], before.defective])  # by old label
+    kept = (pack.labels > 0) & ~touched[pack.labels]
+    # every voxel of an untouched grain still belongs to one and the same grain ...
+    old_of_new = {}
+    for o, n in zip(pack.labels[kept], new[kept]):
+        assert old_of_new.setdefault(int(o), int(n)) == int(n)
+    # ... unless a fragment merged into it (it only gains), and it gains nothing from a repaired grain
+    assert (new[kept] > 0).all()
+    after = find_defects(snow_sample, with_labels(pack, new))
+    # a small cylinder: 4 of 5 grains touch its wall, which bounds their repair; fused grains are split,
+    # fragments go, and the defective share falls (measured 0.26 -> 0.18 here; 0.22 -> 0.11 on the demo)
+    assert after.summary()["defective"] < before.summary()["defective"]
+    assert after.fused.sum() <= before.fused.sum() / 3
+    assert res.merged + res.removed == before.fragment.sum()
+    for r in res.repairs:
+        assert r["volume_drift"] < 0.05
+        if not r["kept"]:
+            assert r["voxels"] >= 0.5 * r["voxels_before"]  # refine refuses a repair that would lose half
+
+
+def test_refine_extreme_grains_in_a_pack(snow_sample):
+    """A needle, a flake, a cube, a plate one voxel thick, a grain on the wall and one of 8 voxels, all
+    forced through refinement: no error, no NaN, each repaired or kept as it was, none leaves the mask."""
+    shape = (40, 64, 64)
+    mask = cylinder_mask(shape)
+    lab = np.zeros(shape, np.int32)
+    lab[8:38, 10:13, 30:33] = 1          # needle 30 x 3 x 3
+    lab[5:25, 20:22, 40:60] = 2          # flake 20 x 2 x 20
+    lab[28:36, 40:48, 20:28] = 3         # cube
+    lab[2:3, 30:50, 10:30] = 4           # plate one voxel thick
+    lab[10:20, 28:38, 0:8] = 5           # on the wall (cut by the cylinder)
+    lab[30:32, 15:17, 45:47] = 6         # 8 voxels
+    lab[~mask] = 0
+    pack = Pack(labels=lab, mask=mask, spacing=(1.0, 1.0, 1.0), seam=np.zeros(shape, np.float32),
+                disagreement=np.zeros(shape, np.uint8), seam_cut=np.zeros(6, bool), wall_cut=np.zeros(6, bool),
+                patches=0)
+    d = find_defects(snow_sample, pack)
+    forced = replace(d, shape=~d.fragment, fused=np.zeros(6, bool))
+    res = refine(snow_sample, pack, forced, rng=0)
+    assert not res.labels[~mask].any()
+    assert res.merged + res.removed == int(d.fragment.sum()) >= 1  # the 8-voxel grain is a fragment
+    for r in res.repairs:
+        assert r["kept"] or (r["after"] is not None and all(np.isfinite(list(r["after"].values()))))
+        assert np.isfinite(r["volume_drift"])
+    assert len(res.repairs) == int((~d.fragment).sum())
+
+
+def test_refine_scene_and_bodies_from_the_refined_pack(tmp_path, small_snow_npy):
+    import tifffile
+
+    from grainforge.scene import run
+    from test_scene import npy_scene
+
+    extra = ('[generate]\nshape = [40, 50, 50]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
+             '[bodies]\nsource = "refined"\nspheres = 4\nmesh_faces = 100\n')
+    summary = run(npy_scene(tmp_path, small_snow_npy, ["refined_pack", "repairs", "clumps", "report"], extra))
+    assert summary["plan"][:5] == ["input", "segment", "generate", "mismatch", "refine"] and "bodies" in summary["plan"]
+    r = summary["refine"]
+    assert r["grains_after"] == summary["bodies"]["count"] + summary["bodies"]["skipped_small"]
+    assert 0 <= r["defective_after"] <= 1 and r["defective_before"] > 0 and summary["bodies"]["source"] == "refined"
+    lab = tifffile.imread(tmp_path / "out" / "refined_labels.tif")
+    assert lab.shape == (40, 50, 50) and lab.max() == r["grains_after"]
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "(report/error_map_after.png)" in text and "| refine |" in text
