@@ -5,10 +5,11 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ["segment.py", "generate.py", "bodies.py", "settle.py"]
+BENCHMARKS = ["segment.py", "generate.py", "bodies.py", "settle.py", "validate.py"]
+ARGS = {"validate.py": ["--n", "5"]}  # 5 realizations here (about 20 minutes); its own default is 50
 
 if __name__ == "__main__":
     for name in BENCHMARKS:
         print(f"\n## {name}\n", flush=True)
-        sys.argv = [name]
+        sys.argv = [name, *ARGS.get(name, [])]
         runpy.run_path(str(HERE / name), run_name="__main__")

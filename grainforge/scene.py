@@ -264,7 +264,11 @@ def _run_refine(params, inputs, workdir, ctx):
     after.save(workdir / "defects_after.npz")
     write_tiff(workdir / "refined_labels.tif", refined.labels, spacing=refined.spacing)
     write_text(workdir / "repairs.json", json.dumps(res.repairs, indent=1, default=float) + "\n")
+    from .metrics import pack_errors
+
     s = res.summary()
+    s.update({"ks_before": pack_errors(sample, pack)["ks"], "ks_after": pack_errors(sample, refined)["ks"],
+              "seconds_per_grain": res.seconds / max(len(res.repairs), 1), "refine_seconds": res.seconds})
     s.update({"defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
               "grains_before": len(before.labels), "grains_after": int(refined.labels.max()),
               "after": {r: int(getattr(after, r).sum()) for r in ("shape", "fused", "fragment")}})
@@ -381,7 +385,7 @@ def _container(params, scene_params, ctx: Context):
     kind = params["container"]
     if kind == "auto":
         g = scene_params["generate"]
-        if scene_params["bodies"]["source"] != "pack" or g["shape"] is None:
+        if scene_params["bodies"]["source"] not in ("pack", "refined") or g["shape"] is None:
             raise SceneError("[settle] container = 'auto' takes the generation grid's container; with bodies "
                              "from the scan or a mask grid, give container = 'cylinder', 'box' or 'mesh'")
         sp = scene_params["input"]["spacing"]

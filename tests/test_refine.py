@@ -169,7 +169,20 @@ def test_refine_scene_and_bodies_from_the_refined_pack(tmp_path, small_snow_npy)
     r = summary["refine"]
     assert r["grains_after"] == summary["bodies"]["count"] + summary["bodies"]["skipped_small"]
     assert 0 <= r["defective_after"] <= 1 and r["defective_before"] > 0 and summary["bodies"]["source"] == "refined"
+    names = {"volume", "sphericity", "elongation", "flatness", "convexity"}
+    assert set(r["ks_before"]) == names == set(r["ks_after"])
+    assert r["ks_before"] == summary["pack"]["ks"]  # the generated pack's, as generation measured them
+    assert r["seconds_per_grain"] > 0 and r["seconds"] >= r["refine_seconds"]
     lab = tifffile.imread(tmp_path / "out" / "refined_labels.tif")
     assert lab.shape == (40, 50, 50) and lab.max() == r["grains_after"]
     text = (tmp_path / "out" / "report.md").read_text()
     assert "(report/error_map_after.png)" in text and "| refine |" in text
+
+
+def test_settle_container_auto_is_the_grid_for_refined_bodies(tmp_path):
+    from grainforge.scene import Context, _container, parse_scene
+
+    scene = parse_scene({"output": str(tmp_path), "outputs": ["settled_pack"], "input": {"path": "grainforge:snow"},
+                         "generate": {"shape": [40, 50, 50], "container": "cylinder"}, "bodies": {"source": "refined"}})
+    c = _container(scene.params["settle"], scene.params, Context(tmp_path))
+    assert c.kind == "cylinder" and tuple(c.size) == (25.0, 40.0)

@@ -137,9 +137,10 @@ def test_example_scene_is_valid():
     scene = parse_scene(Path(__file__).parent.parent / "examples" / "snow.toml")
     # the demo: the whole pipeline as it exists
     assert {"labels", "descriptors", "pack", "clumps", "templates", "settled_pack", "check"} <= set(scene.outputs)
-    assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report", "bodies", "settle", "check",
-                                                "export", "flow"]
-    assert {"yade_deck", "liggghts_deck", "vtk", "flow", "report"} <= set(scene.outputs)
+    assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report", "mismatch", "refine", "bodies",
+                                                "settle", "check", "export", "flow"]
+    assert {"yade_deck", "liggghts_deck", "vtk", "flow", "defects", "refined_pack", "report"} <= set(scene.outputs)
+    assert scene.params["bodies"]["source"] == "refined"  # the demo's DEM bodies are the repaired grains
     only = parse_scene(Path(__file__).parent.parent / "examples" / "describe_only.toml")
     assert [st.stage for st in plan(only)] == ["input", "segment"]
 
@@ -190,7 +191,8 @@ def test_readme_scene_example_is_a_valid_scene():
     block = re.search(r"## Scene files.*?```toml\n(.*?)```", text, re.S).group(1)
     scene = parse_scene(tomllib.loads(block), output=Path("/nonexistent/out"))
     stages = [st.stage for st in plan(scene)]
-    assert set(stages) == {"input", "segment", "generate", "report", "bodies", "settle", "check", "export", "flow"}
+    assert set(stages) == {"input", "segment", "generate", "report", "mismatch", "refine", "bodies", "settle", "check",
+                           "export", "flow"}
     assert stages.index("settle") < stages.index("check") and stages.index("bodies") < stages.index("settle")
     assert stages.index("settle") < stages.index("export")
     assert scene.params["export"]["formats"] == ["yade", "liggghts", "vtk"]
