@@ -67,9 +67,10 @@ def mesh_descriptors(verts, faces) -> dict:
     cov = (np.trace(inertia) / 2 * np.eye(3) - inertia) / vol
     lam = np.sort(np.clip(np.linalg.eigvalsh(cov), 0, None))[::-1]
     big, mid, small = 2 * np.sqrt(5 * lam)
-    return {"volume": vol, "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
-            "elongation": float(mid / big), "flatness": float(small / mid),
-            "convexity": float(vol / hull_volume(verts))}
+    with np.errstate(invalid="ignore", divide="ignore"):  # a collapsed axis: NaN, which evolve stops on
+        return {"volume": vol, "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
+                "elongation": float(mid / big), "flatness": float(small / mid),
+                "convexity": float(vol / hull_volume(verts))}
 
 
 def _principal(verts, faces):
