@@ -19,7 +19,6 @@ from generate import _sample, _table
 
 def main(argv=None):
     from grainforge.generate import cylinder_mask, generate, with_labels
-    from grainforge.metrics import pack_errors
     from grainforge.mismatch import find_defects
     from grainforge.refine import refine
 
@@ -38,7 +37,7 @@ def main(argv=None):
     def row(name, labels, seconds, repairs):
         refined = with_labels(pack, labels)
         d = find_defects(sample, refined)
-        ks = pack_errors(sample, refined)["ks"]
+        ks = d.ks
         conv = [r["converged"] for r in repairs]
         return {"config": name, "defective": d.summary()["defective"], **{f"ks_{k}": v for k, v in ks.items()},
                 "converged": sum(conv) / len(conv) if conv else 0.0, "seconds": seconds,

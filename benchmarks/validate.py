@@ -57,8 +57,8 @@ def main(argv=None):
     sp = np.asarray(sample.spacing) * args.unit
     k_scan = permeability(pore, spacing=sp)
     sub = subvolume_spread(pore, 64, spacing=sp)
-    sub_por = [float(pore[tuple(slice(s, s + 64) for s in (a, b, c))].mean())
-               for a in (0, 36) for b in (0, 36) for c in (0, 36)]
+    ends = [(0, n - 64) for n in pore.shape]  # the same 8 corner sub-volumes as subvolume_spread's
+    sub_por = [float(pore[a:a + 64, b:b + 64, c:c + 64].mean()) for a in ends[0] for b in ends[1] for c in ends[2]]
     print(f"scan: porosity {pore.mean():.4f}, k (m^2) " + ", ".join(f"{a} {v:.3g}" for a, v in k_scan.k.items()))
     print("scan's 8 sub-volumes of 64^3: porosity std %.4f; k cv %s\n" % (
         np.std(sub_por, ddof=1), ", ".join(f"{a} {v['cv']:.3f}" for a, v in sub.items())))

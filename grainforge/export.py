@@ -167,6 +167,8 @@ def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.
     from .settle import _scaled, bounding_radii
 
     _check_pack(bodies, container, unit)
+    if int(insert_batch) < 1:
+        raise InputError(f"insert_batch must be at least 1, got {insert_batch}")
     wall_v, wall_f = _walls(bodies, container)
     extent = float(max(np.abs(wall_v).max(), np.abs(bodies.centers).max() + bodies.radii.max())) * unit * 3
     u = Units.for_extent(extent) if units == "auto" else Units(units)
@@ -181,8 +183,6 @@ def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.
              f"# orientation, inserted {insert_batch} at a time: each batch's templates are defined, inserted in one",
              "# step (the run's first steps) and removed again (LIGGGHTS 3.8 re-initialises every template present at each",
              "# run, at a cost growing with the cube of their number: 708 templates at once took about 40 minutes)."]
-    if int(insert_batch) < 1:
-        raise InputError(f"insert_batch must be at least 1, got {insert_batch}")
     for b0 in range(0, n, int(insert_batch)):
         batch = range(b0, min(n, b0 + int(insert_batch)))
         lines += [liggghts_template_line(um, i, density=rho, seed=tseeds[i], folder="templates", body_type=i - b0 + 1)

@@ -160,6 +160,12 @@ def ks_between_halves(table, names, *, rows=None) -> dict:
     return out
 
 
+def shape_ks(sample, table, inner) -> dict:
+    """KS distance of each shape descriptor between a pack's grains (rows of ``table`` where ``inner``,
+    those away from the wall) and the scan's distribution grains."""
+    return {name: ks_distance(table[name][inner], sample.values(name)) for name in sample.shape_names}
+
+
 def pack_errors(sample, pack, *, progress: bool = False) -> dict:
     """A generated pack's error against its scan: porosity of both, the largest S2 difference over
     lags up to three median grain diameters, and the KS distance of each shape descriptor between
@@ -176,7 +182,6 @@ def pack_errors(sample, pack, *, progress: bool = False) -> dict:
     max_lag = int(np.ceil(3 * d_med / min(sample.spacing)))
     s2 = s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_b=pack.mask)
     table = describe(pack.labels, spacing=pack.spacing, progress=progress)
-    inner = ~pack.wall_cut
-    ks = {name: ks_distance(table[name][inner], sample.values(name)) for name in sample.shape_names}
+    ks = shape_ks(sample, table, ~pack.wall_cut)
     return {"porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
             "s2_max_abs_error": s2, "s2_max_lag": max_lag, "ks": ks}

@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 
@@ -46,6 +47,7 @@ class Defects:
     threshold: float
     waist_limit: float
     seconds: float
+    ks: dict  # KS distance per shape descriptor, the pack's grains away from the wall against the scan's
 
     @property
     def defective(self) -> np.ndarray:
@@ -71,9 +73,10 @@ class Defects:
 
         from .io.atomic import atomic_path
 
+        arrays = {fl.name: np.asarray(getattr(self, fl.name)) for fl in fields(self) if fl.name != "ks"}
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
-                np.savez_compressed(f, **{fl.name: np.asarray(getattr(self, fl.name)) for fl in fields(self)})
+                np.savez_compressed(f, ks=np.asarray(json.dumps(self.ks)), **arrays)
         return path
 
     @classmethod
@@ -82,6 +85,7 @@ class Defects:
 
         with np.load(path) as z:
             kw = {fl.name: z[fl.name] for fl in fields(cls)}
+        kw["ks"] = json.loads(str(kw["ks"]))
         for name in ("threshold", "waist_limit", "seconds"):
             kw[name] = float(kw[name])
         return cls(**kw)
@@ -97,15 +101,31 @@ class Defects:
         return write_text(path, "\n".join(rows) + "\n")
 
 
+def _on_sample(sample, key, compute):
+    """``compute()``, kept on the (frozen) sample as `Sample._kde` keeps its density: a scan's thresholds
+    are the same for every pack judged against it (the refine stage judges two)."""
+    cache = sample.__dict__.get("_mismatch_cache")
+    if cache is None:
+        cache = {}
+        object.__setattr__(sample, "_mismatch_cache", cache)
+    if key not in cache:
+        cache[key] = compute()
+    return cache[key]
+
+
 def shape_threshold(sample, quantile: float = 0.05) -> float:
     """The ``quantile`` of the scan's distribution grains' leave-one-out log densities (each grain under
     the kernel density of all the others): a pack grain below it is a shape outlier."""
+    if not 0 < quantile < 1:
+        raise InputError(f"quantile must be in (0, 1), got {quantile}")
+    return _on_sample(sample, ("shape", float(quantile)), lambda: _shape_threshold(sample, quantile))
+
+
+def _shape_threshold(sample, quantile):
     from scipy.stats import gaussian_kde
 
     from .sample import _forward
 
-    if not 0 < quantile < 1:
-        raise InputError(f"quantile must be in (0, 1), got {quantile}")
     names = sample.shape_names
     Y = _forward(sample.table.matrix(names)[sample.distribution_rows], names)
     if len(Y) <= len(names) + 2:
@@ -116,21 +136,6 @@ def shape_threshold(sample, quantile: float = 0.05) -> float:
         rest = np.delete(Y, i, axis=0)
         loo[i] = gaussian_kde(rest.T, bw_method=bw).logpdf(Y[i][:, None])[0]
     return float(np.quantile(loo, quantile))
-
-
-def count_maxima(mask, *, waist: float = 0.3) -> int:
-    """Maxima of the distance transform of one grain (bool) that rise more than ``waist`` times its
-    largest inscribed radius above the saddle joining them to a higher one (h-maxima): 1 for a convex
-    grain, 2 or more for two grains joined by a neck."""
-    from skimage.morphology import h_maxima
-
-    dt = _dt(mask)
-    top = float(dt.max())
-    if top <= 0:
-        return 0
-    st = np.ones((3,) * dt.ndim)
-    peaks = h_maxima(dt, max(waist * top, 0.5), footprint=st)
-    return int(ndi.label(peaks, structure=st)[1])
 
 
 def _dt(mask):
@@ -199,10 +204,13 @@ def waist_threshold(sample, quantile: float = 0.05) -> float:
     """The ``1 - quantile`` quantile of the scan's distribution grains' `waist_depth`: a pack grain with a
     deeper waist than all but ``quantile`` of the real grains is taken for two grains fused (real grains
     have waists too: 12 % of the snow scan's have a second maximum at a third of the inscribed radius)."""
-    labs = np.asarray(sample.table["label"])[sample.distribution_rows]
-    objs = ndi.find_objects(sample.labels)
-    depth = [waist_depth(sample.labels[objs[lab - 1]] == lab) for lab in labs]
-    return float(np.quantile(depth, 1 - quantile))
+    def compute():
+        labs = np.asarray(sample.table["label"])[sample.distribution_rows]
+        objs = ndi.find_objects(sample.labels)
+        depth = [waist_depth(sample.labels[objs[lab - 1]] == lab) for lab in labs]
+        return float(np.quantile(depth, 1 - quantile))
+
+    return _on_sample(sample, ("waist", float(quantile)), compute)
 
 
 def find_defects(sample, pack, *, quantile: float = 0.05, table=None) -> Defects:
@@ -211,6 +219,7 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None) -> Defects
     ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`).
     """
     from .descriptors import describe
+    from .metrics import shape_ks
 
     t0 = time.perf_counter()
     if pack.labels.ndim != sample.labels.ndim:
@@ -236,7 +245,8 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None) -> Defects
             depth[i] = waist_depth(pack.labels[sl] == lab)
     fused = depth > waist_limit
     shape = (logpdf < threshold) & ~fragment
+    wall = np.asarray(pack.wall_cut)[labels - 1]
     return Defects(labels=labels, logpdf=logpdf, waist=depth, shape=shape, fused=fused, fragment=fragment,
-                   seam=np.asarray(pack.seam_cut)[labels - 1], wall=np.asarray(pack.wall_cut)[labels - 1],
-                   error_map=error_map(pack), threshold=threshold, waist_limit=waist_limit,
-                   seconds=time.perf_counter() - t0)
+                   seam=np.asarray(pack.seam_cut)[labels - 1], wall=wall, error_map=error_map(pack),
+                   threshold=threshold, waist_limit=waist_limit, seconds=time.perf_counter() - t0,
+                   ks=shape_ks(sample, table, ~wall))

@@ -22,8 +22,8 @@
    (its normal turns by more than 90 degrees) is refused and the rates are halved; the volume drift per
    step is measured before the rescale and reported. Topology never changes, so the mesh stays a closed
    2-manifold; face flips are the self-intersections the check catches (not a full intersection test).
-4. **Written back** by rasterising the mesh (winding number at voxel centres) into the voxels that are void
-   or the grain's own and inside the container: neighbours keep every voxel, nothing leaves the mask.
+4. **Written back** by rasterising the mesh (`rasterize`: voxel centres inside it) into the voxels that are
+   void or the grain's own and inside the container: neighbours keep every voxel, nothing leaves the mask.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from scipy import ndimage as ndi
 from .errors import InputError
 
 SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
+MARGIN = 3  # voxels around a grain's box that its repaired shape may grow into
 
 
 # ----------------------------------------------------------------------------------------------
@@ -44,28 +45,37 @@ SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
 # ----------------------------------------------------------------------------------------------
 def _oriented(verts, faces):
     """Faces turned so the surface's normals point outward (positive trimesh volume)."""
-    import trimesh
-
-    if trimesh.Trimesh(verts, faces, process=False).volume < 0:
+    if _volume(verts, faces) < 0:
         faces = faces[:, ::-1].copy()
     return faces
+
+
+def _moments(verts, faces):
+    """(trimesh, centre of mass, second-moment matrix) of a closed outward mesh at unit density."""
+    import trimesh
+
+    tm = trimesh.Trimesh(verts, faces, process=False)
+    inertia = np.asarray(tm.moment_inertia, float)  # about the centre of mass
+    return tm, np.asarray(tm.center_mass, float), np.trace(inertia) / 2 * np.eye(3) - inertia
+
+
+def _volume(verts, faces) -> float:
+    import trimesh
+
+    return float(trimesh.Trimesh(verts, faces, process=False).volume)
 
 
 def mesh_descriptors(verts, faces) -> dict:
     """Volume, sphericity, elongation I/L, flatness S/I and convexity of a closed outward mesh, the
     lengths from the ellipsoid with the solid's second moments (as `grainforge.descriptors`)."""
-    import trimesh
-
     from .geometry import hull_volume
 
-    tm = trimesh.Trimesh(verts, faces, process=False)
+    tm, _, moments = _moments(verts, faces)
     vol = float(tm.volume)
     a = float(tm.area)
     if not (vol > 0 and a > 0):  # an inverted or collapsed surface
         return dict.fromkeys(("volume", "sphericity", "elongation", "flatness", "convexity"), float("nan"))
-    inertia = np.asarray(tm.moment_inertia, float)  # unit density, about the centre of mass
-    cov = (np.trace(inertia) / 2 * np.eye(3) - inertia) / vol
-    lam = np.sort(np.clip(np.linalg.eigvalsh(cov), 0, None))[::-1]
+    lam = np.sort(np.clip(np.linalg.eigvalsh(moments / vol), 0, None))[::-1]
     big, mid, small = 2 * np.sqrt(5 * lam)
     with np.errstate(invalid="ignore", divide="ignore"):  # a collapsed axis: NaN, which evolve stops on
         return {"volume": vol, "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
@@ -74,14 +84,10 @@ def mesh_descriptors(verts, faces) -> dict:
 
 
 def _principal(verts, faces):
-    import trimesh
-
-    tm = trimesh.Trimesh(verts, faces, process=False)
-    inertia = np.asarray(tm.moment_inertia, float)
-    cov = np.trace(inertia) / 2 * np.eye(3) - inertia
-    w, vec = np.linalg.eigh(cov)
-    order = np.argsort(w)[::-1]
-    return np.asarray(tm.center_mass, float), vec[:, order]
+    """Centre of mass and principal axes (columns, longest first)."""
+    _, centre, moments = _moments(verts, faces)
+    w, vec = np.linalg.eigh(moments)
+    return centre, vec[:, np.argsort(w)[::-1]]
 
 
 def _normals(verts, faces):
@@ -152,8 +158,8 @@ def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, ste
     lo, hi = -1.0 * sp.min(), 2.0 * sp.max()
     for _ in range(20):
         mid = (lo + hi) / 2
-        vol = mesh_descriptors(v + mid * n, f)["volume"]
-        if not np.isfinite(vol) or vol > target:
+        vol = _volume(v + mid * n, f)
+        if not vol > 0 or vol > target:  # an inverted surface counts as too much, as a too large one
             hi = mid
         else:
             lo = mid
@@ -181,7 +187,6 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
     w = umbrella(len(v), f)
     rough = v.copy()  # the fitted surface, carried by the same affine maps: where roughness comes back from
     vol_t = float(target["volume"])
-    _, face_n0 = _normals(v, f)
     refused, drift, hist = 0, 0.0, []
     r = float(rate)
     for step in range(int(max_steps)):
@@ -213,7 +218,7 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
             if r < 1e-3:
                 break
             continue
-        vol = float(abs(mesh_descriptors(cand, f)["volume"]))
+        vol = abs(_volume(cand, f))
         drift = max(drift, abs(vol / d["volume"] - 1))
         cc = cand.mean(0)
         v = cc + (cand - cc) * np.cbrt(vol_t / vol)
@@ -313,7 +318,7 @@ def _absorb(labels, lab, sl):
 def _fits(mask, verts, faces, spacing) -> tuple[bool, float]:
     """A fit is used when the voxels it holds cover the grain: Dice >= 0.85 (a sheet that passed through
     itself, or a balloon that did not reach a grain's ends, falls below). Returns (used, Dice)."""
-    if not np.isfinite(mesh_descriptors(verts, faces)["volume"]):
+    if not _volume(verts, faces) > 0:
         return False, 0.0
     got = rasterize(verts, faces, mask.shape, spacing=spacing)
     dice = 2 * np.count_nonzero(got & mask) / max(int(got.sum() + mask.sum()), 1)
@@ -356,8 +361,7 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
         sl = objs[lab - 1] if lab - 1 < len(objs) else None
         if sl is None or not (labels[sl] == lab).any():
             continue
-        margin = 3
-        big = tuple(slice(max(s.start - margin, 0), min(s.stop + margin, n)) for s, n in zip(sl, labels.shape))
+        big = tuple(slice(max(s.start - MARGIN, 0), min(s.stop + MARGIN, size)) for s, size in zip(sl, labels.shape))
         sub = labels[big]
         mask = sub == lab
         vol = float(mask.sum() * sp.prod())
@@ -367,28 +371,23 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
             ok, dice = _fits(mask, v, f, sp)
             if ok:
                 break
+        record = {"label": lab, "before": before, "target": None, "after": None, "steps": 0, "converged": False,
+                  "refused": 0, "volume_drift": 0.0, "voxels_before": int(mask.sum()), "voxels": int(mask.sum()),
+                  "kept": True, "fit_residual": resid, "fit_dice": dice}
+        repairs.append(record)
         if not ok:  # neither sheet covers it (a C-shaped grain): leave the grain be
-            repairs.append({"label": lab, "before": before, "target": None, "after": None, "steps": 0,
-                            "converged": False, "refused": 0, "volume_drift": 0.0, "voxels": int(mask.sum()),
-                            "kept": True, "fit_residual": resid, "fit_dice": dice})
             continue
         drawn = sample.draw(1, size=vol, rng=rng)
         target = {"volume": vol, **{k: float(drawn[k][0]) for k in SHAPE_TARGETS + ("convexity",)}}
         ev = evolve(v, f, target, tol=tol, max_steps=max_steps)
+        record.update(target=target, steps=ev.steps, refused=ev.refused, volume_drift=ev.max_volume_drift)
         inside = rasterize(ev.verts, f, mask.shape, spacing=sp)
-        allowed = ((sub == 0) | mask) & pack.mask[big]
-        new = inside & allowed
+        new = inside & ((sub == 0) | mask) & pack.mask[big]
         if new.sum() < 0.5 * mask.sum():  # the repaired grain would lose half of itself to its neighbours
-            repairs.append({"label": lab, "before": before, "target": target, "after": None, "steps": ev.steps,
-                            "converged": False, "refused": ev.refused, "volume_drift": ev.max_volume_drift,
-                            "voxels": int(mask.sum()), "kept": True, "fit_residual": resid})
             continue
         sub[mask & ~new] = 0
         sub[new] = lab
-        repairs.append({"label": lab, "before": before, "target": target, "after": mesh_descriptors(ev.verts, f),
-                        "steps": ev.steps, "converged": ev.converged, "refused": ev.refused,
-                        "volume_drift": ev.max_volume_drift, "voxels": int(new.sum()), "kept": False,
-                        "voxels_before": int(mask.sum()), "fit_residual": resid, "fit_dice": dice})
+        record.update(after=mesh_descriptors(ev.verts, f), converged=ev.converged, voxels=int(new.sum()), kept=False)
     out = relabel_sequential(labels)[0].astype(np.int32)
     return Refined(labels=out, split=split, merged=merged, removed=removed, repairs=repairs,
                    seconds=time.perf_counter() - t0)

@@ -264,10 +264,8 @@ def _run_refine(params, inputs, workdir, ctx):
     after.save(workdir / "defects_after.npz")
     write_tiff(workdir / "refined_labels.tif", refined.labels, spacing=refined.spacing)
     write_text(workdir / "repairs.json", json.dumps(res.repairs, indent=1, default=float) + "\n")
-    from .metrics import pack_errors
-
     s = res.summary()
-    s.update({"ks_before": pack_errors(sample, pack)["ks"], "ks_after": pack_errors(sample, refined)["ks"],
+    s.update({"ks_before": before.ks, "ks_after": after.ks,
               "seconds_per_grain": res.seconds / max(len(res.repairs), 1), "refine_seconds": res.seconds})
     s.update({"defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
               "grains_before": len(before.labels), "grains_after": int(refined.labels.max()),
@@ -385,7 +383,7 @@ def _container(params, scene_params, ctx: Context):
     kind = params["container"]
     if kind == "auto":
         g = scene_params["generate"]
-        if scene_params["bodies"]["source"] not in ("pack", "refined") or g["shape"] is None:
+        if BODY_SOURCES.get(scene_params["bodies"]["source"]) is None or g["shape"] is None:
             raise SceneError("[settle] container = 'auto' takes the generation grid's container; with bodies "
                              "from the scan or a mask grid, give container = 'cylinder', 'box' or 'mesh'")
         sp = scene_params["input"]["spacing"]
@@ -662,7 +660,8 @@ STAGES: dict[str, Stage] = {
             "mismatch", ("segment", "generate"),
             {"quantile": Param(0.05, NUM, "false-alarm rate on real grains: a pack grain is a shape outlier below this "
                                "quantile of the scan's own log densities, fused beyond its waist-depth quantile")},
-            _run_mismatch, _load_mismatch, files={"defects": "defects.csv", "error_map": "error_map.tif"},
+            _run_mismatch, _load_mismatch, version="2",  # 2: the defects keep their KS distances
+            files={"defects": "defects.csv", "error_map": "error_map.tif"},
         ),
         Stage(
             "refine", ("segment", "generate", "mismatch"),
