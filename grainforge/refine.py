@@ -43,36 +43,92 @@ MARGIN = 3  # voxels around a grain's box that its repaired shape may grow into
 # ----------------------------------------------------------------------------------------------
 # meshes
 # ----------------------------------------------------------------------------------------------
+class _Topology:
+    """What a mesh's fixed connectivity gives once: its unique edges, the vertex-face incidence that sums
+    face normals onto vertices, and the umbrella operator. Built once per mesh, reused every step (the
+    evolution never changes the topology)."""
+
+    def __init__(self, n_vertices: int, faces: np.ndarray):
+        from scipy import sparse
+
+        from .geometry import umbrella
+
+        self.faces = faces
+        e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+        self.edges = np.unique(e, axis=0)
+        rows = faces.ravel()
+        cols = np.repeat(np.arange(len(faces)), 3)
+        self.incidence = sparse.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, len(faces)))
+        self.umbrella = umbrella(n_vertices, faces)
+
+
+_TOPOLOGIES: dict = {}
+
+
+def _topology(n_vertices: int, faces: np.ndarray) -> _Topology:
+    """The topology of an icosphere, built once per process (every grain's mesh has the same one)."""
+    faces = np.ascontiguousarray(faces, np.int64)
+    key = (n_vertices, faces.shape, hash(faces.tobytes()))
+    topo = _TOPOLOGIES.get(key)
+    if topo is None or not np.array_equal(topo.faces, faces):
+        topo = _TOPOLOGIES[key] = _Topology(n_vertices, faces)
+    return topo
+
+
+def _cross(a, b):
+    """Row-wise cross product of (n, 3) arrays (np.cross's axis handling costs more than the product)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _face_cross(verts, faces):
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    return _cross(b - a, c - a)
+
+
+def _volume(verts, faces) -> float:
+    """Enclosed volume, positive when the faces' normals point outward (trimesh's sign)."""
+    faces = faces.faces if isinstance(faces, _Topology) else faces
+    o = verts.mean(axis=0)
+    a, b, c = verts[faces[:, 0]] - o, verts[faces[:, 1]] - o, verts[faces[:, 2]] - o
+    return float(np.einsum("ij,ij->", a, _cross(b, c)) / 6.0)
+
+
 def _oriented(verts, faces):
-    """Faces turned so the surface's normals point outward (positive trimesh volume)."""
+    """Faces turned so the surface's normals point outward (positive volume)."""
     if _volume(verts, faces) < 0:
         faces = faces[:, ::-1].copy()
     return faces
 
 
-def _moments(verts, faces):
-    """(trimesh, centre of mass, second-moment matrix) of a closed outward mesh at unit density."""
-    import trimesh
+def _mass(verts, faces):
+    """Volume, area, centre of mass and second-moment matrix (about the centre, unit density) of a closed
+    outward mesh, summed over the tetrahedra its faces make with the vertices' mean: per tetrahedron
+    (origin, a, b, c) of signed volume V, the integral of x x^T is V/20 (sum p p^T + s s^T), s = a + b + c.
+    Closed forms on the bare arrays: a trimesh object per evolution step cost more than the step."""
+    faces = faces.faces if isinstance(faces, _Topology) else faces
+    o = verts.mean(axis=0)
+    a, b, c = verts[faces[:, 0]] - o, verts[faces[:, 1]] - o, verts[faces[:, 2]] - o
+    det = np.einsum("ij,ij->i", a, _cross(b, c))  # 6 V per tetrahedron
+    vol = det.sum() / 6.0
+    area = 0.5 * float(np.sqrt((_cross(b - a, c - a) ** 2).sum(axis=1)).sum())
+    s = a + b + c
+    first = det @ s / 24.0
+    second = ((a * det[:, None]).T @ a + (b * det[:, None]).T @ b + (c * det[:, None]).T @ c
+              + (s * det[:, None]).T @ s) / 120.0
+    com = first / vol if vol != 0 else np.zeros(3)
+    return float(vol), area, o + com, second - vol * np.outer(com, com)
 
-    tm = trimesh.Trimesh(verts, faces, process=False)
-    inertia = np.asarray(tm.moment_inertia, float)  # about the centre of mass
-    return tm, np.asarray(tm.center_mass, float), np.trace(inertia) / 2 * np.eye(3) - inertia
 
-
-def _volume(verts, faces) -> float:
-    import trimesh
-
-    return float(trimesh.Trimesh(verts, faces, process=False).volume)
-
-
-def mesh_descriptors(verts, faces) -> dict:
+def mesh_descriptors(verts, faces, *, convexity: bool = True) -> dict:
     """Volume, sphericity, elongation I/L, flatness S/I and convexity of a closed outward mesh, the
     lengths from the ellipsoid with the solid's second moments (as `grainforge.descriptors`)."""
     from .geometry import hull_volume
 
-    tm, _, moments = _moments(verts, faces)
-    vol = float(tm.volume)
-    a = float(tm.area)
+    vol, a, _, moments = _mass(verts, faces)
     if not (vol > 0 and a > 0):  # an inverted or collapsed surface
         return dict.fromkeys(("volume", "sphericity", "elongation", "flatness", "convexity"), float("nan"))
     lam = np.sort(np.clip(np.linalg.eigvalsh(moments / vol), 0, None))[::-1]
@@ -80,33 +136,33 @@ def mesh_descriptors(verts, faces) -> dict:
     with np.errstate(invalid="ignore", divide="ignore"):  # a collapsed axis: NaN, which evolve stops on
         return {"volume": vol, "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
                 "elongation": float(mid / big), "flatness": float(small / mid),
-                "convexity": float(vol / hull_volume(verts))}
+                "convexity": float(vol / hull_volume(verts)) if convexity else float("nan")}
 
 
 def _principal(verts, faces):
     """Centre of mass and principal axes (columns, longest first)."""
-    _, centre, moments = _moments(verts, faces)
+    _, _, centre, moments = _mass(verts, faces)
     w, vec = np.linalg.eigh(moments)
     return centre, vec[:, np.argsort(w)[::-1]]
 
 
-def _normals(verts, faces):
-    n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    vn = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], n)
+def _normals(verts, topo: _Topology):
+    """Unit vertex normals (area-weighted face normals summed) and the faces' unnormalised normals."""
+    n = _face_cross(verts, topo.faces)
+    vn = topo.incidence @ n
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12), n
 
 
-def _edges(verts, faces):
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return np.linalg.norm(verts[e[:, 0]] - verts[e[:, 1]], axis=1)
+def _edges(verts, topo: _Topology):
+    e = topo.edges
+    d = verts[e[:, 0]] - verts[e[:, 1]]
+    return np.sqrt((d * d).sum(axis=1))
 
 
-def _bounded(step, verts, faces, share=0.5):
+def _bounded(step, verts, topo: _Topology, share=0.5):
     """The step, each vertex's displacement clipped to ``share`` of the shortest edge."""
-    cap = share * float(_edges(verts, faces).min())
-    norm = np.linalg.norm(step, axis=1, keepdims=True)
+    cap = share * float(_edges(verts, topo).min())
+    norm = np.sqrt((step * step).sum(axis=1))[:, None]
     return step * np.minimum(1.0, cap / np.maximum(norm, 1e-300))
 
 
@@ -118,8 +174,6 @@ def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, ste
     if start not in ("outside", "inside"):
         raise ValueError(f"start must be 'outside' or 'inside', got {start!r}")
     import trimesh
-
-    from .geometry import umbrella
 
     sp = np.asarray(spacing, float)
     m = np.pad(np.asarray(mask, bool), 2)
@@ -139,22 +193,23 @@ def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, ste
     ico = trimesh.creation.icosphere(subdivisions=subdivisions)
     v = centre + radius * np.asarray(ico.vertices, float)
     f = _oriented(v, np.asarray(ico.faces, np.int64))
-    w = umbrella(len(v), f)
+    topo = _topology(len(v), f)
+    w = topo.umbrella
 
     def sample(p):
         return ndi.map_coordinates(phi, (p / sp).T, order=1, mode="nearest")
 
     for _ in range(int(steps)):
-        n, _ = _normals(v, f)
+        n, _ = _normals(v, topo)
         d = sample(v)
         step = -np.clip(d, *clip)[:, None] * n + smooth * (w @ v - v)
-        v = v + _bounded(step, v, f, share=0.45)
+        v = v + _bounded(step, v, topo, share=0.45)
         if np.abs(d).mean() < 0.15 * sp.min():
             break
     resid = float(np.abs(sample(v)).mean() / sp.min())
     # the smoothing shrinks thin arms a little: offset the surface along its normals to the grain's volume
     target = float(np.asarray(mask, bool).sum() * sp.prod())
-    n, _ = _normals(v, f)
+    n, _ = _normals(v, topo)
     lo, hi = -1.0 * sp.min(), 2.0 * sp.max()
     for _ in range(20):
         mid = (lo + hi) / 2
@@ -180,18 +235,17 @@ class Evolution:
 def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 300, rate: float = 0.3) -> Evolution:
     """Move the mesh toward ``target`` (sphericity, elongation, flatness; volume) within ``tol`` (see the
     module). ``rate`` is the Laplacian / blending rate and the affine step's exponent, halved on a refused step."""
-    from .geometry import umbrella
-
     v = np.array(verts, float)
-    f = faces
-    w = umbrella(len(v), f)
+    f = np.asarray(faces)
+    topo = _topology(len(v), f)
+    w = topo.umbrella
     rough = v.copy()  # the fitted surface, carried by the same affine maps: where roughness comes back from
     vol_t = float(target["volume"])
     refused, drift, hist = 0, 0.0, []
     r = float(rate)
     for step in range(int(max_steps)):
-        d = mesh_descriptors(v, f)
-        hist.append({k: d[k] for k in ("sphericity", "elongation", "flatness", "convexity", "volume")})
+        d = mesh_descriptors(v, f, convexity=False)  # convexity is not a target: its hull is not paid per step
+        hist.append({k: d[k] for k in ("sphericity", "elongation", "flatness", "volume")})
         if not all(np.isfinite(d[k]) and d[k] > 0 for k in ("volume",) + SHAPE_TARGETS):
             break  # a degenerate mesh (a sheet, a needle of zero width): stop, not converged
         err = {k: target[k] - d[k] for k in SHAPE_TARGETS}
@@ -209,9 +263,9 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
             new = new + r * (w @ new - new)
         elif err["sphericity"] < -tol:
             new = new + r * (rough - new)
-        cand = v + _bounded(new - v, v, f)
-        _, fn = _normals(cand, f)
-        _, fprev = _normals(v, f)
+        cand = v + _bounded(new - v, v, topo)
+        fn = _face_cross(cand, f)
+        fprev = _face_cross(v, f)
         if np.any(np.einsum("ij,ij->i", fn, fprev) <= 0):  # a face turned over: refuse, go slower
             refused += 1
             r *= 0.5

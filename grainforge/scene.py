@@ -289,7 +289,9 @@ def _run_flow(params, inputs, workdir, ctx):
     from .flow import METHOD, inscribed_box, permeability, subvolume_spread
     from .io.atomic import write_text
 
-    sample, pack = inputs["segment"], inputs["generate"]
+    sample = inputs["segment"]
+    source = _flow_source_name(ctx.params)
+    pack = inputs[BODY_SOURCES[source]]
     if sample.labels.ndim != 3 or pack.labels.ndim != 3:
         raise SceneError("[flow] permeability needs a 3D scan and pack")
     unit = float(params["unit"])
@@ -301,7 +303,7 @@ def _run_flow(params, inputs, workdir, ctx):
     size = params["subvolume"]
     spread = subvolume_spread(sample.labels == 0, size, spacing=sp_scan) if size else None
     rel = {a: (k_pack.k[a] / k_scan.k[a] - 1) if k_scan.k[a] > 0 else None for a in k_scan.k}
-    out = {"method": METHOD, "unit_m": unit, "k_scan": k_scan.k, "k_pack": k_pack.k, "k_rel_error": rel,
+    out = {"method": METHOD, "source": source, "unit_m": unit, "k_scan": k_scan.k, "k_pack": k_pack.k, "k_rel_error": rel,
            "porosity_scan": k_scan.porosity, "porosity_pack": k_pack.porosity,
            "pack_box": [s.stop - s.start for s in box], "scan_shape": list(sample.labels.shape),
            "pores_scan": k_scan.pores, "pores_pack": k_pack.pores}
@@ -311,6 +313,22 @@ def _run_flow(params, inputs, workdir, ctx):
     write_text(workdir / "flow.json", json.dumps(out, indent=1) + "\n")
     summary = {k: v for k, v in out.items() if k != "k_scan_subvolumes"}
     return {"flow": summary}, out
+
+
+def _flow_source_name(scene_params) -> str:
+    """Which pack [flow] measures: 'pack' or 'refined'; 'auto' is the [bodies] source when that is a
+    generated pack (the pack the scene goes on with), else the pack as generated."""
+    src = scene_params["flow"]["source"]
+    if src == "auto":
+        src = scene_params["bodies"]["source"]
+        return src if src in ("pack", "refined") else "pack"
+    if src not in ("pack", "refined"):
+        raise SceneError(f"[flow] source must be 'auto', 'pack' (as generated) or 'refined', got {src!r}")
+    return src
+
+
+def _flow_source(params):
+    return (BODY_SOURCES[_flow_source_name(params)],)
 
 
 def _run_bodies(params, inputs, workdir, ctx):
@@ -675,13 +693,16 @@ STAGES: dict[str, Stage] = {
             _run_refine, _load_refine, files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
         ),
         Stage(
-            "flow", ("segment", "generate"),
+            "flow", ("segment",),
             {
+                "source": Param("auto", (str,), "the pack measured: 'pack' (as generated), 'refined', or 'auto' "
+                                "(the [bodies] source when it is one of these, else 'pack')"),
                 "unit": Param("settle", (str, int, float), "metres per length unit of the scan ('settle': [settle] unit)"),
                 "subvolume": Param(64, (int,), "side, voxels, of the scan's 8 corner sub-volumes whose spread of k "
                                    "is the scale the pack is judged against (0: none)"),
             },
-            _run_flow, None, files={"flow": "flow.json"},
+            _run_flow, None, needs_from=_flow_source, version="2",  # 2: the refined pack when bodies use it
+            files={"flow": "flow.json"},
         ),
         Stage(
             "report", ("input", "segment"),

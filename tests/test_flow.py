@@ -83,7 +83,7 @@ def test_flow_scene_reports_scan_and_pack_permeability(tmp_path, small_snow_npy)
     summary = run(npy_scene(tmp_path, small_snow_npy, ["flow"], extra))
     assert summary["plan"] == ["input", "segment", "generate", "flow"]
     f = summary["flow"]
-    assert f["method"] == flow.METHOD
+    assert f["method"] == flow.METHOD and f["source"] == "pack"  # no refine in the scene: as generated
     for axis in ("z", "y", "x"):
         assert f["k_scan"][axis] > 0 and f["k_pack"][axis] > 0
         assert f["k_rel_error"][axis] == pytest.approx(f["k_pack"][axis] / f["k_scan"][axis] - 1)
@@ -93,3 +93,35 @@ def test_flow_scene_reports_scan_and_pack_permeability(tmp_path, small_snow_npy)
     assert f["pack_box"][0] == 48 and f["pack_box"][1] < 60  # the box inside the cylinder
     saved = json.loads((tmp_path / "out" / "flow.json").read_text())
     assert len(saved["k_scan_subvolumes"]["z"]["values"]) == 8
+
+
+def test_flow_scene_measures_the_refined_pack_when_asked(tmp_path, small_snow_npy):
+    """[flow] source = 'refined' measures the pack after refine (the pack bodies are built from), not the
+    pack as generated: its porosity is the refined labels' in the box inside the cylinder."""
+    import tifffile
+
+    from grainforge.scene import run
+    from test_scene import npy_scene
+
+    extra = ('[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
+             '[flow]\nunit = 1e-3\nsubvolume = 0\nsource = "refined"\n')
+    summary = run(npy_scene(tmp_path, small_snow_npy, ["flow", "refined_pack"], extra))
+    plan = summary["plan"]
+    assert "refine" in plan and plan.index("refine") < plan.index("flow")
+    f = summary["flow"]
+    assert f["source"] == "refined"
+    refined = tifffile.imread(tmp_path / "out" / "refined_labels.tif")
+    from grainforge.generate import cylinder_mask
+
+    box = flow.inscribed_box(cylinder_mask(refined.shape))
+    assert f["porosity_pack"] == pytest.approx(float(np.mean(refined[box] == 0)), abs=1e-12)
+
+
+def test_flow_source_is_checked_before_work(tmp_path, small_snow_npy):
+    from grainforge.errors import SceneError
+    from grainforge.scene import run
+    from test_scene import npy_scene
+
+    with pytest.raises(SceneError, match=r"\[flow\] source"):
+        run(npy_scene(tmp_path, small_snow_npy, ["flow"], '[flow]\nsource = "settled"\n'))
+    assert not (tmp_path / "out" / "flow.json").exists()

@@ -26,6 +26,25 @@ def test_rasterize_matches_the_exact_inside_test():
     assert np.count_nonzero(got != exact) <= 0.005 * exact.sum()
 
 
+def test_mass_properties_match_trimesh_on_a_rotated_ellipsoid():
+    """refine's closed-form volume, area, centre and second moments (per evolution step, on bare arrays)
+    against trimesh's, on a shape with no symmetry axis along the grid."""
+    from grainforge.refine import _mass, _volume
+
+    ico = trimesh.creation.icosphere(subdivisions=3)
+    rot = trimesh.transformations.rotation_matrix(0.7, [1.0, 2.0, 0.5])[:3, :3]
+    v = (np.asarray(ico.vertices) * [6.0, 2.5, 1.2]) @ rot.T + [40.0, -3.0, 7.0]
+    f = np.asarray(ico.faces)
+    tm = trimesh.Trimesh(v, f, process=False)
+    vol, a, centre, moments = _mass(v, f)
+    inertia = np.asarray(tm.moment_inertia)
+    assert vol == pytest.approx(tm.volume, rel=1e-12) and _volume(v, f) == pytest.approx(tm.volume, rel=1e-12)
+    assert a == pytest.approx(tm.area, rel=1e-12)
+    np.testing.assert_allclose(centre, tm.center_mass, atol=1e-10)
+    np.testing.assert_allclose(moments, np.trace(inertia) / 2 * np.eye(3) - inertia, atol=1e-9 * np.abs(inertia).max())
+    assert _volume(v, f[:, ::-1]) == pytest.approx(-tm.volume, rel=1e-12)  # inward faces: negative
+
+
 def _box(mask, pad=3):
     return np.pad(mask, pad)
 
