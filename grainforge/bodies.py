@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import itertools
 import logging
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -666,32 +665,9 @@ def build_bodies(labels, *, spacing=None, spheres: int = 20, precision: float | 
     if not tasks:
         raise InputError("the labelled image holds no grains" + (f" of at least {min_voxels} voxels"
                                                                  if skipped else ""))
-    if workers is None:
-        workers = min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
-    workers = max(1, min(int(workers), len(tasks)))
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
+    from .parallel import pmap
 
-        bar = tqdm(total=len(tasks), desc="bodies", unit="grain")
-    out = []
-    try:
-        if workers == 1:
-            for t in tasks:
-                out.append(_grain_task(t))
-                if bar is not None:
-                    bar.update()
-        else:
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(workers) as pool:
-                for b in pool.map(_grain_task, tasks, chunksize=max(1, len(tasks) // (8 * workers))):
-                    out.append(b)
-                    if bar is not None:
-                        bar.update()
-    finally:
-        if bar is not None:
-            bar.close()
+    out = pmap(_grain_task, tasks, workers=workers, progress=progress, desc="bodies")
     meta = dict(meta or {}, skipped=skipped, spheres=spheres, precision=precision, min_radius=min_radius,
                 mesh_faces=mesh_faces)
     return BodySet.from_bodies(out, spacing=sp, meta=meta)

@@ -278,7 +278,19 @@ def _describe_2d(mask, offset, spacing):
     }
 
 
-def describe(labels: np.ndarray, *, spacing=None, border=None, progress: bool = False) -> GrainTable:
+def _measure(task):
+    lab, mask, offset, sp = task
+    row = (_describe_3d if mask.ndim == 3 else _describe_2d)(mask, offset, sp)
+    row["label"] = lab
+    return row
+
+
+#: below this many grains describe() measures in this process: a pool's start costs more than it saves
+PARALLEL_FROM = 100
+
+
+def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | None = None,
+             progress: bool = False) -> GrainTable:
     """Measure every labelled grain.
 
     Parameters
@@ -289,6 +301,9 @@ def describe(labels: np.ndarray, *, spacing=None, border=None, progress: bool = 
         Voxel size per axis (default 1.0).
     border : ndarray of bool, shape (labels.max(),), optional
         Border-cut flag per label (index = label - 1), stored in the ``border`` column.
+    workers : int, optional
+        Processes measuring grains (default: the CPUs available, from `PARALLEL_FROM` grains on). The
+        table does not depend on it.
     progress : bool
         Show a progress bar (tqdm) over the grains.
 
@@ -304,21 +319,17 @@ def describe(labels: np.ndarray, *, spacing=None, border=None, progress: bool = 
         raise InputError(f"labels must be an integer array, got dtype {labels.dtype}")
     sp = check_spacing(spacing, labels.ndim)
     columns = COLUMNS_3D if labels.ndim == 3 else COLUMNS_2D
-    measure = _describe_3d if labels.ndim == 3 else _describe_2d
     slices = ndi.find_objects(labels)
-    rows = []
-    items = [(i + 1, s) for i, s in enumerate(slices) if s is not None]
-    if progress:
-        from tqdm.auto import tqdm
+    tasks = [(i + 1, labels[sl] == i + 1, np.array([s.start for s in sl]), sp)
+             for i, sl in enumerate(slices) if sl is not None]
+    if workers is None and len(tasks) < PARALLEL_FROM:
+        workers = 1
+    from .parallel import pmap
 
-        items = tqdm(items, desc="describe", unit="grain")
-    for lab, sl in items:
-        mask = labels[sl] == lab
-        offset = np.array([s.start for s in sl])
-        row = measure(mask, offset, sp)
-        row["label"] = lab
+    rows = pmap(_measure, tasks, workers=workers, progress=progress, desc="describe")
+    for row in rows:
+        lab = row["label"]
         row["border"] = bool(border[lab - 1]) if border is not None else False
-        rows.append(row)
     cols = {}
     for name in columns:
         values = [r[name] for r in rows]

@@ -213,11 +213,13 @@ def waist_threshold(sample, quantile: float = 0.05) -> float:
     return _on_sample(sample, ("waist", float(quantile)), compute)
 
 
-def find_defects(sample, pack, *, quantile: float = 0.05, table=None) -> Defects:
+def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: int | None = None) -> Defects:
     """The defective grains of a generated ``pack`` against the scan's ``sample`` (see the module).
 
-    ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`).
+    ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`);
+    ``workers`` processes measure the grains (None: the CPUs available; the result does not depend on it).
     """
+    from .parallel import pmap
     from .descriptors import describe
     from .metrics import shape_ks
 
@@ -225,7 +227,7 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None) -> Defects
     if pack.labels.ndim != sample.labels.ndim:
         raise InputError(f"pack is {pack.labels.ndim}D and the scan {sample.labels.ndim}D")
     if table is None:
-        table = describe(pack.labels, spacing=pack.spacing)
+        table = describe(pack.labels, spacing=pack.spacing, workers=workers)
     labels = np.asarray(table["label"], np.int64)
     X = table.matrix(sample.shape_names)
     finite = np.all(np.isfinite(X), axis=1) & np.all(X[:, :1] > 0, axis=1)
@@ -239,10 +241,10 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None) -> Defects
     waist_limit = waist_threshold(sample, quantile)
     objs = ndi.find_objects(pack.labels)
     depth = np.zeros(len(labels))
-    for i, lab in enumerate(labels):
-        sl = objs[lab - 1]
-        if sl is not None and not fragment[i]:
-            depth[i] = waist_depth(pack.labels[sl] == lab)
+    todo = [i for i, lab in enumerate(labels) if objs[lab - 1] is not None and not fragment[i]]
+    masks = [pack.labels[objs[labels[i] - 1]] == labels[i] for i in todo]
+    if todo:
+        depth[todo] = pmap(waist_depth, masks, workers=1 if len(todo) < 100 else workers)
     fused = depth > waist_limit
     shape = (logpdf < threshold) & ~fragment
     wall = np.asarray(pack.wall_cut)[labels - 1]

@@ -166,7 +166,7 @@ def _bounded(step, verts, topo: _Topology, share=0.5):
     return step * np.minimum(1.0, cap / np.maximum(norm, 1e-300))
 
 
-def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, steps: int = 150,
+def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, steps: int = 60,
                     smooth: float = 0.2, start: str = "outside") -> tuple[np.ndarray, np.ndarray, float]:
     """An icosphere fitted onto the grain ``mask`` (bool, (z, y, x)) by level-set steps: shrunk from its
     bounding sphere (``start='outside'``) or blown up from its deepest point (``'inside'``). Coordinates in
@@ -294,7 +294,7 @@ def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
     shape = tuple(int(s) for s in shape)
     out = np.zeros(shape, bool)
     tm = trimesh.Trimesh(verts, faces, process=False)
-    n = int(np.clip(tm.area / (0.25 * sp.min()) ** 2, 2000, 400000))
+    n = int(np.clip(tm.area / (0.4 * sp.min()) ** 2, 2000, 400000))  # 0.4 voxel apart: 0.2 % of the torus test off
     pts, fi = trimesh.sample.sample_surface(tm, n, seed=0)
     normals = np.asarray(tm.face_normals)[fi]
     idx = np.rint(pts / sp).astype(int)
@@ -379,10 +379,32 @@ def _fits(mask, verts, faces, spacing) -> tuple[bool, float]:
     return bool(dice >= 0.85), float(dice)
 
 
+def _repair(task):
+    """One shape outlier: fit (from outside, else from inside), evolve toward its target, rasterise.
+    Returns its record and the voxels the repaired mesh holds (None when no fit covers the grain)."""
+    lab, mask, sp, subdivisions, target, tol, max_steps = task
+    for start in ("outside", "inside"):
+        v, f, resid = fit_sphere_mesh(mask, spacing=sp, subdivisions=subdivisions, start=start)
+        before = mesh_descriptors(v, f)
+        ok, dice = _fits(mask, v, f, sp)
+        if ok:
+            break
+    record = {"label": lab, "before": before, "target": None, "after": None, "steps": 0, "converged": False,
+              "refused": 0, "volume_drift": 0.0, "voxels_before": int(mask.sum()), "voxels": int(mask.sum()),
+              "kept": True, "fit_residual": resid, "fit_dice": dice}
+    if not ok:  # neither sheet covers it (a C-shaped grain): leave the grain be
+        return record, None
+    ev = evolve(v, f, target, tol=tol, max_steps=max_steps)
+    record.update(target=target, steps=ev.steps, refused=ev.refused, volume_drift=ev.max_volume_drift,
+                  after=mesh_descriptors(ev.verts, f), converged=ev.converged)
+    return record, rasterize(ev.verts, f, mask.shape, spacing=sp)
+
+
 def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 300, subdivisions: int = 3,
-           progress: bool = False) -> Refined:
+           workers: int | None = None, progress: bool = False) -> Refined:
     """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
 
+    ``workers`` processes compute the repairs (None: the CPUs available); the result does not depend on it.
     Returns the refined labels (relabelled 1..n) with a record of every change.
     """
     from skimage.segmentation import relabel_sequential
@@ -404,44 +426,38 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
         kind = _absorb(labels, int(lab), objs[lab - 1])
         merged += kind == "merged"
         removed += kind == "removed"
-    todo = [int(lab) for lab in defects.labels[defects.shape]]
-    if progress:
-        from tqdm.auto import tqdm
-
-        todo = tqdm(todo, desc="refine", unit="grain")
+    # each shape outlier's repair is computed on its own mask alone (no other repair writes into a grain's
+    # voxels), so the repairs run in parallel; targets are drawn here in order and the results written back
+    # in order, so the pack is the same for any number of workers
     objs = ndi.find_objects(labels)
-    repairs = []
-    for lab in todo:
+    tasks, boxes = [], []
+    for lab in (int(x) for x in defects.labels[defects.shape]):
         sl = objs[lab - 1] if lab - 1 < len(objs) else None
         if sl is None or not (labels[sl] == lab).any():
             continue
         big = tuple(slice(max(s.start - MARGIN, 0), min(s.stop + MARGIN, size)) for s, size in zip(sl, labels.shape))
-        sub = labels[big]
-        mask = sub == lab
+        mask = labels[big] == lab
         vol = float(mask.sum() * sp.prod())
-        for start in ("outside", "inside"):
-            v, f, resid = fit_sphere_mesh(mask, spacing=sp, subdivisions=subdivisions, start=start)
-            before = mesh_descriptors(v, f)
-            ok, dice = _fits(mask, v, f, sp)
-            if ok:
-                break
-        record = {"label": lab, "before": before, "target": None, "after": None, "steps": 0, "converged": False,
-                  "refused": 0, "volume_drift": 0.0, "voxels_before": int(mask.sum()), "voxels": int(mask.sum()),
-                  "kept": True, "fit_residual": resid, "fit_dice": dice}
-        repairs.append(record)
-        if not ok:  # neither sheet covers it (a C-shaped grain): leave the grain be
-            continue
         drawn = sample.draw(1, size=vol, rng=rng)
         target = {"volume": vol, **{k: float(drawn[k][0]) for k in SHAPE_TARGETS + ("convexity",)}}
-        ev = evolve(v, f, target, tol=tol, max_steps=max_steps)
-        record.update(target=target, steps=ev.steps, refused=ev.refused, volume_drift=ev.max_volume_drift)
-        inside = rasterize(ev.verts, f, mask.shape, spacing=sp)
+        tasks.append((lab, mask, sp, subdivisions, target, tol, max_steps))
+        boxes.append(big)
+    repairs = []
+    from .parallel import pmap
+
+    for big, (record, inside) in zip(boxes, pmap(_repair, tasks, workers=workers, progress=progress, desc="refine")):
+        repairs.append(record)
+        if inside is None:
+            continue
+        sub = labels[big]
+        mask = sub == record["label"]
         new = inside & ((sub == 0) | mask) & pack.mask[big]
         if new.sum() < 0.5 * mask.sum():  # the repaired grain would lose half of itself to its neighbours
+            record.update(after=None, converged=False)
             continue
         sub[mask & ~new] = 0
-        sub[new] = lab
-        record.update(after=mesh_descriptors(ev.verts, f), converged=ev.converged, voxels=int(new.sum()), kept=False)
+        sub[new] = record["label"]
+        record.update(voxels=int(new.sum()), kept=False)
     out = relabel_sequential(labels)[0].astype(np.int32)
     return Refined(labels=out, split=split, merged=merged, removed=removed, repairs=repairs,
                    seconds=time.perf_counter() - t0)

@@ -257,7 +257,7 @@ def _run_refine(params, inputs, workdir, ctx):
 
     sample, pack, before = inputs["segment"], inputs["generate"], inputs["mismatch"]
     res = refine(sample, pack, before, rng=params["seed"], tol=params["tolerance"], max_steps=params["max_steps"],
-                 subdivisions=params["subdivisions"], progress=ctx.progress)
+                 subdivisions=params["subdivisions"], workers=params["workers"], progress=ctx.progress)
     refined = with_labels(pack, res.labels)
     after = find_defects(sample, refined, quantile=ctx.params["mismatch"]["quantile"])
     refined.save(workdir / "pack.npz")
@@ -689,6 +689,8 @@ STAGES: dict[str, Stage] = {
                 "max_steps": Param(300, (int,), "evolution step limit per grain"),
                 "subdivisions": Param(3, (int,), "icosphere subdivisions (3: 642 vertices)"),
                 "seed": Param(0, (int,), "the targets' draws"),
+                "workers": Param(None, (int,), "processes for the repairs (default: the CPUs available; the "
+                                 "result does not depend on it)"),
             },
             _run_refine, _load_refine, files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
         ),

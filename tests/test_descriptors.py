@@ -116,6 +116,16 @@ def test_against_regionprops_3d(snow_segmentation):
     assert np.all(np.abs(t["length_L"][big] / rp_major[big] - 1) < 0.01)
 
 
+
+def test_describe_in_worker_processes_gives_the_same_table(snow_segmentation):
+    lab = snow_segmentation.labels
+    serial = describe(lab, spacing=(1.0, 1.0, 1.0), workers=1)
+    parallel = describe(lab, spacing=(1.0, 1.0, 1.0), workers=2)
+    assert len(serial) == len(parallel) > 100
+    for name in serial.names:
+        np.testing.assert_array_equal(serial[name], parallel[name], err_msg=name)
+
+
 DISC_TOL = {5: (0.035, 0.035, 0.03, 0.96), 10: (0.01, 0.015, 0.01, 0.98), 20: (0.002, 0.01, 0.002, 0.98)}
 
 

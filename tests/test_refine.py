@@ -123,7 +123,10 @@ def generated(snow_sample):
 
 def test_refine_repairs_without_touching_neighbours(snow_sample, generated):
     pack, before = generated
-    res = refine(snow_sample, pack, before, rng=1)
+    res = refine(snow_sample, pack, before, rng=1, workers=2)
+    serial = refine(snow_sample, pack, before, rng=1, workers=1)
+    np.testing.assert_array_equal(res.labels, serial.labels)  # the same pack for any number of workers
+    assert [r["steps"] for r in res.repairs] == [r["steps"] for r in serial.repairs]
     s = res.summary()
     assert s["repaired"] == before.shape.sum() and s["split"] > 0
     new = res.labels

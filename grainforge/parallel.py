@@ -1,0 +1,48 @@
+"""One way to map a function over independent per-grain tasks: in order, in worker processes, with a
+progress bar. Used by the stages whose work splits by grain (describe, bodies, refine); results come
+back in task order, so a result never depends on the number of workers."""
+
+from __future__ import annotations
+
+import os
+
+
+def available_cpus() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def pmap(fn, tasks, *, workers: int | None = None, progress: bool = False, desc: str = "", unit: str = "grain",
+         max_workers: int = 8):
+    """``[fn(t) for t in tasks]`` in ``workers`` processes (None: the CPUs available, at most ``max_workers``).
+
+    ``fn`` must be a module-level function and the tasks picklable. Returns a list in task order.
+    """
+    tasks = list(tasks)
+    if workers is None:
+        workers = min(max_workers, available_cpus())
+    workers = max(1, min(int(workers), len(tasks)))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(tasks), desc=desc, unit=unit)
+    out = []
+    try:
+        if workers == 1:
+            results = map(fn, tasks)
+            for r in results:
+                out.append(r)
+                if bar is not None:
+                    bar.update()
+        else:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(workers) as pool:
+                for r in pool.map(fn, tasks, chunksize=max(1, len(tasks) // (8 * workers))):
+                    out.append(r)
+                    if bar is not None:
+                        bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
