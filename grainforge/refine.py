@@ -37,7 +37,7 @@ from scipy import ndimage as ndi
 from .errors import InputError
 
 SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
-MARGIN = 3  # voxels around a grain's box that its repaired shape may grow into
+MARGIN = 5  # voxels around a grain's box that its repaired shape may grow or be moved into
 
 
 # ----------------------------------------------------------------------------------------------
@@ -123,27 +123,25 @@ def _mass(verts, faces):
     return float(vol), area, o + com, second - vol * np.outer(com, com)
 
 
-def mesh_descriptors(verts, faces, *, convexity: bool = True) -> dict:
+def mesh_descriptors(verts, faces, *, convexity: bool = True, axes: bool = False) -> dict:
     """Volume, sphericity, elongation I/L, flatness S/I and convexity of a closed outward mesh, the
-    lengths from the ellipsoid with the solid's second moments (as `grainforge.descriptors`)."""
+    lengths from the ellipsoid with the solid's second moments (as `grainforge.descriptors`). With
+    ``axes``, also its centre of mass ("centre") and principal axes ("axes", columns, longest first)."""
     from .geometry import hull_volume
 
-    vol, a, _, moments = _mass(verts, faces)
+    vol, a, centre, moments = _mass(verts, faces)
     if not (vol > 0 and a > 0):  # an inverted or collapsed surface
         return dict.fromkeys(("volume", "sphericity", "elongation", "flatness", "convexity"), float("nan"))
-    lam = np.sort(np.clip(np.linalg.eigvalsh(moments / vol), 0, None))[::-1]
-    big, mid, small = 2 * np.sqrt(5 * lam)
+    w, vec = np.linalg.eigh(moments / vol)
+    order = np.argsort(w)[::-1]
+    big, mid, small = 2 * np.sqrt(5 * np.clip(w[order], 0, None))
     with np.errstate(invalid="ignore", divide="ignore"):  # a collapsed axis: NaN, which evolve stops on
-        return {"volume": vol, "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
-                "elongation": float(mid / big), "flatness": float(small / mid),
-                "convexity": float(vol / hull_volume(verts)) if convexity else float("nan")}
-
-
-def _principal(verts, faces):
-    """Centre of mass and principal axes (columns, longest first)."""
-    _, _, centre, moments = _mass(verts, faces)
-    w, vec = np.linalg.eigh(moments)
-    return centre, vec[:, np.argsort(w)[::-1]]
+        out = {"volume": vol, "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
+               "elongation": float(mid / big), "flatness": float(small / mid),
+               "convexity": float(vol / hull_volume(verts)) if convexity else float("nan")}
+    if axes:
+        out.update(centre=centre, axes=vec[:, order])
+    return out
 
 
 def _normals(verts, topo: _Topology):
@@ -244,14 +242,14 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
     refused, drift, hist = 0, 0.0, []
     r = float(rate)
     for step in range(int(max_steps)):
-        d = mesh_descriptors(v, f, convexity=False)  # convexity is not a target: its hull is not paid per step
+        d = mesh_descriptors(v, f, convexity=False, axes=True)  # convexity is no target: no hull per step
         hist.append({k: d[k] for k in ("sphericity", "elongation", "flatness", "volume")})
         if not all(np.isfinite(d[k]) and d[k] > 0 for k in ("volume",) + SHAPE_TARGETS):
             break  # a degenerate mesh (a sheet, a needle of zero width): stop, not converged
         err = {k: target[k] - d[k] for k in SHAPE_TARGETS}
         if all(abs(e) <= tol for e in err.values()):
             return Evolution(v, step, True, refused, drift, hist)
-        c, axes = _principal(v, f)
+        c, axes = d["centre"], d["axes"]
         # axis scales: long axis 1, middle elong_t / elong, short (elong_t flat_t) / (elong flat); volume kept
         s = np.array([1.0, target["elongation"] / d["elongation"],
                       target["elongation"] * target["flatness"] / (d["elongation"] * d["flatness"])])
@@ -363,69 +361,139 @@ def _absorb(labels, lab, sl):
     neigh = sub[ring]
     neigh = neigh[neigh > 0]
     if neigh.size:
-        sub[m] = np.bincount(neigh).argmax()
-        return "merged"
+        into = int(np.bincount(neigh).argmax())
+        sub[m] = into
+        return "merged", into
     sub[m] = 0
-    return "removed"
+    return "removed", 0
 
 
-def _fits(mask, verts, faces, spacing) -> tuple[bool, float]:
-    """A fit is used when the voxels it holds cover the grain: Dice >= 0.85 (a sheet that passed through
-    itself, or a balloon that did not reach a grain's ends, falls below). Returns (used, Dice)."""
+#: a fit from outside is used when its voxels cover the grain this well (Dice); a sheet that passed
+#: through itself falls below
+FIT_DICE = 0.85
+#: else the balloon from the grain's deepest point, when it covers at least this much: it is the start of
+#: a new grain of the target's shape at the outlier's place, not a copy of the outlier
+BALLOON_DICE = 0.5
+#: a repaired grain is moved and shrunk into the free space until it loses at most this share of itself
+PLACE_LOSS = 0.03
+
+
+def _fits(mask, verts, faces, spacing, floor: float = FIT_DICE) -> tuple[bool, float]:
+    """Whether a fit covers the grain: Dice of its voxels with the grain's >= ``floor``. Returns (used, Dice)."""
     if not _volume(verts, faces) > 0:
         return False, 0.0
     got = rasterize(verts, faces, mask.shape, spacing=spacing)
     dice = 2 * np.count_nonzero(got & mask) / max(int(got.sum() + mask.sum()), 1)
-    return bool(dice >= 0.85), float(dice)
+    return bool(dice >= floor), float(dice)
+
+
+def _shifted(a: np.ndarray, d) -> np.ndarray:
+    """``a`` moved by the integer voxel offset ``d`` (what leaves the box is lost, what enters is False)."""
+    out = np.zeros_like(a)
+    src = tuple(slice(max(-k, 0), n - max(k, 0)) for k, n in zip(d, a.shape))
+    dst = tuple(slice(max(k, 0), n - max(-k, 0)) for k, n in zip(d, a.shape))
+    out[dst] = a[src]
+    return out
+
+
+def place(verts, faces, free, *, spacing=(1.0, 1.0, 1.0), loss: float = PLACE_LOSS, tries: int = 10):
+    """Fit a repaired grain's mesh into the ``free`` voxels (void or its own, inside the container) so
+    that it is whole: while more than ``loss`` of its volume falls on taken voxels (a neighbour, the wall,
+    the box's edge), step it one voxel away from them (a whole-voxel step: its voxels move with it, no new
+    rasterisation); when a step does not help, shrink it toward its free part by the share lost. A grain
+    the container cut thus becomes a whole grain, smaller.
+    Returns (vertices, voxels it holds in the free space, the share of its volume lost)."""
+    sp = np.asarray(spacing, float)
+    v = np.asarray(verts, float)
+    inside = rasterize(v, faces, free.shape, spacing=sp)
+    vol = _volume(v, faces) / sp.prod()
+    best = None
+    for _ in range(int(tries)):
+        kept = inside & free
+        lost = float(np.clip(1.0 - kept.sum() / max(vol, 1e-9), 0.0, 1.0))
+        improved = best is None or lost < best[2] - 1e-3
+        if best is None or lost < best[2]:
+            best = (v, kept, lost, inside)
+        if best[2] <= loss or not best[1].any():
+            break
+        v, inside = best[0], best[3]
+        taken = inside & ~free
+        if improved and taken.any():  # step away from what it overlaps
+            away = np.argwhere(best[1]).mean(0) - np.argwhere(taken).mean(0)
+            if np.linalg.norm(away) > 0:
+                d = np.rint(away / np.abs(away).max()).astype(int)
+                v, inside = v + d * sp, _shifted(inside, d)
+                continue
+        # shrink toward the centre of its free part, by the volume share it loses
+        c = np.argwhere(best[1]).mean(0) * sp
+        v = c + np.cbrt(max(1.0 - best[2], 0.3)) * (v - c)
+        inside = rasterize(v, faces, free.shape, spacing=sp)
+        vol = _volume(v, faces) / sp.prod()
+        best = best[:2] + (np.inf, best[3])  # the shrunk mesh is taken unless it is worse than nothing
+    if not np.isfinite(best[2]):  # the tries ended on a shrink: the shrunk mesh as it is
+        kept = inside & free
+        best = (v, kept, float(np.clip(1.0 - kept.sum() / max(vol, 1e-9), 0.0, 1.0)))
+    return best[:3]
 
 
 def _repair(task):
     """One shape outlier: fit (from outside, else from inside), evolve toward its target, rasterise.
     Returns its record and the voxels the repaired mesh holds (None when no fit covers the grain)."""
-    lab, mask, sp, subdivisions, target, tol, max_steps = task
-    for start in ("outside", "inside"):
+    lab, mask, free, sp, subdivisions, target, tol, max_steps = task
+    for start, floor in (("outside", FIT_DICE), ("inside", BALLOON_DICE)):
         v, f, resid = fit_sphere_mesh(mask, spacing=sp, subdivisions=subdivisions, start=start)
         before = mesh_descriptors(v, f)
-        ok, dice = _fits(mask, v, f, sp)
+        ok, dice = _fits(mask, v, f, sp, floor)
         if ok:
             break
     record = {"label": lab, "before": before, "target": None, "after": None, "steps": 0, "converged": False,
               "refused": 0, "volume_drift": 0.0, "voxels_before": int(mask.sum()), "voxels": int(mask.sum()),
-              "kept": True, "fit_residual": resid, "fit_dice": dice}
+              "kept": True, "fit": start, "fit_residual": resid, "fit_dice": dice, "placed_loss": None}
     if not ok:  # neither sheet covers it (a C-shaped grain): leave the grain be
         return record, None
     ev = evolve(v, f, target, tol=tol, max_steps=max_steps)
+    verts, inside, lost = place(ev.verts, f, free, spacing=sp)
+    after = mesh_descriptors(verts, f)
+    ok = all(np.isfinite(after[k]) and abs(target[k] - after[k]) <= tol for k in SHAPE_TARGETS)
     record.update(target=target, steps=ev.steps, refused=ev.refused, volume_drift=ev.max_volume_drift,
-                  after=mesh_descriptors(ev.verts, f), converged=ev.converged)
-    return record, rasterize(ev.verts, f, mask.shape, spacing=sp)
+                  after=after, converged=bool(ev.converged and ok), placed_loss=float(lost))
+    return record, inside
 
 
-def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 300, subdivisions: int = 3,
-           workers: int | None = None, progress: bool = False) -> Refined:
-    """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
+def _judge(sample, pack, labels, which, quantile, workers):
+    """The defects among grains ``which`` of ``labels`` (the others are not measured again)."""
+    from .generate import with_labels
+    from .mismatch import find_defects
 
-    ``workers`` processes compute the repairs (None: the CPUs available); the result does not depend on it.
-    Returns the refined labels (relabelled 1..n) with a record of every change.
-    """
-    from skimage.segmentation import relabel_sequential
+    keep = np.zeros(int(labels.max()) + 1, bool)
+    keep[np.asarray(which, np.int64)] = True
+    only = np.where(keep[labels], labels, 0)
+    return find_defects(sample, with_labels(pack, only), quantile=quantile, workers=workers)
 
-    t0 = time.perf_counter()
-    rng = np.random.default_rng(rng)
-    if pack.labels.ndim != 3:
-        raise InputError("refine works on 3D packs")
-    labels = pack.labels.astype(np.int64, copy=True)
-    sp = np.asarray(pack.spacing, float)
+
+def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps, subdivisions,
+              workers, progress):
+    """Split the fused grains, absorb the fragments, repair the shape outliers of ``defects`` in ``labels``
+    (in place). Returns the grains made or changed, and the grains whose shape was rewritten."""
     objs = ndi.find_objects(labels)
     nxt = int(labels.max()) + 1
-    split = merged = removed = 0
-    for lab in defects.labels[defects.fused]:
-        n = _split(labels, int(lab), objs[lab - 1], nxt)
+    touched = set()
+    for lab in (int(x) for x in defects.labels[defects.fused]):
+        if objs[lab - 1] is None:
+            continue
+        n = _split(labels, lab, objs[lab - 1], nxt)
+        if n:
+            touched.update([lab, *range(nxt, nxt + n)])
         nxt += n
-        split += int(n > 0)
-    for lab in defects.labels[defects.fragment]:
-        kind = _absorb(labels, int(lab), objs[lab - 1])
-        merged += kind == "merged"
-        removed += kind == "removed"
+        counts["split"] += int(n > 0)
+    for lab in (int(x) for x in defects.labels[defects.fragment]):
+        if objs[lab - 1] is None or not (labels[objs[lab - 1]] == lab).any():
+            continue
+        kind, into = _absorb(labels, lab, objs[lab - 1])
+        counts[kind] += 1
+        touched.discard(lab)
+        if into:
+            touched.add(into)
     # each shape outlier's repair is computed on its own mask alone (no other repair writes into a grain's
     # voxels), so the repairs run in parallel; targets are drawn here in order and the results written back
     # in order, so the pack is the same for any number of workers
@@ -437,16 +505,18 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
             continue
         big = tuple(slice(max(s.start - MARGIN, 0), min(s.stop + MARGIN, size)) for s, size in zip(sl, labels.shape))
         mask = labels[big] == lab
+        free = ((labels[big] == 0) | mask) & pack.mask[big]
         vol = float(mask.sum() * sp.prod())
         drawn = sample.draw(1, size=vol, rng=rng)
         target = {"volume": vol, **{k: float(drawn[k][0]) for k in SHAPE_TARGETS + ("convexity",)}}
-        tasks.append((lab, mask, sp, subdivisions, target, tol, max_steps))
+        tasks.append((lab, mask, free, sp, subdivisions, target, tol, max_steps))
         boxes.append(big)
-    repairs = []
     from .parallel import pmap
 
+    reshaped = set()
     for big, (record, inside) in zip(boxes, pmap(_repair, tasks, workers=workers, progress=progress, desc="refine")):
         repairs.append(record)
+        tried.add(record["label"])
         if inside is None:
             continue
         sub = labels[big]
@@ -458,6 +528,39 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
         sub[mask & ~new] = 0
         sub[new] = record["label"]
         record.update(voxels=int(new.sum()), kept=False)
+        touched.add(record["label"])
+        reshaped.add(record["label"])
+    return touched, reshaped
+
+
+def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 30, subdivisions: int = 3,
+           passes: int = 3, quantile: float = 0.05, workers: int | None = None, progress: bool = False) -> Refined:
+    """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
+
+    ``passes``: after the first, the grains a pass made or changed (split halves, grains a fragment joined,
+    repaired grains) are judged again and repaired in turn; a grain whose fit failed is not tried again.
+    ``workers`` processes compute the repairs (None: the CPUs available); the result does not depend on it.
+    Returns the refined labels (relabelled 1..n) with a record of every change (a grain repaired in two
+    passes has two records). ``quantile``: the defect test's, as `grainforge.mismatch.find_defects`.
+    """
+    from skimage.segmentation import relabel_sequential
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(rng)
+    if pack.labels.ndim != 3:
+        raise InputError("refine works on 3D packs")
+    labels = pack.labels.astype(np.int64, copy=True)
+    sp = np.asarray(pack.spacing, float)
+    counts = {"split": 0, "merged": 0, "removed": 0}
+    repairs, tried, touched, reshaped = [], set(), set(), set()
+    for n in range(int(passes)):
+        if n:  # judge again the grains the last pass made or changed, and only those
+            touched = [lab for lab in touched if lab not in tried or lab in reshaped]
+            if not touched:
+                break
+            defects = _judge(sample, pack, labels, touched, quantile, workers)
+        touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
+                                      subdivisions, workers, progress)
     out = relabel_sequential(labels)[0].astype(np.int32)
-    return Refined(labels=out, split=split, merged=merged, removed=removed, repairs=repairs,
-                   seconds=time.perf_counter() - t0)
+    return Refined(labels=out, split=counts["split"], merged=counts["merged"], removed=counts["removed"],
+                   repairs=repairs, seconds=time.perf_counter() - t0)

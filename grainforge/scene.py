@@ -257,7 +257,8 @@ def _run_refine(params, inputs, workdir, ctx):
 
     sample, pack, before = inputs["segment"], inputs["generate"], inputs["mismatch"]
     res = refine(sample, pack, before, rng=params["seed"], tol=params["tolerance"], max_steps=params["max_steps"],
-                 subdivisions=params["subdivisions"], workers=params["workers"], progress=ctx.progress)
+                 subdivisions=params["subdivisions"], passes=params["passes"], quantile=ctx.params["mismatch"]["quantile"],
+                 workers=params["workers"], progress=ctx.progress)
     refined = with_labels(pack, res.labels)
     after = find_defects(sample, refined, quantile=ctx.params["mismatch"]["quantile"])
     refined.save(workdir / "pack.npz")
@@ -265,7 +266,11 @@ def _run_refine(params, inputs, workdir, ctx):
     write_tiff(workdir / "refined_labels.tif", refined.labels, spacing=refined.spacing)
     write_text(workdir / "repairs.json", json.dumps(res.repairs, indent=1, default=float) + "\n")
     s = res.summary()
-    s.update({"ks_before": before.ks, "ks_after": after.ks,
+    from .metrics import ks_between_halves
+
+    halves = ks_between_halves(sample.table, sample.shape_names, rows=sample.distribution_rows)
+    s.update({"ks_before": before.ks, "ks_after": after.ks, "ks_scan_halves": halves,
+              "ks_met": {k: bool(after.ks[k] < max(0.05, halves[k])) for k in after.ks},
               "seconds_per_grain": res.seconds / max(len(res.repairs), 1), "refine_seconds": res.seconds})
     s.update({"defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
               "grains_before": len(before.labels), "grains_after": int(refined.labels.max()),
@@ -686,13 +691,16 @@ STAGES: dict[str, Stage] = {
             {
                 "tolerance": Param(0.03, NUM, "a repaired grain is done when sphericity, elongation and flatness are "
                                    "this close to its drawn targets"),
-                "max_steps": Param(300, (int,), "evolution step limit per grain"),
+                "max_steps": Param(30, (int,), "evolution step limit per grain (benchmarks/refine.py: 30 gives "
+                                   "what 300 gives, in less time)"),
+                "passes": Param(3, (int,), "passes: each after the first repairs what the last one made or changed"),
                 "subdivisions": Param(3, (int,), "icosphere subdivisions (3: 642 vertices)"),
                 "seed": Param(0, (int,), "the targets' draws"),
                 "workers": Param(None, (int,), "processes for the repairs (default: the CPUs available; the "
                                  "result does not depend on it)"),
             },
-            _run_refine, _load_refine, files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
+            _run_refine, _load_refine, version="2",  # 2: passes, balloon fits, repaired grains fitted into free space
+            files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
         ),
         Stage(
             "flow", ("segment",),

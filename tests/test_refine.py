@@ -77,10 +77,12 @@ def test_a_bent_grain_is_repaired_or_left_exactly_as_it_is(snow_sample):
     mask = _bent()
     c = np.argwhere(mask).mean(0).round().astype(int)
     assert not mask[tuple(c)]
+    from grainforge.refine import BALLOON_DICE, FIT_DICE
+
     fits = []
-    for s in ("outside", "inside"):
+    for s, floor in (("outside", FIT_DICE), ("inside", BALLOON_DICE)):
         v, f, _ = fit_sphere_mesh(mask, start=s)
-        fits.append(_fits(mask, v, f, (1.0, 1.0, 1.0))[0])
+        fits.append(_fits(mask, v, f, (1.0, 1.0, 1.0), floor)[0])
     shape = tuple(np.array(mask.shape) + 4)
     lab = np.zeros(shape, np.int32)
     lab[2:-2, 2:-2, 2:-2][mask] = 1
@@ -88,13 +90,14 @@ def test_a_bent_grain_is_repaired_or_left_exactly_as_it_is(snow_sample):
                 disagreement=np.zeros(shape, np.uint8), seam_cut=np.zeros(1, bool), wall_cut=np.zeros(1, bool),
                 patches=0)
     d = replace(find_defects(snow_sample, pack), shape=np.ones(1, bool))
-    res = refine(snow_sample, pack, d, rng=0)
+    res = refine(snow_sample, pack, d, rng=0, passes=1)
     (rep,) = res.repairs
     assert rep["kept"] == (not any(fits))
     if rep["kept"]:
         assert np.array_equal(res.labels, lab)  # left exactly as it was
     else:
-        assert rep["fit_dice"] >= 0.85 and (res.labels > 0).sum() > 0.5 * mask.sum()
+        floor = FIT_DICE if rep["fit"] == "outside" else BALLOON_DICE
+        assert rep["fit_dice"] >= floor and (res.labels > 0).sum() > 0.5 * mask.sum()
 
 
 def test_evolution_reaches_its_targets_stably():
@@ -122,11 +125,9 @@ def generated(snow_sample):
 
 
 def test_refine_repairs_without_touching_neighbours(snow_sample, generated):
+    """One pass: the defective grains are repaired, every other grain keeps every voxel."""
     pack, before = generated
-    res = refine(snow_sample, pack, before, rng=1, workers=2)
-    serial = refine(snow_sample, pack, before, rng=1, workers=1)
-    np.testing.assert_array_equal(res.labels, serial.labels)  # the same pack for any number of workers
-    assert [r["steps"] for r in res.repairs] == [r["steps"] for r in serial.repairs]
+    res = refine(snow_sample, pack, before, rng=1, passes=1)
     s = res.summary()
     assert s["repaired"] == before.shape.sum() and s["split"] > 0
     new = res.labels
@@ -141,7 +142,7 @@ def test_refine_repairs_without_touching_neighbours(snow_sample, generated):
     assert (new[kept] > 0).all()
     after = find_defects(snow_sample, with_labels(pack, new))
     # a small cylinder: 4 of 5 grains touch its wall, which bounds their repair; fused grains are split,
-    # fragments go, and the defective share falls (measured 0.26 -> 0.18 here; 0.22 -> 0.11 on the demo)
+    # fragments go, and the defective share falls (measured 0.26 -> 0.16 here in one pass, 0.10 in three)
     assert after.summary()["defective"] < before.summary()["defective"]
     assert after.fused.sum() <= before.fused.sum() / 3
     assert res.merged + res.removed == before.fragment.sum()
@@ -149,6 +150,24 @@ def test_refine_repairs_without_touching_neighbours(snow_sample, generated):
         assert r["volume_drift"] < 0.05
         if not r["kept"]:
             assert r["voxels"] >= 0.5 * r["voxels_before"]  # refine refuses a repair that would lose half
+
+
+def test_further_passes_repair_what_the_first_made(snow_sample, generated):
+    """Passes after the first judge again only the grains a pass made or changed, and repair those: the
+    defective share falls further; still nothing leaves the container, and the result does not depend on
+    the number of worker processes."""
+    pack, before = generated
+    one = refine(snow_sample, pack, before, rng=1, passes=1)
+    res = refine(snow_sample, pack, before, rng=1, passes=3, workers=2)
+    serial = refine(snow_sample, pack, before, rng=1, passes=3, workers=1)
+    np.testing.assert_array_equal(res.labels, serial.labels)  # the same pack for any number of workers
+    assert [r["steps"] for r in res.repairs] == [r["steps"] for r in serial.repairs]
+    assert [r["label"] for r in res.repairs[: len(one.repairs)]] == [r["label"] for r in one.repairs]
+    assert len(res.repairs) > len(one.repairs)  # the later passes found grains to repair
+    assert not res.labels[~pack.mask].any()
+    d1 = find_defects(snow_sample, with_labels(pack, one.labels)).summary()["defective"]
+    d3 = find_defects(snow_sample, with_labels(pack, res.labels)).summary()["defective"]
+    assert d3 < d1
 
 
 def test_refine_extreme_grains_in_a_pack(snow_sample):
@@ -169,7 +188,7 @@ def test_refine_extreme_grains_in_a_pack(snow_sample):
                 patches=0)
     d = find_defects(snow_sample, pack)
     forced = replace(d, shape=~d.fragment, fused=np.zeros(6, bool))
-    res = refine(snow_sample, pack, forced, rng=0)
+    res = refine(snow_sample, pack, forced, rng=0, passes=1)
     assert not res.labels[~mask].any()
     assert res.merged + res.removed == int(d.fragment.sum()) >= 1  # the 8-voxel grain is a fragment
     for r in res.repairs:
@@ -194,6 +213,8 @@ def test_refine_scene_and_bodies_from_the_refined_pack(tmp_path, small_snow_npy)
     names = {"volume", "sphericity", "elongation", "flatness", "convexity"}
     assert set(r["ks_before"]) == names == set(r["ks_after"])
     assert r["ks_before"] == summary["pack"]["ks"]  # the generated pack's, as generation measured them
+    assert set(r["ks_scan_halves"]) == names and all(0 < v <= 1 for v in r["ks_scan_halves"].values())
+    assert r["ks_met"] == {k: r["ks_after"][k] < max(0.05, r["ks_scan_halves"][k]) for k in names}
     assert r["seconds_per_grain"] > 0 and r["seconds"] >= r["refine_seconds"]
     lab = tifffile.imread(tmp_path / "out" / "refined_labels.tif")
     assert lab.shape == (40, 50, 50) and lab.max() == r["grains_after"]
