@@ -1,12 +1,15 @@
 """Validation ensemble: N realizations of a 3000-grain pack from the snow scan against the scan itself.
 
 Per realization (a seed): generate in the 240 x 260 x 260 cylinder (defaults), then porosity, largest S2
-difference, KS of every shape descriptor (grains away from the wall against the scan's) and permeability
-along z, y, x (`grainforge.flow`, the largest box inside the cylinder). Printed: one row per
-realization, then per metric the scan's value, the packs' mean and spread, the target and whether the
-mean meets it; and for scale the spread of the scan's own 8 corner sub-volumes of 64^3 (porosity, k).
+difference, KS of every shape descriptor (grains away from the wall against the scan's); find the
+defects and refine them as the demo does (`grainforge.mismatch`, `grainforge.refine`), then the KS
+distances and the defective share after refinement; and permeability along z, y, x of the refined pack
+(`grainforge.flow`, the largest box inside the cylinder; the pack bodies are built from). Printed: one
+row per realization, then per metric the scan's value, the packs' mean and spread, the target and
+whether the mean meets it; and for scale the spread of the scan's own 8 corner sub-volumes of 64^3
+(porosity, k) and the KS distance between the scan's two halves (the refinement issue's KS floor).
 
-Run:  python benchmarks/validate.py [--n 50] [--quick] [--json out.json]
+Run:  python benchmarks/validate.py [--n 50] [--quick] [--no-refine] [--json out.json]
 """
 
 from __future__ import annotations
@@ -22,20 +25,32 @@ from generate import _sample, _table
 SHAPES = ("volume", "sphericity", "elongation", "flatness", "convexity")
 
 
-def realization(sample, shape, seed, unit):
+def realization(sample, shape, seed, unit, refined=True):
     from grainforge.flow import inscribed_box, permeability
-    from grainforge.generate import cylinder_mask, generate
+    from grainforge.generate import cylinder_mask, generate, with_labels
     from grainforge.metrics import pack_errors
+    from grainforge.mismatch import find_defects
+    from grainforge.refine import refine
 
     t0 = time.perf_counter()
     pack = generate(sample, cylinder_mask(shape), rng=seed)
     t_gen = time.perf_counter() - t0
     e = pack_errors(sample, pack)
-    box = inscribed_box(pack.mask)
-    k = permeability(pack.labels[box] == 0, spacing=np.asarray(pack.spacing) * unit)
-    row = {"seed": seed, "grains": pack.n_grains, "generate_s": t_gen, "flow_s": k.seconds,
+    row = {"seed": seed, "grains": pack.n_grains, "generate_s": t_gen,
            "porosity": e["porosity"], "s2_err": e["s2_max_abs_error"]}
     row.update({f"ks_{n}": e["ks"][n] for n in SHAPES})
+    if refined:
+        before = find_defects(sample, pack)
+        res = refine(sample, pack, before, rng=seed)
+        pack = with_labels(pack, res.labels)
+        after = find_defects(sample, pack)
+        row.update({"refine_s": res.seconds, "refine_over_generate": res.seconds / t_gen,
+                    "defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
+                    "grains_refined": int(res.labels.max())})
+        row.update({f"ks_after_{n}": after.ks[n] for n in SHAPES})
+    box = inscribed_box(pack.mask)
+    k = permeability(pack.labels[box] == 0, spacing=np.asarray(pack.spacing) * unit)
+    row["flow_s"] = k.seconds
     row.update({f"k_{a}": v for a, v in k.k.items()})
     return row
 
@@ -47,12 +62,17 @@ def main(argv=None):
     p.add_argument("--n", type=int, default=50, help="realizations (seeds 1..n)")
     p.add_argument("--quick", action="store_true", help="a 120 x 140 x 140 cylinder, 2 realizations")
     p.add_argument("--unit", type=float, default=1e-3, help="metres per voxel (the demo's 1 mm)")
+    p.add_argument("--no-refine", action="store_true", help="the generated packs only (no mismatch, refine)")
     p.add_argument("--json", help="write every row and the summary here")
     args = p.parse_args(argv)
     shape = (120, 140, 140) if args.quick else (240, 260, 260)
     n = 2 if args.quick else args.n
 
+    from grainforge.metrics import ks_between_halves
+
     sample = _sample()
+    halves = ks_between_halves(sample.table, SHAPES, rows=sample.distribution_rows)
+    refined = not args.no_refine
     pore = sample.labels == 0
     sp = np.asarray(sample.spacing) * args.unit
     k_scan = permeability(pore, spacing=sp)
@@ -60,18 +80,23 @@ def main(argv=None):
     ends = [(0, n - 64) for n in pore.shape]  # the same 8 corner sub-volumes as subvolume_spread's
     sub_por = [float(pore[a:a + 64, b:b + 64, c:c + 64].mean()) for a in ends[0] for b in ends[1] for c in ends[2]]
     print(f"scan: porosity {pore.mean():.4f}, k (m^2) " + ", ".join(f"{a} {v:.3g}" for a, v in k_scan.k.items()))
-    print("scan's 8 sub-volumes of 64^3: porosity std %.4f; k cv %s\n" % (
+    print("scan's 8 sub-volumes of 64^3: porosity std %.4f; k cv %s" % (
         np.std(sub_por, ddof=1), ", ".join(f"{a} {v['cv']:.3f}" for a, v in sub.items())))
+    print("KS between the scan's two halves: " + ", ".join(f"{k} {v:.3f}" for k, v in halves.items()) + "\n")
 
     rows = []
     for seed in range(1, n + 1):
-        rows.append(realization(sample, shape, seed, args.unit))
+        rows.append(realization(sample, shape, seed, args.unit, refined))
         r = rows[-1]
-        print(f"seed {seed}: {r['grains']} grains, generate {r['generate_s']:.0f} s, flow {r['flow_s']:.0f} s",
+        extra = (f", refine {r['refine_s']:.0f} s, defective {r['defective_before']:.3f} -> {r['defective_after']:.3f}"
+                 if refined else "")
+        print(f"seed {seed}: {r['grains']} grains, generate {r['generate_s']:.0f} s{extra}, flow {r['flow_s']:.0f} s",
               flush=True)
     print(f"\n## {n} realizations in a {shape} cylinder\n")
-    cols = ["seed", "grains", "generate_s", "flow_s", "porosity", "s2_err", "ks_volume", "ks_sphericity",
-            "k_z", "k_y", "k_x"]
+    cols = ["seed", "grains", "generate_s", "flow_s", "porosity", "s2_err", "ks_volume", "ks_sphericity"]
+    if refined:
+        cols += ["refine_s", "defective_before", "defective_after", "ks_after_volume", "ks_after_sphericity"]
+    cols += ["k_z", "k_y", "k_x"]
     _table(rows, cols)
 
     scan_por = float(pore.mean())
@@ -87,16 +112,24 @@ def main(argv=None):
     add("s2_max_abs_error", 0.0, [r["s2_err"] for r in rows], "<= 0.02", lambda m: m <= 0.02)
     for name in SHAPES:
         target = "< 0.1" if name in ("volume", "sphericity") else "(none)"
-        add(f"ks_{name}", 0.0, [r[f"ks_{name}"] for r in rows], target, lambda m: m < 0.1)
+        add(f"ks_{name} (generated)", 0.0, [r[f"ks_{name}"] for r in rows], target, lambda m: m < 0.1)
+    if refined:
+        for name in SHAPES:
+            floor = max(0.05, halves[name])
+            add(f"ks_{name} (refined)", 0.0, [r[f"ks_after_{name}"] for r in rows], f"< {floor:.3f}",
+                lambda m, floor=floor: m < floor)
+        add("defective share (refined)", 0.0, [r["defective_after"] for r in rows], "<= 0.01", lambda m: m <= 0.01)
+        add("refine / generate seconds", 0.0, [r["refine_over_generate"] for r in rows], "<= 0.3", lambda m: m <= 0.3)
     for a in ("z", "y", "x"):
         tol = max(0.15, sub[a]["cv"])
         add(f"k_{a} (m^2)", k_scan.k[a], [r[f"k_{a}"] for r in rows], f"within {tol:.0%}",
             lambda m, a=a, tol=tol: abs(m / k_scan.k[a] - 1) <= tol)
-    print(f"\n## the ensemble against the scan\n")
+    print("\n## the ensemble against the scan\n")
     _table(summary, ["metric", "scan", "packs_mean", "packs_std", "target", "met"])
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"rows": rows, "summary": summary, "scan_k": k_scan.k, "scan_subvolumes": sub}, f, indent=1)
+            json.dump({"rows": rows, "summary": summary, "scan_k": k_scan.k, "scan_subvolumes": sub,
+                       "scan_ks_halves": halves}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -460,6 +460,15 @@ def _repair(task):
     return record, inside
 
 
+def _largest_piece(voxels: np.ndarray) -> np.ndarray:
+    """The largest face-connected piece: a grain is one piece, as generation leaves it (pieces touching
+    only along an edge or at a corner would pinch its surface mesh)."""
+    pieces, n = ndi.label(voxels)
+    if n < 2:
+        return voxels
+    return pieces == (np.argmax(np.bincount(pieces.ravel())[1:]) + 1)
+
+
 def _judge(sample, pack, labels, which, quantile, workers):
     """The defects among grains ``which`` of ``labels`` (the others are not measured again)."""
     from .generate import with_labels
@@ -521,7 +530,7 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
             continue
         sub = labels[big]
         mask = sub == record["label"]
-        new = inside & ((sub == 0) | mask) & pack.mask[big]
+        new = _largest_piece(inside & ((sub == 0) | mask) & pack.mask[big])
         if new.sum() < 0.5 * mask.sum():  # the repaired grain would lose half of itself to its neighbours
             record.update(after=None, converged=False)
             continue

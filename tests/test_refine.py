@@ -165,6 +165,10 @@ def test_further_passes_repair_what_the_first_made(snow_sample, generated):
     assert [r["label"] for r in res.repairs[: len(one.repairs)]] == [r["label"] for r in one.repairs]
     assert len(res.repairs) > len(one.repairs)  # the later passes found grains to repair
     assert not res.labels[~pack.mask].any()
+    from scipy import ndimage as ndi
+
+    for g, sl in enumerate(ndi.find_objects(res.labels), start=1):  # every grain one face-connected piece
+        assert sl is not None and ndi.label(res.labels[sl] == g)[1] == 1, g
     d1 = find_defects(snow_sample, with_labels(pack, one.labels)).summary()["defective"]
     d3 = find_defects(snow_sample, with_labels(pack, res.labels)).summary()["defective"]
     assert d3 < d1
