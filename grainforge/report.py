@@ -298,9 +298,9 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
     return Path(path)
 
 
-def plot_grains(sample, packs, path, *, dpi: int = 100) -> Path:
+def plot_grains(sample, packs, path, *, refined=None, dpi: int = 100) -> Path:
     """Write a PNG of histograms of each shape descriptor: the scan's distribution grains against the
-    packs' grains away from the container wall."""
+    packs' grains away from the container wall, and the ``refined`` pack's when given."""
     require("matplotlib", "render")
     import matplotlib
 
@@ -311,17 +311,21 @@ def plot_grains(sample, packs, path, *, dpi: int = 100) -> Path:
 
     names = sample.shape_names
     tables = [(describe(p.labels, spacing=p.spacing), ~p.wall_cut) for p in packs]
+    after = (describe(refined.labels, spacing=refined.spacing), ~refined.wall_cut) if refined is not None else None
     fig, ax = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), constrained_layout=True)
     for a, name in zip(np.atleast_1d(ax), names):
         ref = sample.values(name)
         vals = [t[name][inner] for t, inner in tables]
-        lo = min([ref.min()] + [v.min() for v in vals if v.size])
-        hi = max([ref.max()] + [v.max() for v in vals if v.size])
+        extra = [after[0][name][after[1]]] if after is not None else []
+        lo = min([ref.min()] + [v.min() for v in vals + extra if v.size])
+        hi = max([ref.max()] + [v.max() for v in vals + extra if v.size])
         bins = np.linspace(lo, hi, 25)
         a.hist(ref, bins=bins, density=True, histtype="stepfilled", color="0.75", label=f"scan ({ref.size})")
         for j, v in enumerate(vals):
             a.hist(v, bins=bins, density=True, histtype="step", color="C1", lw=1.5,
                    label=f"pack ({v.size})" if j == 0 else None)
+        for v in extra:
+            a.hist(v, bins=bins, density=True, histtype="step", color="C2", lw=1.5, label=f"refined ({v.size})")
         a.set_title(name, fontsize=10)
         a.legend(fontsize=8)
     with atomic_path(path) as tmp:
@@ -408,9 +412,10 @@ def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, 
                 figs.append(("Statistics of scan and pack", "statistics.png",
                              "Two-point probability of the solid, lineal path of the void and chord lengths of both "
                              "phases, averaged over the three axes, up to three median grain diameters."))
-                plot_grains(sample, packs, tmp / "grains.png")
+                plot_grains(sample, packs, tmp / "grains.png", refined=refined[0] if refined is not None else None)
                 figs.append(("Grain sizes and shapes", "grains.png",
-                             "The scan's distribution grains (grey) against the pack's grains away from the wall."))
+                             "The scan's distribution grains (grey) against the pack's grains away from the wall"
+                             + (", as generated (orange) and refined (green)." if refined is not None else ".")))
                 plot_pack(sample, packs[0], tmp / "pack.png")
                 figs.append(("Scan and pack", "pack.png",
                              "Scan, pack and the seam cost of the pack (where patches disagreed), grains cut by a "
@@ -442,7 +447,8 @@ def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, 
                 if k in summary.get(g, {})]
         lines.append(f"| {stage} | {s.get('seconds', float('nan')):.1f} | {s.get('cached')} | {'; '.join(errs)} |")
     if flow is not None:
-        lines += ["", "## Permeability", "", f"Method: {flow['method']}; voxels of {flow['unit_m']:g} m; the pack's "
+        which = {"refined": "refined ", "pack": "generated "}.get(flow.get("source"), "")
+        lines += ["", "## Permeability", "", f"Method: {flow['method']}; voxels of {flow['unit_m']:g} m; the {which}pack's "
                   f"largest box inside its container, {' x '.join(map(str, flow['pack_box']))} voxels, against the "
                   f"whole scan, {' x '.join(map(str, flow['scan_shape']))}.", "",
                   "| axis | k scan, m^2 | k pack, m^2 | pack / scan - 1 | spread of the scan's sub-volumes (cv) |",
