@@ -396,6 +396,20 @@ def _shifted(a: np.ndarray, d) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class _Placed:
+    verts: np.ndarray
+    inside: np.ndarray  # voxels the mesh holds
+    kept: np.ndarray  # those free
+    volume: float  # the mesh's, voxels
+    lost: float  # the share of its volume not kept
+
+
+def _placed(verts, inside, volume, free) -> _Placed:
+    kept = inside & free
+    return _Placed(verts, inside, kept, volume, float(np.clip(1.0 - kept.sum() / max(volume, 1e-9), 0.0, 1.0)))
+
+
 def place(verts, faces, free, *, spacing=(1.0, 1.0, 1.0), loss: float = PLACE_LOSS, tries: int = 10):
     """Fit a repaired grain's mesh into the ``free`` voxels (void or its own, inside the container) so
     that it is whole: while more than ``loss`` of its volume falls on taken voxels (a neighbour, the wall,
@@ -404,36 +418,28 @@ def place(verts, faces, free, *, spacing=(1.0, 1.0, 1.0), loss: float = PLACE_LO
     the container cut thus becomes a whole grain, smaller.
     Returns (vertices, voxels it holds in the free space, the share of its volume lost)."""
     sp = np.asarray(spacing, float)
-    v = np.asarray(verts, float)
-    inside = rasterize(v, faces, free.shape, spacing=sp)
-    vol = _volume(v, faces) / sp.prod()
-    best = None
+
+    def at(v):
+        return _placed(v, rasterize(v, faces, free.shape, spacing=sp), _volume(v, faces) / sp.prod(), free)
+
+    best = at(np.asarray(verts, float))
+    stepping = True
     for _ in range(int(tries)):
-        kept = inside & free
-        lost = float(np.clip(1.0 - kept.sum() / max(vol, 1e-9), 0.0, 1.0))
-        improved = best is None or lost < best[2] - 1e-3
-        if best is None or lost < best[2]:
-            best = (v, kept, lost, inside)
-        if best[2] <= loss or not best[1].any():
+        if best.lost <= loss or not best.kept.any():
             break
-        v, inside = best[0], best[3]
-        taken = inside & ~free
-        if improved and taken.any():  # step away from what it overlaps
-            away = np.argwhere(best[1]).mean(0) - np.argwhere(taken).mean(0)
-            if np.linalg.norm(away) > 0:
+        taken = best.inside & ~free
+        if stepping and taken.any():  # step away from what it overlaps, while that helps
+            away = np.argwhere(best.kept).mean(0) - np.argwhere(taken).mean(0)
+            if np.abs(away).max() > 0:
                 d = np.rint(away / np.abs(away).max()).astype(int)
-                v, inside = v + d * sp, _shifted(inside, d)
+                moved = _placed(best.verts + d * sp, _shifted(best.inside, d), best.volume, free)
+                stepping = moved.lost < best.lost - 1e-3
+                best = moved if stepping else best
                 continue
-        # shrink toward the centre of its free part, by the volume share it loses
-        c = np.argwhere(best[1]).mean(0) * sp
-        v = c + np.cbrt(max(1.0 - best[2], 0.3)) * (v - c)
-        inside = rasterize(v, faces, free.shape, spacing=sp)
-        vol = _volume(v, faces) / sp.prod()
-        best = best[:2] + (np.inf, best[3])  # the shrunk mesh is taken unless it is worse than nothing
-    if not np.isfinite(best[2]):  # the tries ended on a shrink: the shrunk mesh as it is
-        kept = inside & free
-        best = (v, kept, float(np.clip(1.0 - kept.sum() / max(vol, 1e-9), 0.0, 1.0)))
-    return best[:3]
+        c = np.argwhere(best.kept).mean(0) * sp  # shrink toward the centre of its free part
+        best = at(c + np.cbrt(max(1.0 - best.lost, 0.3)) * (best.verts - c))
+        stepping = True
+    return best.verts, best.kept, best.lost
 
 
 def _repair(task):
