@@ -100,6 +100,25 @@ def test_a_bent_grain_is_repaired_or_left_exactly_as_it_is(snow_sample):
         assert rep["fit_dice"] >= floor and (res.labels > 0).sum() > 0.5 * mask.sum()
 
 
+def test_place_fits_a_grain_cut_by_a_wall_into_the_free_space():
+    """A ball of radius 6 whose centre is 2 voxels from a wall (a third of it beyond): placed, it loses at
+    most 3 % of its volume, holds only free voxels, and is moved (not only shrunk) off the wall."""
+    from grainforge.refine import PLACE_LOSS, _volume, place
+
+    shape = (30, 30, 30)
+    free = np.ones(shape, bool)
+    free[:, :, :8] = False  # the wall: x < 8
+    ico = trimesh.creation.icosphere(subdivisions=3)
+    v0 = np.asarray(ico.vertices) * 6.0 + [15.0, 15.0, 10.0]
+    f = np.asarray(ico.faces)
+    verts, kept, lost = place(v0, f, free)
+    assert lost <= PLACE_LOSS
+    assert not (kept & ~free).any() and kept.sum() > 0
+    assert verts.mean(0)[2] > v0.mean(0)[2] + 1.0  # stepped away from the wall
+    assert _volume(verts, f) / _volume(v0, f) > 0.5  # and stays a grain of about its size
+    assert rasterize(verts, f, shape)[kept].all()
+
+
 def test_evolution_reaches_its_targets_stably():
     mask = _box(np.ones((10, 10, 10), bool))  # a cube: sphericity 0.8, elongation and flatness 1
     v, f, _ = fit_sphere_mesh(mask)
