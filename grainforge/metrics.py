@@ -117,16 +117,24 @@ def lineal_path(binary, *, axis: int, max_length: int, phase: bool = False, mask
         return np.where(den > 0, num / den, np.nan)
 
 
-def ks_distance(a, b) -> float:
-    """Two-sample Kolmogorov-Smirnov statistic between two sets of values (NaN dropped)."""
+def ks_test(a, b) -> tuple[float, float]:
+    """Two-sample Kolmogorov-Smirnov statistic and its p-value (scipy's ``ks_2samp``) between two sets of
+    values, NaN dropped: the p-value says whether a distance is more than the two samples' sizes explain
+    (with a scan of 100 whole grains, two samples of one material differ by about 0.09 on average)."""
     from scipy.stats import ks_2samp
 
     a = np.asarray(a, float)
     b = np.asarray(b, float)
     a, b = a[np.isfinite(a)], b[np.isfinite(b)]
     if a.size == 0 or b.size == 0:
-        return float("nan")
-    return float(ks_2samp(a, b).statistic)
+        return float("nan"), float("nan")
+    r = ks_2samp(a, b)
+    return float(r.statistic), float(r.pvalue)
+
+
+def ks_distance(a, b) -> float:
+    """Two-sample Kolmogorov-Smirnov statistic between two sets of values (NaN dropped)."""
+    return ks_test(a, b)[0]
 
 
 def s2_max_abs_error(a, b, *, max_lag: int, mask_a=None, mask_b=None, phase: bool = True) -> float:
@@ -169,7 +177,7 @@ def shape_ks(sample, table, inner) -> dict:
 def pack_errors(sample, pack, *, progress: bool = False) -> dict:
     """A generated pack's error against its scan: porosity of both, the largest S2 difference over
     lags up to three median grain diameters, and the KS distance of each shape descriptor between
-    the pack's grains away from the wall and the scan's distribution grains.
+    the pack's grains away from the wall and the scan's distribution grains, with its p-value.
 
     Parameters
     ----------
@@ -182,6 +190,8 @@ def pack_errors(sample, pack, *, progress: bool = False) -> dict:
     max_lag = int(np.ceil(3 * d_med / min(sample.spacing)))
     s2 = s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_b=pack.mask)
     table = describe(pack.labels, spacing=pack.spacing, progress=progress)
-    ks = shape_ks(sample, table, ~pack.wall_cut)
+    inner = ~pack.wall_cut[np.asarray(table["label"]) - 1]
+    tests = {name: ks_test(table[name][inner], sample.values(name)) for name in sample.shape_names}
     return {"porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
-            "s2_max_abs_error": s2, "s2_max_lag": max_lag, "ks": ks}
+            "s2_max_abs_error": s2, "s2_max_lag": max_lag, "ks": {k: v[0] for k, v in tests.items()},
+            "ks_pvalue": {k: v[1] for k, v in tests.items()}}

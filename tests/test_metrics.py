@@ -90,6 +90,20 @@ def test_ks_distance():
     assert np.isnan(metrics.ks_distance([], a))
 
 
+def test_ks_pvalue_reads_a_distance_against_the_sample_sizes():
+    """The same distance is noise between 100 and 350 values and a real difference between 2000 and 2000:
+    under one distribution, samples of 104 and 350 differ by about 0.097 on average (the Kolmogorov
+    distribution's mean 0.87 times sqrt(1/n + 1/m))."""
+    rng = np.random.default_rng(4)
+    d_small = [metrics.ks_test(rng.normal(size=104), rng.normal(size=350)) for _ in range(200)]
+    mean_d = np.mean([d for d, _ in d_small])
+    assert mean_d == pytest.approx(0.87 * np.sqrt(1 / 104 + 1 / 350), rel=0.1)
+    assert np.mean([p < 0.05 for _, p in d_small]) < 0.1  # about 5 % false alarms
+    d, p = metrics.ks_test(rng.normal(size=2000), rng.normal(0.3, size=2000))
+    assert d > 0.08 and p < 1e-6
+    assert metrics.ks_test(np.arange(10.0), np.arange(10.0)) == (0.0, 1.0)
+
+
 def test_s2_max_abs_error():
     a = stripes(10, 4)
     assert metrics.s2_max_abs_error(a, a, max_lag=10) == 0.0
