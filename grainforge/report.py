@@ -222,6 +222,7 @@ STAGE_ERRORS = {
     "mismatch": [("mismatch", "defective", "defective share"), ("mismatch", "shape", "shape"),
                  ("mismatch", "fused", "fused"), ("mismatch", "fragment", "fragments")],
     "refine": [("refine", "defective_before", "defective before"), ("refine", "defective_after", "after"),
+               ("refine", "ks_after", "KS after"), ("refine", "ks_met", "KS below the scan's halves"),
                ("refine", "converged", "repairs converged")],
     "flow": [("flow", "k_rel_error", "k_pack / k_scan - 1:")],
     "export": [("export", "files", "files")],
@@ -236,6 +237,8 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.3g}"
     if isinstance(v, dict):
+        if v and all(isinstance(x, bool) for x in v.values()):  # per descriptor, met or not
+            return "all" if all(v.values()) else "not " + ", ".join(k for k, x in v.items() if not x)
         if "volume" in v and "sphericity" in v:
             return f"{v['volume']:.3f} / {v['sphericity']:.3f}"
         if set(v) <= {"z", "y", "x"}:  # per axis, in the arrays' order whatever order a JSON file kept

@@ -243,6 +243,8 @@ def test_refine_scene_and_bodies_from_the_refined_pack(tmp_path, small_snow_npy)
     assert lab.shape == (40, 50, 50) and lab.max() == r["grains_after"]
     text = (tmp_path / "out" / "report.md").read_text()
     assert "(report/error_map_after.png)" in text and "| refine |" in text
+    met = "all" if all(r["ks_met"].values()) else "not "
+    assert f"KS below the scan's halves {met}" in text
 
 
 def test_settle_container_auto_is_the_grid_for_refined_bodies(tmp_path):
