@@ -17,9 +17,12 @@ def pmap(fn, tasks, *, workers: int | None = None, progress: bool = False, desc:
 
     ``fn`` must be a module-level function and the tasks picklable. Returns a list in task order.
     """
+    import multiprocessing
+
     tasks = list(tasks)
     if workers is None:
-        workers = min(max_workers, available_cpus())
+        # a daemonic process (a multiprocessing.Pool worker, say) may not start processes of its own
+        workers = 1 if multiprocessing.current_process().daemon else min(max_workers, available_cpus())
     workers = max(1, min(int(workers), len(tasks)))
     bar = None
     if progress:

@@ -126,6 +126,22 @@ def test_describe_in_worker_processes_gives_the_same_table(snow_segmentation):
         np.testing.assert_array_equal(serial[name], parallel[name], err_msg=name)
 
 
+
+def _describe_many_small_grains(_):
+    lab = np.zeros((40, 40, 120), np.int32)
+    for i in range(110):  # over describe's PARALLEL_FROM: it would start worker processes
+        lab[5:8, 5 + (i % 10) * 3: 7 + (i % 10) * 3, 2 + (i // 10) * 10: 6 + (i // 10) * 10] = i + 1
+    return len(describe(lab))
+
+
+def test_describe_inside_a_multiprocessing_pool_worker():
+    """A daemonic worker (multiprocessing.Pool's) may not start processes: describe measures in it."""
+    import multiprocessing
+
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        assert pool.map(_describe_many_small_grains, [0]) == [110]
+
+
 DISC_TOL = {5: (0.035, 0.035, 0.03, 0.96), 10: (0.01, 0.015, 0.01, 0.98), 20: (0.002, 0.01, 0.002, 0.98)}
 
 
