@@ -11,8 +11,9 @@
    level set's gradient, not along rays from the centroid, so grains that are not star-shaped about their
    centroid (dented, bent) fit too. Where the shrinking sheet would pass through itself (the mouth of a
    C-shaped grain), a balloon blown up from the grain's deepest point is tried; the fit is offset along
-   its normals to the grain's volume, and used only when the voxels it holds cover the grain (Dice >= 0.85);
-   otherwise the grain is left as it is and reported (``kept``).
+   its normals to the grain's volume. The sheet from outside is used when the voxels it holds cover the
+   grain (Dice >= `FIT_DICE`), the balloon when it covers half of it (`BALLOON_DICE`: it starts a grain of
+   the target's shape where the outlier was); otherwise the grain is left as it is and reported (``kept``).
    Then the mesh evolves toward target descriptors drawn from the scan's joint distribution conditioned on
    the grain's volume (`grainforge.sample.Sample.draw`): a volume-keeping affine step along the principal
    axes moves elongation and flatness, an umbrella-Laplacian step raises sphericity (and convexity), a
@@ -22,8 +23,15 @@
    (its normal turns by more than 90 degrees) is refused and the rates are halved; the volume drift per
    step is measured before the rescale and reported. Topology never changes, so the mesh stays a closed
    2-manifold; face flips are the self-intersections the check catches (not a full intersection test).
-4. **Written back** by rasterising the mesh (`rasterize`: voxel centres inside it) into the voxels that are
-   void or the grain's own and inside the container: neighbours keep every voxel, nothing leaves the mask.
+4. **Placed and written back**: the mesh is rasterised (`rasterize`: voxel centres inside it) and, while
+   more than `PLACE_LOSS` of it falls on a neighbour, outside the container or off its box, stepped a voxel
+   away from what it overlaps or shrunk toward its free part (`place`: a grain the wall cut becomes a whole,
+   smaller grain); then written into the voxels that are void or the grain's own and inside the container,
+   as its largest face-connected piece: neighbours keep every voxel, nothing leaves the mask. A repair that
+   would leave the grain under half its voxels is refused (the grain is kept).
+5. **Passes.** After the first, the grains a pass made or changed (split halves, grains a fragment joined,
+   repaired grains) are judged again and repaired in turn; a pass's repairs run in worker processes, with
+   targets drawn and results written back in order, so the pack does not depend on the number of workers.
 """
 
 from __future__ import annotations
