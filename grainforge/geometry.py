@@ -57,6 +57,16 @@ def taubin(verts: np.ndarray, faces: np.ndarray, *, lamb: float = 0.5, nu: float
     return v
 
 
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays: np.cross's axis handling costs more than the product on
+    the small meshes evolved step by step."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def area(verts: np.ndarray, faces: np.ndarray) -> float:
     tri = verts[faces]
     return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
@@ -69,7 +79,7 @@ def signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
     the origin. The (z, y, x) axis order flips handedness, which the sign convention absorbs.
     """
     tri = verts[faces] - verts.mean(axis=0)
-    return float(-np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
+    return float(-np.einsum("ij,ij->i", tri[:, 0], cross_rows(tri[:, 1], tri[:, 2])).sum() / 6.0)
 
 
 def hull_volume(points: np.ndarray) -> float:

@@ -43,6 +43,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from .errors import InputError
+from .geometry import cross_rows, signed_volume
 
 SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
 MARGIN = 5  # voxels around a grain's box that its repaired shape may grow or be moved into
@@ -83,26 +84,16 @@ def _topology(n_vertices: int, faces: np.ndarray) -> _Topology:
     return topo
 
 
-def _cross(a, b):
-    """Row-wise cross product of (n, 3) arrays (np.cross's axis handling costs more than the product)."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
 def _face_cross(verts, faces):
     a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
-    return _cross(b - a, c - a)
+    return cross_rows(b - a, c - a)
 
 
 def _volume(verts, faces) -> float:
-    """Enclosed volume, positive when the faces' normals point outward (trimesh's sign)."""
-    faces = faces.faces if isinstance(faces, _Topology) else faces
-    o = verts.mean(axis=0)
-    a, b, c = verts[faces[:, 0]] - o, verts[faces[:, 1]] - o, verts[faces[:, 2]] - o
-    return float(np.einsum("ij,ij->", a, _cross(b, c)) / 6.0)
+    """Enclosed volume, positive when the faces' normals point outward in (x, y, z) terms (trimesh's sign,
+    the refine meshes' orientation): minus `grainforge.geometry.signed_volume`, whose sign is the (z, y, x)
+    voxel surfaces'."""
+    return -signed_volume(verts, faces)
 
 
 def _oriented(verts, faces):
@@ -117,12 +108,11 @@ def _mass(verts, faces):
     outward mesh, summed over the tetrahedra its faces make with the vertices' mean: per tetrahedron
     (origin, a, b, c) of signed volume V, the integral of x x^T is V/20 (sum p p^T + s s^T), s = a + b + c.
     Closed forms on the bare arrays: a trimesh object per evolution step cost more than the step."""
-    faces = faces.faces if isinstance(faces, _Topology) else faces
     o = verts.mean(axis=0)
     a, b, c = verts[faces[:, 0]] - o, verts[faces[:, 1]] - o, verts[faces[:, 2]] - o
-    det = np.einsum("ij,ij->i", a, _cross(b, c))  # 6 V per tetrahedron
+    det = np.einsum("ij,ij->i", a, cross_rows(b, c))  # 6 V per tetrahedron
     vol = det.sum() / 6.0
-    area = 0.5 * float(np.sqrt((_cross(b - a, c - a) ** 2).sum(axis=1)).sum())
+    area = 0.5 * float(np.sqrt((cross_rows(b - a, c - a) ** 2).sum(axis=1)).sum())
     s = a + b + c
     first = det @ s / 24.0
     second = ((a * det[:, None]).T @ a + (b * det[:, None]).T @ b + (c * det[:, None]).T @ c
