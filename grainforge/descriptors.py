@@ -285,10 +285,6 @@ def _measure(task):
     return row
 
 
-#: below this many grains describe() measures in this process: a pool's start costs more than it saves
-PARALLEL_FROM = 100
-
-
 def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | None = None,
              progress: bool = False) -> GrainTable:
     """Measure every labelled grain.
@@ -302,8 +298,8 @@ def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | No
     border : ndarray of bool, shape (labels.max(),), optional
         Border-cut flag per label (index = label - 1), stored in the ``border`` column.
     workers : int, optional
-        Processes measuring grains (default: the CPUs available, from `PARALLEL_FROM` grains on). The
-        table does not depend on it.
+        Processes measuring grains (default: the CPUs available, from
+        `grainforge.parallel.LIGHT_TASKS_PARALLEL_FROM` grains on). The table does not depend on it.
     progress : bool
         Show a progress bar (tqdm) over the grains.
 
@@ -322,11 +318,10 @@ def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | No
     slices = ndi.find_objects(labels)
     tasks = [(i + 1, labels[sl] == i + 1, np.array([s.start for s in sl]), sp)
              for i, sl in enumerate(slices) if sl is not None]
-    if workers is None and len(tasks) < PARALLEL_FROM:
-        workers = 1
-    from .parallel import pmap
+    from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap
 
-    rows = pmap(_measure, tasks, workers=workers, progress=progress, desc="describe")
+    rows = pmap(_measure, tasks, workers=workers, progress=progress, desc="describe",
+                parallel_from=LIGHT_TASKS_PARALLEL_FROM)
     for row in rows:
         lab = row["label"]
         row["border"] = bool(border[lab - 1]) if border is not None else False

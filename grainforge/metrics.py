@@ -168,10 +168,15 @@ def ks_between_halves(table, names, *, rows=None) -> dict:
     return out
 
 
+def shape_ks_tests(sample, table, inner) -> dict:
+    """(KS distance, p-value) of each shape descriptor between a pack's grains (rows of ``table`` where
+    ``inner``, those away from the wall) and the scan's distribution grains."""
+    return {name: ks_test(table[name][inner], sample.values(name)) for name in sample.shape_names}
+
+
 def shape_ks(sample, table, inner) -> dict:
-    """KS distance of each shape descriptor between a pack's grains (rows of ``table`` where ``inner``,
-    those away from the wall) and the scan's distribution grains."""
-    return {name: ks_distance(table[name][inner], sample.values(name)) for name in sample.shape_names}
+    """The KS distances of `shape_ks_tests`."""
+    return {name: d for name, (d, _) in shape_ks_tests(sample, table, inner).items()}
 
 
 def pack_errors(sample, pack, *, progress: bool = False) -> dict:
@@ -191,7 +196,7 @@ def pack_errors(sample, pack, *, progress: bool = False) -> dict:
     s2 = s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_b=pack.mask)
     table = describe(pack.labels, spacing=pack.spacing, progress=progress)
     inner = ~pack.wall_cut[np.asarray(table["label"]) - 1]
-    tests = {name: ks_test(table[name][inner], sample.values(name)) for name in sample.shape_names}
+    tests = shape_ks_tests(sample, table, inner)
     return {"porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
             "s2_max_abs_error": s2, "s2_max_lag": max_lag, "ks": {k: v[0] for k, v in tests.items()},
             "ks_pvalue": {k: v[1] for k, v in tests.items()}}

@@ -219,7 +219,7 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`);
     ``workers`` processes measure the grains (None: the CPUs available; the result does not depend on it).
     """
-    from .parallel import pmap
+    from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap
     from .descriptors import describe
     from .metrics import shape_ks
 
@@ -244,7 +244,7 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     todo = [i for i, lab in enumerate(labels) if objs[lab - 1] is not None and not fragment[i]]
     masks = [pack.labels[objs[labels[i] - 1]] == labels[i] for i in todo]
     if todo:
-        depth[todo] = pmap(waist_depth, masks, workers=1 if len(todo) < 100 else workers)
+        depth[todo] = pmap(waist_depth, masks, workers=workers, parallel_from=LIGHT_TASKS_PARALLEL_FROM)
     fused = depth > waist_limit
     shape = (logpdf < threshold) & ~fragment
     wall = np.asarray(pack.wall_cut)[labels - 1]

@@ -11,9 +11,15 @@ def available_cpus() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+#: light tasks (a grain's descriptors, its waist) below this many run in this process: a pool's start
+#: costs more than it saves
+LIGHT_TASKS_PARALLEL_FROM = 100
+
+
 def pmap(fn, tasks, *, workers: int | None = None, progress: bool = False, desc: str = "", unit: str = "grain",
-         max_workers: int = 8):
-    """``[fn(t) for t in tasks]`` in ``workers`` processes (None: the CPUs available, at most ``max_workers``).
+         max_workers: int = 8, parallel_from: int = 2):
+    """``[fn(t) for t in tasks]`` in ``workers`` processes (None: the CPUs available, at most ``max_workers``,
+    and one when there are fewer than ``parallel_from`` tasks).
 
     ``fn`` must be a module-level function and the tasks picklable. Returns a list in task order.
     """
@@ -22,7 +28,8 @@ def pmap(fn, tasks, *, workers: int | None = None, progress: bool = False, desc:
     tasks = list(tasks)
     if workers is None:
         # a daemonic process (a multiprocessing.Pool worker, say) may not start processes of its own
-        workers = 1 if multiprocessing.current_process().daemon else min(max_workers, available_cpus())
+        serial = multiprocessing.current_process().daemon or len(tasks) < parallel_from
+        workers = 1 if serial else min(max_workers, available_cpus())
     workers = max(1, min(int(workers), len(tasks)))
     bar = None
     if progress:

@@ -129,7 +129,7 @@ def test_describe_in_worker_processes_gives_the_same_table(snow_segmentation):
 
 def _describe_many_small_grains(_):
     lab = np.zeros((40, 40, 120), np.int32)
-    for i in range(110):  # over describe's PARALLEL_FROM: it would start worker processes
+    for i in range(110):  # over LIGHT_TASKS_PARALLEL_FROM: describe would start worker processes
         lab[5:8, 5 + (i % 10) * 3: 7 + (i % 10) * 3, 2 + (i // 10) * 10: 6 + (i // 10) * 10] = i + 1
     return len(describe(lab))
 
