@@ -278,34 +278,46 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
 
 
 def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
-    """Voxels of a box of ``shape`` (voxel i's centre at i * spacing) whose centres the closed, outward mesh
-    holds. Near the surface (a shell: the voxels of dense surface samples, dilated by one) a voxel is inside
-    when its centre lies behind the nearest surface sample's face normal; the voxels the shell encloses
-    are inside, the rest outside (much faster than a winding number at every voxel, the same away from
-    edges sharper than a voxel)."""
-    import trimesh
-    from scipy.spatial import cKDTree
+    """Voxels of a box of ``shape`` (voxel i's centre at i * spacing) whose centres the closed mesh holds.
 
+    Exact, by ray parity along axis 0: every face is intersected with the rays through the voxel-centre
+    columns its (y, x) shadow covers, and a voxel is inside when an odd number of faces lies below its
+    centre. The columns are moved by 1e-6 voxel so no ray runs through an edge or a vertex (the usual
+    way round the parity test's degenerate case). Needs a closed surface, of either orientation; the
+    cost is the faces' shadows in voxel columns, not the box's volume (scikit-image and trimesh have no
+    rasteriser of a closed mesh into a given grid: trimesh's ``contains`` casts a ray per point).
+    """
     sp = np.asarray(spacing, float)
     shape = tuple(int(s) for s in shape)
-    out = np.zeros(shape, bool)
-    tm = trimesh.Trimesh(verts, faces, process=False)
-    n = int(np.clip(tm.area / (0.4 * sp.min()) ** 2, 2000, 400000))  # 0.4 voxel apart: 0.2 % of the torus test off
-    pts, fi = trimesh.sample.sample_surface(tm, n, seed=0)
-    normals = np.asarray(tm.face_normals)[fi]
-    idx = np.rint(pts / sp).astype(int)
-    idx = idx[np.all((idx >= 0) & (idx < shape), axis=1)]
-    shell = np.zeros(shape, bool)
-    shell[tuple(idx.T)] = True
-    shell = ndi.binary_dilation(shell, structure=np.ones((3, 3, 3), bool))
-    out[ndi.binary_fill_holes(shell) & ~shell] = True
-    cand = np.argwhere(shell)
-    if len(cand):
-        c = cand * sp
-        _, j = cKDTree(pts).query(c)
-        inside = np.einsum("ij,ij->i", c - pts[j], normals[j]) < 0
-        out[tuple(cand[inside].T)] = True
-    return out
+    p = np.asarray(verts, float) / sp
+    tri = p[np.asarray(faces, np.int64)]  # (F, 3 corners, zyx)
+    eps = np.array([1.3e-6, 0.7e-6])  # the rays' offset in (y, x), voxels
+    lo = np.maximum(np.ceil(tri[:, :, 1:].min(axis=1) - eps), 0).astype(np.int64)
+    hi = np.minimum(np.floor(tri[:, :, 1:].max(axis=1) - eps), np.array(shape[1:]) - 1).astype(np.int64)
+    n = np.maximum(hi - lo + 1, 0)
+    count = n[:, 0] * n[:, 1]
+    toggles = np.zeros((shape[0] + 1,) + shape[1:], np.int32)
+    if count.sum():
+        which = np.repeat(np.arange(len(tri)), count)
+        k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        jy = lo[which, 0] + k // n[which, 1]
+        jx = lo[which, 1] + k % n[which, 1]
+        t = tri[which]
+        qy, qx = jy + eps[0], jx + eps[1]
+        # barycentric weights of the ray's foot in the face's shadow
+        ay, ax = t[:, 0, 1], t[:, 0, 2]
+        by, bx = t[:, 1, 1] - ay, t[:, 1, 2] - ax
+        cy, cx = t[:, 2, 1] - ay, t[:, 2, 2] - ax
+        dy, dx = qy - ay, qx - ax
+        det = by * cx - bx * cy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = (dy * cx - dx * cy) / det
+            w = (by * dx - bx * dy) / det
+        hit = (det != 0) & (u >= 0) & (w >= 0) & (u + w <= 1)
+        z = t[hit, 0, 0] + u[hit] * (t[hit, 1, 0] - t[hit, 0, 0]) + w[hit] * (t[hit, 2, 0] - t[hit, 0, 0])
+        iz = np.clip(np.ceil(z), 0, shape[0]).astype(np.int64)  # the first voxel centre above the face
+        np.add.at(toggles, (iz, jy[hit], jx[hit]), 1)
+    return (np.cumsum(toggles[:-1], axis=0) & 1).astype(bool)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -23,7 +23,20 @@ def test_rasterize_matches_the_exact_inside_test():
     grid = np.argwhere(np.ones(shape, bool)).astype(float)
     exact = (np.abs(_winding_number(v, f, grid)) > 0.5).reshape(shape)
     assert exact.sum() > 1000 and not got[14, 14, 14]  # the hole of a torus: a grain not star-shaped
-    assert np.count_nonzero(got != exact) <= 0.005 * exact.sum()
+    assert np.array_equal(got, exact)  # ray parity is exact at voxel centres off the surface
+    assert np.array_equal(rasterize(v, f[:, ::-1], shape), exact)  # either orientation
+    sp = (0.5, 1.0, 2.0)  # anisotropic voxels, a box the torus does not fill
+    shape2 = (60, 30, 16)
+    grid2 = np.argwhere(np.ones(shape2, bool)) * np.asarray(sp)
+    exact2 = (np.abs(_winding_number(v, f, grid2)) > 0.5).reshape(shape2)
+    assert np.array_equal(rasterize(v, f, shape2, spacing=sp), exact2)
+
+
+def test_rasterize_of_a_box_on_voxel_centres_counts_each_voxel_once():
+    """Faces through voxel centres and rays along the box's edges (the parity test's degenerate cases)."""
+    box = trimesh.creation.box(extents=(6.0, 6.0, 6.0))
+    got = rasterize(np.asarray(box.vertices) + 5.0, np.asarray(box.faces), (12, 12, 12))
+    assert got.sum() == 216 and got[2:8, 2:8, 2:8].all()
 
 
 def test_mass_properties_match_trimesh_on_a_rotated_ellipsoid():
