@@ -163,6 +163,7 @@ def main(argv=None):
         dict(template=32, overlap=12),
         dict(template=32, overlap=8, k=1),
         dict(template=32, overlap=8, k=8),
+        dict(template=32, overlap=8, pick="cheapest_cut"),
         dict(template=32, overlap=8, levels=1),
         dict(template=32, overlap=8, levels=3),
         dict(template=32, overlap=8, symmetry="flips"),

@@ -193,7 +193,8 @@ def ssd_brute_force(ti: np.ndarray, weight: np.ndarray, data: np.ndarray) -> np.
 # ----------------------------------------------------------------------------------------------
 # the minimum-error cut
 # ----------------------------------------------------------------------------------------------
-def min_cut(region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost: np.ndarray) -> np.ndarray:
+def min_cut(region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost: np.ndarray, *,
+            return_cost: bool = False):
     """Minimum graph cut of ``region`` between voxels tied to the old content and to the new one.
 
     Boykov-Kolmogorov max-flow on the voxel grid (PyMaxflow), the standard solver for grid cuts.
@@ -208,18 +209,21 @@ def min_cut(region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost
         Per-voxel error between old and new content; cutting between neighbours x and y costs
         cost[x] + cost[y] + 0.02, so among equal cuts the smallest is taken.
 
+    return_cost : bool
+        Also return the cut's cost (the maximum flow).
+
     Returns
     -------
-    ndarray of bool: region voxels that take the new content.
+    ndarray of bool: region voxels that take the new content (and the cut's cost).
     """
     import maxflow
 
     if not region.any():
-        return np.zeros(region.shape, bool)
+        return (np.zeros(region.shape, bool), 0.0) if return_cost else np.zeros(region.shape, bool)
     new_only = new_side & region
     old_only = old_side & region & ~new_only
     if not old_only.any():
-        return region.copy()
+        return (region.copy(), 0.0) if return_cost else region.copy()
     c = np.where(region, cost + 0.01, 0.0)
     g = maxflow.Graph[float]()
     ids = g.add_grid_nodes(region.shape)
@@ -238,8 +242,25 @@ def min_cut(region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost
         g.add_grid_edges(ids, weights=w, structure=struct, symmetric=True)
     big = float(c.sum() * 2.0 + 1.0)
     g.add_grid_tedges(ids, np.where(old_only, big, 0.0), np.where(new_only, big, 0.0))
-    g.maxflow()
-    return g.get_grid_segments(ids) & region
+    flow = float(g.maxflow())
+    take = g.get_grid_segments(ids) & region
+    return (take, flow) if return_cost else take
+
+
+def _overlap_cut(old_solid, new_solid, known, todo, face, hard=None):
+    """The minimum-error cut of a window's overlap (``known``) between the content there and a candidate:
+    overlap voxels on the window's faces stay old (old content outside the window borders them), those
+    next to the unfilled part take the new; a hard voxel stays with the side that agrees with it.
+    Returns (overlap voxels that take the new content, per-voxel cost, the cut's cost)."""
+    todo_neighbour = ndi.binary_dilation(todo) & known
+    cost = (old_solid != new_solid) + CUT_SOLID_COST * (old_solid | new_solid)
+    old_tie, new_tie = known & face & ~todo_neighbour, todo_neighbour
+    if hard is not None:
+        agree_old = (hard >= 0) & known & (old_solid == (hard == 1)) & (new_solid != (hard == 1))
+        agree_new = (hard >= 0) & known & (new_solid == (hard == 1)) & (old_solid != (hard == 1))
+        old_tie, new_tie = (old_tie | agree_old) & ~agree_new, (new_tie & ~agree_old) | agree_new
+    take_new, flow = min_cut(known, old_tie, new_tie, cost, return_cost=True)
+    return take_new, cost, flow
 
 
 # ----------------------------------------------------------------------------------------------
@@ -453,6 +474,7 @@ def generate(
     relabel: str = "resegment",
     split: dict | None = None,
     contact_quantile: float = 0.95,
+    pick: str = "random",
     spacing=None,
     rng=None,
     progress: bool = False,
@@ -473,6 +495,10 @@ def generate(
         Pick among the ``k`` best candidates (uniformly), unless ``tol`` is given.
     tol : float, optional
         Pick among all candidates with SSD <= (1 + tol) * best (the ImageQuilting.jl rule).
+    pick : {"random", "cheapest_cut"}
+        Which of those candidates is pasted: one at random (default), or the one whose minimum-error
+        cut through the overlap costs least (a cut is computed for each: on the demo's grid, 45 % more
+        time for a KS distance of sphericity lower by about a tenth; see ``benchmarks/generate.py``).
     path : {"raster", "random"}
         Order in which the patches are visited.
     levels : int
@@ -551,6 +577,8 @@ def generate(
         raise InputError(f"wall must be 'keep' or 'remove', got {wall!r}")
     if int(k) < 1:
         raise InputError(f"k must be at least 1, got {k!r}")
+    if pick not in ("random", "cheapest_cut"):
+        raise InputError(f"pick must be 'random' or 'cheapest_cut', got {pick!r}")
     if tol is not None and not (np.isfinite(tol) and tol >= 0):
         raise InputError(f"tol must be finite and non-negative, got {tol!r}")
     levels = int(levels)
@@ -603,6 +631,13 @@ def generate(
             bar.update()
         if not todo.any():
             continue
+        chosen = None  # (take_new, cost, flow) of the candidate, when the choice computed it
+        hard_win = hard[win] if hard is not None else None
+
+        def cut(j, p):
+            new_solid = pool_labels[j][tuple(slice(a, a + t) for a, t in zip(p, T))] > 0
+            return _overlap_cut(labels[win] > 0, new_solid, known, todo, face, hard_win)
+
         data = (labels[win] > 0).astype(np.float64)
         weight = known.astype(np.float64)
         if hard is not None:
@@ -640,24 +675,22 @@ def generate(
             scored = sorted(set(scored), key=lambda c: (c[0], c[1], c[2]))
             best = scored[0][0]
             if tol is not None:
-                pick = [c for c in scored if c[0] <= (1.0 + tol) * best + 1e-9]
+                among = [c for c in scored if c[0] <= (1.0 + tol) * best + 1e-9]
             else:
-                pick = scored[: int(k)]
-            _, which, pos = pick[int(rng.integers(len(pick)))]
+                among = scored[: int(k)]
+            if pick == "cheapest_cut" and known.any():
+                cuts = [cut(j, p) for _, j, p in among]
+                i = int(np.argmin([c[2] for c in cuts]))
+                _, which, pos = among[i]
+                chosen = cuts[i]
+            else:
+                _, which, pos = among[int(rng.integers(len(among)))]
         cand = pool_labels[which][tuple(slice(a, a + t) for a, t in zip(pos, T))]
         new_solid = cand > 0
         # ---- cut
         old_solid = labels[win] > 0
         if known.any():
-            todo_neighbour = ndi.binary_dilation(todo) & known
-            cost = (old_solid != new_solid) + CUT_SOLID_COST * (old_solid | new_solid)
-            old_tie, new_tie = known & face & ~todo_neighbour, todo_neighbour
-            if hard is not None:  # a hard voxel stays with the side that agrees with it
-                hv = hard[win]
-                agree_old = (hv >= 0) & known & (old_solid == (hv == 1)) & (new_solid != (hv == 1))
-                agree_new = (hv >= 0) & known & (new_solid == (hv == 1)) & (old_solid != (hv == 1))
-                old_tie, new_tie = (old_tie | agree_old) & ~agree_new, (new_tie & ~agree_old) | agree_new
-            take_new = min_cut(known, old_tie, new_tie, cost)
+            take_new, cost, _ = chosen if chosen is not None else cut(which, pos)
             # the seam: known voxels on either side of the cut
             cut_edge = (ndi.binary_dilation(take_new) & known & ~take_new) | \
                        (ndi.binary_dilation(known & ~take_new) & take_new)

@@ -190,7 +190,7 @@ def _run_generate(params, inputs, workdir, ctx):
         from .io.images import read_image
 
         hard = read_image(_scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
-    keys = ("template", "overlap", "k", "tol", "path", "levels", "symmetry", "wall", "blend", "relabel",
+    keys = ("template", "overlap", "k", "tol", "pick", "path", "levels", "symmetry", "wall", "blend", "relabel",
             "contact_quantile")
     t0 = _time.perf_counter()
     pack = generate(sample, grid, rng=params["seed"], hard=hard, progress=ctx.progress,
@@ -595,6 +595,7 @@ STAGES: dict[str, Stage] = {
                 "overlap": Param(8, (int, list), "overlap between patches, voxels"),
                 "k": Param(4, (int,), "pick among the k best candidates"),
                 "tol": Param(None, NUM, "or among all within (1 + tol) of the best"),
+                "pick": Param("random", (str,), "'random' among those, or 'cheapest_cut' (the cheapest seam; slower)"),
                 "path": Param("raster", (str,), "'raster' or 'random'"),
                 "levels": Param(2, (int,), "search levels (coarse-to-fine)"),
                 "symmetry": Param("none", (str,), "'none', 'flips' or 'rotations' of the scan"),

@@ -164,6 +164,19 @@ def test_tolerance_rule_and_levels(ti3):
     assert a.n_grains > 0 and b.n_grains > 0
 
 
+def test_cheapest_cut_pick_makes_cheaper_seams(ti2):
+    """Pasting, of the k best matches, the one whose cut costs least leaves less seam cost than a random
+    one of them (2D, three seeds each), and is still the same pack for the same seed."""
+    def seams(pick, seed):
+        return float(generate(ti2, (150, 130), template=24, overlap=8, k=4, pick=pick, rng=seed).seam.sum())
+
+    random = [seams("random", s) for s in (1, 2, 3)]
+    cheapest = [seams("cheapest_cut", s) for s in (1, 2, 3)]
+    assert np.mean(cheapest) < 0.9 * np.mean(random)
+    again = generate(ti2, (150, 130), template=24, overlap=8, k=4, pick="cheapest_cut", rng=3)
+    assert float(again.seam.sum()) == cheapest[2]
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -176,6 +189,7 @@ def test_tolerance_rule_and_levels(ti3):
         (dict(wall="cut"), "wall must be"),
         (dict(levels=5), "coarsens the template"),
         (dict(tol=-1.0), "tol must be"),
+        (dict(pick="best"), "pick must be"),
         (dict(hard=np.full((40, 40, 40), 3, np.int8)), "hard data must hold"),
     ],
 )
