@@ -310,10 +310,11 @@ def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
         cy, cx = t[:, 2, 1] - ay, t[:, 2, 2] - ax
         dy, dx = qy - ay, qx - ax
         det = by * cx - bx * cy
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = (dy * cx - dx * cy) / det
-            w = (by * dx - bx * dy) / det
-        hit = (det != 0) & (u >= 0) & (w >= 0) & (u + w <= 1)
+        flat = det == 0  # a face seen edge-on: no ray crosses it
+        det = np.where(flat, 1.0, det)
+        u = (dy * cx - dx * cy) / det
+        w = (by * dx - bx * dy) / det
+        hit = ~flat & (u >= 0) & (w >= 0) & (u + w <= 1)
         z = t[hit, 0, 0] + u[hit] * (t[hit, 1, 0] - t[hit, 0, 0]) + w[hit] * (t[hit, 2, 0] - t[hit, 0, 0])
         iz = np.clip(np.ceil(z), 0, shape[0]).astype(np.int64)  # the first voxel centre above the face
         np.add.at(toggles, (iz, jy[hit], jx[hit]), 1)
