@@ -358,7 +358,17 @@ def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0,
         if mesh.is_watertight and mesh.is_winding_consistent:
             return mesh
         log.debug("grain of %d voxels: %s mesh not watertight", int(m.sum()), "smoothed" if smooth else "raw")
-    raise InputError(f"no watertight mesh for a grain of {int(m.sum())} voxels")
+    # voxels that pinch within one piece (parts touching along an edge, tunnels a voxel wide) give edges
+    # of four faces however the surface is made: mesh the grain closed by one voxel (a 3x3x3 closing,
+    # which fills those and changes nothing else of a grain wider than that), and say so
+    closed = ndi.binary_closing(np.pad(m, 2), structure=np.ones((3, 3, 3), bool))
+    verts, tri = grain_mesh(closed, sp, smooth=True)
+    mesh = _decimate(_trimesh(_to_xyz(verts - 2 * sp + np.asarray(offset, float)), tri, process=True), faces)
+    if mesh.is_watertight and mesh.is_winding_consistent:
+        log.warning("grain of %d voxels pinches: meshed after a one-voxel closing (%d voxels)", int(m.sum()),
+                    int(closed.sum()))
+        return mesh
+    raise InputError(f"no watertight mesh for a grain of {int(m.sum())} voxels (even closed by one voxel)")
 
 
 @dataclass(frozen=True, repr=False)

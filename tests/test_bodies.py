@@ -282,3 +282,26 @@ def test_cli_clump_of_an_stl(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "grainforge.cli", "clump", str(tmp_path / "none.stl")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "none.stl" in bad.stderr
+
+
+def test_a_pinched_grain_is_meshed_closed_by_one_voxel(caplog):
+    """A refined grain of the demo (7071 voxels, one face-connected piece) whose voxels pinch: marching
+    cubes gives edges of four faces, smoothed or raw; the mesh is then made of the grain closed by one
+    voxel, watertight and within a few per cent of the grain's volume, and the log says so."""
+    from pathlib import Path
+
+    z = np.load(Path(__file__).parent / "data" / "pinched_grain.npz")
+    m = np.unpackbits(z["mask"])[: int(np.prod(z["shape"]))].reshape(z["shape"]).astype(bool)
+    from grainforge.descriptors import grain_mesh
+    import trimesh
+
+    raw = trimesh.Trimesh(*grain_mesh(m, np.ones(3), smooth=False), process=True)
+    assert not raw.is_watertight  # the case the fallback is for
+    with caplog.at_level("WARNING", logger="grainforge.bodies"):
+        mesh = grain_body_mesh(m, spacing=1.0, offset=(3.0, 4.0, 5.0))
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert mesh.volume == pytest.approx(m.sum(), rel=0.05)
+    assert "closing" in caplog.text
+    # in place: the mesh's centre is the grain's (engine frame x, y, z = voxel x + 5, y + 4, z + 3)
+    c = np.argwhere(m).mean(0)
+    assert np.allclose(mesh.center_mass, [c[2] + 5.0, c[1] + 4.0, c[0] + 3.0], atol=0.3)
