@@ -171,8 +171,8 @@ def grain_mesh(mask: np.ndarray, spacing, *, smooth: bool = True) -> tuple[np.nd
     verts, faces = voxel_surface(mask, spacing)
     if smooth:
         raw_volume = signed_volume(verts, faces)
-        for iterations in (TAUBIN["iterations"], 20, 5):
-            trial = taubin(verts, faces, lamb=TAUBIN["lamb"], nu=TAUBIN["nu"], iterations=iterations)
+        counts = (TAUBIN["iterations"], 20, 5)
+        for trial in taubin(verts, faces, lamb=TAUBIN["lamb"], nu=TAUBIN["nu"], iterations=counts):
             if abs(signed_volume(trial, faces) / raw_volume - 1.0) < MAX_SMOOTH_DRIFT:
                 return trial, faces
     return verts, faces

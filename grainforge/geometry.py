@@ -43,18 +43,24 @@ def umbrella(n_vertices: int, faces: np.ndarray) -> sparse.csr_matrix:
 
 
 def taubin(verts: np.ndarray, faces: np.ndarray, *, lamb: float = 0.5, nu: float = 0.53,
-           iterations: int = 50) -> np.ndarray:
+           iterations=50):
     """Taubin's lambda/mu smoothing (1995): a shrink step then an inflate step, per iteration.
 
     The pair is a low-pass filter that removes voxel staircase without the shrinkage of plain
-    Laplacian smoothing. Returns new vertices; ``faces`` are unchanged.
+    Laplacian smoothing. Returns new vertices; ``faces`` are unchanged. ``iterations`` may be a
+    sequence of counts: then the vertices after each count, from one run (the same as separate runs).
     """
+    counts = [int(iterations)] if np.ndim(iterations) == 0 else [int(n) for n in iterations]
     w = umbrella(len(verts), faces)
     v = np.array(verts, dtype=float, copy=True)
-    for _ in range(int(iterations)):
-        v += lamb * (w @ v - v)
-        v -= nu * (w @ v - v)
-    return v
+    out, done = {}, 0
+    for n in sorted(set(counts)):
+        for _ in range(n - done):
+            v += lamb * (w @ v - v)
+            v -= nu * (w @ v - v)
+        done = n
+        out[n] = v.copy()
+    return out[counts[0]] if np.ndim(iterations) == 0 else [out[n] for n in counts]
 
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:

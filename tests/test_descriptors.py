@@ -227,3 +227,22 @@ def test_table_csv_roundtrip(tmp_path, snow_sample):
     for k in t.names:
         np.testing.assert_array_equal(back[k], t[k])
     assert back["border"].dtype == bool and back["label"].dtype == np.int64
+
+
+def test_taubin_counts_from_one_run_equal_separate_runs():
+    """The descriptors try 50, then 20, then 5 Taubin iterations; one run gives all three exactly."""
+    from grainforge.geometry import signed_volume, taubin, voxel_surface
+    from shapes import ellipsoid
+
+    v, f = voxel_surface(ellipsoid(9, 6, 4), (1.0, 1.0, 1.0))
+    together = taubin(v, f, iterations=(50, 20, 5))
+    for got, n in zip(together, (50, 20, 5)):
+        assert np.array_equal(got, taubin(v, f, iterations=n))
+    assert not np.array_equal(together[0], together[1])
+    # the grain's surface is the most smoothed of them whose volume stays within 3 % of the raw one's
+    from grainforge.descriptors import grain_mesh
+
+    smooth, _ = grain_mesh(ellipsoid(9, 6, 4), (1.0, 1.0, 1.0))
+    drift = [abs(signed_volume(t, f) / signed_volume(v, f) - 1) for t in together]
+    first_ok = next(i for i, d in enumerate(drift) if d < 0.03)
+    assert np.array_equal(smooth, together[first_ok])
