@@ -48,6 +48,7 @@ class Defects:
     waist_limit: float
     seconds: float
     ks: dict  # KS distance per shape descriptor, the pack's grains away from the wall against the scan's
+    table: object = None  # the grains' GrainTable (row i: label labels[i]), reused when grains are judged again
 
     @property
     def defective(self) -> np.ndarray:
@@ -73,7 +74,9 @@ class Defects:
 
         from .io.atomic import atomic_path
 
-        arrays = {fl.name: np.asarray(getattr(self, fl.name)) for fl in fields(self) if fl.name != "ks"}
+        arrays = {fl.name: np.asarray(getattr(self, fl.name)) for fl in fields(self) if fl.name not in ("ks", "table")}
+        if self.table is not None:
+            arrays.update({f"table_{k}": v for k, v in self.table.columns.items()})
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, ks=np.asarray(json.dumps(self.ks)), **arrays)
@@ -83,8 +86,12 @@ class Defects:
     def load(cls, path) -> "Defects":
         from dataclasses import fields
 
+        from .descriptors import GrainTable
+
         with np.load(path) as z:
-            kw = {fl.name: z[fl.name] for fl in fields(cls)}
+            kw = {fl.name: z[fl.name] for fl in fields(cls) if fl.name != "table"}
+            cols = {k[len("table_"):]: z[k] for k in z.files if k.startswith("table_")}
+        kw["table"] = GrainTable(cols) if cols else None
         kw["ks"] = json.loads(str(kw["ks"]))
         for name in ("threshold", "waist_limit", "seconds"):
             kw[name] = float(kw[name])
@@ -213,11 +220,15 @@ def waist_threshold(sample, quantile: float = 0.05) -> float:
     return _on_sample(sample, ("waist", float(quantile)), compute)
 
 
-def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: int | None = None) -> Defects:
+def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: int | None = None,
+                 known=None) -> Defects:
     """The defective grains of a generated ``pack`` against the scan's ``sample`` (see the module).
 
     ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`);
     ``workers`` processes measure the grains (None: the CPUs available; the result does not depend on it).
+    ``known = (defects, same)``: an earlier judgement (with its table) and ``{label: earlier label}`` for
+    grains whose voxels have not changed since (as `grainforge.refine.Refined.unchanged` gives): their
+    descriptors and waists are taken from it, only the other grains are measured. The result is the same.
     """
     from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap
     from .descriptors import describe
@@ -226,6 +237,9 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     t0 = time.perf_counter()
     if pack.labels.ndim != sample.labels.ndim:
         raise InputError(f"pack is {pack.labels.ndim}D and the scan {sample.labels.ndim}D")
+    reused = {}  # row of the table -> the earlier judgement's row, for grains measured before
+    if table is None and known is not None and known[0].table is not None:
+        table, reused = _reuse(pack.labels, pack.spacing, known, workers)
     if table is None:
         table = describe(pack.labels, spacing=pack.spacing, workers=workers)
     labels = np.asarray(table["label"], np.int64)
@@ -241,7 +255,9 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     waist_limit = waist_threshold(sample, quantile)
     objs = ndi.find_objects(pack.labels)
     depth = np.zeros(len(labels))
-    todo = [i for i, lab in enumerate(labels) if objs[lab - 1] is not None and not fragment[i]]
+    if reused:
+        depth[list(reused)] = np.asarray(known[0].waist)[list(reused.values())]
+    todo = [i for i, lab in enumerate(labels) if objs[lab - 1] is not None and not fragment[i] and i not in reused]
     masks = [pack.labels[objs[labels[i] - 1]] == labels[i] for i in todo]
     if todo:
         depth[todo] = pmap(waist_depth, masks, workers=workers, parallel_from=LIGHT_TASKS_PARALLEL_FROM)
@@ -251,4 +267,27 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     return Defects(labels=labels, logpdf=logpdf, waist=depth, shape=shape, fused=fused, fragment=fragment,
                    seam=np.asarray(pack.seam_cut)[labels - 1], wall=wall, error_map=error_map(pack),
                    threshold=threshold, waist_limit=waist_limit, seconds=time.perf_counter() - t0,
-                   ks=shape_ks(sample, table, ~wall))
+                   ks=shape_ks(sample, table, ~wall), table=table)
+
+
+def _reuse(labels, spacing, known, workers):
+    """The descriptor table of ``labels`` with the rows of unchanged grains taken from an earlier judgement
+    (``known``, see `find_defects`) and the others measured. Returns (table, {row: earlier row})."""
+    from .descriptors import GrainTable, describe
+
+    before, same = known
+    row_of = {int(lab): i for i, lab in enumerate(np.asarray(before.labels))}
+    present = np.flatnonzero(np.bincount(labels.ravel(), minlength=1)[1:]) + 1
+    old_row = np.array([row_of.get(int(same.get(int(lab), -1)), -1) for lab in present], np.int64)
+    keep = np.zeros(int(labels.max()) + 1, bool)
+    keep[present[old_row < 0]] = True
+    fresh = describe(np.where(keep[labels], labels, 0), spacing=spacing, workers=workers)
+    fresh_row = {int(lab): i for i, lab in enumerate(np.asarray(fresh["label"]))}
+    cols = {}
+    for name in before.table.names:
+        old_vals, new_vals = np.asarray(before.table[name]), np.asarray(fresh[name])
+        cols[name] = np.array([old_vals[r] if r >= 0 else new_vals[fresh_row[int(lab)]]
+                               for lab, r in zip(present, old_row)], dtype=old_vals.dtype)
+    cols["label"] = present.astype(np.asarray(before.table["label"]).dtype)
+    reused = {i: int(r) for i, r in enumerate(old_row) if r >= 0}
+    return GrainTable(cols), reused

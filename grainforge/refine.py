@@ -335,6 +335,7 @@ class Refined:
     removed: int
     repairs: list
     seconds: float
+    unchanged: dict = field(default_factory=dict)  # refined label -> its label in the pack, for grains left as they were
 
     def summary(self) -> dict:
         reps = self.repairs
@@ -578,7 +579,7 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
     labels = pack.labels.astype(np.int64, copy=True)
     sp = np.asarray(pack.spacing, float)
     counts = {"split": 0, "merged": 0, "removed": 0}
-    repairs, tried, touched, reshaped = [], set(), set(), set()
+    repairs, tried, touched, reshaped, changed = [], set(), set(), set(), set()
     for n in range(int(passes)):
         if n:  # judge again the grains the last pass made or changed, and only those
             touched = [lab for lab in touched if lab not in tried or lab in reshaped]
@@ -587,6 +588,9 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
             defects = _judge(sample, pack, labels, touched, quantile, workers)
         touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
                                       subdivisions, workers, progress)
-    out = relabel_sequential(labels)[0].astype(np.int32)
-    return Refined(labels=out, split=counts["split"], merged=counts["merged"], removed=counts["removed"],
-                   repairs=repairs, seconds=time.perf_counter() - t0)
+        changed |= touched
+    out, fw, _ = relabel_sequential(labels)
+    original = np.unique(pack.labels[pack.labels > 0])
+    unchanged = {int(fw[lab]): int(lab) for lab in original if lab not in changed and fw[lab] > 0}
+    return Refined(labels=out.astype(np.int32), split=counts["split"], merged=counts["merged"],
+                   removed=counts["removed"], repairs=repairs, seconds=time.perf_counter() - t0, unchanged=unchanged)

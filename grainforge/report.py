@@ -301,9 +301,11 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
     return Path(path)
 
 
-def plot_grains(sample, packs, path, *, refined=None, dpi: int = 100) -> Path:
+def plot_grains(sample, packs, path, *, refined=None, tables=None, dpi: int = 100) -> Path:
     """Write a PNG of histograms of each shape descriptor: the scan's distribution grains against the
-    packs' grains away from the container wall, and the ``refined`` pack's when given."""
+    packs' grains away from the container wall, and the ``refined`` pack's when given. ``tables``: the
+    `grainforge.mismatch.Defects` of the first pack and of the refined one (either may be None), whose
+    descriptor tables are used instead of measuring those packs again."""
     require("matplotlib", "render")
     import matplotlib
 
@@ -313,8 +315,15 @@ def plot_grains(sample, packs, path, *, refined=None, dpi: int = 100) -> Path:
     from .descriptors import describe
 
     names = sample.shape_names
-    tables = [(describe(p.labels, spacing=p.spacing), ~p.wall_cut) for p in packs]
-    after = (describe(refined.labels, spacing=refined.spacing), ~refined.wall_cut) if refined is not None else None
+    known = list(tables) if tables is not None else [None, None]
+
+    def measured(p, d):
+        if d is not None and getattr(d, "table", None) is not None:
+            return d.table, ~np.asarray(d.wall)
+        return describe(p.labels, spacing=p.spacing), ~p.wall_cut
+
+    tables = [measured(p, known[0] if i == 0 else None) for i, p in enumerate(packs)]
+    after = measured(refined, known[1]) if refined is not None else None
     fig, ax = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), constrained_layout=True)
     for a, name in zip(np.atleast_1d(ax), names):
         ref = sample.values(name)
@@ -415,7 +424,8 @@ def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, 
                 figs.append(("Statistics of scan and pack", "statistics.png",
                              "Two-point probability of the solid, lineal path of the void and chord lengths of both "
                              "phases, averaged over the three axes, up to three median grain diameters."))
-                plot_grains(sample, packs, tmp / "grains.png", refined=refined[0] if refined is not None else None)
+                plot_grains(sample, packs, tmp / "grains.png", refined=refined[0] if refined is not None else None,
+                            tables=(defects, refined[1] if refined is not None else None))
                 figs.append(("Grain sizes and shapes", "grains.png",
                              "The scan's distribution grains (grey) against the pack's grains away from the wall"
                              + (", as generated (orange) and refined (green)." if refined is not None else ".")))

@@ -260,7 +260,8 @@ def _run_refine(params, inputs, workdir, ctx):
                  subdivisions=params["subdivisions"], passes=params["passes"], quantile=ctx.params["mismatch"]["quantile"],
                  workers=params["workers"], progress=ctx.progress)
     refined = with_labels(pack, res.labels)
-    after = find_defects(sample, refined, quantile=ctx.params["mismatch"]["quantile"])
+    # the grains refine left as they were keep the mismatch stage's measurements: only the others are measured
+    after = find_defects(sample, refined, quantile=ctx.params["mismatch"]["quantile"], known=(before, res.unchanged))
     refined.save(workdir / "pack.npz")
     after.save(workdir / "defects_after.npz")
     write_tiff(workdir / "refined_labels.tif", refined.labels, spacing=refined.spacing)
@@ -684,7 +685,7 @@ STAGES: dict[str, Stage] = {
             "mismatch", ("segment", "generate"),
             {"quantile": Param(0.05, NUM, "false-alarm rate on real grains: a pack grain is a shape outlier below this "
                                "quantile of the scan's own log densities, fused beyond its waist-depth quantile")},
-            _run_mismatch, _load_mismatch, version="2",  # 2: the defects keep their KS distances
+            _run_mismatch, _load_mismatch, version="3",  # 2: the defects keep their KS distances; 3: and their table
             files={"defects": "defects.csv", "error_map": "error_map.tif"},
         ),
         Stage(

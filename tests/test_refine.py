@@ -206,6 +206,35 @@ def test_further_passes_repair_what_the_first_made(snow_sample, generated):
     assert d3 < d1
 
 
+def test_judging_again_reuses_the_unchanged_grains_and_gives_the_same(snow_sample, generated):
+    """`Refined.unchanged` names the grains refine left voxel for voxel as they were; judging the refined
+    pack with the earlier judgement's measurements for those (`find_defects(..., known=...)`) gives the
+    same defects, table and KS as measuring every grain again."""
+    pack, before = generated
+    res = refine(snow_sample, pack, before, rng=1, passes=3)
+    assert res.unchanged and len(res.unchanged) < res.labels.max()
+    for new, old in res.unchanged.items():  # unchanged means the same voxels
+        np.testing.assert_array_equal(res.labels == new, pack.labels == old)
+    refined = with_labels(pack, res.labels)
+    full = find_defects(snow_sample, refined)
+    fast = find_defects(snow_sample, refined, known=(before, res.unchanged))
+    for name in ("labels", "logpdf", "waist", "shape", "fused", "fragment", "seam", "wall"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(full, name), err_msg=name)
+    assert fast.ks == full.ks
+    for col in full.table.names:
+        np.testing.assert_array_equal(fast.table[col], full.table[col], err_msg=col)
+
+
+def test_defects_round_trip_with_their_table(tmp_path, generated):
+    from grainforge.mismatch import Defects
+
+    _, before = generated
+    back = Defects.load(before.save(tmp_path / "d.npz"))
+    assert back.table is not None and back.table.names == before.table.names
+    np.testing.assert_array_equal(back.table["sphericity"], before.table["sphericity"])
+    np.testing.assert_array_equal(back.waist, before.waist)
+
+
 def test_refine_extreme_grains_in_a_pack(snow_sample):
     """A needle, a flake, a cube, a plate one voxel thick, a grain on the wall and one of 8 voxels, all
     forced through refinement: no error, no NaN, each repaired or kept as it was, none leaves the mask."""
