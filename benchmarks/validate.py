@@ -9,13 +9,18 @@ row per realization, then per metric the scan's value, the packs' mean and sprea
 whether the mean meets it; and for scale the spread of the scan's own 8 corner sub-volumes of 64^3
 (porosity, k) and the KS distance between the scan's two halves (the refinement issue's KS floor).
 
-Run:  python benchmarks/validate.py [--n 50] [--quick] [--no-refine] [--json out.json]
+Run:  python benchmarks/validate.py [--n 50] [--quick] [--no-refine] [--json out.json] [--jobs 2]
+
+With ``--json``, each realization's row is written as it ends and a run started again with the same file
+goes on with the seeds it lacks. With ``--jobs 2`` two realizations run at once, each measuring and refining
+in one process: more realizations an hour, but the refine / generate ratio is then that of one process.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -25,7 +30,7 @@ from generate import _sample, _table
 SHAPES = ("volume", "sphericity", "elongation", "flatness", "convexity")
 
 
-def realization(sample, shape, seed, unit, refined=True):
+def realization(sample, shape, seed, unit, refined=True, workers=None):
     from grainforge.flow import inscribed_box, permeability
     from grainforge.generate import cylinder_mask, generate, with_labels
     from grainforge.metrics import pack_errors
@@ -35,15 +40,18 @@ def realization(sample, shape, seed, unit, refined=True):
     t0 = time.perf_counter()
     pack = generate(sample, cylinder_mask(shape), rng=seed)
     t_gen = time.perf_counter() - t0
-    e = pack_errors(sample, pack)
+    from grainforge.descriptors import describe
+
+    table = describe(pack.labels, spacing=pack.spacing, workers=workers)
+    e = pack_errors(sample, pack, table=table)
     row = {"seed": seed, "grains": pack.n_grains, "generate_s": t_gen,
            "porosity": e["porosity"], "s2_err": e["s2_max_abs_error"]}
     row.update({f"ks_{n}": e["ks"][n] for n in SHAPES})
     if refined:
-        before = find_defects(sample, pack)
-        res = refine(sample, pack, before, rng=seed)
+        before = find_defects(sample, pack, table=table, workers=workers)
+        res = refine(sample, pack, before, rng=seed, workers=workers)
         pack = with_labels(pack, res.labels)
-        after = find_defects(sample, pack)
+        after = find_defects(sample, pack, workers=workers, known=(before, res.unchanged))
         row.update({"refine_s": res.seconds, "refine_over_generate": res.seconds / t_gen,
                     "defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
                     "grains_refined": int(res.labels.max())})
@@ -63,7 +71,10 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="a 120 x 140 x 140 cylinder, 2 realizations")
     p.add_argument("--unit", type=float, default=1e-3, help="metres per voxel (the demo's 1 mm)")
     p.add_argument("--no-refine", action="store_true", help="the generated packs only (no mismatch, refine)")
-    p.add_argument("--json", help="write every row and the summary here")
+    p.add_argument("--json", help="write every row (as each realization ends) and the summary here; the seeds "
+                                  "already in it are not run again, so a stopped run goes on where it was")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="realizations at once, in processes (each then measures in one process)")
     args = p.parse_args(argv)
     shape = (120, 140, 140) if args.quick else (240, 260, 260)
     n = 2 if args.quick else args.n
@@ -85,13 +96,35 @@ def main(argv=None):
     print("KS between the scan's two halves: " + ", ".join(f"{k} {v:.3f}" for k, v in halves.items()) + "\n")
 
     rows = []
-    for seed in range(1, n + 1):
-        rows.append(realization(sample, shape, seed, args.unit, refined))
-        r = rows[-1]
+    if args.json and os.path.exists(args.json):
+        with open(args.json) as f:
+            rows = [r for r in json.load(f)["rows"] if r["seed"] <= n and ("refine_s" in r) == refined]
+        print(f"{len(rows)} realizations read from {args.json}")
+    todo = sorted(set(range(1, n + 1)) - {r["seed"] for r in rows})
+
+    def done(r):
+        rows.append(r)
         extra = (f", refine {r['refine_s']:.0f} s, defective {r['defective_before']:.3f} -> {r['defective_after']:.3f}"
                  if refined else "")
-        print(f"seed {seed}: {r['grains']} grains, generate {r['generate_s']:.0f} s{extra}, flow {r['flow_s']:.0f} s",
+        print(f"seed {r['seed']}: {r['grains']} grains, generate {r['generate_s']:.0f} s{extra}, flow {r['flow_s']:.0f} s",
               flush=True)
+        if args.json:
+            _write(args.json, {"rows": sorted(rows, key=lambda x: x["seed"])})
+
+    if args.jobs > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawned, not forked: this process has run PoreSpy and OpenPNM (their threads and locks), and a
+        # forked realization hung on a lock copied from them
+        with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(realization, sample, shape, seed, args.unit, refined, 1) for seed in todo]
+            for fut in as_completed(futures):
+                done(fut.result())
+    else:
+        for seed in todo:
+            done(realization(sample, shape, seed, args.unit, refined))
+    rows.sort(key=lambda x: x["seed"])
     print(f"\n## {n} realizations in a {shape} cylinder\n")
     cols = ["seed", "grains", "generate_s", "flow_s", "porosity", "s2_err", "ks_volume", "ks_sphericity"]
     if refined:
@@ -127,9 +160,16 @@ def main(argv=None):
     print("\n## the ensemble against the scan\n")
     _table(summary, ["metric", "scan", "packs_mean", "packs_std", "target", "met"])
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"rows": rows, "summary": summary, "scan_k": k_scan.k, "scan_subvolumes": sub,
-                       "scan_ks_halves": halves}, f, indent=1)
+        _write(args.json, {"rows": rows, "summary": summary, "scan_k": k_scan.k, "scan_subvolumes": sub,
+                           "scan_ks_halves": halves})
+
+
+def _write(path, data):
+    """JSON, atomically (a run stopped while writing keeps the rows it had)."""
+    tmp = f"{path}.partial"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

@@ -179,7 +179,7 @@ def shape_ks(sample, table, inner) -> dict:
     return {name: d for name, (d, _) in shape_ks_tests(sample, table, inner).items()}
 
 
-def pack_errors(sample, pack, *, progress: bool = False) -> dict:
+def pack_errors(sample, pack, *, progress: bool = False, table=None) -> dict:
     """A generated pack's error against its scan: porosity of both, the largest S2 difference over
     lags up to three median grain diameters, and the KS distance of each shape descriptor between
     the pack's grains away from the wall and the scan's distribution grains, with its p-value.
@@ -188,13 +188,16 @@ def pack_errors(sample, pack, *, progress: bool = False) -> dict:
     ----------
     sample : grainforge.sample.Sample
     pack : grainforge.generate.Pack
+    table : GrainTable, optional
+        The pack's descriptors if already measured (`grainforge.descriptors.describe`).
     """
     from .descriptors import describe
 
     d_med = float(np.median(sample.values("equivalent_diameter")))
     max_lag = int(np.ceil(3 * d_med / min(sample.spacing)))
     s2 = s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_b=pack.mask)
-    table = describe(pack.labels, spacing=pack.spacing, progress=progress)
+    if table is None:
+        table = describe(pack.labels, spacing=pack.spacing, progress=progress)
     inner = ~pack.wall_cut[np.asarray(table["label"]) - 1]
     tests = shape_ks_tests(sample, table, inner)
     return {"porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
