@@ -247,12 +247,11 @@ def min_cut(region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost
     return (take, flow) if return_cost else take
 
 
-def _overlap_cut(old_solid, new_solid, known, todo, face, hard=None):
+def _overlap_cut(old_solid, new_solid, known, todo_neighbour, face, hard=None):
     """The minimum-error cut of a window's overlap (``known``) between the content there and a candidate:
     overlap voxels on the window's faces stay old (old content outside the window borders them), those
-    next to the unfilled part take the new; a hard voxel stays with the side that agrees with it.
-    Returns (overlap voxels that take the new content, per-voxel cost, the cut's cost)."""
-    todo_neighbour = ndi.binary_dilation(todo) & known
+    next to the unfilled part (``todo_neighbour``) take the new; a hard voxel stays with the side that
+    agrees with it. Returns (overlap voxels that take the new content, per-voxel cost, the cut's cost)."""
     cost = (old_solid != new_solid) + CUT_SOLID_COST * (old_solid | new_solid)
     old_tie, new_tie = known & face & ~todo_neighbour, todo_neighbour
     if hard is not None:
@@ -633,10 +632,12 @@ def generate(
             continue
         chosen = None  # (take_new, cost, flow) of the candidate, when the choice computed it
         hard_win = hard[win] if hard is not None else None
+        old_solid = labels[win] > 0
+        todo_neighbour = ndi.binary_dilation(todo) & known  # the same for every candidate
 
         def cut(j, p):
             new_solid = pool_labels[j][tuple(slice(a, a + t) for a, t in zip(p, T))] > 0
-            return _overlap_cut(labels[win] > 0, new_solid, known, todo, face, hard_win)
+            return _overlap_cut(old_solid, new_solid, known, todo_neighbour, face, hard_win)
 
         data = (labels[win] > 0).astype(np.float64)
         weight = known.astype(np.float64)
@@ -688,7 +689,6 @@ def generate(
         cand = pool_labels[which][tuple(slice(a, a + t) for a, t in zip(pos, T))]
         new_solid = cand > 0
         # ---- cut
-        old_solid = labels[win] > 0
         if known.any():
             take_new, cost, _ = chosen if chosen is not None else cut(which, pos)
             # the seam: known voxels on either side of the cut
