@@ -9,7 +9,7 @@ row per realization, then per metric the scan's value, the packs' mean and sprea
 whether the mean meets it; and for scale the spread of the scan's own 8 corner sub-volumes of 64^3
 (porosity, k) and the KS distance between the scan's two halves (the refinement issue's KS floor).
 
-Run:  python benchmarks/validate.py [--n 50] [--quick] [--no-refine] [--json out.json] [--jobs 2]
+Run:  python benchmarks/validate.py [--n 50] [--quick] [--no-refine] [--json out.json] [--jobs 2] [--tables DIR]
 
 With ``--json``, each realization's row is written as it ends and a run started again with the same file
 goes on with the seeds it lacks. With ``--jobs 2`` two realizations run at once, each measuring and refining
@@ -30,7 +30,25 @@ from generate import _sample, _table
 SHAPES = ("volume", "sphericity", "elongation", "flatness", "convexity")
 
 
-def realization(sample, shape, seed, unit, refined=True, workers=None):
+def _extents(labels):
+    """Bounding-box extent (voxels per axis) of each grain, in label order."""
+    from scipy import ndimage as ndi
+
+    return np.array([[s.stop - s.start for s in sl] for sl in ndi.find_objects(labels) if sl is not None])
+
+
+def _save_tables(path, tables):
+    """The realization's grain tables (``gen_*``, ``ref_*`` columns, ``*_extent``), written atomically."""
+    arrays = {}
+    for key, (table, labels) in tables.items():
+        arrays.update({f"{key}_{c}": v for c, v in table.columns.items()})
+        arrays[f"{key}_extent"] = _extents(labels)
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def realization(sample, shape, seed, unit, refined=True, workers=None, tables_dir=None):
     from grainforge.flow import inscribed_box, permeability
     from grainforge.generate import cylinder_mask, generate, with_labels
     from grainforge.metrics import pack_errors
@@ -44,6 +62,7 @@ def realization(sample, shape, seed, unit, refined=True, workers=None):
 
     table = describe(pack.labels, spacing=pack.spacing, workers=workers)
     e = pack_errors(sample, pack, table=table)
+    gen_labels = pack.labels
     row = {"seed": seed, "grains": pack.n_grains, "generate_s": t_gen,
            "porosity": e["porosity"], "s2_err": e["s2_max_abs_error"]}
     row.update({f"ks_{n}": e["ks"][n] for n in SHAPES})
@@ -56,6 +75,11 @@ def realization(sample, shape, seed, unit, refined=True, workers=None):
                     "defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
                     "grains_refined": int(res.labels.max())})
         row.update({f"ks_after_{n}": after.ks[n] for n in SHAPES})
+    if tables_dir:
+        keep = {"gen": (table, gen_labels)}
+        if refined:
+            keep["ref"] = (after.table, pack.labels)
+        _save_tables(os.path.join(tables_dir, f"seed_{seed}.npz"), keep)
     box = inscribed_box(pack.mask)
     k = permeability(pack.labels[box] == 0, spacing=np.asarray(pack.spacing) * unit)
     row["flow_s"] = k.seconds
@@ -75,7 +99,11 @@ def main(argv=None):
                                   "already in it are not run again, so a stopped run goes on where it was")
     p.add_argument("--jobs", type=int, default=1,
                    help="realizations at once, in processes (each then measures in one process)")
+    p.add_argument("--tables", help="a folder where each realization's grain tables (generated and refined, with "
+                                    "bounding-box extents) are saved as seed_N.npz, to measure them again later")
     args = p.parse_args(argv)
+    if args.tables:
+        os.makedirs(args.tables, exist_ok=True)
     shape = (120, 140, 140) if args.quick else (240, 260, 260)
     n = 2 if args.quick else args.n
 
@@ -118,12 +146,12 @@ def main(argv=None):
         # spawned, not forked: this process has run PoreSpy and OpenPNM (their threads and locks), and a
         # forked realization hung on a lock copied from them
         with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(realization, sample, shape, seed, args.unit, refined, 1) for seed in todo]
+            futures = [pool.submit(realization, sample, shape, seed, args.unit, refined, 1, args.tables) for seed in todo]
             for fut in as_completed(futures):
                 done(fut.result())
     else:
         for seed in todo:
-            done(realization(sample, shape, seed, args.unit, refined))
+            done(realization(sample, shape, seed, args.unit, refined, tables_dir=args.tables))
     rows.sort(key=lambda x: x["seed"])
     print(f"\n## {n} realizations in a {shape} cylinder\n")
     cols = ["seed", "grains", "generate_s", "flow_s", "porosity", "s2_err", "ks_volume", "ks_sphericity"]
