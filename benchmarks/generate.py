@@ -8,6 +8,8 @@ Tables:
 2. FFT search against a brute-force SSD search on a small case: the speed-up.
 3. The target run: a pack of >= 3000 grains in a cylinder, over several seeds: mean and spread.
 4. Peak memory (resident set, in a subprocess) of one large grid.
+5. The seeds of the final split into grains (h-maxima of the smoothed distance transform) on a
+   3000-grain-sized relief: skimage's reconstruction against grainforge's flood, the same voxels.
 
 Run:  python benchmarks/generate.py [--quick]
 """
@@ -140,13 +142,42 @@ def peak_memory(size: int) -> dict:
     return res
 
 
+def split_seeds(sample, shape, repeats=3):
+    """h-maxima of a 3000-grain-sized relief (the scan's solid mirrored out to ``shape``): skimage's
+    against grainforge's, median seconds of ``repeats`` runs each, and whether they agree voxel for voxel."""
+    from scipy import ndimage as ndi
+    from skimage.morphology import h_maxima as sk_h_maxima
+
+    from grainforge.segment import h_maxima
+
+    solid = sample.labels > 0
+    big = np.pad(solid, [(0, max(n - s, 0)) for n, s in zip(shape, solid.shape)], mode="symmetric")
+    big = big[tuple(slice(0, n) for n in shape)]
+    relief = ndi.gaussian_filter(ndi.distance_transform_edt(big), 1.0)
+    h_maxima(relief[:8, :8, :8].copy(), 0.5)  # compile (or load the compiled kernel) outside the timing
+    rows = []
+    for name, fn in (("skimage.morphology.h_maxima", sk_h_maxima), ("grainforge.segment.h_maxima", h_maxima)):
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            seeds = fn(relief, 0.5)
+            times.append(time.perf_counter() - t0)
+        rows.append({"method": name, "voxels": relief.size, "seeds": int(seeds.sum()),
+                     "seconds": statistics.median(times), "_seeds": seeds})
+    same = bool(np.array_equal(rows[0].pop("_seeds"), rows[1].pop("_seeds")))
+    for r in rows:
+        r["ratio"] = r["seconds"] / rows[0]["seconds"]
+        r["same_voxels"] = same
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small grids, one seed, no memory run")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--memory-grid", type=int, default=400)
-    p.add_argument("--parts", default="sweep,brute,target,memory",
-                   help="comma-separated: sweep, brute, target, memory")
+    p.add_argument("--parts", default="sweep,brute,target,memory,split",
+                   help="comma-separated: sweep, brute, target, memory, split")
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
 
@@ -193,6 +224,10 @@ def main(argv=None):
     if "memory" in parts and not args.quick:
         print("## peak memory\n")
         _table([peak_memory(args.memory_grid)], ["grid", "grains", "seconds", "peak_MiB", "before_MiB"])
+    if "split" in parts:
+        shape = (120, 140, 140) if args.quick else (240, 260, 260)
+        print(f"## seeds of the final split: h-maxima of a {shape} relief (median of 3)\n")
+        _table(split_seeds(sample, shape), ["method", "voxels", "seeds", "seconds", "ratio", "same_voxels"])
 
 
 if __name__ == "__main__":

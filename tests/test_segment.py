@@ -158,3 +158,37 @@ def test_merging_small_regions_keeps_the_smallest_first_rule():
     iso = np.zeros((3, 3, 3), np.int32)
     iso[1, 1, 1] = 5  # isolated and small: dropped
     assert _merge_small(iso, 2).max() == 0
+
+
+def test_h_maxima_is_skimages_voxel_for_voxel(snow_segmentation):
+    """grainforge's flood h-maxima against skimage's reconstruction: the snow scan's smoothed distance
+    transform (the real use), and images made of exact ties and plateaus, 2D and 3D, where rounding
+    decides (integers, large values, h equal to a step)."""
+    from skimage.morphology import h_maxima as sk_h_maxima
+
+    from grainforge.segment import h_maxima
+
+    edt = ndi.gaussian_filter(ndi.distance_transform_edt(snow_segmentation.binary), 1.0)
+    for h in (0.5, 1.0, 3.0):
+        ours = h_maxima(edt, h)
+        assert ours.dtype == np.uint8
+        assert np.array_equal(ours, sk_h_maxima(edt, h)), h
+    assert h_maxima(edt, 0.5).sum() > 100  # the scan's grains seed: not an empty agreement
+    rng = np.random.default_rng(3)
+    for trial in range(120):
+        shape = tuple(rng.integers(1, 12, rng.choice([2, 3])))
+        kind = trial % 3
+        if kind == 0:
+            f = rng.integers(0, 5, shape).astype(float)  # plateaus, ties at exactly h
+        elif kind == 1:
+            f = np.round(ndi.gaussian_filter(rng.random(shape) * 10, 1.0), 1) * 1e6
+        else:
+            f = rng.random(shape)
+        for h in (1.0, 2.0, 0.25):
+            h = h * 1e6 if kind == 1 else h
+            if h > np.ptp(f):
+                assert not h_maxima(f, h).any()
+                continue
+            assert np.array_equal(h_maxima(f, h), sk_h_maxima(f, h)), (trial, shape, h)
+    with pytest.raises(InputError, match="h = 0"):
+        h_maxima(edt, 0)
