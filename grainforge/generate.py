@@ -66,6 +66,10 @@ class Pack:
     hard_mismatch : float or None
         Fraction of hard-data voxels whose phase the simulation got wrong and that were then set to
         the hard value (None without hard data). The pack honours every hard voxel.
+    table : GrainTable or None
+        The grains' descriptors (`grainforge.descriptors.describe`, row i: label i + 1) when they have been
+        measured: saved with the pack so later stages do not measure the same grains again. `with_labels`
+        drops it.
     """
 
     labels: np.ndarray
@@ -77,6 +81,7 @@ class Pack:
     wall_cut: np.ndarray
     patches: int
     hard_mismatch: float | None = None
+    table: object = None
 
     @property
     def n_grains(self) -> int:
@@ -97,7 +102,8 @@ class Pack:
                     f, labels=self.labels, mask=self.mask, spacing=np.asarray(self.spacing), seam=self.seam,
                     disagreement=self.disagreement, seam_cut=self.seam_cut, wall_cut=self.wall_cut,
                     patches=np.asarray(self.patches),
-                    hard_mismatch=np.asarray(np.nan if self.hard_mismatch is None else self.hard_mismatch))
+                    hard_mismatch=np.asarray(np.nan if self.hard_mismatch is None else self.hard_mismatch),
+                    **({f"table_{k}": v for k, v in self.table.columns.items()} if self.table is not None else {}))
         return path
 
     @classmethod
@@ -105,10 +111,13 @@ class Pack:
         try:
             with np.load(path, allow_pickle=False) as z:
                 hm = float(z["hard_mismatch"])
+                cols = {k[len("table_"):]: z[k] for k in z.files if k.startswith("table_")}
+                from .descriptors import GrainTable
+
                 return cls(labels=z["labels"], mask=z["mask"], spacing=tuple(float(v) for v in z["spacing"]),
                            seam=z["seam"], disagreement=z["disagreement"], seam_cut=z["seam_cut"],
                            wall_cut=z["wall_cut"], patches=int(z["patches"]),
-                           hard_mismatch=None if np.isnan(hm) else hm)
+                           hard_mismatch=None if np.isnan(hm) else hm, table=GrainTable(cols) if cols else None)
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"{path}: not a grainforge pack file ({type(exc).__name__}: {exc})") from exc
 
@@ -381,11 +390,13 @@ def wall_flags(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def with_labels(pack, labels) -> "Pack":
-    """The pack with new grain labels (same grid, mask and maps), its seam and wall flags recomputed."""
+    """The pack with new grain labels (same grid, mask and maps), its seam and wall flags recomputed and
+    no descriptor table (it was the old grains')."""
     from dataclasses import replace
 
     labels = np.asarray(labels, np.int32)
-    return replace(pack, labels=labels, seam_cut=seam_flags(labels, pack.seam), wall_cut=wall_flags(labels, pack.mask))
+    return replace(pack, labels=labels, seam_cut=seam_flags(labels, pack.seam), wall_cut=wall_flags(labels, pack.mask),
+                   table=None)
 
 
 def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = 0.05, min_voxels: int = 3) -> np.ndarray:

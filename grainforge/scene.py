@@ -196,12 +196,17 @@ def _run_generate(params, inputs, workdir, ctx):
     pack = generate(sample, grid, rng=params["seed"], hard=hard, progress=ctx.progress,
                     **{k: params[k] for k in keys})
     sim_seconds = _time.perf_counter() - t0
+    # error of the pack against the scan; the grains' table is kept with the pack for the mismatch stage
+    t1 = _time.perf_counter()
+    from dataclasses import replace
+
+    from .descriptors import describe
+
+    pack = replace(pack, table=describe(pack.labels, spacing=pack.spacing, progress=ctx.progress))
+    errors = metrics.pack_errors(sample, pack, table=pack.table)
     pack.save(workdir / "pack.npz")
     write_tiff(workdir / "pack_labels.tif", pack.labels, spacing=pack.spacing)
     write_tiff(workdir / "seams.tif", pack.seam, spacing=pack.spacing)
-    # error of the pack against the scan
-    t1 = _time.perf_counter()
-    errors = metrics.pack_errors(sample, pack, progress=ctx.progress)
     return {
         "pack": {"grains": pack.n_grains, **errors,
                  "ks_scan_halves": metrics.ks_between_halves(sample.table, sample.shape_names,
@@ -233,7 +238,7 @@ def _run_mismatch(params, inputs, workdir, ctx):
     from .mismatch import find_defects
 
     sample, pack = inputs["segment"], inputs["generate"]
-    d = find_defects(sample, pack, quantile=params["quantile"])
+    d = find_defects(sample, pack, quantile=params["quantile"], table=pack.table)  # the generate stage's table
     d.to_csv(workdir / "defects.csv")
     d.save(workdir / "defects.npz")
     write_tiff(workdir / "error_map.tif", d.error_map)

@@ -106,3 +106,28 @@ def test_mismatch_scene_writes_the_map_and_the_table(tmp_path, small_snow_npy):
     assert rows[0] == "label,logpdf,waist,defective,reasons,seam,wall" and len(rows) == m["grains"] + 1
     emap = tifffile.imread(tmp_path / "out" / "error_map.tif")
     assert emap.shape == (40, 50, 50) and emap.dtype == np.float32 and emap.max() <= 1.0
+
+
+def test_mismatch_stage_takes_the_generate_stages_table(tmp_path, small_snow_npy):
+    """The generate stage saves the grains' table with the pack; the mismatch stage judges with it instead of
+    measuring the grains again, and judges them as a fresh measurement would."""
+    from dataclasses import replace
+
+    from grainforge.descriptors import describe
+    from grainforge.generate import Pack
+    from grainforge.mismatch import Defects
+    from grainforge.sample import Sample
+
+    extra = '[generate]\nshape = [40, 50, 50]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
+    run(npy_scene(tmp_path, small_snow_npy, ["defects"], extra))
+    cache = tmp_path / "out" / ".cache"
+    pack = Pack.load(next(cache.glob("generate-*/pack.npz")))
+    sample = Sample.load(next(cache.glob("segment-*/sample.npz")))
+    staged = Defects.load(next(cache.glob("mismatch-*/defects.npz")))
+    fresh_table = describe(pack.labels, spacing=pack.spacing)
+    assert pack.table is not None and pack.table.names == fresh_table.names
+    for name in fresh_table.names:
+        assert np.array_equal(pack.table[name], fresh_table[name]), name
+    fresh = find_defects(sample, replace(pack, table=None))
+    assert np.array_equal(staged.labels, fresh.labels) and np.array_equal(staged.defective, fresh.defective)
+    assert np.allclose(staged.logpdf, fresh.logpdf) and staged.ks == fresh.ks
