@@ -151,6 +151,28 @@ def _dt(mask):
 
 def _deepest_waist(mask):
     """(waist depth, level, labelled superlevel set at that level, the two lobes' component ids)."""
+    from .kernels import waist_sweep
+
+    dt = _dt(mask)
+    top = float(dt.max())
+    if top <= 0:
+        return 0.0, None, None, None, dt
+    # the level: one union-find sweep down the distance values (grainforge.kernels), the same level as
+    # labelling {dt > t} at every distinct t; then that one level labelled as the definition does
+    _, level = waist_sweep()(dt.ravel(), (1,) * (3 - dt.ndim) + dt.shape)
+    if np.isnan(level):
+        return 0.0, None, None, None, dt
+    st = np.ones((3,) * dt.ndim)
+    lab, n = ndi.label(dt > level, structure=st)
+    peaks = ndi.maximum(dt, lab, index=np.arange(1, n + 1))
+    order = np.argsort(peaks)
+    best = float(peaks[order[-2]] - level)
+    return best / top, level, lab, (order[-1] + 1, order[-2] + 1), dt
+
+
+def _deepest_waist_by_levels(mask):
+    """`_deepest_waist` as defined, level by level (a labelling per distinct distance value): the
+    reference the sweep is tested against."""
     dt = _dt(mask)
     top = float(dt.max())
     if top <= 0:
@@ -178,7 +200,14 @@ def waist_depth(mask) -> float:
     Computed exactly on the superlevel sets {dt > t}, t over the distance transform's distinct values:
     at each level, the second-highest maximum among the set's components (full connectivity) less t.
     """
-    return _deepest_waist(mask)[0]
+    from .kernels import waist_sweep
+
+    dt = _dt(mask)
+    top = float(dt.max())
+    if top <= 0:
+        return 0.0
+    best, level = waist_sweep()(dt.ravel(), (1,) * (3 - dt.ndim) + dt.shape)
+    return 0.0 if np.isnan(level) else float(best) / top
 
 
 def lobes(mask) -> np.ndarray:

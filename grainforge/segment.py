@@ -165,62 +165,6 @@ def _merge_small(labels: np.ndarray, min_size: int) -> np.ndarray:
     return labels
 
 
-_HMAX_KERNEL = None
-
-
-def _hmax_kernel():
-    """The flood of `h_maxima`, compiled with numba on first use (and cached on disk)."""
-    global _HMAX_KERNEL
-    if _HMAX_KERNEL is None:
-        import numba
-
-        @numba.njit(cache=True, nogil=True)
-        def kernel(f, shifted, cand, h, shape, out):  # pragma: no cover - compiled
-            nz, ny, nx = shape
-            stamp = np.full(f.size, -1, np.int32)
-            queue = np.empty(1024, np.int64)
-            for ci in range(cand.size):
-                x0 = cand[ci]
-                fv = f[x0]
-                queue[0] = x0
-                stamp[x0] = ci
-                head, tail = 0, 1
-                marked = True
-                while head < tail:
-                    p = queue[head]
-                    head += 1
-                    if fv - shifted[p] < h:  # a point reached above the saddle rises higher: not a maximum
-                        marked = False
-                        break
-                    z, r = divmod(p, ny * nx)
-                    y, x = divmod(r, nx)
-                    for dz in range(-1, 2):
-                        zz = z + dz
-                        if zz < 0 or zz >= nz:
-                            continue
-                        for dy in range(-1, 2):
-                            yy = y + dy
-                            if yy < 0 or yy >= ny:
-                                continue
-                            for dx in range(-1, 2):
-                                xx = x + dx
-                                if xx < 0 or xx >= nx:
-                                    continue
-                                q = (zz * ny + yy) * nx + xx
-                                if stamp[q] != ci and fv - f[q] < h:  # q is above x0's level minus h
-                                    stamp[q] = ci
-                                    if tail == queue.size:
-                                        grown = np.empty(2 * queue.size, np.int64)
-                                        grown[:tail] = queue[:tail]
-                                        queue = grown
-                                    queue[tail] = q
-                                    tail += 1
-                out[x0] = marked
-
-        _HMAX_KERNEL = kernel
-    return _HMAX_KERNEL
-
-
 def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     """The h-maxima of a float64 image, full connectivity: ``skimage.morphology.h_maxima(image, h)``,
     voxel for voxel (tested), about thirty times faster on a distance transform.
@@ -252,7 +196,9 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     cand = np.flatnonzero((f - ndi.maximum_filter(shifted, size=3, mode="nearest")) >= h)
     out = np.zeros(f.size, np.uint8)
     shape = (1,) * (3 - f.ndim) + f.shape
-    _hmax_kernel()(f.ravel(), shifted.ravel(), cand.astype(np.int64), float(h), shape, out)
+    from .kernels import h_maxima_flood
+
+    h_maxima_flood()(f.ravel(), shifted.ravel(), cand.astype(np.int64), float(h), shape, out)
     return out.reshape(f.shape)
 
 

@@ -131,3 +131,33 @@ def test_mismatch_stage_takes_the_generate_stages_table(tmp_path, small_snow_npy
     fresh = find_defects(sample, replace(pack, table=None))
     assert np.array_equal(staged.labels, fresh.labels) and np.array_equal(staged.defective, fresh.defective)
     assert np.allclose(staged.logpdf, fresh.logpdf) and staged.ks == fresh.ks
+
+
+def test_waist_sweep_is_the_level_by_level_definition(snow_segmentation):
+    """The union-find sweep (grainforge.kernels.waist_sweep) against labelling {dt > t} at every distinct
+    distance value: the same depth, level, lobes and component ids on every grain of the scan and on random
+    blobs in 2D and 3D (many with several lobes, ties between levels)."""
+    from scipy import ndimage as ndi
+
+    from grainforge.mismatch import _deepest_waist, _deepest_waist_by_levels, lobes
+
+    labels = snow_segmentation.labels
+    masks = [labels[sl] == i + 1 for i, sl in enumerate(ndi.find_objects(labels)) if sl is not None]
+    rng = np.random.default_rng(1)
+    for _ in range(80):
+        shape = tuple(rng.integers(2, 15, rng.choice([2, 3])))
+        masks.append(ndi.binary_opening(rng.random(shape) < 0.7) | (rng.random(shape) < 0.05))
+    with_waist = 0
+    for m in masks:
+        fast, slow = _deepest_waist(m), _deepest_waist_by_levels(m)
+        assert fast[0] == slow[0] == waist_depth(m)
+        assert fast[1] == slow[1] and fast[3] == slow[3]
+        if slow[2] is not None:
+            with_waist += 1
+            assert np.array_equal(fast[2], slow[2])
+    assert with_waist > 100  # most grains have a second maximum somewhere: the comparison is not vacuous
+    two = np.zeros((9, 21, 9), bool)
+    two[:, :10] = ndi.distance_transform_edt(np.ones((9, 10, 9))) > 0  # two boxes joined by a thin neck
+    two[4, 9:12, 4] = True
+    two[:, 11:] = True
+    assert set(np.unique(lobes(two))) == {0, 1, 2}
