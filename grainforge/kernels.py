@@ -175,3 +175,85 @@ def waist_sweep():
 
         _COMPILED["waist"] = kernel
     return _COMPILED["waist"]
+
+
+def sphere_fit():
+    """kernel(v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, phi, sp, lo, hi, smooth, steps, share,
+    stop) -> steps taken, moving ``v`` in place: the level-set steps of `grainforge.refine.fit_sphere_mesh`
+    (each vertex along its area-weighted normal by -clip(phi, lo, hi), phi trilinear with edge values
+    repeated, plus ``smooth`` times the umbrella Laplacian; each displacement capped at ``share`` of the
+    shortest edge), until the mean |phi| at the vertices is below ``stop``. The same steps as the numpy
+    form, in one compiled loop: that form spent its time calling numpy on 642 vertices sixty times a grain."""
+    if "fit" not in _COMPILED:
+
+        @_njit()
+        def trilinear(phi, c0, c1, c2):  # pragma: no cover - compiled
+            n0, n1, n2 = phi.shape
+            f0, f1, f2 = np.floor(c0), np.floor(c1), np.floor(c2)
+            t0, t1, t2 = c0 - f0, c1 - f1, c2 - f2
+            i0, i1, i2 = int(f0), int(f1), int(f2)
+            a0 = min(max(i0, 0), n0 - 1)
+            b0 = min(max(i0 + 1, 0), n0 - 1)
+            a1 = min(max(i1, 0), n1 - 1)
+            b1 = min(max(i1 + 1, 0), n1 - 1)
+            a2 = min(max(i2, 0), n2 - 1)
+            b2 = min(max(i2 + 1, 0), n2 - 1)
+            c00 = phi[a0, a1, a2] * (1 - t2) + phi[a0, a1, b2] * t2
+            c01 = phi[a0, b1, a2] * (1 - t2) + phi[a0, b1, b2] * t2
+            c10 = phi[b0, a1, a2] * (1 - t2) + phi[b0, a1, b2] * t2
+            c11 = phi[b0, b1, a2] * (1 - t2) + phi[b0, b1, b2] * t2
+            return (c00 * (1 - t1) + c01 * t1) * (1 - t0) + (c10 * (1 - t1) + c11 * t1) * t0
+
+        @_njit()
+        def kernel(v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, phi, sp, lo, hi, smooth, steps,
+                   share, stop):  # pragma: no cover - compiled
+            nv, nf = v.shape[0], faces.shape[0]
+            fn = np.empty((nf, 3))
+            step = np.empty((nv, 3))
+            for it in range(steps):
+                for f in range(nf):
+                    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+                    e1 = v[b] - v[a]
+                    e2 = v[c] - v[a]
+                    fn[f, 0] = e1[1] * e2[2] - e1[2] * e2[1]
+                    fn[f, 1] = e1[2] * e2[0] - e1[0] * e2[2]
+                    fn[f, 2] = e1[0] * e2[1] - e1[1] * e2[0]
+                emin = np.inf
+                for e in range(edges.shape[0]):
+                    d0 = v[edges[e, 0], 0] - v[edges[e, 1], 0]
+                    d1 = v[edges[e, 0], 1] - v[edges[e, 1], 1]
+                    d2 = v[edges[e, 0], 2] - v[edges[e, 1], 2]
+                    emin = min(emin, np.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
+                cap = share * emin
+                total = 0.0
+                for i in range(nv):
+                    n0 = n1 = n2 = 0.0
+                    for k in range(inc_ptr[i], inc_ptr[i + 1]):
+                        n0 += fn[inc_idx[k], 0]
+                        n1 += fn[inc_idx[k], 1]
+                        n2 += fn[inc_idx[k], 2]
+                    norm = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
+                    d = trilinear(phi, v[i, 0] / sp[0], v[i, 1] / sp[1], v[i, 2] / sp[2])
+                    total += abs(d)
+                    g = -min(max(d, lo), hi) / norm
+                    l0 = l1 = l2 = 0.0
+                    for k in range(w_ptr[i], w_ptr[i + 1]):
+                        j = w_idx[k]
+                        l0 += w_dat[k] * v[j, 0]
+                        l1 += w_dat[k] * v[j, 1]
+                        l2 += w_dat[k] * v[j, 2]
+                    step[i, 0] = g * n0 + smooth * (l0 - v[i, 0])
+                    step[i, 1] = g * n1 + smooth * (l1 - v[i, 1])
+                    step[i, 2] = g * n2 + smooth * (l2 - v[i, 2])
+                for i in range(nv):
+                    s = np.sqrt(step[i, 0] ** 2 + step[i, 1] ** 2 + step[i, 2] ** 2)
+                    scale = min(1.0, cap / max(s, 1e-300))
+                    v[i, 0] += step[i, 0] * scale
+                    v[i, 1] += step[i, 1] * scale
+                    v[i, 2] += step[i, 2] * scale
+                if total / nv < stop:
+                    return it + 1
+            return steps
+
+        _COMPILED["fit"] = kernel
+    return _COMPILED["fit"]

@@ -96,6 +96,23 @@ def _volume(verts, faces) -> float:
     return -signed_volume(verts, faces)
 
 
+def _offset_volume(verts, normals, faces):
+    """t -> `_volume` (verts + t normals, faces): a cubic in t, its four coefficients summed once over the
+    faces (the same volumes up to rounding, without a pass over the mesh per value of t)."""
+    o, on = verts.mean(axis=0), normals.mean(axis=0)
+    A, B, C = (verts[faces[:, i]] - o for i in range(3))
+    dA, dB, dC = (normals[faces[:, i]] - on for i in range(3))
+
+    def det(x, y, z):
+        return float(np.einsum("ij,ij->", x, cross_rows(y, z)))
+
+    c0 = det(A, B, C)
+    c1 = det(dA, B, C) + det(A, dB, C) + det(A, B, dC)
+    c2 = det(dA, dB, C) + det(dA, B, dC) + det(A, dB, dC)
+    c3 = det(dA, dB, dC)
+    return lambda t: (((c3 * t + c2) * t + c1) * t + c0) / 6.0
+
+
 def _oriented(verts, faces):
     """Faces turned so the surface's normals point outward (positive volume)."""
     if _volume(verts, faces) < 0:
@@ -162,14 +179,59 @@ def _bounded(step, verts, topo: _Topology, share=0.5):
     return step * np.minimum(1.0, cap / np.maximum(norm, 1e-300))
 
 
+_ICOSPHERES: dict = {}
+
+
+def _icosphere(subdivisions: int):
+    """trimesh's unit icosphere (vertices, faces), built once per subdivision count."""
+    if subdivisions not in _ICOSPHERES:
+        import trimesh
+
+        ico = trimesh.creation.icosphere(subdivisions=subdivisions)
+        _ICOSPHERES[subdivisions] = (np.asarray(ico.vertices, float), np.asarray(ico.faces, np.int64))
+    v, f = _ICOSPHERES[subdivisions]
+    return v.copy(), f.copy()
+
+
+def _fit_steps_numpy(v, topo, phi, sp, clip, smooth, steps, share, stop):
+    """The fit's level-set steps in numpy: the reference `_fit_steps` (compiled) is tested against."""
+    w = topo.umbrella
+    for _ in range(steps):
+        n, _ = _normals(v, topo)
+        d = ndi.map_coordinates(phi, (v / sp).T, order=1, mode="nearest")
+        step = -np.clip(d, *clip)[:, None] * n + smooth * (w @ v - v)
+        v = v + _bounded(step, v, topo, share=share)
+        if np.abs(d).mean() < stop:
+            break
+    return v
+
+
+def _fit_steps(v, topo, phi, sp, clip, smooth, steps, share, stop):
+    """`_fit_steps_numpy` in one compiled loop (`grainforge.kernels.sphere_fit`)."""
+    from .kernels import sphere_fit
+
+    v = np.array(v, np.float64, order="C")
+    arrays = topo.__dict__.get("_fit_arrays")
+    if arrays is None:
+        inc, w = topo.incidence.tocsr(), topo.umbrella.tocsr()
+        arrays = topo._fit_arrays = (
+            np.ascontiguousarray(topo.faces, np.int64), inc.indptr.astype(np.int64), inc.indices.astype(np.int64),
+            w.indptr.astype(np.int64), w.indices.astype(np.int64), np.asarray(w.data, np.float64),
+            np.ascontiguousarray(topo.edges, np.int64))
+    sphere_fit()(v, *arrays[:7], np.ascontiguousarray(phi, np.float64), np.asarray(sp, np.float64),
+                 float(clip[0]), float(clip[1]), float(smooth), int(steps), float(share), float(stop))
+    return v
+
+
 def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, steps: int = 60,
-                    smooth: float = 0.2, start: str = "outside") -> tuple[np.ndarray, np.ndarray, float]:
+                    smooth: float = 0.2, start: str = "outside",
+                    numpy_steps: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """An icosphere fitted onto the grain ``mask`` (bool, (z, y, x)) by level-set steps: shrunk from its
     bounding sphere (``start='outside'``) or blown up from its deepest point (``'inside'``). Coordinates in
-    physical units relative to the mask's corner. Returns (vertices, faces, mean |phi| at the vertices, voxels)."""
+    physical units relative to the mask's corner. Returns (vertices, faces, mean |phi| at the vertices, voxels).
+    ``numpy_steps`` takes the steps in numpy instead of the compiled loop (the same steps; for tests)."""
     if start not in ("outside", "inside"):
         raise ValueError(f"start must be 'outside' or 'inside', got {start!r}")
-    import trimesh
 
     sp = np.asarray(spacing, float)
     m = np.pad(np.asarray(mask, bool), 2)
@@ -186,30 +248,25 @@ def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, ste
         centre = np.asarray(np.unravel_index(np.argmax(inner), m.shape), float) * sp
         radius = 0.7 * float(inner.max())
         clip = (-2 * sp.max(), 0.5 * sp.min())
-    ico = trimesh.creation.icosphere(subdivisions=subdivisions)
-    v = centre + radius * np.asarray(ico.vertices, float)
-    f = _oriented(v, np.asarray(ico.faces, np.int64))
+    ico_v, ico_f = _icosphere(subdivisions)
+    v = centre + radius * ico_v
+    f = _oriented(v, ico_f)
     topo = _topology(len(v), f)
-    w = topo.umbrella
 
     def sample(p):
         return ndi.map_coordinates(phi, (p / sp).T, order=1, mode="nearest")
 
-    for _ in range(int(steps)):
-        n, _ = _normals(v, topo)
-        d = sample(v)
-        step = -np.clip(d, *clip)[:, None] * n + smooth * (w @ v - v)
-        v = v + _bounded(step, v, topo, share=0.45)
-        if np.abs(d).mean() < 0.15 * sp.min():
-            break
+    fit = _fit_steps_numpy if numpy_steps else _fit_steps
+    v = fit(v, topo, phi, sp, clip, smooth, int(steps), 0.45, 0.15 * sp.min())
     resid = float(np.abs(sample(v)).mean() / sp.min())
     # the smoothing shrinks thin arms a little: offset the surface along its normals to the grain's volume
     target = float(np.asarray(mask, bool).sum() * sp.prod())
     n, _ = _normals(v, topo)
     lo, hi = -1.0 * sp.min(), 2.0 * sp.max()
+    volume_at = _offset_volume(v, n, f)
     for _ in range(20):
         mid = (lo + hi) / 2
-        vol = _volume(v + mid * n, f)
+        vol = volume_at(mid)
         if not vol > 0 or vol > target:  # an inverted surface counts as too much, as a too large one
             hi = mid
         else:

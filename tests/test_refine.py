@@ -296,3 +296,26 @@ def test_settle_container_auto_is_the_grid_for_refined_bodies(tmp_path):
                          "generate": {"shape": [40, 50, 50], "container": "cylinder"}, "bodies": {"source": "refined"}})
     c = _container(scene.params["settle"], scene.params, Context(tmp_path))
     assert c.kind == "cylinder" and tuple(c.size) == (25.0, 40.0)
+
+
+def test_compiled_fit_takes_the_numpy_steps_and_the_offset_volume_is_the_mesh_volume(snow_segmentation):
+    """The compiled level-set loop of fit_sphere_mesh against its numpy form, on real grains from both starts:
+    the same vertices up to rounding (1e-8 of a voxel); the cubic for the volume offset against meshing it."""
+    from scipy import ndimage as ndi
+
+    from grainforge.refine import _normals, _offset_volume, _topology, _volume, fit_sphere_mesh
+
+    labels = snow_segmentation.labels
+    objs = ndi.find_objects(labels)
+    for lab in (1, 7, 40, 90):
+        mask = labels[objs[lab - 1]] == lab
+        for start in ("outside", "inside"):
+            v, f, resid = fit_sphere_mesh(mask, start=start)
+            v_np, f_np, resid_np = fit_sphere_mesh(mask, start=start, numpy_steps=True)
+            assert np.array_equal(f, f_np)
+            assert np.abs(v - v_np).max() < 1e-8 and abs(resid - resid_np) < 1e-8
+            assert np.abs(v - v.mean(0)).max() > 1.0  # a real mesh, not a collapsed one
+        n, _ = _normals(v, _topology(len(v), f))
+        at = _offset_volume(v, n, f)
+        for t in (-1.0, -0.3, 0.0, 0.7, 2.0):
+            assert at(t) == pytest.approx(_volume(v + t * n, f), rel=1e-10)
