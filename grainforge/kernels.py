@@ -20,6 +20,37 @@ def _njit():
     return numba.njit(cache=True, nogil=True)
 
 
+def _neighbours_kernel():
+    """nb(p, shape, out) -> count: the flat indices of voxel p's neighbours (full connectivity, inside the
+    C-order grid of ``shape``, three axes) written to ``out`` (26 long)."""
+    if "neighbours" not in _COMPILED:
+
+        @_njit()
+        def nb(p, shape, out):  # pragma: no cover - compiled
+            nz, ny, nx = shape
+            z, r = divmod(p, ny * nx)
+            y, x = divmod(r, nx)
+            c = 0
+            for dz in range(-1, 2):
+                zz = z + dz
+                if zz < 0 or zz >= nz:
+                    continue
+                for dy in range(-1, 2):
+                    yy = y + dy
+                    if yy < 0 or yy >= ny:
+                        continue
+                    for dx in range(-1, 2):
+                        xx = x + dx
+                        if xx < 0 or xx >= nx or (dz == 0 and dy == 0 and dx == 0):
+                            continue
+                        out[c] = (zz * ny + yy) * nx + xx
+                        c += 1
+            return c
+
+        _COMPILED["neighbours"] = nb
+    return _COMPILED["neighbours"]
+
+
 def h_maxima_flood():
     """kernel(f, shifted, cand, h, shape, out): for each candidate voxel x0 (flat index into the C-order
     image of ``shape``, three axes), flood the voxels q reached through full connectivity with
@@ -27,9 +58,11 @@ def h_maxima_flood():
     ``f[x0] - shifted[q] < h``. Those are the comparisons of skimage's reconstruction-based h-maxima."""
     if "hmax" not in _COMPILED:
 
+        nb = _neighbours_kernel()
+
         @_njit()
         def kernel(f, shifted, cand, h, shape, out):  # pragma: no cover - compiled
-            nz, ny, nx = shape
+            near = np.empty(26, np.int64)
             stamp = np.full(f.size, -1, np.int32)
             queue = np.empty(1024, np.int64)
             for ci in range(cand.size):
@@ -45,29 +78,16 @@ def h_maxima_flood():
                     if fv - shifted[p] < h:  # reached above the saddle and rises higher: not a maximum
                         marked = False
                         break
-                    z, r = divmod(p, ny * nx)
-                    y, x = divmod(r, nx)
-                    for dz in range(-1, 2):
-                        zz = z + dz
-                        if zz < 0 or zz >= nz:
-                            continue
-                        for dy in range(-1, 2):
-                            yy = y + dy
-                            if yy < 0 or yy >= ny:
-                                continue
-                            for dx in range(-1, 2):
-                                xx = x + dx
-                                if xx < 0 or xx >= nx:
-                                    continue
-                                q = (zz * ny + yy) * nx + xx
-                                if stamp[q] != ci and fv - f[q] < h:
-                                    stamp[q] = ci
-                                    if tail == queue.size:
-                                        grown = np.empty(2 * queue.size, np.int64)
-                                        grown[:tail] = queue[:tail]
-                                        queue = grown
-                                    queue[tail] = q
-                                    tail += 1
+                    for m in range(nb(p, shape, near)):
+                        q = near[m]
+                        if stamp[q] != ci and fv - f[q] < h:
+                            stamp[q] = ci
+                            if tail == queue.size:
+                                grown = np.empty(2 * queue.size, np.int64)
+                                grown[:tail] = queue[:tail]
+                                queue = grown
+                            queue[tail] = q
+                            tail += 1
                 out[x0] = marked
 
         _COMPILED["hmax"] = kernel
@@ -94,9 +114,11 @@ def waist_sweep():
                 p = nxt
             return root
 
+        nb = _neighbours_kernel()
+
         @_njit()
         def kernel(dt, shape):  # pragma: no cover - compiled
-            nz, ny, nx = shape
+            near = np.empty(26, np.int64)
             count = 0
             for i in range(dt.size):
                 if dt[i] > 0:
@@ -129,34 +151,21 @@ def waist_sweep():
                     alive[born] = True
                     born += 1
                     ncomp += 1
-                    z, r = divmod(p, ny * nx)
-                    y, x = divmod(r, nx)
-                    for dz in range(-1, 2):
-                        zz = z + dz
-                        if zz < 0 or zz >= nz:
+                    for m in range(nb(p, shape, near)):
+                        q = near[m]
+                        if parent[q] < 0:
                             continue
-                        for dy in range(-1, 2):
-                            yy = y + dy
-                            if yy < 0 or yy >= ny:
-                                continue
-                            for dx in range(-1, 2):
-                                xx = x + dx
-                                if xx < 0 or xx >= nx:
-                                    continue
-                                q = (zz * ny + yy) * nx + xx
-                                if parent[q] < 0:
-                                    continue
-                                ra = find(parent, p)
-                                rb = find(parent, q)
-                                if ra == rb:
-                                    continue
-                                if entry[ra] < entry[rb]:
-                                    keep, die = ra, rb
-                                else:
-                                    keep, die = rb, ra
-                                alive[entry[die]] = False
-                                ncomp -= 1
-                                parent[die] = keep
+                        ra = find(parent, p)
+                        rb = find(parent, q)
+                        if ra == rb:
+                            continue
+                        if entry[ra] < entry[rb]:
+                            keep, die = ra, rb
+                        else:
+                            keep, die = rb, ra
+                        alive[entry[die]] = False
+                        ncomp -= 1
+                        parent[die] = keep
                 # the components are those of {dt > the next lower value}
                 if k < count and ncomp > 1:
                     while not alive[i1]:
