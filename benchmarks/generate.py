@@ -143,16 +143,18 @@ def peak_memory(size: int) -> dict:
 
 
 def split_seeds(sample, shape, repeats=3):
-    """h-maxima of a 3000-grain-sized relief (the scan's solid mirrored out to ``shape``): skimage's
+    """h-maxima of a 3000-grain-sized relief (the scan's solid mirrored out to ``shape``, in a cylinder): skimage's
     against grainforge's, median seconds of ``repeats`` runs each, and whether they agree voxel for voxel."""
     from scipy import ndimage as ndi
     from skimage.morphology import h_maxima as sk_h_maxima
 
     from grainforge.segment import h_maxima
 
+    from grainforge.generate import cylinder_mask
+
     solid = sample.labels > 0
     big = np.pad(solid, [(0, max(n - s, 0)) for n, s in zip(shape, solid.shape)], mode="symmetric")
-    big = big[tuple(slice(0, n) for n in shape)]
+    big = big[tuple(slice(0, n) for n in shape)] & cylinder_mask(shape)  # and void outside, as a pack's
     relief = ndi.gaussian_filter(ndi.distance_transform_edt(big), 1.0)
     h_maxima(relief[:8, :8, :8].copy(), 0.5)  # compile (or load the compiled kernel) outside the timing
     rows = []

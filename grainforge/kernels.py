@@ -64,9 +64,13 @@ def h_maxima_flood():
         def kernel(f, shifted, cand, h, shape, out):  # pragma: no cover - compiled
             near = np.empty(26, np.int64)
             stamp = np.full(f.size, -1, np.int32)
+            decided = np.zeros(f.size, np.int8)  # 1: not an h-maximum, 2: one (from another voxel's flood)
             queue = np.empty(1024, np.int64)
             for ci in range(cand.size):
                 x0 = cand[ci]
+                if decided[x0]:
+                    out[x0] = decided[x0] == 2
+                    continue
                 fv = f[x0]
                 queue[0] = x0
                 stamp[x0] = ci
@@ -89,6 +93,19 @@ def h_maxima_flood():
                             queue[tail] = q
                             tail += 1
                 out[x0] = marked
+                # what the flood decides for the voxels it reached (so a plateau is flooded once, not once a
+                # voxel): if x0 is beaten, so is every reached voxel no higher than x0 (its region holds x0's);
+                # if x0 is a maximum, so is every reached voxel of its value (the same region), and a reached
+                # voxel that x0 rises above is not
+                for k in range(tail):
+                    q = queue[k]
+                    if not marked:
+                        if f[q] <= fv:
+                            decided[q] = 1
+                    elif f[q] == fv:
+                        decided[q] = 2
+                    elif f[q] - shifted[x0] < h:
+                        decided[q] = 1
 
         _COMPILED["hmax"] = kernel
     return _COMPILED["hmax"]

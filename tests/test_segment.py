@@ -169,6 +169,9 @@ def test_h_maxima_is_skimages_voxel_for_voxel(snow_segmentation):
     from grainforge.segment import h_maxima
 
     edt = ndi.gaussian_filter(ndi.distance_transform_edt(snow_segmentation.binary), 1.0)
+    # and with wide empty space around it, as outside a pack's cylinder: one large plateau of zeros
+    empty = ndi.gaussian_filter(ndi.distance_transform_edt(np.pad(snow_segmentation.binary[:50], 30)), 1.0)
+    assert np.array_equal(h_maxima(empty, 0.5), sk_h_maxima(empty, 0.5))
     for h in (0.5, 1.0, 3.0):
         ours = h_maxima(edt, h)
         assert ours.dtype == np.uint8
