@@ -1,54 +1,239 @@
-"""Loops the libraries lack, compiled with numba on first use (and cached on disk next to this file).
+"""Loops the libraries lack, compiled with numba on first use and cached on disk (``__pycache__``).
 
 Each is the inner loop of an exact computation whose library form is much slower for grainforge's use:
-the flood of `grainforge.segment.h_maxima` (skimage's reconstruction sorts the whole image), and the
-union-find sweep of `grainforge.mismatch.waist_depth` (a labelling of the grain per distance level). Both
-are tested equal to the slow form. numba compiles a kernel the first time it is asked for (a few seconds,
-once per machine, then read from the cache).
+the flood of `grainforge.segment.h_maxima` (skimage's reconstruction sorts the whole image), the
+union-find sweep of `grainforge.mismatch.waist_depth` (a labelling of the grain per distance level), and
+the level-set steps of `grainforge.refine.fit_sphere_mesh` (numpy calls on a 642-vertex mesh sixty times
+a grain). Each is tested against the slow form. The kernels are module-level functions so that numba's
+cache finds them again in a new process (a kernel built inside a function was compiled anew every time).
+This module is imported only where a kernel is used, so numba loads only then.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-_COMPILED: dict = {}
 
-
-def _njit():
-    import numba
-
-    return numba.njit(cache=True, nogil=True)
-
-
-def _neighbours_kernel():
-    """nb(p, shape, out) -> count: the flat indices of voxel p's neighbours (full connectivity, inside the
-    C-order grid of ``shape``, three axes) written to ``out`` (26 long)."""
-    if "neighbours" not in _COMPILED:
-
-        @_njit()
-        def nb(p, shape, out):  # pragma: no cover - compiled
-            nz, ny, nx = shape
-            z, r = divmod(p, ny * nx)
-            y, x = divmod(r, nx)
-            c = 0
-            for dz in range(-1, 2):
-                zz = z + dz
-                if zz < 0 or zz >= nz:
+@numba.njit(cache=True, nogil=True)
+def _neighbours(p, shape, out):  # pragma: no cover - compiled
+    nz, ny, nx = shape
+    z, r = divmod(p, ny * nx)
+    y, x = divmod(r, nx)
+    c = 0
+    for dz in range(-1, 2):
+        zz = z + dz
+        if zz < 0 or zz >= nz:
+            continue
+        for dy in range(-1, 2):
+            yy = y + dy
+            if yy < 0 or yy >= ny:
+                continue
+            for dx in range(-1, 2):
+                xx = x + dx
+                if xx < 0 or xx >= nx or (dz == 0 and dy == 0 and dx == 0):
                     continue
-                for dy in range(-1, 2):
-                    yy = y + dy
-                    if yy < 0 or yy >= ny:
-                        continue
-                    for dx in range(-1, 2):
-                        xx = x + dx
-                        if xx < 0 or xx >= nx or (dz == 0 and dy == 0 and dx == 0):
-                            continue
-                        out[c] = (zz * ny + yy) * nx + xx
-                        c += 1
-            return c
+                out[c] = (zz * ny + yy) * nx + xx
+                c += 1
+    return c
 
-        _COMPILED["neighbours"] = nb
-    return _COMPILED["neighbours"]
+
+@numba.njit(cache=True, nogil=True)
+def _h_maxima_flood_kernel(f, shifted, cand, h, shape, out):  # pragma: no cover - compiled
+    near = np.empty(26, np.int64)
+    stamp = np.full(f.size, -1, np.int32)
+    decided = np.zeros(f.size, np.int8)  # 1: not an h-maximum, 2: one (from another voxel's flood)
+    queue = np.empty(1024, np.int64)
+    for ci in range(cand.size):
+        x0 = cand[ci]
+        if decided[x0]:
+            out[x0] = decided[x0] == 2
+            continue
+        fv = f[x0]
+        queue[0] = x0
+        stamp[x0] = ci
+        head, tail = 0, 1
+        marked = True
+        while head < tail:
+            p = queue[head]
+            head += 1
+            if fv - shifted[p] < h:  # reached above the saddle and rises higher: not a maximum
+                marked = False
+                break
+            for m in range(_neighbours(p, shape, near)):
+                q = near[m]
+                if stamp[q] != ci and fv - f[q] < h:
+                    stamp[q] = ci
+                    if tail == queue.size:
+                        grown = np.empty(2 * queue.size, np.int64)
+                        grown[:tail] = queue[:tail]
+                        queue = grown
+                    queue[tail] = q
+                    tail += 1
+        out[x0] = marked
+        # what the flood decides for the voxels it reached (so a plateau is flooded once, not once a
+        # voxel): if x0 is beaten, so is every reached voxel no higher than x0 (its region holds x0's);
+        # if x0 is a maximum, so is every reached voxel of its value (the same region), and a reached
+        # voxel that x0 rises above is not
+        for k in range(tail):
+            q = queue[k]
+            if not marked:
+                if f[q] <= fv:
+                    decided[q] = 1
+            elif f[q] == fv:
+                decided[q] = 2
+            elif f[q] - shifted[x0] < h:
+                decided[q] = 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _find(parent, p):  # pragma: no cover - compiled
+    root = p
+    while parent[root] != root:
+        root = parent[root]
+    while parent[p] != root:
+        nxt = parent[p]
+        parent[p] = root
+        p = nxt
+    return root
+
+
+@numba.njit(cache=True, nogil=True)
+def _waist_sweep_kernel(dt, shape):  # pragma: no cover - compiled
+    near = np.empty(26, np.int64)
+    count = 0
+    for i in range(dt.size):
+        if dt[i] > 0:
+            count += 1
+    pos = np.empty(count, np.int64)
+    c = 0
+    for i in range(dt.size):
+        if dt[i] > 0:
+            pos[c] = i
+            c += 1
+    vals = dt[pos]
+    order = np.argsort(-vals, kind="mergesort")
+    parent = np.full(dt.size, -1, np.int64)
+    entry = np.zeros(dt.size, np.int64)  # a root's birth index
+    peak = np.empty(count, np.float64)  # by birth: the component's maximum
+    alive = np.zeros(count, np.bool_)
+    born, ncomp, i1, i2 = 0, 0, 0, 1
+    best, level = 0.0, np.nan
+    j = 0
+    while j < count:
+        v = vals[order[j]]
+        k = j
+        while k < count and vals[order[k]] == v:
+            k += 1
+        for t in range(j, k):
+            p = pos[order[t]]
+            parent[p] = p
+            entry[p] = born
+            peak[born] = v
+            alive[born] = True
+            born += 1
+            ncomp += 1
+            for m in range(_neighbours(p, shape, near)):
+                q = near[m]
+                if parent[q] < 0:
+                    continue
+                ra = _find(parent, p)
+                rb = _find(parent, q)
+                if ra == rb:
+                    continue
+                if entry[ra] < entry[rb]:
+                    keep, die = ra, rb
+                else:
+                    keep, die = rb, ra
+                alive[entry[die]] = False
+                ncomp -= 1
+                parent[die] = keep
+        # the components are those of {dt > the next lower value}
+        if k < count and ncomp > 1:
+            while not alive[i1]:
+                i1 += 1
+            if i2 <= i1:
+                i2 = i1 + 1
+            while not alive[i2]:
+                i2 += 1
+            t_level = vals[order[k]]
+            cand = peak[i2] - t_level
+            if cand >= best:  # the lowest level of the largest value, as a sweep upward with '>'
+                best = cand
+                level = t_level
+        j = k
+    return best, level
+
+
+@numba.njit(cache=True, nogil=True)
+def _trilinear(phi, c0, c1, c2):  # pragma: no cover - compiled
+    n0, n1, n2 = phi.shape
+    f0, f1, f2 = np.floor(c0), np.floor(c1), np.floor(c2)
+    t0, t1, t2 = c0 - f0, c1 - f1, c2 - f2
+    i0, i1, i2 = int(f0), int(f1), int(f2)
+    a0 = min(max(i0, 0), n0 - 1)
+    b0 = min(max(i0 + 1, 0), n0 - 1)
+    a1 = min(max(i1, 0), n1 - 1)
+    b1 = min(max(i1 + 1, 0), n1 - 1)
+    a2 = min(max(i2, 0), n2 - 1)
+    b2 = min(max(i2 + 1, 0), n2 - 1)
+    c00 = phi[a0, a1, a2] * (1 - t2) + phi[a0, a1, b2] * t2
+    c01 = phi[a0, b1, a2] * (1 - t2) + phi[a0, b1, b2] * t2
+    c10 = phi[b0, a1, a2] * (1 - t2) + phi[b0, a1, b2] * t2
+    c11 = phi[b0, b1, a2] * (1 - t2) + phi[b0, b1, b2] * t2
+    return (c00 * (1 - t1) + c01 * t1) * (1 - t0) + (c10 * (1 - t1) + c11 * t1) * t0
+
+
+@numba.njit(cache=True, nogil=True)
+def _sphere_fit_kernel(v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, phi, sp, lo, hi, smooth, steps,
+           share, stop):  # pragma: no cover - compiled
+    nv, nf = v.shape[0], faces.shape[0]
+    fn = np.empty((nf, 3))
+    step = np.empty((nv, 3))
+    for it in range(steps):
+        for f in range(nf):
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            e1 = v[b] - v[a]
+            e2 = v[c] - v[a]
+            fn[f, 0] = e1[1] * e2[2] - e1[2] * e2[1]
+            fn[f, 1] = e1[2] * e2[0] - e1[0] * e2[2]
+            fn[f, 2] = e1[0] * e2[1] - e1[1] * e2[0]
+        emin = np.inf
+        for e in range(edges.shape[0]):
+            d0 = v[edges[e, 0], 0] - v[edges[e, 1], 0]
+            d1 = v[edges[e, 0], 1] - v[edges[e, 1], 1]
+            d2 = v[edges[e, 0], 2] - v[edges[e, 1], 2]
+            emin = min(emin, np.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
+        cap = share * emin
+        total = 0.0
+        for i in range(nv):
+            n0 = n1 = n2 = 0.0
+            for k in range(inc_ptr[i], inc_ptr[i + 1]):
+                n0 += fn[inc_idx[k], 0]
+                n1 += fn[inc_idx[k], 1]
+                n2 += fn[inc_idx[k], 2]
+            norm = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
+            d = _trilinear(phi, v[i, 0] / sp[0], v[i, 1] / sp[1], v[i, 2] / sp[2])
+            total += abs(d)
+            g = -min(max(d, lo), hi) / norm
+            l0 = l1 = l2 = 0.0
+            for k in range(w_ptr[i], w_ptr[i + 1]):
+                j = w_idx[k]
+                l0 += w_dat[k] * v[j, 0]
+                l1 += w_dat[k] * v[j, 1]
+                l2 += w_dat[k] * v[j, 2]
+            step[i, 0] = g * n0 + smooth * (l0 - v[i, 0])
+            step[i, 1] = g * n1 + smooth * (l1 - v[i, 1])
+            step[i, 2] = g * n2 + smooth * (l2 - v[i, 2])
+        for i in range(nv):
+            s = np.sqrt(step[i, 0] ** 2 + step[i, 1] ** 2 + step[i, 2] ** 2)
+            scale = min(1.0, cap / max(s, 1e-300))
+            v[i, 0] += step[i, 0] * scale
+            v[i, 1] += step[i, 1] * scale
+            v[i, 2] += step[i, 2] * scale
+        if total / nv < stop:
+            return it + 1
+    return steps
 
 
 def h_maxima_flood():
@@ -56,59 +241,7 @@ def h_maxima_flood():
     image of ``shape``, three axes), flood the voxels q reached through full connectivity with
     ``f[x0] - f[q] < h``; x0 is an h-maximum (``out[x0] = 1``) unless one of them has
     ``f[x0] - shifted[q] < h``. Those are the comparisons of skimage's reconstruction-based h-maxima."""
-    if "hmax" not in _COMPILED:
-
-        nb = _neighbours_kernel()
-
-        @_njit()
-        def kernel(f, shifted, cand, h, shape, out):  # pragma: no cover - compiled
-            near = np.empty(26, np.int64)
-            stamp = np.full(f.size, -1, np.int32)
-            decided = np.zeros(f.size, np.int8)  # 1: not an h-maximum, 2: one (from another voxel's flood)
-            queue = np.empty(1024, np.int64)
-            for ci in range(cand.size):
-                x0 = cand[ci]
-                if decided[x0]:
-                    out[x0] = decided[x0] == 2
-                    continue
-                fv = f[x0]
-                queue[0] = x0
-                stamp[x0] = ci
-                head, tail = 0, 1
-                marked = True
-                while head < tail:
-                    p = queue[head]
-                    head += 1
-                    if fv - shifted[p] < h:  # reached above the saddle and rises higher: not a maximum
-                        marked = False
-                        break
-                    for m in range(nb(p, shape, near)):
-                        q = near[m]
-                        if stamp[q] != ci and fv - f[q] < h:
-                            stamp[q] = ci
-                            if tail == queue.size:
-                                grown = np.empty(2 * queue.size, np.int64)
-                                grown[:tail] = queue[:tail]
-                                queue = grown
-                            queue[tail] = q
-                            tail += 1
-                out[x0] = marked
-                # what the flood decides for the voxels it reached (so a plateau is flooded once, not once a
-                # voxel): if x0 is beaten, so is every reached voxel no higher than x0 (its region holds x0's);
-                # if x0 is a maximum, so is every reached voxel of its value (the same region), and a reached
-                # voxel that x0 rises above is not
-                for k in range(tail):
-                    q = queue[k]
-                    if not marked:
-                        if f[q] <= fv:
-                            decided[q] = 1
-                    elif f[q] == fv:
-                        decided[q] = 2
-                    elif f[q] - shifted[x0] < h:
-                        decided[q] = 1
-
-        _COMPILED["hmax"] = kernel
-    return _COMPILED["hmax"]
+    return _h_maxima_flood_kernel
 
 
 def waist_sweep():
@@ -118,89 +251,7 @@ def waist_sweep():
     components). One sweep down the values with a union-find: a component's maximum is the value of its
     first voxel, so of two components that join the later-born dies, and the two oldest alive are the
     two highest."""
-    if "waist" not in _COMPILED:
-
-        @_njit()
-        def find(parent, p):  # pragma: no cover - compiled
-            root = p
-            while parent[root] != root:
-                root = parent[root]
-            while parent[p] != root:
-                nxt = parent[p]
-                parent[p] = root
-                p = nxt
-            return root
-
-        nb = _neighbours_kernel()
-
-        @_njit()
-        def kernel(dt, shape):  # pragma: no cover - compiled
-            near = np.empty(26, np.int64)
-            count = 0
-            for i in range(dt.size):
-                if dt[i] > 0:
-                    count += 1
-            pos = np.empty(count, np.int64)
-            c = 0
-            for i in range(dt.size):
-                if dt[i] > 0:
-                    pos[c] = i
-                    c += 1
-            vals = dt[pos]
-            order = np.argsort(-vals, kind="mergesort")
-            parent = np.full(dt.size, -1, np.int64)
-            entry = np.zeros(dt.size, np.int64)  # a root's birth index
-            peak = np.empty(count, np.float64)  # by birth: the component's maximum
-            alive = np.zeros(count, np.bool_)
-            born, ncomp, i1, i2 = 0, 0, 0, 1
-            best, level = 0.0, np.nan
-            j = 0
-            while j < count:
-                v = vals[order[j]]
-                k = j
-                while k < count and vals[order[k]] == v:
-                    k += 1
-                for t in range(j, k):
-                    p = pos[order[t]]
-                    parent[p] = p
-                    entry[p] = born
-                    peak[born] = v
-                    alive[born] = True
-                    born += 1
-                    ncomp += 1
-                    for m in range(nb(p, shape, near)):
-                        q = near[m]
-                        if parent[q] < 0:
-                            continue
-                        ra = find(parent, p)
-                        rb = find(parent, q)
-                        if ra == rb:
-                            continue
-                        if entry[ra] < entry[rb]:
-                            keep, die = ra, rb
-                        else:
-                            keep, die = rb, ra
-                        alive[entry[die]] = False
-                        ncomp -= 1
-                        parent[die] = keep
-                # the components are those of {dt > the next lower value}
-                if k < count and ncomp > 1:
-                    while not alive[i1]:
-                        i1 += 1
-                    if i2 <= i1:
-                        i2 = i1 + 1
-                    while not alive[i2]:
-                        i2 += 1
-                    t_level = vals[order[k]]
-                    cand = peak[i2] - t_level
-                    if cand >= best:  # the lowest level of the largest value, as a sweep upward with '>'
-                        best = cand
-                        level = t_level
-                j = k
-            return best, level
-
-        _COMPILED["waist"] = kernel
-    return _COMPILED["waist"]
+    return _waist_sweep_kernel
 
 
 def sphere_fit():
@@ -210,76 +261,4 @@ def sphere_fit():
     repeated, plus ``smooth`` times the umbrella Laplacian; each displacement capped at ``share`` of the
     shortest edge), until the mean |phi| at the vertices is below ``stop``. The same steps as the numpy
     form, in one compiled loop: that form spent its time calling numpy on 642 vertices sixty times a grain."""
-    if "fit" not in _COMPILED:
-
-        @_njit()
-        def trilinear(phi, c0, c1, c2):  # pragma: no cover - compiled
-            n0, n1, n2 = phi.shape
-            f0, f1, f2 = np.floor(c0), np.floor(c1), np.floor(c2)
-            t0, t1, t2 = c0 - f0, c1 - f1, c2 - f2
-            i0, i1, i2 = int(f0), int(f1), int(f2)
-            a0 = min(max(i0, 0), n0 - 1)
-            b0 = min(max(i0 + 1, 0), n0 - 1)
-            a1 = min(max(i1, 0), n1 - 1)
-            b1 = min(max(i1 + 1, 0), n1 - 1)
-            a2 = min(max(i2, 0), n2 - 1)
-            b2 = min(max(i2 + 1, 0), n2 - 1)
-            c00 = phi[a0, a1, a2] * (1 - t2) + phi[a0, a1, b2] * t2
-            c01 = phi[a0, b1, a2] * (1 - t2) + phi[a0, b1, b2] * t2
-            c10 = phi[b0, a1, a2] * (1 - t2) + phi[b0, a1, b2] * t2
-            c11 = phi[b0, b1, a2] * (1 - t2) + phi[b0, b1, b2] * t2
-            return (c00 * (1 - t1) + c01 * t1) * (1 - t0) + (c10 * (1 - t1) + c11 * t1) * t0
-
-        @_njit()
-        def kernel(v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, phi, sp, lo, hi, smooth, steps,
-                   share, stop):  # pragma: no cover - compiled
-            nv, nf = v.shape[0], faces.shape[0]
-            fn = np.empty((nf, 3))
-            step = np.empty((nv, 3))
-            for it in range(steps):
-                for f in range(nf):
-                    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-                    e1 = v[b] - v[a]
-                    e2 = v[c] - v[a]
-                    fn[f, 0] = e1[1] * e2[2] - e1[2] * e2[1]
-                    fn[f, 1] = e1[2] * e2[0] - e1[0] * e2[2]
-                    fn[f, 2] = e1[0] * e2[1] - e1[1] * e2[0]
-                emin = np.inf
-                for e in range(edges.shape[0]):
-                    d0 = v[edges[e, 0], 0] - v[edges[e, 1], 0]
-                    d1 = v[edges[e, 0], 1] - v[edges[e, 1], 1]
-                    d2 = v[edges[e, 0], 2] - v[edges[e, 1], 2]
-                    emin = min(emin, np.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
-                cap = share * emin
-                total = 0.0
-                for i in range(nv):
-                    n0 = n1 = n2 = 0.0
-                    for k in range(inc_ptr[i], inc_ptr[i + 1]):
-                        n0 += fn[inc_idx[k], 0]
-                        n1 += fn[inc_idx[k], 1]
-                        n2 += fn[inc_idx[k], 2]
-                    norm = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
-                    d = trilinear(phi, v[i, 0] / sp[0], v[i, 1] / sp[1], v[i, 2] / sp[2])
-                    total += abs(d)
-                    g = -min(max(d, lo), hi) / norm
-                    l0 = l1 = l2 = 0.0
-                    for k in range(w_ptr[i], w_ptr[i + 1]):
-                        j = w_idx[k]
-                        l0 += w_dat[k] * v[j, 0]
-                        l1 += w_dat[k] * v[j, 1]
-                        l2 += w_dat[k] * v[j, 2]
-                    step[i, 0] = g * n0 + smooth * (l0 - v[i, 0])
-                    step[i, 1] = g * n1 + smooth * (l1 - v[i, 1])
-                    step[i, 2] = g * n2 + smooth * (l2 - v[i, 2])
-                for i in range(nv):
-                    s = np.sqrt(step[i, 0] ** 2 + step[i, 1] ** 2 + step[i, 2] ** 2)
-                    scale = min(1.0, cap / max(s, 1e-300))
-                    v[i, 0] += step[i, 0] * scale
-                    v[i, 1] += step[i, 1] * scale
-                    v[i, 2] += step[i, 2] * scale
-                if total / nv < stop:
-                    return it + 1
-            return steps
-
-        _COMPILED["fit"] = kernel
-    return _COMPILED["fit"]
+    return _sphere_fit_kernel
