@@ -149,19 +149,26 @@ def _dt(mask):
     return ndi.distance_transform_edt(np.pad(np.asarray(mask, bool), 1))
 
 
-def _deepest_waist(mask):
-    """(waist depth, level, labelled superlevel set at that level, the two lobes' component ids)."""
+def _waist_sweep(mask):
+    """(distance transform, its maximum, the sweep's depth and level; NaN level for no waist): one
+    union-find sweep down the distance values (grainforge.kernels), the same level as labelling {dt > t}
+    at every distinct t."""
     from .kernels import waist_sweep
 
     dt = _dt(mask)
     top = float(dt.max())
     if top <= 0:
-        return 0.0, None, None, None, dt
-    # the level: one union-find sweep down the distance values (grainforge.kernels), the same level as
-    # labelling {dt > t} at every distinct t; then that one level labelled as the definition does
-    _, level = waist_sweep()(dt.ravel(), (1,) * (3 - dt.ndim) + dt.shape)
+        return dt, top, 0.0, float("nan")
+    best, level = waist_sweep()(dt.ravel(), (1,) * (3 - dt.ndim) + dt.shape)
+    return dt, top, float(best), level
+
+
+def _deepest_waist(mask):
+    """(waist depth, level, labelled superlevel set at that level, the two lobes' component ids)."""
+    dt, top, _, level = _waist_sweep(mask)
     if np.isnan(level):
         return 0.0, None, None, None, dt
+    # that one level labelled as the definition does
     st = np.ones((3,) * dt.ndim)
     lab, n = ndi.label(dt > level, structure=st)
     peaks = ndi.maximum(dt, lab, index=np.arange(1, n + 1))
@@ -200,14 +207,8 @@ def waist_depth(mask) -> float:
     Computed exactly on the superlevel sets {dt > t}, t over the distance transform's distinct values:
     at each level, the second-highest maximum among the set's components (full connectivity) less t.
     """
-    from .kernels import waist_sweep
-
-    dt = _dt(mask)
-    top = float(dt.max())
-    if top <= 0:
-        return 0.0
-    best, level = waist_sweep()(dt.ravel(), (1,) * (3 - dt.ndim) + dt.shape)
-    return 0.0 if np.isnan(level) else float(best) / top
+    _, top, best, level = _waist_sweep(mask)
+    return 0.0 if np.isnan(level) else best / top
 
 
 def lobes(mask) -> np.ndarray:

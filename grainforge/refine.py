@@ -218,7 +218,7 @@ def _fit_steps(v, topo, phi, sp, clip, smooth, steps, share, stop):
             np.ascontiguousarray(topo.faces, np.int64), inc.indptr.astype(np.int64), inc.indices.astype(np.int64),
             w.indptr.astype(np.int64), w.indices.astype(np.int64), np.asarray(w.data, np.float64),
             np.ascontiguousarray(topo.edges, np.int64))
-    sphere_fit()(v, *arrays[:7], np.ascontiguousarray(phi, np.float64), np.asarray(sp, np.float64),
+    sphere_fit()(v, *arrays, np.ascontiguousarray(phi, np.float64), np.asarray(sp, np.float64),
                  float(clip[0]), float(clip[1]), float(smooth), int(steps), float(share), float(stop))
     return v
 

@@ -167,11 +167,11 @@ def _merge_small(labels: np.ndarray, min_size: int) -> np.ndarray:
 
 def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     """The h-maxima of a float64 image, full connectivity: ``skimage.morphology.h_maxima(image, h)``,
-    voxel for voxel (tested), about thirty times faster on a distance transform.
+    voxel for voxel (tested); on the smoothed distance transform of a 3000-grain cylinder (16 million
+    voxels) 4.6 s against skimage's 29 s (``benchmarks/generate.py --parts split``).
 
     skimage computes it as a grey reconstruction by dilation of ``image - h`` under ``image`` over the
-    whole image (a sort of every voxel and several copies: 34 s on a 3000-grain pack, a third of the
-    generation). A voxel x is an h-maximum when no voxel reachable from it through voxels above
+    whole image (a sort of every voxel and several copies: 34 s of a 3000-grain pack's generation). A voxel x is an h-maximum when no voxel reachable from it through voxels above
     ``image[x] - h`` rises above it; only voxels that no neighbour rises above can be, so each of those
     floods its neighbourhood above that level and stops at the first voxel higher than itself. The
     comparisons are skimage's own floating-point expressions (its ``image - h - resolution``), so the
