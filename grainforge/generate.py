@@ -12,6 +12,13 @@ coarsest search level (the training image's spectra are computed once), plus a m
 overlap voxels (PyMaxflow). Memory: provisional labels (int64), solid and filled masks, the seam map
 (float32) and the disagreement counts (uint8) over the grid.
 
+Re-simulation (``resimulate=True``, the default): once the patches are pasted and the grains named, each
+grain a seam crosses is searched for again, alone: a window around it is matched against the training
+image with everything but the grain known (the same FFT search), and the whole training grains found
+where it lies replace it if they fit among its neighbours (which stay as they are) and put back about
+its solid. A seam leaves a grain half of one pattern and half of another; a whole grain of the scan is
+a grain's shape. Cost: one coarse search per such grain, about a fifth of the patches' time.
+
 Labels: each pasted training grain gets a new id; where a new grain and an old one occupy mostly the
 same voxels of the overlap they are the same grain and are merged (union-find), so a grain assembled
 from two patches has one label. A grain that loses part of itself to the cut without being continued
@@ -42,6 +49,19 @@ CUT_FRACTION = 0.1
 #: cost of cutting through solid where old and new agree, against 1 for a disagreeing voxel:
 #: seams then run through the pore space where they can
 CUT_SOLID_COST = 0.25
+#: re-simulation of the grains seams cross (`_resimulate`): the whole training grains pasted in place of a
+#: grain overlap it by at least this IoU (without the fill rule below, 0.3 / 0.4 / 0.5 gave porosity +0.030 /
+#: +0.020 / +0.013 and sphericity KS 0.113 / 0.128 / 0.138 on a 3000-grain pack)
+RESIM_IOU = 0.4
+#: ... and lose at most this fraction of their voxels to neighbours or the container (neighbours stay)
+RESIM_CLIP = 0.1
+#: the re-simulation window holds the grain's box plus this margin (voxels) on each side, at least the template
+RESIM_MARGIN = 6
+#: weight of the grain's own voxels (soft solid data) in the re-simulation search; 1 for the rest
+RESIM_SOFT = 0.3
+#: ... and put back at least this fraction of its solid, unless the pack keeps the training image's porosity
+#: (0 / 0.7 on the demo's pack: porosity +0.018 / +0.009, largest S2 difference 0.026 / 0.015)
+RESIM_FILL = 0.7
 
 
 @dataclass(frozen=True, repr=False, eq=False)
@@ -63,6 +83,8 @@ class Pack:
         Per grain (index label - 1): cut by a patch seam, touching the container wall.
     patches : int
         Patches pasted.
+    resimulated : int
+        Grains a seam crossed that were re-simulated as whole training grains (``generate(resimulate=True)``).
     hard_mismatch : float or None
         Fraction of hard-data voxels whose phase the simulation got wrong and that were then set to
         the hard value (None without hard data). The pack honours every hard voxel.
@@ -82,6 +104,7 @@ class Pack:
     patches: int
     hard_mismatch: float | None = None
     table: object = None
+    resimulated: int = 0
 
     @property
     def n_grains(self) -> int:
@@ -101,7 +124,7 @@ class Pack:
                 np.savez_compressed(
                     f, labels=self.labels, mask=self.mask, spacing=np.asarray(self.spacing), seam=self.seam,
                     disagreement=self.disagreement, seam_cut=self.seam_cut, wall_cut=self.wall_cut,
-                    patches=np.asarray(self.patches),
+                    patches=np.asarray(self.patches), resimulated=np.asarray(self.resimulated),
                     hard_mismatch=np.asarray(np.nan if self.hard_mismatch is None else self.hard_mismatch),
                     **({f"table_{k}": v for k, v in self.table.columns.items()} if self.table is not None else {}))
         return path
@@ -117,14 +140,15 @@ class Pack:
                 return cls(labels=z["labels"], mask=z["mask"], spacing=tuple(float(v) for v in z["spacing"]),
                            seam=z["seam"], disagreement=z["disagreement"], seam_cut=z["seam_cut"],
                            wall_cut=z["wall_cut"], patches=int(z["patches"]),
-                           hard_mismatch=None if np.isnan(hm) else hm, table=GrainTable(cols) if cols else None)
+                           hard_mismatch=None if np.isnan(hm) else hm, table=GrainTable(cols) if cols else None,
+                           resimulated=int(z["resimulated"]) if "resimulated" in z.files else 0)
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"{path}: not a grainforge pack file ({type(exc).__name__}: {exc})") from exc
 
     def __repr__(self) -> str:
         return (f"Pack(shape={self.labels.shape}, grains={self.n_grains}, porosity={self.porosity:.4f}, "
                 f"seam_cut={int(self.seam_cut.sum())}, wall_cut={int(self.wall_cut.sum())}, "
-                f"patches={self.patches})")
+                f"patches={self.patches}, resimulated={self.resimulated})")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -175,6 +199,17 @@ class _Level:
         self.f_ti = fft.rfftn(ti, s=self.size)
         self.f_ti2 = fft.rfftn(ti * ti, s=self.size)
 
+    def for_template(self, template: tuple[int, ...]) -> "_Level":
+        """The same training image's level for another window size (the spectra are shared, not recomputed)."""
+        from copy import copy
+
+        other = copy(self)
+        other.template = template
+        other.valid = tuple(s - t + 1 for s, t in zip(self.shape, template))
+        if min(other.valid) < 1:
+            raise InputError(f"template {template} is larger than the training image {self.shape}")
+        return other
+
     def corr(self, spectrum: np.ndarray, kernel: np.ndarray) -> np.ndarray:
         """sum_x A(u + x) K(x) for every valid window origin u (A has the given spectrum)."""
         fk = fft.rfftn(kernel, s=self.size)
@@ -182,8 +217,14 @@ class _Level:
         return c[tuple(slice(0, v) for v in self.valid)]
 
     def ssd(self, weight: np.ndarray, data: np.ndarray) -> np.ndarray:
-        """Masked SSD sum_x w(x) (TI(u + x) - D(x))^2 for every valid origin u, never negative."""
-        out = self.corr(self.f_ti2, weight) - 2.0 * self.corr(self.f_ti, weight * data)
+        """Masked SSD sum_x w(x) (TI(u + x) - D(x))^2 for every valid origin u, never negative.
+
+        The two cross-correlations (TI^2 with w, TI with w D) are combined in the frequency domain, so one
+        inverse transform serves both."""
+        fw = fft.rfftn(weight, s=self.size)
+        fwd = fft.rfftn(weight * data, s=self.size)
+        c = fft.irfftn(self.f_ti2 * np.conj(fw) - 2.0 * (self.f_ti * np.conj(fwd)), s=self.size)
+        out = c[tuple(slice(0, v) for v in self.valid)]
         out += float(np.sum(weight * data * data))
         return np.maximum(out, 0.0)
 
@@ -451,6 +492,193 @@ def _one_piece_per_label(labels: np.ndarray, flags: np.ndarray):
     return out, np.asarray(flags, bool)
 
 
+class _Pool:
+    """The training grains a re-simulation may paste: per transform, each grain's box, size and whether it
+    is whole (clear of the training image's faces, since a grain the scan's faces cut is not a grain's
+    shape, and in one piece)."""
+
+    def __init__(self, pool_labels, pool_solid, factor):
+        self.labels, self.solid, self.factor = pool_labels, pool_solid, factor
+        self.boxes = [ndi.find_objects(lab) for lab in pool_labels]
+        self.sizes = [np.bincount(lab.ravel()) for lab in pool_labels]
+        self.whole = []
+        for lab, boxes in zip(pool_labels, self.boxes):
+            w = np.zeros(len(boxes) + 1, bool)
+            for i, sl in enumerate(boxes, start=1):
+                w[i] = (sl is not None and all(s.start > 0 and s.stop < n for s, n in zip(sl, lab.shape))
+                        and ndi.label(lab[sl] == i)[1] == 1)  # a 2D section of a grain may be in pieces
+            self.whole.append(w)
+        self.coarse = [_block_mean(s, factor) for s in pool_solid]
+        self._levels = {}
+
+    def levels(self, window):
+        """The coarse search levels for a window of this size (spectra computed once per size)."""
+        if window not in self._levels:
+            w = tuple(t // self.factor for t in window)
+            if not self._levels:
+                self._base = [_Level(c, w) for c in self.coarse]
+            self._levels[window] = [lev.for_template(w) for lev in self._base]
+        return self._levels[window]
+
+
+def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_IOU, max_clip=RESIM_CLIP,
+                fill=RESIM_FILL, margin=RESIM_MARGIN, soft=RESIM_SOFT, n_cand=8, porosity=None, timers=None):
+    """Re-simulate every grain a seam crosses (not touching the wall) as whole training grains.
+
+    For each such grain, in random order: a window around it (the template, or the grain's box plus
+    ``margin`` voxels on each side if larger) is searched for in the training image like a patch (the
+    coarse FFT search, then the ``n_cand`` best re-ranked at full resolution), every voxel of the window
+    known except the grain's own, which count as soft solid data (weight ``soft``). At each of the ``k``
+    best places, the whole training grains lying at least half inside the grain's voxels (or else the one
+    overlapping it best: the grain is part of a training grain) are a candidate set. A set replaces the
+    grain when
+
+    - it overlaps the grain by an IoU of at least ``iou``,
+    - none of its grains loses more than ``max_clip`` of its voxels to other grains or the container
+      (neighbours are never changed: the pasted grains are clipped, not them), and
+    - it puts back at least ``fill`` of the grain's solid, unless the pack then still has no more pore
+      space than ``porosity`` (the training image's, by default): replacing a grain two half-grains
+      fused into by one real grain leaves a hole, and holes may only spend the pack's excess solid;
+
+    of the sets that pass, the best overlap wins. The seam map is cleared on the pasted grains' voxels.
+    ``labels`` and ``seam`` are changed in place.
+
+    Returns the labels (pieces smaller than the training image's smallest grain, split off a clipped grain,
+    become void), the per-label flags of pasted grains, how many grains were replaced, and the placements
+    (label, transform, training label, shift with pack index = training index + shift).
+    """
+    ndim = labels.ndim
+    f = pool.factor
+    T = tuple(template)
+    clock = time.perf_counter
+    tm = timers if timers is not None else {}
+
+    def tick(name, t0):
+        tm[name] = tm.get(name, 0.0) + clock() - t0
+        return clock()
+
+    t0 = clock()
+    flagged = np.flatnonzero(seam_flags(labels, seam, fraction=0.0, min_voxels=1) & ~wall_flags(labels, mask)) + 1
+    boxes = ndi.find_objects(labels)
+    nxt = int(labels.max()) + 1
+    pasted_ids, placements = [], []  # placements: (label, transform, training grain, shift)
+    replaced = 0
+    min_size = min(int(s[1:][s[1:] > 0].min()) for s in pool.sizes)
+    solid = int(np.count_nonzero(labels))
+    if porosity is None:
+        porosity = float(np.mean(pool.labels[0] == 0))
+    solid_floor = (1.0 - porosity) * np.count_nonzero(mask)
+    t0 = tick("setup", t0)
+    for g in rng.permutation(flagged):
+        sl = boxes[g - 1]
+        W = tuple(int(-(-max(t, s.stop - s.start + 2 * margin) // f) * f) for t, s in zip(T, sl))
+        if any(w > n for w, n in zip(W, labels.shape)) or any(w > n for w, n in zip(W, pool.labels[0].shape)):
+            continue
+        o = tuple(int(np.clip((s.start + s.stop) // 2 - w // 2, 0, n - w)) for s, w, n in zip(sl, W, labels.shape))
+        win = tuple(slice(a, a + w) for a, w in zip(o, W))
+        lw = labels[win]
+        R = lw == g
+        n_r = int(np.count_nonzero(R))
+        data = (lw > 0).astype(np.float64)
+        weight = mask[win].astype(np.float64)
+        weight[R] = soft
+        t0 = tick("window", t0)
+        # the coarse search over every transform
+        wc = _block_mean(weight, f) * f**ndim
+        dc = np.divide(_block_mean(weight * data, f) * f**ndim, wc, out=np.zeros_like(wc), where=wc > 0)
+        coarse = []
+        for j, lev in enumerate(pool.levels(W)):
+            s = lev.ssd(wc, dc).ravel()
+            take = min(n_cand, s.size)
+            for b in np.argpartition(s, take - 1)[:take]:
+                coarse.append((s[b], j, np.unravel_index(b, lev.valid)))
+        coarse.sort(key=lambda c: (c[0], c[1], c[2]))
+        t0 = tick("coarse", t0)
+        # full resolution at the f^d offsets of the best: the SSD of a binary window is a . window + const
+        a = weight * (1.0 - 2.0 * data)
+        scored = set()
+        span = tuple(w + f - 1 for w in W)
+        subscripts = "abcdefgh"[:ndim] + "," + "abcdefgh"[:ndim] + "->"
+        for _, j, pc in coarse[:n_cand]:
+            ti = pool.solid[j]
+            lim = tuple(s - w for s, w in zip(ti.shape, W))
+            start = tuple(min(c * f, m) for c, m in zip(pc, lim))
+            block = ti[tuple(slice(q, q + s) for q, s in zip(start, span))]
+            for off in np.ndindex(*([f] * ndim)):
+                p = tuple(min(q + d, m) for q, d, m in zip(start, off, lim))
+                sub = block[tuple(slice(q - q0, q - q0 + w) for q, q0, w in zip(p, start, W))]
+                scored.add((float(np.einsum(subscripts, a, sub)), j, p))  # einsum: no copy of the view
+        t0 = tick("rerank", t0)
+        best = None  # (overlap, plan, transform, shift)
+        for _, j, p in sorted(scored)[: int(k)]:
+            lab = pool.labels[j]
+            under = lab[tuple(slice(q, q + w) for q, w in zip(p, W))][R]
+            cnt = np.bincount(under, minlength=pool.sizes[j].size)
+            cnt[0] = 0
+            ids = np.flatnonzero(cnt)
+            if ids.size == 0:
+                continue
+            size = pool.sizes[j]
+            sel = ids[cnt[ids] >= 0.5 * size[ids]]
+            if sel.size == 0:
+                sel = ids[[int(np.argmax(cnt[ids] / (size[ids] + n_r - cnt[ids])))]]
+            if not pool.whole[j][sel].all():
+                continue
+            inter = int(cnt[sel].sum())
+            total = int(size[sel].sum())
+            overlap = inter / (total + n_r - inter)
+            if overlap < iou or (best is not None and overlap <= best[0]):
+                continue
+            plan, put_total = [], 0
+            for t in sel:
+                tsl = pool.boxes[j][t - 1]
+                psl = tuple(slice(b.start - q + c, b.stop - q + c) for b, q, c in zip(tsl, p, o))
+                if any(b.start < 0 or b.stop > n for b, n in zip(psl, labels.shape)):
+                    break
+                grain = lab[tsl] == t
+                there = labels[psl]
+                put = grain & ((there == 0) | (there == g)) & mask[psl]
+                n_put = int(np.count_nonzero(put))
+                if size[t] - n_put > max_clip * size[t]:
+                    break
+                put_total += n_put
+                plan.append((psl, put, t))
+            else:
+                if put_total >= fill * n_r or solid - n_r + put_total >= solid_floor:
+                    best = (overlap, plan, j, tuple(c - q for c, q in zip(o, p)), put_total)
+        t0 = tick("candidates", t0)
+        if best is None:
+            continue
+        view = labels[sl]
+        view[view == g] = 0
+        solid += best[4] - n_r
+        for i, (psl, put, t) in enumerate(best[1]):
+            gid = g if i == 0 else nxt
+            nxt += i > 0
+            labels[psl][put] = gid
+            seam[psl][put] = 0.0
+            pasted_ids.append(gid)
+            placements.append((gid, best[2], int(t), best[3]))
+        replaced += 1
+        t0 = tick("paste", t0)
+    # a clipped grain may fall into pieces: specks smaller than any training grain go to void
+    pasted = set(pasted_ids)
+    for g, sl in enumerate(ndi.find_objects(labels), start=1):
+        if sl is None or g not in pasted:
+            continue
+        pieces, n = ndi.label(labels[sl] == g)
+        if n > 1:
+            sizes = np.bincount(pieces.ravel())
+            small = sizes < min_size
+            small[0] = False
+            small[int(np.argmax(sizes[1:])) + 1] = False
+            labels[sl][small[pieces]] = 0
+    flags = np.zeros(int(labels.max()) + 1, bool)
+    flags[pasted_ids] = True
+    tick("pieces", t0)
+    return labels, flags, replaced, placements
+
+
 def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
     """A cylinder along axis 0 inscribed in ``shape`` (z, y, x), or of ``radius`` voxels, centred."""
     shape = tuple(int(v) for v in shape)
@@ -485,6 +713,7 @@ def generate(
     split: dict | None = None,
     contact_quantile: float = 0.95,
     pick: str = "random",
+    resimulate: bool = True,
     spacing=None,
     rng=None,
     progress: bool = False,
@@ -537,6 +766,12 @@ def generate(
     contact_quantile : float
         ``"pasted"`` only: two pieces from different patches that share a face wider than this
         quantile of the scan's own grain contacts (face over the smaller grain's size^(2/3)) are one.
+    resimulate : bool
+        After the patches: re-simulate each grain a seam crosses as whole training grains, found by the
+        same FFT search on a window around it (see `_resimulate`). On the 3000-grain cylinder it replaces
+        about 40 % of those grains, lowers the KS distance of sphericity from 0.21 to 0.13 and of volume
+        from 0.12 to 0.09, and raises the porosity by about 0.02 (the replaced grains balance solid only
+        on average). False: the patches as pasted and cut.
     rng : None, int or numpy.random.Generator
         Same seed, same pack, bit for bit.
     progress : bool
@@ -789,6 +1024,19 @@ def generate(
             final, _ = _enforce_hard(final, hard, mask)
         seam_cut = seam_flags(final, seam)
     final, seam_cut = _one_piece_per_label(final, seam_cut)
+    resimulated = 0
+    if resimulate and final.any():
+        pool = _Pool(pool_labels, pool_solid, factor)
+        final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng)
+        flags = np.concatenate([[False], seam_cut, np.zeros(pasted_whole.size - 1 - seam_cut.size, bool)])
+        flags[pasted_whole] = False  # a whole training grain: no seam runs through it
+        if hard is not None:
+            final, _ = _enforce_hard(final, hard, mask)
+        final, fw, _ = relabel_sequential(final)
+        seam_cut = np.zeros(int(final.max()), bool)
+        new_ids = np.asarray(fw[np.arange(flags.size)])
+        seam_cut[new_ids[new_ids > 0] - 1] = flags[new_ids > 0]
+        final, seam_cut = _one_piece_per_label(final, seam_cut)
     wall_cut = wall_flags(final, mask)
     if wall == "remove" and wall_cut.any():
         drop = np.concatenate([[False], wall_cut])
@@ -797,6 +1045,7 @@ def generate(
         keep = ~wall_cut
         seam_cut, wall_cut = seam_cut[keep], np.zeros(int(keep.sum()), bool)
     pack = Pack(labels=final.astype(np.int32), mask=mask, spacing=sp, seam=seam, disagreement=disagreement,
-                seam_cut=seam_cut, wall_cut=wall_cut, patches=pasted, hard_mismatch=hard_mismatch)
+                seam_cut=seam_cut, wall_cut=wall_cut, patches=pasted, hard_mismatch=hard_mismatch,
+                resimulated=resimulated)
     log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
     return pack

@@ -191,7 +191,7 @@ def _run_generate(params, inputs, workdir, ctx):
 
         hard = read_image(_scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
     keys = ("template", "overlap", "k", "tol", "pick", "path", "levels", "symmetry", "wall", "blend", "relabel",
-            "contact_quantile")
+            "contact_quantile", "resimulate")
     t0 = _time.perf_counter()
     pack = generate(sample, grid, rng=params["seed"], hard=hard, progress=ctx.progress,
                     **{k: params[k] for k in keys})
@@ -213,7 +213,7 @@ def _run_generate(params, inputs, workdir, ctx):
                                                              rows=sample.distribution_rows),
                  "seam_cut": int(pack.seam_cut.sum()), "wall_cut": int(pack.wall_cut.sum()),
                  "hard_mismatch": pack.hard_mismatch},
-        "generate": {"patches": pack.patches, "simulation_seconds": sim_seconds,
+        "generate": {"patches": pack.patches, "resimulated": pack.resimulated, "simulation_seconds": sim_seconds,
                      "metrics_seconds": _time.perf_counter() - t1},
     }, pack
 
@@ -610,10 +610,11 @@ STAGES: dict[str, Stage] = {
                 "relabel": Param("resegment", (str,), "'resegment' (the scan's watershed) or 'pasted'"),
                 "contact_quantile": Param(0.95, NUM, "seam pieces sharing a wider face than this quantile "
                                                      "of the scan's contacts are one grain"),
+                "resimulate": Param(True, (bool,), "re-simulate the grains seams cross as whole scan grains"),
                 "hard": Param(None, (str,), "hard data file on the grid: 1 solid, 0 void, -1 unknown"),
                 "seed": Param(0, (int,), "random seed: same seed, same pack"),
             },
-            _run_generate, _load_generate, version="2",  # 2: blockwise split of large packs
+            _run_generate, _load_generate, version="3",  # 2: blockwise split of large packs; 3: re-simulation
             files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
         ),
         Stage(

@@ -120,7 +120,11 @@ def test_settled_pack_stays_at_rest_in_liggghts(settled, tmp_path):
     require_engine("liggghts")
     bodies, cyl = settled
     deck = ex.write_liggghts_deck(tmp_path / "liggghts_deck", bodies, cyl, material=Material(young=1e7), unit=UNIT)
-    run = ex.run_liggghts_deck(deck, variables={"steps": 3000, "every": 500, "kinetic": 0})  # all 3000 steps
+    # all 6000 steps: the contacts re-seat for about 4500 of them (kinetic energy over M g d_eq: 1e-4 at first,
+    # below 1e-8 from step 4500, 5e-11 at 9000). 3000 were enough for the settled state of the environment of
+    # 2026-12-13; a fresh install (numpy 2.4.6, scipy 1.17.1, trimesh 5.2.5) lets YADE settle the same grains
+    # to another state, which needs the longer run
+    run = ex.run_liggghts_deck(deck, variables={"steps": 6000, "every": 500, "kinetic": 0})
     res = ex.read_liggghts_result(deck, bodies, unit=UNIT)
     pos, _, _, _ = _errors(res, bodies, 2650.0)
     assert np.all(np.isfinite(res["poses"]))

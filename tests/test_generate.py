@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy import ndimage as ndi
 
 from grainforge.errors import InputError
 from grainforge.generate import _Level, contacts, generate, min_cut, ssd_brute_force, transforms
@@ -208,3 +209,50 @@ def test_bad_training_images():
         generate(np.ones((30, 30, 30), np.int32), (40, 40, 40), template=10, overlap=3)
     with pytest.raises(InputError, match="integer grain labels"):
         generate(np.ones((30, 30, 30), bool), (40, 40, 40), template=10, overlap=3)
+
+
+def test_resimulated_grains_are_whole_training_grains_and_neighbours_stay(snow_segmentation):
+    """The re-simulation pastes whole training grains (at most RESIM_CLIP of one lost to its neighbours or
+    the container), in the mask, never changes a grain it does not replace, and clears the seam on them."""
+    from grainforge.generate import RESIM_CLIP, _Pool, _resimulate, cylinder_mask, transforms
+
+    ti = snow_segmentation.labels
+    mask = cylinder_mask((64, 80, 80))
+    pack = generate(ti, mask, template=24, overlap=6, rng=3, resimulate=False)
+    labels, seam = pack.labels.copy(), pack.seam.copy()
+    pool_labels = [np.ascontiguousarray(f(ti)) for f in transforms(3, "flips")]
+    pool = _Pool(pool_labels, [(lab > 0).astype(float) for lab in pool_labels], 2)
+    out, flags, replaced, placements = _resimulate(labels, mask, seam, pool, (24, 24, 24), 8,
+                                                   np.random.default_rng(0))
+    assert replaced > 5 and len(placements) >= replaced
+    assert not out[~mask].any()
+    pasted = {gid for gid, *_ in placements}
+    assert set(np.flatnonzero(flags)) == pasted
+    replaced_ids = pasted & set(range(1, int(pack.labels.max()) + 1))
+    # every grain not replaced keeps exactly its voxels
+    for g in range(1, int(pack.labels.max()) + 1):
+        if g not in replaced_ids:
+            assert np.array_equal(out == g, pack.labels == g), g
+    for gid, j, t, shift in placements:
+        src = np.argwhere(pool_labels[j] == t) + np.asarray(shift)
+        assert ((src >= 0) & (src < np.asarray(mask.shape))).all()
+        target = np.zeros(mask.shape, bool)
+        target[tuple(src.T)] = True
+        mine = out == gid
+        assert not (mine & ~target).any(), "a pasted grain has a voxel its training grain does not"
+        if ndi.label(mine)[1] == 1:
+            assert mine.sum() >= (1 - RESIM_CLIP) * len(src)
+        assert not seam[mine].any()
+    # the training grains pasted are whole: clear of the training image's faces
+    for gid, j, t, shift in placements:
+        box = ndi.find_objects(pool_labels[j])[t - 1]
+        assert all(s.start > 0 and s.stop < n for s, n in zip(box, pool_labels[j].shape))
+
+
+def test_resimulation_replaces_seam_grains_in_2d_and_3d(ti2, ti3):
+    for ti, grid, t, o in ((ti2, (120, 120), 24, 6), (ti3, (56, 56, 56), 20, 6)):
+        off = generate(ti, grid, template=t, overlap=o, rng=5, resimulate=False)
+        on = generate(ti, grid, template=t, overlap=o, rng=5)
+        assert off.resimulated == 0 and on.resimulated > 0
+        assert on.seam_cut.sum() < off.seam_cut.sum()
+        assert abs(on.porosity - off.porosity) < 0.05
