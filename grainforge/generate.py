@@ -50,8 +50,8 @@ CUT_FRACTION = 0.1
 #: seams then run through the pore space where they can
 CUT_SOLID_COST = 0.25
 #: re-simulation of the grains seams cross (`_resimulate`): the whole training grains pasted in place of a
-#: grain overlap it by at least this IoU (without the fill rule below, 0.3 / 0.4 / 0.5 gave porosity +0.030 /
-#: +0.020 / +0.013 and sphericity KS 0.113 / 0.128 / 0.138 on a 3000-grain pack)
+#: grain overlap it by at least this IoU (without the fill rule below, 0.3 / 0.4 / 0.5 gave porosity 0.429 /
+#: 0.419 / 0.413 and sphericity KS 0.113 / 0.128 / 0.138 on a 3000-grain pack; scan 0.407)
 RESIM_IOU = 0.4
 #: ... and lose at most this fraction of their voxels to neighbours or the container (neighbours stay)
 RESIM_CLIP = 0.1
@@ -60,7 +60,7 @@ RESIM_MARGIN = 6
 #: weight of the grain's own voxels (soft solid data) in the re-simulation search; 1 for the rest
 RESIM_SOFT = 0.3
 #: ... and put back at least this fraction of its solid, unless the pack keeps the training image's porosity
-#: (0 / 0.7 on the demo's pack: porosity +0.018 / +0.009, largest S2 difference 0.026 / 0.015)
+#: (0 / 0.7 on the demo's pack: porosity 0.420 / 0.411 against the scan's 0.407, largest S2 difference 0.026 / 0.015)
 RESIM_FILL = 0.7
 
 
@@ -769,9 +769,9 @@ def generate(
     resimulate : bool
         After the patches: re-simulate each grain a seam crosses as whole training grains, found by the
         same FFT search on a window around it (see `_resimulate`). On the 3000-grain cylinder it replaces
-        about 40 % of those grains, lowers the KS distance of sphericity from 0.21 to 0.13 and of volume
-        from 0.12 to 0.09, and raises the porosity by about 0.02 (the replaced grains balance solid only
-        on average). False: the patches as pasted and cut.
+        about 39 % of those grains, lowers the KS distance of sphericity from 0.21 to 0.14, of convexity
+        from 0.20 to 0.14 and of volume from 0.12 to 0.09, and moves the porosity from 0.399 to 0.412
+        (the scan's: 0.407), for about a fifth more time. False: the patches as pasted and cut.
     rng : None, int or numpy.random.Generator
         Same seed, same pack, bit for bit.
     progress : bool
