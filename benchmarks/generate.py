@@ -2,7 +2,7 @@
 
 Tables:
 1. A sweep over template size, overlap, candidate count k and search levels on one grid, with the
-   baseline of random patches (no matching) at the same template: porosity error, S2 error, KS of
+   baselines of random patches (no matching) and of no re-simulation at the same template: porosity error, S2 error, KS of
    grain volume and sphericity (pack grains away from the wall against the scan's inner grains), seconds,
    seconds per patch over the seconds of one training-image-sized FFT pair (the method's cost floor).
 2. FFT search against a brute-force SSD search on a small case: the speed-up.
@@ -191,6 +191,7 @@ def main(argv=None):
     configs = [
         dict(template=32, overlap=8, match=False),
         dict(template=32, overlap=8),
+        dict(template=32, overlap=8, resimulate=False),
         dict(template=24, overlap=6),
         dict(template=40, overlap=8),
         dict(template=32, overlap=12),

@@ -210,12 +210,6 @@ class _Level:
             raise InputError(f"template {template} is larger than the training image {self.shape}")
         return other
 
-    def corr(self, spectrum: np.ndarray, kernel: np.ndarray) -> np.ndarray:
-        """sum_x A(u + x) K(x) for every valid window origin u (A has the given spectrum)."""
-        fk = fft.rfftn(kernel, s=self.size)
-        c = fft.irfftn(spectrum * np.conj(fk), s=self.size)
-        return c[tuple(slice(0, v) for v in self.valid)]
-
     def ssd(self, weight: np.ndarray, data: np.ndarray) -> np.ndarray:
         """Masked SSD sum_x w(x) (TI(u + x) - D(x))^2 for every valid origin u, never negative.
 
@@ -497,8 +491,9 @@ class _Pool:
     is whole (clear of the training image's faces, since a grain the scan's faces cut is not a grain's
     shape, and in one piece)."""
 
-    def __init__(self, pool_labels, pool_solid, factor):
+    def __init__(self, pool_labels, pool_solid, factor, levels):
         self.labels, self.solid, self.factor = pool_labels, pool_solid, factor
+        self._base = levels  # the patches' coarse levels: their spectra serve every window size
         self.boxes = [ndi.find_objects(lab) for lab in pool_labels]
         self.sizes = [np.bincount(lab.ravel()) for lab in pool_labels]
         self.whole = []
@@ -508,15 +503,12 @@ class _Pool:
                 w[i] = (sl is not None and all(s.start > 0 and s.stop < n for s, n in zip(sl, lab.shape))
                         and ndi.label(lab[sl] == i)[1] == 1)  # a 2D section of a grain may be in pieces
             self.whole.append(w)
-        self.coarse = [_block_mean(s, factor) for s in pool_solid]
         self._levels = {}
 
     def levels(self, window):
-        """The coarse search levels for a window of this size (spectra computed once per size)."""
+        """The coarse search levels for a window of this size (full-resolution voxels)."""
         if window not in self._levels:
             w = tuple(t // self.factor for t in window)
-            if not self._levels:
-                self._base = [_Level(c, w) for c in self.coarse]
             self._levels[window] = [lev.for_template(w) for lev in self._base]
         return self._levels[window]
 
@@ -542,6 +534,8 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
 
     of the sets that pass, the best overlap wins. The seam map is cleared on the pasted grains' voxels.
     ``labels`` and ``seam`` are changed in place.
+
+    ``timers``, a dict, gets the seconds of each phase added to it (for benchmarks).
 
     Returns the labels (pieces smaller than the training image's smallest grain, split off a clipped grain,
     become void), the per-label flags of pasted grains, how many grains were replaced, and the placements
@@ -1026,7 +1020,7 @@ def generate(
     final, seam_cut = _one_piece_per_label(final, seam_cut)
     resimulated = 0
     if resimulate and final.any():
-        pool = _Pool(pool_labels, pool_solid, factor)
+        pool = _Pool(pool_labels, pool_solid, factor, coarse)
         final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng)
         flags = np.concatenate([[False], seam_cut, np.zeros(pasted_whole.size - 1 - seam_cut.size, bool)])
         flags[pasted_whole] = False  # a whole training grain: no seam runs through it

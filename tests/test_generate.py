@@ -214,14 +214,15 @@ def test_bad_training_images():
 def test_resimulated_grains_are_whole_training_grains_and_neighbours_stay(snow_segmentation):
     """The re-simulation pastes whole training grains (at most RESIM_CLIP of one lost to its neighbours or
     the container), in the mask, never changes a grain it does not replace, and clears the seam on them."""
-    from grainforge.generate import RESIM_CLIP, _Pool, _resimulate, cylinder_mask, transforms
+    from grainforge.generate import RESIM_CLIP, _block_mean, _Pool, _resimulate, cylinder_mask, transforms
 
     ti = snow_segmentation.labels
     mask = cylinder_mask((64, 80, 80))
     pack = generate(ti, mask, template=24, overlap=6, rng=3, resimulate=False)
     labels, seam = pack.labels.copy(), pack.seam.copy()
     pool_labels = [np.ascontiguousarray(f(ti)) for f in transforms(3, "flips")]
-    pool = _Pool(pool_labels, [(lab > 0).astype(float) for lab in pool_labels], 2)
+    solid = [(lab > 0).astype(float) for lab in pool_labels]
+    pool = _Pool(pool_labels, solid, 2, [_Level(_block_mean(s, 2), (12, 12, 12)) for s in solid])
     out, flags, replaced, placements = _resimulate(labels, mask, seam, pool, (24, 24, 24), 8,
                                                    np.random.default_rng(0))
     assert replaced > 5 and len(placements) >= replaced
