@@ -566,7 +566,7 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     for g in rng.permutation(flagged):
         sl = boxes[g - 1]
         W = tuple(int(-(-max(t, s.stop - s.start + 2 * margin) // f) * f) for t, s in zip(T, sl))
-        if any(w > n for w, n in zip(W, labels.shape)) or any(w > n for w, n in zip(W, pool.labels[0].shape)):
+        if any(w > n for lab in (labels, *pool.labels) for w, n in zip(W, lab.shape)):  # rotations swap axes
             continue
         o = tuple(int(np.clip((s.start + s.stop) // 2 - w // 2, 0, n - w)) for s, w, n in zip(sl, W, labels.shape))
         win = tuple(slice(a, a + w) for a, w in zip(o, W))
