@@ -223,6 +223,22 @@ class _Level:
         return np.maximum(out, 0.0)
 
 
+def _coarse_candidates(levels, weight, data, factor, n_cand):
+    """The ``n_cand`` best (ssd, transform, coarse origin) over every transform's coarse level, best first:
+    the masked SSD of the block-mean weights and data (weights summed over each block)."""
+    wc = _block_mean(weight, factor) * factor**weight.ndim
+    dc = np.divide(_block_mean(weight * data, factor) * factor**weight.ndim, wc, out=np.zeros_like(wc),
+                   where=wc > 0)
+    cands = []
+    for j, lev in enumerate(levels):
+        s = lev.ssd(wc, dc).ravel()
+        take = min(n_cand, s.size)
+        for b in np.argpartition(s, take - 1)[:take]:
+            cands.append((s[b], j, np.unravel_index(b, lev.valid)))
+    cands.sort(key=lambda c: (c[0], c[1], c[2]))
+    return cands[:n_cand]
+
+
 def ssd_brute_force(ti: np.ndarray, weight: np.ndarray, data: np.ndarray) -> np.ndarray:
     """The masked SSD by direct summation: the reference `_Level.ssd` is tested against."""
     t = weight.shape
@@ -514,7 +530,7 @@ class _Pool:
 
 
 def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_IOU, max_clip=RESIM_CLIP,
-                fill=RESIM_FILL, margin=RESIM_MARGIN, soft=RESIM_SOFT, n_cand=8, porosity=None, timers=None):
+                fill=RESIM_FILL, margin=RESIM_MARGIN, soft=RESIM_SOFT, n_cand=8, porosity=None):
     """Re-simulate every grain a seam crosses (not touching the wall) as whole training grains.
 
     For each such grain, in random order: a window around it (the template, or the grain's box plus
@@ -535,8 +551,6 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     of the sets that pass, the best overlap wins. The seam map is cleared on the pasted grains' voxels.
     ``labels`` and ``seam`` are changed in place.
 
-    ``timers``, a dict, gets the seconds of each phase added to it (for benchmarks).
-
     Returns the labels (pieces smaller than the training image's smallest grain, split off a clipped grain,
     become void), the per-label flags of pasted grains, how many grains were replaced, and the placements
     (label, transform, training label, shift with pack index = training index + shift).
@@ -544,14 +558,6 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     ndim = labels.ndim
     f = pool.factor
     T = tuple(template)
-    clock = time.perf_counter
-    tm = timers if timers is not None else {}
-
-    def tick(name, t0):
-        tm[name] = tm.get(name, 0.0) + clock() - t0
-        return clock()
-
-    t0 = clock()
     flagged = np.flatnonzero(seam_flags(labels, seam, fraction=0.0, min_voxels=1) & ~wall_flags(labels, mask)) + 1
     boxes = ndi.find_objects(labels)
     nxt = int(labels.max()) + 1
@@ -562,7 +568,6 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     if porosity is None:
         porosity = float(np.mean(pool.labels[0] == 0))
     solid_floor = (1.0 - porosity) * np.count_nonzero(mask)
-    t0 = tick("setup", t0)
     for g in rng.permutation(flagged):
         sl = boxes[g - 1]
         W = tuple(int(-(-max(t, s.stop - s.start + 2 * margin) // f) * f) for t, s in zip(T, sl))
@@ -576,24 +581,13 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
         data = (lw > 0).astype(np.float64)
         weight = mask[win].astype(np.float64)
         weight[R] = soft
-        t0 = tick("window", t0)
-        # the coarse search over every transform
-        wc = _block_mean(weight, f) * f**ndim
-        dc = np.divide(_block_mean(weight * data, f) * f**ndim, wc, out=np.zeros_like(wc), where=wc > 0)
-        coarse = []
-        for j, lev in enumerate(pool.levels(W)):
-            s = lev.ssd(wc, dc).ravel()
-            take = min(n_cand, s.size)
-            for b in np.argpartition(s, take - 1)[:take]:
-                coarse.append((s[b], j, np.unravel_index(b, lev.valid)))
-        coarse.sort(key=lambda c: (c[0], c[1], c[2]))
-        t0 = tick("coarse", t0)
+        coarse = _coarse_candidates(pool.levels(W), weight, data, f, n_cand)
         # full resolution at the f^d offsets of the best: the SSD of a binary window is a . window + const
         a = weight * (1.0 - 2.0 * data)
         scored = set()
         span = tuple(w + f - 1 for w in W)
         subscripts = "abcdefgh"[:ndim] + "," + "abcdefgh"[:ndim] + "->"
-        for _, j, pc in coarse[:n_cand]:
+        for _, j, pc in coarse:
             ti = pool.solid[j]
             lim = tuple(s - w for s, w in zip(ti.shape, W))
             start = tuple(min(c * f, m) for c, m in zip(pc, lim))
@@ -602,8 +596,7 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
                 p = tuple(min(q + d, m) for q, d, m in zip(start, off, lim))
                 sub = block[tuple(slice(q - q0, q - q0 + w) for q, q0, w in zip(p, start, W))]
                 scored.add((float(np.einsum(subscripts, a, sub)), j, p))  # einsum: no copy of the view
-        t0 = tick("rerank", t0)
-        best = None  # (overlap, plan, transform, shift)
+        best = None  # (overlap, plan, transform, shift, solid put back)
         for _, j, p in sorted(scored)[: int(k)]:
             lab = pool.labels[j]
             under = lab[tuple(slice(q, q + w) for q, w in zip(p, W))][R]
@@ -640,21 +633,20 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
             else:
                 if put_total >= fill * n_r or solid - n_r + put_total >= solid_floor:
                     best = (overlap, plan, j, tuple(c - q for c, q in zip(o, p)), put_total)
-        t0 = tick("candidates", t0)
         if best is None:
             continue
+        _, plan, j, shift, put_total = best
         view = labels[sl]
         view[view == g] = 0
-        solid += best[4] - n_r
-        for i, (psl, put, t) in enumerate(best[1]):
+        solid += put_total - n_r
+        for i, (psl, put, t) in enumerate(plan):
             gid = g if i == 0 else nxt
             nxt += i > 0
             labels[psl][put] = gid
             seam[psl][put] = 0.0
             pasted_ids.append(gid)
-            placements.append((gid, best[2], int(t), best[3]))
+            placements.append((gid, j, int(t), shift))
         replaced += 1
-        t0 = tick("paste", t0)
     # a clipped grain may fall into pieces: specks smaller than any training grain go to void
     pasted = set(pasted_ids)
     for g, sl in enumerate(ndi.find_objects(labels), start=1):
@@ -669,7 +661,6 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
             labels[sl][small[pieces]] = 0
     flags = np.zeros(int(labels.max()) + 1, bool)
     flags[pasted_ids] = True
-    tick("pieces", t0)
     return labels, flags, replaced, placements
 
 
@@ -892,18 +883,7 @@ def generate(
             valid = tuple(s - t + 1 for s, t in zip(pool_labels[which].shape, T))
             pos = tuple(int(rng.integers(v)) for v in valid)
         else:
-            wc = _block_mean(weight, factor) * factor**ndim
-            dc = np.divide(_block_mean(weight * data, factor) * factor**ndim, wc, out=np.zeros_like(wc),
-                           where=wc > 0)
-            cands = []  # (ssd, transform, position)
-            for j, lev in enumerate(coarse):
-                s = lev.ssd(wc, dc).ravel()
-                take = min(n_cand, s.size)
-                best = np.argpartition(s, take - 1)[:take]
-                for b in best:
-                    cands.append((s[b], j, np.unravel_index(b, lev.valid)))
-            cands.sort(key=lambda c: (c[0], c[1], c[2]))
-            cands = cands[:n_cand]
+            cands = _coarse_candidates(coarse, weight, data, factor, n_cand)
             # re-rank at full resolution over the factor^d offsets of each coarse candidate
             scored = []
             for _, j, pc in cands:
@@ -1022,8 +1002,9 @@ def generate(
     if resimulate and final.any():
         pool = _Pool(pool_labels, pool_solid, factor, coarse)
         final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng)
-        flags = np.concatenate([[False], seam_cut, np.zeros(pasted_whole.size - 1 - seam_cut.size, bool)])
-        flags[pasted_whole] = False  # a whole training grain: no seam runs through it
+        flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
+        flags[1:seam_cut.size + 1] = seam_cut
+        flags &= ~pasted_whole  # a whole training grain: no seam runs through it
         if hard is not None:
             final, _ = _enforce_hard(final, hard, mask)
         final, fw, _ = relabel_sequential(final)
