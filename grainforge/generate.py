@@ -431,12 +431,16 @@ def _enforce_hard(labels: np.ndarray, hard: np.ndarray, mask: np.ndarray):
     return labels, wrong
 
 
-def wall_flags(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Per grain: True when it has a voxel next to the outside of the mask or on the grid's faces."""
+def near_wall(mask: np.ndarray) -> np.ndarray:
+    """The voxels next to the outside of the mask or on the grid's faces (bool, the mask's shape)."""
     outside = ~np.pad(mask, 1, constant_values=False)
-    near_wall = ndi.binary_dilation(outside)[tuple(slice(1, -1) for _ in range(mask.ndim))]
+    return ndi.binary_dilation(outside)[tuple(slice(1, -1) for _ in range(mask.ndim))]
+
+
+def wall_flags(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per grain: True when it has a voxel `near_wall`."""
     flags = np.zeros(int(labels.max()) + 1, bool)
-    flags[np.unique(labels[near_wall & (labels > 0)])] = True
+    flags[np.unique(labels[near_wall(mask) & (labels > 0)])] = True
     return flags[1:]
 
 
@@ -450,7 +454,14 @@ def with_labels(pack, labels) -> "Pack":
                    table=None)
 
 
-def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = 0.05, min_voxels: int = 3) -> np.ndarray:
+#: a grain is seam-cut when a seam through disagreeing content runs through this share of its voxels ...
+SEAM_FRACTION = 0.05
+#: ... and at least this many
+SEAM_MIN_VOXELS = 3
+
+
+def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = SEAM_FRACTION,
+               min_voxels: int = SEAM_MIN_VOXELS) -> np.ndarray:
     """Per grain: True when a seam through disagreeing content (cost >= 1) runs through at least
     ``fraction`` of its voxels (and ``min_voxels``). On the snow demo the median grain has 4 % of its
     voxels on such a seam: the flag marks the grains most touched, for the mismatch stage to judge."""

@@ -251,7 +251,7 @@ def waist_threshold(sample, quantile: float = 0.05) -> float:
 
 
 def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: int | None = None,
-                 known=None) -> Defects:
+                 known=None, errors=None) -> Defects:
     """The defective grains of a generated ``pack`` against the scan's ``sample`` (see the module).
 
     ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`);
@@ -259,6 +259,8 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     ``known = (defects, same)``: an earlier judgement (with its table) and ``{label: earlier label}`` for
     grains whose voxels have not changed since (as `grainforge.refine.Refined.unchanged` gives): their
     descriptors and waists are taken from it, only the other grains are measured. The result is the same.
+    ``errors``: the pack's `error_map` if already computed (it depends on the seam and disagreement maps,
+    not on the labels).
     """
     from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap
     from .descriptors import describe
@@ -295,7 +297,8 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     shape = (logpdf < threshold) & ~fragment
     wall = np.asarray(pack.wall_cut)[labels - 1]
     return Defects(labels=labels, logpdf=logpdf, waist=depth, shape=shape, fused=fused, fragment=fragment,
-                   seam=np.asarray(pack.seam_cut)[labels - 1], wall=wall, error_map=error_map(pack),
+                   seam=np.asarray(pack.seam_cut)[labels - 1], wall=wall,
+                   error_map=error_map(pack) if errors is None else errors,
                    threshold=threshold, waist_limit=waist_limit, seconds=time.perf_counter() - t0,
                    ks=shape_ks(sample, table, ~wall), table=table)
 

@@ -393,18 +393,25 @@ class Refined:
     repairs: list
     seconds: float
     unchanged: dict = field(default_factory=dict)  # refined label -> its label in the pack, for grains left as they were
+    trimmed: int = 0  # small lobes cut off fused grains (made void)
+    dropped: int = 0  # pieces the container cut that no whole grain of a scan grain's size fits: removed
 
     def summary(self) -> dict:
         reps = self.repairs
         conv = [r["converged"] for r in reps]
-        return {"split": self.split, "merged": self.merged, "removed": self.removed, "repaired": len(reps),
+        return {"split": self.split, "trimmed": self.trimmed, "merged": self.merged, "removed": self.removed,
+                "dropped": self.dropped,
+                "repaired": len(reps),
                 "converged": float(np.mean(conv)) if reps else 0.0,
                 "max_volume_drift_per_step": max([r["volume_drift"] for r in reps], default=0.0),
                 "refused_steps": int(sum(r["refused"] for r in reps)),
                 "steps_median": float(np.median([r["steps"] for r in reps])) if reps else 0.0}
 
 
-def _split(labels, lab, sl, next_label):
+def _split(labels, lab, sl, next_label, smallest: float = 0.0):
+    """Split grain ``lab`` along its deepest waist. A lobe smaller than ``smallest`` voxels (the scan's
+    smallest grain) is no grain: it is trimmed (made void) instead of becoming one, as a fragment would
+    be merged back into the grain it came from and make it fused again. Returns (grains made, trimmed)."""
     from skimage.segmentation import watershed
 
     from .mismatch import lobes
@@ -412,13 +419,23 @@ def _split(labels, lab, sl, next_label):
     m = labels[sl] == lab
     markers = lobes(m)
     if markers.max() < 2:
-        return 0
+        return 0, 0
     dt = ndi.distance_transform_edt(m)
     parts = watershed(-dt, markers, mask=m)
+    sizes = np.bincount(parts.ravel(), minlength=3)
     sub = labels[sl]
-    for k in range(2, int(parts.max()) + 1):
-        sub[parts == k] = next_label + k - 2
-    return int(parts.max()) - 1
+    made, trimmed = 0, 0
+    big = 1 if sizes[1] >= sizes[2] else 2  # the larger lobe keeps the label
+    for k in (1, 2):
+        if k == big:
+            continue
+        if sizes[k] < smallest:
+            sub[parts == k] = 0
+            trimmed += 1
+        else:
+            sub[parts == k] = next_label + made
+            made += 1
+    return made, trimmed
 
 
 def _absorb(labels, lab, sl):
@@ -544,32 +561,83 @@ def _largest_piece(voxels: np.ndarray) -> np.ndarray:
     return pieces == (np.argmax(np.bincount(pieces.ravel())[1:]) + 1)
 
 
-def _judge(sample, pack, labels, which, quantile, workers):
+class _Grid:
+    """What judging a pass's grains needs of the pack's grid and does not change between passes: the flat
+    indices of the voxels next to the wall and of those on a seam through disagreeing content (the voxels
+    `grainforge.generate.wall_flags` and `seam_flags` count), and the error map."""
+
+    def __init__(self, pack, errors):
+        from .generate import near_wall
+
+        self.wall = np.flatnonzero(near_wall(pack.mask))
+        self.seam = np.flatnonzero(np.asarray(pack.seam) >= 1.0)
+        self.errors = errors
+
+    def flags(self, labels):
+        """(seam_cut, wall_cut) per label of ``labels``, as `with_labels` computes them over the grid."""
+        from .generate import SEAM_FRACTION, SEAM_MIN_VOXELS
+
+        n = int(labels.max())
+        flat = labels.ravel()
+        sizes = np.bincount(flat, minlength=n + 1)[1:]
+        on_seam = np.bincount(flat[self.seam], minlength=n + 1)[1:]
+        wall = np.bincount(flat[self.wall], minlength=n + 1)[1:] > 0
+        return (on_seam >= SEAM_MIN_VOXELS) & (on_seam >= SEAM_FRACTION * sizes), wall
+
+
+def _judge(sample, pack, labels, which, quantile, workers, grid: _Grid):
     """The defects among grains ``which`` of ``labels`` (the others are not measured again)."""
-    from .generate import with_labels
+    from dataclasses import replace
+
     from .mismatch import find_defects
 
     keep = np.zeros(int(labels.max()) + 1, bool)
     keep[np.asarray(which, np.int64)] = True
-    only = np.where(keep[labels], labels, 0)
-    return find_defects(sample, with_labels(pack, only), quantile=quantile, workers=workers)
+    only = np.where(keep[labels], labels, 0).astype(np.int32)
+    seam_cut, wall_cut = grid.flags(only)
+    judged = replace(pack, labels=only, seam_cut=seam_cut, wall_cut=wall_cut, table=None)
+    return find_defects(sample, judged, quantile=quantile, workers=workers, errors=grid.errors)
+
+
+def _smallest(sample) -> float:
+    """The scan's smallest distribution grain's volume (the fragment limit of `grainforge.mismatch`)."""
+    return float(sample.values("volume")[0])
+
+
+#: targets are drawn until one lies inside the scan's typical set (log density above the shape test's
+#: threshold), at most this many times: a target in the tail would leave the repaired grain an outlier
+TARGET_TRIES = 16
+
+
+def _target(sample, volume: float, threshold: float, rng) -> dict:
+    """Target descriptors for a grain of ``volume``: a draw from the scan's distribution conditioned on the
+    volume (`grainforge.sample.Sample.draw`), the first of `TARGET_TRIES` whose log density is at least
+    ``threshold`` (the last when none is)."""
+    names = sample.shape_names
+    drawn = sample.draw(TARGET_TRIES, size=volume, rng=rng)
+    X = drawn.matrix(names)
+    ok = np.flatnonzero(sample.logpdf(X) >= threshold)
+    i = int(ok[0]) if ok.size else TARGET_TRIES - 1
+    return {"volume": volume, **{k: float(drawn[k][i]) for k in SHAPE_TARGETS + ("convexity",)}}
 
 
 def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps, subdivisions,
-              workers, progress):
+              workers, progress, threshold):
     """Split the fused grains, absorb the fragments, repair the shape outliers of ``defects`` in ``labels``
     (in place). Returns the grains made or changed, and the grains whose shape was rewritten."""
     objs = ndi.find_objects(labels)
     nxt = int(labels.max()) + 1
     touched = set()
+    smallest = _smallest(sample)
     for lab in (int(x) for x in defects.labels[defects.fused]):
         if objs[lab - 1] is None:
             continue
-        n = _split(labels, lab, objs[lab - 1], nxt)
-        if n:
+        n, cut = _split(labels, lab, objs[lab - 1], nxt, smallest / sp.prod())
+        if n or cut:
             touched.update([lab, *range(nxt, nxt + n)])
         nxt += n
         counts["split"] += int(n > 0)
+        counts["trimmed"] += cut
     for lab in (int(x) for x in defects.labels[defects.fragment]):
         if objs[lab - 1] is None or not (labels[objs[lab - 1]] == lab).any():
             continue
@@ -583,6 +651,7 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
     # in order, so the pack is the same for any number of workers
     objs = ndi.find_objects(labels)
     tasks, boxes = [], []
+    wall = dict(zip((int(x) for x in defects.labels), np.asarray(defects.wall, bool)))
     for lab in (int(x) for x in defects.labels[defects.shape]):
         sl = objs[lab - 1] if lab - 1 < len(objs) else None
         if sl is None or not (labels[sl] == lab).any():
@@ -591,8 +660,7 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
         mask = labels[big] == lab
         free = ((labels[big] == 0) | mask) & pack.mask[big]
         vol = float(mask.sum() * sp.prod())
-        drawn = sample.draw(1, size=vol, rng=rng)
-        target = {"volume": vol, **{k: float(drawn[k][0]) for k in SHAPE_TARGETS + ("convexity",)}}
+        target = _target(sample, vol, threshold, rng)
         tasks.append((lab, mask, free, sp, subdivisions, target, tol, max_steps))
         boxes.append(big)
     from .parallel import pmap
@@ -607,8 +675,17 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
         mask = sub == record["label"]
         new = _largest_piece(inside & ((sub == 0) | mask) & pack.mask[big])
         if new.sum() < 0.5 * mask.sum():  # the repaired grain would lose half of itself to its neighbours
-            record.update(after=None, converged=False)
-            continue
+            if not wall[record["label"]]:
+                record.update(after=None, converged=False)
+                continue
+            # a piece the container cut (a slab under a flat end): the whole grain of its shape does not fit
+            # where the piece was; it stays, smaller, when it is still a grain, else the piece goes
+            if new.sum() * sp.prod() < smallest:
+                sub[mask] = 0
+                counts["dropped"] += 1
+                record.update(voxels=0, kept=False, dropped=True)
+                continue
+            record["shrunk"] = True
         sub[mask & ~new] = 0
         sub[new] = record["label"]
         record.update(voxels=int(new.sum()), kept=False)
@@ -618,7 +695,7 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
 
 
 def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 30, subdivisions: int = 3,
-           passes: int = 3, quantile: float = 0.05, workers: int | None = None, progress: bool = False) -> Refined:
+           passes: int = 5, quantile: float = 0.05, workers: int | None = None, progress: bool = False) -> Refined:
     """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
 
     ``passes``: after the first, the grains a pass made or changed (split halves, grains a fragment joined,
@@ -629,25 +706,32 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
     """
     from skimage.segmentation import relabel_sequential
 
+    from .mismatch import shape_threshold
+
     t0 = time.perf_counter()
     rng = np.random.default_rng(rng)
     if pack.labels.ndim != 3:
         raise InputError("refine works on 3D packs")
     labels = pack.labels.astype(np.int64, copy=True)
     sp = np.asarray(pack.spacing, float)
-    counts = {"split": 0, "merged": 0, "removed": 0}
+    counts = {"split": 0, "trimmed": 0, "merged": 0, "removed": 0, "dropped": 0}
+    threshold = shape_threshold(sample, quantile)
+    grid = _Grid(pack, defects.error_map) if passes > 1 else None
     repairs, tried, touched, reshaped, changed = [], set(), set(), set(), set()
     for n in range(int(passes)):
         if n:  # judge again the grains the last pass made or changed, and only those
             touched = [lab for lab in touched if lab not in tried or lab in reshaped]
             if not touched:
                 break
-            defects = _judge(sample, pack, labels, touched, quantile, workers)
+            defects = _judge(sample, pack, labels, touched, quantile, workers, grid)
         touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
-                                      subdivisions, workers, progress)
+                                      subdivisions, workers, progress, threshold)
         changed |= touched
     out, fw, _ = relabel_sequential(labels)
     original = np.unique(pack.labels[pack.labels > 0])
-    unchanged = {int(fw[lab]): int(lab) for lab in original if lab not in changed and fw[lab] > 0}
+    same = original[~np.isin(original, np.fromiter(changed, np.int64, len(changed)))]
+    now = np.asarray(fw[same])
+    unchanged = {int(a): int(b) for a, b in zip(now, same) if a > 0}
     return Refined(labels=out.astype(np.int32), split=counts["split"], merged=counts["merged"],
-                   removed=counts["removed"], repairs=repairs, seconds=time.perf_counter() - t0, unchanged=unchanged)
+                   removed=counts["removed"], repairs=repairs, seconds=time.perf_counter() - t0, unchanged=unchanged,
+                   trimmed=counts["trimmed"], dropped=counts["dropped"])

@@ -178,9 +178,15 @@ def test_refine_repairs_without_touching_neighbours(snow_sample, generated):
     assert after.summary()["defective"] < before.summary()["defective"]
     assert after.fused.sum() <= before.fused.sum() / 3
     assert res.merged + res.removed == before.fragment.sum()
+    wall = dict(zip(before.labels.tolist(), before.wall.tolist()))
+    smallest = float(snow_sample.values("volume")[0])
     for r in res.repairs:
         assert r["volume_drift"] < 0.05
-        if not r["kept"]:
+        if r.get("dropped"):  # a piece the wall cut that no whole grain of a scan grain's size fits
+            assert wall[r["label"]] and r["voxels"] == 0
+        elif r.get("shrunk"):  # ... or one that fits only smaller: a whole grain still
+            assert wall[r["label"]] and smallest <= r["voxels"] < 0.5 * r["voxels_before"]
+        elif not r["kept"]:
             assert r["voxels"] >= 0.5 * r["voxels_before"]  # refine refuses a repair that would lose half
 
 
@@ -319,3 +325,104 @@ def test_compiled_fit_takes_the_numpy_steps_and_the_offset_volume_is_the_mesh_vo
         at = _offset_volume(v, n, f)
         for t in (-1.0, -0.3, 0.0, 0.7, 2.0):
             assert at(t) == pytest.approx(_volume(v + t * n, f), rel=1e-10)
+
+
+def _dumbbell(r1, r2, gap=1.0):
+    """Two balls of radii r1 and r2 joined by a waist (their centres r1 + r2 - gap apart), as a bool mask."""
+    n = int(2 * (r1 + r2) + 8)
+    z, y, x = np.mgrid[:n, : 2 * int(max(r1, r2)) + 6, : 2 * int(max(r1, r2)) + 6].astype(float)
+    c = int(max(r1, r2)) + 3
+    a = (z - (r1 + 3)) ** 2 + (y - c) ** 2 + (x - c) ** 2 <= r1**2
+    b = (z - (2 * r1 + r2 + 3 - gap)) ** 2 + (y - c) ** 2 + (x - c) ** 2 <= r2**2
+    return a | b
+
+
+def test_a_split_trims_a_lobe_smaller_than_any_grain():
+    """A fused grain is split along its waist into two grains when both lobes are grains (at least the
+    scan's smallest grain), and the small lobe is made void when it is not: merged back as a fragment it
+    would fuse the grain again (measured: the fused count went up and down pass after pass)."""
+    from scipy import ndimage as ndi
+
+    from grainforge.refine import _split
+
+    for r2, smallest, want in ((6.0, 229, (1, 0)), (3.0, 229, (0, 1))):
+        m = _dumbbell(7.0, r2)
+        labels = m.astype(np.int64)
+        made, trimmed = _split(labels, 1, ndi.find_objects(labels)[0], 2, smallest)
+        assert (made, trimmed) == want
+        sizes = np.bincount(labels.ravel())
+        assert sizes[1] > 1000  # the larger lobe keeps the label
+        if made:
+            assert sizes[2] >= smallest and sizes[1] + sizes[2] == m.sum()
+        else:
+            assert len(sizes) == 2 and sizes[1] < m.sum()  # no new grain, the small lobe is void
+            assert ndi.label(labels == 1)[1] == 1
+        assert not labels[~m].any()
+
+
+def test_pieces_the_flat_end_cut_become_whole_smaller_grains_or_go(snow_sample):
+    """Slabs the container's flat end cut (3 and 6 voxels thick, under neighbours): a whole grain of their
+    shape does not fit where they are. The 6-voxel slab becomes a whole grain under half its voxels but no
+    smaller than the scan's smallest grain (``shrunk``); the 3-voxel one fits none and goes (``dropped``).
+    The neighbours keep every voxel."""
+    shape = (30, 40, 40)
+    lab = np.zeros(shape, np.int32)
+    lab[0:3, 24:38, 24:38] = 1     # 3 voxels thick, 588 voxels
+    lab[0:6, 2:21, 2:21] = 2       # 6 thick, 2166 voxels
+    lab[3:12, 22:39, 22:39] = 3    # neighbours over them
+    lab[6:14, 1:22, 1:22] = 4
+    mask = np.ones(shape, bool)
+    pack = with_labels(Pack(labels=lab, mask=mask, spacing=(1.0, 1.0, 1.0), seam=np.zeros(shape, np.float32),
+                            disagreement=np.zeros(shape, np.uint8), seam_cut=np.zeros(4, bool),
+                            wall_cut=np.zeros(4, bool), patches=0), lab)
+    d = find_defects(snow_sample, pack)
+    assert d.wall[:2].all() and not d.wall[2:].any()
+    forced = replace(d, shape=np.array([True, True, False, False]), fused=np.zeros(4, bool),
+                     fragment=np.zeros(4, bool))
+    res = refine(snow_sample, pack, forced, rng=0, passes=1)
+    by = {r["label"]: r for r in res.repairs}
+    assert by[1].get("dropped") and by[1]["voxels"] == 0 and res.dropped == 1
+    assert by[2].get("shrunk") and not by[2]["kept"]
+    smallest = float(snow_sample.values("volume")[0])
+    assert smallest <= by[2]["voxels"] < 0.5 * by[2]["voxels_before"]
+    assert res.labels.max() == 3  # grain 1 is gone
+    for old in (3, 4):  # the neighbours, voxel for voxel
+        (new,) = np.unique(res.labels[lab == old])
+        np.testing.assert_array_equal(res.labels == new, lab == old)
+    from scipy import ndimage as ndi
+
+    g = res.labels == np.unique(res.labels[lab == 2])[-1]
+    assert g.sum() == by[2]["voxels"] and ndi.label(g)[1] == 1 and not (g & (lab > 2)).any()
+
+
+def test_targets_are_drawn_inside_the_scan_typical_set(snow_sample):
+    """Repair targets lie above the shape test's log-density threshold (a target in the tail would leave
+    the repaired grain an outlier): drawn as the sampler draws, some would not (3.4 % of a 3000-grain
+    pack's repair targets were, measured)."""
+    from grainforge.mismatch import shape_threshold
+    from grainforge.refine import _target
+
+    rng = np.random.default_rng(5)
+    thr = shape_threshold(snow_sample)
+    vols = np.quantile(snow_sample.values("volume"), [0.01, 0.05, 0.5, 0.95])  # the tail is widest for small grains
+    names = snow_sample.shape_names
+    got = [_target(snow_sample, float(v), thr, rng) for v in vols for _ in range(20)]
+    X = np.array([[t[k] for k in names] for t in got])
+    assert (snow_sample.logpdf(X) >= thr).all()
+    np.testing.assert_array_equal(X[:, 0], np.repeat(vols, 20))
+    plain = snow_sample.draw(1000, size=float(vols[0]), rng=rng)
+    assert (snow_sample.logpdf(plain.matrix(names)) < thr).mean() > 0.01  # the tail the rule avoids (3.5 %)
+
+
+def test_judging_a_pass_flags_seams_and_walls_as_with_labels_does(generated):
+    from grainforge.generate import seam_flags, wall_flags
+    from grainforge.refine import _Grid
+
+    pack, before = generated
+    grid = _Grid(pack, before.error_map)
+    lab = pack.labels.copy()
+    lab[lab % 3 == 0] = 0  # some grains only, as a pass judges
+    seam, wall = grid.flags(lab)
+    np.testing.assert_array_equal(seam, seam_flags(lab, pack.seam))
+    np.testing.assert_array_equal(wall, wall_flags(lab, pack.mask))
+    assert seam.any() and wall.any() and not wall.all()
