@@ -286,7 +286,7 @@ def _measure(task):
 
 
 def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | None = None,
-             progress: bool = False) -> GrainTable:
+             progress: bool = False, objects=None) -> GrainTable:
     """Measure every labelled grain.
 
     Parameters
@@ -302,6 +302,8 @@ def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | No
         `grainforge.parallel.LIGHT_TASKS_PARALLEL_FROM` grains on). The table does not depend on it.
     progress : bool
         Show a progress bar (tqdm) over the grains.
+    objects : list of slices, optional
+        ``scipy.ndimage.find_objects(labels)`` if already computed (a pass over the whole grid saved).
 
     Returns
     -------
@@ -315,7 +317,7 @@ def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | No
         raise InputError(f"labels must be an integer array, got dtype {labels.dtype}")
     sp = check_spacing(spacing, labels.ndim)
     columns = COLUMNS_3D if labels.ndim == 3 else COLUMNS_2D
-    slices = ndi.find_objects(labels)
+    slices = ndi.find_objects(labels) if objects is None else objects
     tasks = [(i + 1, labels[sl] == i + 1, np.array([s.start for s in sl]), sp)
              for i, sl in enumerate(slices) if sl is not None]
     from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap

@@ -251,7 +251,7 @@ def waist_threshold(sample, quantile: float = 0.05) -> float:
 
 
 def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: int | None = None,
-                 known=None, errors=None) -> Defects:
+                 known=None, errors=None, objects=None) -> Defects:
     """The defective grains of a generated ``pack`` against the scan's ``sample`` (see the module).
 
     ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`);
@@ -260,7 +260,7 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     grains whose voxels have not changed since (as `grainforge.refine.Refined.unchanged` gives): their
     descriptors and waists are taken from it, only the other grains are measured. The result is the same.
     ``errors``: the pack's `error_map` if already computed (it depends on the seam and disagreement maps,
-    not on the labels).
+    not on the labels). ``objects``: ``scipy.ndimage.find_objects(pack.labels)`` if already computed.
     """
     from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap
     from .descriptors import describe
@@ -273,7 +273,7 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     if table is None and known is not None and known[0].table is not None:
         table, reused = _reuse(pack.labels, pack.spacing, known, workers)
     if table is None:
-        table = describe(pack.labels, spacing=pack.spacing, workers=workers)
+        table = describe(pack.labels, spacing=pack.spacing, workers=workers, objects=objects)
     labels = np.asarray(table["label"], np.int64)
     X = table.matrix(sample.shape_names)
     finite = np.all(np.isfinite(X), axis=1) & np.all(X[:, :1] > 0, axis=1)
@@ -285,7 +285,7 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     size = np.asarray(table["volume" if sample.ndim == 3 else "area"], float)
     fragment = size < smallest * (1 - 1e-9)
     waist_limit = waist_threshold(sample, quantile)
-    objs = ndi.find_objects(pack.labels)
+    objs = ndi.find_objects(pack.labels) if objects is None else objects
     depth = np.zeros(len(labels))
     if reused:
         depth[list(reused)] = np.asarray(known[0].waist)[list(reused.values())]

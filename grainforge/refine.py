@@ -562,41 +562,52 @@ def _largest_piece(voxels: np.ndarray) -> np.ndarray:
 
 
 class _Grid:
-    """What judging a pass's grains needs of the pack's grid and does not change between passes: the flat
-    indices of the voxels next to the wall and of those on a seam through disagreeing content (the voxels
-    `grainforge.generate.wall_flags` and `seam_flags` count), and the error map."""
+    """What judging a pass's grains needs of the pack's grid and does not change between passes: the voxels
+    next to the wall and those on a seam through disagreeing content (what `grainforge.generate.wall_flags`
+    and `seam_flags` count), and the error map."""
 
     def __init__(self, pack, errors):
         from .generate import near_wall
 
-        self.wall = np.flatnonzero(near_wall(pack.mask))
-        self.seam = np.flatnonzero(np.asarray(pack.seam) >= 1.0)
+        self.wall = near_wall(pack.mask)
+        self.seam = np.asarray(pack.seam) >= 1.0
         self.errors = errors
 
-    def flags(self, labels):
-        """(seam_cut, wall_cut) per label of ``labels``, as `with_labels` computes them over the grid."""
+    def flags(self, labels, objs, which):
+        """(seam_cut, wall_cut) per label of ``labels`` (length ``labels.max()``), computed for the grains
+        ``which`` in their boxes ``objs`` as `grainforge.generate.with_labels` computes them over the grid."""
         from .generate import SEAM_FRACTION, SEAM_MIN_VOXELS
 
         n = int(labels.max())
-        flat = labels.ravel()
-        sizes = np.bincount(flat, minlength=n + 1)[1:]
-        on_seam = np.bincount(flat[self.seam], minlength=n + 1)[1:]
-        wall = np.bincount(flat[self.wall], minlength=n + 1)[1:] > 0
-        return (on_seam >= SEAM_MIN_VOXELS) & (on_seam >= SEAM_FRACTION * sizes), wall
+        seam, wall = np.zeros(n, bool), np.zeros(n, bool)
+        for lab in which:
+            sl = objs[lab - 1]
+            m = labels[sl] == lab
+            on = int(np.count_nonzero(self.seam[sl] & m))
+            seam[lab - 1] = on >= SEAM_MIN_VOXELS and on >= SEAM_FRACTION * np.count_nonzero(m)
+            wall[lab - 1] = bool((self.wall[sl] & m).any())
+        return seam, wall
 
 
-def _judge(sample, pack, labels, which, quantile, workers, grid: _Grid):
-    """The defects among grains ``which`` of ``labels`` (the others are not measured again)."""
+def _judge(sample, pack, labels, objs, which, quantile, workers, grid: _Grid):
+    """The defects among grains ``which`` of ``labels`` (the others are not measured again); ``objs``
+    the labels' `find_objects`. Only the grains' boxes are visited, not the grid."""
     from dataclasses import replace
 
     from .mismatch import find_defects
 
-    keep = np.zeros(int(labels.max()) + 1, bool)
-    keep[np.asarray(which, np.int64)] = True
-    only = np.where(keep[labels], labels, 0).astype(np.int32)
-    seam_cut, wall_cut = grid.flags(only)
+    which = sorted(int(lab) for lab in which if lab - 1 < len(objs) and objs[lab - 1] is not None)
+    only = np.zeros(labels.shape, np.int32)
+    kept = [None] * len(objs)
+    for lab in which:
+        sl = objs[lab - 1]
+        only[sl][labels[sl] == lab] = lab
+        kept[lab - 1] = sl
+    n = max(which, default=0)
+    kept = kept[:n]
+    seam_cut, wall_cut = grid.flags(only, kept, which)
     judged = replace(pack, labels=only, seam_cut=seam_cut, wall_cut=wall_cut, table=None)
-    return find_defects(sample, judged, quantile=quantile, workers=workers, errors=grid.errors)
+    return find_defects(sample, judged, quantile=quantile, workers=workers, errors=grid.errors, objects=kept)
 
 
 def _smallest(sample) -> float:
@@ -622,10 +633,11 @@ def _target(sample, volume: float, threshold: float, rng) -> dict:
 
 
 def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps, subdivisions,
-              workers, progress, threshold):
+              workers, progress, threshold, objs=None):
     """Split the fused grains, absorb the fragments, repair the shape outliers of ``defects`` in ``labels``
-    (in place). Returns the grains made or changed, and the grains whose shape was rewritten."""
-    objs = ndi.find_objects(labels)
+    (in place); ``objs``: the labels' `find_objects` if computed. Returns the grains made or changed, and
+    the grains whose shape was rewritten."""
+    objs = ndi.find_objects(labels) if objs is None else objs
     nxt = int(labels.max()) + 1
     touched = set()
     smallest = _smallest(sample)
@@ -695,7 +707,7 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
 
 
 def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 30, subdivisions: int = 3,
-           passes: int = 5, quantile: float = 0.05, workers: int | None = None, progress: bool = False) -> Refined:
+           passes: int = 8, quantile: float = 0.05, workers: int | None = None, progress: bool = False) -> Refined:
     """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
 
     ``passes``: after the first, the grains a pass made or changed (split halves, grains a fragment joined,
@@ -723,9 +735,12 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
             touched = [lab for lab in touched if lab not in tried or lab in reshaped]
             if not touched:
                 break
-            defects = _judge(sample, pack, labels, touched, quantile, workers, grid)
+            objs = ndi.find_objects(labels)
+            defects = _judge(sample, pack, labels, objs, touched, quantile, workers, grid)
+        else:
+            objs = None
         touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
-                                      subdivisions, workers, progress, threshold)
+                                      subdivisions, workers, progress, threshold, objs)
         changed |= touched
     out, fw, _ = relabel_sequential(labels)
     original = np.unique(pack.labels[pack.labels > 0])

@@ -701,13 +701,13 @@ STAGES: dict[str, Stage] = {
                                    "this close to its drawn targets"),
                 "max_steps": Param(30, (int,), "evolution step limit per grain (benchmarks/refine.py: 30 gives "
                                    "what 300 gives, in less time)"),
-                "passes": Param(5, (int,), "passes: each after the first repairs what the last one made or changed"),
+                "passes": Param(8, (int,), "passes: each after the first repairs what the last one made or changed"),
                 "subdivisions": Param(3, (int,), "icosphere subdivisions (3: 642 vertices)"),
                 "seed": Param(0, (int,), "the targets' draws"),
                 "workers": Param(None, (int,), "processes for the repairs (default: the CPUs available; the "
                                  "result does not depend on it)"),
             },
-            _run_refine, _load_refine, version="3",  # 2: passes, balloon fits, placed grains; 3: trims, wall pieces, typical targets, 5 passes
+            _run_refine, _load_refine, version="3",  # 2: passes, balloon fits, placed grains; 3: trims, wall pieces, typical targets, 8 passes
             files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
         ),
         Stage(

@@ -419,10 +419,13 @@ def test_judging_a_pass_flags_seams_and_walls_as_with_labels_does(generated):
     from grainforge.refine import _Grid
 
     pack, before = generated
+    from scipy import ndimage as ndi
+
     grid = _Grid(pack, before.error_map)
     lab = pack.labels.copy()
     lab[lab % 3 == 0] = 0  # some grains only, as a pass judges
-    seam, wall = grid.flags(lab)
+    which = [g for g in range(1, int(lab.max()) + 1) if g % 3]
+    seam, wall = grid.flags(lab, ndi.find_objects(lab), which)
     np.testing.assert_array_equal(seam, seam_flags(lab, pack.seam))
     np.testing.assert_array_equal(wall, wall_flags(lab, pack.mask))
     assert seam.any() and wall.any() and not wall.all()
