@@ -2,7 +2,8 @@
 
 The demo's pack (the snow scan, a 140 x 160 x 160 cylinder, seed 1) is generated once; the mismatch
 stage finds its defective grains; then each configuration refines it. The first row is the baseline of
-no refinement, measured in the same run. Columns: the defective share after, the KS distance of each
+no refinement, measured in the same run. Columns: the defective share after, the pore share inside the
+container (refine trims lobes and drops wall pieces: it changes the porosity flow sees), the KS distance of each
 descriptor (pack grains away from the wall against the scan's), the share of repairs that reached their
 targets, refinement seconds, seconds per repaired grain, and refinement time over the generation time.
 Every configuration runs in worker processes (the CPUs available) but one, the same in one process: the
@@ -41,20 +42,22 @@ def main(argv=None):
         d = find_defects(sample, refined)
         ks = d.ks
         conv = [r["converged"] for r in repairs]
-        return {"config": name, "defective": d.summary()["defective"], **{f"ks_{k}": v for k, v in ks.items()},
+        porosity = float((labels[pack.mask] == 0).mean())
+        return {"config": name, "defective": d.summary()["defective"], "porosity": porosity,
+                **{f"ks_{k}": v for k, v in ks.items()},
                 "converged": sum(conv) / len(conv) if conv else 0.0, "seconds": seconds,
                 "s_per_grain": seconds / max(len(repairs), 1), "over_generation": seconds / t_gen}
 
     rows = [row("no refinement", pack.labels, 0.0, [])]
-    configs = ([(3, 30, 1, None), (3, 30, 3, None)] if args.quick else
-               [(3, 30, 1, None), (3, 30, 2, None), (3, 30, 3, None), (3, 30, 4, None), (3, 100, 3, None),
-                (2, 30, 3, None), (4, 30, 3, None), (3, 30, 3, 1)])
+    configs = ([(3, 30, 1, None), (3, 30, 8, None)] if args.quick else
+               [(3, 30, 1, None), (3, 30, 3, None), (3, 30, 5, None), (3, 30, 8, None), (3, 100, 8, None),
+                (2, 30, 8, None), (4, 30, 8, None), (3, 30, 8, 1)])
     for sub, steps, passes, workers in configs:
         t0 = time.perf_counter()
         res = refine(sample, pack, before, rng=1, subdivisions=sub, max_steps=steps, passes=passes, workers=workers)
         name = f"subdivisions={sub} max_steps={steps} passes={passes}" + (" (1 process)" if workers == 1 else "")
         rows.append(row(name, res.labels, time.perf_counter() - t0, res.repairs))
-    _table(rows, ["config", "defective", "ks_volume", "ks_sphericity", "ks_elongation", "ks_flatness", "ks_convexity",
+    _table(rows, ["config", "defective", "porosity", "ks_volume", "ks_sphericity", "ks_elongation", "ks_flatness", "ks_convexity",
                   "converged", "seconds", "s_per_grain", "over_generation"])
 
 

@@ -1,8 +1,9 @@
 """Refine: repair the defective grains the mismatch stage found, without touching their neighbours.
 
 1. **Fused grains are split** in two along their deepest waist (a watershed of the distance transform
-   from the two lobes `grainforge.mismatch.lobes` finds), **fragments** are merged into the neighbour
-   they share most faces with, or removed when they touch none.
+   from the two lobes `grainforge.mismatch.lobes` finds); a lobe smaller than the scan's smallest grain is
+   no grain and is trimmed (made void). **Fragments** are merged into the neighbour they share most faces
+   with, or removed when they touch none.
 2. **Each shape outlier is repaired on a spherical mesh.** An icosphere around the grain is shrunk onto
    it: every vertex moves along the normal with speed -phi (phi the grain's signed distance, a level-set
    step) and an umbrella-Laplacian step (rate 0.2) that keeps the sheet regular; the speed toward phi = 0
@@ -15,7 +16,8 @@
    grain (Dice >= `FIT_DICE`), the balloon when it covers half of it (`BALLOON_DICE`: it starts a grain of
    the target's shape where the outlier was); otherwise the grain is left as it is and reported (``kept``).
    Then the mesh evolves toward target descriptors drawn from the scan's joint distribution conditioned on
-   the grain's volume (`grainforge.sample.Sample.draw`): a volume-keeping affine step along the principal
+   the grain's volume (`grainforge.sample.Sample.draw`; the first draw inside the scan's typical set, see
+   `_target`): a volume-keeping affine step along the principal
    axes moves elongation and flatness, an umbrella-Laplacian step raises sphericity (and convexity), a
    step back toward the fitted surface (carried along by the same affine map) lowers it; the volume is
    rescaled to the grain's own at every step.
@@ -28,7 +30,9 @@
    away from what it overlaps or shrunk toward its free part (`place`: a grain the wall cut becomes a whole,
    smaller grain); then written into the voxels that are void or the grain's own and inside the container,
    as its largest face-connected piece: neighbours keep every voxel, nothing leaves the mask. A repair that
-   would leave the grain under half its voxels is refused (the grain is kept).
+   would leave the grain under half its voxels is refused (the grain is kept), unless the container cut the
+   grain (a slab under a flat end holds no whole grain of its volume): then the smaller whole grain stays
+   when it is at least the scan's smallest grain (``shrunk``), else the piece is removed (``dropped``).
 5. **Passes.** After the first, the grains a pass made or changed (split halves, grains a fragment joined,
    repaired grains) are judged again and repaired in turn; a pass's repairs run in worker processes, with
    targets drawn and results written back in order, so the pack does not depend on the number of workers.
