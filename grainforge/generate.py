@@ -454,14 +454,14 @@ def with_labels(pack, labels) -> "Pack":
                    table=None)
 
 
-#: a grain is seam-cut when a seam through disagreeing content runs through this share of its voxels ...
-SEAM_FRACTION = 0.05
-#: ... and at least this many
-SEAM_MIN_VOXELS = 3
+def seam_cut(on_seam, sizes, *, fraction: float = 0.05, min_voxels: int = 3):
+    """The seam-cut rule of `seam_flags` on counts: ``on_seam`` voxels of a grain of ``sizes`` voxels lie on
+    a seam through disagreeing content, at least ``fraction`` of them and ``min_voxels``."""
+    on_seam = np.asarray(on_seam)
+    return (on_seam >= min_voxels) & (on_seam >= fraction * np.asarray(sizes))
 
 
-def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = SEAM_FRACTION,
-               min_voxels: int = SEAM_MIN_VOXELS) -> np.ndarray:
+def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = 0.05, min_voxels: int = 3) -> np.ndarray:
     """Per grain: True when a seam through disagreeing content (cost >= 1) runs through at least
     ``fraction`` of its voxels (and ``min_voxels``). On the snow demo the median grain has 4 % of its
     voxels on such a seam: the flag marks the grains most touched, for the mismatch stage to judge."""
@@ -469,7 +469,7 @@ def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = SEAM_F
     bad = (seam >= 1.0) & (labels > 0)
     counts = np.bincount(labels[bad], minlength=n + 1)[1:]
     sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
-    return (counts >= min_voxels) & (counts >= fraction * sizes)
+    return seam_cut(counts, sizes, fraction=fraction, min_voxels=min_voxels)
 
 
 def _sdf(solid: np.ndarray) -> np.ndarray:

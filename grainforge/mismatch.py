@@ -237,6 +237,11 @@ def error_map(pack) -> np.ndarray:
     return out
 
 
+def fragment_size(sample) -> float:
+    """The scan's smallest distribution grain's volume (3D) or area (2D): a pack grain smaller is a fragment."""
+    return float(sample.values("volume" if sample.ndim == 3 else "area")[0])
+
+
 def waist_threshold(sample, quantile: float = 0.05) -> float:
     """The ``1 - quantile`` quantile of the scan's distribution grains' `waist_depth`: a pack grain with a
     deeper waist than all but ``quantile`` of the real grains is taken for two grains fused (real grains
@@ -281,7 +286,7 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     if finite.any():
         logpdf[finite] = sample.logpdf(X[finite])
     threshold = shape_threshold(sample, quantile)
-    smallest = float(sample.values("volume" if sample.ndim == 3 else "area")[0])
+    smallest = fragment_size(sample)
     size = np.asarray(table["volume" if sample.ndim == 3 else "area"], float)
     fragment = size < smallest * (1 - 1e-9)
     waist_limit = waist_threshold(sample, quantile)

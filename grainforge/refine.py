@@ -580,17 +580,17 @@ class _Grid:
     def flags(self, labels, objs, which):
         """(seam_cut, wall_cut) per label of ``labels`` (length ``labels.max()``), computed for the grains
         ``which`` in their boxes ``objs`` as `grainforge.generate.with_labels` computes them over the grid."""
-        from .generate import SEAM_FRACTION, SEAM_MIN_VOXELS
+        from .generate import seam_cut
 
         n = int(labels.max())
-        seam, wall = np.zeros(n, bool), np.zeros(n, bool)
+        on_seam, sizes, wall = np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n, bool)
         for lab in which:
             sl = objs[lab - 1]
             m = labels[sl] == lab
-            on = int(np.count_nonzero(self.seam[sl] & m))
-            seam[lab - 1] = on >= SEAM_MIN_VOXELS and on >= SEAM_FRACTION * np.count_nonzero(m)
-            wall[lab - 1] = bool((self.wall[sl] & m).any())
-        return seam, wall
+            on_seam[lab - 1] = np.count_nonzero(self.seam[sl] & m)
+            sizes[lab - 1] = np.count_nonzero(m)
+            wall[lab - 1] = (self.wall[sl] & m).any()
+        return seam_cut(on_seam, sizes), wall
 
 
 def _judge(sample, pack, labels, objs, which, quantile, workers, grid: _Grid):
@@ -612,11 +612,6 @@ def _judge(sample, pack, labels, objs, which, quantile, workers, grid: _Grid):
     seam_cut, wall_cut = grid.flags(only, kept, which)
     judged = replace(pack, labels=only, seam_cut=seam_cut, wall_cut=wall_cut, table=None)
     return find_defects(sample, judged, quantile=quantile, workers=workers, errors=grid.errors, objects=kept)
-
-
-def _smallest(sample) -> float:
-    """The scan's smallest distribution grain's volume (the fragment limit of `grainforge.mismatch`)."""
-    return float(sample.values("volume")[0])
 
 
 #: targets are drawn until one lies inside the scan's typical set (log density above the shape test's
@@ -644,7 +639,9 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
     objs = ndi.find_objects(labels) if objs is None else objs
     nxt = int(labels.max()) + 1
     touched = set()
-    smallest = _smallest(sample)
+    from .mismatch import fragment_size
+
+    smallest = fragment_size(sample)
     for lab in (int(x) for x in defects.labels[defects.fused]):
         if objs[lab - 1] is None:
             continue
