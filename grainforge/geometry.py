@@ -50,14 +50,15 @@ def taubin(verts: np.ndarray, faces: np.ndarray, *, lamb: float = 0.5, nu: float
     Laplacian smoothing. Returns new vertices; ``faces`` are unchanged. ``iterations`` may be a
     sequence of counts: then the vertices after each count, from one run (the same as separate runs).
     """
+    from .kernels import taubin_steps
+
     counts = [int(iterations)] if np.ndim(iterations) == 0 else [int(n) for n in iterations]
     w = umbrella(len(verts), faces)
-    v = np.array(verts, dtype=float, copy=True)
+    ptr, idx, dat = w.indptr.astype(np.int64), w.indices.astype(np.int64), np.asarray(w.data, np.float64)
+    v = np.array(verts, dtype=np.float64, order="C", copy=True)
     out, done = {}, 0
     for n in sorted(set(counts)):
-        for _ in range(n - done):
-            v += lamb * (w @ v - v)
-            v -= nu * (w @ v - v)
+        taubin_steps()(v, ptr, idx, dat, float(lamb), float(nu), n - done)
         done = n
         out[n] = v.copy()
     return out[counts[0]] if np.ndim(iterations) == 0 else [out[n] for n in counts]

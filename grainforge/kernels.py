@@ -236,6 +236,125 @@ def _sphere_fit_kernel(v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, p
     return steps
 
 
+@numba.njit(cache=True, nogil=True)
+def _taubin_kernel(v, w_ptr, w_idx, w_dat, lamb, nu, iterations):  # pragma: no cover - compiled
+    n = v.shape[0]
+    wv = np.empty((n, 3))
+    for _ in range(iterations):
+        for factor, sign in ((lamb, 1.0), (nu, -1.0)):
+            for i in range(n):
+                a0 = 0.0
+                a1 = 0.0
+                a2 = 0.0
+                for jj in range(w_ptr[i], w_ptr[i + 1]):
+                    j = w_idx[jj]
+                    d = w_dat[jj]
+                    a0 += d * v[j, 0]
+                    a1 += d * v[j, 1]
+                    a2 += d * v[j, 2]
+                wv[i, 0] = a0
+                wv[i, 1] = a1
+                wv[i, 2] = a2
+            for i in range(n):
+                for k in range(3):
+                    if sign > 0:
+                        v[i, k] += factor * (wv[i, k] - v[i, k])
+                    else:
+                        v[i, k] -= factor * (wv[i, k] - v[i, k])
+
+
+@numba.njit(cache=True, nogil=True)
+def _mesh_mass_kernel(v, faces):  # pragma: no cover - compiled
+    n = v.shape[0]
+    o = np.zeros(3)
+    for i in range(n):
+        for k in range(3):
+            o[k] += v[i, k]
+    o /= n
+    vol6 = 0.0
+    area2 = 0.0
+    first = np.zeros(3)
+    second = np.zeros((3, 3))
+    p = np.empty((4, 3))
+    for fi in range(faces.shape[0]):
+        for c in range(3):
+            for k in range(3):
+                p[c, k] = v[faces[fi, c], k] - o[k]
+        for k in range(3):
+            p[3, k] = p[0, k] + p[1, k] + p[2, k]
+        # det = a . (b x c): six times the signed volume of the tetrahedron (o, a, b, c)
+        det = (p[0, 0] * (p[1, 1] * p[2, 2] - p[1, 2] * p[2, 1]) + p[0, 1] * (p[1, 2] * p[2, 0] - p[1, 0] * p[2, 2])
+               + p[0, 2] * (p[1, 0] * p[2, 1] - p[1, 1] * p[2, 0]))
+        vol6 += det
+        e0, e1, e2 = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
+        f0, f1, f2 = p[2, 0] - p[0, 0], p[2, 1] - p[0, 1], p[2, 2] - p[0, 2]
+        x, y, z = e1 * f2 - e2 * f1, e2 * f0 - e0 * f2, e0 * f1 - e1 * f0
+        area2 += np.sqrt(x * x + y * y + z * z)
+        for k in range(3):
+            first[k] += det * p[3, k]
+        for r in range(4):
+            for k in range(3):
+                for m in range(3):
+                    second[k, m] += det * p[r, k] * p[r, m]
+    return vol6 / 6.0, 0.5 * area2, o, first / 24.0, second / 120.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _mesh_volume_kernel(v, faces):  # pragma: no cover - compiled
+    n = v.shape[0]
+    o = np.zeros(3)
+    for i in range(n):
+        for k in range(3):
+            o[k] += v[i, k]
+    o /= n
+    total = 0.0
+    for fi in range(faces.shape[0]):
+        a, b, c = faces[fi, 0], faces[fi, 1], faces[fi, 2]
+        a0, a1, a2 = v[a, 0] - o[0], v[a, 1] - o[1], v[a, 2] - o[2]
+        b0, b1, b2 = v[b, 0] - o[0], v[b, 1] - o[1], v[b, 2] - o[2]
+        c0, c1, c2 = v[c, 0] - o[0], v[c, 1] - o[1], v[c, 2] - o[2]
+        total += a0 * (b1 * c2 - b2 * c1) + a1 * (b2 * c0 - b0 * c2) + a2 * (b0 * c1 - b1 * c0)
+    return total / 6.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _bounded_flip_kernel(v, new, edges, faces, share):  # pragma: no cover - compiled
+    n = v.shape[0]
+    shortest = np.inf
+    for e in range(edges.shape[0]):
+        a, b = edges[e, 0], edges[e, 1]
+        d0, d1, d2 = v[a, 0] - v[b, 0], v[a, 1] - v[b, 1], v[a, 2] - v[b, 2]
+        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if length < shortest:
+            shortest = length
+    cap = share * shortest
+    cand = np.empty_like(v)
+    for i in range(n):
+        s0, s1, s2 = new[i, 0] - v[i, 0], new[i, 1] - v[i, 1], new[i, 2] - v[i, 2]
+        norm = np.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        scale = min(1.0, cap / max(norm, 1e-300))
+        cand[i, 0] = v[i, 0] + s0 * scale
+        cand[i, 1] = v[i, 1] + s1 * scale
+        cand[i, 2] = v[i, 2] + s2 * scale
+    flipped = False
+    for fi in range(faces.shape[0]):
+        a, b, c = faces[fi, 0], faces[fi, 1], faces[fi, 2]
+        dot = 0.0
+        for w in range(2):
+            src = v if w == 0 else cand
+            e0, e1, e2 = src[b, 0] - src[a, 0], src[b, 1] - src[a, 1], src[b, 2] - src[a, 2]
+            f0, f1, f2 = src[c, 0] - src[a, 0], src[c, 1] - src[a, 1], src[c, 2] - src[a, 2]
+            x, y, z = e1 * f2 - e2 * f1, e2 * f0 - e0 * f2, e0 * f1 - e1 * f0
+            if w == 0:
+                p0, p1, p2 = x, y, z
+            else:
+                dot = p0 * x + p1 * y + p2 * z
+        if dot <= 0.0:
+            flipped = True
+            break
+    return cand, flipped
+
+
 def h_maxima_flood():
     """kernel(f, shifted, cand, h, shape, out): for each candidate voxel x0 (flat index into the C-order
     image of ``shape``, three axes), flood the voxels q reached through full connectivity with
@@ -262,3 +381,31 @@ def sphere_fit():
     shortest edge), until the mean |phi| at the vertices is below ``stop``. The same steps as the numpy
     form, in one compiled loop: that form spent its time calling numpy on 642 vertices sixty times a grain."""
     return _sphere_fit_kernel
+
+
+def taubin_steps():
+    """kernel(v, w_ptr, w_idx, w_dat, lamb, nu, iterations), moving ``v`` ((V, 3), C order) in place: the
+    iterations of `grainforge.geometry.taubin` (v += lamb (W v - v), then v -= nu (W v - v)) with the CSR
+    arrays of the umbrella matrix W, each product summed in the CSR order as scipy's: the same vertices, bit
+    for bit, without two sparse products and four temporaries per iteration on every grain measured."""
+    return _taubin_kernel
+
+
+def mesh_mass():
+    """kernel(v, faces) -> (6 V / 6, area, o, first, second): the sums of `grainforge.refine._mass_numpy` over
+    the tetrahedra (o, a, b, c) of a closed mesh, o the vertices' mean, in one loop over the faces (volume,
+    area, sum of 6V s / 24 and of 6V (a a^T + b b^T + c c^T + s s^T) / 120, s = a + b + c)."""
+    return _mesh_mass_kernel
+
+
+def mesh_volume():
+    """kernel(v, faces) -> the enclosed volume sum of a . (b x c) / 6 over the faces, relative to the vertices'
+    mean (minus `grainforge.geometry.signed_volume`, the refine meshes' sign)."""
+    return _mesh_volume_kernel
+
+
+def bounded_flip():
+    """kernel(v, new, edges, faces, share) -> (cand, flipped): the step v -> new with each vertex's displacement
+    capped at ``share`` of the mesh's shortest edge (`grainforge.refine._bounded`), and whether a face of the
+    result turned by more than 90 degrees against v's (the evolution's refusal test)."""
+    return _bounded_flip_kernel

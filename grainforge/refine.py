@@ -96,8 +96,10 @@ def _face_cross(verts, faces):
 def _volume(verts, faces) -> float:
     """Enclosed volume, positive when the faces' normals point outward in (x, y, z) terms (trimesh's sign,
     the refine meshes' orientation): minus `grainforge.geometry.signed_volume`, whose sign is the (z, y, x)
-    voxel surfaces'."""
-    return -signed_volume(verts, faces)
+    voxel surfaces' (the same sum, compiled: `grainforge.kernels.mesh_volume`)."""
+    from .kernels import mesh_volume
+
+    return float(mesh_volume()(np.ascontiguousarray(verts, np.float64), np.ascontiguousarray(faces, np.int64)))
 
 
 def _offset_volume(verts, normals, faces):
@@ -128,7 +130,19 @@ def _mass(verts, faces):
     """Volume, area, centre of mass and second-moment matrix (about the centre, unit density) of a closed
     outward mesh, summed over the tetrahedra its faces make with the vertices' mean: per tetrahedron
     (origin, a, b, c) of signed volume V, the integral of x x^T is V/20 (sum p p^T + s s^T), s = a + b + c.
-    Closed forms on the bare arrays: a trimesh object per evolution step cost more than the step."""
+    Closed forms on the bare arrays, in one compiled loop over the faces (`grainforge.kernels.mesh_mass`;
+    `_mass_numpy` is the same in numpy): a trimesh object per evolution step cost more than the step, and
+    numpy's gathers and products on a 1280-face mesh 0.2 ms a step."""
+    from .kernels import mesh_mass
+
+    vol, area, o, first, second = mesh_mass()(np.ascontiguousarray(verts, np.float64),
+                                             np.ascontiguousarray(faces, np.int64))
+    com = first / vol if vol != 0 else np.zeros(3)
+    return float(vol), float(area), o + com, second - vol * np.outer(com, com)
+
+
+def _mass_numpy(verts, faces):
+    """`_mass` in numpy: the reference the compiled form is tested against."""
     o = verts.mean(axis=0)
     a, b, c = verts[faces[:, 0]] - o, verts[faces[:, 1]] - o, verts[faces[:, 2]] - o
     det = np.einsum("ij,ij->i", a, cross_rows(b, c))  # 6 V per tetrahedron
@@ -292,8 +306,10 @@ class Evolution:
 def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 300, rate: float = 0.3) -> Evolution:
     """Move the mesh toward ``target`` (sphericity, elongation, flatness; volume) within ``tol`` (see the
     module). ``rate`` is the Laplacian / blending rate and the affine step's exponent, halved on a refused step."""
+    from .kernels import bounded_flip
+
     v = np.array(verts, float)
-    f = np.asarray(faces)
+    f = np.ascontiguousarray(faces, np.int64)
     topo = _topology(len(v), f)
     w = topo.umbrella
     rough = v.copy()  # the fitted surface, carried by the same affine maps: where roughness comes back from
@@ -320,10 +336,9 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
             new = new + r * (w @ new - new)
         elif err["sphericity"] < -tol:
             new = new + r * (rough - new)
-        cand = v + _bounded(new - v, v, topo)
-        fn = _face_cross(cand, f)
-        fprev = _face_cross(v, f)
-        if np.any(np.einsum("ij,ij->i", fn, fprev) <= 0):  # a face turned over: refuse, go slower
+        # the step capped as `_bounded`; refused when a face turns over (its normal by more than 90 degrees)
+        cand, flipped = bounded_flip()(v, np.ascontiguousarray(new), topo.edges, f, 0.5)
+        if flipped:  # a face turned over: refuse, go slower
             refused += 1
             r *= 0.5
             if r < 1e-3:
@@ -631,13 +646,33 @@ def _target(sample, volume: float, threshold: float, rng) -> dict:
     return {"volume": volume, **{k: float(drawn[k][i]) for k in SHAPE_TARGETS + ("convexity",)}}
 
 
+def _box(labels, lab, sl):
+    """The bounding box of grain ``lab``'s voxels inside ``sl`` (as `scipy.ndimage.find_objects` gives it;
+    None when it has none there)."""
+    m = labels[sl] == lab
+    if not m.any():
+        return None
+    out = []
+    for ax in range(m.ndim):
+        hit = np.flatnonzero(m.any(axis=tuple(a for a in range(m.ndim) if a != ax)))
+        out.append(slice(sl[ax].start + int(hit[0]), sl[ax].start + int(hit[-1]) + 1))
+    return tuple(out)
+
+
+def _union(a, b):
+    if a is None or b is None:
+        return a if b is None else b
+    return tuple(slice(min(x.start, y.start), max(x.stop, y.stop)) for x, y in zip(a, b))
+
+
 def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps, subdivisions,
-              workers, progress, threshold, objs=None):
+              workers, progress, threshold, objs):
     """Split the fused grains, absorb the fragments, repair the shape outliers of ``defects`` in ``labels``
-    (in place); ``objs``: the labels' `find_objects` if computed. Returns the grains made or changed, and
-    the grains whose shape was rewritten."""
-    objs = ndi.find_objects(labels) if objs is None else objs
+    (in place). ``objs``, the labels' `find_objects` as a list, is kept up to date in place: every change is
+    inside a known box, so the grid is never searched for boxes again. Returns the grains made or changed,
+    and the grains whose shape was rewritten."""
     nxt = int(labels.max()) + 1
+    del objs[nxt - 1:]  # as find_objects: no entries past the largest label left
     touched = set()
     from .mismatch import fragment_size
 
@@ -645,7 +680,10 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
     for lab in (int(x) for x in defects.labels[defects.fused]):
         if objs[lab - 1] is None:
             continue
-        n, cut = _split(labels, lab, objs[lab - 1], nxt, smallest / sp.prod())
+        sl = objs[lab - 1]
+        n, cut = _split(labels, lab, sl, nxt, smallest / sp.prod())
+        objs[lab - 1] = _box(labels, lab, sl)
+        objs.extend(_box(labels, new, sl) for new in range(nxt, nxt + n))
         if n or cut:
             touched.update([lab, *range(nxt, nxt + n)])
         nxt += n
@@ -655,6 +693,9 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
         if objs[lab - 1] is None or not (labels[objs[lab - 1]] == lab).any():
             continue
         kind, into = _absorb(labels, lab, objs[lab - 1])
+        if into:
+            objs[into - 1] = _union(objs[into - 1], objs[lab - 1])
+        objs[lab - 1] = None
         counts[kind] += 1
         touched.discard(lab)
         if into:
@@ -662,7 +703,6 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
     # each shape outlier's repair is computed on its own mask alone (no other repair writes into a grain's
     # voxels), so the repairs run in parallel; targets are drawn here in order and the results written back
     # in order, so the pack is the same for any number of workers
-    objs = ndi.find_objects(labels)
     tasks, boxes = [], []
     wall = dict(zip((int(x) for x in defects.labels), np.asarray(defects.wall, bool)))
     for lab in (int(x) for x in defects.labels[defects.shape]):
@@ -695,12 +735,14 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
             # where the piece was; it stays, smaller, when it is still a grain, else the piece goes
             if new.sum() * sp.prod() < smallest:
                 sub[mask] = 0
+                objs[record["label"] - 1] = None
                 counts["dropped"] += 1
                 record.update(voxels=0, kept=False, dropped=True)
                 continue
             record["shrunk"] = True
         sub[mask & ~new] = 0
         sub[new] = record["label"]
+        objs[record["label"] - 1] = _box(labels, record["label"], big)
         record.update(voxels=int(new.sum()), kept=False)
         touched.add(record["label"])
         reshaped.add(record["label"])
@@ -717,8 +759,6 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
     Returns the refined labels (relabelled 1..n) with a record of every change (a grain repaired in two
     passes has two records). ``quantile``: the defect test's, as `grainforge.mismatch.find_defects`.
     """
-    from skimage.segmentation import relabel_sequential
-
     from .mismatch import shape_threshold
 
     t0 = time.perf_counter()
@@ -731,22 +771,26 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
     threshold = shape_threshold(sample, quantile)
     grid = _Grid(pack, defects.error_map) if passes > 1 else None
     repairs, tried, touched, reshaped, changed = [], set(), set(), set(), set()
+    objs = list(ndi.find_objects(labels))  # kept up to date by the passes
     for n in range(int(passes)):
         if n:  # judge again the grains the last pass made or changed, and only those
             touched = [lab for lab in touched if lab not in tried or lab in reshaped]
             if not touched:
                 break
-            objs = ndi.find_objects(labels)
+            del objs[int(labels.max()):]
             defects = _judge(sample, pack, labels, objs, touched, quantile, workers, grid)
-        else:
-            objs = None
         touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
                                       subdivisions, workers, progress, threshold, objs)
         changed |= touched
-    out, fw, _ = relabel_sequential(labels)
-    original = np.unique(pack.labels[pack.labels > 0])
+    # relabelled 1..n in order (as skimage's relabel_sequential, by a lookup table: no sort of the grid)
+    present = np.bincount(labels.ravel(), minlength=int(pack.labels.max()) + 1) > 0
+    present[0] = False
+    fw = np.cumsum(present)
+    fw[~present] = 0
+    out = fw[labels]
+    original = np.flatnonzero(np.bincount(pack.labels.ravel())[1:]) + 1
     same = original[~np.isin(original, np.fromiter(changed, np.int64, len(changed)))]
-    now = np.asarray(fw[same])
+    now = fw[same] if same.size else np.zeros(0, np.int64)
     unchanged = {int(a): int(b) for a, b in zip(now, same) if a > 0}
     return Refined(labels=out.astype(np.int32), split=counts["split"], merged=counts["merged"],
                    removed=counts["removed"], repairs=repairs, seconds=time.perf_counter() - t0, unchanged=unchanged,

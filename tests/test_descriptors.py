@@ -246,3 +246,19 @@ def test_taubin_counts_from_one_run_equal_separate_runs():
     drift = [abs(signed_volume(t, f) / signed_volume(v, f) - 1) for t in together]
     first_ok = next(i for i, d in enumerate(drift) if d < 0.03)
     assert np.array_equal(smooth, together[first_ok])
+
+
+def test_compiled_taubin_takes_the_sparse_steps_bit_for_bit():
+    """geometry.taubin's compiled loop against the sparse-matrix iterations it replaced (v += lamb (W v - v),
+    v -= nu (W v - v)), on a voxel surface: the same vertices, bit for bit."""
+    from grainforge.geometry import taubin, umbrella, voxel_surface
+    from shapes import ellipsoid
+
+    v, f = voxel_surface(ellipsoid(9, 6, 4) | np.roll(ellipsoid(9, 6, 4), 5, axis=0), (1.0, 0.8, 1.2))
+    w = umbrella(len(v), f)
+    ref = np.array(v, float)
+    for _ in range(30):
+        ref += 0.5 * (w @ ref - ref)
+        ref -= 0.53 * (w @ ref - ref)
+    got = taubin(v, f, lamb=0.5, nu=0.53, iterations=30)
+    assert np.array_equal(got, ref) and not np.array_equal(got, v)

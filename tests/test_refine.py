@@ -327,6 +327,61 @@ def test_compiled_fit_takes_the_numpy_steps_and_the_offset_volume_is_the_mesh_vo
             assert at(t) == pytest.approx(_volume(v + t * n, f), rel=1e-10)
 
 
+def test_compiled_mesh_sums_equal_their_numpy_forms_on_evolved_meshes(snow_segmentation):
+    """The evolution's compiled sums (mass properties, volume, the capped step and its face-flip refusal)
+    against the numpy forms they replaced, on fitted grains and on a step that turns faces over."""
+    from scipy import ndimage as ndi
+
+    from grainforge.geometry import signed_volume
+    from grainforge.kernels import bounded_flip
+    from grainforge.refine import _bounded, _face_cross, _mass, _mass_numpy, _topology, _volume
+
+    labels = snow_segmentation.labels
+    objs = ndi.find_objects(labels)
+    for lab in (3, 12, 55):
+        v, f, _ = fit_sphere_mesh(labels[objs[lab - 1]] == lab)
+        got, ref = _mass(v, f), _mass_numpy(v, f)
+        for a, b in zip(got, ref):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * abs(ref[0]))
+        assert _volume(v, f) == pytest.approx(-signed_volume(v, f), rel=1e-12)
+        topo = _topology(len(v), f)
+        rng = np.random.default_rng(lab)
+        for scale, flips in ((0.05, False), (3.0, True)):
+            new = v + scale * rng.normal(size=v.shape)
+            cand, flipped = bounded_flip()(v, new, topo.edges, np.ascontiguousarray(f, np.int64), 0.5)
+            np.testing.assert_allclose(cand, v + _bounded(new - v, v, topo), rtol=0, atol=1e-12)
+            turned = bool(np.any(np.einsum("ij,ij->i", _face_cross(cand, f), _face_cross(v, f)) <= 0))
+            assert flipped == turned
+        # a mirrored copy turns every face over; the cap (half the shortest edge) keeps a small step from it
+        mirrored = v * [1.0, 1.0, -1.0]
+        assert bounded_flip()(v, mirrored, topo.edges, np.ascontiguousarray(f, np.int64), 1e9)[1]
+
+
+def test_refine_keeps_every_grain_box_as_find_objects_would(snow_sample, generated, monkeypatch):
+    """refine keeps the grains' boxes up to date through splits, merges and repairs instead of searching the
+    grid again: before every pass they equal scipy's find_objects of the labels."""
+    from scipy import ndimage as ndi
+
+    import grainforge.refine as R
+
+    pack, defects = generated
+    seen = []
+    real = R._one_pass
+
+    def checked(sample, pack_, labels, defects_, *args):
+        objs = args[-1]
+        truth = ndi.find_objects(labels)
+        assert objs[: len(truth)] == truth and all(o is None for o in objs[len(truth):])
+        seen.append(len(truth))
+        return real(sample, pack_, labels, defects_, *args)
+
+    monkeypatch.setattr(R, "_one_pass", checked)
+    res = R.refine(snow_sample, pack, defects, rng=3, workers=1, passes=3)
+    assert len(seen) >= 2 and res.split + res.merged + len(res.repairs) > 0
+    whole = tuple(slice(0, n) for n in res.labels.shape)
+    assert [R._box(res.labels, g, whole) for g in (1, 5)] == ndi.find_objects(res.labels)[:5:4]
+
+
 def _dumbbell(r1, r2, gap=1.0):
     """Two balls of radii r1 and r2 joined by a waist (their centres r1 + r2 - gap apart), as a bool mask."""
     n = int(2 * (r1 + r2) + 8)
