@@ -47,7 +47,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from .errors import InputError
-from .geometry import cross_rows, signed_volume
+from .geometry import cross_rows
 
 SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
 MARGIN = 5  # voxels around a grain's box that its repaired shape may grow or be moved into
