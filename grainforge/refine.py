@@ -749,6 +749,23 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
     return touched, reshaped
 
 
+def _warm(subdivisions: int, spacing) -> None:
+    """Run every compiled kernel and lazy import a pass uses once, on a small cube, in this process: worker
+    processes are forked from it pass after pass and inherit them, instead of each loading numba's cache,
+    trimesh and the icosphere again (about a second a worker a pass on this machine)."""
+    from .descriptors import _measure
+    from .mismatch import waist_depth
+
+    cube = np.zeros((10, 10, 10), bool)
+    cube[2:8, 2:8, 2:8] = True
+    v, f, _ = fit_sphere_mesh(cube, spacing=spacing, subdivisions=subdivisions)
+    d = mesh_descriptors(v, f)
+    evolve(v, f, {"volume": d["volume"], "sphericity": 0.5, "elongation": 0.5, "flatness": 0.5}, max_steps=2)
+    rasterize(v, f, cube.shape, spacing=spacing)
+    _measure((1, cube, (0, 0, 0), np.asarray(spacing, float)))
+    waist_depth(cube)
+
+
 def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 30, subdivisions: int = 3,
            passes: int = 8, quantile: float = 0.05, workers: int | None = None, progress: bool = False) -> Refined:
     """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
@@ -770,6 +787,8 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
     counts = {"split": 0, "trimmed": 0, "merged": 0, "removed": 0, "dropped": 0}
     threshold = shape_threshold(sample, quantile)
     grid = _Grid(pack, defects.error_map) if passes > 1 else None
+    if workers != 1 and np.count_nonzero(defects.shape) > 1:
+        _warm(subdivisions, sp)
     repairs, tried, touched, reshaped, changed = [], set(), set(), set(), set()
     objs = list(ndi.find_objects(labels))  # kept up to date by the passes
     for n in range(int(passes)):
