@@ -2,9 +2,11 @@
 
 Each is the inner loop of an exact computation whose library form is much slower for grainforge's use:
 the flood of `grainforge.segment.h_maxima` (skimage's reconstruction sorts the whole image), the
-union-find sweep of `grainforge.mismatch.waist_depth` (a labelling of the grain per distance level), and
+union-find sweep of `grainforge.mismatch.waist_depth` (a labelling of the grain per distance level),
 the level-set steps of `grainforge.refine.fit_sphere_mesh` (numpy calls on a 642-vertex mesh sixty times
-a grain). Each is tested against the slow form. The kernels are module-level functions so that numba's
+a grain), the Taubin iterations of `grainforge.geometry.taubin` (two sparse products a step on every grain
+measured), and the mass sums and capped step of `grainforge.refine.evolve` (numpy's gathers on a 1280-face
+mesh, about 0.6 ms a step, tens of steps a grain). Each is tested against the slow form. The kernels are module-level functions so that numba's
 cache finds them again in a new process (a kernel built inside a function was compiled anew every time).
 This module is imported only where a kernel is used, so numba loads only then.
 """
