@@ -48,7 +48,7 @@ def _save_tables(path, tables):
     os.replace(tmp, path)
 
 
-def realization(sample, shape, seed, unit, refined=True, workers=None, tables_dir=None):
+def realization(sample, shape, seed, unit, refined=True, workers=None, tables_dir=None, refill=False):
     from grainforge.flow import inscribed_box, permeability
     from grainforge.generate import cylinder_mask, generate, with_labels
     from grainforge.metrics import pack_errors
@@ -56,7 +56,7 @@ def realization(sample, shape, seed, unit, refined=True, workers=None, tables_di
     from grainforge.refine import refine
 
     t0 = time.perf_counter()
-    pack = generate(sample, cylinder_mask(shape), rng=seed)
+    pack = generate(sample, cylinder_mask(shape), rng=seed, refill=refill)
     t_gen = time.perf_counter() - t0
     from grainforge.descriptors import describe
 
@@ -95,6 +95,8 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="a 120 x 140 x 140 cylinder, 2 realizations")
     p.add_argument("--unit", type=float, default=1e-3, help="metres per voxel (the demo's 1 mm)")
     p.add_argument("--no-refine", action="store_true", help="the generated packs only (no mismatch, refine)")
+    p.add_argument("--refill", action="store_true", help="generate with refill=True (more re-simulated grains, pores "
+                   "refilled to the scan's porosity); keep its rows in a --json file of their own")
     p.add_argument("--json", help="write every row (as each realization ends) and the summary here; the seeds "
                                   "already in it are not run again, so a stopped run goes on where it was")
     p.add_argument("--jobs", type=int, default=1,
@@ -146,12 +148,13 @@ def main(argv=None):
         # spawned, not forked: this process has run PoreSpy and OpenPNM (their threads and locks), and a
         # forked realization hung on a lock copied from them
         with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(realization, sample, shape, seed, args.unit, refined, 1, args.tables) for seed in todo]
+            futures = [pool.submit(realization, sample, shape, seed, args.unit, refined, 1, args.tables, args.refill)
+                       for seed in todo]
             for fut in as_completed(futures):
                 done(fut.result())
     else:
         for seed in todo:
-            done(realization(sample, shape, seed, args.unit, refined, tables_dir=args.tables))
+            done(realization(sample, shape, seed, args.unit, refined, tables_dir=args.tables, refill=args.refill))
     rows.sort(key=lambda x: x["seed"])
     print(f"\n## {n} realizations in a {shape} cylinder\n")
     cols = ["seed", "grains", "generate_s", "flow_s", "porosity", "s2_err", "ks_volume", "ks_sphericity"]

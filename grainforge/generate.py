@@ -62,6 +62,9 @@ RESIM_SOFT = 0.3
 #: ... and put back at least this fraction of its solid, unless the pack keeps the training image's porosity
 #: (0 / 0.7 on the demo's pack: porosity 0.420 / 0.411 against the scan's 0.407, largest S2 difference 0.026 / 0.015)
 RESIM_FILL = 0.7
+#: ``generate(refill=True)``: the re-simulation's IoU floor and clip, no solid rule; then `fill_pores`
+REFILL_IOU = 0.3
+REFILL_CLIP = 0.15
 
 
 @dataclass(frozen=True, repr=False, eq=False)
@@ -540,6 +543,45 @@ class _Pool:
         return self._levels[window]
 
 
+def _window(labels, sl, template, margin, factor):
+    """The re-simulation window around the box ``sl``: (origin, size), the size the template or the box plus
+    ``margin`` a side, a multiple of ``factor``; None when it does not fit the grid."""
+    W = tuple(int(-(-max(t, s.stop - s.start + 2 * margin) // factor) * factor) for t, s in zip(template, sl))
+    if any(w > n for w, n in zip(W, labels.shape)):
+        return None
+    o = tuple(int(np.clip((s.start + s.stop) // 2 - w // 2, 0, n - w)) for s, w, n in zip(sl, W, labels.shape))
+    return o, W
+
+
+def _matches(labels, mask, pool: _Pool, o, W, R, soft, n_cand, k):
+    """The ``k`` best training positions (transform, origin) for the window of size ``W`` at ``o``: every voxel
+    of it known (the pack's phase) but ``R``, soft solid data of weight ``soft``; the coarse FFT search, then
+    the ``n_cand`` best re-ranked at full resolution."""
+    ndim = labels.ndim
+    f = pool.factor
+    win = tuple(slice(a, a + w) for a, w in zip(o, W))
+    data = (labels[win] > 0).astype(np.float64)
+    data[R] = 1.0
+    weight = mask[win].astype(np.float64)
+    weight[R] = soft
+    coarse = _coarse_candidates(pool.levels(W), weight, data, f, n_cand)
+    # full resolution at the f^d offsets of the best: the SSD of a binary window is a . window + const
+    a = weight * (1.0 - 2.0 * data)
+    scored = set()
+    span = tuple(w + f - 1 for w in W)
+    subscripts = "abcdefgh"[:ndim] + "," + "abcdefgh"[:ndim] + "->"
+    for _, j, pc in coarse:
+        ti = pool.solid[j]
+        lim = tuple(s - w for s, w in zip(ti.shape, W))
+        start = tuple(min(c * f, m) for c, m in zip(pc, lim))
+        block = ti[tuple(slice(q, q + s) for q, s in zip(start, span))]
+        for off in np.ndindex(*([f] * ndim)):
+            p = tuple(min(q + d, m) for q, d, m in zip(start, off, lim))
+            sub = block[tuple(slice(q - q0, q - q0 + w) for q, q0, w in zip(p, start, W))]
+            scored.add((float(np.einsum(subscripts, a, sub)), j, p))  # einsum: no copy of the view
+    return [(j, p) for _, j, p in sorted(scored)[: int(k)]]
+
+
 def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_IOU, max_clip=RESIM_CLIP,
                 fill=RESIM_FILL, margin=RESIM_MARGIN, soft=RESIM_SOFT, n_cand=8, porosity=None):
     """Re-simulate every grain a seam crosses (not touching the wall) as whole training grains.
@@ -581,34 +623,16 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     solid_floor = (1.0 - porosity) * np.count_nonzero(mask)
     for g in rng.permutation(flagged):
         sl = boxes[g - 1]
-        W = tuple(int(-(-max(t, s.stop - s.start + 2 * margin) // f) * f) for t, s in zip(T, sl))
-        if any(w > n for lab in (labels, *pool.labels) for w, n in zip(W, lab.shape)):  # rotations swap axes
-            continue
-        o = tuple(int(np.clip((s.start + s.stop) // 2 - w // 2, 0, n - w)) for s, w, n in zip(sl, W, labels.shape))
+        placed = _window(labels, sl, T, margin, f)
+        if placed is None or any(w > n for lab in pool.labels for w, n in zip(placed[1], lab.shape)):
+            continue  # (rotations swap axes)
+        o, W = placed
         win = tuple(slice(a, a + w) for a, w in zip(o, W))
         lw = labels[win]
         R = lw == g
         n_r = int(np.count_nonzero(R))
-        data = (lw > 0).astype(np.float64)
-        weight = mask[win].astype(np.float64)
-        weight[R] = soft
-        coarse = _coarse_candidates(pool.levels(W), weight, data, f, n_cand)
-        # full resolution at the f^d offsets of the best: the SSD of a binary window is a . window + const
-        a = weight * (1.0 - 2.0 * data)
-        scored = set()
-        span = tuple(w + f - 1 for w in W)
-        subscripts = "abcdefgh"[:ndim] + "," + "abcdefgh"[:ndim] + "->"
-        for _, j, pc in coarse:
-            ti = pool.solid[j]
-            lim = tuple(s - w for s, w in zip(ti.shape, W))
-            start = tuple(min(c * f, m) for c, m in zip(pc, lim))
-            block = ti[tuple(slice(q, q + s) for q, s in zip(start, span))]
-            for off in np.ndindex(*([f] * ndim)):
-                p = tuple(min(q + d, m) for q, d, m in zip(start, off, lim))
-                sub = block[tuple(slice(q - q0, q - q0 + w) for q, q0, w in zip(p, start, W))]
-                scored.add((float(np.einsum(subscripts, a, sub)), j, p))  # einsum: no copy of the view
         best = None  # (overlap, plan, transform, shift, solid put back)
-        for _, j, p in sorted(scored)[: int(k)]:
+        for j, p in _matches(labels, mask, pool, o, W, R, soft, n_cand, k):
             lab = pool.labels[j]
             under = lab[tuple(slice(q, q + w) for q, w in zip(p, W))][R]
             cnt = np.bincount(under, minlength=pool.sizes[j].size)
@@ -675,6 +699,41 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     return labels, flags, replaced, placements
 
 
+def fill_pores(labels, mask, porosity: float, *, layers: int = 2, sigma: float = 1.5) -> int:
+    """Grow the grains into the void until the pack inside ``mask`` has ``porosity``: in at most ``layers``
+    layers, the void voxels face-adjacent to a grain with the most solid around them (the solid phase blurred
+    by a Gaussian of ``sigma`` voxels) first: the notches a seam leaves where two patterns' surfaces miss, and
+    crevices. Each filled voxel joins the grain it shares most faces with (the smallest label on a tie), so a
+    grain stays one piece; grains never lose a voxel. ``labels`` is changed in place; returns the voxels filled."""
+    need = int(round((1.0 - porosity) * np.count_nonzero(mask))) - int(np.count_nonzero(labels))
+    if need <= 0:
+        return 0
+    struct = ndi.generate_binary_structure(labels.ndim, 1)
+    blurred = ndi.gaussian_filter((labels > 0).astype(np.float32), sigma).ravel()
+    flat = labels.reshape(-1)
+    got = 0
+    for _ in range(int(layers)):
+        solid = labels > 0
+        idx = np.flatnonzero(mask & ~solid & ndi.binary_dilation(solid, struct))
+        if got >= need or not idx.size:
+            break
+        take = idx[np.argsort(-blurred[idx], kind="stable")[: need - got]]
+        coords = np.unravel_index(take, labels.shape)
+        nb = []
+        for ax in range(labels.ndim):
+            for d in (-1, 1):
+                c = list(coords)
+                c[ax] = np.clip(c[ax] + d, 0, labels.shape[ax] - 1)
+                nb.append(labels[tuple(c)])
+        nb = np.stack(nb, axis=1)
+        votes = ((nb[:, :, None] == nb[:, None, :]) & (nb[:, None, :] > 0)).sum(axis=1)
+        key = votes.astype(np.int64) * (int(labels.max()) + 1) - nb  # most faces, then the smallest label
+        key[nb == 0] = np.iinfo(np.int64).min
+        flat[take] = nb[np.arange(take.size), np.argmax(key, axis=1)]
+        got += int(take.size)
+    return got
+
+
 def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
     """A cylinder along axis 0 inscribed in ``shape`` (z, y, x), or of ``radius`` voxels, centred."""
     shape = tuple(int(v) for v in shape)
@@ -710,6 +769,7 @@ def generate(
     contact_quantile: float = 0.95,
     pick: str = "random",
     resimulate: bool = True,
+    refill: bool = False,
     spacing=None,
     rng=None,
     progress: bool = False,
@@ -768,6 +828,15 @@ def generate(
         about 39 % of those grains, lowers the KS distance of sphericity from 0.21 to 0.14, of convexity
         from 0.20 to 0.14 and of volume from 0.12 to 0.09, and moves the porosity from 0.399 to 0.412
         (the scan's: 0.407), for about a fifth more time. False: the patches as pasted and cut.
+    refill : bool
+        With ``resimulate``: admit more replacements (an IoU floor of `REFILL_IOU`, clip `REFILL_CLIP`, no
+        rule on the solid put back), then give the solid they free back to the grains, up to the training
+        image's porosity, in their most enclosed void voxels (`fill_pores`). On the demo's cylinder (seeds 1,
+        2) the sphericity KS falls from 0.131 / 0.120 to 0.067 / 0.064, convexity from 0.118 / 0.134 to 0.088
+        / 0.092, porosity 0.411 / 0.414 -> 0.407 (the scan's), largest S2 difference 0.015 / 0.016 ->
+        0.016 / 0.013, elongation 0.128 / 0.153 -> 0.146 / 0.146, and the permeability along z rises by 16 /
+        6 % (the larger pores the replacements leave stay). An option, not yet the default (measured on small
+        packs only).
     rng : None, int or numpy.random.Generator
         Same seed, same pack, bit for bit.
     progress : bool
@@ -1012,7 +1081,10 @@ def generate(
     resimulated = 0
     if resimulate and final.any():
         pool = _Pool(pool_labels, pool_solid, factor, coarse)
-        final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng)
+        rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if refill else {}
+        final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng, **rules)
+        if refill:
+            fill_pores(final, mask, float(np.mean(ti_labels == 0)))
         flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
         flags[1:seam_cut.size + 1] = seam_cut
         flags &= ~pasted_whole  # a whole training grain: no seam runs through it
