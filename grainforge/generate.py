@@ -831,12 +831,10 @@ def generate(
     refill : bool
         With ``resimulate``: admit more replacements (an IoU floor of `REFILL_IOU`, clip `REFILL_CLIP`, no
         rule on the solid put back), then give the solid they free back to the grains, up to the training
-        image's porosity, in their most enclosed void voxels (`fill_pores`). On the demo's cylinder (seeds 1,
-        2) the sphericity KS falls from 0.131 / 0.120 to 0.067 / 0.064, convexity from 0.118 / 0.134 to 0.088
-        / 0.092, porosity 0.411 / 0.414 -> 0.407 (the scan's), largest S2 difference 0.015 / 0.016 ->
-        0.016 / 0.013, elongation 0.128 / 0.153 -> 0.146 / 0.146, and the permeability along z rises by 16 /
-        6 % (the larger pores the replacements leave stay). An option, not yet the default (measured on small
-        packs only).
+        image's porosity, in their most enclosed void voxels (`fill_pores`). On the 3000-grain cylinder (seeds
+        1 to 4) the sphericity KS falls from 0.140 to 0.092, convexity from 0.130 to 0.112, the porosity is the
+        scan's, the S2 error 0.015; but the pore space coarsens: the refined packs' permeability is 23 to 26 %
+        above the scan's instead of 11 to 13 %. An option, off by default.
     rng : None, int or numpy.random.Generator
         Same seed, same pack, bit for bit.
     progress : bool
