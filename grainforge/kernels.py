@@ -266,13 +266,17 @@ def _taubin_kernel(v, w_ptr, w_idx, w_dat, lamb, nu, iterations):  # pragma: no 
 
 
 @numba.njit(cache=True, nogil=True)
-def _mesh_mass_kernel(v, faces):  # pragma: no cover - compiled
-    n = v.shape[0]
+def _vertex_mean(v):  # pragma: no cover - compiled
     o = np.zeros(3)
-    for i in range(n):
+    for i in range(v.shape[0]):
         for k in range(3):
             o[k] += v[i, k]
-    o /= n
+    return o / v.shape[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _mesh_mass_kernel(v, faces):  # pragma: no cover - compiled
+    o = _vertex_mean(v)
     vol6 = 0.0
     area2 = 0.0
     first = np.zeros(3)
@@ -303,12 +307,7 @@ def _mesh_mass_kernel(v, faces):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _mesh_volume_kernel(v, faces):  # pragma: no cover - compiled
-    n = v.shape[0]
-    o = np.zeros(3)
-    for i in range(n):
-        for k in range(3):
-            o[k] += v[i, k]
-    o /= n
+    o = _vertex_mean(v)
     total = 0.0
     for fi in range(faces.shape[0]):
         a, b, c = faces[fi, 0], faces[fi, 1], faces[fi, 2]
