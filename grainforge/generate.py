@@ -62,7 +62,7 @@ RESIM_SOFT = 0.3
 #: ... and put back at least this fraction of its solid, unless the pack keeps the training image's porosity
 #: (0 / 0.7 on the demo's pack: porosity 0.420 / 0.411 against the scan's 0.407, largest S2 difference 0.026 / 0.015)
 RESIM_FILL = 0.7
-#: ``generate(refill=True)``: the re-simulation's IoU floor and clip, no solid rule; then `fill_pores`
+#: ``generate(refill=True)``: the re-simulation's IoU floor and clip, no solid rule; then `fill_notches`
 REFILL_IOU = 0.3
 REFILL_CLIP = 0.15
 
@@ -699,7 +699,7 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     return labels, flags, replaced, placements
 
 
-def fill_pores(labels, mask, porosity: float, *, layers: int = 2, sigma: float = 1.5) -> int:
+def fill_notches(labels, mask, porosity: float, *, layers: int = 2, sigma: float = 1.5) -> int:
     """Grow the grains into the void until the pack inside ``mask`` has ``porosity``: in at most ``layers``
     layers, the void voxels face-adjacent to a grain with the most solid around them (the solid phase blurred
     by a Gaussian of ``sigma`` voxels) first: the notches a seam leaves where two patterns' surfaces miss, and
@@ -831,7 +831,7 @@ def generate(
     refill : bool
         With ``resimulate``: admit more replacements (an IoU floor of `REFILL_IOU`, clip `REFILL_CLIP`, no
         rule on the solid put back), then give the solid they free back to the grains, up to the training
-        image's porosity, in their most enclosed void voxels (`fill_pores`). On the 3000-grain cylinder (seeds
+        image's porosity, in their most enclosed void voxels (`fill_notches`). On the 3000-grain cylinder (seeds
         1 to 4) the sphericity KS falls from 0.140 to 0.092, convexity from 0.130 to 0.112, the porosity is the
         scan's, the S2 error 0.015; but the pore space coarsens: the refined packs' permeability is 23 to 26 %
         above the scan's instead of 11 to 13 %. An option, off by default.
@@ -1082,7 +1082,7 @@ def generate(
         rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if refill else {}
         final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng, **rules)
         if refill:
-            fill_pores(final, mask, float(np.mean(ti_labels == 0)))
+            fill_notches(final, mask, float(np.mean(ti_labels == 0)))
         flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
         flags[1:seam_cut.size + 1] = seam_cut
         flags &= ~pasted_whole  # a whole training grain: no seam runs through it

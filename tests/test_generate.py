@@ -259,10 +259,10 @@ def test_resimulation_replaces_seam_grains_in_2d_and_3d(ti2, ti3):
         assert abs(on.porosity - off.porosity) < 0.05
 
 
-def test_fill_pores_grows_grains_into_their_notches_to_the_porosity_asked():
-    """fill_pores: void voxels next to a grain, the most enclosed first (a notch before a flat face), each
+def test_fill_notches_grows_grains_into_their_notches_to_the_porosity_asked():
+    """fill_notches: void voxels next to a grain, the most enclosed first (a notch before a flat face), each
     joining the grain it shares most faces with; no grain loses a voxel, none leaves the mask."""
-    from grainforge.generate import fill_pores
+    from grainforge.generate import fill_notches
 
     labels = np.zeros((20, 20, 30), np.int32)
     labels[4:14, 4:14, 3:13] = 1
@@ -274,23 +274,23 @@ def test_fill_pores_grows_grains_into_their_notches_to_the_porosity_asked():
     before = labels.copy()
     n_mask = mask.sum()
     # one voxel of solid to give back: the notch, the most enclosed void voxel of all
-    got = fill_pores(labels, mask, 1.0 - (np.count_nonzero(before) + 1) / n_mask)
+    got = fill_notches(labels, mask, 1.0 - (np.count_nonzero(before) + 1) / n_mask)
     assert got == 1 and labels[8, 8, 3] == 1 and np.array_equal(labels[before > 0], before[before > 0])
     # three more: the groove, joined to grain 2
-    fill_pores(labels, mask, 1.0 - (np.count_nonzero(before) + 4) / n_mask)
+    fill_notches(labels, mask, 1.0 - (np.count_nonzero(before) + 4) / n_mask)
     assert (labels[4, 6:9, 19] == 2).all()
     # 300 more: exactly the porosity asked, grains one piece each, only void next to them filled, mask kept
     target = 1.0 - (np.count_nonzero(before) + 304) / n_mask
-    got = fill_pores(labels, mask, target)
+    got = fill_notches(labels, mask, target)
     assert got == 300 and np.count_nonzero(labels) == np.count_nonzero(before) + 304
     assert np.array_equal(labels[before > 0], before[before > 0]) and not labels[~mask].any()
     for g in (1, 2):
         assert ndi.label(labels == g)[1] == 1
-    assert fill_pores(labels, mask, target) == 0  # nothing to give back
-    assert fill_pores(labels, mask, 0.9) == 0  # never takes solid away
+    assert fill_notches(labels, mask, target) == 0  # nothing to give back
+    assert fill_notches(labels, mask, 0.9) == 0  # never takes solid away
     # far more than two layers hold: it stops after two, every grain grown by at most two voxels
     start = labels.copy()
-    fill_pores(labels, mask, 0.2)
+    fill_notches(labels, mask, 0.2)
     assert (ndi.distance_transform_edt(start == 0)[labels > 0] <= 2.0).all()
     assert (ndi.distance_transform_edt(start == 0)[labels > 0] == 2.0).any()
     assert np.count_nonzero(labels) < (1 - 0.2) * n_mask
