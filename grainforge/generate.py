@@ -543,13 +543,14 @@ class _Pool:
         return self._levels[window]
 
 
-def _window(labels, sl, template, margin, factor):
-    """The re-simulation window around the box ``sl``: (origin, size), the size the template or the box plus
-    ``margin`` a side, a multiple of ``factor``; None when it does not fit the grid."""
+def _window(sl, template, margin, factor, grid, pool: _Pool):
+    """The re-simulation window around the box ``sl`` on a grid of shape ``grid``: (origin, size), the size
+    the template or the box plus ``margin`` a side, a multiple of ``factor``; None when it does not fit the
+    grid or a training image of the pool (rotations swap axes)."""
     W = tuple(int(-(-max(t, s.stop - s.start + 2 * margin) // factor) * factor) for t, s in zip(template, sl))
-    if any(w > n for w, n in zip(W, labels.shape)):
+    if any(w > n for shape in (grid, *(lab.shape for lab in pool.labels)) for w, n in zip(W, shape)):
         return None
-    o = tuple(int(np.clip((s.start + s.stop) // 2 - w // 2, 0, n - w)) for s, w, n in zip(sl, W, labels.shape))
+    o = tuple(int(np.clip((s.start + s.stop) // 2 - w // 2, 0, n - w)) for s, w, n in zip(sl, W, grid))
     return o, W
 
 
@@ -608,7 +609,6 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     become void), the per-label flags of pasted grains, how many grains were replaced, and the placements
     (label, transform, training label, shift with pack index = training index + shift).
     """
-    ndim = labels.ndim
     f = pool.factor
     T = tuple(template)
     flagged = np.flatnonzero(seam_flags(labels, seam, fraction=0.0, min_voxels=1) & ~wall_flags(labels, mask)) + 1
@@ -623,9 +623,9 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_
     solid_floor = (1.0 - porosity) * np.count_nonzero(mask)
     for g in rng.permutation(flagged):
         sl = boxes[g - 1]
-        placed = _window(labels, sl, T, margin, f)
-        if placed is None or any(w > n for lab in pool.labels for w, n in zip(placed[1], lab.shape)):
-            continue  # (rotations swap axes)
+        placed = _window(sl, T, margin, f, labels.shape, pool)
+        if placed is None:
+            continue
         o, W = placed
         win = tuple(slice(a, a + w) for a, w in zip(o, W))
         lw = labels[win]

@@ -243,7 +243,7 @@ def _taubin_kernel(v, w_ptr, w_idx, w_dat, lamb, nu, iterations):  # pragma: no 
     n = v.shape[0]
     wv = np.empty((n, 3))
     for _ in range(iterations):
-        for factor, sign in ((lamb, 1.0), (nu, -1.0)):
+        for factor in (lamb, -nu):  # v - nu d is v + (-nu) d exactly
             for i in range(n):
                 a0 = 0.0
                 a1 = 0.0
@@ -259,10 +259,7 @@ def _taubin_kernel(v, w_ptr, w_idx, w_dat, lamb, nu, iterations):  # pragma: no 
                 wv[i, 2] = a2
             for i in range(n):
                 for k in range(3):
-                    if sign > 0:
-                        v[i, k] += factor * (wv[i, k] - v[i, k])
-                    else:
-                        v[i, k] -= factor * (wv[i, k] - v[i, k])
+                    v[i, k] += factor * (wv[i, k] - v[i, k])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -319,6 +316,13 @@ def _mesh_volume_kernel(v, faces):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _face_normal(v, a, b, c):  # pragma: no cover - compiled
+    e0, e1, e2 = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+    f0, f1, f2 = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+    return e1 * f2 - e2 * f1, e2 * f0 - e0 * f2, e0 * f1 - e1 * f0
+
+
+@numba.njit(cache=True, nogil=True)
 def _bounded_flip_kernel(v, new, edges, faces, share):  # pragma: no cover - compiled
     n = v.shape[0]
     shortest = np.inf
@@ -337,23 +341,13 @@ def _bounded_flip_kernel(v, new, edges, faces, share):  # pragma: no cover - com
         cand[i, 0] = v[i, 0] + s0 * scale
         cand[i, 1] = v[i, 1] + s1 * scale
         cand[i, 2] = v[i, 2] + s2 * scale
-    flipped = False
     for fi in range(faces.shape[0]):
         a, b, c = faces[fi, 0], faces[fi, 1], faces[fi, 2]
-        dot = 0.0
-        for w in range(2):
-            src = v if w == 0 else cand
-            e0, e1, e2 = src[b, 0] - src[a, 0], src[b, 1] - src[a, 1], src[b, 2] - src[a, 2]
-            f0, f1, f2 = src[c, 0] - src[a, 0], src[c, 1] - src[a, 1], src[c, 2] - src[a, 2]
-            x, y, z = e1 * f2 - e2 * f1, e2 * f0 - e0 * f2, e0 * f1 - e1 * f0
-            if w == 0:
-                p0, p1, p2 = x, y, z
-            else:
-                dot = p0 * x + p1 * y + p2 * z
-        if dot <= 0.0:
-            flipped = True
-            break
-    return cand, flipped
+        p0, p1, p2 = _face_normal(v, a, b, c)
+        q0, q1, q2 = _face_normal(cand, a, b, c)
+        if p0 * q0 + p1 * q1 + p2 * q2 <= 0.0:
+            return cand, True
+    return cand, False
 
 
 def h_maxima_flood():

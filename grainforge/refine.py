@@ -796,7 +796,6 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
             touched = [lab for lab in touched if lab not in tried or lab in reshaped]
             if not touched:
                 break
-            del objs[int(labels.max()):]
             defects = _judge(sample, pack, labels, objs, touched, quantile, workers, grid)
         touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
                                       subdivisions, workers, progress, threshold, objs)
