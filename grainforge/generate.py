@@ -65,6 +65,10 @@ RESIM_FILL = 0.7
 #: ``generate(refill=True)``: the re-simulation's IoU floor and clip, no solid rule; then `fill_notches`
 REFILL_IOU = 0.3
 REFILL_CLIP = 0.15
+#: `smooth_seams`: voxels within this distance of a seam may change (seed 1's 3000-grain pack, sigma 1.5, refined
+#: with `grainforge.refine`: reach 2 / 3 gave a sphericity KS of 0.068 / 0.048 and refined permeability +10 / +12 /
+#: +10 % and +11 / +15 / +11 % along z / y / x; without smoothing 0.143 and +6 / +9 / +6 %)
+SMOOTH_REACH = 2.0
 
 
 @dataclass(frozen=True, repr=False, eq=False)
@@ -88,6 +92,8 @@ class Pack:
         Patches pasted.
     resimulated : int
         Grains a seam crossed that were re-simulated as whole training grains (``generate(resimulate=True)``).
+    smoothed : int
+        Seam-cut grains whose seam steps were smoothed (`smooth_seams`, ``generate(smooth=...)``).
     hard_mismatch : float or None
         Fraction of hard-data voxels whose phase the simulation got wrong and that were then set to
         the hard value (None without hard data). The pack honours every hard voxel.
@@ -108,6 +114,7 @@ class Pack:
     hard_mismatch: float | None = None
     table: object = None
     resimulated: int = 0
+    smoothed: int = 0
 
     @property
     def n_grains(self) -> int:
@@ -128,6 +135,7 @@ class Pack:
                     f, labels=self.labels, mask=self.mask, spacing=np.asarray(self.spacing), seam=self.seam,
                     disagreement=self.disagreement, seam_cut=self.seam_cut, wall_cut=self.wall_cut,
                     patches=np.asarray(self.patches), resimulated=np.asarray(self.resimulated),
+                    smoothed=np.asarray(self.smoothed),
                     hard_mismatch=np.asarray(np.nan if self.hard_mismatch is None else self.hard_mismatch),
                     **({f"table_{k}": v for k, v in self.table.columns.items()} if self.table is not None else {}))
         return path
@@ -144,14 +152,15 @@ class Pack:
                            seam=z["seam"], disagreement=z["disagreement"], seam_cut=z["seam_cut"],
                            wall_cut=z["wall_cut"], patches=int(z["patches"]),
                            hard_mismatch=None if np.isnan(hm) else hm, table=GrainTable(cols) if cols else None,
-                           resimulated=int(z["resimulated"]) if "resimulated" in z.files else 0)
+                           resimulated=int(z["resimulated"]) if "resimulated" in z.files else 0,
+                           smoothed=int(z["smoothed"]) if "smoothed" in z.files else 0)
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"{path}: not a grainforge pack file ({type(exc).__name__}: {exc})") from exc
 
     def __repr__(self) -> str:
         return (f"Pack(shape={self.labels.shape}, grains={self.n_grains}, porosity={self.porosity:.4f}, "
                 f"seam_cut={int(self.seam_cut.sum())}, wall_cut={int(self.wall_cut.sum())}, "
-                f"patches={self.patches}, resimulated={self.resimulated})")
+                f"patches={self.patches}, resimulated={self.resimulated}, smoothed={self.smoothed})")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -734,6 +743,52 @@ def fill_notches(labels, mask, porosity: float, *, layers: int = 2, sigma: float
     return got
 
 
+def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float = SMOOTH_REACH, fixed=None) -> int:
+    """Smooth the steps and notches a seam leaves on ``grains``, each keeping its voxel count.
+
+    For each grain (in the order given), only its voxels and the void within ``reach`` voxels of a seam
+    (``seam > 0``) may change: the grain's share there is moved to the voxels of that
+    zone, among its own and the void's inside ``mask``, where its indicator blurred by a Gaussian of ``sigma``
+    voxels is highest (a stable sort: the same input, the same output). That is one volume-preserving step of
+    mean-curvature flow: material moves from a seam's ridges into its notches. Neighbouring grains never lose
+    or gain a voxel, the grain's voxels away from seams stay, voxels where ``fixed`` is True (hard data) stay,
+    and a grain the step would break into pieces is left as it was. ``labels`` is changed in place; returns
+    the number of grains smoothed."""
+    if sigma <= 0 or not len(grains):
+        return 0
+    zone = seam > 0
+    if reach > 0:
+        zone = ndi.distance_transform_edt(~zone) <= float(reach)
+    zone &= mask
+    if fixed is not None:
+        zone &= ~fixed
+    struct = ndi.generate_binary_structure(labels.ndim, 1)
+    pad = int(np.ceil(3 * sigma)) + 1
+    objs = ndi.find_objects(labels)
+    done = 0
+    for g in grains:
+        sl = objs[g - 1] if g - 1 < len(objs) else None
+        if sl is None:
+            continue
+        box = tuple(slice(max(s.start - pad, 0), min(s.stop + pad, n)) for s, n in zip(sl, labels.shape))
+        sub = labels[box]
+        own = sub == g
+        free = zone[box] & ((sub == 0) | own)
+        n = int(np.count_nonzero(own & free))
+        if n == 0:
+            continue
+        blurred = ndi.gaussian_filter(own.astype(np.float32), sigma, mode="constant").ravel()
+        cand = np.flatnonzero(free)
+        new = own & ~free
+        new.ravel()[cand[np.argsort(-blurred[cand], kind="stable")[:n]]] = True
+        if np.array_equal(new, own) or ndi.label(new, structure=struct)[1] != 1:
+            continue
+        sub[own & ~new] = 0
+        sub[new] = g
+        done += 1
+    return done
+
+
 def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
     """A cylinder along axis 0 inscribed in ``shape`` (z, y, x), or of ``radius`` voxels, centred."""
     shape = tuple(int(v) for v in shape)
@@ -770,6 +825,7 @@ def generate(
     pick: str = "random",
     resimulate: bool = True,
     refill: bool = False,
+    smooth: float = 1.5,
     spacing=None,
     rng=None,
     progress: bool = False,
@@ -835,6 +891,10 @@ def generate(
         1 to 4) the sphericity KS falls from 0.140 to 0.092, convexity from 0.130 to 0.112, the porosity is the
         scan's, the S2 error 0.015; but the pore space coarsens: the refined packs' permeability is 23 to 26 %
         above the scan's instead of 11 to 13 %. An option, off by default.
+    smooth : float
+        Last, on every grain a seam cuts: one volume-preserving smoothing step of the steps and notches the
+        seam leaves, within `SMOOTH_REACH` voxels of it (`smooth_seams`, a Gaussian of ``smooth`` voxels); the
+        grains keep their voxel counts, neighbours and everything away from the seams stay. 0: off.
     rng : None, int or numpy.random.Generator
         Same seed, same pack, bit for bit.
     progress : bool
@@ -874,6 +934,8 @@ def generate(
         raise InputError(f"template {T} is larger than the training image {ti_labels.shape}")
     if not (np.isfinite(blend) and blend >= 0):
         raise InputError(f"blend must be finite and non-negative, got {blend!r}")
+    if not (np.isfinite(smooth) and smooth >= 0):
+        raise InputError(f"smooth must be finite and non-negative, got {smooth!r}")
     if relabel not in ("resegment", "pasted"):
         raise InputError(f"relabel must be 'resegment' or 'pasted', got {relabel!r}")
     if split is None:
@@ -1093,6 +1155,10 @@ def generate(
         new_ids = np.asarray(fw[np.arange(flags.size)])
         seam_cut[new_ids[new_ids > 0] - 1] = flags[new_ids > 0]
         final, seam_cut = _one_piece_per_label(final, seam_cut)
+    smoothed = 0
+    if smooth > 0 and seam_cut.any():
+        fixed = hard >= 0 if hard is not None else None
+        smoothed = smooth_seams(final, mask, seam, np.flatnonzero(seam_cut) + 1, sigma=smooth, fixed=fixed)
     wall_cut = wall_flags(final, mask)
     if wall == "remove" and wall_cut.any():
         drop = np.concatenate([[False], wall_cut])
@@ -1102,6 +1168,6 @@ def generate(
         seam_cut, wall_cut = seam_cut[keep], np.zeros(int(keep.sum()), bool)
     pack = Pack(labels=final.astype(np.int32), mask=mask, spacing=sp, seam=seam, disagreement=disagreement,
                 seam_cut=seam_cut, wall_cut=wall_cut, patches=pasted, hard_mismatch=hard_mismatch,
-                resimulated=resimulated)
+                resimulated=resimulated, smoothed=smoothed)
     log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
     return pack

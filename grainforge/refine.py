@@ -481,6 +481,8 @@ FIT_DICE = 0.85
 BALLOON_DICE = 0.5
 #: a repaired grain is moved and shrunk into the free space until it loses at most this share of itself
 PLACE_LOSS = 0.03
+#: width (voxels) of the blur along which a placed grain grows back to its voxel count (`regrow`)
+REGROW_SIGMA = 1.0
 
 
 def _fits(mask, verts, faces, spacing, floor: float = FIT_DICE) -> tuple[bool, float]:
@@ -569,6 +571,23 @@ def _repair(task):
     record.update(target=target, steps=ev.steps, refused=ev.refused, volume_drift=ev.max_volume_drift,
                   after=after, converged=bool(ev.converged and ok), placed_loss=float(lost))
     return record, inside
+
+
+def regrow(voxels: np.ndarray, free: np.ndarray, want: int, *, sigma: float = REGROW_SIGMA) -> np.ndarray:
+    """A placed grain given back the voxels its placement cost, up to ``want``: the ``free`` voxels (void or
+    its own) where its indicator blurred by a Gaussian of ``sigma`` voxels is highest join it (an outward
+    offset of its surface, most where it is most enclosed by itself; a stable sort: the same input, the same
+    output), then its largest face-connected piece is kept. Never more than ``want`` voxels, never a voxel
+    outside ``free``."""
+    need = int(want) - int(np.count_nonzero(voxels))
+    if need <= 0:
+        return voxels
+    blurred = ndi.gaussian_filter(voxels.astype(np.float32), sigma, mode="constant").ravel()
+    cand = np.flatnonzero(free & ~voxels)
+    cand = cand[blurred[cand] > 0.05]  # near the grain: a blur through a thin neighbour is no place to grow
+    out = voxels.copy()
+    out.ravel()[cand[np.argsort(-blurred[cand], kind="stable")[:need]]] = True
+    return _largest_piece(out)
 
 
 def _largest_piece(voxels: np.ndarray) -> np.ndarray:
@@ -666,7 +685,7 @@ def _union(a, b):
 
 
 def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps, subdivisions,
-              workers, progress, threshold, objs):
+              workers, progress, threshold, objs, regrow_to_volume=True):
     """Split the fused grains, absorb the fragments, repair the shape outliers of ``defects`` in ``labels``
     (in place). ``objs``, the labels' `find_objects` as a list, is kept up to date in place: every change is
     inside a known box, so the grid is never searched for boxes again. Returns the grains made or changed,
@@ -740,6 +759,8 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
                 record.update(voxels=0, kept=False, dropped=True)
                 continue
             record["shrunk"] = True
+        elif regrow_to_volume:  # its voxel count back: placing it (stepped, shrunk, clipped) cost it voxels
+            new = regrow(new, ((sub == 0) | mask) & pack.mask[big], int(mask.sum()))
         sub[mask & ~new] = 0
         sub[new] = record["label"]
         objs[record["label"] - 1] = _box(labels, record["label"], big)
@@ -767,7 +788,8 @@ def _warm(subdivisions: int, spacing) -> None:
 
 
 def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 30, subdivisions: int = 3,
-           passes: int = 8, quantile: float = 0.05, workers: int | None = None, progress: bool = False) -> Refined:
+           passes: int = 8, quantile: float = 0.05, workers: int | None = None, progress: bool = False,
+           keep_volume: bool = True) -> Refined:
     """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
 
     ``passes``: after the first, the grains a pass made or changed (split halves, grains a fragment joined,
@@ -775,6 +797,10 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
     ``workers`` processes compute the repairs (None: the CPUs available); the result does not depend on it.
     Returns the refined labels (relabelled 1..n) with a record of every change (a grain repaired in two
     passes has two records). ``quantile``: the defect test's, as `grainforge.mismatch.find_defects`.
+    ``keep_volume``: a repaired grain that placing cost voxels (stepped away from a neighbour, shrunk toward its
+    free part, clipped) grows back to its voxel count into the void around it (`regrow`); without it the
+    repairs of a 3000-grain pack lose about 13 % of their voxels on average and the pack's porosity rises by
+    0.005.
     """
     from .mismatch import shape_threshold
 
@@ -798,7 +824,7 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
                 break
             defects = _judge(sample, pack, labels, objs, touched, quantile, workers, grid)
         touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
-                                      subdivisions, workers, progress, threshold, objs)
+                                      subdivisions, workers, progress, threshold, objs, keep_volume)
         changed |= touched
     # relabelled 1..n in order (as skimage's relabel_sequential, by a lookup table: no sort of the grid)
     present = np.bincount(labels.ravel(), minlength=int(pack.labels.max()) + 1) > 0

@@ -191,7 +191,7 @@ def _run_generate(params, inputs, workdir, ctx):
 
         hard = read_image(_scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
     keys = ("template", "overlap", "k", "tol", "pick", "path", "levels", "symmetry", "wall", "blend", "relabel",
-            "contact_quantile", "resimulate", "refill")
+            "contact_quantile", "resimulate", "refill", "smooth")
     t0 = _time.perf_counter()
     pack = generate(sample, grid, rng=params["seed"], hard=hard, progress=ctx.progress,
                     **{k: params[k] for k in keys})
@@ -613,10 +613,12 @@ STAGES: dict[str, Stage] = {
                 "resimulate": Param(True, (bool,), "re-simulate the grains seams cross as whole scan grains"),
                 "refill": Param(False, (bool,), "re-simulate more of them and give the solid freed back to the "
                                 "grains' notches, to the scan's porosity (rounder grains, coarser pores)"),
+                "smooth": Param(1.5, NUM, "sigma (voxels) of the volume-preserving smoothing of seam steps on the "
+                                "grains seams cut; 0: off"),
                 "hard": Param(None, (str,), "hard data file on the grid: 1 solid, 0 void, -1 unknown"),
                 "seed": Param(0, (int,), "random seed: same seed, same pack"),
             },
-            _run_generate, _load_generate, version="3",  # 2: blockwise split of large packs; 3: re-simulation
+            _run_generate, _load_generate, version="4",  # 2: blockwise split of large packs; 3: re-simulation; 4: seam smoothing
             files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
         ),
         Stage(
@@ -709,7 +711,7 @@ STAGES: dict[str, Stage] = {
                 "workers": Param(None, (int,), "processes for the repairs (default: the CPUs available; the "
                                  "result does not depend on it)"),
             },
-            _run_refine, _load_refine, version="4",  # 2: passes, balloon fits, placed grains; 3: trims, wall pieces, typical targets, 8 passes; 4: compiled sums (rounding)
+            _run_refine, _load_refine, version="5",  # 2: passes, balloon fits, placed grains; 3: trims, wall pieces, typical targets, 8 passes; 4: compiled sums (rounding); 5: repaired grains keep their voxel count
             files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
         ),
         Stage(

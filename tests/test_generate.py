@@ -192,6 +192,8 @@ def test_cheapest_cut_pick_makes_cheaper_seams(ti2):
         (dict(tol=-1.0), "tol must be"),
         (dict(pick="best"), "pick must be"),
         (dict(hard=np.full((40, 40, 40), 3, np.int8)), "hard data must hold"),
+        (dict(smooth=float("nan")), "smooth must be"),
+        (dict(smooth=-1.0), "smooth must be"),
     ],
 )
 def test_bad_input(ti3, kwargs, message):
@@ -310,3 +312,78 @@ def test_refill_gives_the_pack_the_training_images_porosity(snow_segmentation):
     assert abs(refilled.porosity - np.mean(ti == 0)) <= 1.0 / mask.sum()
     assert np.array_equal(refilled.labels, again.labels)
     assert not refilled.labels[~mask].any()
+
+
+def _sphericity(labels):
+    """Per grain, the descriptors' sphericity (row i: label i + 1)."""
+    from grainforge.descriptors import describe
+
+    return np.asarray(describe(labels, workers=1)["sphericity"])
+
+
+def test_smooth_seams_moves_a_seams_step_into_its_notch_keeping_every_grains_voxels():
+    """smooth_seams: a grain stepped where a seam crosses it loses the step's surface; its voxel count, its
+    voxels away from the seam, its neighbour, the hard voxels and the mask all stay; the same input gives the
+    same output; a grain the step would break is left as it was."""
+    from grainforge.generate import smooth_seams
+
+    labels = np.zeros((24, 28, 30), np.int32)
+    labels[4:16, 4:16, 4:14] = 1  # the old pattern's half of a grain
+    labels[5:17, 7:19, 14:24] = 1  # the new pattern's half: its surface misses the old one by 1 and 3 voxels
+    labels[4:18, 20:26, 4:24] = 2  # a neighbour across a one-voxel gap
+    seam = np.zeros(labels.shape, np.float32)
+    seam[:, :, 13:15] = 1.0  # the cut between the two patterns
+    mask = np.ones(labels.shape, bool)
+    mask[:, :, 27:] = False
+    before = labels.copy()
+    assert smooth_seams(labels, mask, seam, [1, 2], sigma=1.5) >= 1
+    one, one_before = labels == 1, before == 1
+    assert one.sum() == one_before.sum() and ndi.label(one)[1] == 1
+    assert np.array_equal(labels == 2, before == 2)  # the neighbour gains and loses nothing
+    assert _sphericity(labels)[0] > _sphericity(before)[0] + 0.015  # the step's surface is smoothed away
+    zone = ndi.distance_transform_edt(seam == 0) <= 2.0
+    assert np.array_equal(labels[~zone], before[~zone]) and not labels[~mask].any()
+    again = before.copy()
+    smooth_seams(again, mask, seam, [1, 2], sigma=1.5)
+    assert np.array_equal(again, labels)
+    # voxels fixed by hard data stay; and sigma 0 changes nothing
+    fixed = np.zeros(labels.shape, bool)
+    fixed[:, :, 14:16] = True
+    held = before.copy()
+    smooth_seams(held, mask, seam, [1], sigma=1.5, fixed=fixed)
+    assert np.array_equal(held[fixed], before[fixed]) and np.count_nonzero(held == 1) == one_before.sum()
+    still = before.copy()
+    assert smooth_seams(still, mask, seam, [1, 2], sigma=0) == 0 and np.array_equal(still, before)
+    # a thin bridge across the seam that the blur would cut: the grain is left whole, as it was
+    thin = np.zeros((20, 20, 30), np.int32)
+    thin[5:15, 5:15, 2:12] = 1
+    thin[9, 9, 12:18] = 1
+    thin[5:15, 5:15, 18:28] = 1
+    seam2 = np.zeros(thin.shape, np.float32)
+    seam2[:, :, 14:16] = 1.0
+    kept = thin.copy()
+    assert smooth_seams(kept, np.ones(thin.shape, bool), seam2, [1], sigma=1.5) == 0
+    assert np.array_equal(kept, thin)
+
+
+def test_generate_smooths_only_seam_cut_grains_near_seams_and_keeps_every_grains_voxels(snow_segmentation):
+    """generate(smooth=1.5), the default, against smooth=0 with the same seed: the same grains with the same
+    voxel counts (the porosity to the voxel), the grains no seam cuts and everything away from the seams
+    unchanged, and the grains smoothed rounder on average."""
+    from grainforge.generate import cylinder_mask
+
+    ti = snow_segmentation.labels
+    mask = cylinder_mask((48, 64, 64))
+    raw = generate(ti, mask, template=24, overlap=6, rng=3, smooth=0)
+    pack = generate(ti, mask, template=24, overlap=6, rng=3)
+    assert raw.smoothed == 0 and pack.smoothed > 0
+    assert np.array_equal(np.bincount(raw.labels.ravel()), np.bincount(pack.labels.ravel()))
+    assert np.array_equal(raw.seam_cut, pack.seam_cut)
+    changed = raw.labels != pack.labels
+    assert changed.any()
+    touched = np.unique(np.concatenate([raw.labels[changed], pack.labels[changed]]))
+    assert raw.seam_cut[touched[touched > 0] - 1].all()  # only seam-cut grains change
+    zone = ndi.distance_transform_edt(raw.seam == 0) <= 2.0
+    assert not (changed & ~zone).any()
+    cut = np.flatnonzero(raw.seam_cut)
+    assert _sphericity(pack.labels)[cut].mean() > _sphericity(raw.labels)[cut].mean()

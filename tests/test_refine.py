@@ -484,3 +484,47 @@ def test_judging_a_pass_flags_seams_and_walls_as_with_labels_does(generated):
     np.testing.assert_array_equal(seam, seam_flags(lab, pack.seam))
     np.testing.assert_array_equal(wall, wall_flags(lab, pack.mask))
     assert seam.any() and wall.any() and not wall.all()
+
+
+def test_regrow_gives_a_placed_grain_its_voxels_back_in_the_free_space_only():
+    """regrow: a grain that placing shrank grows back to the count asked, only into free voxels, in one piece,
+    an outward offset of its surface (first where it is most enclosed by itself); never past the count."""
+    from scipy import ndimage as ndi
+
+    from grainforge.refine import regrow
+
+    free = np.ones((24, 24, 24), bool)
+    free[:, :, 17:] = False  # a neighbour's voxels
+    grain = np.zeros(free.shape, bool)
+    grain[6:16, 6:16, 6:16] = True
+    small = ndi.binary_erosion(grain)  # placing cost it its outer layer
+    out = regrow(small, free, int(grain.sum()))
+    assert out.sum() == grain.sum() and not (out & ~free).any() and (out >= small).all()
+    assert ndi.label(out)[1] == 1
+    # an offset of its surface, not a spike: within two voxels of it, nearly the layer it lost
+    assert (ndi.distance_transform_edt(~small)[out] <= 2.0).all() and (out & grain).sum() >= 0.95 * grain.sum()
+    assert np.array_equal(regrow(grain, free, int(grain.sum())), grain)  # nothing to give back
+    assert regrow(small, free, int(small.sum()) + 10).sum() == small.sum() + 10
+    # hemmed in: it takes what free space there is around it and no more
+    tight = np.zeros(free.shape, bool)
+    tight[5:17, 5:17, 5:17] = True
+    boxed = regrow(small, tight, 10 * int(grain.sum()))
+    assert not (boxed & ~tight).any() and boxed.sum() < 10 * grain.sum()
+
+
+def test_repaired_grains_keep_their_voxel_count(snow_sample, generated):
+    """refine(keep_volume=True), the default: every repaired grain not cut by the wall ends with at most its
+    voxels and, over the pass, loses far fewer than without (placing steps and shrinks it)."""
+    pack, before = generated
+    kept = refine(snow_sample, pack, before, rng=1, passes=1)
+    lossy = refine(snow_sample, pack, before, rng=1, passes=1, keep_volume=False)
+
+    def lost(res):
+        written = [r for r in res.repairs if not r["kept"] and not r.get("shrunk") and not r.get("dropped")]
+        assert all(r["voxels"] <= r["voxels_before"] for r in written)
+        return sum(r["voxels_before"] - r["voxels"] for r in written), sum(r["voxels_before"] for r in written)
+
+    (a, n_a), (b, n_b) = lost(kept), lost(lossy)
+    assert b > 0.05 * n_b  # placing costs the repairs voxels ...
+    assert a < 0.25 * b and a < 0.02 * n_a  # ... given back
+    assert np.count_nonzero(kept.labels) > np.count_nonzero(lossy.labels)
