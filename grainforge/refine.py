@@ -29,7 +29,10 @@
    more than `PLACE_LOSS` of it falls on a neighbour, outside the container or off its box, stepped a voxel
    away from what it overlaps or shrunk toward its free part (`place`: a grain the wall cut becomes a whole,
    smaller grain); then written into the voxels that are void or the grain's own and inside the container,
-   as its largest face-connected piece: neighbours keep every voxel, nothing leaves the mask. A repair that
+   as its largest face-connected piece: neighbours keep every voxel, nothing leaves the mask. What placing cost
+   it (the steps, the shrinking, the voxels a neighbour holds) it grows back into the void around it, to its
+   voxel count (`regrow`, ``keep_volume``): else the repairs of a 3000-grain pack lose 13 % of their voxels on
+   average and the pack's porosity rises by 0.005. A repair that
    would leave the grain under half its voxels is refused (the grain is kept), unless the container cut the
    grain (a slab under a flat end holds no whole grain of its volume): then the smaller whole grain stays
    when it is at least the scan's smallest grain (``shrunk``), else the piece is removed (``dropped``).
@@ -824,7 +827,8 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
                 break
             defects = _judge(sample, pack, labels, objs, touched, quantile, workers, grid)
         touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
-                                      subdivisions, workers, progress, threshold, objs, keep_volume)
+                                      subdivisions, workers, progress, threshold, objs,
+                                      regrow_to_volume=keep_volume)
         changed |= touched
     # relabelled 1..n in order (as skimage's relabel_sequential, by a lookup table: no sort of the grid)
     present = np.bincount(labels.ravel(), minlength=int(pack.labels.max()) + 1) > 0

@@ -368,12 +368,12 @@ def test_refine_keeps_every_grain_box_as_find_objects_would(snow_sample, generat
     seen = []
     real = R._one_pass
 
-    def checked(sample, pack_, labels, defects_, *args):
+    def checked(sample, pack_, labels, defects_, *args, **kwargs):
         objs = args[-1]
         truth = ndi.find_objects(labels)
         assert objs[: len(truth)] == truth and all(o is None for o in objs[len(truth):])
         seen.append(len(truth))
-        return real(sample, pack_, labels, defects_, *args)
+        return real(sample, pack_, labels, defects_, *args, **kwargs)
 
     monkeypatch.setattr(R, "_one_pass", checked)
     res = R.refine(snow_sample, pack, defects, rng=3, workers=1, passes=3)
