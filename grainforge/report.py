@@ -423,7 +423,9 @@ def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, 
                 plot_statistics(sample, packs, tmp / "statistics.png")
                 figs.append(("Statistics of scan and pack", "statistics.png",
                              "Two-point probability of the solid, lineal path of the void and chord lengths of both "
-                             "phases, averaged over the three axes, up to three median grain diameters."))
+                             "phases, averaged over the three axes, up to three median grain diameters."
+                             + (f" {len(packs)} realizations of the pack (the generate stage's seed and the next "
+                                f"ones): their range (band) and mean." if len(packs) > 1 else "")))
                 plot_grains(sample, packs, tmp / "grains.png", refined=refined[0] if refined is not None else None,
                             tables=(defects, refined[1] if refined is not None else None))
                 figs.append(("Grain sizes and shapes", "grains.png",

@@ -174,6 +174,23 @@ def _grid(params, ctx: Context, ndim: int):
     raise SceneError(f"[generate] container must be 'box' or 'cylinder', got {params['container']!r}")
 
 
+def _generated(sample, params, ctx, seed):
+    """A pack generated from ``sample`` with the [generate] ``params`` and ``seed``."""
+    import numpy as np
+
+    from .generate import generate
+
+    grid = _grid(params, ctx, sample.ndim)
+    hard = None
+    if params["hard"] is not None:
+        from .io.images import read_image
+
+        hard = read_image(_scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
+    keys = ("template", "overlap", "k", "tol", "pick", "path", "levels", "symmetry", "wall", "blend", "relabel",
+            "contact_quantile", "resimulate", "refill", "smooth")
+    return generate(sample, grid, rng=seed, hard=hard, progress=ctx.progress, **{k: params[k] for k in keys})
+
+
 def _run_generate(params, inputs, workdir, ctx):
     import time as _time
 
@@ -184,17 +201,8 @@ def _run_generate(params, inputs, workdir, ctx):
     from .io.images import write_tiff
 
     sample = inputs["segment"]
-    grid = _grid(params, ctx, sample.ndim)
-    hard = None
-    if params["hard"] is not None:
-        from .io.images import read_image
-
-        hard = read_image(_scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
-    keys = ("template", "overlap", "k", "tol", "pick", "path", "levels", "symmetry", "wall", "blend", "relabel",
-            "contact_quantile", "resimulate", "refill", "smooth")
     t0 = _time.perf_counter()
-    pack = generate(sample, grid, rng=params["seed"], hard=hard, progress=ctx.progress,
-                    **{k: params[k] for k in keys})
+    pack = _generated(sample, params, ctx, params["seed"])
     sim_seconds = _time.perf_counter() - t0
     # error of the pack against the scan; the grains' table is kept with the pack for the mismatch stage
     t1 = _time.perf_counter()
@@ -228,9 +236,20 @@ def _run_report(params, inputs, workdir, ctx):
     from .report import plot_pack, plot_sample
 
     path = plot_sample(inputs["segment"], workdir / "sample.png", image=inputs["input"], index=params["slice"])
+    out = {}
     if "generate" in inputs:
         plot_pack(inputs["segment"], inputs["generate"], workdir / "pack.png")
-    return {}, path
+        # more realizations for the page's statistics band: the [generate] settings, the next seeds
+        n = int(params["realizations"])
+        if n > 1:
+            import time as _time
+
+            t0 = _time.perf_counter()
+            gp = ctx.params["generate"]
+            for i in range(1, n):
+                _generated(inputs["segment"], gp, ctx, gp["seed"] + i).save(workdir / f"pack_{i}.npz")
+            out = {"report": {"realizations": n, "realizations_seconds": _time.perf_counter() - t0}}
+    return out, path
 
 
 def _run_mismatch(params, inputs, workdir, ctx):
@@ -728,8 +747,10 @@ STAGES: dict[str, Stage] = {
         ),
         Stage(
             "report", ("input", "segment"),
-            {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default")},
-            _run_report, None,
+            {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default"),
+             "realizations": Param(1, (int,), "packs whose statistics the page shows as a band: the generate "
+                                   "stage's and realizations - 1 more with the next seeds (with a pack_figure)")},
+            _run_report, None, version="2",  # 2: realizations
             files={"figure": "sample.png", "pack_figure": "pack.png"},
             optional={"pack_figure": "generate"},
         ),
@@ -861,6 +882,9 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
         raise SceneError(f"{where}[flow] unit must be a number (metres) or 'settle', got {params['flow']['unit']!r}")
     if params["export"]["study"] not in ("settle", "compression"):
         raise SceneError(f"{where}[export] study must be 'settle' or 'compression', got {params['export']['study']!r}")
+    if params["report"]["realizations"] < 1:
+        raise SceneError(f"{where}[report] realizations must be at least 1 (the generate stage's pack), "
+                         f"got {params['report']['realizations']!r}")
     if params["input"]["path"] is None:
         raise SceneError(f"{where}[input] path is required (a file, a folder, or 'grainforge:snow')")
     out = output if output is not None else raw.get("output")
@@ -1043,8 +1067,15 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
             from .mismatch import Defects
 
             refined = (get("refine"), Defects.load(by_name["refine"].workdir / "defects_after.npz"))
+        packs = [get("generate")] if "generate" in by_name else []
+        if packs and "report" in by_name:  # the report stage's further realizations, if it made any
+            from .generate import Pack
+
+            extra = by_name["report"].workdir
+            packs += [Pack.load(extra / f"pack_{i}.npz") for i in range(1, scene.params["report"]["realizations"])
+                      if (extra / f"pack_{i}.npz").exists()]
         page = write_report(scene.output, summary, sample=get("segment") if "segment" in by_name else None,
-                            packs=[get("generate")] if "generate" in by_name else [],
+                            packs=packs,
                             settled=get("settle") if "settle" in by_name else None, flow=flow,
                             defects=get("mismatch") if "mismatch" in by_name else None, refined=refined)
         summary.setdefault("report", {}).update({"path": str(page), "page_seconds": time.perf_counter() - t0})

@@ -65,3 +65,29 @@ def test_render_settled_pack_in_3d(snow_segmentation, tmp_path):
     assert img.shape[:2] == (300, 300)
     coloured = np.ptp(img[..., :3], axis=2) > 0.1  # the tab20 colours of the bodies, on white and grey
     assert coloured.mean() > 0.02
+
+
+def test_report_band_over_further_realizations(tmp_path, small_snow_npy, monkeypatch):
+    """[report] realizations = 3: the report stage generates two more packs with the [generate] settings and
+    the next seeds, and the page's statistics are drawn over all three (a band); 0 is refused before any work."""
+    import grainforge.report as R
+    from grainforge.errors import SceneError
+    from grainforge.generate import Pack
+    from grainforge.scene import parse_scene
+
+    seen = []
+    real = R.plot_statistics
+    monkeypatch.setattr(R, "plot_statistics", lambda sample, packs, path, **kw: (seen.append(list(packs)),
+                                                                                  real(sample, packs, path, **kw))[1])
+    extra = ('[generate]\nshape = [40, 48, 48]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 5\n'
+             '[report]\nrealizations = 3\n')
+    summary = run(npy_scene(tmp_path, small_snow_npy, ["pack_figure", "report"], extra))
+    assert summary["report"]["realizations"] == 3 and summary["report"]["realizations_seconds"] > 0
+    assert len(seen) == 1 and len(seen[0]) == 3
+    main_pack, *more = seen[0]
+    assert all(p.labels.shape == main_pack.labels.shape for p in more)
+    assert not np.array_equal(more[0].labels, main_pack.labels) and not np.array_equal(more[0].labels, more[1].labels)
+    cache = next((tmp_path / "out" / ".cache").glob("report-*"))
+    assert np.array_equal(Pack.load(cache / "pack_2.npz").labels, more[1].labels)
+    with pytest.raises(SceneError, match="realizations must be at least 1"):
+        parse_scene(npy_scene(tmp_path, small_snow_npy, ["report"], "[report]\nrealizations = 0\n"))
