@@ -756,9 +756,13 @@ def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float
     the number of grains smoothed."""
     if sigma <= 0 or not len(grains):
         return 0
+    # the zone: within reach of a seam voxel (a dilation by the ball of that radius: the voxels a distance
+    # transform would give, without its grid of floats)
     zone = seam > 0
-    if reach > 0:
-        zone = ndi.distance_transform_edt(~zone) <= float(reach)
+    r = int(np.floor(reach))
+    if r > 0:
+        offsets = np.indices((2 * r + 1,) * labels.ndim) - r
+        zone = ndi.binary_dilation(zone, structure=(offsets ** 2).sum(axis=0) <= float(reach) ** 2)
     zone &= mask
     if fixed is not None:
         zone &= ~fixed
