@@ -221,7 +221,8 @@ def _run_generate(params, inputs, workdir, ctx):
                                                              rows=sample.distribution_rows),
                  "seam_cut": int(pack.seam_cut.sum()), "wall_cut": int(pack.wall_cut.sum()),
                  "hard_mismatch": pack.hard_mismatch},
-        "generate": {"patches": pack.patches, "resimulated": pack.resimulated, "simulation_seconds": sim_seconds,
+        "generate": {"patches": pack.patches, "resimulated": pack.resimulated, "smoothed": pack.smoothed,
+                     "simulation_seconds": sim_seconds,
                      "metrics_seconds": _time.perf_counter() - t1},
     }, pack
 
