@@ -743,6 +743,18 @@ def fill_notches(labels, mask, porosity: float, *, layers: int = 2, sigma: float
     return got
 
 
+def blur_order(voxels: np.ndarray, candidates: np.ndarray, sigma: float, *, floor: float | None = None) -> np.ndarray:
+    """Flat indices of the ``candidates`` (a boolean array of ``voxels``' shape), the highest first by the
+    indicator of ``voxels`` blurred by a Gaussian of ``sigma`` voxels (zero outside the array); a stable sort,
+    so the same input gives the same order. ``floor``: only the candidates blurred above it. The rule by which
+    `smooth_seams` moves a grain's voxels and `grainforge.refine.regrow` grows a placed grain back."""
+    blurred = ndi.gaussian_filter(voxels.astype(np.float32), sigma, mode="constant").ravel()
+    cand = np.flatnonzero(candidates)
+    if floor is not None:
+        cand = cand[blurred[cand] > floor]
+    return cand[np.argsort(-blurred[cand], kind="stable")]
+
+
 def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float = SMOOTH_REACH, fixed=None) -> int:
     """Smooth the steps and notches a seam leaves on ``grains``, each keeping its voxel count.
 
@@ -781,10 +793,8 @@ def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float
         n = int(np.count_nonzero(own & free))
         if n == 0:
             continue
-        blurred = ndi.gaussian_filter(own.astype(np.float32), sigma, mode="constant").ravel()
-        cand = np.flatnonzero(free)
         new = own & ~free
-        new.ravel()[cand[np.argsort(-blurred[cand], kind="stable")[:n]]] = True
+        new.ravel()[blur_order(own, free, sigma)[:n]] = True
         if np.array_equal(new, own) or ndi.label(new, structure=struct)[1] != 1:
             continue
         sub[own & ~new] = 0

@@ -582,14 +582,14 @@ def regrow(voxels: np.ndarray, free: np.ndarray, want: int, *, sigma: float = RE
     offset of its surface, most where it is most enclosed by itself; a stable sort: the same input, the same
     output), then its largest face-connected piece is kept. Never more than ``want`` voxels, never a voxel
     outside ``free``."""
+    from .generate import blur_order
+
     need = int(want) - int(np.count_nonzero(voxels))
     if need <= 0:
         return voxels
-    blurred = ndi.gaussian_filter(voxels.astype(np.float32), sigma, mode="constant").ravel()
-    cand = np.flatnonzero(free & ~voxels)
-    cand = cand[blurred[cand] > 0.05]  # near the grain: a blur through a thin neighbour is no place to grow
     out = voxels.copy()
-    out.ravel()[cand[np.argsort(-blurred[cand], kind="stable")[:need]]] = True
+    # near the grain only (blurred over 0.05): a blur through a thin neighbour is no place to grow
+    out.ravel()[blur_order(voxels, free & ~voxels, sigma, floor=0.05)[:need]] = True
     return _largest_piece(out)
 
 
@@ -688,7 +688,7 @@ def _union(a, b):
 
 
 def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps, subdivisions,
-              workers, progress, threshold, objs, regrow_to_volume=True):
+              workers, progress, threshold, objs, keep_volume=True):
     """Split the fused grains, absorb the fragments, repair the shape outliers of ``defects`` in ``labels``
     (in place). ``objs``, the labels' `find_objects` as a list, is kept up to date in place: every change is
     inside a known box, so the grid is never searched for boxes again. Returns the grains made or changed,
@@ -762,7 +762,7 @@ def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, to
                 record.update(voxels=0, kept=False, dropped=True)
                 continue
             record["shrunk"] = True
-        elif regrow_to_volume:  # its voxel count back: placing it (stepped, shrunk, clipped) cost it voxels
+        elif keep_volume:  # its voxel count back: placing it (stepped, shrunk, clipped) cost it voxels
             new = regrow(new, ((sub == 0) | mask) & pack.mask[big], int(mask.sum()))
         sub[mask & ~new] = 0
         sub[new] = record["label"]
@@ -827,8 +827,7 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
                 break
             defects = _judge(sample, pack, labels, objs, touched, quantile, workers, grid)
         touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
-                                      subdivisions, workers, progress, threshold, objs,
-                                      regrow_to_volume=keep_volume)
+                                      subdivisions, workers, progress, threshold, objs, keep_volume=keep_volume)
         changed |= touched
     # relabelled 1..n in order (as skimage's relabel_sequential, by a lookup table: no sort of the grid)
     present = np.bincount(labels.ravel(), minlength=int(pack.labels.max()) + 1) > 0

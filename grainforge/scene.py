@@ -194,10 +194,7 @@ def _generated(sample, params, ctx, seed):
 def _run_generate(params, inputs, workdir, ctx):
     import time as _time
 
-    import numpy as np
-
     from . import metrics
-    from .generate import generate
     from .io.images import write_tiff
 
     sample = inputs["segment"]
