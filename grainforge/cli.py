@@ -26,8 +26,13 @@ def _cmd_run(args) -> int:
         print(f"  {s.stage:<10} {info['seconds']:8.2f} s  {'(cached)' if info['cached'] else ''}")
     if "sample" in summary:
         smp = summary["sample"]
-        print(f"  sample: {smp['grains']} grains ({smp['border_grains']} at the border), "
-              f"solid fraction {smp['solid_fraction']:.4f}")
+        region = smp.get("region", {})
+        print(f"  sample: {smp['grains']} grains ({smp['border_grains']} cut by the border or the region's "
+              f"boundary), solid fraction {smp['solid_fraction']:.4f} inside the region")
+        if region:
+            print(f"  region: {region['how']}")
+        for w in smp.get("warnings", []):
+            print(f"  WARNING: {w}")
     return 0
 
 
@@ -81,6 +86,10 @@ def _cmd_info(args) -> int:
         t = float(threshold_otsu(d))
         info["otsu_threshold"] = t
         info["otsu_solid_fraction"] = float(np.mean(d > t))
+    from .region import find_region
+
+    reg = find_region(d)
+    info["region"] = {"kind": reg.kind, "how": reg.how, **reg.summary()}
     print(json.dumps(info, indent=2))
     return 0
 

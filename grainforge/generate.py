@@ -101,6 +101,8 @@ class Pack:
         The grains' descriptors (`grainforge.descriptors.describe`, row i: label i + 1) when they have been
         measured: saved with the pack so later stages do not measure the same grains again. `with_labels`
         drops it.
+    template, overlap : tuple of int or None
+        The patch size and overlap the pack was made with (voxels per axis).
     """
 
     labels: np.ndarray
@@ -115,6 +117,8 @@ class Pack:
     table: object = None
     resimulated: int = 0
     smoothed: int = 0
+    template: tuple | None = None
+    overlap: tuple | None = None
 
     @property
     def n_grains(self) -> int:
@@ -136,6 +140,8 @@ class Pack:
                     disagreement=self.disagreement, seam_cut=self.seam_cut, wall_cut=self.wall_cut,
                     patches=np.asarray(self.patches), resimulated=np.asarray(self.resimulated),
                     smoothed=np.asarray(self.smoothed),
+                    **({"template": np.asarray(self.template), "overlap": np.asarray(self.overlap)}
+                       if self.template is not None else {}),
                     hard_mismatch=np.asarray(np.nan if self.hard_mismatch is None else self.hard_mismatch),
                     **({f"table_{k}": v for k, v in self.table.columns.items()} if self.table is not None else {}))
         return path
@@ -153,7 +159,9 @@ class Pack:
                            wall_cut=z["wall_cut"], patches=int(z["patches"]),
                            hard_mismatch=None if np.isnan(hm) else hm, table=GrainTable(cols) if cols else None,
                            resimulated=int(z["resimulated"]) if "resimulated" in z.files else 0,
-                           smoothed=int(z["smoothed"]) if "smoothed" in z.files else 0)
+                           smoothed=int(z["smoothed"]) if "smoothed" in z.files else 0,
+                           template=tuple(int(v) for v in z["template"]) if "template" in z.files else None,
+                           overlap=tuple(int(v) for v in z["overlap"]) if "overlap" in z.files else None)
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"{path}: not a grainforge pack file ({type(exc).__name__}: {exc})") from exc
 
@@ -198,10 +206,40 @@ def _block_mean(a: np.ndarray, f: int) -> np.ndarray:
     return crop.reshape(new).mean(axis=tuple(range(1, 2 * a.ndim, 2)))
 
 
-class _Level:
-    """One search level of one training-image transform: its spectra and the valid window origins."""
+def window_clear(outside: np.ndarray, window) -> np.ndarray:
+    """Boolean per window origin (shape: image - window + 1): True where the window holds no ``outside``
+    voxel. A summed-area table, exact in integers."""
+    window = tuple(int(w) for w in window)
+    c = np.pad(np.asarray(outside, np.int64), [(1, 0)] * outside.ndim)
+    for ax in range(outside.ndim):
+        np.cumsum(c, axis=ax, out=c)
+    valid = tuple(n - w + 1 for n, w in zip(outside.shape, window))
+    total = np.zeros(valid, np.int64)
+    import itertools
 
-    def __init__(self, ti: np.ndarray, template: tuple[int, ...]):
+    for corner in itertools.product((0, 1), repeat=outside.ndim):
+        sl = tuple(slice(w, w + v) if b else slice(0, v) for b, w, v in zip(corner, window, valid))
+        total += (-1) ** (outside.ndim - sum(corner)) * c[sl]
+    return total == 0
+
+
+def _coarse_ok(clear: np.ndarray, factor: int, valid) -> np.ndarray:
+    """Coarse origins (shape ``valid``) with at least one clear full-resolution origin among the
+    ``factor``^d it is re-ranked over (`_coarse_candidates` then the re-rank)."""
+    lim = np.asarray(clear.shape) - 1
+    ok = np.zeros(valid, bool)
+    grids = np.indices(valid)
+    for off in np.ndindex(*([factor] * clear.ndim)):
+        idx = tuple(np.minimum(g * factor + o, m) for g, o, m in zip(grids, off, lim))
+        ok |= clear[idx]
+    return ok
+
+
+class _Level:
+    """One search level of one training-image transform: its spectra and the valid window origins
+    (``ok``: the origins whose windows lie inside the sample's region, None for all)."""
+
+    def __init__(self, ti: np.ndarray, template: tuple[int, ...], ok: np.ndarray | None = None):
         self.shape = ti.shape
         self.template = template
         self.valid = tuple(s - t + 1 for s, t in zip(ti.shape, template))
@@ -210,8 +248,9 @@ class _Level:
         self.size = tuple(fft.next_fast_len(s, real=True) for s in ti.shape)
         self.f_ti = fft.rfftn(ti, s=self.size)
         self.f_ti2 = fft.rfftn(ti * ti, s=self.size)
+        self.ok = ok
 
-    def for_template(self, template: tuple[int, ...]) -> "_Level":
+    def for_template(self, template: tuple[int, ...], ok: np.ndarray | None = None) -> "_Level":
         """The same training image's level for another window size (the spectra are shared, not recomputed)."""
         from copy import copy
 
@@ -220,6 +259,7 @@ class _Level:
         other.valid = tuple(s - t + 1 for s, t in zip(self.shape, template))
         if min(other.valid) < 1:
             raise InputError(f"template {template} is larger than the training image {self.shape}")
+        other.ok = ok
         return other
 
     def ssd(self, weight: np.ndarray, data: np.ndarray) -> np.ndarray:
@@ -232,7 +272,10 @@ class _Level:
         c = fft.irfftn(self.f_ti2 * np.conj(fw) - 2.0 * (self.f_ti * np.conj(fwd)), s=self.size)
         out = c[tuple(slice(0, v) for v in self.valid)]
         out += float(np.sum(weight * data * data))
-        return np.maximum(out, 0.0)
+        out = np.maximum(out, 0.0)
+        if self.ok is not None:
+            out[~self.ok] = np.inf  # windows reaching outside the sample's region are never candidates
+        return out
 
 
 def _coarse_candidates(levels, weight, data, factor, n_cand):
@@ -530,9 +573,10 @@ class _Pool:
     is whole (clear of the training image's faces, since a grain the scan's faces cut is not a grain's
     shape, and in one piece)."""
 
-    def __init__(self, pool_labels, pool_solid, factor, levels):
+    def __init__(self, pool_labels, pool_solid, factor, levels, outside=None, cut=None):
         self.labels, self.solid, self.factor = pool_labels, pool_solid, factor
         self._base = levels  # the patches' coarse levels: their spectra serve every window size
+        self.outside = outside  # per transform: the voxels outside the sample's region, or None
         self.boxes = [ndi.find_objects(lab) for lab in pool_labels]
         self.sizes = [np.bincount(lab.ravel()) for lab in pool_labels]
         self.whole = []
@@ -541,15 +585,30 @@ class _Pool:
             for i, sl in enumerate(boxes, start=1):
                 w[i] = (sl is not None and all(s.start > 0 and s.stop < n for s, n in zip(sl, lab.shape))
                         and ndi.label(lab[sl] == i)[1] == 1)  # a 2D section of a grain may be in pieces
+            if cut is not None:  # grains the region's boundary cuts (the sample's flags, label - 1)
+                n = min(len(cut), len(w) - 1)
+                w[1:n + 1] &= ~np.asarray(cut[:n], bool)
             self.whole.append(w)
         self._levels = {}
+        self._clear = {}
 
     def levels(self, window):
         """The coarse search levels for a window of this size (full-resolution voxels)."""
         if window not in self._levels:
             w = tuple(t // self.factor for t in window)
-            self._levels[window] = [lev.for_template(w) for lev in self._base]
+            self._levels[window] = [lev.for_template(w, None if self.outside is None else _coarse_ok(
+                self.clear(window)[j], self.factor, tuple(s - t + 1 for s, t in zip(lev.shape, w))))
+                for j, lev in enumerate(self._base)]
         return self._levels[window]
+
+    def clear(self, window):
+        """Per transform, the full-resolution origins whose window of this size is inside the region
+        (None without a region)."""
+        if self.outside is None:
+            return None
+        if window not in self._clear:
+            self._clear[window] = [window_clear(o, window) for o in self.outside]
+        return self._clear[window]
 
 
 def _window(sl, template, margin, factor, grid, pool: _Pool):
@@ -580,6 +639,7 @@ def _matches(labels, mask, pool: _Pool, o, W, R, soft, n_cand, k):
     scored = set()
     span = tuple(w + f - 1 for w in W)
     subscripts = "abcdefgh"[:ndim] + "," + "abcdefgh"[:ndim] + "->"
+    clear = pool.clear(W)
     for _, j, pc in coarse:
         ti = pool.solid[j]
         lim = tuple(s - w for s, w in zip(ti.shape, W))
@@ -587,6 +647,8 @@ def _matches(labels, mask, pool: _Pool, o, W, R, soft, n_cand, k):
         block = ti[tuple(slice(q, q + s) for q, s in zip(start, span))]
         for off in np.ndindex(*([f] * ndim)):
             p = tuple(min(q + d, m) for q, d, m in zip(start, off, lim))
+            if clear is not None and not clear[j][p]:
+                continue
             sub = block[tuple(slice(q - q0, q - q0 + w) for q, q0, w in zip(p, start, W))]
             scored.add((float(np.einsum(subscripts, a, sub)), j, p))  # einsum: no copy of the view
     return [(j, p) for _, j, p in sorted(scored)[: int(k)]]
@@ -817,12 +879,72 @@ def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
     return np.broadcast_to(disc, shape).copy()
 
 
+#: template = "auto": the smallest multiple of 8 voxels at least this many times the scan's d90 (the 90th
+#: percentile of its whole grains' equivalent diameters): a patch holds its largest grains with their contacts
+TEMPLATE_OVER_D90 = 1.5
+#: ... and no larger than this share of the training region's inscribed box (room for many windows)
+TEMPLATE_MAX_SHARE = 0.5
+
+
+def auto_sizes(training, *, levels: int = 2) -> dict:
+    """Template and overlap set from the scan's grains: ``template`` the smallest multiple of 8 voxels (and of
+    the coarse factor) at least `TEMPLATE_OVER_D90` times the d90 of the whole grains' equivalent
+    diameters, capped at `TEMPLATE_MAX_SHARE` of the training region's inscribed box; ``overlap`` a quarter
+    of it.
+
+    Parameters
+    ----------
+    training : Sample or ndarray of int
+        The segmented scan: its distribution grains and region (a bare label image: its grains clear of
+        the image's faces).
+    levels : int
+        Search levels of the generation (the template must coarsen evenly).
+
+    Returns
+    -------
+    dict with ``template``, ``overlap`` (voxels), ``d90`` (voxels), ``capped`` (True when the scan is too
+    small for a template that holds its largest grains).
+    """
+    labels = _training_labels(training)
+    sizes = np.bincount(labels.ravel())[1:].astype(float)
+    table = getattr(training, "table", None)
+    if table is not None and hasattr(training, "distribution_rows"):
+        keep = np.zeros(sizes.size, bool)
+        keep[np.asarray(table["label"])[training.distribution_rows] - 1] = True
+    else:
+        from .region import cut_flags
+
+        keep = ~cut_flags(labels, None)
+        if keep.sum() < 3:
+            keep[:] = True
+    sizes = sizes[keep & (sizes > 0)]
+    # equivalent diameter in voxels: of the sphere (3D) or disk (2D) of the grain's voxel count
+    d = (6 * sizes / np.pi) ** (1 / 3) if labels.ndim == 3 else np.sqrt(4 * sizes / np.pi)
+    d90 = float(np.percentile(d, 90)) if d.size else 0.0
+    step = max(8, 2 ** (int(levels) - 1) * 2)
+    want = int(np.ceil(TEMPLATE_OVER_D90 * d90 / step) * step) if d90 > 0 else 32
+    region = getattr(training, "region", None)
+    if region is not None and not np.all(region):
+        from .flow import inscribed_box
+
+        extent = min(s.stop - s.start for s in inscribed_box(region))
+    else:
+        extent = min(labels.shape)
+    cap = max(int(TEMPLATE_MAX_SHARE * extent // step * step), step)
+    template = min(max(want, step), cap)
+    if want > cap:
+        log.warning("the scan is small for its grains: a template that holds its largest grains (d90 %.1f voxels) "
+                    "would be %d voxels, the training region allows %d; the pack may not hold grains as large as "
+                    "the scan's. A larger scan or region helps", d90, want, cap)
+    return {"template": int(template), "overlap": max(int(template) // 4, 1), "d90": d90, "capped": want > cap}
+
+
 def generate(
     training,
     grid,
     *,
-    template=32,
-    overlap=8,
+    template="auto",
+    overlap="auto",
     k: int = 4,
     tol: float | None = None,
     path: str = "raster",
@@ -852,10 +974,12 @@ def generate(
         The segmented scan: grain labels, 0 for void. Its spacing is the pack's unless given.
     grid : tuple of int or ndarray of bool
         The grid's shape (a full box), or a boolean mask of the container (True: inside).
-    template : int or tuple
-        Patch size, voxels per axis. About two grain diameters keeps contacts and interlocking.
-    overlap : int or tuple
-        Overlap between consecutive patches, voxels; must be smaller than the template.
+    template : int, tuple or "auto"
+        Patch size, voxels per axis. About two grain diameters keeps contacts and interlocking. ``"auto"``:
+        from the scan's grain sizes (`auto_sizes`).
+    overlap : int, tuple or "auto"
+        Overlap between consecutive patches, voxels; must be smaller than the template. ``"auto"``: a
+        quarter of the template.
     k : int
         Pick among the ``k`` best candidates (uniformly), unless ``tol`` is given.
     tol : float, optional
@@ -938,6 +1062,14 @@ def generate(
         raise InputError(f"grid is {mask.ndim}D, the training image {ndim}D")
     if not mask.any():
         raise InputError("grid mask has no true voxel: nothing to fill")
+    auto = None
+    if isinstance(template, str) or isinstance(overlap, str):
+        if any(isinstance(v, str) and v != "auto" for v in (template, overlap)):
+            raise InputError(f"template and overlap must be voxels or 'auto', got {template!r} and {overlap!r}")
+        auto = auto_sizes(training, levels=levels)
+        template = auto["template"] if template == "auto" else template
+        if overlap == "auto":
+            overlap = tuple(max(t // 4, 1) for t in _as_tuple(template, ndim, "template"))
     T = _as_tuple(template, ndim, "template")
     O = tuple(int(x) for x in np.broadcast_to(np.asarray(overlap), (ndim,)))
     if any(o < 1 or o >= t for o, t in zip(O, T)):
@@ -980,7 +1112,25 @@ def generate(
     pool_labels = [np.ascontiguousarray(f(ti_labels)) for f in transforms(ndim, symmetry)]
     pool_solid = [(lab > 0).astype(np.float64) for lab in pool_labels]
     Tc = tuple(t // factor for t in T)
-    coarse = [_Level(_block_mean(s, factor), Tc) for s in pool_solid]
+    # the sample's region: training windows only inside it, its porosity, grains its boundary cuts
+    region = getattr(training, "region", None)
+    pool_outside = clear = ti_cut = None
+    ti_porosity = float(np.mean(ti_labels == 0))
+    if region is not None and not np.all(region):
+        region = np.asarray(region, bool)
+        pool_outside = [np.ascontiguousarray(~f(region)) for f in transforms(ndim, symmetry)]
+        clear = [window_clear(o, T) for o in pool_outside]
+        if not any(c.any() for c in clear):
+            raise InputError(f"the sample's region holds no {T} training window: a smaller template, or a larger "
+                             f"region ([input] region)")
+        ti_porosity = float(np.mean(ti_labels[region] == 0))
+        table = getattr(training, "table", None)
+        if table is not None:
+            ti_cut = np.zeros(int(ti_labels.max()), bool)
+            ti_cut[np.asarray(table["label"]) - 1] = np.asarray(table["border"], bool)
+    coarse = [_Level(_block_mean(s, factor), Tc, None if clear is None else
+                     _coarse_ok(clear[j], factor, tuple(a // factor - t + 1 for a, t in zip(s.shape, Tc))))
+              for j, s in enumerate(pool_solid)]
 
     labels = np.zeros(mask.shape, np.int32)  # provisional ids (int32: 4 bytes a voxel)
     filled = np.zeros(mask.shape, bool)
@@ -1033,9 +1183,14 @@ def generate(
             data[hk] = hw[hk]
         # ---- search
         if weight.sum() == 0 or not match:
-            which = int(rng.integers(len(pool_labels)))
-            valid = tuple(s - t + 1 for s, t in zip(pool_labels[which].shape, T))
-            pos = tuple(int(rng.integers(v)) for v in valid)
+            if clear is None:
+                which = int(rng.integers(len(pool_labels)))
+                valid = tuple(s - t + 1 for s, t in zip(pool_labels[which].shape, T))
+                pos = tuple(int(rng.integers(v)) for v in valid)
+            else:  # a random window inside the region
+                which = int(rng.choice([j for j, c in enumerate(clear) if c.any()]))
+                spots = np.flatnonzero(clear[which])
+                pos = tuple(int(v) for v in np.unravel_index(spots[int(rng.integers(spots.size))], clear[which].shape))
         else:
             cands = _coarse_candidates(coarse, weight, data, factor, n_cand)
             # re-rank at full resolution over the factor^d offsets of each coarse candidate
@@ -1045,6 +1200,8 @@ def generate(
                 lim = tuple(s - t for s, t in zip(ti.shape, T))
                 for off in np.ndindex(*([factor] * ndim)):
                     p = tuple(min(c * factor + o, m) for c, o, m in zip(pc, off, lim))
+                    if clear is not None and not clear[j][p]:
+                        continue
                     w_ti = ti[tuple(slice(a, a + t) for a, t in zip(p, T))]
                     scored.append((float(np.sum(weight * (w_ti - data) ** 2)), j, p))
             scored = sorted(set(scored), key=lambda c: (c[0], c[1], c[2]))
@@ -1154,11 +1311,12 @@ def generate(
     final, seam_cut = _one_piece_per_label(final, seam_cut)
     resimulated = 0
     if resimulate and final.any():
-        pool = _Pool(pool_labels, pool_solid, factor, coarse)
+        pool = _Pool(pool_labels, pool_solid, factor, coarse, outside=pool_outside, cut=ti_cut)
         rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if refill else {}
-        final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng, **rules)
+        final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng,
+                                                          porosity=ti_porosity, **rules)
         if refill:
-            fill_notches(final, mask, float(np.mean(ti_labels == 0)))
+            fill_notches(final, mask, ti_porosity)
         flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
         flags[1:seam_cut.size + 1] = seam_cut
         flags &= ~pasted_whole  # a whole training grain: no seam runs through it
@@ -1182,6 +1340,6 @@ def generate(
         seam_cut, wall_cut = seam_cut[keep], np.zeros(int(keep.sum()), bool)
     pack = Pack(labels=final.astype(np.int32), mask=mask, spacing=sp, seam=seam, disagreement=disagreement,
                 seam_cut=seam_cut, wall_cut=wall_cut, patches=pasted, hard_mismatch=hard_mismatch,
-                resimulated=resimulated, smoothed=smoothed)
+                resimulated=resimulated, smoothed=smoothed, template=T, overlap=O)
     log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
     return pack

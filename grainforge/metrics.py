@@ -195,7 +195,8 @@ def pack_errors(sample, pack, *, progress: bool = False, table=None) -> dict:
 
     d_med = float(np.median(sample.values("equivalent_diameter")))
     max_lag = int(np.ceil(3 * d_med / min(sample.spacing)))
-    s2 = s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_b=pack.mask)
+    s2 = s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_a=getattr(sample, "region", None),
+                          mask_b=pack.mask)
     if table is None:
         table = describe(pack.labels, spacing=pack.spacing, progress=progress)
     inner = ~pack.wall_cut[np.asarray(table["label"]) - 1]

@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import MissingDependencyError, require
 from .io.atomic import atomic_path
+from .io.images import is_binary
 
 
 def _label_colours(n: int, rng=0) -> np.ndarray:
@@ -68,7 +69,12 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     rgb = colours[sl]
 
     panels = ["equivalent_diameter"] + [nm for nm in sample.shape_names if nm not in ("volume", "area")]
-    ncol = max(len(panels), 2)
+    region = getattr(sample, "region", None)
+    region_sl = None if region is None else (region[index] if labels.ndim == 3 else region)
+    thresholds = sample.meta.get("threshold")
+    thresholds = [] if thresholds is None else list(np.atleast_1d(thresholds).astype(float))
+    show_hist = image is not None and not is_binary(np.asarray(getattr(image, "data", image)))
+    ncol = max(len(panels) + show_hist, 2)
     fig = plt.figure(figsize=(2.9 * ncol, 8.2), constrained_layout=True)
     grid = fig.add_gridspec(2, ncol, height_ratios=[1.9, 1])
     sp = sample.spacing[-2:]
@@ -77,19 +83,33 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     if grey is not None:
         ax = fig.add_subplot(grid[0, :half])
         ax.imshow(grey, cmap="gray", interpolation="nearest", extent=extent)
-        ax.set_title(f"scan, {where}", fontsize=10)
+        how = sample.meta.get("region", {}).get("how", "")
+        ax.set_title(f"scan, {where}" + (f"\nregion: {how[:90]}" if region_sl is not None else ""), fontsize=9)
+        _outline(ax, region_sl, sp)
         ax.set_xlabel("x")
         ax.set_ylabel("y")
         ax = fig.add_subplot(grid[0, half:])
     else:
         ax = fig.add_subplot(grid[0, :])
     ax.imshow(rgb, interpolation="nearest", extent=extent)
-    ax.set_title(f"labels, {where}: {sample.n_grains} grains, "
-                 f"{sample.border_grains} cut by the border (darker)", fontsize=10)
+    ax.set_title(f"labels, {where}: {sample.n_grains} grains, {sample.border_grains} cut by the border"
+                 f"{' or the region (outlined)' if region_sl is not None else ''} (darker)", fontsize=10)
     ax.set_xlabel("x")
+    _outline(ax, region_sl, sp)
     rows = sample.distribution_rows
+    if show_hist:
+        ax = fig.add_subplot(grid[1, 0])
+        g = np.asarray(getattr(image, "data", image))
+        inside = g[region] if region is not None else g.ravel()
+        inside = inside[:: max(1, inside.size // 2_000_000)]
+        ax.hist(inside, bins=128, color="#777777", log=True)
+        for t in thresholds:
+            ax.axvline(t, color="#c0392b", lw=1.2)
+        ax.set_title(f"grey values in the sample\nthreshold{'s' if len(thresholds) > 1 else ''} "
+                     + ", ".join(f"{t:.4g}" for t in thresholds), fontsize=9)
+        ax.tick_params(labelsize=8)
     for j, name in enumerate(panels):
-        ax = fig.add_subplot(grid[1, j])
+        ax = fig.add_subplot(grid[1, j + show_hist])
         v = np.asarray(sample.table[name], float)[rows]
         v = v[np.isfinite(v)]
         ax.hist(v, bins=min(30, max(5, len(v) // 6)), color="#4a7ab5", edgecolor="white", linewidth=0.5)
@@ -100,6 +120,16 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
         fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     return Path(path)
+
+
+def _outline(ax, mask2d, spacing):
+    """Draw the boundary of a 2D region mask (image coordinates scaled by ``spacing``) on ``ax``."""
+    if mask2d is None or mask2d.all():
+        return
+    ny, nx = mask2d.shape
+    x = (np.arange(nx) + 0.5) * spacing[1]
+    y = (np.arange(ny) + 0.5) * spacing[0]
+    ax.contour(x, y, mask2d.astype(float), levels=[0.5], colors="#f1c40f", linewidths=1.2)
 
 
 def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
@@ -270,7 +300,7 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
         ch = [np.concatenate([chord_lengths(binary, axis=a, phase=ph, mask=mask) for a in axes]) for ph in (True, False)]
         return s2, lp, ch
 
-    ref = curves(scan)
+    ref = curves(scan, getattr(sample, "region", None))
     got = [curves(p.labels > 0, p.mask) for p in packs]
     fig, ax = plt.subplots(1, 4, figsize=(18, 4.2), constrained_layout=True)
     r = np.arange(lag + 1)

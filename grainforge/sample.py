@@ -4,8 +4,8 @@ The distribution is a Gaussian kernel density (``scipy.stats.gaussian_kde``) ove
 descriptors (`grainforge.descriptors.SHAPE_3D` or ``SHAPE_2D``) in an unbounded space: log for sizes,
 logit for ratios in (0, 1). Correlations between descriptors (big grains are rounder, say) are kept,
 because targets are drawn jointly from it, optionally conditioned on the size of a given grain.
-Grains cut by the image border are left out of the distribution by default: their shapes are not
-their own.
+Grains cut by the image border or by the sample region's boundary (`grainforge.region`) are left out
+of the distribution by default: their shapes are not their own.
 """
 
 from __future__ import annotations
@@ -60,7 +60,9 @@ class Sample:
     include_border : bool
         Whether border-cut grains enter the distribution.
     meta : dict
-        Free-form provenance (threshold, source, parameters), saved with the sample.
+        Free-form provenance (threshold, source, parameters, region), saved with the sample.
+    region : ndarray of bool or None
+        The sample's part of the image (None: all of it); statistics of the scan are taken inside it.
     """
 
     labels: np.ndarray
@@ -68,6 +70,7 @@ class Sample:
     table: GrainTable
     include_border: bool = False
     meta: dict = field(default_factory=dict)
+    region: np.ndarray | None = None
 
     # -- derived --------------------------------------------------------------------------
     @property
@@ -83,8 +86,16 @@ class Sample:
         return len(self.table)
 
     @property
+    def mask(self) -> np.ndarray:
+        """The region's mask: True where the image is sample (everywhere without a region)."""
+        return self.region if self.region is not None else np.ones(self.labels.shape, bool)
+
+    @property
     def solid_fraction(self) -> float:
-        return float(np.count_nonzero(self.labels) / self.labels.size)
+        """Grain voxels over the region's voxels."""
+        if self.region is None:
+            return float(np.count_nonzero(self.labels) / self.labels.size)
+        return float(np.count_nonzero(self.labels[self.region]) / np.count_nonzero(self.region))
 
     @property
     def border_grains(self) -> int:
@@ -190,6 +201,8 @@ class Sample:
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
         arrays = {f"col_{k}": v for k, v in self.table.columns.items()}
+        if self.region is not None:
+            arrays["region"] = np.asarray(self.region, bool)
         meta = dict(self.meta, include_border=self.include_border, columns=self.table.names)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
@@ -207,10 +220,12 @@ class Sample:
                 table = GrainTable({name: z[f"col_{name}"] for name in meta.pop("columns")})
                 labels = z["labels"]
                 spacing = tuple(float(v) for v in z["spacing"])
+                region = z["region"] if "region" in z.files else None
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"{path}: not a grainforge sample file ({type(exc).__name__}: {exc})") from exc
         include_border = bool(meta.pop("include_border"))
-        return cls(labels=labels, spacing=spacing, table=table, include_border=include_border, meta=meta)
+        return cls(labels=labels, spacing=spacing, table=table, include_border=include_border, meta=meta,
+                   region=region)
 
     def __repr__(self) -> str:
         return (f"Sample(shape={self.labels.shape}, spacing={self.spacing}, grains={self.n_grains}, "
@@ -218,10 +233,31 @@ class Sample:
 
 
 def from_segmentation(seg, *, include_border: bool = False, progress: bool = False, meta=None) -> Sample:
-    """Measure the grains of a `grainforge.segment.Segmentation` and make a `Sample` of them."""
+    """Measure the grains of a `grainforge.segment.Segmentation` and make a `Sample` of them.
+
+    Parameters
+    ----------
+    seg : grainforge.segment.Segmentation
+    include_border : bool
+        Let grains cut by the image's faces or the region's boundary into the distribution.
+    progress : bool
+        A progress bar over the grains.
+    meta : dict, optional
+        Provenance kept with the sample.
+
+    Returns
+    -------
+    Sample
+    """
     from .descriptors import describe
 
     table = describe(seg.labels, spacing=seg.spacing, border=seg.border, progress=progress)
     info = {"threshold": seg.threshold}
+    if getattr(seg, "phases", 2) != 2:
+        info.update(phases=seg.phases, grain_phase=seg.grain_phase)
+    region = getattr(seg, "region", None)
+    if region is not None:
+        info["region"] = region.summary()
     info.update(meta or {})
-    return Sample(labels=seg.labels, spacing=seg.spacing, table=table, include_border=include_border, meta=info)
+    return Sample(labels=seg.labels, spacing=seg.spacing, table=table, include_border=include_border, meta=info,
+                  region=None if region is None else region.mask)

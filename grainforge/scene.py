@@ -122,20 +122,28 @@ def _load_input(workdir, params, ctx):
 
 def _run_segment(params, inputs, workdir, ctx):
     from .io.images import write_tiff
+    from .region import make_region
     from .sample import from_segmentation
-    from .segment import segment
+    from .segment import check_granular, segment
 
     image = inputs["input"]
-    kw = {k: v for k, v in params.items() if k != "include_border"}
-    seg = segment(image, **kw)
+    region = make_region(ctx.params.get("input", {}).get("region", "all"), image.data, base=ctx.scene_dir)
+    log.info("sample region: %s", region.how)
+    kw = {k: v for k, v in params.items() if k not in ("include_border", "allow_few_grains")}
+    seg = segment(image, region=region, **kw)
+    warnings = check_granular(seg, allow_few_grains=params["allow_few_grains"], source=image.source)
     sample = from_segmentation(seg, include_border=params["include_border"], progress=ctx.progress,
                                meta={"source": image.source, "params": params})
     sample.save(workdir / "sample.npz")
     write_tiff(workdir / "labels.tif", seg.labels, spacing=seg.spacing)
     write_tiff(workdir / "binary.tif", seg.binary, spacing=seg.spacing)
-    return {"sample": {"grains": sample.n_grains, "solid_fraction": sample.solid_fraction,
-                       "border_grains": sample.border_grains, "threshold": seg.threshold,
-                       "distribution_grains": int(sample.distribution_rows.sum())}}, sample
+    out = {"grains": sample.n_grains, "solid_fraction": sample.solid_fraction,
+           "border_grains": sample.border_grains, "threshold": seg.threshold, "phases": seg.phases,
+           "grain_phase": seg.grain_phase, "distribution_grains": int(sample.distribution_rows.sum()),
+           "region": region.summary()}
+    if warnings:
+        out["warnings"] = warnings
+    return {"sample": out}, sample
 
 
 def _load_segment(workdir, params, ctx):
@@ -219,6 +227,7 @@ def _run_generate(params, inputs, workdir, ctx):
                  "seam_cut": int(pack.seam_cut.sum()), "wall_cut": int(pack.wall_cut.sum()),
                  "hard_mismatch": pack.hard_mismatch},
         "generate": {"patches": pack.patches, "resimulated": pack.resimulated, "smoothed": pack.smoothed,
+                     "template": list(pack.template), "overlap": list(pack.overlap),
                      "simulation_seconds": sim_seconds,
                      "metrics_seconds": _time.perf_counter() - t1},
     }, pack
@@ -326,14 +335,18 @@ def _run_flow(params, inputs, workdir, ctx):
     sp_scan = np.asarray(sample.spacing, float) * unit
     sp_pack = np.asarray(pack.spacing, float) * unit
     box = inscribed_box(pack.mask)
-    k_scan = permeability(sample.labels == 0, spacing=sp_scan)
+    # the scan's side: the largest box inside the sample's region (all of it without one)
+    scan_box = inscribed_box(sample.region) if sample.region is not None else tuple(slice(0, n) for n in sample.labels.shape)
+    scan_pore = sample.labels[scan_box] == 0
+    k_scan = permeability(scan_pore, spacing=sp_scan)
     k_pack = permeability(pack.labels[box] == 0, spacing=sp_pack)
     size = params["subvolume"]
-    spread = subvolume_spread(sample.labels == 0, size, spacing=sp_scan) if size else None
+    spread = subvolume_spread(scan_pore, size, spacing=sp_scan) if size else None
     rel = {a: (k_pack.k[a] / k_scan.k[a] - 1) if k_scan.k[a] > 0 else None for a in k_scan.k}
     out = {"method": METHOD, "source": source, "unit_m": unit, "k_scan": k_scan.k, "k_pack": k_pack.k, "k_rel_error": rel,
            "porosity_scan": k_scan.porosity, "porosity_pack": k_pack.porosity,
            "pack_box": [s.stop - s.start for s in box], "scan_shape": list(sample.labels.shape),
+           "scan_box": [s.stop - s.start for s in scan_box],
            "pores_scan": k_scan.pores, "pores_pack": k_pack.pores}
     if spread is not None:
         out["k_scan_subvolumes"] = {"size": int(size), **spread}
@@ -588,22 +601,30 @@ STAGES: dict[str, Stage] = {
                 "dtype": Param(None, (str,), ".raw only: numpy dtype, e.g. 'uint16'"),
                 "byte_order": Param("little", (str,), ".raw only: 'little' or 'big'"),
                 "offset": Param(0, (int,), ".raw only: header bytes to skip"),
+                "region": Param("auto", (str, dict), "the part of the image that is sample: 'auto' (a blank frame or "
+                                "a cylindrical field of view found from the image), 'all', a mask file, "
+                                "{box = [[lo, hi], ...]} or {cylinder = {centre = [y, x], radius = r}} (voxels)"),
             },
             _run_input, _load_input,
         ),
         Stage(
             "segment", ("input",),
             {
-                "threshold": Param("otsu", (str, int, float), "'otsu' or a grey value"),
+                "threshold": Param("otsu", (str, int, float, list), "'otsu' (multi-level with phases > 2), a grey "
+                                   "value, or the grey values between the phases"),
                 "denoise": Param(3, (int,), "median filter size before thresholding, 0 for none"),
-                "invert": Param(False, (bool,), "solid is the dark phase"),
+                "invert": Param(False, (bool,), "solid is the dark phase (two phases)"),
+                "phases": Param(2, (int,), "grey phases of the scan: 2 (grain, pore), 3 (grain, matrix, pore), ..."),
+                "grain_phase": Param(None, (int,), "which phase is grain, 0 the darkest (default: the brightest)"),
+                "allow_few_grains": Param(False, (bool,), "go on when the result does not look like a granular sample "
+                                          "(one grain filling it, fewer than 30 whole grains, ...), with a warning"),
                 "fill_pores": Param(True, (bool,), "fill pores enclosed in the solid"),
                 "min_size": Param(32, (int,), "smallest speck and grain kept, in voxels"),
                 "h": Param(0.5, NUM, "watershed seed depth in voxels: lower splits more, higher merges more"),
                 "sigma": Param(1.0, NUM, "smoothing of the distance transform before seeding, voxels"),
                 "include_border": Param(False, (bool,), "let border-cut grains into the distributions"),
             },
-            _run_segment, _load_segment, version="2",
+            _run_segment, _load_segment, version="3",
             files={"labels": "labels.tif", "binary": "binary.tif", "descriptors": "sample.csv",
                    "sample": "sample.npz"},
         ),
@@ -614,8 +635,10 @@ STAGES: dict[str, Stage] = {
                 "container": Param("box", (str,), "'box' or 'cylinder' (along z, inscribed unless radius)"),
                 "radius": Param(None, NUM, "cylinder radius in voxels"),
                 "mask": Param(None, (str,), "container as a voxel mask (.npy, .tif) or a watertight mesh (.stl), instead of shape"),
-                "template": Param(32, (int, list), "patch size, voxels"),
-                "overlap": Param(8, (int, list), "overlap between patches, voxels"),
+                "template": Param("auto", (str, int, list), "patch size, voxels; 'auto': the smallest multiple of 8 "
+                                  "at least 1.5 times the scan's d90 grain diameter"),
+                "overlap": Param("auto", (str, int, list), "overlap between patches, voxels; 'auto': a quarter of "
+                                 "the template"),
                 "k": Param(4, (int,), "pick among the k best candidates"),
                 "tol": Param(None, NUM, "or among all within (1 + tol) of the best"),
                 "pick": Param("random", (str,), "'random' among those, or 'cheapest_cut' (the cheapest seam; slower)"),
@@ -952,9 +975,9 @@ def plan(scene: Scene) -> list[Step]:
             if not src.exists():
                 raise InputError(f"{src}: no such file or folder (from [input] path)")
             blob["content"] = _file_digest(src)
-        for key in ("mask", "hard", "mesh"):  # files a stage reads: their contents are part of its key
+        for key in ("mask", "hard", "mesh", "region"):  # files a stage reads: their contents are part of its key
             f = scene.params[name].get(key)
-            if isinstance(f, str) and name in ("generate", "settle"):
+            if isinstance(f, str) and name in ("generate", "settle", "input") and f not in ("auto", "all"):
                 fp = _scene_path(f, ctx)
                 blob.setdefault("files", {})[key] = _file_digest(fp) if fp.exists() else "missing"
         key = hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()

@@ -1,8 +1,10 @@
 """Segment stage: grey or binary CT image -> binary solid phase -> one label per grain.
 
-Pipeline: optional median denoising, a threshold (Otsu or given), filling of pores enclosed in the
-solid, removal of specks, then a marker watershed on the Euclidean distance transform that splits
-touching grains. One parameter, ``h``, trades over- against under-segmentation: a distance-transform
+Pipeline: the sample's region (`grainforge.region`: the whole image, a blank frame's inside, a
+cylindrical field of view, a mask), optional median denoising, thresholds inside the region (Otsu, or
+multi-level Otsu for scans of more than two phases, or given), the grain phase, filling of pores enclosed
+in the grains, removal of specks, then a marker watershed on the Euclidean distance transform that splits
+touching grains (grains in a solid matrix are separated by the matrix, which is not grain). One parameter, ``h``, trades over- against under-segmentation: a distance-transform
 maximum seeds its own grain only when it stands at least ``h`` voxels above the saddle to its
 neighbours. Watershed regions smaller than the speck size are merged into the neighbour they share
 most faces with, so no grain is smaller than ``min_size``.
@@ -18,6 +20,7 @@ from scipy import ndimage as ndi
 
 from .errors import InputError
 from .io.images import Image, check_image, check_spacing, is_binary
+from .region import Region, cut_flags, make_region
 
 log = logging.getLogger(__name__)
 
@@ -33,26 +36,46 @@ class Segmentation:
     labels : ndarray of int32, shape of the image
         0 for void, 1..n for grains.
     border : ndarray of bool, shape (n,)
-        ``border[i]`` is True when grain ``i + 1`` touches a face of the image (it is cut by it).
+        ``border[i]`` is True when grain ``i + 1`` touches a face of the image or comes near the region's
+        boundary (it is cut by it).
     spacing : tuple of float
         Voxel size per axis.
-    threshold : float or None
-        Grey value used as threshold, None for a binary input.
+    threshold : float, list of float or None
+        Grey value used as threshold (two phases), the thresholds between phases (more), None for a
+        binary input.
+    region : Region or None
+        The sample's part of the image (None: all of it).
+    phases : int
+        Phases the grey values were split into.
+    grain_phase : int
+        Which of them (0 the darkest) is grain.
     """
 
     binary: np.ndarray
     labels: np.ndarray
     border: np.ndarray
     spacing: tuple[float, ...]
-    threshold: float | None = None
+    threshold: float | list | None = None
+    region: Region | None = None
+    phases: int = 2
+    grain_phase: int = 1
 
     @property
     def n_grains(self) -> int:
         return int(self.border.size)
 
     @property
+    def mask(self) -> np.ndarray:
+        """The region's mask (all True without a region)."""
+        return self.region.mask if self.region is not None else np.ones(self.labels.shape, bool)
+
+    @property
     def solid_fraction(self) -> float:
-        return float(self.binary.mean())
+        """Grain voxels over the region's voxels."""
+        if self.region is None:
+            return float(self.binary.mean())
+        m = self.region.mask
+        return float(np.count_nonzero(self.binary & m) / np.count_nonzero(m))
 
     def __repr__(self) -> str:
         return (
@@ -74,46 +97,123 @@ def _as_array_and_spacing(image, spacing):
     return data, sp, src
 
 
-def binarize(image, *, threshold="otsu", denoise: int | None = 3, invert: bool = False, source=None):
-    """Grey image -> boolean solid phase.
+def _check_phases(threshold, phases, grain_phase, invert, where):
+    """Validated (phases, grain phase index, thresholds or "otsu")."""
+    if isinstance(threshold, (list, tuple)):
+        if phases in (None, 2) and len(threshold) > 1:
+            phases = len(threshold) + 1
+        if not all(isinstance(t, (int, float)) and not isinstance(t, bool) and np.isfinite(t) for t in threshold):
+            raise InputError(f"{where}threshold must be 'otsu', a number, or a list of numbers, got {threshold!r}")
+        if len(threshold) != (phases or 2) - 1 or any(b <= a for a, b in zip(threshold, threshold[1:])):
+            raise InputError(f"{where}thresholds {threshold!r} must be {phases - 1} increasing grey values for "
+                             f"phases = {phases}")
+    phases = 2 if phases is None else phases
+    if isinstance(phases, bool) or not isinstance(phases, (int, np.integer)) or not 2 <= phases <= 5:
+        raise InputError(f"{where}phases must be an integer from 2 to 5 (grain and pore: 2; grain, matrix and "
+                         f"pore: 3), got {phases!r}")
+    if grain_phase is None:
+        grain_phase = 0 if invert else phases - 1
+    elif invert and phases == 2:
+        raise InputError(f"{where}give invert or grain_phase, not both")
+    if isinstance(grain_phase, bool) or not isinstance(grain_phase, (int, np.integer)) or not 0 <= grain_phase < phases:
+        raise InputError(f"{where}grain_phase must be 0 (darkest) .. {phases - 1} (brightest) with phases = "
+                         f"{phases}, got {grain_phase!r}")
+    return int(phases), int(grain_phase)
+
+
+def thresholds(grey, *, threshold="otsu", phases: int = 2, inside=None, source=None) -> list[float]:
+    """The grey values between phases: Otsu (``phases`` = 2), multi-level Otsu (more), or given.
+
+    Parameters
+    ----------
+    grey : ndarray
+        Grey values.
+    threshold : "otsu", float or list of float
+        "otsu", one value (two phases) or ``phases - 1`` increasing values.
+    phases : int
+        Phases to split into.
+    inside : ndarray of bool, optional
+        Only these voxels are used (the sample's region).
+
+    Returns
+    -------
+    list of float, ``phases - 1`` increasing grey values.
+    """
+    where = f"{source}: " if source else ""
+    if isinstance(threshold, (list, tuple)):
+        return [float(t) for t in threshold]
+    if not isinstance(threshold, str):
+        t = float(threshold)
+        if not np.isfinite(t):
+            raise InputError(f"{where}threshold must be finite, got {threshold!r}")
+        return [t]
+    if threshold != "otsu":
+        raise InputError(f"{where}threshold must be 'otsu' or a number, got {threshold!r}")
+    values = grey[inside] if inside is not None else grey
+    if values.min() == values.max():
+        raise InputError(f"{where}image holds a single grey value ({values.min()}) in the sample: nothing to threshold")
+    if phases == 2:
+        from skimage.filters import threshold_otsu
+
+        return [float(threshold_otsu(values))]
+    from skimage.filters import threshold_multiotsu
+
+    # a 256-bin histogram over the values' range: skimage would bin an integer image per grey value, and
+    # its search grows as the bins to the power of the phases
+    counts, edges = np.histogram(values, bins=256)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    try:
+        return [float(t) for t in threshold_multiotsu(classes=phases, hist=(counts, centres))]
+    except ValueError as exc:
+        raise InputError(f"{where}the image's grey values cannot be split into {phases} phases ({exc}): give "
+                         f"fewer phases or the thresholds") from exc
+
+
+def binarize(image, *, threshold="otsu", denoise: int | None = 3, invert: bool = False, phases: int = 2,
+             grain_phase: int | None = None, region=None, source=None):
+    """Grey image -> boolean grain phase.
 
     Parameters
     ----------
     image : ndarray, 2D or 3D
         Grey or binary values. A binary image (bool, or only 0 and 1) is returned as it is.
-    threshold : "otsu" or float
-        Voxels brighter than this are solid (darker, with ``invert``).
+    threshold : "otsu", float or list of float
+        Two phases: voxels brighter than this are grain (darker, with ``invert``). More: the thresholds
+        between the phases (``"otsu"``: multi-level Otsu).
     denoise : int or None
         Size of a median filter applied before thresholding; None or 0 for none.
     invert : bool
-        Solid is the dark phase.
+        Grain is the dark phase (two phases).
+    phases : int
+        Phases of the scan: 2 (grain, pore) or more (grain, matrix, pore, ...).
+    grain_phase : int, optional
+        Which phase is grain, 0 the darkest; the brightest by default (the darkest with ``invert``).
+    region : ndarray of bool, optional
+        The sample's part: thresholds are computed there, and nothing outside is grain.
 
     Returns
     -------
     binary : ndarray of bool
-    threshold : float or None
-        The grey value used, None for a binary input.
+    threshold : float, list of float or None
+        The grey value used (two phases), the thresholds (more), None for a binary input.
     """
     where = f"{source}: " if source else ""
     data = check_image(image, source=source)
+    phases, grain_phase = _check_phases(threshold, phases, grain_phase, invert, where)
+    inside = None if region is None else np.asarray(region, bool)
     if is_binary(data):
+        if phases != 2:
+            raise InputError(f"{where}a binary image has two phases, not phases = {phases}")
         b = data.astype(bool)
-        return (~b if invert else b), None
+        b = b if grain_phase == 1 else ~b
+        return (b & inside if inside is not None else b), None
     grey = ndi.median_filter(data, size=int(denoise)) if denoise else data
-    if isinstance(threshold, str):
-        if threshold != "otsu":
-            raise InputError(f"{where}threshold must be 'otsu' or a number, got {threshold!r}")
-        from skimage.filters import threshold_otsu
-
-        if grey.min() == grey.max():
-            raise InputError(f"{where}image holds a single grey value ({grey.min()}): nothing to threshold")
-        t = float(threshold_otsu(grey))
-    else:
-        t = float(threshold)
-        if not np.isfinite(t):
-            raise InputError(f"{where}threshold must be finite, got {threshold!r}")
-    b = grey > t
-    return (~b if invert else b), t
+    ts = thresholds(grey, threshold=threshold, phases=phases, inside=inside, source=source)
+    phase = np.digitize(grey, ts, right=True)  # 0 at or below the first threshold, ...
+    b = phase == grain_phase
+    if inside is not None:
+        b &= inside
+    return b, (ts[0] if phases == 2 else ts)
 
 
 def clean(binary: np.ndarray, *, fill_pores: bool = True, min_size: int = 32) -> np.ndarray:
@@ -305,14 +405,79 @@ def _split_blockwise(binary, *, h, sigma, min_size, block):
     return labels.astype(np.int32)
 
 
-def border_flags(labels: np.ndarray) -> np.ndarray:
-    """Boolean per grain (index = label - 1): True when the grain touches a face of the image."""
-    n = int(labels.max())
-    flags = np.zeros(n + 1, dtype=bool)
-    for axis in range(labels.ndim):
-        for end in (0, -1):
-            flags[np.unique(np.take(labels, end, axis=axis))] = True
-    return flags[1:]
+def border_flags(labels: np.ndarray, region=None) -> np.ndarray:
+    """Boolean per grain (index = label - 1): True when the grain touches a face of the image, or comes
+    within `grainforge.region.CUT_REACH` voxels of the region's outside when a region is given."""
+    return cut_flags(labels, region)
+
+
+#: `check_granular`: fewer whole grains than this cannot make a shape distribution
+MIN_WHOLE_GRAINS = 30
+#: ... a grain larger than this share of the region is not a grain of a granular sample
+MAX_GRAIN_SHARE = 0.25
+#: ... nor a solid fraction outside these bounds
+SOLID_BOUNDS = (0.02, 0.98)
+
+
+def problems(seg: "Segmentation") -> list[str]:
+    """What makes a segmentation unlike a granular sample (empty when nothing does).
+
+    Looks for: one grain filling the region, a grain larger than `MAX_GRAIN_SHARE` of the region, fewer
+    than `MIN_WHOLE_GRAINS` grains the boundary does not cut, a solid fraction outside `SOLID_BOUNDS`.
+
+    Parameters
+    ----------
+    seg : Segmentation
+
+    Returns
+    -------
+    list of str, one sentence per problem.
+    """
+    out = []
+    region_voxels = int(np.count_nonzero(seg.mask))
+    sizes = np.bincount(seg.labels.ravel())[1:]
+    whole = int(np.count_nonzero(~seg.border))
+    phi = seg.solid_fraction
+    if seg.n_grains == 1:
+        out.append(f"one grain fills the sample ({sizes[0] / region_voxels:.0%} of its voxels)")
+    elif sizes.size and sizes.max() > MAX_GRAIN_SHARE * region_voxels:
+        out.append(f"grain {int(sizes.argmax()) + 1} holds {sizes.max() / region_voxels:.0%} of the sample's voxels "
+                   f"(more than {MAX_GRAIN_SHARE:.0%}: not one grain of a granular sample)")
+    if whole < MIN_WHOLE_GRAINS:
+        out.append(f"only {whole} of {seg.n_grains} grains are whole (not cut by the image's faces or the region's "
+                   f"boundary); the shape distribution needs at least {MIN_WHOLE_GRAINS}")
+    if not SOLID_BOUNDS[0] <= phi <= SOLID_BOUNDS[1]:
+        out.append(f"the solid fraction inside the sample is {phi:.3f}")
+    return out
+
+
+def check_granular(seg: "Segmentation", *, allow_few_grains: bool = False, source=None) -> list[str]:
+    """Raise `InputError` when `problems` finds any, naming what was found and the settings to look at.
+
+    Parameters
+    ----------
+    seg : Segmentation
+    allow_few_grains : bool
+        Log the problems as warnings instead of raising.
+
+    Returns
+    -------
+    list of str, the problems (empty, or logged ones when allowed).
+    """
+    found = problems(seg)
+    if not found:
+        return found
+    where = f"{source}: " if source else ""
+    region = seg.region.how if seg.region is not None else "the whole image"
+    msg = (f"{where}this does not look like a granular sample: " + "; ".join(found) + f". Found: {seg.n_grains} "
+           f"grains, solid fraction {seg.solid_fraction:.3f} in the sample's region ({region}), "
+           f"{seg.phases} phases, threshold {seg.threshold}. Look at [input] region (the part of the image that is "
+           f"sample), [segment] phases / grain_phase (a matrix between the grains), threshold, and h (lower splits "
+           f"touching grains more); or set [segment] allow_few_grains = true if this is what you want")
+    if allow_few_grains:
+        log.warning("%s", msg)
+        return found
+    raise InputError(msg)
 
 
 def segment(
@@ -322,6 +487,9 @@ def segment(
     threshold="otsu",
     denoise: int | None = 3,
     invert: bool = False,
+    phases: int = 2,
+    grain_phase: int | None = None,
+    region="all",
     fill_pores: bool = True,
     min_size: int = 32,
     h: float = 0.5,
@@ -335,8 +503,11 @@ def segment(
         The scan. An `Image` carries its spacing; for a bare array give ``spacing``.
     spacing : float or sequence of float, optional
         Voxel size per axis; overrides the image's own.
-    threshold, denoise, invert
+    threshold, denoise, invert, phases, grain_phase
         See `binarize`.
+    region : "all", "auto", Region, ndarray of bool, or a specification
+        The sample's part of the image (`grainforge.region.make_region`): thresholds are computed there,
+        nothing outside is grain, and grains near its boundary are flagged as cut.
     fill_pores, min_size
         See `clean`; ``min_size`` (voxels) is also the smallest grain kept after splitting.
     h, sigma
@@ -353,19 +524,24 @@ def segment(
     """
     data, sp, src = _as_array_and_spacing(image, spacing)
     where = f"{src}: " if src else ""
-    if int(min_size) < 1:
-        raise InputError(f"min_size must be at least 1 voxel, got {min_size!r}")
-    binary, t = binarize(data, threshold=threshold, denoise=denoise, invert=invert, source=src)
+    if isinstance(min_size, bool) or not isinstance(min_size, (int, np.integer)) or int(min_size) < 1:
+        raise InputError(f"min_size must be a whole number of voxels, at least 1, got {min_size!r}")
+    reg = make_region(region, data)
+    phases_n, gp = _check_phases(threshold, phases, grain_phase, invert, where)
+    binary, t = binarize(data, threshold=threshold, denoise=denoise, invert=False, phases=phases_n,
+                         grain_phase=gp, region=None if reg.is_all else reg.mask, source=src)
+    hint = ("" if phases_n == 2 else f" (grain_phase {gp} of {phases_n} phases: check phases and grain_phase)")
     if not binary.any():
-        raise InputError(f"{where}image is empty: no solid voxel after thresholding (threshold {t})")
-    if binary.all():
-        raise InputError(f"{where}image is full: every voxel is solid after thresholding (threshold {t}); "
-                         "grains cannot be told apart without pore space")
+        raise InputError(f"{where}image is empty: no solid voxel after thresholding (threshold {t}){hint}")
+    if (binary | ~reg.mask).all():
+        raise InputError(f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
+                         f"grains cannot be told apart without pore space{hint}")
     binary = clean(binary, fill_pores=fill_pores, min_size=int(min_size))
     if not binary.any():
         raise InputError(f"{where}no grain of at least min_size={min_size} voxels in the image")
     labels = split_grains(binary, h=h, sigma=sigma, min_size=int(min_size))
     binary = labels > 0
-    seg = Segmentation(binary=binary, labels=labels, border=border_flags(labels), spacing=sp, threshold=t)
+    seg = Segmentation(binary=binary, labels=labels, border=border_flags(labels, None if reg.is_all else reg),
+                       spacing=sp, threshold=t, region=None if reg.is_all else reg, phases=phases_n, grain_phase=gp)
     log.info("segmented %s", seg)
     return seg

@@ -50,3 +50,25 @@ def ellipsoid_area_exact(a, b, c):
     m = (a * a * (b * b - c * c)) / (b * b * (a * a - c * c))
     s = np.sin(phi)
     return 2 * np.pi * c * c + 2 * np.pi * a * b / s * (ellipeinc(phi, m) * s * s + ellipkinc(phi, m) * np.cos(phi) ** 2)
+
+
+def adjusted_rand_index(a, b) -> float:
+    """Adjusted Rand index of two labellings of the same voxels (Hubert and Arabie, 1985): 1 for the same
+    partition, about 0 for unrelated ones. Written out here so a test does not need scikit-learn."""
+    a = np.asarray(a).ravel()
+    b = np.asarray(b).ravel()
+    _, ia = np.unique(a, return_inverse=True)
+    _, ib = np.unique(b, return_inverse=True)
+    pairs = ia.astype(np.int64) * (ib.max() + 1) + ib
+    nij = np.unique(pairs, return_counts=True)[1].astype(float)
+    ai = np.bincount(ia).astype(float)
+    bj = np.bincount(ib).astype(float)
+
+    def c2(x):
+        return x * (x - 1) / 2
+
+    n = float(a.size)
+    index, sa, sb = c2(nij).sum(), c2(ai).sum(), c2(bj).sum()
+    expected = sa * sb / c2(n)
+    top = 0.5 * (sa + sb)
+    return float((index - expected) / (top - expected)) if top != expected else 1.0

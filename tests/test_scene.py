@@ -15,8 +15,16 @@ def write_scene(tmp_path, text, name="scene.toml"):
     return path
 
 
-def npy_scene(tmp_path, npy, outputs, extra=""):
-    """A scene reading ``npy`` (beside the scene) into ``tmp_path/out``."""
+def npy_scene(tmp_path, npy, outputs, extra="", *, few=True):
+    """A scene reading ``npy`` (beside the scene) into ``tmp_path/out``.
+
+    ``few``: the fast 60^3 crop holds 15 whole grains, fewer than a shape distribution needs, so the
+    scene says ``[segment] allow_few_grains = true`` (the segment stage stops otherwise)."""
+    if few:
+        if "[segment]\n" in extra:
+            extra = extra.replace("[segment]\n", "[segment]\nallow_few_grains = true\n", 1)
+        else:
+            extra = extra + "\n[segment]\nallow_few_grains = true\n"
     return write_scene(tmp_path, f'output = "out"\noutputs = {json.dumps(outputs)}\n'
                                  f'[input]\npath = "{npy.name}"\nspacing = [1.0, 1.0, 1.0]\n{extra}')
 
@@ -52,7 +60,7 @@ def test_second_run_is_all_cached_and_one_changed_parameter_reruns_what_depends_
     assert second["sample"] == first["sample"]
     assert all(s.cached for s in plan(parse_scene(scene)))
 
-    scene.write_text(scene.read_text() + "\n[segment]\nh = 1.0\n")
+    scene.write_text(scene.read_text().replace("[segment]\n", "[segment]\nh = 1.0\n"))
     third = run(scene)
     assert third["input"]["cached"] and not third["segment"]["cached"] and not third["report"]["cached"]
     assert third["sample"]["grains"] < first["sample"]["grains"]

@@ -1,0 +1,430 @@
+"""The part of a scan that is sample: the whole image, a box, a cylinder along axis 0, or a mask.
+
+A lab CT scan rarely is sample to its edges: a core or a tube of material sits in a square field of
+view with background (and often a container wall) around it, and crops leave blank frames. Grains that
+touch the region's boundary are cut grains (out of the shape distribution, like grains the image faces
+cut), and every statistic of the scan (solid fraction, S2, the training windows of the generation, the
+flow stage's sub-volume) is taken inside it.
+
+``find_region`` ("auto") finds the sample from its texture: inside, grains and pores alternate, so a
+voxel's grey values vary along the cylinder's axis (3D: the standard deviation of each column along
+axis 0) or across a small window (2D); outside, background and a container wall hold one grey value
+up to noise. The low-texture part that touches the image's edges is the outside. It is accepted as a
+blank frame (whole rows, columns or slices at the edges) or as a cylinder (the inside fits a disk,
+whose radius is refined on the radial profile of the texture to a fraction of a voxel); anything else
+leaves the whole image as sample, and the summary says what was seen.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Region", "find_region", "make_region", "cut_flags", "KINDS"]
+
+#: the region specifications a scene accepts (besides a mask file and the box / cylinder tables)
+KINDS = ("all", "auto")
+#: grains with a voxel this close (voxels) to the region's outside are cut by it
+CUT_REACH = 2
+#: auto: texture outside over texture inside below this ratio is background
+CONTRAST = 0.35
+#: auto: the inside must cover a disk this well (intersection over union) to be a cylinder
+DISK_IOU = 0.9
+
+
+@dataclass(frozen=True, repr=False, eq=False)
+class Region:
+    """The sample's part of an image.
+
+    Attributes
+    ----------
+    mask : ndarray of bool, the image's shape
+        True inside the sample.
+    kind : {"all", "box", "cylinder", "mask"}
+        How the region is described.
+    how : str
+        One sentence on how it was found or given (for the summary and the sample figure).
+    params : dict
+        ``box``: ``lo`` and ``hi`` per axis (voxels, ``hi`` exclusive); ``cylinder``: ``centre`` (y, x, in
+        voxels), ``radius`` (voxels), ``z`` (first and last-plus-one slice, 3D), and ``wall`` (the inner
+        and outer radius of a bright ring around it) when one was seen.
+    """
+
+    mask: np.ndarray
+    kind: str
+    how: str
+    params: dict = field(default_factory=dict)
+
+    @property
+    def fraction(self) -> float:
+        """Share of the image's voxels inside the region."""
+        return float(self.mask.mean())
+
+    @property
+    def is_all(self) -> bool:
+        return self.kind == "all"
+
+    def summary(self) -> dict:
+        """JSON-ready description: kind, how, the share of the image, and the shape's parameters."""
+        out = {"kind": self.kind, "how": self.how, "fraction": self.fraction}
+        out.update({k: (np.asarray(v).tolist() if isinstance(v, (tuple, list, np.ndarray)) else v)
+                    for k, v in self.params.items()})
+        return out
+
+    def outline(self) -> np.ndarray:
+        """Boolean image of the region's boundary voxels (inside voxels with an outside face neighbour)."""
+        return self.mask & ~ndi.binary_erosion(self.mask, border_value=1)
+
+    def __repr__(self) -> str:
+        return f"Region(kind={self.kind!r}, fraction={self.fraction:.3f}, {self.params})"
+
+
+def _everything(shape, how="the whole image") -> Region:
+    return Region(np.ones(shape, bool), "all", how)
+
+
+def disk_mask(shape, centre, radius) -> np.ndarray:
+    """Boolean 2D image: pixel centres within ``radius`` of ``centre`` (y, x)."""
+    yy, xx = np.ogrid[: shape[0], : shape[1]]
+    return (yy - centre[0]) ** 2 + (xx - centre[1]) ** 2 <= radius**2
+
+
+def _cylinder(shape, centre, radius, z=None, how="", wall=None) -> Region:
+    disk = disk_mask(shape[-2:], centre, radius)
+    if len(shape) == 3:
+        z = (0, shape[0]) if z is None else (int(z[0]), int(z[1]))
+        mask = np.zeros(shape, bool)
+        mask[z[0]:z[1]] = disk
+    else:
+        mask = disk
+    params = {"centre": [float(centre[0]), float(centre[1])], "radius": float(radius)}
+    if len(shape) == 3:
+        params["z"] = list(z)
+    if wall is not None:
+        params["wall"] = [float(wall[0]), float(wall[1])]
+    if not mask.any():
+        raise InputError(f"region: the cylinder (centre {tuple(params['centre'])}, radius {radius}) holds no voxel "
+                         f"of the {shape} image: give a centre (y, x) and radius in voxels inside the image")
+    return Region(mask, "cylinder", how, params)
+
+
+def _box(shape, lo, hi, how="") -> Region:
+    mask = np.zeros(shape, bool)
+    mask[tuple(slice(a, b) for a, b in zip(lo, hi))] = True
+    return Region(mask, "box", how, {"lo": [int(v) for v in lo], "hi": [int(v) for v in hi]})
+
+
+# ----------------------------------------------------------------------------------------------
+# auto
+# ----------------------------------------------------------------------------------------------
+def texture(image: np.ndarray) -> np.ndarray:
+    """The texture map the region is found on, float64 of the image's last two axes.
+
+    3D: the standard deviation of each column along axis 0; 2D: the standard deviation in a 3 x 3 window.
+    """
+    g = np.asarray(image, np.float64)
+    if g.ndim == 3:
+        return g.std(axis=0)
+    m = ndi.uniform_filter(g, 3, mode="reflect")
+    m2 = ndi.uniform_filter(g * g, 3, mode="reflect")
+    return np.sqrt(np.maximum(m2 - m * m, 0.0))
+
+
+def _outside_low(tex: np.ndarray) -> tuple[np.ndarray, float]:
+    """Low-texture pixels connected to the image's edges, and the outside/inside texture ratio."""
+    from skimage.filters import threshold_otsu
+
+    if np.ptp(tex) == 0:
+        return np.zeros(tex.shape, bool), 1.0
+    t = float(threshold_otsu(tex))
+    low = tex <= t
+    low = ndi.binary_opening(low, iterations=1)
+    lab, n = ndi.label(low)
+    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    outside = np.isin(lab, edge[edge > 0])
+    if not outside.any() or outside.all():
+        return outside, 1.0
+    ratio = float(np.median(tex[outside]) / max(np.median(tex[~outside]), 1e-300))
+    return outside, ratio
+
+
+def _edge_run(rows: np.ndarray) -> tuple[int, int]:
+    """First and last-plus-one index of the False run between the leading and trailing True runs."""
+    idx = np.flatnonzero(~rows)
+    if idx.size == 0:
+        return 0, 0
+    return int(idx[0]), int(idx[-1]) + 1
+
+
+def _radial_radius(tex: np.ndarray, centre, r0: float) -> float:
+    """The radius where the radial mean profile of ``tex`` about ``centre`` crosses halfway between its
+    inside and outside levels, searched near ``r0`` (linear interpolation between unit bins)."""
+    yy, xx = np.indices(tex.shape)
+    d = np.hypot(yy - centre[0], xx - centre[1])
+    k = np.rint(d).astype(int)
+    sums = np.bincount(k.ravel(), tex.ravel())
+    counts = np.bincount(k.ravel())
+    prof = sums / np.maximum(counts, 1)
+    n = len(prof)
+    inside = float(np.median(prof[: max(int(0.8 * r0), 1)]))
+    out_bins = prof[min(int(r0) + 3, n - 1): min(int(r0) + 12, n)]
+    outside = float(np.median(out_bins)) if out_bins.size else float(prof[-1])
+    half = 0.5 * (inside + outside)
+    lo = max(int(r0 - 6), 1)
+    hi = min(int(r0 + 6), n - 1)
+    for r in range(hi, lo - 1, -1):  # the outermost bin above half, then interpolate to the next
+        if prof[r] > half:
+            nxt = prof[r + 1] if r + 1 < n else outside
+            frac = (prof[r] - half) / max(prof[r] - nxt, 1e-300)
+            # a bin whose centre lies on the edge holds half inside: the edge is where the profile,
+            # interpolated between bin centres, crosses half
+            return float(r + min(frac, 1.0))
+    return float(r0)
+
+
+def find_region(image, *, grey=None) -> Region:
+    """Find the sample's part of an image: a blank frame, a cylindrical field of view or the whole image.
+
+    Parameters
+    ----------
+    image : ndarray, 2D or 3D
+        The scan (grey or binary). A cylinder is searched for along axis 0.
+    grey : ndarray, optional
+        The image the texture is read on (for example a denoised copy); ``image`` by default.
+
+    Returns
+    -------
+    Region
+        ``kind`` is "all", "box" or "cylinder"; ``how`` says what was seen.
+    """
+    data = np.asarray(image if grey is None else grey)
+    shape = data.shape
+    if data.ndim not in (2, 3):
+        raise InputError(f"region: the image must be 2D or 3D, got shape {shape}")
+    g = data.astype(np.float64)
+    # whole slices along axis 0 that are flat (3D): a blank frame in z
+    z = (0, shape[0]) if data.ndim == 3 else None
+    if data.ndim == 3:
+        per_slice = g.reshape(shape[0], -1).std(axis=1)
+        ref = float(np.median(per_slice))
+        flat = per_slice <= CONTRAST * ref if ref > 0 else np.zeros(shape[0], bool)
+        z = _edge_run(flat)
+        if z[1] - z[0] < 2:
+            return _everything(shape, "the whole image (no textured slice along axis 0 stands out)")
+        g = g[z[0]:z[1]]
+    tex = texture(g)
+    # 2D: a window's texture is noisy (pores are flat too): the outside is found on a smoothed copy
+    outside, ratio = _outside_low(tex if g.ndim == 3 else ndi.gaussian_filter(tex, 2.0))
+    share = float(outside.mean())
+    zinfo = "" if z is None or z == (0, shape[0]) else f", slices {z[0]}..{z[1] - 1} along axis 0"
+    if share < 0.005 or ratio > CONTRAST:
+        if zinfo:
+            return _box(shape, (z[0], 0, 0), (z[1], shape[1], shape[2]),
+                        f"a blank frame: flat slices outside {z[0]}..{z[1] - 1} along axis 0")
+        return _everything(shape, f"the whole image (no flat background at its edges: texture ratio "
+                                  f"{ratio:.2f}, {share:.1%} of the cross-section)")
+    inside = ndi.binary_fill_holes(~outside)
+    lab, n = ndi.label(inside)
+    if n > 1:
+        sizes = np.bincount(lab.ravel())
+        sizes[0] = 0
+        inside = lab == sizes.argmax()
+    # a blank frame: whole rows and columns of the cross-section outside
+    rows = outside.mean(axis=1) > 0.95
+    cols = outside.mean(axis=0) > 0.95
+    (y0, y1), (x0, x1) = _edge_run(rows), _edge_run(cols)
+    framed = np.zeros(tex.shape, bool)
+    framed[y0:y1, x0:x1] = True
+    if y1 > y0 and x1 > x0 and (inside & framed).sum() / max((inside | framed).sum(), 1) > 0.97:
+        if data.ndim == 3:
+            lo, hi = (z[0], y0, x0), (z[1], y1, x1)
+        else:
+            lo, hi = (y0, x0), (y1, x1)
+        return _box(shape, lo, hi, f"a blank frame: flat background outside rows {y0}..{y1 - 1} and columns "
+                                   f"{x0}..{x1 - 1}{zinfo} (texture outside / inside {ratio:.2f})")
+    # a cylindrical field of view
+    cy, cx = ndi.center_of_mass(inside)
+    r0 = float(np.sqrt(inside.sum() / np.pi))
+    disk0 = disk_mask(tex.shape, (cy, cx), r0)
+    iou = float((inside & disk0).sum() / max((inside | disk0).sum(), 1))
+    if iou >= DISK_IOU and (~disk0).mean() > 0.01:
+        wall = _wall(g, (cy, cx), r0)
+        r = wall[0] if wall is not None else _radial_radius(tex, (cy, cx), r0)
+        how = (f"a cylindrical field of view along axis 0: centre (y, x) = ({cy:.1f}, {cx:.1f}), radius {r:.1f} "
+               f"voxels{zinfo} (flat background outside, texture ratio {ratio:.2f}; disk fit {iou:.3f})")
+        if wall is not None:
+            how += f"; a bright wall from radius {wall[0]:.1f} to {wall[1]:.1f} left out"
+        return _cylinder(shape, (cy, cx), r, z, how, wall)
+    if zinfo:
+        return _box(shape, (z[0], 0, 0), (z[1], shape[1], shape[2]), f"a blank frame{zinfo}")
+    return _everything(shape, f"the whole image (a flat outside of {share:.1%} was seen, neither a frame nor a "
+                              f"cylinder: give region = a box, a cylinder or a mask file)")
+
+
+def _radial_profile(img: np.ndarray, centre) -> np.ndarray:
+    """Mean of ``img`` over unit bins of distance from ``centre`` (bin k: distances k - 0.5 .. k + 0.5)."""
+    yy, xx = np.indices(img.shape)
+    k = np.rint(np.hypot(yy - centre[0], xx - centre[1])).astype(int)
+    return np.bincount(k.ravel(), img.ravel()) / np.maximum(np.bincount(k.ravel()), 1)
+
+
+def _wall(g: np.ndarray, centre, r0: float):
+    """(inner, outer) radius of a bright ring (a container wall) near radius ``r0``, or None.
+
+    A ring is a run of radial bins, from 8 voxels inside ``r0`` to 4 outside, whose mean grey stands
+    above the 90th percentile of the grey values well inside; its inner radius is where the radial
+    mean crosses halfway between the inside's mean and the ring's, interpolated between bin centres."""
+    img = g.mean(axis=0) if g.ndim == 3 else g
+    yy, xx = np.indices(img.shape)
+    d = np.hypot(yy - centre[0], xx - centre[1])
+    core = d <= 0.8 * r0
+    hi = float(np.percentile(img[core], 90))
+    prof = _radial_profile(img, centre)
+    lo_bin, hi_bin = max(int(r0 - 8), 1), min(int(r0 + 4), len(prof) - 1)
+    bright = [q for q in range(lo_bin, hi_bin + 1) if prof[q] > hi]
+    if not bright:
+        return None
+    q0 = q1 = bright[0]
+    while q1 + 1 < len(prof) and prof[q1 + 1] > hi:
+        q1 += 1
+    half = 0.5 * (float(img[core].mean()) + float(prof[q0:q1 + 1].max()))
+    q = q0
+    while q < q1 and prof[q] < half:
+        q += 1
+    frac = (half - prof[q - 1]) / max(prof[q] - prof[q - 1], 1e-300)
+    inner = float(q - 1 + min(max(frac, 0.0), 1.0))
+    return inner, q1 + 0.5
+
+
+# ----------------------------------------------------------------------------------------------
+# from a specification
+# ----------------------------------------------------------------------------------------------
+def make_region(spec, image, *, base: Path | None = None) -> Region:
+    """The region an ``[input] region`` specification names, for this image.
+
+    Parameters
+    ----------
+    spec : str, dict, ndarray or Region
+        ``"all"``, ``"auto"`` (`find_region`), a mask file (.tif, .npy; nonzero inside; relative to
+        ``base``), a boolean array of the image's shape, ``{"box": [[lo, hi], ...]}`` (voxels per axis,
+        ``hi`` exclusive) or ``{"cylinder": {"centre": [y, x], "radius": r, "z": [lo, hi]}}`` (voxels; ``z``
+        optional), or a `Region`.
+    image : ndarray
+        The scan (its shape; its grey values for ``"auto"``).
+    base : Path, optional
+        Folder relative mask paths are read from.
+
+    Returns
+    -------
+    Region
+    """
+    data = np.asarray(image)
+    shape = data.shape
+    if isinstance(spec, Region):
+        if spec.mask.shape != shape:
+            raise InputError(f"region: its mask is {spec.mask.shape}, the image {shape}")
+        return spec
+    if spec is None or (isinstance(spec, str) and spec == "all"):
+        return _everything(shape)
+    if isinstance(spec, str) and spec == "auto":
+        return find_region(data)
+    if isinstance(spec, np.ndarray):
+        return _from_mask(spec, shape, "a mask array")
+    if isinstance(spec, (str, Path)):
+        path = Path(spec)
+        if base is not None and not path.is_absolute():
+            path = base / path
+        if not path.exists():
+            raise InputError(f"region: {spec!r} is not 'all', 'auto' or an existing mask file ({path} is not "
+                             "there); give region = 'auto', 'all', a mask file, {box = ...} or {cylinder = ...}")
+        if path.suffix.lower() == ".npy":
+            m = np.load(path, allow_pickle=False)
+        else:
+            from .io.images import read_image
+
+            m = read_image(path).data
+        return _from_mask(m, shape, f"the mask file {path.name}")
+    if isinstance(spec, dict):
+        if set(spec) == {"box"}:
+            return _box_spec(spec["box"], shape)
+        if set(spec) == {"cylinder"}:
+            return _cylinder_spec(spec["cylinder"], shape)
+        raise InputError(f"region: a table must be {{box = [[lo, hi], ...]}} or {{cylinder = {{centre = [y, x], "
+                         f"radius = r}}}}, got keys {sorted(spec)}")
+    raise InputError(f"region must be 'auto', 'all', a mask file, a box or a cylinder table, got {spec!r}")
+
+
+def _from_mask(m, shape, what) -> Region:
+    m = np.asarray(m)
+    if m.shape != shape:
+        raise InputError(f"region: {what} has shape {m.shape}, the image {shape}: the mask must be the scan's shape")
+    mask = m.astype(bool)
+    if not mask.any():
+        raise InputError(f"region: {what} has no nonzero voxel: nonzero marks the sample")
+    return Region(mask, "mask" if not mask.all() else "all", f"given as {what} ({mask.mean():.1%} of the image)")
+
+
+def _box_spec(box, shape) -> Region:
+    try:
+        b = np.asarray(box, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"region box must be [[lo, hi], ...] per axis, got {box!r}") from exc
+    if b.shape != (len(shape), 2) or not np.all(np.isfinite(b)) or np.any(b != np.round(b)):
+        raise InputError(f"region box must be {len(shape)} integer pairs [lo, hi] (voxels, hi exclusive) for a "
+                         f"{shape} image, got {box!r}")
+    lo, hi = b[:, 0].astype(int), b[:, 1].astype(int)
+    if np.any(lo < 0) or np.any(hi > np.asarray(shape)) or np.any(hi - lo < 2):
+        raise InputError(f"region box {box!r} must lie inside the {shape} image with at least 2 voxels per axis")
+    return _box(shape, lo, hi, f"given as a box {b.astype(int).tolist()}")
+
+
+def _cylinder_spec(cyl, shape) -> Region:
+    if not isinstance(cyl, dict) or not {"centre", "radius"} <= set(cyl) or set(cyl) - {"centre", "radius", "z"}:
+        raise InputError(f"region cylinder must be {{centre = [y, x], radius = r, z = [lo, hi] (optional)}}, "
+                         f"got {cyl!r}")
+    c = np.asarray(cyl["centre"], dtype=float)
+    r = cyl["radius"]
+    if c.shape != (2,) or not np.all(np.isfinite(c)) or not isinstance(r, (int, float)) or not (np.isfinite(r) and r > 0):
+        raise InputError(f"region cylinder needs centre = [y, x] and a positive radius (voxels), got {cyl!r}")
+    if len(shape) == 2 and "z" in cyl:
+        raise InputError("region cylinder: z is for 3D scans; a 2D scan's cylinder is a disk")
+    z = cyl.get("z")
+    if z is not None:
+        if not (isinstance(z, list) and len(z) == 2 and all(isinstance(v, int) for v in z)
+                and 0 <= z[0] < z[1] <= shape[0]):
+            raise InputError(f"region cylinder z must be [lo, hi] slices within 0..{shape[0]}, got {z!r}")
+    return _cylinder(shape, c, float(r), z, f"given as a cylinder, centre {c.tolist()}, radius {r}")
+
+
+def cut_flags(labels: np.ndarray, region: Region | np.ndarray | None) -> np.ndarray:
+    """Boolean per grain (index = label - 1): True when the grain touches a face of the image or comes
+    within `CUT_REACH` voxels of the region's outside (it is cut by the sample's boundary).
+
+    Parameters
+    ----------
+    labels : ndarray of int
+    region : Region, ndarray of bool or None
+        None is the whole image.
+
+    Returns
+    -------
+    ndarray of bool, shape (labels.max(),)
+    """
+    n = int(labels.max())
+    flags = np.zeros(n + 1, dtype=bool)
+    for axis in range(labels.ndim):
+        for end in (0, -1):
+            flags[np.unique(np.take(labels, end, axis=axis))] = True
+    mask = getattr(region, "mask", region)
+    if mask is not None and not np.all(mask):
+        near = ndi.binary_dilation(~np.asarray(mask, bool), iterations=CUT_REACH)
+        flags[np.unique(labels[near])] = True
+    return flags[1:]
