@@ -882,15 +882,13 @@ def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
 #: template = "auto": the smallest multiple of 8 voxels at least this many times the scan's d90 (the 90th
 #: percentile of its whole grains' equivalent diameters): a patch holds its largest grains with their contacts
 TEMPLATE_OVER_D90 = 1.5
-#: ... and no larger than this share of the training region's inscribed box (room for many windows)
-TEMPLATE_MAX_SHARE = 0.5
 
 
 def auto_sizes(training, *, levels: int = 2) -> dict:
     """Template and overlap set from the scan's grains: ``template`` the smallest multiple of 8 voxels (and of
     the coarse factor) at least `TEMPLATE_OVER_D90` times the d90 of the whole grains' equivalent
-    diameters, capped at `TEMPLATE_MAX_SHARE` of the training region's inscribed box; ``overlap`` a quarter
-    of it.
+    diameters, lowered until the training region holds at least (template / 2)^d windows of it;
+    ``overlap`` a quarter of it.
 
     Parameters
     ----------
@@ -924,14 +922,17 @@ def auto_sizes(training, *, levels: int = 2) -> dict:
     step = max(8, 2 ** (int(levels) - 1) * 2)
     want = int(np.ceil(TEMPLATE_OVER_D90 * d90 / step) * step) if d90 > 0 else 32
     region = getattr(training, "region", None)
-    if region is not None and not np.all(region):
-        from .flow import inscribed_box
+    outside = np.zeros(labels.shape, bool) if region is None else ~np.asarray(region, bool)
 
-        extent = min(s.stop - s.start for s in inscribed_box(region))
-    else:
-        extent = min(labels.shape)
-    cap = max(int(TEMPLATE_MAX_SHARE * extent // step * step), step)
-    template = min(max(want, step), cap)
+    def fits(t):  # at least (t / 2)^d window origins inside the region: room for a choice of windows
+        if any(t > n for n in labels.shape):
+            return False
+        return int(np.count_nonzero(window_clear(outside, (t,) * labels.ndim))) >= (t / 2) ** labels.ndim
+
+    cap = max(want, step)
+    while cap > step and not fits(cap):
+        cap -= step
+    template = cap
     if want > cap:
         log.warning("the scan is small for its grains: a template that holds its largest grains (d90 %.1f voxels) "
                     "would be %d voxels, the training region allows %d; the pack may not hold grains as large as "

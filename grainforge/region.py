@@ -190,8 +190,25 @@ def _radial_radius(tex: np.ndarray, centre, r0: float) -> float:
     return float(r0)
 
 
+def _constant_crop(g: np.ndarray) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Per axis, the first and last-plus-one index between the leading and trailing hyperplanes that
+    hold one value (a blank frame: crop padding, an empty border)."""
+    lo, hi = [], []
+    for ax in range(g.ndim):
+        moved = np.moveaxis(g, ax, 0).reshape(g.shape[ax], -1)
+        constant = moved.min(axis=1) == moved.max(axis=1)
+        a, b = _edge_run(constant)
+        lo.append(a)
+        hi.append(b)
+    return tuple(lo), tuple(hi)
+
+
 def find_region(image, *, grey=None) -> Region:
     """Find the sample's part of an image: a blank frame, a cylindrical field of view or the whole image.
+
+    First the blank frame: whole rows, columns and slices at the image's edges that hold one value.
+    Inside it, the texture (`texture`): flat slices at the ends of axis 0, then a flat background at the
+    edges of the cross-section, accepted as a frame (whole rows and columns) or as a cylinder (a disk fit).
 
     Parameters
     ----------
@@ -209,47 +226,77 @@ def find_region(image, *, grey=None) -> Region:
     shape = data.shape
     if data.ndim not in (2, 3):
         raise InputError(f"region: the image must be 2D or 3D, got shape {shape}")
-    g = data.astype(np.float64)
-    # whole slices along axis 0 that are flat (3D): a blank frame in z
-    z = (0, shape[0]) if data.ndim == 3 else None
-    if data.ndim == 3:
+    lo, hi = _constant_crop(data)
+    if any(b - a < 2 for a, b in zip(lo, hi)):
+        return _everything(shape, "the whole image (it holds no part that is not one grey value)")
+    cropped = tuple(lo) != (0,) * data.ndim or tuple(hi) != shape
+    sub = data[tuple(slice(a, b) for a, b in zip(lo, hi))].astype(np.float64)
+    frame = (f"a blank frame (one grey value) outside " + ", ".join(f"{a}..{b - 1}" for a, b in zip(lo, hi))
+             + " along the axes") if cropped else ""
+    kind, params, how = _find(sub, lo)
+    if kind == "all":
+        if cropped:
+            return _box(shape, lo, hi, frame)
+        return _everything(shape, how)
+    how = how + (f"; inside {frame}" if cropped else "")
+    if kind == "box":
+        return _box(shape, params["lo"], params["hi"], how)
+    return _cylinder(shape, params["centre"], params["radius"], params.get("z"), how, params.get("wall"))
+
+
+def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
+    """`find_region` on a block with no blank frame whose first voxel is ``offset`` in the image:
+    (kind, parameters in image voxels, how)."""
+    shape = g.shape
+    off = np.asarray(offset)
+    # whole slices along axis 0 that are flat (3D): a frame in z
+    z = None
+    if g.ndim == 3:
         per_slice = g.reshape(shape[0], -1).std(axis=1)
         ref = float(np.median(per_slice))
         flat = per_slice <= CONTRAST * ref if ref > 0 else np.zeros(shape[0], bool)
         z = _edge_run(flat)
         if z[1] - z[0] < 2:
-            return _everything(shape, "the whole image (no textured slice along axis 0 stands out)")
+            return "all", {}, "the whole image (no textured slice along axis 0 stands out)"
         g = g[z[0]:z[1]]
+    zfull = None if z is None else (int(z[0] + off[0]), int(z[1] + off[0]))
+    zcut = z is not None and z != (0, shape[0])
+    zinfo = f", slices {zfull[0]}..{zfull[1] - 1} along axis 0" if zcut else ""
+    ends = tuple(off + np.asarray(shape))
+
+    def zbox(how):
+        return "box", {"lo": [zfull[0], *off[1:]], "hi": [zfull[1], *ends[1:]]}, how
+
     tex = texture(g)
     # 2D: a window's texture is noisy (pores are flat too): the outside is found on a smoothed copy
     outside, ratio = _outside_low(tex if g.ndim == 3 else ndi.gaussian_filter(tex, 2.0))
     share = float(outside.mean())
-    zinfo = "" if z is None or z == (0, shape[0]) else f", slices {z[0]}..{z[1] - 1} along axis 0"
     if share < 0.005 or ratio > CONTRAST:
-        if zinfo:
-            return _box(shape, (z[0], 0, 0), (z[1], shape[1], shape[2]),
-                        f"a blank frame: flat slices outside {z[0]}..{z[1] - 1} along axis 0")
-        return _everything(shape, f"the whole image (no flat background at its edges: texture ratio "
-                                  f"{ratio:.2f}, {share:.1%} of the cross-section)")
+        if zcut:
+            return zbox(f"flat slices outside {zfull[0]}..{zfull[1] - 1} along axis 0")
+        return "all", {}, (f"the whole image (no flat background at its edges: texture ratio {ratio:.2f}, "
+                           f"{share:.1%} of the cross-section)")
     inside = ndi.binary_fill_holes(~outside)
     lab, n = ndi.label(inside)
     if n > 1:
         sizes = np.bincount(lab.ravel())
         sizes[0] = 0
         inside = lab == sizes.argmax()
-    # a blank frame: whole rows and columns of the cross-section outside
+    # a frame of flat background: whole rows and columns of the cross-section outside
     rows = outside.mean(axis=1) > 0.95
     cols = outside.mean(axis=0) > 0.95
     (y0, y1), (x0, x1) = _edge_run(rows), _edge_run(cols)
     framed = np.zeros(tex.shape, bool)
     framed[y0:y1, x0:x1] = True
     if y1 > y0 and x1 > x0 and (inside & framed).sum() / max((inside | framed).sum(), 1) > 0.97:
-        if data.ndim == 3:
-            lo, hi = (z[0], y0, x0), (z[1], y1, x1)
-        else:
-            lo, hi = (y0, x0), (y1, x1)
-        return _box(shape, lo, hi, f"a blank frame: flat background outside rows {y0}..{y1 - 1} and columns "
-                                   f"{x0}..{x1 - 1}{zinfo} (texture outside / inside {ratio:.2f})")
+        oy, ox = off[-2:]
+        lo = [oy + y0, ox + x0]
+        hi = [oy + y1, ox + x1]
+        if g.ndim == 3:
+            lo, hi = [zfull[0], *lo], [zfull[1], *hi]
+        return "box", {"lo": lo, "hi": hi}, (f"a frame of flat background outside rows {lo[-2]}..{hi[-2] - 1} and "
+                                             f"columns {lo[-1]}..{hi[-1] - 1}{zinfo} (texture outside / inside "
+                                             f"{ratio:.2f})")
     # a cylindrical field of view
     cy, cx = ndi.center_of_mass(inside)
     r0 = float(np.sqrt(inside.sum() / np.pi))
@@ -258,15 +305,16 @@ def find_region(image, *, grey=None) -> Region:
     if iou >= DISK_IOU and (~disk0).mean() > 0.01:
         wall = _wall(g, (cy, cx), r0)
         r = wall[0] if wall is not None else _radial_radius(tex, (cy, cx), r0)
+        cy, cx = cy + off[-2], cx + off[-1]
         how = (f"a cylindrical field of view along axis 0: centre (y, x) = ({cy:.1f}, {cx:.1f}), radius {r:.1f} "
                f"voxels{zinfo} (flat background outside, texture ratio {ratio:.2f}; disk fit {iou:.3f})")
         if wall is not None:
             how += f"; a bright wall from radius {wall[0]:.1f} to {wall[1]:.1f} left out"
-        return _cylinder(shape, (cy, cx), r, z, how, wall)
-    if zinfo:
-        return _box(shape, (z[0], 0, 0), (z[1], shape[1], shape[2]), f"a blank frame{zinfo}")
-    return _everything(shape, f"the whole image (a flat outside of {share:.1%} was seen, neither a frame nor a "
-                              f"cylinder: give region = a box, a cylinder or a mask file)")
+        return "cylinder", {"centre": (cy, cx), "radius": r, "z": zfull, "wall": wall}, how
+    if zcut:
+        return zbox(f"flat slices outside {zfull[0]}..{zfull[1] - 1} along axis 0")
+    return "all", {}, (f"the whole image (a flat outside of {share:.1%} was seen, neither a frame nor a cylinder: "
+                       f"give region = a box, a cylinder or a mask file)")
 
 
 def _radial_profile(img: np.ndarray, centre) -> np.ndarray:

@@ -187,7 +187,9 @@ def binarize(image, *, threshold="otsu", denoise: int | None = 3, invert: bool =
     phases : int
         Phases of the scan: 2 (grain, pore) or more (grain, matrix, pore, ...).
     grain_phase : int, optional
-        Which phase is grain, 0 the darkest; the brightest by default (the darkest with ``invert``).
+        Which phase is grain, 0 the darkest; the brightest by default (the darkest with ``invert``). A middle
+        phase is opened by the smallest ball, which drops the one- or two-voxel shells of partial volume
+        it forms at every boundary between a darker and a brighter phase.
     region : ndarray of bool, optional
         The sample's part: thresholds are computed there, and nothing outside is grain.
 
@@ -211,6 +213,10 @@ def binarize(image, *, threshold="otsu", denoise: int | None = 3, invert: bool =
     ts = thresholds(grey, threshold=threshold, phases=phases, inside=inside, source=source)
     phase = np.digitize(grey, ts, right=True)  # 0 at or below the first threshold, ...
     b = phase == grain_phase
+    if 0 < grain_phase < phases - 1:
+        # a middle phase also lines every boundary between a darker and a brighter phase (partial volume):
+        # those shells are a voxel or two thick, grains are not, so an opening by the smallest ball drops them
+        b = ndi.binary_opening(b, ndi.generate_binary_structure(b.ndim, 1))
     if inside is not None:
         b &= inside
     return b, (ts[0] if phases == 2 else ts)
@@ -531,6 +537,8 @@ def segment(
     binary, t = binarize(data, threshold=threshold, denoise=denoise, invert=False, phases=phases_n,
                          grain_phase=gp, region=None if reg.is_all else reg.mask, source=src)
     hint = ("" if phases_n == 2 else f" (grain_phase {gp} of {phases_n} phases: check phases and grain_phase)")
+    if not reg.is_all:
+        hint += f"; the sample's region is {reg.how}: check [input] region"
     if not binary.any():
         raise InputError(f"{where}image is empty: no solid voxel after thresholding (threshold {t}){hint}")
     if (binary | ~reg.mask).all():
@@ -538,7 +546,7 @@ def segment(
                          f"grains cannot be told apart without pore space{hint}")
     binary = clean(binary, fill_pores=fill_pores, min_size=int(min_size))
     if not binary.any():
-        raise InputError(f"{where}no grain of at least min_size={min_size} voxels in the image")
+        raise InputError(f"{where}no grain of at least min_size={min_size} voxels in the image{hint}")
     labels = split_grains(binary, h=h, sigma=sigma, min_size=int(min_size))
     binary = labels > 0
     seg = Segmentation(binary=binary, labels=labels, border=border_flags(labels, None if reg.is_all else reg),

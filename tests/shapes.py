@@ -72,3 +72,33 @@ def adjusted_rand_index(a, b) -> float:
     expected = sa * sb / c2(n)
     top = 0.5 * (sa + sb)
     return float((index - expected) / (top - expected)) if top != expected else 1.0
+
+
+def cylinder_scan(grey, *, radius=44.0, centre=(61.3, 58.7), ring=3.0, pad=12, seed=0):
+    """A lab-CT-like scan made from a grey scan: padded (mirrored) by ``pad`` in y and x, everything
+    farther than ``radius`` from ``centre`` (y, x) replaced by a dark noisy background, with a bright noisy
+    ring (a container wall) ``ring`` voxels thick just outside. Returns (uint16 image, the padded grey
+    scan without background, the true disk as a boolean (y, x) mask)."""
+    g = np.asarray(grey, np.float64)
+    rng = np.random.default_rng(seed)
+    g = np.pad(g, [(0, 0)] * (g.ndim - 2) + [(pad, pad), (pad, pad)], mode="reflect")
+    yy, xx = np.indices(g.shape[-2:])
+    d = np.hypot(yy - centre[0], xx - centre[1])
+    inside = d <= radius
+    out = np.where(inside, g, 7000 + 600 * rng.standard_normal(g.shape))
+    if ring:
+        out = np.where((d > radius) & (d <= radius + ring), 47000 + 600 * rng.standard_normal(g.shape), out)
+    return out.astype(np.uint16), g.astype(np.uint16), inside
+
+
+def three_phase_scan(solid, *, seed=3, grain=32000.0, matrix=24000.0, pore=5000.0, noise=1500.0, gap=1):
+    """Grains (``solid``) at one grey level, a matrix filling the space between them at another, and pores
+    (smooth random blobs in the matrix, at least ``gap`` voxels from any grain; about 17 % of the volume
+    with ``gap`` 1) at a third, with Gaussian noise."""
+    from scipy import ndimage as ndi
+
+    rng = np.random.default_rng(seed)
+    pores = ndi.gaussian_filter(rng.standard_normal(solid.shape), 2.5) > -0.02
+    pores &= ~ndi.binary_dilation(solid, iterations=gap)
+    g = np.where(solid, grain, np.where(pores, pore, matrix)) + noise * rng.standard_normal(solid.shape)
+    return np.clip(g, 0, 65535).astype(np.uint16)
