@@ -188,15 +188,41 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class Stopped(BaseException):
+    """SIGTERM or SIGHUP: unwinds like Ctrl-C, so engines and workers are ended on the way out."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stop(signum, frame):
+    raise Stopped(signum)
+
+
 def main(argv=None) -> int:
+    """The ``grainforge`` command: 0 on success, 2 on a clear error, 130 on Ctrl-C, 128 + N on signal N."""
+    import signal
+
     args = build_parser().parse_args(argv)
     level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)]
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _stop)
     try:
         return args.func(args)
     except GrainforgeError as exc:
         print(f"grainforge: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("grainforge: interrupted; engines and workers were stopped, finished stages stay cached",
+              file=sys.stderr)
+        return 130
+    except Stopped as exc:
+        name = signal.Signals(exc.signum).name
+        print(f"grainforge: stopped by {name}; engines and workers were stopped, finished stages stay cached",
+              file=sys.stderr)
+        return 128 + exc.signum
 
 
 if __name__ == "__main__":  # pragma: no cover

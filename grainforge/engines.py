@@ -28,6 +28,10 @@ INSTALL = {
 }
 
 
+#: `run_engine`: seconds of silence in the log after which an engine is taken as hung
+STALL = 1800.0
+
+
 @dataclass(frozen=True)
 class EngineRun:
     """What an engine run left behind."""
@@ -67,8 +71,12 @@ def run_engine(
     timeout: float | None = None,
     env: dict | None = None,
     progress: tuple | None = None,
+    stall: float | None = STALL,
 ) -> EngineRun:
     """Run an engine command in ``workdir``, its stdout and stderr going to ``workdir/log_name``.
+
+    The engine runs in a process group of its own; when grainforge stops (an error, Ctrl-C, SIGTERM or
+    SIGHUP through the CLI, a timeout, a stall) the whole group is ended, so no engine process is left.
 
     Parameters
     ----------
@@ -80,6 +88,13 @@ def run_engine(
         Seconds before the engine is killed (an error).
     progress : (regex, total, description), optional
         A progress bar fed by the last match of ``regex`` (one integer group, e.g. the step) in the log.
+    stall : float, optional
+        Seconds without a byte written to the log before the engine is taken as hung and killed (an
+        error); None for no limit. The engines print at every settling check, many times a minute.
+
+    Returns
+    -------
+    EngineRun
     """
     import time
 
@@ -96,18 +111,20 @@ def run_engine(
     with open(log_path, "wb") as fh:
         try:
             proc = subprocess.Popen(cmd, cwd=workdir, stdout=fh, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=run_env)
-        except FileNotFoundError as exc:
+                                    stdin=subprocess.DEVNULL, env=run_env, start_new_session=True)
+        except (FileNotFoundError, PermissionError) as exc:
             raise EngineError(f"cannot start {cmd[0]!r}: {exc}") from exc
         try:
-            _wait(proc, log_path, t0, timeout, progress)
+            _wait(proc, log_path, t0, timeout, progress, stall)
+        except _Stalled as exc:
+            _end_group(proc)
+            raise EngineError(f"{' '.join(cmd)} wrote nothing to its log for {stall:.0f} s and was stopped as hung "
+                              f"(a larger [settle] stall allows longer silences); log: {log_path}") from exc
         except subprocess.TimeoutExpired as exc:
-            proc.kill()
-            proc.wait()
+            _end_group(proc)
             raise EngineError(f"{' '.join(cmd)} ran past {timeout} s and was stopped; log: {log_path}") from exc
         except BaseException:
-            proc.kill()  # Ctrl-C or an error here must not leave the engine running
-            proc.wait()
+            _end_group(proc)  # Ctrl-C, a signal or an error here must not leave the engine running
             raise
     seconds = time.perf_counter() - t0
     result = EngineRun(cmd, proc.returncode, log_path, workdir, seconds)
@@ -121,19 +138,45 @@ def run_engine(
     return result
 
 
-def _wait(proc, log_path, t0, timeout, progress):
-    """Wait for ``proc``; with ``progress``, poll the log once a second to move a tqdm bar."""
+class _Stalled(Exception):
+    pass
+
+
+def _end_group(proc):
+    """End ``proc`` and every process of its group: SIGTERM, then SIGKILL after 5 s."""
+    import signal
+
+    for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            proc.wait(timeout=wait)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    try:  # members of the group that outlive its leader
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _wait(proc, log_path, t0, timeout, progress, stall=None):
+    """Wait for ``proc``, polling once a second: the timeout, the log's silence (``stall``), and with
+    ``progress`` a tqdm bar moved by the log."""
     import re
     import time
 
-    if progress is None:
-        proc.wait(timeout=timeout)
-        return
-    from tqdm.auto import tqdm
+    bar = rx = None
+    if progress is not None:
+        from tqdm.auto import tqdm
 
-    pattern, total, desc = progress
-    rx = re.compile(pattern.encode())
-    with tqdm(total=total, desc=desc, unit="step", unit_scale=True) as bar:
+        pattern, total, desc = progress
+        rx = re.compile(pattern.encode())
+        bar = tqdm(total=total, desc=desc, unit="step", unit_scale=True)
+    size, quiet_since = -1, time.monotonic()
+    try:
         while True:
             try:
                 proc.wait(timeout=1.0)
@@ -141,6 +184,16 @@ def _wait(proc, log_path, t0, timeout, progress):
             except subprocess.TimeoutExpired:
                 if timeout is not None and time.perf_counter() - t0 > timeout:
                     raise
+            try:
+                now = log_path.stat().st_size
+            except OSError:
+                now = size
+            if now != size:
+                size, quiet_since = now, time.monotonic()
+            elif stall is not None and time.monotonic() - quiet_since > stall:
+                raise _Stalled()
+            if bar is None:
+                continue
             try:
                 with open(log_path, "rb") as fh:
                     fh.seek(max(0, log_path.stat().st_size - 4096))
@@ -150,6 +203,9 @@ def _wait(proc, log_path, t0, timeout, progress):
             if hits:
                 bar.n = min(total, int(hits[-1]))
                 bar.refresh()
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def run_yade(script: str | os.PathLike, *args, workdir, threads: int = 1, executable=None, **kw) -> EngineRun:
@@ -175,12 +231,26 @@ def run_liggghts(deck: str | os.PathLike, *, workdir, mpi_ranks: int = 1, execut
 # scripts and templates shipped beside the package, and a check that each engine really works
 # ----------------------------------------------------------------------------------------------
 def resource(folder: str, name: str) -> Path:
-    """Path of a file in ``yade_scripts/`` or ``liggghts_templates/`` of the grainforge checkout."""
-    path = Path(__file__).resolve().parent.parent / folder / name
-    if not path.is_file():
-        raise EngineError(f"{path} is missing: grainforge must be installed from its checkout "
-                          "(pip install -e .), which holds yade_scripts/ and liggghts_templates/")
-    return path
+    """Path of a file of ``yade_scripts/`` or ``liggghts_templates/``: inside the installed package (a
+    wheel ships them as ``grainforge/yade_scripts``, ``grainforge/liggghts_templates``), or at the top
+    of the checkout (an editable install).
+
+    Parameters
+    ----------
+    folder : {"yade_scripts", "liggghts_templates"}
+    name : str
+        The file's name.
+
+    Returns
+    -------
+    Path
+    """
+    here = Path(__file__).resolve().parent
+    for path in (here / folder / name, here.parent / folder / name):
+        if path.is_file():
+            return path
+    raise EngineError(f"{folder}/{name} is missing from {here} and from {here.parent}: reinstall grainforge "
+                      "(pip install grainforge-*.whl, or pip install -e . from its checkout)")
 
 
 def fill_template(name: str, dest: str | os.PathLike, **values) -> Path:

@@ -278,7 +278,7 @@ def run_yade_deck(deck, *overrides: str, threads: int = 1, timeout: float | None
 
 
 def run_liggghts_deck(deck, *, variables: dict | None = None, timeout: float | None = None, executable=None,
-                      progress: tuple | None = None):
+                      progress: tuple | None = None, stall: float | None = None):
     """``liggghts -in DECK/in.pack -var k v ...`` in DECK; an `EngineError` naming the log if it fails."""
     from .engines import find_engine, run_engine
 
@@ -291,8 +291,10 @@ def run_liggghts_deck(deck, *, variables: dict | None = None, timeout: float | N
     stdbuf = shutil.which("stdbuf")
     if stdbuf:
         cmd = [stdbuf, "-oL", "-eL", *cmd]
+    from .engines import STALL
+
     run = run_engine(cmd, workdir=deck, log_name="liggghts_deck.log", expect=["atoms.txt", "bodies.txt"],
-                     timeout=timeout, progress=progress)
+                     timeout=timeout, progress=progress, stall=STALL if stall is None else stall)
     if "grainforge-deck-done" not in run.log_text():
         raise EngineError(f"LIGGGHTS did not reach the end of {deck / 'in.pack'}; log: {run.log}")
     return run

@@ -26,7 +26,7 @@ def _kabsch(a, b):
 
 
 def run_settle(bodies, container, poses_init, unit, workdir, *, material, dt, max_steps, check_every, kinetic,
-               v0=0.0, unsafe_dt=False, timeout=None, executable=None, progress=False):
+               v0=0.0, unsafe_dt=False, timeout=None, executable=None, progress=False, stall=None):
     """Settle ``bodies`` (pack units, ``unit`` metres each) from ``poses_init`` with LIGGGHTS in ``workdir``.
 
     Returns ({steps, settled, lost, history, poses (n, 7, metres)}, the engine run)."""
@@ -38,7 +38,7 @@ def run_settle(bodies, container, poses_init, unit, workdir, *, material, dt, ma
                                gravity=GRAVITY, steps=int(max_steps), dt=dt, every=int(check_every),
                                kinetic=kinetic, v0=v0, unsafe_dt=unsafe_dt)
     bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (liggghts)") if progress else None
-    run = run_liggghts_deck(deck, timeout=timeout, executable=executable, progress=bar)
+    run = run_liggghts_deck(deck, timeout=timeout, executable=executable, progress=bar, stall=stall)
     r = read_liggghts_result(deck, posed, unit=unit)
     poses = np.full((len(bodies), 7), np.nan)
     for i in range(len(bodies)):

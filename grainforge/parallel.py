@@ -16,6 +16,15 @@ def available_cpus() -> int:
 LIGHT_TASKS_PARALLEL_FROM = 100
 
 
+def _worker_signals():
+    """In a worker: Ctrl-C goes to the parent (which ends the pool), SIGTERM and SIGHUP end the worker."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_DFL)
+
+
 def pmap(fn, tasks, *, workers: int | None = None, progress: bool = False, desc: str = "", unit: str = "grain",
          max_workers: int = 8, parallel_from: int = 2):
     """``[fn(t) for t in tasks]`` in ``workers`` processes (None: the CPUs available, at most ``max_workers``,
@@ -30,6 +39,8 @@ def pmap(fn, tasks, *, workers: int | None = None, progress: bool = False, desc:
         # a daemonic process (a multiprocessing.Pool worker, say) may not start processes of its own
         serial = multiprocessing.current_process().daemon or len(tasks) < parallel_from
         workers = 1 if serial else min(max_workers, available_cpus())
+    if multiprocessing.current_process().daemon:
+        workers = 1  # a pool's worker cannot start a pool of its own
     workers = max(1, min(int(workers), len(tasks)))
     bar = None
     if progress:
@@ -45,13 +56,20 @@ def pmap(fn, tasks, *, workers: int | None = None, progress: bool = False, desc:
                 if bar is not None:
                     bar.update()
         else:
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(workers) as pool:
-                for r in pool.map(fn, tasks, chunksize=max(1, len(tasks) // (8 * workers))):
+            # a pool that is terminated, not waited for, when this process stops (an error, Ctrl-C, SIGTERM
+            # through the CLI): no worker outlives the run
+            pool = multiprocessing.get_context("fork").Pool(workers, initializer=_worker_signals)
+            try:
+                for r in pool.imap(fn, tasks, chunksize=max(1, len(tasks) // (8 * workers))):
                     out.append(r)
                     if bar is not None:
                         bar.update()
+                pool.close()
+            except BaseException:
+                pool.terminate()
+                raise
+            finally:
+                pool.join()
     finally:
         if bar is not None:
             bar.close()

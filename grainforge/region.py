@@ -304,7 +304,17 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
     iou = float((inside & disk0).sum() / max((inside | disk0).sum(), 1))
     if iou >= DISK_IOU and (~disk0).mean() > 0.01:
         wall = _wall(g, (cy, cx), r0)
-        r = wall[0] if wall is not None else _radial_radius(tex, (cy, cx), r0)
+        if wall is not None:
+            r = wall[0]
+        elif g.ndim == 3:
+            r = _radial_radius(tex, (cy, cx), r0)
+        else:
+            # 2D: a window's texture spills a voxel past the edge; the share of bright (grain) pixels
+            # per radius does not (grains inside, background outside)
+            from skimage.filters import threshold_otsu
+
+            bright = (g > threshold_otsu(g[inside])).astype(np.float64)
+            r = _radial_radius(bright, (cy, cx), r0)
         cy, cx = cy + off[-2], cx + off[-1]
         how = (f"a cylindrical field of view along axis 0: centre (y, x) = ({cy:.1f}, {cx:.1f}), radius {r:.1f} "
                f"voxels{zinfo} (flat background outside, texture ratio {ratio:.2f}; disk fit {iou:.3f})")

@@ -497,7 +497,8 @@ def _run_settle(params, inputs, workdir, ctx):
     res = settle(bodies, container, workdir=workdir / "engine", engine=params["engine"], unit=params["unit"],
                  material=material, damping=params["damping"], dt_factor=params["dt_factor"], dt=params["dt"],
                  max_steps=params["max_steps"], check_every=params["check_every"], unbalanced=params["unbalanced"],
-                 kinetic=params["kinetic"], threads=params["threads"], rng=params["seed"], progress=ctx.progress)
+                 kinetic=params["kinetic"], threads=params["threads"], rng=params["seed"], progress=ctx.progress,
+                 timeout=params["timeout"], stall=params["stall"])
     if len(res.lost):
         raise EngineError(f"{res.engine} lost {len(res.lost)} of {len(bodies)} bodies (non-finite positions: the run "
                           f"was unstable; a smaller dt_factor or softer contacts help); log: {res.log}")
@@ -703,6 +704,8 @@ STAGES: dict[str, Stage] = {
                 "unbalanced": Param(0.01, NUM, "settled below this unbalanced force ratio"),
                 "kinetic": Param(1e-5, NUM, "and below this kinetic energy over (M g d_eq)"),
                 "threads": Param(2, (int,), "YADE OpenMP threads"),
+                "timeout": Param(None, NUM, "seconds before the engine is stopped (an error); none by default"),
+                "stall": Param(1800.0, NUM, "seconds without output from the engine before it is stopped as hung"),
                 "seed": Param(0, (int,), "orientations of the loose cloud"),
             },
             _run_settle, _load_settle, needs_from=_bodies_source,
@@ -983,8 +986,28 @@ def plan(scene: Scene) -> list[Step]:
         key = hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
         keys[name] = key
         workdir = scene.output / ".cache" / f"{name}-{key[:16]}"
-        steps.append(Step(name, key, workdir, (workdir / "done.json").is_file()))
+        steps.append(Step(name, key, workdir, _cache_ok(name, workdir)))
     return steps
+
+
+def _cache_ok(name: str, workdir: Path) -> bool:
+    """Whether a stage's cached artefacts can be reused: its done.json is there and every artefact it
+    records has its size and hash (a missing or changed one: a warning, and the stage runs again)."""
+    from .io.guard import verify_folder
+
+    done = workdir / "done.json"
+    if not done.is_file():
+        return False
+    try:
+        files = json.loads(done.read_text()).get("files")
+    except (OSError, ValueError, AttributeError):
+        files, why = None, "its done.json cannot be read"
+    else:
+        why = "it records no artefact hashes" if files is None else verify_folder(workdir, files)
+    if why is None:
+        return True
+    log.warning("the cache of [%s] (%s) cannot be reused: %s; the stage runs again", name, workdir, why)
+    return False
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1005,16 +1028,75 @@ def _copy_tree_atomic(src: Path, dst: Path):
 def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None) -> dict:
     """Run the stages a scene needs (cached ones are loaded, not rerun) and write its outputs.
 
+    One run per output folder at a time (`grainforge.io.guard.OutputLock`); before any work, outputs that
+    would overwrite an input or a file grainforge did not write stop the run; a cached stage whose
+    artefacts are missing or changed runs again.
+
+    Parameters
+    ----------
+    scene : Scene or path-like
+        A parsed scene or a scene file.
+    progress : bool
+        Progress bars.
+    output : path-like, optional
+        The output folder instead of the scene's.
+
     Returns
     -------
     dict
         The summary also written to ``OUTPUT/summary.json``.
     """
+    from .io.guard import OutputLock
+
     if not isinstance(scene, Scene):
         scene = parse_scene(scene, output=output)
+    with OutputLock(scene.output):
+        return _run_locked(scene, progress)
+
+
+def _input_files(scene: Scene) -> list[Path]:
+    """Every file or folder the scene reads."""
+    ctx = Context(scene.scene_dir, params=scene.params)
+    out = [_resolve_input(scene.params["input"], ctx)]
+    region = scene.params["input"].get("region")
+    if isinstance(region, str) and region not in ("auto", "all"):
+        out.append(_scene_path(region, ctx))
+    for stage, key in (("generate", "mask"), ("generate", "hard"), ("settle", "mesh")):
+        f = scene.params[stage].get(key)
+        if isinstance(f, str):
+            out.append(_scene_path(f, ctx))
+    return out
+
+
+def _destinations(scene: Scene) -> list[str]:
+    """The names (relative to the output folder) a run of ``scene`` writes."""
+    names = [OUTPUTS[o][1] for o in scene.outputs if OUTPUTS[o][0]]
+    if "report" in scene.outputs:
+        names += ["report.md", "report"]
+    return names + ["summary.json"]
+
+
+def _guard_outputs(scene: Scene):
+    """Before any work: no output may overwrite an input, and no file grainforge did not write may be
+    replaced (the output folder's manifest lists what it wrote). Returns the manifest."""
+    from .io.guard import Manifest, check_outputs_clear_of_inputs
+
+    names = _destinations(scene)
+    check_outputs_clear_of_inputs([scene.output / n for n in names] + [scene.output / ".cache"], _input_files(scene))
+    manifest = Manifest(scene.output)
+    foreign = [f for n in names for f in manifest.foreign(n)]
+    if foreign:
+        shown = ", ".join(str(scene.output / f) for f in foreign[:5]) + (" ..." if len(foreign) > 5 else "")
+        raise InputError(f"{len(foreign)} file(s) in the way of this run's outputs were not written by grainforge: "
+                         f"{shown}. Move them away or give another output folder; nothing was run or replaced")
+    return manifest
+
+
+def _run_locked(scene: Scene, progress: bool) -> dict:
     steps = plan(scene)
     ctx = Context(scene.scene_dir, progress=progress, params=scene.params)
     scene.output.mkdir(parents=True, exist_ok=True)
+    manifest = _guard_outputs(scene)
     artefacts: dict[str, Any] = {}
     summary: dict[str, Any] = {"grainforge": __version__, "scene": str(scene.path) if scene.path else None,
                                "output": str(scene.output), "plan": [s.stage for s in steps]}
@@ -1049,6 +1131,9 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
                 seconds = time.perf_counter() - t0
                 done = {"stage": step.stage, "key": step.key, "seconds": seconds, "metrics": metrics,
                         "params": scene.params[step.stage], "grainforge": __version__}
+                from .io.guard import digest_folder
+
+                done["files"] = digest_folder(tmpdir)
                 write_json(tmpdir / "done.json", done)
                 shutil.rmtree(step.workdir, ignore_errors=True)
                 os.replace(tmpdir, step.workdir)  # the whole stage appears at once, or not at all
@@ -1076,6 +1161,7 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
         else:
             _copy_atomic(src, scene.output / filename)
             written.append(filename)
+        manifest.record(filename)
     if "report" in scene.outputs:
         from .report import write_report
 
@@ -1101,6 +1187,10 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
                             defects=get("mismatch") if "mismatch" in by_name else None, refined=refined)
         summary.setdefault("report", {}).update({"path": str(page), "page_seconds": time.perf_counter() - t0})
         written += ["report.md", "report/"]
+        manifest.record("report.md")
+        manifest.record("report")
     summary["files"] = written + ["summary.json"]
     write_json(scene.output / "summary.json", summary)
+    manifest.record("summary.json")
+    manifest.save()
     return summary

@@ -290,7 +290,7 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
            damping: float = 0.4, dt_factor: float = 0.2, dt: float | None = None, unsafe_dt: bool = False,
            max_steps: int = 200000, check_every: int = 1000, unbalanced: float = 0.01, kinetic: float = 1e-5,
            threads: int = 1, v0: float = 0.0, rng=None, timeout: float | None = None,
-           executable=None, progress: bool = False) -> SettleResult:
+           stall: float | None = None, executable=None, progress: bool = False) -> SettleResult:
     """Settle ``bodies`` into ``container`` with a real DEM engine.
 
     Parameters
@@ -309,6 +309,11 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         A run that reaches it is reported as not settled (``settled = False``), never an error.
     v0 : float
         Initial downward speed of the cloud, m/s (a shorter pour; 0 drops it from rest).
+    timeout : float, optional
+        Seconds before the engine is stopped (an `EngineError`).
+    stall : float, optional
+        Seconds without output from the engine before it is stopped as hung (default
+        `grainforge.engines.STALL`).
 
     Bodies the engine loses (non-finite state) get NaN poses and are listed in ``escaped`` with those
     that left the container; `SettleResult.lost` names the first kind.
@@ -320,6 +325,9 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         raise InputError(f"engine must be 'yade' or 'liggghts', got {engine!r}")
     if not (isinstance(unit, (int, float)) and math.isfinite(unit) and unit > 0):
         raise InputError(f"unit (metres per length unit) must be a positive number, got {unit!r}")
+    for name, v in (("timeout", timeout), ("stall", stall)):
+        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise InputError(f"{name} must be a positive number of seconds, got {v!r}")
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     poses0, top = cloud(bodies, container, rng=rng)
@@ -347,7 +355,8 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         (workdir / "config.json").write_text(json.dumps(config, indent=1))
         bar = (r"grainforge: step (\d+)", int(max_steps), "settle (yade)") if progress else None
         run = run_yade(resource("yade_scripts", "settle.py"), "config.json", workdir=workdir, threads=threads,
-                       expect=["result.json"], timeout=timeout, executable=executable, progress=bar)
+                       expect=["result.json"], timeout=timeout, executable=executable, progress=bar,
+                       stall=_stall(stall))
         res = json.loads((workdir / "result.json").read_text())
         poses = _compose_yade(res, poses_si)
     else:  # the cloud as a LIGGGHTS deck (grainforge.export), in the deck's own units
@@ -355,7 +364,8 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
 
         res, run = run_settle(bodies, container, poses0, unit, workdir, material=material, dt=step,
                               max_steps=max_steps, check_every=check_every, kinetic=kinetic, v0=v0,
-                              unsafe_dt=unsafe_dt, timeout=timeout, executable=executable, progress=progress)
+                              unsafe_dt=unsafe_dt, timeout=timeout, executable=executable, progress=progress,
+                              stall=_stall(stall))
         poses = res["poses"]
     seconds = time.perf_counter() - t0
     lost = set(res.get("lost", [])) | set(np.flatnonzero(~np.all(np.isfinite(poses), axis=1)).tolist())
@@ -369,6 +379,12 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
                         steps=int(res["steps"]), seconds=seconds, dt=step, escaped=escaped,
                         history=res.get("history", {}), messages=messages, log=str(run.log), unit=unit,
                         lost=np.array(sorted(lost), int))
+
+
+def _stall(stall):
+    from .engines import STALL
+
+    return STALL if stall is None else float(stall)
 
 
 def _scaled(bodies, unit):

@@ -1,0 +1,147 @@
+"""Scans unlike the bundled snow cube, made from it: a cylindrical field of view with a wall, three phases,
+grains twice the size (2D and 3D). Prints four tables and writes ``benchmarks/results/real_inputs.json``.
+
+    python benchmarks/real_inputs.py            # about 10 minutes on 2 cores
+    python benchmarks/real_inputs.py --quick    # the 2x case in 2D only
+
+1. ``auto`` region on synthetic cylinders (the snow scan mirrored out, a dark noisy background, a bright
+   noisy wall): centre and radius error in voxels.
+2. The cylinder scan segmented with ``region = "auto"`` against the same grey scan without background
+   segmented inside the true cylinder, and against ``region = "all"``: solid fraction, largest KS distance
+   over the descriptors of the distribution grains.
+3. A three-phase scan (grains, a matrix between them, pores in the matrix): adjusted Rand index of the
+   grains found against the snow scan's, as two phases and as three.
+4. The snow scan upsampled 2x (nearest neighbour): packs generated with the ``auto`` template and with the
+   template fixed at the snow's 32; KS distance of size and of roundness (sphericity 3D, circularity 2D)
+   between each pack's grains and its scan's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
+
+from shapes import adjusted_rand_index, cylinder_scan, three_phase_scan  # noqa: E402
+
+import grainforge.data  # noqa: E402
+from grainforge.generate import generate  # noqa: E402
+from grainforge.metrics import ks_distance, pack_errors  # noqa: E402
+from grainforge.region import find_region  # noqa: E402
+from grainforge.sample import from_segmentation  # noqa: E402
+from grainforge.segment import segment  # noqa: E402
+
+
+def table(title, head, rows):
+    print(f"\n### {title}\n")
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for r in rows:
+        print("| " + " | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in r) + " |")
+
+
+def regions(snow):
+    rows = []
+    for ndim in (3, 2):
+        for centre, radius in (((61.3, 58.7), 44.0), ((55.0, 64.2), 38.5), ((60.0, 60.0), 30.0)):
+            for ring in (3.0, 0.0):
+                g = snow if ndim == 3 else snow[50]
+                img, _, _ = cylinder_scan(g, radius=radius, centre=centre, ring=ring)
+                t = time.perf_counter()
+                reg = find_region(img)
+                s = time.perf_counter() - t
+                if reg.kind == "cylinder":
+                    dc = float(np.hypot(*np.subtract(reg.params["centre"], centre)))
+                    dr = reg.params["radius"] - radius
+                else:
+                    dc = dr = float("nan")
+                rows.append([ndim, radius, ring, reg.kind, dc, dr, "wall" in reg.params, s])
+    table("auto region on cylindrical fields of view", ["D", "radius", "wall thickness", "found", "centre error (vox)",
+                                                        "radius error (vox)", "wall found", "seconds"], rows)
+    return rows
+
+
+def cylinder_segmentation(snow):
+    img, clean, disk = cylinder_scan(snow)
+    truth = np.broadcast_to(disk, img.shape).copy()
+    ref = from_segmentation(segment(clean, region=truth))
+    rows, out = [], {}
+    for spec in ("auto", "all"):
+        t = time.perf_counter()
+        s = from_segmentation(segment(img, region=spec))
+        sec = time.perf_counter() - t
+        ks = {n: ks_distance(ref.values(n), s.values(n)) for n in s.shape_names}
+        rows.append([spec, s.n_grains, s.border_grains, s.solid_fraction, abs(s.solid_fraction - ref.solid_fraction),
+                     max(ks.values()), sec])
+        out[spec] = {"solid_fraction": s.solid_fraction, "ks": ks}
+    rows.append(["(true cylinder, no background)", ref.n_grains, ref.border_grains, ref.solid_fraction, 0.0, 0.0, ""])
+    table("the cylinder scan against the same grains without background",
+          ["region", "grains", "cut", "solid fraction", "difference", "largest KS", "seconds"], rows)
+    return out
+
+
+def three_phases(snow_seg):
+    img = three_phase_scan(snow_seg.binary)
+    rows = []
+    for phases in (2, 3):
+        t = time.perf_counter()
+        s = segment(img, phases=phases)
+        rows.append([phases, s.threshold if phases == 2 else [round(v) for v in s.threshold], s.n_grains,
+                     s.solid_fraction, adjusted_rand_index(s.labels, snow_seg.labels), time.perf_counter() - t])
+    table("a three-phase scan (grains 32000, matrix 24000, pores 5000, noise 1500)",
+          ["phases", "thresholds", "grains", "solid fraction", "ARI against the snow grains", "seconds"], rows)
+    return rows
+
+
+SEEDS = (1, 2, 3)
+
+
+def upsampled(snow, quick):
+    rows = []
+    cases = [(2, 1), (2, 2)] if quick else [(2, 1), (2, 2), (3, 1), (3, 2)]
+    for ndim, f in cases:
+        g = snow if ndim == 3 else snow[50]
+        for ax in range(ndim):
+            g = np.repeat(g, f, axis=ax)
+        sample = from_segmentation(segment(g, min_size=32 * f**ndim if ndim == 3 else 8 * f**2))
+        grid = (80 * f,) * 3 if ndim == 3 else (240 * f,) * 2
+        size, round_ = ("volume", "sphericity") if ndim == 3 else ("area", "circularity")
+        for template in ("auto", 32):
+            if template == 32 and f == 1:
+                continue
+            got = []
+            for seed in SEEDS:
+                t = time.perf_counter()
+                pack = generate(sample, grid, template=template, overlap="auto", rng=seed)
+                sec = time.perf_counter() - t
+                err = pack_errors(sample, pack)
+                got.append([pack.n_grains, err["ks"][size], err["ks"][round_], err["porosity"] - err["scan_porosity"],
+                            sec])
+            m = np.mean(got, axis=0)
+            rows.append([ndim, f"{f}x", pack.template[0], int(np.sum(sample.distribution_rows)), int(m[0]),
+                         float(m[1]), float(m[2]), float(m[3]), float(np.median([g[4] for g in got]))])
+    table(f"grains twice the size: packs with the auto template and with 32 (means over seeds {SEEDS})",
+          ["D", "scan", "template", "scan's whole grains", "pack grains", "KS size", "KS roundness",
+           "porosity error", "seconds (median)"], rows)
+    return rows
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="the 2x case in 2D only")
+    args = ap.parse_args()
+    snow = grainforge.data.snow().data
+    print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py{' --quick' if args.quick else ''}")
+    res = {"date": date.today().isoformat(), "regions": regions(snow), "cylinder": cylinder_segmentation(snow),
+           "three_phases": three_phases(segment(snow)), "upsampled": upsampled(snow, args.quick)}
+    out = HERE / "results" / "real_inputs.json"
+    out.write_text(json.dumps(res, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)) + "\n")
+    print(f"\nwrote {out}")

@@ -1,0 +1,204 @@
+"""What keeps a run from losing a user's data: one run per output folder at a time, outputs that never
+overwrite an input or a file grainforge did not write, and a cache that verifies what it reuses.
+
+- `OutputLock`: ``OUT/.grainforge.lock`` holds the running process's PID, host and start; a second run
+  into the same folder stops with an error naming the first, and a lock left by a process that no longer
+  runs is taken over with a warning.
+- `Manifest`: ``OUT/.grainforge-outputs.json`` lists every file grainforge wrote into ``OUT`` (also inside
+  its output folders). An output is replaced only when the file or folder already there is one it wrote;
+  a foreign file, or a file the user put into one of its folders, stops the run before any work.
+- `digest_folder` / `verify_folder`: the size and SHA-256 of every artefact of a cached stage, recorded
+  when the stage ends and checked before it is reused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import socket
+import time
+from pathlib import Path
+
+from ..errors import InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["OutputLock", "Manifest", "digest_folder", "verify_folder", "check_outputs_clear_of_inputs", "LOCK",
+           "MANIFEST"]
+
+LOCK = ".grainforge.lock"
+MANIFEST = ".grainforge-outputs.json"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class OutputLock:
+    """A lock file on an output folder, held for the life of a run (a context manager).
+
+    Parameters
+    ----------
+    folder : path-like
+        The output folder (created if missing).
+    """
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK
+        self.held = False
+
+    def __enter__(self) -> "OutputLock":
+        self.folder.mkdir(parents=True, exist_ok=True)
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                other = self._read()
+                pid, host = other.get("pid"), other.get("host")
+                if isinstance(pid, int) and host == me["host"] and not _alive(pid):
+                    log.warning("%s: a lock left by process %d (started %s), which no longer runs: taken over",
+                                self.path, pid, other.get("started"))
+                    self.path.unlink(missing_ok=True)
+                    continue
+                raise InputError(f"{self.folder} is in use by another grainforge run (PID {pid} on {host}, started "
+                                 f"{other.get('started')}): wait for it to end, or give another output folder. If "
+                                 f"no such run exists, delete {self.path}") from None
+            with os.fdopen(fd, "w") as fh:
+                json.dump(me, fh)
+            self.held = True
+            return self
+        raise InputError(f"{self.path}: cannot take the lock")
+
+    def _read(self) -> dict:
+        try:
+            return json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def __exit__(self, *exc):
+        if self.held:
+            if self._read().get("pid") == os.getpid():
+                self.path.unlink(missing_ok=True)
+            self.held = False
+        return False
+
+
+class Manifest:
+    """The files grainforge wrote into an output folder.
+
+    Parameters
+    ----------
+    folder : path-like
+        The output folder.
+    """
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+        self.path = self.folder / MANIFEST
+        self.files: set[str] = set()
+        if self.path.is_file():
+            try:
+                self.files = set(json.loads(self.path.read_text()).get("files", []))
+            except (OSError, ValueError):
+                self.files = set()
+        else:
+            self.files = self._from_summary()
+
+    def _from_summary(self) -> set[str]:
+        """An output folder written before it had a manifest: the files its summary.json lists."""
+        summary = self.folder / "summary.json"
+        try:
+            listed = json.loads(summary.read_text()).get("files", [])
+        except (OSError, ValueError, AttributeError):
+            return set()
+        out = set()
+        for name in listed:
+            p = self.folder / name
+            if name.endswith("/") and p.is_dir():
+                out.update(str(f.relative_to(self.folder)) for f in p.rglob("*") if f.is_file())
+            else:
+                out.add(name.rstrip("/"))
+        return out
+
+    def foreign(self, name: str) -> list[str]:
+        """Files at output ``name`` (a file or a folder under the output folder) that grainforge did not write."""
+        p = self.folder / name
+        if p.is_dir():
+            return [str(f.relative_to(self.folder)) for f in sorted(p.rglob("*"))
+                    if f.is_file() and str(f.relative_to(self.folder)) not in self.files]
+        if p.exists() and name not in self.files:
+            return [name]
+        return []
+
+    def record(self, name: str):
+        """Note output ``name`` (a file, or a folder and everything in it) as written by grainforge."""
+        p = self.folder / name
+        prefix = name.rstrip("/") + "/"
+        self.files = {f for f in self.files if not f.startswith(prefix)}
+        if p.is_dir():
+            self.files.update(str(f.relative_to(self.folder)) for f in p.rglob("*") if f.is_file())
+        else:
+            self.files.add(name)
+
+    def save(self):
+        from .atomic import write_text
+
+        write_text(self.path, json.dumps({"files": sorted(self.files)}, indent=0) + "\n")
+
+
+def check_outputs_clear_of_inputs(destinations, inputs):
+    """Raise `InputError` when an output path is, holds or lies inside an input.
+
+    Parameters
+    ----------
+    destinations : iterable of Path
+        Where outputs will be written.
+    inputs : iterable of Path
+        Files and folders the run reads.
+    """
+    ins = [Path(p).resolve() for p in inputs if p is not None]
+    for d in destinations:
+        d = Path(d).resolve()
+        for i in ins:
+            if d == i or i.is_relative_to(d) or (i.is_dir() and d.is_relative_to(i)):
+                raise InputError(f"the output {d} would overwrite the input {i}: choose another output folder "
+                                 f"(or another name for the input)")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def digest_folder(folder, *, skip=("done.json",)) -> dict:
+    """``{relative path: [size, sha256]}`` of every file under ``folder`` but ``skip``."""
+    folder = Path(folder)
+    return {str(f.relative_to(folder)): [f.stat().st_size, _sha256(f)] for f in sorted(folder.rglob("*"))
+            if f.is_file() and f.name not in skip}
+
+
+def verify_folder(folder, recorded: dict) -> str | None:
+    """None when every recorded artefact is there with its size and hash, else what is wrong (one line)."""
+    folder = Path(folder)
+    for name, (size, digest) in recorded.items():
+        f = folder / name
+        if not f.is_file():
+            return f"{name} is missing"
+        if f.stat().st_size != size:
+            return f"{name} has changed size"
+        if _sha256(f) != digest:
+            return f"{name} has changed"
+    return None

@@ -1,0 +1,240 @@
+"""Nothing lost, nothing hung: outputs that would overwrite an input or a user's file, two runs into one
+folder, a cache whose files were deleted or changed, an engine that never returns, and signals (every
+process grainforge started ends with it)."""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from grainforge.errors import EngineError, InputError
+from grainforge.io.guard import LOCK, Manifest, OutputLock
+from grainforge.scene import parse_scene, plan, run
+
+CLI = [sys.executable, "-m", "grainforge.cli"]
+
+
+def _sha(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _scene(folder, outputs, *, path="crop.npy", output="out", extra=""):
+    scene = folder / "scene.toml"
+    scene.write_text(f'output = "{output}"\noutputs = {json.dumps(outputs)}\n[input]\npath = "{path}"\n'
+                     f'[segment]\nallow_few_grains = true\n{extra}')
+    return scene
+
+
+@pytest.fixture()
+def crop(tmp_path, snow):
+    np.save(tmp_path / "crop.npy", snow.data[:60, :60, :60])
+    return tmp_path / "crop.npy"
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by its parent) is not running
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+# ---------------------------------------------------------------------------------------------- data lost
+def test_an_output_that_is_the_input_stops_before_any_work(tmp_path, snow):
+    from grainforge.io.images import write_tiff
+
+    write_tiff(tmp_path / "labels.tif", snow.data[:60, :60, :60])
+    before = _sha(tmp_path / "labels.tif")
+    scene = _scene(tmp_path, ["labels"], path="labels.tif", output=".")
+    with pytest.raises(InputError, match="would overwrite the input"):
+        run(scene)
+    assert _sha(tmp_path / "labels.tif") == before and not (tmp_path / ".cache").exists()
+
+
+def test_an_output_folder_inside_an_input_folder_is_refused(tmp_path, snow):
+    from grainforge.io.images import write_tiff
+
+    slices = tmp_path / "slices"
+    slices.mkdir()
+    for i in range(3):
+        write_tiff(slices / f"s{i:03d}.tif", snow.data[i, :60, :60])
+    scene = _scene(tmp_path, ["descriptors"], path="slices", output="slices/out")
+    with pytest.raises(InputError, match="would overwrite the input"):
+        run(scene)
+
+
+def test_a_file_grainforge_did_not_write_is_never_replaced(tmp_path, crop):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "grains.csv").write_text("my own table\n")
+    (out / "meshes").mkdir()
+    (out / "meshes" / "my_grain.stl").write_text("solid mine\nendsolid mine\n")
+    with pytest.raises(InputError, match=r"not written by grainforge.*grains\.csv"):
+        run(_scene(tmp_path, ["descriptors"]))
+    with pytest.raises(InputError, match=r"not written by grainforge.*my_grain\.stl"):
+        run(_scene(tmp_path, ["meshes"], extra='[bodies]\nsource = "scan"\n'))
+    assert (out / "grains.csv").read_text() == "my own table\n"
+    assert (out / "meshes" / "my_grain.stl").is_file() and not (out / ".cache").exists()
+
+
+def test_grainforge_replaces_what_it_wrote(tmp_path, crop):
+    scene = _scene(tmp_path, ["descriptors", "labels"])
+    run(scene)
+    manifest = Manifest(tmp_path / "out")
+    assert {"grains.csv", "labels.tif", "summary.json"} <= manifest.files
+    scene.write_text(scene.read_text().replace("allow_few_grains = true", "allow_few_grains = true\nh = 1.0"))
+    run(scene)  # a rerun with another parameter replaces its own files without a word
+    assert manifest.foreign("grains.csv") == []
+
+
+# ---------------------------------------------------------------------------------------------- one run at a time
+def test_a_second_run_into_a_folder_in_use_is_refused(tmp_path, crop):
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        out = tmp_path / "out"
+        out.mkdir()
+        (out / LOCK).write_text(json.dumps({"pid": sleeper.pid, "host": os.uname().nodename, "started": "now"}))
+        with pytest.raises(InputError, match=rf"in use by another grainforge run \(PID {sleeper.pid}"):
+            run(_scene(tmp_path, ["descriptors"]))
+        assert (out / LOCK).is_file()  # the other run's lock stays
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
+def test_a_stale_lock_is_taken_over(tmp_path, crop, caplog):
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / LOCK).write_text(json.dumps({"pid": gone.pid, "host": os.uname().nodename, "started": "then"}))
+    run(_scene(tmp_path, ["descriptors"]))
+    assert "no longer runs: taken over" in caplog.text and not (out / LOCK).exists()
+
+
+def test_the_lock_is_released_when_a_run_fails(tmp_path):
+    with pytest.raises(RuntimeError):
+        with OutputLock(tmp_path):
+            assert (tmp_path / LOCK).is_file()
+            raise RuntimeError("boom")
+    assert not (tmp_path / LOCK).exists()
+
+
+# ---------------------------------------------------------------------------------------------- cache
+@pytest.mark.parametrize("damage", ["delete", "truncate", "same_size"])
+def test_a_damaged_cache_reruns_its_stage(tmp_path, crop, damage, caplog):
+    scene = _scene(tmp_path, ["descriptors", "labels"])
+    first = run(scene)
+    (cached,) = (tmp_path / "out" / ".cache").glob("segment-*")
+    f = cached / "labels.tif"
+    if damage == "delete":
+        f.unlink()
+    elif damage == "truncate":
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    else:
+        data = bytearray(f.read_bytes())
+        data[-100] ^= 0xFF
+        f.write_bytes(bytes(data))
+    steps = {s.stage: s.cached for s in plan(parse_scene(scene))}
+    assert steps == {"input": True, "segment": False}
+    assert "cannot be reused" in caplog.text
+    second = run(scene)
+    assert not second["segment"]["cached"] and second["sample"]["grains"] == first["sample"]["grains"]
+    assert _sha(tmp_path / "out" / "labels.tif") == _sha(cached / "labels.tif")
+
+
+def test_an_unreadable_done_file_reruns_its_stage(tmp_path, crop):
+    scene = _scene(tmp_path, ["descriptors"])
+    run(scene)
+    (cached,) = (tmp_path / "out" / ".cache").glob("segment-*")
+    (cached / "done.json").write_text("{not json")
+    assert not {s.stage: s.cached for s in plan(parse_scene(scene))}["segment"]
+    assert not run(scene)["segment"]["cached"]
+
+
+# ---------------------------------------------------------------------------------------------- hangs and signals
+def _fake_yade(folder):
+    """A `yade` that starts a child and never returns nor prints: the pids go to folder/pids."""
+    exe = folder / "bin" / "yade"
+    exe.parent.mkdir()
+    exe.write_text(textwrap.dedent(f"""\
+        #!/bin/bash
+        sleep 300 &
+        echo "$$ $!" > {folder}/pids
+        wait
+    """))
+    exe.chmod(0o755)
+    return exe
+
+
+def _wait_for(path, seconds=30):
+    t = time.monotonic()
+    while not path.exists() or not path.read_text().strip():
+        if time.monotonic() - t > seconds:
+            raise AssertionError(f"{path} never appeared")
+        time.sleep(0.1)
+    return [int(v) for v in path.read_text().split()]
+
+
+def test_an_engine_that_prints_nothing_is_stopped_as_hung(tmp_path):
+    from grainforge.engines import run_engine
+
+    exe = _fake_yade(tmp_path)
+    t0 = time.monotonic()
+    with pytest.raises(EngineError, match="wrote nothing to its log for 2 s and was stopped as hung"):
+        run_engine([str(exe)], workdir=tmp_path / "w", stall=2.0)
+    assert time.monotonic() - t0 < 20
+    pids = _wait_for(tmp_path / "pids")
+    assert not any(_alive(p) for p in pids)  # the engine and its child
+
+
+@pytest.mark.parametrize("sig,code,word", [(signal.SIGTERM, 128 + signal.SIGTERM, "stopped by SIGTERM"),
+                                           (signal.SIGINT, 130, "interrupted")])
+def test_a_signal_ends_grainforge_and_every_engine_process(tmp_path, sig, code, word):
+    _fake_yade(tmp_path)
+    env = dict(os.environ, PATH=f"{tmp_path / 'bin'}:{os.environ['PATH']}")
+    proc = subprocess.Popen(CLI + ["doctor"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pids = _wait_for(tmp_path / "pids")
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    assert word in err and "Traceback" not in err
+    time.sleep(0.5)
+    assert not any(_alive(p) for p in pids)
+
+
+def test_workers_end_with_their_parent(tmp_path):
+    code = textwrap.dedent(f"""
+        import signal, sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from grainforge import cli
+        from grainforge.parallel import pmap
+        from slow_task import slow
+        signal.signal(signal.SIGTERM, cli._stop)
+        try:
+            pmap(slow, [{str(tmp_path)!r}] * 4, workers=2)
+        except cli.Stopped:
+            sys.exit(3)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    t = time.monotonic()
+    while len(list(tmp_path.glob("worker-*"))) < 2:
+        assert time.monotonic() - t < 30, "the workers never started"
+        time.sleep(0.1)
+    workers = [int(p.name.split("-")[1]) for p in tmp_path.glob("worker-*")]
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 3
+    time.sleep(0.5)
+    assert not any(_alive(p) for p in workers)
