@@ -5,7 +5,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ["segment.py", "generate.py", "refine.py", "bodies.py", "settle.py", "validate.py"]
+BENCHMARKS = ["segment.py", "real_inputs.py", "generate.py", "refine.py", "bodies.py", "settle.py", "validate.py"]
 ARGS = {"validate.py": ["--n", "5"]}  # 5 realizations here (about 20 minutes); its own default is 50
 
 if __name__ == "__main__":

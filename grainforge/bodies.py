@@ -181,6 +181,7 @@ def clump(mask, *, spacing=None, spheres: int = 20, precision: float | None = No
         raise InputError(f"a clump needs at least 2 spheres, got {spheres!r}")
     if precision is not None and not (0 < precision <= 1):
         raise InputError(f"precision must be in (0, 1], got {precision!r}")
+    _check_options(min_radius=min_radius)
     mp = mass_properties(m, spacing=sp)
     padded = np.pad(m, 1)
     edt = ndi.distance_transform_edt(padded, sampling=sp)[1:-1, 1:-1, 1:-1]
@@ -505,7 +506,11 @@ def body_from_mesh(source, *, spheres: int = 20, precision: float | None = None,
     mesh = load_mesh(source)
     d_eq = 2.0 * (3.0 * mesh.volume / (4.0 * np.pi)) ** (1.0 / 3.0)
     pitch = min(d_eq / int(resolution), float(mesh.extents.min()) / 6.0)
-    grid = creation.voxelize(mesh, pitch=pitch).fill()
+    try:
+        grid = creation.voxelize(mesh, pitch=pitch, max_iter=20).fill()
+    except ValueError as exc:  # trimesh subdivides until every edge is under the pitch
+        raise InputError(f"{label}: the mesh cannot be voxelised at a pitch of {pitch:.3g} (its thinnest extent over "
+                         f"6): {exc}. A mesh this elongated needs fewer voxels (a lower resolution) or remeshing") from exc
     mask = np.asarray(grid.matrix, bool)  # indexed (x, y, z): the clump is built in xyz directly
     origin = np.asarray(grid.transform[:3, 3], float)
     c = clump(mask, spacing=pitch, spheres=spheres, precision=precision, min_radius=min_radius)
@@ -638,6 +643,18 @@ def _grain_task(args):
     return _body_from_mask(label, crop, spacing, offset, **kw)
 
 
+def _check_options(*, min_radius=0.3, mesh_faces=None, min_voxels=1):
+    """`InputError` for options outside their range: a smallest sphere over the equivalent radius in
+    (0, 1], a face count and a grain size that are whole and not negative."""
+    if not (isinstance(min_radius, (int, float)) and np.isfinite(min_radius) and 0 < min_radius <= 1):
+        raise InputError(f"min_radius (the smallest member sphere over the grain's equivalent radius) must be in "
+                         f"(0, 1], got {min_radius!r}")
+    if mesh_faces is not None and not (isinstance(mesh_faces, (int, np.integer)) and mesh_faces >= 0):
+        raise InputError(f"mesh_faces must be a whole number of faces, 0 for no decimation, got {mesh_faces!r}")
+    if not (isinstance(min_voxels, (int, np.integer)) and min_voxels >= 1):
+        raise InputError(f"min_voxels must be a whole number, at least 1, got {min_voxels!r}")
+
+
 def build_bodies(labels, *, spacing=None, spheres: int = 20, precision: float | None = None,
                  min_radius: float = 0.3, mesh_faces: int | None = MESH_FACES, min_voxels: int = 1,
                  workers: int | None = None, progress: bool = False, meta=None) -> BodySet:
@@ -661,6 +678,7 @@ def build_bodies(labels, *, spacing=None, spheres: int = 20, precision: float | 
     if not np.issubdtype(lab.dtype, np.integer):
         raise InputError(f"labels must be integers, got dtype {lab.dtype}")
     sp = np.asarray(check_spacing(spacing, 3))
+    _check_options(min_radius=min_radius, mesh_faces=mesh_faces, min_voxels=min_voxels)
     objects = ndi.find_objects(lab)
     sizes = np.bincount(lab.ravel())
     kw = dict(spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces)

@@ -33,6 +33,13 @@ def _cmd_run(args) -> int:
             print(f"  region: {region['how']}")
         for w in smp.get("warnings", []):
             print(f"  WARNING: {w}")
+    st = summary.get("settle", {})
+    if st and not st.get("settled", True):
+        print(f"WARNING: the pack did NOT settle: {st.get('steps')} steps reached [settle] max_steps "
+              f"({st.get('escaped', 0)} bodies outside); settled_labels.tif and the decks hold it as it was when it "
+              "stopped. Raise max_steps, or soften the contacts", file=sys.stderr)
+    if st and st.get("escaped"):
+        print(f"WARNING: {st['escaped']} bodies ended outside the container", file=sys.stderr)
     return 0
 
 
@@ -118,14 +125,31 @@ def _cmd_doctor(args) -> int:
 def _cmd_clump(args) -> int:
     from pathlib import Path
 
+    import numpy as np
+
     from .bodies import BodySet, body_from_mask, body_from_mesh
     from .io import dem
 
+    from .errors import InputError
+
     src = Path(args.grain)
+    if not (args.density > 0 and args.density < float("inf")):
+        raise InputError(f"--density must be a positive number (kg/m^3), got {args.density}")
+    if args.resolution < 8:
+        raise InputError(f"--resolution must be at least 8 voxels across the grain's equivalent diameter (40 by "
+                         f"default), got {args.resolution}: coarser voxels cannot hold the clump's spheres")
     if src.suffix.lower() in (".npy", ".tif", ".tiff"):
-        from .io.images import read_image
+        from .io.images import is_binary, read_image
 
         img = read_image(src, spacing=args.spacing, ndim=3)
+        if not is_binary(img.data):
+            from scipy import ndimage as ndi
+
+            n = int(ndi.label(img.data > 0)[1])
+            if n != 1 or np.count_nonzero(img.data) > 0.5 * img.data.size:
+                raise InputError(f"{src}: not one grain's mask (values other than 0 and 1, {n} pieces above 0): "
+                                 "give a binary mask of one grain (grainforge run writes each grain of a scan), "
+                                 "or segment the scan first")
         body = body_from_mask(img.data > 0, spacing=img.spacing, spheres=args.spheres, precision=args.precision,
                               min_radius=args.min_radius)
     else:
@@ -213,6 +237,10 @@ def main(argv=None) -> int:
         return args.func(args)
     except GrainforgeError as exc:
         print(f"grainforge: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file that cannot be read or written: say which, not a traceback
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"grainforge: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("grainforge: interrupted; engines and workers were stopped, finished stages stay cached",

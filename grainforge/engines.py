@@ -208,6 +208,32 @@ def _wait(proc, log_path, t0, timeout, progress, stall=None):
             bar.close()
 
 
+def read_engine_json(path, log_path) -> dict:
+    """The JSON object an engine run wrote, or an `EngineError` that names the run's log.
+
+    Parameters
+    ----------
+    path : path-like
+        The result file.
+    log_path : path-like
+        The engine's log, for the message.
+
+    Returns
+    -------
+    dict
+    """
+    import json
+
+    try:
+        out = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise EngineError(f"{path} is not the result an engine run writes ({type(exc).__name__}: {exc}); "
+                          f"log: {log_path}") from exc
+    if not isinstance(out, dict):
+        raise EngineError(f"{path} is not the result an engine run writes (a JSON object); log: {log_path}")
+    return out
+
+
 def run_yade(script: str | os.PathLike, *args, workdir, threads: int = 1, executable=None, **kw) -> EngineRun:
     """``yade -n -x SCRIPT ARGS`` (``-jN`` for N OpenMP threads); see `run_engine` for the keywords."""
     exe = find_engine("yade", executable)

@@ -305,8 +305,10 @@ def read_yade_result(deck) -> dict:
     ``inertia`` (n, 3, 3, world frame, kg m^2), ``steps``, ``settled``, ``history``."""
     from .settle import read_poses
 
+    from .engines import read_engine_json
+
     deck = Path(deck)
-    res = json.loads((deck / "result.json").read_text())
+    res = read_engine_json(deck / "result.json", deck / "yade_deck.log")
     poses = read_poses(deck / "poses.csv")
     mass = np.array([c["mass"] for c in res["clumps"]])
     inertia = np.array([np.array(c["R1"]) @ np.diag(c["inertia"]) @ np.array(c["R1"]).T for c in res["clumps"]])

@@ -441,7 +441,10 @@ class _Grains:
 # the simulation
 # ----------------------------------------------------------------------------------------------
 def _as_tuple(v, ndim, name):
-    t = tuple(int(x) for x in np.broadcast_to(np.asarray(v), (ndim,)))
+    try:
+        t = tuple(int(x) for x in np.broadcast_to(np.asarray(v), (ndim,)))
+    except (ValueError, TypeError):
+        raise InputError(f"{name} must be one number or {ndim} (one per axis of the {ndim}D scan), got {v!r}") from None
     if any(x < 1 for x in t):
         raise InputError(f"{name} must be positive, got {v!r}")
     return t
@@ -1072,7 +1075,7 @@ def generate(
         if overlap == "auto":
             overlap = tuple(max(t // 4, 1) for t in _as_tuple(template, ndim, "template"))
     T = _as_tuple(template, ndim, "template")
-    O = tuple(int(x) for x in np.broadcast_to(np.asarray(overlap), (ndim,)))
+    O = _as_tuple(overlap, ndim, "overlap")
     if any(o < 1 or o >= t for o, t in zip(O, T)):
         raise InputError(f"overlap {overlap!r} must be at least 1 and smaller than the template {T}")
     if any(g < t for g, t in zip(mask.shape, T)):
@@ -1083,6 +1086,8 @@ def generate(
         raise InputError(f"blend must be finite and non-negative, got {blend!r}")
     if not (np.isfinite(smooth) and smooth >= 0):
         raise InputError(f"smooth must be finite and non-negative, got {smooth!r}")
+    if not (np.isfinite(contact_quantile) and 0 < contact_quantile <= 1):
+        raise InputError(f"contact_quantile must be in (0, 1], got {contact_quantile!r}")
     if relabel not in ("resegment", "pasted"):
         raise InputError(f"relabel must be 'resegment' or 'pasted', got {relabel!r}")
     if split is None:
@@ -1339,6 +1344,10 @@ def generate(
         final, _, _ = relabel_sequential(final)
         keep = ~wall_cut
         seam_cut, wall_cut = seam_cut[keep], np.zeros(int(keep.sum()), bool)
+    if not final.any():
+        raise InputError(f"the pack holds no grain: its container holds {int(mask.sum())} voxels and no scan grain of "
+                         f"at least the segmentation's min_size fits in it whole; give a larger container (grid shape "
+                         f"or mask)")
     pack = Pack(labels=final.astype(np.int32), mask=mask, spacing=sp, seam=seam, disagreement=disagreement,
                 seam_cut=seam_cut, wall_cut=wall_cut, patches=pasted, hard_mismatch=hard_mismatch,
                 resimulated=resimulated, smoothed=smoothed, template=T, overlap=O)

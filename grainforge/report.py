@@ -54,7 +54,9 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     if labels.ndim == 3:
         index = labels.shape[0] // 2 if index is None else int(index)
         if not 0 <= index < labels.shape[0]:
-            raise ValueError(f"slice index {index} outside 0..{labels.shape[0] - 1}")
+            from .errors import InputError
+
+            raise InputError(f"[report] slice = {index} is outside the scan's slices 0..{labels.shape[0] - 1}")
         sl = labels[index]
         grey = None if grey is None else grey[index]
         where = f"slice z={index}"

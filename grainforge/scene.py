@@ -106,7 +106,7 @@ def _file_digest(path: Path) -> str:
 def _read_input(params: dict, ctx: Context):
     from .io.images import read_image
 
-    raw = {k: params[k] for k in ("shape", "dtype", "byte_order", "offset") if params.get(k) is not None}
+    raw = {k: params[k] for k in ("shape", "dtype", "byte_order", "offset", "rgb") if params.get(k) is not None}
     return read_image(_resolve_input(params, ctx), spacing=params["spacing"], ndim=params["ndim"], **raw)
 
 
@@ -338,9 +338,13 @@ def _run_flow(params, inputs, workdir, ctx):
     # the scan's side: the largest box inside the sample's region (all of it without one)
     scan_box = inscribed_box(sample.region) if sample.region is not None else tuple(slice(0, n) for n in sample.labels.shape)
     scan_pore = sample.labels[scan_box] == 0
+    size = params["subvolume"]
+    if size and size >= min(scan_pore.shape):
+        raise InputError(f"[flow] subvolume = {size}: the scan's box is {list(scan_pore.shape)} voxels, so its 8 "
+                         f"corner sub-volumes would all be the whole box (a spread of 0); give less than "
+                         f"{min(scan_pore.shape)} (half of it for sub-volumes that do not overlap), or 0 for none")
     k_scan = permeability(scan_pore, spacing=sp_scan)
     k_pack = permeability(pack.labels[box] == 0, spacing=sp_pack)
-    size = params["subvolume"]
     spread = subvolume_spread(scan_pore, size, spacing=sp_scan) if size else None
     rel = {a: (k_pack.k[a] / k_scan.k[a] - 1) if k_scan.k[a] > 0 else None for a in k_scan.k}
     out = {"method": METHOD, "source": source, "unit_m": unit, "k_scan": k_scan.k, "k_pack": k_pack.k, "k_rel_error": rel,
@@ -602,6 +606,7 @@ STAGES: dict[str, Stage] = {
                 "dtype": Param(None, (str,), ".raw only: numpy dtype, e.g. 'uint16'"),
                 "byte_order": Param("little", (str,), ".raw only: 'little' or 'big'"),
                 "offset": Param(0, (int,), ".raw only: header bytes to skip"),
+                "rgb": Param("error", (str,), "an RGB TIFF: 'error', or 'luminance' to convert it to grey"),
                 "region": Param("auto", (str, dict), "the part of the image that is sample: 'auto' (a blank frame or "
                                 "a cylindrical field of view found from the image), 'all', a mask file, "
                                 "{box = [[lo, hi], ...]} or {cylinder = {centre = [y, x], radius = r}} (voxels)"),
@@ -836,6 +841,72 @@ class Scene:
         return self.path.parent if self.path else Path.cwd()
 
 
+def _between(lo, hi, *, lo_open=False, hi_open=False, whole=False):
+    """A range check for `RANGES`: None when ``v`` is inside, else what it must be."""
+    def check(v):
+        import math
+
+        if whole and not isinstance(v, int):
+            return "a whole number"
+        if not math.isfinite(v):
+            return "finite"
+        bad = (v <= lo if lo_open else v < lo) if lo is not None else False
+        bad |= (v >= hi if hi_open else v > hi) if hi is not None else False
+        if bad:
+            left = "" if lo is None else ("more than " if lo_open else "at least ") + f"{lo:g}"
+            right = "" if hi is None else ("less than " if hi_open else "at most ") + f"{hi:g}"
+            return " and ".join(p for p in (left, right) if p)
+        return None
+    return check
+
+
+_POS = _between(0, None, lo_open=True)
+_NONNEG = _between(0, None)
+_COUNT = _between(1, None, whole=True)
+_SHARE = _between(0, 1, lo_open=True)
+#: the range of every numeric scene key (strings such as "auto" and lists are checked where they are used)
+RANGES = {
+    ("input", "offset"): _between(0, None, whole=True), ("input", "ndim"): _between(2, 3, whole=True),
+    ("segment", "denoise"): _between(0, 25, whole=True), ("segment", "min_size"): _COUNT,
+    ("segment", "h"): _POS, ("segment", "sigma"): _NONNEG, ("segment", "phases"): _between(2, 5, whole=True),
+    ("segment", "grain_phase"): _between(0, 4, whole=True),
+    ("generate", "radius"): _POS, ("generate", "template"): _between(4, None, whole=True),
+    ("generate", "overlap"): _COUNT, ("generate", "k"): _COUNT, ("generate", "tol"): _NONNEG,
+    ("generate", "levels"): _between(1, 4, whole=True), ("generate", "blend"): _NONNEG,
+    ("generate", "contact_quantile"): _SHARE, ("generate", "smooth"): _NONNEG,
+    ("generate", "seed"): _between(0, None, whole=True),
+    ("bodies", "spheres"): _COUNT, ("bodies", "precision"): _SHARE, ("bodies", "min_radius"): _SHARE,
+    ("bodies", "mesh_faces"): _between(0, None, whole=True), ("bodies", "min_voxels"): _COUNT,
+    ("bodies", "density"): _POS, ("bodies", "workers"): _COUNT,
+    ("settle", "radius"): _POS, ("settle", "height"): _POS, ("settle", "unit"): _POS, ("settle", "young"): _POS,
+    ("settle", "poisson"): _between(0, 0.5, hi_open=True), ("settle", "density"): _POS,
+    ("settle", "friction"): _NONNEG, ("settle", "damping"): _between(0, 1, hi_open=True),
+    ("settle", "dt_factor"): _between(0, 1, lo_open=True), ("settle", "dt"): _POS, ("settle", "max_steps"): _COUNT,
+    ("settle", "check_every"): _COUNT, ("settle", "unbalanced"): _POS, ("settle", "kinetic"): _POS,
+    ("settle", "threads"): _COUNT, ("settle", "seed"): _between(0, None, whole=True), ("settle", "timeout"): _POS,
+    ("settle", "stall"): _POS,
+    ("check", "tolerance"): _between(0, 1, lo_open=True),
+    ("export", "steps"): _COUNT, ("export", "gravity"): _NONNEG, ("export", "strain"): _between(0, 1, lo_open=True,
+                                                                                              hi_open=True),
+    ("export", "strain_rate"): _POS,
+    ("mismatch", "quantile"): _between(0, 0.5, lo_open=True),
+    ("refine", "tolerance"): _POS, ("refine", "max_steps"): _COUNT, ("refine", "passes"): _COUNT,
+    ("refine", "subdivisions"): _between(1, 5, whole=True), ("refine", "seed"): _between(0, None, whole=True),
+    ("refine", "workers"): _COUNT,
+    ("flow", "unit"): _POS, ("flow", "subvolume"): _between(0, None, whole=True),
+    ("report", "slice"): _between(0, None, whole=True), ("report", "realizations"): _COUNT,
+}
+
+
+def _check_range(stage: str, key: str, value, spec: Param):
+    check = RANGES.get((stage, key))
+    if check is None or isinstance(value, (str, list, dict)) or value is None:
+        return
+    why = check(value)
+    if why:
+        raise SceneError(f"[{stage}] {key} = {value!r}: must be {why} ({spec.doc})")
+
+
 def _check_type(stage: str, key: str, value, spec: Param):
     ok = isinstance(value, spec.types) and not (isinstance(value, bool) and bool not in spec.types)
     if not ok:
@@ -886,6 +957,7 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
             if key not in stage.params:
                 raise SceneError(f"{where}unknown key {key!r} in [{name}]; allowed: {', '.join(stage.params)}")
             _check_type(name, key, value, stage.params[key])
+            _check_range(name, key, value, stage.params[key])
         params[name] = {k: table.get(k, p.default) for k, p in stage.params.items()}
     fmts = params["export"]["formats"]
     asked = [EXPORT_OUTPUTS[o] for o in outputs if o in EXPORT_OUTPUTS]
@@ -1098,7 +1170,7 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
     scene.output.mkdir(parents=True, exist_ok=True)
     manifest = _guard_outputs(scene)
     artefacts: dict[str, Any] = {}
-    summary: dict[str, Any] = {"grainforge": __version__, "scene": str(scene.path) if scene.path else None,
+    summary: dict[str, Any] = {"grainforge": __version__, "scene": str(scene.path.resolve()) if scene.path else None,
                                "output": str(scene.output), "plan": [s.stage for s in steps]}
     by_name = {s.stage: s for s in steps}
 

@@ -121,6 +121,26 @@ def _check_phases(threshold, phases, grain_phase, invert, where):
     return int(phases), int(grain_phase)
 
 
+def _safe_range(values: np.ndarray):
+    """Grey values Otsu can take, and the map of a threshold back to the image's values.
+
+    Integers spanning more than 2^16 values (skimage bins an integer image per value: a uint64 image can
+    ask for petabytes) and floats of extreme magnitude (Otsu's moments overflow past about 1e150) are
+    mapped linearly onto [0, 1] in float64, halving before subtracting so that nothing overflows."""
+    lo, hi = values.min(), values.max()
+    if np.issubdtype(values.dtype, np.integer):
+        extreme = int(hi) - int(lo) > 2**16
+    else:
+        big = max(abs(float(lo)), abs(float(hi)))
+        extreme = big > 1e100 or 0 < big < 1e-100
+    if not extreme:
+        return values, float
+    lo_h, hi_h = float(lo) / 2, float(hi) / 2
+    span_h = hi_h - lo_h
+    scaled = (values.astype(np.float64) / 2 - lo_h) / span_h
+    return scaled, lambda t: float(2 * (lo_h + t * span_h))
+
+
 def thresholds(grey, *, threshold="otsu", phases: int = 2, inside=None, source=None) -> list[float]:
     """The grey values between phases: Otsu (``phases`` = 2), multi-level Otsu (more), or given.
 
@@ -152,10 +172,11 @@ def thresholds(grey, *, threshold="otsu", phases: int = 2, inside=None, source=N
     values = grey[inside] if inside is not None else grey
     if values.min() == values.max():
         raise InputError(f"{where}image holds a single grey value ({values.min()}) in the sample: nothing to threshold")
+    values, back = _safe_range(values)
     if phases == 2:
         from skimage.filters import threshold_otsu
 
-        return [float(threshold_otsu(values))]
+        return [back(float(threshold_otsu(values)))]
     from skimage.filters import threshold_multiotsu
 
     # a 256-bin histogram over the values' range: skimage would bin an integer image per grey value, and
@@ -163,7 +184,7 @@ def thresholds(grey, *, threshold="otsu", phases: int = 2, inside=None, source=N
     counts, edges = np.histogram(values, bins=256)
     centres = 0.5 * (edges[:-1] + edges[1:])
     try:
-        return [float(t) for t in threshold_multiotsu(classes=phases, hist=(counts, centres))]
+        return [back(float(t)) for t in threshold_multiotsu(classes=phases, hist=(counts, centres))]
     except ValueError as exc:
         raise InputError(f"{where}the image's grey values cannot be split into {phases} phases ({exc}): give "
                          f"fewer phases or the thresholds") from exc
@@ -209,6 +230,10 @@ def binarize(image, *, threshold="otsu", denoise: int | None = 3, invert: bool =
         b = data.astype(bool)
         b = b if grain_phase == 1 else ~b
         return (b & inside if inside is not None else b), None
+    if denoise is not None and not (isinstance(denoise, (int, np.integer)) and not isinstance(denoise, bool)
+                                    and 0 <= denoise <= max(1, min(data.shape) // 2)):
+        raise InputError(f"{where}denoise (the median filter's size) must be a whole number from 0 (none) to "
+                         f"{max(1, min(data.shape) // 2)} for this image, got {denoise!r}")
     grey = ndi.median_filter(data, size=int(denoise)) if denoise else data
     ts = thresholds(grey, threshold=threshold, phases=phases, inside=inside, source=source)
     phase = np.digitize(grey, ts, right=True)  # 0 at or below the first threshold, ...
@@ -334,6 +359,8 @@ def split_grains(binary: np.ndarray, *, h: float = 0.5, sigma: float = 1.0, min_
 
     if h <= 0 or not np.isfinite(h):
         raise InputError(f"h must be finite and positive, got {h!r}")
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"sigma (the distance transform's smoothing, voxels) must be 0 or more, got {sigma!r}")
     if block is None and binary.size > BLOCK_VOXELS:
         block = BLOCK
     if block:

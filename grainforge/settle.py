@@ -357,8 +357,16 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         run = run_yade(resource("yade_scripts", "settle.py"), "config.json", workdir=workdir, threads=threads,
                        expect=["result.json"], timeout=timeout, executable=executable, progress=bar,
                        stall=_stall(stall))
-        res = json.loads((workdir / "result.json").read_text())
-        poses = _compose_yade(res, poses_si)
+        from .engines import read_engine_json
+
+        res = read_engine_json(workdir / "result.json", run.log)
+        try:
+            poses = _compose_yade(res, poses_si)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            from .errors import EngineError
+
+            raise EngineError(f"{workdir / 'result.json'} lacks what YADE's settle script writes ({type(exc).__name__}: "
+                              f"{exc}); log: {run.log}") from exc
     else:  # the cloud as a LIGGGHTS deck (grainforge.export), in the deck's own units
         from .liggghts import run_settle
 

@@ -238,3 +238,144 @@ def test_workers_end_with_their_parent(tmp_path):
     assert proc.wait(timeout=30) == 3
     time.sleep(0.5)
     assert not any(_alive(p) for p in workers)
+
+
+# ---------------------------------------------------------------------------------------------- silently wrong
+def test_an_rgb_tiff_is_refused_or_converted_on_request(tmp_path):
+    import tifffile
+
+    from grainforge.io.images import read_image
+
+    rgb = np.zeros((20, 30, 3), np.uint8)
+    rgb[..., 1] = 200
+    tifffile.imwrite(tmp_path / "photo.tif", rgb, photometric="rgb")
+    with pytest.raises(InputError, match="an RGB image.*rgb = 'luminance'"):
+        read_image(tmp_path / "photo.tif")
+    grey = read_image(tmp_path / "photo.tif", rgb="luminance")
+    assert grey.shape == (20, 30) and np.allclose(grey.data, 0.7154 * 200)
+
+
+@pytest.mark.parametrize("scale", ["1e300", "uint64"])
+def test_grey_values_of_an_extreme_range_segment_as_the_plain_scan(snow, scale):
+    import warnings
+
+    from grainforge.segment import segment
+
+    g = snow.data[:50, :50, :50]
+    ref = segment(g)
+    big = g.astype(np.float64) * 1e300 if scale == "1e300" else g.astype(np.uint64) * np.uint64(2**40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        seg = segment(big)
+    assert seg.n_grains == ref.n_grains and abs(seg.solid_fraction - ref.solid_fraction) < 1e-3
+
+
+@pytest.mark.parametrize("table,match", [
+    ("[segment]\nsigma = -2", r"\[segment\] sigma = -2: must be at least 0"),
+    ("[segment]\ndenoise = -3", r"denoise = -3: must be at least 0 and at most 25"),
+    ("[segment]\ndenoise = 1000", r"denoise = 1000: must be"),
+    ("[generate]\ncontact_quantile = 5", r"contact_quantile = 5: must be more than 0 and at most 1"),
+    ("[bodies]\nmin_radius = 50", r"min_radius = 50: must be more than 0 and at most 1"),
+    ("[bodies]\nmesh_faces = -10", r"mesh_faces = -10: must be at least 0"),
+    ("[settle]\nmax_steps = 0", r"max_steps = 0: must be at least 1"),
+    ("[settle]\nunit = 0", r"unit = 0: must be more than 0"),
+    ("[settle]\nstall = -1", r"stall = -1: must be more than 0"),
+    ("[report]\nrealizations = 0", r"realizations = 0: must be at least 1"),
+])
+def test_out_of_range_scene_values_are_named(tmp_path, table, match):
+    import tomllib
+
+    from grainforge.errors import SceneError
+
+    with pytest.raises(SceneError, match=match):
+        parse_scene({"output": "o", "input": {"path": "x.npy"}, **tomllib.loads(table)})
+
+
+def test_a_template_of_the_wrong_length_is_named(snow_sample):
+    from grainforge.generate import generate
+
+    with pytest.raises(InputError, match=r"template must be one number or 3"):
+        generate(snow_sample, (40, 40, 40), template=[16, 16])
+
+
+def test_a_container_too_small_for_any_grain_is_an_error(snow_sample):
+    from grainforge.generate import generate
+
+    grid = np.zeros((40, 40, 40), bool)
+    grid[18:21, 18:21, 18:21] = True
+    with pytest.raises(InputError, match="the pack holds no grain"):
+        generate(snow_sample, grid, template=16, overlap=4, rng=0)
+
+
+def test_a_flow_subvolume_as_large_as_the_scan_is_named(tmp_path, crop):
+    scene = _scene(tmp_path, ["flow"], extra='[generate]\nshape = [40, 40, 40]\ntemplate = 24\noverlap = 6\n'
+                                             '[flow]\nunit = 1e-3\nsubvolume = 64\n')
+    with pytest.raises(InputError, match=r"subvolume = 64.*give less than 60"):
+        run(scene)
+
+
+def test_a_slice_outside_the_scan_is_named(tmp_path, crop):
+    with pytest.raises(InputError, match=r"\[report\] slice = 500 is outside the scan's slices 0..59"):
+        run(_scene(tmp_path, ["figure"], extra="[report]\nslice = 500\n"))
+
+
+@pytest.mark.parametrize("args,match", [
+    (["--resolution", "2"], "--resolution must be at least 8"),
+    (["--density", "-100"], "--density must be a positive number"),
+])
+def test_clump_options_out_of_range(tmp_path, args, match):
+    from shapes import ellipsoid
+
+    np.save(tmp_path / "grain.npy", ellipsoid(6, 4, 3)[0].astype(np.uint8))
+    r = subprocess.run(CLI + ["clump", str(tmp_path / "grain.npy"), *args], capture_output=True, text=True)
+    assert r.returncode == 2 and match in r.stderr and "Traceback" not in r.stderr
+
+
+def test_clump_of_a_grey_scan_is_refused(tmp_path, snow):
+    np.save(tmp_path / "scan.npy", snow.data[:30, :30, :30])
+    r = subprocess.run(CLI + ["clump", str(tmp_path / "scan.npy")], capture_output=True, text=True)
+    assert r.returncode == 2 and "not one grain's mask" in r.stderr
+
+
+def test_an_output_folder_that_is_a_file_is_named(tmp_path, crop):
+    (tmp_path / "afile").write_text("x")
+    scene = _scene(tmp_path, ["descriptors"])
+    for out in (tmp_path / "afile", tmp_path / "afile" / "under"):
+        r = subprocess.run(CLI + ["run", "-q", str(scene), "-o", str(out)], capture_output=True, text=True)
+        assert r.returncode == 2 and "cannot be the output folder" in r.stderr and "Traceback" not in r.stderr
+    assert (tmp_path / "afile").read_text() == "x"
+
+
+def test_report_from_another_folder_finds_a_relative_scene(tmp_path, crop):
+    scene = _scene(tmp_path, ["descriptors", "figure"])
+    r = subprocess.run(CLI + ["run", "-q", "scene.toml"], cwd=tmp_path, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    r = subprocess.run(CLI + ["report", "-q", "--rerun", str(tmp_path / "out")], cwd=elsewhere, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "report.md").is_file() and scene.exists()
+
+
+def test_an_engine_result_that_is_not_json_names_the_log(tmp_path):
+    from grainforge.engines import read_engine_json
+
+    (tmp_path / "result.json").write_text("{truncated")
+    with pytest.raises(EngineError, match=r"is not the result an engine run writes.*log: .*yade.log"):
+        read_engine_json(tmp_path / "result.json", tmp_path / "yade.log")
+
+
+@pytest.mark.engine
+def test_a_run_that_did_not_settle_is_said_in_the_last_lines(tmp_path, snow):
+    from conftest import require_engine
+
+    require_engine("yade")
+    np.save(tmp_path / "crop.npy", snow.data[:40, :40, :40])
+    scene = _scene(tmp_path, ["settled_pack"], extra='[bodies]\nsource = "scan"\nspheres = 4\nmesh_faces = 100\n'
+                                                     '[settle]\ncontainer = "box"\nsize = [40.0, 40.0, 80.0]\n'
+                                                     'unit = 1e-3\nmax_steps = 200\ncheck_every = 100\n')
+    r = subprocess.run(CLI + ["run", "-q", str(scene)], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert "WARNING: the pack did NOT settle" in r.stderr.strip().splitlines()[-1] or \
+        any("did NOT settle" in line for line in r.stderr.strip().splitlines()[-3:])

@@ -57,7 +57,14 @@ class OutputLock:
         self.held = False
 
     def __enter__(self) -> "OutputLock":
-        self.folder.mkdir(parents=True, exist_ok=True)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            probe = self.folder / f".grainforge-probe-{os.getpid()}"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as exc:
+            raise InputError(f"{self.folder} cannot be the output folder ({exc.strerror or exc}): give a folder that "
+                             f"grainforge may create and write") from None
         me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
         for _ in range(2):
             try:

@@ -127,13 +127,22 @@ def _natural_key(path: Path):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
 
 
-def _read_tiff(path: Path) -> np.ndarray:
+def _read_tiff(path: Path, rgb: str = "error") -> np.ndarray:
     import tifffile
 
     try:
-        return tifffile.imread(path)
+        with tifffile.TiffFile(path) as tf:
+            photometric = tf.pages[0].photometric if len(tf.pages) else None
+            data = tf.asarray()
     except Exception as exc:
         raise InputError(f"{path}: cannot be read as a TIFF ({type(exc).__name__}: {exc})") from exc
+    if photometric is not None and photometric.name == "RGB" and data.shape[-1] in (3, 4):
+        if rgb != "luminance":
+            raise InputError(f"{path}: an RGB image (shape {data.shape}, the colour channels last), not a grey scan: "
+                             f"export the grey values from your reconstruction, or set [input] rgb = 'luminance' "
+                             f"to convert it (0.2125 R + 0.7154 G + 0.0721 B)")
+        data = data[..., :3].astype(np.float64) @ np.array([0.2125, 0.7154, 0.0721])
+    return data
 
 
 def _read_slices(folder: Path) -> np.ndarray:
@@ -167,6 +176,11 @@ def _read_raw(path: Path, shape, dtype, byte_order: str, offset: int) -> np.ndar
     if byte_order not in orders:
         raise InputError(f"{path}: byte_order must be one of {sorted(orders)}, got {byte_order!r}")
     dt = dt.newbyteorder(orders[byte_order])
+    if not (isinstance(shape, (list, tuple)) and len(shape) in (2, 3)
+            and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in shape)):
+        raise InputError(f"{path}: shape must be 2 or 3 positive integers (z, y, x), got {shape!r}")
+    if not (isinstance(offset, (int, np.integer)) and offset >= 0):
+        raise InputError(f"{path}: offset must be a whole number of bytes, at least 0, got {offset!r}")
     shape = tuple(int(s) for s in shape)
     expected = int(np.prod(shape)) * dt.itemsize
     actual = path.stat().st_size - int(offset)
@@ -188,6 +202,7 @@ def read_image(
     dtype=None,
     byte_order: str = "little",
     offset: int = 0,
+    rgb: str = "error",
 ) -> Image:
     """Read a 2D or 3D image and carry its spacing with it.
 
@@ -204,6 +219,8 @@ def read_image(
     shape, dtype, byte_order, offset
         Layout of a ``.raw`` file: ``shape`` in (z, y, x) order, a numpy ``dtype``,
         ``byte_order`` ``"little"`` or ``"big"``, and a header ``offset`` in bytes.
+    rgb : {"error", "luminance"}
+        An RGB TIFF is an error (a colour image is not a scan), or converted to its luminance.
 
     Returns
     -------
@@ -219,10 +236,12 @@ def read_image(
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     suffix = path.suffix.lower()
+    if rgb not in ("error", "luminance"):
+        raise InputError(f"rgb must be 'error' or 'luminance', got {rgb!r}")
     if path.is_dir():
         data = _read_slices(path)
     elif suffix in TIFF_SUFFIXES:
-        data = _read_tiff(path)
+        data = _read_tiff(path, rgb)
     elif suffix == ".npy":
         try:
             data = np.load(path, allow_pickle=False)
