@@ -181,8 +181,8 @@ def write_liggghts_deck(folder, bodies, container, *, material, unit: float = 1.
     tseeds = _primes_above(10_000, n)
     lines = [f"# grainforge: every body at its exported centroid (a region of {u.region:g} length units), template",
              f"# orientation, inserted {insert_batch} at a time: each batch's templates are defined, inserted in one",
-             "# step (the run's first steps) and removed again (LIGGGHTS 3.8 re-initialises every template present at each",
-             "# run, at a cost growing with the cube of their number: 708 templates at once took about 40 minutes)."]
+             "# step (the run's first steps) and removed again: LIGGGHTS 3.8 re-initialises every template present at each",
+             "# run, at a cost growing with the cube of their number."]
     for b0 in range(0, n, int(insert_batch)):
         batch = range(b0, min(n, b0 + int(insert_batch)))
         lines += [liggghts_template_line(um, i, density=rho, seed=tseeds[i], folder="templates", body_type=i - b0 + 1)

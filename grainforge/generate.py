@@ -1075,7 +1075,10 @@ def generate(
         if overlap == "auto":
             overlap = tuple(max(t // 4, 1) for t in _as_tuple(template, ndim, "template"))
     T = _as_tuple(template, ndim, "template")
-    O = _as_tuple(overlap, ndim, "overlap")
+    try:
+        O = tuple(int(x) for x in np.broadcast_to(np.asarray(overlap), (ndim,)))
+    except (ValueError, TypeError):
+        raise InputError(f"overlap must be one number or {ndim} (one per axis), got {overlap!r}") from None
     if any(o < 1 or o >= t for o, t in zip(O, T)):
         raise InputError(f"overlap {overlap!r} must be at least 1 and smaller than the template {T}")
     if any(g < t for g, t in zip(mask.shape, T)):

@@ -89,5 +89,5 @@ def test_report_band_over_further_realizations(tmp_path, small_snow_npy, monkeyp
     assert not np.array_equal(more[0].labels, main_pack.labels) and not np.array_equal(more[0].labels, more[1].labels)
     cache = next((tmp_path / "out" / ".cache").glob("report-*"))
     assert np.array_equal(Pack.load(cache / "pack_2.npz").labels, more[1].labels)
-    with pytest.raises(SceneError, match="realizations must be at least 1"):
+    with pytest.raises(SceneError, match="realizations = 0: must be at least 1"):
         parse_scene(npy_scene(tmp_path, small_snow_npy, ["report"], "[report]\nrealizations = 0\n"))

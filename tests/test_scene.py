@@ -196,7 +196,7 @@ def test_readme_scene_example_is_a_valid_scene():
     from pathlib import Path
 
     text = (Path(__file__).parent.parent / "README.md").read_text()
-    block = re.search(r"## Scene files.*?```toml\n(.*?)```", text, re.S).group(1)
+    block = re.search(r"## Scene reference.*?```toml\n(.*?)```", text, re.S).group(1)
     scene = parse_scene(tomllib.loads(block), output=Path("/nonexistent/out"))
     stages = [st.stage for st in plan(scene)]
     assert set(stages) == {"input", "segment", "generate", "report", "mismatch", "refine", "bodies", "settle", "check",
