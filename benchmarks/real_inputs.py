@@ -3,6 +3,7 @@ grains twice the size (2D and 3D). Prints four tables and writes ``benchmarks/re
 
     python benchmarks/real_inputs.py            # about 10 minutes on 2 cores
     python benchmarks/real_inputs.py --quick    # the 2x case in 2D only
+    python benchmarks/real_inputs.py --seams    # blend and smoothing in voxels or scaled, on the 2x scan
 
 1. ``auto`` region on synthetic cylinders (the snow scan mirrored out, a dark noisy background, a bright
    noisy wall): centre and radius error in voxels.
@@ -134,10 +135,38 @@ def upsampled(snow, quick):
     return rows
 
 
+def seam_widths(snow):
+    """The snow scan upsampled 2x: blend and seam smoothing at their defaults (voxels) and scaled with d90."""
+    from grainforge.generate import auto_sizes
+
+    g = snow
+    for ax in range(3):
+        g = np.repeat(g, 2, axis=ax)
+    sample = from_segmentation(segment(g, min_size=256))
+    d90 = auto_sizes(sample)["d90"]
+    rows = []
+    for blend, smooth in ((4.0, 1.5), (round(d90 / 5 * 2) / 2, round(d90 * 0.075 * 4) / 4)):
+        got = []
+        for seed in SEEDS:
+            pack = generate(sample, (160, 160, 160), blend=blend, smooth=smooth, rng=seed)
+            e = pack_errors(sample, pack)
+            got.append([e["ks"]["volume"], e["ks"]["sphericity"], e["ks"]["convexity"],
+                        e["porosity"] - e["scan_porosity"], e["s2_max_abs_error"]])
+        rows.append([blend, smooth, *[float(v) for v in np.mean(got, axis=0)]])
+    table(f"seam widths on the 2x scan (d90 {d90:.1f} voxels; means over seeds {SEEDS})",
+          ["blend", "smooth", "KS volume", "KS sphericity", "KS convexity", "porosity error", "S2 error"], rows)
+    return rows
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="the 2x case in 2D only")
+    ap.add_argument("--seams", action="store_true", help="only the seam widths on the 2x scan (about 5 minutes)")
     args = ap.parse_args()
+    if args.seams:
+        print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py --seams")
+        seam_widths(grainforge.data.snow().data)
+        sys.exit(0)
     snow = grainforge.data.snow().data
     print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py{' --quick' if args.quick else ''}")
     res = {"date": date.today().isoformat(), "regions": regions(snow), "cylinder": cylinder_segmentation(snow),

@@ -23,6 +23,7 @@ _SUBMODULES = {
     "geometry",
     "io",
     "metrics",
+    "region",
     "report",
     "sample",
     "scene",

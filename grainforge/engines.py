@@ -234,11 +234,55 @@ def read_engine_json(path, log_path) -> dict:
     return out
 
 
-def run_yade(script: str | os.PathLike, *args, workdir, threads: int = 1, executable=None, **kw) -> EngineRun:
-    """``yade -n -x SCRIPT ARGS`` (``-jN`` for N OpenMP threads); see `run_engine` for the keywords."""
+def free_cores(sample: float = 0.5) -> int:
+    """Cores no other process keeps busy now: the CPUs available less the busy share of ``/proc/stat`` over
+    ``sample`` seconds (this process waits meanwhile, so it does not count itself). At least 1.
+
+    Returns
+    -------
+    int
+    """
+    import time
+
+    from .parallel import available_cpus
+
+    def times():
+        with open("/proc/stat") as fh:
+            v = [int(x) for x in fh.readline().split()[1:]]
+        idle = v[3] + (v[4] if len(v) > 4 else 0)
+        return sum(v), idle
+
+    cpus = available_cpus()
+    try:
+        t0, i0 = times()
+        time.sleep(sample)
+        t1, i1 = times()
+    except OSError:
+        return cpus
+    busy = 1.0 - (i1 - i0) / max(t1 - t0, 1)
+    total = os.cpu_count() or cpus
+    return max(1, min(cpus, cpus - int(round(busy * total))))
+
+
+def yade_threads(threads) -> int:
+    """OpenMP threads for a YADE run: a number as given, or ``"auto"``: `free_cores`."""
+    if threads == "auto":
+        return free_cores()
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise EngineError(f"threads must be a whole number, at least 1, or 'auto', got {threads!r}")
+    return threads
+
+
+def run_yade(script: str | os.PathLike, *args, workdir, threads=1, executable=None, env=None, **kw) -> EngineRun:
+    """``yade -n -x SCRIPT ARGS`` (``-jN`` for N OpenMP threads, ``"auto"``: the cores free now); see
+    `run_engine` for the keywords. OpenMP's threads wait passively (``OMP_WAIT_POLICY=PASSIVE``, unless
+    the environment sets it): spinning threads collapse when another process shares the cores."""
     exe = find_engine("yade", executable)
-    cmd = [exe, f"-j{int(threads)}", "-n", "-x", str(Path(script).resolve()), *map(str, args)]
-    return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "yade.log"), **kw)
+    n = yade_threads(threads)
+    run_env = dict(os.environ if env is None else env)
+    run_env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    cmd = [exe, f"-j{n}", "-n", "-x", str(Path(script).resolve()), *map(str, args)]
+    return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "yade.log"), env=run_env, **kw)
 
 
 def run_liggghts(deck: str | os.PathLike, *, workdir, mpi_ranks: int = 1, executable=None, **kw) -> EngineRun:

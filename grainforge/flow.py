@@ -193,6 +193,24 @@ def inscribed_box(mask) -> tuple[slice, ...]:
     return out
 
 
+def scan_box(sample) -> tuple[slice, ...]:
+    """The part of a scan flow is computed on: the largest box inside the sample's region (`inscribed_box`),
+    the whole image without one.
+
+    Parameters
+    ----------
+    sample : grainforge.sample.Sample
+
+    Returns
+    -------
+    tuple of slice
+    """
+    region = getattr(sample, "region", None)
+    if region is None:
+        return tuple(slice(0, n) for n in sample.labels.shape)
+    return inscribed_box(region)
+
+
 def subvolume_spread(pore, size, *, spacing=1.0, axes=(0, 1, 2), count: int = 8) -> dict:
     """Permeability of ``count`` sub-volumes of ``size`` voxels a side (the image's corners, then its
     centre), per axis: {axis: {"mean", "std", "cv", "values"}}: how much the material itself varies at that

@@ -324,6 +324,7 @@ def _run_flow(params, inputs, workdir, ctx):
     import numpy as np
 
     from .flow import METHOD, inscribed_box, permeability, subvolume_spread
+    from .flow import scan_box as scan_box_of
     from .io.atomic import write_text
 
     sample = inputs["segment"]
@@ -336,7 +337,7 @@ def _run_flow(params, inputs, workdir, ctx):
     sp_pack = np.asarray(pack.spacing, float) * unit
     box = inscribed_box(pack.mask)
     # the scan's side: the largest box inside the sample's region (all of it without one)
-    scan_box = inscribed_box(sample.region) if sample.region is not None else tuple(slice(0, n) for n in sample.labels.shape)
+    scan_box = scan_box_of(sample)
     scan_pore = sample.labels[scan_box] == 0
     size = params["subvolume"]
     if size and size >= min(scan_pore.shape):
@@ -708,7 +709,8 @@ STAGES: dict[str, Stage] = {
                 "check_every": Param(2000, (int,), "steps between settling checks"),
                 "unbalanced": Param(0.01, NUM, "settled below this unbalanced force ratio"),
                 "kinetic": Param(1e-5, NUM, "and below this kinetic energy over (M g d_eq)"),
-                "threads": Param(2, (int,), "YADE OpenMP threads"),
+                "threads": Param("auto", (int, str), "YADE OpenMP threads, or 'auto': the cores no other process "
+                                 "keeps busy when the run starts"),
                 "timeout": Param(None, NUM, "seconds before the engine is stopped (an error); none by default"),
                 "stall": Param(1800.0, NUM, "seconds without output from the engine before it is stopped as hung"),
                 "seed": Param(0, (int,), "orientations of the loose cloud"),
@@ -978,6 +980,8 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
         raise SceneError(f"{where}[flow] unit must be a number (metres) or 'settle', got {params['flow']['unit']!r}")
     if params["export"]["study"] not in ("settle", "compression"):
         raise SceneError(f"{where}[export] study must be 'settle' or 'compression', got {params['export']['study']!r}")
+    if isinstance(params["settle"]["threads"], str) and params["settle"]["threads"] != "auto":
+        raise SceneError(f"{where}[settle] threads must be a number or 'auto', got {params['settle']['threads']!r}")
     if params["report"]["realizations"] < 1:
         raise SceneError(f"{where}[report] realizations must be at least 1 (the generate stage's pack), "
                          f"got {params['report']['realizations']!r}")

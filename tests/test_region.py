@@ -315,3 +315,15 @@ def test_an_explicit_template_wins(snow_sample):
     assert pack.template == (24, 24, 24) and pack.overlap == (6, 6, 6)
     with pytest.raises(InputError, match="voxels or 'auto'"):
         generate(snow_sample, (40, 40, 40), template="big")
+
+
+def test_flow_takes_the_scans_box_inside_its_region(cyl):
+    from grainforge.flow import scan_box
+
+    img, _, disk = cyl
+    sample = from_segmentation(segment(img, region="auto"))
+    box = scan_box(sample)
+    assert sample.region[box].all()
+    side = min(s.stop - s.start for s in box[1:])
+    assert side >= 44.0 * np.sqrt(2) - 3  # the square inscribed in the radius-44 disk
+    assert box[0] == slice(0, img.shape[0])
