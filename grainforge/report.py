@@ -1,7 +1,9 @@
 """Report stage: pictures a person reads instead of tables.
 
-For now: one figure of a segmented sample (the grey slice's labels, border grains marked, and the
-histograms of the shape descriptors). matplotlib is imported here only (extra ``render``).
+The sample figure (a grey slice with the sample's region outlined, its labels with cut grains darker, the
+grey histogram with the thresholds, the histograms of the shape descriptors), the pack and settled-pack
+figures, the statistics and grain-shape plots, and the report page (`write_report`). matplotlib and
+pyvista are imported here only (extra ``render``).
 """
 
 from __future__ import annotations
@@ -440,6 +442,20 @@ def render_settled(bodies, container, path, *, window=(900, 900)) -> Path:
     return Path(path)
 
 
+def _warnings(summary: dict) -> list[str]:
+    """What the page must say first: a run that did not settle, bodies outside, the segment stage's warnings."""
+    out = list(summary.get("sample", {}).get("warnings", []))
+    st = summary.get("settle", {})
+    if st and not st.get("settled", True):
+        out.append(f"the pack did NOT settle: {st.get('steps')} steps reached [settle] max_steps")
+    if st and st.get("escaped"):
+        out.append(f"{st['escaped']} bodies ended outside the container")
+    ck = summary.get("check", {})
+    if ck and ck.get("pairs_over_tolerance"):
+        out.append(f"{ck['pairs_over_tolerance']} body pairs overlap by more than the check's tolerance")
+    return out
+
+
 def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, flow=None, defects=None,
                  refined=None) -> Path:
     """Write ``folder/report.md`` and its pictures in ``folder/report/``: what the scene ran, every stage's
@@ -485,9 +501,15 @@ def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, 
             except (RuntimeError, OSError, MissingDependencyError) as exc:  # no off-screen OpenGL, or no pyvista
                 figs.append(("The settled pack", "", f"not rendered: {type(exc).__name__}: {exc}"))
     lines = [f"# grainforge report: {Path(summary.get('scene') or 'scene').name}", "",
-             f"grainforge {summary.get('grainforge')}; stages run: {', '.join(summary.get('plan', []))}.", "",
-             "## Every stage: its error and its seconds", "", "| stage | seconds | cached | error |",
-             "|---|---|---|---|"]
+             f"grainforge {summary.get('grainforge')}; stages run: {', '.join(summary.get('plan', []))}.", ""]
+    warnings = _warnings(summary)
+    if warnings:
+        lines += ["## Warnings", ""] + [f"- **{w}**" for w in warnings] + [""]
+    region = summary.get("sample", {}).get("region")
+    if region:
+        lines += [f"The sample's region: {region['how']} ({region['fraction']:.1%} of the image).", ""]
+    lines += ["## Every stage: its error and its seconds", "", "| stage | seconds | cached | error |",
+              "|---|---|---|---|"]
     for stage in summary.get("plan", []):
         s = summary.get(stage, {})
         errs = [f"{label} {_fmt(summary.get(g, {}).get(k))}" for g, k, label in STAGE_ERRORS.get(stage, [])
@@ -497,7 +519,8 @@ def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, 
         which = {"refined": "refined ", "pack": "generated "}.get(flow.get("source"), "")
         lines += ["", "## Permeability", "", f"Method: {flow['method']}; voxels of {flow['unit_m']:g} m; the {which}pack's "
                   f"largest box inside its container, {' x '.join(map(str, flow['pack_box']))} voxels, against the "
-                  f"whole scan, {' x '.join(map(str, flow['scan_shape']))}.", "",
+                  f"scan's largest box inside its region, "
+                  f"{' x '.join(map(str, flow.get('scan_box', flow['scan_shape'])))}.", "",
                   "| axis | k scan, m^2 | k pack, m^2 | pack / scan - 1 | spread of the scan's sub-volumes (cv) |",
                   "|---|---|---|---|---|"]
         for a in [a for a in ("z", "y", "x") if a in flow["k_scan"]]:

@@ -665,7 +665,7 @@ STAGES: dict[str, Stage] = {
                 "hard": Param(None, (str,), "hard data file on the grid: 1 solid, 0 void, -1 unknown"),
                 "seed": Param(0, (int,), "random seed: same seed, same pack"),
             },
-            _run_generate, _load_generate, version="4",  # 2: blockwise split of large packs; 3: re-simulation; 4: seam smoothing
+            _run_generate, _load_generate, version="4",
             files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
         ),
         Stage(
@@ -681,7 +681,7 @@ STAGES: dict[str, Stage] = {
                 "density": Param(2650.0, NUM, "kg/m^3, for the LIGGGHTS templates' mass and inertia"),
                 "workers": Param(None, (int,), "processes (default: the CPUs available)"),
             },
-            _run_bodies, _load_bodies, needs_from=_bodies_source, version="2",  # 2: ghost-member YADE frame
+            _run_bodies, _load_bodies, needs_from=_bodies_source, version="2",
             files={"bodies": "bodies.npz", "clumps": "yade", "templates": "liggghts", "meshes": "meshes",
                    "body_errors": "body_errors.csv"},
             folders=("clumps", "templates", "meshes"),
@@ -737,7 +737,7 @@ STAGES: dict[str, Stage] = {
                 "strain": Param(0.02, NUM, "compression: axial strain to reach"),
                 "strain_rate": Param(0.5, NUM, "compression: plate speed over the pack height, 1/s"),
             },
-            _run_export, None, needs_from=_export_source, version="2",  # 2: LIGGGHTS batches, Hertz E
+            _run_export, None, needs_from=_export_source, version="2",
             files={"yade_deck": "yade_deck", "liggghts_deck": "liggghts_deck", "vtk": "vtk"},
             folders=("yade_deck", "liggghts_deck", "vtk"),
         ),
@@ -745,7 +745,7 @@ STAGES: dict[str, Stage] = {
             "mismatch", ("segment", "generate"),
             {"quantile": Param(0.05, NUM, "false-alarm rate on real grains: a pack grain is a shape outlier below this "
                                "quantile of the scan's own log densities, fused beyond its waist-depth quantile")},
-            _run_mismatch, _load_mismatch, version="3",  # 2: the defects keep their KS distances; 3: and their table
+            _run_mismatch, _load_mismatch, version="3",
             files={"defects": "defects.csv", "error_map": "error_map.tif"},
         ),
         Stage(
@@ -761,7 +761,7 @@ STAGES: dict[str, Stage] = {
                 "workers": Param(None, (int,), "processes for the repairs (default: the CPUs available; the "
                                  "result does not depend on it)"),
             },
-            _run_refine, _load_refine, version="5",  # 2: passes, balloon fits, placed grains; 3: trims, wall pieces, typical targets, 8 passes; 4: compiled sums (rounding); 5: repaired grains keep their voxel count
+            _run_refine, _load_refine, version="5",
             files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
         ),
         Stage(
@@ -773,7 +773,7 @@ STAGES: dict[str, Stage] = {
                 "subvolume": Param(64, (int,), "side, voxels, of the scan's 8 corner sub-volumes whose spread of k "
                                    "is the scale the pack is judged against (0: none)"),
             },
-            _run_flow, None, needs_from=_flow_source, version="2",  # 2: the refined pack when bodies use it
+            _run_flow, None, needs_from=_flow_source, version="2",
             files={"flow": "flow.json"},
         ),
         Stage(
@@ -781,7 +781,7 @@ STAGES: dict[str, Stage] = {
             {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default"),
              "realizations": Param(1, (int,), "packs whose statistics the page shows as a band: the generate "
                                    "stage's and realizations - 1 more with the next seeds (with a pack_figure)")},
-            _run_report, None, version="2",  # 2: realizations
+            _run_report, None, version="2",
             files={"figure": "sample.png", "pack_figure": "pack.png"},
             optional={"pack_figure": "generate"},
         ),

@@ -379,3 +379,18 @@ def test_a_run_that_did_not_settle_is_said_in_the_last_lines(tmp_path, snow):
     assert r.returncode == 0, r.stderr
     assert "WARNING: the pack did NOT settle" in r.stderr.strip().splitlines()[-1] or \
         any("did NOT settle" in line for line in r.stderr.strip().splitlines()[-3:])
+
+
+def test_the_report_page_says_first_what_went_wrong(tmp_path):
+    from grainforge.report import write_report
+
+    summary = {"scene": "s.toml", "grainforge": "x", "plan": ["settle", "check"],
+               "settle": {"seconds": 1.0, "cached": False, "settled": False, "steps": 200, "escaped": 2},
+               "check": {"seconds": 0.1, "cached": False, "pairs_over_tolerance": 3}}
+    page = write_report(tmp_path, summary).read_text()
+    head = page[: page.index("## Every stage")]
+    assert "## Warnings" in head and "did NOT settle: 200 steps" in head
+    assert "2 bodies ended outside" in head and "3 body pairs overlap" in head
+    summary["settle"].update(settled=True, escaped=0)
+    summary["check"]["pairs_over_tolerance"] = 0
+    assert "## Warnings" not in write_report(tmp_path, summary).read_text()
