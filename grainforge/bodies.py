@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy import ndimage as ndi
@@ -493,6 +494,14 @@ def load_mesh(source):
     return mesh
 
 
+def _mesh_name(source) -> str:
+    return str(source) if isinstance(source, (str, Path)) else "the mesh"
+
+
+#: `body_from_mesh`: the largest voxelisation of a mesh it attempts
+MAX_MESH_VOXELS = 2e7
+
+
 def body_from_mesh(source, *, spheres: int = 20, precision: float | None = None, min_radius: float = 0.3,
                    resolution: int = 40, label: int = 1) -> Body:
     """A user's grain mesh (an STL of a scanned grain, say) -> `Body`.
@@ -506,10 +515,15 @@ def body_from_mesh(source, *, spheres: int = 20, precision: float | None = None,
     mesh = load_mesh(source)
     d_eq = 2.0 * (3.0 * mesh.volume / (4.0 * np.pi)) ** (1.0 / 3.0)
     pitch = min(d_eq / int(resolution), float(mesh.extents.min()) / 6.0)
+    cells = float(np.prod(np.ceil(mesh.extents / pitch) + 1))
+    if cells > MAX_MESH_VOXELS:
+        raise InputError(f"{_mesh_name(source)}: voxelising this mesh at a pitch of {pitch:.3g} (its thinnest extent over 6) takes "
+                         f"{cells:.3g} voxels (more than {MAX_MESH_VOXELS:.0e}): a mesh this elongated needs a lower "
+                         f"--resolution or remeshing")
     try:
-        grid = creation.voxelize(mesh, pitch=pitch, max_iter=20).fill()
+        grid = creation.voxelize(mesh, pitch=pitch).fill()
     except ValueError as exc:  # trimesh subdivides until every edge is under the pitch
-        raise InputError(f"{label}: the mesh cannot be voxelised at a pitch of {pitch:.3g} (its thinnest extent over "
+        raise InputError(f"{_mesh_name(source)}: the mesh cannot be voxelised at a pitch of {pitch:.3g} (its thinnest extent over "
                          f"6): {exc}. A mesh this elongated needs fewer voxels (a lower resolution) or remeshing") from exc
     mask = np.asarray(grid.matrix, bool)  # indexed (x, y, z): the clump is built in xyz directly
     origin = np.asarray(grid.transform[:3, 3], float)

@@ -394,3 +394,23 @@ def test_the_report_page_says_first_what_went_wrong(tmp_path):
     summary["settle"].update(settled=True, escaped=0)
     summary["check"]["pairs_over_tolerance"] = 0
     assert "## Warnings" not in write_report(tmp_path, summary).read_text()
+
+
+@pytest.mark.parametrize("shape", [[-5, 10, 10], [10, 10], [0, 4, 4], [2.5, 4, 4]])
+def test_a_raw_file_with_a_bad_shape_is_named(tmp_path, shape):
+    from grainforge.io.images import read_image
+
+    (tmp_path / "scan.raw").write_bytes(bytes(1000))
+    with pytest.raises(InputError, match="shape must be 2 or 3 positive integers|file holds"):
+        read_image(tmp_path / "scan.raw", shape=shape, dtype="uint8")
+
+
+def test_a_needle_mesh_gets_a_clear_error_or_a_clump(tmp_path):
+    import trimesh
+
+    needle = trimesh.creation.cylinder(radius=0.01, height=40.0, sections=12)
+    needle.export(tmp_path / "needle.stl")
+    r = subprocess.run(CLI + ["clump", str(tmp_path / "needle.stl"), "--spheres", "6"], capture_output=True,
+                       text=True, timeout=300)
+    assert "Traceback" not in r.stderr
+    assert r.returncode == 0 or (r.returncode == 2 and "grainforge: error:" in r.stderr)
