@@ -327,3 +327,14 @@ def test_flow_takes_the_scans_box_inside_its_region(cyl):
     side = min(s.stop - s.start for s in box[1:])
     assert side >= 44.0 * np.sqrt(2) - 3  # the square inscribed in the radius-44 disk
     assert box[0] == slice(0, img.shape[0])
+
+
+def test_info_says_which_region_auto_would_take(tmp_path, cyl):
+    img, _, _ = cyl
+    np.save(tmp_path / "cyl.npy", img)
+    r = subprocess.run([sys.executable, "-m", "grainforge.cli", "info", str(tmp_path / "cyl.npy")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["region"]["kind"] == "cylinder" and abs(info["region"]["radius"] - 44.0) < 1.0
+    assert "cylindrical field of view" in info["region"]["how"]
