@@ -71,7 +71,7 @@ def run_engine(
     timeout: float | None = None,
     env: dict | None = None,
     progress: tuple | None = None,
-    stall: float | None = STALL,
+    stall: float | None = None,
 ) -> EngineRun:
     """Run an engine command in ``workdir``, its stdout and stderr going to ``workdir/log_name``.
 
@@ -90,7 +90,7 @@ def run_engine(
         A progress bar fed by the last match of ``regex`` (one integer group, e.g. the step) in the log.
     stall : float, optional
         Seconds without a byte written to the log before the engine is taken as hung and killed (an
-        error); None for no limit. The engines print at every settling check, many times a minute.
+        error); `STALL` by default. The engines print at every settling check.
 
     Returns
     -------
@@ -107,6 +107,7 @@ def run_engine(
     for var in ("PYTHONHOME", "PYTHONPATH", "VIRTUAL_ENV"):
         run_env.pop(var, None)
     log.info("running %s in %s", " ".join(cmd), workdir)
+    stall = STALL if stall is None else float(stall)
     t0 = time.perf_counter()
     with open(log_path, "wb") as fh:
         try:
@@ -162,7 +163,7 @@ def _end_group(proc):
         pass
 
 
-def _wait(proc, log_path, t0, timeout, progress, stall=None):
+def _wait(proc, log_path, t0, timeout, progress, stall):
     """Wait for ``proc``, polling once a second: the timeout, the log's silence (``stall``), and with
     ``progress`` a tqdm bar moved by the log."""
     import re
@@ -190,7 +191,7 @@ def _wait(proc, log_path, t0, timeout, progress, stall=None):
                 now = size
             if now != size:
                 size, quiet_since = now, time.monotonic()
-            elif stall is not None and time.monotonic() - quiet_since > stall:
+            elif time.monotonic() - quiet_since > stall:
                 raise _Stalled()
             if bar is None:
                 continue

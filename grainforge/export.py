@@ -291,10 +291,8 @@ def run_liggghts_deck(deck, *, variables: dict | None = None, timeout: float | N
     stdbuf = shutil.which("stdbuf")
     if stdbuf:
         cmd = [stdbuf, "-oL", "-eL", *cmd]
-    from .engines import STALL
-
     run = run_engine(cmd, workdir=deck, log_name="liggghts_deck.log", expect=["atoms.txt", "bodies.txt"],
-                     timeout=timeout, progress=progress, stall=STALL if stall is None else stall)
+                     timeout=timeout, progress=progress, stall=stall)
     if "grainforge-deck-done" not in run.log_text():
         raise EngineError(f"LIGGGHTS did not reach the end of {deck / 'in.pack'}; log: {run.log}")
     return run

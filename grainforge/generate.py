@@ -576,7 +576,7 @@ class _Pool:
     is whole (clear of the training image's faces, since a grain the scan's faces cut is not a grain's
     shape, and in one piece)."""
 
-    def __init__(self, pool_labels, pool_solid, factor, levels, outside=None, cut=None):
+    def __init__(self, pool_labels, pool_solid, factor, levels, outside=None, cut=None, template=None, clear=None):
         self.labels, self.solid, self.factor = pool_labels, pool_solid, factor
         self._base = levels  # the patches' coarse levels: their spectra serve every window size
         self.outside = outside  # per transform: the voxels outside the sample's region, or None
@@ -592,8 +592,9 @@ class _Pool:
                 n = min(len(cut), len(w) - 1)
                 w[1:n + 1] &= ~np.asarray(cut[:n], bool)
             self.whole.append(w)
-        self._levels = {}
-        self._clear = {}
+        # the patches' own window (``template``): its levels and clear origins are already at hand
+        self._levels = {} if template is None else {tuple(template): levels}
+        self._clear = {} if template is None or clear is None else {tuple(template): clear}
 
     def levels(self, window):
         """The coarse search levels for a window of this size (full-resolution voxels)."""
@@ -925,12 +926,16 @@ def auto_sizes(training, *, levels: int = 2) -> dict:
     step = max(8, 2 ** (int(levels) - 1) * 2)
     want = int(np.ceil(TEMPLATE_OVER_D90 * d90 / step) * step) if d90 > 0 else 32
     region = getattr(training, "region", None)
-    outside = np.zeros(labels.shape, bool) if region is None else ~np.asarray(region, bool)
+    outside = None if region is None else ~np.asarray(region, bool)
 
     def fits(t):  # at least (t / 2)^d window origins inside the region: room for a choice of windows
         if any(t > n for n in labels.shape):
             return False
-        return int(np.count_nonzero(window_clear(outside, (t,) * labels.ndim))) >= (t / 2) ** labels.ndim
+        if region is None:
+            origins = int(np.prod([n - t + 1 for n in labels.shape]))
+        else:
+            origins = int(np.count_nonzero(window_clear(outside, (t,) * labels.ndim)))
+        return origins >= (t / 2) ** labels.ndim
 
     cap = max(want, step)
     while cap > step and not fits(cap):
@@ -1066,12 +1071,11 @@ def generate(
         raise InputError(f"grid is {mask.ndim}D, the training image {ndim}D")
     if not mask.any():
         raise InputError("grid mask has no true voxel: nothing to fill")
-    auto = None
     if isinstance(template, str) or isinstance(overlap, str):
         if any(isinstance(v, str) and v != "auto" for v in (template, overlap)):
             raise InputError(f"template and overlap must be voxels or 'auto', got {template!r} and {overlap!r}")
-        auto = auto_sizes(training, levels=levels)
-        template = auto["template"] if template == "auto" else template
+        if template == "auto":
+            template = auto_sizes(training, levels=levels)["template"]
         if overlap == "auto":
             overlap = tuple(max(t // 4, 1) for t in _as_tuple(template, ndim, "template"))
     T = _as_tuple(template, ndim, "template")
@@ -1320,7 +1324,7 @@ def generate(
     final, seam_cut = _one_piece_per_label(final, seam_cut)
     resimulated = 0
     if resimulate and final.any():
-        pool = _Pool(pool_labels, pool_solid, factor, coarse, outside=pool_outside, cut=ti_cut)
+        pool = _Pool(pool_labels, pool_solid, factor, coarse, outside=pool_outside, cut=ti_cut, template=T, clear=clear)
         rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if refill else {}
         final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng,
                                                           porosity=ti_porosity, **rules)

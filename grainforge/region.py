@@ -79,10 +79,6 @@ class Region:
                     for k, v in self.params.items()})
         return out
 
-    def outline(self) -> np.ndarray:
-        """Boolean image of the region's boundary voxels (inside voxels with an outside face neighbour)."""
-        return self.mask & ~ndi.binary_erosion(self.mask, border_value=1)
-
     def __repr__(self) -> str:
         return f"Region(kind={self.kind!r}, fraction={self.fraction:.3f}, {self.params})"
 
@@ -167,12 +163,7 @@ def _edge_run(rows: np.ndarray) -> tuple[int, int]:
 def _radial_radius(tex: np.ndarray, centre, r0: float) -> float:
     """The radius where the radial mean profile of ``tex`` about ``centre`` crosses halfway between its
     inside and outside levels, searched near ``r0`` (linear interpolation between unit bins)."""
-    yy, xx = np.indices(tex.shape)
-    d = np.hypot(yy - centre[0], xx - centre[1])
-    k = np.rint(d).astype(int)
-    sums = np.bincount(k.ravel(), tex.ravel())
-    counts = np.bincount(k.ravel())
-    prof = sums / np.maximum(counts, 1)
+    prof = _radial_profile(tex, centre)
     n = len(prof)
     inside = float(np.median(prof[: max(int(0.8 * r0), 1)]))
     out_bins = prof[min(int(r0) + 3, n - 1): min(int(r0) + 12, n)]
@@ -203,7 +194,7 @@ def _constant_crop(g: np.ndarray) -> tuple[tuple[int, ...], tuple[int, ...]]:
     return tuple(lo), tuple(hi)
 
 
-def find_region(image, *, grey=None) -> Region:
+def find_region(image) -> Region:
     """Find the sample's part of an image: a blank frame, a cylindrical field of view or the whole image.
 
     First the blank frame: whole rows, columns and slices at the image's edges that hold one value.
@@ -214,15 +205,13 @@ def find_region(image, *, grey=None) -> Region:
     ----------
     image : ndarray, 2D or 3D
         The scan (grey or binary). A cylinder is searched for along axis 0.
-    grey : ndarray, optional
-        The image the texture is read on (for example a denoised copy); ``image`` by default.
 
     Returns
     -------
     Region
         ``kind`` is "all", "box" or "cylinder"; ``how`` says what was seen.
     """
-    data = np.asarray(image if grey is None else grey)
+    data = np.asarray(image)
     shape = data.shape
     if data.ndim not in (2, 3):
         raise InputError(f"region: the image must be 2D or 3D, got shape {shape}")

@@ -86,11 +86,6 @@ class Sample:
         return len(self.table)
 
     @property
-    def mask(self) -> np.ndarray:
-        """The region's mask: True where the image is sample (everywhere without a region)."""
-        return self.region if self.region is not None else np.ones(self.labels.shape, bool)
-
-    @property
     def solid_fraction(self) -> float:
         """Grain voxels over the region's voxels."""
         if self.region is None:

@@ -1041,6 +1041,8 @@ def _needed(outputs, params=None) -> list[str]:
 
 def plan(scene: Scene) -> list[Step]:
     """The stages ``scene`` needs, in run order, with their content hashes and cache state."""
+    from .region import KINDS
+
     ctx = Context(scene.scene_dir, params=scene.params)
     keys: dict[str, str] = {}
     steps = []
@@ -1056,7 +1058,7 @@ def plan(scene: Scene) -> list[Step]:
             blob["content"] = _file_digest(src)
         for key in ("mask", "hard", "mesh", "region"):  # files a stage reads: their contents are part of its key
             f = scene.params[name].get(key)
-            if isinstance(f, str) and name in ("generate", "settle", "input") and f not in ("auto", "all"):
+            if isinstance(f, str) and name in ("generate", "settle", "input") and f not in KINDS:
                 fp = _scene_path(f, ctx)
                 blob.setdefault("files", {})[key] = _file_digest(fp) if fp.exists() else "missing"
         key = hashlib.sha256(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()
@@ -1135,7 +1137,9 @@ def _input_files(scene: Scene) -> list[Path]:
     ctx = Context(scene.scene_dir, params=scene.params)
     out = [_resolve_input(scene.params["input"], ctx)]
     region = scene.params["input"].get("region")
-    if isinstance(region, str) and region not in ("auto", "all"):
+    from .region import KINDS
+
+    if isinstance(region, str) and region not in KINDS:
         out.append(_scene_path(region, ctx))
     for stage, key in (("generate", "mask"), ("generate", "hard"), ("settle", "mesh")):
         f = scene.params[stage].get(key)

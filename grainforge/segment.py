@@ -98,7 +98,7 @@ def _as_array_and_spacing(image, spacing):
 
 
 def _check_phases(threshold, phases, grain_phase, invert, where):
-    """Validated (phases, grain phase index, thresholds or "otsu")."""
+    """The number of phases and the grain phase's index (0 the darkest), checked against ``threshold``."""
     if isinstance(threshold, (list, tuple)):
         if phases in (None, 2) and len(threshold) > 1:
             phases = len(threshold) + 1

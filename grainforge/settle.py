@@ -356,7 +356,7 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         bar = (r"grainforge: step (\d+)", int(max_steps), "settle (yade)") if progress else None
         run = run_yade(resource("yade_scripts", "settle.py"), "config.json", workdir=workdir, threads=threads,
                        expect=["result.json"], timeout=timeout, executable=executable, progress=bar,
-                       stall=_stall(stall))
+                       stall=stall)
         from .engines import read_engine_json
 
         res = read_engine_json(workdir / "result.json", run.log)
@@ -373,7 +373,7 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
         res, run = run_settle(bodies, container, poses0, unit, workdir, material=material, dt=step,
                               max_steps=max_steps, check_every=check_every, kinetic=kinetic, v0=v0,
                               unsafe_dt=unsafe_dt, timeout=timeout, executable=executable, progress=progress,
-                              stall=_stall(stall))
+                              stall=stall)
         poses = res["poses"]
     seconds = time.perf_counter() - t0
     lost = set(res.get("lost", [])) | set(np.flatnonzero(~np.all(np.isfinite(poses), axis=1)).tolist())
@@ -387,12 +387,6 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
                         steps=int(res["steps"]), seconds=seconds, dt=step, escaped=escaped,
                         history=res.get("history", {}), messages=messages, log=str(run.log), unit=unit,
                         lost=np.array(sorted(lost), int))
-
-
-def _stall(stall):
-    from .engines import STALL
-
-    return STALL if stall is None else float(stall)
 
 
 def _scaled(bodies, unit):

@@ -100,6 +100,11 @@ class OutputLock:
         return False
 
 
+def _files_under(folder: Path, sub: Path) -> list[str]:
+    """Every file under ``sub``, relative to ``folder``, sorted."""
+    return [str(f.relative_to(folder)) for f in sorted(sub.rglob("*")) if f.is_file()]
+
+
 class Manifest:
     """The files grainforge wrote into an output folder.
 
@@ -132,7 +137,7 @@ class Manifest:
         for name in listed:
             p = self.folder / name
             if name.endswith("/") and p.is_dir():
-                out.update(str(f.relative_to(self.folder)) for f in p.rglob("*") if f.is_file())
+                out.update(_files_under(self.folder, p))
             else:
                 out.add(name.rstrip("/"))
         return out
@@ -141,8 +146,7 @@ class Manifest:
         """Files at output ``name`` (a file or a folder under the output folder) that grainforge did not write."""
         p = self.folder / name
         if p.is_dir():
-            return [str(f.relative_to(self.folder)) for f in sorted(p.rglob("*"))
-                    if f.is_file() and str(f.relative_to(self.folder)) not in self.files]
+            return [f for f in _files_under(self.folder, p) if f not in self.files]
         if p.exists() and name not in self.files:
             return [name]
         return []
@@ -153,7 +157,7 @@ class Manifest:
         prefix = name.rstrip("/") + "/"
         self.files = {f for f in self.files if not f.startswith(prefix)}
         if p.is_dir():
-            self.files.update(str(f.relative_to(self.folder)) for f in p.rglob("*") if f.is_file())
+            self.files.update(_files_under(self.folder, p))
         else:
             self.files.add(name)
 
