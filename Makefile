@@ -1,7 +1,7 @@
 # grainforge: two commands do all the set-up on a fresh Debian 12 machine (as root):
 #   make demo   the whole pipeline on the bundled snow scan, into out/snow
-#   make test   the test suite (runs YADE and LIGGGHTS for real)
-# Both install what is missing: Debian's yade and liggghts (and python3-venv), then a virtual
+#   make test   the lint and the test suite (runs YADE, LIGGGHTS and LAMMPS under MPI for real)
+# Both install what is missing: Debian's yade, liggghts, lammps and openmpi-bin (and python3-venv), then a virtual
 # environment in .venv with grainforge installed editable with all its extras.
 
 SHELL  := /bin/bash
@@ -9,15 +9,20 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.grainforge-installed
-DEBIAN_PACKAGES := yade liggghts
+DEBIAN_PACKAGES := yade liggghts lammps openmpi-bin
 
-.PHONY: demo test test-all bench setup system clean
+.PHONY: demo test lint test-all bench setup system clean
 
 demo: setup
 	$(BIN)/grainforge run examples/snow.toml
 
-test: setup
+test: setup lint
 	$(BIN)/python -m pytest
+
+# ruff: the lint rules and the formatting of pyproject.toml's [tool.ruff]
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 test-all: setup
 	$(BIN)/python -m pytest -m ""
@@ -32,6 +37,8 @@ system:
 	@missing=""; \
 	command -v yade >/dev/null 2>&1 || missing="$$missing yade"; \
 	command -v liggghts >/dev/null 2>&1 || missing="$$missing liggghts"; \
+	command -v lmp >/dev/null 2>&1 || missing="$$missing lammps"; \
+	command -v mpirun >/dev/null 2>&1 || missing="$$missing openmpi-bin"; \
 	$(PYTHON) -c 'import venv, ensurepip' >/dev/null 2>&1 || missing="$$missing python3-venv"; \
 	/usr/bin/python3 -c 'import numpy, scipy.optimize' >/dev/null 2>&1 || missing="$$missing python3-numpy python3-scipy"; \
 	if [ -n "$$missing" ]; then \

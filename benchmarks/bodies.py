@@ -102,8 +102,10 @@ def main(argv=None):
             payload[f"mask_{k}"], payload[f"verts_{k}"], payload[f"faces_{k}"] = m, v, f[:, ::-1]
         np.savez(Path(tmp) / "in.npz", **payload)
         t0 = time.perf_counter()
-        subprocess.run([str(peers_python()), str(HERE / "peers_worker.py"), str(Path(tmp) / "in.npz"),
-                        str(Path(tmp) / "out.npz")], check=True)
+        subprocess.run(
+            [str(peers_python()), str(HERE / "peers_worker.py"), str(Path(tmp) / "in.npz"), str(Path(tmp) / "out.npz")],
+            check=True,
+        )
         print(f"peers ran in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         res = np.load(Path(tmp) / "out.npz")
         for method in ("euclid", "fm", "mss"):
@@ -113,8 +115,12 @@ def main(argv=None):
                     rows[(method, k, n)] = (a[:, :3], a[:, 3], float(res[f"seconds_{method}_{k}_{n}"]))
 
     table = []
-    names = {"grainforge": "grainforge", "euclid": "CLUMP Euclidean", "fm": "CLUMP Ferellec-McDowell",
-             "mss": "multisphere (MSS)"}
+    names = {
+        "grainforge": "grainforge",
+        "euclid": "CLUMP Euclidean",
+        "fm": "CLUMP Ferellec-McDowell",
+        "mss": "multisphere (MSS)",
+    }
     per = {}
     for (method, k, n), (c, r, sec) in rows.items():
         m = gs[k][1]
@@ -123,8 +129,12 @@ def main(argv=None):
             continue
         e = best_aligned(m, c, r)
         per[(method, k, n)] = (e, sec)
-    for subset, idx in (("snow", [k for k, g in enumerate(gs) if g[0].startswith("snow")]),
-                        ("ellipsoid", [len(gs) - 3]), ("cube", [len(gs) - 2]), ("needle", [len(gs) - 1])):
+    for subset, idx in (
+        ("snow", [k for k, g in enumerate(gs) if g[0].startswith("snow")]),
+        ("ellipsoid", [len(gs) - 3]),
+        ("cube", [len(gs) - 2]),
+        ("needle", [len(gs) - 1]),
+    ):
         for n in counts:
             for method in names:
                 vals = [per[(method, k, n)] for k in idx if per[(method, k, n)] is not None]
@@ -140,7 +150,10 @@ def main(argv=None):
     print("| grains | asked | method | spheres | precision | Dice | r_min/r_eq | DEM cost | seconds/grain |")
     print("|---|---|---|---|---|---|---|---|---|")
     for t in table:
-        print(f"| {t[0]} | {t[1]} | {t[2]} | {t[3]:.0f} | {t[4]:.3f} | {t[5]:.3f} | {t[6]:.3f} | {t[7]:.0f} | {t[8]:.3f} |")
+        print(
+            f"| {t[0]} | {t[1]} | {t[2]} | {t[3]:.0f} | {t[4]:.3f} | {t[5]:.3f} | {t[6]:.3f} | {t[7]:.0f} "
+            f"| {t[8]:.3f} |"
+        )
 
     # precision against DEM cost: grainforge's precision mode gives the cheapest clump for a target
     print("\nPrecision target -> cheapest grainforge clump (snow grains, medians):")
@@ -151,19 +164,24 @@ def main(argv=None):
     snow = [m for name, m in gs if name.startswith("snow")]
     for target in (0.6, 0.7, 0.8, 0.85, 0.9):
         es = [clump_errors(m, clump(m, spheres=100, precision=target)) for m in snow]
-        print(f"| {target:.2f} | {statistics.median(e.precision for e in es):.3f} | "
-              f"{statistics.median(e.spheres for e in es):.0f} | {statistics.median(e.rmin_over_req for e in es):.3f} | "
-              f"{statistics.median(e.spheres / e.rmin_over_req for e in es):.0f} |")
-    print(f"\n{np.mean([e.precision >= 0.9 for e in es]):.2f} of the grains reach 0.9 "
-          "(a grain reaches it or stops at 100 spheres)")
+        print(
+            f"| {target:.2f} | {statistics.median(e.precision for e in es):.3f} | "
+            f"{statistics.median(e.spheres for e in es):.0f} | {statistics.median(e.rmin_over_req for e in es):.3f} | "
+            f"{statistics.median(e.spheres / e.rmin_over_req for e in es):.0f} |"
+        )
+    print(
+        f"\n{np.mean([e.precision >= 0.9 for e in es]):.2f} of the grains reach 0.9 "
+        "(a grain reaches it or stops at 100 spheres)"
+    )
 
     # throughput: every grain of a generated pack, in parallel
+    from skimage.measure import regionprops_table
+
+    import grainforge.data
     from grainforge.bodies import build_bodies
     from grainforge.generate import generate
     from grainforge.sample import from_segmentation
     from grainforge.segment import segment
-    import grainforge.data
-    from skimage.measure import regionprops_table
 
     sample = from_segmentation(segment(grainforge.data.snow()))
     size = 120 if args.quick else 150
@@ -174,9 +192,11 @@ def main(argv=None):
     t0 = time.perf_counter()
     bodies = build_bodies(pack.labels, spacing=pack.spacing, workers=None)
     sec = time.perf_counter() - t0
-    print(f"\n{len(bodies)} grains of a {size}^3 pack -> bodies (20 spheres, 600-face meshes, errors) in "
-          f"{sec:.1f} s on {os.cpu_count()} CPUs: {1000 * sec / len(bodies):.1f} ms per grain, "
-          f"{1000 * sec / len(bodies):.0f} s per 1000 grains; {sec / base:.0f} x regionprops_table on the same labels")
+    print(
+        f"\n{len(bodies)} grains of a {size}^3 pack -> bodies (20 spheres, 600-face meshes, errors) in "
+        f"{sec:.1f} s on {os.cpu_count()} CPUs: {1000 * sec / len(bodies):.1f} ms per grain, "
+        f"{1000 * sec / len(bodies):.0f} s per 1000 grains; {sec / base:.0f} x regionprops_table on the same labels"
+    )
 
 
 if __name__ == "__main__":

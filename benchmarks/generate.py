@@ -2,7 +2,8 @@
 
 Tables:
 1. A sweep over template size, overlap, candidate count k and search levels on one grid, with the
-   baselines of random patches (no matching) and of no re-simulation at the same template: porosity error, S2 error, KS of
+   baselines of random patches (no matching) and of no re-simulation at the same template: porosity error, S2 error,
+   KS of
    grain volume and sphericity (pack grains away from the wall against the scan's inner grains), seconds,
    seconds per patch over the seconds of one training-image-sized FFT pair (the method's cost floor).
 2. FFT search against a brute-force SSD search on a small case: the speed-up.
@@ -38,8 +39,12 @@ def _errors(sample, pack):
     from grainforge.metrics import pack_errors
 
     e = pack_errors(sample, pack)
-    return {"porosity_err": e["porosity"] - e["scan_porosity"], "s2_err": e["s2_max_abs_error"],
-            "ks_volume": e["ks"]["volume"], "ks_sphericity": e["ks"]["sphericity"]}
+    return {
+        "porosity_err": e["porosity"] - e["scan_porosity"],
+        "s2_err": e["s2_max_abs_error"],
+        "ks_volume": e["ks"]["volume"],
+        "ks_sphericity": e["ks"]["sphericity"],
+    }
 
 
 def _fft_floor(sample, repeats=5):
@@ -71,8 +76,13 @@ def sweep(sample, grid, floor, configs):
         t0 = time.perf_counter()
         pack = generate(sample, grid, rng=1, **cfg)
         sec = time.perf_counter() - t0
-        row = {"config": " ".join(f"{k}={v}" for k, v in cfg.items()), "grains": pack.n_grains,
-               "patches": pack.patches, "seconds": sec, "per_patch/fft": sec / pack.patches / floor}
+        row = {
+            "config": " ".join(f"{k}={v}" for k, v in cfg.items()),
+            "grains": pack.n_grains,
+            "patches": pack.patches,
+            "seconds": sec,
+            "per_patch/fft": sec / pack.patches / floor,
+        }
         row.update(_errors(sample, pack))
         rows.append(row)
     return rows
@@ -96,8 +106,13 @@ def brute_force_ratio():
         fast = lev.ssd(w, d)
         reps.append(time.perf_counter() - t0)
     t_fast = statistics.median(reps)
-    return {"case": "TI 32^3, template 10^3", "brute_force_s": t_slow, "fft_s": t_fast,
-            "speed_up": t_slow / t_fast, "max_abs_diff": float(np.abs(slow - fast).max())}
+    return {
+        "case": "TI 32^3, template 10^3",
+        "brute_force_s": t_slow,
+        "fft_s": t_fast,
+        "speed_up": t_slow / t_fast,
+        "max_abs_diff": float(np.abs(slow - fast).max()),
+    }
 
 
 def target_runs(sample, shape, seeds):
@@ -112,12 +127,18 @@ def target_runs(sample, shape, seeds):
         row = {"seed": seed, "grains": pack.n_grains, "seconds": sec}
         row.update(_errors(sample, pack))
         rows.append(row)
-    summary = {"seed": "mean", "grains": float(np.mean([r["grains"] for r in rows])),
-               "seconds": float(np.mean([r["seconds"] for r in rows]))}
+    summary = {
+        "seed": "mean",
+        "grains": float(np.mean([r["grains"] for r in rows])),
+        "seconds": float(np.mean([r["seconds"] for r in rows])),
+    }
     for key in ("porosity_err", "s2_err", "ks_volume", "ks_sphericity"):
         summary[key] = float(np.mean([r[key] for r in rows]))
-    spread = {"seed": "std", "grains": float(np.std([r["grains"] for r in rows])),
-              "seconds": float(np.std([r["seconds"] for r in rows]))}
+    spread = {
+        "seed": "std",
+        "grains": float(np.std([r["grains"] for r in rows])),
+        "seconds": float(np.std([r["seconds"] for r in rows])),
+    }
     for key in ("porosity_err", "s2_err", "ks_volume", "ks_sphericity"):
         spread[key] = float(np.std([r[key] for r in rows]))
     return rows + [summary, spread]
@@ -148,9 +169,8 @@ def split_seeds(sample, shape, repeats=3):
     from scipy import ndimage as ndi
     from skimage.morphology import h_maxima as sk_h_maxima
 
-    from grainforge.segment import h_maxima
-
     from grainforge.generate import cylinder_mask
+    from grainforge.segment import h_maxima
 
     solid = sample.labels > 0
     big = np.pad(solid, [(0, max(n - s, 0)) for n, s in zip(shape, solid.shape)], mode="symmetric")
@@ -164,8 +184,15 @@ def split_seeds(sample, shape, repeats=3):
             t0 = time.perf_counter()
             seeds = fn(relief, 0.5)
             times.append(time.perf_counter() - t0)
-        rows.append({"method": name, "voxels": relief.size, "seeds": int(seeds.sum()),
-                     "seconds": statistics.median(times), "_seeds": seeds})
+        rows.append(
+            {
+                "method": name,
+                "voxels": relief.size,
+                "seeds": int(seeds.sum()),
+                "seconds": statistics.median(times),
+                "_seeds": seeds,
+            }
+        )
     same = bool(np.array_equal(rows[0].pop("_seeds"), rows[1].pop("_seeds")))
     for r in rows:
         r["ratio"] = r["seconds"] / rows[0]["seconds"]
@@ -178,8 +205,11 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small grids, one seed, no memory run")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--memory-grid", type=int, default=400)
-    p.add_argument("--parts", default="sweep,brute,target,memory,split",
-                   help="comma-separated: sweep, brute, target, memory, split")
+    p.add_argument(
+        "--parts",
+        default="sweep,brute,target,memory,split",
+        help="comma-separated: sweep, brute, target, memory, split",
+    )
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
 
@@ -206,9 +236,20 @@ def main(argv=None):
         configs = configs[:3]
     if "sweep" in parts:
         print(f"## sweep on a {grid} box (seed 1); first row: random patches, no matching\n")
-        _table(sweep(sample, grid, floor, configs),
-               ["config", "grains", "patches", "seconds", "per_patch/fft", "porosity_err", "s2_err",
-                "ks_volume", "ks_sphericity"])
+        _table(
+            sweep(sample, grid, floor, configs),
+            [
+                "config",
+                "grains",
+                "patches",
+                "seconds",
+                "per_patch/fft",
+                "porosity_err",
+                "s2_err",
+                "ks_volume",
+                "ks_sphericity",
+            ],
+        )
     if "brute" in parts:
         print("## FFT search against brute force\n")
         _table([brute_force_ratio()], ["case", "brute_force_s", "fft_s", "speed_up", "max_abs_diff"])
@@ -220,10 +261,13 @@ def main(argv=None):
         from grainforge.metrics import ks_between_halves
 
         halves = ks_between_halves(sample.table, ["volume", "sphericity"], rows=sample.distribution_rows)
-        print(f"KS between two halves of the scan: volume {halves['volume']:.3f}, "
-              f"sphericity {halves['sphericity']:.3f}\n")
-        _table(target_runs(sample, shape, seeds),
-               ["seed", "grains", "seconds", "porosity_err", "s2_err", "ks_volume", "ks_sphericity"])
+        print(
+            f"KS between two halves of the scan: volume {halves['volume']:.3f}, sphericity {halves['sphericity']:.3f}\n"
+        )
+        _table(
+            target_runs(sample, shape, seeds),
+            ["seed", "grains", "seconds", "porosity_err", "s2_err", "ks_volume", "ks_sphericity"],
+        )
     if "memory" in parts and not args.quick:
         print("## peak memory\n")
         _table([peak_memory(args.memory_grid)], ["grid", "grains", "seconds", "peak_MiB", "before_MiB"])

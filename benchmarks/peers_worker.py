@@ -6,6 +6,7 @@ IN holds per grain ``mask_K`` (bool, voxel units), ``verts_K``, ``faces_K`` (its
 same index coordinates) and ``counts`` (sphere counts asked). OUT holds ``METHOD_K_N`` arrays of
 x y z r rows (index coordinates) and ``seconds_METHOD_K_N``.
 """
+
 import contextlib
 import io
 import os
@@ -51,16 +52,18 @@ def run(inp, outp):
             with contextlib.redirect_stdout(quiet):
                 _, c = GenerateClump_Ferellec_McDowell(stl, 0.0, 0.01 * r_eq, 0.1, n / len(mesh.vertices), seed=5)
             sec = time.perf_counter() - t0
-            out[f"fm_{k}_{n}"] = np.column_stack([np.asarray(c.positions, float).reshape(-1, 3),
-                                                  np.asarray(c.radii, float).ravel()])
+            out[f"fm_{k}_{n}"] = np.column_stack(
+                [np.asarray(c.positions, float).reshape(-1, 3), np.asarray(c.radii, float).ravel()]
+            )
             out[f"seconds_fm_{k}_{n}"] = sec
             # MSS from the voxels directly
             t0 = time.perf_counter()
             with contextlib.redirect_stdout(quiet):
                 sp = multisphere_from_voxels(VoxelGrid(mask.astype(bool), voxel_size=1.0), max_spheres=n)
             sec = time.perf_counter() - t0
-            out[f"mss_{k}_{n}"] = np.column_stack([np.asarray(sp.centers, float).reshape(-1, 3),
-                                                   np.asarray(sp.radii, float).ravel()])
+            out[f"mss_{k}_{n}"] = np.column_stack(
+                [np.asarray(sp.centers, float).reshape(-1, 3), np.asarray(sp.radii, float).ravel()]
+            )
             out[f"seconds_mss_{k}_{n}"] = sec
         print(f"grain {k + 1}/{n_grains}", file=sys.stderr, flush=True)
     np.savez(outp, **out)

@@ -65,8 +65,11 @@ def regions(snow):
                 else:
                     dc = dr = float("nan")
                 rows.append([ndim, radius, ring, reg.kind, dc, dr, "wall" in reg.params, s])
-    table("auto region on cylindrical fields of view", ["D", "radius", "wall thickness", "found", "centre error (vox)",
-                                                        "radius error (vox)", "wall found", "seconds"], rows)
+    table(
+        "auto region on cylindrical fields of view",
+        ["D", "radius", "wall thickness", "found", "centre error (vox)", "radius error (vox)", "wall found", "seconds"],
+        rows,
+    )
     return rows
 
 
@@ -80,12 +83,24 @@ def cylinder_segmentation(snow):
         s = from_segmentation(segment(img, region=spec))
         sec = time.perf_counter() - t
         ks = {n: ks_distance(ref.values(n), s.values(n)) for n in s.shape_names}
-        rows.append([spec, s.n_grains, s.border_grains, s.solid_fraction, abs(s.solid_fraction - ref.solid_fraction),
-                     max(ks.values()), sec])
+        rows.append(
+            [
+                spec,
+                s.n_grains,
+                s.border_grains,
+                s.solid_fraction,
+                abs(s.solid_fraction - ref.solid_fraction),
+                max(ks.values()),
+                sec,
+            ]
+        )
         out[spec] = {"solid_fraction": s.solid_fraction, "ks": ks}
     rows.append(["(true cylinder, no background)", ref.n_grains, ref.border_grains, ref.solid_fraction, 0.0, 0.0, ""])
-    table("the cylinder scan against the same grains without background",
-          ["region", "grains", "cut", "solid fraction", "difference", "largest KS", "seconds"], rows)
+    table(
+        "the cylinder scan against the same grains without background",
+        ["region", "grains", "cut", "solid fraction", "difference", "largest KS", "seconds"],
+        rows,
+    )
     return out
 
 
@@ -95,10 +110,21 @@ def three_phases(snow_seg):
     for phases in (2, 3):
         t = time.perf_counter()
         s = segment(img, phases=phases)
-        rows.append([phases, s.threshold if phases == 2 else [round(v) for v in s.threshold], s.n_grains,
-                     s.solid_fraction, adjusted_rand_index(s.labels, snow_seg.labels), time.perf_counter() - t])
-    table("a three-phase scan (grains 32000, matrix 24000, pores 5000, noise 1500)",
-          ["phases", "thresholds", "grains", "solid fraction", "ARI against the snow grains", "seconds"], rows)
+        rows.append(
+            [
+                phases,
+                s.threshold if phases == 2 else [round(v) for v in s.threshold],
+                s.n_grains,
+                s.solid_fraction,
+                adjusted_rand_index(s.labels, snow_seg.labels),
+                time.perf_counter() - t,
+            ]
+        )
+    table(
+        "a three-phase scan (grains 32000, matrix 24000, pores 5000, noise 1500)",
+        ["phases", "thresholds", "grains", "solid fraction", "ARI against the snow grains", "seconds"],
+        rows,
+    )
     return rows
 
 
@@ -124,14 +150,38 @@ def upsampled(snow, quick):
                 pack = generate(sample, grid, template=template, overlap="auto", rng=seed)
                 sec = time.perf_counter() - t
                 err = pack_errors(sample, pack)
-                got.append([pack.n_grains, err["ks"][size], err["ks"][round_], err["porosity"] - err["scan_porosity"],
-                            sec])
+                got.append(
+                    [pack.n_grains, err["ks"][size], err["ks"][round_], err["porosity"] - err["scan_porosity"], sec]
+                )
             m = np.mean(got, axis=0)
-            rows.append([ndim, f"{f}x", pack.template[0], int(np.sum(sample.distribution_rows)), int(m[0]),
-                         float(m[1]), float(m[2]), float(m[3]), float(np.median([g[4] for g in got]))])
-    table(f"grains twice the size: packs with the auto template and with 32 (means over seeds {SEEDS})",
-          ["D", "scan", "template", "scan's whole grains", "pack grains", "KS size", "KS roundness",
-           "porosity error", "seconds (median)"], rows)
+            rows.append(
+                [
+                    ndim,
+                    f"{f}x",
+                    pack.template[0],
+                    int(np.sum(sample.distribution_rows)),
+                    int(m[0]),
+                    float(m[1]),
+                    float(m[2]),
+                    float(m[3]),
+                    float(np.median([g[4] for g in got])),
+                ]
+            )
+    table(
+        f"grains twice the size: packs with the auto template and with 32 (means over seeds {SEEDS})",
+        [
+            "D",
+            "scan",
+            "template",
+            "scan's whole grains",
+            "pack grains",
+            "KS size",
+            "KS roundness",
+            "porosity error",
+            "seconds (median)",
+        ],
+        rows,
+    )
     return rows
 
 
@@ -150,11 +200,21 @@ def seam_widths(snow):
         for seed in SEEDS:
             pack = generate(sample, (160, 160, 160), blend=blend, smooth=smooth, rng=seed)
             e = pack_errors(sample, pack)
-            got.append([e["ks"]["volume"], e["ks"]["sphericity"], e["ks"]["convexity"],
-                        e["porosity"] - e["scan_porosity"], e["s2_max_abs_error"]])
+            got.append(
+                [
+                    e["ks"]["volume"],
+                    e["ks"]["sphericity"],
+                    e["ks"]["convexity"],
+                    e["porosity"] - e["scan_porosity"],
+                    e["s2_max_abs_error"],
+                ]
+            )
         rows.append([blend, smooth, *[float(v) for v in np.mean(got, axis=0)]])
-    table(f"seam widths on the 2x scan (d90 {d90:.1f} voxels; means over seeds {SEEDS})",
-          ["blend", "smooth", "KS volume", "KS sphericity", "KS convexity", "porosity error", "S2 error"], rows)
+    table(
+        f"seam widths on the 2x scan (d90 {d90:.1f} voxels; means over seeds {SEEDS})",
+        ["blend", "smooth", "KS volume", "KS sphericity", "KS convexity", "porosity error", "S2 error"],
+        rows,
+    )
     return rows
 
 
@@ -169,8 +229,13 @@ if __name__ == "__main__":
         sys.exit(0)
     snow = grainforge.data.snow().data
     print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py{' --quick' if args.quick else ''}")
-    res = {"date": date.today().isoformat(), "regions": regions(snow), "cylinder": cylinder_segmentation(snow),
-           "three_phases": three_phases(segment(snow)), "upsampled": upsampled(snow, args.quick)}
+    res = {
+        "date": date.today().isoformat(),
+        "regions": regions(snow),
+        "cylinder": cylinder_segmentation(snow),
+        "three_phases": three_phases(segment(snow)),
+        "upsampled": upsampled(snow, args.quick),
+    }
     out = HERE / "results" / "real_inputs.json"
     out.write_text(json.dumps(res, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)) + "\n")
     print(f"\nwrote {out}")

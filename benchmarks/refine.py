@@ -34,8 +34,10 @@ def main(argv=None):
     pack = generate(sample, cylinder_mask(shape), template=32, overlap=8, k=4, levels=2, rng=1)
     t_gen = time.perf_counter() - t0
     before = find_defects(sample, pack)
-    print(f"pack: {pack.n_grains} grains in {t_gen:.1f} s; defective {before.summary()['defective']:.3f} "
-          f"(shape {before.shape.sum()}, fused {before.fused.sum()}, fragments {before.fragment.sum()})\n")
+    print(
+        f"pack: {pack.n_grains} grains in {t_gen:.1f} s; defective {before.summary()['defective']:.3f} "
+        f"(shape {before.shape.sum()}, fused {before.fused.sum()}, fragments {before.fragment.sum()})\n"
+    )
 
     def row(name, labels, seconds, repairs):
         refined = with_labels(pack, labels)
@@ -43,22 +45,54 @@ def main(argv=None):
         ks = d.ks
         conv = [r["converged"] for r in repairs]
         porosity = float((labels[pack.mask] == 0).mean())
-        return {"config": name, "defective": d.summary()["defective"], "porosity": porosity,
-                **{f"ks_{k}": v for k, v in ks.items()},
-                "converged": sum(conv) / len(conv) if conv else 0.0, "seconds": seconds,
-                "s_per_grain": seconds / max(len(repairs), 1), "over_generation": seconds / t_gen}
+        return {
+            "config": name,
+            "defective": d.summary()["defective"],
+            "porosity": porosity,
+            **{f"ks_{k}": v for k, v in ks.items()},
+            "converged": sum(conv) / len(conv) if conv else 0.0,
+            "seconds": seconds,
+            "s_per_grain": seconds / max(len(repairs), 1),
+            "over_generation": seconds / t_gen,
+        }
 
     rows = [row("no refinement", pack.labels, 0.0, [])]
-    configs = ([(3, 30, 1, None), (3, 30, 8, None)] if args.quick else
-               [(3, 30, 1, None), (3, 30, 3, None), (3, 30, 5, None), (3, 30, 8, None), (3, 100, 8, None),
-                (2, 30, 8, None), (4, 30, 8, None), (3, 30, 8, 1)])
+    configs = (
+        [(3, 30, 1, None), (3, 30, 8, None)]
+        if args.quick
+        else [
+            (3, 30, 1, None),
+            (3, 30, 3, None),
+            (3, 30, 5, None),
+            (3, 30, 8, None),
+            (3, 100, 8, None),
+            (2, 30, 8, None),
+            (4, 30, 8, None),
+            (3, 30, 8, 1),
+        ]
+    )
     for sub, steps, passes, workers in configs:
         t0 = time.perf_counter()
         res = refine(sample, pack, before, rng=1, subdivisions=sub, max_steps=steps, passes=passes, workers=workers)
         name = f"subdivisions={sub} max_steps={steps} passes={passes}" + (" (1 process)" if workers == 1 else "")
         rows.append(row(name, res.labels, time.perf_counter() - t0, res.repairs))
-    _table(rows, ["config", "defective", "porosity", "ks_volume", "ks_sphericity", "ks_elongation", "ks_flatness", "ks_convexity",
-                  "converged", "seconds", "s_per_grain", "over_generation"])
+    _table(
+        rows,
+        [
+            "config",
+            "defective",
+            "porosity",
+            "ks_volume",
+            "ks_sphericity",
+            "ks_elongation",
+            "ks_flatness",
+            "ks_convexity",
+            "converged",
+            "seconds",
+            "s_per_grain",
+            "over_generation",
+        ],
+    )
 
 
 if __name__ == "__main__":

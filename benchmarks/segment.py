@@ -63,16 +63,27 @@ def main(argv=None) -> list[dict]:
         img = tiled_snow(size)
         t_base, _, _ = _timed(lambda: ndi.median_filter(img, size=3), args.repeats)
         t_seg, m_seg, seg = _timed(lambda: segment(img), args.repeats)
-        t_rp, _, _ = _timed(lambda: regionprops_table(
-            seg.labels, properties=("area", "centroid", "axis_major_length", "axis_minor_length", "solidity")),
-            args.repeats)
+        t_rp, _, _ = _timed(
+            lambda: regionprops_table(
+                seg.labels, properties=("area", "centroid", "axis_major_length", "axis_minor_length", "solidity")
+            ),
+            args.repeats,
+        )
         t_desc, m_desc, table = _timed(lambda: describe(seg.labels, border=seg.border), args.repeats)
-        rows.append({
-            "voxels": f"{size}^3", "grains": seg.n_grains, "solid_fraction": round(seg.solid_fraction, 4),
-            "segment_s": t_seg, "segment/median_filter": t_seg / t_base, "segment_peak_MiB": m_seg,
-            "describe_s": t_desc, "describe/regionprops": t_desc / t_rp, "describe_peak_MiB": m_desc,
-            "ms_per_grain": 1000 * t_desc / max(len(table), 1),
-        })
+        rows.append(
+            {
+                "voxels": f"{size}^3",
+                "grains": seg.n_grains,
+                "solid_fraction": round(seg.solid_fraction, 4),
+                "segment_s": t_seg,
+                "segment/median_filter": t_seg / t_base,
+                "segment_peak_MiB": m_seg,
+                "describe_s": t_desc,
+                "describe/regionprops": t_desc / t_rp,
+                "describe_peak_MiB": m_desc,
+                "ms_per_grain": 1000 * t_desc / max(len(table), 1),
+            }
+        )
     cols = list(rows[0])
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))

@@ -3,7 +3,8 @@
 A pack generated from the snow scan in a 240 x 260 x 260 cylinder (about 3000 grains), 10-sphere clumps
 and 300-face meshes, settled with YADE (2 threads) and with LIGGGHTS (serial: multisphere is serial in
 LIGGGHTS-PUBLIC) into the same cylinder, 1 mm voxels (as the demo), E chosen by `contact_young` (the scene's
-``young = "auto"``: the softest that keeps overlaps under 0.5 % of d_eq under the pack's weight) or ``--young``. Reported: steps, seconds,
+``young = "auto"``: the softest that keeps overlaps under 0.5 % of d_eq under the pack's weight) or ``--young``.
+Reported: steps, seconds,
 sphere-steps per second, settled, escaped, final porosity; then grainforge's check (fcl, spheres) of the
 settled pack, and for the mesh bodies fcl's manager against ``trimesh.collision.CollisionManager`` on the
 same meshes at the same poses, timed in the same run (the ratio is the number that holds on a noisy machine).
@@ -83,12 +84,13 @@ def main(argv=None):
 
     import grainforge.data
     from grainforge import containers
-    from grainforge.bodies import build_bodies
+    from grainforge.bodies import build_bodies, moved
     from grainforge.check import check
+    from grainforge.engines import Material, contact_young
     from grainforge.generate import cylinder_mask, generate
     from grainforge.sample import from_segmentation
     from grainforge.segment import segment
-    from grainforge.settle import Material, contact_young, moved, settle, settled_porosity, voxelize
+    from grainforge.settle import settle, settled_porosity, voxelize
 
     shape = (120, 130, 130) if args.quick else (240, 260, 260)
     sample = from_segmentation(segment(grainforge.data.snow()))
@@ -101,38 +103,61 @@ def main(argv=None):
     r = shape[1] / 2
     cyl = containers.cylinder(r, shape[0], centre=(r, r))
     young = args.young or contact_young(bodies, cyl, density=2650.0, unit=1e-3)
-    print(f"pack: {len(bodies)} grains, {bodies.radii.size} spheres (generate {t_gen:.0f} s, bodies {t_bod:.0f} s); "
-          f"E = {young:.3g} Pa", flush=True)
-    print("\n| engine | grains | spheres | steps | seconds | sphere-steps/s | settled | escaped | porosity | "
-          "pairs > 1 % | max penetration / d_eq | walls > 1 % | check s |")
+    print(
+        f"pack: {len(bodies)} grains, {bodies.radii.size} spheres (generate {t_gen:.0f} s, bodies {t_bod:.0f} s); "
+        f"E = {young:.3g} Pa",
+        flush=True,
+    )
+    print(
+        "\n| engine | grains | spheres | steps | seconds | sphere-steps/s | settled | escaped | porosity | "
+        "pairs > 1 % | max penetration / d_eq | walls > 1 % | check s |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     final_for_meshes = None
     for engine in args.engines:
         with tempfile.TemporaryDirectory() as tmp:
             try:
-                res = settle(bodies, cyl, workdir=tmp, engine=engine, unit=1e-3, material=Material(young=young),
-                             max_steps=args.max_steps, check_every=2500, threads=2, rng=1, timeout=4 * 3600)
+                res = settle(
+                    bodies,
+                    cyl,
+                    workdir=tmp,
+                    engine=engine,
+                    unit=1e-3,
+                    material=Material(young=young),
+                    max_steps=args.max_steps,
+                    check_every=2500,
+                    threads=2,
+                    rng=1,
+                    timeout=4 * 3600,
+                )
             except Exception as exc:  # noqa: BLE001 - a benchmark row says what failed
                 print(f"| {engine} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
                 continue
         ok = np.all(np.isfinite(res.poses), axis=1)
-        final = moved(bodies, np.where(ok[:, None], res.poses, np.c_[bodies.centroid, np.tile([1, 0, 0, 0], (len(bodies), 1))]))
+        final = moved(
+            bodies, np.where(ok[:, None], res.poses, np.c_[bodies.centroid, np.tile([1, 0, 0, 0], (len(bodies), 1))])
+        )
         chk = check(final, cyl)
         vox = voxelize(pack.labels, pack.spacing, bodies, res.poses, cyl)
         level = float(np.percentile(res.poses[ok, 2], 90) - 2 * final.equivalent_radius.mean())
         por = settled_porosity(vox, cyl, pack.spacing, below=level)
         sps = bodies.radii.size * res.steps / res.seconds
-        print(f"| {engine} | {len(bodies)} | {bodies.radii.size} | {res.steps} | {res.seconds:.0f} | {sps:.3g} | "
-              f"{res.settled} | {len(res.escaped)} | {por:.3f} | {chk.pairs_over_tolerance} | "
-              f"{chk.max_penetration_over_deq:.4f} | {chk.walls_over_tolerance} | {chk.seconds:.2f} |", flush=True)
+        print(
+            f"| {engine} | {len(bodies)} | {bodies.radii.size} | {res.steps} | {res.seconds:.0f} | {sps:.3g} | "
+            f"{res.settled} | {len(res.escaped)} | {por:.3f} | {chk.pairs_over_tolerance} | "
+            f"{chk.max_penetration_over_deq:.4f} | {chk.walls_over_tolerance} | {chk.seconds:.2f} |",
+            flush=True,
+        )
         if final_for_meshes is None and res.settled:
             # right after the first settled pack, so a run stopped later still has it
             final_for_meshes = final
             times = _mesh_checks(final)
             (tf, nf), (tt, nt) = times["fcl manager"], times["trimesh CollisionManager"]
-            print(f"\n{engine}'s settled pack, mesh bodies, every pair, medians of 3: fcl manager {tf:.2f} s "
-                  f"({nf} touching pairs), trimesh CollisionManager {tt:.2f} s ({nt}); trimesh / fcl = {tt / tf:.1f}\n",
-                  flush=True)
+            print(
+                f"\n{engine}'s settled pack, mesh bodies, every pair, medians of 3: fcl manager {tf:.2f} s "
+                f"({nf} touching pairs), trimesh CollisionManager {tt:.2f} s ({nt}); trimesh / fcl = {tt / tf:.1f}\n",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -39,7 +39,8 @@ def bodies_of(path):
 
 
 def one(bodies, container, steps, threads, policy):
-    from grainforge.settle import Material, settle
+    from grainforge.engines import Material
+    from grainforge.settle import settle
 
     env_before = os.environ.get("OMP_WAIT_POLICY")
     if policy:
@@ -49,8 +50,18 @@ def one(bodies, container, steps, threads, policy):
     try:
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
-            res = settle(bodies, container, workdir=tmp, engine="yade", unit=1e-3, material=Material(young=1.3e7),
-                         max_steps=steps, check_every=steps, threads=threads, rng=0)
+            res = settle(
+                bodies,
+                container,
+                workdir=tmp,
+                engine="yade",
+                unit=1e-3,
+                material=Material(young=1.3e7),
+                max_steps=steps,
+                check_every=steps,
+                threads=threads,
+                rng=0,
+            )
             return time.perf_counter() - t, res.steps
     finally:
         if env_before is None:
@@ -70,13 +81,23 @@ if __name__ == "__main__":
     bodies = bodies_of(args.bodies)
     lo, hi = bodies.centers.min(0), bodies.centers.max(0)
     r = 0.5 * float(max(hi[0] - lo[0], hi[1] - lo[1])) + 3 * float(bodies.equivalent_radius.max())
-    cup = containers.cylinder(r, float(hi[2] - lo[2]) * 1.2, centre=(0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])),
-                              bottom=float(lo[2]) - 2 * float(bodies.equivalent_radius.max()))
-    cases = [("2 threads, active wait", 2, "ACTIVE"), ("2 threads, passive wait", 2, None), ("1 thread", 1, None),
-             ('threads = "auto"', "auto", None)]
+    cup = containers.cylinder(
+        r,
+        float(hi[2] - lo[2]) * 1.2,
+        centre=(0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])),
+        bottom=float(lo[2]) - 2 * float(bodies.equivalent_radius.max()),
+    )
+    cases = [
+        ("2 threads, active wait", 2, "ACTIVE"),
+        ("2 threads, passive wait", 2, None),
+        ("1 thread", 1, None),
+        ('threads = "auto"', "auto", None),
+    ]
     rows, out = [], []
-    print(f"{date.today().isoformat()}: python benchmarks/settle_load.py {' '.join(sys.argv[1:])}; {len(bodies)} bodies, "
-          f"{len(bodies.radii)} spheres, {args.steps} steps")
+    print(
+        f"{date.today().isoformat()}: python benchmarks/settle_load.py {' '.join(sys.argv[1:])}; {len(bodies)} bodies, "
+        f"{len(bodies.radii)} spheres, {args.steps} steps"
+    )
     for load in ("alone", "beside a busy process"):
         busy = None
         if load != "alone":
@@ -98,6 +119,10 @@ if __name__ == "__main__":
         print(f"| {load} | {name} | {s:.1f} | {s / alone[name]:.2f} | {s / base:.2f} |")
         out.append({"load": load, "yade": name, "seconds": secs})
     res = HERE / "results" / "settle_load.json"
-    res.write_text(json.dumps({"date": date.today().isoformat(), "steps": args.steps, "bodies": len(bodies),
-                               "runs": out}, indent=1) + "\n")
+    res.write_text(
+        json.dumps(
+            {"date": date.today().isoformat(), "steps": args.steps, "bodies": len(bodies), "runs": out}, indent=1
+        )
+        + "\n"
+    )
     print(f"\nwrote {res}")

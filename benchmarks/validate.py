@@ -24,7 +24,6 @@ import os
 import time
 
 import numpy as np
-
 from generate import _sample, _table
 
 SHAPES = ("volume", "sphericity", "elongation", "flatness", "convexity")
@@ -63,17 +62,28 @@ def realization(sample, shape, seed, unit, refined=True, workers=None, tables_di
     table = describe(pack.labels, spacing=pack.spacing, workers=workers)
     e = pack_errors(sample, pack, table=table)
     gen_labels = pack.labels
-    row = {"seed": seed, "grains": pack.n_grains, "generate_s": t_gen,
-           "porosity": e["porosity"], "s2_err": e["s2_max_abs_error"]}
+    row = {
+        "seed": seed,
+        "grains": pack.n_grains,
+        "generate_s": t_gen,
+        "porosity": e["porosity"],
+        "s2_err": e["s2_max_abs_error"],
+    }
     row.update({f"ks_{n}": e["ks"][n] for n in SHAPES})
     if refined:
         before = find_defects(sample, pack, table=table, workers=workers)
         res = refine(sample, pack, before, rng=seed, workers=workers)
         pack = with_labels(pack, res.labels)
         after = find_defects(sample, pack, workers=workers, known=(before, res.unchanged))
-        row.update({"refine_s": res.seconds, "refine_over_generate": res.seconds / t_gen,
-                    "defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
-                    "grains_refined": int(res.labels.max())})
+        row.update(
+            {
+                "refine_s": res.seconds,
+                "refine_over_generate": res.seconds / t_gen,
+                "defective_before": before.summary()["defective"],
+                "defective_after": after.summary()["defective"],
+                "grains_refined": int(res.labels.max()),
+            }
+        )
         row.update({f"ks_after_{n}": after.ks[n] for n in SHAPES})
     if tables_dir:
         keep = {"gen": (table, gen_labels)}
@@ -95,14 +105,25 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="a 120 x 140 x 140 cylinder, 2 realizations")
     p.add_argument("--unit", type=float, default=1e-3, help="metres per voxel (the demo's 1 mm)")
     p.add_argument("--no-refine", action="store_true", help="the generated packs only (no mismatch, refine)")
-    p.add_argument("--refill", action="store_true", help="generate with refill=True (more re-simulated grains, pores "
-                   "refilled to the scan's porosity); keep its rows in a --json file of their own")
-    p.add_argument("--json", help="write every row (as each realization ends) and the summary here; the seeds "
-                                  "already in it are not run again, so a stopped run goes on where it was")
-    p.add_argument("--jobs", type=int, default=1,
-                   help="realizations at once, in processes (each then measures in one process)")
-    p.add_argument("--tables", help="a folder where each realization's grain tables (generated and refined, with "
-                                    "bounding-box extents) are saved as seed_N.npz, to measure them again later")
+    p.add_argument(
+        "--refill",
+        action="store_true",
+        help="generate with refill=True (more re-simulated grains, pores "
+        "refilled to the scan's porosity); keep its rows in a --json file of their own",
+    )
+    p.add_argument(
+        "--json",
+        help="write every row (as each realization ends) and the summary here; the seeds "
+        "already in it are not run again, so a stopped run goes on where it was",
+    )
+    p.add_argument(
+        "--jobs", type=int, default=1, help="realizations at once, in processes (each then measures in one process)"
+    )
+    p.add_argument(
+        "--tables",
+        help="a folder where each realization's grain tables (generated and refined, with "
+        "bounding-box extents) are saved as seed_N.npz, to measure them again later",
+    )
     args = p.parse_args(argv)
     if args.tables:
         os.makedirs(args.tables, exist_ok=True)
@@ -119,10 +140,14 @@ def main(argv=None):
     k_scan = permeability(pore, spacing=sp)
     sub = subvolume_spread(pore, 64, spacing=sp)
     ends = [(0, n - 64) for n in pore.shape]  # the same 8 corner sub-volumes as subvolume_spread's
-    sub_por = [float(pore[a:a + 64, b:b + 64, c:c + 64].mean()) for a in ends[0] for b in ends[1] for c in ends[2]]
+    sub_por = [
+        float(pore[a : a + 64, b : b + 64, c : c + 64].mean()) for a in ends[0] for b in ends[1] for c in ends[2]
+    ]
     print(f"scan: porosity {pore.mean():.4f}, k (m^2) " + ", ".join(f"{a} {v:.3g}" for a, v in k_scan.k.items()))
-    print("scan's 8 sub-volumes of 64^3: porosity std %.4f; k cv %s" % (
-        np.std(sub_por, ddof=1), ", ".join(f"{a} {v['cv']:.3f}" for a, v in sub.items())))
+    print(
+        "scan's 8 sub-volumes of 64^3: porosity std %.4f; k cv %s"
+        % (np.std(sub_por, ddof=1), ", ".join(f"{a} {v['cv']:.3f}" for a, v in sub.items()))
+    )
     print("KS between the scan's two halves: " + ", ".join(f"{k} {v:.3f}" for k, v in halves.items()) + "\n")
 
     rows = []
@@ -134,10 +159,16 @@ def main(argv=None):
 
     def done(r):
         rows.append(r)
-        extra = (f", refine {r['refine_s']:.0f} s, defective {r['defective_before']:.3f} -> {r['defective_after']:.3f}"
-                 if refined else "")
-        print(f"seed {r['seed']}: {r['grains']} grains, generate {r['generate_s']:.0f} s{extra}, flow {r['flow_s']:.0f} s",
-              flush=True)
+        extra = (
+            f", refine {r['refine_s']:.0f} s, defective {r['defective_before']:.3f} -> {r['defective_after']:.3f}"
+            if refined
+            else ""
+        )
+        print(
+            f"seed {r['seed']}: {r['grains']} grains, generate {r['generate_s']:.0f} s{extra}, "
+            f"flow {r['flow_s']:.0f} s",
+            flush=True,
+        )
         if args.json:
             _write(args.json, {"rows": sorted(rows, key=lambda x: x["seed"])})
 
@@ -148,8 +179,10 @@ def main(argv=None):
         # spawned, not forked: this process has run PoreSpy and OpenPNM (their threads and locks), and a
         # forked realization hung on a lock copied from them
         with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(realization, sample, shape, seed, args.unit, refined, 1, args.tables, args.refill)
-                       for seed in todo]
+            futures = [
+                pool.submit(realization, sample, shape, seed, args.unit, refined, 1, args.tables, args.refill)
+                for seed in todo
+            ]
             for fut in as_completed(futures):
                 done(fut.result())
     else:
@@ -168,9 +201,16 @@ def main(argv=None):
 
     def add(metric, scan, values, target, met):
         v = np.asarray(values, float)
-        summary.append({"metric": metric, "scan": scan, "packs_mean": float(v.mean()),
-                        "packs_std": float(v.std(ddof=1)) if v.size > 1 else 0.0, "target": target,
-                        "met": "-" if target == "(none)" else "yes" if met(v.mean()) else "NO"})
+        summary.append(
+            {
+                "metric": metric,
+                "scan": scan,
+                "packs_mean": float(v.mean()),
+                "packs_std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+                "target": target,
+                "met": "-" if target == "(none)" else "yes" if met(v.mean()) else "NO",
+            }
+        )
 
     add("porosity", scan_por, [r["porosity"] for r in rows], "within 0.02", lambda m: abs(m - scan_por) <= 0.02)
     add("s2_max_abs_error", 0.0, [r["s2_err"] for r in rows], "<= 0.02", lambda m: m <= 0.02)
@@ -180,19 +220,31 @@ def main(argv=None):
     if refined:
         for name in SHAPES:
             floor = max(0.05, halves[name])
-            add(f"ks_{name} (refined)", 0.0, [r[f"ks_after_{name}"] for r in rows], f"< {floor:.3f}",
-                lambda m, floor=floor: m < floor)
+            add(
+                f"ks_{name} (refined)",
+                0.0,
+                [r[f"ks_after_{name}"] for r in rows],
+                f"< {floor:.3f}",
+                lambda m, floor=floor: m < floor,
+            )
         add("defective share (refined)", 0.0, [r["defective_after"] for r in rows], "<= 0.01", lambda m: m <= 0.01)
         add("refine / generate seconds", 0.0, [r["refine_over_generate"] for r in rows], "<= 0.3", lambda m: m <= 0.3)
     for a in ("z", "y", "x"):
         tol = max(0.15, sub[a]["cv"])
-        add(f"k_{a} (m^2)", k_scan.k[a], [r[f"k_{a}"] for r in rows], f"within {tol:.0%}",
-            lambda m, a=a, tol=tol: abs(m / k_scan.k[a] - 1) <= tol)
+        add(
+            f"k_{a} (m^2)",
+            k_scan.k[a],
+            [r[f"k_{a}"] for r in rows],
+            f"within {tol:.0%}",
+            lambda m, a=a, tol=tol: abs(m / k_scan.k[a] - 1) <= tol,
+        )
     print("\n## the ensemble against the scan\n")
     _table(summary, ["metric", "scan", "packs_mean", "packs_std", "target", "met"])
     if args.json:
-        _write(args.json, {"rows": rows, "summary": summary, "scan_k": k_scan.k, "scan_subvolumes": sub,
-                           "scan_ks_halves": halves})
+        _write(
+            args.json,
+            {"rows": rows, "summary": summary, "scan_k": k_scan.k, "scan_subvolumes": sub, "scan_ks_halves": halves},
+        )
 
 
 def _write(path, data):

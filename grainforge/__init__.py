@@ -14,20 +14,29 @@ __version__ = "0.1.0"
 
 _SUBMODULES = {
     "bodies",
+    "check",
     "cli",
+    "containers",
     "data",
     "descriptors",
     "engines",
     "errors",
+    "export",
+    "flow",
     "generate",
     "geometry",
     "io",
+    "kernels",
     "metrics",
+    "mismatch",
+    "parallel",
+    "refine",
     "region",
     "report",
     "sample",
     "scene",
     "segment",
+    "settle",
 }
 
 __all__ = sorted(_SUBMODULES | {"__version__"})

@@ -56,8 +56,10 @@ class MassProperties:
         return float((3.0 * self.volume / (4.0 * np.pi)) ** (1.0 / 3.0))
 
     def __repr__(self) -> str:
-        return (f"MassProperties(volume={self.volume:.6g}, centroid={np.round(self.centroid, 6).tolist()}, "
-                f"principal={np.round(self.principal, 6).tolist()})")
+        return (
+            f"MassProperties(volume={self.volume:.6g}, centroid={np.round(self.centroid, 6).tolist()}, "
+            f"principal={np.round(self.principal, 6).tolist()})"
+        )
 
 
 def _check_mask(mask) -> np.ndarray:
@@ -129,8 +131,10 @@ class Clump:
         return float(self.radii.min() / self.mass.equivalent_radius)
 
     def __repr__(self) -> str:
-        return (f"Clump(spheres={self.n_spheres}, r=[{self.radii.min():.4g}, {self.radii.max():.4g}], "
-                f"rmin/req={self.rmin_over_req:.3f})")
+        return (
+            f"Clump(spheres={self.n_spheres}, r=[{self.radii.min():.4g}, {self.radii.max():.4g}], "
+            f"rmin/req={self.rmin_over_req:.3f})"
+        )
 
 
 def _covered(shape, spacing, centers, radii, offset=0.0) -> np.ndarray:
@@ -146,12 +150,19 @@ def _covered(shape, spacing, centers, radii, offset=0.0) -> np.ndarray:
             continue
         axes = [(np.arange(a, b) * h - x) ** 2 for a, b, h, x in zip(lo, hi, sp, c)]
         d2 = axes[0][:, None, None] + axes[1][None, :, None] + axes[2][None, None, :]
-        out[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] |= d2 < (r - 1e-9) ** 2  # open ball, as the greedy counts
+        out[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] |= d2 < (r - 1e-9) ** 2  # open ball, as the greedy counts
     return out
 
 
-def clump(mask, *, spacing=None, spheres: int = 20, precision: float | None = None,
-          min_radius: float = 0.3, max_candidates: int = 2000) -> Clump:
+def clump(
+    mask,
+    *,
+    spacing=None,
+    spheres: int = 20,
+    precision: float | None = None,
+    min_radius: float = 0.3,
+    max_candidates: int = 2000,
+) -> Clump:
     """A multi-sphere clump of a voxel grain.
 
     Parameters
@@ -266,17 +277,24 @@ def clump_errors(mask, body: Clump, *, spacing=None) -> ClumpErrors:
     dice = 2.0 * inter / (n_g + n_c)
     union_mp = mass_properties(cov, spacing=sp) if n_c else None
     vol_err = abs(n_c - n_g) / n_g
-    inertia_err = (np.linalg.norm(union_mp.inertia - body.mass.inertia) / np.linalg.norm(body.mass.inertia)
-                   if union_mp else 1.0)
+    inertia_err = (
+        np.linalg.norm(union_mp.inertia - body.mass.inertia) / np.linalg.norm(body.mass.inertia) if union_mp else 1.0
+    )
     # an engine that takes the clump's centre of mass from its spheres puts it here, not at the grain's
     offset = np.linalg.norm(union_mp.centroid - shift - body.mass.centroid) if union_mp else np.inf
     surf_g = np.argwhere(mp_ & ~ndi.binary_erosion(mp_)) * sp
     surf_c = np.argwhere(cov & ~ndi.binary_erosion(cov)) * sp if n_c else surf_g[:1] * np.inf
     h = max(cKDTree(surf_c).query(surf_g)[0].max(), cKDTree(surf_g).query(surf_c)[0].max())
-    return ClumpErrors(precision=float(precision), dice=float(dice), volume_error=float(vol_err),
-                       inertia_error=float(inertia_err), hausdorff_over_deq=float(h / (2 * body.mass.equivalent_radius)),
-                       centroid_offset_over_deq=float(offset / (2 * body.mass.equivalent_radius)),
-                       spheres=body.n_spheres, rmin_over_req=body.rmin_over_req)
+    return ClumpErrors(
+        precision=float(precision),
+        dice=float(dice),
+        volume_error=float(vol_err),
+        inertia_error=float(inertia_err),
+        hausdorff_over_deq=float(h / (2 * body.mass.equivalent_radius)),
+        centroid_offset_over_deq=float(offset / (2 * body.mass.equivalent_radius)),
+        spheres=body.n_spheres,
+        rmin_over_req=body.rmin_over_req,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -367,8 +385,9 @@ def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0,
     verts, tri = grain_mesh(closed, sp, smooth=True)
     mesh = _decimate(_trimesh(_to_xyz(verts - 2 * sp + np.asarray(offset, float)), tri, process=True), faces)
     if mesh.is_watertight and mesh.is_winding_consistent:
-        log.warning("grain of %d voxels pinches: meshed after a one-voxel closing (%d voxels)", int(m.sum()),
-                    int(closed.sum()))
+        log.warning(
+            "grain of %d voxels pinches: meshed after a one-voxel closing (%d voxels)", int(m.sum()), int(closed.sum())
+        )
         return mesh
     raise InputError(f"no watertight mesh for a grain of {int(m.sum())} voxels (even closed by one voxel)")
 
@@ -422,12 +441,13 @@ class Body:
         return _principal(self.inertia)
 
     def __repr__(self) -> str:
-        return (f"Body(label={self.label}, spheres={self.n_spheres}, volume={self.volume:.6g}, "
-                f"faces={len(self.faces)}, precision={self.errors.get('precision', float('nan')):.3f})")
+        return (
+            f"Body(label={self.label}, spheres={self.n_spheres}, volume={self.volume:.6g}, "
+            f"faces={len(self.faces)}, precision={self.errors.get('precision', float('nan')):.3f})"
+        )
 
 
-def _body_from_mask(label, mask, spacing, offset, *, spheres, precision, min_radius, mesh_faces,
-                    errors=True) -> Body:
+def _body_from_mask(label, mask, spacing, offset, *, spheres, precision, min_radius, mesh_faces, errors=True) -> Body:
     sp = np.asarray(spacing, float)
     off = np.asarray(offset, float)
     c = clump(mask, spacing=sp, spheres=spheres, precision=precision, min_radius=min_radius)
@@ -439,22 +459,39 @@ def _body_from_mask(label, mask, spacing, offset, *, spheres, precision, min_rad
         err["mesh_volume_error"] = float(abs(mesh.volume - c.mass.volume) / c.mass.volume)
     else:
         verts, faces = np.zeros((0, 3)), np.zeros((0, 3), int)
-    return Body(label=int(label), centers=_to_xyz(c.centers + off), radii=np.asarray(c.radii, float),
-                volume=c.mass.volume, centroid=_to_xyz(c.mass.centroid + off),
-                inertia=_tensor_to_xyz(c.mass.inertia), vertices=verts, faces=faces, errors=err)
+    return Body(
+        label=int(label),
+        centers=_to_xyz(c.centers + off),
+        radii=np.asarray(c.radii, float),
+        volume=c.mass.volume,
+        centroid=_to_xyz(c.mass.centroid + off),
+        inertia=_tensor_to_xyz(c.mass.inertia),
+        vertices=verts,
+        faces=faces,
+        errors=err,
+    )
 
 
-def body_from_mask(mask, *, spacing=None, label: int = 1, offset=(0.0, 0.0, 0.0), spheres: int = 20,
-                   precision: float | None = None, min_radius: float = 0.3,
-                   mesh_faces: int | None = MESH_FACES) -> Body:
+def body_from_mask(
+    mask,
+    *,
+    spacing=None,
+    label: int = 1,
+    offset=(0.0, 0.0, 0.0),
+    spheres: int = 20,
+    precision: float | None = None,
+    min_radius: float = 0.3,
+    mesh_faces: int | None = MESH_FACES,
+) -> Body:
     """One grain's voxel mask -> `Body` (clump, mesh, exact mass properties, errors).
 
     ``offset`` is the physical (z, y, x) position of ``mask[0, 0, 0]``; ``mesh_faces=None`` skips the mesh.
     """
     m = _check_mask(mask)
     sp = np.asarray(check_spacing(spacing, 3))
-    return _body_from_mask(label, m, sp, offset, spheres=spheres, precision=precision,
-                           min_radius=min_radius, mesh_faces=mesh_faces)
+    return _body_from_mask(
+        label, m, sp, offset, spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces
+    )
 
 
 def load_mesh(source):
@@ -483,8 +520,10 @@ def load_mesh(source):
 
         edges = Counter(map(tuple, np.sort(mesh.edges, axis=1).tolist()))
         open_edges = sum(1 for v in edges.values() if v != 2)
-        raise InputError(f"{name}: not watertight ({open_edges} edges not shared by exactly two faces); "
-                         "a grain's volume and inertia need a closed surface")
+        raise InputError(
+            f"{name}: not watertight ({open_edges} edges not shared by exactly two faces); "
+            "a grain's volume and inertia need a closed surface"
+        )
     if not mesh.is_winding_consistent:
         mesh.fix_normals()
     if mesh.volume < 0:
@@ -502,8 +541,15 @@ def _mesh_name(source) -> str:
 MAX_MESH_VOXELS = 2e7
 
 
-def body_from_mesh(source, *, spheres: int = 20, precision: float | None = None, min_radius: float = 0.3,
-                   resolution: int = 40, label: int = 1) -> Body:
+def body_from_mesh(
+    source,
+    *,
+    spheres: int = 20,
+    precision: float | None = None,
+    min_radius: float = 0.3,
+    resolution: int = 40,
+    label: int = 1,
+) -> Body:
     """A user's grain mesh (an STL of a scanned grain, say) -> `Body`.
 
     Mass properties are the mesh's own (exact for the polyhedron); the clump is built on a voxelisation
@@ -517,14 +563,18 @@ def body_from_mesh(source, *, spheres: int = 20, precision: float | None = None,
     pitch = min(d_eq / int(resolution), float(mesh.extents.min()) / 6.0)
     cells = float(np.prod(np.ceil(mesh.extents / pitch) + 1))
     if cells > MAX_MESH_VOXELS:
-        raise InputError(f"{_mesh_name(source)}: voxelising this mesh at a pitch of {pitch:.3g} (its thinnest extent over 6) takes "
-                         f"{cells:.3g} voxels (more than {MAX_MESH_VOXELS:.0e}): a mesh this elongated needs a lower "
-                         f"--resolution or remeshing")
+        raise InputError(
+            f"{_mesh_name(source)}: voxelising this mesh at a pitch of {pitch:.3g} (its thinnest extent over 6) takes "
+            f"{cells:.3g} voxels (more than {MAX_MESH_VOXELS:.0e}): a mesh this elongated needs a lower "
+            f"--resolution or remeshing"
+        )
     try:
         grid = creation.voxelize(mesh, pitch=pitch).fill()
     except ValueError as exc:  # trimesh subdivides until every edge is under the pitch
-        raise InputError(f"{_mesh_name(source)}: the mesh cannot be voxelised at a pitch of {pitch:.3g} (its thinnest extent over "
-                         f"6): {exc}. A mesh this elongated needs fewer voxels (a lower resolution) or remeshing") from exc
+        raise InputError(
+            f"{_mesh_name(source)}: the mesh cannot be voxelised at a pitch of {pitch:.3g} (its thinnest extent over "
+            f"6): {exc}. A mesh this elongated needs fewer voxels (a lower resolution) or remeshing"
+        ) from exc
     mask = np.asarray(grid.matrix, bool)  # indexed (x, y, z): the clump is built in xyz directly
     origin = np.asarray(grid.transform[:3, 3], float)
     c = clump(mask, spacing=pitch, spheres=spheres, precision=precision, min_radius=min_radius)
@@ -532,17 +582,34 @@ def body_from_mesh(source, *, spheres: int = 20, precision: float | None = None,
     err["voxel_pitch"] = float(pitch)
     err["mesh_faces"] = int(len(mesh.faces))
     err["mesh_volume_error"] = float(abs(c.mass.volume - mesh.volume) / mesh.volume)  # of the voxelisation
-    return Body(label=int(label), centers=c.centers + origin, radii=np.asarray(c.radii, float),
-                volume=float(mesh.volume), centroid=np.asarray(mesh.center_mass, float),
-                inertia=np.asarray(mesh.moment_inertia, float), vertices=np.asarray(mesh.vertices, float),
-                faces=np.asarray(mesh.faces), errors=err)
+    return Body(
+        label=int(label),
+        centers=c.centers + origin,
+        radii=np.asarray(c.radii, float),
+        volume=float(mesh.volume),
+        centroid=np.asarray(mesh.center_mass, float),
+        inertia=np.asarray(mesh.moment_inertia, float),
+        vertices=np.asarray(mesh.vertices, float),
+        faces=np.asarray(mesh.faces),
+        errors=err,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # all grains of a labelled image
 # ----------------------------------------------------------------------------------------------
-ERROR_COLUMNS = ("precision", "dice", "volume_error", "inertia_error", "hausdorff_over_deq",
-                 "centroid_offset_over_deq", "spheres", "rmin_over_req", "mesh_faces", "mesh_volume_error")
+ERROR_COLUMNS = (
+    "precision",
+    "dice",
+    "volume_error",
+    "inertia_error",
+    "hausdorff_over_deq",
+    "centroid_offset_over_deq",
+    "spheres",
+    "rmin_over_req",
+    "mesh_faces",
+    "mesh_volume_error",
+)
 
 
 @dataclass(repr=False)
@@ -576,10 +643,17 @@ class BodySet:
         s = self.sphere_body == i
         v0, v1 = self.vert_start[i], self.vert_start[i + 1]
         f0, f1 = self.face_start[i], self.face_start[i + 1]
-        return Body(label=int(self.labels[i]), centers=self.centers[s], radii=self.radii[s],
-                    volume=float(self.volume[i]), centroid=self.centroid[i], inertia=self.inertia[i],
-                    vertices=self.vertices[v0:v1], faces=self.faces[f0:f1],
-                    errors={k: float(v[i]) for k, v in self.errors.items()})
+        return Body(
+            label=int(self.labels[i]),
+            centers=self.centers[s],
+            radii=self.radii[s],
+            volume=float(self.volume[i]),
+            centroid=self.centroid[i],
+            inertia=self.inertia[i],
+            vertices=self.vertices[v0:v1],
+            faces=self.faces[f0:f1],
+            errors={k: float(v[i]) for k, v in self.errors.items()},
+        )
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))
@@ -607,10 +681,13 @@ class BodySet:
             sphere_body=np.concatenate([np.full(b.n_spheres, i) for i, b in enumerate(bodies)]),
             centers=np.concatenate([b.centers for b in bodies]).reshape(-1, 3),
             radii=np.concatenate([b.radii for b in bodies]),
-            vert_start=nv, vertices=np.concatenate([b.vertices for b in bodies]).reshape(-1, 3),
-            face_start=nf, faces=np.concatenate([b.faces for b in bodies]).reshape(-1, 3).astype(np.int64),
+            vert_start=nv,
+            vertices=np.concatenate([b.vertices for b in bodies]).reshape(-1, 3),
+            face_start=nf,
+            faces=np.concatenate([b.faces for b in bodies]).reshape(-1, 3).astype(np.int64),
             errors={k: np.array([b.errors[k] for b in bodies], float) for k in keys},
-            spacing=tuple(float(s) for s in spacing), meta=dict(meta or {}),
+            spacing=tuple(float(s) for s in spacing),
+            meta=dict(meta or {}),
         )
 
     def save(self, path) -> None:
@@ -619,9 +696,22 @@ class BodySet:
 
         from .io.atomic import atomic_path
 
-        arrays = {k: getattr(self, k) for k in ("labels", "volume", "centroid", "inertia", "sphere_body",
-                                                "centers", "radii", "vert_start", "vertices", "face_start",
-                                                "faces")}
+        arrays = {
+            k: getattr(self, k)
+            for k in (
+                "labels",
+                "volume",
+                "centroid",
+                "inertia",
+                "sphere_body",
+                "centers",
+                "radii",
+                "vert_start",
+                "vertices",
+                "face_start",
+                "faces",
+            )
+        }
         arrays.update({f"error_{k}": v for k, v in self.errors.items()})
         arrays["spacing"] = np.asarray(self.spacing)
         arrays["meta"] = np.array(json.dumps(self.meta, default=str))
@@ -636,20 +726,42 @@ class BodySet:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
         errors = {k[6:]: d.pop(k) for k in list(d) if k.startswith("error_")}
-        return cls(**{k: d[k] for k in ("labels", "volume", "centroid", "inertia", "sphere_body", "centers",
-                                        "radii", "vert_start", "vertices", "face_start", "faces")},
-                   errors=errors, spacing=tuple(d["spacing"].tolist()), meta=json.loads(str(d["meta"])))
+        return cls(
+            **{
+                k: d[k]
+                for k in (
+                    "labels",
+                    "volume",
+                    "centroid",
+                    "inertia",
+                    "sphere_body",
+                    "centers",
+                    "radii",
+                    "vert_start",
+                    "vertices",
+                    "face_start",
+                    "faces",
+                )
+            },
+            errors=errors,
+            spacing=tuple(d["spacing"].tolist()),
+            meta=json.loads(str(d["meta"])),
+        )
 
     def summary(self) -> dict:
         """The summary.json ``bodies`` group."""
         prec = self.errors.get("precision", np.array([np.nan]))
         counts = np.bincount(self.sphere_body, minlength=len(self))
         rmin = np.array([self.radii[self.sphere_body == i].min() for i in range(len(self))])
-        return {"count": len(self), "spheres_total": int(self.radii.size),
-                "precision_median": float(np.median(prec)), "precision_p05": float(np.percentile(prec, 5)),
-                "spheres_mean": float(counts.mean()),
-                "rmin_over_req_min": float((rmin / self.equivalent_radius).min()),
-                "faces_mean": float(np.diff(self.face_start).mean())}
+        return {
+            "count": len(self),
+            "spheres_total": int(self.radii.size),
+            "precision_median": float(np.median(prec)),
+            "precision_p05": float(np.percentile(prec, 5)),
+            "spheres_mean": float(counts.mean()),
+            "rmin_over_req_min": float((rmin / self.equivalent_radius).min()),
+            "faces_mean": float(np.diff(self.face_start).mean()),
+        }
 
 
 def _grain_task(args):
@@ -661,17 +773,29 @@ def _check_options(*, min_radius=0.3, mesh_faces=None, min_voxels=1):
     """`InputError` for options outside their range: a smallest sphere over the equivalent radius in
     (0, 1], a face count and a grain size that are whole and not negative."""
     if not (isinstance(min_radius, (int, float)) and np.isfinite(min_radius) and 0 < min_radius <= 1):
-        raise InputError(f"min_radius (the smallest member sphere over the grain's equivalent radius) must be in "
-                         f"(0, 1], got {min_radius!r}")
+        raise InputError(
+            f"min_radius (the smallest member sphere over the grain's equivalent radius) must be in "
+            f"(0, 1], got {min_radius!r}"
+        )
     if mesh_faces is not None and not (isinstance(mesh_faces, (int, np.integer)) and mesh_faces >= 0):
         raise InputError(f"mesh_faces must be a whole number of faces, 0 for no decimation, got {mesh_faces!r}")
     if not (isinstance(min_voxels, (int, np.integer)) and min_voxels >= 1):
         raise InputError(f"min_voxels must be a whole number, at least 1, got {min_voxels!r}")
 
 
-def build_bodies(labels, *, spacing=None, spheres: int = 20, precision: float | None = None,
-                 min_radius: float = 0.3, mesh_faces: int | None = MESH_FACES, min_voxels: int = 1,
-                 workers: int | None = None, progress: bool = False, meta=None) -> BodySet:
+def build_bodies(
+    labels,
+    *,
+    spacing=None,
+    spheres: int = 20,
+    precision: float | None = None,
+    min_radius: float = 0.3,
+    mesh_faces: int | None = MESH_FACES,
+    min_voxels: int = 1,
+    workers: int | None = None,
+    progress: bool = False,
+    meta=None,
+) -> BodySet:
     """Every grain of a labelled 3D image -> `BodySet`.
 
     Parameters
@@ -705,11 +829,93 @@ def build_bodies(labels, *, spacing=None, spheres: int = 20, precision: float | 
             continue
         tasks.append((i + 1, lab[sl] == i + 1, sp, np.array([s.start for s in sl]) * sp, kw))
     if not tasks:
-        raise InputError("the labelled image holds no grains" + (f" of at least {min_voxels} voxels"
-                                                                 if skipped else ""))
+        raise InputError(
+            "the labelled image holds no grains" + (f" of at least {min_voxels} voxels" if skipped else "")
+        )
     from .parallel import pmap
 
     out = pmap(_grain_task, tasks, workers=workers, progress=progress, desc="bodies")
-    meta = dict(meta or {}, skipped=skipped, spheres=spheres, precision=precision, min_radius=min_radius,
-                mesh_faces=mesh_faces)
+    meta = dict(
+        meta or {}, skipped=skipped, spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces
+    )
     return BodySet.from_bodies(out, spacing=sp, meta=meta)
+
+
+# ----------------------------------------------------------------------------------------------
+# a body set moved, scaled, bounded
+# ----------------------------------------------------------------------------------------------
+def moved(bodies: BodySet, poses) -> BodySet:
+    """The bodies at ``poses``: spheres, meshes, centroids and inertia tensors moved.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    poses : array-like, shape (n, 7)
+        ``(x, y, z, qw, qx, qy, qz)`` per body: a point p of body i goes to R(q) (p - centroid_i) + (x, y, z).
+
+    Returns
+    -------
+    BodySet
+    """
+    from dataclasses import replace
+
+    from .geometry import quat_to_matrix
+
+    poses = np.asarray(poses, float)
+    if poses.shape != (len(bodies), 7):
+        raise InputError(f"poses must be ({len(bodies)}, 7), got {poses.shape}")
+    rots = np.array([quat_to_matrix(q) for q in poses[:, 3:]])
+    c0 = bodies.centroid
+    sb = bodies.sphere_body
+    centers = np.einsum("nij,nj->ni", rots[sb], bodies.centers - c0[sb]) + poses[sb, :3]
+    vb = np.repeat(np.arange(len(bodies)), np.diff(bodies.vert_start))
+    verts = np.einsum("nij,nj->ni", rots[vb], bodies.vertices - c0[vb]) + poses[vb, :3] if len(vb) else bodies.vertices
+    inertia = np.einsum("nij,njk,nlk->nil", rots, bodies.inertia, rots)
+    return replace(bodies, centroid=poses[:, :3].copy(), centers=centers, vertices=verts, inertia=inertia)
+
+
+def scaled(bodies: BodySet, unit: float) -> BodySet:
+    """The bodies with every length multiplied by ``unit`` (volumes by unit^3, inertia per unit density
+    by unit^5).
+
+    Parameters
+    ----------
+    bodies : BodySet
+    unit : float
+
+    Returns
+    -------
+    BodySet
+    """
+    from dataclasses import replace
+
+    return replace(
+        bodies,
+        centroid=bodies.centroid * unit,
+        centers=bodies.centers * unit,
+        radii=bodies.radii * unit,
+        vertices=bodies.vertices * unit,
+        volume=bodies.volume * unit**3,
+        inertia=bodies.inertia * unit**5,
+    )
+
+
+def bounding_radii(bodies: BodySet) -> np.ndarray:
+    """Per body: the radius about its centroid that holds all its member spheres (and its mesh).
+
+    Parameters
+    ----------
+    bodies : BodySet
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
+    sb = bodies.sphere_body
+    reach = np.linalg.norm(bodies.centers - bodies.centroid[sb], axis=1) + bodies.radii
+    out = np.zeros(len(bodies))
+    np.maximum.at(out, sb, reach)
+    if len(bodies.vertices):
+        vb = np.repeat(np.arange(len(bodies)), np.diff(bodies.vert_start))
+        np.maximum.at(out, vb, np.linalg.norm(bodies.vertices - bodies.centroid[vb], axis=1))
+    return out

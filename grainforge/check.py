@@ -43,12 +43,16 @@ class CheckResult:
         return int(np.count_nonzero(self.wall_over_deq > self.tolerance))
 
     def summary(self) -> dict:
-        return {"pairs_over_tolerance": self.pairs_over_tolerance, "pairs_touching": int(len(self.pairs)),
-                "max_penetration_over_deq": self.max_penetration_over_deq,
-                "walls_over_tolerance": self.walls_over_tolerance,
-                "max_wall_penetration_over_deq": float(self.wall_over_deq.max()) if self.wall_over_deq.size else 0.0,
-                "outside_container": int(len(self.outside)), "tolerance": self.tolerance,
-                "check_seconds": self.seconds}
+        return {
+            "pairs_over_tolerance": self.pairs_over_tolerance,
+            "pairs_touching": int(len(self.pairs)),
+            "max_penetration_over_deq": self.max_penetration_over_deq,
+            "walls_over_tolerance": self.walls_over_tolerance,
+            "max_wall_penetration_over_deq": float(self.wall_over_deq.max()) if self.wall_over_deq.size else 0.0,
+            "outside_container": int(len(self.outside)),
+            "tolerance": self.tolerance,
+            "check_seconds": self.seconds,
+        }
 
 
 def sphere_pairs(centers, radii, groups, *, slack: float = 0.0):
@@ -102,7 +106,7 @@ def check(bodies, container=None, *, tolerance: float = 0.01) -> CheckResult:
     Parameters
     ----------
     bodies : BodySet
-        At their final poses (`grainforge.settle.moved`).
+        At their final poses (`grainforge.bodies.moved`).
     container : Container, optional
     tolerance : float
         Allowed penetration over the (smaller) equivalent diameter.
@@ -128,5 +132,13 @@ def check(bodies, container=None, *, tolerance: float = 0.01) -> CheckResult:
         np.maximum.at(wall, sb, pen)
         wall /= deq
         outside = np.flatnonzero(~container.contains(bodies.centroid, top=np.inf))
-    return CheckResult(pairs=pairs, depth=best, depth_over_deq=rel, wall_over_deq=wall, outside=outside,
-                       tolerance=float(tolerance), seconds=time.perf_counter() - t0, candidates=int(len(i)))
+    return CheckResult(
+        pairs=pairs,
+        depth=best,
+        depth_over_deq=rel,
+        wall_over_deq=wall,
+        outside=outside,
+        tolerance=float(tolerance),
+        seconds=time.perf_counter() - t0,
+        candidates=int(len(i)),
+    )

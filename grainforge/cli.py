@@ -27,17 +27,22 @@ def _cmd_run(args) -> int:
     if "sample" in summary:
         smp = summary["sample"]
         region = smp.get("region", {})
-        print(f"  sample: {smp['grains']} grains ({smp['border_grains']} cut by the border or the region's "
-              f"boundary), solid fraction {smp['solid_fraction']:.4f} inside the region")
+        print(
+            f"  sample: {smp['grains']} grains ({smp['border_grains']} cut by the border or the region's "
+            f"boundary), solid fraction {smp['solid_fraction']:.4f} inside the region"
+        )
         if region:
             print(f"  region: {region['how']}")
         for w in smp.get("warnings", []):
             print(f"  WARNING: {w}")
     st = summary.get("settle", {})
     if st and not st.get("settled", True):
-        print(f"WARNING: the pack did NOT settle: {st.get('steps')} steps reached [settle] max_steps "
-              f"({st.get('escaped', 0)} bodies outside); settled_labels.tif and the decks hold it as it was when it "
-              "stopped. Raise max_steps, or soften the contacts", file=sys.stderr)
+        print(
+            f"WARNING: the pack did NOT settle: {st.get('steps')} steps reached [settle] max_steps "
+            f"({st.get('escaped', 0)} bodies outside); settled_labels.tif and the decks hold it as it was when it "
+            "stopped. Raise max_steps, or soften the contacts",
+            file=sys.stderr,
+        )
     if st and st.get("escaped"):
         print(f"WARNING: {st['escaped']} bodies ended outside the container", file=sys.stderr)
     return 0
@@ -61,8 +66,10 @@ def _cmd_report(args) -> int:
     scene = replace(scene, outputs=tuple(dict.fromkeys(scene.outputs + ("report",))))
     stale = [s.stage for s in plan(scene) if not s.cached]
     if stale and not args.rerun:
-        raise InputError(f"{out}: stages {', '.join(stale)} are not cached (the scene or grainforge changed since); "
-                         "pass --rerun to run them, or `grainforge run` the scene")
+        raise InputError(
+            f"{out}: stages {', '.join(stale)} are not cached (the scene or grainforge changed since); "
+            "pass --rerun to run them, or `grainforge run` the scene"
+        )
     summary = run(scene, progress=not args.quiet)
     print(f"wrote {summary['report']['path']}")
     return 0
@@ -82,11 +89,18 @@ def _cmd_info(args) -> int:
 
     from .io.images import read_image
 
-    img = read_image(args.image, spacing=args.spacing, shape=args.shape, dtype=args.dtype,
-                     byte_order=args.byte_order)
+    img = read_image(args.image, spacing=args.spacing, shape=args.shape, dtype=args.dtype, byte_order=args.byte_order)
     d = img.data
-    info = {"source": img.source, "shape": list(d.shape), "dtype": str(d.dtype), "spacing": list(img.spacing),
-            "min": float(d.min()), "max": float(d.max()), "mean": float(d.mean()), "binary": img.is_binary}
+    info = {
+        "source": img.source,
+        "shape": list(d.shape),
+        "dtype": str(d.dtype),
+        "spacing": list(img.spacing),
+        "min": float(d.min()),
+        "max": float(d.max()),
+        "mean": float(d.mean()),
+        "binary": img.is_binary,
+    }
     if not img.is_binary and d.min() < d.max():
         from skimage.filters import threshold_otsu
 
@@ -117,8 +131,10 @@ def _cmd_doctor(args) -> int:
                 continue
             ok = r["ok"]
             failed += not ok
-            print(f"{name:<9} {r['version']:<22} free fall over {r['t']:.3f} s: drop error "
-                  f"{r['drop_rel_error']:.1e} {'ok' if ok else 'WRONG'} ({r['seconds']:.1f} s)")
+            print(
+                f"{name:<9} {r['version']:<22} free fall over {r['t']:.3f} s: drop error "
+                f"{r['drop_rel_error']:.1e} {'ok' if ok else 'WRONG'} ({r['seconds']:.1f} s)"
+            )
     return 1 if failed else 0
 
 
@@ -128,16 +144,17 @@ def _cmd_clump(args) -> int:
     import numpy as np
 
     from .bodies import BodySet, body_from_mask, body_from_mesh
-    from .io import dem
-
     from .errors import InputError
+    from .io import dem
 
     src = Path(args.grain)
     if not (args.density > 0 and args.density < float("inf")):
         raise InputError(f"--density must be a positive number (kg/m^3), got {args.density}")
     if args.resolution < 8:
-        raise InputError(f"--resolution must be at least 8 voxels across the grain's equivalent diameter (40 by "
-                         f"default), got {args.resolution}: coarser voxels cannot hold the clump's spheres")
+        raise InputError(
+            f"--resolution must be at least 8 voxels across the grain's equivalent diameter (40 by "
+            f"default), got {args.resolution}: coarser voxels cannot hold the clump's spheres"
+        )
     if src.suffix.lower() in (".npy", ".tif", ".tiff"):
         from .io.images import is_binary, read_image
 
@@ -147,23 +164,33 @@ def _cmd_clump(args) -> int:
 
             n = int(ndi.label(img.data > 0)[1])
             if n != 1 or np.count_nonzero(img.data) > 0.5 * img.data.size:
-                raise InputError(f"{src}: not one grain's mask (values other than 0 and 1, {n} pieces above 0): "
-                                 "give a binary mask of one grain (grainforge run writes each grain of a scan), "
-                                 "or segment the scan first")
-        body = body_from_mask(img.data > 0, spacing=img.spacing, spheres=args.spheres, precision=args.precision,
-                              min_radius=args.min_radius)
+                raise InputError(
+                    f"{src}: not one grain's mask (values other than 0 and 1, {n} pieces above 0): "
+                    "give a binary mask of one grain (grainforge run writes each grain of a scan), "
+                    "or segment the scan first"
+                )
+        body = body_from_mask(
+            img.data > 0,
+            spacing=img.spacing,
+            spheres=args.spheres,
+            precision=args.precision,
+            min_radius=args.min_radius,
+        )
     else:
-        body = body_from_mesh(src, spheres=args.spheres, precision=args.precision, min_radius=args.min_radius,
-                              resolution=args.resolution)
+        body = body_from_mesh(
+            src, spheres=args.spheres, precision=args.precision, min_radius=args.min_radius, resolution=args.resolution
+        )
     out = Path(args.output) if args.output else src.with_name(src.stem + "_clump")
     bodies = BodySet.from_bodies([body], meta={"source": str(src)})
     dem.write_yade_clumps(out / "clumps.txt", bodies)
     dem.write_body_table(out / "bodies.csv", bodies)
     dem.write_liggghts_templates(out / "liggghts", bodies, density=args.density)
     e = body.errors
-    print(f"{src.name}: {body.n_spheres} spheres, precision {e['precision']:.4f}, Dice {e['dice']:.4f}, "
-          f"volume error {e['volume_error']:.4f}, inertia error {e['inertia_error']:.4f}, "
-          f"Hausdorff/d_eq {e['hausdorff_over_deq']:.4f}, r_min/r_eq {e['rmin_over_req']:.3f}")
+    print(
+        f"{src.name}: {body.n_spheres} spheres, precision {e['precision']:.4f}, Dice {e['dice']:.4f}, "
+        f"volume error {e['volume_error']:.4f}, inertia error {e['inertia_error']:.4f}, "
+        f"Hausdorff/d_eq {e['hausdorff_over_deq']:.4f}, r_min/r_eq {e['rmin_over_req']:.3f}"
+    )
     print(f"wrote {out}/clumps.txt (YADE), bodies.csv (exact mass properties), liggghts/ (template)")
     return 0
 
@@ -243,13 +270,14 @@ def main(argv=None) -> int:
         print(f"grainforge: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("grainforge: interrupted; engines and workers were stopped, finished stages stay cached",
-              file=sys.stderr)
+        print("grainforge: interrupted; engines and workers were stopped, finished stages stay cached", file=sys.stderr)
         return 130
     except Stopped as exc:
         name = signal.Signals(exc.signum).name
-        print(f"grainforge: stopped by {name}; engines and workers were stopped, finished stages stay cached",
-              file=sys.stderr)
+        print(
+            f"grainforge: stopped by {name}; engines and workers were stopped, finished stages stay cached",
+            file=sys.stderr,
+        )
         return 128 + exc.signum
 
 

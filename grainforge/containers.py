@@ -123,8 +123,9 @@ class Container:
             d = np.minimum(c[:, :2] - lo[:2], hi[:2] - c[:, :2]).min(axis=1)
             d = np.minimum(d, c[:, 2] - lo[2])
         elif self.kind == "cylinder":
-            d = np.minimum(self.size[0] - np.hypot(c[:, 0] - self.origin[0], c[:, 1] - self.origin[1]),
-                           c[:, 2] - self.origin[2])
+            d = np.minimum(
+                self.size[0] - np.hypot(c[:, 0] - self.origin[0], c[:, 1] - self.origin[1]), c[:, 2] - self.origin[2]
+            )
         else:
             high = max(self.bounds[1, 2], float(c[:, 2].max() + r.max())) + 1.0
             v, f = self.walls(top=high if top is None else top)
@@ -133,7 +134,8 @@ class Container:
         return np.maximum(0.0, r - d)
 
     def voxel_mask(self, spacing) -> np.ndarray:
-        """Voxels (indexed z, y, x; voxel i centred at the lower corner + (i + 0.5) * spacing) whose centres are inside."""
+        """Voxels (indexed z, y, x; voxel i centred at the lower corner + (i + 0.5) * spacing) whose centres are
+        inside."""
         sp = np.broadcast_to(np.asarray(spacing, float), (3,))[::-1]  # (x, y, z) spacing
         lo, hi = self.bounds
         n = np.floor((hi - lo) / sp + 1e-9).astype(int)
@@ -149,8 +151,10 @@ class Container:
         d = float(np.max(diameters))
         w = min(self.inner_width(), self.height) if height else self.inner_width()
         if d >= w:
-            raise InputError(f"{self!r} is smaller than the largest {what} (diameter {d:.6g} against the "
-                             f"container's smallest inner dimension {w:.6g})")
+            raise InputError(
+                f"{self!r} is smaller than the largest {what} (diameter {d:.6g} against the "
+                f"container's smallest inner dimension {w:.6g})"
+            )
 
 
 def box(lx: float, ly: float, lz: float, *, origin=(0.0, 0.0, 0.0)) -> Container:
@@ -177,8 +181,13 @@ def cylinder(radius: float, height: float, *, centre=(0.0, 0.0), bottom: float =
     r_poly = radius / np.cos(np.pi / sections)
     m = trimesh.creation.cylinder(radius=r_poly, height=height, sections=sections)
     m.apply_translation((centre[0], centre[1], bottom + height / 2))
-    return Container("cylinder", np.asarray(m.vertices), np.asarray(m.faces), (float(radius), float(height)),
-                     np.array([centre[0], centre[1], bottom], float))
+    return Container(
+        "cylinder",
+        np.asarray(m.vertices),
+        np.asarray(m.faces),
+        (float(radius), float(height)),
+        np.array([centre[0], centre[1], bottom], float),
+    )
 
 
 def from_mesh(source) -> Container:
@@ -195,13 +204,17 @@ def _winding_number(v, f, points, chunk: int = 2048) -> np.ndarray:
     tri = v[f]
     out = np.empty(len(points))
     for s in range(0, len(points), chunk):
-        p = points[s:s + chunk]
+        p = points[s : s + chunk]
         a, b, c = (tri[None, :, k, :] - p[:, None, :] for k in range(3))
         la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
         det = np.einsum("pij,pij->pi", a, np.cross(b, c))
-        den = la * lb * lc + np.einsum("pij,pij->pi", a, b) * lc + np.einsum("pij,pij->pi", b, c) * la \
+        den = (
+            la * lb * lc
+            + np.einsum("pij,pij->pi", a, b) * lc
+            + np.einsum("pij,pij->pi", b, c) * la
             + np.einsum("pij,pij->pi", c, a) * lb
-        out[s:s + chunk] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
+        )
+        out[s : s + chunk] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
     return out
 
 
@@ -210,8 +223,8 @@ def _distance_to_surface(v, f, points, chunk: int = 1024) -> np.ndarray:
     tri = v[f]
     out = np.empty(len(points))
     for s in range(0, len(points), chunk):
-        p = points[s:s + chunk]
-        out[s:s + chunk] = np.sqrt(_point_triangle_d2(p, tri).min(axis=1))
+        p = points[s : s + chunk]
+        out[s : s + chunk] = np.sqrt(_point_triangle_d2(p, tri).min(axis=1))
     return out
 
 

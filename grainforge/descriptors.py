@@ -30,14 +30,41 @@ from .io.images import check_spacing
 log = logging.getLogger(__name__)
 
 COLUMNS_3D = (
-    "label", "n_voxels", "volume", "equivalent_diameter", "surface_area", "sphericity",
-    "length_L", "length_I", "length_S", "elongation", "flatness", "convexity",
-    "centroid_z", "centroid_y", "centroid_x", "axis_z", "axis_y", "axis_x", "border",
+    "label",
+    "n_voxels",
+    "volume",
+    "equivalent_diameter",
+    "surface_area",
+    "sphericity",
+    "length_L",
+    "length_I",
+    "length_S",
+    "elongation",
+    "flatness",
+    "convexity",
+    "centroid_z",
+    "centroid_y",
+    "centroid_x",
+    "axis_z",
+    "axis_y",
+    "axis_x",
+    "border",
 )
 COLUMNS_2D = (
-    "label", "n_voxels", "area", "equivalent_diameter", "perimeter", "circularity",
-    "length_major", "length_minor", "aspect_ratio", "convexity",
-    "centroid_y", "centroid_x", "orientation", "border",
+    "label",
+    "n_voxels",
+    "area",
+    "equivalent_diameter",
+    "perimeter",
+    "circularity",
+    "length_major",
+    "length_minor",
+    "aspect_ratio",
+    "convexity",
+    "centroid_y",
+    "centroid_x",
+    "orientation",
+    "border",
 )
 #: Descriptors that describe shape and size (the ones distributions and samplers use).
 SHAPE_3D = ("volume", "sphericity", "elongation", "flatness", "convexity")
@@ -220,12 +247,18 @@ def _describe_3d(mask, offset, spacing):
         "equivalent_diameter": d_eq,
         "surface_area": area,
         "sphericity": np.pi ** (1.0 / 3.0) * (6.0 * volume) ** (2.0 / 3.0) / area,
-        "length_L": L, "length_I": I, "length_S": S,
+        "length_L": L,
+        "length_I": I,
+        "length_S": S,
         "elongation": I / L if L > 0 else np.nan,
         "flatness": S / I if I > 0 else np.nan,
         "convexity": convexity,
-        "centroid_z": centroid[0], "centroid_y": centroid[1], "centroid_x": centroid[2],
-        "axis_z": evecs[0, 0], "axis_y": evecs[1, 0], "axis_x": evecs[2, 0],
+        "centroid_z": centroid[0],
+        "centroid_y": centroid[1],
+        "centroid_x": centroid[2],
+        "axis_z": evecs[0, 0],
+        "axis_y": evecs[1, 0],
+        "axis_x": evecs[2, 0],
     }
 
 
@@ -270,10 +303,12 @@ def _describe_2d(mask, offset, spacing):
         "equivalent_diameter": 2.0 * np.sqrt(area / np.pi),
         "perimeter": perimeter,
         "circularity": 4.0 * np.pi * area / perimeter**2 if perimeter > 0 else np.nan,
-        "length_major": major, "length_minor": minor,
+        "length_major": major,
+        "length_minor": minor,
         "aspect_ratio": minor / major if major > 0 else np.nan,
         "convexity": convexity,
-        "centroid_y": centroid[0], "centroid_x": centroid[1],
+        "centroid_y": centroid[0],
+        "centroid_x": centroid[1],
         "orientation": float(np.arctan2(vy, vx)),
     }
 
@@ -285,8 +320,9 @@ def _measure(task):
     return row
 
 
-def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | None = None,
-             progress: bool = False, objects=None) -> GrainTable:
+def describe(
+    labels: np.ndarray, *, spacing=None, border=None, workers: int | None = None, progress: bool = False, objects=None
+) -> GrainTable:
     """Measure every labelled grain.
 
     Parameters
@@ -318,12 +354,16 @@ def describe(labels: np.ndarray, *, spacing=None, border=None, workers: int | No
     sp = check_spacing(spacing, labels.ndim)
     columns = COLUMNS_3D if labels.ndim == 3 else COLUMNS_2D
     slices = ndi.find_objects(labels) if objects is None else objects
-    tasks = [(i + 1, labels[sl] == i + 1, np.array([s.start for s in sl]), sp)
-             for i, sl in enumerate(slices) if sl is not None]
+    tasks = [
+        (i + 1, labels[sl] == i + 1, np.array([s.start for s in sl]), sp)
+        for i, sl in enumerate(slices)
+        if sl is not None
+    ]
     from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap
 
-    rows = pmap(_measure, tasks, workers=workers, progress=progress, desc="describe",
-                parallel_from=LIGHT_TASKS_PARALLEL_FROM)
+    rows = pmap(
+        _measure, tasks, workers=workers, progress=progress, desc="describe", parallel_from=LIGHT_TASKS_PARALLEL_FROM
+    )
     for row in rows:
         lab = row["label"]
         row["border"] = bool(border[lab - 1]) if border is not None else False

@@ -39,6 +39,5 @@ def require(module: str, extra: str):
         return importlib.import_module(module)
     except ImportError as exc:  # pragma: no cover - exercised only without the extra
         raise MissingDependencyError(
-            f"{module} is needed for this step but is not installed; "
-            f"install it with: pip install 'grainforge[{extra}]'"
+            f"{module} is needed for this step but is not installed; install it with: pip install 'grainforge[{extra}]'"
         ) from exc

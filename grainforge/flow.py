@@ -58,8 +58,10 @@ def _check_pore(pore, spacing) -> tuple[np.ndarray, float]:
         if not np.issubdtype(pore.dtype, np.integer):
             raise InputError(f"permeability needs a boolean pore image (True = void), got dtype {pore.dtype}")
         if pore.min() < 0 or pore.max() > 1:
-            raise InputError("permeability needs a boolean pore image (True = void); this integer image has "
-                             f"values {pore.min()} .. {pore.max()} (labels? pass labels == 0)")
+            raise InputError(
+                "permeability needs a boolean pore image (True = void); this integer image has "
+                f"values {pore.min()} .. {pore.max()} (labels? pass labels == 0)"
+            )
         pore = pore.astype(bool)
     if min(pore.shape) < 8:
         raise InputError(f"permeability needs at least 8 voxels along each axis, got shape {pore.shape}")
@@ -100,14 +102,16 @@ def permeability(pore, *, spacing=1.0, axes=(0, 1, 2)) -> Permeability:
     pn = op.io.network_from_porespy(snow.network)
     pn["pore.diameter"] = pn["pore.equivalent_diameter"]
     pn["throat.diameter"] = pn["throat.inscribed_diameter"]
-    pn.add_model(propname="throat.hydraulic_size_factors",
-                 model=op.models.geometry.hydraulic_size_factors.cones_and_cylinders)
+    pn.add_model(
+        propname="throat.hydraulic_size_factors", model=op.models.geometry.hydraulic_size_factors.cones_and_cylinders
+    )
     pn.regenerate_models()
     ks = {}
     for axis in axes:
         ks[AXES[axis]] = _axis_permeability(op, pn, pore.shape, voxel, axis)
-    return Permeability(k=ks, porosity=float(pore.mean()), pores=int(pn.Np), throats=int(pn.Nt),
-                        seconds=time.perf_counter() - t0)
+    return Permeability(
+        k=ks, porosity=float(pore.mean()), pores=int(pn.Np), throats=int(pn.Nt), seconds=time.perf_counter() - t0
+    )
 
 
 def _axis_permeability(op, pn, shape, voxel, axis) -> float:
@@ -136,8 +140,9 @@ def _axis_permeability(op, pn, shape, voxel, axis) -> float:
         inlet, outlet = net.pores(f"{name}min"), net.pores(f"{name}max")
     phase = op.phase.Phase(network=net)
     phase["pore.viscosity"] = WATER_VISCOSITY
-    phase.add_model(propname="throat.hydraulic_conductance",
-                    model=op.models.physics.hydraulic_conductance.generic_hydraulic)
+    phase.add_model(
+        propname="throat.hydraulic_conductance", model=op.models.physics.hydraulic_conductance.generic_hydraulic
+    )
     phase.regenerate_models()
     sf = op.algorithms.StokesFlow(network=net, phase=phase)
     sf.set_value_BC(pores=inlet, values=1.0)
@@ -231,6 +236,10 @@ def subvolume_spread(pore, size, *, spacing=1.0, axes=(0, 1, 2), count: int = 8)
     for a, vals in ks.items():
         v = np.asarray(vals)
         m = float(v.mean())
-        out[a] = {"mean": m, "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
-                  "cv": float(v.std(ddof=1) / m) if v.size > 1 and m > 0 else 0.0, "values": v.tolist()}
+        out[a] = {
+            "mean": m,
+            "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+            "cv": float(v.std(ddof=1) / m) if v.size > 1 and m > 0 else 0.0,
+            "values": v.tolist(),
+        }
     return out

@@ -136,14 +136,25 @@ class Pack:
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
                 np.savez_compressed(
-                    f, labels=self.labels, mask=self.mask, spacing=np.asarray(self.spacing), seam=self.seam,
-                    disagreement=self.disagreement, seam_cut=self.seam_cut, wall_cut=self.wall_cut,
-                    patches=np.asarray(self.patches), resimulated=np.asarray(self.resimulated),
+                    f,
+                    labels=self.labels,
+                    mask=self.mask,
+                    spacing=np.asarray(self.spacing),
+                    seam=self.seam,
+                    disagreement=self.disagreement,
+                    seam_cut=self.seam_cut,
+                    wall_cut=self.wall_cut,
+                    patches=np.asarray(self.patches),
+                    resimulated=np.asarray(self.resimulated),
                     smoothed=np.asarray(self.smoothed),
-                    **({"template": np.asarray(self.template), "overlap": np.asarray(self.overlap)}
-                       if self.template is not None else {}),
+                    **(
+                        {"template": np.asarray(self.template), "overlap": np.asarray(self.overlap)}
+                        if self.template is not None
+                        else {}
+                    ),
                     hard_mismatch=np.asarray(np.nan if self.hard_mismatch is None else self.hard_mismatch),
-                    **({f"table_{k}": v for k, v in self.table.columns.items()} if self.table is not None else {}))
+                    **({f"table_{k}": v for k, v in self.table.columns.items()} if self.table is not None else {}),
+                )
         return path
 
     @classmethod
@@ -151,24 +162,34 @@ class Pack:
         try:
             with np.load(path, allow_pickle=False) as z:
                 hm = float(z["hard_mismatch"])
-                cols = {k[len("table_"):]: z[k] for k in z.files if k.startswith("table_")}
+                cols = {k[len("table_") :]: z[k] for k in z.files if k.startswith("table_")}
                 from .descriptors import GrainTable
 
-                return cls(labels=z["labels"], mask=z["mask"], spacing=tuple(float(v) for v in z["spacing"]),
-                           seam=z["seam"], disagreement=z["disagreement"], seam_cut=z["seam_cut"],
-                           wall_cut=z["wall_cut"], patches=int(z["patches"]),
-                           hard_mismatch=None if np.isnan(hm) else hm, table=GrainTable(cols) if cols else None,
-                           resimulated=int(z["resimulated"]) if "resimulated" in z.files else 0,
-                           smoothed=int(z["smoothed"]) if "smoothed" in z.files else 0,
-                           template=tuple(int(v) for v in z["template"]) if "template" in z.files else None,
-                           overlap=tuple(int(v) for v in z["overlap"]) if "overlap" in z.files else None)
+                return cls(
+                    labels=z["labels"],
+                    mask=z["mask"],
+                    spacing=tuple(float(v) for v in z["spacing"]),
+                    seam=z["seam"],
+                    disagreement=z["disagreement"],
+                    seam_cut=z["seam_cut"],
+                    wall_cut=z["wall_cut"],
+                    patches=int(z["patches"]),
+                    hard_mismatch=None if np.isnan(hm) else hm,
+                    table=GrainTable(cols) if cols else None,
+                    resimulated=int(z["resimulated"]) if "resimulated" in z.files else 0,
+                    smoothed=int(z["smoothed"]) if "smoothed" in z.files else 0,
+                    template=tuple(int(v) for v in z["template"]) if "template" in z.files else None,
+                    overlap=tuple(int(v) for v in z["overlap"]) if "overlap" in z.files else None,
+                )
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"{path}: not a grainforge pack file ({type(exc).__name__}: {exc})") from exc
 
     def __repr__(self) -> str:
-        return (f"Pack(shape={self.labels.shape}, grains={self.n_grains}, porosity={self.porosity:.4f}, "
-                f"seam_cut={int(self.seam_cut.sum())}, wall_cut={int(self.wall_cut.sum())}, "
-                f"patches={self.patches}, resimulated={self.resimulated}, smoothed={self.smoothed})")
+        return (
+            f"Pack(shape={self.labels.shape}, grains={self.n_grains}, porosity={self.porosity:.4f}, "
+            f"seam_cut={int(self.seam_cut.sum())}, wall_cut={int(self.wall_cut.sum())}, "
+            f"patches={self.patches}, resimulated={self.resimulated}, smoothed={self.smoothed})"
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,8 +303,7 @@ def _coarse_candidates(levels, weight, data, factor, n_cand):
     """The ``n_cand`` best (ssd, transform, coarse origin) over every transform's coarse level, best first:
     the masked SSD of the block-mean weights and data (weights summed over each block)."""
     wc = _block_mean(weight, factor) * factor**weight.ndim
-    dc = np.divide(_block_mean(weight * data, factor) * factor**weight.ndim, wc, out=np.zeros_like(wc),
-                   where=wc > 0)
+    dc = np.divide(_block_mean(weight * data, factor) * factor**weight.ndim, wc, out=np.zeros_like(wc), where=wc > 0)
     cands = []
     for j, lev in enumerate(levels):
         s = lev.ssd(wc, dc).ravel()
@@ -308,8 +328,9 @@ def ssd_brute_force(ti: np.ndarray, weight: np.ndarray, data: np.ndarray) -> np.
 # ----------------------------------------------------------------------------------------------
 # the minimum-error cut
 # ----------------------------------------------------------------------------------------------
-def min_cut(region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost: np.ndarray, *,
-            return_cost: bool = False):
+def min_cut(
+    region: np.ndarray, old_side: np.ndarray, new_side: np.ndarray, cost: np.ndarray, *, return_cost: bool = False
+):
     """Minimum graph cut of ``region`` between voxels tied to the old content and to the new one.
 
     Boykov-Kolmogorov max-flow on the voxel grid (PyMaxflow), the standard solver for grid cuts.
@@ -508,8 +529,9 @@ def with_labels(pack, labels) -> "Pack":
     from dataclasses import replace
 
     labels = np.asarray(labels, np.int32)
-    return replace(pack, labels=labels, seam_cut=seam_flags(labels, pack.seam), wall_cut=wall_flags(labels, pack.mask),
-                   table=None)
+    return replace(
+        pack, labels=labels, seam_cut=seam_flags(labels, pack.seam), wall_cut=wall_flags(labels, pack.mask), table=None
+    )
 
 
 def seam_cut(on_seam, sizes, *, fraction: float = 0.05, min_voxels: int = 3):
@@ -586,11 +608,14 @@ class _Pool:
         for lab, boxes in zip(pool_labels, self.boxes):
             w = np.zeros(len(boxes) + 1, bool)
             for i, sl in enumerate(boxes, start=1):
-                w[i] = (sl is not None and all(s.start > 0 and s.stop < n for s, n in zip(sl, lab.shape))
-                        and ndi.label(lab[sl] == i)[1] == 1)  # a 2D section of a grain may be in pieces
+                w[i] = (
+                    sl is not None
+                    and all(s.start > 0 and s.stop < n for s, n in zip(sl, lab.shape))
+                    and ndi.label(lab[sl] == i)[1] == 1
+                )  # a 2D section of a grain may be in pieces
             if cut is not None:  # grains the region's boundary cuts (the sample's flags, label - 1)
                 n = min(len(cut), len(w) - 1)
-                w[1:n + 1] &= ~np.asarray(cut[:n], bool)
+                w[1 : n + 1] &= ~np.asarray(cut[:n], bool)
             self.whole.append(w)
         # the patches' own window (``template``): its levels and clear origins are already at hand
         self._levels = {} if template is None else {tuple(template): levels}
@@ -600,9 +625,15 @@ class _Pool:
         """The coarse search levels for a window of this size (full-resolution voxels)."""
         if window not in self._levels:
             w = tuple(t // self.factor for t in window)
-            self._levels[window] = [lev.for_template(w, None if self.outside is None else _coarse_ok(
-                self.clear(window)[j], self.factor, tuple(s - t + 1 for s, t in zip(lev.shape, w))))
-                for j, lev in enumerate(self._base)]
+            self._levels[window] = [
+                lev.for_template(
+                    w,
+                    None
+                    if self.outside is None
+                    else _coarse_ok(self.clear(window)[j], self.factor, tuple(s - t + 1 for s, t in zip(lev.shape, w))),
+                )
+                for j, lev in enumerate(self._base)
+            ]
         return self._levels[window]
 
     def clear(self, window):
@@ -658,8 +689,23 @@ def _matches(labels, mask, pool: _Pool, o, W, R, soft, n_cand, k):
     return [(j, p) for _, j, p in sorted(scored)[: int(k)]]
 
 
-def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, iou=RESIM_IOU, max_clip=RESIM_CLIP,
-                fill=RESIM_FILL, margin=RESIM_MARGIN, soft=RESIM_SOFT, n_cand=8, porosity=None):
+def _resimulate(
+    labels,
+    mask,
+    seam,
+    pool: _Pool,
+    template,
+    k,
+    rng,
+    *,
+    iou=RESIM_IOU,
+    max_clip=RESIM_CLIP,
+    fill=RESIM_FILL,
+    margin=RESIM_MARGIN,
+    soft=RESIM_SOFT,
+    n_cand=8,
+    porosity=None,
+):
     """Re-simulate every grain a seam crosses (not touching the wall) as whole training grains.
 
     For each such grain, in random order: a window around it (the template, or the grain's box plus
@@ -840,7 +886,7 @@ def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float
     r = int(np.floor(reach))
     if r > 0:
         offsets = np.indices((2 * r + 1,) * labels.ndim) - r
-        zone = ndi.binary_dilation(zone, structure=(offsets ** 2).sum(axis=0) <= float(reach) ** 2)
+        zone = ndi.binary_dilation(zone, structure=(offsets**2).sum(axis=0) <= float(reach) ** 2)
     zone &= mask
     if fixed is not None:
         zone &= ~fixed
@@ -942,9 +988,14 @@ def auto_sizes(training, *, levels: int = 2) -> dict:
         cap -= step
     template = cap
     if want > cap:
-        log.warning("the scan is small for its grains: a template that holds its largest grains (d90 %.1f voxels) "
-                    "would be %d voxels, the training region allows %d; the pack may not hold grains as large as "
-                    "the scan's. A larger scan or region helps", d90, want, cap)
+        log.warning(
+            "the scan is small for its grains: a template that holds its largest grains (d90 %.1f voxels) "
+            "would be %d voxels, the training region allows %d; the pack may not hold grains as large as "
+            "the scan's. A larger scan or region helps",
+            d90,
+            want,
+            cap,
+        )
     return {"template": int(template), "overlap": max(int(template) // 4, 1), "d90": d90, "capped": want > cap}
 
 
@@ -1134,16 +1185,25 @@ def generate(
         pool_outside = [np.ascontiguousarray(~f(region)) for f in transforms(ndim, symmetry)]
         clear = [window_clear(o, T) for o in pool_outside]
         if not any(c.any() for c in clear):
-            raise InputError(f"the sample's region holds no {T} training window: a smaller template, or a larger "
-                             f"region ([input] region)")
+            raise InputError(
+                f"the sample's region holds no {T} training window: a smaller template, or a larger "
+                f"region ([input] region)"
+            )
         ti_porosity = float(np.mean(ti_labels[region] == 0))
         table = getattr(training, "table", None)
         if table is not None:
             ti_cut = np.zeros(int(ti_labels.max()), bool)
             ti_cut[np.asarray(table["label"]) - 1] = np.asarray(table["border"], bool)
-    coarse = [_Level(_block_mean(s, factor), Tc, None if clear is None else
-                     _coarse_ok(clear[j], factor, tuple(a // factor - t + 1 for a, t in zip(s.shape, Tc))))
-              for j, s in enumerate(pool_solid)]
+    coarse = [
+        _Level(
+            _block_mean(s, factor),
+            Tc,
+            None
+            if clear is None
+            else _coarse_ok(clear[j], factor, tuple(a // factor - t + 1 for a, t in zip(s.shape, Tc))),
+        )
+        for j, s in enumerate(pool_solid)
+    ]
 
     labels = np.zeros(mask.shape, np.int32)  # provisional ids (int32: 4 bytes a voxel)
     filled = np.zeros(mask.shape, bool)
@@ -1236,8 +1296,9 @@ def generate(
         if known.any():
             take_new, cost, _ = chosen if chosen is not None else cut(which, pos)
             # the seam: known voxels on either side of the cut
-            cut_edge = (ndi.binary_dilation(take_new) & known & ~take_new) | \
-                       (ndi.binary_dilation(known & ~take_new) & take_new)
+            cut_edge = (ndi.binary_dilation(take_new) & known & ~take_new) | (
+                ndi.binary_dilation(known & ~take_new) & take_new
+            )
             seam[win][cut_edge] += cost[cut_edge].astype(np.float32)
             disagreement[win][known & (old_solid != new_solid)] += 1
         else:
@@ -1326,12 +1387,13 @@ def generate(
     if resimulate and final.any():
         pool = _Pool(pool_labels, pool_solid, factor, coarse, outside=pool_outside, cut=ti_cut, template=T, clear=clear)
         rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if refill else {}
-        final, pasted_whole, resimulated, _ = _resimulate(final, mask, seam, pool, T, max(int(k), 8), rng,
-                                                          porosity=ti_porosity, **rules)
+        final, pasted_whole, resimulated, _ = _resimulate(
+            final, mask, seam, pool, T, max(int(k), 8), rng, porosity=ti_porosity, **rules
+        )
         if refill:
             fill_notches(final, mask, ti_porosity)
         flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
-        flags[1:seam_cut.size + 1] = seam_cut
+        flags[1 : seam_cut.size + 1] = seam_cut
         flags &= ~pasted_whole  # a whole training grain: no seam runs through it
         if hard is not None:
             final, _ = _enforce_hard(final, hard, mask)
@@ -1352,11 +1414,25 @@ def generate(
         keep = ~wall_cut
         seam_cut, wall_cut = seam_cut[keep], np.zeros(int(keep.sum()), bool)
     if not final.any():
-        raise InputError(f"the pack holds no grain: its container holds {int(mask.sum())} voxels and no scan grain of "
-                         f"at least the segmentation's min_size fits in it whole; give a larger container (grid shape "
-                         f"or mask)")
-    pack = Pack(labels=final.astype(np.int32), mask=mask, spacing=sp, seam=seam, disagreement=disagreement,
-                seam_cut=seam_cut, wall_cut=wall_cut, patches=pasted, hard_mismatch=hard_mismatch,
-                resimulated=resimulated, smoothed=smoothed, template=T, overlap=O)
+        raise InputError(
+            f"the pack holds no grain: its container holds {int(mask.sum())} voxels and no scan grain of "
+            f"at least the segmentation's min_size fits in it whole; give a larger container (grid shape "
+            f"or mask)"
+        )
+    pack = Pack(
+        labels=final.astype(np.int32),
+        mask=mask,
+        spacing=sp,
+        seam=seam,
+        disagreement=disagreement,
+        seam_cut=seam_cut,
+        wall_cut=wall_cut,
+        patches=pasted,
+        hard_mismatch=hard_mismatch,
+        resimulated=resimulated,
+        smoothed=smoothed,
+        template=T,
+        overlap=O,
+    )
     log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
     return pack

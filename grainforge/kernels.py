@@ -6,7 +6,8 @@ union-find sweep of `grainforge.mismatch.waist_depth` (a labelling of the grain 
 the level-set steps of `grainforge.refine.fit_sphere_mesh` (numpy calls on a 642-vertex mesh sixty times
 a grain), the Taubin iterations of `grainforge.geometry.taubin` (two sparse products a step on every grain
 measured), and the mass sums and capped step of `grainforge.refine.evolve` (numpy's gathers on a 1280-face
-mesh, about 0.6 ms a step, tens of steps a grain). Each is tested against the slow form. The kernels are module-level functions so that numba's
+mesh, about 0.6 ms a step, tens of steps a grain). Each is tested against the slow form. The kernels are module-level
+functions so that numba's
 cache finds them again in a new process (a kernel built inside a function was compiled anew every time).
 This module is imported only where a kernel is used, so numba loads only then.
 """
@@ -187,8 +188,9 @@ def _trilinear(phi, c0, c1, c2):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _sphere_fit_kernel(v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, phi, sp, lo, hi, smooth, steps,
-           share, stop):  # pragma: no cover - compiled
+def _sphere_fit_kernel(
+    v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, phi, sp, lo, hi, smooth, steps, share, stop
+):  # pragma: no cover - compiled
     nv, nf = v.shape[0], faces.shape[0]
     fn = np.empty((nf, 3))
     step = np.empty((nv, 3))
@@ -286,8 +288,11 @@ def _mesh_mass_kernel(v, faces):  # pragma: no cover - compiled
         for k in range(3):
             p[3, k] = p[0, k] + p[1, k] + p[2, k]
         # det = a . (b x c): six times the signed volume of the tetrahedron (o, a, b, c)
-        det = (p[0, 0] * (p[1, 1] * p[2, 2] - p[1, 2] * p[2, 1]) + p[0, 1] * (p[1, 2] * p[2, 0] - p[1, 0] * p[2, 2])
-               + p[0, 2] * (p[1, 0] * p[2, 1] - p[1, 1] * p[2, 0]))
+        det = (
+            p[0, 0] * (p[1, 1] * p[2, 2] - p[1, 2] * p[2, 1])
+            + p[0, 1] * (p[1, 2] * p[2, 0] - p[1, 0] * p[2, 2])
+            + p[0, 2] * (p[1, 0] * p[2, 1] - p[1, 1] * p[2, 0])
+        )
         vol6 += det
         e0, e1, e2 = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
         f0, f1, f2 = p[2, 0] - p[0, 0], p[2, 1] - p[0, 1], p[2, 2] - p[0, 2]

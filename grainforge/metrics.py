@@ -195,12 +195,18 @@ def pack_errors(sample, pack, *, progress: bool = False, table=None) -> dict:
 
     d_med = float(np.median(sample.values("equivalent_diameter")))
     max_lag = int(np.ceil(3 * d_med / min(sample.spacing)))
-    s2 = s2_max_abs_error(sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_a=getattr(sample, "region", None),
-                          mask_b=pack.mask)
+    s2 = s2_max_abs_error(
+        sample.labels > 0, pack.labels > 0, max_lag=max_lag, mask_a=getattr(sample, "region", None), mask_b=pack.mask
+    )
     if table is None:
         table = describe(pack.labels, spacing=pack.spacing, progress=progress)
     inner = ~pack.wall_cut[np.asarray(table["label"]) - 1]
     tests = shape_ks_tests(sample, table, inner)
-    return {"porosity": pack.porosity, "scan_porosity": 1 - sample.solid_fraction,
-            "s2_max_abs_error": s2, "s2_max_lag": max_lag, "ks": {k: v[0] for k, v in tests.items()},
-            "ks_pvalue": {k: v[1] for k, v in tests.items()}}
+    return {
+        "porosity": pack.porosity,
+        "scan_porosity": 1 - sample.solid_fraction,
+        "s2_max_abs_error": s2,
+        "s2_max_lag": max_lag,
+        "ks": {k: v[0] for k, v in tests.items()},
+        "ks_pvalue": {k: v[1] for k, v in tests.items()},
+    }

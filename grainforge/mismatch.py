@@ -59,12 +59,19 @@ class Defects:
 
     def summary(self) -> dict:
         n = len(self.labels)
-        out = {"grains": n, "defective": float(self.defective.mean()) if n else 0.0,
-               "defective_count": int(self.defective.sum()), "threshold_logpdf": self.threshold, "waist_limit": self.waist_limit,
-               "seam_cut": int(self.seam.sum()), "wall_cut": int(self.wall.sum()),
-               "defective_among_seam_cut": float(self.defective[self.seam].mean()) if self.seam.any() else 0.0,
-               "defective_among_uncut": float(self.defective[~self.seam & ~self.wall].mean())
-               if (~self.seam & ~self.wall).any() else 0.0}
+        out = {
+            "grains": n,
+            "defective": float(self.defective.mean()) if n else 0.0,
+            "defective_count": int(self.defective.sum()),
+            "threshold_logpdf": self.threshold,
+            "waist_limit": self.waist_limit,
+            "seam_cut": int(self.seam.sum()),
+            "wall_cut": int(self.wall.sum()),
+            "defective_among_seam_cut": float(self.defective[self.seam].mean()) if self.seam.any() else 0.0,
+            "defective_among_uncut": float(self.defective[~self.seam & ~self.wall].mean())
+            if (~self.seam & ~self.wall).any()
+            else 0.0,
+        }
         out.update({r: int(getattr(self, r).sum()) for r in REASONS})
         return out
 
@@ -90,7 +97,7 @@ class Defects:
 
         with np.load(path) as z:
             kw = {fl.name: z[fl.name] for fl in fields(cls) if fl.name != "table"}
-            cols = {k[len("table_"):]: z[k] for k in z.files if k.startswith("table_")}
+            cols = {k[len("table_") :]: z[k] for k in z.files if k.startswith("table_")}
         kw["table"] = GrainTable(cols) if cols else None
         kw["ks"] = json.loads(str(kw["ks"]))
         for name in ("threshold", "waist_limit", "seconds"):
@@ -102,14 +109,16 @@ class Defects:
 
         rows = ["label,logpdf,waist,defective,reasons,seam,wall"]
         for i in range(len(self.labels)):
-            rows.append(f"{int(self.labels[i])},{self.logpdf[i]:.6g},{self.waist[i]:.4g},{int(self.defective[i])},"
-                        f"{self.reasons(i)},"
-                        f"{int(self.seam[i])},{int(self.wall[i])}")
+            rows.append(
+                f"{int(self.labels[i])},{self.logpdf[i]:.6g},{self.waist[i]:.4g},{int(self.defective[i])},"
+                f"{self.reasons(i)},"
+                f"{int(self.seam[i])},{int(self.wall[i])}"
+            )
         return write_text(path, "\n".join(rows) + "\n")
 
 
 def _on_sample(sample, key, compute):
-    """``compute()``, kept on the (frozen) sample as `Sample._kde` keeps its density: a scan's thresholds
+    """``compute()``, kept on the (frozen) sample as `Sample.density` is: a scan's thresholds
     are the same for every pack judged against it (the refine stage judges two)."""
     cache = sample.__dict__.get("_mismatch_cache")
     if cache is None:
@@ -131,13 +140,13 @@ def shape_threshold(sample, quantile: float = 0.05) -> float:
 def _shape_threshold(sample, quantile):
     from scipy.stats import gaussian_kde
 
-    from .sample import _forward
-
     names = sample.shape_names
-    Y = _forward(sample.table.matrix(names)[sample.distribution_rows], names)
+    Y = sample.transformed()
     if len(Y) <= len(names) + 2:
-        raise InputError(f"the scan has {len(Y)} distribution grains: too few for a density of {len(names)} descriptors")
-    bw = sample._kde().factor  # the full sample's bandwidth factor, so the held-out density is the same estimator
+        raise InputError(
+            f"the scan has {len(Y)} distribution grains: too few for a density of {len(names)} descriptors"
+        )
+    bw = sample.density.factor  # the full sample's bandwidth factor, so the held-out density is the same estimator
     loo = np.empty(len(Y))
     for i in range(len(Y)):
         rest = np.delete(Y, i, axis=0)
@@ -246,6 +255,7 @@ def waist_threshold(sample, quantile: float = 0.05) -> float:
     """The ``1 - quantile`` quantile of the scan's distribution grains' `waist_depth`: a pack grain with a
     deeper waist than all but ``quantile`` of the real grains is taken for two grains fused (real grains
     have waists too: 12 % of the snow scan's have a second maximum at a third of the inscribed radius)."""
+
     def compute():
         labs = np.asarray(sample.table["label"])[sample.distribution_rows]
         objs = ndi.find_objects(sample.labels)
@@ -255,8 +265,17 @@ def waist_threshold(sample, quantile: float = 0.05) -> float:
     return _on_sample(sample, ("waist", float(quantile)), compute)
 
 
-def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: int | None = None,
-                 known=None, errors=None, objects=None) -> Defects:
+def find_defects(
+    sample,
+    pack,
+    *,
+    quantile: float = 0.05,
+    table=None,
+    workers: int | None = None,
+    known=None,
+    errors=None,
+    objects=None,
+) -> Defects:
     """The defective grains of a generated ``pack`` against the scan's ``sample`` (see the module).
 
     ``table`` is the pack's descriptor table if already measured (`grainforge.descriptors.describe`);
@@ -267,9 +286,9 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     ``errors``: the pack's `error_map` if already computed (it depends on the seam and disagreement maps,
     not on the labels). ``objects``: ``scipy.ndimage.find_objects(pack.labels)`` if already computed.
     """
-    from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap
     from .descriptors import describe
     from .metrics import shape_ks
+    from .parallel import LIGHT_TASKS_PARALLEL_FROM, pmap
 
     t0 = time.perf_counter()
     if pack.labels.ndim != sample.labels.ndim:
@@ -301,11 +320,22 @@ def find_defects(sample, pack, *, quantile: float = 0.05, table=None, workers: i
     fused = depth > waist_limit
     shape = (logpdf < threshold) & ~fragment
     wall = np.asarray(pack.wall_cut)[labels - 1]
-    return Defects(labels=labels, logpdf=logpdf, waist=depth, shape=shape, fused=fused, fragment=fragment,
-                   seam=np.asarray(pack.seam_cut)[labels - 1], wall=wall,
-                   error_map=error_map(pack) if errors is None else errors,
-                   threshold=threshold, waist_limit=waist_limit, seconds=time.perf_counter() - t0,
-                   ks=shape_ks(sample, table, ~wall), table=table)
+    return Defects(
+        labels=labels,
+        logpdf=logpdf,
+        waist=depth,
+        shape=shape,
+        fused=fused,
+        fragment=fragment,
+        seam=np.asarray(pack.seam_cut)[labels - 1],
+        wall=wall,
+        error_map=error_map(pack) if errors is None else errors,
+        threshold=threshold,
+        waist_limit=waist_limit,
+        seconds=time.perf_counter() - t0,
+        ks=shape_ks(sample, table, ~wall),
+        table=table,
+    )
 
 
 def _reuse(labels, spacing, known, workers):
@@ -324,8 +354,10 @@ def _reuse(labels, spacing, known, workers):
     cols = {}
     for name in before.table.names:
         old_vals, new_vals = np.asarray(before.table[name]), np.asarray(fresh[name])
-        cols[name] = np.array([old_vals[r] if r >= 0 else new_vals[fresh_row[int(lab)]]
-                               for lab, r in zip(present, old_row)], dtype=old_vals.dtype)
+        cols[name] = np.array(
+            [old_vals[r] if r >= 0 else new_vals[fresh_row[int(lab)]] for lab, r in zip(present, old_row)],
+            dtype=old_vals.dtype,
+        )
     cols["label"] = present.astype(np.asarray(before.table["label"]).dtype)
     reused = {i: int(r) for i, r in enumerate(old_row) if r >= 0}
     return GrainTable(cols), reused

@@ -25,8 +25,17 @@ def _worker_signals():
         signal.signal(sig, signal.SIG_DFL)
 
 
-def pmap(fn, tasks, *, workers: int | None = None, progress: bool = False, desc: str = "", unit: str = "grain",
-         max_workers: int = 8, parallel_from: int = 2):
+def pmap(
+    fn,
+    tasks,
+    *,
+    workers: int | None = None,
+    progress: bool = False,
+    desc: str = "",
+    unit: str = "grain",
+    max_workers: int = 8,
+    parallel_from: int = 2,
+):
     """``[fn(t) for t in tasks]`` in ``workers`` processes (None: the CPUs available, at most ``max_workers``,
     and one when there are fewer than ``parallel_from`` tasks).
 

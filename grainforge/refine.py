@@ -138,8 +138,9 @@ def _mass(verts, faces):
     numpy's gathers and products on a 1280-face mesh 0.2 ms a step."""
     from .kernels import mesh_mass
 
-    vol, area, o, first, second = mesh_mass()(np.ascontiguousarray(verts, np.float64),
-                                             np.ascontiguousarray(faces, np.int64))
+    vol, area, o, first, second = mesh_mass()(
+        np.ascontiguousarray(verts, np.float64), np.ascontiguousarray(faces, np.int64)
+    )
     com = first / vol if vol != 0 else np.zeros(3)
     return float(vol), float(area), o + com, second - vol * np.outer(com, com)
 
@@ -153,8 +154,9 @@ def _mass_numpy(verts, faces):
     area = 0.5 * float(np.sqrt((cross_rows(b - a, c - a) ** 2).sum(axis=1)).sum())
     s = a + b + c
     first = det @ s / 24.0
-    second = ((a * det[:, None]).T @ a + (b * det[:, None]).T @ b + (c * det[:, None]).T @ c
-              + (s * det[:, None]).T @ s) / 120.0
+    second = (
+        (a * det[:, None]).T @ a + (b * det[:, None]).T @ b + (c * det[:, None]).T @ c + (s * det[:, None]).T @ s
+    ) / 120.0
     com = first / vol if vol != 0 else np.zeros(3)
     return float(vol), area, o + com, second - vol * np.outer(com, com)
 
@@ -172,9 +174,13 @@ def mesh_descriptors(verts, faces, *, convexity: bool = True, axes: bool = False
     order = np.argsort(w)[::-1]
     big, mid, small = 2 * np.sqrt(5 * np.clip(w[order], 0, None))
     with np.errstate(invalid="ignore", divide="ignore"):  # a collapsed axis: NaN, which evolve stops on
-        out = {"volume": vol, "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
-               "elongation": float(mid / big), "flatness": float(small / mid),
-               "convexity": float(vol / hull_volume(verts)) if convexity else float("nan")}
+        out = {
+            "volume": vol,
+            "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
+            "elongation": float(mid / big),
+            "flatness": float(small / mid),
+            "convexity": float(vol / hull_volume(verts)) if convexity else float("nan"),
+        }
     if axes:
         out.update(centre=centre, axes=vec[:, order])
     return out
@@ -236,17 +242,39 @@ def _fit_steps(v, topo, phi, sp, clip, smooth, steps, share, stop):
     if arrays is None:
         inc, w = topo.incidence.tocsr(), topo.umbrella.tocsr()
         arrays = topo._fit_arrays = (
-            np.ascontiguousarray(topo.faces, np.int64), inc.indptr.astype(np.int64), inc.indices.astype(np.int64),
-            w.indptr.astype(np.int64), w.indices.astype(np.int64), np.asarray(w.data, np.float64),
-            np.ascontiguousarray(topo.edges, np.int64))
-    sphere_fit()(v, *arrays, np.ascontiguousarray(phi, np.float64), np.asarray(sp, np.float64),
-                 float(clip[0]), float(clip[1]), float(smooth), int(steps), float(share), float(stop))
+            np.ascontiguousarray(topo.faces, np.int64),
+            inc.indptr.astype(np.int64),
+            inc.indices.astype(np.int64),
+            w.indptr.astype(np.int64),
+            w.indices.astype(np.int64),
+            np.asarray(w.data, np.float64),
+            np.ascontiguousarray(topo.edges, np.int64),
+        )
+    sphere_fit()(
+        v,
+        *arrays,
+        np.ascontiguousarray(phi, np.float64),
+        np.asarray(sp, np.float64),
+        float(clip[0]),
+        float(clip[1]),
+        float(smooth),
+        int(steps),
+        float(share),
+        float(stop),
+    )
     return v
 
 
-def fit_sphere_mesh(mask, *, spacing=(1.0, 1.0, 1.0), subdivisions: int = 3, steps: int = 60,
-                    smooth: float = 0.2, start: str = "outside",
-                    numpy_steps: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+def fit_sphere_mesh(
+    mask,
+    *,
+    spacing=(1.0, 1.0, 1.0),
+    subdivisions: int = 3,
+    steps: int = 60,
+    smooth: float = 0.2,
+    start: str = "outside",
+    numpy_steps: bool = False,
+) -> tuple[np.ndarray, np.ndarray, float]:
     """An icosphere fitted onto the grain ``mask`` (bool, (z, y, x)) by level-set steps: shrunk from its
     bounding sphere (``start='outside'``) or blown up from its deepest point (``'inside'``). Coordinates in
     physical units relative to the mask's corner. Returns (vertices, faces, mean |phi| at the vertices, voxels).
@@ -329,8 +357,13 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
             return Evolution(v, step, True, refused, drift, hist)
         c, axes = d["centre"], d["axes"]
         # axis scales: long axis 1, middle elong_t / elong, short (elong_t flat_t) / (elong flat); volume kept
-        s = np.array([1.0, target["elongation"] / d["elongation"],
-                      target["elongation"] * target["flatness"] / (d["elongation"] * d["flatness"])])
+        s = np.array(
+            [
+                1.0,
+                target["elongation"] / d["elongation"],
+                target["elongation"] * target["flatness"] / (d["elongation"] * d["flatness"]),
+            ]
+        )
         s = (s / np.cbrt(s.prod())) ** r
         aff = axes @ np.diag(s) @ axes.T
         new = c + (v - c) @ aff.T
@@ -414,20 +447,27 @@ class Refined:
     removed: int
     repairs: list
     seconds: float
-    unchanged: dict = field(default_factory=dict)  # refined label -> its label in the pack, for grains left as they were
+    unchanged: dict = field(
+        default_factory=dict
+    )  # refined label -> its label in the pack, for grains left as they were
     trimmed: int = 0  # small lobes cut off fused grains (made void)
     dropped: int = 0  # pieces the container cut that no whole grain of a scan grain's size fits: removed
 
     def summary(self) -> dict:
         reps = self.repairs
         conv = [r["converged"] for r in reps]
-        return {"split": self.split, "trimmed": self.trimmed, "merged": self.merged, "removed": self.removed,
-                "dropped": self.dropped,
-                "repaired": len(reps),
-                "converged": float(np.mean(conv)) if reps else 0.0,
-                "max_volume_drift_per_step": max([r["volume_drift"] for r in reps], default=0.0),
-                "refused_steps": int(sum(r["refused"] for r in reps)),
-                "steps_median": float(np.median([r["steps"] for r in reps])) if reps else 0.0}
+        return {
+            "split": self.split,
+            "trimmed": self.trimmed,
+            "merged": self.merged,
+            "removed": self.removed,
+            "dropped": self.dropped,
+            "repaired": len(reps),
+            "converged": float(np.mean(conv)) if reps else 0.0,
+            "max_volume_drift_per_step": max([r["volume_drift"] for r in reps], default=0.0),
+            "refused_steps": int(sum(r["refused"] for r in reps)),
+            "steps_median": float(np.median([r["steps"] for r in reps])) if reps else 0.0,
+        }
 
 
 def _split(labels, lab, sl, next_label, smallest: float = 0.0):
@@ -562,17 +602,38 @@ def _repair(task):
         ok, dice = _fits(mask, v, f, sp, floor)
         if ok:
             break
-    record = {"label": lab, "before": before, "target": None, "after": None, "steps": 0, "converged": False,
-              "refused": 0, "volume_drift": 0.0, "voxels_before": int(mask.sum()), "voxels": int(mask.sum()),
-              "kept": True, "fit": start, "fit_residual": resid, "fit_dice": dice, "placed_loss": None}
+    record = {
+        "label": lab,
+        "before": before,
+        "target": None,
+        "after": None,
+        "steps": 0,
+        "converged": False,
+        "refused": 0,
+        "volume_drift": 0.0,
+        "voxels_before": int(mask.sum()),
+        "voxels": int(mask.sum()),
+        "kept": True,
+        "fit": start,
+        "fit_residual": resid,
+        "fit_dice": dice,
+        "placed_loss": None,
+    }
     if not ok:  # neither sheet covers it (a C-shaped grain): leave the grain be
         return record, None
     ev = evolve(v, f, target, tol=tol, max_steps=max_steps)
     verts, inside, lost = place(ev.verts, f, free, spacing=sp)
     after = mesh_descriptors(verts, f)
     ok = all(np.isfinite(after[k]) and abs(target[k] - after[k]) <= tol for k in SHAPE_TARGETS)
-    record.update(target=target, steps=ev.steps, refused=ev.refused, volume_drift=ev.max_volume_drift,
-                  after=after, converged=bool(ev.converged and ok), placed_loss=float(lost))
+    record.update(
+        target=target,
+        steps=ev.steps,
+        refused=ev.refused,
+        volume_drift=ev.max_volume_drift,
+        after=after,
+        converged=bool(ev.converged and ok),
+        placed_loss=float(lost),
+    )
     return record, inside
 
 
@@ -687,14 +748,31 @@ def _union(a, b):
     return tuple(slice(min(x.start, y.start), max(x.stop, y.stop)) for x, y in zip(a, b))
 
 
-def _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps, subdivisions,
-              workers, progress, threshold, objs, keep_volume=True):
+def _one_pass(
+    sample,
+    pack,
+    labels,
+    defects,
+    sp,
+    counts,
+    repairs,
+    tried,
+    rng,
+    tol,
+    max_steps,
+    subdivisions,
+    workers,
+    progress,
+    threshold,
+    objs,
+    keep_volume=True,
+):
     """Split the fused grains, absorb the fragments, repair the shape outliers of ``defects`` in ``labels``
     (in place). ``objs``, the labels' `find_objects` as a list, is kept up to date in place: every change is
     inside a known box, so the grid is never searched for boxes again. Returns the grains made or changed,
     and the grains whose shape was rewritten."""
     nxt = int(labels.max()) + 1
-    del objs[nxt - 1:]  # as find_objects: no entries past the largest label left
+    del objs[nxt - 1 :]  # as find_objects: no entries past the largest label left
     touched = set()
     from .mismatch import fragment_size
 
@@ -777,7 +855,7 @@ def _warm(subdivisions: int, spacing) -> None:
     """Run every compiled kernel and lazy import a pass uses once, on a small cube, in this process: worker
     processes are forked from it pass after pass and inherit them, instead of each loading numba's cache,
     trimesh and the icosphere again (about a second a worker a pass on this machine)."""
-    from .descriptors import _measure
+    from .descriptors import describe
     from .mismatch import waist_depth
 
     cube = np.zeros((10, 10, 10), bool)
@@ -786,13 +864,25 @@ def _warm(subdivisions: int, spacing) -> None:
     d = mesh_descriptors(v, f)
     evolve(v, f, {"volume": d["volume"], "sphericity": 0.5, "elongation": 0.5, "flatness": 0.5}, max_steps=2)
     rasterize(v, f, cube.shape, spacing=spacing)
-    _measure((1, cube, (0, 0, 0), np.asarray(spacing, float)))
+    describe(cube.astype(np.int32), spacing=spacing, workers=1)
     waist_depth(cube)
 
 
-def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int = 30, subdivisions: int = 3,
-           passes: int = 8, quantile: float = 0.05, workers: int | None = None, progress: bool = False,
-           keep_volume: bool = True) -> Refined:
+def refine(
+    sample,
+    pack,
+    defects,
+    *,
+    rng=None,
+    tol: float = 0.03,
+    max_steps: int = 30,
+    subdivisions: int = 3,
+    passes: int = 8,
+    quantile: float = 0.05,
+    workers: int | None = None,
+    progress: bool = False,
+    keep_volume: bool = True,
+) -> Refined:
     """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
 
     ``passes``: after the first, the grains a pass made or changed (split halves, grains a fragment joined,
@@ -826,8 +916,25 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
             if not touched:
                 break
             defects = _judge(sample, pack, labels, objs, touched, quantile, workers, grid)
-        touched, reshaped = _one_pass(sample, pack, labels, defects, sp, counts, repairs, tried, rng, tol, max_steps,
-                                      subdivisions, workers, progress, threshold, objs, keep_volume=keep_volume)
+        touched, reshaped = _one_pass(
+            sample,
+            pack,
+            labels,
+            defects,
+            sp,
+            counts,
+            repairs,
+            tried,
+            rng,
+            tol,
+            max_steps,
+            subdivisions,
+            workers,
+            progress,
+            threshold,
+            objs,
+            keep_volume=keep_volume,
+        )
         changed |= touched
     # relabelled 1..n in order (as skimage's relabel_sequential, by a lookup table: no sort of the grid)
     present = np.bincount(labels.ravel(), minlength=int(pack.labels.max()) + 1) > 0
@@ -839,6 +946,14 @@ def refine(sample, pack, defects, *, rng=None, tol: float = 0.03, max_steps: int
     same = original[~np.isin(original, np.fromiter(changed, np.int64, len(changed)))]
     now = fw[same] if same.size else np.zeros(0, np.int64)
     unchanged = {int(a): int(b) for a, b in zip(now, same) if a > 0}
-    return Refined(labels=out.astype(np.int32), split=counts["split"], merged=counts["merged"],
-                   removed=counts["removed"], repairs=repairs, seconds=time.perf_counter() - t0, unchanged=unchanged,
-                   trimmed=counts["trimmed"], dropped=counts["dropped"])
+    return Refined(
+        labels=out.astype(np.int32),
+        split=counts["split"],
+        merged=counts["merged"],
+        removed=counts["removed"],
+        repairs=repairs,
+        seconds=time.perf_counter() - t0,
+        unchanged=unchanged,
+        trimmed=counts["trimmed"],
+        dropped=counts["dropped"],
+    )

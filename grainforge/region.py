@@ -75,8 +75,12 @@ class Region:
     def summary(self) -> dict:
         """JSON-ready description: kind, how, the share of the image, and the shape's parameters."""
         out = {"kind": self.kind, "how": self.how, "fraction": self.fraction}
-        out.update({k: (np.asarray(v).tolist() if isinstance(v, (tuple, list, np.ndarray)) else v)
-                    for k, v in self.params.items()})
+        out.update(
+            {
+                k: (np.asarray(v).tolist() if isinstance(v, (tuple, list, np.ndarray)) else v)
+                for k, v in self.params.items()
+            }
+        )
         return out
 
     def __repr__(self) -> str:
@@ -98,7 +102,7 @@ def _cylinder(shape, centre, radius, z=None, how="", wall=None) -> Region:
     if len(shape) == 3:
         z = (0, shape[0]) if z is None else (int(z[0]), int(z[1]))
         mask = np.zeros(shape, bool)
-        mask[z[0]:z[1]] = disk
+        mask[z[0] : z[1]] = disk
     else:
         mask = disk
     params = {"centre": [float(centre[0]), float(centre[1])], "radius": float(radius)}
@@ -107,8 +111,10 @@ def _cylinder(shape, centre, radius, z=None, how="", wall=None) -> Region:
     if wall is not None:
         params["wall"] = [float(wall[0]), float(wall[1])]
     if not mask.any():
-        raise InputError(f"region: the cylinder (centre {tuple(params['centre'])}, radius {radius}) holds no voxel "
-                         f"of the {shape} image: give a centre (y, x) and radius in voxels inside the image")
+        raise InputError(
+            f"region: the cylinder (centre {tuple(params['centre'])}, radius {radius}) holds no voxel "
+            f"of the {shape} image: give a centre (y, x) and radius in voxels inside the image"
+        )
     return Region(mask, "cylinder", how, params)
 
 
@@ -166,7 +172,7 @@ def _radial_radius(tex: np.ndarray, centre, r0: float) -> float:
     prof = _radial_profile(tex, centre)
     n = len(prof)
     inside = float(np.median(prof[: max(int(0.8 * r0), 1)]))
-    out_bins = prof[min(int(r0) + 3, n - 1): min(int(r0) + 12, n)]
+    out_bins = prof[min(int(r0) + 3, n - 1) : min(int(r0) + 12, n)]
     outside = float(np.median(out_bins)) if out_bins.size else float(prof[-1])
     half = 0.5 * (inside + outside)
     lo = max(int(r0 - 6), 1)
@@ -220,8 +226,15 @@ def find_region(image) -> Region:
         return _everything(shape, "the whole image (it holds no part that is not one grey value)")
     cropped = tuple(lo) != (0,) * data.ndim or tuple(hi) != shape
     sub = data[tuple(slice(a, b) for a, b in zip(lo, hi))].astype(np.float64)
-    frame = (f"a blank frame (one grey value) outside " + ", ".join(f"{a}..{b - 1}" for a, b in zip(lo, hi))
-             + " along the axes") if cropped else ""
+    frame = (
+        (
+            "a blank frame (one grey value) outside "
+            + ", ".join(f"{a}..{b - 1}" for a, b in zip(lo, hi))
+            + " along the axes"
+        )
+        if cropped
+        else ""
+    )
     kind, params, how = _find(sub, lo)
     if kind == "all":
         if cropped:
@@ -247,7 +260,7 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
         z = _edge_run(flat)
         if z[1] - z[0] < 2:
             return "all", {}, "the whole image (no textured slice along axis 0 stands out)"
-        g = g[z[0]:z[1]]
+        g = g[z[0] : z[1]]
     zfull = None if z is None else (int(z[0] + off[0]), int(z[1] + off[0]))
     zcut = z is not None and z != (0, shape[0])
     zinfo = f", slices {zfull[0]}..{zfull[1] - 1} along axis 0" if zcut else ""
@@ -263,8 +276,14 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
     if share < 0.005 or ratio > CONTRAST:
         if zcut:
             return zbox(f"flat slices outside {zfull[0]}..{zfull[1] - 1} along axis 0")
-        return "all", {}, (f"the whole image (no flat background at its edges: texture ratio {ratio:.2f}, "
-                           f"{share:.1%} of the cross-section)")
+        return (
+            "all",
+            {},
+            (
+                f"the whole image (no flat background at its edges: texture ratio {ratio:.2f}, "
+                f"{share:.1%} of the cross-section)"
+            ),
+        )
     inside = ndi.binary_fill_holes(~outside)
     lab, n = ndi.label(inside)
     if n > 1:
@@ -283,9 +302,15 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
         hi = [oy + y1, ox + x1]
         if g.ndim == 3:
             lo, hi = [zfull[0], *lo], [zfull[1], *hi]
-        return "box", {"lo": lo, "hi": hi}, (f"a frame of flat background outside rows {lo[-2]}..{hi[-2] - 1} and "
-                                             f"columns {lo[-1]}..{hi[-1] - 1}{zinfo} (texture outside / inside "
-                                             f"{ratio:.2f})")
+        return (
+            "box",
+            {"lo": lo, "hi": hi},
+            (
+                f"a frame of flat background outside rows {lo[-2]}..{hi[-2] - 1} and "
+                f"columns {lo[-1]}..{hi[-1] - 1}{zinfo} (texture outside / inside "
+                f"{ratio:.2f})"
+            ),
+        )
     # a cylindrical field of view
     cy, cx = ndi.center_of_mass(inside)
     r0 = float(np.sqrt(inside.sum() / np.pi))
@@ -305,15 +330,23 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
             bright = (g > threshold_otsu(g[inside])).astype(np.float64)
             r = _radial_radius(bright, (cy, cx), r0)
         cy, cx = cy + off[-2], cx + off[-1]
-        how = (f"a cylindrical field of view along axis 0: centre (y, x) = ({cy:.1f}, {cx:.1f}), radius {r:.1f} "
-               f"voxels{zinfo} (flat background outside, texture ratio {ratio:.2f}; disk fit {iou:.3f})")
+        how = (
+            f"a cylindrical field of view along axis 0: centre (y, x) = ({cy:.1f}, {cx:.1f}), radius {r:.1f} "
+            f"voxels{zinfo} (flat background outside, texture ratio {ratio:.2f}; disk fit {iou:.3f})"
+        )
         if wall is not None:
             how += f"; a bright wall from radius {wall[0]:.1f} to {wall[1]:.1f} left out"
         return "cylinder", {"centre": (cy, cx), "radius": r, "z": zfull, "wall": wall}, how
     if zcut:
         return zbox(f"flat slices outside {zfull[0]}..{zfull[1] - 1} along axis 0")
-    return "all", {}, (f"the whole image (a flat outside of {share:.1%} was seen, neither a frame nor a cylinder: "
-                       f"give region = a box, a cylinder or a mask file)")
+    return (
+        "all",
+        {},
+        (
+            f"the whole image (a flat outside of {share:.1%} was seen, neither a frame nor a cylinder: "
+            f"give region = a box, a cylinder or a mask file)"
+        ),
+    )
 
 
 def _radial_profile(img: np.ndarray, centre) -> np.ndarray:
@@ -342,7 +375,7 @@ def _wall(g: np.ndarray, centre, r0: float):
     q0 = q1 = bright[0]
     while q1 + 1 < len(prof) and prof[q1 + 1] > hi:
         q1 += 1
-    half = 0.5 * (float(img[core].mean()) + float(prof[q0:q1 + 1].max()))
+    half = 0.5 * (float(img[core].mean()) + float(prof[q0 : q1 + 1].max()))
     q = q0
     while q < q1 and prof[q] < half:
         q += 1
@@ -390,8 +423,10 @@ def make_region(spec, image, *, base: Path | None = None) -> Region:
         if base is not None and not path.is_absolute():
             path = base / path
         if not path.exists():
-            raise InputError(f"region: {spec!r} is not 'all', 'auto' or an existing mask file ({path} is not "
-                             "there); give region = 'auto', 'all', a mask file, {box = ...} or {cylinder = ...}")
+            raise InputError(
+                f"region: {spec!r} is not 'all', 'auto' or an existing mask file ({path} is not "
+                "there); give region = 'auto', 'all', a mask file, {box = ...} or {cylinder = ...}"
+            )
         if path.suffix.lower() == ".npy":
             m = np.load(path, allow_pickle=False)
         else:
@@ -404,8 +439,10 @@ def make_region(spec, image, *, base: Path | None = None) -> Region:
             return _box_spec(spec["box"], shape)
         if set(spec) == {"cylinder"}:
             return _cylinder_spec(spec["cylinder"], shape)
-        raise InputError(f"region: a table must be {{box = [[lo, hi], ...]}} or {{cylinder = {{centre = [y, x], "
-                         f"radius = r}}}}, got keys {sorted(spec)}")
+        raise InputError(
+            f"region: a table must be {{box = [[lo, hi], ...]}} or {{cylinder = {{centre = [y, x], "
+            f"radius = r}}}}, got keys {sorted(spec)}"
+        )
     raise InputError(f"region must be 'auto', 'all', a mask file, a box or a cylinder table, got {spec!r}")
 
 
@@ -425,8 +462,10 @@ def _box_spec(box, shape) -> Region:
     except (TypeError, ValueError) as exc:
         raise InputError(f"region box must be [[lo, hi], ...] per axis, got {box!r}") from exc
     if b.shape != (len(shape), 2) or not np.all(np.isfinite(b)) or np.any(b != np.round(b)):
-        raise InputError(f"region box must be {len(shape)} integer pairs [lo, hi] (voxels, hi exclusive) for a "
-                         f"{shape} image, got {box!r}")
+        raise InputError(
+            f"region box must be {len(shape)} integer pairs [lo, hi] (voxels, hi exclusive) for a "
+            f"{shape} image, got {box!r}"
+        )
     lo, hi = b[:, 0].astype(int), b[:, 1].astype(int)
     if np.any(lo < 0) or np.any(hi > np.asarray(shape)) or np.any(hi - lo < 2):
         raise InputError(f"region box {box!r} must lie inside the {shape} image with at least 2 voxels per axis")
@@ -435,18 +474,25 @@ def _box_spec(box, shape) -> Region:
 
 def _cylinder_spec(cyl, shape) -> Region:
     if not isinstance(cyl, dict) or not {"centre", "radius"} <= set(cyl) or set(cyl) - {"centre", "radius", "z"}:
-        raise InputError(f"region cylinder must be {{centre = [y, x], radius = r, z = [lo, hi] (optional)}}, "
-                         f"got {cyl!r}")
+        raise InputError(
+            f"region cylinder must be {{centre = [y, x], radius = r, z = [lo, hi] (optional)}}, got {cyl!r}"
+        )
     c = np.asarray(cyl["centre"], dtype=float)
     r = cyl["radius"]
-    if c.shape != (2,) or not np.all(np.isfinite(c)) or not isinstance(r, (int, float)) or not (np.isfinite(r) and r > 0):
+    if (
+        c.shape != (2,)
+        or not np.all(np.isfinite(c))
+        or not isinstance(r, (int, float))
+        or not (np.isfinite(r) and r > 0)
+    ):
         raise InputError(f"region cylinder needs centre = [y, x] and a positive radius (voxels), got {cyl!r}")
     if len(shape) == 2 and "z" in cyl:
         raise InputError("region cylinder: z is for 3D scans; a 2D scan's cylinder is a disk")
     z = cyl.get("z")
     if z is not None:
-        if not (isinstance(z, list) and len(z) == 2 and all(isinstance(v, int) for v in z)
-                and 0 <= z[0] < z[1] <= shape[0]):
+        if not (
+            isinstance(z, list) and len(z) == 2 and all(isinstance(v, int) for v in z) and 0 <= z[0] < z[1] <= shape[0]
+        ):
             raise InputError(f"region cylinder z must be [lo, hi] slices within 0..{shape[0]}, got {z!r}")
     return _cylinder(shape, c, float(r), z, f"given as a cylinder, centre {c.tolist()}, radius {r}")
 

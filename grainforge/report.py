@@ -96,8 +96,11 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     else:
         ax = fig.add_subplot(grid[0, :])
     ax.imshow(rgb, interpolation="nearest", extent=extent)
-    ax.set_title(f"labels, {where}: {sample.n_grains} grains, {sample.border_grains} cut by the border"
-                 f"{' or the region (outlined)' if region_sl is not None else ''} (darker)", fontsize=10)
+    ax.set_title(
+        f"labels, {where}: {sample.n_grains} grains, {sample.border_grains} cut by the border"
+        f"{' or the region (outlined)' if region_sl is not None else ''} (darker)",
+        fontsize=10,
+    )
     ax.set_xlabel("x")
     _outline(ax, region_sl, sp)
     rows = sample.distribution_rows
@@ -109,8 +112,11 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
         ax.hist(inside, bins=128, color="#777777", log=True)
         for t in thresholds:
             ax.axvline(t, color="#c0392b", lw=1.2)
-        ax.set_title(f"grey values in the sample\nthreshold{'s' if len(thresholds) > 1 else ''} "
-                     + ", ".join(f"{t:.4g}" for t in thresholds), fontsize=9)
+        ax.set_title(
+            f"grey values in the sample\nthreshold{'s' if len(thresholds) > 1 else ''} "
+            + ", ".join(f"{t:.4g}" for t in thresholds),
+            fontsize=9,
+        )
         ax.tick_params(labelsize=8)
     for j, name in enumerate(panels):
         ax = fig.add_subplot(grid[1, j + show_hist])
@@ -171,8 +177,11 @@ def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
         over = np.zeros(sl.shape + (4,))
         over[edges] = (0.2, 0.8, 1.0, 1.0)
         a[2].imshow(over, interpolation="nearest")
-        a[2].set_title(f"seam cost; cut grains outlined ({int(pack.seam_cut.sum())} by seams, "
-                       f"{int(pack.wall_cut.sum())} by the wall)", fontsize=9)
+        a[2].set_title(
+            f"seam cost; cut grains outlined ({int(pack.seam_cut.sum())} by seams, "
+            f"{int(pack.wall_cut.sum())} by the wall)",
+            fontsize=9,
+        )
         for ax in a:
             ax.set_xticks([])
             ax.set_yticks([])
@@ -182,8 +191,9 @@ def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
     return Path(path)
 
 
-def plot_settled(voxels, container, spacing, path: str | os.PathLike, *, history=None, title: str = "",
-                 dpi: int = 110) -> Path:
+def plot_settled(
+    voxels, container, spacing, path: str | os.PathLike, *, history=None, title: str = "", dpi: int = 110
+) -> Path:
     """Write a PNG of a settled pack: a vertical slice through the container's axis and a horizontal
     one at a third of the pack's height (grains coloured, the container's walls drawn), and the
     engine's unbalanced force and kinetic energy against steps."""
@@ -219,8 +229,12 @@ def plot_settled(voxels, container, spacing, path: str | os.PathLike, *, history
     ax[1].imshow(colours[voxels[k]], origin="lower", extent=ext_h, interpolation="nearest")
     if container.kind == "cylinder":
         t = np.linspace(0, 2 * np.pi, 200)
-        ax[1].plot(container.origin[0] + container.size[0] * np.cos(t), container.origin[1] + container.size[0] * np.sin(t),
-                   "w-", lw=1.5)
+        ax[1].plot(
+            container.origin[0] + container.size[0] * np.cos(t),
+            container.origin[1] + container.size[0] * np.sin(t),
+            "w-",
+            lw=1.5,
+        )
     ax[1].set_title(f"horizontal slice at z = {lo[2] + (k + 0.5) * sp[0]:.3g}", fontsize=10)
     ax[1].set_aspect("equal")
     if history:
@@ -228,7 +242,7 @@ def plot_settled(voxels, container, spacing, path: str | os.PathLike, *, history
         for key, style in (("unbalanced", "-"), ("kinetic", "--")):
             vals = np.array([np.nan if v is None else v for v in history.get(key, [])], float)
             if vals.size:
-                ax[2].semilogy(steps[:vals.size], vals, style, label=key)
+                ax[2].semilogy(steps[: vals.size], vals, style, label=key)
         ax[2].set_xlabel("step")
         ax[2].set_title("settling: unbalanced force, kinetic energy / (M g d)", fontsize=10)
         ax[2].legend(fontsize=9)
@@ -246,18 +260,33 @@ def plot_settled(voxels, container, spacing, path: str | os.PathLike, *, history
 #: per stage: the summary keys shown as its error in the report's table (group, key, label)
 STAGE_ERRORS = {
     "segment": [("sample", "grains", "grains"), ("sample", "solid_fraction", "solid fraction")],
-    "generate": [("pack", "grains", "grains"), ("pack", "s2_max_abs_error", "largest S2 difference"),
-                 ("pack", "ks", "KS volume / sphericity")],
-    "bodies": [("bodies", "precision_median", "clump precision (median)"),
-               ("bodies", "yade_inertia_error_p95", "YADE inertia error p95")],
+    "generate": [
+        ("pack", "grains", "grains"),
+        ("pack", "s2_max_abs_error", "largest S2 difference"),
+        ("pack", "ks", "KS volume / sphericity"),
+    ],
+    "bodies": [
+        ("bodies", "precision_median", "clump precision (median)"),
+        ("bodies", "yade_inertia_error_p95", "YADE inertia error p95"),
+    ],
     "settle": [("settle", "settled", "settled"), ("settle", "escaped", "escaped"), ("settle", "porosity", "porosity")],
-    "check": [("check", "pairs_over_tolerance", "pairs over tolerance"),
-              ("check", "max_penetration_over_deq", "deepest overlap / d_eq")],
-    "mismatch": [("mismatch", "defective", "defective share"), ("mismatch", "shape", "shape"),
-                 ("mismatch", "fused", "fused"), ("mismatch", "fragment", "fragments")],
-    "refine": [("refine", "defective_before", "defective before"), ("refine", "defective_after", "after"),
-               ("refine", "ks_after", "KS after"), ("refine", "ks_met", "KS below the scan's halves"),
-               ("refine", "converged", "repairs converged")],
+    "check": [
+        ("check", "pairs_over_tolerance", "pairs over tolerance"),
+        ("check", "max_penetration_over_deq", "deepest overlap / d_eq"),
+    ],
+    "mismatch": [
+        ("mismatch", "defective", "defective share"),
+        ("mismatch", "shape", "shape"),
+        ("mismatch", "fused", "fused"),
+        ("mismatch", "fragment", "fragments"),
+    ],
+    "refine": [
+        ("refine", "defective_before", "defective before"),
+        ("refine", "defective_after", "after"),
+        ("refine", "ks_after", "KS after"),
+        ("refine", "ks_met", "KS below the scan's halves"),
+        ("refine", "converged", "repairs converged"),
+    ],
     "flow": [("flow", "k_rel_error", "k_pack / k_scan - 1:")],
     "export": [("export", "files", "files")],
 }
@@ -301,7 +330,9 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
     def curves(binary, mask=None):
         s2 = np.nanmean([two_point(binary, axis=a, max_lag=lag, mask=mask) for a in axes], axis=0)
         lp = np.nanmean([lineal_path(binary, axis=a, max_length=lag, mask=mask) for a in axes], axis=0)
-        ch = [np.concatenate([chord_lengths(binary, axis=a, phase=ph, mask=mask) for a in axes]) for ph in (True, False)]
+        ch = [
+            np.concatenate([chord_lengths(binary, axis=a, phase=ph, mask=mask) for a in axes]) for ph in (True, False)
+        ]
         return s2, lp, ch
 
     ref = curves(scan, getattr(sample, "region", None))
@@ -324,8 +355,9 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
         bins = np.arange(1, top + 2) - 0.5
         ax[k].hist(ref[2][i], bins=bins, density=True, histtype="step", color="k", lw=2, label="scan")
         for j, g in enumerate(got):
-            ax[k].hist(g[2][i], bins=bins, density=True, histtype="step", color="C1", lw=1,
-                       label="pack" if j == 0 else None)
+            ax[k].hist(
+                g[2][i], bins=bins, density=True, histtype="step", color="C1", lw=1, label="pack" if j == 0 else None
+            )
         ax[k].set_xlabel("chord length, voxels")
         ax[k].set_title(f"chord lengths, {phase}", fontsize=10)
         ax[k].legend(fontsize=8)
@@ -368,8 +400,15 @@ def plot_grains(sample, packs, path, *, refined=None, tables=None, dpi: int = 10
         bins = np.linspace(lo, hi, 25)
         a.hist(ref, bins=bins, density=True, histtype="stepfilled", color="0.75", label=f"scan ({ref.size})")
         for j, v in enumerate(vals):
-            a.hist(v, bins=bins, density=True, histtype="step", color="C1", lw=1.5,
-                   label=f"pack ({v.size})" if j == 0 else None)
+            a.hist(
+                v,
+                bins=bins,
+                density=True,
+                histtype="step",
+                color="C1",
+                lw=1.5,
+                label=f"pack ({v.size})" if j == 0 else None,
+            )
         for v in extra:
             a.hist(v, bins=bins, density=True, histtype="step", color="C2", lw=1.5, label=f"refined ({v.size})")
         a.set_title(name, fontsize=10)
@@ -401,8 +440,11 @@ def plot_defects(pack, defects, path, *, dpi: int = 100) -> Path:
         rgb = colour[cut(lab)]
         rgb[~cut(pack.mask)] = 0.93
         ax[row, 0].imshow(rgb, interpolation="nearest")
-        ax[row, 0].set_title(f"{name}: shape (red) {s['shape']}, fused (blue) {s['fused']}, fragments (yellow) "
-                             f"{s['fragment']} of {s['grains']}", fontsize=9)
+        ax[row, 0].set_title(
+            f"{name}: shape (red) {s['shape']}, fused (blue) {s['fused']}, fragments (yellow) "
+            f"{s['fragment']} of {s['grains']}",
+            fontsize=9,
+        )
         im = ax[row, 1].imshow(cut(defects.error_map), cmap="magma", vmin=0, vmax=1, interpolation="nearest")
         ax[row, 1].set_title(f"{name}: error map (seam cost, disagreeing pastes)", fontsize=9)
         for a in ax[row]:
@@ -423,8 +465,7 @@ def render_settled(bodies, container, path, *, window=(900, 900)) -> Path:
     pts["radius"] = np.asarray(bodies.radii, float)
     rng = np.random.default_rng(5)
     pts["body"] = rng.permutation(len(bodies))[np.asarray(bodies.sphere_body)].astype(float)
-    glyphs = pts.glyph(scale="radius", geom=pv.Sphere(radius=1.0, theta_resolution=12, phi_resolution=12),
-                       orient=False)
+    glyphs = pts.glyph(scale="radius", geom=pv.Sphere(radius=1.0, theta_resolution=12, phi_resolution=12), orient=False)
     faces = np.hstack([np.full((len(container.faces), 1), 3), container.faces]).ravel()
     walls = pv.PolyData(np.asarray(container.vertices, float), faces)
     plot = pv.Plotter(off_screen=True, window_size=window)
@@ -456,8 +497,9 @@ def _warnings(summary: dict) -> list[str]:
     return out
 
 
-def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, flow=None, defects=None,
-                 refined=None) -> Path:
+def write_report(
+    folder, summary: dict, *, sample=None, packs=(), settled=None, flow=None, defects=None, refined=None
+) -> Path:
     """Write ``folder/report.md`` and its pictures in ``folder/report/``: what the scene ran, every stage's
     error and seconds, statistics and grain shapes of scan and packs, the error map, permeability, the
     settled pack in 3D. Parts whose stage did not run are left out (the page says so). Returns the page."""
@@ -469,64 +511,122 @@ def write_report(folder, summary: dict, *, sample=None, packs=(), settled=None, 
         if sample is not None and sample.labels.ndim == 3:
             if packs:
                 plot_statistics(sample, packs, tmp / "statistics.png")
-                figs.append(("Statistics of scan and pack", "statistics.png",
-                             "Two-point probability of the solid, lineal path of the void and chord lengths of both "
-                             "phases, averaged over the three axes, up to three median grain diameters."
-                             + (f" {len(packs)} realizations of the pack (the generate stage's seed and the next "
-                                f"ones): their range (band) and mean." if len(packs) > 1 else "")))
-                plot_grains(sample, packs, tmp / "grains.png", refined=refined[0] if refined is not None else None,
-                            tables=(defects, refined[1] if refined is not None else None))
-                figs.append(("Grain sizes and shapes", "grains.png",
-                             "The scan's distribution grains (grey) against the pack's grains away from the wall"
-                             + (", as generated (orange) and refined (green)." if refined is not None else ".")))
+                figs.append(
+                    (
+                        "Statistics of scan and pack",
+                        "statistics.png",
+                        "Two-point probability of the solid, lineal path of the void and chord lengths of both "
+                        "phases, averaged over the three axes, up to three median grain diameters."
+                        + (
+                            f" {len(packs)} realizations of the pack (the generate stage's seed and the next "
+                            f"ones): their range (band) and mean."
+                            if len(packs) > 1
+                            else ""
+                        ),
+                    )
+                )
+                plot_grains(
+                    sample,
+                    packs,
+                    tmp / "grains.png",
+                    refined=refined[0] if refined is not None else None,
+                    tables=(defects, refined[1] if refined is not None else None),
+                )
+                figs.append(
+                    (
+                        "Grain sizes and shapes",
+                        "grains.png",
+                        "The scan's distribution grains (grey) against the pack's grains away from the wall"
+                        + (", as generated (orange) and refined (green)." if refined is not None else "."),
+                    )
+                )
                 plot_pack(sample, packs[0], tmp / "pack.png")
-                figs.append(("Scan and pack", "pack.png",
-                             "Scan, pack and the seam cost of the pack (where patches disagreed), grains cut by a "
-                             "seam or the wall outlined."))
+                figs.append(
+                    (
+                        "Scan and pack",
+                        "pack.png",
+                        "Scan, pack and the seam cost of the pack (where patches disagreed), grains cut by a "
+                        "seam or the wall outlined.",
+                    )
+                )
                 if defects is not None:
                     plot_defects(packs[0], defects, tmp / "error_map.png")
-                    figs.append(("Error map and defective grains", "error_map.png",
-                                 "The mismatch stage's defective grains by reason and its error map, before "
-                                 "refinement." + ("" if refined else " No refine stage ran: no 'after' map.")))
+                    figs.append(
+                        (
+                            "Error map and defective grains",
+                            "error_map.png",
+                            "The mismatch stage's defective grains by reason and its error map, before "
+                            "refinement." + ("" if refined else " No refine stage ran: no 'after' map."),
+                        )
+                    )
                 if refined is not None:
                     plot_defects(refined[0], refined[1], tmp / "error_map_after.png")
-                    figs.append(("After refinement", "error_map_after.png",
-                                 "The refined pack's defective grains by reason (the same tests as before)."))
+                    figs.append(
+                        (
+                            "After refinement",
+                            "error_map_after.png",
+                            "The refined pack's defective grains by reason (the same tests as before).",
+                        )
+                    )
         if settled is not None:
             bodies, container = settled
             try:
                 render_settled(bodies, container, tmp / "settled_3d.png")
-                figs.append(("The settled pack", "settled_3d.png",
-                             f"{len(bodies)} bodies as their member spheres, in the container (wireframe)."))
+                figs.append(
+                    (
+                        "The settled pack",
+                        "settled_3d.png",
+                        f"{len(bodies)} bodies as their member spheres, in the container (wireframe).",
+                    )
+                )
             except (RuntimeError, OSError, MissingDependencyError) as exc:  # no off-screen OpenGL, or no pyvista
                 figs.append(("The settled pack", "", f"not rendered: {type(exc).__name__}: {exc}"))
-    lines = [f"# grainforge report: {Path(summary.get('scene') or 'scene').name}", "",
-             f"grainforge {summary.get('grainforge')}; stages run: {', '.join(summary.get('plan', []))}.", ""]
+    lines = [
+        f"# grainforge report: {Path(summary.get('scene') or 'scene').name}",
+        "",
+        f"grainforge {summary.get('grainforge')}; stages run: {', '.join(summary.get('plan', []))}.",
+        "",
+    ]
     warnings = _warnings(summary)
     if warnings:
         lines += ["## Warnings", ""] + [f"- **{w}**" for w in warnings] + [""]
     region = summary.get("sample", {}).get("region")
     if region:
         lines += [f"The sample's region: {region['how']} ({region['fraction']:.1%} of the image).", ""]
-    lines += ["## Every stage: its error and its seconds", "", "| stage | seconds | cached | error |",
-              "|---|---|---|---|"]
+    lines += [
+        "## Every stage: its error and its seconds",
+        "",
+        "| stage | seconds | cached | error |",
+        "|---|---|---|---|",
+    ]
     for stage in summary.get("plan", []):
         s = summary.get(stage, {})
-        errs = [f"{label} {_fmt(summary.get(g, {}).get(k))}" for g, k, label in STAGE_ERRORS.get(stage, [])
-                if k in summary.get(g, {})]
+        errs = [
+            f"{label} {_fmt(summary.get(g, {}).get(k))}"
+            for g, k, label in STAGE_ERRORS.get(stage, [])
+            if k in summary.get(g, {})
+        ]
         lines.append(f"| {stage} | {s.get('seconds', float('nan')):.1f} | {s.get('cached')} | {'; '.join(errs)} |")
     if flow is not None:
         which = {"refined": "refined ", "pack": "generated "}.get(flow.get("source"), "")
-        lines += ["", "## Permeability", "", f"Method: {flow['method']}; voxels of {flow['unit_m']:g} m; the {which}pack's "
-                  f"largest box inside its container, {' x '.join(map(str, flow['pack_box']))} voxels, against the "
-                  f"scan's largest box inside its region, "
-                  f"{' x '.join(map(str, flow.get('scan_box', flow['scan_shape'])))}.", "",
-                  "| axis | k scan, m^2 | k pack, m^2 | pack / scan - 1 | spread of the scan's sub-volumes (cv) |",
-                  "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Permeability",
+            "",
+            f"Method: {flow['method']}; voxels of {flow['unit_m']:g} m; the {which}pack's "
+            f"largest box inside its container, {' x '.join(map(str, flow['pack_box']))} voxels, against the "
+            f"scan's largest box inside its region, "
+            f"{' x '.join(map(str, flow.get('scan_box', flow['scan_shape'])))}.",
+            "",
+            "| axis | k scan, m^2 | k pack, m^2 | pack / scan - 1 | spread of the scan's sub-volumes (cv) |",
+            "|---|---|---|---|---|",
+        ]
         for a in [a for a in ("z", "y", "x") if a in flow["k_scan"]]:
             cv = flow.get("k_scan_cv", {}).get(a)
-            lines.append(f"| {a} | {flow['k_scan'][a]:.3g} | {flow['k_pack'][a]:.3g} | "
-                         f"{_fmt(flow['k_rel_error'][a])} | {'' if cv is None else f'{cv:.3f}'} |")
+            lines.append(
+                f"| {a} | {flow['k_scan'][a]:.3g} | {flow['k_pack'][a]:.3g} | "
+                f"{_fmt(flow['k_rel_error'][a])} | {'' if cv is None else f'{cv:.3f}'} |"
+            )
     for title, name, caption in figs:
         lines += ["", f"## {title}", ""]
         if name:

@@ -106,8 +106,9 @@ class Sample:
             if inner.sum() > len(self.shape_names) + 1:
                 keep = inner
             else:
-                log.warning("only %d grains do not touch the border: the distribution uses border grains too",
-                            int(inner.sum()))
+                log.warning(
+                    "only %d grains do not touch the border: the distribution uses border grains too", int(inner.sum())
+                )
         return keep
 
     def values(self, name: str) -> np.ndarray:
@@ -127,11 +128,35 @@ class Sample:
             try:
                 cached = gaussian_kde(Y.T)
             except np.linalg.LinAlgError as exc:
-                raise InputError("grain descriptors are degenerate (singular covariance): too few distinct grains") from exc
+                raise InputError(
+                    "grain descriptors are degenerate (singular covariance): too few distinct grains"
+                ) from exc
             object.__setattr__(self, "_kde_cache", cached)
         return cached
 
     # -- the distribution -----------------------------------------------------------------
+    @property
+    def density(self):
+        """The kernel density (`scipy.stats.gaussian_kde`) over the distribution grains' transformed
+        descriptors (`transformed`)."""
+        return self._kde()
+
+    def transformed(self, values=None) -> np.ndarray:
+        """Descriptor rows in the density's space: the log of sizes, the logit of shape ratios.
+
+        Parameters
+        ----------
+        values : ndarray, shape (m, len(shape_names)), optional
+            Default: the distribution's grains.
+
+        Returns
+        -------
+        ndarray, shape (m, len(shape_names))
+        """
+        names = self.shape_names
+        X = self.table.matrix(names)[self.distribution_rows] if values is None else np.atleast_2d(values)
+        return _forward(np.asarray(X, float), names)
+
     def logpdf(self, values) -> np.ndarray:
         """Log density of descriptor rows under the joint distribution (transformed space).
 
@@ -201,8 +226,9 @@ class Sample:
         meta = dict(self.meta, include_border=self.include_border, columns=self.table.names)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
-                np.savez_compressed(f, labels=self.labels, spacing=np.asarray(self.spacing),
-                                    meta=np.asarray(json.dumps(meta)), **arrays)
+                np.savez_compressed(
+                    f, labels=self.labels, spacing=np.asarray(self.spacing), meta=np.asarray(json.dumps(meta)), **arrays
+                )
         self.table.to_csv(path.with_suffix(".csv"))
         return path
 
@@ -219,12 +245,13 @@ class Sample:
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"{path}: not a grainforge sample file ({type(exc).__name__}: {exc})") from exc
         include_border = bool(meta.pop("include_border"))
-        return cls(labels=labels, spacing=spacing, table=table, include_border=include_border, meta=meta,
-                   region=region)
+        return cls(labels=labels, spacing=spacing, table=table, include_border=include_border, meta=meta, region=region)
 
     def __repr__(self) -> str:
-        return (f"Sample(shape={self.labels.shape}, spacing={self.spacing}, grains={self.n_grains}, "
-                f"border_grains={self.border_grains}, solid_fraction={self.solid_fraction:.4f})")
+        return (
+            f"Sample(shape={self.labels.shape}, spacing={self.spacing}, grains={self.n_grains}, "
+            f"border_grains={self.border_grains}, solid_fraction={self.solid_fraction:.4f})"
+        )
 
 
 def from_segmentation(seg, *, include_border: bool = False, progress: bool = False, meta=None) -> Sample:
@@ -254,5 +281,11 @@ def from_segmentation(seg, *, include_border: bool = False, progress: bool = Fal
     if region is not None:
         info["region"] = region.summary()
     info.update(meta or {})
-    return Sample(labels=seg.labels, spacing=seg.spacing, table=table, include_border=include_border, meta=info,
-                  region=None if region is None else region.mask)
+    return Sample(
+        labels=seg.labels,
+        spacing=seg.spacing,
+        table=table,
+        include_border=include_border,
+        meta=info,
+        region=None if region is None else region.mask,
+    )

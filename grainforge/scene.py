@@ -112,8 +112,14 @@ def _read_input(params: dict, ctx: Context):
 
 def _run_input(params, inputs, workdir, ctx):
     img = _read_input(params, ctx)
-    return {"input": {"shape": list(img.shape), "dtype": str(img.data.dtype), "spacing": list(img.spacing),
-                      "binary": img.is_binary}}, img
+    return {
+        "input": {
+            "shape": list(img.shape),
+            "dtype": str(img.data.dtype),
+            "spacing": list(img.spacing),
+            "binary": img.is_binary,
+        }
+    }, img
 
 
 def _load_input(workdir, params, ctx):
@@ -132,15 +138,25 @@ def _run_segment(params, inputs, workdir, ctx):
     kw = {k: v for k, v in params.items() if k not in ("include_border", "allow_few_grains")}
     seg = segment(image, region=region, **kw)
     warnings = check_granular(seg, allow_few_grains=params["allow_few_grains"], source=image.source)
-    sample = from_segmentation(seg, include_border=params["include_border"], progress=ctx.progress,
-                               meta={"source": image.source, "params": params})
+    sample = from_segmentation(
+        seg,
+        include_border=params["include_border"],
+        progress=ctx.progress,
+        meta={"source": image.source, "params": params},
+    )
     sample.save(workdir / "sample.npz")
     write_tiff(workdir / "labels.tif", seg.labels, spacing=seg.spacing)
     write_tiff(workdir / "binary.tif", seg.binary, spacing=seg.spacing)
-    out = {"grains": sample.n_grains, "solid_fraction": sample.solid_fraction,
-           "border_grains": sample.border_grains, "threshold": seg.threshold, "phases": seg.phases,
-           "grain_phase": seg.grain_phase, "distribution_grains": int(sample.distribution_rows.sum()),
-           "region": region.summary()}
+    out = {
+        "grains": sample.n_grains,
+        "solid_fraction": sample.solid_fraction,
+        "border_grains": sample.border_grains,
+        "threshold": seg.threshold,
+        "phases": seg.phases,
+        "grain_phase": seg.grain_phase,
+        "distribution_grains": int(sample.distribution_rows.sum()),
+        "region": region.summary(),
+    }
     if warnings:
         out["warnings"] = warnings
     return {"sample": out}, sample
@@ -194,8 +210,23 @@ def _generated(sample, params, ctx, seed):
         from .io.images import read_image
 
         hard = read_image(_scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
-    keys = ("template", "overlap", "k", "tol", "pick", "path", "levels", "symmetry", "wall", "blend", "relabel",
-            "contact_quantile", "resimulate", "refill", "smooth")
+    keys = (
+        "template",
+        "overlap",
+        "k",
+        "tol",
+        "pick",
+        "path",
+        "levels",
+        "symmetry",
+        "wall",
+        "blend",
+        "relabel",
+        "contact_quantile",
+        "resimulate",
+        "refill",
+        "smooth",
+    )
     return generate(sample, grid, rng=seed, hard=hard, progress=ctx.progress, **{k: params[k] for k in keys})
 
 
@@ -221,15 +252,25 @@ def _run_generate(params, inputs, workdir, ctx):
     write_tiff(workdir / "pack_labels.tif", pack.labels, spacing=pack.spacing)
     write_tiff(workdir / "seams.tif", pack.seam, spacing=pack.spacing)
     return {
-        "pack": {"grains": pack.n_grains, **errors,
-                 "ks_scan_halves": metrics.ks_between_halves(sample.table, sample.shape_names,
-                                                             rows=sample.distribution_rows),
-                 "seam_cut": int(pack.seam_cut.sum()), "wall_cut": int(pack.wall_cut.sum()),
-                 "hard_mismatch": pack.hard_mismatch},
-        "generate": {"patches": pack.patches, "resimulated": pack.resimulated, "smoothed": pack.smoothed,
-                     "template": list(pack.template), "overlap": list(pack.overlap),
-                     "simulation_seconds": sim_seconds,
-                     "metrics_seconds": _time.perf_counter() - t1},
+        "pack": {
+            "grains": pack.n_grains,
+            **errors,
+            "ks_scan_halves": metrics.ks_between_halves(
+                sample.table, sample.shape_names, rows=sample.distribution_rows
+            ),
+            "seam_cut": int(pack.seam_cut.sum()),
+            "wall_cut": int(pack.wall_cut.sum()),
+            "hard_mismatch": pack.hard_mismatch,
+        },
+        "generate": {
+            "patches": pack.patches,
+            "resimulated": pack.resimulated,
+            "smoothed": pack.smoothed,
+            "template": list(pack.template),
+            "overlap": list(pack.overlap),
+            "simulation_seconds": sim_seconds,
+            "metrics_seconds": _time.perf_counter() - t1,
+        },
     }, pack
 
 
@@ -287,9 +328,19 @@ def _run_refine(params, inputs, workdir, ctx):
     from .refine import refine
 
     sample, pack, before = inputs["segment"], inputs["generate"], inputs["mismatch"]
-    res = refine(sample, pack, before, rng=params["seed"], tol=params["tolerance"], max_steps=params["max_steps"],
-                 subdivisions=params["subdivisions"], passes=params["passes"], quantile=ctx.params["mismatch"]["quantile"],
-                 workers=params["workers"], progress=ctx.progress)
+    res = refine(
+        sample,
+        pack,
+        before,
+        rng=params["seed"],
+        tol=params["tolerance"],
+        max_steps=params["max_steps"],
+        subdivisions=params["subdivisions"],
+        passes=params["passes"],
+        quantile=ctx.params["mismatch"]["quantile"],
+        workers=params["workers"],
+        progress=ctx.progress,
+    )
     refined = with_labels(pack, res.labels)
     # the grains refine left as they were keep the mismatch stage's measurements: only the others are measured
     after = find_defects(sample, refined, quantile=ctx.params["mismatch"]["quantile"], known=(before, res.unchanged))
@@ -301,12 +352,25 @@ def _run_refine(params, inputs, workdir, ctx):
     from .metrics import ks_between_halves
 
     halves = ks_between_halves(sample.table, sample.shape_names, rows=sample.distribution_rows)
-    s.update({"ks_before": before.ks, "ks_after": after.ks, "ks_scan_halves": halves,
-              "ks_met": {k: bool(after.ks[k] < max(0.05, halves[k])) for k in after.ks},
-              "seconds_per_grain": res.seconds / max(len(res.repairs), 1), "refine_seconds": res.seconds})
-    s.update({"defective_before": before.summary()["defective"], "defective_after": after.summary()["defective"],
-              "grains_before": len(before.labels), "grains_after": int(refined.labels.max()),
-              "after": {r: int(getattr(after, r).sum()) for r in ("shape", "fused", "fragment")}})
+    s.update(
+        {
+            "ks_before": before.ks,
+            "ks_after": after.ks,
+            "ks_scan_halves": halves,
+            "ks_met": {k: bool(after.ks[k] < max(0.05, halves[k])) for k in after.ks},
+            "seconds_per_grain": res.seconds / max(len(res.repairs), 1),
+            "refine_seconds": res.seconds,
+        }
+    )
+    s.update(
+        {
+            "defective_before": before.summary()["defective"],
+            "defective_after": after.summary()["defective"],
+            "grains_before": len(before.labels),
+            "grains_after": int(refined.labels.max()),
+            "after": {r: int(getattr(after, r).sum()) for r in ("shape", "fused", "fragment")},
+        }
+    )
     return {"refine": s}, refined
 
 
@@ -341,18 +405,30 @@ def _run_flow(params, inputs, workdir, ctx):
     scan_pore = sample.labels[scan_box] == 0
     size = params["subvolume"]
     if size and size >= min(scan_pore.shape):
-        raise InputError(f"[flow] subvolume = {size}: the scan's box is {list(scan_pore.shape)} voxels, so its 8 "
-                         f"corner sub-volumes would all be the whole box (a spread of 0); give less than "
-                         f"{min(scan_pore.shape)} (half of it for sub-volumes that do not overlap), or 0 for none")
+        raise InputError(
+            f"[flow] subvolume = {size}: the scan's box is {list(scan_pore.shape)} voxels, so its 8 "
+            f"corner sub-volumes would all be the whole box (a spread of 0); give less than "
+            f"{min(scan_pore.shape)} (half of it for sub-volumes that do not overlap), or 0 for none"
+        )
     k_scan = permeability(scan_pore, spacing=sp_scan)
     k_pack = permeability(pack.labels[box] == 0, spacing=sp_pack)
     spread = subvolume_spread(scan_pore, size, spacing=sp_scan) if size else None
     rel = {a: (k_pack.k[a] / k_scan.k[a] - 1) if k_scan.k[a] > 0 else None for a in k_scan.k}
-    out = {"method": METHOD, "source": source, "unit_m": unit, "k_scan": k_scan.k, "k_pack": k_pack.k, "k_rel_error": rel,
-           "porosity_scan": k_scan.porosity, "porosity_pack": k_pack.porosity,
-           "pack_box": [s.stop - s.start for s in box], "scan_shape": list(sample.labels.shape),
-           "scan_box": [s.stop - s.start for s in scan_box],
-           "pores_scan": k_scan.pores, "pores_pack": k_pack.pores}
+    out = {
+        "method": METHOD,
+        "source": source,
+        "unit_m": unit,
+        "k_scan": k_scan.k,
+        "k_pack": k_pack.k,
+        "k_rel_error": rel,
+        "porosity_scan": k_scan.porosity,
+        "porosity_pack": k_pack.porosity,
+        "pack_box": [s.stop - s.start for s in box],
+        "scan_shape": list(sample.labels.shape),
+        "scan_box": [s.stop - s.start for s in scan_box],
+        "pores_scan": k_scan.pores,
+        "pores_pack": k_pack.pores,
+    }
     if spread is not None:
         out["k_scan_subvolumes"] = {"size": int(size), **spread}
         out["k_scan_cv"] = {a: v["cv"] for a, v in spread.items()}
@@ -388,10 +464,18 @@ def _run_bodies(params, inputs, workdir, ctx):
     labels, spacing = _labels_of(inputs, what)
     if labels.ndim != 3:
         raise SceneError(f"[bodies] DEM bodies need a 3D {what}, got a {labels.ndim}D one")
-    bodies = build_bodies(labels, spacing=spacing, spheres=params["spheres"], precision=params["precision"],
-                          min_radius=params["min_radius"], mesh_faces=params["mesh_faces"],
-                          min_voxels=params["min_voxels"], workers=params["workers"], progress=ctx.progress,
-                          meta={"source": what})
+    bodies = build_bodies(
+        labels,
+        spacing=spacing,
+        spheres=params["spheres"],
+        precision=params["precision"],
+        min_radius=params["min_radius"],
+        mesh_faces=params["mesh_faces"],
+        min_voxels=params["min_voxels"],
+        workers=params["workers"],
+        progress=ctx.progress,
+        meta={"source": what},
+    )
     bodies.save(workdir / "bodies.npz")
     dem.write_yade_clumps(workdir / "yade" / "clumps.txt", bodies)
     dem.write_body_table(workdir / "yade" / "bodies.csv", bodies)
@@ -401,17 +485,26 @@ def _run_bodies(params, inputs, workdir, ctx):
     else:
         (workdir / "meshes").mkdir()
     yade = yade_frame_errors(bodies)
-    cols = {"label": bodies.labels, **bodies.errors, "yade_inertia_error": yade["inertia_error"],
-            "yade_centre_offset_over_deq": yade["centre_offset_over_deq"]}
+    cols = {
+        "label": bodies.labels,
+        **bodies.errors,
+        "yade_inertia_error": yade["inertia_error"],
+        "yade_centre_offset_over_deq": yade["centre_offset_over_deq"],
+    }
     from .io.atomic import write_text
 
     lines = [",".join(cols)] + [",".join(f"{v[i]:.6g}" for v in cols.values()) for i in range(len(bodies))]
     write_text(workdir / "body_errors.csv", "\n".join(lines) + "\n")
     summary = bodies.summary()
-    summary.update({"source": what, "skipped_small": int(bodies.meta.get("skipped", 0)),
-                    "yade_inertia_error_median": float(np.median(yade["inertia_error"])),
-                    "yade_inertia_error_p95": float(np.percentile(yade["inertia_error"], 95)),
-                    "yade_within_1pct": float(np.mean(yade["inertia_error"] < 0.01))})
+    summary.update(
+        {
+            "source": what,
+            "skipped_small": int(bodies.meta.get("skipped", 0)),
+            "yade_inertia_error_median": float(np.median(yade["inertia_error"])),
+            "yade_inertia_error_p95": float(np.percentile(yade["inertia_error"], 95)),
+            "yade_within_1pct": float(np.mean(yade["inertia_error"] < 0.01)),
+        }
+    )
     return {"bodies": summary}, bodies
 
 
@@ -427,8 +520,10 @@ BODY_SOURCES = {"pack": "generate", "refined": "refine", "scan": None}
 def _bodies_source(params):
     src = params["bodies"]["source"]
     if src not in BODY_SOURCES:
-        raise SceneError(f"[bodies] source must be 'pack' (the generated pack), 'refined' (the pack after refine) "
-                         f"or 'scan', got {src!r}")
+        raise SceneError(
+            f"[bodies] source must be 'pack' (the generated pack), 'refined' (the pack after refine) "
+            f"or 'scan', got {src!r}"
+        )
     return (BODY_SOURCES[src],) if BODY_SOURCES[src] else ()
 
 
@@ -448,8 +543,10 @@ def _container(params, scene_params, ctx: Context):
     if kind == "auto":
         g = scene_params["generate"]
         if BODY_SOURCES.get(scene_params["bodies"]["source"]) is None or g["shape"] is None:
-            raise SceneError("[settle] container = 'auto' takes the generation grid's container; with bodies "
-                             "from the scan or a mask grid, give container = 'cylinder', 'box' or 'mesh'")
+            raise SceneError(
+                "[settle] container = 'auto' takes the generation grid's container; with bodies "
+                "from the scan or a mask grid, give container = 'cylinder', 'box' or 'mesh'"
+            )
         sp = scene_params["input"]["spacing"]
         sp = [float(sp)] * 3 if isinstance(sp, (int, float)) else [float(v) for v in sp]
         nz, ny, nx = g["shape"]
@@ -475,15 +572,22 @@ def _container(params, scene_params, ctx: Context):
 
 def _material(params, bodies, container, scene_params, engine=None):
     """The [settle] material for ``engine`` (default the settle engine); ``young = 'auto'`` is
-    `grainforge.settle.contact_young` for these bodies and that engine's contact law."""
-    from .settle import Material, contact_young
+    `grainforge.engines.contact_young` for these bodies and that engine's contact law."""
+    from .engines import Material, contact_young
 
     young = params["young"]
     if young == "auto":
         tol = scene_params.get("check", {}).get("tolerance", 0.01)
         law = "hertz" if (engine or params["engine"]) == "liggghts" else "linear"
-        young = contact_young(bodies, container, density=params["density"], unit=params["unit"], tolerance=tol,
-                              law=law, poisson=params["poisson"])
+        young = contact_young(
+            bodies,
+            container,
+            density=params["density"],
+            unit=params["unit"],
+            tolerance=tol,
+            law=law,
+            poisson=params["poisson"],
+        )
     elif isinstance(young, str):
         raise SceneError(f"[settle] young must be a number (Pa) or 'auto', got {young!r}")
     return Material(young=young, poisson=params["poisson"], density=params["density"], friction=params["friction"])
@@ -492,21 +596,39 @@ def _material(params, bodies, container, scene_params, engine=None):
 def _run_settle(params, inputs, workdir, ctx):
     import numpy as np
 
-    from .settle import moved, settle, settled_porosity, voxelize
+    from .bodies import moved
     from .io.images import write_tiff
+    from .settle import settle, settled_porosity, voxelize
 
     bodies = inputs["bodies"]
     scene_params = ctx.params
     container = _container(params, scene_params, ctx)
     material = _material(params, bodies, container, scene_params)
-    res = settle(bodies, container, workdir=workdir / "engine", engine=params["engine"], unit=params["unit"],
-                 material=material, damping=params["damping"], dt_factor=params["dt_factor"], dt=params["dt"],
-                 max_steps=params["max_steps"], check_every=params["check_every"], unbalanced=params["unbalanced"],
-                 kinetic=params["kinetic"], threads=params["threads"], rng=params["seed"], progress=ctx.progress,
-                 timeout=params["timeout"], stall=params["stall"])
+    res = settle(
+        bodies,
+        container,
+        workdir=workdir / "engine",
+        engine=params["engine"],
+        unit=params["unit"],
+        material=material,
+        damping=params["damping"],
+        dt_factor=params["dt_factor"],
+        dt=params["dt"],
+        max_steps=params["max_steps"],
+        check_every=params["check_every"],
+        unbalanced=params["unbalanced"],
+        kinetic=params["kinetic"],
+        threads=params["threads"],
+        rng=params["seed"],
+        progress=ctx.progress,
+        timeout=params["timeout"],
+        stall=params["stall"],
+    )
     if len(res.lost):
-        raise EngineError(f"{res.engine} lost {len(res.lost)} of {len(bodies)} bodies (non-finite positions: the run "
-                          f"was unstable; a smaller dt_factor or softer contacts help); log: {res.log}")
+        raise EngineError(
+            f"{res.engine} lost {len(res.lost)} of {len(bodies)} bodies (non-finite positions: the run "
+            f"was unstable; a smaller dt_factor or softer contacts help); log: {res.log}"
+        )
     final = moved(bodies, res.poses)
     final.meta.update({"container": repr(container)})
     final.save(workdir / "settled.npz")
@@ -517,8 +639,14 @@ def _run_settle(params, inputs, workdir, ctx):
     from .io.stl import write_stl
 
     write_stl(workdir / "yade_settled" / "container.stl", *container.walls())
-    np.savez(workdir / "container.npz", kind=container.kind, vertices=container.vertices, faces=container.faces,
-             size=np.asarray(container.size, float), origin=container.origin)
+    np.savez(
+        workdir / "container.npz",
+        kind=container.kind,
+        vertices=container.vertices,
+        faces=container.faces,
+        size=np.asarray(container.size, float),
+        origin=container.origin,
+    )
     labels, spacing = _labels_of(inputs, scene_params["bodies"]["source"])
     vox = voxelize(labels, spacing, bodies, res.poses, container)
     write_tiff(workdir / "settled_labels.tif", vox, spacing=spacing)
@@ -529,12 +657,26 @@ def _run_settle(params, inputs, workdir, ctx):
     (workdir / "history.json").write_text(json.dumps(res.history))
     from .report import plot_settled
 
-    plot_settled(vox, container, spacing, workdir / "settled.png", history=res.history,
-                 title=f"{len(bodies)} grains settled with {res.engine} ({res.steps} steps, "
-                       f"{'settled' if res.settled else 'NOT settled'})")
+    plot_settled(
+        vox,
+        container,
+        spacing,
+        workdir / "settled.png",
+        history=res.history,
+        title=f"{len(bodies)} grains settled with {res.engine} ({res.steps} steps, "
+        f"{'settled' if res.settled else 'NOT settled'})",
+    )
     summary = res.summary()
-    summary.update({"grains": len(bodies), "porosity": porosity, "young": float(material.young), "porosity_below": level,
-                    "container": repr(container), "pack_height": float(np.max(tops) - container.bounds[0, 2])})
+    summary.update(
+        {
+            "grains": len(bodies),
+            "porosity": porosity,
+            "young": float(material.young),
+            "porosity_below": level,
+            "container": repr(container),
+            "pack_height": float(np.max(tops) - container.bounds[0, 2]),
+        }
+    )
     return {"settle": summary}, (final, container)
 
 
@@ -554,8 +696,12 @@ def _run_check(params, inputs, workdir, ctx):
 
     final, container = inputs["settle"]
     res = check(final, container, tolerance=params["tolerance"])
-    rows = {"pairs": res.pairs.tolist(), "depth_over_deq": res.depth_over_deq.tolist(),
-            "outside": res.outside.tolist(), **res.summary()}
+    rows = {
+        "pairs": res.pairs.tolist(),
+        "depth_over_deq": res.depth_over_deq.tolist(),
+        "outside": res.outside.tolist(),
+        **res.summary(),
+    }
     from .io.atomic import write_json
 
     write_json(workdir / "check.json", rows)
@@ -568,8 +714,10 @@ EXPORT_OUTPUTS = {"yade_deck": "yade", "liggghts_deck": "liggghts", "vtk": "vtk"
 def _export_source(params):
     src = params["export"]["source"]
     if src not in ("settled", "bodies"):
-        raise SceneError(f"[export] source must be 'settled' (the settled pack) or 'bodies' (the bodies where "
-                         f"they were built), got {src!r}")
+        raise SceneError(
+            f"[export] source must be 'settled' (the settled pack) or 'bodies' (the bodies where "
+            f"they were built), got {src!r}"
+        )
     return ("settle",) if src == "settled" else _bodies_source(params)
 
 
@@ -584,23 +732,47 @@ def _run_export(params, inputs, workdir, ctx):
         container = _container(sp, ctx.params, ctx)
     material = _material(sp, bodies, container, ctx.params, engine="yade")
     lig_material = _material(sp, bodies, container, ctx.params, engine="liggghts")
-    study = {"study": params["study"], "steps": params["steps"], "gravity": params["gravity"],
-             "dt_factor": sp["dt_factor"], "dt": sp["dt"], "strain": params["strain"],
-             "strain_rate": params["strain_rate"]}
-    written = export(bodies, container, workdir, formats=tuple(params["formats"]), material=material,
-                     liggghts_material=lig_material, unit=sp["unit"], **study)
+    study = {
+        "study": params["study"],
+        "steps": params["steps"],
+        "gravity": params["gravity"],
+        "dt_factor": sp["dt_factor"],
+        "dt": sp["dt"],
+        "strain": params["strain"],
+        "strain_rate": params["strain_rate"],
+    }
+    written = export(
+        bodies,
+        container,
+        workdir,
+        formats=tuple(params["formats"]),
+        material=material,
+        liggghts_material=lig_material,
+        unit=sp["unit"],
+        **study,
+    )
     files = sum(1 for d in written.values() for f in Path(d).rglob("*") if f.is_file())
-    return {"export": {"formats": sorted(written), "files": files, "bodies": len(bodies),
-                       "young": float(material.young), "liggghts_young": float(lig_material.young)}}, written
+    return {
+        "export": {
+            "formats": sorted(written),
+            "files": files,
+            "bodies": len(bodies),
+            "young": float(material.young),
+            "liggghts_young": float(lig_material.young),
+        }
+    }, written
 
 
 STAGES: dict[str, Stage] = {
     s.name: s
     for s in [
         Stage(
-            "input", (),
+            "input",
+            (),
             {
-                "path": Param(None, (str,), "image file or folder, relative to the scene; 'grainforge:snow' for the bundled scan"),
+                "path": Param(
+                    None, (str,), "image file or folder, relative to the scene; 'grainforge:snow' for the bundled scan"
+                ),
                 "spacing": Param(1.0, (int, float, list), "voxel size per axis (z, y, x), or one number"),
                 "ndim": Param(None, (int,), "expected dimension, 2 or 3"),
                 "shape": Param(None, (list,), ".raw only: shape (z, y, x)"),
@@ -608,44 +780,66 @@ STAGES: dict[str, Stage] = {
                 "byte_order": Param("little", (str,), ".raw only: 'little' or 'big'"),
                 "offset": Param(0, (int,), ".raw only: header bytes to skip"),
                 "rgb": Param("error", (str,), "an RGB TIFF: 'error', or 'luminance' to convert it to grey"),
-                "region": Param("auto", (str, dict), "the part of the image that is sample: 'auto' (a blank frame or "
-                                "a cylindrical field of view found from the image), 'all', a mask file, "
-                                "{box = [[lo, hi], ...]} or {cylinder = {centre = [y, x], radius = r}} (voxels)"),
+                "region": Param(
+                    "auto",
+                    (str, dict),
+                    "the part of the image that is sample: 'auto' (a blank frame or "
+                    "a cylindrical field of view found from the image), 'all', a mask file, "
+                    "{box = [[lo, hi], ...]} or {cylinder = {centre = [y, x], radius = r}} (voxels)",
+                ),
             },
-            _run_input, _load_input,
+            _run_input,
+            _load_input,
         ),
         Stage(
-            "segment", ("input",),
+            "segment",
+            ("input",),
             {
-                "threshold": Param("otsu", (str, int, float, list), "'otsu' (multi-level with phases > 2), a grey "
-                                   "value, or the grey values between the phases"),
+                "threshold": Param(
+                    "otsu",
+                    (str, int, float, list),
+                    "'otsu' (multi-level with phases > 2), a grey value, or the grey values between the phases",
+                ),
                 "denoise": Param(3, (int,), "median filter size before thresholding, 0 for none"),
                 "invert": Param(False, (bool,), "solid is the dark phase (two phases)"),
                 "phases": Param(2, (int,), "grey phases of the scan: 2 (grain, pore), 3 (grain, matrix, pore), ..."),
                 "grain_phase": Param(None, (int,), "which phase is grain, 0 the darkest (default: the brightest)"),
-                "allow_few_grains": Param(False, (bool,), "go on when the result does not look like a granular sample "
-                                          "(one grain filling it, fewer than 30 whole grains, ...), with a warning"),
+                "allow_few_grains": Param(
+                    False,
+                    (bool,),
+                    "go on when the result does not look like a granular sample "
+                    "(one grain filling it, fewer than 30 whole grains, ...), with a warning",
+                ),
                 "fill_pores": Param(True, (bool,), "fill pores enclosed in the solid"),
                 "min_size": Param(32, (int,), "smallest speck and grain kept, in voxels"),
                 "h": Param(0.5, NUM, "watershed seed depth in voxels: lower splits more, higher merges more"),
                 "sigma": Param(1.0, NUM, "smoothing of the distance transform before seeding, voxels"),
                 "include_border": Param(False, (bool,), "let border-cut grains into the distributions"),
             },
-            _run_segment, _load_segment, version="3",
-            files={"labels": "labels.tif", "binary": "binary.tif", "descriptors": "sample.csv",
-                   "sample": "sample.npz"},
+            _run_segment,
+            _load_segment,
+            version="3",
+            files={"labels": "labels.tif", "binary": "binary.tif", "descriptors": "sample.csv", "sample": "sample.npz"},
         ),
         Stage(
-            "generate", ("segment",),
+            "generate",
+            ("segment",),
             {
                 "shape": Param(None, (list,), "grid size in voxels (z, y, x)"),
                 "container": Param("box", (str,), "'box' or 'cylinder' (along z, inscribed unless radius)"),
                 "radius": Param(None, NUM, "cylinder radius in voxels"),
-                "mask": Param(None, (str,), "container as a voxel mask (.npy, .tif) or a watertight mesh (.stl), instead of shape"),
-                "template": Param("auto", (str, int, list), "patch size, voxels; 'auto': the smallest multiple of 8 "
-                                  "at least 1.5 times the scan's d90 grain diameter"),
-                "overlap": Param("auto", (str, int, list), "overlap between patches, voxels; 'auto': a quarter of "
-                                 "the template"),
+                "mask": Param(
+                    None, (str,), "container as a voxel mask (.npy, .tif) or a watertight mesh (.stl), instead of shape"
+                ),
+                "template": Param(
+                    "auto",
+                    (str, int, list),
+                    "patch size, voxels; 'auto': the smallest multiple of 8 "
+                    "at least 1.5 times the scan's d90 grain diameter",
+                ),
+                "overlap": Param(
+                    "auto", (str, int, list), "overlap between patches, voxels; 'auto': a quarter of the template"
+                ),
                 "k": Param(4, (int,), "pick among the k best candidates"),
                 "tol": Param(None, NUM, "or among all within (1 + tol) of the best"),
                 "pick": Param("random", (str,), "'random' among those, or 'cheapest_cut' (the cheapest seam; slower)"),
@@ -655,24 +849,40 @@ STAGES: dict[str, Stage] = {
                 "wall": Param("keep", (str,), "grains cut by the container wall: 'keep' or 'remove'"),
                 "blend": Param(4.0, NUM, "width (voxels) of the signed-distance blend across seams; 0: hard cut"),
                 "relabel": Param("resegment", (str,), "'resegment' (the scan's watershed) or 'pasted'"),
-                "contact_quantile": Param(0.95, NUM, "seam pieces sharing a wider face than this quantile "
-                                                     "of the scan's contacts are one grain"),
+                "contact_quantile": Param(
+                    0.95,
+                    NUM,
+                    "seam pieces sharing a wider face than this quantile of the scan's contacts are one grain",
+                ),
                 "resimulate": Param(True, (bool,), "re-simulate the grains seams cross as whole scan grains"),
-                "refill": Param(False, (bool,), "re-simulate more of them and give the solid freed back to the "
-                                "grains' notches, to the scan's porosity (rounder grains, coarser pores)"),
-                "smooth": Param(1.5, NUM, "sigma (voxels) of the volume-preserving smoothing of seam steps on the "
-                                "grains seams cut; 0: off"),
+                "refill": Param(
+                    False,
+                    (bool,),
+                    "re-simulate more of them and give the solid freed back to the "
+                    "grains' notches, to the scan's porosity (rounder grains, coarser pores)",
+                ),
+                "smooth": Param(
+                    1.5,
+                    NUM,
+                    "sigma (voxels) of the volume-preserving smoothing of seam steps on the grains seams cut; 0: off",
+                ),
                 "hard": Param(None, (str,), "hard data file on the grid: 1 solid, 0 void, -1 unknown"),
                 "seed": Param(0, (int,), "random seed: same seed, same pack"),
             },
-            _run_generate, _load_generate, version="4",
+            _run_generate,
+            _load_generate,
+            version="4",
             files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
         ),
         Stage(
-            "bodies", ("segment",),
+            "bodies",
+            ("segment",),
             {
-                "source": Param("pack", (str,), "'pack' (the generated pack), 'refined' (the pack after refine) or "
-                                "'scan' (the scan's own grains)"),
+                "source": Param(
+                    "pack",
+                    (str,),
+                    "'pack' (the generated pack), 'refined' (the pack after refine) or 'scan' (the scan's own grains)",
+                ),
                 "spheres": Param(20, (int,), "member spheres per clump (the most, with precision)"),
                 "precision": Param(None, NUM, "stop each clump at this voxel precision (cheapest clump for it)"),
                 "min_radius": Param(0.3, NUM, "smallest member sphere over the equivalent radius (sets the timestep)"),
@@ -681,13 +891,22 @@ STAGES: dict[str, Stage] = {
                 "density": Param(2650.0, NUM, "kg/m^3, for the LIGGGHTS templates' mass and inertia"),
                 "workers": Param(None, (int,), "processes (default: the CPUs available)"),
             },
-            _run_bodies, _load_bodies, needs_from=_bodies_source, version="2",
-            files={"bodies": "bodies.npz", "clumps": "yade", "templates": "liggghts", "meshes": "meshes",
-                   "body_errors": "body_errors.csv"},
+            _run_bodies,
+            _load_bodies,
+            needs_from=_bodies_source,
+            version="2",
+            files={
+                "bodies": "bodies.npz",
+                "clumps": "yade",
+                "templates": "liggghts",
+                "meshes": "meshes",
+                "body_errors": "body_errors.csv",
+            },
             folders=("clumps", "templates", "meshes"),
         ),
         Stage(
-            "settle", ("bodies", "segment"),
+            "settle",
+            ("bodies", "segment"),
             {
                 "engine": Param("yade", (str,), "'yade' or 'liggghts'"),
                 "container": Param("auto", (str,), "'auto' (the generation grid's), 'cylinder', 'box' or 'mesh'"),
@@ -696,9 +915,12 @@ STAGES: dict[str, Stage] = {
                 "size": Param(None, (list,), "box [lx, ly, lz]"),
                 "mesh": Param(None, (str,), "container STL (watertight; its top is opened)"),
                 "unit": Param(1e-4, NUM, "metres per length unit of the pack (the engine runs in SI)"),
-                "young": Param("auto", (str, int, float),
-                               "Young's modulus, Pa, or 'auto': the softest that keeps overlaps under half the "
-                               "check's tolerance under the pack's weight (softer settles in fewer steps)"),
+                "young": Param(
+                    "auto",
+                    (str, int, float),
+                    "Young's modulus, Pa, or 'auto': the softest that keeps overlaps under half the "
+                    "check's tolerance under the pack's weight (softer settles in fewer steps)",
+                ),
                 "poisson": Param(0.3, NUM, "Poisson's ratio"),
                 "density": Param(2650.0, NUM, "kg/m^3"),
                 "friction": Param(0.5, NUM, "friction coefficient"),
@@ -709,27 +931,44 @@ STAGES: dict[str, Stage] = {
                 "check_every": Param(2000, (int,), "steps between settling checks"),
                 "unbalanced": Param(0.01, NUM, "settled below this unbalanced force ratio"),
                 "kinetic": Param(1e-5, NUM, "and below this kinetic energy over (M g d_eq)"),
-                "threads": Param("auto", (int, str), "YADE OpenMP threads, or 'auto': the cores no other process "
-                                 "keeps busy when the run starts"),
+                "threads": Param(
+                    "auto",
+                    (int, str),
+                    "YADE OpenMP threads, or 'auto': the cores no other process keeps busy when the run starts",
+                ),
                 "timeout": Param(None, NUM, "seconds before the engine is stopped (an error); none by default"),
                 "stall": Param(1800.0, NUM, "seconds without output from the engine before it is stopped as hung"),
                 "seed": Param(0, (int,), "orientations of the loose cloud"),
             },
-            _run_settle, _load_settle, needs_from=_bodies_source,
-            files={"settled": "settled.npz", "settled_pack": "settled_labels.tif", "settle_log": "settle.log",
-                   "settled_figure": "settled.png", "settled_clumps": "yade_settled"},
+            _run_settle,
+            _load_settle,
+            needs_from=_bodies_source,
+            files={
+                "settled": "settled.npz",
+                "settled_pack": "settled_labels.tif",
+                "settle_log": "settle.log",
+                "settled_figure": "settled.png",
+                "settled_clumps": "yade_settled",
+            },
             folders=("settled_clumps",),
         ),
         Stage(
-            "check", ("settle",),
+            "check",
+            ("settle",),
             {"tolerance": Param(0.01, NUM, "allowed penetration over the smaller equivalent diameter")},
-            _run_check, None, files={"check": "check.json"},
+            _run_check,
+            None,
+            files={"check": "check.json"},
         ),
         Stage(
-            "export", ("bodies",),
+            "export",
+            ("bodies",),
             {
-                "formats": Param("auto", (str, list), "'auto' (the deck outputs the scene asks for) or a list of "
-                                 "'yade', 'liggghts', 'vtk'"),
+                "formats": Param(
+                    "auto",
+                    (str, list),
+                    "'auto' (the deck outputs the scene asks for) or a list of 'yade', 'liggghts', 'vtk'",
+                ),
                 "source": Param("settled", (str,), "'settled' (the settled pack) or 'bodies' (where they were built)"),
                 "study": Param("settle", (str,), "the YADE deck's study: 'settle' or 'compression'"),
                 "steps": Param(100000, (int,), "step limit of the decks' runs"),
@@ -737,51 +976,99 @@ STAGES: dict[str, Stage] = {
                 "strain": Param(0.02, NUM, "compression: axial strain to reach"),
                 "strain_rate": Param(0.5, NUM, "compression: plate speed over the pack height, 1/s"),
             },
-            _run_export, None, needs_from=_export_source, version="2",
+            _run_export,
+            None,
+            needs_from=_export_source,
+            version="2",
             files={"yade_deck": "yade_deck", "liggghts_deck": "liggghts_deck", "vtk": "vtk"},
             folders=("yade_deck", "liggghts_deck", "vtk"),
         ),
         Stage(
-            "mismatch", ("segment", "generate"),
-            {"quantile": Param(0.05, NUM, "false-alarm rate on real grains: a pack grain is a shape outlier below this "
-                               "quantile of the scan's own log densities, fused beyond its waist-depth quantile")},
-            _run_mismatch, _load_mismatch, version="3",
+            "mismatch",
+            ("segment", "generate"),
+            {
+                "quantile": Param(
+                    0.05,
+                    NUM,
+                    "false-alarm rate on real grains: a pack grain is a shape outlier below this "
+                    "quantile of the scan's own log densities, fused beyond its waist-depth quantile",
+                )
+            },
+            _run_mismatch,
+            _load_mismatch,
+            version="3",
             files={"defects": "defects.csv", "error_map": "error_map.tif"},
         ),
         Stage(
-            "refine", ("segment", "generate", "mismatch"),
+            "refine",
+            ("segment", "generate", "mismatch"),
             {
-                "tolerance": Param(0.03, NUM, "a repaired grain is done when sphericity, elongation and flatness are "
-                                   "this close to its drawn targets"),
-                "max_steps": Param(30, (int,), "evolution step limit per grain (benchmarks/refine.py: 30 gives "
-                                   "what 300 gives, in less time)"),
+                "tolerance": Param(
+                    0.03,
+                    NUM,
+                    "a repaired grain is done when sphericity, elongation and flatness are "
+                    "this close to its drawn targets",
+                ),
+                "max_steps": Param(
+                    30,
+                    (int,),
+                    "evolution step limit per grain (benchmarks/refine.py: 30 gives what 300 gives, in less time)",
+                ),
                 "passes": Param(8, (int,), "passes: each after the first repairs what the last one made or changed"),
                 "subdivisions": Param(3, (int,), "icosphere subdivisions (3: 642 vertices)"),
                 "seed": Param(0, (int,), "the targets' draws"),
-                "workers": Param(None, (int,), "processes for the repairs (default: the CPUs available; the "
-                                 "result does not depend on it)"),
+                "workers": Param(
+                    None,
+                    (int,),
+                    "processes for the repairs (default: the CPUs available; the result does not depend on it)",
+                ),
             },
-            _run_refine, _load_refine, version="5",
+            _run_refine,
+            _load_refine,
+            version="5",
             files={"refined_pack": "refined_labels.tif", "repairs": "repairs.json"},
         ),
         Stage(
-            "flow", ("segment",),
+            "flow",
+            ("segment",),
             {
-                "source": Param("auto", (str,), "the pack measured: 'pack' (as generated), 'refined', or 'auto' "
-                                "(the [bodies] source when it is one of these, else 'pack')"),
-                "unit": Param("settle", (str, int, float), "metres per length unit of the scan ('settle': [settle] unit)"),
-                "subvolume": Param(64, (int,), "side, voxels, of the scan's 8 corner sub-volumes whose spread of k "
-                                   "is the scale the pack is judged against (0: none)"),
+                "source": Param(
+                    "auto",
+                    (str,),
+                    "the pack measured: 'pack' (as generated), 'refined', or 'auto' "
+                    "(the [bodies] source when it is one of these, else 'pack')",
+                ),
+                "unit": Param(
+                    "settle", (str, int, float), "metres per length unit of the scan ('settle': [settle] unit)"
+                ),
+                "subvolume": Param(
+                    64,
+                    (int,),
+                    "side, voxels, of the scan's 8 corner sub-volumes whose spread of k "
+                    "is the scale the pack is judged against (0: none)",
+                ),
             },
-            _run_flow, None, needs_from=_flow_source, version="2",
+            _run_flow,
+            None,
+            needs_from=_flow_source,
+            version="2",
             files={"flow": "flow.json"},
         ),
         Stage(
-            "report", ("input", "segment"),
-            {"slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default"),
-             "realizations": Param(1, (int,), "packs whose statistics the page shows as a band: the generate "
-                                   "stage's and realizations - 1 more with the next seeds (with a pack_figure)")},
-            _run_report, None, version="2",
+            "report",
+            ("input", "segment"),
+            {
+                "slice": Param(None, (int,), "index of the slice shown (axis 0); the middle one by default"),
+                "realizations": Param(
+                    1,
+                    (int,),
+                    "packs whose statistics the page shows as a band: the generate "
+                    "stage's and realizations - 1 more with the next seeds (with a pack_figure)",
+                ),
+            },
+            _run_report,
+            None,
+            version="2",
             files={"figure": "sample.png", "pack_figure": "pack.png"},
             optional={"pack_figure": "generate"},
         ),
@@ -845,6 +1132,7 @@ class Scene:
 
 def _between(lo, hi, *, lo_open=False, hi_open=False, whole=False):
     """A range check for `RANGES`: None when ``v`` is inside, else what it must be."""
+
     def check(v):
         import math
 
@@ -859,6 +1147,7 @@ def _between(lo, hi, *, lo_open=False, hi_open=False, whole=False):
             right = "" if hi is None else ("less than " if hi_open else "at most ") + f"{hi:g}"
             return " and ".join(p for p in (left, right) if p)
         return None
+
     return check
 
 
@@ -868,35 +1157,65 @@ _COUNT = _between(1, None, whole=True)
 _SHARE = _between(0, 1, lo_open=True)
 #: the range of every numeric scene key (strings such as "auto" and lists are checked where they are used)
 RANGES = {
-    ("input", "offset"): _between(0, None, whole=True), ("input", "ndim"): _between(2, 3, whole=True),
-    ("segment", "denoise"): _between(0, 25, whole=True), ("segment", "min_size"): _COUNT,
-    ("segment", "h"): _POS, ("segment", "sigma"): _NONNEG, ("segment", "phases"): _between(2, 5, whole=True),
+    ("input", "offset"): _between(0, None, whole=True),
+    ("input", "ndim"): _between(2, 3, whole=True),
+    ("segment", "denoise"): _between(0, 25, whole=True),
+    ("segment", "min_size"): _COUNT,
+    ("segment", "h"): _POS,
+    ("segment", "sigma"): _NONNEG,
+    ("segment", "phases"): _between(2, 5, whole=True),
     ("segment", "grain_phase"): _between(0, 4, whole=True),
-    ("generate", "radius"): _POS, ("generate", "template"): _between(4, None, whole=True),
-    ("generate", "overlap"): _COUNT, ("generate", "k"): _COUNT, ("generate", "tol"): _NONNEG,
-    ("generate", "levels"): _between(1, 4, whole=True), ("generate", "blend"): _NONNEG,
-    ("generate", "contact_quantile"): _SHARE, ("generate", "smooth"): _NONNEG,
+    ("generate", "radius"): _POS,
+    ("generate", "template"): _between(4, None, whole=True),
+    ("generate", "overlap"): _COUNT,
+    ("generate", "k"): _COUNT,
+    ("generate", "tol"): _NONNEG,
+    ("generate", "levels"): _between(1, 4, whole=True),
+    ("generate", "blend"): _NONNEG,
+    ("generate", "contact_quantile"): _SHARE,
+    ("generate", "smooth"): _NONNEG,
     ("generate", "seed"): _between(0, None, whole=True),
-    ("bodies", "spheres"): _COUNT, ("bodies", "precision"): _SHARE, ("bodies", "min_radius"): _SHARE,
-    ("bodies", "mesh_faces"): _between(0, None, whole=True), ("bodies", "min_voxels"): _COUNT,
-    ("bodies", "density"): _POS, ("bodies", "workers"): _COUNT,
-    ("settle", "radius"): _POS, ("settle", "height"): _POS, ("settle", "unit"): _POS, ("settle", "young"): _POS,
-    ("settle", "poisson"): _between(0, 0.5, hi_open=True), ("settle", "density"): _POS,
-    ("settle", "friction"): _NONNEG, ("settle", "damping"): _between(0, 1, hi_open=True),
-    ("settle", "dt_factor"): _between(0, 1, lo_open=True), ("settle", "dt"): _POS, ("settle", "max_steps"): _COUNT,
-    ("settle", "check_every"): _COUNT, ("settle", "unbalanced"): _POS, ("settle", "kinetic"): _POS,
-    ("settle", "threads"): _COUNT, ("settle", "seed"): _between(0, None, whole=True), ("settle", "timeout"): _POS,
+    ("bodies", "spheres"): _COUNT,
+    ("bodies", "precision"): _SHARE,
+    ("bodies", "min_radius"): _SHARE,
+    ("bodies", "mesh_faces"): _between(0, None, whole=True),
+    ("bodies", "min_voxels"): _COUNT,
+    ("bodies", "density"): _POS,
+    ("bodies", "workers"): _COUNT,
+    ("settle", "radius"): _POS,
+    ("settle", "height"): _POS,
+    ("settle", "unit"): _POS,
+    ("settle", "young"): _POS,
+    ("settle", "poisson"): _between(0, 0.5, hi_open=True),
+    ("settle", "density"): _POS,
+    ("settle", "friction"): _NONNEG,
+    ("settle", "damping"): _between(0, 1, hi_open=True),
+    ("settle", "dt_factor"): _between(0, 1, lo_open=True),
+    ("settle", "dt"): _POS,
+    ("settle", "max_steps"): _COUNT,
+    ("settle", "check_every"): _COUNT,
+    ("settle", "unbalanced"): _POS,
+    ("settle", "kinetic"): _POS,
+    ("settle", "threads"): _COUNT,
+    ("settle", "seed"): _between(0, None, whole=True),
+    ("settle", "timeout"): _POS,
     ("settle", "stall"): _POS,
     ("check", "tolerance"): _between(0, 1, lo_open=True),
-    ("export", "steps"): _COUNT, ("export", "gravity"): _NONNEG, ("export", "strain"): _between(0, 1, lo_open=True,
-                                                                                              hi_open=True),
+    ("export", "steps"): _COUNT,
+    ("export", "gravity"): _NONNEG,
+    ("export", "strain"): _between(0, 1, lo_open=True, hi_open=True),
     ("export", "strain_rate"): _POS,
     ("mismatch", "quantile"): _between(0, 0.5, lo_open=True),
-    ("refine", "tolerance"): _POS, ("refine", "max_steps"): _COUNT, ("refine", "passes"): _COUNT,
-    ("refine", "subdivisions"): _between(1, 5, whole=True), ("refine", "seed"): _between(0, None, whole=True),
+    ("refine", "tolerance"): _POS,
+    ("refine", "max_steps"): _COUNT,
+    ("refine", "passes"): _COUNT,
+    ("refine", "subdivisions"): _between(1, 5, whole=True),
+    ("refine", "seed"): _between(0, None, whole=True),
     ("refine", "workers"): _COUNT,
-    ("flow", "unit"): _POS, ("flow", "subvolume"): _between(0, None, whole=True),
-    ("report", "slice"): _between(0, None, whole=True), ("report", "realizations"): _COUNT,
+    ("flow", "unit"): _POS,
+    ("flow", "subvolume"): _between(0, None, whole=True),
+    ("report", "slice"): _between(0, None, whole=True),
+    ("report", "realizations"): _COUNT,
 }
 
 
@@ -940,8 +1259,10 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
     where = f"{path}: " if path else ""
     for key in raw:
         if key in PLANNED:
-            raise SceneError(f"{where}stage [{key}] is not available in grainforge {__version__}; "
-                             f"available stages: {', '.join(STAGES)}")
+            raise SceneError(
+                f"{where}stage [{key}] is not available in grainforge {__version__}; "
+                f"available stages: {', '.join(STAGES)}"
+            )
         if key not in TOP_KEYS:
             raise SceneError(f"{where}unknown key or stage {key!r}; allowed: {', '.join(sorted(TOP_KEYS))}")
     outputs = raw.get("outputs", ["summary"])
@@ -970,8 +1291,11 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
 
         if isinstance(fmts, str) or not fmts or any(f not in FORMATS for f in fmts):
             raise SceneError(f"{where}[export] formats must be 'auto' or a list of {', '.join(FORMATS)}, got {fmts!r}")
-        missing = [f"{o} (format {EXPORT_OUTPUTS[o]!r})" for o in outputs
-                   if o in EXPORT_OUTPUTS and EXPORT_OUTPUTS[o] not in fmts]
+        missing = [
+            f"{o} (format {EXPORT_OUTPUTS[o]!r})"
+            for o in outputs
+            if o in EXPORT_OUTPUTS and EXPORT_OUTPUTS[o] not in fmts
+        ]
         if missing:
             raise SceneError(f"{where}outputs ask for {', '.join(missing)} that [export] formats = {fmts!r} leaves out")
     if params["flow"]["unit"] == "settle":
@@ -983,8 +1307,10 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
     if isinstance(params["settle"]["threads"], str) and params["settle"]["threads"] != "auto":
         raise SceneError(f"{where}[settle] threads must be a number or 'auto', got {params['settle']['threads']!r}")
     if params["report"]["realizations"] < 1:
-        raise SceneError(f"{where}[report] realizations must be at least 1 (the generate stage's pack), "
-                         f"got {params['report']['realizations']!r}")
+        raise SceneError(
+            f"{where}[report] realizations must be at least 1 (the generate stage's pack), "
+            f"got {params['report']['realizations']!r}"
+        )
     if params["input"]["path"] is None:
         raise SceneError(f"{where}[input] path is required (a file, a folder, or 'grainforge:snow')")
     out = output if output is not None else raw.get("output")
@@ -1048,9 +1374,13 @@ def plan(scene: Scene) -> list[Step]:
     steps = []
     for name in _needed(scene.outputs, scene.params):
         stage = STAGES[name]
-        blob: dict[str, Any] = {"stage": name, "version": stage.version, "grainforge": __version__,
-                                "params": scene.params[name],
-                                "needs": {d: keys[d] for d in _needs(name, scene.outputs, scene.params)}}
+        blob: dict[str, Any] = {
+            "stage": name,
+            "version": stage.version,
+            "grainforge": __version__,
+            "params": scene.params[name],
+            "needs": {d: keys[d] for d in _needs(name, scene.outputs, scene.params)},
+        }
         if name == "input":
             src = _resolve_input(scene.params["input"], ctx)
             if not src.exists():
@@ -1167,8 +1497,10 @@ def _guard_outputs(scene: Scene):
     foreign = [f for n in names for f in manifest.foreign(n)]
     if foreign:
         shown = ", ".join(str(scene.output / f) for f in foreign[:5]) + (" ..." if len(foreign) > 5 else "")
-        raise InputError(f"{len(foreign)} file(s) in the way of this run's outputs were not written by grainforge: "
-                         f"{shown}. Move them away or give another output folder; nothing was run or replaced")
+        raise InputError(
+            f"{len(foreign)} file(s) in the way of this run's outputs were not written by grainforge: "
+            f"{shown}. Move them away or give another output folder; nothing was run or replaced"
+        )
     return manifest
 
 
@@ -1178,8 +1510,12 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
     scene.output.mkdir(parents=True, exist_ok=True)
     manifest = _guard_outputs(scene)
     artefacts: dict[str, Any] = {}
-    summary: dict[str, Any] = {"grainforge": __version__, "scene": str(scene.path.resolve()) if scene.path else None,
-                               "output": str(scene.output), "plan": [s.stage for s in steps]}
+    summary: dict[str, Any] = {
+        "grainforge": __version__,
+        "scene": str(scene.path.resolve()) if scene.path else None,
+        "output": str(scene.output),
+        "plan": [s.stage for s in steps],
+    }
     by_name = {s.stage: s for s in steps}
 
     def get(name):
@@ -1209,8 +1545,14 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
                 t0 = time.perf_counter()
                 metrics, value = stage.run(scene.params[step.stage], inputs, tmpdir, ctx)
                 seconds = time.perf_counter() - t0
-                done = {"stage": step.stage, "key": step.key, "seconds": seconds, "metrics": metrics,
-                        "params": scene.params[step.stage], "grainforge": __version__}
+                done = {
+                    "stage": step.stage,
+                    "key": step.key,
+                    "seconds": seconds,
+                    "metrics": metrics,
+                    "params": scene.params[step.stage],
+                    "grainforge": __version__,
+                }
                 from .io.guard import digest_folder
 
                 done["files"] = digest_folder(tmpdir)
@@ -1259,12 +1601,21 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
             from .generate import Pack
 
             extra = by_name["report"].workdir
-            packs += [Pack.load(extra / f"pack_{i}.npz") for i in range(1, scene.params["report"]["realizations"])
-                      if (extra / f"pack_{i}.npz").exists()]
-        page = write_report(scene.output, summary, sample=get("segment") if "segment" in by_name else None,
-                            packs=packs,
-                            settled=get("settle") if "settle" in by_name else None, flow=flow,
-                            defects=get("mismatch") if "mismatch" in by_name else None, refined=refined)
+            packs += [
+                Pack.load(extra / f"pack_{i}.npz")
+                for i in range(1, scene.params["report"]["realizations"])
+                if (extra / f"pack_{i}.npz").exists()
+            ]
+        page = write_report(
+            scene.output,
+            summary,
+            sample=get("segment") if "segment" in by_name else None,
+            packs=packs,
+            settled=get("settle") if "settle" in by_name else None,
+            flow=flow,
+            defects=get("mismatch") if "mismatch" in by_name else None,
+            refined=refined,
+        )
         summary.setdefault("report", {}).update({"path": str(page), "page_seconds": time.perf_counter() - t0})
         written += ["report.md", "report/"]
         manifest.record("report.md")

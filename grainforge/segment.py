@@ -4,7 +4,8 @@ Pipeline: the sample's region (`grainforge.region`: the whole image, a blank fra
 cylindrical field of view, a mask), optional median denoising, thresholds inside the region (Otsu, or
 multi-level Otsu for scans of more than two phases, or given), the grain phase, filling of pores enclosed
 in the grains, removal of specks, then a marker watershed on the Euclidean distance transform that splits
-touching grains (grains in a solid matrix are separated by the matrix, which is not grain). One parameter, ``h``, trades over- against under-segmentation: a distance-transform
+touching grains (grains in a solid matrix are separated by the matrix, which is not grain). One parameter, ``h``,
+trades over- against under-segmentation: a distance-transform
 maximum seeds its own grain only when it stands at least ``h`` voxels above the saddle to its
 neighbours. Watershed regions smaller than the speck size are merged into the neighbour they share
 most faces with, so no grain is smaller than ``min_size``.
@@ -105,19 +106,24 @@ def _check_phases(threshold, phases, grain_phase, invert, where):
         if not all(isinstance(t, (int, float)) and not isinstance(t, bool) and np.isfinite(t) for t in threshold):
             raise InputError(f"{where}threshold must be 'otsu', a number, or a list of numbers, got {threshold!r}")
         if len(threshold) != (phases or 2) - 1 or any(b <= a for a, b in zip(threshold, threshold[1:])):
-            raise InputError(f"{where}thresholds {threshold!r} must be {phases - 1} increasing grey values for "
-                             f"phases = {phases}")
+            raise InputError(
+                f"{where}thresholds {threshold!r} must be {phases - 1} increasing grey values for phases = {phases}"
+            )
     phases = 2 if phases is None else phases
     if isinstance(phases, bool) or not isinstance(phases, (int, np.integer)) or not 2 <= phases <= 5:
-        raise InputError(f"{where}phases must be an integer from 2 to 5 (grain and pore: 2; grain, matrix and "
-                         f"pore: 3), got {phases!r}")
+        raise InputError(
+            f"{where}phases must be an integer from 2 to 5 (grain and pore: 2; grain, matrix and "
+            f"pore: 3), got {phases!r}"
+        )
     if grain_phase is None:
         grain_phase = 0 if invert else phases - 1
     elif invert and phases == 2:
         raise InputError(f"{where}give invert or grain_phase, not both")
     if isinstance(grain_phase, bool) or not isinstance(grain_phase, (int, np.integer)) or not 0 <= grain_phase < phases:
-        raise InputError(f"{where}grain_phase must be 0 (darkest) .. {phases - 1} (brightest) with phases = "
-                         f"{phases}, got {grain_phase!r}")
+        raise InputError(
+            f"{where}grain_phase must be 0 (darkest) .. {phases - 1} (brightest) with phases = "
+            f"{phases}, got {grain_phase!r}"
+        )
     return int(phases), int(grain_phase)
 
 
@@ -186,12 +192,23 @@ def thresholds(grey, *, threshold="otsu", phases: int = 2, inside=None, source=N
     try:
         return [back(float(t)) for t in threshold_multiotsu(classes=phases, hist=(counts, centres))]
     except ValueError as exc:
-        raise InputError(f"{where}the image's grey values cannot be split into {phases} phases ({exc}): give "
-                         f"fewer phases or the thresholds") from exc
+        raise InputError(
+            f"{where}the image's grey values cannot be split into {phases} phases ({exc}): give "
+            f"fewer phases or the thresholds"
+        ) from exc
 
 
-def binarize(image, *, threshold="otsu", denoise: int | None = 3, invert: bool = False, phases: int = 2,
-             grain_phase: int | None = None, region=None, source=None):
+def binarize(
+    image,
+    *,
+    threshold="otsu",
+    denoise: int | None = 3,
+    invert: bool = False,
+    phases: int = 2,
+    grain_phase: int | None = None,
+    region=None,
+    source=None,
+):
     """Grey image -> boolean grain phase.
 
     Parameters
@@ -230,10 +247,15 @@ def binarize(image, *, threshold="otsu", denoise: int | None = 3, invert: bool =
         b = data.astype(bool)
         b = b if grain_phase == 1 else ~b
         return (b & inside if inside is not None else b), None
-    if denoise is not None and not (isinstance(denoise, (int, np.integer)) and not isinstance(denoise, bool)
-                                    and 0 <= denoise <= max(1, min(data.shape) // 2)):
-        raise InputError(f"{where}denoise (the median filter's size) must be a whole number from 0 (none) to "
-                         f"{max(1, min(data.shape) // 2)} for this image, got {denoise!r}")
+    if denoise is not None and not (
+        isinstance(denoise, (int, np.integer))
+        and not isinstance(denoise, bool)
+        and 0 <= denoise <= max(1, min(data.shape) // 2)
+    ):
+        raise InputError(
+            f"{where}denoise (the median filter's size) must be a whole number from 0 (none) to "
+            f"{max(1, min(data.shape) // 2)} for this image, got {denoise!r}"
+        )
     grey = ndi.median_filter(data, size=int(denoise)) if denoise else data
     ts = thresholds(grey, threshold=threshold, phases=phases, inside=inside, source=source)
     phase = np.digitize(grey, ts, right=True)  # 0 at or below the first threshold, ...
@@ -302,7 +324,8 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     voxels) 4.6 s against skimage's 29 s (``benchmarks/generate.py --parts split``).
 
     skimage computes it as a grey reconstruction by dilation of ``image - h`` under ``image`` over the
-    whole image (a sort of every voxel and several copies: 34 s of a 3000-grain pack's generation). A voxel x is an h-maximum when no voxel reachable from it through voxels above
+    whole image (a sort of every voxel and several copies: 34 s of a 3000-grain pack's generation). A voxel x is an
+    h-maximum when no voxel reachable from it through voxels above
     ``image[x] - h`` rises above it; only voxels that no neighbour rises above can be, so each of those
     floods its neighbourhood above that level and stops at the first voxel higher than itself. The
     comparisons are skimage's own floating-point expressions (its ``image - h - resolution``), so the
@@ -333,8 +356,9 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     return out.reshape(f.shape)
 
 
-def split_grains(binary: np.ndarray, *, h: float = 0.5, sigma: float = 1.0, min_size: int = 32,
-                 block: int | None = None) -> np.ndarray:
+def split_grains(
+    binary: np.ndarray, *, h: float = 0.5, sigma: float = 1.0, min_size: int = 32, block: int | None = None
+) -> np.ndarray:
     """Split touching grains by a marker watershed on the distance transform.
 
     Parameters
@@ -474,11 +498,15 @@ def problems(seg: "Segmentation") -> list[str]:
     if seg.n_grains == 1:
         out.append(f"one grain fills the sample ({sizes[0] / region_voxels:.0%} of its voxels)")
     elif sizes.size and sizes.max() > MAX_GRAIN_SHARE * region_voxels:
-        out.append(f"grain {int(sizes.argmax()) + 1} holds {sizes.max() / region_voxels:.0%} of the sample's voxels "
-                   f"(more than {MAX_GRAIN_SHARE:.0%}: not one grain of a granular sample)")
+        out.append(
+            f"grain {int(sizes.argmax()) + 1} holds {sizes.max() / region_voxels:.0%} of the sample's voxels "
+            f"(more than {MAX_GRAIN_SHARE:.0%}: not one grain of a granular sample)"
+        )
     if whole < MIN_WHOLE_GRAINS:
-        out.append(f"only {whole} of {seg.n_grains} grains are whole (not cut by the image's faces or the region's "
-                   f"boundary); the shape distribution needs at least {MIN_WHOLE_GRAINS}")
+        out.append(
+            f"only {whole} of {seg.n_grains} grains are whole (not cut by the image's faces or the region's "
+            f"boundary); the shape distribution needs at least {MIN_WHOLE_GRAINS}"
+        )
     if not SOLID_BOUNDS[0] <= phi <= SOLID_BOUNDS[1]:
         out.append(f"the solid fraction inside the sample is {phi:.3f}")
     return out
@@ -502,11 +530,13 @@ def check_granular(seg: "Segmentation", *, allow_few_grains: bool = False, sourc
         return found
     where = f"{source}: " if source else ""
     region = seg.region.how if seg.region is not None else "the whole image"
-    msg = (f"{where}this does not look like a granular sample: " + "; ".join(found) + f". Found: {seg.n_grains} "
-           f"grains, solid fraction {seg.solid_fraction:.3f} in the sample's region ({region}), "
-           f"{seg.phases} phases, threshold {seg.threshold}. Look at [input] region (the part of the image that is "
-           f"sample), [segment] phases / grain_phase (a matrix between the grains), threshold, and h (lower splits "
-           f"touching grains more); or set [segment] allow_few_grains = true if this is what you want")
+    msg = (
+        f"{where}this does not look like a granular sample: " + "; ".join(found) + f". Found: {seg.n_grains} "
+        f"grains, solid fraction {seg.solid_fraction:.3f} in the sample's region ({region}), "
+        f"{seg.phases} phases, threshold {seg.threshold}. Look at [input] region (the part of the image that is "
+        f"sample), [segment] phases / grain_phase (a matrix between the grains), threshold, and h (lower splits "
+        f"touching grains more); or set [segment] allow_few_grains = true if this is what you want"
+    )
     if allow_few_grains:
         log.warning("%s", msg)
         return found
@@ -561,22 +591,40 @@ def segment(
         raise InputError(f"min_size must be a whole number of voxels, at least 1, got {min_size!r}")
     reg = make_region(region, data)
     phases_n, gp = _check_phases(threshold, phases, grain_phase, invert, where)
-    binary, t = binarize(data, threshold=threshold, denoise=denoise, invert=False, phases=phases_n,
-                         grain_phase=gp, region=None if reg.is_all else reg.mask, source=src)
-    hint = ("" if phases_n == 2 else f" (grain_phase {gp} of {phases_n} phases: check phases and grain_phase)")
+    binary, t = binarize(
+        data,
+        threshold=threshold,
+        denoise=denoise,
+        invert=False,
+        phases=phases_n,
+        grain_phase=gp,
+        region=None if reg.is_all else reg.mask,
+        source=src,
+    )
+    hint = "" if phases_n == 2 else f" (grain_phase {gp} of {phases_n} phases: check phases and grain_phase)"
     if not reg.is_all:
         hint += f"; the sample's region is {reg.how}: check [input] region"
     if not binary.any():
         raise InputError(f"{where}image is empty: no solid voxel after thresholding (threshold {t}){hint}")
     if (binary | ~reg.mask).all():
-        raise InputError(f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
-                         f"grains cannot be told apart without pore space{hint}")
+        raise InputError(
+            f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
+            f"grains cannot be told apart without pore space{hint}"
+        )
     binary = clean(binary, fill_pores=fill_pores, min_size=int(min_size))
     if not binary.any():
         raise InputError(f"{where}no grain of at least min_size={min_size} voxels in the image{hint}")
     labels = split_grains(binary, h=h, sigma=sigma, min_size=int(min_size))
     binary = labels > 0
-    seg = Segmentation(binary=binary, labels=labels, border=border_flags(labels, None if reg.is_all else reg),
-                       spacing=sp, threshold=t, region=None if reg.is_all else reg, phases=phases_n, grain_phase=gp)
+    seg = Segmentation(
+        binary=binary,
+        labels=labels,
+        border=border_flags(labels, None if reg.is_all else reg),
+        spacing=sp,
+        threshold=t,
+        region=None if reg.is_all else reg,
+        phases=phases_n,
+        grain_phase=gp,
+    )
     log.info("segmented %s", seg)
     return seg

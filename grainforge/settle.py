@@ -1,15 +1,10 @@
 """Settle: DEM bodies fall under gravity into a container, in a real engine; poses read back.
 
 grainforge places the bodies in a loose cloud (`cloud`: the clumps deposited ballistically, random order
-and orientation, no contact) inside the container and above it, writes the engine's inputs, runs YADE
-(``yade -n -x yade_scripts/settle.py CONFIG``) or LIGGGHTS (the cloud exported as a deck by
-`grainforge.export.write_liggghts_deck`, ``liggghts -in in.pack``) as a subprocess, and reads back every
-body's final pose. Both engines start from the same cloud.
-
-The timestep: the Rayleigh time of the smallest member sphere, t_R = pi r sqrt(rho / G) /
-(0.1631 nu + 0.8766), G = E / (2 (1 + nu)), times ``dt_factor`` (0.2 by default; common practice is
-0.1 to 0.2). A requested ``dt`` above ``MAX_DT_FACTOR`` t_R is capped, with a warning, unless
-``unsafe_dt=True`` (kept for the test that shows what the cap prevents).
+and orientation, no contact) inside the container and above it, hands cloud and container to the chosen
+engine's ``settle`` (`grainforge.engines.yade`, `grainforge.engines.liggghts`), and reads back every
+body's final pose. Every engine starts from the same cloud; the timestep is
+`grainforge.engines.physics.safe_timestep` of the smallest member sphere.
 
 Poses: ``poses[i] = (x, y, z, qw, qx, qy, qz)`` maps body ``i`` from where `grainforge.bodies` built it
 to where the engine left it: a point p of the grain goes to R(q) (p - centroid_i) + (x, y, z).
@@ -18,7 +13,6 @@ to where the engine left it: a point p of the grain goes to R(q) (p - centroid_i
 from __future__ import annotations
 
 import itertools
-import json
 import logging
 import math
 import time
@@ -27,153 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
+from .bodies import bounding_radii, moved
+from .engines import ENGINES, engine_module
+from .engines.physics import GRAVITY, Material, safe_timestep, write_poses
 from .errors import InputError
+from .geometry import matrix_to_quat, quat_to_matrix, random_rotations
+
+__all__ = ["SettleResult", "cloud", "settle", "voxelize", "settled_porosity", "moved", "Material", "GRAVITY"]
 
 log = logging.getLogger(__name__)
-
-GRAVITY = 9.81
-MAX_DT_FACTOR = 0.3
-
-
-@dataclass(frozen=True)
-class Material:
-    """Contact material. ``young`` in Pa, ``density`` in kg/m^3, ``friction`` the coefficient (tan of the angle)."""
-
-    young: float = 1e7
-    poisson: float = 0.3
-    density: float = 2650.0
-    friction: float = 0.5
-    restitution: float = 0.5
-
-    def __post_init__(self):
-        for k in ("young", "density"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise InputError(f"material {k} must be a positive number, got {v!r}")
-        if not (0 <= self.poisson < 0.5):
-            raise InputError(f"material poisson must be in [0, 0.5), got {self.poisson!r}")
-        if not (0 <= self.friction and math.isfinite(self.friction)):
-            raise InputError(f"material friction must be >= 0, got {self.friction!r}")
-        if not (0 < self.restitution <= 1):
-            raise InputError(f"material restitution must be in (0, 1], got {self.restitution!r}")
-
-
-def rayleigh_time(radius: float, material: Material) -> float:
-    """Rayleigh time of a sphere of ``radius`` (metres) of ``material``."""
-    g = material.young / (2.0 * (1.0 + material.poisson))
-    return math.pi * radius * math.sqrt(material.density / g) / (0.1631 * material.poisson + 0.8766)
-
-
-def safe_timestep(r_min: float, material: Material, *, dt_factor: float = 0.2, dt: float | None = None,
-                  unsafe_dt: bool = False) -> tuple[float, str | None]:
-    """The timestep to use and a message when a requested one was capped."""
-    t_r = rayleigh_time(r_min, material)
-    if dt is None:
-        if not (0 < dt_factor <= MAX_DT_FACTOR) and not unsafe_dt:
-            raise InputError(f"dt_factor {dt_factor!r} must be in (0, {MAX_DT_FACTOR}] of the Rayleigh time")
-        return dt_factor * t_r, None
-    if dt > MAX_DT_FACTOR * t_r and not unsafe_dt:
-        msg = (f"requested dt {dt:.3g} s is {dt / t_r:.2f} of the Rayleigh time of the smallest member sphere "
-               f"({t_r:.3g} s, r = {r_min:.3g} m); capped to {MAX_DT_FACTOR} t_R = {MAX_DT_FACTOR * t_r:.3g} s "
-               "(a larger step lets spheres tunnel through walls and each other)")
-        log.warning(msg)
-        return MAX_DT_FACTOR * t_r, msg
-    return float(dt), None
-
-
-#: measured: the deepest body-pair overlap over d_eq at rest is about OVERLAP_COEFF * rho g H / E
-#: (linear contacts of grainforge clumps; 0.0088 at E = 5 MPa, H = 0.14 m and 0.0224 at H = 0.24 m,
-#: 700 and 3000 snow grains, density 2650)
-OVERLAP_COEFF = 18.0
-
-
-def contact_young(bodies, container, *, density: float, unit: float = 1.0, tolerance: float = 0.01,
-                  safety: float = 2.0, floor: float = 1e6, law: str = "linear", poisson: float = 0.3) -> float:
-    """The softest Young's modulus (Pa) that keeps the deepest overlap of the settled pack below
-    ``tolerance / safety`` of d_eq: softer contacts allow a longer timestep (dt ~ 1 / sqrt(E)), but the
-    weight of the pack above presses them in (overlap ~ rho g H / E). H is the expected height of the
-    settled pack (the grains' volume at a solid fraction of 0.55 over the container's mean cross-section,
-    at most the container's height).
-
-    ``law`` is the engine's contact: ``"linear"`` (YADE's, k_n = E r) or ``"hertz"`` (LIGGGHTS'): the Hertz
-    modulus `hertz_young` whose contacts carry the same force at that overlap (Hertz contacts are much
-    softer at small overlaps: the same E in LIGGGHTS compacted the demo's YADE-settled pack by 17 % of d_eq)."""
-    if law not in ("linear", "hertz"):
-        raise ValueError(f"law must be 'linear' or 'hertz', got {law!r}")
-    v_grains = float(bodies.volume.sum()) * unit**3
-    h_box = float(container.height) * unit
-    area = float(container.volume) * unit**3 / h_box
-    h = min(h_box, v_grains / (0.55 * area))
-    young = max(floor, safety * OVERLAP_COEFF * density * GRAVITY * h / tolerance)
-    if law == "hertz":
-        young = hertz_young(young, bodies, overlap=tolerance / safety, poisson=poisson)
-    return young
-
-
-def hertz_young(young: float, bodies, *, overlap: float = 0.005, poisson: float = 0.3) -> float:
-    """The Hertz Young's modulus whose contact of two median member spheres (radius R) carries the same
-    normal force as YADE's linear contact of modulus ``young`` (k_n = E R) at an overlap of ``overlap``
-    times the median d_eq: E R d = 4/3 E_h / (2 (1 - nu^2)) sqrt(R/2) d^(3/2), so
-    E_h = E (1 - nu^2) 3 / sqrt(2) sqrt(R / d). Scale-free: R and d in the same unit."""
-    r = float(np.median(bodies.radii))
-    d = float(overlap) * float(np.median(2 * bodies.equivalent_radius))
-    if not (r > 0 and d > 0):
-        raise ValueError(f"hertz_young needs positive sphere radii and overlap, got R={r}, d={d}")
-    return float(young) * (1 - poisson**2) * 3 / np.sqrt(2) * np.sqrt(r / d)
-
-
-# ----------------------------------------------------------------------------------------------
-# rotations and moving bodies
-# ----------------------------------------------------------------------------------------------
-def quat_to_matrix(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def matrix_to_quat(r) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(np.asarray(r, float)).as_quat()
-    q = np.array([w, x, y, z])
-    return q if q[0] >= 0 else -q
-
-
-def random_rotations(n: int, rng) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.random(n, random_state=rng).as_matrix()
-
-
-def moved(bodies, poses):
-    """The bodies at ``poses`` (see the module): spheres, meshes, centroids and inertia tensors moved."""
-    from dataclasses import replace
-
-    poses = np.asarray(poses, float)
-    if poses.shape != (len(bodies), 7):
-        raise InputError(f"poses must be ({len(bodies)}, 7), got {poses.shape}")
-    rots = np.array([quat_to_matrix(q) for q in poses[:, 3:]])
-    c0 = bodies.centroid
-    sb = bodies.sphere_body
-    centers = np.einsum("nij,nj->ni", rots[sb], bodies.centers - c0[sb]) + poses[sb, :3]
-    vb = np.repeat(np.arange(len(bodies)), np.diff(bodies.vert_start))
-    verts = (np.einsum("nij,nj->ni", rots[vb], bodies.vertices - c0[vb]) + poses[vb, :3]
-             if len(vb) else bodies.vertices)
-    inertia = np.einsum("nij,njk,nlk->nil", rots, bodies.inertia, rots)
-    return replace(bodies, centroid=poses[:, :3].copy(), centers=centers, vertices=verts, inertia=inertia)
-
-
-def bounding_radii(bodies) -> np.ndarray:
-    """Per body: the radius about its centroid that holds all its member spheres (and its mesh)."""
-    sb = bodies.sphere_body
-    reach = np.linalg.norm(bodies.centers - bodies.centroid[sb], axis=1) + bodies.radii
-    out = np.zeros(len(bodies))
-    np.maximum.at(out, sb, reach)
-    if len(bodies.vertices):
-        vb = np.repeat(np.arange(len(bodies)), np.diff(bodies.vert_start))
-        np.maximum.at(out, vb, np.linalg.norm(bodies.vertices - bodies.centroid[vb], axis=1))
-    return out
 
 
 def cloud(bodies, container, *, gap: float = 0.05, tries: int = 24, rng=None) -> tuple[np.ndarray, float]:
@@ -241,8 +97,8 @@ def cloud(bodies, container, *, gap: float = 0.05, tries: int = 24, rng=None) ->
                 z = np.maximum(z, best.reshape(len(xy), len(local)).max(axis=1))
         k = int(np.argmin(z))
         centre = np.array([xy[k, 0], xy[k, 1], z[k]])
-        placed_c[m:m + len(local)] = centre + local
-        placed_r[m:m + len(local)] = rad
+        placed_c[m : m + len(local)] = centre + local
+        placed_r[m : m + len(local)] = rad
         m += len(local)
         poses[i, :3] = centre
         poses[i, 3:] = matrix_to_quat(rots[i])
@@ -251,10 +107,14 @@ def cloud(bodies, container, *, gap: float = 0.05, tries: int = 24, rng=None) ->
 
 
 # ----------------------------------------------------------------------------------------------
-# the engines
+# the engine's run
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class SettleResult:
+    """A settling run: the final ``poses`` (pack units; NaN for bodies the engine lost), whether it
+    ``settled``, its ``steps``, engine ``seconds`` and timestep ``dt`` (s), the bodies ``escaped`` (lost or
+    out of the container), the settled test's ``history``, warnings (``messages``) and the engine's ``log``."""
+
     engine: str
     poses: np.ndarray
     settled: bool
@@ -269,28 +129,42 @@ class SettleResult:
     lost: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # bodies the engine lost (non-finite)
 
     def summary(self) -> dict:
-        return {"engine": self.engine, "settled": bool(self.settled), "steps": int(self.steps),
-                "dt": self.dt, "escaped": int(len(self.escaped)), "lost": int(len(self.lost)),
-                "engine_seconds": self.seconds, "messages": self.messages}
+        return {
+            "engine": self.engine,
+            "settled": bool(self.settled),
+            "steps": int(self.steps),
+            "dt": self.dt,
+            "escaped": int(len(self.escaped)),
+            "lost": int(len(self.lost)),
+            "engine_seconds": self.seconds,
+            "messages": self.messages,
+        }
 
 
-def _write_poses(path, poses):
-    from .io.atomic import write_text
-
-    lines = ["id,x,y,z,qw,qx,qy,qz"] + [f"{i}," + ",".join(f"{v:.17g}" for v in p) for i, p in enumerate(poses)]
-    return write_text(path, "\n".join(lines) + "\n")
-
-
-def read_poses(path) -> np.ndarray:
-    a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    return a[np.argsort(a[:, 0]), 1:]
-
-
-def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.0, material: Material = Material(),
-           damping: float = 0.4, dt_factor: float = 0.2, dt: float | None = None, unsafe_dt: bool = False,
-           max_steps: int = 200000, check_every: int = 1000, unbalanced: float = 0.01, kinetic: float = 1e-5,
-           threads: int = 1, v0: float = 0.0, rng=None, timeout: float | None = None,
-           stall: float | None = None, executable=None, progress: bool = False) -> SettleResult:
+def settle(
+    bodies,
+    container,
+    *,
+    workdir,
+    engine: str = "yade",
+    unit: float = 1.0,
+    material: Material = Material(),
+    damping: float = 0.4,
+    dt_factor: float = 0.2,
+    dt: float | None = None,
+    unsafe_dt: bool = False,
+    max_steps: int = 200000,
+    check_every: int = 1000,
+    unbalanced: float = 0.01,
+    kinetic: float = 1e-5,
+    threads: int = 1,
+    v0: float = 0.0,
+    rng=None,
+    timeout: float | None = None,
+    stall: float | None = None,
+    executable=None,
+    progress: bool = False,
+) -> SettleResult:
     """Settle ``bodies`` into ``container`` with a real DEM engine.
 
     Parameters
@@ -318,11 +192,8 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     Bodies the engine loses (non-finite state) get NaN poses and are listed in ``escaped`` with those
     that left the container; `SettleResult.lost` names the first kind.
     """
-    from .io.dem import write_body_table, write_yade_clumps
-    from .io.stl import write_stl
-
-    if engine not in ("yade", "liggghts"):
-        raise InputError(f"engine must be 'yade' or 'liggghts', got {engine!r}")
+    if engine not in ENGINES:
+        raise InputError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if not (isinstance(unit, (int, float)) and math.isfinite(unit) and unit > 0):
         raise InputError(f"unit (metres per length unit) must be a positive number, got {unit!r}")
     for name, v in (("timeout", timeout), ("stall", stall)):
@@ -335,46 +206,30 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     step, msg = safe_timestep(r_min, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
     messages = [msg] if msg else []
     t0 = time.perf_counter()
-    if engine == "yade":
-        from .engines import resource, run_yade
-
-        # everything in metres from here
-        si = _scaled(bodies, unit)
-        wall_v, wall_f = container.walls(top=top + 0.5 * float(bounding_radii(bodies).max()))
-        write_stl(workdir / "walls.stl", wall_v * unit, wall_f)
-        poses_si = poses0.copy()
-        poses_si[:, :3] *= unit
-        _write_poses(workdir / "poses_init.csv", poses_si)
-        config = {"material": material.__dict__, "gravity": GRAVITY, "dt": step, "damping": damping,
-                  "max_steps": int(max_steps), "check_every": int(check_every), "unbalanced": unbalanced,
-                  "kinetic": kinetic, "mean_diameter": float(2 * si.equivalent_radius.mean()),
-                  "floor": float(container.bounds[0, 2] * unit), "poses_init": "poses_init.csv", "walls": "walls.stl",
-                  "out": "result.json", "v0": float(v0)}
-        write_yade_clumps(workdir / "clumps.txt", si)
-        write_body_table(workdir / "bodies.csv", si)
-        (workdir / "config.json").write_text(json.dumps(config, indent=1))
-        bar = (r"grainforge: step (\d+)", int(max_steps), "settle (yade)") if progress else None
-        run = run_yade(resource("yade_scripts", "settle.py"), "config.json", workdir=workdir, threads=threads,
-                       expect=["result.json"], timeout=timeout, executable=executable, progress=bar,
-                       stall=stall)
-        from .engines import read_engine_json
-
-        res = read_engine_json(workdir / "result.json", run.log)
-        try:
-            poses = _compose_yade(res, poses_si)
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            from .errors import EngineError
-
-            raise EngineError(f"{workdir / 'result.json'} lacks what YADE's settle script writes ({type(exc).__name__}: "
-                              f"{exc}); log: {run.log}") from exc
-    else:  # the cloud as a LIGGGHTS deck (grainforge.export), in the deck's own units
-        from .liggghts import run_settle
-
-        res, run = run_settle(bodies, container, poses0, unit, workdir, material=material, dt=step,
-                              max_steps=max_steps, check_every=check_every, kinetic=kinetic, v0=v0,
-                              unsafe_dt=unsafe_dt, timeout=timeout, executable=executable, progress=progress,
-                              stall=stall)
-        poses = res["poses"]
+    module = engine_module(engine)
+    res, run = module.settle(
+        bodies,
+        container,
+        poses0,
+        unit,
+        workdir,
+        material=material,
+        dt=step,
+        max_steps=max_steps,
+        check_every=check_every,
+        kinetic=kinetic,
+        unbalanced=unbalanced,
+        damping=damping,
+        threads=threads,
+        v0=v0,
+        top=top,
+        unsafe_dt=unsafe_dt,
+        timeout=timeout,
+        executable=executable,
+        progress=progress,
+        stall=stall,
+    )
+    poses = np.asarray(res["poses"], float)
     seconds = time.perf_counter() - t0
     lost = set(res.get("lost", [])) | set(np.flatnonzero(~np.all(np.isfinite(poses), axis=1)).tolist())
     poses[sorted(lost)] = np.nan
@@ -382,37 +237,21 @@ def settle(bodies, container, *, workdir, engine: str = "yade", unit: float = 1.
     with np.errstate(invalid="ignore"):
         outside = ~container.contains(np.nan_to_num(poses[:, :3], nan=np.inf), top=np.inf)
     escaped = np.array(sorted(lost | set(np.flatnonzero(outside).tolist())), int)
-    _write_poses(workdir / "poses.csv", poses)
-    return SettleResult(engine=engine, poses=poses, settled=bool(res["settled"]) and not lost,
-                        steps=int(res["steps"]), seconds=seconds, dt=step, escaped=escaped,
-                        history=res.get("history", {}), messages=messages, log=str(run.log), unit=unit,
-                        lost=np.array(sorted(lost), int))
-
-
-def _scaled(bodies, unit):
-    from dataclasses import replace
-
-    return replace(bodies, centroid=bodies.centroid * unit, centers=bodies.centers * unit, radii=bodies.radii * unit,
-                   vertices=bodies.vertices * unit, volume=bodies.volume * unit**3, inertia=bodies.inertia * unit**5)
-
-
-def _compose_yade(res, poses_init) -> np.ndarray:
-    """Grain poses from YADE's clump frames at creation (p0, R0) and at the end (p1, R1): a grain point
-    p goes to R_init (p - c) + t_init at creation, then to p1 + R1 R0^T (that - p0)."""
-    out = np.zeros((len(res["clumps"]), 7))
-    for c in res["clumps"]:
-        i = int(c["id"])
-        r0, r1 = np.array(c["R0"], float), np.array(c["R1"], float)
-        p0, p1 = np.array(c["p0"], float), np.array(c["p1"], float)
-        if not (np.all(np.isfinite(r1)) and np.all(np.isfinite(p1))):
-            out[i] = np.nan  # lost by the engine
-            continue
-        r_init = quat_to_matrix(poses_init[i, 3:])
-        rot = r1 @ r0.T @ r_init
-        t = p1 + r1 @ r0.T @ (poses_init[i, :3] - p0)
-        out[i, :3] = t
-        out[i, 3:] = matrix_to_quat(rot)
-    return out
+    write_poses(workdir / "poses.csv", poses)
+    return SettleResult(
+        engine=engine,
+        poses=poses,
+        settled=bool(res["settled"]) and not lost,
+        steps=int(res["steps"]),
+        seconds=seconds,
+        dt=step,
+        escaped=escaped,
+        history=res.get("history", {}),
+        messages=messages,
+        log=str(run.log),
+        unit=unit,
+        lost=np.array(sorted(lost), int),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -472,5 +311,5 @@ def settled_porosity(voxels, container, spacing, *, below: float) -> float:
     mask = container.voxel_mask(sp)
     nz = min(mask.shape[0], voxels.shape[0], max(1, int(below / sp[0])))
     m = mask[:nz]
-    v = voxels[:nz, :m.shape[1], :m.shape[2]] > 0
+    v = voxels[:nz, : m.shape[1], : m.shape[2]] > 0
     return float(1.0 - np.count_nonzero(v & m) / max(1, np.count_nonzero(m)))

@@ -23,13 +23,13 @@ def ball(r, *, spacing=(1.0, 1.0, 1.0)):
 
 def box(sz, sy, sx, *, pad=3):
     out = np.zeros((sz + 2 * pad, sy + 2 * pad, sx + 2 * pad), bool)
-    out[pad:pad + sz, pad:pad + sy, pad:pad + sx] = True
+    out[pad : pad + sz, pad : pad + sy, pad : pad + sx] = True
     return out
 
 
 def disc(r, *, pad=3):
     n = int(np.ceil(r)) + pad
-    y, x = np.mgrid[-n:n + 1, -n:n + 1]
+    y, x = np.mgrid[-n : n + 1, -n : n + 1]
     return x**2 + y**2 <= r * r
 
 
@@ -49,7 +49,9 @@ def ellipsoid_area_exact(a, b, c):
     phi = np.arccos(c / a)
     m = (a * a * (b * b - c * c)) / (b * b * (a * a - c * c))
     s = np.sin(phi)
-    return 2 * np.pi * c * c + 2 * np.pi * a * b / s * (ellipeinc(phi, m) * s * s + ellipkinc(phi, m) * np.cos(phi) ** 2)
+    return 2 * np.pi * c * c + 2 * np.pi * a * b / s * (
+        ellipeinc(phi, m) * s * s + ellipkinc(phi, m) * np.cos(phi) ** 2
+    )
 
 
 def adjusted_rand_index(a, b) -> float:

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from shapes import ball, box, ellipsoid
 
 from grainforge.bodies import clump, clump_errors, mass_properties
 from grainforge.errors import InputError
-from shapes import ball, box, ellipsoid
 
 
 def test_mass_properties_of_a_box_are_exact():
@@ -105,7 +105,7 @@ from grainforge.io import dem  # noqa: E402
 
 def _torus(R=10, r=4):
     n = R + r + 3
-    z, y, x = np.mgrid[-r - 3:r + 4, -n:n + 1, -n:n + 1]
+    z, y, x = np.mgrid[-r - 3 : r + 4, -n : n + 1, -n : n + 1]
     return (np.hypot(x, y) - R) ** 2 + z**2 <= r * r
 
 
@@ -192,8 +192,11 @@ def test_bad_meshes_are_named(tmp_path):
 
 def _two_grains():
     lab = np.zeros((30, 30, 50), np.int32)
-    lab[ellipsoid(10, 6, 5, pad=0).nonzero()[0] + 4, ellipsoid(10, 6, 5, pad=0).nonzero()[1] + 8,
-        ellipsoid(10, 6, 5, pad=0).nonzero()[2] + 5] = 1
+    lab[
+        ellipsoid(10, 6, 5, pad=0).nonzero()[0] + 4,
+        ellipsoid(10, 6, 5, pad=0).nonzero()[1] + 8,
+        ellipsoid(10, 6, 5, pad=0).nonzero()[2] + 5,
+    ] = 1
     lab[5:15, 5:20, 30:45] = 2
     return lab
 
@@ -271,16 +274,18 @@ def test_cli_clump_of_an_stl(tmp_path):
     mesh = trimesh.creation.capsule(height=4.0, radius=1.0)
     stl = tmp_path / "grain.stl"
     mesh.export(stl)
-    out = subprocess.run([sys.executable, "-m", "grainforge.cli", "clump", str(stl), "--spheres", "30"],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "grainforge.cli", "clump", str(stl), "--spheres", "30"], capture_output=True, text=True
+    )
     assert out.returncode == 0, out.stderr
     assert "precision" in out.stdout
     rows = np.loadtxt(tmp_path / "grain_clump" / "clumps.txt", comments="#", ndmin=2)
     assert 2 <= len(rows) <= 30
     t = np.loadtxt(tmp_path / "grain_clump" / "bodies.csv", delimiter=",", skiprows=1)
     assert t[2] == pytest.approx(mesh.volume, rel=1e-6)  # STL stores float32 vertices
-    bad = subprocess.run([sys.executable, "-m", "grainforge.cli", "clump", str(tmp_path / "none.stl")],
-                         capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "grainforge.cli", "clump", str(tmp_path / "none.stl")], capture_output=True, text=True
+    )
     assert bad.returncode == 2 and "none.stl" in bad.stderr
 
 
@@ -292,8 +297,9 @@ def test_a_pinched_grain_is_meshed_closed_by_one_voxel(caplog):
 
     z = np.load(Path(__file__).parent / "data" / "pinched_grain.npz")
     m = np.unpackbits(z["mask"])[: int(np.prod(z["shape"]))].reshape(z["shape"]).astype(bool)
-    from grainforge.descriptors import grain_mesh
     import trimesh
+
+    from grainforge.descriptors import grain_mesh
 
     raw = trimesh.Trimesh(*grain_mesh(m, np.ones(3), smooth=False), process=True)
     assert not raw.is_watertight  # the case the fallback is for

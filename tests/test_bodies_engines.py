@@ -3,9 +3,9 @@ files grainforge wrote and integrate the grain's own mass and inertia (relative 
 
 import numpy as np
 import pytest
+from conftest import require_engine
 from scipy import ndimage as ndi
 
-from conftest import require_engine
 from grainforge.bodies import BodySet, body_from_mask
 from grainforge.engines import liggghts_body_check, yade_body_check, yade_frame_errors
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from grainforge import containers
-from grainforge.bodies import BodySet, Body
+from grainforge.bodies import Body, BodySet
 from grainforge.check import check, sphere_pairs
 from grainforge.errors import InputError
 
@@ -14,9 +14,17 @@ def _body(centers, radii, label=1):
     radii = np.asarray(radii, float)
     vol = float((4 / 3 * np.pi * radii**3).sum())  # the tests' bodies: disjoint or nested spheres
     c = centers.mean(axis=0)
-    return Body(label=label, centers=centers, radii=radii, volume=vol, centroid=c,
-                inertia=np.eye(3) * 0.4 * vol * radii.max() ** 2, vertices=np.zeros((0, 3)),
-                faces=np.zeros((0, 3), int), errors={})
+    return Body(
+        label=label,
+        centers=centers,
+        radii=radii,
+        volume=vol,
+        centroid=c,
+        inertia=np.eye(3) * 0.4 * vol * radii.max() ** 2,
+        vertices=np.zeros((0, 3)),
+        faces=np.zeros((0, 3), int),
+        errors={},
+    )
 
 
 def _set(*bodies):
@@ -61,8 +69,9 @@ def test_members_of_one_body_are_not_pairs():
 
 def test_a_grain_poking_through_the_wall():
     cyl = containers.cylinder(10.0, 20.0)
-    b = _set(_body([[0, 0, 5]], [2.0], 1), _body([[9.0, 0, 5], [8.0, 0, 5]], [1.5, 1.0], 2),
-             _body([[0, 0, 30]], [1.0], 3))
+    b = _set(
+        _body([[0, 0, 5]], [2.0], 1), _body([[9.0, 0, 5], [8.0, 0, 5]], [1.5, 1.0], 2), _body([[0, 0, 30]], [1.0], 3)
+    )
     r = check(b, cyl, tolerance=0.01)
     assert r.wall_over_deq[0] == 0.0
     assert r.wall_over_deq[1] * 2 * b.equivalent_radius[1] == pytest.approx(0.5)  # 9 + 1.5 - 10

@@ -3,10 +3,10 @@ the README's table repeats them."""
 
 import numpy as np
 import pytest
+from shapes import ball, box, disc, ellipsoid, ellipsoid_area_exact
 from skimage.measure import regionprops
 
 from grainforge.descriptors import GrainTable, describe
-from shapes import ball, box, disc, ellipsoid, ellipsoid_area_exact
 
 
 def one(mask, spacing=None):
@@ -38,8 +38,11 @@ def test_ball(r):
 
 
 # k for semi-axes (4k, 2k, k): (volume, area, lengths, elongation/flatness abs, sphericity abs)
-ELL_TOL = {2.5: (0.03, 0.01, 0.07, 0.04, 0.015), 5: (0.025, 0.01, 0.02, 0.01, 0.015),
-           10: (0.01, 0.01, 0.005, 0.005, 0.01)}
+ELL_TOL = {
+    2.5: (0.03, 0.01, 0.07, 0.04, 0.015),
+    5: (0.025, 0.01, 0.02, 0.01, 0.015),
+    10: (0.01, 0.01, 0.005, 0.005, 0.01),
+}
 
 
 @pytest.mark.parametrize("k", sorted(ELL_TOL))
@@ -86,8 +89,8 @@ def test_cube(s):
 @pytest.mark.parametrize("s, tol", [(6, 0.04), (12, 0.025), (24, 0.015)])
 def test_l_shape_convexity(s, tol):
     m = np.zeros((s + 6, 2 * s + 6, 2 * s + 6), bool)
-    m[3:3 + s, 3:3 + 2 * s, 3:3 + s] = True
-    m[3:3 + s, 3:3 + s, 3:3 + 2 * s] = True
+    m[3 : 3 + s, 3 : 3 + 2 * s, 3 : 3 + s] = True
+    m[3 : 3 + s, 3 : 3 + s, 3 : 3 + 2 * s] = True
     assert abs(one(m)["convexity"] - 6 / 7) < tol  # volume 3, hull 3.5
 
 
@@ -116,7 +119,6 @@ def test_against_regionprops_3d(snow_segmentation):
     assert np.all(np.abs(t["length_L"][big] / rp_major[big] - 1) < 0.01)
 
 
-
 def test_describe_in_worker_processes_gives_the_same_table(snow_segmentation):
     lab = snow_segmentation.labels
     serial = describe(lab, spacing=(1.0, 1.0, 1.0), workers=1)
@@ -126,11 +128,10 @@ def test_describe_in_worker_processes_gives_the_same_table(snow_segmentation):
         np.testing.assert_array_equal(serial[name], parallel[name], err_msg=name)
 
 
-
 def _describe_many_small_grains(_):
     lab = np.zeros((40, 40, 120), np.int32)
     for i in range(110):  # over LIGHT_TASKS_PARALLEL_FROM: describe would start worker processes
-        lab[5:8, 5 + (i % 10) * 3: 7 + (i % 10) * 3, 2 + (i // 10) * 10: 6 + (i // 10) * 10] = i + 1
+        lab[5:8, 5 + (i % 10) * 3 : 7 + (i % 10) * 3, 2 + (i // 10) * 10 : 6 + (i // 10) * 10] = i + 1
     return len(describe(lab))
 
 
@@ -159,15 +160,15 @@ def test_disc(r):
 @pytest.mark.parametrize("s, tp, tc", [(6, 0.06, 0.03), (12, 0.03, 0.01), (24, 0.015, 0.005)])
 def test_rectangle_and_l_in_2d(s, tp, tc):
     m = np.zeros((s + 6, 2 * s + 6), bool)
-    m[3:3 + s, 3:3 + 2 * s] = True
+    m[3 : 3 + s, 3 : 3 + 2 * s] = True
     d = one(m)
     assert d["area"] == 2 * s * s
     assert rel(d["perimeter"], 6 * s) < tp
     assert d["aspect_ratio"] == pytest.approx(0.5)
     assert abs(d["orientation"]) < 1e-9  # major axis along x
     lm = np.zeros((2 * s + 6, 2 * s + 6), bool)
-    lm[3:3 + 2 * s, 3:3 + s] = True
-    lm[3:3 + s, 3:3 + 2 * s] = True
+    lm[3 : 3 + 2 * s, 3 : 3 + s] = True
+    lm[3 : 3 + s, 3 : 3 + 2 * s] = True
     assert abs(one(lm)["convexity"] - 6 / 7) < tc
 
 
@@ -231,8 +232,9 @@ def test_table_csv_roundtrip(tmp_path, snow_sample):
 
 def test_taubin_counts_from_one_run_equal_separate_runs():
     """The descriptors try 50, then 20, then 5 Taubin iterations; one run gives all three exactly."""
-    from grainforge.geometry import signed_volume, taubin, voxel_surface
     from shapes import ellipsoid
+
+    from grainforge.geometry import signed_volume, taubin, voxel_surface
 
     v, f = voxel_surface(ellipsoid(9, 6, 4), (1.0, 1.0, 1.0))
     together = taubin(v, f, iterations=(50, 20, 5))
@@ -251,8 +253,9 @@ def test_taubin_counts_from_one_run_equal_separate_runs():
 def test_compiled_taubin_takes_the_sparse_steps_bit_for_bit():
     """geometry.taubin's compiled loop against the sparse-matrix iterations it replaced (v += lamb (W v - v),
     v -= nu (W v - v)), on a voxel surface: the same vertices, bit for bit."""
-    from grainforge.geometry import taubin, umbrella, voxel_surface
     from shapes import ellipsoid
+
+    from grainforge.geometry import taubin, umbrella, voxel_surface
 
     v, f = voxel_surface(ellipsoid(9, 6, 4) | np.roll(ellipsoid(9, 6, 4), 5, axis=0), (1.0, 0.8, 1.2))
     w = umbrella(len(v), f)

@@ -10,13 +10,16 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import require_engine
+
 from grainforge import containers
 from grainforge import export as ex
-from grainforge.bodies import build_bodies
+from grainforge.bodies import build_bodies, moved, scaled
+from grainforge.engines import Material, liggghts, yade
+from grainforge.engines.physics import Units
 from grainforge.errors import EngineError, InputError
-from grainforge.settle import Material, _scaled, cloud, moved, quat_to_matrix, settle
+from grainforge.geometry import quat_to_matrix
+from grainforge.settle import cloud, settle
 
 UNIT = 1e-3  # metres per voxel: grains about 14 mm across
 
@@ -38,7 +41,7 @@ def loose(grains):
 
 
 def _errors(res, bodies, density):
-    si = _scaled(bodies, UNIT)
+    si = scaled(bodies, UNIT)
     deq = 2 * si.equivalent_radius
     pos = np.linalg.norm(res["poses"][:, :3] - si.centroid, axis=1) / deq
     rot = np.array([np.abs(quat_to_matrix(q) - np.eye(3)).max() for q in res["poses"][:, 3:]])
@@ -60,33 +63,39 @@ def test_yade_deck_round_trip_without_gravity(loose, tmp_path):
     require_engine("yade")
     bodies, box = loose
     mat = Material(young=1e7)
-    deck = ex.write_yade_deck(tmp_path / "yade_deck", bodies, box, material=mat, unit=UNIT)
-    assert sorted(p.name for p in deck.iterdir()) == ["bodies.csv", "clumps.txt", "container.stl", "deck.json",
-                                                      "grainforge_yade.py", "run.py"]
-    ex.run_yade_deck(deck, "steps=300", "gravity=0")
-    res = ex.read_yade_result(deck)
+    deck = yade.write_deck(tmp_path / "yade_deck", bodies, box, material=mat, unit=UNIT)
+    assert sorted(p.name for p in deck.iterdir()) == [
+        "bodies.csv",
+        "clumps.txt",
+        "container.stl",
+        "deck.json",
+        "grainforge_yade.py",
+        "run.py",
+    ]
+    yade.run_deck(deck, "steps=300", "gravity=0")
+    res = yade.read_result(deck)
     assert res["steps"] == 300
     _assert_as_exported(res, bodies, mat.density)
 
 
 @pytest.mark.engine
-@pytest.mark.parametrize("batch", [ex.INSERT_BATCH, 5])
+@pytest.mark.parametrize("batch", [liggghts.INSERT_BATCH, 5])
 def test_liggghts_deck_round_trip_without_gravity(loose, tmp_path, batch):
     """All 16 bodies inserted in one step, or 5 per step (4 batches, the last of one body): LIGGGHTS sees only
     one batch's templates at a time, their multisphere types restarting at 1."""
     require_engine("liggghts")
     bodies, box = loose
     mat = Material(young=1e7)
-    deck = ex.write_liggghts_deck(tmp_path / "liggghts_deck", bodies, box, material=mat, unit=UNIT, insert_batch=batch)
+    deck = liggghts.write_deck(tmp_path / "liggghts_deck", bodies, box, material=mat, unit=UNIT, insert_batch=batch)
     assert {"in.pack", "place.in", "container.stl", "templates"} <= {p.name for p in deck.iterdir()}
     assert len(list((deck / "templates").glob("body_*.txt"))) == len(bodies)
     place = (deck / "place.in").read_text()
     assert place.count("\nrun 1") == -(-len(bodies) // batch) and place.count("unfix tmpl") == len(bodies)
-    ex.run_liggghts_deck(deck, variables={"steps": 300, "gravity": 0})
-    res = ex.read_liggghts_result(deck, bodies, unit=UNIT)
+    liggghts.run_deck(deck, variables={"steps": 300, "gravity": 0})
+    res = liggghts.read_result(deck, bodies, unit=UNIT)
     _assert_as_exported(res, bodies, mat.density)
     # LIGGGHTS' own body centre is the grain's centroid (use_density: no Monte-Carlo centre)
-    si = _scaled(bodies, UNIT)
+    si = scaled(bodies, UNIT)
     assert np.abs(res["body_centre"] - si.centroid).max() / (2 * si.equivalent_radius.min()) < 1e-6
 
 
@@ -95,8 +104,17 @@ def settled(grains, tmp_path_factory):
     """The grains settled by YADE into a cylinder (E = 1e7 Pa), at their settled poses."""
     require_engine("yade")
     cyl = containers.cylinder(40.0, 60.0)
-    res = settle(grains, cyl, workdir=tmp_path_factory.mktemp("settle"), unit=UNIT, material=Material(young=1e7),
-                 max_steps=60000, check_every=2000, rng=1, v0=0.3)
+    res = settle(
+        grains,
+        cyl,
+        workdir=tmp_path_factory.mktemp("settle"),
+        unit=UNIT,
+        material=Material(young=1e7),
+        max_steps=60000,
+        check_every=2000,
+        rng=1,
+        v0=0.3,
+    )
     assert res.settled and len(res.escaped) == 0
     return moved(grains, res.poses), cyl
 
@@ -104,9 +122,9 @@ def settled(grains, tmp_path_factory):
 @pytest.mark.engine
 def test_settled_pack_stays_at_rest_in_yade(settled, tmp_path):
     bodies, cyl = settled
-    deck = ex.write_yade_deck(tmp_path / "yade_deck", bodies, cyl, material=Material(young=1e7), unit=UNIT)
-    ex.run_yade_deck(deck, "steps=3000", "check_every=500")
-    res = ex.read_yade_result(deck)
+    deck = yade.write_deck(tmp_path / "yade_deck", bodies, cyl, material=Material(young=1e7), unit=UNIT)
+    yade.run_deck(deck, "steps=3000", "check_every=500")
+    res = yade.read_result(deck)
     ke = np.array(res["history"]["kinetic"])
     assert np.all(np.isfinite(ke)) and ke.max() < 1e-4  # over M g d_eq: at rest, no burst
     pos, _, _, _ = _errors(res, bodies, 2650.0)
@@ -119,13 +137,13 @@ def test_settled_pack_stays_at_rest_in_yade(settled, tmp_path):
 def test_settled_pack_stays_at_rest_in_liggghts(settled, tmp_path):
     require_engine("liggghts")
     bodies, cyl = settled
-    deck = ex.write_liggghts_deck(tmp_path / "liggghts_deck", bodies, cyl, material=Material(young=1e7), unit=UNIT)
+    deck = liggghts.write_deck(tmp_path / "liggghts_deck", bodies, cyl, material=Material(young=1e7), unit=UNIT)
     # all 6000 steps: the contacts re-seat for about 4500 of them (kinetic energy over M g d_eq: 1e-4 at first,
     # below 1e-8 from step 4500, 5e-11 at 9000). 3000 were enough for the settled state of the environment of
     # 2026-12-13; a fresh install (numpy 2.4.6, scipy 1.17.1, trimesh 5.2.5) lets YADE settle the same grains
     # to another state, which needs the longer run
-    run = ex.run_liggghts_deck(deck, variables={"steps": 6000, "every": 500, "kinetic": 0})
-    res = ex.read_liggghts_result(deck, bodies, unit=UNIT)
+    run = liggghts.run_deck(deck, variables={"steps": 6000, "every": 500, "kinetic": 0})
+    res = liggghts.read_result(deck, bodies, unit=UNIT)
     pos, _, _, _ = _errors(res, bodies, 2650.0)
     assert np.all(np.isfinite(res["poses"]))
     # Hertz contacts (LIGGGHTS) on a pack YADE settled with linear ones: the contacts re-seat (measured:
@@ -133,13 +151,16 @@ def test_settled_pack_stays_at_rest_in_liggghts(settled, tmp_path):
     assert pos.max() < 0.05
     assert cyl.contains(res["poses"][:, :3] / UNIT, top=np.inf).all()
     # thermo: step, atoms, ke (the deck's units); every atom kept, the kinetic energy small against M g d_eq
-    rows = [l.split() for l in run.log_text().splitlines() if l.split()[:1] and l.split()[0].isdigit()
-            and len(l.split()) == 3]
+    rows = [
+        l.split()
+        for l in run.log_text().splitlines()
+        if l.split()[:1] and l.split()[0].isdigit() and len(l.split()) == 3
+    ]
     # the bodies are inserted one step per batch before the loop's first thermo line: every atom there
-    assert int(rows[0][0]) == -(-len(bodies) // ex.INSERT_BATCH)
+    assert int(rows[0][0]) == -(-len(bodies) // liggghts.INSERT_BATCH)
     assert all(int(r[1]) == bodies.radii.size for r in rows)
-    si = _scaled(bodies, UNIT)
-    units = ex.Units(json.loads((deck / "units.json").read_text())["units"])
+    si = scaled(bodies, UNIT)
+    units = Units(json.loads((deck / "units.json").read_text())["units"])
     assert units.name == "micro"  # a 8 cm cylinder: coordinates below 1e6 um
     scale = 2650.0 * si.volume.sum() * 9.81 * 2 * si.equivalent_radius.mean() * units.energy
     ke = np.array([float(r[2]) for r in rows[1:]]) / scale
@@ -149,9 +170,18 @@ def test_settled_pack_stays_at_rest_in_liggghts(settled, tmp_path):
 @pytest.mark.engine
 def test_yade_compression_study_writes_a_rising_stress_strain_curve(settled, tmp_path):
     bodies, cyl = settled
-    deck = ex.write_yade_deck(tmp_path / "yade_deck", bodies, cyl, material=Material(young=1e7), unit=UNIT,
-                              study="compression", strain=0.004, strain_rate=0.5, check_every=20)
-    ex.run_yade_deck(deck)
+    deck = yade.write_deck(
+        tmp_path / "yade_deck",
+        bodies,
+        cyl,
+        material=Material(young=1e7),
+        unit=UNIT,
+        study="compression",
+        strain=0.004,
+        strain_rate=0.5,
+        check_every=20,
+    )
+    yade.run_deck(deck)
     rows = np.loadtxt(deck / "study.csv", delimiter=",", skiprows=1, ndmin=2)
     strain, stress = rows[:, 2], rows[:, 3]
     assert len(rows) >= 5 and strain[-1] >= 0.004 and np.all(np.diff(strain) > 0)
@@ -175,20 +205,22 @@ def test_bad_exports_are_refused(loose, tmp_path):
     bodies, box = loose
     mat = Material()
     with pytest.raises(InputError, match="study must be"):
-        ex.write_yade_deck(tmp_path / "a", bodies, box, material=mat, study="shear")
+        yade.write_deck(tmp_path / "a", bodies, box, material=mat, study="shear")
     with pytest.raises(InputError, match="unit"):
-        ex.write_yade_deck(tmp_path / "a", bodies, box, material=mat, unit=float("nan"))
+        yade.write_deck(tmp_path / "a", bodies, box, material=mat, unit=float("nan"))
     with pytest.raises(InputError, match="formats"):
         ex.export(bodies, box, tmp_path, formats=("abaqus",), material=mat)
     lost = moved(bodies, np.full((len(bodies), 7), np.nan))
     with pytest.raises(InputError, match="non-finite"):
-        ex.write_liggghts_deck(tmp_path / "b", lost, box, material=mat)
+        liggghts.write_deck(tmp_path / "b", lost, box, material=mat)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
-    shifted = moved(bodies, np.c_[bodies.centroid - [bodies.centroid[0, 0], 0, 0], np.tile([1.0, 0, 0, 0], (len(bodies), 1))])
+    shifted = moved(
+        bodies, np.c_[bodies.centroid - [bodies.centroid[0, 0], 0, 0], np.tile([1.0, 0, 0, 0], (len(bodies), 1))]
+    )
     with pytest.raises(InputError, match="centre on or outside the container's walls"):
-        ex.write_yade_deck(tmp_path / "c", shifted, box, material=mat)  # body 0's centroid on the wall x = 0
+        yade.write_deck(tmp_path / "c", shifted, box, material=mat)  # body 0's centroid on the wall x = 0
     with pytest.raises(InputError, match="not a grainforge YADE deck"):
-        ex.run_yade_deck(tmp_path)
+        yade.run_deck(tmp_path)
 
 
 @pytest.mark.engine
@@ -199,11 +231,11 @@ def test_engine_failures_name_the_log(loose, tmp_path):
     mat = Material(young=1e7)
     out = ex.export(bodies, box, tmp_path, formats=("yade", "liggghts"), material=mat, unit=UNIT)
     with pytest.raises(EngineError, match="cannot start|not found|no such"):
-        ex.run_yade_deck(out["yade"], executable="/nonexistent/yade")
+        yade.run_deck(out["yade"], executable="/nonexistent/yade")
     # a crash: the deck asks for a study run.py does not know
     with pytest.raises(EngineError, match=r"exited with code .*yade_deck\.log"):
-        ex.run_yade_deck(out["yade"], "study=shear")
+        yade.run_deck(out["yade"], "study=shear")
     # a LIGGGHTS deck with a template file gone
     (out["liggghts"] / "templates" / "body_00003.txt").unlink()
     with pytest.raises(EngineError, match=r"liggghts_deck\.log"):
-        ex.run_liggghts_deck(out["liggghts"], variables={"steps": 10})
+        liggghts.run_deck(out["liggghts"], variables={"steps": 10})

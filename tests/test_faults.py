@@ -28,8 +28,10 @@ def _sha(path):
 
 def _scene(folder, outputs, *, path="crop.npy", output="out", extra=""):
     scene = folder / "scene.toml"
-    scene.write_text(f'output = "{output}"\noutputs = {json.dumps(outputs)}\n[input]\npath = "{path}"\n'
-                     f'[segment]\nallow_few_grains = true\n{extra}')
+    scene.write_text(
+        f'output = "{output}"\noutputs = {json.dumps(outputs)}\n[input]\npath = "{path}"\n'
+        f"[segment]\nallow_few_grains = true\n{extra}"
+    )
     return scene
 
 
@@ -169,12 +171,14 @@ def _fake_yade(folder):
     """A `yade` that starts a child and never returns nor prints: the pids go to folder/pids."""
     exe = folder / "bin" / "yade"
     exe.parent.mkdir()
-    exe.write_text(textwrap.dedent(f"""\
+    exe.write_text(
+        textwrap.dedent(f"""\
         #!/bin/bash
         sleep 300 &
         echo "$$ $!" > {folder}/pids
         wait
-    """))
+    """)
+    )
     exe.chmod(0o755)
     return exe
 
@@ -200,8 +204,9 @@ def test_an_engine_that_prints_nothing_is_stopped_as_hung(tmp_path):
     assert not any(_alive(p) for p in pids)  # the engine and its child
 
 
-@pytest.mark.parametrize("sig,code,word", [(signal.SIGTERM, 128 + signal.SIGTERM, "stopped by SIGTERM"),
-                                           (signal.SIGINT, 130, "interrupted")])
+@pytest.mark.parametrize(
+    "sig,code,word", [(signal.SIGTERM, 128 + signal.SIGTERM, "stopped by SIGTERM"), (signal.SIGINT, 130, "interrupted")]
+)
 def test_a_signal_ends_grainforge_and_every_engine_process(tmp_path, sig, code, word):
     _fake_yade(tmp_path)
     env = dict(os.environ, PATH=f"{tmp_path / 'bin'}:{os.environ['PATH']}")
@@ -270,18 +275,21 @@ def test_grey_values_of_an_extreme_range_segment_as_the_plain_scan(snow, scale):
     assert seg.n_grains == ref.n_grains and abs(seg.solid_fraction - ref.solid_fraction) < 1e-3
 
 
-@pytest.mark.parametrize("table,match", [
-    ("[segment]\nsigma = -2", r"\[segment\] sigma = -2: must be at least 0"),
-    ("[segment]\ndenoise = -3", r"denoise = -3: must be at least 0 and at most 25"),
-    ("[segment]\ndenoise = 1000", r"denoise = 1000: must be"),
-    ("[generate]\ncontact_quantile = 5", r"contact_quantile = 5: must be more than 0 and at most 1"),
-    ("[bodies]\nmin_radius = 50", r"min_radius = 50: must be more than 0 and at most 1"),
-    ("[bodies]\nmesh_faces = -10", r"mesh_faces = -10: must be at least 0"),
-    ("[settle]\nmax_steps = 0", r"max_steps = 0: must be at least 1"),
-    ("[settle]\nunit = 0", r"unit = 0: must be more than 0"),
-    ("[settle]\nstall = -1", r"stall = -1: must be more than 0"),
-    ("[report]\nrealizations = 0", r"realizations = 0: must be at least 1"),
-])
+@pytest.mark.parametrize(
+    "table,match",
+    [
+        ("[segment]\nsigma = -2", r"\[segment\] sigma = -2: must be at least 0"),
+        ("[segment]\ndenoise = -3", r"denoise = -3: must be at least 0 and at most 25"),
+        ("[segment]\ndenoise = 1000", r"denoise = 1000: must be"),
+        ("[generate]\ncontact_quantile = 5", r"contact_quantile = 5: must be more than 0 and at most 1"),
+        ("[bodies]\nmin_radius = 50", r"min_radius = 50: must be more than 0 and at most 1"),
+        ("[bodies]\nmesh_faces = -10", r"mesh_faces = -10: must be at least 0"),
+        ("[settle]\nmax_steps = 0", r"max_steps = 0: must be at least 1"),
+        ("[settle]\nunit = 0", r"unit = 0: must be more than 0"),
+        ("[settle]\nstall = -1", r"stall = -1: must be more than 0"),
+        ("[report]\nrealizations = 0", r"realizations = 0: must be at least 1"),
+    ],
+)
 def test_out_of_range_scene_values_are_named(tmp_path, table, match):
     import tomllib
 
@@ -308,8 +316,11 @@ def test_a_container_too_small_for_any_grain_is_an_error(snow_sample):
 
 
 def test_a_flow_subvolume_as_large_as_the_scan_is_named(tmp_path, crop):
-    scene = _scene(tmp_path, ["flow"], extra='[generate]\nshape = [40, 40, 40]\ntemplate = 24\noverlap = 6\n'
-                                             '[flow]\nunit = 1e-3\nsubvolume = 64\n')
+    scene = _scene(
+        tmp_path,
+        ["flow"],
+        extra="[generate]\nshape = [40, 40, 40]\ntemplate = 24\noverlap = 6\n[flow]\nunit = 1e-3\nsubvolume = 64\n",
+    )
     with pytest.raises(InputError, match=r"subvolume = 64.*give less than 60"):
         run(scene)
 
@@ -319,10 +330,13 @@ def test_a_slice_outside_the_scan_is_named(tmp_path, crop):
         run(_scene(tmp_path, ["figure"], extra="[report]\nslice = 500\n"))
 
 
-@pytest.mark.parametrize("args,match", [
-    (["--resolution", "2"], "--resolution must be at least 8"),
-    (["--density", "-100"], "--density must be a positive number"),
-])
+@pytest.mark.parametrize(
+    "args,match",
+    [
+        (["--resolution", "2"], "--resolution must be at least 8"),
+        (["--density", "-100"], "--density must be a positive number"),
+    ],
+)
 def test_clump_options_out_of_range(tmp_path, args, match):
     from shapes import ellipsoid
 
@@ -352,8 +366,9 @@ def test_report_from_another_folder_finds_a_relative_scene(tmp_path, crop):
     assert r.returncode == 0, r.stderr
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    r = subprocess.run(CLI + ["report", "-q", "--rerun", str(tmp_path / "out")], cwd=elsewhere, capture_output=True,
-                       text=True)
+    r = subprocess.run(
+        CLI + ["report", "-q", "--rerun", str(tmp_path / "out")], cwd=elsewhere, capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out" / "report.md").is_file() and scene.exists()
 
@@ -372,21 +387,30 @@ def test_a_run_that_did_not_settle_is_said_in_the_last_lines(tmp_path, snow):
 
     require_engine("yade")
     np.save(tmp_path / "crop.npy", snow.data[:40, :40, :40])
-    scene = _scene(tmp_path, ["settled_pack"], extra='[bodies]\nsource = "scan"\nspheres = 4\nmesh_faces = 100\n'
-                                                     '[settle]\ncontainer = "box"\nsize = [40.0, 40.0, 80.0]\n'
-                                                     'unit = 1e-3\nmax_steps = 200\ncheck_every = 100\n')
+    scene = _scene(
+        tmp_path,
+        ["settled_pack"],
+        extra='[bodies]\nsource = "scan"\nspheres = 4\nmesh_faces = 100\n'
+        '[settle]\ncontainer = "box"\nsize = [40.0, 40.0, 80.0]\n'
+        "unit = 1e-3\nmax_steps = 200\ncheck_every = 100\n",
+    )
     r = subprocess.run(CLI + ["run", "-q", str(scene)], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
-    assert "WARNING: the pack did NOT settle" in r.stderr.strip().splitlines()[-1] or \
-        any("did NOT settle" in line for line in r.stderr.strip().splitlines()[-3:])
+    assert "WARNING: the pack did NOT settle" in r.stderr.strip().splitlines()[-1] or any(
+        "did NOT settle" in line for line in r.stderr.strip().splitlines()[-3:]
+    )
 
 
 def test_the_report_page_says_first_what_went_wrong(tmp_path):
     from grainforge.report import write_report
 
-    summary = {"scene": "s.toml", "grainforge": "x", "plan": ["settle", "check"],
-               "settle": {"seconds": 1.0, "cached": False, "settled": False, "steps": 200, "escaped": 2},
-               "check": {"seconds": 0.1, "cached": False, "pairs_over_tolerance": 3}}
+    summary = {
+        "scene": "s.toml",
+        "grainforge": "x",
+        "plan": ["settle", "check"],
+        "settle": {"seconds": 1.0, "cached": False, "settled": False, "steps": 200, "escaped": 2},
+        "check": {"seconds": 0.1, "cached": False, "pairs_over_tolerance": 3},
+    }
     page = write_report(tmp_path, summary).read_text()
     head = page[: page.index("## Every stage")]
     assert "## Warnings" in head and "did NOT settle: 200 steps" in head
@@ -410,7 +434,8 @@ def test_a_needle_mesh_gets_a_clear_error_or_a_clump(tmp_path):
 
     needle = trimesh.creation.cylinder(radius=0.01, height=40.0, sections=12)
     needle.export(tmp_path / "needle.stl")
-    r = subprocess.run(CLI + ["clump", str(tmp_path / "needle.stl"), "--spheres", "6"], capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run(
+        CLI + ["clump", str(tmp_path / "needle.stl"), "--spheres", "6"], capture_output=True, text=True, timeout=300
+    )
     assert "Traceback" not in r.stderr
     assert r.returncode == 0 or (r.returncode == 2 and "grainforge: error:" in r.stderr)

@@ -60,26 +60,32 @@ def test_inscribed_box_of_a_cylinder():
         flow.inscribed_box(np.zeros((10, 10, 10), bool))
 
 
-@pytest.mark.parametrize("pore, spacing, match", [
-    (np.zeros((20, 20, 20), bool), 1.0, "no void"),
-    (np.ones((20, 20, 20), bool), 1.0, "no solid"),
-    (np.arange(8000).reshape(20, 20, 20), 1.0, "labels"),
-    (np.ones((20, 20, 20), float), 1.0, "dtype"),
-    (np.ones((20, 20), bool), 1.0, "3D"),
-    (cubic_array(5, 2), float("nan"), "spacing"),
-    (cubic_array(5, 2), (1.0, 1.0, 2.0), "cubic voxels"),
-])
+@pytest.mark.parametrize(
+    "pore, spacing, match",
+    [
+        (np.zeros((20, 20, 20), bool), 1.0, "no void"),
+        (np.ones((20, 20, 20), bool), 1.0, "no solid"),
+        (np.arange(8000).reshape(20, 20, 20), 1.0, "labels"),
+        (np.ones((20, 20, 20), float), 1.0, "dtype"),
+        (np.ones((20, 20), bool), 1.0, "3D"),
+        (cubic_array(5, 2), float("nan"), "spacing"),
+        (cubic_array(5, 2), (1.0, 1.0, 2.0), "cubic voxels"),
+    ],
+)
 def test_bad_input(pore, spacing, match):
     with pytest.raises(InputError, match=match):
         flow.permeability(pore, spacing=spacing)
 
 
 def test_flow_scene_reports_scan_and_pack_permeability(tmp_path, small_snow_npy):
-    from grainforge.scene import run
     from test_scene import npy_scene
 
-    extra = ('[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
-             '[flow]\nunit = 1e-3\nsubvolume = 40\n')
+    from grainforge.scene import run
+
+    extra = (
+        '[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
+        "[flow]\nunit = 1e-3\nsubvolume = 40\n"
+    )
     summary = run(npy_scene(tmp_path, small_snow_npy, ["flow"], extra))
     assert summary["plan"] == ["input", "segment", "generate", "flow"]
     f = summary["flow"]
@@ -99,12 +105,14 @@ def test_flow_scene_measures_the_refined_pack_when_asked(tmp_path, small_snow_np
     """[flow] source = 'refined' measures the pack after refine (the pack bodies are built from), not the
     pack as generated: its porosity is the refined labels' in the box inside the cylinder."""
     import tifffile
-
-    from grainforge.scene import run
     from test_scene import npy_scene
 
-    extra = ('[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
-             '[flow]\nunit = 1e-3\nsubvolume = 0\nsource = "refined"\n')
+    from grainforge.scene import run
+
+    extra = (
+        '[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
+        '[flow]\nunit = 1e-3\nsubvolume = 0\nsource = "refined"\n'
+    )
     summary = run(npy_scene(tmp_path, small_snow_npy, ["flow", "refined_pack"], extra))
     plan = summary["plan"]
     assert "refine" in plan and plan.index("refine") < plan.index("flow")
@@ -118,9 +126,10 @@ def test_flow_scene_measures_the_refined_pack_when_asked(tmp_path, small_snow_np
 
 
 def test_flow_source_is_checked_before_work(tmp_path, small_snow_npy):
+    from test_scene import npy_scene
+
     from grainforge.errors import SceneError
     from grainforge.scene import run
-    from test_scene import npy_scene
 
     with pytest.raises(SceneError, match=r"\[flow\] source"):
         run(npy_scene(tmp_path, small_snow_npy, ["flow"], '[flow]\nsource = "settled"\n'))

@@ -74,8 +74,9 @@ def test_contacts_counts_shared_faces():
     assert pairs.tolist() == [[1, 2]] and faces.tolist() == [4]
 
 
-@pytest.mark.parametrize("fixture, grid, template, overlap, tol",
-                         [("ti2", (150, 130), 24, 8, 0.04), ("ti3", (70, 70, 70), 20, 6, 0.03)])
+@pytest.mark.parametrize(
+    "fixture, grid, template, overlap, tol", [("ti2", (150, 130), 24, 8, 0.04), ("ti3", (70, 70, 70), 20, 6, 0.03)]
+)
 def test_generation_2d_and_3d_keeps_porosity_and_grains(request, fixture, grid, template, overlap, tol):
     ti = request.getfixturevalue(fixture)
     from scipy import ndimage as ndi
@@ -114,7 +115,7 @@ def test_two_touching_grains_across_a_seam_stay_two():
     # cubes of 6 voxels stacked along x with one-voxel necks: real contacts, not cuts
     ti = np.zeros((10, 10, 64), np.int32)
     for i in range(8):
-        ti[2:8, 2:8, i * 8:i * 8 + 7] = i + 1
+        ti[2:8, 2:8, i * 8 : i * 8 + 7] = i + 1
         ti[4:6, 4:6, i * 8 + 7] = i + 1  # the neck, part of grain i
     pack = generate(ti, (10, 10, 64), template=(10, 10, 20), overlap=(3, 3, 6), k=1, levels=1, rng=0)
     assert 7 <= pack.n_grains <= 9
@@ -168,6 +169,7 @@ def test_tolerance_rule_and_levels(ti3):
 def test_cheapest_cut_pick_makes_cheaper_seams(ti2):
     """Pasting, of the k best matches, the one whose cut costs least leaves less seam cost than a random
     one of them (2D, three seeds each), and is still the same pack for the same seed."""
+
     def seams(pick, seed):
         return float(generate(ti2, (150, 130), template=24, overlap=8, k=4, pick=pick, rng=seed).seam.sum())
 
@@ -225,8 +227,7 @@ def test_resimulated_grains_are_whole_training_grains_and_neighbours_stay(snow_s
     pool_labels = [np.ascontiguousarray(f(ti)) for f in transforms(3, "flips")]
     solid = [(lab > 0).astype(float) for lab in pool_labels]
     pool = _Pool(pool_labels, solid, 2, [_Level(_block_mean(s, 2), (12, 12, 12)) for s in solid])
-    out, flags, replaced, placements = _resimulate(labels, mask, seam, pool, (24, 24, 24), 8,
-                                                   np.random.default_rng(0))
+    out, flags, replaced, placements = _resimulate(labels, mask, seam, pool, (24, 24, 24), 8, np.random.default_rng(0))
     assert replaced > 5 and len(placements) >= replaced
     assert not out[~mask].any()
     pasted = {gid for gid, *_ in placements}

@@ -48,8 +48,9 @@ def test_s2_with_a_mask_counts_only_inside_pairs():
     mask[..., :50] = True
     outside = img.copy()
     outside[..., 50:] = True  # anything outside the mask must not matter
-    np.testing.assert_allclose(metrics.two_point(img, axis=2, max_lag=12, mask=mask),
-                               metrics.two_point(outside, axis=2, max_lag=12, mask=mask))
+    np.testing.assert_allclose(
+        metrics.two_point(img, axis=2, max_lag=12, mask=mask), metrics.two_point(outside, axis=2, max_lag=12, mask=mask)
+    )
 
 
 def test_chords_of_stripes():
@@ -116,8 +117,15 @@ def test_ks_between_halves_of_a_uniform_sample_is_small():
 
     rng = np.random.default_rng(4)
     n = 2000
-    t = GrainTable({"centroid_z": rng.random(n), "centroid_y": rng.random(n), "centroid_x": rng.random(n),
-                    "v": rng.random(n), "w": np.arange(n) / n})
+    t = GrainTable(
+        {
+            "centroid_z": rng.random(n),
+            "centroid_y": rng.random(n),
+            "centroid_x": rng.random(n),
+            "v": rng.random(n),
+            "w": np.arange(n) / n,
+        }
+    )
     out = metrics.ks_between_halves(t, ["v", "w"])
     assert out["v"] < 0.06  # the same distribution in both halves
     t2 = GrainTable({"centroid_z": np.arange(n) / n, "v": np.arange(n) / n})

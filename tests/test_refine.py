@@ -5,11 +5,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import trimesh
+from shapes import ellipsoid
 
 from grainforge.generate import Pack, cylinder_mask, generate, with_labels
 from grainforge.mismatch import find_defects
 from grainforge.refine import _fits, evolve, fit_sphere_mesh, mesh_descriptors, rasterize, refine
-from shapes import ellipsoid
 
 
 def test_rasterize_matches_the_exact_inside_test():
@@ -68,11 +68,14 @@ def _bent():
     return _box(((np.sqrt(x**2 + y**2) - 9.5) ** 2 + z**2 < 16) & ~((x < 0) & (y < 0)))
 
 
-@pytest.mark.parametrize("name, mask", [
-    ("needle 10:1:1", _box(ellipsoid(15.0, 1.6, 1.6))),
-    ("flake 10:1:10", _box(ellipsoid(12.0, 1.3, 12.0))),
-    ("cube", _box(np.ones((10, 10, 10), bool))),
-])
+@pytest.mark.parametrize(
+    "name, mask",
+    [
+        ("needle 10:1:1", _box(ellipsoid(15.0, 1.6, 1.6))),
+        ("flake 10:1:10", _box(ellipsoid(12.0, 1.3, 12.0))),
+        ("cube", _box(np.ones((10, 10, 10), bool))),
+    ],
+)
 def test_the_sphere_mesh_wraps_extreme_grains(name, mask):
     v, f, resid = fit_sphere_mesh(mask)
     tm = trimesh.Trimesh(v, f, process=False)
@@ -99,9 +102,16 @@ def test_a_bent_grain_is_repaired_or_left_exactly_as_it_is(snow_sample):
     shape = tuple(np.array(mask.shape) + 4)
     lab = np.zeros(shape, np.int32)
     lab[2:-2, 2:-2, 2:-2][mask] = 1
-    pack = Pack(labels=lab, mask=np.ones(shape, bool), spacing=(1.0, 1.0, 1.0), seam=np.zeros(shape, np.float32),
-                disagreement=np.zeros(shape, np.uint8), seam_cut=np.zeros(1, bool), wall_cut=np.zeros(1, bool),
-                patches=0)
+    pack = Pack(
+        labels=lab,
+        mask=np.ones(shape, bool),
+        spacing=(1.0, 1.0, 1.0),
+        seam=np.zeros(shape, np.float32),
+        disagreement=np.zeros(shape, np.uint8),
+        seam_cut=np.zeros(1, bool),
+        wall_cut=np.zeros(1, bool),
+        patches=0,
+    )
     d = replace(find_defects(snow_sample, pack), shape=np.ones(1, bool))
     res = refine(snow_sample, pack, d, rng=0, passes=1)
     (rep,) = res.repairs
@@ -247,16 +257,23 @@ def test_refine_extreme_grains_in_a_pack(snow_sample):
     shape = (40, 64, 64)
     mask = cylinder_mask(shape)
     lab = np.zeros(shape, np.int32)
-    lab[8:38, 10:13, 30:33] = 1          # needle 30 x 3 x 3
-    lab[5:25, 20:22, 40:60] = 2          # flake 20 x 2 x 20
-    lab[28:36, 40:48, 20:28] = 3         # cube
-    lab[2:3, 30:50, 10:30] = 4           # plate one voxel thick
-    lab[10:20, 28:38, 0:8] = 5           # on the wall (cut by the cylinder)
-    lab[30:32, 15:17, 45:47] = 6         # 8 voxels
+    lab[8:38, 10:13, 30:33] = 1  # needle 30 x 3 x 3
+    lab[5:25, 20:22, 40:60] = 2  # flake 20 x 2 x 20
+    lab[28:36, 40:48, 20:28] = 3  # cube
+    lab[2:3, 30:50, 10:30] = 4  # plate one voxel thick
+    lab[10:20, 28:38, 0:8] = 5  # on the wall (cut by the cylinder)
+    lab[30:32, 15:17, 45:47] = 6  # 8 voxels
     lab[~mask] = 0
-    pack = Pack(labels=lab, mask=mask, spacing=(1.0, 1.0, 1.0), seam=np.zeros(shape, np.float32),
-                disagreement=np.zeros(shape, np.uint8), seam_cut=np.zeros(6, bool), wall_cut=np.zeros(6, bool),
-                patches=0)
+    pack = Pack(
+        labels=lab,
+        mask=mask,
+        spacing=(1.0, 1.0, 1.0),
+        seam=np.zeros(shape, np.float32),
+        disagreement=np.zeros(shape, np.uint8),
+        seam_cut=np.zeros(6, bool),
+        wall_cut=np.zeros(6, bool),
+        patches=0,
+    )
     d = find_defects(snow_sample, pack)
     forced = replace(d, shape=~d.fragment, fused=np.zeros(6, bool))
     res = refine(snow_sample, pack, forced, rng=0, passes=1)
@@ -270,12 +287,14 @@ def test_refine_extreme_grains_in_a_pack(snow_sample):
 
 def test_refine_scene_and_bodies_from_the_refined_pack(tmp_path, small_snow_npy):
     import tifffile
-
-    from grainforge.scene import run
     from test_scene import npy_scene
 
-    extra = ('[generate]\nshape = [40, 50, 50]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
-             '[bodies]\nsource = "refined"\nspheres = 4\nmesh_faces = 100\n')
+    from grainforge.scene import run
+
+    extra = (
+        '[generate]\nshape = [40, 50, 50]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
+        '[bodies]\nsource = "refined"\nspheres = 4\nmesh_faces = 100\n'
+    )
     summary = run(npy_scene(tmp_path, small_snow_npy, ["refined_pack", "repairs", "clumps", "report"], extra))
     assert summary["plan"][:5] == ["input", "segment", "generate", "mismatch", "refine"] and "bodies" in summary["plan"]
     r = summary["refine"]
@@ -298,8 +317,15 @@ def test_refine_scene_and_bodies_from_the_refined_pack(tmp_path, small_snow_npy)
 def test_settle_container_auto_is_the_grid_for_refined_bodies(tmp_path):
     from grainforge.scene import Context, _container, parse_scene
 
-    scene = parse_scene({"output": str(tmp_path), "outputs": ["settled_pack"], "input": {"path": "grainforge:snow"},
-                         "generate": {"shape": [40, 50, 50], "container": "cylinder"}, "bodies": {"source": "refined"}})
+    scene = parse_scene(
+        {
+            "output": str(tmp_path),
+            "outputs": ["settled_pack"],
+            "input": {"path": "grainforge:snow"},
+            "generate": {"shape": [40, 50, 50], "container": "cylinder"},
+            "bodies": {"source": "refined"},
+        }
+    )
     c = _container(scene.params["settle"], scene.params, Context(tmp_path))
     assert c.kind == "cylinder" and tuple(c.size) == (25.0, 40.0)
 
@@ -371,7 +397,7 @@ def test_refine_keeps_every_grain_box_as_find_objects_would(snow_sample, generat
     def checked(sample, pack_, labels, defects_, *args, **kwargs):
         objs = args[-1]
         truth = ndi.find_objects(labels)
-        assert objs[: len(truth)] == truth and all(o is None for o in objs[len(truth):])
+        assert objs[: len(truth)] == truth and all(o is None for o in objs[len(truth) :])
         seen.append(len(truth))
         return real(sample, pack_, labels, defects_, *args, **kwargs)
 
@@ -422,18 +448,27 @@ def test_pieces_the_flat_end_cut_become_whole_smaller_grains_or_go(snow_sample):
     The neighbours keep every voxel."""
     shape = (30, 40, 40)
     lab = np.zeros(shape, np.int32)
-    lab[0:3, 24:38, 24:38] = 1     # 3 voxels thick, 588 voxels
-    lab[0:6, 2:21, 2:21] = 2       # 6 thick, 2166 voxels
-    lab[3:12, 22:39, 22:39] = 3    # neighbours over them
+    lab[0:3, 24:38, 24:38] = 1  # 3 voxels thick, 588 voxels
+    lab[0:6, 2:21, 2:21] = 2  # 6 thick, 2166 voxels
+    lab[3:12, 22:39, 22:39] = 3  # neighbours over them
     lab[6:14, 1:22, 1:22] = 4
     mask = np.ones(shape, bool)
-    pack = with_labels(Pack(labels=lab, mask=mask, spacing=(1.0, 1.0, 1.0), seam=np.zeros(shape, np.float32),
-                            disagreement=np.zeros(shape, np.uint8), seam_cut=np.zeros(4, bool),
-                            wall_cut=np.zeros(4, bool), patches=0), lab)
+    pack = with_labels(
+        Pack(
+            labels=lab,
+            mask=mask,
+            spacing=(1.0, 1.0, 1.0),
+            seam=np.zeros(shape, np.float32),
+            disagreement=np.zeros(shape, np.uint8),
+            seam_cut=np.zeros(4, bool),
+            wall_cut=np.zeros(4, bool),
+            patches=0,
+        ),
+        lab,
+    )
     d = find_defects(snow_sample, pack)
     assert d.wall[:2].all() and not d.wall[2:].any()
-    forced = replace(d, shape=np.array([True, True, False, False]), fused=np.zeros(4, bool),
-                     fragment=np.zeros(4, bool))
+    forced = replace(d, shape=np.array([True, True, False, False]), fused=np.zeros(4, bool), fragment=np.zeros(4, bool))
     res = refine(snow_sample, pack, forced, rng=0, passes=1)
     by = {r["label"]: r for r in res.repairs}
     assert by[1].get("dropped") and by[1]["voxels"] == 0 and res.dropped == 1

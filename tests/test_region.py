@@ -103,7 +103,8 @@ def test_the_sample_keeps_its_region_and_measures_inside_it(cyl, tmp_path):
     sample = from_segmentation(segment(img, region="auto"))
     inside = sample.region
     assert inside is not None and sample.solid_fraction == pytest.approx(
-        np.count_nonzero(sample.labels[inside]) / inside.sum())
+        np.count_nonzero(sample.labels[inside]) / inside.sum()
+    )
     assert sample.meta["region"]["kind"] == "cylinder"
     back = Sample.load(sample.save(tmp_path / "s.npz"))
     assert np.array_equal(back.region, inside) and back.solid_fraction == sample.solid_fraction
@@ -129,13 +130,16 @@ def test_given_thresholds_and_a_middle_grain_phase(snow_segmentation):
     assert seg.phases == 3 and adjusted_rand_index(seg.labels, snow_segmentation.labels) >= 0.9
 
 
-@pytest.mark.parametrize("kw,match", [
-    (dict(phases=1), "phases must be an integer from 2 to 5"),
-    (dict(phases=3, grain_phase=3), "grain_phase must be 0"),
-    (dict(threshold=[20000, 10000]), "increasing grey values"),
-    (dict(threshold=[1e4, float("nan")]), "threshold must be"),
-    (dict(invert=True, grain_phase=1), "invert or grain_phase"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(phases=1), "phases must be an integer from 2 to 5"),
+        (dict(phases=3, grain_phase=3), "grain_phase must be 0"),
+        (dict(threshold=[20000, 10000]), "increasing grey values"),
+        (dict(threshold=[1e4, float("nan")]), "threshold must be"),
+        (dict(invert=True, grain_phase=1), "invert or grain_phase"),
+    ],
+)
 def test_bad_phase_settings_are_named(snow, kw, match):
     with pytest.raises(InputError, match=match):
         segment(snow.data[:20, :20, :20], **kw)
@@ -147,16 +151,19 @@ def test_phases_that_leave_no_grain(snow):
 
 
 # ---------------------------------------------------------------------------------------------- region errors
-@pytest.mark.parametrize("spec,match", [
-    ({"cylinder": {"centre": [500, 500], "radius": 10}}, "holds no voxel"),
-    ({"cylinder": {"centre": [5, 5]}}, "cylinder must be"),
-    ({"box": [[0, 10], [0, 10]]}, "integer pairs"),
-    ({"box": [[0, 10], [0, 10], [5, 500]]}, "must lie inside"),
-    ({"sphere": 3}, "a table must be"),
-    ("nowhere.tif", "not 'all', 'auto' or an existing mask file"),
-    (np.ones((5, 5, 5), bool), "the mask must be the scan's shape"),
-    (np.zeros((20, 20, 20), bool), "no nonzero voxel"),
-])
+@pytest.mark.parametrize(
+    "spec,match",
+    [
+        ({"cylinder": {"centre": [500, 500], "radius": 10}}, "holds no voxel"),
+        ({"cylinder": {"centre": [5, 5]}}, "cylinder must be"),
+        ({"box": [[0, 10], [0, 10]]}, "integer pairs"),
+        ({"box": [[0, 10], [0, 10], [5, 500]]}, "must lie inside"),
+        ({"sphere": 3}, "a table must be"),
+        ("nowhere.tif", "not 'all', 'auto' or an existing mask file"),
+        (np.ones((5, 5, 5), bool), "the mask must be the scan's shape"),
+        (np.zeros((20, 20, 20), bool), "no nonzero voxel"),
+    ],
+)
 def test_bad_regions_are_named(snow, spec, match, tmp_path):
     with pytest.raises(InputError, match=match):
         make_region(spec, snow.data[:20, :20, :20], base=tmp_path)
@@ -230,10 +237,12 @@ def test_the_cli_stops_a_one_grain_scene_without_a_traceback(tmp_path, cyl):
     img, _, disk = cyl
     core = np.where(np.broadcast_to(disk, img.shape), 30000, 5000).astype(np.uint16)
     np.save(tmp_path / "core.npy", core)
-    (tmp_path / "s.toml").write_text('output = "out"\noutputs = ["labels"]\n[input]\npath = "core.npy"\n'
-                                     'region = "all"\n')
-    r = subprocess.run([sys.executable, "-m", "grainforge.cli", "run", "-q", str(tmp_path / "s.toml")],
-                       capture_output=True, text=True)
+    (tmp_path / "s.toml").write_text(
+        'output = "out"\noutputs = ["labels"]\n[input]\npath = "core.npy"\nregion = "all"\n'
+    )
+    r = subprocess.run(
+        [sys.executable, "-m", "grainforge.cli", "run", "-q", str(tmp_path / "s.toml")], capture_output=True, text=True
+    )
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert "does not look like a granular sample" in r.stderr and "allow_few_grains" in r.stderr
     assert not (tmp_path / "out" / "labels.tif").exists()
@@ -243,8 +252,9 @@ def test_a_scene_with_a_cylinder_region_says_what_it_found(tmp_path, cyl):
     img, _, _ = cyl
     np.save(tmp_path / "cyl.npy", img)
     (tmp_path / "s.toml").write_text('output = "out"\noutputs = ["labels", "figure"]\n[input]\npath = "cyl.npy"\n')
-    r = subprocess.run([sys.executable, "-m", "grainforge.cli", "run", "-q", str(tmp_path / "s.toml")],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "grainforge.cli", "run", "-q", str(tmp_path / "s.toml")], capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr
     assert "region: a cylindrical field of view" in r.stdout
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
@@ -257,8 +267,9 @@ def test_window_clear_against_direct_counting():
     rng = np.random.default_rng(0)
     out = rng.random((13, 11, 9)) > 0.97
     got = window_clear(out, (4, 3, 5))
-    want = np.array([[[not out[a:a + 4, b:b + 3, c:c + 5].any() for c in range(5)] for b in range(9)]
-                     for a in range(10)])
+    want = np.array(
+        [[[not out[a : a + 4, b : b + 3, c : c + 5].any() for c in range(5)] for b in range(9)] for a in range(10)]
+    )
     assert np.array_equal(got, want)
 
 
@@ -290,8 +301,9 @@ def test_generation_from_a_cylinder_scan(cyl):
 
 # ---------------------------------------------------------------------------------------------- sizes
 def test_auto_template_follows_the_grain_size(snow_sample, snow_segmentation):
-    assert auto_sizes(snow_sample) == pytest.approx({"template": 32, "overlap": 8, "d90": auto_sizes(snow_sample)["d90"],
-                                                     "capped": False})
+    assert auto_sizes(snow_sample) == pytest.approx(
+        {"template": 32, "overlap": 8, "d90": auto_sizes(snow_sample)["d90"], "capped": False}
+    )
     up = np.repeat(np.repeat(np.repeat(snow_segmentation.labels, 2, 0), 2, 1), 2, 2)
     big = auto_sizes(up)
     assert big["template"] == 64 and big["overlap"] == 16 and not big["capped"]
@@ -303,7 +315,7 @@ def test_a_scan_too_small_for_its_grains_is_said(caplog):
     lab = np.zeros((60, 60, 60), np.int32)
     zz, yy, xx = np.indices(lab.shape)
     for i, c in enumerate(np.ndindex(2, 2, 2), start=1):  # 8 whole balls of radius 14: d90 about 28 voxels
-        cz, cy, cx = (15 + 30 * np.asarray(c))
+        cz, cy, cx = 15 + 30 * np.asarray(c)
         lab[(zz - cz) ** 2 + (yy - cy) ** 2 + (xx - cx) ** 2 <= 14**2] = i
     got = auto_sizes(lab)
     assert got["capped"] and got["template"] < 1.5 * got["d90"]
@@ -332,8 +344,9 @@ def test_flow_takes_the_scans_box_inside_its_region(cyl):
 def test_info_says_which_region_auto_would_take(tmp_path, cyl):
     img, _, _ = cyl
     np.save(tmp_path / "cyl.npy", img)
-    r = subprocess.run([sys.executable, "-m", "grainforge.cli", "info", str(tmp_path / "cyl.npy")],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "grainforge.cli", "info", str(tmp_path / "cyl.npy")], capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["region"]["kind"] == "cylinder" and abs(info["region"]["radius"] - 44.0) < 1.0

@@ -4,14 +4,14 @@ import json
 
 import numpy as np
 import pytest
+from test_scene import npy_scene
 
 from grainforge import containers
-from grainforge.bodies import build_bodies
+from grainforge.bodies import build_bodies, moved
 from grainforge.cli import main
 from grainforge.report import render_settled
 from grainforge.scene import run
-from grainforge.settle import cloud, moved
-from test_scene import npy_scene
+from grainforge.settle import cloud
 
 pytest.importorskip("matplotlib", reason="the render extra is not installed")
 
@@ -24,8 +24,10 @@ def _png(path):
 
 def test_report_page_from_a_scene_and_rebuilt_from_the_cache(tmp_path, small_snow_npy):
     pytest.importorskip("porespy", reason="the flow extra is not installed")
-    extra = ('[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
-             '[flow]\nunit = 1e-3\nsubvolume = 0\n')
+    extra = (
+        '[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
+        "[flow]\nunit = 1e-3\nsubvolume = 0\n"
+    )
     scene = npy_scene(tmp_path, small_snow_npy, ["flow", "defects", "report"], extra)
     summary = run(scene)
     out = tmp_path / "out"
@@ -77,10 +79,15 @@ def test_report_band_over_further_realizations(tmp_path, small_snow_npy, monkeyp
 
     seen = []
     real = R.plot_statistics
-    monkeypatch.setattr(R, "plot_statistics", lambda sample, packs, path, **kw: (seen.append(list(packs)),
-                                                                                  real(sample, packs, path, **kw))[1])
-    extra = ('[generate]\nshape = [40, 48, 48]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 5\n'
-             '[report]\nrealizations = 3\n')
+    monkeypatch.setattr(
+        R,
+        "plot_statistics",
+        lambda sample, packs, path, **kw: (seen.append(list(packs)), real(sample, packs, path, **kw))[1],
+    )
+    extra = (
+        '[generate]\nshape = [40, 48, 48]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 5\n'
+        "[report]\nrealizations = 3\n"
+    )
     summary = run(npy_scene(tmp_path, small_snow_npy, ["pack_figure", "report"], extra))
     assert summary["report"]["realizations"] == 3 and summary["report"]["realizations_seconds"] > 0
     assert len(seen) == 1 and len(seen[0]) == 3

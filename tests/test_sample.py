@@ -64,9 +64,12 @@ def _synthetic_sample(n=400, seed=0):
     logv = rng.uniform(np.log(100), np.log(10000), n)
     sph = 0.95 - 0.06 * (logv - np.log(100)) + rng.normal(0, 0.01, n)
     cols = {
-        "volume": np.exp(logv), "sphericity": sph,
-        "elongation": rng.uniform(0.5, 0.9, n), "flatness": rng.uniform(0.5, 0.9, n),
-        "convexity": rng.uniform(0.8, 0.95, n), "border": np.zeros(n, bool),
+        "volume": np.exp(logv),
+        "sphericity": sph,
+        "elongation": rng.uniform(0.5, 0.9, n),
+        "flatness": rng.uniform(0.5, 0.9, n),
+        "convexity": rng.uniform(0.8, 0.95, n),
+        "border": np.zeros(n, bool),
     }
     return Sample(labels=np.zeros((4, 4, 4), np.int32), spacing=(1.0, 1.0, 1.0), table=GrainTable(cols))
 

@@ -25,8 +25,11 @@ def npy_scene(tmp_path, npy, outputs, extra="", *, few=True):
             extra = extra.replace("[segment]\n", "[segment]\nallow_few_grains = true\n", 1)
         else:
             extra = extra + "\n[segment]\nallow_few_grains = true\n"
-    return write_scene(tmp_path, f'output = "out"\noutputs = {json.dumps(outputs)}\n'
-                                 f'[input]\npath = "{npy.name}"\nspacing = [1.0, 1.0, 1.0]\n{extra}')
+    return write_scene(
+        tmp_path,
+        f'output = "out"\noutputs = {json.dumps(outputs)}\n'
+        f'[input]\npath = "{npy.name}"\nspacing = [1.0, 1.0, 1.0]\n{extra}',
+    )
 
 
 @pytest.fixture()
@@ -97,11 +100,23 @@ def test_failed_stage_leaves_no_cache_entry_and_no_outputs(tmp_path, small_snow_
 @pytest.mark.parametrize(
     "text, message",
     [
-        ('outputs = ["labels"]\n[input]\npath = "x.npy"\n[segmnet]\nh = 1', r"unknown key or stage 'segmnet'; allowed:.*segment"),
-        ('output = "o"\n[input]\npath = "x.npy"\n[segment]\nthreshhold = 3', r"unknown key 'threshhold' in \[segment\]; allowed: threshold"),
+        (
+            'outputs = ["labels"]\n[input]\npath = "x.npy"\n[segmnet]\nh = 1',
+            r"unknown key or stage 'segmnet'; allowed:.*segment",
+        ),
+        (
+            'output = "o"\n[input]\npath = "x.npy"\n[segment]\nthreshhold = 3',
+            r"unknown key 'threshhold' in \[segment\]; allowed: threshold",
+        ),
         ('output = "o"\noutputs = ["lables"]\n[input]\npath = "x.npy"', r"unknown output 'lables'; allowed: labels"),
-        ('output = "o"\n[input]\npath = "x.npy"\n[segment]\nh = "high"', r"\[segment\] h = 'high': expected int or float"),
-        ('output = "o"\n[input]\npath = "x.npy"\n[segment]\ndenoise = true', r"\[segment\] denoise = True: expected int"),
+        (
+            'output = "o"\n[input]\npath = "x.npy"\n[segment]\nh = "high"',
+            r"\[segment\] h = 'high': expected int or float",
+        ),
+        (
+            'output = "o"\n[input]\npath = "x.npy"\n[segment]\ndenoise = true',
+            r"\[segment\] denoise = True: expected int",
+        ),
         ('output = "o"\n[input]\nspacing = 1.0', r"\[input\] path is required"),
         ('[input]\npath = "x.npy"', r"output \(the output folder\) is required"),
         ('output = "o"\n[input]\npath = "x.npy"\n[refine]\nsteps = 3', r"unknown key 'steps' in \[refine\]"),
@@ -145,8 +160,19 @@ def test_example_scene_is_valid():
     scene = parse_scene(Path(__file__).parent.parent / "examples" / "snow.toml")
     # the demo: the whole pipeline as it exists
     assert {"labels", "descriptors", "pack", "clumps", "templates", "settled_pack", "check"} <= set(scene.outputs)
-    assert [st.stage for st in plan(scene)] == ["input", "segment", "generate", "report", "mismatch", "refine", "bodies",
-                                                "settle", "check", "export", "flow"]
+    assert [st.stage for st in plan(scene)] == [
+        "input",
+        "segment",
+        "generate",
+        "report",
+        "mismatch",
+        "refine",
+        "bodies",
+        "settle",
+        "check",
+        "export",
+        "flow",
+    ]
     assert {"yade_deck", "liggghts_deck", "vtk", "flow", "defects", "refined_pack", "report"} <= set(scene.outputs)
     assert scene.params["bodies"]["source"] == "refined"  # the demo's DEM bodies are the repaired grains
     only = parse_scene(Path(__file__).parent.parent / "examples" / "describe_only.toml")
@@ -157,7 +183,7 @@ def test_generate_scene_in_a_cylinder(tmp_path, small_snow_npy):
     import numpy as np
     import tifffile
 
-    extra = ('[generate]\nshape = [40, 50, 50]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n')
+    extra = '[generate]\nshape = [40, 50, 50]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
     scene = npy_scene(tmp_path, small_snow_npy, ["pack", "seams", "pack_figure"], extra)
     first = run(scene)
     assert first["plan"] == ["input", "segment", "generate", "report"]
@@ -182,7 +208,7 @@ def test_generate_scene_in_a_cylinder(tmp_path, small_snow_npy):
 
 
 def test_generate_scene_errors(tmp_path, small_snow_npy):
-    scene = npy_scene(tmp_path, small_snow_npy, ["pack"], '[generate]\nshape = [40, 50]\n')
+    scene = npy_scene(tmp_path, small_snow_npy, ["pack"], "[generate]\nshape = [40, 50]\n")
     with pytest.raises(SceneError, match=r"\[generate\] shape must be 3 positive integers"):
         run(scene)
     scene = npy_scene(tmp_path, small_snow_npy, ["pack"], '[generate]\nshape = [40, 50, 50]\ncontainer = "sphere"\n')
@@ -199,8 +225,19 @@ def test_readme_scene_example_is_a_valid_scene():
     block = re.search(r"## Scene reference.*?```toml\n(.*?)```", text, re.S).group(1)
     scene = parse_scene(tomllib.loads(block), output=Path("/nonexistent/out"))
     stages = [st.stage for st in plan(scene)]
-    assert set(stages) == {"input", "segment", "generate", "report", "mismatch", "refine", "bodies", "settle", "check",
-                           "export", "flow"}
+    assert set(stages) == {
+        "input",
+        "segment",
+        "generate",
+        "report",
+        "mismatch",
+        "refine",
+        "bodies",
+        "settle",
+        "check",
+        "export",
+        "flow",
+    }
     assert stages.index("settle") < stages.index("check") and stages.index("bodies") < stages.index("settle")
     assert stages.index("settle") < stages.index("export")
     assert scene.params["export"]["formats"] == ["yade", "liggghts", "vtk"]
@@ -209,8 +246,12 @@ def test_readme_scene_example_is_a_valid_scene():
 
 
 def test_bodies_scene_from_the_scan_writes_engine_files_and_summary(tmp_path, small_snow_npy):
-    scene = npy_scene(tmp_path, small_snow_npy, ["clumps", "templates", "meshes", "body_errors", "summary"],
-                      '[bodies]\nsource = "scan"\nspheres = 10\nmesh_faces = 300\nworkers = 1\n')
+    scene = npy_scene(
+        tmp_path,
+        small_snow_npy,
+        ["clumps", "templates", "meshes", "body_errors", "summary"],
+        '[bodies]\nsource = "scan"\nspheres = 10\nmesh_faces = 300\nworkers = 1\n',
+    )
     s = run(scene)
     assert s["plan"] == ["input", "segment", "bodies"]  # the scan's grains: no generation
     out = tmp_path / "out"
@@ -231,7 +272,7 @@ def test_bodies_scene_from_the_scan_writes_engine_files_and_summary(tmp_path, sm
 
 
 def test_bodies_from_the_pack_need_generation(tmp_path, small_snow_npy):
-    scene = npy_scene(tmp_path, small_snow_npy, ["bodies"], '[generate]\nshape = [40, 40, 40]\n')
+    scene = npy_scene(tmp_path, small_snow_npy, ["bodies"], "[generate]\nshape = [40, 40, 40]\n")
     assert [st.stage for st in plan(parse_scene(scene))] == ["input", "segment", "generate", "bodies"]
     bad = npy_scene(tmp_path, small_snow_npy, ["bodies"], '[bodies]\nsource = "pile"\n')
     with pytest.raises(SceneError, match="source must be 'pack'"):
@@ -245,11 +286,14 @@ def test_settle_check_and_yade_deck_scene_then_a_yade_user_script_loads_the_pack
     from conftest import ROOT, require_engine
 
     require_engine("yade")
-    scene = npy_scene(tmp_path, small_snow_npy,
-                      ["settled_clumps", "settled_figure", "settled_pack", "check", "yade_deck", "summary"],
-                      '[bodies]\nsource = "scan"\nspheres = 8\nmesh_faces = 200\n'
-                      '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nunit = 1e-3\nmax_steps = 60000\n'
-                      'check_every = 2500\n')
+    scene = npy_scene(
+        tmp_path,
+        small_snow_npy,
+        ["settled_clumps", "settled_figure", "settled_pack", "check", "yade_deck", "summary"],
+        '[bodies]\nsource = "scan"\nspheres = 8\nmesh_faces = 200\n'
+        '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nunit = 1e-3\nmax_steps = 60000\n'
+        "check_every = 2500\n",
+    )
     code = textwrap.dedent(f"""
         import json, sys
         from grainforge.scene import run
@@ -277,13 +321,21 @@ def test_settle_check_and_yade_deck_scene_then_a_yade_user_script_loads_the_pack
     stage = next(out.glob(".cache/export-*"))
     assert sorted(p.name for p in stage.iterdir()) == ["done.json", "yade_deck"]
     # the deck runs as it is
-    run_deck = subprocess.run(["yade", "-n", "-x", str(out / "yade_deck" / "run.py"), "steps=200"],
-                              capture_output=True, text=True, timeout=600)
+    run_deck = subprocess.run(
+        ["yade", "-n", "-x", str(out / "yade_deck" / "run.py"), "steps=200"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run_deck.returncode == 0, run_deck.stdout[-2000:] + run_deck.stderr[-2000:]
     assert "grainforge deck: done at step 200" in run_deck.stdout
     # a user's YADE script pulls the settled pack in with one call
-    res = subprocess.run(["yade", "-n", "-x", str(ROOT / "examples" / "yade_load_pack.py"), str(out / "yade_settled"),
-                          "200"], capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        ["yade", "-n", "-x", str(ROOT / "examples" / "yade_load_pack.py"), str(out / "yade_settled"), "200"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     assert f"loaded {st['grains']} clumps" in res.stdout
 

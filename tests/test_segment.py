@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 from scipy import ndimage as ndi
+from shapes import ball
 from skimage.filters import threshold_otsu
 
 from grainforge.errors import InputError
 from grainforge.segment import binarize, border_flags, clean, segment
-from shapes import ball
 
 
 def test_snow_defaults_meet_the_targets(snow, snow_segmentation):
@@ -22,8 +22,16 @@ def test_snow_defaults_meet_the_targets(snow, snow_segmentation):
 
 def test_border_flags_match_a_brute_force_check(snow_segmentation):
     lab = snow_segmentation.labels
-    faces = np.concatenate([lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(),
-                            lab[:, :, 0].ravel(), lab[:, :, -1].ravel()])
+    faces = np.concatenate(
+        [
+            lab[0].ravel(),
+            lab[-1].ravel(),
+            lab[:, 0].ravel(),
+            lab[:, -1].ravel(),
+            lab[:, :, 0].ravel(),
+            lab[:, :, -1].ravel(),
+        ]
+    )
     expected = np.zeros(lab.max() + 1, bool)
     expected[faces] = True
     assert np.array_equal(snow_segmentation.border, expected[1:])

@@ -8,15 +8,15 @@ penetrating by more than 1 % of the equivalent diameter (python-fcl).
 
 import numpy as np
 import pytest
-
 from conftest import require_engine
-from grainforge import containers
-from grainforge.bodies import Body, BodySet, build_bodies, body_from_mask
-from grainforge.check import check
-from grainforge.errors import InputError
-from grainforge.settle import (OVERLAP_COEFF, Material, cloud, contact_young, moved, rayleigh_time,
-                               safe_timestep, settle)
 from shapes import ellipsoid
+
+from grainforge import containers
+from grainforge.bodies import Body, BodySet, body_from_mask, build_bodies, moved
+from grainforge.check import check
+from grainforge.engines.physics import OVERLAP_COEFF, Material, contact_young, rayleigh_time, safe_timestep
+from grainforge.errors import InputError
+from grainforge.settle import cloud, settle
 
 pytestmark = pytest.mark.engine
 
@@ -59,8 +59,14 @@ def test_auto_young_for_linear_and_hertz_contacts(snow_bodies):
     linear contact of two median member spheres at the overlap aimed at (half the tolerance of d_eq)."""
     cyl = containers.cylinder(45.0, 40.0)
     lin = contact_young(snow_bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01)
-    assert lin == pytest.approx(2 * OVERLAP_COEFF * 2650.0 * 9.81 * min(
-        40.0e-3, snow_bodies.volume.sum() * 1e-9 / (0.55 * cyl.volume * 1e-9 / 40e-3)) / 0.01)
+    assert lin == pytest.approx(
+        2
+        * OVERLAP_COEFF
+        * 2650.0
+        * 9.81
+        * min(40.0e-3, snow_bodies.volume.sum() * 1e-9 / (0.55 * cyl.volume * 1e-9 / 40e-3))
+        / 0.01
+    )
     hz = contact_young(snow_bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law="hertz", poisson=0.25)
     r = np.median(snow_bodies.radii)
     d = 0.005 * np.median(2 * snow_bodies.equivalent_radius)
@@ -88,8 +94,16 @@ def test_timestep_is_capped_with_a_message():
 def test_yade_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
     require_engine("yade")
     cyl = containers.cylinder(45.0, 60.0)
-    res = settle(snow_bodies, cyl, workdir=tmp_path, unit=1e-4, material=Material(young=1e6),
-                 max_steps=60000, check_every=2000, rng=1)
+    res = settle(
+        snow_bodies,
+        cyl,
+        workdir=tmp_path,
+        unit=1e-4,
+        material=Material(young=1e6),
+        max_steps=60000,
+        check_every=2000,
+        rng=1,
+    )
     assert res.settled, res.history
     _assert_stable(res, snow_bodies, cyl)
     # at rest on the floor: the lowest grain's spheres reach down to it
@@ -99,20 +113,33 @@ def test_yade_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
 
 def _drop(bodies, container, tmp_path, *, material, unit, steps, v0, **kw):
     require_engine("yade")
-    return settle(bodies, container, workdir=tmp_path, unit=unit, material=material, max_steps=steps,
-                  check_every=steps // 10, v0=v0, rng=2, **kw)
+    return settle(
+        bodies,
+        container,
+        workdir=tmp_path,
+        unit=unit,
+        material=material,
+        max_steps=steps,
+        check_every=steps // 10,
+        v0=v0,
+        rng=2,
+        **kw,
+    )
 
 
 @pytest.mark.parametrize("case", ["stiff_70GPa", "soft_1MPa", "very_light", "very_heavy"])
 def test_stability_of_materials(case, snow_bodies, tmp_path):
     # each case at a length scale where it is a real material: stiff rock blocks of about 15 m,
     # soft 1.5 mm grains, grains of cork-like and of tungsten-like density
-    young, unit, density, v0 = {"stiff_70GPa": (7e10, 1.0, 2650.0, 2.0), "soft_1MPa": (1e6, 1e-4, 2650.0, 0.05),
-                                "very_light": (1e7, 1e-3, 100.0, 1.0), "very_heavy": (1e7, 1e-3, 19000.0, 0.2)}[case]
+    young, unit, density, v0 = {
+        "stiff_70GPa": (7e10, 1.0, 2650.0, 2.0),
+        "soft_1MPa": (1e6, 1e-4, 2650.0, 0.05),
+        "very_light": (1e7, 1e-3, 100.0, 1.0),
+        "very_heavy": (1e7, 1e-3, 19000.0, 0.2),
+    }[case]
     bodies = BodySet.from_bodies(list(snow_bodies)[:12])
     cyl = containers.cylinder(40.0, 60.0)
-    res = _drop(bodies, cyl, tmp_path, material=Material(young=young, density=density), unit=unit,
-                steps=6000, v0=v0)
+    res = _drop(bodies, cyl, tmp_path, material=Material(young=young, density=density), unit=unit, steps=6000, v0=v0)
     _assert_stable(res, bodies, cyl)
 
 
@@ -124,9 +151,19 @@ def _tiny_sphere_bodies(n=8):
         centers = np.array([[0.0, 0.0, 0.0], [R * 0.99, 0.0, 0.0]]) + np.array([20.0 * k, 0.0, 0.0])
         radii = np.array([R, 0.01 * R])
         vol = 4 / 3 * np.pi * R**3
-        out.append(Body(label=k + 1, centers=centers, radii=radii, volume=vol, centroid=centers[0],
-                        inertia=np.eye(3) * 0.4 * vol * R * R, vertices=np.zeros((0, 3)),
-                        faces=np.zeros((0, 3), int), errors={}))
+        out.append(
+            Body(
+                label=k + 1,
+                centers=centers,
+                radii=radii,
+                volume=vol,
+                centroid=centers[0],
+                inertia=np.eye(3) * 0.4 * vol * R * R,
+                vertices=np.zeros((0, 3)),
+                faces=np.zeros((0, 3), int),
+                errors={},
+            )
+        )
     return BodySet.from_bodies(out)
 
 
@@ -154,8 +191,9 @@ def test_the_timestep_cap_is_what_keeps_bodies(snow_bodies, tmp_path):
     cyl = containers.cylinder(40.0, 60.0)
     mat = Material(young=1e7)
     t_r = rayleigh_time(float(bodies.radii.min()) * 1e-3, mat)
-    bad = _drop(bodies, cyl, tmp_path / "unsafe", material=mat, unit=1e-3, steps=3000, v0=0.5,
-                dt=3 * t_r, unsafe_dt=True)
+    bad = _drop(
+        bodies, cyl, tmp_path / "unsafe", material=mat, unit=1e-3, steps=3000, v0=0.5, dt=3 * t_r, unsafe_dt=True
+    )
     assert len(bad.escaped) > 0
     good = _drop(bodies, cyl, tmp_path / "capped", material=mat, unit=1e-3, steps=3000, v0=0.5, dt=3 * t_r)
     assert good.dt == pytest.approx(0.3 * t_r) and good.messages
@@ -165,8 +203,17 @@ def test_the_timestep_cap_is_what_keeps_bodies(snow_bodies, tmp_path):
 def test_liggghts_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
     require_engine("liggghts")
     cyl = containers.cylinder(45.0, 60.0)
-    res = settle(snow_bodies, cyl, workdir=tmp_path, engine="liggghts", unit=1e-4, material=Material(young=5e6),
-                 max_steps=60000, check_every=2000, rng=1)
+    res = settle(
+        snow_bodies,
+        cyl,
+        workdir=tmp_path,
+        engine="liggghts",
+        unit=1e-4,
+        material=Material(young=5e6),
+        max_steps=60000,
+        check_every=2000,
+        rng=1,
+    )
     assert res.settled, res.history
     _assert_stable(res, snow_bodies, cyl)
     final = moved(snow_bodies, res.poses)
@@ -177,14 +224,34 @@ def test_liggghts_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
 def test_liggghts_stability(case, snow_bodies, tmp_path):
     require_engine("liggghts")
     if case == "stiff_70GPa":
-        bodies, cont, mat, unit, v0 = (BodySet.from_bodies(list(snow_bodies)[:12]), containers.cylinder(40.0, 60.0),
-                                       Material(young=7e10), 1.0, 2.0)
+        bodies, cont, mat, unit, v0 = (
+            BodySet.from_bodies(list(snow_bodies)[:12]),
+            containers.cylinder(40.0, 60.0),
+            Material(young=7e10),
+            1.0,
+            2.0,
+        )
     else:
-        bodies, cont, mat, unit, v0 = (_tiny_sphere_bodies(), containers.box(40.0, 40.0, 40.0),
-                                       Material(young=1e7), 1e-3, 0.3)
+        bodies, cont, mat, unit, v0 = (
+            _tiny_sphere_bodies(),
+            containers.box(40.0, 40.0, 40.0),
+            Material(young=1e7),
+            1e-3,
+            0.3,
+        )
     # the same cloud as YADE's; the tiny spheres' timestep (0.9 us) needs 100 000 steps for the 5 mm balls to
     # land and come to rest (30 000 end mid-bounce, 1 % of d_eq into the floor during the impact)
     steps = 30000 if case == "stiff_70GPa" else 120000
-    res = settle(bodies, cont, workdir=tmp_path, engine="liggghts", unit=unit, material=mat, max_steps=steps,
-                 check_every=steps // 10, v0=v0, rng=2)
+    res = settle(
+        bodies,
+        cont,
+        workdir=tmp_path,
+        engine="liggghts",
+        unit=unit,
+        material=mat,
+        max_steps=steps,
+        check_every=steps // 10,
+        v0=v0,
+        rng=2,
+    )
     _assert_stable(res, bodies, cont)

@@ -18,8 +18,12 @@ from conftest import ROOT, require_engine
 def test_a_wheel_in_a_fresh_environment_settles_and_exports(tmp_path, snow):
     require_engine("yade")
     wheels = tmp_path / "wheels"
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
-                           capture_output=True, text=True, timeout=600)
+    build = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert build.returncode == 0, build.stderr[-3000:]
     (wheel,) = wheels.glob("grainforge-*.whl")
     env = tmp_path / "env"
@@ -27,16 +31,22 @@ def test_a_wheel_in_a_fresh_environment_settles_and_exports(tmp_path, snow):
     py = env / "bin" / "python"
     # the dependencies come from this environment's site-packages (a path, so its editable grainforge is not
     # loaded); grainforge itself only from the wheel
-    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                          capture_output=True, text=True, check=True).stdout.strip()
+    site = subprocess.run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     Path(site, "grainforge-test-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    inst = subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], capture_output=True,
-                          text=True, timeout=600)
+    inst = subprocess.run(
+        [str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], capture_output=True, text=True, timeout=600
+    )
     assert inst.returncode == 0, inst.stderr[-3000:]
     work = tmp_path / "work"
     work.mkdir()
     np.save(work / "crop.npy", snow.data[:60, :60, :60])
-    (work / "scene.toml").write_text(textwrap.dedent("""\
+    (work / "scene.toml").write_text(
+        textwrap.dedent("""\
         output = "out"
         outputs = ["settled_pack", "yade_deck", "liggghts_deck"]
         [input]
@@ -54,7 +64,8 @@ def test_a_wheel_in_a_fresh_environment_settles_and_exports(tmp_path, snow):
         unit = 1e-3
         max_steps = 4000
         check_every = 2000
-    """))
+    """)
+    )
     code = textwrap.dedent("""
         import json, grainforge
         from grainforge.scene import run

@@ -18,6 +18,7 @@ Written to DECK (or ``out=FOLDER``): result.json (steps, settled, each clump's m
 and frame at the start and end), poses.csv (id, x, y, z, qw, qx, qy, qz: where each exported grain's
 centroid went and how it turned; the export is the identity), study.csv for the compression.
 """
+
 import json
 import math
 import os
@@ -25,14 +26,24 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(sys.argv[0]))  # __file__ is /usr/bin/yade under yade -x
 sys.path.insert(0, HERE)
-import numpy as np  # noqa: E402
-
 import grainforge_yade as gy  # noqa: E402
+import numpy as np  # noqa: E402
 from yade import O, utils, ymport  # noqa: E402
-from yade.wrapper import (Bo1_Facet_Aabb, Bo1_Sphere_Aabb, Bo1_Wall_Aabb, ForceResetter, FrictMat,  # noqa: E402
-                          Ig2_Facet_Sphere_ScGeom, Ig2_Sphere_Sphere_ScGeom, Ig2_Wall_Sphere_ScGeom,
-                          InsertionSortCollider, InteractionLoop, Ip2_FrictMat_FrictMat_FrictPhys,
-                          Law2_ScGeom_FrictPhys_CundallStrack, NewtonIntegrator)
+from yade.wrapper import (  # noqa: E402
+    Bo1_Facet_Aabb,
+    Bo1_Sphere_Aabb,
+    Bo1_Wall_Aabb,
+    ForceResetter,
+    FrictMat,
+    Ig2_Facet_Sphere_ScGeom,
+    Ig2_Sphere_Sphere_ScGeom,
+    Ig2_Wall_Sphere_ScGeom,
+    InsertionSortCollider,
+    InteractionLoop,
+    Ip2_FrictMat_FrictMat_FrictPhys,
+    Law2_ScGeom_FrictPhys_CundallStrack,
+    NewtonIntegrator,
+)
 
 
 def _value(text):
@@ -54,8 +65,9 @@ out_dir = cfg.get("out") or HERE
 if not os.path.isdir(out_dir):
     os.makedirs(out_dir)
 m = cfg["material"]
-mat = O.materials.append(FrictMat(young=m["young"], poisson=m["poisson"], density=m["density"],
-                                  frictionAngle=math.atan(m["friction"])))
+mat = O.materials.append(
+    FrictMat(young=m["young"], poisson=m["poisson"], density=m["density"], frictionAngle=math.atan(m["friction"]))
+)
 added = gy.add_bodies(HERE, material=mat)
 clumps = [cid for cid, _, _, _ in added]
 frames0 = [(list(O.bodies[c].state.pos), gy.matrix(O.bodies[c].state.ori.toRotationMatrix())) for c in clumps]
@@ -63,13 +75,19 @@ walls = O.bodies.append(ymport.stl(os.path.join(HERE, "container.stl"), material
 O.engines = [
     ForceResetter(),
     InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb(), Bo1_Wall_Aabb()]),
-    InteractionLoop([Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom(), Ig2_Wall_Sphere_ScGeom()],
-                    [Ip2_FrictMat_FrictMat_FrictPhys()], [Law2_ScGeom_FrictPhys_CundallStrack()]),
+    InteractionLoop(
+        [Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom(), Ig2_Wall_Sphere_ScGeom()],
+        [Ip2_FrictMat_FrictMat_FrictPhys()],
+        [Law2_ScGeom_FrictPhys_CundallStrack()],
+    ),
     NewtonIntegrator(gravity=(0, 0, -float(cfg["gravity"])), damping=cfg["damping"]),
 ]
 O.dt = cfg["dt"]
-print("grainforge deck: %d clumps, %d facets, study %s, dt %.4g s (PWaveTimeStep %.4g s)"
-      % (len(clumps), len(walls), cfg["study"], O.dt, utils.PWaveTimeStep()), flush=True)
+print(
+    "grainforge deck: %d clumps, %d facets, study %s, dt %.4g s (PWaveTimeStep %.4g s)"
+    % (len(clumps), len(walls), cfg["study"], O.dt, utils.PWaveTimeStep()),
+    flush=True,
+)
 mass = sum(O.bodies[c].state.mass for c in clumps)
 scale = mass * 9.81 * cfg["mean_diameter"]
 
@@ -98,16 +116,22 @@ if cfg["study"] == "settle":
             settled = True
             break
 elif cfg["study"] == "compression":
-    tops = [O.bodies[b].state.pos[2] + O.bodies[b].shape.radius for c in clumps for b in O.bodies[c].shape.members.keys()
-            if O.bodies[b].groupMask != 0]  # not the loader's contact-free ghost members
+    tops = [
+        O.bodies[b].state.pos[2] + O.bodies[b].shape.radius
+        for c in clumps
+        for b in O.bodies[c].shape.members.keys()
+        if O.bodies[b].groupMask != 0
+    ]  # not the loader's contact-free ghost members
     z0 = max(tops)
     plate = O.bodies.append(utils.wall(z0, axis=2, sense=-1, material=mat))
     h0 = z0 - cfg["floor"]
     speed = float(cfg["strain_rate"]) * h0
     O.bodies[plate].state.vel = (0, 0, -speed)
     area = cfg["area"]
-    print("grainforge deck: plate at z %.6g m, pack height %.6g m, speed %.4g m/s, area %.6g m^2" % (z0, h0, speed, area),
-          flush=True)
+    print(
+        "grainforge deck: plate at z %.6g m, pack height %.6g m, speed %.4g m/s, area %.6g m^2" % (z0, h0, speed, area),
+        flush=True,
+    )
     rows.append((0, 0.0, 0.0, 0.0))
     while True:
         O.run(every, True)
@@ -133,8 +157,17 @@ for i, c in enumerate(clumps):
     p1, R1 = np.array(s.pos), gy.matrix(s.ori.toRotationMatrix())
     rot = R1.dot(R0.T)
     t = p1 + rot.dot(np.asarray(rows_b[i]["centroid"]) - p0)  # where the exported centroid went
-    result["clumps"].append({"id": rows_b[i]["id"], "p0": p0.tolist(), "R0": R0.tolist(), "p1": p1.tolist(),
-                             "R1": R1.tolist(), "mass": s.mass, "inertia": list(s.inertia)})
+    result["clumps"].append(
+        {
+            "id": rows_b[i]["id"],
+            "p0": p0.tolist(),
+            "R0": R0.tolist(),
+            "p1": p1.tolist(),
+            "R1": R1.tolist(),
+            "mass": s.mass,
+            "inertia": list(s.inertia),
+        }
+    )
     lines.append("%d,%s" % (rows_b[i]["id"], ",".join("%.17g" % v for v in list(t) + list(gy.quaternion_of(rot)))))
 with open(os.path.join(out_dir, "poses.csv"), "w") as f:
     f.write("\n".join(lines) + "\n")

@@ -26,6 +26,7 @@ Usage in a YADE script::
     mat = O.materials.append(FrictMat(density=2650, young=5e7, poisson=0.3, frictionAngle=0.5))
     ids = gy.add_bodies("out/snow/yade", material=mat)
 """
+
 import os
 
 import numpy as np
@@ -60,8 +61,15 @@ def read_bodies(path):
     for r in data:
         d = dict(zip(COLUMNS, r))
         t = np.array([[d["Ixx"], d["Ixy"], d["Ixz"]], [d["Ixy"], d["Iyy"], d["Iyz"]], [d["Ixz"], d["Iyz"], d["Izz"]]])
-        rows.append({"id": int(d["id"]), "label": int(d["label"]), "volume": d["volume"],
-                     "centroid": np.array([d["cx"], d["cy"], d["cz"]]), "inertia": t})
+        rows.append(
+            {
+                "id": int(d["id"]),
+                "label": int(d["label"]),
+                "volume": d["volume"],
+                "centroid": np.array([d["cx"], d["cy"], d["cz"]]),
+                "inertia": t,
+            }
+        )
     return rows
 
 
@@ -216,8 +224,9 @@ def _material_with_density(material, rho, cache):
     return cache[key]
 
 
-def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies="bodies.csv",
-               poses=None, frame="exact"):
+def add_bodies(
+    folder, material=None, density=None, clumps="clumps.txt", bodies="bodies.csv", poses=None, frame="exact"
+):
     """Append every grainforge body in ``folder`` to ``O.bodies`` as a clump with its exact mass.
 
     Parameters
@@ -272,15 +281,16 @@ def add_bodies(folder, material=None, density=None, clumps="clumps.txt", bodies=
             mats = [material] * len(members)
         balls = [utils.sphere(Vector3(*m[:3]), float(m[3]), material=mt) for m, mt in zip(members, mats)]
         if frame == "exact":
-            gpos, g_r, g_rho = ghost_members(members[:, :3], members[:, 3], [mt.density for mt in mats],
-                                             centroid, inertia)
+            gpos, g_r, g_rho = ghost_members(
+                members[:, :3], members[:, 3], [mt.density for mt in mats], centroid, inertia
+            )
             g_mat = _material_with_density(material, g_rho, cache)
             for x in gpos:
                 ghost = utils.sphere(Vector3(*x), g_r, material=g_mat)
                 ghost.groupMask = 0  # collides with nothing
                 balls.append(ghost)
         cid, mids = O.bodies.appendClumped(balls, discretization=0)
-        mids = list(mids)[:len(members)]
+        mids = list(mids)[: len(members)]
         offset, dropped = set_exact_mass(cid, row["volume"], centroid, inertia, rho)
         out.append((cid, mids, offset, dropped))
     return out

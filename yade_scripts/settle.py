@@ -7,25 +7,35 @@ The folder also holds clumps.txt and bodies.csv (see grainforge_yade). Everythin
 OUT (JSON): per clump its frame just after creation (p0, R0) and at the end (p1, R1); steps, settled,
 the unbalanced-force and kinetic-energy history, and the ids of clumps that became non-finite (lost).
 """
+
 import json
 import math
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(sys.argv[0])))  # __file__ is /usr/bin/yade here
-import numpy as np  # noqa: E402
-
 import grainforge_yade as gy  # noqa: E402
+import numpy as np  # noqa: E402
 from yade import O, Quaternion, utils, ymport  # noqa: E402
-from yade.wrapper import (Bo1_Facet_Aabb, Bo1_Sphere_Aabb, ForceResetter, FrictMat,  # noqa: E402
-                          Ig2_Facet_Sphere_ScGeom, Ig2_Sphere_Sphere_ScGeom, InsertionSortCollider,
-                          InteractionLoop, Ip2_FrictMat_FrictMat_FrictPhys,
-                          Law2_ScGeom_FrictPhys_CundallStrack, NewtonIntegrator)
+from yade.wrapper import (  # noqa: E402
+    Bo1_Facet_Aabb,
+    Bo1_Sphere_Aabb,
+    ForceResetter,
+    FrictMat,
+    Ig2_Facet_Sphere_ScGeom,
+    Ig2_Sphere_Sphere_ScGeom,
+    InsertionSortCollider,
+    InteractionLoop,
+    Ip2_FrictMat_FrictMat_FrictPhys,
+    Law2_ScGeom_FrictPhys_CundallStrack,
+    NewtonIntegrator,
+)
 
 cfg = json.load(open(sys.argv[1]))
 m = cfg["material"]
-mat = O.materials.append(FrictMat(young=m["young"], poisson=m["poisson"], density=m["density"],
-                                  frictionAngle=math.atan(m["friction"])))
+mat = O.materials.append(
+    FrictMat(young=m["young"], poisson=m["poisson"], density=m["density"], frictionAngle=math.atan(m["friction"]))
+)
 init = np.loadtxt(cfg["poses_init"], delimiter=",", skiprows=1, ndmin=2)
 poses = {int(r[0]): (r[1:4], gy.matrix(Quaternion(r[4], r[5], r[6], r[7]).toRotationMatrix())) for r in init}
 added = gy.add_bodies(".", material=mat, poses=poses)
@@ -37,13 +47,19 @@ walls = O.bodies.append(ymport.stl(cfg["walls"], material=mat, fixed=True))  # s
 O.engines = [
     ForceResetter(),
     InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb()]),
-    InteractionLoop([Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom()], [Ip2_FrictMat_FrictMat_FrictPhys()],
-                    [Law2_ScGeom_FrictPhys_CundallStrack()]),
+    InteractionLoop(
+        [Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom()],
+        [Ip2_FrictMat_FrictMat_FrictPhys()],
+        [Law2_ScGeom_FrictPhys_CundallStrack()],
+    ),
     NewtonIntegrator(gravity=(0, 0, -cfg["gravity"]), damping=cfg["damping"]),
 ]
 O.dt = cfg["dt"]
-print("grainforge: %d clumps, %d facets, dt %.4g s (PWaveTimeStep %.4g s)"
-      % (len(clumps), len(walls), O.dt, utils.PWaveTimeStep()), flush=True)
+print(
+    "grainforge: %d clumps, %d facets, dt %.4g s (PWaveTimeStep %.4g s)"
+    % (len(clumps), len(walls), O.dt, utils.PWaveTimeStep()),
+    flush=True,
+)
 mass = sum(O.bodies[c].state.mass for c in clumps)
 scale = mass * cfg["gravity"] * cfg["mean_diameter"]
 

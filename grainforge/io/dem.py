@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import EngineError
 from .atomic import atomic_dir, atomic_path, write_text
 
 FMT = "%.17g"  # round-trip floats: poses and quaternions must survive the text
@@ -52,7 +53,7 @@ def write_body_table(path, bodies) -> Path:
     return write_text(path, "\n".join(rows) + "\n")
 
 
-def _primes_above(start: int, n: int) -> list[int]:
+def primes_above(start: int, n: int) -> list[int]:
     """The first ``n`` primes above ``start``: LIGGGHTS wants a prime seed above 10000 per fix."""
     out, k = [], start + 1
     while len(out) < n:
@@ -62,32 +63,48 @@ def _primes_above(start: int, n: int) -> list[int]:
     return out
 
 
-def liggghts_template_line(bodies, i: int, *, density: float, seed: int, folder: str = ".", body_type: int | None = None,
-                           atom_type: int = 1, ntry: int = 100000) -> str:
+def liggghts_template_line(
+    bodies,
+    i: int,
+    *,
+    density: float,
+    seed: int,
+    folder: str = ".",
+    body_type: int | None = None,
+    atom_type: int = 1,
+    ntry: int = 100000,
+) -> str:
     """The ``fix tmpl{i} particletemplate/multisphere`` command of body ``i``: its exact mass and inertia tensor
     (``use_density``: the body volume is mass over density), multisphere type ``body_type`` (default ``i + 1``;
     LIGGGHTS wants the types of the templates present to run 1, 2, ...), ``seed`` a prime above 10000."""
     s = int(np.count_nonzero(bodies.sphere_body == i))
     m = density * bodies.volume[i]
     t = density * bodies.inertia[i]
-    return (f"fix tmpl{i} all particletemplate/multisphere {seed} atom_type {atom_type} density constant "
-            f"{_g(density)} nspheres {s} ntry {int(ntry)} spheres file {folder}/{template_name(i)} "
-            f"scale 1.0 type {i + 1 if body_type is None else int(body_type)} mass {_g(m)} inertia_tensor "
-            f"{_g(t[0, 0])} {_g(t[0, 1])} {_g(t[0, 2])} {_g(t[1, 1])} {_g(t[1, 2])} {_g(t[2, 2])} use_density")
+    return (
+        f"fix tmpl{i} all particletemplate/multisphere {seed} atom_type {atom_type} density constant "
+        f"{_g(density)} nspheres {s} ntry {int(ntry)} spheres file {folder}/{template_name(i)} "
+        f"scale 1.0 type {i + 1 if body_type is None else int(body_type)} mass {_g(m)} inertia_tensor "
+        f"{_g(t[0, 0])} {_g(t[0, 1])} {_g(t[0, 2])} {_g(t[1, 1])} {_g(t[1, 2])} {_g(t[2, 2])} use_density"
+    )
 
 
-def liggghts_template_commands(bodies, *, density: float, folder: str = ".", atom_type: int = 1,
-                               ntry: int = 100000, seed: int = 10000) -> str:
+def liggghts_template_commands(
+    bodies, *, density: float, folder: str = ".", atom_type: int = 1, ntry: int = 100000, seed: int = 10000
+) -> str:
     """``fix particletemplate/multisphere`` lines for every body (`liggghts_template_line`), and one
     ``particledistribution/discrete`` ``pdd`` over them with equal weights. ``folder`` is how the deck
     reaches the template files. LIGGGHTS 3.8 re-initialises every template at each ``run`` at a cost that
     grows with the cube of the number of templates (measured: 200 templates 10 s, 708 about 40 minutes), so
     for hundreds of bodies insert them in batches (`grainforge.export` does) rather than include all of these."""
     n = len(bodies)
-    primes = _primes_above(seed, n + 1)
+    primes = primes_above(seed, n + 1)
     lines = [f"# grainforge: {n} multisphere templates with exact mass and inertia (density {density:g})"]
-    lines += [liggghts_template_line(bodies, i, density=density, seed=primes[i], folder=folder, atom_type=atom_type,
-                                     ntry=ntry) for i in range(n)]
+    lines += [
+        liggghts_template_line(
+            bodies, i, density=density, seed=primes[i], folder=folder, atom_type=atom_type, ntry=ntry
+        )
+        for i in range(n)
+    ]
     weights = " ".join(f"tmpl{i} {1.0 / n:.17g}" for i in range(n))
     lines.append(f"fix pdd all particledistribution/discrete {primes[n]} {n} {weights}")
     return "\n".join(lines) + "\n"
@@ -110,8 +127,11 @@ def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, command
             text = "\n".join(f"{_g(x)} {_g(y)} {_g(z)} {_g(r)}" for (x, y, z), r in zip(rel, bodies.radii[s]))
             (tmp / template_name(i)).write_text(text + "\n")
         if commands:
-            (tmp / "templates.in").write_text(liggghts_template_commands(bodies, density=density, folder=kw.pop(
-                "deck_folder", str(folder.name)), **kw))
+            (tmp / "templates.in").write_text(
+                liggghts_template_commands(
+                    bodies, density=density, folder=kw.pop("deck_folder", str(folder.name)), **kw
+                )
+            )
     return folder
 
 
@@ -152,3 +172,29 @@ def write_vtk(folder, bodies) -> list[Path]:
         with atomic_path(out[1]) as tmp:
             mesh.save(str(tmp))
     return out
+
+
+def read_dump_last(path, ncols: int) -> np.ndarray:
+    """The rows of the last snapshot of a LAMMPS (or LIGGGHTS) dump file.
+
+    Parameters
+    ----------
+    path : path-like
+    ncols : int
+        Columns per row.
+
+    Returns
+    -------
+    ndarray, shape (rows, ncols)
+    """
+    lines = Path(path).read_text().splitlines()
+    starts = [k for k, l in enumerate(lines) if l.startswith("ITEM: ENTRIES") or l.startswith("ITEM: ATOMS")]
+    if not starts:
+        raise EngineError(f"{path}: no snapshot in the dump")
+    rows = []
+    for l in lines[starts[-1] + 1 :]:
+        if l.startswith("ITEM"):
+            break
+        if l.strip():
+            rows.append([float(v) for v in l.split()])
+    return np.array(rows).reshape(-1, ncols)

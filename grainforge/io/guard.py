@@ -25,8 +25,15 @@ from ..errors import InputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["OutputLock", "Manifest", "digest_folder", "verify_folder", "check_outputs_clear_of_inputs", "LOCK",
-           "MANIFEST"]
+__all__ = [
+    "OutputLock",
+    "Manifest",
+    "digest_folder",
+    "verify_folder",
+    "check_outputs_clear_of_inputs",
+    "LOCK",
+    "MANIFEST",
+]
 
 LOCK = ".grainforge.lock"
 MANIFEST = ".grainforge-outputs.json"
@@ -63,8 +70,10 @@ class OutputLock:
             probe.write_text("")
             probe.unlink()
         except OSError as exc:
-            raise InputError(f"{self.folder} cannot be the output folder ({exc.strerror or exc}): give a folder that "
-                             f"grainforge may create and write") from None
+            raise InputError(
+                f"{self.folder} cannot be the output folder ({exc.strerror or exc}): give a folder that "
+                f"grainforge may create and write"
+            ) from None
         me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
         for _ in range(2):
             try:
@@ -73,13 +82,19 @@ class OutputLock:
                 other = self._read()
                 pid, host = other.get("pid"), other.get("host")
                 if isinstance(pid, int) and host == me["host"] and not _alive(pid):
-                    log.warning("%s: a lock left by process %d (started %s), which no longer runs: taken over",
-                                self.path, pid, other.get("started"))
+                    log.warning(
+                        "%s: a lock left by process %d (started %s), which no longer runs: taken over",
+                        self.path,
+                        pid,
+                        other.get("started"),
+                    )
                     self.path.unlink(missing_ok=True)
                     continue
-                raise InputError(f"{self.folder} is in use by another grainforge run (PID {pid} on {host}, started "
-                                 f"{other.get('started')}): wait for it to end, or give another output folder. If "
-                                 f"no such run exists, delete {self.path}") from None
+                raise InputError(
+                    f"{self.folder} is in use by another grainforge run (PID {pid} on {host}, started "
+                    f"{other.get('started')}): wait for it to end, or give another output folder. If "
+                    f"no such run exists, delete {self.path}"
+                ) from None
             with os.fdopen(fd, "w") as fh:
                 json.dump(me, fh)
             self.held = True
@@ -182,8 +197,10 @@ def check_outputs_clear_of_inputs(destinations, inputs):
         d = Path(d).resolve()
         for i in ins:
             if d == i or i.is_relative_to(d) or (i.is_dir() and d.is_relative_to(i)):
-                raise InputError(f"the output {d} would overwrite the input {i}: choose another output folder "
-                                 f"(or another name for the input)")
+                raise InputError(
+                    f"the output {d} would overwrite the input {i}: choose another output folder "
+                    f"(or another name for the input)"
+                )
 
 
 def _sha256(path: Path) -> str:
@@ -197,8 +214,11 @@ def _sha256(path: Path) -> str:
 def digest_folder(folder, *, skip=("done.json",)) -> dict:
     """``{relative path: [size, sha256]}`` of every file under ``folder`` but ``skip``."""
     folder = Path(folder)
-    return {str(f.relative_to(folder)): [f.stat().st_size, _sha256(f)] for f in sorted(folder.rglob("*"))
-            if f.is_file() and f.name not in skip}
+    return {
+        str(f.relative_to(folder)): [f.stat().st_size, _sha256(f)]
+        for f in sorted(folder.rglob("*"))
+        if f.is_file() and f.name not in skip
+    }
 
 
 def verify_folder(folder, recorded: dict) -> str | None:

@@ -138,9 +138,11 @@ def _read_tiff(path: Path, rgb: str = "error") -> np.ndarray:
         raise InputError(f"{path}: cannot be read as a TIFF ({type(exc).__name__}: {exc})") from exc
     if photometric is not None and photometric.name == "RGB" and data.shape[-1] in (3, 4):
         if rgb != "luminance":
-            raise InputError(f"{path}: an RGB image (shape {data.shape}, the colour channels last), not a grey scan: "
-                             f"export the grey values from your reconstruction, or set [input] rgb = 'luminance' "
-                             f"to convert it (0.2125 R + 0.7154 G + 0.0721 B)")
+            raise InputError(
+                f"{path}: an RGB image (shape {data.shape}, the colour channels last), not a grey scan: "
+                f"export the grey values from your reconstruction, or set [input] rgb = 'luminance' "
+                f"to convert it (0.2125 R + 0.7154 G + 0.0721 B)"
+            )
         data = data[..., :3].astype(np.float64) @ np.array([0.2125, 0.7154, 0.0721])
     return data
 
@@ -176,8 +178,11 @@ def _read_raw(path: Path, shape, dtype, byte_order: str, offset: int) -> np.ndar
     if byte_order not in orders:
         raise InputError(f"{path}: byte_order must be one of {sorted(orders)}, got {byte_order!r}")
     dt = dt.newbyteorder(orders[byte_order])
-    if not (isinstance(shape, (list, tuple)) and len(shape) in (2, 3)
-            and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in shape)):
+    if not (
+        isinstance(shape, (list, tuple))
+        and len(shape) in (2, 3)
+        and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in shape)
+    ):
         raise InputError(f"{path}: shape must be 2 or 3 positive integers (z, y, x), got {shape!r}")
     if not (isinstance(offset, (int, np.integer)) and offset >= 0):
         raise InputError(f"{path}: offset must be a whole number of bytes, at least 0, got {offset!r}")

@@ -1,0 +1,303 @@
+"""What every engine shares: gravity, the contact material, the timestep rule, contact stiffness for a
+pack's weight, LAMMPS-style unit systems, pose files, and the checks a pack must pass before a deck.
+
+The timestep: the Rayleigh time of the smallest member sphere, t_R = pi r sqrt(rho / G) /
+(0.1631 nu + 0.8766), G = E / (2 (1 + nu)), times ``dt_factor`` (0.2 by default; common practice is
+0.1 to 0.2). A requested ``dt`` above ``MAX_DT_FACTOR`` t_R is capped, with a warning, unless
+``unsafe_dt=True`` (kept for the test that shows what the cap prevents).
+
+Poses: ``poses[i] = (x, y, z, qw, qx, qy, qz)`` maps body ``i`` from where `grainforge.bodies` built it
+to where the engine left it: a point p of the grain goes to R(q) (p - centroid_i) + (x, y, z).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = [
+    "GRAVITY",
+    "MAX_DT_FACTOR",
+    "Material",
+    "rayleigh_time",
+    "safe_timestep",
+    "OVERLAP_COEFF",
+    "contact_young",
+    "hertz_young",
+    "MAX_COORDINATE",
+    "UNIT_SYSTEMS",
+    "Units",
+    "write_poses",
+    "read_poses",
+    "check_pack",
+    "open_walls",
+    "deck_timestep",
+    "freefall_result",
+    "tensor_error",
+]
+
+log = logging.getLogger(__name__)
+
+GRAVITY = 9.81
+MAX_DT_FACTOR = 0.3
+
+
+@dataclass(frozen=True)
+class Material:
+    """Contact material. ``young`` in Pa, ``density`` in kg/m^3, ``friction`` the coefficient (tan of the angle)."""
+
+    young: float = 1e7
+    poisson: float = 0.3
+    density: float = 2650.0
+    friction: float = 0.5
+    restitution: float = 0.5
+
+    def __post_init__(self):
+        for k in ("young", "density"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"material {k} must be a positive number, got {v!r}")
+        if not (0 <= self.poisson < 0.5):
+            raise InputError(f"material poisson must be in [0, 0.5), got {self.poisson!r}")
+        if not (0 <= self.friction and math.isfinite(self.friction)):
+            raise InputError(f"material friction must be >= 0, got {self.friction!r}")
+        if not (0 < self.restitution <= 1):
+            raise InputError(f"material restitution must be in (0, 1], got {self.restitution!r}")
+
+
+def rayleigh_time(radius: float, material: Material) -> float:
+    """Rayleigh time of a sphere of ``radius`` (metres) of ``material``."""
+    g = material.young / (2.0 * (1.0 + material.poisson))
+    return math.pi * radius * math.sqrt(material.density / g) / (0.1631 * material.poisson + 0.8766)
+
+
+def safe_timestep(
+    r_min: float, material: Material, *, dt_factor: float = 0.2, dt: float | None = None, unsafe_dt: bool = False
+) -> tuple[float, str | None]:
+    """The timestep to use and a message when a requested one was capped."""
+    t_r = rayleigh_time(r_min, material)
+    if dt is None:
+        if not (0 < dt_factor <= MAX_DT_FACTOR) and not unsafe_dt:
+            raise InputError(f"dt_factor {dt_factor!r} must be in (0, {MAX_DT_FACTOR}] of the Rayleigh time")
+        return dt_factor * t_r, None
+    if dt > MAX_DT_FACTOR * t_r and not unsafe_dt:
+        msg = (
+            f"requested dt {dt:.3g} s is {dt / t_r:.2f} of the Rayleigh time of the smallest member sphere "
+            f"({t_r:.3g} s, r = {r_min:.3g} m); capped to {MAX_DT_FACTOR} t_R = {MAX_DT_FACTOR * t_r:.3g} s "
+            "(a larger step lets spheres tunnel through walls and each other)"
+        )
+        log.warning(msg)
+        return MAX_DT_FACTOR * t_r, msg
+    return float(dt), None
+
+
+#: measured: the deepest body-pair overlap over d_eq at rest is about OVERLAP_COEFF * rho g H / E
+#: (linear contacts of grainforge clumps; 0.0088 at E = 5 MPa, H = 0.14 m and 0.0224 at H = 0.24 m,
+#: 700 and 3000 snow grains, density 2650)
+OVERLAP_COEFF = 18.0
+
+
+def contact_young(
+    bodies,
+    container,
+    *,
+    density: float,
+    unit: float = 1.0,
+    tolerance: float = 0.01,
+    safety: float = 2.0,
+    floor: float = 1e6,
+    law: str = "linear",
+    poisson: float = 0.3,
+) -> float:
+    """The softest Young's modulus (Pa) that keeps the deepest overlap of the settled pack below
+    ``tolerance / safety`` of d_eq: softer contacts allow a longer timestep (dt ~ 1 / sqrt(E)), but the
+    weight of the pack above presses them in (overlap ~ rho g H / E). H is the expected height of the
+    settled pack (the grains' volume at a solid fraction of 0.55 over the container's mean cross-section,
+    at most the container's height).
+
+    ``law`` is the engine's contact: ``"linear"`` (YADE's, k_n = E r) or ``"hertz"`` (LIGGGHTS'): the Hertz
+    modulus `hertz_young` whose contacts carry the same force at that overlap (Hertz contacts are much
+    softer at small overlaps: the same E in LIGGGHTS compacted the demo's YADE-settled pack by 17 % of d_eq)."""
+    if law not in ("linear", "hertz"):
+        raise ValueError(f"law must be 'linear' or 'hertz', got {law!r}")
+    v_grains = float(bodies.volume.sum()) * unit**3
+    h_box = float(container.height) * unit
+    area = float(container.volume) * unit**3 / h_box
+    h = min(h_box, v_grains / (0.55 * area))
+    young = max(floor, safety * OVERLAP_COEFF * density * GRAVITY * h / tolerance)
+    if law == "hertz":
+        young = hertz_young(young, bodies, overlap=tolerance / safety, poisson=poisson)
+    return young
+
+
+def hertz_young(young: float, bodies, *, overlap: float = 0.005, poisson: float = 0.3) -> float:
+    """The Hertz Young's modulus whose contact of two median member spheres (radius R) carries the same
+    normal force as YADE's linear contact of modulus ``young`` (k_n = E R) at an overlap of ``overlap``
+    times the median d_eq: E R d = 4/3 E_h / (2 (1 - nu^2)) sqrt(R/2) d^(3/2), so
+    E_h = E (1 - nu^2) 3 / sqrt(2) sqrt(R / d). Scale-free: R and d in the same unit."""
+    r = float(np.median(bodies.radii))
+    d = float(overlap) * float(np.median(2 * bodies.equivalent_radius))
+    if not (r > 0 and d > 0):
+        raise ValueError(f"hertz_young needs positive sphere radii and overlap, got R={r}, d={d}")
+    return float(young) * (1 - poisson**2) * 3 / np.sqrt(2) * np.sqrt(r / d)
+
+
+#: the largest coordinate (in the deck's units) a LIGGGHTS deck is given: LIGGGHTS' mesh-wall contact
+#: test misfires beyond (measured: micro units at 4e7 um put walls in contact 9 cm away, cgs at 8e3 cm not)
+MAX_COORDINATE = 1e6
+#: LAMMPS unit systems a deck may use: units per metre, per kilogram, per second
+UNIT_SYSTEMS = {"micro": (1e6, 1e15, 1e6), "cgs": (1e2, 1e3, 1.0), "si": (1.0, 1.0, 1.0)}
+
+
+class Units:
+    """A LAMMPS unit system and the factors from SI to it."""
+
+    def __init__(self, name: str):
+        if name not in UNIT_SYSTEMS:
+            raise InputError(f"units must be one of {', '.join(UNIT_SYSTEMS)}, got {name!r}")
+        self.name = name
+        self.length, self.mass, self.time = UNIT_SYSTEMS[name]
+        self.density = self.mass / self.length**3
+        self.pressure = self.mass / (self.length * self.time**2)
+        self.accel = self.length / self.time**2
+        self.velocity = self.length / self.time
+        self.energy = self.mass * self.length**2 / self.time**2
+        self.inertia = self.mass * self.length**2
+
+    @classmethod
+    def for_extent(cls, extent_m: float) -> "Units":
+        """The finest system whose coordinates stay below `MAX_COORDINATE` for a pack of this extent: LIGGGHTS
+        refuses insertion regions under 1e-10 volume units, so finer units place bodies closer (a region of
+        1e-3 um in micro, 10 um in cgs, 0.5 mm in SI)."""
+        for name in ("micro", "cgs", "si"):
+            if extent_m * UNIT_SYSTEMS[name][0] < MAX_COORDINATE:
+                return cls(name)
+        return cls("si")
+
+    @property
+    def region(self) -> float:
+        """Radius of the sphere region each body is inserted into, in these units (volume > 1e-10)."""
+        return {"micro": 1e-3, "cgs": 1e-3, "si": 5e-4}[self.name]
+
+    def describe(self) -> str:
+        """The system's units in words, for a deck's header."""
+        return {
+            "micro": "length um (1e-6 m), mass pg (1e-15 kg), time us (1e-6 s), pressure 1e3 Pa, density "
+            "1e3 kg/m^3, acceleration 1e6 m/s^2 (g = 9.81e-6), force 1e-9 N, energy 1e-15 J",
+            "cgs": "length cm, mass g, time s, pressure 0.1 Pa (dyn/cm^2), density 1e3 kg/m^3 (g/cm^3), "
+            "acceleration 0.01 m/s^2 (g = 981), force 1e-5 N (dyn), energy 1e-7 J (erg)",
+            "si": "SI: m, kg, s",
+        }[self.name]
+
+
+def write_poses(path, poses):
+    """``poses.csv``: ``id,x,y,z,qw,qx,qy,qz``, one row per body, floats that round-trip."""
+    from ..io.atomic import write_text
+
+    lines = ["id,x,y,z,qw,qx,qy,qz"] + [f"{i}," + ",".join(f"{v:.17g}" for v in p) for i, p in enumerate(poses)]
+    return write_text(path, "\n".join(lines) + "\n")
+
+
+def read_poses(path) -> np.ndarray:
+    """The (n, 7) poses of a ``poses.csv`` (`write_poses`), in body order."""
+    a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return a[np.argsort(a[:, 0]), 1:]
+
+
+def check_pack(bodies, container, unit):
+    """An `InputError` when a deck cannot be written for these bodies: none, a non-positive unit, non-finite
+    positions, member spheres centred on or outside the walls, a body of fewer than two spheres."""
+    if len(bodies) == 0:
+        raise InputError("nothing to export: the body set is empty")
+    if not (isinstance(unit, (int, float)) and np.isfinite(unit) and unit > 0):
+        raise InputError(f"unit (metres per length unit) must be a positive number, got {unit!r}")
+    if not np.all(np.isfinite(bodies.centers)) or not np.all(np.isfinite(bodies.centroid)):
+        raise InputError("the bodies have non-finite positions (bodies an engine lost?): nothing exported")
+    depth = container.penetration(bodies.centers, bodies.radii)
+    on_wall = depth >= bodies.radii * (1 - 1e-9)
+    if on_wall.any():
+        nb = len(np.unique(bodies.sphere_body[on_wall]))
+        raise InputError(
+            f"{int(on_wall.sum())} member spheres of {nb} bodies have their centre on or outside the "
+            f"container's walls ({container!r}); the engines cannot resolve such a contact (the first "
+            "step gives NaN): export the settled pack ([export] source = 'settled') or a container "
+            "that holds the bodies"
+        )
+    counts = np.bincount(bodies.sphere_body, minlength=len(bodies))
+    if counts.min() < 2:
+        raise InputError(
+            f"body {int(np.argmin(counts))} has {int(counts.min())} member sphere(s): the decks need "
+            "at least 2 per body (LIGGGHTS templates)"
+        )
+
+
+def open_walls(bodies, container):
+    """The container's walls, its top opened, the rim at least half a grain above the pack's top."""
+    top = max(
+        float(container.bounds[1, 2]),
+        float((bodies.centers[:, 2] + bodies.radii).max()) + float(bodies.equivalent_radius.max()),
+    )
+    return container.walls(top=top)
+
+
+def deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt=False) -> float:
+    """`safe_timestep` for the smallest member sphere of ``bodies`` (pack units, ``unit`` metres each)."""
+    step, _ = safe_timestep(float(bodies.radii.min()) * unit, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
+    return step
+
+
+def freefall_result(engine, z0, z, t, run, *, version, steps) -> dict:
+    """Compare with z0 - g t^2 / 2. A leapfrog started from rest at t = -dt/2 (YADE) drops
+    g dt^2 n (n + 1) / 2 in n steps, a relative offset of 1/n; velocity Verlet (LIGGGHTS) is exact.
+    The tolerance allows twice that offset.
+
+    Parameters
+    ----------
+    engine : str
+    z0, z, t : float
+        Start and end height (m) and the time fallen (s).
+    run : EngineRun
+    version : str
+    steps : int
+
+    Returns
+    -------
+    dict
+        ``drop_rel_error``, ``tolerance``, ``ok`` and what was given.
+    """
+    expected = z0 - 0.5 * GRAVITY * t * t
+    drop = z0 - expected
+    err = abs((z0 - z) - drop) / drop
+    tol = 2.0 / steps
+    return {
+        "engine": engine,
+        "version": version,
+        "z": z,
+        "z_expected": expected,
+        "t": t,
+        "steps": steps,
+        "drop_rel_error": err,
+        "tolerance": tol,
+        "ok": bool(err < tol),
+        "seconds": run.seconds,
+        "log": str(run.log),
+    }
+
+
+def tensor_error(a, b) -> float:
+    """``|a - b| / |b|`` in the Frobenius norm.
+
+    Parameters
+    ----------
+    a, b : array-like, shape (3, 3)
+
+    Returns
+    -------
+    float
+    """
+    return float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / np.linalg.norm(b))

@@ -1,0 +1,380 @@
+"""Engines as subprocesses: find them, run them in a process group of their own, watch their logs,
+check their exit codes; the scripts and deck templates shipped with grainforge.
+
+Every run writes its whole output to a log file in the run folder; a missing engine, a non-zero exit or
+a missing output file raises `grainforge.errors.EngineError` naming the command and the log. The
+engine modules (`grainforge.engines.yade`, `grainforge.engines.liggghts`, `grainforge.engines.lammps`)
+build their commands on `run_engine`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from ..errors import EngineError
+
+__all__ = [
+    "INSTALL",
+    "STALL",
+    "EngineRun",
+    "find_engine",
+    "run_engine",
+    "read_engine_json",
+    "free_cores",
+    "line_buffered",
+    "mpi_command",
+    "resource",
+    "fill_template",
+]
+
+log = logging.getLogger(__name__)
+
+#: where each engine comes from, for the messages
+INSTALL = {
+    "yade": "apt-get install yade (Debian 12: YADE 2023.02a)",
+    "liggghts": "apt-get install liggghts (Debian 12: LIGGGHTS-PUBLIC 3.8.0)",
+    "lmp": "apt-get install lammps openmpi-bin (Debian 12: LAMMPS 20220106)",
+    "mpirun": "apt-get install openmpi-bin",
+}
+
+
+#: `run_engine`: seconds of silence in the log after which an engine is taken as hung
+STALL = 1800.0
+
+
+@dataclass(frozen=True)
+class EngineRun:
+    """What an engine run left behind."""
+
+    command: tuple[str, ...]
+    returncode: int
+    log: Path
+    workdir: Path
+    seconds: float
+
+    def log_text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+
+def find_engine(name: str, executable: str | os.PathLike | None = None) -> str:
+    """Path of an engine executable: ``executable`` if given, else ``name`` on PATH.
+
+    Raises
+    ------
+    EngineError
+        Not found; the message says how to install it.
+    """
+    exe = str(executable) if executable else name
+    found = shutil.which(exe)
+    if found is None:
+        how = INSTALL.get(name, f"install {name}")
+        raise EngineError(f"DEM engine {exe!r} not found on PATH; install it with: {how}")
+    return found
+
+
+def run_engine(
+    command: Sequence[str],
+    *,
+    workdir: str | os.PathLike,
+    log_name: str = "engine.log",
+    expect: Sequence[str] = (),
+    timeout: float | None = None,
+    env: dict | None = None,
+    progress: tuple | None = None,
+    stall: float | None = None,
+) -> EngineRun:
+    """Run an engine command in ``workdir``, its stdout and stderr going to ``workdir/log_name``.
+
+    The engine runs in a process group of its own; when grainforge stops (an error, Ctrl-C, SIGTERM or
+    SIGHUP through the CLI, a timeout, a stall) the whole group is ended, so no engine process is left.
+
+    Parameters
+    ----------
+    command : sequence of str
+        The full command; ``command[0]`` must be an executable (see `find_engine`).
+    expect : sequence of str
+        Files (relative to ``workdir``) the run must leave; a missing one is an error.
+    timeout : float, optional
+        Seconds before the engine is killed (an error).
+    progress : (regex, total, description), optional
+        A progress bar fed by the last match of ``regex`` (one integer group, e.g. the step) in the log.
+    stall : float, optional
+        Seconds without a byte written to the log before the engine is taken as hung and killed (an
+        error); `STALL` by default. The engines print at every settling check.
+
+    Returns
+    -------
+    EngineRun
+    """
+    import time
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    log_path = workdir / log_name
+    cmd = tuple(str(c) for c in command)
+    run_env = dict(os.environ if env is None else env)
+    # YADE runs Debian's python3: a virtual environment's variables must not leak into it
+    for var in ("PYTHONHOME", "PYTHONPATH", "VIRTUAL_ENV"):
+        run_env.pop(var, None)
+    log.info("running %s in %s", " ".join(cmd), workdir)
+    stall = STALL if stall is None else float(stall)
+    t0 = time.perf_counter()
+    with open(log_path, "wb") as fh:
+        try:
+            proc = subprocess.Popen(
+                cmd,
+                cwd=workdir,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=run_env,
+                start_new_session=True,
+            )
+        except (FileNotFoundError, PermissionError) as exc:
+            raise EngineError(f"cannot start {cmd[0]!r}: {exc}") from exc
+        try:
+            _wait(proc, log_path, t0, timeout, progress, stall)
+        except _Stalled as exc:
+            _end_group(proc)
+            raise EngineError(
+                f"{' '.join(cmd)} wrote nothing to its log for {stall:.0f} s and was stopped as hung "
+                f"(a larger [settle] stall allows longer silences); log: {log_path}"
+            ) from exc
+        except subprocess.TimeoutExpired as exc:
+            _end_group(proc)
+            raise EngineError(f"{' '.join(cmd)} ran past {timeout} s and was stopped; log: {log_path}") from exc
+        except BaseException:
+            _end_group(proc)  # Ctrl-C, a signal or an error here must not leave the engine running
+            raise
+    seconds = time.perf_counter() - t0
+    result = EngineRun(cmd, proc.returncode, log_path, workdir, seconds)
+    if proc.returncode != 0:
+        tail = "\n".join(result.log_text().strip().splitlines()[-15:])
+        raise EngineError(
+            f"{' '.join(cmd)} exited with code {proc.returncode}; log: {log_path}\nlast lines of the log:\n{tail}"
+        )
+    missing = [f for f in expect if not (workdir / f).is_file()]
+    if missing:
+        raise EngineError(f"{' '.join(cmd)} finished but wrote no {', '.join(missing)}; log: {log_path}")
+    return result
+
+
+class _Stalled(Exception):
+    pass
+
+
+def _end_group(proc):
+    """End ``proc`` and every process of its group: SIGTERM, then SIGKILL after 5 s."""
+    import signal
+
+    for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            proc.wait(timeout=wait)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    try:  # members of the group that outlive its leader
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _wait(proc, log_path, t0, timeout, progress, stall):
+    """Wait for ``proc``, polling once a second: the timeout, the log's silence (``stall``), and with
+    ``progress`` a tqdm bar moved by the log."""
+    import re
+    import time
+
+    bar = rx = None
+    if progress is not None:
+        from tqdm.auto import tqdm
+
+        pattern, total, desc = progress
+        rx = re.compile(pattern.encode())
+        bar = tqdm(total=total, desc=desc, unit="step", unit_scale=True)
+    size, quiet_since = -1, time.monotonic()
+    try:
+        while True:
+            try:
+                proc.wait(timeout=1.0)
+                break
+            except subprocess.TimeoutExpired:
+                if timeout is not None and time.perf_counter() - t0 > timeout:
+                    raise
+            try:
+                now = log_path.stat().st_size
+            except OSError:
+                now = size
+            if now != size:
+                size, quiet_since = now, time.monotonic()
+            elif time.monotonic() - quiet_since > stall:
+                raise _Stalled()
+            if bar is None:
+                continue
+            try:
+                with open(log_path, "rb") as fh:
+                    fh.seek(max(0, log_path.stat().st_size - 4096))
+                    hits = rx.findall(fh.read())
+            except OSError:
+                hits = []
+            if hits:
+                bar.n = min(total, int(hits[-1]))
+                bar.refresh()
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def read_engine_json(path, log_path) -> dict:
+    """The JSON object an engine run wrote, or an `EngineError` that names the run's log.
+
+    Parameters
+    ----------
+    path : path-like
+        The result file.
+    log_path : path-like
+        The engine's log, for the message.
+
+    Returns
+    -------
+    dict
+    """
+    import json
+
+    try:
+        out = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise EngineError(
+            f"{path} is not the result an engine run writes ({type(exc).__name__}: {exc}); log: {log_path}"
+        ) from exc
+    if not isinstance(out, dict):
+        raise EngineError(f"{path} is not the result an engine run writes (a JSON object); log: {log_path}")
+    return out
+
+
+def free_cores(sample: float = 0.5) -> int:
+    """Cores no other process keeps busy now: the CPUs available less the busy share of ``/proc/stat`` over
+    ``sample`` seconds (this process waits meanwhile, so it does not count itself). At least 1.
+
+    Returns
+    -------
+    int
+    """
+    import time
+
+    from ..parallel import available_cpus
+
+    def times():
+        with open("/proc/stat") as fh:
+            v = [int(x) for x in fh.readline().split()[1:]]
+        idle = v[3] + (v[4] if len(v) > 4 else 0)
+        return sum(v), idle
+
+    cpus = available_cpus()
+    try:
+        t0, i0 = times()
+        time.sleep(sample)
+        t1, i1 = times()
+    except OSError:
+        return cpus
+    busy = 1.0 - (i1 - i0) / max(t1 - t0, 1)
+    total = os.cpu_count() or cpus
+    return max(1, min(cpus, cpus - int(round(busy * total))))
+
+
+def line_buffered(command: Sequence[str]) -> list[str]:
+    """``command`` under ``stdbuf -oL -eL`` where that exists: an engine's ERROR line reaches the log before
+    ``MPI_Abort`` ends the process."""
+    stdbuf = shutil.which("stdbuf")
+    return [stdbuf, "-oL", "-eL", *command] if stdbuf else list(command)
+
+
+def mpi_command(command: Sequence[str], ranks: int) -> list[str]:
+    """``command`` under ``mpirun -np RANKS`` (OpenMPI; root allowed, ranks may outnumber cores), or as it is
+    for one rank.
+
+    Parameters
+    ----------
+    command : sequence of str
+    ranks : int
+        MPI processes; 1 runs the command without ``mpirun``.
+
+    Returns
+    -------
+    list of str
+    """
+    if isinstance(ranks, bool) or not isinstance(ranks, int) or ranks < 1:
+        raise EngineError(f"MPI ranks must be a whole number, at least 1, got {ranks!r}")
+    if ranks == 1:
+        return list(command)
+    return [find_engine("mpirun"), "--allow-run-as-root", "--oversubscribe", "-np", str(ranks), *command]
+
+
+def resource(folder: str, name: str) -> Path:
+    """Path of a file of ``yade_scripts/``, ``liggghts_templates/`` or ``lammps_templates/``: inside the
+    installed package (a wheel ships them as ``grainforge/yade_scripts``, ...), or at the top of the
+    checkout (an editable install).
+
+    Parameters
+    ----------
+    folder : {"yade_scripts", "liggghts_templates", "lammps_templates"}
+    name : str
+        The file's name.
+
+    Returns
+    -------
+    Path
+    """
+    here = Path(__file__).resolve().parent.parent  # the grainforge package
+    for path in (here / folder / name, here.parent / folder / name):
+        if path.is_file():
+            return path
+    raise EngineError(
+        f"{folder}/{name} is missing from {here} and from {here.parent}: reinstall grainforge "
+        "(pip install grainforge-*.whl, or pip install -e . from its checkout)"
+    )
+
+
+def fill_template(name: str, dest: str | os.PathLike, *, folder: str = "liggghts_templates", **values) -> Path:
+    """Fill the deck template ``FOLDER/NAME`` (``@{key}`` placeholders) and write it to ``dest`` atomically.
+
+    Parameters
+    ----------
+    name : str
+        The template's file name.
+    dest : path-like
+        Where the filled deck goes.
+    folder : {"liggghts_templates", "lammps_templates"}
+    **values
+        One value per placeholder (floats written to round-trip).
+
+    Returns
+    -------
+    Path
+    """
+    from ..io.atomic import write_text
+
+    text = resource(folder, name).read_text()
+    try:
+        filled = _Template(text).substitute({k: _num(v) for k, v in values.items()})
+    except KeyError as exc:
+        raise EngineError(f"template {name} needs a value for {exc}") from None
+    return write_text(dest, filled)
+
+
+class _Template(__import__("string").Template):
+    delimiter = "@"  # LIGGGHTS uses ${name} for its own variables
+
+
+def _num(v) -> str:
+    return repr(float(v)) if isinstance(v, float) else str(v)

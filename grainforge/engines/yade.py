@@ -1,0 +1,435 @@
+"""YADE: its runner, its settling run, its deck, its checks.
+
+YADE runs as ``yade -jN -n -x SCRIPT ARGS`` under Debian's own Python (not this environment's), the
+scripts from ``yade_scripts/``. Bodies are written as ``clumps.txt`` and ``bodies.csv`` (`grainforge.io.dem`)
+and loaded by ``yade_scripts/grainforge_yade.py`` with their exact mass properties. Everything YADE gets
+is in SI units.
+
+- `settle`: ``yade_scripts/settle.py`` drops the bodies from their start poses into the container's
+  facets until the unbalanced force and kinetic energy are small; every clump's frame is read back.
+- `write_deck` / `run_deck` / `read_result`: a deck folder that runs as it is, ``yade -n -x DECK/run.py``:
+  ``clumps.txt``, ``bodies.csv``, ``container.stl``, ``deck.json`` (material, gravity, timestep, the
+  study: ``settle`` or ``compression``), the loader and ``run.py`` (``yade_scripts/deck_run.py``); the run
+  writes ``poses.csv`` and ``result.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..bodies import bounding_radii, scaled
+from ..errors import EngineError, InputError
+from ..geometry import matrix_to_quat, quat_to_matrix
+from ..io.atomic import atomic_dir
+from ..io.dem import write_body_table, write_yade_clumps
+from ..io.stl import write_stl
+from .physics import (
+    GRAVITY,
+    check_pack,
+    deck_timestep,
+    freefall_result,
+    open_walls,
+    read_poses,
+    tensor_error,
+    write_poses,
+)
+from .process import EngineRun, find_engine, free_cores, read_engine_json, resource, run_engine
+
+__all__ = [
+    "STUDIES",
+    "yade_threads",
+    "run_yade",
+    "settle",
+    "write_deck",
+    "run_deck",
+    "read_result",
+    "check_yade",
+    "yade_body_check",
+    "yade_frame_errors",
+]
+
+#: the studies a YADE deck runs
+STUDIES = ("settle", "compression")
+
+
+def yade_threads(threads) -> int:
+    """OpenMP threads for a YADE run: a number as given, or ``"auto"``: `free_cores`.
+
+    Parameters
+    ----------
+    threads : int or "auto"
+
+    Returns
+    -------
+    int
+    """
+    if threads == "auto":
+        return free_cores()
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise EngineError(f"threads must be a whole number, at least 1, or 'auto', got {threads!r}")
+    return threads
+
+
+def run_yade(script: str | os.PathLike, *args, workdir, threads=1, executable=None, env=None, **kw) -> EngineRun:
+    """``yade -jN -n -x SCRIPT ARGS`` in ``workdir``.
+
+    OpenMP's threads wait passively (``OMP_WAIT_POLICY=PASSIVE``, unless the environment sets it): spinning
+    threads collapse when another process shares the cores.
+
+    Parameters
+    ----------
+    script : path-like
+    *args
+        The script's arguments.
+    workdir : path-like
+    threads : int or "auto"
+        OpenMP threads (`yade_threads`).
+    executable : path-like, optional
+        The ``yade`` to run (default: on PATH).
+    env : dict, optional
+    **kw
+        `grainforge.engines.process.run_engine` keywords (``expect``, ``timeout``, ``progress``, ``stall``,
+        ``log_name``).
+
+    Returns
+    -------
+    EngineRun
+    """
+    exe = find_engine("yade", executable)
+    n = yade_threads(threads)
+    run_env = dict(os.environ if env is None else env)
+    run_env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    cmd = [exe, f"-j{n}", "-n", "-x", str(Path(script).resolve()), *map(str, args)]
+    return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "yade.log"), env=run_env, **kw)
+
+
+def settle(
+    bodies,
+    container,
+    poses_init,
+    unit,
+    workdir,
+    *,
+    material,
+    dt,
+    max_steps,
+    check_every,
+    kinetic,
+    unbalanced=0.01,
+    damping=0.4,
+    threads=1,
+    v0=0.0,
+    top=None,
+    timeout=None,
+    executable=None,
+    progress=False,
+    stall=None,
+    **_,
+):
+    """Settle ``bodies`` (pack units, ``unit`` metres each) from ``poses_init`` with YADE in ``workdir``.
+
+    Parameters
+    ----------
+    bodies : BodySet
+        As built (`grainforge.bodies`); ``poses_init`` places them.
+    container : Container
+        In pack units.
+    poses_init : ndarray, shape (n, 7)
+        Start poses, pack units.
+    unit : float
+        Metres per pack length unit.
+    workdir : path-like
+    material : Material
+    dt : float
+        Timestep, s.
+    max_steps, check_every : int
+    kinetic, unbalanced : float
+        The settled test (see `grainforge.settle.settle`).
+    damping : float
+        YADE's non-viscous damping.
+    threads : int or "auto"
+    v0 : float
+        Initial downward speed, m/s.
+    top : float, optional
+        Height (pack units) the walls reach; default: the container's.
+    timeout, stall : float, optional
+    executable : path-like, optional
+    progress : bool
+
+    Returns
+    -------
+    result : dict
+        ``steps``, ``settled``, ``lost`` (body indices), ``history``, ``poses`` (n, 7, metres).
+    run : EngineRun
+    """
+    workdir = Path(workdir)
+    si = scaled(bodies, unit)
+    rim = float(container.bounds[1, 2]) if top is None else float(top)
+    wall_v, wall_f = container.walls(top=rim + 0.5 * float(bounding_radii(bodies).max()))
+    write_stl(workdir / "walls.stl", wall_v * unit, wall_f)
+    poses_si = np.array(poses_init, float)
+    poses_si[:, :3] *= unit
+    write_poses(workdir / "poses_init.csv", poses_si)
+    config = {
+        "material": material.__dict__,
+        "gravity": GRAVITY,
+        "dt": dt,
+        "damping": damping,
+        "max_steps": int(max_steps),
+        "check_every": int(check_every),
+        "unbalanced": unbalanced,
+        "kinetic": kinetic,
+        "mean_diameter": float(2 * si.equivalent_radius.mean()),
+        "floor": float(container.bounds[0, 2] * unit),
+        "poses_init": "poses_init.csv",
+        "walls": "walls.stl",
+        "out": "result.json",
+        "v0": float(v0),
+    }
+    write_yade_clumps(workdir / "clumps.txt", si)
+    write_body_table(workdir / "bodies.csv", si)
+    (workdir / "config.json").write_text(json.dumps(config, indent=1))
+    bar = (r"grainforge: step (\d+)", int(max_steps), "settle (yade)") if progress else None
+    run = run_yade(
+        resource("yade_scripts", "settle.py"),
+        "config.json",
+        workdir=workdir,
+        threads=threads,
+        expect=["result.json"],
+        timeout=timeout,
+        executable=executable,
+        progress=bar,
+        stall=stall,
+    )
+    res = read_engine_json(workdir / "result.json", run.log)
+    try:
+        poses = _compose(res, poses_si)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise EngineError(
+            f"{workdir / 'result.json'} lacks what YADE's settle script writes ({type(exc).__name__}: "
+            f"{exc}); log: {run.log}"
+        ) from exc
+    return {
+        "steps": res["steps"],
+        "settled": res["settled"],
+        "lost": res.get("lost", []),
+        "history": res.get("history", {}),
+        "poses": poses,
+    }, run
+
+
+def _compose(res, poses_init) -> np.ndarray:
+    """Grain poses from YADE's clump frames at creation (p0, R0) and at the end (p1, R1): a grain point
+    p goes to R_init (p - c) + t_init at creation, then to p1 + R1 R0^T (that - p0)."""
+    out = np.zeros((len(res["clumps"]), 7))
+    for c in res["clumps"]:
+        i = int(c["id"])
+        r0, r1 = np.array(c["R0"], float), np.array(c["R1"], float)
+        p0, p1 = np.array(c["p0"], float), np.array(c["p1"], float)
+        if not (np.all(np.isfinite(r1)) and np.all(np.isfinite(p1))):
+            out[i] = np.nan  # lost by the engine
+            continue
+        r_init = quat_to_matrix(poses_init[i, 3:])
+        rot = r1 @ r0.T @ r_init
+        t = p1 + r1 @ r0.T @ (poses_init[i, :3] - p0)
+        out[i, :3] = t
+        out[i, 3:] = matrix_to_quat(rot)
+    return out
+
+
+def write_deck(
+    folder,
+    bodies,
+    container,
+    *,
+    material,
+    unit: float = 1.0,
+    study: str = "settle",
+    gravity: float = GRAVITY,
+    steps: int = 200000,
+    dt: float | None = None,
+    dt_factor: float = 0.2,
+    damping: float = 0.4,
+    check_every: int = 1000,
+    unbalanced: float = 0.01,
+    kinetic: float = 1e-5,
+    strain: float = 0.02,
+    strain_rate: float = 0.5,
+) -> Path:
+    """The YADE deck folder (see the module). ``yade -n -x FOLDER/run.py`` runs it.
+
+    Parameters
+    ----------
+    folder : path-like
+        Written atomically (a folder that exists is replaced only when the new one is complete).
+    bodies : BodySet
+        At their final poses, pack units.
+    container : Container
+    material : Material
+    unit : float
+        Metres per pack length unit.
+    study : {"settle", "compression"}
+    gravity, steps, dt, dt_factor, damping, check_every, unbalanced, kinetic : see `settle`
+    strain, strain_rate : float
+        The compression study's axial strain and rate (1/s).
+
+    Returns
+    -------
+    Path
+    """
+    check_pack(bodies, container, unit)
+    if study not in STUDIES:
+        raise InputError(f"study must be one of {', '.join(STUDIES)}, got {study!r}")
+    si = scaled(bodies, unit)
+    wall_v, wall_f = open_walls(bodies, container)
+    cfg = {
+        "study": study,
+        "material": dict(material.__dict__),
+        "gravity": float(gravity),
+        "dt": deck_timestep(bodies, material, unit, dt, dt_factor),
+        "damping": float(damping),
+        "steps": int(steps),
+        "check_every": int(check_every),
+        "unbalanced": float(unbalanced),
+        "kinetic": float(kinetic),
+        "mean_diameter": float(2 * si.equivalent_radius.mean()),
+        "floor": float(container.bounds[0, 2] * unit),
+        "area": float(container.volume / container.height) * unit**2,
+        "strain": float(strain),
+        "strain_rate": float(strain_rate),
+        "out": None,
+    }
+    folder = Path(folder)
+    with atomic_dir(folder) as tmp:
+        write_yade_clumps(tmp / "clumps.txt", si)
+        write_body_table(tmp / "bodies.csv", si)
+        write_stl(tmp / "container.stl", wall_v * unit, wall_f)
+        (tmp / "deck.json").write_text(json.dumps(cfg, indent=1) + "\n")
+        shutil.copyfile(resource("yade_scripts", "grainforge_yade.py"), tmp / "grainforge_yade.py")
+        shutil.copyfile(resource("yade_scripts", "deck_run.py"), tmp / "run.py")
+    return folder
+
+
+def run_deck(deck, *overrides: str, threads: int = 1, timeout: float | None = None, executable=None):
+    """``yade -n -x DECK/run.py key=value ...`` in DECK; an `EngineError` naming the log if it fails."""
+    deck = Path(deck)
+    if not (deck / "run.py").is_file():
+        raise InputError(f"{deck}: not a grainforge YADE deck (no run.py)")
+    return run_yade(
+        deck / "run.py",
+        *overrides,
+        workdir=deck,
+        threads=threads,
+        expect=["result.json", "poses.csv"],
+        timeout=timeout,
+        executable=executable,
+        log_name="yade_deck.log",
+    )
+
+
+def read_result(deck) -> dict:
+    """What a YADE deck run left: ``poses`` (n, 7; metres; the exported pack is the identity), ``mass``,
+    ``inertia`` (n, 3, 3, world frame, kg m^2), ``steps``, ``settled``, ``history``."""
+    deck = Path(deck)
+    res = read_engine_json(deck / "result.json", deck / "yade_deck.log")
+    poses = read_poses(deck / "poses.csv")
+    mass = np.array([c["mass"] for c in res["clumps"]])
+    inertia = np.array([np.array(c["R1"]) @ np.diag(c["inertia"]) @ np.array(c["R1"]).T for c in res["clumps"]])
+    return {
+        "poses": poses,
+        "mass": mass,
+        "inertia": inertia,
+        "steps": res["steps"],
+        "settled": res["settled"],
+        "history": res["history"],
+    }
+
+
+def check_yade(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=None) -> dict:
+    """Run a one-sphere free fall in YADE; return its result and the analytic drop's error."""
+    workdir = Path(workdir)
+    run = run_yade(
+        resource("yade_scripts", "freefall.py"),
+        "freefall.json",
+        steps,
+        dt,
+        workdir=workdir,
+        executable=executable,
+        expect=["freefall.json"],
+        timeout=300,
+    )
+    res = json.loads((workdir / "freefall.json").read_text())
+    return freefall_result("yade", res["z0"], res["z"], res["t"], run, version=res["version"], steps=steps)
+
+
+def yade_body_check(
+    bodies, workdir, *, density: float = 2650.0, steps: int = 10, frame: str = "exact", executable=None
+) -> list[dict]:
+    """Write ``bodies`` for YADE, load them with ``yade_scripts/grainforge_yade.py`` and step without
+    gravity; per body: YADE's mass, centre and global inertia against grainforge's (relative errors)."""
+    workdir = Path(workdir)
+    write_yade_clumps(workdir / "clumps.txt", bodies)
+    write_body_table(workdir / "bodies.csv", bodies)
+    args = [workdir, "check.json", density, steps, frame]  # the loader's frame option
+    run_yade(
+        resource("yade_scripts", "check_bodies.py"),
+        *args,
+        workdir=workdir,
+        executable=executable,
+        expect=["check.json"],
+        timeout=600,
+    )
+    res = json.loads((workdir / "check.json").read_text())
+    out = []
+    for i, c in enumerate(res["clumps"]):
+        d_eq = 2.0 * float(bodies.equivalent_radius[i])
+        out.append(
+            {
+                "mass": c["mass"],
+                "mass_error": abs(c["mass"] / (density * bodies.volume[i]) - 1.0),
+                "inertia_error": tensor_error(c["inertia"], density * bodies.inertia[i]),
+                "centre_offset_over_deq": float(np.linalg.norm(np.array(c["pos"]) - bodies.centroid[i]) / d_eq),
+                "dropped_offdiagonal": c["dropped_offdiagonal"],
+                "members": c["members"],
+            }
+        )
+    return out
+
+
+def yade_frame_errors(bodies, frame: str = "exact") -> dict:
+    """What YADE will integrate for each body, predicted without running it: the loader's frame option
+    (``'exact'``: ghost members; ``'balance'``: member densities; ``'spheres'``: none) and YADE's sphere-sum
+    frame of ``yade_scripts/grainforge_yade.py`` replayed in numpy.
+
+    Returns arrays ``inertia_error`` (relative, Frobenius) and ``centre_offset_over_deq``.
+    """
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("grainforge_yade", resource("yade_scripts", "grainforge_yade.py"))
+    gy = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gy)
+    inertia_err, offset = [], []
+    for i in range(len(bodies)):
+        s = bodies.sphere_body == i
+        c0, t0, v = bodies.centroid[i], bodies.inertia[i], bodies.volume[i]
+        centers, radii = bodies.centers[s], bodies.radii[s]
+        rho = gy.member_densities(centers, radii, c0, t0, 1.0) if frame == "balance" else np.ones(len(radii))
+        if frame == "exact":
+            gpos, g_r, g_rho = gy.ghost_members(centers, radii, rho, c0, t0)
+            centers = np.vstack([centers, gpos])
+            radii = np.concatenate([radii, np.full(len(gpos), g_r)])
+            rho = np.concatenate([rho, np.full(len(gpos), g_rho)])
+        c, t = gy.sphere_sum_tensor(centers, radii, rho)
+        _, axes = np.linalg.eigh(t)
+        d = c - c0
+        about = t0 + v * (d @ d * np.eye(3) - np.outer(d, d))
+        local = axes.T @ about @ axes
+        kept = axes @ np.diag(np.diag(local)) @ axes.T
+        inertia_err.append(tensor_error(kept, t0))
+        offset.append(float(np.linalg.norm(d) / (2.0 * bodies.equivalent_radius[i])))
+    return {"inertia_error": np.array(inertia_err), "centre_offset_over_deq": np.array(offset)}
