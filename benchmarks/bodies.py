@@ -45,10 +45,11 @@ def grains(n_real: int):
     """(name, mask) pairs: real snow grains and three shapes."""
     sys.path.insert(0, str(HERE.parent / "tests"))
     from scipy import ndimage as ndi
-    from shapes import box, ellipsoid
 
     import grainforge.data
     from grainforge.segment import segment
+
+    from shapes import box, ellipsoid
 
     lab = segment(grainforge.data.snow()).labels
     sizes = np.bincount(lab.ravel())

@@ -31,14 +31,14 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 
-from shapes import adjusted_rand_index, cylinder_scan, three_phase_scan  # noqa: E402
-
 import grainforge.data  # noqa: E402
 from grainforge.generate import generate  # noqa: E402
 from grainforge.metrics import ks_distance, pack_errors  # noqa: E402
 from grainforge.region import find_region  # noqa: E402
 from grainforge.sample import from_segmentation  # noqa: E402
 from grainforge.segment import segment  # noqa: E402
+
+from shapes import adjusted_rand_index, cylinder_scan, three_phase_scan  # noqa: E402
 
 
 def table(title, head, rows):

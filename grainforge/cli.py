@@ -118,13 +118,20 @@ def _cmd_info(args) -> int:
 def _cmd_doctor(args) -> int:
     import tempfile
 
-    from .engines import check_liggghts, check_yade
+    from .engines import check_lammps, check_liggghts, check_yade
+    from .parallel import available_cpus
 
     failed = 0
     with tempfile.TemporaryDirectory(prefix="grainforge-doctor-") as tmp:
-        for name, check in (("yade", check_yade), ("liggghts", check_liggghts)):
+        ranks = min(2, available_cpus())
+        checks = (
+            ("yade", check_yade, {}),
+            ("liggghts", check_liggghts, {}),
+            ("lammps", check_lammps, {"ranks": ranks}),
+        )
+        for name, check, kw in checks:
             try:
-                r = check(f"{tmp}/{name}")
+                r = check(f"{tmp}/{name}", **kw)
             except GrainforgeError as exc:
                 print(f"{name:<9} FAILED: {exc}")
                 failed += 1

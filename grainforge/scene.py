@@ -578,7 +578,7 @@ def _material(params, bodies, container, scene_params, engine=None):
     young = params["young"]
     if young == "auto":
         tol = scene_params.get("check", {}).get("tolerance", 0.01)
-        law = "hertz" if (engine or params["engine"]) == "liggghts" else "linear"
+        law = "hertz" if (engine or params["engine"]) in ("liggghts", "lammps") else "linear"
         young = contact_young(
             bodies,
             container,
@@ -619,6 +619,7 @@ def _run_settle(params, inputs, workdir, ctx):
         unbalanced=params["unbalanced"],
         kinetic=params["kinetic"],
         threads=params["threads"],
+        ranks=None if params["ranks"] == "auto" else params["ranks"],
         rng=params["seed"],
         progress=ctx.progress,
         timeout=params["timeout"],
@@ -708,7 +709,7 @@ def _run_check(params, inputs, workdir, ctx):
     return {"check": res.summary()}, res
 
 
-EXPORT_OUTPUTS = {"yade_deck": "yade", "liggghts_deck": "liggghts", "vtk": "vtk"}
+EXPORT_OUTPUTS = {"yade_deck": "yade", "liggghts_deck": "liggghts", "lammps_deck": "lammps", "vtk": "vtk"}
 
 
 def _export_source(params):
@@ -731,7 +732,7 @@ def _run_export(params, inputs, workdir, ctx):
         bodies = inputs["bodies"]
         container = _container(sp, ctx.params, ctx)
     material = _material(sp, bodies, container, ctx.params, engine="yade")
-    lig_material = _material(sp, bodies, container, ctx.params, engine="liggghts")
+    hertz_material = _material(sp, bodies, container, ctx.params, engine="liggghts")
     study = {
         "study": params["study"],
         "steps": params["steps"],
@@ -747,7 +748,7 @@ def _run_export(params, inputs, workdir, ctx):
         workdir,
         formats=tuple(params["formats"]),
         material=material,
-        liggghts_material=lig_material,
+        hertz_material=hertz_material,
         unit=sp["unit"],
         **study,
     )
@@ -758,7 +759,7 @@ def _run_export(params, inputs, workdir, ctx):
             "files": files,
             "bodies": len(bodies),
             "young": float(material.young),
-            "liggghts_young": float(lig_material.young),
+            "hertz_young": float(hertz_material.young),
         }
     }, written
 
@@ -908,7 +909,7 @@ STAGES: dict[str, Stage] = {
             "settle",
             ("bodies", "segment"),
             {
-                "engine": Param("yade", (str,), "'yade' or 'liggghts'"),
+                "engine": Param("yade", (str,), "'yade', 'liggghts' or 'lammps'"),
                 "container": Param("auto", (str,), "'auto' (the generation grid's), 'cylinder', 'box' or 'mesh'"),
                 "radius": Param(None, NUM, "cylinder radius (the pack's length unit)"),
                 "height": Param(None, NUM, "cylinder height"),
@@ -935,6 +936,9 @@ STAGES: dict[str, Stage] = {
                     "auto",
                     (int, str),
                     "YADE OpenMP threads, or 'auto': the cores no other process keeps busy when the run starts",
+                ),
+                "ranks": Param(
+                    "auto", (int, str), "LAMMPS MPI ranks (mpirun -np), or 'auto': the cores this process may use"
                 ),
                 "timeout": Param(None, NUM, "seconds before the engine is stopped (an error); none by default"),
                 "stall": Param(1800.0, NUM, "seconds without output from the engine before it is stopped as hung"),
@@ -967,7 +971,7 @@ STAGES: dict[str, Stage] = {
                 "formats": Param(
                     "auto",
                     (str, list),
-                    "'auto' (the deck outputs the scene asks for) or a list of 'yade', 'liggghts', 'vtk'",
+                    "'auto' (the deck outputs the scene asks for) or a list of 'yade', 'liggghts', 'lammps', 'vtk'",
                 ),
                 "source": Param("settled", (str,), "'settled' (the settled pack) or 'bodies' (where they were built)"),
                 "study": Param("settle", (str,), "the YADE deck's study: 'settle' or 'compression'"),
@@ -980,8 +984,13 @@ STAGES: dict[str, Stage] = {
             None,
             needs_from=_export_source,
             version="2",
-            files={"yade_deck": "yade_deck", "liggghts_deck": "liggghts_deck", "vtk": "vtk"},
-            folders=("yade_deck", "liggghts_deck", "vtk"),
+            files={
+                "yade_deck": "yade_deck",
+                "liggghts_deck": "liggghts_deck",
+                "lammps_deck": "lammps_deck",
+                "vtk": "vtk",
+            },
+            folders=("yade_deck", "liggghts_deck", "lammps_deck", "vtk"),
         ),
         Stage(
             "mismatch",
@@ -1104,6 +1113,7 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "repairs": ("refine", "repairs.json"),
     "yade_deck": ("export", "yade_deck"),
     "liggghts_deck": ("export", "liggghts_deck"),
+    "lammps_deck": ("export", "lammps_deck"),
     "vtk": ("export", "vtk"),
     "summary": ("", "summary.json"),
     "report": ("", "report.md"),  # the page, written after every stage (with report/ of its pictures)
@@ -1197,6 +1207,7 @@ RANGES = {
     ("settle", "unbalanced"): _POS,
     ("settle", "kinetic"): _POS,
     ("settle", "threads"): _COUNT,
+    ("settle", "ranks"): _COUNT,
     ("settle", "seed"): _between(0, None, whole=True),
     ("settle", "timeout"): _POS,
     ("settle", "stall"): _POS,
@@ -1304,8 +1315,9 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
         raise SceneError(f"{where}[flow] unit must be a number (metres) or 'settle', got {params['flow']['unit']!r}")
     if params["export"]["study"] not in ("settle", "compression"):
         raise SceneError(f"{where}[export] study must be 'settle' or 'compression', got {params['export']['study']!r}")
-    if isinstance(params["settle"]["threads"], str) and params["settle"]["threads"] != "auto":
-        raise SceneError(f"{where}[settle] threads must be a number or 'auto', got {params['settle']['threads']!r}")
+    for key in ("threads", "ranks"):
+        if isinstance(params["settle"][key], str) and params["settle"][key] != "auto":
+            raise SceneError(f"{where}[settle] {key} must be a number or 'auto', got {params['settle'][key]!r}")
     if params["report"]["realizations"] < 1:
         raise SceneError(
             f"{where}[report] realizations must be at least 1 (the generate stage's pack), "

@@ -2,8 +2,8 @@
 
 grainforge places the bodies in a loose cloud (`cloud`: the clumps deposited ballistically, random order
 and orientation, no contact) inside the container and above it, hands cloud and container to the chosen
-engine's ``settle`` (`grainforge.engines.yade`, `grainforge.engines.liggghts`), and reads back every
-body's final pose. Every engine starts from the same cloud; the timestep is
+engine's ``settle`` (`grainforge.engines.yade`, `grainforge.engines.liggghts`, `grainforge.engines.lammps`),
+and reads back every body's final pose. Every engine starts from the same cloud; the timestep is
 `grainforge.engines.physics.safe_timestep` of the smallest member sphere.
 
 Poses: ``poses[i] = (x, y, z, qw, qx, qy, qz)`` maps body ``i`` from where `grainforge.bodies` built it
@@ -158,6 +158,7 @@ def settle(
     unbalanced: float = 0.01,
     kinetic: float = 1e-5,
     threads: int = 1,
+    ranks: int | None = None,
     v0: float = 0.0,
     rng=None,
     timeout: float | None = None,
@@ -173,16 +174,20 @@ def settle(
         In the pack's length unit; ``unit`` metres per length unit (the engine runs in SI).
     container : Container
         In the same unit.
-    engine : 'yade' or 'liggghts'
+    engine : 'yade', 'liggghts' or 'lammps'
     damping : float
-        YADE's numerical (non-viscous) damping; LIGGGHTS uses the restitution coefficient instead.
+        YADE's numerical (non-viscous) damping; LIGGGHTS and LAMMPS use the restitution coefficient instead.
     unbalanced, kinetic : float
         Settled when YADE's unbalanced force ratio is below ``unbalanced`` and the kinetic energy over
         (total mass x g x mean equivalent diameter) below ``kinetic``, at two checks in a row.
     max_steps : int
         A run that reaches it is reported as not settled (``settled = False``), never an error.
+    threads : int or 'auto'
+        YADE's OpenMP threads.
+    ranks : int, optional
+        LAMMPS' MPI ranks (default: the cores this process may use).
     v0 : float
-        Initial downward speed of the cloud, m/s (a shorter pour; 0 drops it from rest).
+        Initial downward speed of the cloud, m/s (a shorter pour; 0 drops it from rest; not LAMMPS).
     timeout : float, optional
         Seconds before the engine is stopped (an `EngineError`).
     stall : float, optional
@@ -221,6 +226,7 @@ def settle(
         unbalanced=unbalanced,
         damping=damping,
         threads=threads,
+        ranks=ranks,
         v0=v0,
         top=top,
         unsafe_dt=unsafe_dt,

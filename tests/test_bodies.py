@@ -2,10 +2,11 @@
 
 import numpy as np
 import pytest
-from shapes import ball, box, ellipsoid
 
 from grainforge.bodies import clump, clump_errors, mass_properties
 from grainforge.errors import InputError
+
+from shapes import ball, box, ellipsoid
 
 
 def test_mass_properties_of_a_box_are_exact():

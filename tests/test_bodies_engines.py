@@ -3,11 +3,12 @@ files grainforge wrote and integrate the grain's own mass and inertia (relative 
 
 import numpy as np
 import pytest
-from conftest import require_engine
 from scipy import ndimage as ndi
 
 from grainforge.bodies import BodySet, body_from_mask
 from grainforge.engines import liggghts_body_check, yade_body_check, yade_frame_errors
+
+from conftest import require_engine
 
 pytestmark = pytest.mark.engine
 

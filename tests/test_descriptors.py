@@ -3,10 +3,11 @@ the README's table repeats them."""
 
 import numpy as np
 import pytest
-from shapes import ball, box, disc, ellipsoid, ellipsoid_area_exact
 from skimage.measure import regionprops
 
 from grainforge.descriptors import GrainTable, describe
+
+from shapes import ball, box, disc, ellipsoid, ellipsoid_area_exact
 
 
 def one(mask, spacing=None):
@@ -232,9 +233,9 @@ def test_table_csv_roundtrip(tmp_path, snow_sample):
 
 def test_taubin_counts_from_one_run_equal_separate_runs():
     """The descriptors try 50, then 20, then 5 Taubin iterations; one run gives all three exactly."""
-    from shapes import ellipsoid
-
     from grainforge.geometry import signed_volume, taubin, voxel_surface
+
+    from shapes import ellipsoid
 
     v, f = voxel_surface(ellipsoid(9, 6, 4), (1.0, 1.0, 1.0))
     together = taubin(v, f, iterations=(50, 20, 5))
@@ -253,9 +254,9 @@ def test_taubin_counts_from_one_run_equal_separate_runs():
 def test_compiled_taubin_takes_the_sparse_steps_bit_for_bit():
     """geometry.taubin's compiled loop against the sparse-matrix iterations it replaced (v += lamb (W v - v),
     v -= nu (W v - v)), on a voxel surface: the same vertices, bit for bit."""
-    from shapes import ellipsoid
-
     from grainforge.geometry import taubin, umbrella, voxel_surface
+
+    from shapes import ellipsoid
 
     v, f = voxel_surface(ellipsoid(9, 6, 4) | np.roll(ellipsoid(9, 6, 4), 5, axis=0), (1.0, 0.8, 1.2))
     w = umbrella(len(v), f)

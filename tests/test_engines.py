@@ -1,10 +1,11 @@
 """The real DEM engines: they run, integrate gravity as expected, and their failures are reported."""
 
 import pytest
-from conftest import require_engine
 
 from grainforge.engines import check_liggghts, check_yade, fill_template, find_engine, run_liggghts, run_yade
 from grainforge.errors import EngineError
+
+from conftest import require_engine
 
 pytestmark = pytest.mark.engine
 

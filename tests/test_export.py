@@ -10,7 +10,6 @@ import json
 
 import numpy as np
 import pytest
-from conftest import require_engine
 
 from grainforge import containers
 from grainforge import export as ex
@@ -20,6 +19,8 @@ from grainforge.engines.physics import Units
 from grainforge.errors import EngineError, InputError
 from grainforge.geometry import quat_to_matrix
 from grainforge.settle import cloud, settle
+
+from conftest import require_engine
 
 UNIT = 1e-3  # metres per voxel: grains about 14 mm across
 

@@ -78,9 +78,9 @@ def test_bad_input(pore, spacing, match):
 
 
 def test_flow_scene_reports_scan_and_pack_permeability(tmp_path, small_snow_npy):
-    from test_scene import npy_scene
-
     from grainforge.scene import run
+
+    from test_scene import npy_scene
 
     extra = (
         '[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
@@ -105,9 +105,10 @@ def test_flow_scene_measures_the_refined_pack_when_asked(tmp_path, small_snow_np
     """[flow] source = 'refined' measures the pack after refine (the pack bodies are built from), not the
     pack as generated: its porosity is the refined labels' in the box inside the cylinder."""
     import tifffile
-    from test_scene import npy_scene
 
     from grainforge.scene import run
+
+    from test_scene import npy_scene
 
     extra = (
         '[generate]\nshape = [48, 60, 60]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'
@@ -126,10 +127,10 @@ def test_flow_scene_measures_the_refined_pack_when_asked(tmp_path, small_snow_np
 
 
 def test_flow_source_is_checked_before_work(tmp_path, small_snow_npy):
-    from test_scene import npy_scene
-
     from grainforge.errors import SceneError
     from grainforge.scene import run
+
+    from test_scene import npy_scene
 
     with pytest.raises(SceneError, match=r"\[flow\] source"):
         run(npy_scene(tmp_path, small_snow_npy, ["flow"], '[flow]\nsource = "settled"\n'))

@@ -3,11 +3,12 @@ import hashlib
 import numpy as np
 import pytest
 import tifffile
-from conftest import SHARED_SNOW
 
 from grainforge.errors import InputError
 from grainforge.io import check_image, check_spacing, read_image, write_json, write_tiff
 from grainforge.io.atomic import atomic_path
+
+from conftest import SHARED_SNOW
 
 
 @pytest.fixture()

@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 import tifffile
-from shapes import ellipsoid
-from test_scene import npy_scene
 
 from grainforge.generate import cylinder_mask, generate
 from grainforge.mismatch import find_defects, shape_threshold, waist_depth, waist_threshold
 from grainforge.scene import run
+
+from shapes import ellipsoid
+from test_scene import npy_scene
 
 
 def ball(r, shape=None, centre=None):

@@ -5,11 +5,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import trimesh
-from shapes import ellipsoid
 
 from grainforge.generate import Pack, cylinder_mask, generate, with_labels
 from grainforge.mismatch import find_defects
 from grainforge.refine import _fits, evolve, fit_sphere_mesh, mesh_descriptors, rasterize, refine
+
+from shapes import ellipsoid
 
 
 def test_rasterize_matches_the_exact_inside_test():
@@ -287,9 +288,10 @@ def test_refine_extreme_grains_in_a_pack(snow_sample):
 
 def test_refine_scene_and_bodies_from_the_refined_pack(tmp_path, small_snow_npy):
     import tifffile
-    from test_scene import npy_scene
 
     from grainforge.scene import run
+
+    from test_scene import npy_scene
 
     extra = (
         '[generate]\nshape = [40, 50, 50]\ncontainer = "cylinder"\ntemplate = 20\noverlap = 6\nseed = 3\n'

@@ -9,7 +9,6 @@ import sys
 import numpy as np
 import pytest
 from scipy import ndimage as ndi
-from shapes import adjusted_rand_index, cylinder_scan, three_phase_scan
 
 from grainforge.errors import InputError
 from grainforge.generate import auto_sizes, generate, window_clear
@@ -17,6 +16,8 @@ from grainforge.metrics import ks_distance
 from grainforge.region import CUT_REACH, find_region, make_region
 from grainforge.sample import Sample, from_segmentation
 from grainforge.segment import check_granular, problems, segment
+
+from shapes import adjusted_rand_index, cylinder_scan, three_phase_scan
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-from test_scene import npy_scene
 
 from grainforge import containers
 from grainforge.bodies import build_bodies, moved
@@ -12,6 +11,8 @@ from grainforge.cli import main
 from grainforge.report import render_settled
 from grainforge.scene import run
 from grainforge.settle import cloud
+
+from test_scene import npy_scene
 
 pytest.importorskip("matplotlib", reason="the render extra is not installed")
 

@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 from scipy import ndimage as ndi
-from shapes import ball
 from skimage.filters import threshold_otsu
 
 from grainforge.errors import InputError
 from grainforge.segment import binarize, border_flags, clean, segment
+
+from shapes import ball
 
 
 def test_snow_defaults_meet_the_targets(snow, snow_segmentation):

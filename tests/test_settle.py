@@ -8,8 +8,6 @@ penetrating by more than 1 % of the equivalent diameter (python-fcl).
 
 import numpy as np
 import pytest
-from conftest import require_engine
-from shapes import ellipsoid
 
 from grainforge import containers
 from grainforge.bodies import Body, BodySet, body_from_mask, build_bodies, moved
@@ -17,6 +15,9 @@ from grainforge.check import check
 from grainforge.engines.physics import OVERLAP_COEFF, Material, contact_young, rayleigh_time, safe_timestep
 from grainforge.errors import InputError
 from grainforge.settle import cloud, settle
+
+from conftest import require_engine
+from shapes import ellipsoid
 
 pytestmark = pytest.mark.engine
 

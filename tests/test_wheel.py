@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from conftest import ROOT, require_engine
 
 
@@ -48,7 +49,7 @@ def test_a_wheel_in_a_fresh_environment_settles_and_exports(tmp_path, snow):
     (work / "scene.toml").write_text(
         textwrap.dedent("""\
         output = "out"
-        outputs = ["settled_pack", "yade_deck", "liggghts_deck"]
+        outputs = ["settled_pack", "yade_deck", "liggghts_deck", "lammps_deck"]
         [input]
         path = "crop.npy"
         [segment]
@@ -77,7 +78,8 @@ def test_a_wheel_in_a_fresh_environment_settles_and_exports(tmp_path, snow):
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert str(env) in res["file"] and str(ROOT) not in res["file"]
     assert res["settle"]["steps"] > 0 and res["settle"]["grains"] > 10
-    assert sorted(res["export"]["formats"]) == ["liggghts", "yade"]
+    assert sorted(res["export"]["formats"]) == ["lammps", "liggghts", "yade"]
     out = work / "out"
     assert (out / "yade_deck" / "run.py").is_file() and (out / "yade_deck" / "grainforge_yade.py").is_file()
     assert (out / "liggghts_deck" / "in.pack").is_file() and (out / "settled_labels.tif").is_file()
+    assert (out / "lammps_deck" / "in.pack").is_file()

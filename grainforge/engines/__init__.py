@@ -4,7 +4,8 @@
   timeout and a stall watchdog; the shipped scripts and deck templates.
 - `grainforge.engines.physics`: gravity, the contact `Material`, the timestep rule, contact stiffness,
   LAMMPS-style unit systems, pose files, the checks a pack passes before a deck is written.
-- `grainforge.engines.yade`, `grainforge.engines.liggghts`: each engine's runner, ``settle``
+- `grainforge.engines.yade`, `grainforge.engines.liggghts`, `grainforge.engines.lammps` (MPI): each
+  engine's runner, ``settle``
   (bodies from start poses into a container, poses back), ``write_deck`` / ``run_deck`` / ``read_result``
   (a deck folder that runs as it is), and its checks.
 
@@ -40,7 +41,7 @@ from .process import (
 )
 
 #: the engines that settle packs and take decks
-ENGINES = ("yade", "liggghts")
+ENGINES = ("yade", "liggghts", "lammps")
 
 __all__ = [
     "ENGINES",
@@ -71,6 +72,9 @@ __all__ = [
     "liggghts_body_check",
     "yade_frame_errors",
     "yade_threads",
+    "run_lammps",
+    "check_lammps",
+    "lammps_body_check",
 ]
 
 _LAZY = {
@@ -82,6 +86,9 @@ _LAZY = {
     "run_liggghts": "liggghts",
     "check_liggghts": "liggghts",
     "liggghts_body_check": "liggghts",
+    "run_lammps": "lammps",
+    "check_lammps": "lammps",
+    "lammps_body_check": "lammps",
 }
 
 

@@ -1,0 +1,569 @@
+"""LAMMPS: multi-sphere grains as rigid bodies, under MPI; its runner, settling run, deck and checks.
+
+A deck (`write_deck`) holds ``data.pack`` (the member spheres, ``atom_style sphere``, each with its body as
+molecule id), ``bodies.rigid`` (the ``fix rigid/small ... infile``: every body's exact mass, centre of mass
+and inertia tensor), ``units.json`` and ``in.pack`` (from ``lammps_templates/pack.in``), in SI units:
+``lmp -in in.pack`` or ``mpirun -np N lmp -in in.pack``. Contacts are Hertz (``pair_style granular``,
+``hertz/material``, Mindlin tangential, Tsuji damping from the restitution coefficient), walls the container as a
+granular wall region (box: ``block``, cylinder: ``cylinder``, the top open). LAMMPS has no region that reads an
+STL, so a mesh container is refused with that reason.
+
+Gravity acts on the member atoms' masses, so the members' densities are set (`member_masses`) so that their
+masses sum to the body's and put its centre of mass where the body's is: then gravity's force and torque on
+each body are exact. The run ends with ``atoms.dump`` (every member sphere with its body, sorted by atom id:
+one file whatever the number of ranks) and ``bodies.dump`` (each body's mass, principal moments and
+orientation); `read_result` fits each body's pose to its members (Kabsch).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..bodies import bounding_radii, moved, scaled
+from ..errors import EngineError, InputError
+from ..geometry import kabsch, matrix_to_quat, quat_to_matrix
+from ..io.atomic import atomic_dir, write_text
+from ..parallel import available_cpus
+from .physics import GRAVITY, check_pack, deck_timestep, freefall_result, open_walls, tensor_error
+from .process import EngineRun, fill_template, find_engine, line_buffered, mpi_command, run_engine
+
+__all__ = [
+    "member_masses",
+    "run_lammps",
+    "default_ranks",
+    "settle",
+    "write_deck",
+    "run_deck",
+    "read_result",
+    "check_lammps",
+    "lammps_body_check",
+]
+
+
+def default_ranks() -> int:
+    """MPI ranks by default: the cores this process may use.
+
+    Returns
+    -------
+    int
+    """
+    return available_cpus()
+
+
+def run_lammps(deck: str | os.PathLike, *, workdir, ranks: int = 1, executable=None, variables=None, **kw) -> EngineRun:
+    """``lmp -in DECK`` in ``workdir``, under ``mpirun -np RANKS`` for more than one rank.
+
+    Parameters
+    ----------
+    deck : path-like
+    workdir : path-like
+    ranks : int
+        MPI processes.
+    executable : path-like, optional
+        The ``lmp`` to run (default: on PATH).
+    variables : dict, optional
+        ``-var NAME VALUE`` pairs.
+    **kw
+        `grainforge.engines.process.run_engine` keywords.
+
+    Returns
+    -------
+    EngineRun
+    """
+    exe = find_engine("lmp", executable)
+    cmd = [exe, "-in", str(Path(deck).resolve()), "-log", "none", "-echo", "none"]
+    for k, v in (variables or {}).items():
+        cmd += ["-var", str(k), str(v)]
+    cmd = line_buffered(mpi_command(cmd, int(ranks)))
+    return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "lammps.log"), **kw)
+
+
+# ----------------------------------------------------------------------------------------------
+# members' masses: gravity on each body exact
+# ----------------------------------------------------------------------------------------------
+def member_masses(centers, radii, mass: float, centroid) -> np.ndarray:
+    """Member masses that sum to ``mass`` and whose centre of mass is ``centroid``, as close as possible
+    (relative) to masses proportional to the members' volumes, all positive.
+
+    m_j = m0_j (1 + a + b . (x_j - c)) with m0 the volume shares of ``mass``: four linear equations in
+    (a, b); where that would leave a member almost massless, a bounded least-squares solution of the same
+    equations with every member at least a share of its volume's mass (LAMMPS refuses a zero density). When the
+    centroid lies outside the hull of the members' centres (a grain of two or three spheres, a grain cut
+    by the scan's edge) no positive masses reach it: the closest centre of mass is returned, and the offset
+    is gravity's lever arm on that body (`write_deck` reports the largest).
+
+    Parameters
+    ----------
+    centers : ndarray, shape (k, 3)
+    radii : ndarray, shape (k,)
+    mass : float
+    centroid : array-like, shape (3,)
+
+    Returns
+    -------
+    ndarray, shape (k,)
+    """
+    x = np.asarray(centers, float) - np.asarray(centroid, float)
+    v = np.asarray(radii, float) ** 3
+    m0 = mass * v / v.sum()
+    # rows: sum m = M, sum m x = 0 (about the centroid); unknowns (a, b) of m = m0 (1 + a + b.x)
+    a_mat = np.vstack([np.r_[m0.sum(), m0 @ x], np.column_stack([m0 @ x, (m0[:, None] * x).T @ x])])
+    rhs = np.r_[0.0, -(m0 @ x)]
+    coef = np.linalg.lstsq(a_mat, rhs, rcond=None)[0]
+    m = m0 * (1.0 + coef[0] + x @ coef[1:])
+    if np.all(m > 1e-3 * m0):
+        return m
+    from scipy.optimize import lsq_linear
+
+    # the same four equations, lengths scaled to about 1, each member at least a share of its volume's mass
+    eq = np.vstack([np.ones(len(v)), x.T / max(np.abs(x).max(), 1e-300)])
+    rhs = np.r_[mass, 0.0, 0.0, 0.0]
+    for floor in (1e-2, 1e-4, 1e-6):
+        sol = lsq_linear(eq, rhs, bounds=(floor * m0, np.inf), method="bvls", tol=1e-14).x
+        if np.abs(eq @ sol - rhs).max() < 1e-12 * mass:
+            break
+    return sol * (mass / sol.sum())
+
+
+# ----------------------------------------------------------------------------------------------
+# the deck
+# ----------------------------------------------------------------------------------------------
+def _wall_region(container, unit: float, top: float) -> str:
+    o = np.asarray(container.origin, float) * unit
+    if container.kind == "box":
+        lx, ly, _ = (float(s) * unit for s in container.size)
+        return (
+            f"region container block {o[0]:.17g} {o[0] + lx:.17g} {o[1]:.17g} {o[1] + ly:.17g} "
+            f"{o[2]:.17g} {top * unit:.17g} side in open 6 units box"
+        )
+    if container.kind == "cylinder":
+        r = float(container.size[0]) * unit
+        return (
+            f"region container cylinder z {o[0]:.17g} {o[1]:.17g} {r:.17g} {o[2]:.17g} {top * unit:.17g} "
+            "side in open 2 units box"
+        )
+    raise InputError(
+        f"LAMMPS takes box and cylinder containers, got {container!r}: no LAMMPS region reads an "
+        "STL; settle or export this container with engine = 'yade' or 'liggghts'"
+    )
+
+
+def write_deck(
+    folder,
+    bodies,
+    container,
+    *,
+    material,
+    unit: float = 1.0,
+    gravity: float = GRAVITY,
+    steps: int = 100000,
+    dt: float | None = None,
+    dt_factor: float = 0.2,
+    every: int = 1000,
+    kinetic: float = 1e-5,
+    unsafe_dt: bool = False,
+) -> Path:
+    """The LAMMPS deck folder (see the module). ``lmp -in FOLDER/in.pack`` runs it, under MPI too.
+
+    Parameters
+    ----------
+    folder : path-like
+        Written atomically.
+    bodies : BodySet
+        At their final poses, pack units.
+    container : Container
+        A box or a cylinder.
+    material : Material
+        Its ``young`` is the Hertz modulus (`grainforge.engines.physics.contact_young` with ``law='hertz'``).
+    unit : float
+        Metres per pack length unit.
+    gravity : float
+        m/s^2.
+    steps, every : int
+        The run's steps and the settled check's interval.
+    dt, dt_factor, unsafe_dt : see `grainforge.engines.physics.safe_timestep`
+    kinetic : float
+        Settled when the bodies' kinetic energy over (mass g mean d_eq) is below it.
+
+    Returns
+    -------
+    Path
+    """
+    check_pack(bodies, container, unit)
+    si = scaled(bodies, unit)
+    n = len(si)
+    wall_v, _ = open_walls(bodies, container)
+    top = float(wall_v[:, 2].max())
+    region = _wall_region(container, unit, top)
+    rb = float(bounding_radii(si).max())
+    lo = np.minimum(wall_v.min(0) * unit, si.centers.min(0)) - 2 * rb
+    hi = np.maximum(wall_v.max(0) * unit, si.centers.max(0)) + 2 * rb
+    hi[2] += 4 * rb  # room above the rim: a body that jumps out is reported, not lost at the box
+    mass = material.density * si.volume
+    atoms, mols = [], []
+    offset = np.zeros(n)
+    for i in range(n):
+        s = np.flatnonzero(si.sphere_body == i)
+        m = member_masses(si.centers[s], si.radii[s], mass[i], si.centroid[i])
+        com = (m[:, None] * si.centers[s]).sum(0) / m.sum()
+        offset[i] = np.linalg.norm(com - si.centroid[i]) / (2 * si.equivalent_radius[i])
+        rho = m / (4.0 / 3.0 * np.pi * si.radii[s] ** 3)
+        for j, k in enumerate(s):
+            c = si.centers[k]
+            atoms.append(f"{k + 1} 1 {2 * si.radii[k]:.17g} {rho[j]:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g}")
+            mols.append(f"{k + 1} {i + 1}")
+    data = [
+        f"grainforge: {si.radii.size} member spheres of {n} rigid bodies (SI units)",
+        "",
+        f"{si.radii.size} atoms",
+        "1 atom types",
+        "",
+        f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi",
+        f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
+        f"{lo[2]:.17g} {hi[2]:.17g} zlo zhi",
+        "",
+        "Atoms # sphere",
+        "",
+        *atoms,
+        "",
+        "Molecules",
+        "",
+        *mols,
+    ]
+    rigid = [
+        f"# grainforge: {n} bodies; id mass xcm ycm zcm ixx iyy izz ixy ixz iyz vx vy vz lx ly lz "
+        "ixcm iycm izcm (SI, about the centre of mass)",
+        str(n),
+    ]
+    for i in range(n):
+        c, t = si.centroid[i], material.density * si.inertia[i]
+        rigid.append(
+            f"{i + 1} {mass[i]:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {t[0, 0]:.17g} {t[1, 1]:.17g} "
+            f"{t[2, 2]:.17g} {t[0, 1]:.17g} {t[0, 2]:.17g} {t[1, 2]:.17g} 0 0 0 0 0 0 0 0 0"
+        )
+    r_max = float(si.radii.max())
+    skin = 0.2 * float(si.radii.min())
+    mean_d = float(2 * si.equivalent_radius.mean())
+    folder = Path(folder)
+    with atomic_dir(folder) as tmp:
+        write_text(tmp / "data.pack", "\n".join(data) + "\n")
+        write_text(tmp / "bodies.rigid", "\n".join(rigid) + "\n")
+        write_text(
+            tmp / "units.json",
+            json.dumps(
+                {
+                    "units": "si",
+                    "length_per_m": 1.0,
+                    "mass_per_kg": 1.0,
+                    "time_per_s": 1.0,
+                    "unit_of_pack": unit,
+                    # gravity's lever arm where the members' centre of mass cannot reach the body's (member_masses)
+                    "gravity_offset_over_deq_max": float(offset.max()),
+                    "bodies_with_gravity_offset_over_1e-6": int((offset > 1e-6).sum()),
+                }
+            )
+            + "\n",
+        )
+        fill_template(
+            "pack.in",
+            tmp / "in.pack",
+            folder="lammps_templates",
+            n=n,
+            spheres=int(si.radii.size),
+            young=float(material.young),
+            poisson=material.poisson,
+            restitution=material.restitution,
+            friction=material.friction,
+            steps=int(steps),
+            every=int(every),
+            kinetic=float(kinetic),
+            gravity=float(gravity),
+            dt=deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt),
+            mgd=float(mass.sum() * GRAVITY * mean_d),
+            skin=skin,
+            ghost=2 * rb + 2 * r_max + 2 * skin,
+            wall_region=region,
+            container=repr(container),
+        )
+    return folder
+
+
+def run_deck(
+    deck,
+    *,
+    ranks: int | None = None,
+    variables: dict | None = None,
+    timeout: float | None = None,
+    executable=None,
+    progress: tuple | None = None,
+    stall: float | None = None,
+) -> EngineRun:
+    """``[mpirun -np RANKS] lmp -in DECK/in.pack -var k v ...`` in DECK.
+
+    Parameters
+    ----------
+    deck : path-like
+    ranks : int, optional
+        MPI ranks (default `default_ranks`).
+    variables : dict, optional
+        Deck variables to override (``steps``, ``gravity``, ``every``, ``kinetic``).
+    timeout, stall : float, optional
+    executable : path-like, optional
+    progress : (regex, total, description), optional
+
+    Returns
+    -------
+    EngineRun
+    """
+    deck = Path(deck)
+    if not (deck / "in.pack").is_file():
+        raise InputError(f"{deck}: not a grainforge LAMMPS deck (no in.pack)")
+    run = run_lammps(
+        deck / "in.pack",
+        workdir=deck,
+        ranks=default_ranks() if ranks is None else ranks,
+        executable=executable,
+        variables=variables,
+        log_name="lammps_deck.log",
+        expect=["atoms.dump", "bodies.dump"],
+        timeout=timeout,
+        progress=progress,
+        stall=stall,
+    )
+    if "grainforge-deck-done" not in run.log_text():
+        raise EngineError(f"LAMMPS did not reach the end of {deck / 'in.pack'}; log: {run.log}")
+    return run
+
+
+def _dump_rows(path, columns: int) -> np.ndarray:
+    from ..io.dem import read_dump_last
+
+    return read_dump_last(path, columns)
+
+
+def read_result(deck, bodies, unit: float = 1.0) -> dict:
+    """What a LAMMPS deck run left, for the exported ``bodies`` (pack units, ``unit`` metres each).
+
+    Parameters
+    ----------
+    deck : path-like
+    bodies : BodySet
+        As exported.
+    unit : float
+
+    Returns
+    -------
+    dict
+        ``poses`` (n, 7, metres; each body's centroid and turn from the exported pose, fitted to its member
+        spheres; NaN for a body that lost a member), ``lost`` (their indices), ``mass`` (kg), ``inertia``
+        (n, 3, 3, kg m^2, world frame), ``steps`` and the ``history`` of the settled checks.
+    """
+    deck = Path(deck)
+    si = scaled(bodies, unit)
+    atoms = _dump_rows(deck / "atoms.dump", 6)
+    by_id = {int(r[0]): r for r in atoms}
+    n = len(si)
+    poses = np.full((n, 7), np.nan)
+    lost = []
+    for i in range(n):
+        s = np.flatnonzero(si.sphere_body == i)
+        rows = [by_id.get(int(k) + 1) for k in s]
+        if any(r is None for r in rows) or not np.all(np.isfinite(np.array(rows)[:, 2:5])):
+            lost.append(i)
+            continue
+        rows = np.array(rows)
+        if not (np.all(rows[:, 1] == i + 1) and np.allclose(rows[:, 5], si.radii[s], rtol=1e-9, atol=0)):
+            raise EngineError(
+                f"{deck / 'atoms.dump'}: the atoms of body {i} are not the deck's; log: {deck / 'lammps_deck.log'}"
+            )
+        rot, t = kabsch(si.centers[s] - si.centroid[i], rows[:, 2:5])
+        poses[i, :3] = t
+        poses[i, 3:] = matrix_to_quat(rot)
+    props = _dump_rows(deck / "bodies.dump", 12)
+    mass, inertia = np.full(n, np.nan), np.full((n, 3, 3), np.nan)
+    for r in props:
+        i = int(r[0]) - 1
+        if 0 <= i < n:
+            rot = quat_to_matrix(r[8:12])
+            mass[i] = r[1]
+            inertia[i] = rot @ np.diag(r[5:8]) @ rot.T
+    text = (deck / "lammps_deck.log").read_text(errors="replace") if (deck / "lammps_deck.log").is_file() else ""
+    hist = [(int(a), float(b)) for a, b in re.findall(r"grainforge-check step=(\d+) kinetic=(\S+)", text)]
+    return {
+        "poses": poses,
+        "lost": lost,
+        "mass": mass,
+        "inertia": inertia,
+        "steps": hist[-1][0] if hist else 0,
+        "history": {"step": [h[0] for h in hist], "kinetic": [h[1] for h in hist]},
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# settling
+# ----------------------------------------------------------------------------------------------
+def settle(
+    bodies,
+    container,
+    poses_init,
+    unit,
+    workdir,
+    *,
+    material,
+    dt,
+    max_steps,
+    check_every,
+    kinetic,
+    ranks=None,
+    unsafe_dt=False,
+    timeout=None,
+    executable=None,
+    progress=False,
+    stall=None,
+    **_,
+):
+    """Settle ``bodies`` (pack units, ``unit`` metres each) from ``poses_init`` with LAMMPS in ``workdir``.
+
+    The parameters are those of `grainforge.engines.yade.settle`, and ``ranks`` (MPI processes, default
+    `default_ranks`); YADE's ``damping``, ``unbalanced`` and ``threads`` do not apply (LAMMPS dissipates by
+    restitution). An initial downward speed ``v0`` is not taken (the bodies start at rest).
+
+    Returns
+    -------
+    result : dict
+        ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres), ``ranks``.
+    run : EngineRun
+    """
+    posed = moved(bodies, poses_init)
+    deck = write_deck(
+        Path(workdir) / "deck",
+        posed,
+        container,
+        material=material,
+        unit=unit,
+        gravity=GRAVITY,
+        steps=int(max_steps),
+        dt=dt,
+        every=int(check_every),
+        kinetic=kinetic,
+        unsafe_dt=unsafe_dt,
+    )
+    bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (lammps)") if progress else None
+    nranks = default_ranks() if ranks is None else int(ranks)
+    run = run_deck(deck, ranks=nranks, timeout=timeout, executable=executable, progress=bar, stall=stall)
+    r = read_result(deck, posed, unit=unit)
+    poses = np.full((len(bodies), 7), np.nan)
+    for i in range(len(bodies)):
+        if i in r["lost"]:
+            continue
+        rot = quat_to_matrix(r["poses"][i, 3:]) @ quat_to_matrix(poses_init[i, 3:])  # start turn, then LAMMPS'
+        poses[i, :3] = r["poses"][i, :3]
+        poses[i, 3:] = matrix_to_quat(rot)
+    ke = r["history"]["kinetic"]
+    res = {
+        "steps": r["steps"],
+        "settled": bool(ke and ke[-1] < kinetic),
+        "lost": r["lost"],
+        "history": r["history"],
+        "poses": poses,
+        "ranks": nranks,
+    }
+    return res, run
+
+
+# ----------------------------------------------------------------------------------------------
+# checks
+# ----------------------------------------------------------------------------------------------
+def check_lammps(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=None, ranks: int = 1) -> dict:
+    """Run a one-sphere free fall in LAMMPS; return its result and the analytic drop's error.
+
+    Parameters
+    ----------
+    workdir : path-like
+    steps : int
+    dt : float
+    executable : path-like, optional
+    ranks : int
+
+    Returns
+    -------
+    dict
+    """
+    workdir = Path(workdir)
+    z0 = 0.5
+    deck = fill_template(
+        "freefall.in", workdir / "freefall.in", folder="lammps_templates", dt=dt, steps=steps, z0=z0, zmax=1.0
+    )
+    run = run_lammps(deck, workdir=workdir, executable=executable, ranks=ranks, timeout=300)
+    text = run.log_text()
+    m = re.search(r"grainforge-result z=(\S+) t=(\S+)", text)
+    if m is None:
+        raise EngineError(f"LAMMPS printed no result line; log: {run.log}")
+    version = re.search(r"LAMMPS \(([^)]+)\)", text)
+    return freefall_result(
+        "lammps",
+        z0,
+        float(m.group(1)),
+        float(m.group(2)),
+        run,
+        version=version.group(1) if version else "unknown",
+        steps=steps,
+    )
+
+
+def lammps_body_check(
+    bodies, workdir, *, density: float = 2650.0, steps: int = 10, ranks: int = 1, executable=None
+) -> list[dict]:
+    """Write ``bodies`` as a LAMMPS deck in a box around them, step without gravity and read what LAMMPS
+    integrates; per body: mass and inertia tensor errors against grainforge's.
+
+    Parameters
+    ----------
+    bodies : BodySet
+        SI units.
+    workdir : path-like
+    density : float
+    steps : int
+    ranks : int
+    executable : path-like, optional
+
+    Returns
+    -------
+    list of dict
+        ``mass``, ``mass_error``, ``inertia_error`` per body.
+    """
+    from ..containers import box
+    from .physics import Material
+
+    lo = bodies.centers.min(0) - 2 * bodies.radii.max()
+    hi = bodies.centers.max(0) + 2 * bodies.radii.max()
+    container = box(*(hi - lo), origin=lo)
+    deck = write_deck(
+        Path(workdir) / "deck",
+        bodies,
+        container,
+        material=Material(density=density),
+        unit=1.0,
+        gravity=0.0,
+        steps=steps,
+        every=steps,
+        kinetic=0.0,
+        dt=1e-7,
+    )
+    run_deck(deck, ranks=ranks, executable=executable, timeout=600)
+    r = read_result(deck, bodies, unit=1.0)
+    out = []
+    for i in range(len(bodies)):
+        out.append(
+            {
+                "mass": float(r["mass"][i]),
+                "mass_error": abs(r["mass"][i] / (density * bodies.volume[i]) - 1),
+                "inertia_error": tensor_error(r["inertia"][i], density * bodies.inertia[i]),
+            }
+        )
+    return out

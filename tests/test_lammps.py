@@ -1,0 +1,154 @@
+"""LAMMPS, run for real under ``mpirun -np 2``: the deck holds the bodies as exported (poses, masses, inertia),
+gravity acts on each body as a whole, a settled pack stays at rest, the poses do not depend on the ranks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from grainforge import containers
+from grainforge.bodies import build_bodies, moved, scaled
+from grainforge.engines import Material, lammps
+from grainforge.errors import EngineError, InputError
+from grainforge.geometry import quat_to_matrix
+from grainforge.settle import cloud, settle
+
+UNIT = 1e-3  # metres per voxel: grains about 14 mm across
+
+
+@pytest.fixture(scope="module")
+def grains(snow_segmentation):
+    """The 16 largest snow grains, 10-sphere clumps, voxel lengths."""
+    lab = snow_segmentation.labels
+    keep = np.argsort(np.bincount(lab.ravel())[1:])[-16:] + 1
+    return build_bodies(np.where(np.isin(lab, keep), lab, 0), spacing=1.0, spheres=10, mesh_faces=None, workers=1)
+
+
+@pytest.fixture(scope="module")
+def loose(grains):
+    """The grains in grainforge's loose cloud in a box: no two touch, none touches a wall."""
+    box = containers.box(90.0, 90.0, 120.0)
+    poses, _ = cloud(grains, box, rng=4)
+    return moved(grains, poses), box
+
+
+def test_member_masses_put_the_body_mass_at_its_centre(grains):
+    """Independent of LAMMPS: the members' masses sum to the body's and their centre of mass is the body's."""
+    for i in range(len(grains)):
+        s = grains.sphere_body == i
+        m = lammps.member_masses(grains.centers[s], grains.radii[s], 2.5, grains.centroid[i])
+        assert np.all(m >= 0)
+        assert abs(m.sum() - 2.5) < 1e-12
+        com = (m[:, None] * grains.centers[s]).sum(0) / m.sum()
+        assert np.linalg.norm(com - grains.centroid[i]) < 1e-9 * grains.equivalent_radius[i]
+
+
+def test_round_trip_gravity_off(loose, tmp_path):
+    """Gravity off, no contacts: after 300 steps on 2 ranks every pose is as exported to 1e-9 of d_eq, every
+    body's mass and inertia tensor as given (LAMMPS' own from the infile)."""
+    bodies, box = loose
+    density = 2650.0
+    deck = lammps.write_deck(tmp_path / "lammps_deck", bodies, box, material=Material(young=1e7), unit=UNIT)
+    lammps.run_deck(deck, ranks=2, variables={"steps": 300, "gravity": 0})
+    res = lammps.read_result(deck, bodies, unit=UNIT)
+    si = scaled(bodies, UNIT)
+    deq = 2 * si.equivalent_radius
+    assert not res["lost"]
+    pos = np.linalg.norm(res["poses"][:, :3] - si.centroid, axis=1) / deq
+    rot = np.array([np.abs(quat_to_matrix(q) - np.eye(3)).max() for q in res["poses"][:, 3:]])
+    assert pos.max() < 1e-9 and rot.max() < 1e-9
+    mass_err = np.abs(res["mass"] / (density * si.volume) - 1)
+    t = density * si.inertia
+    inertia_err = np.linalg.norm(res["inertia"] - t, axis=(1, 2)) / np.linalg.norm(t, axis=(1, 2))
+    assert mass_err.max() < 1e-9 and inertia_err.max() < 1e-6
+
+
+def test_free_fall_of_bodies_is_exact(loose, tmp_path):
+    """Gravity on, no contact yet: every body drops the same g t^2 / 2 (to the integrator's first-step
+    offset of 1/n in n steps, as `grainforge.engines.physics.freefall_result` allows) without turning:
+    gravity's force is the body's weight and its torque about the centre of mass zero, because the members'
+    masses are balanced."""
+    bodies, box = loose
+    lifted = moved(bodies, np.c_[bodies.centroid + [0, 0, 400.0], np.tile([1.0, 0, 0, 0], (len(bodies), 1))])
+    tall = containers.box(90.0, 90.0, 600.0)
+    deck = lammps.write_deck(tmp_path / "d", lifted, tall, material=Material(young=1e7), unit=UNIT, dt=1e-5)
+    lammps.run_deck(deck, ranks=2, variables={"steps": 2000, "every": 2000, "kinetic": 0})
+    res = lammps.read_result(deck, lifted, unit=UNIT)
+    si = scaled(lifted, UNIT)
+    t = 2000 * 1e-5
+    drop = si.centroid[:, 2] - res["poses"][:, 2]
+    assert np.ptp(drop) < 1e-9 * drop.mean()
+    assert abs(drop.mean() / (0.5 * 9.81 * t * t) - 1) < 2 / 2000
+    rot = np.array([np.abs(quat_to_matrix(q) - np.eye(3)).max() for q in res["poses"][:, 3:]])
+    assert rot.max() < 1e-9
+
+
+def test_settle_then_run_on_stays_at_rest_and_ranks_agree(grains, tmp_path):
+    """Settled with LAMMPS into a cylinder: nothing lost, nothing outside, no deep overlap; the settled pack run
+    on with gravity barely moves; one rank and two ranks give the same poses."""
+    from grainforge.check import check
+
+    cyl = containers.cylinder(45.0, 150.0, centre=(45.0, 45.0))
+    kw = dict(
+        engine="lammps", unit=UNIT, material=Material(young=5e6), max_steps=60000, check_every=2000, kinetic=1e-5, rng=2
+    )
+    res = settle(grains, cyl, workdir=tmp_path / "two", threads=1, ranks=2, **kw)
+    assert res.settled and not len(res.escaped)
+    final = moved(grains, res.poses)
+    r = check(final, cyl, tolerance=0.01)
+    assert r.pairs_over_tolerance == 0 and r.walls_over_tolerance == 0 and not len(r.outside), r.summary()
+    one = settle(grains, cyl, workdir=tmp_path / "one", ranks=1, **kw)
+    deq = 2 * grains.equivalent_radius
+    assert np.max(np.linalg.norm(one.poses[:, :3] - res.poses[:, :3], axis=1) / deq) < 1e-3
+    deck = lammps.write_deck(tmp_path / "on", final, cyl, material=Material(young=5e6), unit=UNIT)
+    lammps.run_deck(deck, ranks=2, variables={"steps": 2000, "every": 1000, "kinetic": 0})
+    on = lammps.read_result(deck, final, unit=UNIT)
+    moved_by = np.linalg.norm(on["poses"][:, :3] / UNIT - final.centroid, axis=1) / deq
+    assert np.max(moved_by) < 0.01
+
+
+def test_faults_name_the_fix(loose, tmp_path):
+    bodies, box = loose
+    with pytest.raises(EngineError, match="apt-get install lammps"):
+        lammps.run_lammps(tmp_path / "in.pack", workdir=tmp_path, executable="/nonexistent/lmp")
+    mesh = containers.from_mesh(box.mesh())
+    with pytest.raises(InputError, match="no LAMMPS region reads an STL"):
+        lammps.write_deck(tmp_path / "m", bodies, mesh, material=Material(young=1e7), unit=UNIT)
+    deck = lammps.write_deck(tmp_path / "bad", bodies, box, material=Material(young=1e7), unit=UNIT)
+    with pytest.raises(EngineError, match="lammps_deck.log"):
+        lammps.run_deck(deck, ranks=2, variables={"steps": "ten"})
+
+
+def test_scene_settles_with_lammps_and_its_deck_runs_as_it_is(tmp_path, small_snow_npy):
+    """A scene with [settle] engine = "lammps", ranks = 2 and the lammps_deck output: settled, checked by fcl, and
+    the exported deck runs unchanged with a plain ``lmp -in in.pack`` (one process, no mpirun)."""
+    import subprocess
+
+    from grainforge.scene import run
+
+    from test_scene import npy_scene
+
+    scene = npy_scene(
+        tmp_path,
+        small_snow_npy,
+        ["settled", "check", "lammps_deck", "summary"],
+        '[bodies]\nsource = "scan"\nspheres = 8\nmesh_faces = 200\n'
+        '[settle]\nengine = "lammps"\nranks = 2\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\n'
+        "unit = 1e-3\nmax_steps = 200000\ncheck_every = 2500\n",
+    )
+    s = run(scene)
+    st, ck = s["settle"], s["check"]
+    assert st["engine"] == "lammps" and st["settled"] and st["escaped"] == 0 and st["lost"] == 0
+    assert ck["pairs_over_tolerance"] == 0 and ck["outside_container"] == 0 and ck["walls_over_tolerance"] == 0
+    assert s["export"]["formats"] == ["lammps"]
+    deck = tmp_path / "out" / "lammps_deck"
+    assert {p.name for p in deck.iterdir()} >= {"in.pack", "data.pack", "bodies.rigid", "units.json"}
+    proc = subprocess.run(
+        ["lmp", "-in", "in.pack", "-var", "steps", "500", "-log", "none"],
+        cwd=deck,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "grainforge-deck-done" in proc.stdout
