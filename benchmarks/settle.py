@@ -9,7 +9,8 @@ sphere-steps per second, settled, escaped, final porosity; then grainforge's che
 settled pack, and for the mesh bodies fcl's manager against ``trimesh.collision.CollisionManager`` on the
 same meshes at the same poses, timed in the same run (the ratio is the number that holds on a noisy machine).
 
-Run:  python benchmarks/settle.py [--quick] [--engines yade liggghts]
+Run:  python benchmarks/settle.py [--quick] [--engines yade liggghts lammps:1 lammps:2]
+(``lammps:N``: LAMMPS under ``mpirun -np N``; its E is `contact_young`'s Hertz modulus, as the scene gives it.)
 """
 
 from __future__ import annotations
@@ -114,7 +115,10 @@ def main(argv=None):
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     final_for_meshes = None
-    for engine in args.engines:
+    for spec in args.engines:
+        engine, _, ranks = spec.partition(":")
+        law = "hertz" if engine in ("liggghts", "lammps") and args.young is None else "linear"
+        e_run = args.young or contact_young(bodies, cyl, density=2650.0, unit=1e-3, law=law)
         with tempfile.TemporaryDirectory() as tmp:
             try:
                 res = settle(
@@ -123,15 +127,16 @@ def main(argv=None):
                     workdir=tmp,
                     engine=engine,
                     unit=1e-3,
-                    material=Material(young=young),
+                    material=Material(young=e_run),
                     max_steps=args.max_steps,
                     check_every=2500,
                     threads=2,
+                    ranks=int(ranks) if ranks else None,
                     rng=1,
                     timeout=4 * 3600,
                 )
             except Exception as exc:  # noqa: BLE001 - a benchmark row says what failed
-                print(f"| {engine} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
+                print(f"| {spec} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
                 continue
         ok = np.all(np.isfinite(res.poses), axis=1)
         final = moved(
@@ -143,7 +148,7 @@ def main(argv=None):
         por = settled_porosity(vox, cyl, pack.spacing, below=level)
         sps = bodies.radii.size * res.steps / res.seconds
         print(
-            f"| {engine} | {len(bodies)} | {bodies.radii.size} | {res.steps} | {res.seconds:.0f} | {sps:.3g} | "
+            f"| {spec} | {len(bodies)} | {bodies.radii.size} | {res.steps} | {res.seconds:.0f} | {sps:.3g} | "
             f"{res.settled} | {len(res.escaped)} | {por:.3f} | {chk.pairs_over_tolerance} | "
             f"{chk.max_penetration_over_deq:.4f} | {chk.walls_over_tolerance} | {chk.seconds:.2f} |",
             flush=True,
