@@ -612,6 +612,22 @@ ERROR_COLUMNS = (
 )
 
 
+#: the arrays of a `BodySet` that `BodySet.save` writes and `BodySet.load` reads
+_ARRAYS = (
+    "labels",
+    "volume",
+    "centroid",
+    "inertia",
+    "sphere_body",
+    "centers",
+    "radii",
+    "vert_start",
+    "vertices",
+    "face_start",
+    "faces",
+)
+
+
 @dataclass(repr=False)
 class BodySet:
     """The bodies of a pack, in the engines' (x, y, z) frame (lengths in the pack's units).
@@ -696,22 +712,7 @@ class BodySet:
 
         from .io.atomic import atomic_path
 
-        arrays = {
-            k: getattr(self, k)
-            for k in (
-                "labels",
-                "volume",
-                "centroid",
-                "inertia",
-                "sphere_body",
-                "centers",
-                "radii",
-                "vert_start",
-                "vertices",
-                "face_start",
-                "faces",
-            )
-        }
+        arrays = {k: getattr(self, k) for k in _ARRAYS}
         arrays.update({f"error_{k}": v for k, v in self.errors.items()})
         arrays["spacing"] = np.asarray(self.spacing)
         arrays["meta"] = np.array(json.dumps(self.meta, default=str))
@@ -727,22 +728,7 @@ class BodySet:
             d = {k: z[k] for k in z.files}
         errors = {k[6:]: d.pop(k) for k in list(d) if k.startswith("error_")}
         return cls(
-            **{
-                k: d[k]
-                for k in (
-                    "labels",
-                    "volume",
-                    "centroid",
-                    "inertia",
-                    "sphere_body",
-                    "centers",
-                    "radii",
-                    "vert_start",
-                    "vertices",
-                    "face_start",
-                    "faces",
-                )
-            },
+            **{k: d[k] for k in _ARRAYS},
             errors=errors,
             spacing=tuple(d["spacing"].tolist()),
             meta=json.loads(str(d["meta"])),
