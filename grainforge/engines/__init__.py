@@ -74,7 +74,6 @@ __all__ = [
     "yade_threads",
     "run_lammps",
     "check_lammps",
-    "lammps_body_check",
 ]
 
 _LAZY = {
@@ -88,7 +87,6 @@ _LAZY = {
     "liggghts_body_check": "liggghts",
     "run_lammps": "lammps",
     "check_lammps": "lammps",
-    "lammps_body_check": "lammps",
 }
 
 

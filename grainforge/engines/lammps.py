@@ -28,8 +28,17 @@ from ..bodies import bounding_radii, moved, scaled
 from ..errors import EngineError, InputError
 from ..geometry import kabsch, matrix_to_quat, quat_to_matrix
 from ..io.atomic import atomic_dir, write_text
+from ..io.dem import read_dump_last
 from ..parallel import available_cpus
-from .physics import GRAVITY, check_pack, deck_timestep, freefall_result, open_walls, tensor_error
+from .physics import (
+    GRAVITY,
+    check_history,
+    check_pack,
+    deck_timestep,
+    freefall_result,
+    open_walls,
+    settled_from_start,
+)
 from .process import EngineRun, fill_template, find_engine, line_buffered, mpi_command, run_engine
 
 __all__ = [
@@ -41,7 +50,6 @@ __all__ = [
     "run_deck",
     "read_result",
     "check_lammps",
-    "lammps_body_check",
 ]
 
 
@@ -340,12 +348,6 @@ def run_deck(
     return run
 
 
-def _dump_rows(path, columns: int) -> np.ndarray:
-    from ..io.dem import read_dump_last
-
-    return read_dump_last(path, columns)
-
-
 def read_result(deck, bodies, unit: float = 1.0) -> dict:
     """What a LAMMPS deck run left, for the exported ``bodies`` (pack units, ``unit`` metres each).
 
@@ -365,7 +367,7 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
     """
     deck = Path(deck)
     si = scaled(bodies, unit)
-    atoms = _dump_rows(deck / "atoms.dump", 6)
+    atoms = read_dump_last(deck / "atoms.dump", 6)
     by_id = {int(r[0]): r for r in atoms}
     n = len(si)
     poses = np.full((n, 7), np.nan)
@@ -384,7 +386,7 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
         rot, t = kabsch(si.centers[s] - si.centroid[i], rows[:, 2:5])
         poses[i, :3] = t
         poses[i, 3:] = matrix_to_quat(rot)
-    props = _dump_rows(deck / "bodies.dump", 12)
+    props = read_dump_last(deck / "bodies.dump", 12)
     mass, inertia = np.full(n, np.nan), np.full((n, 3, 3), np.nan)
     for r in props:
         i = int(r[0]) - 1
@@ -393,14 +395,12 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
             mass[i] = r[1]
             inertia[i] = rot @ np.diag(r[5:8]) @ rot.T
     text = (deck / "lammps_deck.log").read_text(errors="replace") if (deck / "lammps_deck.log").is_file() else ""
-    hist = [(int(a), float(b)) for a, b in re.findall(r"grainforge-check step=(\d+) kinetic=(\S+)", text)]
     return {
         "poses": poses,
         "lost": lost,
         "mass": mass,
         "inertia": inertia,
-        "steps": hist[-1][0] if hist else 0,
-        "history": {"step": [h[0] for h in hist], "kinetic": [h[1] for h in hist]},
+        **check_history(text),
     }
 
 
@@ -456,23 +456,8 @@ def settle(
     bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (lammps)") if progress else None
     nranks = default_ranks() if ranks is None else int(ranks)
     run = run_deck(deck, ranks=nranks, timeout=timeout, executable=executable, progress=bar, stall=stall)
-    r = read_result(deck, posed, unit=unit)
-    poses = np.full((len(bodies), 7), np.nan)
-    for i in range(len(bodies)):
-        if i in r["lost"]:
-            continue
-        rot = quat_to_matrix(r["poses"][i, 3:]) @ quat_to_matrix(poses_init[i, 3:])  # start turn, then LAMMPS'
-        poses[i, :3] = r["poses"][i, :3]
-        poses[i, 3:] = matrix_to_quat(rot)
-    ke = r["history"]["kinetic"]
-    res = {
-        "steps": r["steps"],
-        "settled": bool(ke and ke[-1] < kinetic),
-        "lost": r["lost"],
-        "history": r["history"],
-        "poses": poses,
-        "ranks": nranks,
-    }
+    res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic)
+    res["ranks"] = nranks
     return res, run
 
 
@@ -514,56 +499,3 @@ def check_lammps(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=Non
         version=version.group(1) if version else "unknown",
         steps=steps,
     )
-
-
-def lammps_body_check(
-    bodies, workdir, *, density: float = 2650.0, steps: int = 10, ranks: int = 1, executable=None
-) -> list[dict]:
-    """Write ``bodies`` as a LAMMPS deck in a box around them, step without gravity and read what LAMMPS
-    integrates; per body: mass and inertia tensor errors against grainforge's.
-
-    Parameters
-    ----------
-    bodies : BodySet
-        SI units.
-    workdir : path-like
-    density : float
-    steps : int
-    ranks : int
-    executable : path-like, optional
-
-    Returns
-    -------
-    list of dict
-        ``mass``, ``mass_error``, ``inertia_error`` per body.
-    """
-    from ..containers import box
-    from .physics import Material
-
-    lo = bodies.centers.min(0) - 2 * bodies.radii.max()
-    hi = bodies.centers.max(0) + 2 * bodies.radii.max()
-    container = box(*(hi - lo), origin=lo)
-    deck = write_deck(
-        Path(workdir) / "deck",
-        bodies,
-        container,
-        material=Material(density=density),
-        unit=1.0,
-        gravity=0.0,
-        steps=steps,
-        every=steps,
-        kinetic=0.0,
-        dt=1e-7,
-    )
-    run_deck(deck, ranks=ranks, executable=executable, timeout=600)
-    r = read_result(deck, bodies, unit=1.0)
-    out = []
-    for i in range(len(bodies)):
-        out.append(
-            {
-                "mass": float(r["mass"][i]),
-                "mass_error": abs(r["mass"][i] / (density * bodies.volume[i]) - 1),
-                "inertia_error": tensor_error(r["inertia"][i], density * bodies.inertia[i]),
-            }
-        )
-    return out

@@ -26,11 +26,21 @@ import numpy as np
 
 from ..bodies import bounding_radii, moved, scaled
 from ..errors import EngineError, InputError
-from ..geometry import kabsch, matrix_to_quat, quat_to_matrix
+from ..geometry import kabsch, matrix_to_quat
 from ..io.atomic import atomic_dir, write_text
 from ..io.dem import liggghts_template_line, primes_above, read_dump_last, write_liggghts_templates
 from ..io.stl import write_stl
-from .physics import GRAVITY, Units, check_pack, deck_timestep, freefall_result, open_walls, tensor_error
+from .physics import (
+    GRAVITY,
+    Units,
+    check_history,
+    check_pack,
+    deck_timestep,
+    freefall_result,
+    open_walls,
+    settled_from_start,
+    tensor_error,
+)
 from .process import EngineRun, fill_template, find_engine, line_buffered, mpi_command, run_engine
 
 __all__ = [
@@ -120,22 +130,7 @@ def settle(
     )
     bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (liggghts)") if progress else None
     run = run_deck(deck, timeout=timeout, executable=executable, progress=bar, stall=stall)
-    r = read_result(deck, posed, unit=unit)
-    poses = np.full((len(bodies), 7), np.nan)
-    for i in range(len(bodies)):
-        if i in r["lost"]:
-            continue
-        rot = quat_to_matrix(r["poses"][i, 3:]) @ quat_to_matrix(poses_init[i, 3:])  # cloud turn, then LIGGGHTS'
-        poses[i, :3] = r["poses"][i, :3]
-        poses[i, 3:] = matrix_to_quat(rot)
-    ke = r["history"]["kinetic"]
-    res = {
-        "steps": r["steps"],
-        "settled": bool(ke and ke[-1] < kinetic),
-        "lost": r["lost"],
-        "history": r["history"],
-        "poses": poses,
-    }
+    res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic)
     return res, run
 
 
@@ -349,15 +344,13 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
             inertia[i] = axes @ np.diag(r[1:4]) @ axes.T / u.inertia
             centre[i] = xcm[j]
     text = "\n".join(f.read_text(errors="replace") for f in deck.glob("*.log"))
-    hist = [(int(a), float(b)) for a, b in re.findall(r"grainforge-check step=(\d+) kinetic=(\S+)", text)]
     return {
         "poses": poses,
         "lost": lost,
         "mass": mass,
         "inertia": inertia,
         "body_centre": centre,
-        "steps": hist[-1][0] if hist else 0,
-        "history": {"step": [h[0] for h in hist], "kinetic": [h[1] for h in hist]},
+        **check_history(text),
     }
 
 

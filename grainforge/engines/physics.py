@@ -39,6 +39,8 @@ __all__ = [
     "deck_timestep",
     "freefall_result",
     "tensor_error",
+    "check_history",
+    "settled_from_start",
 ]
 
 log = logging.getLogger(__name__)
@@ -301,3 +303,61 @@ def tensor_error(a, b) -> float:
     float
     """
     return float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / np.linalg.norm(b))
+
+
+def check_history(text: str) -> dict:
+    """The settled checks a deck printed (``grainforge-check step=N kinetic=K`` lines of its log).
+
+    Parameters
+    ----------
+    text : str
+        The engine's log.
+
+    Returns
+    -------
+    dict
+        ``steps`` (the last check's step, 0 for none) and ``history`` (``step``, ``kinetic`` lists).
+    """
+    import re
+
+    hist = [(int(a), float(b)) for a, b in re.findall(r"grainforge-check step=(\d+) kinetic=(\S+)", text)]
+    return {
+        "steps": hist[-1][0] if hist else 0,
+        "history": {"step": [h[0] for h in hist], "kinetic": [h[1] for h in hist]},
+    }
+
+
+def settled_from_start(result: dict, poses_init, kinetic: float) -> dict:
+    """A deck run on the bodies placed at ``poses_init`` as the settle stage's result: each body's pose from
+    where `grainforge.bodies` built it (the start turn, then the engine's), NaN for the lost; settled when the
+    last check's kinetic ratio is below ``kinetic``.
+
+    Parameters
+    ----------
+    result : dict
+        An engine's ``read_result`` for the bodies at their start poses: ``poses`` (metres), ``lost``,
+        ``steps``, ``history``.
+    poses_init : ndarray, shape (n, 7)
+    kinetic : float
+
+    Returns
+    -------
+    dict
+        ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres).
+    """
+    from ..geometry import matrix_to_quat, quat_to_matrix
+
+    poses = np.full((len(poses_init), 7), np.nan)
+    for i in range(len(poses_init)):
+        if i in result["lost"]:
+            continue
+        poses[i, :3] = result["poses"][i, :3]
+        poses[i, 3:] = matrix_to_quat(quat_to_matrix(result["poses"][i, 3:]) @ quat_to_matrix(poses_init[i, 3:]))
+    ke = result["history"]["kinetic"]
+    return {
+        "steps": result["steps"],
+        "settled": bool(ke and ke[-1] < kinetic),
+        "lost": result["lost"],
+        "history": result["history"],
+        "poses": poses,
+    }
