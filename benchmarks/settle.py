@@ -87,7 +87,7 @@ def main(argv=None):
     from grainforge import containers
     from grainforge.bodies import build_bodies, moved
     from grainforge.check import check
-    from grainforge.engines import Material, contact_young
+    from grainforge.engines import Material, contact_young, engine_module
     from grainforge.generate import cylinder_mask, generate
     from grainforge.sample import from_segmentation
     from grainforge.segment import segment
@@ -117,7 +117,7 @@ def main(argv=None):
     final_for_meshes = None
     for spec in args.engines:
         engine, _, ranks = spec.partition(":")
-        law = "hertz" if engine in ("liggghts", "lammps") and args.young is None else "linear"
+        law = engine_module(engine).CONTACT_LAW
         e_run = args.young or contact_young(bodies, cyl, density=2650.0, unit=1e-3, law=law)
         with tempfile.TemporaryDirectory() as tmp:
             try:

@@ -573,12 +573,12 @@ def _container(params, scene_params, ctx: Context):
 def _material(params, bodies, container, scene_params, engine=None):
     """The [settle] material for ``engine`` (default the settle engine); ``young = 'auto'`` is
     `grainforge.engines.contact_young` for these bodies and that engine's contact law."""
-    from .engines import Material, contact_young
+    from .engines import Material, contact_young, engine_module
 
     young = params["young"]
     if young == "auto":
         tol = scene_params.get("check", {}).get("tolerance", 0.01)
-        law = "hertz" if (engine or params["engine"]) in ("liggghts", "lammps") else "linear"
+        law = engine_module(engine or params["engine"]).CONTACT_LAW
         young = contact_young(
             bodies,
             container,

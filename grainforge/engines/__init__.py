@@ -91,7 +91,8 @@ _LAZY = {
 
 
 def engine_module(name: str):
-    """The module of engine ``name``: it has ``settle``, ``write_deck``, ``run_deck`` and ``read_result``.
+    """The module of engine ``name``: it has ``settle``, ``write_deck``, ``run_deck``, ``read_result`` and
+    ``CONTACT_LAW``.
 
     Parameters
     ----------

@@ -42,6 +42,7 @@ from .physics import (
 from .process import EngineRun, fill_template, find_engine, line_buffered, mpi_command, run_engine
 
 __all__ = [
+    "CONTACT_LAW",
     "member_masses",
     "run_lammps",
     "default_ranks",
@@ -51,6 +52,10 @@ __all__ = [
     "read_result",
     "check_lammps",
 ]
+
+#: the normal contact law of its decks (pair_style granular hertz/material),
+#: the ``law`` of `grainforge.engines.physics.contact_young`
+CONTACT_LAW = "hertz"
 
 
 def default_ranks() -> int:

@@ -44,6 +44,7 @@ from .physics import (
 from .process import EngineRun, fill_template, find_engine, line_buffered, mpi_command, run_engine
 
 __all__ = [
+    "CONTACT_LAW",
     "INSERT_BATCH",
     "run_liggghts",
     "settle",
@@ -53,6 +54,10 @@ __all__ = [
     "check_liggghts",
     "liggghts_body_check",
 ]
+
+#: the normal contact law of its decks (pair_style gran model hertz),
+#: the ``law`` of `grainforge.engines.physics.contact_young`
+CONTACT_LAW = "hertz"
 
 #: bodies a LIGGGHTS deck inserts per batch (templates live only for their batch: LIGGGHTS 3.8's per-run template
 #: set-up grows with the cube of the templates present; measured 50: 0.8 s, 200: 10 s, 708: about 40 min at once;

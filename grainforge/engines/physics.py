@@ -122,7 +122,8 @@ def contact_young(
     settled pack (the grains' volume at a solid fraction of 0.55 over the container's mean cross-section,
     at most the container's height).
 
-    ``law`` is the engine's contact: ``"linear"`` (YADE's, k_n = E r) or ``"hertz"`` (LIGGGHTS'): the Hertz
+    ``law`` is the engine's contact (its module's ``CONTACT_LAW``): ``"linear"`` (YADE's, k_n = E r) or
+    ``"hertz"`` (LIGGGHTS' and LAMMPS'): the Hertz
     modulus `hertz_young` whose contacts carry the same force at that overlap (Hertz contacts are much
     softer at small overlaps: the same E in LIGGGHTS compacted the demo's YADE-settled pack by 17 % of d_eq)."""
     if law not in ("linear", "hertz"):

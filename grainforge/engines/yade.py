@@ -41,6 +41,7 @@ from .physics import (
 from .process import EngineRun, find_engine, free_cores, read_engine_json, resource, run_engine
 
 __all__ = [
+    "CONTACT_LAW",
     "STUDIES",
     "yade_threads",
     "run_yade",
@@ -52,6 +53,10 @@ __all__ = [
     "yade_body_check",
     "yade_frame_errors",
 ]
+
+#: the normal contact law of its decks (k_n = E r (Law2_ScGeom_FrictPhys_CundallStrack)),
+#: the ``law`` of `grainforge.engines.physics.contact_young`
+CONTACT_LAW = "linear"
 
 #: the studies a YADE deck runs
 STUDIES = ("settle", "compression")
