@@ -27,6 +27,7 @@ _SUBMODULES = {
     "geometry",
     "io",
     "kernels",
+    "mesh",
     "metrics",
     "mismatch",
     "parallel",

@@ -25,6 +25,7 @@ from scipy import ndimage as ndi
 
 from .errors import InputError
 from .io.images import check_spacing
+from .mesh import decimate, to_trimesh
 
 log = logging.getLogger(__name__)
 
@@ -313,40 +314,6 @@ def _tensor_to_xyz(t: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(t, float)[::-1, ::-1])
 
 
-def _trimesh(vertices, faces, process=True):
-    import trimesh
-
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=process, validate=False)
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
-
-
-def _decimate(mesh, faces: int):
-    """Quadric decimation (fast-simplification) to about ``faces`` faces, kept watertight.
-
-    The decimator now and then pinches an edge into four faces; a slightly different target count
-    avoids it, so a few targets within +-20 % are tried, then a gentler aggressiveness (which may stop
-    above the target), and the undecimated mesh is kept when none stays watertight and consistently wound.
-    """
-    import fast_simplification
-    import trimesh
-
-    if faces <= 0 or len(mesh.faces) <= faces:
-        return mesh
-    pts0, tri0 = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    tries = [(int(faces * f), 7) for f in (1.0, 0.97, 1.04, 0.93, 1.1, 0.87, 1.2)] + [(int(faces), 3)]
-    for target, agg in tries:
-        if target >= len(tri0):
-            continue
-        pts, tri = fast_simplification.simplify(pts0, tri0, target_count=target, agg=agg)
-        small = trimesh.Trimesh(pts, tri, process=True)
-        if small.is_watertight and small.is_winding_consistent and small.volume > 0:
-            return small
-    log.debug("decimation broke the mesh; kept at %d faces", len(mesh.faces))
-    return mesh
-
-
 def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0, 0.0, 0.0)):
     """Watertight, outward-oriented triangle mesh of a voxel grain, in the engines' (x, y, z) frame.
 
@@ -374,7 +341,7 @@ def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0,
     # where two voxels touch along an edge: then the raw marching-cubes surface, its vertices unmerged
     for smooth, process in ((True, True), (False, False)):
         verts, tri = grain_mesh(m, sp, smooth=smooth)
-        mesh = _decimate(_trimesh(_to_xyz(verts + np.asarray(offset, float)), tri, process=process), faces)
+        mesh = decimate(to_trimesh(_to_xyz(verts + np.asarray(offset, float)), tri, process=process), faces)
         if mesh.is_watertight and mesh.is_winding_consistent:
             return mesh
         log.debug("grain of %d voxels: %s mesh not watertight", int(m.sum()), "smoothed" if smooth else "raw")
@@ -383,7 +350,7 @@ def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0,
     # which fills those and changes nothing else of a grain wider than that), and say so
     closed = ndi.binary_closing(np.pad(m, 2), structure=np.ones((3, 3, 3), bool))
     verts, tri = grain_mesh(closed, sp, smooth=True)
-    mesh = _decimate(_trimesh(_to_xyz(verts - 2 * sp + np.asarray(offset, float)), tri, process=True), faces)
+    mesh = decimate(to_trimesh(_to_xyz(verts - 2 * sp + np.asarray(offset, float)), tri, process=True), faces)
     if mesh.is_watertight and mesh.is_winding_consistent:
         log.warning(
             "grain of %d voxels pinches: meshed after a one-voxel closing (%d voxels)", int(m.sum()), int(closed.sum())

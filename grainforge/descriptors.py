@@ -193,7 +193,7 @@ def grain_mesh(mask: np.ndarray, spacing, *, smooth: bool = True) -> tuple[np.nd
         Physical (z, y, x) coordinates; vertex ``v`` sits at index ``v / spacing`` of ``mask``.
     faces : ndarray (F, 3)
     """
-    from .geometry import signed_volume, taubin, voxel_surface
+    from .mesh import signed_volume, taubin, voxel_surface
 
     verts, faces = voxel_surface(mask, spacing)
     if smooth:
@@ -214,7 +214,7 @@ def _convexity_3d(mask: np.ndarray, spacing: np.ndarray) -> float:
     """
     from skimage.measure import marching_cubes
 
-    from .geometry import hull_volume, signed_volume
+    from .mesh import hull_volume, signed_volume
 
     field = ndi.gaussian_filter(np.pad(mask.astype(np.float32), 3), CONVEXITY_SIGMA / spacing * spacing.min())
     level = min(0.5, 0.5 * float(field.max()))  # a one-voxel plate blurs below 0.5
@@ -232,7 +232,7 @@ def _voxel_moments(mask, offset, spacing):
 
 
 def _describe_3d(mask, offset, spacing):
-    from .geometry import area as mesh_area
+    from .mesh import area as mesh_area
 
     sp = np.asarray(spacing)
     n_voxels, volume, centroid, evals, evecs = _voxel_moments(mask, offset, sp)

@@ -1,107 +1,13 @@
-"""Small geometry helpers on bare arrays: triangle meshes (vertices, faces): surface of a voxel mask,
-Taubin smoothing, area, enclosed volume, convex-hull volume; and rotations (quaternions ``(w, x, y, z)``,
-matrices, the least-squares fit of one point set to another).
-
-Written on numpy/scipy rather than trimesh because ``import trimesh`` also imports python-fcl, and
-measuring grains must not pull in the collision library (scenes that only want a descriptor table
-stay light). Stages that build DEM bodies use trimesh itself.
-"""
+"""Rotations on bare arrays: unit quaternions ``(w, x, y, z)`` and rotation matrices, uniform random
+rotations, and the least-squares rotation of one point set onto another (Kabsch)."""
 
 from __future__ import annotations
 
 import numpy as np
-from scipy import sparse
+
+__all__ = ["quat_to_matrix", "matrix_to_quat", "random_rotations", "kabsch"]
 
 
-def voxel_surface(mask: np.ndarray, spacing) -> tuple[np.ndarray, np.ndarray]:
-    """Marching-cubes surface (level 0.5) of a 3D boolean mask, outward oriented.
-
-    Returns
-    -------
-    verts : ndarray (V, 3), physical (z, y, x), vertex at index ``verts / spacing`` of ``mask``.
-    faces : ndarray (F, 3) of int
-    """
-    from skimage.measure import marching_cubes
-
-    sp = np.asarray(spacing, dtype=float)
-    padded = np.pad(mask.astype(np.float32), 1)
-    verts, faces, _, _ = marching_cubes(padded, 0.5, spacing=tuple(sp), gradient_direction="ascent")
-    verts = verts - sp
-    if signed_volume(verts, faces) < 0:
-        faces = faces[:, ::-1]
-    return verts, faces
-
-
-def umbrella(n_vertices: int, faces: np.ndarray) -> sparse.csr_matrix:
-    """Row-normalised vertex adjacency W, so that ``W @ v - v`` is the umbrella Laplacian."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.concatenate([e, e[:, ::-1]])
-    a = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
-    a.data[:] = 1.0  # duplicate edges (two faces per edge) count once
-    deg = np.asarray(a.sum(axis=1)).ravel()
-    deg[deg == 0] = 1.0
-    return sparse.diags(1.0 / deg) @ a
-
-
-def taubin(verts: np.ndarray, faces: np.ndarray, *, lamb: float = 0.5, nu: float = 0.53, iterations=50):
-    """Taubin's lambda/mu smoothing (1995): a shrink step then an inflate step, per iteration.
-
-    The pair is a low-pass filter that removes voxel staircase without the shrinkage of plain
-    Laplacian smoothing. Returns new vertices; ``faces`` are unchanged. ``iterations`` may be a
-    sequence of counts: then the vertices after each count, from one run (the same as separate runs).
-    """
-    from .kernels import taubin_steps
-
-    counts = [int(iterations)] if np.ndim(iterations) == 0 else [int(n) for n in iterations]
-    w = umbrella(len(verts), faces)
-    ptr, idx, dat = w.indptr.astype(np.int64), w.indices.astype(np.int64), np.asarray(w.data, np.float64)
-    v = np.array(verts, dtype=np.float64, order="C", copy=True)
-    out, done = {}, 0
-    for n in sorted(set(counts)):
-        taubin_steps()(v, ptr, idx, dat, float(lamb), float(nu), n - done)
-        done = n
-        out[n] = v.copy()
-    return out[counts[0]] if np.ndim(iterations) == 0 else [out[n] for n in counts]
-
-
-def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (n, 3) arrays: np.cross's axis handling costs more than the product on
-    the small meshes evolved step by step."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def area(verts: np.ndarray, faces: np.ndarray) -> float:
-    tri = verts[faces]
-    return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
-
-
-def signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
-    """Enclosed volume by the divergence theorem; positive for an outward-oriented closed surface.
-
-    Computed relative to the centroid of the vertices, so the result does not lose digits far from
-    the origin. The (z, y, x) axis order flips handedness, which the sign convention absorbs.
-    """
-    tri = verts[faces] - verts.mean(axis=0)
-    return float(-np.einsum("ij,ij->i", tri[:, 0], cross_rows(tri[:, 1], tri[:, 2])).sum() / 6.0)
-
-
-def hull_volume(points: np.ndarray) -> float:
-    """Volume of the convex hull of 3D points (NaN when qhull finds them degenerate)."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    try:
-        return float(ConvexHull(points).volume)
-    except (QhullError, ValueError):
-        return float("nan")
-
-
-# ----------------------------------------------------------------------------------------------
-# rotations
-# ----------------------------------------------------------------------------------------------
 def quat_to_matrix(q) -> np.ndarray:
     """The rotation matrix of the quaternion ``q = (w, x, y, z)`` (normalised here).
 

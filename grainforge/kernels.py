@@ -4,7 +4,7 @@ Each is the inner loop of an exact computation whose library form is much slower
 the flood of `grainforge.segment.h_maxima` (skimage's reconstruction sorts the whole image), the
 union-find sweep of `grainforge.mismatch.waist_depth` (a labelling of the grain per distance level),
 the level-set steps of `grainforge.refine.fit_sphere_mesh` (numpy calls on a 642-vertex mesh sixty times
-a grain), the Taubin iterations of `grainforge.geometry.taubin` (two sparse products a step on every grain
+a grain), the Taubin iterations of `grainforge.mesh.taubin` (two sparse products a step on every grain
 measured), and the mass sums and capped step of `grainforge.refine.evolve` (numpy's gathers on a 1280-face
 mesh, about 0.6 ms a step, tens of steps a grain). Each is tested against the slow form. The kernels are module-level
 functions so that numba's
@@ -385,14 +385,14 @@ def sphere_fit():
 
 def taubin_steps():
     """kernel(v, w_ptr, w_idx, w_dat, lamb, nu, iterations), moving ``v`` ((V, 3), C order) in place: the
-    iterations of `grainforge.geometry.taubin` (v += lamb (W v - v), then v -= nu (W v - v)) with the CSR
+    iterations of `grainforge.mesh.taubin` (v += lamb (W v - v), then v -= nu (W v - v)) with the CSR
     arrays of the umbrella matrix W, each product summed in the CSR order as scipy's: the same vertices, bit
     for bit, without two sparse products and four temporaries per iteration on every grain measured."""
     return _taubin_kernel
 
 
 def mesh_mass():
-    """kernel(v, faces) -> (6 V / 6, area, o, first, second): the sums of `grainforge.refine._mass_numpy` over
+    """kernel(v, faces) -> (6 V / 6, area, o, first, second): the sums of `grainforge.mesh.mass_numpy` over
     the tetrahedra (o, a, b, c) of a closed mesh, o the vertices' mean, in one loop over the faces (volume,
     area, sum of 6V s / 24 and of 6V (a a^T + b b^T + c c^T + s s^T) / 120, s = a + b + c)."""
     return _mesh_mass_kernel
@@ -400,12 +400,12 @@ def mesh_mass():
 
 def mesh_volume():
     """kernel(v, faces) -> the enclosed volume sum of a . (b x c) / 6 over the faces, relative to the vertices'
-    mean (minus `grainforge.geometry.signed_volume`, the refine meshes' sign)."""
+    mean (minus `grainforge.mesh.signed_volume`, the refine meshes' sign)."""
     return _mesh_volume_kernel
 
 
 def bounded_flip():
     """kernel(v, new, edges, faces, share) -> (cand, flipped): the step v -> new with each vertex's displacement
-    capped at ``share`` of the mesh's shortest edge (`grainforge.refine._bounded`), and whether a face of the
+    capped at ``share`` of the mesh's shortest edge (`grainforge.mesh.bounded_step`), and whether a face of the
     result turned by more than 90 degrees against v's (the evolution's refusal test)."""
     return _bounded_flip_kernel

@@ -49,8 +49,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage as ndi
 
+from . import mesh
 from .errors import InputError
-from .geometry import cross_rows
 
 SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
 MARGIN = 5  # voxels around a grain's box that its repaired shape may grow or be moved into
@@ -59,175 +59,14 @@ MARGIN = 5  # voxels around a grain's box that its repaired shape may grow or be
 # ----------------------------------------------------------------------------------------------
 # meshes
 # ----------------------------------------------------------------------------------------------
-class _Topology:
-    """What a mesh's fixed connectivity gives once: its unique edges, the vertex-face incidence that sums
-    face normals onto vertices, and the umbrella operator. Built once per mesh, reused every step (the
-    evolution never changes the topology)."""
-
-    def __init__(self, n_vertices: int, faces: np.ndarray):
-        from scipy import sparse
-
-        from .geometry import umbrella
-
-        self.faces = faces
-        e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-        self.edges = np.unique(e, axis=0)
-        rows = faces.ravel()
-        cols = np.repeat(np.arange(len(faces)), 3)
-        self.incidence = sparse.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, len(faces)))
-        self.umbrella = umbrella(n_vertices, faces)
-
-
-_TOPOLOGIES: dict = {}
-
-
-def _topology(n_vertices: int, faces: np.ndarray) -> _Topology:
-    """The topology of an icosphere, built once per process (every grain's mesh has the same one)."""
-    faces = np.ascontiguousarray(faces, np.int64)
-    key = (n_vertices, faces.shape, hash(faces.tobytes()))
-    topo = _TOPOLOGIES.get(key)
-    if topo is None or not np.array_equal(topo.faces, faces):
-        topo = _TOPOLOGIES[key] = _Topology(n_vertices, faces)
-    return topo
-
-
-def _face_cross(verts, faces):
-    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
-    return cross_rows(b - a, c - a)
-
-
-def _volume(verts, faces) -> float:
-    """Enclosed volume, positive when the faces' normals point outward in (x, y, z) terms (trimesh's sign,
-    the refine meshes' orientation): minus `grainforge.geometry.signed_volume`, whose sign is the (z, y, x)
-    voxel surfaces' (the same sum, compiled: `grainforge.kernels.mesh_volume`)."""
-    from .kernels import mesh_volume
-
-    return float(mesh_volume()(np.ascontiguousarray(verts, np.float64), np.ascontiguousarray(faces, np.int64)))
-
-
-def _offset_volume(verts, normals, faces):
-    """t -> `_volume` (verts + t normals, faces): a cubic in t, its four coefficients summed once over the
-    faces (the same volumes up to rounding, without a pass over the mesh per value of t)."""
-    o, on = verts.mean(axis=0), normals.mean(axis=0)
-    A, B, C = (verts[faces[:, i]] - o for i in range(3))
-    dA, dB, dC = (normals[faces[:, i]] - on for i in range(3))
-
-    def det(x, y, z):
-        return float(np.einsum("ij,ij->", x, cross_rows(y, z)))
-
-    c0 = det(A, B, C)
-    c1 = det(dA, B, C) + det(A, dB, C) + det(A, B, dC)
-    c2 = det(dA, dB, C) + det(dA, B, dC) + det(A, dB, dC)
-    c3 = det(dA, dB, dC)
-    return lambda t: (((c3 * t + c2) * t + c1) * t + c0) / 6.0
-
-
-def _oriented(verts, faces):
-    """Faces turned so the surface's normals point outward (positive volume)."""
-    if _volume(verts, faces) < 0:
-        faces = faces[:, ::-1].copy()
-    return faces
-
-
-def _mass(verts, faces):
-    """Volume, area, centre of mass and second-moment matrix (about the centre, unit density) of a closed
-    outward mesh, summed over the tetrahedra its faces make with the vertices' mean: per tetrahedron
-    (origin, a, b, c) of signed volume V, the integral of x x^T is V/20 (sum p p^T + s s^T), s = a + b + c.
-    Closed forms on the bare arrays, in one compiled loop over the faces (`grainforge.kernels.mesh_mass`;
-    `_mass_numpy` is the same in numpy): a trimesh object per evolution step cost more than the step, and
-    numpy's gathers and products on a 1280-face mesh 0.2 ms a step."""
-    from .kernels import mesh_mass
-
-    vol, area, o, first, second = mesh_mass()(
-        np.ascontiguousarray(verts, np.float64), np.ascontiguousarray(faces, np.int64)
-    )
-    com = first / vol if vol != 0 else np.zeros(3)
-    return float(vol), float(area), o + com, second - vol * np.outer(com, com)
-
-
-def _mass_numpy(verts, faces):
-    """`_mass` in numpy: the reference the compiled form is tested against."""
-    o = verts.mean(axis=0)
-    a, b, c = verts[faces[:, 0]] - o, verts[faces[:, 1]] - o, verts[faces[:, 2]] - o
-    det = np.einsum("ij,ij->i", a, cross_rows(b, c))  # 6 V per tetrahedron
-    vol = det.sum() / 6.0
-    area = 0.5 * float(np.sqrt((cross_rows(b - a, c - a) ** 2).sum(axis=1)).sum())
-    s = a + b + c
-    first = det @ s / 24.0
-    second = (
-        (a * det[:, None]).T @ a + (b * det[:, None]).T @ b + (c * det[:, None]).T @ c + (s * det[:, None]).T @ s
-    ) / 120.0
-    com = first / vol if vol != 0 else np.zeros(3)
-    return float(vol), area, o + com, second - vol * np.outer(com, com)
-
-
-def mesh_descriptors(verts, faces, *, convexity: bool = True, axes: bool = False) -> dict:
-    """Volume, sphericity, elongation I/L, flatness S/I and convexity of a closed outward mesh, the
-    lengths from the ellipsoid with the solid's second moments (as `grainforge.descriptors`). With
-    ``axes``, also its centre of mass ("centre") and principal axes ("axes", columns, longest first)."""
-    from .geometry import hull_volume
-
-    vol, a, centre, moments = _mass(verts, faces)
-    if not (vol > 0 and a > 0):  # an inverted or collapsed surface
-        return dict.fromkeys(("volume", "sphericity", "elongation", "flatness", "convexity"), float("nan"))
-    w, vec = np.linalg.eigh(moments / vol)
-    order = np.argsort(w)[::-1]
-    big, mid, small = 2 * np.sqrt(5 * np.clip(w[order], 0, None))
-    with np.errstate(invalid="ignore", divide="ignore"):  # a collapsed axis: NaN, which evolve stops on
-        out = {
-            "volume": vol,
-            "sphericity": float(np.pi ** (1 / 3) * (6 * vol) ** (2 / 3) / a),
-            "elongation": float(mid / big),
-            "flatness": float(small / mid),
-            "convexity": float(vol / hull_volume(verts)) if convexity else float("nan"),
-        }
-    if axes:
-        out.update(centre=centre, axes=vec[:, order])
-    return out
-
-
-def _normals(verts, topo: _Topology):
-    """Unit vertex normals (area-weighted face normals summed) and the faces' unnormalised normals."""
-    n = _face_cross(verts, topo.faces)
-    vn = topo.incidence @ n
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12), n
-
-
-def _edges(verts, topo: _Topology):
-    e = topo.edges
-    d = verts[e[:, 0]] - verts[e[:, 1]]
-    return np.sqrt((d * d).sum(axis=1))
-
-
-def _bounded(step, verts, topo: _Topology, share=0.5):
-    """The step, each vertex's displacement clipped to ``share`` of the shortest edge."""
-    cap = share * float(_edges(verts, topo).min())
-    norm = np.sqrt((step * step).sum(axis=1))[:, None]
-    return step * np.minimum(1.0, cap / np.maximum(norm, 1e-300))
-
-
-_ICOSPHERES: dict = {}
-
-
-def _icosphere(subdivisions: int):
-    """trimesh's unit icosphere (vertices, faces), built once per subdivision count."""
-    if subdivisions not in _ICOSPHERES:
-        import trimesh
-
-        ico = trimesh.creation.icosphere(subdivisions=subdivisions)
-        _ICOSPHERES[subdivisions] = (np.asarray(ico.vertices, float), np.asarray(ico.faces, np.int64))
-    v, f = _ICOSPHERES[subdivisions]
-    return v.copy(), f.copy()
-
-
 def _fit_steps_numpy(v, topo, phi, sp, clip, smooth, steps, share, stop):
     """The fit's level-set steps in numpy: the reference `_fit_steps` (compiled) is tested against."""
     w = topo.umbrella
     for _ in range(steps):
-        n, _ = _normals(v, topo)
+        n, _ = mesh.vertex_normals(v, topo)
         d = ndi.map_coordinates(phi, (v / sp).T, order=1, mode="nearest")
         step = -np.clip(d, *clip)[:, None] * n + smooth * (w @ v - v)
-        v = v + _bounded(step, v, topo, share=share)
+        v = v + mesh.bounded_step(step, v, topo, share=share)
         if np.abs(d).mean() < stop:
             break
     return v
@@ -297,10 +136,10 @@ def fit_sphere_mesh(
         centre = np.asarray(np.unravel_index(np.argmax(inner), m.shape), float) * sp
         radius = 0.7 * float(inner.max())
         clip = (-2 * sp.max(), 0.5 * sp.min())
-    ico_v, ico_f = _icosphere(subdivisions)
+    ico_v, ico_f = mesh.icosphere(subdivisions)
     v = centre + radius * ico_v
-    f = _oriented(v, ico_f)
-    topo = _topology(len(v), f)
+    f = mesh.oriented(v, ico_f)
+    topo = mesh.topology(len(v), f)
 
     def sample(p):
         return ndi.map_coordinates(phi, (p / sp).T, order=1, mode="nearest")
@@ -310,9 +149,9 @@ def fit_sphere_mesh(
     resid = float(np.abs(sample(v)).mean() / sp.min())
     # the smoothing shrinks thin arms a little: offset the surface along its normals to the grain's volume
     target = float(np.asarray(mask, bool).sum() * sp.prod())
-    n, _ = _normals(v, topo)
+    n, _ = mesh.vertex_normals(v, topo)
     lo, hi = -1.0 * sp.min(), 2.0 * sp.max()
-    volume_at = _offset_volume(v, n, f)
+    volume_at = mesh.offset_volume(v, n, f)
     for _ in range(20):
         mid = (lo + hi) / 2
         vol = volume_at(mid)
@@ -341,14 +180,14 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
 
     v = np.array(verts, float)
     f = np.ascontiguousarray(faces, np.int64)
-    topo = _topology(len(v), f)
+    topo = mesh.topology(len(v), f)
     w = topo.umbrella
     rough = v.copy()  # the fitted surface, carried by the same affine maps: where roughness comes back from
     vol_t = float(target["volume"])
     refused, drift, hist = 0, 0.0, []
     r = float(rate)
     for step in range(int(max_steps)):
-        d = mesh_descriptors(v, f, convexity=False, axes=True)  # convexity is no target: no hull per step
+        d = mesh.descriptors(v, f, convexity=False, axes=True)  # convexity is no target: no hull per step
         hist.append({k: d[k] for k in ("sphericity", "elongation", "flatness", "volume")})
         if not all(np.isfinite(d[k]) and d[k] > 0 for k in ("volume",) + SHAPE_TARGETS):
             break  # a degenerate mesh (a sheet, a needle of zero width): stop, not converged
@@ -372,7 +211,7 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
             new = new + r * (w @ new - new)
         elif err["sphericity"] < -tol:
             new = new + r * (rough - new)
-        # the step capped as `_bounded`; refused when a face turns over (its normal by more than 90 degrees)
+        # the step capped as `grainforge.mesh.bounded_step`; refused when a face turns over (normal by over 90 degrees)
         cand, flipped = bounded_flip()(v, np.ascontiguousarray(new), topo.edges, f, 0.5)
         if flipped:  # a face turned over: refuse, go slower
             refused += 1
@@ -380,57 +219,13 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
             if r < 1e-3:
                 break
             continue
-        vol = abs(_volume(cand, f))
+        vol = abs(mesh.volume(cand, f))
         drift = max(drift, abs(vol / d["volume"] - 1))
         cc = cand.mean(0)
         v = cc + (cand - cc) * np.cbrt(vol_t / vol)
-    d = mesh_descriptors(v, f)
+    d = mesh.descriptors(v, f)
     ok = all(np.isfinite(d[k]) and abs(target[k] - d[k]) <= tol for k in SHAPE_TARGETS)
     return Evolution(v, len(hist), ok, refused, drift, hist)
-
-
-def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
-    """Voxels of a box of ``shape`` (voxel i's centre at i * spacing) whose centres the closed mesh holds.
-
-    Exact, by ray parity along axis 0: every face is intersected with the rays through the voxel-centre
-    columns its (y, x) shadow covers, and a voxel is inside when an odd number of faces lies below its
-    centre. The columns are moved by 1e-6 voxel so no ray runs through an edge or a vertex (the usual
-    way round the parity test's degenerate case). Needs a closed surface, of either orientation; the
-    cost is the faces' shadows in voxel columns, not the box's volume (scikit-image and trimesh have no
-    rasteriser of a closed mesh into a given grid: trimesh's ``contains`` casts a ray per point).
-    """
-    sp = np.asarray(spacing, float)
-    shape = tuple(int(s) for s in shape)
-    p = np.asarray(verts, float) / sp
-    tri = p[np.asarray(faces, np.int64)]  # (F, 3 corners, zyx)
-    eps = np.array([1.3e-6, 0.7e-6])  # the rays' offset in (y, x), voxels
-    lo = np.maximum(np.ceil(tri[:, :, 1:].min(axis=1) - eps), 0).astype(np.int64)
-    hi = np.minimum(np.floor(tri[:, :, 1:].max(axis=1) - eps), np.array(shape[1:]) - 1).astype(np.int64)
-    n = np.maximum(hi - lo + 1, 0)
-    count = n[:, 0] * n[:, 1]
-    toggles = np.zeros((shape[0] + 1,) + shape[1:], np.int32)
-    if count.sum():
-        which = np.repeat(np.arange(len(tri)), count)
-        k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-        jy = lo[which, 0] + k // n[which, 1]
-        jx = lo[which, 1] + k % n[which, 1]
-        t = tri[which]
-        qy, qx = jy + eps[0], jx + eps[1]
-        # barycentric weights of the ray's foot in the face's shadow
-        ay, ax = t[:, 0, 1], t[:, 0, 2]
-        by, bx = t[:, 1, 1] - ay, t[:, 1, 2] - ax
-        cy, cx = t[:, 2, 1] - ay, t[:, 2, 2] - ax
-        dy, dx = qy - ay, qx - ax
-        det = by * cx - bx * cy
-        flat = det == 0  # a face seen edge-on: no ray crosses it
-        det = np.where(flat, 1.0, det)
-        u = (dy * cx - dx * cy) / det
-        w = (by * dx - bx * dy) / det
-        hit = ~flat & (u >= 0) & (w >= 0) & (u + w <= 1)
-        z = t[hit, 0, 0] + u[hit] * (t[hit, 1, 0] - t[hit, 0, 0]) + w[hit] * (t[hit, 2, 0] - t[hit, 0, 0])
-        iz = np.clip(np.ceil(z), 0, shape[0]).astype(np.int64)  # the first voxel centre above the face
-        np.add.at(toggles, (iz, jy[hit], jx[hit]), 1)
-    return (np.cumsum(toggles[:-1], axis=0) & 1).astype(bool)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -530,9 +325,9 @@ REGROW_SIGMA = 1.0
 
 def _fits(mask, verts, faces, spacing, floor: float = FIT_DICE) -> tuple[bool, float]:
     """Whether a fit covers the grain: Dice of its voxels with the grain's >= ``floor``. Returns (used, Dice)."""
-    if not _volume(verts, faces) > 0:
+    if not mesh.volume(verts, faces) > 0:
         return False, 0.0
-    got = rasterize(verts, faces, mask.shape, spacing=spacing)
+    got = mesh.rasterize(verts, faces, mask.shape, spacing=spacing)
     dice = 2 * np.count_nonzero(got & mask) / max(int(got.sum() + mask.sum()), 1)
     return bool(dice >= floor), float(dice)
 
@@ -570,7 +365,7 @@ def place(verts, faces, free, *, spacing=(1.0, 1.0, 1.0), loss: float = PLACE_LO
     sp = np.asarray(spacing, float)
 
     def at(v):
-        return _placed(v, rasterize(v, faces, free.shape, spacing=sp), _volume(v, faces) / sp.prod(), free)
+        return _placed(v, mesh.rasterize(v, faces, free.shape, spacing=sp), mesh.volume(v, faces) / sp.prod(), free)
 
     best = at(np.asarray(verts, float))
     stepping = True
@@ -598,7 +393,7 @@ def _repair(task):
     lab, mask, free, sp, subdivisions, target, tol, max_steps = task
     for start, floor in (("outside", FIT_DICE), ("inside", BALLOON_DICE)):
         v, f, resid = fit_sphere_mesh(mask, spacing=sp, subdivisions=subdivisions, start=start)
-        before = mesh_descriptors(v, f)
+        before = mesh.descriptors(v, f)
         ok, dice = _fits(mask, v, f, sp, floor)
         if ok:
             break
@@ -623,7 +418,7 @@ def _repair(task):
         return record, None
     ev = evolve(v, f, target, tol=tol, max_steps=max_steps)
     verts, inside, lost = place(ev.verts, f, free, spacing=sp)
-    after = mesh_descriptors(verts, f)
+    after = mesh.descriptors(verts, f)
     ok = all(np.isfinite(after[k]) and abs(target[k] - after[k]) <= tol for k in SHAPE_TARGETS)
     record.update(
         target=target,
@@ -861,9 +656,9 @@ def _warm(subdivisions: int, spacing) -> None:
     cube = np.zeros((10, 10, 10), bool)
     cube[2:8, 2:8, 2:8] = True
     v, f, _ = fit_sphere_mesh(cube, spacing=spacing, subdivisions=subdivisions)
-    d = mesh_descriptors(v, f)
+    d = mesh.descriptors(v, f)
     evolve(v, f, {"volume": d["volume"], "sphericity": 0.5, "elongation": 0.5, "flatness": 0.5}, max_steps=2)
-    rasterize(v, f, cube.shape, spacing=spacing)
+    mesh.rasterize(v, f, cube.shape, spacing=spacing)
     describe(cube.astype(np.int32), spacing=spacing, workers=1)
     waist_depth(cube)
 

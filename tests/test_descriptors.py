@@ -233,7 +233,7 @@ def test_table_csv_roundtrip(tmp_path, snow_sample):
 
 def test_taubin_counts_from_one_run_equal_separate_runs():
     """The descriptors try 50, then 20, then 5 Taubin iterations; one run gives all three exactly."""
-    from grainforge.geometry import signed_volume, taubin, voxel_surface
+    from grainforge.mesh import signed_volume, taubin, voxel_surface
 
     from shapes import ellipsoid
 
@@ -252,9 +252,9 @@ def test_taubin_counts_from_one_run_equal_separate_runs():
 
 
 def test_compiled_taubin_takes_the_sparse_steps_bit_for_bit():
-    """geometry.taubin's compiled loop against the sparse-matrix iterations it replaced (v += lamb (W v - v),
+    """mesh.taubin's compiled loop against the sparse-matrix iterations it replaced (v += lamb (W v - v),
     v -= nu (W v - v)), on a voxel surface: the same vertices, bit for bit."""
-    from grainforge.geometry import taubin, umbrella, voxel_surface
+    from grainforge.mesh import taubin, umbrella, voxel_surface
 
     from shapes import ellipsoid
 

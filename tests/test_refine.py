@@ -7,56 +7,12 @@ import pytest
 import trimesh
 
 from grainforge.generate import Pack, cylinder_mask, generate, with_labels
+from grainforge.mesh import descriptors as mesh_descriptors
+from grainforge.mesh import rasterize, volume
 from grainforge.mismatch import find_defects
-from grainforge.refine import _fits, evolve, fit_sphere_mesh, mesh_descriptors, rasterize, refine
+from grainforge.refine import _fits, evolve, fit_sphere_mesh, refine
 
 from shapes import ellipsoid
-
-
-def test_rasterize_matches_the_exact_inside_test():
-    from grainforge.containers import _winding_number
-
-    torus = trimesh.creation.torus(major_radius=9.0, minor_radius=3.5, major_sections=48, minor_sections=24)
-    v = np.asarray(torus.vertices) + 14.0
-    f = np.asarray(torus.faces)
-    shape = (28, 28, 28)
-    got = rasterize(v, f, shape)
-    grid = np.argwhere(np.ones(shape, bool)).astype(float)
-    exact = (np.abs(_winding_number(v, f, grid)) > 0.5).reshape(shape)
-    assert exact.sum() > 1000 and not got[14, 14, 14]  # the hole of a torus: a grain not star-shaped
-    assert np.array_equal(got, exact)  # ray parity is exact at voxel centres off the surface
-    assert np.array_equal(rasterize(v, f[:, ::-1], shape), exact)  # either orientation
-    sp = (0.5, 1.0, 2.0)  # anisotropic voxels, a box the torus does not fill
-    shape2 = (60, 30, 16)
-    grid2 = np.argwhere(np.ones(shape2, bool)) * np.asarray(sp)
-    exact2 = (np.abs(_winding_number(v, f, grid2)) > 0.5).reshape(shape2)
-    assert np.array_equal(rasterize(v, f, shape2, spacing=sp), exact2)
-
-
-def test_rasterize_of_a_box_on_voxel_centres_counts_each_voxel_once():
-    """Faces through voxel centres and rays along the box's edges (the parity test's degenerate cases)."""
-    box = trimesh.creation.box(extents=(6.0, 6.0, 6.0))
-    got = rasterize(np.asarray(box.vertices) + 5.0, np.asarray(box.faces), (12, 12, 12))
-    assert got.sum() == 216 and got[2:8, 2:8, 2:8].all()
-
-
-def test_mass_properties_match_trimesh_on_a_rotated_ellipsoid():
-    """refine's closed-form volume, area, centre and second moments (per evolution step, on bare arrays)
-    against trimesh's, on a shape with no symmetry axis along the grid."""
-    from grainforge.refine import _mass, _volume
-
-    ico = trimesh.creation.icosphere(subdivisions=3)
-    rot = trimesh.transformations.rotation_matrix(0.7, [1.0, 2.0, 0.5])[:3, :3]
-    v = (np.asarray(ico.vertices) * [6.0, 2.5, 1.2]) @ rot.T + [40.0, -3.0, 7.0]
-    f = np.asarray(ico.faces)
-    tm = trimesh.Trimesh(v, f, process=False)
-    vol, a, centre, moments = _mass(v, f)
-    inertia = np.asarray(tm.moment_inertia)
-    assert vol == pytest.approx(tm.volume, rel=1e-12) and _volume(v, f) == pytest.approx(tm.volume, rel=1e-12)
-    assert a == pytest.approx(tm.area, rel=1e-12)
-    np.testing.assert_allclose(centre, tm.center_mass, atol=1e-10)
-    np.testing.assert_allclose(moments, np.trace(inertia) / 2 * np.eye(3) - inertia, atol=1e-9 * np.abs(inertia).max())
-    assert _volume(v, f[:, ::-1]) == pytest.approx(-tm.volume, rel=1e-12)  # inward faces: negative
 
 
 def _box(mask, pad=3):
@@ -127,7 +83,7 @@ def test_a_bent_grain_is_repaired_or_left_exactly_as_it_is(snow_sample):
 def test_place_fits_a_grain_cut_by_a_wall_into_the_free_space():
     """A ball of radius 6 whose centre is 2 voxels from a wall (a third of it beyond): placed, it loses at
     most 3 % of its volume, holds only free voxels, and is moved (not only shrunk) off the wall."""
-    from grainforge.refine import PLACE_LOSS, _volume, place
+    from grainforge.refine import PLACE_LOSS, place
 
     shape = (30, 30, 30)
     free = np.ones(shape, bool)
@@ -139,7 +95,7 @@ def test_place_fits_a_grain_cut_by_a_wall_into_the_free_space():
     assert lost <= PLACE_LOSS
     assert not (kept & ~free).any() and kept.sum() > 0
     assert verts.mean(0)[2] > v0.mean(0)[2] + 1.0  # stepped away from the wall
-    assert _volume(verts, f) / _volume(v0, f) > 0.5  # and stays a grain of about its size
+    assert volume(verts, f) / volume(v0, f) > 0.5  # and stays a grain of about its size
     assert rasterize(verts, f, shape)[kept].all()
 
 
@@ -337,7 +293,7 @@ def test_compiled_fit_takes_the_numpy_steps_and_the_offset_volume_is_the_mesh_vo
     the same vertices up to rounding (1e-8 of a voxel); the cubic for the volume offset against meshing it."""
     from scipy import ndimage as ndi
 
-    from grainforge.refine import _normals, _offset_volume, _topology, _volume, fit_sphere_mesh
+    from grainforge.mesh import offset_volume, topology, vertex_normals
 
     labels = snow_segmentation.labels
     objs = ndi.find_objects(labels)
@@ -349,40 +305,10 @@ def test_compiled_fit_takes_the_numpy_steps_and_the_offset_volume_is_the_mesh_vo
             assert np.array_equal(f, f_np)
             assert np.abs(v - v_np).max() < 1e-8 and abs(resid - resid_np) < 1e-8
             assert np.abs(v - v.mean(0)).max() > 1.0  # a real mesh, not a collapsed one
-        n, _ = _normals(v, _topology(len(v), f))
-        at = _offset_volume(v, n, f)
+        n, _ = vertex_normals(v, topology(len(v), f))
+        at = offset_volume(v, n, f)
         for t in (-1.0, -0.3, 0.0, 0.7, 2.0):
-            assert at(t) == pytest.approx(_volume(v + t * n, f), rel=1e-10)
-
-
-def test_compiled_mesh_sums_equal_their_numpy_forms_on_evolved_meshes(snow_segmentation):
-    """The evolution's compiled sums (mass properties, volume, the capped step and its face-flip refusal)
-    against the numpy forms they replaced, on fitted grains and on a step that turns faces over."""
-    from scipy import ndimage as ndi
-
-    from grainforge.geometry import signed_volume
-    from grainforge.kernels import bounded_flip
-    from grainforge.refine import _bounded, _face_cross, _mass, _mass_numpy, _topology, _volume
-
-    labels = snow_segmentation.labels
-    objs = ndi.find_objects(labels)
-    for lab in (3, 12, 55):
-        v, f, _ = fit_sphere_mesh(labels[objs[lab - 1]] == lab)
-        got, ref = _mass(v, f), _mass_numpy(v, f)
-        for a, b in zip(got, ref):
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * abs(ref[0]))
-        assert _volume(v, f) == pytest.approx(-signed_volume(v, f), rel=1e-12)
-        topo = _topology(len(v), f)
-        rng = np.random.default_rng(lab)
-        for scale, flips in ((0.05, False), (3.0, True)):
-            new = v + scale * rng.normal(size=v.shape)
-            cand, flipped = bounded_flip()(v, new, topo.edges, np.ascontiguousarray(f, np.int64), 0.5)
-            np.testing.assert_allclose(cand, v + _bounded(new - v, v, topo), rtol=0, atol=1e-12)
-            turned = bool(np.any(np.einsum("ij,ij->i", _face_cross(cand, f), _face_cross(v, f)) <= 0))
-            assert flipped == turned
-        # a mirrored copy turns every face over; the cap (half the shortest edge) keeps a small step from it
-        mirrored = v * [1.0, 1.0, -1.0]
-        assert bounded_flip()(v, mirrored, topo.edges, np.ascontiguousarray(f, np.int64), 1e9)[1]
+            assert at(t) == pytest.approx(volume(v + t * n, f), rel=1e-10)
 
 
 def test_refine_keeps_every_grain_box_as_find_objects_would(snow_sample, generated, monkeypatch):
