@@ -999,118 +999,158 @@ def auto_sizes(training, *, levels: int = 2) -> dict:
     return {"template": int(template), "overlap": max(int(template) // 4, 1), "d90": d90, "capped": want > cap}
 
 
-def generate(
-    training,
-    grid,
-    *,
-    template="auto",
-    overlap="auto",
-    k: int = 4,
-    tol: float | None = None,
-    path: str = "raster",
-    levels: int = 2,
-    symmetry: str = "none",
-    hard=None,
-    hard_weight: float = 100.0,
-    wall: str = "keep",
-    match: bool = True,
-    blend: float = 4.0,
-    relabel: str = "resegment",
-    split: dict | None = None,
-    contact_quantile: float = 0.95,
-    pick: str = "random",
-    resimulate: bool = True,
-    refill: bool = False,
-    smooth: float = 1.5,
-    spacing=None,
-    rng=None,
-    progress: bool = False,
-) -> Pack:
-    """Simulate a new labelled pack from a training image on a grid of any shape.
+@dataclass(frozen=True)
+class GenerateOptions:
+    """The options of `generate`, checked when made (an `InputError` names a bad one).
 
-    Parameters
+    Attributes
     ----------
-    training : Sample or ndarray of int
-        The segmented scan: grain labels, 0 for void. Its spacing is the pack's unless given.
-    grid : tuple of int or ndarray of bool
-        The grid's shape (a full box), or a boolean mask of the container (True: inside).
     template : int, tuple or "auto"
         Patch size, voxels per axis. About two grain diameters keeps contacts and interlocking. ``"auto"``:
         from the scan's grain sizes (`auto_sizes`).
     overlap : int, tuple or "auto"
-        Overlap between consecutive patches, voxels; must be smaller than the template. ``"auto"``: a
-        quarter of the template.
+        Overlap between consecutive patches, voxels; smaller than the template. ``"auto"``: a quarter of the
+        template.
     k : int
         Pick among the ``k`` best candidates (uniformly), unless ``tol`` is given.
     tol : float, optional
         Pick among all candidates with SSD <= (1 + tol) * best (the ImageQuilting.jl rule).
     pick : {"random", "cheapest_cut"}
-        Which of those candidates is pasted: one at random (default), or the one whose minimum-error
-        cut through the overlap costs least (a cut is computed for each: on the demo's grid, 45 % more
-        time for a KS distance of sphericity lower by about a tenth; see ``benchmarks/generate.py``).
+        Which of those candidates is pasted: one at random, or the one whose minimum-error cut through the
+        overlap costs least (a cut per candidate; measured in ``benchmarks/generate.py``).
     path : {"raster", "random"}
         Order in which the patches are visited.
     levels : int
-        Search levels: 1 searches every window at full resolution; L > 1 first searches a 2^(L-1)
-        times coarser copy, then re-ranks the best coarse candidates at full resolution.
+        Search levels: 1 searches every window at full resolution; L > 1 first searches a 2^(L-1) times
+        coarser copy, then re-ranks the best coarse candidates at full resolution.
     symmetry : {"none", "flips", "rotations"}
         Transforms of the training image added to the pattern pool (see `transforms`).
-    hard : ndarray of int8, optional
-        Hard data on the grid: 1 solid, 0 void, -1 unknown. Matched with ``hard_weight`` per voxel.
+    hard_weight : float
+        Weight per voxel of the hard data in the search.
     wall : {"keep", "remove"}
         Grains cut by the container wall are kept (and flagged) or removed.
     match : bool
-        False pastes uniformly random windows (still through the cut): the baseline that shows
-        what matching buys.
+        False pastes uniformly random windows (still through the cut): the baseline that shows what matching
+        buys.
     blend : float
         Width (voxels) over which old and new content are blended across the cut, as signed distance
         functions, so grain surfaces run on smoothly through a seam; 0 for a hard cut.
     relabel : {"resegment", "pasted"}
-        How the pack's grains are named. ``"resegment"`` (default) splits the pack's solid phase with
-        the scan's own watershed (``split``), so pack and scan grains are defined alike; seams through
-        disagreeing content flag the grains they cross. ``"pasted"`` keeps the training grains' labels,
-        merging pieces that coincide in an overlap or share a face wider than ``contact_quantile``.
+        How the pack's grains are named. ``"resegment"`` splits the pack's solid phase with the scan's own
+        watershed (``split``), so pack and scan grains are defined alike; seams through disagreeing content
+        flag the grains they cross. ``"pasted"`` keeps the training grains' labels, merging pieces that
+        coincide in an overlap or share a face wider than ``contact_quantile``.
     split : dict, optional
-        Keywords of `grainforge.segment.split_grains` (h, sigma, min_size); by default those the
-        training Sample was segmented with, else that function's defaults.
+        Keywords of `grainforge.segment.split_grains` (h, sigma, min_size); by default those the training
+        Sample was segmented with, else that function's defaults.
     contact_quantile : float
-        ``"pasted"`` only: two pieces from different patches that share a face wider than this
-        quantile of the scan's own grain contacts (face over the smaller grain's size^(2/3)) are one.
+        ``"pasted"`` only: two pieces from different patches that share a face wider than this quantile of
+        the scan's own grain contacts (face over the smaller grain's size^(2/3)) are one.
     resimulate : bool
-        After the patches: re-simulate each grain a seam crosses as whole training grains, found by the
-        same FFT search on a window around it (see `_resimulate`). On the 3000-grain cylinder it replaces
-        about 39 % of those grains, lowers the KS distance of sphericity from 0.21 to 0.14, of convexity
-        from 0.20 to 0.14 and of volume from 0.12 to 0.09, and moves the porosity from 0.399 to 0.412
-        (the scan's: 0.407), for about a fifth more time. False: the patches as pasted and cut.
+        After the patches: re-simulate each grain a seam crosses as whole training grains, found by the same
+        FFT search on a window around it (`_resimulate`); lowers the shape KS distances for about a fifth
+        more time (``benchmarks/generate.py``). False: the patches as pasted and cut.
     refill : bool
         With ``resimulate``: admit more replacements (an IoU floor of `REFILL_IOU`, clip `REFILL_CLIP`, no
         rule on the solid put back), then give the solid they free back to the grains, up to the training
-        image's porosity, in their most enclosed void voxels (`fill_notches`). On the 3000-grain cylinder (seeds
-        1 to 4) the sphericity KS falls from 0.140 to 0.092, convexity from 0.130 to 0.112, the porosity is the
-        scan's, the S2 error 0.015; but the pore space coarsens: the refined packs' permeability is 23 to 26 %
-        above the scan's instead of 11 to 13 %. An option, off by default.
+        image's porosity, in their most enclosed void voxels (`fill_notches`). Shapes closer to the scan's,
+        a coarser pore space (a higher permeability; ``benchmarks/validate.py``).
     smooth : float
         Last, on every grain a seam cuts: one volume-preserving smoothing step of the steps and notches the
-        seam leaves, within `SMOOTH_REACH` voxels of it (`smooth_seams`, a Gaussian of ``smooth`` voxels); the
-        grains keep their voxel counts, neighbours and everything away from the seams stay. 0: off.
-    rng : None, int or numpy.random.Generator
-        Same seed, same pack, bit for bit.
-    progress : bool
-        A progress bar over the patches.
-
-    Returns
-    -------
-    Pack
+        seam leaves, within `SMOOTH_REACH` voxels of it (`smooth_seams`, a Gaussian of ``smooth`` voxels);
+        the grains keep their voxel counts, neighbours and everything away from the seams stay. 0: off.
     """
-    t_start = time.perf_counter()
-    rng = np.random.default_rng(rng)
+
+    template: object = "auto"
+    overlap: object = "auto"
+    k: int = 4
+    tol: float | None = None
+    pick: str = "random"
+    path: str = "raster"
+    levels: int = 2
+    symmetry: str = "none"
+    hard_weight: float = 100.0
+    wall: str = "keep"
+    match: bool = True
+    blend: float = 4.0
+    relabel: str = "resegment"
+    split: dict | None = None
+    contact_quantile: float = 0.95
+    resimulate: bool = True
+    refill: bool = False
+    smooth: float = 1.5
+
+    def __post_init__(self):
+        for name in ("template", "overlap"):
+            v = getattr(self, name)
+            if isinstance(v, str) and v != "auto":
+                raise InputError(f"{name} must be voxels or 'auto', got {v!r}")
+        if not (np.isfinite(self.blend) and self.blend >= 0):
+            raise InputError(f"blend must be finite and non-negative, got {self.blend!r}")
+        if not (np.isfinite(self.smooth) and self.smooth >= 0):
+            raise InputError(f"smooth must be finite and non-negative, got {self.smooth!r}")
+        if not (np.isfinite(self.contact_quantile) and 0 < self.contact_quantile <= 1):
+            raise InputError(f"contact_quantile must be in (0, 1], got {self.contact_quantile!r}")
+        if self.relabel not in ("resegment", "pasted"):
+            raise InputError(f"relabel must be 'resegment' or 'pasted', got {self.relabel!r}")
+        if self.path not in ("raster", "random"):
+            raise InputError(f"path must be 'raster' or 'random', got {self.path!r}")
+        if self.wall not in ("keep", "remove"):
+            raise InputError(f"wall must be 'keep' or 'remove', got {self.wall!r}")
+        if int(self.k) < 1:
+            raise InputError(f"k must be at least 1, got {self.k!r}")
+        if self.pick not in ("random", "cheapest_cut"):
+            raise InputError(f"pick must be 'random' or 'cheapest_cut', got {self.pick!r}")
+        if self.tol is not None and not (np.isfinite(self.tol) and self.tol >= 0):
+            raise InputError(f"tol must be finite and non-negative, got {self.tol!r}")
+        if int(self.levels) < 1:
+            raise InputError(f"levels must be at least 1, got {self.levels!r}")
+        transforms(1, self.symmetry)  # names a bad symmetry
+
+
+@dataclass
+class _Problem:
+    """What the steps of `generate` share: the grid, the sizes, the pattern pool and the hard data."""
+
+    mask: np.ndarray
+    spacing: tuple
+    template: tuple
+    overlap: tuple
+    factor: int
+    ti_labels: np.ndarray
+    ti_porosity: float
+    pool_labels: list
+    pool_solid: list
+    coarse: list
+    pool_outside: list | None
+    clear: list | None
+    ti_cut: np.ndarray | None
+    hard: np.ndarray | None
+    split: dict
+
+
+@dataclass
+class _Pasted:
+    """The grid after the patches: provisional labels, seam costs, disagreement counts and, for
+    ``relabel="pasted"``, the union-find of the provisional grains with what the cuts took from them."""
+
+    labels: np.ndarray
+    seam: np.ndarray
+    disagreement: np.ndarray
+    grains: _Grains
+    losses: list
+    patch_of: list
+    patches: int
+
+
+def _problem(training, grid, opts: GenerateOptions, hard, spacing) -> _Problem:
+    """Check the grid, sizes and hard data against the training image and build the pattern pool."""
     ti_labels = _training_labels(training)
     ndim = ti_labels.ndim
     sp = spacing if spacing is not None else getattr(training, "spacing", None)
     from .io.images import check_spacing
 
     sp = check_spacing(sp, ndim)
-
     if isinstance(grid, np.ndarray) and grid.dtype == bool:
         mask = grid
     else:
@@ -1122,13 +1162,11 @@ def generate(
         raise InputError(f"grid is {mask.ndim}D, the training image {ndim}D")
     if not mask.any():
         raise InputError("grid mask has no true voxel: nothing to fill")
-    if isinstance(template, str) or isinstance(overlap, str):
-        if any(isinstance(v, str) and v != "auto" for v in (template, overlap)):
-            raise InputError(f"template and overlap must be voxels or 'auto', got {template!r} and {overlap!r}")
-        if template == "auto":
-            template = auto_sizes(training, levels=levels)["template"]
-        if overlap == "auto":
-            overlap = tuple(max(t // 4, 1) for t in _as_tuple(template, ndim, "template"))
+    template, overlap, levels = opts.template, opts.overlap, int(opts.levels)
+    if template == "auto":
+        template = auto_sizes(training, levels=levels)["template"]
+    if overlap == "auto":
+        overlap = tuple(max(t // 4, 1) for t in _as_tuple(template, ndim, "template"))
     T = _as_tuple(template, ndim, "template")
     try:
         O = tuple(int(x) for x in np.broadcast_to(np.asarray(overlap), (ndim,)))
@@ -1140,30 +1178,12 @@ def generate(
         raise InputError(f"grid {mask.shape} is smaller than the template {T} along some axis")
     if any(s < t for s, t in zip(ti_labels.shape, T)):
         raise InputError(f"template {T} is larger than the training image {ti_labels.shape}")
-    if not (np.isfinite(blend) and blend >= 0):
-        raise InputError(f"blend must be finite and non-negative, got {blend!r}")
-    if not (np.isfinite(smooth) and smooth >= 0):
-        raise InputError(f"smooth must be finite and non-negative, got {smooth!r}")
-    if not (np.isfinite(contact_quantile) and 0 < contact_quantile <= 1):
-        raise InputError(f"contact_quantile must be in (0, 1], got {contact_quantile!r}")
-    if relabel not in ("resegment", "pasted"):
-        raise InputError(f"relabel must be 'resegment' or 'pasted', got {relabel!r}")
+    split = opts.split
     if split is None:
         used = getattr(training, "meta", {}).get("params", {}) or {}
         split = {k: used[k] for k in ("h", "sigma", "min_size") if k in used}
-    if path not in ("raster", "random"):
-        raise InputError(f"path must be 'raster' or 'random', got {path!r}")
-    if wall not in ("keep", "remove"):
-        raise InputError(f"wall must be 'keep' or 'remove', got {wall!r}")
-    if int(k) < 1:
-        raise InputError(f"k must be at least 1, got {k!r}")
-    if pick not in ("random", "cheapest_cut"):
-        raise InputError(f"pick must be 'random' or 'cheapest_cut', got {pick!r}")
-    if tol is not None and not (np.isfinite(tol) and tol >= 0):
-        raise InputError(f"tol must be finite and non-negative, got {tol!r}")
-    levels = int(levels)
     factor = 2 ** (levels - 1)
-    if levels < 1 or any(t // factor < 2 for t in T):
+    if any(t // factor < 2 for t in T):
         raise InputError(f"levels={levels} coarsens the template {T} below 2 voxels")
     if hard is not None:
         hard = np.asarray(hard)
@@ -1173,7 +1193,7 @@ def generate(
             raise InputError("hard data must hold only -1 (unknown), 0 (void) and 1 (solid)")
 
     # the pattern pool: transformed training images, their spectra at the coarse level
-    pool_labels = [np.ascontiguousarray(f(ti_labels)) for f in transforms(ndim, symmetry)]
+    pool_labels = [np.ascontiguousarray(f(ti_labels)) for f in transforms(ndim, opts.symmetry)]
     pool_solid = [(lab > 0).astype(np.float64) for lab in pool_labels]
     Tc = tuple(t // factor for t in T)
     # the sample's region: training windows only inside it, its porosity, grains its boundary cuts
@@ -1182,7 +1202,7 @@ def generate(
     ti_porosity = float(np.mean(ti_labels == 0))
     if region is not None and not np.all(region):
         region = np.asarray(region, bool)
-        pool_outside = [np.ascontiguousarray(~f(region)) for f in transforms(ndim, symmetry)]
+        pool_outside = [np.ascontiguousarray(~f(region)) for f in transforms(ndim, opts.symmetry)]
         clear = [window_clear(o, T) for o in pool_outside]
         if not any(c.any() for c in clear):
             raise InputError(
@@ -1204,7 +1224,20 @@ def generate(
         )
         for j, s in enumerate(pool_solid)
     ]
+    return _Problem(
+        mask, sp, T, O, factor, ti_labels, ti_porosity, pool_labels, pool_solid, coarse, pool_outside, clear,
+        ti_cut, hard, split,
+    )  # fmt: skip
 
+
+def _paste_patches(pb: _Problem, opts: GenerateOptions, rng, progress: bool) -> _Pasted:
+    """Search and paste: visit the patches along the path; for each, find the training windows that best
+    match what is already simulated (FFT, coarse to fine), pick one, paste it through the minimum-error
+    cut of the overlap, blended across the seam; record the seam's cost and the disagreement."""
+    mask, T, O, ndim = pb.mask, pb.template, pb.overlap, pb.mask.ndim
+    hard, factor, clear = pb.hard, pb.factor, pb.clear
+    pool_labels, pool_solid = pb.pool_labels, pb.pool_solid
+    k, blend = int(opts.k), opts.blend
     labels = np.zeros(mask.shape, np.int32)  # provisional ids (int32: 4 bytes a voxel)
     filled = np.zeros(mask.shape, bool)
     seam = np.zeros(mask.shape, np.float32)
@@ -1219,7 +1252,7 @@ def generate(
     # the window's faces: overlap voxels there border old content outside the window and stay old
     face = np.ones(T, bool)
     face[tuple(slice(1, -1) for _ in T)] = False
-    if path == "random":
+    if opts.path == "random":
         origins = [origins[i] for i in rng.permutation(len(origins))]
 
     bar = None
@@ -1227,7 +1260,7 @@ def generate(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(origins), desc="generate", unit="patch")
-    n_cand = max(4 * int(k), 16)
+    n_cand = max(4 * k, 16)
     pasted = 0
     for origin in origins:
         win = tuple(slice(a, a + t) for a, t in zip(origin, T))
@@ -1252,10 +1285,10 @@ def generate(
         if hard is not None:
             hw = hard[win]
             hk = (hw >= 0) & inside & ~known
-            weight[hk] = hard_weight
+            weight[hk] = opts.hard_weight
             data[hk] = hw[hk]
         # ---- search
-        if weight.sum() == 0 or not match:
+        if weight.sum() == 0 or not opts.match:
             if clear is None:
                 which = int(rng.integers(len(pool_labels)))
                 valid = tuple(s - t + 1 for s, t in zip(pool_labels[which].shape, T))
@@ -1265,7 +1298,7 @@ def generate(
                 spots = np.flatnonzero(clear[which])
                 pos = tuple(int(v) for v in np.unravel_index(spots[int(rng.integers(spots.size))], clear[which].shape))
         else:
-            cands = _coarse_candidates(coarse, weight, data, factor, n_cand)
+            cands = _coarse_candidates(pb.coarse, weight, data, factor, n_cand)
             # re-rank at full resolution over the factor^d offsets of each coarse candidate
             scored = []
             for _, j, pc in cands:
@@ -1279,11 +1312,11 @@ def generate(
                     scored.append((float(np.sum(weight * (w_ti - data) ** 2)), j, p))
             scored = sorted(set(scored), key=lambda c: (c[0], c[1], c[2]))
             best = scored[0][0]
-            if tol is not None:
-                among = [c for c in scored if c[0] <= (1.0 + tol) * best + 1e-9]
+            if opts.tol is not None:
+                among = [c for c in scored if c[0] <= (1.0 + opts.tol) * best + 1e-9]
             else:
-                among = scored[: int(k)]
-            if pick == "cheapest_cut" and known.any():
+                among = scored[:k]
+            if opts.pick == "cheapest_cut" and known.any():
                 cuts = [cut(j, p) for _, j, p in among]
                 i = int(np.argmin([c[2] for c in cuts]))
                 _, which, pos = among[i]
@@ -1312,7 +1345,7 @@ def generate(
         lut[cand_ids] = ids
         new_lab = lut[cand]
         old_lab = labels[win]
-        if known.any() and relabel == "pasted":
+        if known.any() and opts.relabel == "pasted":
             ov = known & old_solid & new_solid
             pairs, counts = np.unique(np.stack([old_lab[ov], new_lab[ov]]), axis=1, return_counts=True)
             old_n = dict(zip(*np.unique(old_lab[known & old_solid], return_counts=True)))
@@ -1344,31 +1377,38 @@ def generate(
         pasted += 1
     if bar is not None:
         bar.close()
-
     labels[~mask] = 0
-    hard_mismatch = None
+    return _Pasted(labels, seam, disagreement, grains, losses, patch_of, pasted)
+
+
+def _relabel(pb: _Problem, pz: _Pasted, opts: GenerateOptions):
+    """Name the pack's grains (``opts.relabel``) and flag those a seam cut; the hard data enforced.
+    Returns (labels, seam_cut per label, hard_mismatch)."""
     from skimage.segmentation import relabel_sequential
 
-    if relabel == "pasted":
+    mask, hard, labels, ndim = pb.mask, pb.hard, pz.labels, pb.mask.ndim
+    hard_mismatch = None
+    if opts.relabel == "pasted":
         # grains split by a seam: two pieces from different patches whose shared face is wider than
         # any contact between two real grains of the scan are one grain cut in two
-        limit = contact_limit(ti_labels, quantile=contact_quantile)
+        grains = pz.grains
+        limit = contact_limit(pb.ti_labels, quantile=opts.contact_quantile)
         pairs, faces = contacts(labels)
         if len(pairs):
             size = np.bincount(labels.ravel())
             rel = faces / np.minimum(size[pairs[:, 0]], size[pairs[:, 1]]) ** ((ndim - 1) / ndim)
-            patch = np.asarray(patch_of)
+            patch = np.asarray(pz.patch_of)
             for (a, b), r in zip(pairs, rel):
                 if patch[a] != patch[b] and r > limit:
                     grains.union(int(a), int(b))
         roots = grains.roots()
         final, fw, _ = relabel_sequential(roots[labels])
-        seam_cut = np.zeros(int(final.max()), bool)
-        for g, repl, cnt, thr in losses:
+        cut = np.zeros(int(final.max()), bool)
+        for g, repl, cnt, thr in pz.losses:
             r = roots[g]
             continued = cnt[(repl > 0) & (roots[repl] == r)].sum()
             if cnt.sum() - continued >= thr and fw[r] > 0:
-                seam_cut[fw[r] - 1] = True
+                cut[fw[r] - 1] = True
         if hard is not None:
             final, hard_mismatch = _enforce_hard(final, hard, mask)
     else:
@@ -1378,61 +1418,134 @@ def generate(
         solid = labels > 0
         if hard is not None:
             solid, hard_mismatch = _enforce_hard(solid, hard, mask)
-        final = split_grains(solid, **split) if solid.any() else np.zeros(mask.shape, np.int32)
+        final = split_grains(solid, **pb.split) if solid.any() else np.zeros(mask.shape, np.int32)
         if hard is not None:  # an isolated hard solid voxel is a speck to the watershed: put it back
             final, _ = _enforce_hard(final, hard, mask)
-        seam_cut = seam_flags(final, seam)
-    final, seam_cut = _one_piece_per_label(final, seam_cut)
-    resimulated = 0
-    if resimulate and final.any():
-        pool = _Pool(pool_labels, pool_solid, factor, coarse, outside=pool_outside, cut=ti_cut, template=T, clear=clear)
-        rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if refill else {}
-        final, pasted_whole, resimulated, _ = _resimulate(
-            final, mask, seam, pool, T, max(int(k), 8), rng, porosity=ti_porosity, **rules
-        )
-        if refill:
-            fill_notches(final, mask, ti_porosity)
-        flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
-        flags[1 : seam_cut.size + 1] = seam_cut
-        flags &= ~pasted_whole  # a whole training grain: no seam runs through it
-        if hard is not None:
-            final, _ = _enforce_hard(final, hard, mask)
-        final, fw, _ = relabel_sequential(final)
-        seam_cut = np.zeros(int(final.max()), bool)
-        new_ids = np.asarray(fw[np.arange(flags.size)])
-        seam_cut[new_ids[new_ids > 0] - 1] = flags[new_ids > 0]
-        final, seam_cut = _one_piece_per_label(final, seam_cut)
-    smoothed = 0
-    if smooth > 0 and seam_cut.any():
-        fixed = hard >= 0 if hard is not None else None
-        smoothed = smooth_seams(final, mask, seam, np.flatnonzero(seam_cut) + 1, sigma=smooth, fixed=fixed)
+        cut = seam_flags(final, pz.seam)
+    final, cut = _one_piece_per_label(final, cut)
+    return final, cut, hard_mismatch
+
+
+def _resimulate_seam_grains(pb: _Problem, pz: _Pasted, opts: GenerateOptions, final, cut, rng):
+    """Re-simulate the grains a seam crosses as whole training grains (`_resimulate`); with ``refill``,
+    the freed solid back into the grains (`fill_notches`). Returns (labels, seam_cut, re-simulated count)."""
+    from skimage.segmentation import relabel_sequential
+
+    hard, mask = pb.hard, pb.mask
+    pool = _Pool(
+        pb.pool_labels, pb.pool_solid, pb.factor, pb.coarse, outside=pb.pool_outside, cut=pb.ti_cut,
+        template=pb.template, clear=pb.clear,
+    )  # fmt: skip
+    rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if opts.refill else {}
+    final, pasted_whole, resimulated, _ = _resimulate(
+        final, mask, pz.seam, pool, pb.template, max(int(opts.k), 8), rng, porosity=pb.ti_porosity, **rules
+    )
+    if opts.refill:
+        fill_notches(final, mask, pb.ti_porosity)
+    flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
+    flags[1 : cut.size + 1] = cut
+    flags &= ~pasted_whole  # a whole training grain: no seam runs through it
+    if hard is not None:
+        final, _ = _enforce_hard(final, hard, mask)
+    final, fw, _ = relabel_sequential(final)
+    cut = np.zeros(int(final.max()), bool)
+    new_ids = np.asarray(fw[np.arange(flags.size)])
+    cut[new_ids[new_ids > 0] - 1] = flags[new_ids > 0]
+    final, cut = _one_piece_per_label(final, cut)
+    return final, cut, resimulated
+
+
+def _wall_rule(final, mask, cut, wall: str):
+    """Flag the grains the container wall cuts; with ``wall="remove"`` remove them.
+    Returns (labels, seam_cut, wall_cut)."""
+    from skimage.segmentation import relabel_sequential
+
     wall_cut = wall_flags(final, mask)
     if wall == "remove" and wall_cut.any():
         drop = np.concatenate([[False], wall_cut])
         final[drop[final]] = 0
         final, _, _ = relabel_sequential(final)
         keep = ~wall_cut
-        seam_cut, wall_cut = seam_cut[keep], np.zeros(int(keep.sum()), bool)
+        cut, wall_cut = cut[keep], np.zeros(int(keep.sum()), bool)
+    return final, cut, wall_cut
+
+
+def generate(
+    training,
+    grid,
+    options: GenerateOptions | None = None,
+    *,
+    hard=None,
+    spacing=None,
+    rng=None,
+    progress: bool = False,
+    **kwargs,
+) -> Pack:
+    """Simulate a new labelled pack from a training image on a grid of any shape.
+
+    The steps, in order: search and paste the patches (`_paste_patches`), name the grains (`_relabel`),
+    re-simulate the grains seams cross (`_resimulate_seam_grains`), smooth the seams (`smooth_seams`), the
+    wall rule (`_wall_rule`).
+
+    Parameters
+    ----------
+    training : Sample or ndarray of int
+        The segmented scan: grain labels, 0 for void. Its spacing is the pack's unless given.
+    grid : tuple of int or ndarray of bool
+        The grid's shape (a full box), or a boolean mask of the container (True: inside).
+    options : GenerateOptions, optional
+        The simulation's options; keywords of `GenerateOptions` given here override its fields.
+    hard : ndarray of int8, optional
+        Hard data on the grid: 1 solid, 0 void, -1 unknown. Matched with ``hard_weight`` per voxel.
+    spacing : float or sequence of float, optional
+        Voxel size of the pack; the training Sample's by default.
+    rng : None, int or numpy.random.Generator
+        Same seed, same pack, bit for bit.
+    progress : bool
+        A progress bar over the patches.
+    **kwargs
+        Fields of `GenerateOptions` (``template``, ``overlap``, ``k``, ...).
+
+    Returns
+    -------
+    Pack
+    """
+    from dataclasses import replace
+
+    t_start = time.perf_counter()
+    opts = GenerateOptions(**kwargs) if options is None else replace(options, **kwargs)
+    rng = np.random.default_rng(rng)
+    pb = _problem(training, grid, opts, hard, spacing)
+    pz = _paste_patches(pb, opts, rng, progress)
+    final, cut, hard_mismatch = _relabel(pb, pz, opts)
+    resimulated = 0
+    if opts.resimulate and final.any():
+        final, cut, resimulated = _resimulate_seam_grains(pb, pz, opts, final, cut, rng)
+    smoothed = 0
+    if opts.smooth > 0 and cut.any():
+        fixed = pb.hard >= 0 if pb.hard is not None else None
+        smoothed = smooth_seams(final, pb.mask, pz.seam, np.flatnonzero(cut) + 1, sigma=opts.smooth, fixed=fixed)
+    final, cut, wall_cut = _wall_rule(final, pb.mask, cut, opts.wall)
     if not final.any():
         raise InputError(
-            f"the pack holds no grain: its container holds {int(mask.sum())} voxels and no scan grain of "
+            f"the pack holds no grain: its container holds {int(pb.mask.sum())} voxels and no scan grain of "
             f"at least the segmentation's min_size fits in it whole; give a larger container (grid shape "
             f"or mask)"
         )
     pack = Pack(
         labels=final.astype(np.int32),
-        mask=mask,
-        spacing=sp,
-        seam=seam,
-        disagreement=disagreement,
-        seam_cut=seam_cut,
+        mask=pb.mask,
+        spacing=pb.spacing,
+        seam=pz.seam,
+        disagreement=pz.disagreement,
+        seam_cut=cut,
         wall_cut=wall_cut,
-        patches=pasted,
+        patches=pz.patches,
         hard_mismatch=hard_mismatch,
         resimulated=resimulated,
         smoothed=smoothed,
-        template=T,
-        overlap=O,
+        template=pb.template,
+        overlap=pb.overlap,
     )
     log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
     return pack

@@ -200,9 +200,11 @@ def _grid(params, ctx: Context, ndim: int):
 
 def _generated(sample, params, ctx, seed):
     """A pack generated from ``sample`` with the [generate] ``params`` and ``seed``."""
+    from dataclasses import fields
+
     import numpy as np
 
-    from .generate import generate
+    from .generate import GenerateOptions, generate
 
     grid = _grid(params, ctx, sample.ndim)
     hard = None
@@ -210,24 +212,8 @@ def _generated(sample, params, ctx, seed):
         from .io.images import read_image
 
         hard = read_image(_scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
-    keys = (
-        "template",
-        "overlap",
-        "k",
-        "tol",
-        "pick",
-        "path",
-        "levels",
-        "symmetry",
-        "wall",
-        "blend",
-        "relabel",
-        "contact_quantile",
-        "resimulate",
-        "refill",
-        "smooth",
-    )
-    return generate(sample, grid, rng=seed, hard=hard, progress=ctx.progress, **{k: params[k] for k in keys})
+    opts = GenerateOptions(**{f.name: params[f.name] for f in fields(GenerateOptions) if f.name in params})
+    return generate(sample, grid, opts, rng=seed, hard=hard, progress=ctx.progress)
 
 
 def _run_generate(params, inputs, workdir, ctx):

@@ -388,3 +388,23 @@ def test_generate_smooths_only_seam_cut_grains_near_seams_and_keeps_every_grains
     assert not (changed & ~zone).any()
     cut = np.flatnonzero(raw.seam_cut)
     assert _sphericity(pack.labels)[cut].mean() > _sphericity(raw.labels)[cut].mean()
+
+
+def test_options_object_gives_the_keyword_call_s_pack_and_is_checked_when_made(ti3):
+    """GenerateOptions: the same pack as the keywords, keywords override its fields, a bad value is named
+    when the options are made (before any work), an unknown option is a TypeError."""
+    from grainforge.generate import GenerateOptions
+
+    opts = GenerateOptions(template=20, overlap=6, k=2, smooth=0.0)
+    a = generate(ti3, (40, 40, 40), opts, rng=5)
+    b = generate(ti3, (40, 40, 40), template=20, overlap=6, k=2, smooth=0.0, rng=5)
+    assert np.array_equal(a.labels, b.labels) and np.array_equal(a.seam_cut, b.seam_cut)
+    c = generate(ti3, (40, 40, 40), opts, smooth=1.5, rng=5)  # the keyword wins
+    d = generate(ti3, (40, 40, 40), template=20, overlap=6, k=2, smooth=1.5, rng=5)
+    assert np.array_equal(c.labels, d.labels) and c.smoothed == d.smoothed
+    assert not np.array_equal(a.labels, c.labels)  # the override changed something
+    for bad, message in ((dict(levels=0), "levels must be"), (dict(symmetry="mirror"), "symmetry must be")):
+        with pytest.raises(InputError, match=message):
+            GenerateOptions(**bad)
+    with pytest.raises(TypeError):
+        GenerateOptions(templat=20)
