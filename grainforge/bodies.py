@@ -27,6 +27,26 @@ from .errors import InputError
 from .io.images import check_spacing
 from .mesh import decimate, to_trimesh
 
+__all__ = [
+    "MassProperties",
+    "mass_properties",
+    "Clump",
+    "clump",
+    "ClumpErrors",
+    "clump_errors",
+    "grain_body_mesh",
+    "Body",
+    "body_from_mask",
+    "load_mesh",
+    "body_from_mesh",
+    "BodySet",
+    "build_bodies",
+    "write_bodies",
+    "moved",
+    "scaled",
+    "bounding_radii",
+]
+
 log = logging.getLogger(__name__)
 
 
@@ -263,7 +283,20 @@ class ClumpErrors:
 
 def clump_errors(mask, body: Clump, *, spacing=None) -> ClumpErrors:
     """Errors of a clump against its grain, on the grain's voxel grid (with a margin for spheres that
-    stick out). Inertia error: relative Frobenius error of the clump union's inertia tensor."""
+    stick out). Inertia error: relative Frobenius error of the clump union's inertia tensor.
+
+    Parameters
+    ----------
+    mask : ndarray of bool, 3D
+        The grain's voxels, (z, y, x).
+    body : Clump
+        Its clump, in the mask's frame.
+    spacing : float or sequence of 3 float, optional
+
+    Returns
+    -------
+    ClumpErrors
+    """
     from scipy.spatial import cKDTree
 
     m = _check_mask(mask)
@@ -453,6 +486,28 @@ def body_from_mask(
     """One grain's voxel mask -> `Body` (clump, mesh, exact mass properties, errors).
 
     ``offset`` is the physical (z, y, x) position of ``mask[0, 0, 0]``; ``mesh_faces=None`` skips the mesh.
+
+    Parameters
+    ----------
+    mask : ndarray of bool, 3D
+        One grain's voxels, (z, y, x).
+    spacing : float or sequence of 3 float, optional
+    label : int
+        The body's label.
+    offset : sequence of 3 float
+        Physical (z, y, x) position of ``mask[0, 0, 0]``.
+    spheres : int
+        Member spheres of the clump (at most).
+    precision : float, optional
+        Instead of ``spheres``: the fewest spheres whose union reaches this voxel precision.
+    min_radius : float
+        Smallest member radius over the grain's equivalent radius.
+    mesh_faces : int, optional
+        Target face count of the body's mesh; None for no mesh.
+
+    Returns
+    -------
+    Body
     """
     m = _check_mask(mask)
     sp = np.asarray(check_spacing(spacing, 3))
@@ -463,6 +518,15 @@ def body_from_mask(
 
 def load_mesh(source):
     """A watertight triangle mesh from a file (STL, OBJ, PLY, ...) or a `trimesh.Trimesh`.
+
+    Parameters
+    ----------
+    source : path-like or trimesh.Trimesh
+
+    Returns
+    -------
+    trimesh.Trimesh
+        Watertight, outward-oriented.
 
     Raises
     ------
@@ -522,6 +586,24 @@ def body_from_mesh(
     Mass properties are the mesh's own (exact for the polyhedron); the clump is built on a voxelisation
     with ``resolution`` voxels across the equivalent diameter (at least 6 across the thinnest extent),
     and its errors are measured on that voxelisation.
+
+    Parameters
+    ----------
+    source : path-like or trimesh.Trimesh
+        A watertight grain mesh.
+    spheres : int
+        Member spheres of the clump (at most).
+    precision : float, optional
+        Instead of ``spheres``: the fewest spheres that reach this voxel precision.
+    min_radius : float
+        Smallest member radius over the grain's equivalent radius.
+    resolution : int
+        Voxels along the mesh's longest side for the clump's voxel grid.
+    label : int
+
+    Returns
+    -------
+    Body
     """
     from trimesh.voxel import creation
 
@@ -762,6 +844,15 @@ def build_bodies(
         Grains smaller than this are left out (and counted in ``meta['skipped']``).
     workers : int, optional
         Processes (default: the CPUs available, at most 8); 1 runs in this process.
+    progress : bool
+        A progress bar over the grains.
+    meta : dict, optional
+        Stored with the body set (``BodySet.meta``).
+
+    Returns
+    -------
+    BodySet
+        One body per grain of at least ``min_voxels`` voxels, in label order.
     """
     lab = np.asarray(labels)
     if lab.ndim != 3:
@@ -797,6 +888,41 @@ def build_bodies(
 # ----------------------------------------------------------------------------------------------
 # a body set moved, scaled, bounded
 # ----------------------------------------------------------------------------------------------
+def write_bodies(bodies: BodySet, folder, *, density: float = 2650.0, meshes: bool = True) -> dict:
+    """Write a body set's files into ``folder``: ``bodies.npz`` (`BodySet.save`), ``yade/clumps.txt`` and
+    ``yade/bodies.csv`` (YADE clumps and the body table), ``liggghts/`` (multisphere templates) and, with
+    ``meshes``, ``meshes/`` (one STL per body; an empty folder otherwise).
+
+    Parameters
+    ----------
+    bodies : BodySet
+    folder : path-like
+    density : float
+        kg/m^3, written into the LIGGGHTS templates.
+    meshes : bool
+        Write the bodies' meshes (they must have them).
+
+    Returns
+    -------
+    dict
+        ``{"bodies", "clumps", "templates", "meshes"}`` to the paths written.
+    """
+    from .io import dem
+
+    folder = Path(folder)
+    out = {"bodies": folder / "bodies.npz", "clumps": folder / "yade", "templates": folder / "liggghts"}
+    bodies.save(out["bodies"])
+    dem.write_yade_clumps(out["clumps"] / "clumps.txt", bodies)
+    dem.write_body_table(out["clumps"] / "bodies.csv", bodies)
+    dem.write_liggghts_templates(out["templates"], bodies, density=density)
+    out["meshes"] = folder / "meshes"
+    if meshes:
+        dem.write_stl_meshes(out["meshes"], bodies)
+    else:
+        out["meshes"].mkdir(parents=True, exist_ok=True)
+    return out
+
+
 def moved(bodies: BodySet, poses) -> BodySet:
     """The bodies at ``poses``: spheres, meshes, centroids and inertia tensors moved.
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+__all__ = ["CheckResult", "sphere_pairs", "check"]
+
 
 @dataclass
 class CheckResult:
@@ -43,6 +45,7 @@ class CheckResult:
         return int(np.count_nonzero(self.wall_over_deq > self.tolerance))
 
     def summary(self) -> dict:
+        """The check's figures: pairs over tolerance, deepest penetration, wall reach, outside, seconds."""
         return {
             "pairs_over_tolerance": self.pairs_over_tolerance,
             "pairs_touching": int(len(self.pairs)),
@@ -59,6 +62,22 @@ def sphere_pairs(centers, radii, groups, *, slack: float = 0.0):
     """All pairs of spheres of different groups that overlap (fcl broad phase, exact narrow phase).
 
     Returns (i, j, depth) arrays with i < j sphere indices and depth = r_i + r_j - |c_i - c_j| > -slack.
+
+    Parameters
+    ----------
+    centers : ndarray, (n, 3)
+    radii : ndarray, (n,)
+    groups : ndarray of int, (n,)
+        The body of each sphere; spheres of one group are never paired.
+    slack : float
+        Pairs closer than touching by up to this gap are reported too.
+
+    Returns
+    -------
+    i, j : ndarray of int
+        Sphere indices, i < j.
+    depth : ndarray
+        r_i + r_j - |c_i - c_j| (negative for a gap within ``slack``).
     """
     import fcl
 
@@ -110,6 +129,10 @@ def check(bodies, container=None, *, tolerance: float = 0.01) -> CheckResult:
     container : Container, optional
     tolerance : float
         Allowed penetration over the (smaller) equivalent diameter.
+
+    Returns
+    -------
+    CheckResult
     """
     t0 = time.perf_counter()
     sb = bodies.sphere_body

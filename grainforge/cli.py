@@ -10,6 +10,8 @@ import sys
 
 from .errors import GrainforgeError
 
+__all__ = ["build_parser", "Stopped", "main"]
+
 
 def _cmd_run(args) -> int:
     from .scene import parse_scene, plan, run
@@ -203,6 +205,12 @@ def _cmd_clump(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``grainforge`` command's argument parser (its subcommands and their options).
+
+    Returns
+    -------
+    argparse.ArgumentParser
+    """
     p = argparse.ArgumentParser(prog="grainforge", description=__doc__)
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = p.add_subparsers(dest="command", required=True)
@@ -259,7 +267,18 @@ def _stop(signum, frame):
 
 
 def main(argv=None) -> int:
-    """The ``grainforge`` command: 0 on success, 2 on a clear error, 130 on Ctrl-C, 128 + N on signal N."""
+    """The ``grainforge`` command: 0 on success, 2 on a clear error, 130 on Ctrl-C, 128 + N on signal N.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit status.
+    """
     import signal
 
     args = build_parser().parse_args(argv)

@@ -14,6 +14,8 @@ import numpy as np
 
 from .errors import InputError
 
+__all__ = ["Container", "box", "cylinder", "from_mesh"]
+
 
 @dataclass(frozen=True, repr=False)
 class Container:
@@ -53,6 +55,7 @@ class Container:
         return float(self.mesh().volume)
 
     def mesh(self):
+        """The container's walls as a `trimesh.Trimesh`."""
         import trimesh
 
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
@@ -158,7 +161,19 @@ class Container:
 
 
 def box(lx: float, ly: float, lz: float, *, origin=(0.0, 0.0, 0.0)) -> Container:
-    """A box [origin, origin + (lx, ly, lz)]."""
+    """A box [origin, origin + (lx, ly, lz)].
+
+    Parameters
+    ----------
+    lx, ly, lz : float
+        Side lengths.
+    origin : sequence of 3 float
+        The lower corner.
+
+    Returns
+    -------
+    Container
+    """
     import trimesh
 
     size = np.array([lx, ly, lz], float)
@@ -172,7 +187,22 @@ def box(lx: float, ly: float, lz: float, *, origin=(0.0, 0.0, 0.0)) -> Container
 def cylinder(radius: float, height: float, *, centre=(0.0, 0.0), bottom: float = 0.0, sections: int = 96) -> Container:
     """A vertical cylinder with its floor at ``bottom``, about (cx, cy). The facets are a regular
     ``sections``-gon circumscribed about the circle, so the facets never cut into the exact circle the
-    inside test and the overlap check use."""
+    inside test and the overlap check use.
+
+    Parameters
+    ----------
+    radius, height : float
+    centre : sequence of 2 float
+        The axis' (x, y).
+    bottom : float
+        Height of the floor.
+    sections : int
+        Facets of the wall.
+
+    Returns
+    -------
+    Container
+    """
     import trimesh
 
     if not (np.isfinite(radius) and np.isfinite(height) and radius > 0 and height > 0):
@@ -191,7 +221,17 @@ def cylinder(radius: float, height: float, *, centre=(0.0, 0.0), bottom: float =
 
 
 def from_mesh(source) -> Container:
-    """Any watertight mesh (an STL file or a trimesh) as the container's inner volume."""
+    """Any watertight mesh (an STL file or a trimesh) as the container's inner volume.
+
+    Parameters
+    ----------
+    source : path-like or trimesh.Trimesh
+        A watertight mesh.
+
+    Returns
+    -------
+    Container
+    """
     from .bodies import load_mesh
 
     m = load_mesh(source)

@@ -27,6 +27,8 @@ from .errors import InputError
 from .io.atomic import atomic_path
 from .io.images import check_spacing
 
+__all__ = ["GrainTable", "grain_mesh", "describe"]
+
 log = logging.getLogger(__name__)
 
 COLUMNS_3D = (
@@ -186,6 +188,8 @@ def grain_mesh(mask: np.ndarray, spacing, *, smooth: bool = True) -> tuple[np.nd
     mask : ndarray of bool, 3D
         The grain (a crop of it is enough).
     spacing : sequence of 3 float
+    smooth : bool
+        Taubin smoothing of the marching-cubes surface.
 
     Returns
     -------

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib
 
+__all__ = ["GrainforgeError", "InputError", "SceneError", "EngineError", "MissingDependencyError", "require"]
+
 
 class GrainforgeError(Exception):
     """Base class of every error grainforge raises on purpose."""
@@ -34,6 +36,10 @@ def require(module: str, extra: str):
         Import name, for example ``"pyvista"``.
     extra : str
         The grainforge extra that provides it, for example ``"render"``.
+
+    Returns
+    -------
+    module
     """
     try:
         return importlib.import_module(module)

@@ -26,6 +26,8 @@ import numpy as np
 
 from .errors import InputError
 
+__all__ = ["Permeability", "permeability", "inscribed_box", "scan_box", "subvolume_spread"]
+
 log = logging.getLogger(__name__)
 
 AXES = ("z", "y", "x")  # array axes 0, 1, 2 (porespy names them x, y, z)
@@ -90,6 +92,19 @@ def permeability(pore, *, spacing=1.0, axes=(0, 1, 2)) -> Permeability:
 
     ``spacing`` is the voxel size (one number or three equal ones); k comes in its units squared. An axis
     along which no connected path of pores joins the two faces has k = 0.
+
+    Parameters
+    ----------
+    pore : ndarray of bool, (z, y, x)
+        True for void.
+    spacing : float or sequence of 3 float
+        Voxel size, metres.
+    axes : sequence of int
+        Flow directions.
+
+    Returns
+    -------
+    Permeability
     """
     from .errors import require
 
@@ -156,7 +171,16 @@ def _axis_permeability(op, pn, shape, voxel, axis) -> float:
 
 def inscribed_box(mask) -> tuple[slice, ...]:
     """The largest box, centred on the mask's centre and shaped like the grid, that lies wholly inside
-    ``mask`` (bool): the part of a pack in a container that flow can be computed on."""
+    ``mask`` (bool): the part of a pack in a container that flow can be computed on.
+
+    Parameters
+    ----------
+    mask : ndarray of bool
+
+    Returns
+    -------
+    tuple of slice
+    """
     mask = np.asarray(mask, bool)
     if not mask.any():
         raise InputError("the container mask has no true voxel")
@@ -219,7 +243,22 @@ def scan_box(sample) -> tuple[slice, ...]:
 def subvolume_spread(pore, size, *, spacing=1.0, axes=(0, 1, 2), count: int = 8) -> dict:
     """Permeability of ``count`` sub-volumes of ``size`` voxels a side (the image's corners, then its
     centre), per axis: {axis: {"mean", "std", "cv", "values"}}: how much the material itself varies at that
-    scale."""
+    scale.
+
+    Parameters
+    ----------
+    pore : ndarray of bool, (z, y, x)
+    size : int
+        Sub-volume side, voxels.
+    spacing : float or sequence of 3 float
+        Voxel size, metres.
+    axes : sequence of int
+    count : int
+
+    Returns
+    -------
+    dict
+    """
     pore = np.asarray(pore)
     size = np.minimum(np.broadcast_to(np.asarray(size, int), (3,)), pore.shape)
     starts = []

@@ -39,6 +39,28 @@ from scipy import ndimage as ndi
 
 from .errors import InputError
 
+__all__ = [
+    "Pack",
+    "transforms",
+    "window_clear",
+    "ssd_brute_force",
+    "min_cut",
+    "contacts",
+    "contact_limit",
+    "near_wall",
+    "wall_flags",
+    "with_labels",
+    "seam_cut",
+    "seam_flags",
+    "fill_notches",
+    "blur_order",
+    "smooth_seams",
+    "cylinder_mask",
+    "auto_sizes",
+    "GenerateOptions",
+    "generate",
+]
+
 log = logging.getLogger(__name__)
 
 #: an old and a new grain are the same grain when their shared overlap voxels are at least this
@@ -201,6 +223,15 @@ def transforms(ndim: int, symmetry: str):
     ``"none"``: the image itself. ``"flips"``: every combination of axis flips (4 in 2D, 8 in 3D).
     ``"rotations"``: the flips, each also turned 90 degrees in the last two axes (the (y, x) plane),
     which keeps the first axis (gravity, in a deposited sample) where it is.
+
+    Parameters
+    ----------
+    ndim : int
+    symmetry : {"none", "flips", "rotations"}
+
+    Returns
+    -------
+    list of callable
     """
     if symmetry not in ("none", "flips", "rotations"):
         raise InputError(f"symmetry must be 'none', 'flips' or 'rotations', got {symmetry!r}")
@@ -229,7 +260,18 @@ def _block_mean(a: np.ndarray, f: int) -> np.ndarray:
 
 def window_clear(outside: np.ndarray, window) -> np.ndarray:
     """Boolean per window origin (shape: image - window + 1): True where the window holds no ``outside``
-    voxel. A summed-area table, exact in integers."""
+    voxel. A summed-area table, exact in integers.
+
+    Parameters
+    ----------
+    outside : ndarray of bool
+    window : sequence of int
+        The window's shape.
+
+    Returns
+    -------
+    ndarray of bool
+    """
     window = tuple(int(w) for w in window)
     c = np.pad(np.asarray(outside, np.int64), [(1, 0)] * outside.ndim)
     for ax in range(outside.ndim):
@@ -315,7 +357,20 @@ def _coarse_candidates(levels, weight, data, factor, n_cand):
 
 
 def ssd_brute_force(ti: np.ndarray, weight: np.ndarray, data: np.ndarray) -> np.ndarray:
-    """The masked SSD by direct summation: the reference `_Level.ssd` is tested against."""
+    """The masked SSD by direct summation: the reference `_Level.ssd` is tested against.
+
+    Parameters
+    ----------
+    ti : ndarray
+        The training image (solid indicator).
+    weight, data : ndarray
+        The window's weights and data.
+
+    Returns
+    -------
+    ndarray
+        The SSD per window origin.
+    """
     t = weight.shape
     valid = tuple(s - k + 1 for s, k in zip(ti.shape, t))
     out = np.empty(valid)
@@ -402,7 +457,17 @@ def _overlap_cut(old_solid, new_solid, known, todo_neighbour, face, hard=None):
 # contacts between grains
 # ----------------------------------------------------------------------------------------------
 def contacts(labels: np.ndarray):
-    """Pairs of touching grains (a < b) and the number of voxel faces they share."""
+    """Pairs of touching grains (a < b) and the number of voxel faces they share.
+
+    Parameters
+    ----------
+    labels : ndarray of int
+
+    Returns
+    -------
+    pairs : ndarray of int, (k, 2)
+    faces : ndarray of int, (k,)
+    """
     found = []
     for axis in range(labels.ndim):
         a = np.moveaxis(labels, axis, 0)
@@ -419,7 +484,17 @@ def contacts(labels: np.ndarray):
 def contact_limit(labels: np.ndarray, *, quantile: float = 0.95) -> float:
     """The ``quantile`` of relative contact size between touching grains of a labelled image:
     shared faces over the smaller grain's voxel count^((d-1)/d). Grains split by a straight cut share
-    a whole cross-section, wider than most real contacts (which the watershed placed at necks)."""
+    a whole cross-section, wider than most real contacts (which the watershed placed at necks).
+
+    Parameters
+    ----------
+    labels : ndarray of int
+    quantile : float
+
+    Returns
+    -------
+    float
+    """
     pairs, faces = contacts(labels)
     if not len(pairs):
         return np.inf
@@ -511,13 +586,34 @@ def _enforce_hard(labels: np.ndarray, hard: np.ndarray, mask: np.ndarray):
 
 
 def near_wall(mask: np.ndarray) -> np.ndarray:
-    """The voxels next to the outside of the mask or on the grid's faces (bool, the mask's shape)."""
+    """The voxels next to the outside of the mask or on the grid's faces (bool, the mask's shape).
+
+    Parameters
+    ----------
+    mask : ndarray of bool
+
+    Returns
+    -------
+    ndarray of bool
+    """
     outside = ~np.pad(mask, 1, constant_values=False)
     return ndi.binary_dilation(outside)[tuple(slice(1, -1) for _ in range(mask.ndim))]
 
 
 def wall_flags(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Per grain: True when it has a voxel `near_wall`."""
+    """Per grain: True when it has a voxel `near_wall`.
+
+    Parameters
+    ----------
+    labels : ndarray of int
+    mask : ndarray of bool
+        The container.
+
+    Returns
+    -------
+    ndarray of bool
+        Per label (index label - 1).
+    """
     flags = np.zeros(int(labels.max()) + 1, bool)
     flags[np.unique(labels[near_wall(mask) & (labels > 0)])] = True
     return flags[1:]
@@ -525,7 +621,18 @@ def wall_flags(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def with_labels(pack, labels) -> "Pack":
     """The pack with new grain labels (same grid, mask and maps), its seam and wall flags recomputed and
-    no descriptor table (it was the old grains')."""
+    no descriptor table (it was the old grains').
+
+    Parameters
+    ----------
+    pack : Pack
+    labels : ndarray of int
+        On the pack's grid.
+
+    Returns
+    -------
+    Pack
+    """
     from dataclasses import replace
 
     labels = np.asarray(labels, np.int32)
@@ -536,7 +643,19 @@ def with_labels(pack, labels) -> "Pack":
 
 def seam_cut(on_seam, sizes, *, fraction: float = 0.05, min_voxels: int = 3):
     """The seam-cut rule of `seam_flags` on counts: ``on_seam`` voxels of a grain of ``sizes`` voxels lie on
-    a seam through disagreeing content, at least ``fraction`` of them and ``min_voxels``."""
+    a seam through disagreeing content, at least ``fraction`` of them and ``min_voxels``.
+
+    Parameters
+    ----------
+    on_seam, sizes : ndarray of int
+        Per grain: voxels on a disagreeing seam, and all its voxels.
+    fraction : float
+    min_voxels : int
+
+    Returns
+    -------
+    ndarray of bool
+    """
     on_seam = np.asarray(on_seam)
     return (on_seam >= min_voxels) & (on_seam >= fraction * np.asarray(sizes))
 
@@ -544,7 +663,21 @@ def seam_cut(on_seam, sizes, *, fraction: float = 0.05, min_voxels: int = 3):
 def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = 0.05, min_voxels: int = 3) -> np.ndarray:
     """Per grain: True when a seam through disagreeing content (cost >= 1) runs through at least
     ``fraction`` of its voxels (and ``min_voxels``). On the snow demo the median grain has 4 % of its
-    voxels on such a seam: the flag marks the grains most touched, for the mismatch stage to judge."""
+    voxels on such a seam: the flag marks the grains most touched, for the mismatch stage to judge.
+
+    Parameters
+    ----------
+    labels : ndarray of int
+    seam : ndarray of float
+        The seam cost map.
+    fraction : float
+    min_voxels : int
+
+    Returns
+    -------
+    ndarray of bool
+        Per label (index label - 1).
+    """
     n = int(labels.max())
     bad = (seam >= 1.0) & (labels > 0)
     counts = np.bincount(labels[bad], minlength=n + 1)[1:]
@@ -825,7 +958,24 @@ def fill_notches(labels, mask, porosity: float, *, layers: int = 2, sigma: float
     layers, the void voxels face-adjacent to a grain with the most solid around them (the solid phase blurred
     by a Gaussian of ``sigma`` voxels) first: the notches a seam leaves where two patterns' surfaces miss, and
     crevices. Each filled voxel joins the grain it shares most faces with (the smallest label on a tie), so a
-    grain stays one piece; grains never lose a voxel. ``labels`` is changed in place; returns the voxels filled."""
+    grain stays one piece; grains never lose a voxel. ``labels`` is changed in place; returns the voxels filled.
+
+    Parameters
+    ----------
+    labels : ndarray of int
+        Changed in place.
+    mask : ndarray of bool
+    porosity : float
+        The porosity to reach.
+    layers : int
+    sigma : float
+        Gaussian of the enclosure measure, voxels.
+
+    Returns
+    -------
+    int
+        Voxels filled.
+    """
     need = int(round((1.0 - porosity) * np.count_nonzero(mask))) - int(np.count_nonzero(labels))
     if need <= 0:
         return 0
@@ -859,7 +1009,19 @@ def blur_order(voxels: np.ndarray, candidates: np.ndarray, sigma: float, *, floo
     """Flat indices of the ``candidates`` (a boolean array of ``voxels``' shape), the highest first by the
     indicator of ``voxels`` blurred by a Gaussian of ``sigma`` voxels (zero outside the array); a stable sort,
     so the same input gives the same order. ``floor``: only the candidates blurred above it. The rule by which
-    `smooth_seams` moves a grain's voxels and `grainforge.refine.regrow` grows a placed grain back."""
+    `smooth_seams` moves a grain's voxels and `grainforge.refine.regrow` grows a placed grain back.
+
+    Parameters
+    ----------
+    voxels, candidates : ndarray of bool
+    sigma : float
+    floor : float, optional
+        Candidates blurred below it are left out.
+
+    Returns
+    -------
+    ndarray of int
+    """
     blurred = ndi.gaussian_filter(voxels.astype(np.float32), sigma, mode="constant").ravel()
     cand = np.flatnonzero(candidates)
     if floor is not None:
@@ -877,7 +1039,27 @@ def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float
     mean-curvature flow: material moves from a seam's ridges into its notches. Neighbouring grains never lose
     or gain a voxel, the grain's voxels away from seams stay, voxels where ``fixed`` is True (hard data) stay,
     and a grain the step would break into pieces is left as it was. ``labels`` is changed in place; returns
-    the number of grains smoothed."""
+    the number of grains smoothed.
+
+    Parameters
+    ----------
+    labels : ndarray of int
+        Changed in place.
+    mask : ndarray of bool
+    seam : ndarray of float
+    grains : sequence of int
+        The labels to smooth.
+    sigma : float
+    reach : float
+        Voxels within this distance of a seam may change.
+    fixed : ndarray of bool, optional
+        Voxels that keep their label (hard data).
+
+    Returns
+    -------
+    int
+        Grains smoothed.
+    """
     if sigma <= 0 or not len(grains):
         return 0
     # the zone: within reach of a seam voxel (a dilation by the ball of that radius: the voxels a distance
@@ -916,7 +1098,18 @@ def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float
 
 
 def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
-    """A cylinder along axis 0 inscribed in ``shape`` (z, y, x), or of ``radius`` voxels, centred."""
+    """A cylinder along axis 0 inscribed in ``shape`` (z, y, x), or of ``radius`` voxels, centred.
+
+    Parameters
+    ----------
+    shape : sequence of 3 int
+    radius : float, optional
+        Voxels; the inscribed radius by default.
+
+    Returns
+    -------
+    ndarray of bool
+    """
     shape = tuple(int(v) for v in shape)
     if len(shape) != 3:
         raise InputError(f"a cylinder needs a 3D shape, got {shape}")

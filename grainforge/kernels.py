@@ -17,6 +17,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+__all__ = ["h_maxima_flood", "waist_sweep", "sphere_fit", "taubin_steps", "mesh_mass", "mesh_volume", "bounded_flip"]
+
 
 @numba.njit(cache=True, nogil=True)
 def _neighbours(p, shape, out):  # pragma: no cover - compiled
@@ -359,7 +361,12 @@ def h_maxima_flood():
     """kernel(f, shifted, cand, h, shape, out): for each candidate voxel x0 (flat index into the C-order
     image of ``shape``, three axes), flood the voxels q reached through full connectivity with
     ``f[x0] - f[q] < h``; x0 is an h-maximum (``out[x0] = 1``) unless one of them has
-    ``f[x0] - shifted[q] < h``. Those are the comparisons of skimage's reconstruction-based h-maxima."""
+    ``f[x0] - shifted[q] < h``. Those are the comparisons of skimage's reconstruction-based h-maxima.
+
+    Returns
+    -------
+    numba function
+    """
     return _h_maxima_flood_kernel
 
 
@@ -369,7 +376,12 @@ def waist_sweep():
     {dt > t}, full connectivity) - t, and the lowest t that reaches it (NaN when no level has two
     components). One sweep down the values with a union-find: a component's maximum is the value of its
     first voxel, so of two components that join the later-born dies, and the two oldest alive are the
-    two highest."""
+    two highest.
+
+    Returns
+    -------
+    numba function
+    """
     return _waist_sweep_kernel
 
 
@@ -379,7 +391,12 @@ def sphere_fit():
     (each vertex along its area-weighted normal by -clip(phi, lo, hi), phi trilinear with edge values
     repeated, plus ``smooth`` times the umbrella Laplacian; each displacement capped at ``share`` of the
     shortest edge), until the mean |phi| at the vertices is below ``stop``. The same steps as the numpy
-    form, in one compiled loop: that form spent its time calling numpy on 642 vertices sixty times a grain."""
+    form, in one compiled loop: that form spent its time calling numpy on 642 vertices sixty times a grain.
+
+    Returns
+    -------
+    numba function
+    """
     return _sphere_fit_kernel
 
 
@@ -387,25 +404,45 @@ def taubin_steps():
     """kernel(v, w_ptr, w_idx, w_dat, lamb, nu, iterations), moving ``v`` ((V, 3), C order) in place: the
     iterations of `grainforge.mesh.taubin` (v += lamb (W v - v), then v -= nu (W v - v)) with the CSR
     arrays of the umbrella matrix W, each product summed in the CSR order as scipy's: the same vertices, bit
-    for bit, without two sparse products and four temporaries per iteration on every grain measured."""
+    for bit, without two sparse products and four temporaries per iteration on every grain measured.
+
+    Returns
+    -------
+    numba function
+    """
     return _taubin_kernel
 
 
 def mesh_mass():
     """kernel(v, faces) -> (6 V / 6, area, o, first, second): the sums of `grainforge.mesh.mass_numpy` over
     the tetrahedra (o, a, b, c) of a closed mesh, o the vertices' mean, in one loop over the faces (volume,
-    area, sum of 6V s / 24 and of 6V (a a^T + b b^T + c c^T + s s^T) / 120, s = a + b + c)."""
+    area, sum of 6V s / 24 and of 6V (a a^T + b b^T + c c^T + s s^T) / 120, s = a + b + c).
+
+    Returns
+    -------
+    numba function
+    """
     return _mesh_mass_kernel
 
 
 def mesh_volume():
     """kernel(v, faces) -> the enclosed volume sum of a . (b x c) / 6 over the faces, relative to the vertices'
-    mean (minus `grainforge.mesh.signed_volume`, the refine meshes' sign)."""
+    mean (minus `grainforge.mesh.signed_volume`, the refine meshes' sign).
+
+    Returns
+    -------
+    numba function
+    """
     return _mesh_volume_kernel
 
 
 def bounded_flip():
     """kernel(v, new, edges, faces, share) -> (cand, flipped): the step v -> new with each vertex's displacement
     capped at ``share`` of the mesh's shortest edge (`grainforge.mesh.bounded_step`), and whether a face of the
-    result turned by more than 90 degrees against v's (the evolution's refusal test)."""
+    result turned by more than 90 degrees against v's (the evolution's refusal test).
+
+    Returns
+    -------
+    numba function
+    """
     return _bounded_flip_kernel

@@ -51,6 +51,11 @@ log = logging.getLogger(__name__)
 def voxel_surface(mask: np.ndarray, spacing) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes surface (level 0.5) of a 3D boolean mask, outward oriented.
 
+    Parameters
+    ----------
+    mask : ndarray of bool, 3D
+    spacing : sequence of 3 float
+
     Returns
     -------
     verts : ndarray (V, 3), physical (z, y, x), vertex at index ``verts / spacing`` of ``mask``.
@@ -68,7 +73,17 @@ def voxel_surface(mask: np.ndarray, spacing) -> tuple[np.ndarray, np.ndarray]:
 
 
 def umbrella(n_vertices: int, faces: np.ndarray) -> sparse.csr_matrix:
-    """Row-normalised vertex adjacency W, so that ``W @ v - v`` is the umbrella Laplacian."""
+    """Row-normalised vertex adjacency W, so that ``W @ v - v`` is the umbrella Laplacian.
+
+    Parameters
+    ----------
+    n_vertices : int
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+    """
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e = np.concatenate([e, e[:, ::-1]])
     a = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
@@ -84,6 +99,18 @@ def taubin(verts: np.ndarray, faces: np.ndarray, *, lamb: float = 0.5, nu: float
     The pair is a low-pass filter that removes voxel staircase without the shrinkage of plain
     Laplacian smoothing. Returns new vertices; ``faces`` are unchanged. ``iterations`` may be a
     sequence of counts: then the vertices after each count, from one run (the same as separate runs).
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+    lamb, nu : float
+        The shrink and inflate factors.
+    iterations : int or sequence of int
+
+    Returns
+    -------
+    ndarray or list of ndarray
     """
     from .kernels import taubin_steps
 
@@ -101,7 +128,16 @@ def taubin(verts: np.ndarray, faces: np.ndarray, *, lamb: float = 0.5, nu: float
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product of (n, 3) arrays: np.cross's axis handling costs more than the product on
-    the small meshes evolved step by step."""
+    the small meshes evolved step by step.
+
+    Parameters
+    ----------
+    a, b : ndarray, (n, 3)
+
+    Returns
+    -------
+    ndarray, (n, 3)
+    """
     out = np.empty_like(a)
     out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
@@ -110,6 +146,17 @@ def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def area(verts: np.ndarray, faces: np.ndarray) -> float:
+    """Surface area of a triangle mesh.
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    float
+    """
     tri = verts[faces]
     return float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
 
@@ -119,13 +166,31 @@ def signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
 
     Computed relative to the centroid of the vertices, so the result does not lose digits far from
     the origin. The (z, y, x) axis order flips handedness, which the sign convention absorbs.
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    float
     """
     tri = verts[faces] - verts.mean(axis=0)
     return float(-np.einsum("ij,ij->i", tri[:, 0], cross_rows(tri[:, 1], tri[:, 2])).sum() / 6.0)
 
 
 def hull_volume(points: np.ndarray) -> float:
-    """Volume of the convex hull of 3D points (NaN when qhull finds them degenerate)."""
+    """Volume of the convex hull of 3D points (NaN when qhull finds them degenerate).
+
+    Parameters
+    ----------
+    points : ndarray, (n, 3)
+
+    Returns
+    -------
+    float
+    """
     from scipy.spatial import ConvexHull, QhullError
 
     try:
@@ -155,7 +220,17 @@ _TOPOLOGIES: dict = {}
 
 
 def topology(n_vertices: int, faces: np.ndarray) -> Topology:
-    """The topology of an icosphere, built once per process (every grain's mesh has the same one)."""
+    """The topology of an icosphere, built once per process (every grain's mesh has the same one).
+
+    Parameters
+    ----------
+    n_vertices : int
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    Topology
+    """
     faces = np.ascontiguousarray(faces, np.int64)
     key = (n_vertices, faces.shape, hash(faces.tobytes()))
     topo = _TOPOLOGIES.get(key)
@@ -165,6 +240,17 @@ def topology(n_vertices: int, faces: np.ndarray) -> Topology:
 
 
 def face_cross(verts, faces):
+    """The faces' unnormalised normals (b - a) x (c - a).
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    ndarray, (F, 3)
+    """
     a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     return cross_rows(b - a, c - a)
 
@@ -172,7 +258,17 @@ def face_cross(verts, faces):
 def volume(verts, faces) -> float:
     """Enclosed volume, positive when the faces' normals point outward in (x, y, z) terms (trimesh's sign,
     the refine meshes' orientation): minus `signed_volume`, whose sign is the (z, y, x)
-    voxel surfaces' (the same sum, compiled: `grainforge.kernels.mesh_volume`)."""
+    voxel surfaces' (the same sum, compiled: `grainforge.kernels.mesh_volume`).
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    float
+    """
     from .kernels import mesh_volume
 
     return float(mesh_volume()(np.ascontiguousarray(verts, np.float64), np.ascontiguousarray(faces, np.int64)))
@@ -180,7 +276,18 @@ def volume(verts, faces) -> float:
 
 def offset_volume(verts, normals, faces):
     """t -> `volume` (verts + t normals, faces): a cubic in t, its four coefficients summed once over the
-    faces (the same volumes up to rounding, without a pass over the mesh per value of t)."""
+    faces (the same volumes up to rounding, without a pass over the mesh per value of t).
+
+    Parameters
+    ----------
+    verts, normals : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    callable
+        t -> volume.
+    """
     o, on = verts.mean(axis=0), normals.mean(axis=0)
     A, B, C = (verts[faces[:, i]] - o for i in range(3))
     dA, dB, dC = (normals[faces[:, i]] - on for i in range(3))
@@ -196,7 +303,17 @@ def offset_volume(verts, normals, faces):
 
 
 def oriented(verts, faces):
-    """Faces turned so the surface's normals point outward (positive volume)."""
+    """Faces turned so the surface's normals point outward (positive volume).
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    ndarray of int, (F, 3)
+    """
     if volume(verts, faces) < 0:
         faces = faces[:, ::-1].copy()
     return faces
@@ -208,7 +325,20 @@ def mass(verts, faces):
     (origin, a, b, c) of signed volume V, the integral of x x^T is V/20 (sum p p^T + s s^T), s = a + b + c.
     Closed forms on the bare arrays, in one compiled loop over the faces (`grainforge.kernels.mesh_mass`;
     `mass_numpy` is the same in numpy): a trimesh object per evolution step cost more than the step, and
-    numpy's gathers and products on a 1280-face mesh 0.2 ms a step."""
+    numpy's gathers and products on a 1280-face mesh 0.2 ms a step.
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    volume, area : float
+    centre : ndarray, (3,)
+    second : ndarray, (3, 3)
+        The second-moment matrix about the centre.
+    """
     from .kernels import mesh_mass
 
     vol, area, o, first, second = mesh_mass()(
@@ -219,7 +349,18 @@ def mass(verts, faces):
 
 
 def mass_numpy(verts, faces):
-    """`mass` in numpy: the reference the compiled form is tested against."""
+    """`mass` in numpy: the reference the compiled form is tested against.
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+
+    Returns
+    -------
+    tuple
+        As `mass`.
+    """
     o = verts.mean(axis=0)
     a, b, c = verts[faces[:, 0]] - o, verts[faces[:, 1]] - o, verts[faces[:, 2]] - o
     det = np.einsum("ij,ij->i", a, cross_rows(b, c))  # 6 V per tetrahedron
@@ -237,7 +378,20 @@ def mass_numpy(verts, faces):
 def descriptors(verts, faces, *, convexity: bool = True, axes: bool = False) -> dict:
     """Volume, sphericity, elongation I/L, flatness S/I and convexity of a closed outward mesh, the
     lengths from the ellipsoid with the solid's second moments (as `grainforge.descriptors`). With
-    ``axes``, also its centre of mass ("centre") and principal axes ("axes", columns, longest first)."""
+    ``axes``, also its centre of mass ("centre") and principal axes ("axes", columns, longest first).
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+    convexity : bool
+        Compute the convexity (a convex hull).
+    axes : bool
+
+    Returns
+    -------
+    dict
+    """
 
     vol, a, centre, moments = mass(verts, faces)
     if not (vol > 0 and a > 0):  # an inverted or collapsed surface
@@ -259,20 +413,53 @@ def descriptors(verts, faces, *, convexity: bool = True, axes: bool = False) -> 
 
 
 def vertex_normals(verts, topo: Topology):
-    """Unit vertex normals (area-weighted face normals summed) and the faces' unnormalised normals."""
+    """Unit vertex normals (area-weighted face normals summed) and the faces' unnormalised normals.
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    topo : Topology
+
+    Returns
+    -------
+    normals : ndarray, (V, 3)
+    face_normals : ndarray, (F, 3)
+    """
     n = face_cross(verts, topo.faces)
     vn = topo.incidence @ n
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12), n
 
 
 def edge_lengths(verts, topo: Topology):
+    """Lengths of the mesh's unique edges.
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    topo : Topology
+
+    Returns
+    -------
+    ndarray
+    """
     e = topo.edges
     d = verts[e[:, 0]] - verts[e[:, 1]]
     return np.sqrt((d * d).sum(axis=1))
 
 
 def bounded_step(step, verts, topo: Topology, share=0.5):
-    """The step, each vertex's displacement clipped to ``share`` of the shortest edge."""
+    """The step, each vertex's displacement clipped to ``share`` of the shortest edge.
+
+    Parameters
+    ----------
+    step, verts : ndarray, (V, 3)
+    topo : Topology
+    share : float
+
+    Returns
+    -------
+    ndarray, (V, 3)
+    """
     cap = share * float(edge_lengths(verts, topo).min())
     norm = np.sqrt((step * step).sum(axis=1))[:, None]
     return step * np.minimum(1.0, cap / np.maximum(norm, 1e-300))
@@ -282,7 +469,17 @@ _ICOSPHERES: dict = {}
 
 
 def icosphere(subdivisions: int):
-    """trimesh's unit icosphere (vertices, faces), built once per subdivision count."""
+    """trimesh's unit icosphere (vertices, faces), built once per subdivision count.
+
+    Parameters
+    ----------
+    subdivisions : int
+
+    Returns
+    -------
+    vertices : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+    """
     if subdivisions not in _ICOSPHERES:
         import trimesh
 
@@ -301,6 +498,18 @@ def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
     way round the parity test's degenerate case). Needs a closed surface, of either orientation; the
     cost is the faces' shadows in voxel columns, not the box's volume (scikit-image and trimesh have no
     rasteriser of a closed mesh into a given grid: trimesh's ``contains`` casts a ray per point).
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+        Physical (z, y, x).
+    faces : ndarray of int, (F, 3)
+    shape : sequence of 3 int
+    spacing : sequence of 3 float
+
+    Returns
+    -------
+    ndarray of bool
     """
     sp = np.asarray(spacing, float)
     shape = tuple(int(s) for s in shape)
@@ -337,6 +546,19 @@ def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
 
 
 def to_trimesh(vertices, faces, process=True):
+    """A `trimesh.Trimesh` of the arrays, inverted when its volume is negative.
+
+    Parameters
+    ----------
+    vertices : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+    process : bool
+        trimesh's vertex merging.
+
+    Returns
+    -------
+    trimesh.Trimesh
+    """
     import trimesh
 
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=process, validate=False)
@@ -351,6 +573,16 @@ def decimate(mesh, faces: int):
     The decimator now and then pinches an edge into four faces; a slightly different target count
     avoids it, so a few targets within +-20 % are tried, then a gentler aggressiveness (which may stop
     above the target), and the undecimated mesh is kept when none stays watertight and consistently wound.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    faces : int
+        Target face count; 0 or more than the mesh has keeps it.
+
+    Returns
+    -------
+    trimesh.Trimesh
     """
     import fast_simplification
     import trimesh

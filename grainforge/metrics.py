@@ -14,6 +14,20 @@ import numpy as np
 
 from .errors import InputError
 
+__all__ = [
+    "porosity",
+    "two_point",
+    "chord_lengths",
+    "lineal_path",
+    "ks_test",
+    "ks_distance",
+    "s2_max_abs_error",
+    "ks_between_halves",
+    "shape_ks_tests",
+    "shape_ks",
+    "pack_errors",
+]
+
 
 def _check(binary, mask):
     b = np.asarray(binary)
@@ -31,7 +45,18 @@ def _check(binary, mask):
 
 
 def porosity(binary, mask=None) -> float:
-    """Void fraction (``binary`` False) inside ``mask``."""
+    """Void fraction (``binary`` False) inside ``mask``.
+
+    Parameters
+    ----------
+    binary : ndarray of bool
+        True for solid.
+    mask : ndarray of bool, optional
+
+    Returns
+    -------
+    float
+    """
     b, m = _check(binary, mask)
     return float(np.count_nonzero(~b & m) / np.count_nonzero(m))
 
@@ -41,6 +66,16 @@ def two_point(binary, *, axis: int, max_lag: int, mask=None, phase: bool = True)
 
     Computed as a masked autocorrelation by FFT along the axis (zero padded, so no wrap-around):
     S2(r) = sum_x I(x) I(x + r) / sum_x M(x) M(x + r) with I = phase & mask.
+
+    Parameters
+    ----------
+    binary : ndarray of bool
+    axis : int
+    max_lag : int
+        Voxels.
+    mask : ndarray of bool, optional
+    phase : bool
+        The phase whose S2 is measured (True: solid).
 
     Returns
     -------
@@ -83,7 +118,19 @@ def _runs(state: np.ndarray, axis: int, edge: int):
 
 def chord_lengths(binary, *, axis: int, phase: bool = True, mask=None) -> np.ndarray:
     """Lengths (voxels) of the chords of ``phase`` along ``axis``: runs bounded on both ends by the
-    other phase inside the mask. Runs cut by the image edge or by the mask are left out."""
+    other phase inside the mask. Runs cut by the image edge or by the mask are left out.
+
+    Parameters
+    ----------
+    binary : ndarray of bool
+    axis : int
+    phase : bool
+    mask : ndarray of bool, optional
+
+    Returns
+    -------
+    ndarray of int
+    """
     b, m = _check(binary, mask)
     state = np.where(m, np.where(b == phase, 1, 0), 2).astype(np.int8)  # 2: outside the mask
     value, length, before, after = _runs(state, axis, edge=2)
@@ -95,6 +142,15 @@ def lineal_path(binary, *, axis: int, max_length: int, phase: bool = False, mask
 
     Counted from runs: a run of l voxels holds l - r + 1 segments of r voxels; the denominator is the
     same count over runs of the mask. L(1) is the phase fraction.
+
+    Parameters
+    ----------
+    binary : ndarray of bool
+    axis : int
+    max_length : int
+        Voxels.
+    phase : bool
+    mask : ndarray of bool, optional
 
     Returns
     -------
@@ -120,7 +176,16 @@ def lineal_path(binary, *, axis: int, max_length: int, phase: bool = False, mask
 def ks_test(a, b) -> tuple[float, float]:
     """Two-sample Kolmogorov-Smirnov statistic and its p-value (scipy's ``ks_2samp``) between two sets of
     values, NaN dropped: the p-value says whether a distance is more than the two samples' sizes explain
-    (with a scan of 100 whole grains, two samples of one material differ by about 0.09 on average)."""
+    (with a scan of 100 whole grains, two samples of one material differ by about 0.09 on average).
+
+    Parameters
+    ----------
+    a, b : array-like
+
+    Returns
+    -------
+    statistic, pvalue : float
+    """
     from scipy.stats import ks_2samp
 
     a = np.asarray(a, float)
@@ -133,12 +198,33 @@ def ks_test(a, b) -> tuple[float, float]:
 
 
 def ks_distance(a, b) -> float:
-    """Two-sample Kolmogorov-Smirnov statistic between two sets of values (NaN dropped)."""
+    """Two-sample Kolmogorov-Smirnov statistic between two sets of values (NaN dropped).
+
+    Parameters
+    ----------
+    a, b : array-like
+
+    Returns
+    -------
+    float
+    """
     return ks_test(a, b)[0]
 
 
 def s2_max_abs_error(a, b, *, max_lag: int, mask_a=None, mask_b=None, phase: bool = True) -> float:
-    """Largest |S2_a(r) - S2_b(r)| over every axis and lags 0 .. max_lag."""
+    """Largest |S2_a(r) - S2_b(r)| over every axis and lags 0 .. max_lag.
+
+    Parameters
+    ----------
+    a, b : ndarray of bool
+    max_lag : int
+    mask_a, mask_b : ndarray of bool, optional
+    phase : bool
+
+    Returns
+    -------
+    float
+    """
     worst = 0.0
     for axis in range(np.ndim(a)):
         sa = two_point(a, axis=axis, max_lag=max_lag, mask=mask_a, phase=phase)
@@ -154,6 +240,19 @@ def ks_between_halves(table, names, *, rows=None) -> dict:
 
     The grains are split at the median centroid along each axis in turn; the value is the mean over
     the axes.
+
+    Parameters
+    ----------
+    table : GrainTable
+    names : sequence of str
+        The descriptors.
+    rows : ndarray of bool, optional
+        The grains used (the distribution grains).
+
+    Returns
+    -------
+    dict
+        Descriptor -> KS distance.
     """
     t = table if rows is None else table.select(rows)
     axes = [k for k in ("centroid_z", "centroid_y", "centroid_x") if k in t]
@@ -170,12 +269,37 @@ def ks_between_halves(table, names, *, rows=None) -> dict:
 
 def shape_ks_tests(sample, table, inner) -> dict:
     """(KS distance, p-value) of each shape descriptor between a pack's grains (rows of ``table`` where
-    ``inner``, those away from the wall) and the scan's distribution grains."""
+    ``inner``, those away from the wall) and the scan's distribution grains.
+
+    Parameters
+    ----------
+    sample : Sample
+    table : GrainTable
+        The pack's grains.
+    inner : ndarray of bool
+        Rows used.
+
+    Returns
+    -------
+    dict
+        Descriptor -> (distance, p-value).
+    """
     return {name: ks_test(table[name][inner], sample.values(name)) for name in sample.shape_names}
 
 
 def shape_ks(sample, table, inner) -> dict:
-    """The KS distances of `shape_ks_tests`."""
+    """The KS distances of `shape_ks_tests`.
+
+    Parameters
+    ----------
+    sample : Sample
+    table : GrainTable
+    inner : ndarray of bool
+
+    Returns
+    -------
+    dict
+    """
     return {name: d for name, (d, _) in shape_ks_tests(sample, table, inner).items()}
 
 
@@ -190,6 +314,13 @@ def pack_errors(sample, pack, *, progress: bool = False, table=None) -> dict:
     pack : grainforge.generate.Pack
     table : GrainTable, optional
         The pack's descriptors if already measured (`grainforge.descriptors.describe`).
+    progress : bool
+        A progress bar while measuring the pack's grains.
+
+    Returns
+    -------
+    dict
+        ``porosity``, ``scan_porosity``, ``s2_max_abs_error``, ``s2_max_lag``, ``ks``, ``ks_pvalue``.
     """
     from .descriptors import describe
 

@@ -27,6 +27,17 @@ from scipy import ndimage as ndi
 
 from .errors import InputError
 
+__all__ = [
+    "Defects",
+    "shape_threshold",
+    "waist_depth",
+    "lobes",
+    "error_map",
+    "fragment_size",
+    "waist_threshold",
+    "find_defects",
+]
+
 REASONS = ("shape", "fused", "fragment")
 
 
@@ -55,9 +66,11 @@ class Defects:
         return self.shape | self.fused | self.fragment
 
     def reasons(self, i: int) -> str:
+        """Why grain ``i`` (an index into the table) is defective, joined by "+"."""
         return "+".join(r for r in REASONS if getattr(self, r)[i])
 
     def summary(self) -> dict:
+        """Counts of defective grains by reason, and the thresholds used."""
         n = len(self.labels)
         out = {
             "grains": n,
@@ -105,6 +118,7 @@ class Defects:
         return cls(**kw)
 
     def to_csv(self, path):
+        """Write one row per pack grain: its label, the tests' values and its reasons."""
         from .io.atomic import write_text
 
         rows = ["label,logpdf,waist,defective,reasons,seam,wall"]
@@ -131,7 +145,17 @@ def _on_sample(sample, key, compute):
 
 def shape_threshold(sample, quantile: float = 0.05) -> float:
     """The ``quantile`` of the scan's distribution grains' leave-one-out log densities (each grain under
-    the kernel density of all the others): a pack grain below it is a shape outlier."""
+    the kernel density of all the others): a pack grain below it is a shape outlier.
+
+    Parameters
+    ----------
+    sample : Sample
+    quantile : float
+
+    Returns
+    -------
+    float
+    """
     if not 0 < quantile < 1:
         raise InputError(f"quantile must be in (0, 1), got {quantile}")
     return _on_sample(sample, ("shape", float(quantile)), lambda: _shape_threshold(sample, quantile))
@@ -215,6 +239,15 @@ def waist_depth(mask) -> float:
 
     Computed exactly on the superlevel sets {dt > t}, t over the distance transform's distinct values:
     at each level, the second-highest maximum among the set's components (full connectivity) less t.
+
+    Parameters
+    ----------
+    mask : ndarray of bool
+
+    Returns
+    -------
+    float
+        Voxels.
     """
     _, top, best, level = _waist_sweep(mask)
     return 0.0 if np.isnan(level) else best / top
@@ -222,7 +255,16 @@ def waist_depth(mask) -> float:
 
 def lobes(mask) -> np.ndarray:
     """Markers (1, 2; 0 elsewhere, the mask's shape) of the two lobes on either side of the grain's deepest
-    waist: the two highest components of the distance transform's superlevel set where they part."""
+    waist: the two highest components of the distance transform's superlevel set where they part.
+
+    Parameters
+    ----------
+    mask : ndarray of bool
+
+    Returns
+    -------
+    ndarray of int
+    """
     depth, level, lab, ids, dt = _deepest_waist(mask)
     out = np.zeros(np.asarray(mask).shape, np.int32)
     if ids is None:
@@ -234,7 +276,16 @@ def lobes(mask) -> np.ndarray:
 
 
 def error_map(pack) -> np.ndarray:
-    """The larger of the seam cost over its maximum and the disagreeing share of pastes, float32 in [0, 1]."""
+    """The larger of the seam cost over its maximum and the disagreeing share of pastes, float32 in [0, 1].
+
+    Parameters
+    ----------
+    pack : Pack
+
+    Returns
+    -------
+    ndarray of float32
+    """
     seam = np.asarray(pack.seam, np.float32)
     top = float(seam.max())
     seam = seam / top if top > 0 else seam
@@ -247,14 +298,33 @@ def error_map(pack) -> np.ndarray:
 
 
 def fragment_size(sample) -> float:
-    """The scan's smallest distribution grain's volume (3D) or area (2D): a pack grain smaller is a fragment."""
+    """The scan's smallest distribution grain's volume (3D) or area (2D): a pack grain smaller is a fragment.
+
+    Parameters
+    ----------
+    sample : Sample
+
+    Returns
+    -------
+    float
+    """
     return float(sample.values("volume" if sample.ndim == 3 else "area")[0])
 
 
 def waist_threshold(sample, quantile: float = 0.05) -> float:
     """The ``1 - quantile`` quantile of the scan's distribution grains' `waist_depth`: a pack grain with a
     deeper waist than all but ``quantile`` of the real grains is taken for two grains fused (real grains
-    have waists too: 12 % of the snow scan's have a second maximum at a third of the inscribed radius)."""
+    have waists too: 12 % of the snow scan's have a second maximum at a third of the inscribed radius).
+
+    Parameters
+    ----------
+    sample : Sample
+    quantile : float
+
+    Returns
+    -------
+    float
+    """
 
     def compute():
         labs = np.asarray(sample.table["label"])[sample.distribution_rows]
@@ -285,6 +355,26 @@ def find_defects(
     descriptors and waists are taken from it, only the other grains are measured. The result is the same.
     ``errors``: the pack's `error_map` if already computed (it depends on the seam and disagreement maps,
     not on the labels). ``objects``: ``scipy.ndimage.find_objects(pack.labels)`` if already computed.
+
+    Parameters
+    ----------
+    sample : Sample
+    pack : Pack
+    quantile : float
+        False-alarm rate of the shape and fusion tests on the scan's own grains.
+    table : GrainTable, optional
+        The pack's descriptors, if measured.
+    workers : int, optional
+    known : Defects, optional
+        A previous result whose unchanged grains are not judged again.
+    errors : ndarray, optional
+        The error map, if computed.
+    objects : list of slice, optional
+        The grains' boxes (``scipy.ndimage.find_objects``), if known.
+
+    Returns
+    -------
+    Defects
     """
     from .descriptors import describe
     from .metrics import shape_ks

@@ -6,8 +6,16 @@ from __future__ import annotations
 
 import os
 
+__all__ = ["available_cpus", "pmap"]
+
 
 def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask; the CPU count where there is none).
+
+    Returns
+    -------
+    int
+    """
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
@@ -40,6 +48,22 @@ def pmap(
     and one when there are fewer than ``parallel_from`` tasks).
 
     ``fn`` must be a module-level function and the tasks picklable. Returns a list in task order.
+
+    Parameters
+    ----------
+    fn : callable
+    tasks : sequence
+    workers : int, optional
+    progress : bool
+    desc, unit : str
+        The progress bar's label and unit.
+    max_workers : int
+    parallel_from : int
+        Fewer tasks than this run in this process.
+
+    Returns
+    -------
+    list
     """
     import multiprocessing
 

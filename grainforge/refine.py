@@ -52,6 +52,8 @@ from scipy import ndimage as ndi
 from . import mesh
 from .errors import InputError
 
+__all__ = ["fit_sphere_mesh", "Evolution", "evolve", "Refined", "place", "regrow", "refine"]
+
 SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
 MARGIN = 5  # voxels around a grain's box that its repaired shape may grow or be moved into
 
@@ -117,7 +119,28 @@ def fit_sphere_mesh(
     """An icosphere fitted onto the grain ``mask`` (bool, (z, y, x)) by level-set steps: shrunk from its
     bounding sphere (``start='outside'``) or blown up from its deepest point (``'inside'``). Coordinates in
     physical units relative to the mask's corner. Returns (vertices, faces, mean |phi| at the vertices, voxels).
-    ``numpy_steps`` takes the steps in numpy instead of the compiled loop (the same steps; for tests)."""
+    ``numpy_steps`` takes the steps in numpy instead of the compiled loop (the same steps; for tests).
+
+    Parameters
+    ----------
+    mask : ndarray of bool, 3D
+    spacing : sequence of 3 float
+    subdivisions : int
+        Of the icosphere.
+    steps : int
+        Level-set steps.
+    smooth : float
+        Umbrella-Laplacian rate.
+    start : {"outside", "inside"}
+    numpy_steps : bool
+
+    Returns
+    -------
+    vertices : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+    residual : float
+        Mean |phi| at the vertices, voxels.
+    """
     if start not in ("outside", "inside"):
         raise ValueError(f"start must be 'outside' or 'inside', got {start!r}")
 
@@ -175,7 +198,22 @@ class Evolution:
 
 def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 300, rate: float = 0.3) -> Evolution:
     """Move the mesh toward ``target`` (sphericity, elongation, flatness; volume) within ``tol`` (see the
-    module). ``rate`` is the Laplacian / blending rate and the affine step's exponent, halved on a refused step."""
+    module). ``rate`` is the Laplacian / blending rate and the affine step's exponent, halved on a refused step.
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+    target : dict
+        ``volume``, ``sphericity``, ``elongation``, ``flatness``.
+    tol : float
+    max_steps : int
+    rate : float
+
+    Returns
+    -------
+    Evolution
+    """
     from .kernels import bounded_flip
 
     v = np.array(verts, float)
@@ -249,6 +287,7 @@ class Refined:
     dropped: int = 0  # pieces the container cut that no whole grain of a scan grain's size fits: removed
 
     def summary(self) -> dict:
+        """Counts of repairs by outcome, seconds, and the evolution's stability figures."""
         reps = self.repairs
         conv = [r["converged"] for r in reps]
         return {
@@ -361,7 +400,23 @@ def place(verts, faces, free, *, spacing=(1.0, 1.0, 1.0), loss: float = PLACE_LO
     the box's edge), step it one voxel away from them (a whole-voxel step: its voxels move with it, no new
     rasterisation); when a step does not help, shrink it toward its free part by the share lost. A grain
     the container cut thus becomes a whole grain, smaller.
-    Returns (vertices, voxels it holds in the free space, the share of its volume lost)."""
+    Returns (vertices, voxels it holds in the free space, the share of its volume lost).
+
+    Parameters
+    ----------
+    verts : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+    free : ndarray of bool
+        Voxels the grain may take.
+    spacing : sequence of 3 float
+    loss : float
+    tries : int
+
+    Returns
+    -------
+    tuple
+        The placed vertices, their voxels and how it was placed.
+    """
     sp = np.asarray(spacing, float)
 
     def at(v):
@@ -437,7 +492,19 @@ def regrow(voxels: np.ndarray, free: np.ndarray, want: int, *, sigma: float = RE
     its own) where its indicator blurred by a Gaussian of ``sigma`` voxels is highest join it (an outward
     offset of its surface, most where it is most enclosed by itself; a stable sort: the same input, the same
     output), then its largest face-connected piece is kept. Never more than ``want`` voxels, never a voxel
-    outside ``free``."""
+    outside ``free``.
+
+    Parameters
+    ----------
+    voxels, free : ndarray of bool
+    want : int
+        Voxel count to reach.
+    sigma : float
+
+    Returns
+    -------
+    ndarray of bool
+    """
     from .generate import blur_order
 
     need = int(want) - int(np.count_nonzero(voxels))
@@ -689,6 +756,26 @@ def refine(
     free part, clipped) grows back to its voxel count into the void around it (`regrow`); without it the
     repairs of a 3000-grain pack lose about 13 % of their voxels on average and the pack's porosity rises by
     0.005.
+
+    Parameters
+    ----------
+    sample : Sample
+    pack : Pack
+    defects : Defects
+    rng : None, int or numpy.random.Generator
+    tol : float
+    max_steps : int
+        Evolution steps per grain.
+    subdivisions : int
+    passes : int
+    quantile : float
+    workers : int, optional
+    progress : bool
+    keep_volume : bool
+
+    Returns
+    -------
+    Refined
     """
     from .mismatch import shape_threshold
 

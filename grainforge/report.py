@@ -17,6 +17,18 @@ from .errors import MissingDependencyError, require
 from .io.atomic import atomic_path
 from .io.images import is_binary
 
+__all__ = [
+    "plot_sample",
+    "plot_pack",
+    "plot_wall_profile",
+    "plot_settled",
+    "plot_statistics",
+    "plot_grains",
+    "plot_defects",
+    "render_settled",
+    "write_report",
+]
+
 
 def _label_colours(n: int, rng=0) -> np.ndarray:
     """n + 1 RGB colours: black for void, then shuffled distinct hues so neighbours differ."""
@@ -44,6 +56,11 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
         The grey scan, shown beside the labels when given.
     index : int, optional
         Slice along axis 0 for 3D samples; the middle one by default.
+    dpi : int
+
+    Returns
+    -------
+    Path
     """
     require("matplotlib", "render")
     import matplotlib
@@ -144,7 +161,19 @@ def _outline(ax, mask2d, spacing):
 
 def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
     """Write a PNG: slices of the scan and of the generated pack side by side (horizontal and
-    vertical), and the pack's seam map with the grains cut by seams or the wall outlined."""
+    vertical), and the pack's seam map with the grains cut by seams or the wall outlined.
+
+    Parameters
+    ----------
+    sample : Sample
+    pack : Pack
+    path : path-like
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
     require("matplotlib", "render")
     import matplotlib
 
@@ -191,12 +220,67 @@ def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
     return Path(path)
 
 
+def plot_wall_profile(profile: dict, path: str | os.PathLike, *, dpi: int = 110) -> Path:
+    """Write a PNG of porosity against distance from the container's side wall (in mean equivalent
+    diameters), settled and, when measured, as generated (`grainforge.settle.wall_profile`).
+
+    Parameters
+    ----------
+    profile : dict
+        ``distance_over_deq``, ``porosity_settled`` and optionally ``porosity_generated`` arrays.
+    path : path-like
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
+    require("matplotlib", "render")
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
+    x = np.asarray(profile["distance_over_deq"])
+    ax.plot(x, profile["porosity_settled"], "-", color="C0", label="settled")
+    if "porosity_generated" in profile:
+        ax.plot(x, profile["porosity_generated"], "--", color="C1", label="as generated")
+    ax.axvline(1.0, color="0.6", lw=0.8)
+    ax.set_xlabel("distance from the side wall / mean d_eq")
+    ax.set_ylabel("porosity")
+    ax.set_ylim(0, 1)
+    ax.set_title("porosity against distance from the wall (left of the grey line: the wall zone)", fontsize=10)
+    ax.legend()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)
+    return path
+
+
 def plot_settled(
     voxels, container, spacing, path: str | os.PathLike, *, history=None, title: str = "", dpi: int = 110
 ) -> Path:
     """Write a PNG of a settled pack: a vertical slice through the container's axis and a horizontal
     one at a third of the pack's height (grains coloured, the container's walls drawn), and the
-    engine's unbalanced force and kinetic energy against steps."""
+    engine's unbalanced force and kinetic energy against steps.
+
+    Parameters
+    ----------
+    voxels : ndarray of int, (z, y, x)
+    container : Container
+    spacing : sequence of 3 float
+    path : path-like
+    history : dict, optional
+        The engine's settled-test history.
+    title : str
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
     require("matplotlib", "render")
     import matplotlib
 
@@ -313,7 +397,19 @@ def _fmt(v) -> str:
 def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
     """Write a PNG of the scan's and the packs' two-point probability S2(r) of the solid, lineal path L(r)
     of the void and chord-length distributions of both phases, along each axis averaged; with several
-    packs, their band (min to max) and mean."""
+    packs, their band (min to max) and mean.
+
+    Parameters
+    ----------
+    sample : Sample
+    packs : sequence of Pack
+    path : path-like
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
     require("matplotlib", "render")
     import matplotlib
 
@@ -371,7 +467,22 @@ def plot_grains(sample, packs, path, *, refined=None, tables=None, dpi: int = 10
     """Write a PNG of histograms of each shape descriptor: the scan's distribution grains against the
     packs' grains away from the container wall, and the ``refined`` pack's when given. ``tables``: the
     `grainforge.mismatch.Defects` of the first pack and of the refined one (either may be None), whose
-    descriptor tables are used instead of measuring those packs again."""
+    descriptor tables are used instead of measuring those packs again.
+
+    Parameters
+    ----------
+    sample : Sample
+    packs : sequence of Pack
+    path : path-like
+    refined : Pack, optional
+    tables : sequence of GrainTable, optional
+        The packs' descriptors, if measured.
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
     require("matplotlib", "render")
     import matplotlib
 
@@ -421,7 +532,19 @@ def plot_grains(sample, packs, path, *, refined=None, tables=None, dpi: int = 10
 
 def plot_defects(pack, defects, path, *, dpi: int = 100) -> Path:
     """Write a PNG: middle slices of the pack with its defective grains coloured by reason (shape: red,
-    fused: blue, fragment: yellow; the others grey) beside the mismatch error map."""
+    fused: blue, fragment: yellow; the others grey) beside the mismatch error map.
+
+    Parameters
+    ----------
+    pack : Pack
+    defects : Defects
+    path : path-like
+    dpi : int
+
+    Returns
+    -------
+    Path
+    """
     require("matplotlib", "render")
     import matplotlib
 
@@ -459,7 +582,20 @@ def plot_defects(pack, defects, path, *, dpi: int = 100) -> Path:
 
 def render_settled(bodies, container, path, *, window=(900, 900)) -> Path:
     """Write a PNG of the settled pack in 3D (pyvista off screen): every member sphere coloured by its
-    body, the container's walls as a wireframe."""
+    body, the container's walls as a wireframe.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    container : Container
+    path : path-like
+    window : (int, int)
+        Pixels.
+
+    Returns
+    -------
+    Path
+    """
     pv = require("pyvista", "render")
     pts = pv.PolyData(np.asarray(bodies.centers, float))
     pts["radius"] = np.asarray(bodies.radii, float)
@@ -502,7 +638,25 @@ def write_report(
 ) -> Path:
     """Write ``folder/report.md`` and its pictures in ``folder/report/``: what the scene ran, every stage's
     error and seconds, statistics and grain shapes of scan and packs, the error map, permeability, the
-    settled pack in 3D. Parts whose stage did not run are left out (the page says so). Returns the page."""
+    settled pack in 3D. Parts whose stage did not run are left out (the page says so). Returns the page.
+
+    Parameters
+    ----------
+    folder : path-like
+    summary : dict
+        The run's summary.
+    sample : Sample, optional
+    packs : sequence of Pack
+    settled : tuple, optional
+        (bodies, container) at rest.
+    flow : dict, optional
+    defects : Defects, optional
+    refined : Pack, optional
+
+    Returns
+    -------
+    Path
+    """
     from .io.atomic import atomic_dir, write_text
 
     folder = Path(folder)

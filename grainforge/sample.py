@@ -22,6 +22,8 @@ from .descriptors import SHAPE_2D, SHAPE_3D, GrainTable
 from .errors import InputError
 from .io.atomic import atomic_path
 
+__all__ = ["Sample", "from_segmentation"]
+
 log = logging.getLogger(__name__)
 
 _EPS = 1e-4

@@ -32,8 +32,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import __version__
-from .errors import EngineError, InputError, SceneError
+from .errors import InputError, SceneError
 from .io.atomic import atomic_path, write_json
+
+__all__ = ["Param", "Stage", "Context", "Scene", "parse_scene", "Step", "plan", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -440,11 +442,9 @@ def _flow_source(params):
 
 
 def _run_bodies(params, inputs, workdir, ctx):
-    import numpy as np
-
-    from .bodies import build_bodies
-    from .engines import yade_frame_errors
-    from .io import dem
+    from .bodies import build_bodies, write_bodies
+    from .engines import yade_frame_report
+    from .io.atomic import write_csv
 
     what = params["source"]
     labels, spacing = _labels_of(inputs, what)
@@ -462,35 +462,15 @@ def _run_bodies(params, inputs, workdir, ctx):
         progress=ctx.progress,
         meta={"source": what},
     )
-    bodies.save(workdir / "bodies.npz")
-    dem.write_yade_clumps(workdir / "yade" / "clumps.txt", bodies)
-    dem.write_body_table(workdir / "yade" / "bodies.csv", bodies)
-    dem.write_liggghts_templates(workdir / "liggghts", bodies, density=params["density"])
-    if params["mesh_faces"] is not None:
-        dem.write_stl_meshes(workdir / "meshes", bodies)
-    else:
-        (workdir / "meshes").mkdir()
-    yade = yade_frame_errors(bodies)
-    cols = {
-        "label": bodies.labels,
-        **bodies.errors,
-        "yade_inertia_error": yade["inertia_error"],
-        "yade_centre_offset_over_deq": yade["centre_offset_over_deq"],
+    write_bodies(bodies, workdir, density=params["density"], meshes=params["mesh_faces"] is not None)
+    frame_columns, frame_summary = yade_frame_report(bodies)
+    write_csv(workdir / "body_errors.csv", {"label": bodies.labels, **bodies.errors, **frame_columns})
+    summary = {
+        **bodies.summary(),
+        "source": what,
+        "skipped_small": int(bodies.meta.get("skipped", 0)),
+        **frame_summary,
     }
-    from .io.atomic import write_text
-
-    lines = [",".join(cols)] + [",".join(f"{v[i]:.6g}" for v in cols.values()) for i in range(len(bodies))]
-    write_text(workdir / "body_errors.csv", "\n".join(lines) + "\n")
-    summary = bodies.summary()
-    summary.update(
-        {
-            "source": what,
-            "skipped_small": int(bodies.meta.get("skipped", 0)),
-            "yade_inertia_error_median": float(np.median(yade["inertia_error"])),
-            "yade_inertia_error_p95": float(np.percentile(yade["inertia_error"], 95)),
-            "yade_within_1pct": float(np.mean(yade["inertia_error"] < 0.01)),
-        }
-    )
     return {"bodies": summary}, bodies
 
 
@@ -579,20 +559,37 @@ def _material(params, bodies, container, scene_params, engine=None):
     return Material(young=young, poisson=params["poisson"], density=params["density"], friction=params["friction"])
 
 
-def _run_settle(params, inputs, workdir, ctx):
-    import numpy as np
+def _settle_start(params, scene_params) -> str:
+    """[settle] start: 'auto' is 'generated' when the bodies come from a generated pack and settle in its
+    container, else 'pour'."""
+    start = params["start"]
+    if start == "auto":
+        from_pack = BODY_SOURCES.get(scene_params["bodies"]["source"]) is not None
+        return "generated" if from_pack and params["container"] == "auto" else "pour"
+    if start not in ("generated", "pour"):
+        raise SceneError(f"[settle] start must be 'auto', 'generated' or 'pour', got {start!r}")
+    if start == "generated" and BODY_SOURCES.get(scene_params["bodies"]["source"]) is None:
+        raise SceneError("[settle] start = 'generated' needs bodies from a generated pack ([bodies] source)")
+    return start
 
-    from .bodies import moved
-    from .io.images import write_tiff
-    from .settle import settle, settled_porosity, voxelize
+
+def _run_settle(params, inputs, workdir, ctx):
+    from .report import plot_settled, plot_wall_profile
+    from .settle import settle_pack
 
     bodies = inputs["bodies"]
     scene_params = ctx.params
     container = _container(params, scene_params, ctx)
     material = _material(params, bodies, container, scene_params)
-    res = settle(
+    labels, spacing = _labels_of(inputs, scene_params["bodies"]["source"])
+    pack = settle_pack(
         bodies,
         container,
+        labels,
+        spacing,
+        scan=inputs["segment"],
+        tolerance=scene_params.get("check", {}).get("tolerance", 0.01),
+        start=_settle_start(params, scene_params),
         workdir=workdir / "engine",
         engine=params["engine"],
         unit=params["unit"],
@@ -611,60 +608,19 @@ def _run_settle(params, inputs, workdir, ctx):
         timeout=params["timeout"],
         stall=params["stall"],
     )
-    if len(res.lost):
-        raise EngineError(
-            f"{res.engine} lost {len(res.lost)} of {len(bodies)} bodies (non-finite positions: the run "
-            f"was unstable; a smaller dt_factor or softer contacts help); log: {res.log}"
-        )
-    final = moved(bodies, res.poses)
-    final.meta.update({"container": repr(container)})
-    final.save(workdir / "settled.npz")
-    from .io import dem
-
-    dem.write_yade_clumps(workdir / "yade_settled" / "clumps.txt", final)  # what a YADE script loads
-    dem.write_body_table(workdir / "yade_settled" / "bodies.csv", final)
-    from .io.stl import write_stl
-
-    write_stl(workdir / "yade_settled" / "container.stl", *container.walls())
-    np.savez(
-        workdir / "container.npz",
-        kind=container.kind,
-        vertices=container.vertices,
-        faces=container.faces,
-        size=np.asarray(container.size, float),
-        origin=container.origin,
-    )
-    labels, spacing = _labels_of(inputs, scene_params["bodies"]["source"])
-    vox = voxelize(labels, spacing, bodies, res.poses, container)
-    write_tiff(workdir / "settled_labels.tif", vox, spacing=spacing)
-    tops = res.poses[:, 2] + 0.5 * 2 * final.equivalent_radius
-    level = float(np.percentile(tops, 90) - container.bounds[0, 2]) - float(2 * final.equivalent_radius.mean())
-    porosity = settled_porosity(vox, container, spacing, below=max(level, spacing[0]))
-    shutil.copyfile(res.log, workdir / "settle.log")
-    (workdir / "history.json").write_text(json.dumps(res.history))
-    from .report import plot_settled
-
+    pack.save(workdir)
+    res = pack.result
     plot_settled(
-        vox,
+        pack.voxels,
         container,
-        spacing,
+        pack.spacing,
         workdir / "settled.png",
         history=res.history,
-        title=f"{len(bodies)} grains settled with {res.engine} ({res.steps} steps, "
+        title=f"{len(bodies)} grains settled with {res.engine} from the {res.start} start ({res.steps} steps, "
         f"{'settled' if res.settled else 'NOT settled'})",
     )
-    summary = res.summary()
-    summary.update(
-        {
-            "grains": len(bodies),
-            "porosity": porosity,
-            "young": float(material.young),
-            "porosity_below": level,
-            "container": repr(container),
-            "pack_height": float(np.max(tops) - container.bounds[0, 2]),
-        }
-    )
-    return {"settle": summary}, (final, container)
+    plot_wall_profile(pack.profile, workdir / "wall_profile.png")
+    return {"settle": {**pack.summary(), "young": float(material.young)}}, (pack.bodies, container)
 
 
 def _load_settle(workdir, params, ctx):
@@ -929,15 +885,24 @@ STAGES: dict[str, Stage] = {
                 "timeout": Param(None, NUM, "seconds before the engine is stopped (an error); none by default"),
                 "stall": Param(1800.0, NUM, "seconds without output from the engine before it is stopped as hung"),
                 "seed": Param(0, (int,), "orientations of the loose cloud"),
+                "start": Param(
+                    "auto",
+                    (str,),
+                    "'generated' (the bodies where their grains are in the pack, overlaps removed, then "
+                    "gravity), 'pour' (a loose cloud poured in), or 'auto': generated in the generation's "
+                    "container, else pour",
+                ),
             },
             _run_settle,
             _load_settle,
             needs_from=_bodies_source,
+            version="2",
             files={
                 "settled": "settled.npz",
                 "settled_pack": "settled_labels.tif",
                 "settle_log": "settle.log",
                 "settled_figure": "settled.png",
+                "wall_profile": "wall_profile.png",
                 "settled_clumps": "yade_settled",
             },
             folders=("settled_clumps",),
@@ -1089,6 +1054,7 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "settled": ("settle", "settled.npz"),
     "settled_pack": ("settle", "settled_labels.tif"),
     "settled_figure": ("settle", "settled.png"),
+    "wall_profile": ("settle", "wall_profile.png"),
     "settle_log": ("settle", "settle.log"),
     "settled_clumps": ("settle", "yade_settled"),
     "check": ("check", "check.json"),
@@ -1235,6 +1201,16 @@ def _check_type(stage: str, key: str, value, spec: Param):
 def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike | None = None) -> Scene:
     """Read and validate a scene (a TOML file path or an already parsed dict).
 
+    Parameters
+    ----------
+    source : path-like or dict
+    output : path-like, optional
+        Overrides the scene's ``output``.
+
+    Returns
+    -------
+    Scene
+
     Raises
     ------
     SceneError
@@ -1364,7 +1340,16 @@ def _needed(outputs, params=None) -> list[str]:
 
 
 def plan(scene: Scene) -> list[Step]:
-    """The stages ``scene`` needs, in run order, with their content hashes and cache state."""
+    """The stages ``scene`` needs, in run order, with their content hashes and cache state.
+
+    Parameters
+    ----------
+    scene : Scene
+
+    Returns
+    -------
+    list of Step
+    """
     from .region import KINDS
 
     ctx = Context(scene.scene_dir, params=scene.params)

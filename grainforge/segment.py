@@ -23,6 +23,19 @@ from .errors import InputError
 from .io.images import Image, check_image, check_spacing, is_binary
 from .region import Region, cut_flags, make_region
 
+__all__ = [
+    "Segmentation",
+    "thresholds",
+    "binarize",
+    "clean",
+    "h_maxima",
+    "split_grains",
+    "border_flags",
+    "problems",
+    "check_granular",
+    "segment",
+]
+
 log = logging.getLogger(__name__)
 
 
@@ -160,6 +173,8 @@ def thresholds(grey, *, threshold="otsu", phases: int = 2, inside=None, source=N
         Phases to split into.
     inside : ndarray of bool, optional
         Only these voxels are used (the sample's region).
+    source : str, optional
+        The image's name, for messages.
 
     Returns
     -------
@@ -230,6 +245,8 @@ def binarize(
         it forms at every boundary between a darker and a brighter phase.
     region : ndarray of bool, optional
         The sample's part: thresholds are computed there, and nothing outside is grain.
+    source : str, optional
+        The image's name, for messages.
 
     Returns
     -------
@@ -270,7 +287,18 @@ def binarize(
 
 
 def clean(binary: np.ndarray, *, fill_pores: bool = True, min_size: int = 32) -> np.ndarray:
-    """Fill pores enclosed in the solid and drop solid specks of fewer than ``min_size`` voxels."""
+    """Fill pores enclosed in the solid and drop solid specks of fewer than ``min_size`` voxels.
+
+    Parameters
+    ----------
+    binary : ndarray of bool
+    fill_pores : bool
+    min_size : int
+
+    Returns
+    -------
+    ndarray of bool
+    """
     b = ndi.binary_fill_holes(binary) if fill_pores else binary.copy()
     if min_size > 1:
         lab, n = ndi.label(b)
@@ -330,6 +358,11 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     floods its neighbourhood above that level and stops at the first voxel higher than itself. The
     comparisons are skimage's own floating-point expressions (its ``image - h - resolution``), so the
     result is the same voxel for voxel, not only up to rounding. Other dtypes go to skimage.
+
+    Parameters
+    ----------
+    image : ndarray of float64
+    h : float
 
     Returns
     -------
@@ -464,7 +497,17 @@ def _split_blockwise(binary, *, h, sigma, min_size, block):
 
 def border_flags(labels: np.ndarray, region=None) -> np.ndarray:
     """Boolean per grain (index = label - 1): True when the grain touches a face of the image, or comes
-    within `grainforge.region.CUT_REACH` voxels of the region's outside when a region is given."""
+    within `grainforge.region.CUT_REACH` voxels of the region's outside when a region is given.
+
+    Parameters
+    ----------
+    labels : ndarray of int
+    region : Region or ndarray of bool, optional
+
+    Returns
+    -------
+    ndarray of bool
+    """
     return cut_flags(labels, region)
 
 
@@ -520,6 +563,8 @@ def check_granular(seg: "Segmentation", *, allow_few_grains: bool = False, sourc
     seg : Segmentation
     allow_few_grains : bool
         Log the problems as warnings instead of raising.
+    source : str, optional
+        The image's name, for messages.
 
     Returns
     -------

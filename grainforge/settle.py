@@ -27,7 +27,28 @@ from .engines.physics import GRAVITY, Material, safe_timestep, write_poses
 from .errors import InputError
 from .geometry import matrix_to_quat, quat_to_matrix, random_rotations
 
-__all__ = ["SettleResult", "cloud", "settle", "voxelize", "settled_porosity", "moved", "Material", "GRAVITY"]
+__all__ = [
+    "START",
+    "SettleResult",
+    "Relaxation",
+    "SettledPack",
+    "cloud",
+    "build_poses",
+    "relax",
+    "settle",
+    "settle_pack",
+    "voxelize",
+    "settled_porosity",
+    "zones",
+    "zone_porosity",
+    "wall_profile",
+    "contact_fabric",
+    "touching_bodies",
+    "grain_contacts",
+    "moved",
+    "Material",
+    "GRAVITY",
+]
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +58,25 @@ def cloud(bodies, container, *, gap: float = 0.05, tries: int = 24, rng=None) ->
     of ``tries`` random spots of the container's footprint onto those placed before, and stopped where
     its first member sphere would touch one (a ballistic deposition of the clumps themselves, without
     rolling), ``gap`` times the smallest member radius apart. No two bodies touch; the cloud is a few
-    times the settled pack's height, so the engine's pour is short. Returns (poses, top of the cloud)."""
+    times the settled pack's height, so the engine's pour is short. Returns (poses, top of the cloud).
+
+    Parameters
+    ----------
+    bodies : BodySet
+    container : Container
+    gap : float
+        Clearance between bodies, over the smallest member radius.
+    tries : int
+        Spots tried per body.
+    rng : None, int or numpy.random.Generator
+
+    Returns
+    -------
+    poses : ndarray, (n, 7)
+        ``(x, y, z, qw, qx, qy, qz)`` per body.
+    top : float
+        The cloud's highest point.
+    """
     rng = np.random.default_rng(rng)
     n = len(bodies)
     rb = bounding_radii(bodies)
@@ -107,6 +146,208 @@ def cloud(bodies, container, *, gap: float = 0.05, tries: int = 24, rng=None) ->
 
 
 # ----------------------------------------------------------------------------------------------
+# the generated arrangement as the start
+# ----------------------------------------------------------------------------------------------
+START = ("generated", "pour")
+
+
+def build_poses(bodies, spacing) -> np.ndarray:
+    """Every body at the pose of its grain in the image it was built from, in the container's frame:
+    no turn, the centroid moved by half a voxel (`grainforge.bodies` puts voxel i's centre at
+    ``i * spacing``; the containers of a generation grid span ``[0, n * spacing]``).
+
+    Parameters
+    ----------
+    bodies : BodySet
+    spacing : float or sequence of 3 float
+        The image's voxel size, (z, y, x).
+
+    Returns
+    -------
+    ndarray, shape (n, 7)
+        ``(x, y, z, qw, qx, qy, qz)`` per body.
+    """
+    sp = np.broadcast_to(np.asarray(spacing, float), (3,))[::-1]
+    poses = np.zeros((len(bodies), 7))
+    poses[:, :3] = bodies.centroid + 0.5 * sp
+    poses[:, 3] = 1.0
+    return poses
+
+
+@dataclass
+class Relaxation:
+    """`relax`'s outcome: the ``poses``, the ``iterations`` taken, the largest body-pair penetration and wall
+    reach over d_eq before and after, and each body's ``displacement`` (length units)."""
+
+    poses: np.ndarray
+    iterations: int
+    initial_max_over_deq: float
+    final_max_over_deq: float
+    initial_wall_over_deq: float
+    final_wall_over_deq: float
+    displacement: np.ndarray
+    seconds: float
+
+    def summary(self) -> dict:
+        """The relaxation's figures: rounds, penetration and wall reach before and after, seconds, bodies moved."""
+        return {
+            "relax_rounds": self.iterations,
+            "initial_penetration_over_deq": self.initial_max_over_deq,
+            "relaxed_penetration_over_deq": self.final_max_over_deq,
+            "initial_wall_over_deq": self.initial_wall_over_deq,
+            "relaxed_wall_over_deq": self.final_wall_over_deq,
+            "relax_seconds": self.seconds,
+            "relax_moved_bodies": int(np.count_nonzero(self.displacement > 0)),
+        }
+
+
+def _candidates(pos, radii, sb, skin):
+    """Sphere pairs of different bodies within ``skin`` of touching: the pair list of one minimisation."""
+    from scipy.spatial import cKDTree
+
+    ab = cKDTree(pos).query_pairs(2.0 * float(radii.max()) + skin, output_type="ndarray")
+    if not len(ab):
+        return np.zeros(0, int), np.zeros(0, int)
+    a, b = ab[:, 0], ab[:, 1]
+    keep = sb[a] != sb[b]
+    a, b = a[keep], b[keep]
+    gap = radii[a] + radii[b] + skin - np.linalg.norm(pos[a] - pos[b], axis=1)
+    return a[gap > 0], b[gap > 0]
+
+
+def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 400) -> Relaxation:
+    """Separate overlapping bodies by the smallest translations that do it (their turns kept), until no
+    body pair penetrates more than ``target`` of the smaller equivalent diameter and no body reaches
+    through the container's walls or floor more than ``target`` of its own.
+
+    The translations minimise the sum of squared overlaps of the member spheres of different bodies and
+    of the spheres through the walls (each overlap measured past a gap of half the target), by L-BFGS
+    (scipy) from the start poses: the minimiser walks downhill from the arrangement it is given, so
+    bodies move only as far as their overlaps need and nothing is thrown apart (no dynamics, no
+    velocities). The sphere pairs are listed within a skin of half the smallest member radius; each
+    minimisation (a round) keeps every body within half the skin of where it began, so no pair off the
+    list can meet, and the next round lists them again. Written here because no packing library removes
+    the overlaps of clumps of spheres inside a container.
+
+    Parameters
+    ----------
+    bodies : BodySet
+        As built; ``poses`` place them.
+    container : Container
+    poses : ndarray, shape (n, 7)
+    target : float
+        Largest penetration left, over d_eq (the check's tolerance is 0.01).
+    max_rounds : int
+        Pair lists (minimisations); an `InputError` when the overlaps are not removed in this many.
+
+    Returns
+    -------
+    Relaxation
+    """
+    from scipy.optimize import minimize
+
+    t0 = time.perf_counter()
+    n = len(bodies)
+    sb = bodies.sphere_body
+    radii = bodies.radii
+    deq = 2.0 * bodies.equivalent_radius
+    rots = np.stack([quat_to_matrix(q) for q in poses[:, 3:]])
+    offsets = np.einsum("kij,kj->ki", rots[sb], bodies.centers - bodies.centroid[sb])
+    start = np.array(poses[:, :3], float)
+    skin = 0.5 * float(radii.min())
+    h = 0.01 * float(radii.min())
+    wall_gap = 0.5 * target * deq[sb]  # per sphere: the wall gap aimed at
+
+    def worst(t):
+        pos = offsets + t[sb]
+        a, b = _candidates(pos, radii, sb, 0.0)
+        rel = 0.0
+        if len(a):
+            depth = radii[a] + radii[b] - np.linalg.norm(pos[a] - pos[b], axis=1)
+            rel = float(np.max(depth / np.minimum(deq[sb[a]], deq[sb[b]]), initial=0.0))
+        wall = float(np.max(container.penetration(pos, radii) / deq[sb], initial=0.0))
+        return rel, wall
+
+    first = worst(start)
+    t = start.copy()
+    rounds = 0
+    while True:
+        now = worst(t)
+        if now[0] <= target and now[1] <= target:
+            break
+        if rounds >= max_rounds:
+            raise InputError(
+                f"the bodies' overlaps at their start poses were not removed in {max_rounds} rounds (largest "
+                f"penetration {now[0]:.3g} d_eq, wall {now[1]:.3g} d_eq): the start arrangement is too dense "
+                "for these clumps; [settle] start = 'pour', or clumps closer to the grains (more spheres)"
+            )
+        rounds += 1
+        pos = offsets + t[sb]
+        a, b = _candidates(pos, radii, sb, skin)
+        gap = 0.5 * target * np.minimum(deq[sb[a]], deq[sb[b]])
+        reach_a, reach_b = sb[a], sb[b]
+        w = np.flatnonzero(container.penetration(pos, radii + skin) > 0)
+        t_ref = t.copy()
+
+        def energy(x):
+            T = x.reshape(n, 3)
+            P = offsets + T[sb]
+            grad = np.zeros((n, 3))
+            e = 0.0
+            if len(a):
+                d = P[a] - P[b]
+                dist = np.maximum(np.linalg.norm(d, axis=1), 1e-300)
+                over = np.maximum(radii[a] + radii[b] + gap - dist, 0.0)
+                e += float(over @ over)
+                g = (-2.0 * over / dist)[:, None] * d  # d energy / d P[a]
+                for k in range(3):
+                    grad[:, k] += np.bincount(reach_a, g[:, k], minlength=n) - np.bincount(
+                        reach_b, g[:, k], minlength=n
+                    )
+            if len(w):
+                pw, rw = P[w], radii[w] + wall_gap[w]
+                pen = container.penetration(pw, rw)
+                e += float(pen @ pen)
+                hit = pen > 0
+                if hit.any():
+                    gw = np.zeros((len(w), 3))
+                    for k in range(3):
+                        step = np.zeros(3)
+                        step[k] = h
+                        gw[hit, k] = (
+                            container.penetration(pw[hit] + step, rw[hit])
+                            - container.penetration(pw[hit] - step, rw[hit])
+                        ) / (2 * h)
+                    g = 2.0 * pen[:, None] * gw
+                    for k in range(3):
+                        grad[:, k] += np.bincount(sb[w], g[:, k], minlength=n)
+            return e, grad.ravel()
+
+        # each coordinate within skin / (2 sqrt 3) of the round's start: no pair off the list can meet
+        box = skin / (2.0 * np.sqrt(3.0))
+        bounds = list(zip((t_ref - box).ravel(), (t_ref + box).ravel()))
+        out = minimize(
+            energy, t.ravel(), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": 500, "gtol": 1e-14}
+        )
+        t = out.x.reshape(n, 3)
+        moved_by = float(np.max(np.linalg.norm(t - t_ref, axis=1)))
+        log.debug("relax round %d: energy %.3g, %d iterations, moved %.3g", rounds, out.fun, out.nit, moved_by)
+    end = worst(t)
+    out_poses = np.array(poses, float)
+    out_poses[:, :3] = t
+    return Relaxation(
+        poses=out_poses,
+        iterations=rounds,
+        initial_max_over_deq=first[0],
+        final_max_over_deq=end[0],
+        initial_wall_over_deq=first[1],
+        final_wall_over_deq=end[1],
+        displacement=np.linalg.norm(t - start, axis=1),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
 # the engine's run
 # ----------------------------------------------------------------------------------------------
 @dataclass
@@ -127,9 +368,14 @@ class SettleResult:
     log: str = ""
     unit: float = 1.0
     lost: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # bodies the engine lost (non-finite)
+    start: str = "pour"
+    start_poses: np.ndarray | None = None  # where the dynamics began (after `relax` for "generated")
+    relaxation: Relaxation | None = None
 
     def summary(self) -> dict:
-        return {
+        """The run's figures: start, engine, settled, steps, timestep, bodies lost or escaped, seconds."""
+        out = {
+            "start": self.start,
             "engine": self.engine,
             "settled": bool(self.settled),
             "steps": int(self.steps),
@@ -139,6 +385,9 @@ class SettleResult:
             "engine_seconds": self.seconds,
             "messages": self.messages,
         }
+        if self.relaxation is not None:
+            out.update(self.relaxation.summary())
+        return out
 
 
 def settle(
@@ -165,6 +414,8 @@ def settle(
     stall: float | None = None,
     executable=None,
     progress: bool = False,
+    start: str = "pour",
+    spacing=None,
 ) -> SettleResult:
     """Settle ``bodies`` into ``container`` with a real DEM engine.
 
@@ -174,6 +425,10 @@ def settle(
         In the pack's length unit; ``unit`` metres per length unit (the engine runs in SI).
     container : Container
         In the same unit.
+    start : {"pour", "generated"}
+        ``"pour"``: from a loose cloud (`cloud`) above the container. ``"generated"``: every body at its
+        grain's place in the image it was built from (`build_poses`; that image's ``spacing`` needed),
+        the overlaps of neighbouring clumps removed first (`relax`), then gravity to rest.
     engine : 'yade', 'liggghts' or 'lammps'
     damping : float
         YADE's numerical (non-viscous) damping; LIGGGHTS and LAMMPS use the restitution coefficient instead.
@@ -196,6 +451,25 @@ def settle(
 
     Bodies the engine loses (non-finite state) get NaN poses and are listed in ``escaped`` with those
     that left the container; `SettleResult.lost` names the first kind.
+    workdir : path-like
+        The engine's folder (its deck, log and poses).
+    material : Material
+    dt_factor : float
+        Timestep over the Rayleigh time of the smallest member sphere.
+    dt : float, optional
+        A fixed timestep, s (capped unless ``unsafe_dt``).
+    unsafe_dt : bool
+    check_every : int
+        Steps between settled checks.
+    rng : None, int or numpy.random.Generator
+        The cloud's order and orientations.
+    executable : path-like, optional
+    progress : bool
+    spacing : sequence of 3 float, optional
+
+    Returns
+    -------
+    SettleResult
     """
     if engine not in ENGINES:
         raise InputError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
@@ -204,9 +478,19 @@ def settle(
     for name, v in (("timeout", timeout), ("stall", stall)):
         if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise InputError(f"{name} must be a positive number of seconds, got {v!r}")
+    if start not in START:
+        raise InputError(f"start must be one of {', '.join(START)}, got {start!r}")
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    poses0, top = cloud(bodies, container, rng=rng)
+    relaxation = None
+    if start == "pour":
+        poses0, top = cloud(bodies, container, rng=rng)
+    else:
+        if spacing is None:
+            raise InputError("start = 'generated' needs the spacing of the image the bodies were built from")
+        relaxation = relax(bodies, container, build_poses(bodies, spacing))
+        poses0 = relaxation.poses
+        top = float((moved(bodies, poses0).centers[:, 2] + bodies.radii).max())
     r_min = float(bodies.radii.min()) * unit
     step, msg = safe_timestep(r_min, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
     messages = [msg] if msg else []
@@ -257,6 +541,9 @@ def settle(
         log=str(run.log),
         unit=unit,
         lost=np.array(sorted(lost), int),
+        start=start,
+        start_poses=np.array(poses0, float),
+        relaxation=relaxation,
     )
 
 
@@ -267,7 +554,23 @@ def voxelize(labels, spacing, bodies, poses, container, *, top: float | None = N
     """The settled pack as a label image (z, y, x) on the container's box, voxel i centred at
     ``lower corner + (i + 0.5) * spacing``: each grain's own voxels (from ``labels``, the image its bodies
     were built from) moved to its pose by nearest-neighbour sampling. Label k + 1 is body k.
-    ``top`` (default: the highest grain's top) bounds the grid from above."""
+    ``top`` (default: the highest grain's top) bounds the grid from above.
+
+    Parameters
+    ----------
+    labels : ndarray of int, (z, y, x)
+        The image the bodies were built from.
+    spacing : sequence of 3 float
+    bodies : BodySet
+        As built.
+    poses : ndarray, (n, 7)
+    container : Container
+    top : float, optional
+
+    Returns
+    -------
+    ndarray of int32, (z, y, x)
+    """
     from scipy import ndimage as ndi
 
     lab = np.asarray(labels)
@@ -312,10 +615,385 @@ def voxelize(labels, spacing, bodies, poses, container, *, top: float | None = N
 
 def settled_porosity(voxels, container, spacing, *, below: float) -> float:
     """1 - solid / container volume, counted in the container's voxels below height ``below``
-    (measured from the floor): a cell's porosity, wall effects included."""
+    (measured from the floor): a cell's porosity, wall effects included.
+
+    Parameters
+    ----------
+    voxels : ndarray of int, (z, y, x)
+        `voxelize`'s image.
+    container : Container
+    spacing : sequence of 3 float
+    below : float
+        Height above the floor, length units.
+
+    Returns
+    -------
+    float
+    """
     sp = np.broadcast_to(np.asarray(spacing, float), (3,))
     mask = container.voxel_mask(sp)
     nz = min(mask.shape[0], voxels.shape[0], max(1, int(below / sp[0])))
     m = mask[:nz]
     v = voxels[:nz, : m.shape[1], : m.shape[2]] > 0
     return float(1.0 - np.count_nonzero(v & m) / max(1, np.count_nonzero(m)))
+
+
+# ----------------------------------------------------------------------------------------------
+# what the DEM user gets: zones, contacts, fabric
+# ----------------------------------------------------------------------------------------------
+def zones(mask, spacing, d_eq: float, z_range) -> dict:
+    """The interior and the wall zone of a pack in a prismatic container, between two heights.
+
+    Parameters
+    ----------
+    mask : ndarray of bool, (z, y, x)
+        The container's voxels.
+    spacing : sequence of 3 float
+    d_eq : float
+        The grains' mean equivalent diameter: the wall zone's thickness.
+    z_range : (float, float)
+        Heights above the floor (length units) the zones span.
+
+    Returns
+    -------
+    dict
+        ``interior`` and ``wall`` (boolean arrays of ``mask``'s shape), ``distance`` (each voxel's distance
+        from the side wall, length units) and ``z`` (the slice of rows between the heights).
+    """
+    from scipy import ndimage as ndi
+
+    from .flow import inscribed_box
+
+    sp = np.broadcast_to(np.asarray(spacing, float), (3,))
+    nz = mask.shape[0]
+    z0 = int(np.clip(np.ceil(z_range[0] / sp[0] - 0.5), 0, nz))
+    z1 = int(np.clip(np.floor(z_range[1] / sp[0] - 0.5) + 1, z0, nz))
+    section = mask[min(max((z0 + z1) // 2, 0), nz - 1)]
+    dist2 = ndi.distance_transform_edt(np.pad(section, 1), sampling=sp[1:])[1:-1, 1:-1]
+    distance = np.broadcast_to(dist2, mask.shape)
+    rows = np.zeros(mask.shape, bool)
+    rows[z0:z1] = True
+    inner = np.zeros(section.shape, bool)
+    if section.any():
+        inner[inscribed_box(section)] = True
+    return {
+        "interior": rows & inner[None] & mask,
+        "wall": rows & mask & (distance < d_eq),
+        "distance": distance,
+        "z": slice(z0, z1),
+    }
+
+
+def zone_porosity(solid, zone) -> float:
+    """Void fraction of ``solid`` in the voxels of ``zone`` (NaN for an empty zone).
+
+    Parameters
+    ----------
+    solid, zone : ndarray of bool, the same shape
+
+    Returns
+    -------
+    float
+    """
+    n = np.count_nonzero(zone)
+    return float(1.0 - np.count_nonzero(solid & zone) / n) if n else float("nan")
+
+
+def wall_profile(solid, mask, distance, z: slice, d_eq: float, *, bins: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Porosity against distance from the side wall, in bins of ``bins`` d_eq, between the rows ``z``.
+
+    Parameters
+    ----------
+    solid, mask : ndarray of bool, (z, y, x)
+    distance : ndarray of float
+        Each voxel's distance from the wall (`zones`).
+    z : slice
+    d_eq : float
+    bins : float
+
+    Returns
+    -------
+    centres : ndarray
+        Bin centres, over d_eq.
+    porosity : ndarray
+        Void fraction per bin (NaN where a bin holds no voxel).
+    """
+    m = mask[z]
+    d = (distance[z][m] / d_eq / bins).astype(int)
+    s = solid[z][m]
+    n = np.bincount(d)
+    filled = np.bincount(d, weights=s.astype(float), minlength=n.size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        por = 1.0 - filled / n
+    return (np.arange(n.size) + 0.5) * bins, np.where(n > 0, por, np.nan)
+
+
+def contact_fabric(pairs, centroids, members) -> tuple[float, float]:
+    """Mean coordination number and fabric anisotropy of the bodies in ``members``.
+
+    The fabric tensor F = <n n> over the contacts of those bodies, n the unit branch vector (centroid to
+    centroid); the anisotropy is sqrt(3/2 F':F'), F' = F - I/3: 0 for contacts in every direction alike,
+    1 for contacts all along one line.
+
+    Parameters
+    ----------
+    pairs : ndarray of int, (k, 2)
+        Body index pairs in contact.
+    centroids : ndarray, (n, 3)
+    members : ndarray of bool, (n,)
+        The bodies counted (those of the interior).
+
+    Returns
+    -------
+    coordination : float
+        Contacts per counted body (each contact with any body).
+    anisotropy : float
+    """
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    members = np.asarray(members, bool)
+    if not members.any():
+        return float("nan"), float("nan")
+    counts = np.bincount(pairs.ravel(), minlength=len(members)) if len(pairs) else np.zeros(len(members))
+    z = float(counts[members].mean())
+    use = pairs[members[pairs[:, 0]] | members[pairs[:, 1]]] if len(pairs) else pairs
+    if not len(use):
+        return z, float("nan")
+    n = centroids[use[:, 1]] - centroids[use[:, 0]]
+    n = n / np.maximum(np.linalg.norm(n, axis=1), 1e-300)[:, None]
+    f = n.T @ n / len(n)
+    dev = f - np.eye(3) * np.trace(f) / 3
+    return z, float(np.sqrt(1.5 * np.sum(dev * dev)))
+
+
+def touching_bodies(bodies) -> np.ndarray:
+    """Body pairs whose member spheres overlap (a contact in the engines), as (k, 2) indices.
+
+    Parameters
+    ----------
+    bodies : BodySet
+        At their poses.
+
+    Returns
+    -------
+    ndarray of int, (k, 2)
+    """
+    from .check import sphere_pairs
+
+    i, j, _ = sphere_pairs(bodies.centers, bodies.radii, bodies.sphere_body)
+    if not len(i):
+        return np.zeros((0, 2), int)
+    sb = bodies.sphere_body
+    return np.unique(np.sort(np.column_stack([sb[i], sb[j]]), axis=1), axis=0)
+
+
+def grain_contacts(labels, body_labels) -> np.ndarray:
+    """Body pairs whose grains share a voxel face in ``labels`` (the generated pack's contacts).
+
+    Parameters
+    ----------
+    labels : ndarray of int
+    body_labels : ndarray of int
+        The label of each body.
+
+    Returns
+    -------
+    ndarray of int, (k, 2)
+    """
+    from .generate import contacts
+
+    pairs, _ = contacts(np.asarray(labels))
+    index = np.full(int(max(np.max(labels), np.max(body_labels))) + 1, -1)
+    index[np.asarray(body_labels)] = np.arange(len(body_labels))
+    p = index[pairs] if len(pairs) else np.zeros((0, 2), int)
+    return p[(p >= 0).all(axis=1)] if len(p) else p
+
+
+@dataclass
+class SettledPack:
+    """The settle stage's result: the engine's run, the bodies at rest, the pack as voxels and what a DEM
+    user measures on it beside the pack it started from (`settle_pack`)."""
+
+    result: SettleResult
+    bodies: object
+    container: object
+    voxels: np.ndarray
+    spacing: tuple
+    measures: dict
+    profile: dict
+
+    def summary(self) -> dict:
+        """The run's summary (`SettleResult.summary`) and the measures."""
+        return {**self.result.summary(), **self.measures}
+
+    def save(self, folder) -> None:
+        """Write ``settled.npz``, ``yade_settled/``, ``container.npz``, ``settled_labels.tif``, ``settle.log``,
+        ``history.json`` and ``wall_profile.csv`` into ``folder``.
+
+        Parameters
+        ----------
+        folder : path-like
+        """
+        import shutil
+
+        from .io import dem
+        from .io.atomic import write_csv, write_json
+        from .io.images import write_tiff
+        from .io.stl import write_stl
+
+        folder = Path(folder)
+        self.bodies.save(folder / "settled.npz")
+        dem.write_yade_clumps(folder / "yade_settled" / "clumps.txt", self.bodies)  # what a YADE script loads
+        dem.write_body_table(folder / "yade_settled" / "bodies.csv", self.bodies)
+        write_stl(folder / "yade_settled" / "container.stl", *self.container.walls())
+        c = self.container
+        np.savez(
+            folder / "container.npz",
+            kind=c.kind,
+            vertices=c.vertices,
+            faces=c.faces,
+            size=np.asarray(c.size, float),
+            origin=c.origin,
+        )
+        write_tiff(folder / "settled_labels.tif", self.voxels, spacing=self.spacing)
+        shutil.copyfile(self.result.log, folder / "settle.log")
+        write_json(folder / "history.json", self.result.history)
+        write_csv(folder / "wall_profile.csv", self.profile)
+
+
+def settle_pack(bodies, container, labels, spacing, *, scan=None, tolerance: float = 0.01, **options) -> SettledPack:
+    """Settle ``bodies`` (`settle`) and measure the pack at rest against the one it was built from.
+
+    Parameters
+    ----------
+    bodies : BodySet
+        Built from ``labels``.
+    container : Container
+    labels : ndarray of int, (z, y, x)
+        The image the bodies were built from (a generated pack, or the scan).
+    spacing : sequence of 3 float
+        Its voxel size.
+    scan : Sample, optional
+        The scan, for the interior's S2 error.
+    tolerance : float
+        The check's tolerance (a warning when the settled pack's deepest overlap exceeds it).
+    **options
+        Keywords of `settle` (``workdir``, ``engine``, ``start``, ...).
+
+    Returns
+    -------
+    SettledPack
+        Measures: ``porosity`` (the cell's, below ``porosity_below``), ``porosity_interior`` and
+        ``porosity_wall`` (`zones`), ``porosity_interior_generated`` and ``porosity_wall_generated`` (the
+        same on ``labels``), ``s2_max_abs_error`` (interior against the scan), ``coordination`` and
+        ``fabric_anisotropy`` (`contact_fabric`) with their ``_generated`` values (the grains' voxel
+        contacts), ``final_penetration_over_deq``, ``displacement_median_over_deq`` and
+        ``displacement_p95_over_deq`` (from the generated arrangement; ``"generated"`` start only).
+    """
+    from . import metrics
+
+    sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
+    res = settle(bodies, container, spacing=sp, **options)
+    if len(res.lost):
+        from .errors import EngineError
+
+        raise EngineError(
+            f"{res.engine} lost {len(res.lost)} of {len(bodies)} bodies (non-finite positions: the run "
+            f"was unstable; a smaller dt_factor or softer contacts help); log: {res.log}"
+        )
+    final = moved(bodies, res.poses)
+    final.meta.update({"container": repr(container)})
+    vox = voxelize(labels, sp, bodies, res.poses, container)
+    d_mean = float(2 * final.equivalent_radius.mean())
+    floor = float(container.bounds[0, 2])
+    tops = res.poses[:, 2] + final.equivalent_radius
+    level = float(np.percentile(tops, 90) - floor) - d_mean
+    m = dict(
+        grains=len(bodies),
+        porosity=settled_porosity(vox, container, sp, below=max(level, sp[0])),
+        porosity_below=level,
+        pack_height=float(np.max(tops) - floor),
+        container=repr(container),
+    )
+    mask = container.voxel_mask(sp)
+    nz = min(mask.shape[0], vox.shape[0])
+    solid = np.zeros(mask.shape, bool)
+    solid[:nz] = vox[:nz, : mask.shape[1], : mask.shape[2]] > 0
+    zs = zones(mask, sp, d_mean, (d_mean, level - d_mean))
+    m["porosity_interior"] = zone_porosity(solid, zs["interior"])
+    m["porosity_wall"] = zone_porosity(solid, zs["wall"])
+    centres, por = wall_profile(solid, mask, zs["distance"], zs["z"], d_mean)
+    profile = {"distance_over_deq": centres, "porosity_settled": por}
+    interior_xyz = _in_zone(final.centroid, zs["interior"], sp, container)
+    pairs = touching_bodies(final)
+    m["coordination"], m["fabric_anisotropy"] = contact_fabric(pairs, final.centroid, interior_xyz)
+    deq = 2.0 * final.equivalent_radius
+    if len(pairs):
+        from .check import sphere_pairs
+
+        i, j, depth = sphere_pairs(final.centers, final.radii, final.sphere_body)
+        sb = final.sphere_body
+        m["final_penetration_over_deq"] = float(np.max(depth / np.minimum(deq[sb[i]], deq[sb[j]])))
+    else:
+        m["final_penetration_over_deq"] = 0.0
+    if m["final_penetration_over_deq"] > tolerance:
+        log.warning(
+            "the settled pack's deepest overlap is %.3g d_eq, over the check's tolerance %.3g: stiffer contacts "
+            "([settle] young) or a smaller timestep",
+            m["final_penetration_over_deq"],
+            tolerance,
+        )
+    # the pack the bodies were built from, measured the same way (its own grid: the container's box)
+    lab = np.asarray(labels)
+    if lab.shape == mask.shape:
+        gen_solid = lab > 0
+        g_top = lab.shape[0] * sp[0]
+        gz = zones(mask, sp, d_mean, (d_mean, g_top - d_mean))
+        m["porosity_interior_generated"] = zone_porosity(gen_solid, gz["interior"])
+        m["porosity_wall_generated"] = zone_porosity(gen_solid, gz["wall"])
+        profile["porosity_generated"] = wall_profile(gen_solid, mask, gz["distance"], gz["z"], d_mean)[1][
+            : len(centres)
+        ]
+        if len(profile["porosity_generated"]) < len(centres):
+            profile["porosity_generated"] = np.pad(
+                profile["porosity_generated"], (0, len(centres) - len(profile["porosity_generated"])),
+                constant_values=np.nan,
+            )  # fmt: skip
+        built = build_poses(bodies, sp)[:, :3]
+        g_members = _in_zone(built, gz["interior"], sp, container)
+        m["coordination_generated"], m["fabric_anisotropy_generated"] = contact_fabric(
+            grain_contacts(lab, bodies.labels), built, g_members
+        )
+        if res.start == "generated":
+            disp = np.linalg.norm(res.poses[:, :3] - built, axis=1) / deq
+            m["displacement_median_over_deq"] = float(np.median(disp))
+            m["displacement_p95_over_deq"] = float(np.percentile(disp, 95))
+    if scan is not None and zs["interior"].any():
+        box = _bounding_box(zs["interior"])
+        d_med = float(np.median(scan.values("equivalent_diameter")))
+        max_lag = int(np.ceil(3 * d_med / min(scan.spacing)))
+        max_lag = min(max_lag, min(s.stop - s.start for s in box) - 1)
+        m["s2_max_abs_error"] = metrics.s2_max_abs_error(
+            scan.labels > 0,
+            solid[box],
+            max_lag=max_lag,
+            mask_a=getattr(scan, "region", None),
+            mask_b=zs["interior"][box],
+        )
+        m["s2_max_lag"] = max_lag
+    return SettledPack(res, final, container, vox, sp, m, profile)
+
+
+def _in_zone(points, zone, spacing, container) -> np.ndarray:
+    """Which points (x, y, z, length units) fall in a voxel of ``zone`` (the container's voxel grid)."""
+    sp = np.asarray(spacing, float)
+    idx = np.floor((np.asarray(points)[:, ::-1] - container.bounds[0][::-1]) / sp).astype(int)
+    ok = np.all((idx >= 0) & (idx < np.array(zone.shape)), axis=1)
+    out = np.zeros(len(idx), bool)
+    out[ok] = zone[tuple(idx[ok].T)]
+    return out
+
+
+def _bounding_box(mask) -> tuple:
+    idx = np.argwhere(mask)
+    lo, hi = idx.min(0), idx.max(0) + 1
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))

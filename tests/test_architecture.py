@@ -96,10 +96,22 @@ def test_the_checker_sees_a_bad_import(tmp_path):
     assert ("scene", "plan", 1) in got and ("settle", "_scaled", 2) in got
 
 
-@pytest.mark.parametrize(
-    "name",
-    ["engines", "io", "settle", "export", "engines.physics", "engines.process", "engines.yade", "engines.liggghts"],
-)
+def _public_functions(name):
+    import importlib
+    import inspect
+
+    mod = importlib.import_module("grainforge" if name == "grainforge" else f"grainforge.{name}")
+    for n in getattr(mod, "__all__", []):
+        v = getattr(mod, n, None)
+        if inspect.isfunction(v) and v.__module__ == mod.__name__:
+            yield n, v
+        elif inspect.isclass(v) and v.__module__ == mod.__name__:
+            for m, f in vars(v).items():
+                if inspect.isfunction(f) and not m.startswith("_"):
+                    yield f"{n}.{m}", f
+
+
+@pytest.mark.parametrize("name", sorted(_package_modules()))
 def test_public_api_is_declared(name):
     import importlib
 
@@ -107,6 +119,66 @@ def test_public_api_is_declared(name):
     assert hasattr(mod, "__all__"), f"grainforge.{name} declares no __all__"
     missing = [n for n in mod.__all__ if not hasattr(mod, n)]
     assert not missing, f"grainforge.{name}.__all__ names what it lacks: {missing}"
+
+
+@pytest.mark.parametrize("name", sorted(_package_modules()))
+def test_public_functions_have_numpydoc_parameters_and_returns(name):
+    """Every public function of the module's __all__ has a docstring; one that takes parameters has a
+    numpydoc Parameters section naming each, one that returns something a Returns section. Public methods
+    of its classes have a docstring."""
+    import inspect
+
+    bad = []
+    for qual, f in _public_functions(name):
+        doc = inspect.getdoc(f) or ""
+        sig = inspect.signature(f)
+        params = [p for p in sig.parameters.values() if p.name not in ("self", "cls")]
+        if not doc:
+            bad.append(f"{qual}: no docstring")
+            continue
+        if "." in qual:  # a method: a docstring is enough (its class documents the attributes)
+            continue
+        if params:
+            if "Parameters\n----------" not in doc:
+                bad.append(f"{qual}: no Parameters section")
+            else:
+                section = doc.split("Parameters\n----------", 1)[1]
+                for p in params:
+                    shown = {"*" + p.name, "**" + p.name, p.name}
+                    if not any(re.search(rf"(^|[\s,]){re.escape(s)}([\s,:]|$)", section, re.M) for s in shown):
+                        bad.append(f"{qual}: parameter {p.name} not documented")
+        ret = sig.return_annotation
+        returns_none = ret is None or ret == "None" or ret is inspect.Signature.empty and _returns_nothing(f)
+        if not returns_none and not re.search(r"^(Returns\n-{7}|Yields\n-{5})", doc, re.M):
+            bad.append(f"{qual}: no Returns section")
+    assert not bad, "\n".join(bad)
+
+
+def _returns_nothing(f) -> bool:
+    """No ``return value`` statement in the function's own body."""
+    import ast
+    import inspect
+    import textwrap
+
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(f)))
+    except (OSError, TypeError, SyntaxError):
+        return False
+    fn = tree.body[0]
+
+    def walk(node):
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda, ast.ClassDef)):
+                continue
+            if isinstance(child, ast.Return) and child.value is not None:
+                return True
+            if isinstance(child, (ast.Yield, ast.YieldFrom)):
+                return True
+            if walk(child):
+                return True
+        return False
+
+    return not walk(fn)
 
 
 def test_lazy_table_lists_every_user_module():

@@ -438,6 +438,27 @@ def settle(
     `default_ranks`); YADE's ``damping``, ``unbalanced`` and ``threads`` do not apply (LAMMPS dissipates by
     restitution). An initial downward speed ``v0`` is not taken (the bodies start at rest).
 
+    Parameters
+    ----------
+    bodies : BodySet
+    container : Container
+    poses_init : ndarray, shape (n, 7)
+    unit : float
+    workdir : path-like
+    material : Material
+    dt : float
+        Timestep, s.
+    max_steps, check_every : int
+    kinetic : float
+    ranks : int, optional
+    unsafe_dt : bool
+    timeout : float, optional
+    executable : path-like, optional
+    progress : bool
+    stall : float, optional
+    **_
+        The other engines' options, ignored.
+
     Returns
     -------
     result : dict

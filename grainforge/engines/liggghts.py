@@ -112,6 +112,28 @@ def settle(
     The parameters are those of `grainforge.engines.yade.settle`; YADE's ``damping``, ``unbalanced``,
     ``threads`` and ``top`` do not apply (LIGGGHTS dissipates by restitution; multisphere runs serial).
 
+    Parameters
+    ----------
+    bodies : BodySet
+    container : Container
+    poses_init : ndarray, shape (n, 7)
+    unit : float
+    workdir : path-like
+    material : Material
+    dt : float
+        Timestep, s.
+    max_steps, check_every : int
+    kinetic : float
+    v0 : float
+        Initial downward speed, m/s.
+    unsafe_dt : bool
+    timeout : float, optional
+    executable : path-like, optional
+    progress : bool
+    stall : float, optional
+    **_
+        The other engines' options, ignored.
+
     Returns
     -------
     result : dict
@@ -282,7 +304,23 @@ def run_deck(
     progress: tuple | None = None,
     stall: float | None = None,
 ):
-    """``liggghts -in DECK/in.pack -var k v ...`` in DECK; an `EngineError` naming the log if it fails."""
+    """``liggghts -in DECK/in.pack -var k v ...`` in DECK; an `EngineError` naming the log if it fails.
+
+    Parameters
+    ----------
+    deck : path-like
+    variables : dict, optional
+        ``-var`` values.
+    timeout : float, optional
+    executable : path-like, optional
+    progress : tuple, optional
+        (total steps, description) for a progress bar read from the log.
+    stall : float, optional
+
+    Returns
+    -------
+    EngineRun
+    """
     deck = Path(deck)
     if not (deck / "in.pack").is_file():
         raise InputError(f"{deck}: not a grainforge LIGGGHTS deck (no in.pack)")
@@ -307,7 +345,18 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
     """What a LIGGGHTS deck run left, for the exported ``bodies`` (pack units, ``unit`` metres each):
     ``poses`` (n, 7, metres: each body's centroid and turn, fitted to its member spheres; NaN for a body
     whose spheres LIGGGHTS lost), ``lost`` (their indices), ``mass`` (kg), ``inertia`` (n, 3, 3, kg m^2,
-    world frame) matched to the bodies by their centres, ``steps`` and the ``history`` of the checks."""
+    world frame) matched to the bodies by their centres, ``steps`` and the ``history`` of the checks.
+
+    Parameters
+    ----------
+    deck : path-like
+    bodies : BodySet
+    unit : float
+
+    Returns
+    -------
+    dict
+    """
     from scipy.spatial import cKDTree
 
     deck = Path(deck)
@@ -360,7 +409,20 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
 
 
 def check_liggghts(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=None, mpi_ranks: int = 1) -> dict:
-    """Run a one-sphere free fall in LIGGGHTS; return its result and the analytic drop's error."""
+    """Run a one-sphere free fall in LIGGGHTS; return its result and the analytic drop's error.
+
+    Parameters
+    ----------
+    workdir : path-like
+    steps : int
+    dt : float
+    executable : path-like, optional
+    mpi_ranks : int
+
+    Returns
+    -------
+    dict
+    """
     workdir = Path(workdir)
     z0 = 0.5
     deck = fill_template("freefall.in", workdir / "freefall.in", dt=dt, steps=steps, z0=z0, zmax=1.0)
@@ -383,7 +445,20 @@ def check_liggghts(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=N
 
 def liggghts_body_check(bodies, workdir, *, density: float = 2650.0, steps: int = 10, executable=None) -> list[dict]:
     """Write ``bodies`` as LIGGGHTS multisphere templates, insert each once, step without gravity and
-    dump what LIGGGHTS integrates; per body: mass and inertia tensor errors against grainforge's."""
+    dump what LIGGGHTS integrates; per body: mass and inertia tensor errors against grainforge's.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    workdir : path-like
+    density : float
+    steps : int
+    executable : path-like, optional
+
+    Returns
+    -------
+    list of dict
+    """
     workdir = Path(workdir)
     write_liggghts_templates(workdir / "liggghts", bodies, density=density)
     reach = float(np.max(np.linalg.norm(bodies.centers - bodies.centroid[bodies.sphere_body], axis=1) + bodies.radii))

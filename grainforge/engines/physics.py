@@ -73,7 +73,19 @@ class Material:
 
 
 def rayleigh_time(radius: float, material: Material) -> float:
-    """Rayleigh time of a sphere of ``radius`` (metres) of ``material``."""
+    """Rayleigh time of a sphere of ``radius`` (metres) of ``material``.
+
+    Parameters
+    ----------
+    radius : float
+        Metres.
+    material : Material
+
+    Returns
+    -------
+    float
+        Seconds.
+    """
     g = material.young / (2.0 * (1.0 + material.poisson))
     return math.pi * radius * math.sqrt(material.density / g) / (0.1631 * material.poisson + 0.8766)
 
@@ -81,7 +93,25 @@ def rayleigh_time(radius: float, material: Material) -> float:
 def safe_timestep(
     r_min: float, material: Material, *, dt_factor: float = 0.2, dt: float | None = None, unsafe_dt: bool = False
 ) -> tuple[float, str | None]:
-    """The timestep to use and a message when a requested one was capped."""
+    """The timestep to use and a message when a requested one was capped.
+
+    Parameters
+    ----------
+    r_min : float
+        The smallest member radius, metres.
+    material : Material
+    dt_factor : float
+        Timestep over the Rayleigh time.
+    dt : float, optional
+        A requested timestep, s (capped).
+    unsafe_dt : bool
+        Take ``dt`` uncapped.
+
+    Returns
+    -------
+    dt : float
+    message : str or None
+    """
     t_r = rayleigh_time(r_min, material)
     if dt is None:
         if not (0 < dt_factor <= MAX_DT_FACTOR) and not unsafe_dt:
@@ -125,7 +155,29 @@ def contact_young(
     ``law`` is the engine's contact (its module's ``CONTACT_LAW``): ``"linear"`` (YADE's, k_n = E r) or
     ``"hertz"`` (LIGGGHTS' and LAMMPS'): the Hertz
     modulus `hertz_young` whose contacts carry the same force at that overlap (Hertz contacts are much
-    softer at small overlaps: the same E in LIGGGHTS compacted the demo's YADE-settled pack by 17 % of d_eq)."""
+    softer at small overlaps: the same E in LIGGGHTS compacted the demo's YADE-settled pack by 17 % of d_eq).
+
+    Parameters
+    ----------
+    bodies : BodySet
+    container : Container
+    density : float
+        kg/m^3.
+    unit : float
+        Metres per length unit.
+    tolerance : float
+        The check's tolerance, over d_eq.
+    safety : float
+    floor : float
+        The smallest modulus returned, Pa.
+    law : {"linear", "hertz"}
+    poisson : float
+
+    Returns
+    -------
+    float
+        Pa.
+    """
     if law not in ("linear", "hertz"):
         raise ValueError(f"law must be 'linear' or 'hertz', got {law!r}")
     v_grains = float(bodies.volume.sum()) * unit**3
@@ -142,7 +194,21 @@ def hertz_young(young: float, bodies, *, overlap: float = 0.005, poisson: float 
     """The Hertz Young's modulus whose contact of two median member spheres (radius R) carries the same
     normal force as YADE's linear contact of modulus ``young`` (k_n = E R) at an overlap of ``overlap``
     times the median d_eq: E R d = 4/3 E_h / (2 (1 - nu^2)) sqrt(R/2) d^(3/2), so
-    E_h = E (1 - nu^2) 3 / sqrt(2) sqrt(R / d). Scale-free: R and d in the same unit."""
+    E_h = E (1 - nu^2) 3 / sqrt(2) sqrt(R / d). Scale-free: R and d in the same unit.
+
+    Parameters
+    ----------
+    young : float
+        The linear contact's modulus, Pa.
+    bodies : BodySet
+    overlap : float
+    poisson : float
+
+    Returns
+    -------
+    float
+        Pa.
+    """
     r = float(np.median(bodies.radii))
     d = float(overlap) * float(np.median(2 * bodies.equivalent_radius))
     if not (r > 0 and d > 0):
@@ -199,7 +265,17 @@ class Units:
 
 
 def write_poses(path, poses):
-    """``poses.csv``: ``id,x,y,z,qw,qx,qy,qz``, one row per body, floats that round-trip."""
+    """``poses.csv``: ``id,x,y,z,qw,qx,qy,qz``, one row per body, floats that round-trip.
+
+    Parameters
+    ----------
+    path : path-like
+    poses : ndarray, (n, 7)
+
+    Returns
+    -------
+    Path
+    """
     from ..io.atomic import write_text
 
     lines = ["id,x,y,z,qw,qx,qy,qz"] + [f"{i}," + ",".join(f"{v:.17g}" for v in p) for i, p in enumerate(poses)]
@@ -207,14 +283,30 @@ def write_poses(path, poses):
 
 
 def read_poses(path) -> np.ndarray:
-    """The (n, 7) poses of a ``poses.csv`` (`write_poses`), in body order."""
+    """The (n, 7) poses of a ``poses.csv`` (`write_poses`), in body order.
+
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    ndarray, (n, 7)
+    """
     a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     return a[np.argsort(a[:, 0]), 1:]
 
 
 def check_pack(bodies, container, unit):
     """An `InputError` when a deck cannot be written for these bodies: none, a non-positive unit, non-finite
-    positions, member spheres centred on or outside the walls, a body of fewer than two spheres."""
+    positions, member spheres centred on or outside the walls, a body of fewer than two spheres.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    container : Container
+    unit : float
+    """
     if len(bodies) == 0:
         raise InputError("nothing to export: the body set is empty")
     if not (isinstance(unit, (int, float)) and np.isfinite(unit) and unit > 0):
@@ -240,7 +332,17 @@ def check_pack(bodies, container, unit):
 
 
 def open_walls(bodies, container):
-    """The container's walls, its top opened, the rim at least half a grain above the pack's top."""
+    """The container's walls, its top opened, the rim at least half a grain above the pack's top.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    container : Container
+
+    Returns
+    -------
+    vertices, faces : ndarray
+    """
     top = max(
         float(container.bounds[1, 2]),
         float((bodies.centers[:, 2] + bodies.radii).max()) + float(bodies.equivalent_radius.max()),
@@ -249,7 +351,21 @@ def open_walls(bodies, container):
 
 
 def deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt=False) -> float:
-    """`safe_timestep` for the smallest member sphere of ``bodies`` (pack units, ``unit`` metres each)."""
+    """`safe_timestep` for the smallest member sphere of ``bodies`` (pack units, ``unit`` metres each).
+
+    Parameters
+    ----------
+    bodies : BodySet
+    material : Material
+    unit : float
+    dt : float or None
+    dt_factor : float
+    unsafe_dt : bool
+
+    Returns
+    -------
+    float
+    """
     step, _ = safe_timestep(float(bodies.radii.min()) * unit, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
     return step
 

@@ -59,11 +59,21 @@ class EngineRun:
     seconds: float
 
     def log_text(self) -> str:
+        """The engine's log as text (empty when it is not there)."""
         return self.log.read_text(errors="replace")
 
 
 def find_engine(name: str, executable: str | os.PathLike | None = None) -> str:
     """Path of an engine executable: ``executable`` if given, else ``name`` on PATH.
+
+    Parameters
+    ----------
+    name : str
+    executable : path-like, optional
+
+    Returns
+    -------
+    str
 
     Raises
     ------
@@ -107,6 +117,10 @@ def run_engine(
     stall : float, optional
         Seconds without a byte written to the log before the engine is taken as hung and killed (an
         error); `STALL` by default. The engines print at every settling check.
+    workdir : path-like
+    log_name : str
+    env : dict, optional
+        Environment variables added to this process's.
 
     Returns
     -------
@@ -266,6 +280,11 @@ def free_cores(sample: float = 0.5) -> int:
     """Cores no other process keeps busy now: the CPUs available less the busy share of ``/proc/stat`` over
     ``sample`` seconds (this process waits meanwhile, so it does not count itself). At least 1.
 
+    Parameters
+    ----------
+    sample : float
+        Seconds of ``/proc/stat`` sampled.
+
     Returns
     -------
     int
@@ -294,7 +313,16 @@ def free_cores(sample: float = 0.5) -> int:
 
 def line_buffered(command: Sequence[str]) -> list[str]:
     """``command`` under ``stdbuf -oL -eL`` where that exists: an engine's ERROR line reaches the log before
-    ``MPI_Abort`` ends the process."""
+    ``MPI_Abort`` ends the process.
+
+    Parameters
+    ----------
+    command : sequence of str
+
+    Returns
+    -------
+    list of str
+    """
     stdbuf = shutil.which("stdbuf")
     return [stdbuf, "-oL", "-eL", *command] if stdbuf else list(command)
 

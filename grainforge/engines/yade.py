@@ -52,6 +52,7 @@ __all__ = [
     "check_yade",
     "yade_body_check",
     "yade_frame_errors",
+    "yade_frame_report",
 ]
 
 #: the normal contact law of its decks (k_n = E r (Law2_ScGeom_FrictPhys_CundallStrack)),
@@ -165,6 +166,8 @@ def settle(
     timeout, stall : float, optional
     executable : path-like, optional
     progress : bool
+    **_
+        The other engines' options, ignored.
 
     Returns
     -------
@@ -321,7 +324,21 @@ def write_deck(
 
 
 def run_deck(deck, *overrides: str, threads: int = 1, timeout: float | None = None, executable=None):
-    """``yade -n -x DECK/run.py key=value ...`` in DECK; an `EngineError` naming the log if it fails."""
+    """``yade -n -x DECK/run.py key=value ...`` in DECK; an `EngineError` naming the log if it fails.
+
+    Parameters
+    ----------
+    deck : path-like
+    *overrides : str
+        ``key=value`` arguments of ``run.py``.
+    threads : int
+    timeout : float, optional
+    executable : path-like, optional
+
+    Returns
+    -------
+    EngineRun
+    """
     deck = Path(deck)
     if not (deck / "run.py").is_file():
         raise InputError(f"{deck}: not a grainforge YADE deck (no run.py)")
@@ -339,7 +356,16 @@ def run_deck(deck, *overrides: str, threads: int = 1, timeout: float | None = No
 
 def read_result(deck) -> dict:
     """What a YADE deck run left: ``poses`` (n, 7; metres; the exported pack is the identity), ``mass``,
-    ``inertia`` (n, 3, 3, world frame, kg m^2), ``steps``, ``settled``, ``history``."""
+    ``inertia`` (n, 3, 3, world frame, kg m^2), ``steps``, ``settled``, ``history``.
+
+    Parameters
+    ----------
+    deck : path-like
+
+    Returns
+    -------
+    dict
+    """
     deck = Path(deck)
     res = read_engine_json(deck / "result.json", deck / "yade_deck.log")
     poses = read_poses(deck / "poses.csv")
@@ -356,7 +382,19 @@ def read_result(deck) -> dict:
 
 
 def check_yade(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=None) -> dict:
-    """Run a one-sphere free fall in YADE; return its result and the analytic drop's error."""
+    """Run a one-sphere free fall in YADE; return its result and the analytic drop's error.
+
+    Parameters
+    ----------
+    workdir : path-like
+    steps : int
+    dt : float
+    executable : path-like, optional
+
+    Returns
+    -------
+    dict
+    """
     workdir = Path(workdir)
     run = run_yade(
         resource("yade_scripts", "freefall.py"),
@@ -376,7 +414,21 @@ def yade_body_check(
     bodies, workdir, *, density: float = 2650.0, steps: int = 10, frame: str = "exact", executable=None
 ) -> list[dict]:
     """Write ``bodies`` for YADE, load them with ``yade_scripts/grainforge_yade.py`` and step without
-    gravity; per body: YADE's mass, centre and global inertia against grainforge's (relative errors)."""
+    gravity; per body: YADE's mass, centre and global inertia against grainforge's (relative errors).
+
+    Parameters
+    ----------
+    bodies : BodySet
+    workdir : path-like
+    density : float
+    steps : int
+    frame : {"exact", "balance", "spheres"}
+    executable : path-like, optional
+
+    Returns
+    -------
+    list of dict
+    """
     workdir = Path(workdir)
     write_yade_clumps(workdir / "clumps.txt", bodies)
     write_body_table(workdir / "bodies.csv", bodies)
@@ -412,6 +464,16 @@ def yade_frame_errors(bodies, frame: str = "exact") -> dict:
     frame of ``yade_scripts/grainforge_yade.py`` replayed in numpy.
 
     Returns arrays ``inertia_error`` (relative, Frobenius) and ``centre_offset_over_deq``.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    frame : {"exact", "balance", "spheres"}
+
+    Returns
+    -------
+    dict
+        ``inertia_error`` (relative, Frobenius) and ``centre_offset_over_deq``, one per body.
     """
     import importlib.util
 
@@ -438,3 +500,30 @@ def yade_frame_errors(bodies, frame: str = "exact") -> dict:
         inertia_err.append(tensor_error(kept, t0))
         offset.append(float(np.linalg.norm(d) / (2.0 * bodies.equivalent_radius[i])))
     return {"inertia_error": np.array(inertia_err), "centre_offset_over_deq": np.array(offset)}
+
+
+def yade_frame_report(bodies, frame: str = "exact") -> tuple[dict, dict]:
+    """`yade_frame_errors` as per-body columns and a summary (median, 95th percentile, share within 1 %).
+
+    Parameters
+    ----------
+    bodies : BodySet
+    frame : {"exact", "balance", "spheres"}
+        The YADE loader's frame option.
+
+    Returns
+    -------
+    columns : dict
+        ``yade_inertia_error`` and ``yade_centre_offset_over_deq``, one value per body.
+    summary : dict
+        ``yade_inertia_error_median``, ``yade_inertia_error_p95``, ``yade_within_1pct``.
+    """
+    err = yade_frame_errors(bodies, frame=frame)
+    e = err["inertia_error"]
+    columns = {"yade_inertia_error": e, "yade_centre_offset_over_deq": err["centre_offset_over_deq"]}
+    summary = {
+        "yade_inertia_error_median": float(np.median(e)) if e.size else float("nan"),
+        "yade_inertia_error_p95": float(np.percentile(e, 95)) if e.size else float("nan"),
+        "yade_within_1pct": float(np.mean(e < 0.01)) if e.size else float("nan"),
+    }
+    return columns, summary

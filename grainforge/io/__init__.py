@@ -4,7 +4,7 @@ Everything here validates what it reads and names the file in every error; every
 to a temporary name first and is renamed into place, so no output is ever left half-written.
 """
 
-from .atomic import atomic_path, write_json, write_text
+from .atomic import atomic_path, write_csv, write_json, write_text
 from .images import Image, check_image, check_spacing, read_image, write_tiff
 
 __all__ = [
@@ -13,6 +13,7 @@ __all__ = [
     "check_image",
     "check_spacing",
     "read_image",
+    "write_csv",
     "write_json",
     "write_text",
     "write_tiff",

@@ -9,6 +9,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+__all__ = ["atomic_path", "atomic_dir", "write_text", "write_json", "write_csv"]
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -23,6 +25,14 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     On an exception the temporary file is removed and ``path`` is left as it was.
     The temporary name keeps the suffix of ``path`` so that writers that pick a format
     from the suffix (tifffile, numpy, trimesh) still do.
+
+    Parameters
+    ----------
+    path : path-like
+
+    Yields
+    ------
+    Path
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -40,10 +50,43 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
 
 def write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (UTF-8)."""
+    """Write ``text`` to ``path`` atomically (UTF-8).
+
+    Parameters
+    ----------
+    path : path-like
+    text : str
+
+    Returns
+    -------
+    Path
+    """
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
+
+
+def write_csv(path: str | os.PathLike, columns: dict) -> Path:
+    """Write equal-length columns as a CSV file (a header of their names, numbers to 6 significant digits).
+
+    Parameters
+    ----------
+    path : path-like
+    columns : dict of str to sequence of numbers
+
+    Returns
+    -------
+    Path
+    """
+    import numpy as np
+
+    names = list(columns)
+    values = [np.asarray(columns[k]) for k in names]
+    n = {len(v) for v in values}
+    if len(n) > 1:
+        raise ValueError(f"columns of different lengths: {dict(zip(names, map(len, values)))}")
+    lines = [",".join(names)] + [",".join(f"{v[i]:.6g}" for v in values) for i in range(n.pop() if n else 0)]
+    return write_text(path, "\n".join(lines) + "\n")
 
 
 def _default(obj):
@@ -79,6 +122,15 @@ def write_json(path: str | os.PathLike, obj) -> Path:
     """Write ``obj`` as indented JSON to ``path`` atomically.
 
     numpy scalars and arrays are converted; NaN and infinities become ``null``.
+
+    Parameters
+    ----------
+    path : path-like
+    obj : object
+
+    Returns
+    -------
+    Path
     """
     text = json.dumps(_finite(obj), indent=2, sort_keys=True, default=_default, allow_nan=False)
     return write_text(path, text + "\n")
@@ -86,7 +138,16 @@ def write_json(path: str | os.PathLike, obj) -> Path:
 
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary folder beside ``path``; it replaces ``path`` (a folder) when the block succeeds."""
+    """Yield a temporary folder beside ``path``; it replaces ``path`` (a folder) when the block succeeds.
+
+    Parameters
+    ----------
+    path : path-like
+
+    Yields
+    ------
+    Path
+    """
     import shutil
 
     path = Path(path)

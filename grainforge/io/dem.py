@@ -24,6 +24,19 @@ import numpy as np
 from ..errors import EngineError
 from .atomic import atomic_dir, atomic_path, write_text
 
+__all__ = [
+    "write_yade_clumps",
+    "write_body_table",
+    "primes_above",
+    "liggghts_template_line",
+    "liggghts_template_commands",
+    "template_name",
+    "write_liggghts_templates",
+    "write_stl_meshes",
+    "write_vtk",
+    "read_dump_last",
+]
+
 FMT = "%.17g"  # round-trip floats: poses and quaternions must survive the text
 
 
@@ -32,7 +45,17 @@ def _g(v) -> str:
 
 
 def write_yade_clumps(path, bodies) -> Path:
-    """``x y z r id`` lines, one clump's spheres consecutive (YADE ``ymport.textClumps``)."""
+    """``x y z r id`` lines, one clump's spheres consecutive (YADE ``ymport.textClumps``).
+
+    Parameters
+    ----------
+    path : path-like
+    bodies : BodySet
+
+    Returns
+    -------
+    Path
+    """
     lines = ["# grainforge clumps: x y z r clumpId (engine frame, pack units); masses in bodies.csv"]
     for j in range(bodies.radii.size):
         c = bodies.centers[j]
@@ -44,7 +67,17 @@ BODY_COLUMNS = ("id", "label", "volume", "cx", "cy", "cz", "Ixx", "Iyy", "Izz", 
 
 
 def write_body_table(path, bodies) -> Path:
-    """``bodies.csv``: exact volume, centroid and inertia (about the centroid, per unit density)."""
+    """``bodies.csv``: exact volume, centroid and inertia (about the centroid, per unit density).
+
+    Parameters
+    ----------
+    path : path-like
+    bodies : BodySet
+
+    Returns
+    -------
+    Path
+    """
     rows = [",".join(BODY_COLUMNS)]
     for i in range(len(bodies)):
         c, t = bodies.centroid[i], bodies.inertia[i]
@@ -54,7 +87,16 @@ def write_body_table(path, bodies) -> Path:
 
 
 def primes_above(start: int, n: int) -> list[int]:
-    """The first ``n`` primes above ``start``: LIGGGHTS wants a prime seed above 10000 per fix."""
+    """The first ``n`` primes above ``start``: LIGGGHTS wants a prime seed above 10000 per fix.
+
+    Parameters
+    ----------
+    start, n : int
+
+    Returns
+    -------
+    list of int
+    """
     out, k = [], start + 1
     while len(out) < n:
         if k > 1 and all(k % d for d in range(2, int(k**0.5) + 1)):
@@ -76,7 +118,23 @@ def liggghts_template_line(
 ) -> str:
     """The ``fix tmpl{i} particletemplate/multisphere`` command of body ``i``: its exact mass and inertia tensor
     (``use_density``: the body volume is mass over density), multisphere type ``body_type`` (default ``i + 1``;
-    LIGGGHTS wants the types of the templates present to run 1, 2, ...), ``seed`` a prime above 10000."""
+    LIGGGHTS wants the types of the templates present to run 1, 2, ...), ``seed`` a prime above 10000.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    i : int
+    density : float
+    seed : int
+    folder : str
+    body_type : int, optional
+    atom_type : int
+    ntry : int
+
+    Returns
+    -------
+    str
+    """
     s = int(np.count_nonzero(bodies.sphere_body == i))
     m = density * bodies.volume[i]
     t = density * bodies.inertia[i]
@@ -95,7 +153,21 @@ def liggghts_template_commands(
     ``particledistribution/discrete`` ``pdd`` over them with equal weights. ``folder`` is how the deck
     reaches the template files. LIGGGHTS 3.8 re-initialises every template at each ``run`` at a cost that
     grows with the cube of the number of templates (measured: 200 templates 10 s, 708 about 40 minutes), so
-    for hundreds of bodies insert them in batches (`grainforge.export` does) rather than include all of these."""
+    for hundreds of bodies insert them in batches (`grainforge.export` does) rather than include all of these.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    density : float
+    folder : str
+    atom_type : int
+    ntry : int
+    seed : int
+
+    Returns
+    -------
+    str
+    """
     n = len(bodies)
     primes = primes_above(seed, n + 1)
     lines = [f"# grainforge: {n} multisphere templates with exact mass and inertia (density {density:g})"]
@@ -111,12 +183,36 @@ def liggghts_template_commands(
 
 
 def template_name(i: int) -> str:
+    """The file name of body ``i``'s LIGGGHTS template.
+
+    Parameters
+    ----------
+    i : int
+
+    Returns
+    -------
+    str
+    """
     return f"body_{i:05d}.txt"
 
 
 def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, commands: bool = True, **kw) -> Path:
     """One ``x y z r`` file per body (relative to its centroid) and, with ``commands``, ``templates.in``
-    (see the module)."""
+    (see the module).
+
+    Parameters
+    ----------
+    folder : path-like
+    bodies : BodySet
+    density : float
+    commands : bool
+    **kw
+        Keywords of `liggghts_template_commands`.
+
+    Returns
+    -------
+    Path
+    """
     folder = Path(folder)
     with atomic_dir(folder) as tmp:
         for i in range(len(bodies)):
@@ -136,7 +232,17 @@ def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, command
 
 
 def write_stl_meshes(folder, bodies) -> Path:
-    """``body_NNNNN.stl`` (binary) per body mesh."""
+    """``body_NNNNN.stl`` (binary) per body mesh.
+
+    Parameters
+    ----------
+    folder : path-like
+    bodies : BodySet
+
+    Returns
+    -------
+    Path
+    """
     import trimesh
 
     folder = Path(folder)
@@ -149,7 +255,17 @@ def write_stl_meshes(folder, bodies) -> Path:
 
 
 def write_vtk(folder, bodies) -> list[Path]:
-    """``spheres.vtp`` and ``meshes.vtp`` for ParaView (pyvista, the ``render`` extra)."""
+    """``spheres.vtp`` and ``meshes.vtp`` for ParaView (pyvista, the ``render`` extra).
+
+    Parameters
+    ----------
+    folder : path-like
+    bodies : BodySet
+
+    Returns
+    -------
+    list of Path
+    """
     from ..errors import require
 
     pv = require("pyvista", "render")

@@ -177,6 +177,7 @@ class Manifest:
             self.files.add(name)
 
     def save(self):
+        """Write the manifest into its folder, atomically."""
         from .atomic import write_text
 
         write_text(self.path, json.dumps({"files": sorted(self.files)}, indent=0) + "\n")
@@ -212,7 +213,17 @@ def _sha256(path: Path) -> str:
 
 
 def digest_folder(folder, *, skip=("done.json",)) -> dict:
-    """``{relative path: [size, sha256]}`` of every file under ``folder`` but ``skip``."""
+    """``{relative path: [size, sha256]}`` of every file under ``folder`` but ``skip``.
+
+    Parameters
+    ----------
+    folder : path-like
+    skip : sequence of str
+
+    Returns
+    -------
+    dict
+    """
     folder = Path(folder)
     return {
         str(f.relative_to(folder)): [f.stat().st_size, _sha256(f)]
@@ -222,7 +233,18 @@ def digest_folder(folder, *, skip=("done.json",)) -> dict:
 
 
 def verify_folder(folder, recorded: dict) -> str | None:
-    """None when every recorded artefact is there with its size and hash, else what is wrong (one line)."""
+    """None when every recorded artefact is there with its size and hash, else what is wrong (one line).
+
+    Parameters
+    ----------
+    folder : path-like
+    recorded : dict
+        `digest_folder`'s record.
+
+    Returns
+    -------
+    str or None
+    """
     folder = Path(folder)
     for name, (size, digest) in recorded.items():
         f = folder / name

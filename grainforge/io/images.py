@@ -19,6 +19,8 @@ import numpy as np
 from ..errors import InputError
 from .atomic import atomic_path
 
+__all__ = ["Image", "is_binary", "check_spacing", "check_image", "read_image", "write_tiff"]
+
 log = logging.getLogger(__name__)
 
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -65,7 +67,16 @@ class Image:
 
 
 def is_binary(data: np.ndarray) -> bool:
-    """True for a boolean array or a numeric one holding only the values 0 and 1."""
+    """True for a boolean array or a numeric one holding only the values 0 and 1.
+
+    Parameters
+    ----------
+    data : ndarray
+
+    Returns
+    -------
+    bool
+    """
     if data.dtype == bool:
         return True
     if data.size == 0:
@@ -80,6 +91,17 @@ def check_spacing(spacing, ndim: int, *, name: str = "spacing") -> tuple[float, 
     """Return ``spacing`` as a tuple of ``ndim`` positive finite floats, or raise `InputError`.
 
     A scalar is repeated along every axis.
+
+    Parameters
+    ----------
+    spacing : float or sequence of float
+    ndim : int
+    name : str
+        For messages.
+
+    Returns
+    -------
+    tuple of float
     """
     if spacing is None:
         return (1.0,) * ndim
@@ -102,6 +124,17 @@ def check_image(data, *, source: str | None = None, ndim: int | None = None) -> 
 
     Checks: 2 or 3 dimensions (or exactly ``ndim``), a numeric or boolean dtype, at least 2 voxels
     along every axis, and no NaN or infinite value.
+
+    Parameters
+    ----------
+    data : array-like
+    source : str, optional
+        The image's name, for messages.
+    ndim : int, optional
+
+    Returns
+    -------
+    ndarray
     """
     where = f"{source}: " if source else ""
     arr = np.asarray(data)
@@ -267,6 +300,16 @@ def write_tiff(path: str | os.PathLike, data: np.ndarray, *, spacing: Sequence[f
 
     Labels up to 65535 are written as uint16 (ImageJ and Fiji open them); larger ones as uint32.
     ``spacing`` (z, y, x) goes into the resolution tags and ImageJ's ``spacing`` field.
+
+    Parameters
+    ----------
+    path : path-like
+    data : ndarray
+    spacing : sequence of float, optional
+
+    Returns
+    -------
+    Path
     """
     import tifffile
 

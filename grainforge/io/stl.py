@@ -7,8 +7,22 @@ import numpy as np
 
 from .atomic import atomic_path
 
+__all__ = ["write_stl"]
+
 
 def write_stl(path, vertices, faces, *, name: str = "grainforge", ascii: bool = False) -> None:
+    """Write a triangle mesh as an STL file, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+    vertices : ndarray, (V, 3)
+    faces : ndarray of int, (F, 3)
+    name : str
+        The solid's name.
+    ascii : bool
+        Text instead of binary.
+    """
     v = np.asarray(vertices, float)
     f = np.asarray(faces, int)
     tri = v[f]
