@@ -26,7 +26,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Permeability", "permeability", "inscribed_box", "scan_box", "subvolume_spread"]
+__all__ = ["Permeability", "permeability", "inscribed_box", "scan_box", "subvolume_spread", "compare"]
 
 log = logging.getLogger(__name__)
 
@@ -281,4 +281,61 @@ def subvolume_spread(pore, size, *, spacing=1.0, axes=(0, 1, 2), count: int = 8)
             "cv": float(v.std(ddof=1) / m) if v.size > 1 and m > 0 else 0.0,
             "values": v.tolist(),
         }
+    return out
+
+
+def compare(sample, pack, *, unit: float, subvolume: int = 0) -> dict:
+    """Permeability per axis of the scan (the largest box inside its region) and of a pack (the largest box
+    inside its container), m^2, their relative difference, and the spread of the scan's own sub-volumes.
+
+    Parameters
+    ----------
+    sample : Sample
+    pack : Pack
+    unit : float
+        Metres per voxel-spacing unit.
+    subvolume : int
+        Side of the scan's sub-volumes, voxels; 0 for none. Must be smaller than the scan's box.
+
+    Returns
+    -------
+    dict
+        ``method``, ``unit_m``, ``k_scan``, ``k_pack``, ``k_rel_error``, ``porosity_scan``, ``porosity_pack``,
+        ``pack_box``, ``scan_shape``, ``scan_box``, ``pores_scan``, ``pores_pack`` and, with sub-volumes,
+        ``k_scan_subvolumes`` and ``k_scan_cv``.
+    """
+    if sample.labels.ndim != 3 or pack.labels.ndim != 3:
+        raise InputError("permeability needs a 3D scan and pack")
+    sp_scan = np.asarray(sample.spacing, float) * unit
+    sp_pack = np.asarray(pack.spacing, float) * unit
+    box = inscribed_box(pack.mask)
+    sbox = scan_box(sample)
+    scan_pore = sample.labels[sbox] == 0
+    if subvolume and subvolume >= min(scan_pore.shape):
+        raise InputError(
+            f"[flow] subvolume = {subvolume}: the scan's box is {list(scan_pore.shape)} voxels, so its 8 "
+            f"corner sub-volumes would all be the whole box (a spread of 0); give less than "
+            f"{min(scan_pore.shape)} (half of it for sub-volumes that do not overlap), or 0 for none"
+        )
+    k_scan = permeability(scan_pore, spacing=sp_scan)
+    k_pack = permeability(pack.labels[box] == 0, spacing=sp_pack)
+    spread = subvolume_spread(scan_pore, subvolume, spacing=sp_scan) if subvolume else None
+    rel = {a: (k_pack.k[a] / k_scan.k[a] - 1) if k_scan.k[a] > 0 else None for a in k_scan.k}
+    out = {
+        "method": METHOD,
+        "unit_m": unit,
+        "k_scan": k_scan.k,
+        "k_pack": k_pack.k,
+        "k_rel_error": rel,
+        "porosity_scan": k_scan.porosity,
+        "porosity_pack": k_pack.porosity,
+        "pack_box": [s.stop - s.start for s in box],
+        "scan_shape": list(sample.labels.shape),
+        "scan_box": [s.stop - s.start for s in sbox],
+        "pores_scan": k_scan.pores,
+        "pores_pack": k_pack.pores,
+    }
+    if spread is not None:
+        out["k_scan_subvolumes"] = {"size": int(subvolume), **spread}
+        out["k_scan_cv"] = {a: v["cv"] for a, v in spread.items()}
     return out

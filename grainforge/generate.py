@@ -59,6 +59,7 @@ __all__ = [
     "auto_sizes",
     "GenerateOptions",
     "generate",
+    "measure",
 ]
 
 log = logging.getLogger(__name__)
@@ -1742,3 +1743,39 @@ def generate(
     )
     log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
     return pack
+
+
+def measure(sample, pack: Pack, *, progress: bool = False) -> tuple[Pack, dict]:
+    """A generated pack's grains measured and its error against the scan.
+
+    Parameters
+    ----------
+    sample : Sample
+        The scan the pack was generated from.
+    pack : Pack
+    progress : bool
+        A progress bar over the pack's grains.
+
+    Returns
+    -------
+    pack : Pack
+        With its descriptor table (``pack.table``), which the mismatch stage reads.
+    summary : dict
+        `grainforge.metrics.pack_errors`, the scan's own halves' KS distances, the grains, and the grains
+        cut by seams and by the wall.
+    """
+    from dataclasses import replace
+
+    from . import metrics
+    from .descriptors import describe
+
+    pack = replace(pack, table=describe(pack.labels, spacing=pack.spacing, progress=progress))
+    summary = {
+        "grains": pack.n_grains,
+        **metrics.pack_errors(sample, pack, table=pack.table),
+        "ks_scan_halves": metrics.ks_between_halves(sample.table, sample.shape_names, rows=sample.distribution_rows),
+        "seam_cut": int(pack.seam_cut.sum()),
+        "wall_cut": int(pack.wall_cut.sum()),
+        "hard_mismatch": pack.hard_mismatch,
+    }
+    return pack, summary

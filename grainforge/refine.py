@@ -52,7 +52,7 @@ from scipy import ndimage as ndi
 from . import mesh
 from .errors import InputError
 
-__all__ = ["fit_sphere_mesh", "Evolution", "evolve", "Refined", "place", "regrow", "refine"]
+__all__ = ["fit_sphere_mesh", "Evolution", "evolve", "Refined", "place", "regrow", "refine", "refine_pack"]
 
 SHAPE_TARGETS = ("sphericity", "elongation", "flatness")
 MARGIN = 5  # voxels around a grain's box that its repaired shape may grow or be moved into
@@ -839,3 +839,54 @@ def refine(
         trimmed=counts["trimmed"],
         dropped=counts["dropped"],
     )
+
+
+def refine_pack(sample, pack, defects, *, quantile: float = 0.05, **options):
+    """`refine` a pack, then judge it again: the refined pack, its defects and a summary against the scan.
+
+    Parameters
+    ----------
+    sample : Sample
+    pack : Pack
+    defects : Defects
+        The pack's (`grainforge.mismatch.find_defects`).
+    quantile : float
+        The defect test's false-alarm rate.
+    **options
+        Keywords of `refine` (``rng``, ``tol``, ``max_steps``, ``subdivisions``, ``passes``, ``workers``, ...).
+
+    Returns
+    -------
+    refined : Pack
+    after : Defects
+        The refined pack's defects (the grains refine left as they were keep their measurements).
+    result : Refined
+    summary : dict
+        `Refined.summary` with the shape KS distances before and after, the scan's halves', whether each is met,
+        and the defect counts before and after.
+    """
+    from .generate import with_labels
+    from .metrics import ks_between_halves
+    from .mismatch import find_defects
+
+    res = refine(sample, pack, defects, quantile=quantile, **options)
+    refined = with_labels(pack, res.labels)
+    after = find_defects(sample, refined, quantile=quantile, known=(defects, res.unchanged))
+    halves = ks_between_halves(sample.table, sample.shape_names, rows=sample.distribution_rows)
+    s = res.summary()
+    s.update(
+        {
+            "ks_before": defects.ks,
+            "ks_after": after.ks,
+            "ks_scan_halves": halves,
+            "ks_met": {k: bool(after.ks[k] < max(0.05, halves[k])) for k in after.ks},
+            "seconds_per_grain": res.seconds / max(len(res.repairs), 1),
+            "refine_seconds": res.seconds,
+            "defective_before": defects.summary()["defective"],
+            "defective_after": after.summary()["defective"],
+            "grains_before": len(defects.labels),
+            "grains_after": int(refined.labels.max()),
+            "after": {r: int(getattr(after, r).sum()) for r in ("shape", "fused", "fragment")},
+        }
+    )
+    return refined, after, res, s

@@ -353,7 +353,12 @@ STAGE_ERRORS = {
         ("bodies", "precision_median", "clump precision (median)"),
         ("bodies", "yade_inertia_error_p95", "YADE inertia error p95"),
     ],
-    "settle": [("settle", "settled", "settled"), ("settle", "escaped", "escaped"), ("settle", "porosity", "porosity")],
+    "settle": [
+        ("settle", "start", "start"),
+        ("settle", "settled", "settled"),
+        ("settle", "escaped", "escaped"),
+        ("settle", "porosity_interior", "interior porosity"),
+    ],
     "check": [
         ("check", "pairs_over_tolerance", "pairs over tolerance"),
         ("check", "max_penetration_over_deq", "deepest overlap / d_eq"),
@@ -761,6 +766,34 @@ def write_report(
             if k in summary.get(g, {})
         ]
         lines.append(f"| {stage} | {s.get('seconds', float('nan')):.1f} | {s.get('cached')} | {'; '.join(errs)} |")
+    st = summary.get("settle", {})
+    if "porosity_interior" in st:
+        rows = [
+            ("porosity, interior", "porosity_interior", "porosity_interior_generated"),
+            ("porosity, wall zone (one d_eq)", "porosity_wall", "porosity_wall_generated"),
+            ("coordination number, interior", "coordination", "coordination_generated"),
+            ("fabric anisotropy, interior", "fabric_anisotropy", "fabric_anisotropy_generated"),
+        ]
+        lines += [
+            "",
+            "## The DEM sample",
+            "",
+            f"Settled from the {st.get('start', '?')} start in {st.get('steps')} steps "
+            f"({'settled' if st.get('settled') else 'NOT settled'}); the interior is the largest box inside the "
+            "container, one mean d_eq above the floor to one below the pack's top; contacts of the settled pack are "
+            "overlapping member spheres, of the generated pack shared voxel faces.",
+            "",
+            "| measure | settled | as generated |",
+            "|---|---|---|",
+        ]
+        lines += [f"| {label} | {_fmt(st.get(a))} | {_fmt(st.get(b))} |" for label, a, b in rows]
+        lines += [
+            f"| S2 error of the interior against the scan | {_fmt(st.get('s2_max_abs_error'))} | |",
+            f"| displacement from the generated pose / d_eq (median, p95) | "
+            f"{_fmt(st.get('displacement_median_over_deq'))}, {_fmt(st.get('displacement_p95_over_deq'))} | |",
+            f"| deepest overlap / d_eq (start, settled) | {_fmt(st.get('initial_penetration_over_deq'))}, "
+            f"{_fmt(st.get('final_penetration_over_deq'))} | |",
+        ]
     if flow is not None:
         which = {"refined": "refined ", "pack": "generated "}.get(flow.get("source"), "")
         lines += [

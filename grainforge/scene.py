@@ -221,35 +221,20 @@ def _generated(sample, params, ctx, seed):
 def _run_generate(params, inputs, workdir, ctx):
     import time as _time
 
-    from . import metrics
+    from .generate import measure
     from .io.images import write_tiff
 
     sample = inputs["segment"]
     t0 = _time.perf_counter()
     pack = _generated(sample, params, ctx, params["seed"])
     sim_seconds = _time.perf_counter() - t0
-    # error of the pack against the scan; the grains' table is kept with the pack for the mismatch stage
     t1 = _time.perf_counter()
-    from dataclasses import replace
-
-    from .descriptors import describe
-
-    pack = replace(pack, table=describe(pack.labels, spacing=pack.spacing, progress=ctx.progress))
-    errors = metrics.pack_errors(sample, pack, table=pack.table)
+    pack, pack_summary = measure(sample, pack, progress=ctx.progress)
     pack.save(workdir / "pack.npz")
     write_tiff(workdir / "pack_labels.tif", pack.labels, spacing=pack.spacing)
     write_tiff(workdir / "seams.tif", pack.seam, spacing=pack.spacing)
     return {
-        "pack": {
-            "grains": pack.n_grains,
-            **errors,
-            "ks_scan_halves": metrics.ks_between_halves(
-                sample.table, sample.shape_names, rows=sample.distribution_rows
-            ),
-            "seam_cut": int(pack.seam_cut.sum()),
-            "wall_cut": int(pack.wall_cut.sum()),
-            "hard_mismatch": pack.hard_mismatch,
-        },
+        "pack": pack_summary,
         "generate": {
             "patches": pack.patches,
             "resimulated": pack.resimulated,
@@ -307,59 +292,28 @@ def _load_mismatch(workdir, params, ctx):
 
 
 def _run_refine(params, inputs, workdir, ctx):
-    import json
-
-    from .generate import with_labels
-    from .io.atomic import write_text
+    from .io.atomic import write_json
     from .io.images import write_tiff
-    from .mismatch import find_defects
-    from .refine import refine
+    from .refine import refine_pack
 
-    sample, pack, before = inputs["segment"], inputs["generate"], inputs["mismatch"]
-    res = refine(
-        sample,
-        pack,
-        before,
+    refined, after, res, summary = refine_pack(
+        inputs["segment"],
+        inputs["generate"],
+        inputs["mismatch"],
+        quantile=ctx.params["mismatch"]["quantile"],
         rng=params["seed"],
         tol=params["tolerance"],
         max_steps=params["max_steps"],
         subdivisions=params["subdivisions"],
         passes=params["passes"],
-        quantile=ctx.params["mismatch"]["quantile"],
         workers=params["workers"],
         progress=ctx.progress,
     )
-    refined = with_labels(pack, res.labels)
-    # the grains refine left as they were keep the mismatch stage's measurements: only the others are measured
-    after = find_defects(sample, refined, quantile=ctx.params["mismatch"]["quantile"], known=(before, res.unchanged))
     refined.save(workdir / "pack.npz")
     after.save(workdir / "defects_after.npz")
     write_tiff(workdir / "refined_labels.tif", refined.labels, spacing=refined.spacing)
-    write_text(workdir / "repairs.json", json.dumps(res.repairs, indent=1, default=float) + "\n")
-    s = res.summary()
-    from .metrics import ks_between_halves
-
-    halves = ks_between_halves(sample.table, sample.shape_names, rows=sample.distribution_rows)
-    s.update(
-        {
-            "ks_before": before.ks,
-            "ks_after": after.ks,
-            "ks_scan_halves": halves,
-            "ks_met": {k: bool(after.ks[k] < max(0.05, halves[k])) for k in after.ks},
-            "seconds_per_grain": res.seconds / max(len(res.repairs), 1),
-            "refine_seconds": res.seconds,
-        }
-    )
-    s.update(
-        {
-            "defective_before": before.summary()["defective"],
-            "defective_after": after.summary()["defective"],
-            "grains_before": len(before.labels),
-            "grains_after": int(refined.labels.max()),
-            "after": {r: int(getattr(after, r).sum()) for r in ("shape", "fused", "fragment")},
-        }
-    )
-    return {"refine": s}, refined
+    write_json(workdir / "repairs.json", res.repairs)
+    return {"refine": summary}, refined
 
 
 def _load_refine(workdir, params, ctx):
@@ -369,58 +323,19 @@ def _load_refine(workdir, params, ctx):
 
 
 def _run_flow(params, inputs, workdir, ctx):
-    """Permeability per axis of the scan and of the generated pack (the largest box inside its container),
-    in m^2, and the spread of the scan's own sub-volumes (`grainforge.flow`)."""
-    import json
+    """Permeability per axis of the scan and of the pack (`grainforge.flow.compare`)."""
+    from .flow import compare
+    from .io.atomic import write_json
 
-    import numpy as np
-
-    from .flow import METHOD, inscribed_box, permeability, subvolume_spread
-    from .flow import scan_box as scan_box_of
-    from .io.atomic import write_text
-
-    sample = inputs["segment"]
     source = _flow_source_name(ctx.params)
     pack = inputs[BODY_SOURCES[source]]
-    if sample.labels.ndim != 3 or pack.labels.ndim != 3:
+    if inputs["segment"].labels.ndim != 3 or pack.labels.ndim != 3:
         raise SceneError("[flow] permeability needs a 3D scan and pack")
-    unit = float(params["unit"])
-    sp_scan = np.asarray(sample.spacing, float) * unit
-    sp_pack = np.asarray(pack.spacing, float) * unit
-    box = inscribed_box(pack.mask)
-    # the scan's side: the largest box inside the sample's region (all of it without one)
-    scan_box = scan_box_of(sample)
-    scan_pore = sample.labels[scan_box] == 0
-    size = params["subvolume"]
-    if size and size >= min(scan_pore.shape):
-        raise InputError(
-            f"[flow] subvolume = {size}: the scan's box is {list(scan_pore.shape)} voxels, so its 8 "
-            f"corner sub-volumes would all be the whole box (a spread of 0); give less than "
-            f"{min(scan_pore.shape)} (half of it for sub-volumes that do not overlap), or 0 for none"
-        )
-    k_scan = permeability(scan_pore, spacing=sp_scan)
-    k_pack = permeability(pack.labels[box] == 0, spacing=sp_pack)
-    spread = subvolume_spread(scan_pore, size, spacing=sp_scan) if size else None
-    rel = {a: (k_pack.k[a] / k_scan.k[a] - 1) if k_scan.k[a] > 0 else None for a in k_scan.k}
     out = {
-        "method": METHOD,
         "source": source,
-        "unit_m": unit,
-        "k_scan": k_scan.k,
-        "k_pack": k_pack.k,
-        "k_rel_error": rel,
-        "porosity_scan": k_scan.porosity,
-        "porosity_pack": k_pack.porosity,
-        "pack_box": [s.stop - s.start for s in box],
-        "scan_shape": list(sample.labels.shape),
-        "scan_box": [s.stop - s.start for s in scan_box],
-        "pores_scan": k_scan.pores,
-        "pores_pack": k_pack.pores,
+        **compare(inputs["segment"], pack, unit=float(params["unit"]), subvolume=params["subvolume"]),
     }
-    if spread is not None:
-        out["k_scan_subvolumes"] = {"size": int(size), **spread}
-        out["k_scan_cv"] = {a: v["cv"] for a, v in spread.items()}
-    write_text(workdir / "flow.json", json.dumps(out, indent=1) + "\n")
+    write_json(workdir / "flow.json", out)
     summary = {k: v for k, v in out.items() if k != "k_scan_subvolumes"}
     return {"flow": summary}, out
 

@@ -1,10 +1,15 @@
-"""Settle: DEM bodies fall under gravity into a container, in a real engine; poses read back.
+"""Settle: DEM bodies come to rest under gravity in a container, in a real engine; poses read back.
 
-grainforge places the bodies in a loose cloud (`cloud`: the clumps deposited ballistically, random order
-and orientation, no contact) inside the container and above it, hands cloud and container to the chosen
-engine's ``settle`` (`grainforge.engines.yade`, `grainforge.engines.liggghts`, `grainforge.engines.lammps`),
-and reads back every body's final pose. Every engine starts from the same cloud; the timestep is
-`grainforge.engines.physics.safe_timestep` of the smallest member sphere.
+Two starts. ``"generated"``: every body where its grain is in the pack it was built from (`build_poses`),
+the overlaps of neighbouring clumps (their spheres bulge past the voxels) removed by the smallest
+translations (`relax`), then gravity to rest: the pack keeps the generated arrangement as far as the
+clumps can hold it. ``"pour"``: the bodies in a loose cloud (`cloud`: deposited ballistically, random
+order and orientation, no contact) inside the container and above it, poured in. Either start goes to
+the chosen engine's ``settle`` (`grainforge.engines.yade`, `grainforge.engines.liggghts`,
+`grainforge.engines.lammps`); the timestep is `grainforge.engines.physics.safe_timestep` of the smallest
+member sphere. `settle_pack` measures the pack at rest as a DEM user would: the porosity of its interior
+and of its wall zone (`zones`, `wall_profile`), its contacts and fabric (`contact_fabric`), beside the
+same measures of the pack it was built from.
 
 Poses: ``poses[i] = (x, y, z, qw, qx, qy, qz)`` maps body ``i`` from where `grainforge.bodies` built it
 to where the engine left it: a point p of the grain goes to R(q) (p - centroid_i) + (x, y, z).
@@ -587,8 +592,10 @@ def voxelize(labels, spacing, bodies, poses, container, *, top: float | None = N
         sl = objects[int(bodies.labels[i]) - 1]
         if sl is None:
             continue
-        crop = lab[sl] == bodies.labels[i]
-        start = np.array([s.start for s in sl]) * sp  # physical (z, y, x) of crop[0, 0, 0]
+        # padded by one empty voxel: a sample point less than half a voxel outside the grain's box still
+        # rounds onto its face voxels (map_coordinates' constant mode drops points outside the array)
+        crop = np.pad(lab[sl] == bodies.labels[i], 1)
+        start = (np.array([s.start for s in sl]) - 1) * sp  # physical (z, y, x) of crop[0, 0, 0]
         rot = quat_to_matrix(poses[i, 3:])
         t = poses[i, :3]
         pts = (np.argwhere(crop) * sp + start)[:, ::-1]  # the grain's voxel centres, (x, y, z)

@@ -1,0 +1,157 @@
+"""The settle stage's generated start and what it measures: bodies at their grains' places, overlaps removed
+by the smallest moves (proved with python-fcl, which shares no code with the relaxation), the zones, contacts
+and fabric of a pack, and the start settled in both engines."""
+
+import numpy as np
+import pytest
+
+from grainforge import containers
+from grainforge.bodies import build_bodies, moved
+from grainforge.check import check
+from grainforge.errors import InputError
+from grainforge.generate import cylinder_mask, generate
+from grainforge.settle import (
+    build_poses,
+    contact_fabric,
+    grain_contacts,
+    relax,
+    voxelize,
+    zone_porosity,
+    zones,
+)
+
+
+@pytest.fixture(scope="module")
+def small_pack(snow_sample):
+    """A generated pack in a cylinder (48 x 56 x 56 voxels), its 8-sphere clumps and its container."""
+    pack = generate(snow_sample, cylinder_mask((48, 56, 56)), rng=2, template=24, overlap=6)
+    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=8, mesh_faces=None, workers=1)
+    r = 28.0
+    return pack, bodies, containers.cylinder(r, 48.0, centre=(r, r))
+
+
+def test_build_poses_put_every_grain_back_on_its_voxels(small_pack):
+    """At the start poses the voxelised pack is the generated pack voxel for voxel (labels renumbered as bodies)."""
+    pack, bodies, cyl = small_pack
+    poses = build_poses(bodies, pack.spacing)
+    assert np.allclose(poses[:, 3:], [1, 0, 0, 0])
+    vox = voxelize(pack.labels, pack.spacing, bodies, poses, cyl, top=48.0)
+    lut = np.zeros(int(pack.labels.max()) + 1, np.int64)
+    lut[bodies.labels] = np.arange(1, len(bodies) + 1)
+    nz, ny, nx = pack.labels.shape  # the grid of the container's bounds may hold one more row (its facets)
+    assert vox.shape[0] == nz and not vox[:, ny:].any() and not vox[:, :, nx:].any()
+    assert np.array_equal(vox[:, :ny, :nx], lut[pack.labels])
+
+
+def test_relax_removes_the_overlaps_and_raises_no_pair(small_pack):
+    pack, bodies, cyl = small_pack
+    start = build_poses(bodies, pack.spacing)
+    before = check(moved(bodies, start), cyl, tolerance=0.01)
+    assert before.pairs_over_tolerance > 10 and before.walls_over_tolerance > 0  # clumps bulge past voxels
+    rx = relax(bodies, cyl, start, target=0.004)
+    after = check(moved(bodies, rx.poses), cyl, tolerance=0.01)
+    assert after.pairs_over_tolerance == 0 and after.walls_over_tolerance == 0 and len(after.outside) == 0
+    assert after.max_penetration_over_deq <= 0.004 + 1e-9
+    was = {tuple(p): d for p, d in zip(before.pairs.tolist(), before.depth_over_deq)}
+    for p, d in zip(after.pairs.tolist(), after.depth_over_deq):
+        assert d <= max(was.get(tuple(p), 0.0), 0.004) + 1e-9, f"pair {p} went from {was.get(tuple(p))} to {d}"
+    assert np.allclose(rx.poses[:, 3:], start[:, 3:])  # turns kept
+    deq = 2 * bodies.equivalent_radius
+    assert np.median(rx.displacement / deq) < 0.2  # moved locally, not blown apart
+    assert rx.initial_max_over_deq == pytest.approx(before.max_penetration_over_deq)
+
+
+def test_relax_says_when_the_overlaps_cannot_go(small_pack):
+    pack, bodies, _ = small_pack
+    tiny = containers.box(10.0, 10.0, 10.0)  # the whole pack squeezed into a tenth of its width
+    start = build_poses(bodies, pack.spacing)
+    start[:, :3] = 5.0
+    with pytest.raises(InputError, match="not removed"):
+        relax(bodies, tiny, start, max_rounds=3)
+
+
+def test_contact_fabric_of_known_arrangements():
+    c = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], float)
+    chain = np.array([[0, 1], [1, 2], [2, 3]])
+    z, a = contact_fabric(chain, c, np.ones(4, bool))
+    assert z == pytest.approx(1.5) and a == pytest.approx(1.0)
+    star = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0]], float)
+    spokes = np.array([[6, k] for k in range(6)])
+    z, a = contact_fabric(spokes, star, np.eye(7, dtype=bool)[6])
+    assert z == pytest.approx(6.0) and a == pytest.approx(0.0, abs=1e-12)
+
+
+def test_grain_contacts_are_shared_voxel_faces():
+    lab = np.zeros((3, 3, 6), np.int32)
+    lab[:, :, :2], lab[:, :, 2:4], lab[:, :, 5] = 4, 7, 9  # 4 touches 7; 9 is apart
+    pairs = grain_contacts(lab, np.array([4, 7, 9]))
+    assert pairs.tolist() == [[0, 1]]
+
+
+def test_zones_of_a_cylinder():
+    cyl = containers.cylinder(20.0, 30.0, centre=(20.0, 20.0))
+    mask = cyl.voxel_mask((1.0, 1.0, 1.0))
+    zs = zones(mask, (1.0, 1.0, 1.0), 4.0, (4.0, 26.0))
+    inner = np.argwhere(zs["interior"])
+    r = np.hypot(inner[:, 2] + 0.5 - 20, inner[:, 1] + 0.5 - 20)
+    assert r.max() <= 20.0 and np.ptp(inner[:, 1]) > 25  # the largest square inside the circle: half-width ~14
+    wall = np.argwhere(zs["wall"])
+    rw = np.hypot(wall[:, 2] + 0.5 - 20, wall[:, 1] + 0.5 - 20)
+    assert rw.min() > 15.5 and rw.max() <= 20.05  # a band of d_eq along the wall (the 96-gon circumscribes r)
+    assert inner[:, 0].min() == 4 and inner[:, 0].max() == 25  # between the heights
+    solid = np.zeros(mask.shape, bool)
+    solid[:, :, :20] = True
+    assert zone_porosity(solid, zs["interior"]) == pytest.approx(0.5, abs=0.05)
+
+
+@pytest.mark.engine
+@pytest.mark.parametrize("engine", ["yade", "liggghts"])
+def test_the_generated_start_settles_in_both_engines(small_pack, snow_sample, engine, tmp_path):
+    """The bodies start at their grains' places (relaxed), come to rest under gravity (the settled test),
+    nothing is lost or over the check's tolerance, and the measures against the generated pack are there."""
+    from grainforge.engines import Material, contact_young, engine_module
+    from grainforge.settle import settle_pack
+
+    from conftest import require_engine
+
+    require_engine(engine)
+    pack, bodies, cyl = small_pack
+    law = engine_module(engine).CONTACT_LAW
+    young = contact_young(bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law=law)
+    sp = settle_pack(
+        bodies,
+        cyl,
+        pack.labels,
+        pack.spacing,
+        scan=snow_sample,
+        start="generated",
+        workdir=tmp_path / engine,
+        engine=engine,
+        unit=1e-3,
+        material=Material(young=young, friction=0.5),
+        max_steps=60000,
+        check_every=1000,
+        threads=2,
+    )
+    res = sp.result
+    assert res.settled and len(res.lost) == 0 and len(res.escaped) == 0
+    assert res.start == "generated" and res.relaxation is not None
+    assert np.allclose(res.start_poses, res.relaxation.poses)
+    final = check(sp.bodies, cyl, tolerance=0.01)
+    assert final.pairs_over_tolerance == 0 and final.walls_over_tolerance == 0
+    m = sp.measures
+    for key in (
+        "porosity_interior",
+        "porosity_interior_generated",
+        "porosity_wall",
+        "coordination",
+        "coordination_generated",
+        "fabric_anisotropy",
+        "displacement_median_over_deq",
+        "s2_max_abs_error",
+    ):
+        assert np.isfinite(m[key]), key  # fmt: skip
+    assert 0.2 < m["porosity_interior"] < 0.6 and m["coordination"] > 2
+    # the settled pack stays where it was generated: it sinks, it is not poured
+    assert m["displacement_median_over_deq"] < 1.0
+    assert abs(m["porosity_interior"] - m["porosity_interior_generated"]) < 0.1
