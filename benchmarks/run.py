@@ -5,7 +5,16 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ["segment.py", "real_inputs.py", "generate.py", "refine.py", "bodies.py", "settle.py", "validate.py"]
+BENCHMARKS = [
+    "segment.py",
+    "real_inputs.py",
+    "generate.py",
+    "refine.py",
+    "bodies.py",
+    "settle.py",
+    "settle_start.py",  # the demo's bodies: run `make demo` first
+    "validate.py",
+]
 ARGS = {"validate.py": ["--n", "5"]}  # 5 realizations here (about 20 minutes); its own default is 50
 
 if __name__ == "__main__":

@@ -4,12 +4,16 @@ A pack generated from the snow scan in a 240 x 260 x 260 cylinder (about 3000 gr
 and 300-face meshes, settled with YADE (2 threads) and with LIGGGHTS (serial: multisphere is serial in
 LIGGGHTS-PUBLIC) into the same cylinder, 1 mm voxels (as the demo), E chosen by `contact_young` (the scene's
 ``young = "auto"``: the softest that keeps overlaps under 0.5 % of d_eq under the pack's weight) or ``--young``.
-Reported: steps, seconds,
-sphere-steps per second, settled, escaped, final porosity; then grainforge's check (fcl, spheres) of the
+Each engine from each ``--starts`` (the pour, or the generated arrangement with its overlaps removed).
+Reported: steps, seconds, sphere-steps per second, settled, escaped, the porosity of the interior and of the
+wall zone beside the generated pack's, the interior's S2 error against the scan, coordination and fabric
+anisotropy beside the generated pack's, the move from the generated pose (`grainforge.settle.settle_pack`);
+then grainforge's check (fcl, spheres) of the
 settled pack, and for the mesh bodies fcl's manager against ``trimesh.collision.CollisionManager`` on the
 same meshes at the same poses, timed in the same run (the ratio is the number that holds on a noisy machine).
 
-Run:  python benchmarks/settle.py [--quick] [--engines yade liggghts lammps:1 lammps:2]
+Run:  python benchmarks/settle.py [--quick] [--engines yade liggghts lammps:1 lammps:2] [--starts pour generated]
+      [--spheres N]
 (``lammps:N``: LAMMPS under ``mpirun -np N``; its E is `contact_young`'s Hertz modulus, as the scene gives it.)
 """
 
@@ -79,19 +83,21 @@ def main(argv=None):
     p.add_argument("--engines", nargs="+", default=["yade", "liggghts"])
     p.add_argument("--max-steps", type=int, default=300000)
     p.add_argument("--young", type=float, default=None, help="Pa (default: contact_young, as young = 'auto')")
+    p.add_argument("--starts", nargs="+", default=["pour"], choices=["pour", "generated"], help="[settle] start")
+    p.add_argument("--spheres", type=int, default=10, help="member spheres per clump")
     args = p.parse_args(argv)
 
     import tempfile
 
     import grainforge.data
     from grainforge import containers
-    from grainforge.bodies import build_bodies, moved
+    from grainforge.bodies import build_bodies
     from grainforge.check import check
     from grainforge.engines import Material, contact_young, engine_module
     from grainforge.generate import cylinder_mask, generate
     from grainforge.sample import from_segmentation
     from grainforge.segment import segment
-    from grainforge.settle import settle, settled_porosity, voxelize
+    from grainforge.settle import settle_pack
 
     shape = (120, 130, 130) if args.quick else (240, 260, 260)
     sample = from_segmentation(segment(grainforge.data.snow()))
@@ -99,7 +105,7 @@ def main(argv=None):
     pack = generate(sample, cylinder_mask(shape), rng=1)
     t_gen = time.perf_counter() - t0
     t0 = time.perf_counter()
-    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=10, mesh_faces=300)
+    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=args.spheres, mesh_faces=300)
     t_bod = time.perf_counter() - t0
     r = shape[1] / 2
     cyl = containers.cylinder(r, shape[0], centre=(r, r))
@@ -110,20 +116,26 @@ def main(argv=None):
         flush=True,
     )
     print(
-        "\n| engine | grains | spheres | steps | seconds | sphere-steps/s | settled | escaped | porosity | "
-        "pairs > 1 % | max penetration / d_eq | walls > 1 % | check s |"
+        "\n| engine | start | grains | spheres | steps | seconds | sphere-steps/s | settled | escaped | porosity "
+        "interior (generated) | wall zone (generated) | S2 error interior | coordination (generated) | "
+        "fabric anisotropy (generated) | move / d_eq median, p95 | pairs > 1 % | max penetration / d_eq | "
+        "walls > 1 % | check s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|" + "---|" * 20)
     final_for_meshes = None
-    for spec in args.engines:
+    for spec, start in [(e, s) for e in args.engines for s in args.starts]:
         engine, _, ranks = spec.partition(":")
         law = engine_module(engine).CONTACT_LAW
         e_run = args.young or contact_young(bodies, cyl, density=2650.0, unit=1e-3, law=law)
         with tempfile.TemporaryDirectory() as tmp:
             try:
-                res = settle(
+                sp = settle_pack(
                     bodies,
                     cyl,
+                    pack.labels,
+                    pack.spacing,
+                    scan=sample,
+                    start=start,
                     workdir=tmp,
                     engine=engine,
                     unit=1e-3,
@@ -136,21 +148,25 @@ def main(argv=None):
                     timeout=4 * 3600,
                 )
             except Exception as exc:  # noqa: BLE001 - a benchmark row says what failed
-                print(f"| {spec} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
+                print(f"| {spec} | {start} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
                 continue
-        ok = np.all(np.isfinite(res.poses), axis=1)
-        final = moved(
-            bodies, np.where(ok[:, None], res.poses, np.c_[bodies.centroid, np.tile([1, 0, 0, 0], (len(bodies), 1))])
-        )
+        res, m, final = sp.result, sp.measures, sp.bodies
         chk = check(final, cyl)
-        vox = voxelize(pack.labels, pack.spacing, bodies, res.poses, cyl)
-        level = float(np.percentile(res.poses[ok, 2], 90) - 2 * final.equivalent_radius.mean())
-        por = settled_porosity(vox, cyl, pack.spacing, below=level)
         sps = bodies.radii.size * res.steps / res.seconds
+        move = (
+            f"{m['displacement_median_over_deq']:.2f}, {m['displacement_p95_over_deq']:.2f}"
+            if "displacement_median_over_deq" in m
+            else ""
+        )
         print(
-            f"| {spec} | {len(bodies)} | {bodies.radii.size} | {res.steps} | {res.seconds:.0f} | {sps:.3g} | "
-            f"{res.settled} | {len(res.escaped)} | {por:.3f} | {chk.pairs_over_tolerance} | "
-            f"{chk.max_penetration_over_deq:.4f} | {chk.walls_over_tolerance} | {chk.seconds:.2f} |",
+            f"| {spec} | {start} | {len(bodies)} | {bodies.radii.size} | {res.steps} | {res.seconds:.0f} | {sps:.3g} | "
+            f"{res.settled} | {len(res.escaped)} | {m['porosity_interior']:.3f} "
+            f"({m['porosity_interior_generated']:.3f}) | {m['porosity_wall']:.3f} "
+            f"({m['porosity_wall_generated']:.3f}) | "
+            f"{m['s2_max_abs_error']:.3f} | {m['coordination']:.2f} ({m['coordination_generated']:.2f}) | "
+            f"{m['fabric_anisotropy']:.3f} ({m['fabric_anisotropy_generated']:.3f}) | {move} | "
+            f"{chk.pairs_over_tolerance} | {chk.max_penetration_over_deq:.4f} | {chk.walls_over_tolerance} | "
+            f"{chk.seconds:.2f} |",
             flush=True,
         )
         if final_for_meshes is None and res.settled:

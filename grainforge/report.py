@@ -786,13 +786,17 @@ def write_report(
             "| measure | settled | as generated |",
             "|---|---|---|",
         ]
-        lines += [f"| {label} | {_fmt(st.get(a))} | {_fmt(st.get(b))} |" for label, a, b in rows]
+
+        def f(key):
+            return "-" if st.get(key) is None else _fmt(st.get(key))
+
+        lines += [f"| {label} | {f(a)} | {f(b)} |" for label, a, b in rows]
         lines += [
-            f"| S2 error of the interior against the scan | {_fmt(st.get('s2_max_abs_error'))} | |",
-            f"| displacement from the generated pose / d_eq (median, p95) | "
-            f"{_fmt(st.get('displacement_median_over_deq'))}, {_fmt(st.get('displacement_p95_over_deq'))} | |",
-            f"| deepest overlap / d_eq (start, settled) | {_fmt(st.get('initial_penetration_over_deq'))}, "
-            f"{_fmt(st.get('final_penetration_over_deq'))} | |",
+            f"| S2 error of the interior against the scan | {f('s2_max_abs_error')} | |",
+            f"| move from the generated pose / d_eq (median, p95) | {f('displacement_median_over_deq')}, "
+            f"{f('displacement_p95_over_deq')} | |",
+            f"| deepest overlap / d_eq (at the start, settled) | {f('initial_penetration_over_deq')}, "
+            f"{f('final_penetration_over_deq')} | |",
         ]
     if flow is not None:
         which = {"refined": "refined ", "pack": "generated "}.get(flow.get("source"), "")

@@ -475,14 +475,10 @@ def _material(params, bodies, container, scene_params, engine=None):
 
 
 def _settle_start(params, scene_params) -> str:
-    """[settle] start: 'auto' is 'generated' when the bodies come from a generated pack and settle in its
-    container, else 'pour'."""
+    """[settle] start: 'pour' or 'generated' (bodies from a generated pack only)."""
     start = params["start"]
-    if start == "auto":
-        from_pack = BODY_SOURCES.get(scene_params["bodies"]["source"]) is not None
-        return "generated" if from_pack and params["container"] == "auto" else "pour"
     if start not in ("generated", "pour"):
-        raise SceneError(f"[settle] start must be 'auto', 'generated' or 'pour', got {start!r}")
+        raise SceneError(f"[settle] start must be 'pour' or 'generated', got {start!r}")
     if start == "generated" and BODY_SOURCES.get(scene_params["bodies"]["source"]) is None:
         raise SceneError("[settle] start = 'generated' needs bodies from a generated pack ([bodies] source)")
     return start
@@ -801,11 +797,10 @@ STAGES: dict[str, Stage] = {
                 "stall": Param(1800.0, NUM, "seconds without output from the engine before it is stopped as hung"),
                 "seed": Param(0, (int,), "orientations of the loose cloud"),
                 "start": Param(
-                    "auto",
+                    "pour",
                     (str,),
-                    "'generated' (the bodies where their grains are in the pack, overlaps removed, then "
-                    "gravity), 'pour' (a loose cloud poured in), or 'auto': generated in the generation's "
-                    "container, else pour",
+                    "'pour' (a loose cloud poured in) or 'generated' (the bodies where their grains are in the "
+                    "generated pack, overlaps removed, then gravity)",
                 ),
             },
             _run_settle,

@@ -42,6 +42,7 @@ __all__ = [
     "relax",
     "settle",
     "settle_pack",
+    "measure_settled",
     "voxelize",
     "settled_porosity",
     "zones",
@@ -896,10 +897,33 @@ def settle_pack(bodies, container, labels, spacing, *, scan=None, tolerance: flo
         contacts), ``final_penetration_over_deq``, ``displacement_median_over_deq`` and
         ``displacement_p95_over_deq`` (from the generated arrangement; ``"generated"`` start only).
     """
+    sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
+    res = settle(bodies, container, spacing=sp, **options)
+    return measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=tolerance)
+
+
+def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, scan=None, tolerance: float = 0.01):
+    """The measures of `settle_pack` for a settling run already made.
+
+    Parameters
+    ----------
+    res : SettleResult
+    bodies : BodySet
+        As built.
+    container : Container
+    labels : ndarray of int, (z, y, x)
+        The image the bodies were built from.
+    spacing : sequence of 3 float
+    scan : Sample, optional
+    tolerance : float
+
+    Returns
+    -------
+    SettledPack
+    """
     from . import metrics
 
     sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
-    res = settle(bodies, container, spacing=sp, **options)
     if len(res.lost):
         from .errors import EngineError
 

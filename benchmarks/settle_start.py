@@ -1,0 +1,101 @@
+"""The settle stage's two starts on the demo's own bodies: the pour against the generated arrangement.
+
+Reads a finished demo (``make demo``: its cached bodies, the refined pack they were built from and the scan),
+settles the same bodies in the same cylinder from each start with one engine, and prints one row per run:
+steps, seconds, settled, the porosity of the interior and of the wall zone beside the generated pack's, the
+interior's S2 error against the scan, coordination and fabric anisotropy, the move from the generated pose,
+and python-fcl's check (`grainforge.settle.settle_pack`, `grainforge.check.check`).
+
+Run:  python benchmarks/settle_start.py [OUT] [--engine yade] [--starts pour generated] [--friction 0.5 0.9]
+(OUT: the demo's output folder, ``out/snow`` by default.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+
+def _cached(out: Path, stage: str, name: str) -> Path:
+    found = sorted((out / ".cache").glob(f"{stage}-*/{name}"))
+    if not found:
+        raise SystemExit(f"no {stage} stage in {out}/.cache: run `make demo` first")
+    return found[-1]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("out", nargs="?", default="out/snow")
+    p.add_argument("--engine", default="yade")
+    p.add_argument("--starts", nargs="+", default=["pour", "generated"], choices=["pour", "generated"])
+    p.add_argument("--friction", nargs="+", type=float, default=[0.5])
+    p.add_argument("--max-steps", type=int, default=150000)
+    args = p.parse_args(argv)
+
+    from grainforge import containers
+    from grainforge.bodies import BodySet
+    from grainforge.check import check
+    from grainforge.engines import Material, contact_young, engine_module
+    from grainforge.io.images import read_image
+    from grainforge.sample import Sample
+    from grainforge.settle import settle_pack
+
+    out = Path(args.out)
+    bodies = BodySet.load(_cached(out, "bodies", "bodies.npz"))
+    labels = read_image(_cached(out, "refine", "refined_labels.tif")).data
+    scan = Sample.load(_cached(out, "segment", "sample.npz"))
+    nz, ny, nx = labels.shape
+    r = nx / 2.0
+    cyl = containers.cylinder(r, float(nz), centre=(r, r))
+    young = contact_young(
+        bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law=engine_module(args.engine).CONTACT_LAW
+    )
+    print(f"{len(bodies)} bodies, {bodies.radii.size} spheres, E = {young:.3g} Pa, {args.engine}\n")
+    print(
+        "| start | friction | steps | seconds | settled | porosity interior (generated) | wall zone (generated) | "
+        "S2 error interior | coordination (generated) | fabric anisotropy (generated) | move / d_eq median, p95 | "
+        "pairs > 1 % | walls > 1 % |"
+    )
+    print("|" + "---|" * 13)
+    for mu in args.friction:
+        for start in args.starts:
+            t0 = time.perf_counter()
+            with tempfile.TemporaryDirectory() as tmp:
+                sp = settle_pack(
+                    bodies,
+                    cyl,
+                    labels,
+                    (1.0, 1.0, 1.0),
+                    scan=scan,
+                    start=start,
+                    workdir=tmp,
+                    engine=args.engine,
+                    unit=1e-3,
+                    material=Material(young=young, friction=mu),
+                    max_steps=args.max_steps,
+                    check_every=2000,
+                    threads=2,
+                    rng=0,
+                )
+            m, res = sp.measures, sp.result
+            chk = check(sp.bodies, cyl)
+            move = (
+                f"{m['displacement_median_over_deq']:.2f}, {m['displacement_p95_over_deq']:.2f}"
+                if "displacement_median_over_deq" in m
+                else ""
+            )
+            print(
+                f"| {start} | {mu} | {res.steps} | {time.perf_counter() - t0:.0f} | {res.settled} | "
+                f"{m['porosity_interior']:.3f} ({m['porosity_interior_generated']:.3f}) | {m['porosity_wall']:.3f} "
+                f"({m['porosity_wall_generated']:.3f}) | {m['s2_max_abs_error']:.3f} | {m['coordination']:.2f} "
+                f"({m['coordination_generated']:.2f}) | {m['fabric_anisotropy']:.3f} "
+                f"({m['fabric_anisotropy_generated']:.3f}) | {move} | {chk.pairs_over_tolerance} | "
+                f"{chk.walls_over_tolerance} |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
