@@ -7,8 +7,8 @@ the level-set steps of `grainforge.refine.fit_sphere_mesh` (numpy calls on a 642
 a grain), the Taubin iterations of `grainforge.mesh.taubin` (two sparse products a step on every grain
 measured), and the mass sums and capped step of `grainforge.refine.evolve` (numpy's gathers on a 1280-face
 mesh, about 0.6 ms a step, tens of steps a grain). Each is tested against the slow form. The kernels are module-level
-functions so that numba's
-cache finds them again in a new process (a kernel built inside a function was compiled anew every time).
+functions so that numba's cache finds them again in a new process (a kernel built inside a function would be
+compiled anew at every call).
 This module is imported only where a kernel is used, so numba loads only then.
 """
 

@@ -486,20 +486,30 @@ def _settle_start(params, scene_params) -> str:
 
 def _run_settle(params, inputs, workdir, ctx):
     from .report import plot_settled, plot_wall_profile
-    from .settle import settle_pack
+    from .settle import settle_pack, settle_to_porosity
 
     bodies = inputs["bodies"]
     scene_params = ctx.params
     container = _container(params, scene_params, ctx)
     material = _material(params, bodies, container, scene_params)
     labels, spacing = _labels_of(inputs, scene_params["bodies"]["source"])
-    pack = settle_pack(
+    tol = scene_params.get("check", {}).get("tolerance", 0.01)
+    if params["porosity"] is None:
+        how = dict(tolerance=tol)
+    else:
+        how = dict(
+            target=params["porosity"],
+            tolerance=params["porosity_tolerance"],
+            max_tries=params["porosity_tries"],
+            check_tolerance=tol,
+        )
+    pack = (settle_pack if params["porosity"] is None else settle_to_porosity)(
         bodies,
         container,
         labels,
         spacing,
         scan=inputs["segment"],
-        tolerance=scene_params.get("check", {}).get("tolerance", 0.01),
+        **how,
         start=_settle_start(params, scene_params),
         workdir=workdir / "engine",
         engine=params["engine"],
@@ -802,6 +812,14 @@ STAGES: dict[str, Stage] = {
                     "'pour' (a loose cloud poured in) or 'generated' (the bodies where their grains are in the "
                     "generated pack, overlaps removed, then gravity)",
                 ),
+                "porosity": Param(
+                    None,
+                    NUM,
+                    "an interior porosity to reach, in (0, 1), by the friction during deposition (none: what the "
+                    "start gives)",
+                ),
+                "porosity_tolerance": Param(0.01, NUM, "how close the interior porosity must come"),
+                "porosity_tries": Param(6, (int,), "pours at most in the search for the porosity"),
             },
             _run_settle,
             _load_settle,
@@ -1071,6 +1089,9 @@ RANGES = {
     ("settle", "threads"): _COUNT,
     ("settle", "ranks"): _COUNT,
     ("settle", "seed"): _between(0, None, whole=True),
+    ("settle", "porosity"): _between(0, 1, lo_open=True, hi_open=True),
+    ("settle", "porosity_tolerance"): _between(0, 0.5, lo_open=True),
+    ("settle", "porosity_tries"): _between(2, None, whole=True),
     ("settle", "timeout"): _POS,
     ("settle", "stall"): _POS,
     ("check", "tolerance"): _between(0, 1, lo_open=True),

@@ -43,6 +43,8 @@ __all__ = [
     "settle",
     "settle_pack",
     "measure_settled",
+    "settle_to_porosity",
+    "FRICTION_MAX",
     "voxelize",
     "settled_porosity",
     "zones",
@@ -422,6 +424,7 @@ def settle(
     progress: bool = False,
     start: str = "pour",
     spacing=None,
+    poses=None,
 ) -> SettleResult:
     """Settle ``bodies`` into ``container`` with a real DEM engine.
 
@@ -472,6 +475,9 @@ def settle(
     executable : path-like, optional
     progress : bool
     spacing : sequence of 3 float, optional
+    poses : ndarray, shape (n, 7), optional
+        Start from these poses instead (a pack already at rest, without overlaps); ``start`` names how they
+        were first made.
 
     Returns
     -------
@@ -489,7 +495,12 @@ def settle(
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     relaxation = None
-    if start == "pour":
+    if poses is not None:
+        poses0 = np.array(poses, float)
+        if poses0.shape != (len(bodies), 7) or not np.all(np.isfinite(poses0)):
+            raise InputError(f"poses must be ({len(bodies)}, 7) finite values, got shape {poses0.shape}")
+        top = float((moved(bodies, poses0).centers[:, 2] + bodies.radii).max())
+    elif start == "pour":
         poses0, top = cloud(bodies, container, rng=rng)
     else:
         if spacing is None:
@@ -1028,3 +1039,142 @@ def _bounding_box(mask) -> tuple:
     idx = np.argwhere(mask)
     lo, hi = idx.min(0), idx.max(0) + 1
     return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+
+
+# ----------------------------------------------------------------------------------------------
+# a chosen porosity
+# ----------------------------------------------------------------------------------------------
+#: the deposition friction is searched in [0, FRICTION_MAX]
+FRICTION_MAX = 1.0
+
+
+def settle_to_porosity(
+    bodies,
+    container,
+    labels,
+    spacing,
+    target: float,
+    *,
+    material: Material = Material(),
+    tolerance: float = 0.01,
+    max_tries: int = 6,
+    scan=None,
+    check_tolerance: float = 0.01,
+    workdir,
+    **options,
+) -> SettledPack:
+    """Settle to a chosen interior porosity by the friction during deposition.
+
+    The bodies are settled (`settle`, from ``options["start"]``) with a deposition friction mu_d in place of
+    the material's, then, from where they came to rest, settled again with the material's own friction:
+    a lower mu_d lets grains slide into a denser pack, a higher one holds a looser one (the densification by
+    low friction during deposition of DEM sample preparation). mu_d is searched in [0, `FRICTION_MAX`]: the
+    material's friction first, then the end of the range toward the target, then by interpolation between
+    the two tries that bracket it (the interior porosity of `measure_settled` grows with mu_d), until the
+    interior porosity is within ``tolerance`` of ``target`` or ``max_tries`` pours are done. A target beyond
+    what mu_d = 0 or `FRICTION_MAX` reaches ends with a warning that names the porosity reached.
+
+    Parameters
+    ----------
+    bodies : BodySet
+    container : Container
+    labels : ndarray of int, (z, y, x)
+        The image the bodies were built from.
+    spacing : sequence of 3 float
+    target : float
+        The interior porosity wanted, in (0, 1).
+    material : Material
+        Its friction is the one restored after deposition.
+    tolerance : float
+        How close the interior porosity must come.
+    max_tries : int
+        Pours at most.
+    scan : Sample, optional
+    check_tolerance : float
+    workdir : path-like
+        One folder per try and one for the restore run are made in it.
+    **options
+        Keywords of `settle` (``engine``, ``start``, ``unit``, ``max_steps``, ...).
+
+    Returns
+    -------
+    SettledPack
+        Its measures add ``porosity_target``, ``porosity_reached`` (the interior's), ``deposition_friction``,
+        ``porosity_tries`` (each try's mu_d and interior porosity) and ``porosity_reachable``.
+    """
+    from dataclasses import replace
+
+    if not (isinstance(target, (int, float)) and math.isfinite(target) and 0 < target < 1):
+        raise InputError(f"porosity must be a number in (0, 1), got {target!r}")
+    if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance > 0):
+        raise InputError(f"porosity_tolerance must be a positive number, got {tolerance!r}")
+    if int(max_tries) < 2:
+        raise InputError(f"max_tries must be at least 2, got {max_tries!r}")
+    workdir = Path(workdir)
+    sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
+    tries = []  # (mu_d, porosity, SettledPack)
+
+    def pour(mu):
+        k = len(tries)
+        res = settle(
+            bodies, container, workdir=workdir / f"try{k}", material=replace(material, friction=mu), spacing=sp,
+            **options,
+        )  # fmt: skip
+        packed = measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=check_tolerance)
+        por = float(packed.measures["porosity_interior"])
+        log.info("deposition friction %.3g: interior porosity %.4f (target %.4f)", mu, por, target)
+        tries.append((mu, por, packed))
+        return por
+
+    por = pour(float(material.friction))
+    reachable = True
+    if abs(por - target) > tolerance:
+        end = 0.0 if target < por else FRICTION_MAX
+        por_end = pour(end)
+        if (target < por_end - tolerance and end == 0.0) or (target > por_end + tolerance and end > 0):
+            reachable = False
+        while reachable and abs(tries[-1][1] - target) > tolerance and len(tries) < int(max_tries):
+            below = [t for t in tries if t[1] < target]
+            above = [t for t in tries if t[1] > target]
+            lo = max(below, key=lambda t: t[1])  # the closest tries on either side of the target
+            hi = min(above, key=lambda t: t[1])
+            w = (target - lo[1]) / (hi[1] - lo[1]) if hi[1] > lo[1] else 0.5
+            mu = lo[0] + min(max(w, 0.1), 0.9) * (hi[0] - lo[0])  # kept off the ends of the bracket
+            pour(mu)
+    best = min(tries, key=lambda t: abs(t[1] - target))
+    mu_d, por_d, packed = best
+    # the material's own friction back, from where the chosen try came to rest
+    res = settle(
+        bodies, container, workdir=workdir / "restore", material=material, spacing=sp,
+        poses=packed.result.poses, **{k: v for k, v in options.items() if k != "rng"},
+    )  # fmt: skip
+    res = replace(
+        res, start=packed.result.start, start_poses=packed.result.start_poses, relaxation=packed.result.relaxation
+    )
+    final = measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=check_tolerance)
+    reached = float(final.measures["porosity_interior"])
+    if abs(reached - target) > tolerance:
+        why = (
+            f"beyond what deposition friction {mu_d:g} reaches"
+            if not reachable
+            else f"not reached in {len(tries)} pours (closest: deposition friction {mu_d:g})"
+        )
+        log.warning(
+            "porosity target %.4f: the interior reached %.4f, %s; the range this material reaches runs from "
+            "about %.4f (deposition friction 0) to %.4f (%.3g)",
+            target,
+            reached,
+            why,
+            min(t[1] for t in tries),
+            max(t[1] for t in tries),
+            max(t[0] for t in tries),
+        )
+    final.measures.update(
+        porosity_target=float(target),
+        porosity_reached=reached,
+        deposition_friction=float(mu_d),
+        porosity_tries=[[float(m), float(q)] for m, q, _ in tries],
+        porosity_reachable=bool(reachable and abs(reached - target) <= tolerance),
+        steps_total=int(sum(t[2].result.steps for t in tries) + res.steps),
+    )
+    return final

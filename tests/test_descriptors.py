@@ -252,7 +252,7 @@ def test_taubin_counts_from_one_run_equal_separate_runs():
 
 
 def test_compiled_taubin_takes_the_sparse_steps_bit_for_bit():
-    """mesh.taubin's compiled loop against the sparse-matrix iterations it replaced (v += lamb (W v - v),
+    """mesh.taubin's compiled loop against the sparse-matrix form of the same iterations (v += lamb (W v - v),
     v -= nu (W v - v)), on a voxel surface: the same vertices, bit for bit."""
     from grainforge.mesh import taubin, umbrella, voxel_surface
 

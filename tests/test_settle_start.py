@@ -155,3 +155,79 @@ def test_the_generated_start_settles_in_both_engines(small_pack, snow_sample, en
     # the settled pack stays where it was generated: it sinks, it is not poured
     assert m["displacement_median_over_deq"] < 1.0
     assert abs(m["porosity_interior"] - m["porosity_interior_generated"]) < 0.1
+
+
+@pytest.mark.parametrize("target", [0.0, 1.0, -0.2, 1.5, float("nan"), "dense"])
+def test_a_porosity_outside_0_1_is_refused_before_any_pour(small_pack, target, tmp_path):
+    from grainforge.settle import settle_to_porosity
+
+    pack, bodies, cyl = small_pack
+    with pytest.raises(InputError, match="porosity must be a number in"):
+        settle_to_porosity(bodies, cyl, pack.labels, pack.spacing, target, workdir=tmp_path, engine="yade")
+    assert not any(tmp_path.iterdir())  # nothing ran
+
+
+def test_scene_refuses_a_porosity_outside_0_1(tmp_path):
+    from grainforge.errors import SceneError
+    from grainforge.scene import parse_scene
+
+    for bad in (0.0, 1.0, 1.2):
+        scene = {"output": str(tmp_path), "outputs": ["settled_pack"], "input": {"path": "grainforge:snow"}}
+        scene["generate"] = {"shape": [40, 48, 48]}
+        scene["settle"] = {"porosity": bad}
+        with pytest.raises((SceneError, InputError), match="porosity"):
+            parse_scene(scene)
+    from grainforge.scene import _settle_start
+
+    params = parse_scene({**scene, "settle": {"start": "drop"}}).params
+    with pytest.raises(SceneError, match="start must be 'pour' or 'generated'"):
+        _settle_start(params["settle"], params)
+    params = parse_scene({**scene, "settle": {"start": "generated"}, "bodies": {"source": "scan"}}).params
+    with pytest.raises(SceneError, match="needs bodies from a generated pack"):
+        _settle_start(params["settle"], params)
+
+
+@pytest.mark.engine
+@pytest.mark.parametrize(
+    "engine, target",
+    [
+        ("yade", 0.38),
+        ("liggghts", 0.38),
+        pytest.param("yade", 0.43, marks=pytest.mark.slow),
+    ],
+)
+def test_a_chosen_porosity_is_reached_by_the_deposition_friction(small_pack, snow_sample, engine, target, tmp_path):
+    """Dense (0.38) and looser (0.43) interior porosities of the small pack, inside what deposition frictions 0 to
+    0.5 give it (about 0.30 to 0.51 here): reached within 0.01 after the material's friction is restored, the pack
+    settled and overlap-free, the tries recorded. (LIGGGHTS at 0.43 is left out: on these 45 grains its interior
+    porosity jumps by 0.1 between deposition frictions 0.40 and 0.43, so six pours do not find 0.43 +- 0.01.)"""
+    from grainforge.engines import Material, contact_young, engine_module
+    from grainforge.settle import settle_to_porosity
+
+    from conftest import require_engine
+
+    require_engine(engine)
+    pack, bodies, cyl = small_pack
+    young = contact_young(bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law=engine_module(engine).CONTACT_LAW)
+    sp = settle_to_porosity(
+        bodies,
+        cyl,
+        pack.labels,
+        pack.spacing,
+        target,
+        material=Material(young=young, friction=0.5),
+        scan=snow_sample,
+        workdir=tmp_path,
+        engine=engine,
+        unit=1e-3,
+        max_steps=60000,
+        check_every=1000,
+        threads=2,
+        rng=0,
+    )
+    m = sp.measures
+    assert m["porosity_reachable"], m["porosity_tries"]
+    assert abs(m["porosity_reached"] - target) <= 0.01 and m["porosity_reached"] == m["porosity_interior"]
+    assert 2 <= len(m["porosity_tries"]) <= 6 and 0 <= m["deposition_friction"] <= 1.0
+    assert sp.result.settled
+    assert check(sp.bodies, cyl, tolerance=0.01).pairs_over_tolerance == 0
