@@ -6,7 +6,10 @@ steps, seconds, settled, the porosity of the interior and of the wall zone besid
 interior's S2 error against the scan, coordination and fabric anisotropy, the move from the generated pose,
 and python-fcl's check (`grainforge.settle.settle_pack`, `grainforge.check.check`).
 
+With ``--porosity``: each interior porosity reached from the pour by `grainforge.settle.settle_to_porosity`.
+
 Run:  python benchmarks/settle_start.py [OUT] [--engine yade] [--starts pour generated] [--friction 0.5 0.9]
+      [--porosity 0.37 0.40]
 (OUT: the demo's output folder, ``out/snow`` by default.)
 """
 
@@ -32,6 +35,7 @@ def main(argv=None):
     p.add_argument("--starts", nargs="+", default=["pour", "generated"], choices=["pour", "generated"])
     p.add_argument("--friction", nargs="+", type=float, default=[0.5])
     p.add_argument("--max-steps", type=int, default=150000)
+    p.add_argument("--porosity", nargs="+", type=float, default=[], help="interior porosities to reach (pour start)")
     args = p.parse_args(argv)
 
     from grainforge import containers
@@ -40,7 +44,7 @@ def main(argv=None):
     from grainforge.engines import Material, contact_young, engine_module
     from grainforge.io.images import read_image
     from grainforge.sample import Sample
-    from grainforge.settle import settle_pack
+    from grainforge.settle import settle_pack, settle_to_porosity
 
     out = Path(args.out)
     bodies = BodySet.load(_cached(out, "bodies", "bodies.npz"))
@@ -95,6 +99,38 @@ def main(argv=None):
                 f"{chk.walls_over_tolerance} |",
                 flush=True,
             )
+    if args.porosity:
+        print(
+            "\n| target | reached | deposition friction | pours | steps in all | seconds | settled | "
+            "tries (friction: porosity) |"
+        )
+        print("|" + "---|" * 8)
+    for target in args.porosity:
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            sp = settle_to_porosity(
+                bodies,
+                cyl,
+                labels,
+                (1.0, 1.0, 1.0),
+                target,
+                material=Material(young=young, friction=args.friction[0]),
+                scan=scan,
+                workdir=tmp,
+                engine=args.engine,
+                unit=1e-3,
+                max_steps=args.max_steps,
+                check_every=2000,
+                threads=2,
+                rng=0,
+            )
+        m = sp.measures
+        tries = ", ".join(f"{mu:.2f}: {q:.3f}" for mu, q in m["porosity_tries"])
+        print(
+            f"| {target} | {m['porosity_reached']:.3f} | {m['deposition_friction']:.3f} | {len(m['porosity_tries'])} | "
+            f"{m['steps_total']} | {time.perf_counter() - t0:.0f} | {sp.result.settled} | {tries} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -1295,6 +1295,8 @@ def plan(scene: Scene) -> list[Step]:
             "params": scene.params[name],
             "needs": {d: keys[d] for d in _needs(name, scene.outputs, scene.params)},
         }
+        if name == "settle":
+            _settle_start(scene.params["settle"], scene.params)  # a bad start stops the plan, before any work
         if name == "input":
             src = _resolve_input(scene.params["input"], ctx)
             if not src.exists():

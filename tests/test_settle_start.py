@@ -177,14 +177,13 @@ def test_scene_refuses_a_porosity_outside_0_1(tmp_path):
         scene["settle"] = {"porosity": bad}
         with pytest.raises((SceneError, InputError), match="porosity"):
             parse_scene(scene)
-    from grainforge.scene import _settle_start
+    from grainforge.scene import plan
 
-    params = parse_scene({**scene, "settle": {"start": "drop"}}).params
     with pytest.raises(SceneError, match="start must be 'pour' or 'generated'"):
-        _settle_start(params["settle"], params)
-    params = parse_scene({**scene, "settle": {"start": "generated"}, "bodies": {"source": "scan"}}).params
+        plan(parse_scene({**scene, "settle": {"start": "drop"}}))  # the plan stops, before any stage runs
     with pytest.raises(SceneError, match="needs bodies from a generated pack"):
-        _settle_start(params["settle"], params)
+        plan(parse_scene({**scene, "settle": {"start": "generated"}, "bodies": {"source": "scan"}}))
+    assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.engine
