@@ -32,7 +32,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out", nargs="?", default="out/snow")
     p.add_argument("--engine", default="yade")
-    p.add_argument("--starts", nargs="+", default=["pour", "generated"], choices=["pour", "generated"])
+    p.add_argument("--starts", nargs="*", default=["pour", "generated"], choices=["pour", "generated"])
     p.add_argument("--friction", nargs="+", type=float, default=[0.5])
     p.add_argument("--max-steps", type=int, default=150000)
     p.add_argument("--porosity", nargs="+", type=float, default=[], help="interior porosities to reach (pour start)")
@@ -57,12 +57,13 @@ def main(argv=None):
         bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law=engine_module(args.engine).CONTACT_LAW
     )
     print(f"{len(bodies)} bodies, {bodies.radii.size} spheres, E = {young:.3g} Pa, {args.engine}\n")
-    print(
-        "| start | friction | steps | seconds | settled | porosity interior (generated) | wall zone (generated) | "
-        "S2 error interior | coordination (generated) | fabric anisotropy (generated) | move / d_eq median, p95 | "
-        "pairs > 1 % | walls > 1 % |"
-    )
-    print("|" + "---|" * 13)
+    if args.starts:
+        print(
+            "| start | friction | steps | seconds | settled | porosity interior (generated) | wall zone (generated) | "
+            "S2 error interior | coordination (generated) | fabric anisotropy (generated) | move / d_eq median, p95 | "
+            "pairs > 1 % | walls > 1 % |"
+        )
+        print("|" + "---|" * 13)
     for mu in args.friction:
         for start in args.starts:
             t0 = time.perf_counter()
