@@ -1154,20 +1154,28 @@ def settle_to_porosity(
     final = measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=check_tolerance)
     reached = float(final.measures["porosity_interior"])
     if abs(reached - target) > tolerance:
-        why = (
-            f"beyond what deposition friction {mu_d:g} reaches"
-            if not reachable
-            else f"not reached in {len(tries)} pours (closest: deposition friction {mu_d:g})"
-        )
+        if abs(por_d - target) <= tolerance:
+            why = (
+                f"a pour with deposition friction {mu_d:g} reached {por_d:.4f}, and restoring the material's friction "
+                f"{material.friction:g} moved the interior to {reached:.4f} (the pack does not hold that porosity at "
+                "its own friction)"
+            )
+        elif not reachable:
+            why = "the target lies beyond what deposition frictions 0 to 1 give"
+        else:
+            why = f"not reached in {len(tries)} pours"
+        low = min(tries, key=lambda t: t[1])
+        high = max(tries, key=lambda t: t[1])
         log.warning(
-            "porosity target %.4f: the interior reached %.4f, %s; the range this material reaches runs from "
-            "about %.4f (deposition friction 0) to %.4f (%.3g)",
+            "porosity target %.4f: the interior reached %.4f: %s; the pours reached %.4f (deposition friction %.3g) "
+            "to %.4f (%.3g)",
             target,
             reached,
             why,
-            min(t[1] for t in tries),
-            max(t[1] for t in tries),
-            max(t[0] for t in tries),
+            low[1],
+            low[0],
+            high[1],
+            high[0],
         )
     final.measures.update(
         porosity_target=float(target),
