@@ -305,7 +305,7 @@ def compare(sample, pack, *, unit: float, subvolume: int = 0) -> dict:
         ``k_scan_subvolumes`` and ``k_scan_cv``.
     """
     if sample.labels.ndim != 3 or pack.labels.ndim != 3:
-        raise InputError("permeability needs a 3D scan and pack")
+        raise InputError("[flow] permeability needs a 3D scan and pack")
     sp_scan = np.asarray(sample.spacing, float) * unit
     sp_pack = np.asarray(pack.spacing, float) * unit
     box = inscribed_box(pack.mask)

@@ -329,8 +329,6 @@ def _run_flow(params, inputs, workdir, ctx):
 
     source = _flow_source_name(ctx.params)
     pack = inputs[BODY_SOURCES[source]]
-    if inputs["segment"].labels.ndim != 3 or pack.labels.ndim != 3:
-        raise SceneError("[flow] permeability needs a 3D scan and pack")
     out = {
         "source": source,
         **compare(inputs["segment"], pack, unit=float(params["unit"]), subvolume=params["subvolume"]),

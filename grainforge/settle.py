@@ -796,13 +796,20 @@ def touching_bodies(bodies) -> np.ndarray:
     -------
     ndarray of int, (k, 2)
     """
+    return _touching(bodies)[0]
+
+
+def _touching(bodies) -> tuple[np.ndarray, float]:
+    """`touching_bodies` and the deepest penetration over the smaller d_eq, from one pass of the broad phase."""
     from .check import sphere_pairs
 
-    i, j, _ = sphere_pairs(bodies.centers, bodies.radii, bodies.sphere_body)
+    i, j, depth = sphere_pairs(bodies.centers, bodies.radii, bodies.sphere_body)
     if not len(i):
-        return np.zeros((0, 2), int)
+        return np.zeros((0, 2), int), 0.0
     sb = bodies.sphere_body
-    return np.unique(np.sort(np.column_stack([sb[i], sb[j]]), axis=1), axis=0)
+    deq = 2.0 * bodies.equivalent_radius
+    deepest = float(np.max(depth / np.minimum(deq[sb[i]], deq[sb[j]])))
+    return np.unique(np.sort(np.column_stack([sb[i], sb[j]]), axis=1), axis=0), deepest
 
 
 def grain_contacts(labels, body_labels) -> np.ndarray:
@@ -966,17 +973,10 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
     centres, por = wall_profile(solid, mask, zs["distance"], zs["z"], d_mean)
     profile = {"distance_over_deq": centres, "porosity_settled": por}
     interior_xyz = _in_zone(final.centroid, zs["interior"], sp, container)
-    pairs = touching_bodies(final)
+    pairs, deepest = _touching(final)
     m["coordination"], m["fabric_anisotropy"] = contact_fabric(pairs, final.centroid, interior_xyz)
     deq = 2.0 * final.equivalent_radius
-    if len(pairs):
-        from .check import sphere_pairs
-
-        i, j, depth = sphere_pairs(final.centers, final.radii, final.sphere_body)
-        sb = final.sphere_body
-        m["final_penetration_over_deq"] = float(np.max(depth / np.minimum(deq[sb[i]], deq[sb[j]])))
-    else:
-        m["final_penetration_over_deq"] = 0.0
+    m["final_penetration_over_deq"] = deepest
     if m["final_penetration_over_deq"] > tolerance:
         log.warning(
             "the settled pack's deepest overlap is %.3g d_eq, over the check's tolerance %.3g: stiffer contacts "
