@@ -39,6 +39,8 @@ __all__ = [
     "body_from_mask",
     "load_mesh",
     "body_from_mesh",
+    "optimise_clump",
+    "mesh_clump_errors",
     "BodySet",
     "build_bodies",
     "write_bodies",
@@ -191,7 +193,8 @@ def clump(
     mask : ndarray of bool, 3D
     spacing : float or sequence of 3 float
     spheres : int
-        Number of member spheres (at least 2: LIGGGHTS templates need 2, and 1 would be a sphere).
+        Number of member spheres (at least 1; LIGGGHTS templates need 2, and the greedy cover takes at
+        least 2 when 2 or more are asked).
         With ``precision``, the most spheres allowed.
     precision : float, optional
         Stop as soon as the voxel precision reaches this value (the cheapest clump for an error).
@@ -210,8 +213,9 @@ def clump(
 
     m = _check_mask(mask)
     sp = np.asarray(check_spacing(spacing, 3))
-    if int(spheres) < 2:
-        raise InputError(f"a clump needs at least 2 spheres, got {spheres!r}")
+    if int(spheres) < 1:
+        raise InputError(f"a clump needs at least 1 sphere, got {spheres!r}")
+    floor = min(2, int(spheres))
     if precision is not None and not (0 < precision <= 1):
         raise InputError(f"precision must be in (0, 1], got {precision!r}")
     _check_options(min_radius=min_radius)
@@ -249,7 +253,7 @@ def clump(
     n_vox = len(in_pts)
     while len(chosen) < int(spheres):
         i = int(np.argmax(gains))
-        if gains[i] <= 0 and len(chosen) >= 2:
+        if gains[i] <= 0 and len(chosen) >= floor:
             break
         chosen.append(i)
         new_in = a_in[i].indices[u_in[a_in[i].indices] > 0]
@@ -262,7 +266,7 @@ def clump(
             gains += np.asarray(a_out_c[:, new_out].sum(axis=1)).ravel()
         same_centre = np.arange(len(grow)) + (i // len(grow)) * len(grow)
         gains[same_centre] = -np.inf  # one sphere per centre
-        if precision is not None and len(chosen) >= 2:
+        if precision is not None and len(chosen) >= floor:
             if 1.0 - (u_in.sum() + (len(out_pts) - u_out.sum())) / n_vox >= precision:
                 break
     centers, radii = c_pts[chosen], c_rad[chosen]
@@ -555,12 +559,18 @@ def load_mesh(source):
             f"{name}: not watertight ({open_edges} edges not shared by exactly two faces); "
             "a grain's volume and inertia need a closed surface"
         )
+    repaired = []
     if not mesh.is_winding_consistent:
         mesh.fix_normals()
+        repaired.append("faces turned to one winding")
     if mesh.volume < 0:
         mesh.invert()
+        repaired.append("inside out: turned outward")
     if not mesh.volume > 0:
         raise InputError(f"{name}: encloses no volume")
+    if repaired:
+        mesh.metadata["grainforge_repaired"] = "; ".join(repaired)
+        log.warning("%s: %s", name, "; ".join(repaired))
     return mesh
 
 
@@ -571,6 +581,206 @@ def _mesh_name(source) -> str:
 #: `body_from_mesh`: the largest voxelisation of a mesh it attempts
 MAX_MESH_VOXELS = 2e7
 
+#: `body_from_mesh`: voxels across the equivalent diameter of the grid the greedy cover runs on
+#: (the optimisation that follows runs on ``resolution``)
+GREEDY_RESOLUTION = 20
+
+#: `mesh_clump_errors`: voxels across the equivalent diameter of the grid errors are measured on
+ERROR_RESOLUTION = 80
+
+#: `body_from_mesh` with ``resolution="auto"``: the fit grid is refined (x 1.5, up to 80) while its own
+#: error (half its voxels' diagonal over d_eq) is more than this share of the clump's Hausdorff distance
+SURFACE_SHARE = 0.5
+
+#: `body_from_mesh`: the largest relative difference between the volume the fit grid's inside voxels hold
+#: and the volume the faces enclose before the mesh is taken to cross itself
+SELF_CROSSING = 0.03
+
+
+def optimise_clump(
+    c: Clump, mask, *, spacing=None, min_radius: float = 0.3, iterations: int = 50, origin=(0.0, 0.0, 0.0)
+) -> Clump:
+    """Move and resize a clump's spheres to fit a grain better: L-BFGS-B on a soft voxel precision.
+
+    The loss is the sum over sample points of (soft occupancy of the sphere union - inside)^2, the union's
+    boundary blurred over a voxel and then half a voxel (two rounds of ``iterations``); the points are every
+    voxel centre within 2 voxels of the grain's boundary and every second one (in each axis, weight 8)
+    further in or out (as far out as a sphere reaches). Radii stay
+    at or above ``min_radius`` times the grain's equivalent radius (and under the grain's largest inscribed
+    radius plus a voxel), centres within the grain's box; the clump with fewer wrong voxels of the mask,
+    this or the one given, is returned. The greedy
+    cover that `clump` makes only picks inscribed spheres on voxel centres; this moves them off the medial
+    axis and lets them bulge past the voxels where the grain's surface does (scipy's L-BFGS-B; the loss and
+    its gradient are compiled, `grainforge.kernels.union_loss`).
+
+    Parameters
+    ----------
+    c : Clump
+        The starting clump, in the mask's frame plus ``origin``.
+    mask : ndarray of bool, 3D
+        The grain, voxel i centred at ``origin + i * spacing``.
+    spacing : float or sequence of 3 float, optional
+    min_radius : float
+        Smallest member radius over the grain's equivalent radius.
+    iterations : int
+        L-BFGS-B iterations per round (0: the clump as it is).
+    origin : sequence of 3 float
+        Physical position of ``mask[0, 0, 0]``.
+
+    Returns
+    -------
+    Clump
+        The same number of spheres and the same mass properties.
+    """
+    from scipy.optimize import minimize
+
+    from .kernels import near_spheres, union_loss
+
+    m = _check_mask(mask)
+    sp = np.asarray(check_spacing(spacing, 3))
+    if int(iterations) <= 0:
+        return c
+    pad = np.pad(m, 3)
+    dist = np.where(pad, ndi.distance_transform_edt(pad, sampling=sp), ndi.distance_transform_edt(~pad, sampling=sp))
+    h = float(sp.min())
+    band = dist < 2.0 * h
+    sub = np.zeros(pad.shape, bool)
+    sub[::2, ::2, ::2] = True
+    reach = max(float(dist[pad].max()), float(c.radii.max())) + h  # the farthest a sphere reaches out
+    keep = band | (sub & (pad | (dist < reach)))
+    pts = (np.argwhere(keep) - 3) * sp + np.asarray(origin, float)
+    y = pad[keep].astype(float)
+    w = np.where(band, 1.0, 8.0)[keep]
+    n = c.n_spheres
+    r_low = min(min_radius * c.mass.equivalent_radius, float(c.radii.min()))
+    r_high = reach
+    x = np.concatenate([np.asarray(c.centers, float).ravel(), np.asarray(c.radii, float)])
+    inside_pts = pts[y > 0]
+    box_lo, box_hi = inside_pts.min(axis=0), inside_pts.max(axis=0)
+    bounds = [(box_lo[k], box_hi[k]) for _ in range(n) for k in range(3)] + [(r_low, r_high)] * n
+    x = np.clip(x, [b[0] for b in bounds], [b[1] for b in bounds])
+    near, loss = near_spheres(), union_loss()
+    grad = np.zeros(4 * n)
+    for tau in (h, 0.5 * h):
+        for chunk in range(0, int(iterations), 25):  # the near lists follow the spheres every 25 steps
+            ptr, idx = near(pts, x, n, 3.0 * h)
+
+            def f(v, tau=tau, ptr=ptr, idx=idx):
+                return loss(v, pts, y, w, tau, n, ptr, idx, grad), grad.copy()
+
+            steps = min(25, int(iterations) - chunk)
+            x = minimize(f, x, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": steps}).x
+    fitted = Clump(centers=x[: 3 * n].reshape(n, 3), radii=x[3 * n :], mass=c.mass)
+
+    def wrong(cl):  # voxels of the mask the clump gets wrong, counted exactly
+        return np.count_nonzero(_covered(pad.shape, sp, cl.centers - np.asarray(origin) + 3 * sp, cl.radii) ^ pad)
+
+    return fitted if wrong(fitted) <= wrong(c) else c
+
+
+def _fine_grid(mesh, pitch, shift):
+    """(mask, origin): the mesh's inside at the centres of a grid of ``pitch`` over its bounds (two voxels
+    of margin), the grid moved by ``shift`` voxels."""
+    from .mesh import rasterize
+
+    lo = np.asarray(mesh.bounds[0], float) - (2.0 + shift) * pitch
+    shape = np.ceil((np.asarray(mesh.bounds[1], float) - lo) / pitch + 2).astype(int)
+    return rasterize(np.asarray(mesh.vertices, float) - lo, mesh.faces, shape, spacing=(pitch,) * 3), lo
+
+
+def _sphere_surface_points(centers, radii, spacing):
+    """Points on the union of spheres' boundary: a Fibonacci lattice on each sphere (about one point per
+    ``spacing``^2), without the points inside another sphere."""
+    out = []
+    gap = np.linalg.norm(centers[:, None] - centers[None], axis=2)
+    for i, (c, r) in enumerate(zip(centers, radii)):
+        k = max(int(4 * np.pi * r * r / spacing**2), 12)
+        j = np.arange(k) + 0.5
+        phi = np.arccos(1 - 2 * j / k)
+        theta = np.pi * (1 + 5**0.5) * j
+        p = c + r * np.column_stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)])
+        others = np.flatnonzero((gap[i] < r + radii) & (np.arange(len(radii)) != i))
+        free = np.ones(k, bool)
+        for o in others:
+            free &= ((p - centers[o]) ** 2).sum(axis=1) >= radii[o] ** 2
+        out.append(p[free])
+    return np.concatenate(out)
+
+
+def mesh_clump_errors(mesh, centers, radii, *, resolution: int = ERROR_RESOLUTION) -> dict:
+    """Errors of a clump against a closed mesh itself, not a voxelisation of it.
+
+    Precision 1 - |mesh xor union| / |mesh| and Dice on a grid of ``resolution`` voxels across the
+    equivalent diameter over the mesh's bounds (voxel centres tested against the mesh by ray parity,
+    `grainforge.mesh.rasterize`, and against the spheres exactly); the union's volume, centroid and
+    inertia tensor on that grid against the mesh's exact ones (relative volume error, centroid offset
+    over d_eq, relative Frobenius error of the inertia); the symmetric Hausdorff distance between the
+    mesh's surface and the union's boundary over d_eq, from points sampled on both about d_eq / 100 apart:
+    a mesh point's distance to the union is exact outside it (to the nearest sphere), inside it the distance
+    to the union's samples; the union points farthest from the mesh's samples are measured exactly to its
+    triangles.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Closed and outward (`load_mesh`).
+    centers, radii : ndarray (n, 3), (n,)
+        The clump's spheres, in the mesh's frame.
+    resolution : int
+        Voxels across the equivalent diameter of the measuring grid.
+
+    Returns
+    -------
+    dict
+        The `ClumpErrors` fields.
+    """
+    from scipy.spatial import cKDTree
+
+    from .mesh import distance_to_surface
+
+    centers, radii = np.asarray(centers, float), np.asarray(radii, float)
+    volume = float(mesh.volume)
+    r_eq = (3.0 * volume / (4.0 * np.pi)) ** (1.0 / 3.0)
+    d_eq = 2.0 * r_eq
+    pitch = d_eq / int(resolution)
+    pad = int(np.ceil(max(0.0, float((centers + radii[:, None]).max(axis=0).max() - mesh.bounds[1].min())) / pitch))
+    inside, lo = _fine_grid(mesh, pitch, 0.37)
+    inside = np.pad(inside, pad)
+    lo = lo - pad * pitch
+    cov = _covered(inside.shape, (pitch,) * 3, centers - lo, radii)
+    n_g, n_c = np.count_nonzero(inside), np.count_nonzero(cov)
+    out = {
+        "precision": float(1.0 - np.count_nonzero(cov ^ inside) / n_g),
+        "dice": float(2.0 * np.count_nonzero(cov & inside) / (n_g + n_c)),
+        "volume_error": float(abs(n_c * pitch**3 - volume) / volume),
+    }
+    if n_c:
+        um = mass_properties(cov, spacing=pitch)
+        inertia = np.asarray(mesh.moment_inertia, float)
+        out["inertia_error"] = float(np.linalg.norm(um.inertia - inertia) / np.linalg.norm(inertia))
+        out["centroid_offset_over_deq"] = float(np.linalg.norm(um.centroid + lo - mesh.center_mass) / d_eq)
+    else:
+        out["inertia_error"], out["centroid_offset_over_deq"] = 1.0, float("inf")
+    step = d_eq / 100.0
+    on_mesh = np.asarray(mesh.sample(max(int(mesh.area / step**2), 2000), seed=0), float)
+    on_union = _sphere_surface_points(centers, radii, step)
+    # mesh -> union: exact where the point is outside the union (the nearest sphere's surface), else
+    # to the union's sampled boundary
+    gap = (np.linalg.norm(on_mesh[:, None] - centers[None], axis=2) - radii[None]).min(axis=1)
+    inner = gap < 0
+    to_union = gap.copy()
+    if inner.any():
+        to_union[inner] = cKDTree(on_union).query(on_mesh[inner])[0]
+    # union -> mesh: to the mesh's samples, then exactly (point to triangle) for the farthest 256
+    approx = cKDTree(on_mesh).query(on_union)[0]
+    far = np.argsort(approx)[-256:]
+    to_mesh = distance_to_surface(np.asarray(mesh.vertices, float), np.asarray(mesh.faces), on_union[far])
+    h = max(float(to_union.max()), float(to_mesh.max()))
+    out["hausdorff_over_deq"] = float(h / d_eq)
+    out["spheres"] = int(radii.size)
+    out["rmin_over_req"] = float(radii.min() / r_eq)
+    return out
+
 
 def body_from_mesh(
     source,
@@ -578,14 +788,20 @@ def body_from_mesh(
     spheres: int = 20,
     precision: float | None = None,
     min_radius: float = 0.3,
-    resolution: int = 40,
+    resolution: int | str = 40,
+    iterations: int = 50,
     label: int = 1,
 ) -> Body:
-    """A user's grain mesh (an STL of a scanned grain, say) -> `Body`.
+    """A user's grain mesh (an STL of a scanned grain, say) -> `Body`, its errors measured against the mesh.
 
-    Mass properties are the mesh's own (exact for the polyhedron); the clump is built on a voxelisation
-    with ``resolution`` voxels across the equivalent diameter (at least 6 across the thinnest extent),
-    and its errors are measured on that voxelisation.
+    Mass properties are the mesh's own (exact for the polyhedron). The clump: a greedy cover (`clump`) of
+    the mesh's inside at the centres of a grid of `GREEDY_RESOLUTION` voxels across the equivalent diameter,
+    then `optimise_clump` on the inside at ``resolution`` voxels across (inside tests by ray parity,
+    `grainforge.mesh.rasterize`: a voxel is the mesh's where its centre is). Errors (`mesh_clump_errors`)
+    are the clump's against the mesh on a grid of `ERROR_RESOLUTION` voxels across; ``surface_error`` is
+    the fit grid's own (half its voxels' diagonal over d_eq: its inside voxels' boundary lies that close to
+    the mesh) and ``surface_share`` that over the clump's Hausdorff distance. ``resolution="auto"`` starts at
+    40 and refines the fit grid (x 1.5, up to 80) while ``surface_share`` is over `SURFACE_SHARE`.
 
     Parameters
     ----------
@@ -594,47 +810,76 @@ def body_from_mesh(
     spheres : int
         Member spheres of the clump (at most).
     precision : float, optional
-        Instead of ``spheres``: the fewest spheres that reach this voxel precision.
+        Instead of ``spheres``: the fewest spheres whose greedy cover reaches this voxel precision.
     min_radius : float
         Smallest member radius over the grain's equivalent radius.
-    resolution : int
-        Voxels along the mesh's longest side for the clump's voxel grid.
+    resolution : int or "auto"
+        Voxels across the equivalent diameter of the grid the spheres are fitted on (the grid is also
+        at least 6 voxels across the mesh's thinnest extent).
+    iterations : int
+        L-BFGS-B iterations per round of `optimise_clump` (0: the greedy cover alone).
     label : int
 
     Returns
     -------
     Body
     """
-    from trimesh.voxel import creation
-
     mesh = load_mesh(source)
+    name = _mesh_name(source)
+    auto = resolution == "auto"
+    if not auto and (isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 8):
+        raise InputError(f"resolution must be an integer of at least 8 or 'auto', got {resolution!r}")
+    if int(iterations) < 0:
+        raise InputError(f"iterations must be 0 or more, got {iterations!r}")
     d_eq = 2.0 * (3.0 * mesh.volume / (4.0 * np.pi)) ** (1.0 / 3.0)
-    pitch = min(d_eq / int(resolution), float(mesh.extents.min()) / 6.0)
-    cells = float(np.prod(np.ceil(mesh.extents / pitch) + 1))
-    if cells > MAX_MESH_VOXELS:
-        raise InputError(
-            f"{_mesh_name(source)}: voxelising this mesh at a pitch of {pitch:.3g} (its thinnest extent over 6) takes "
-            f"{cells:.3g} voxels (more than {MAX_MESH_VOXELS:.0e}): a mesh this elongated needs a lower "
-            f"--resolution or remeshing"
-        )
-    try:
-        grid = creation.voxelize(mesh, pitch=pitch).fill()
-    except ValueError as exc:  # trimesh subdivides until every edge is under the pitch
-        raise InputError(
-            f"{_mesh_name(source)}: the mesh cannot be voxelised at a pitch of {pitch:.3g} (its thinnest extent over "
-            f"6): {exc}. A mesh this elongated needs fewer voxels (a lower resolution) or remeshing"
-        ) from exc
-    mask = np.asarray(grid.matrix, bool)  # indexed (x, y, z): the clump is built in xyz directly
-    origin = np.asarray(grid.transform[:3, 3], float)
-    c = clump(mask, spacing=pitch, spheres=spheres, precision=precision, min_radius=min_radius)
-    err = clump_errors(mask, c, spacing=pitch).__dict__.copy()
-    err["voxel_pitch"] = float(pitch)
+    thin = float(mesh.extents.min())
+
+    def grid(res, shift=0.0):
+        pitch = min(d_eq / res, thin / 6.0)
+        cells = float(np.prod(np.ceil(mesh.extents / pitch) + 5))
+        if cells > MAX_MESH_VOXELS:
+            raise InputError(
+                f"{name}: voxelising this mesh at a pitch of {pitch:.3g} (its thinnest extent over 6) takes "
+                f"{cells:.3g} voxels (more than {MAX_MESH_VOXELS:.0e}): a mesh this elongated needs a lower "
+                f"--resolution or remeshing"
+            )
+        mask, lo = _fine_grid(mesh, pitch, shift)
+        if not mask.any():
+            raise InputError(f"{name}: no voxel centre of a grid of pitch {pitch:.3g} lies inside the mesh")
+        return mask, lo, pitch
+
+    coarse, lo_c, pitch_c = grid(GREEDY_RESOLUTION, 0.5)
+    c = clump(coarse, spacing=pitch_c, spheres=spheres, precision=precision, min_radius=min_radius)
+    c = Clump(centers=c.centers + lo_c, radii=c.radii, mass=c.mass)
+    res = 40 if auto else int(resolution)
+    while True:
+        fine, lo_f, pitch_f = grid(res, 0.5)
+        held = np.count_nonzero(fine) * pitch_f**3 / mesh.volume - 1.0
+        if abs(held) > SELF_CROSSING:
+            raise InputError(
+                f"{name}: the voxel centres inside the surface hold {held:+.1%} of the volume its faces enclose: "
+                "the surface crosses itself (or parts of it overlap); a grain needs one closed surface that does "
+                "not intersect itself (repair it, e.g. with a boolean union of its parts)"
+            )
+        fitted = optimise_clump(c, fine, spacing=pitch_f, min_radius=min_radius, iterations=iterations, origin=lo_f)
+        err = mesh_clump_errors(mesh, fitted.centers, fitted.radii)
+        surface = 0.5 * 3**0.5 * pitch_f / d_eq  # the fit voxels' boundary lies within this of the mesh
+        share = surface / max(err["hausdorff_over_deq"], 1e-9)
+        if not auto or share <= SURFACE_SHARE or res >= 80:
+            break
+        res, c = min(int(res * 1.5), 80), fitted
+    err["surface_error"] = float(surface)
+    err["surface_share"] = float(share)
+    err["resolution"] = int(res)
+    err["voxel_pitch"] = float(pitch_f)
     err["mesh_faces"] = int(len(mesh.faces))
-    err["mesh_volume_error"] = float(abs(c.mass.volume - mesh.volume) / mesh.volume)  # of the voxelisation
+    err["mesh_volume_error"] = 0.0  # the body's mass properties are the mesh's own
+    if mesh.metadata.get("grainforge_repaired"):
+        err["repaired"] = mesh.metadata["grainforge_repaired"]
     return Body(
         label=int(label),
-        centers=c.centers + origin,
-        radii=np.asarray(c.radii, float),
+        centers=fitted.centers,
+        radii=np.asarray(fitted.radii, float),
         volume=float(mesh.volume),
         centroid=np.asarray(mesh.center_mass, float),
         inertia=np.asarray(mesh.moment_inertia, float),

@@ -193,14 +193,22 @@ def _cmd_clump(args) -> int:
     bodies = BodySet.from_bodies([body], meta={"source": str(src)})
     dem.write_yade_clumps(out / "clumps.txt", bodies)
     dem.write_body_table(out / "bodies.csv", bodies)
-    dem.write_liggghts_templates(out / "liggghts", bodies, density=args.density)
+    liggghts = body.n_spheres >= 2  # a LIGGGHTS multisphere template needs 2 spheres
+    if liggghts:
+        dem.write_liggghts_templates(out / "liggghts", bodies, density=args.density)
     e = body.errors
+    against = "the mesh" if "surface_error" in e else "the voxels"
     print(
-        f"{src.name}: {body.n_spheres} spheres, precision {e['precision']:.4f}, Dice {e['dice']:.4f}, "
-        f"volume error {e['volume_error']:.4f}, inertia error {e['inertia_error']:.4f}, "
-        f"Hausdorff/d_eq {e['hausdorff_over_deq']:.4f}, r_min/r_eq {e['rmin_over_req']:.3f}"
+        f"{src.name}: {body.n_spheres} spheres; against {against}: precision {e['precision']:.4f}, "
+        f"Dice {e['dice']:.4f}, volume error {e['volume_error']:.4f}, inertia error {e['inertia_error']:.4f}, "
+        f"Hausdorff/d_eq {e['hausdorff_over_deq']:.4f}; r_min/r_eq {e['rmin_over_req']:.3f}"
     )
-    print(f"wrote {out}/clumps.txt (YADE), bodies.csv (exact mass properties), liggghts/ (template)")
+    if "repaired" in e:
+        print(f"{src.name}: repaired before clumping: {e['repaired']}")
+    print(
+        f"wrote {out}/clumps.txt (YADE), bodies.csv (exact mass properties)"
+        + (", liggghts/ (template)" if liggghts else " (no LIGGGHTS template: it needs 2 spheres or more)")
+    )
     return 0
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
+from .mesh import distance_to_surface, winding_number
 
 __all__ = ["Container", "box", "cylinder", "from_mesh"]
 
@@ -111,9 +112,9 @@ class Container:
         # a mesh: winding number (the points above the top are tested against the extruded walls)
         q = p.copy()
         q[:, 2] = np.minimum(q[:, 2], self.bounds[1, 2] - 1e-9)
-        inside = _winding_number(self.vertices, self.faces, q) > 0.5
+        inside = winding_number(self.vertices, self.faces, q) > 0.5
         if margin > 0:
-            inside &= _distance_to_surface(self.vertices, self.faces, q) >= margin
+            inside &= distance_to_surface(self.vertices, self.faces, q) >= margin
         return inside & inside_z
 
     def penetration(self, centers, radii, *, top: float | None = None) -> np.ndarray:
@@ -132,7 +133,7 @@ class Container:
         else:
             high = max(self.bounds[1, 2], float(c[:, 2].max() + r.max())) + 1.0
             v, f = self.walls(top=high if top is None else top)
-            d = _distance_to_surface(v, f, c)
+            d = distance_to_surface(v, f, c)
             d = np.where(self.contains(c, top=np.inf), d, -d)
         return np.maximum(0.0, r - d)
 
@@ -237,57 +238,3 @@ def from_mesh(source) -> Container:
     m = load_mesh(source)
     lo, hi = m.bounds
     return Container("mesh", np.asarray(m.vertices, float), np.asarray(m.faces), tuple(hi - lo), lo.copy())
-
-
-def _winding_number(v, f, points, chunk: int = 2048) -> np.ndarray:
-    """Generalised winding number of a closed, outward-oriented mesh at each point (1 inside, 0 outside)."""
-    tri = v[f]
-    out = np.empty(len(points))
-    for s in range(0, len(points), chunk):
-        p = points[s : s + chunk]
-        a, b, c = (tri[None, :, k, :] - p[:, None, :] for k in range(3))
-        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
-        det = np.einsum("pij,pij->pi", a, np.cross(b, c))
-        den = (
-            la * lb * lc
-            + np.einsum("pij,pij->pi", a, b) * lc
-            + np.einsum("pij,pij->pi", b, c) * la
-            + np.einsum("pij,pij->pi", c, a) * lb
-        )
-        out[s : s + chunk] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
-    return out
-
-
-def _distance_to_surface(v, f, points, chunk: int = 1024) -> np.ndarray:
-    """Unsigned distance from points to a triangle mesh (exact point-triangle distance, brute force)."""
-    tri = v[f]
-    out = np.empty(len(points))
-    for s in range(0, len(points), chunk):
-        p = points[s : s + chunk]
-        out[s : s + chunk] = np.sqrt(_point_triangle_d2(p, tri).min(axis=1))
-    return out
-
-
-def _point_triangle_d2(p, tri):
-    """Squared distances (P, T) from points to triangles: the closest point on each triangle."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    ab, ac = b - a, c - a
-    n = np.cross(ab, ac)
-    nn = (n * n).sum(1)
-    ap = p[:, None, :] - a[None]
-    # barycentric coordinates of the projection onto the plane
-    d1 = np.einsum("ptk,tk->pt", ap, ab)
-    d2 = np.einsum("ptk,tk->pt", ap, ac)
-    aa, bb, abac = (ab * ab).sum(1), (ac * ac).sum(1), (ab * ac).sum(1)
-    den = aa * bb - abac**2 + 1e-300
-    u = (bb * d1 - abac * d2) / den
-    w = (aa * d2 - abac * d1) / den
-    inside = (u >= 0) & (w >= 0) & (u + w <= 1)
-    plane = np.einsum("ptk,tk->pt", ap, n) ** 2 / (nn + 1e-300)
-    best = np.where(inside, plane, np.inf)
-    for s, e in ((a, b), (b, c), (c, a)):
-        se = e - s
-        t = np.clip(np.einsum("ptk,tk->pt", p[:, None, :] - s[None], se) / ((se * se).sum(1) + 1e-300), 0, 1)
-        q = s[None] + t[..., None] * se[None]
-        best = np.minimum(best, ((p[:, None, :] - q) ** 2).sum(2))
-    return best

@@ -4,20 +4,34 @@ Each is the inner loop of an exact computation whose library form is much slower
 the flood of `grainforge.segment.h_maxima` (skimage's reconstruction sorts the whole image), the
 union-find sweep of `grainforge.mismatch.waist_depth` (a labelling of the grain per distance level),
 the level-set steps of `grainforge.refine.fit_sphere_mesh` (numpy calls on a 642-vertex mesh sixty times
-a grain), the Taubin iterations of `grainforge.mesh.taubin` (two sparse products a step on every grain
-measured), and the mass sums and capped step of `grainforge.refine.evolve` (numpy's gathers on a 1280-face
-mesh, about 0.6 ms a step, tens of steps a grain). Each is tested against the slow form. The kernels are module-level
-functions so that numba's cache finds them again in a new process (a kernel built inside a function would be
-compiled anew at every call).
+a grain), the sphere-union loss of `grainforge.bodies.optimise_clump` (a sum over tens of thousands of
+sample points and their nearby spheres at every L-BFGS step), the Taubin iterations of
+`grainforge.mesh.taubin` (two sparse products a step on every grain measured), and the mass sums and
+capped step of `grainforge.refine.evolve` (numpy's gathers on a 1280-face mesh, about 0.6 ms a step,
+tens of steps a grain). Each is tested against the slow form (the union loss against finite
+differences). The kernels are module-level functions so that numba's cache finds them again in a new
+process (a kernel built inside a function would be compiled anew at every call).
 This module is imported only where a kernel is used, so numba loads only then.
 """
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
-__all__ = ["h_maxima_flood", "waist_sweep", "sphere_fit", "taubin_steps", "mesh_mass", "mesh_volume", "bounded_flip"]
+__all__ = [
+    "h_maxima_flood",
+    "waist_sweep",
+    "sphere_fit",
+    "taubin_steps",
+    "mesh_mass",
+    "mesh_volume",
+    "bounded_flip",
+    "near_spheres",
+    "union_loss",
+]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -355,6 +369,85 @@ def _bounded_flip_kernel(v, new, edges, faces, share):  # pragma: no cover - com
         if p0 * q0 + p1 * q1 + p2 * q2 <= 0.0:
             return cand, True
     return cand, False
+
+
+@numba.njit(cache=True, nogil=True)
+def _near_spheres_kernel(p, x, n, margin):  # pragma: no cover - compiled
+    count = np.zeros(p.shape[0] + 1, np.int64)
+    for j in range(p.shape[0]):
+        for i in range(n):
+            dx, dy, dz = p[j, 0] - x[3 * i], p[j, 1] - x[3 * i + 1], p[j, 2] - x[3 * i + 2]
+            rr = x[3 * n + i] + margin
+            if dx * dx + dy * dy + dz * dz < rr * rr:
+                count[j + 1] += 1
+    ptr = np.cumsum(count)
+    idx = np.empty(ptr[-1], np.int64)
+    for j in range(p.shape[0]):
+        k = ptr[j]
+        for i in range(n):
+            dx, dy, dz = p[j, 0] - x[3 * i], p[j, 1] - x[3 * i + 1], p[j, 2] - x[3 * i + 2]
+            rr = x[3 * n + i] + margin
+            if dx * dx + dy * dy + dz * dz < rr * rr:
+                idx[k] = i
+                k += 1
+    return ptr, idx
+
+
+@numba.njit(cache=True, nogil=True)
+def _union_loss_kernel(x, p, y, w, tau, n, ptr, idx, grad):  # pragma: no cover - compiled
+    for k in range(grad.size):
+        grad[k] = 0.0
+    total = 0.0
+    for j in range(p.shape[0]):
+        px, py, pz = p[j, 0], p[j, 1], p[j, 2]
+        best, zb, db = -1, -1e300, 1.0
+        for q in range(ptr[j], ptr[j + 1]):
+            i = idx[q]
+            dx, dy, dz = px - x[3 * i], py - x[3 * i + 1], pz - x[3 * i + 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz) + 1e-12
+            zi = (x[3 * n + i] - d) / tau
+            if zi > zb:
+                best, zb, db = i, zi, d
+        if best < 0:
+            total += w[j] * y[j] * y[j]
+            continue
+        o = 1.0 / (1.0 + math.exp(-zb)) if zb > -500.0 else 0.0
+        e = o - y[j]
+        total += w[j] * e * e
+        g = 2.0 * w[j] * e * o * (1.0 - o) / tau
+        if g == 0.0:
+            continue
+        i = best
+        grad[3 * n + i] += g
+        grad[3 * i] += g * (px - x[3 * i]) / db
+        grad[3 * i + 1] += g * (py - x[3 * i + 1]) / db
+        grad[3 * i + 2] += g * (pz - x[3 * i + 2]) / db
+    return total
+
+
+def near_spheres():
+    """kernel(p, x, n, margin) -> (ptr, idx): for every point ``p[j]`` the spheres (centres ``x[3i:3i+3]``,
+    radii ``x[3n + i]``) whose radius plus ``margin`` reaches it, as CSR arrays (``idx[ptr[j]:ptr[j+1]]``).
+
+    Returns
+    -------
+    numba function
+    """
+    return _near_spheres_kernel
+
+
+def union_loss():
+    """kernel(x, p, y, w, tau, n, ptr, idx, grad) -> loss, writing its gradient into ``grad``: the sum over
+    points j of ``w[j] (o_j - y[j])**2``, with o_j = sigmoid(max_i (r_i - |p_j - c_i|) / tau) the soft
+    occupancy of the union of the spheres listed for j: the union's own boundary (the nearest sphere
+    surface decides), blurred over ``tau``; a sum over spheres would move the blurred boundary out where
+    spheres overlap and bias the fit inward. ``x`` holds the n centres then the n radii.
+
+    Returns
+    -------
+    numba function
+    """
+    return _union_loss_kernel
 
 
 def h_maxima_flood():

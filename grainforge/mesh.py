@@ -41,6 +41,8 @@ __all__ = [
     "bounded_step",
     "icosphere",
     "rasterize",
+    "winding_number",
+    "distance_to_surface",
     "to_trimesh",
     "decimate",
 ]
@@ -543,6 +545,86 @@ def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
         iz = np.clip(np.ceil(z), 0, shape[0]).astype(np.int64)  # the first voxel centre above the face
         np.add.at(toggles, (iz, jy[hit], jx[hit]), 1)
     return (np.cumsum(toggles[:-1], axis=0) & 1).astype(bool)
+
+
+def winding_number(v, f, points, chunk: int = 2048) -> np.ndarray:
+    """Generalised winding number of a closed, outward-oriented mesh at each point (1 inside, 0 outside).
+
+    Parameters
+    ----------
+    v : ndarray, (V, 3)
+    f : ndarray of int, (F, 3)
+    points : ndarray, (P, 3)
+    chunk : int
+        Points per vectorised block.
+
+    Returns
+    -------
+    ndarray, (P,)
+    """
+    tri = v[f]
+    out = np.empty(len(points))
+    for s in range(0, len(points), chunk):
+        p = points[s : s + chunk]
+        a, b, c = (tri[None, :, k, :] - p[:, None, :] for k in range(3))
+        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+        det = np.einsum("pij,pij->pi", a, np.cross(b, c))
+        den = (
+            la * lb * lc
+            + np.einsum("pij,pij->pi", a, b) * lc
+            + np.einsum("pij,pij->pi", b, c) * la
+            + np.einsum("pij,pij->pi", c, a) * lb
+        )
+        out[s : s + chunk] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
+    return out
+
+
+def distance_to_surface(v, f, points, chunk: int = 1024) -> np.ndarray:
+    """Unsigned distance from points to a triangle mesh (exact point-triangle distance, brute force).
+
+    Parameters
+    ----------
+    v : ndarray, (V, 3)
+    f : ndarray of int, (F, 3)
+    points : ndarray, (P, 3)
+    chunk : int
+        Points per vectorised block.
+
+    Returns
+    -------
+    ndarray, (P,)
+    """
+    tri = v[f]
+    out = np.empty(len(points))
+    for s in range(0, len(points), chunk):
+        p = points[s : s + chunk]
+        out[s : s + chunk] = np.sqrt(_point_triangle_d2(p, tri).min(axis=1))
+    return out
+
+
+def _point_triangle_d2(p, tri):
+    """Squared distances (P, T) from points to triangles: the closest point on each triangle."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac = b - a, c - a
+    n = np.cross(ab, ac)
+    nn = (n * n).sum(1)
+    ap = p[:, None, :] - a[None]
+    # barycentric coordinates of the projection onto the plane
+    d1 = np.einsum("ptk,tk->pt", ap, ab)
+    d2 = np.einsum("ptk,tk->pt", ap, ac)
+    aa, bb, abac = (ab * ab).sum(1), (ac * ac).sum(1), (ab * ac).sum(1)
+    den = aa * bb - abac**2 + 1e-300
+    u = (bb * d1 - abac * d2) / den
+    w = (aa * d2 - abac * d1) / den
+    inside = (u >= 0) & (w >= 0) & (u + w <= 1)
+    plane = np.einsum("ptk,tk->pt", ap, n) ** 2 / (nn + 1e-300)
+    best = np.where(inside, plane, np.inf)
+    for s, e in ((a, b), (b, c), (c, a)):
+        se = e - s
+        t = np.clip(np.einsum("ptk,tk->pt", p[:, None, :] - s[None], se) / ((se * se).sum(1) + 1e-300), 0, 1)
+        q = s[None] + t[..., None] * se[None]
+        best = np.minimum(best, ((p[:, None, :] - q) ** 2).sum(2))
+    return best
 
 
 def to_trimesh(vertices, faces, process=True):

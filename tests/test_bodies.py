@@ -79,9 +79,8 @@ def test_small_and_thin_grains_give_valid_clumps(shape):
 
 def test_bad_requests():
     m = ball(5)
-    with pytest.raises(InputError, match="at least 2 spheres"):
-        clump(m, spheres=1)
-    with pytest.raises(InputError, match="at least 2 spheres"):
+    assert clump(m, spheres=1).n_spheres == 1
+    with pytest.raises(InputError, match="at least 1 sphere"):
         clump(m, spheres=0)
     with pytest.raises(InputError, match="empty"):
         clump(np.zeros((5, 5, 5), bool))
@@ -187,8 +186,8 @@ def test_bad_meshes_are_named(tmp_path):
     junk.write_bytes(b"\x00\x01 not a mesh")
     with pytest.raises(InputError, match="junk.stl"):
         load_mesh(junk)
-    with pytest.raises(InputError, match="at least 2 spheres"):
-        body_from_mesh(trimesh.creation.icosphere(2), spheres=1)
+    with pytest.raises(InputError, match="at least 1 sphere"):
+        body_from_mesh(trimesh.creation.icosphere(2), spheres=0)
 
 
 def _two_grains():

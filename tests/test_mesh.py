@@ -9,7 +9,7 @@ from grainforge import mesh
 
 
 def test_rasterize_matches_the_exact_inside_test():
-    from grainforge.containers import _winding_number
+    from grainforge.mesh import winding_number
 
     torus = trimesh.creation.torus(major_radius=9.0, minor_radius=3.5, major_sections=48, minor_sections=24)
     v = np.asarray(torus.vertices) + 14.0
@@ -17,14 +17,14 @@ def test_rasterize_matches_the_exact_inside_test():
     shape = (28, 28, 28)
     got = mesh.rasterize(v, f, shape)
     grid = np.argwhere(np.ones(shape, bool)).astype(float)
-    exact = (np.abs(_winding_number(v, f, grid)) > 0.5).reshape(shape)
+    exact = (np.abs(winding_number(v, f, grid)) > 0.5).reshape(shape)
     assert exact.sum() > 1000 and not got[14, 14, 14]  # the hole of a torus: a grain not star-shaped
     assert np.array_equal(got, exact)  # ray parity is exact at voxel centres off the surface
     assert np.array_equal(mesh.rasterize(v, f[:, ::-1], shape), exact)  # either orientation
     sp = (0.5, 1.0, 2.0)  # anisotropic voxels, a box the torus does not fill
     shape2 = (60, 30, 16)
     grid2 = np.argwhere(np.ones(shape2, bool)) * np.asarray(sp)
-    exact2 = (np.abs(_winding_number(v, f, grid2)) > 0.5).reshape(shape2)
+    exact2 = (np.abs(winding_number(v, f, grid2)) > 0.5).reshape(shape2)
     assert np.array_equal(mesh.rasterize(v, f, shape2, spacing=sp), exact2)
 
 
