@@ -586,7 +586,7 @@ MAX_MESH_VOXELS = 2e7
 GREEDY_RESOLUTION = 20
 
 #: `mesh_clump_errors`: voxels across the equivalent diameter of the grid errors are measured on
-ERROR_RESOLUTION = 80
+ERROR_RESOLUTION = 64
 
 #: `body_from_mesh` with ``resolution="auto"``: the fit grid is refined (x 1.5, up to 80) while its own
 #: error (half its voxels' diagonal over d_eq) is more than this share of the clump's Hausdorff distance
@@ -715,7 +715,7 @@ def mesh_clump_errors(mesh, centers, radii, *, resolution: int = ERROR_RESOLUTIO
     `grainforge.mesh.rasterize`, and against the spheres exactly); the union's volume, centroid and
     inertia tensor on that grid against the mesh's exact ones (relative volume error, centroid offset
     over d_eq, relative Frobenius error of the inertia); the symmetric Hausdorff distance between the
-    mesh's surface and the union's boundary over d_eq, from points sampled on both about d_eq / 100 apart:
+    mesh's surface and the union's boundary over d_eq, from points sampled on both about d_eq / 60 apart:
     a mesh point's distance to the union is exact outside it (to the nearest sphere), inside it the distance
     to the union's samples; the union points farthest from the mesh's samples are measured exactly to its
     triangles.
@@ -761,7 +761,7 @@ def mesh_clump_errors(mesh, centers, radii, *, resolution: int = ERROR_RESOLUTIO
         out["centroid_offset_over_deq"] = float(np.linalg.norm(um.centroid + lo - mesh.center_mass) / d_eq)
     else:
         out["inertia_error"], out["centroid_offset_over_deq"] = 1.0, float("inf")
-    step = d_eq / 100.0
+    step = d_eq / 60.0
     on_mesh = np.asarray(mesh.sample(max(int(mesh.area / step**2), 2000), seed=0), float)
     on_union = _sphere_surface_points(centers, radii, step)
     # mesh -> union: exact where the point is outside the union (the nearest sphere's surface), else
@@ -849,7 +849,9 @@ def body_from_mesh(
         return mask, lo, pitch
 
     coarse, lo_c, pitch_c = grid(GREEDY_RESOLUTION, 0.5)
-    c = clump(coarse, spacing=pitch_c, spheres=spheres, precision=precision, min_radius=min_radius)
+    c = clump(
+        coarse, spacing=pitch_c, spheres=spheres, precision=precision, min_radius=min_radius, max_candidates=800
+    )
     c = Clump(centers=c.centers + lo_c, radii=c.radii, mass=c.mass)
     res = 40 if auto else int(resolution)
     while True:

@@ -104,3 +104,17 @@ def three_phase_scan(solid, *, seed=3, grain=32000.0, matrix=24000.0, pore=5000.
     pores &= ~ndi.binary_dilation(solid, iterations=gap)
     g = np.where(solid, grain, np.where(pores, pore, matrix)) + noise * rng.standard_normal(solid.shape)
     return np.clip(g, 0, 65535).astype(np.uint16)
+
+
+def bumpy_grain(seed=0, faces=250):
+    """An irregular grain: an icosphere with six random low-order bumps, stretched 1.3 : 1 : 0.75."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(3)
+    v = np.asarray(m.vertices)
+    rng = np.random.default_rng(seed)
+    d = np.ones(len(v))
+    for _ in range(6):
+        k = rng.normal(size=3)
+        d += 0.12 * np.cos(3 * v @ (k / np.linalg.norm(k)) + rng.uniform(0, 2 * np.pi))
+    return trimesh.Trimesh(v * d[:, None] * [1.3, 1.0, 0.75], m.faces).simplify_quadric_decimation(face_count=faces)

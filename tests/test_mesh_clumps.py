@@ -9,19 +9,7 @@ from grainforge.bodies import body_from_mesh, clump, clump_errors, load_mesh, me
 from grainforge.errors import InputError
 from grainforge.mesh import winding_number
 
-from shapes import ellipsoid
-
-
-def bumpy_grain(seed=0, faces=250):
-    """An irregular grain: an icosphere with six random low-order bumps, stretched 1.3 : 1 : 0.75."""
-    m = trimesh.creation.icosphere(3)
-    v = np.asarray(m.vertices)
-    rng = np.random.default_rng(seed)
-    d = np.ones(len(v))
-    for _ in range(6):
-        k = rng.normal(size=3)
-        d += 0.12 * np.cos(3 * v @ (k / np.linalg.norm(k)) + rng.uniform(0, 2 * np.pi))
-    return trimesh.Trimesh(v * d[:, None] * [1.3, 1.0, 0.75], m.faces).simplify_quadric_decimation(face_count=faces)
+from shapes import bumpy_grain, ellipsoid
 
 
 def independent_precision(mesh, centers, radii, per_deq=40, shift=0.21):
@@ -57,7 +45,7 @@ def test_a_sphere_mesh_with_one_sphere():
     assert b.n_spheres == 1 and b.errors["precision"] >= 0.98
     np.testing.assert_allclose(b.centers[0], 0.0, atol=0.02)
     assert b.radii[0] == pytest.approx(2.0, rel=0.01)
-    assert b.errors["hausdorff_over_deq"] < 0.01
+    assert b.errors["hausdorff_over_deq"] < 1 / 60  # the measure samples both surfaces d_eq / 60 apart
 
 
 def test_precision_rises_with_spheres_on_an_irregular_grain():
@@ -81,7 +69,8 @@ def test_optimising_a_greedy_cover_improves_it_and_never_makes_it_worse():
 def test_mesh_errors_of_an_exact_sphere():
     ball = trimesh.creation.icosphere(4, radius=1.0)
     e = mesh_clump_errors(ball, np.zeros((1, 3)), np.array([1.0]))
-    assert e["precision"] > 0.99 and e["volume_error"] < 0.01 and e["hausdorff_over_deq"] < 0.01
+    assert e["precision"] > 0.99 and e["volume_error"] < 0.01
+    assert e["hausdorff_over_deq"] < 1 / 60  # the measure samples both surfaces d_eq / 60 apart
     assert e["inertia_error"] < 0.02 and e["centroid_offset_over_deq"] < 1e-3
     half = mesh_clump_errors(ball, np.zeros((1, 3)), np.array([0.5 ** (1 / 3)]))  # half the volume
     assert half["precision"] == pytest.approx(0.5, abs=0.01)
