@@ -5,7 +5,8 @@ and 300-face meshes, settled with YADE (2 threads) and with LIGGGHTS (serial: mu
 LIGGGHTS-PUBLIC) into the same cylinder, 1 mm voxels (as the demo), E chosen by `contact_young` (the scene's
 ``young = "auto"``: the softest that keeps overlaps under 0.5 % of d_eq under the pack's weight) or ``--young``.
 Each engine from each ``--starts`` (the pour, or the generated arrangement with its overlaps removed).
-Reported: steps, seconds, sphere-steps per second, settled, escaped, the porosity of the interior and of the
+Reported: steps, seconds, sphere-steps per second (and per core: YADE's 2 threads, LIGGGHTS' one process,
+LAMMPS' ranks), settled, escaped, the porosity of the interior and of the
 wall zone beside the generated pack's, the interior's S2 error against the scan, coordination and fabric
 anisotropy beside the generated pack's, the move from the generated pose (`grainforge.settle.settle_pack`);
 then grainforge's check (fcl, spheres) of the
@@ -14,7 +15,8 @@ same meshes at the same poses, timed in the same run (the ratio is the number th
 
 Run:  python benchmarks/settle.py [--quick] [--engines yade liggghts lammps:1 lammps:2] [--starts pour generated]
       [--spheres N]
-(``lammps:N``: LAMMPS under ``mpirun -np N``; its E is `contact_young`'s Hertz modulus, as the scene gives it.)
+(``lammps:N``: LAMMPS under ``mpirun -np N``; its E is `contact_young`'s Hertz modulus, as the scene gives it;
+LAMMPS' rows are followed by its own timing breakdown: Pair, Neigh, Comm, ..., atoms and ghost atoms per rank.)
 """
 
 from __future__ import annotations
@@ -116,12 +118,13 @@ def main(argv=None):
         flush=True,
     )
     print(
-        "\n| engine | start | grains | spheres | steps | seconds | sphere-steps/s | settled | escaped | porosity "
-        "interior (generated) | wall zone (generated) | S2 error interior | coordination (generated) | "
+        "\n| engine | start | grains | spheres | steps | seconds | sphere-steps/s | per core | settled | escaped | "
+        "porosity interior (generated) | wall zone (generated) | S2 error interior | coordination (generated) | "
         "fabric anisotropy (generated) | move / d_eq median, p95 | pairs > 1 % | max penetration / d_eq | "
         "walls > 1 % | check s |"
     )
-    print("|" + "---|" * 20)
+    print("|" + "---|" * 21)
+    costs = []
     final_for_meshes = None
     for spec, start in [(e, s) for e in args.engines for s in args.starts]:
         engine, _, ranks = spec.partition(":")
@@ -153,6 +156,9 @@ def main(argv=None):
         res, m, final = sp.result, sp.measures, sp.bodies
         chk = check(final, cyl)
         sps = bodies.radii.size * res.steps / res.seconds
+        cores = {"yade": 2, "liggghts": 1}.get(engine) or int(ranks or 1)
+        if res.costs:
+            costs.append((spec, res.costs))
         move = (
             f"{m['displacement_median_over_deq']:.2f}, {m['displacement_p95_over_deq']:.2f}"
             if "displacement_median_over_deq" in m
@@ -160,6 +166,7 @@ def main(argv=None):
         )
         print(
             f"| {spec} | {start} | {len(bodies)} | {bodies.radii.size} | {res.steps} | {res.seconds:.0f} | {sps:.3g} | "
+            f"{sps / cores:.3g} | "
             f"{res.settled} | {len(res.escaped)} | {m['porosity_interior']:.3f} "
             f"({m['porosity_interior_generated']:.3f}) | {m['porosity_wall']:.3f} "
             f"({m['porosity_wall_generated']:.3f}) | "
@@ -178,6 +185,21 @@ def main(argv=None):
                 f"\n{engine}'s settled pack, mesh bodies, every pair, medians of 3: fcl manager {tf:.2f} s "
                 f"({nf} touching pairs), trimesh CollisionManager {tt:.2f} s ({nt}); trimesh / fcl = {tt / tf:.1f}\n",
                 flush=True,
+            )
+
+    if costs:
+        print("\nLAMMPS' own timing breakdown (seconds averaged over ranks, summed over the run's blocks):")
+        print(
+            "| run | ranks | loop s | Pair | Neigh | Comm | Modify | Other | Comm share | atoms per rank | "
+            "ghosts per rank |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for spec, c in costs:
+            sec = c["sections"]
+            print(
+                f"| {spec} | {c['ranks']} | {c['loop_seconds']:.0f} | {sec.get('Pair', 0):.0f} | "
+                f"{sec.get('Neigh', 0):.0f} | {sec.get('Comm', 0):.0f} | {sec.get('Modify', 0):.0f} | "
+                f"{sec.get('Other', 0):.0f} | {c['comm_share']:.3f} | {c['local_atoms']:.0f} | {c['ghost_atoms']:.0f} |"
             )
 
 

@@ -849,9 +849,7 @@ def body_from_mesh(
         return mask, lo, pitch
 
     coarse, lo_c, pitch_c = grid(GREEDY_RESOLUTION, 0.5)
-    c = clump(
-        coarse, spacing=pitch_c, spheres=spheres, precision=precision, min_radius=min_radius, max_candidates=800
-    )
+    c = clump(coarse, spacing=pitch_c, spheres=spheres, precision=precision, min_radius=min_radius, max_candidates=800)
     c = Clump(centers=c.centers + lo_c, radii=c.radii, mass=c.mass)
     res = 40 if auto else int(resolution)
     while True:

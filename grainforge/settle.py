@@ -362,7 +362,8 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
 class SettleResult:
     """A settling run: the final ``poses`` (pack units; NaN for bodies the engine lost), whether it
     ``settled``, its ``steps``, engine ``seconds`` and timestep ``dt`` (s), the bodies ``escaped`` (lost or
-    out of the container), the settled test's ``history``, warnings (``messages``) and the engine's ``log``."""
+    out of the container), the settled test's ``history``, warnings (``messages``), the engine's ``log`` and,
+    where the engine's log says, where its time went (``costs``: `grainforge.engines.lammps.log_costs`)."""
 
     engine: str
     poses: np.ndarray
@@ -379,6 +380,7 @@ class SettleResult:
     start: str = "pour"
     start_poses: np.ndarray | None = None  # where the dynamics began (after `relax` for "generated")
     relaxation: Relaxation | None = None
+    costs: dict = field(default_factory=dict)  # where the engine's time went, when it says (LAMMPS)
 
     def summary(self) -> dict:
         """The run's figures: start, engine, settled, steps, timestep, bodies lost or escaped, seconds."""
@@ -395,6 +397,8 @@ class SettleResult:
         }
         if self.relaxation is not None:
             out.update(self.relaxation.summary())
+        if self.costs:
+            out["engine_costs"] = self.costs
         return out
 
 
@@ -561,6 +565,7 @@ def settle(
         start=start,
         start_poses=np.array(poses0, float),
         relaxation=relaxation,
+        costs=res.get("costs", {}),
     )
 
 

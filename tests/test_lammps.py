@@ -9,7 +9,7 @@ import pytest
 from grainforge import containers
 from grainforge.bodies import build_bodies, moved, scaled
 from grainforge.engines import Material, lammps
-from grainforge.errors import EngineError, InputError
+from grainforge.errors import EngineError
 from grainforge.geometry import quat_to_matrix
 from grainforge.settle import cloud, settle
 
@@ -97,7 +97,12 @@ def test_settle_then_run_on_stays_at_rest_and_ranks_agree(grains, tmp_path):
     final = moved(grains, res.poses)
     r = check(final, cyl, tolerance=0.01)
     assert r.pairs_over_tolerance == 0 and r.walls_over_tolerance == 0 and not len(r.outside), r.summary()
+    c2 = res.costs  # the decomposition's cost, from LAMMPS' own timing breakdown
+    assert c2["ranks"] == 2 and c2["atoms"] == grains.radii.size and c2["steps"] >= res.steps
+    assert 0 < c2["comm_share"] < 1 and c2["ghost_atoms"] > 0 and c2["sections"]["Pair"] > 0
+    assert c2["local_atoms"] == pytest.approx(grains.radii.size / 2, rel=0.5)
     one = settle(grains, cyl, workdir=tmp_path / "one", ranks=1, **kw)
+    assert one.costs["ranks"] == 1
     deq = 2 * grains.equivalent_radius
     assert np.max(np.linalg.norm(one.poses[:, :3] - res.poses[:, :3], axis=1) / deq) < 1e-3
     deck = lammps.write_deck(tmp_path / "on", final, cyl, material=Material(young=5e6), unit=UNIT)
@@ -111,12 +116,34 @@ def test_faults_name_the_fix(loose, tmp_path):
     bodies, box = loose
     with pytest.raises(EngineError, match="apt-get install lammps"):
         lammps.run_lammps(tmp_path / "in.pack", workdir=tmp_path, executable="/nonexistent/lmp")
-    mesh = containers.from_mesh(box.mesh())
-    with pytest.raises(InputError, match="no LAMMPS region reads an STL"):
-        lammps.write_deck(tmp_path / "m", bodies, mesh, material=Material(young=1e7), unit=UNIT)
     deck = lammps.write_deck(tmp_path / "bad", bodies, box, material=Material(young=1e7), unit=UNIT)
     with pytest.raises(EngineError, match="lammps_deck.log"):
         lammps.run_deck(deck, ranks=2, variables={"steps": "ten"})
+
+
+def test_a_mesh_container_is_walled_by_frozen_spheres(grains, tmp_path):
+    """An STL container (a faceted cylinder given as a mesh): its walls are frozen wall spheres in the deck; the
+    grains settle in it on 2 ranks, none lost or outside, none through its faces (fcl, against the mesh)."""
+    import trimesh
+
+    from grainforge.check import check
+
+    cyl = trimesh.creation.cylinder(radius=48.0, height=150.0, sections=20)
+    cyl.apply_translation((48.0, 48.0, 75.0))
+    mesh = containers.from_mesh(cyl)
+    assert mesh.kind == "mesh"
+    kw = dict(engine="lammps", unit=UNIT, material=Material(young=5e6), max_steps=60000, check_every=2000, rng=2)
+    res = settle(grains, mesh, workdir=tmp_path / "m", ranks=2, kinetic=1e-5, **kw)
+    assert res.settled and not len(res.escaped)
+    final = moved(grains, res.poses)
+    r = check(final, mesh, tolerance=0.01)
+    assert r.pairs_over_tolerance == 0 and r.walls_over_tolerance == 0 and not len(r.outside), r.summary()
+    assert final.centers[:, 2].min() - final.radii[final.centers[:, 2].argmin()] > -1e-6  # none through the floor
+    data = (tmp_path / "m" / "deck" / "data.pack").read_text()
+    n_wall = int(data.splitlines()[0].split(" wall spheres")[0].rsplit(" ", 1)[1])
+    walls_v, walls_f = mesh.walls()
+    area = trimesh.Trimesh(walls_v, walls_f).area
+    assert 0.5 < n_wall * (grains.radii.min() ** 2) / area < 3  # about one sphere per r_min^2 of wall
 
 
 def test_scene_settles_with_lammps_and_its_deck_runs_as_it_is(tmp_path, small_snow_npy):

@@ -6,7 +6,8 @@ and inertia tensor), ``units.json`` and ``in.pack`` (from ``lammps_templates/pac
 ``lmp -in in.pack`` or ``mpirun -np N lmp -in in.pack``. Contacts are Hertz (``pair_style granular``,
 ``hertz/material``, Mindlin tangential, Tsuji damping from the restitution coefficient), walls the container as a
 granular wall region (box: ``block``, cylinder: ``cylinder``, the top open). LAMMPS has no region that reads an
-STL, so a mesh container is refused with that reason.
+STL, so a mesh container's walls are a layer of frozen spheres (atom type 2, never integrated) behind its
+faces (`wall_spheres`): about 1.2 A / r^2 of them for walls of area A and the smallest member radius r.
 
 Gravity acts on the member atoms' masses, so the members' densities are set (`member_masses`) so that their
 masses sum to the body's and put its centre of mass where the body's is: then gravity's force and torque on
@@ -51,6 +52,8 @@ __all__ = [
     "run_deck",
     "read_result",
     "check_lammps",
+    "log_costs",
+    "wall_spheres",
 ]
 
 #: the normal contact law of its decks (pair_style granular hertz/material),
@@ -146,24 +149,53 @@ def member_masses(centers, radii, mass: float, centroid) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # the deck
 # ----------------------------------------------------------------------------------------------
-def _wall_region(container, unit: float, top: float) -> str:
+def _wall_region(container, unit: float, top: float, contact: str) -> str:
+    """The granular wall region of a box or a cylinder, its top open, and its wall fix with the ``contact``
+    model; "" for a mesh container."""
     o = np.asarray(container.origin, float) * unit
     if container.kind == "box":
         lx, ly, _ = (float(s) * unit for s in container.size)
-        return (
+        region = (
             f"region container block {o[0]:.17g} {o[0] + lx:.17g} {o[1]:.17g} {o[1] + ly:.17g} "
             f"{o[2]:.17g} {top * unit:.17g} side in open 6 units box"
         )
-    if container.kind == "cylinder":
+    elif container.kind == "cylinder":
         r = float(container.size[0]) * unit
-        return (
+        region = (
             f"region container cylinder z {o[0]:.17g} {o[1]:.17g} {r:.17g} {o[2]:.17g} {top * unit:.17g} "
             "side in open 2 units box"
         )
-    raise InputError(
-        f"LAMMPS takes box and cylinder containers, got {container!r}: no LAMMPS region reads an "
-        "STL; settle or export this container with engine = 'yade' or 'liggghts'"
-    )
+    else:
+        return ""
+    return f"{region}\nfix walls grains wall/gran/region granular {contact} region container"
+
+
+def wall_spheres(wall_vertices, wall_faces, radius: float) -> np.ndarray:
+    """Centres of the frozen spheres that stand for a mesh container's walls in LAMMPS (no LAMMPS region
+    reads an STL): the walls' faces split until no edge is longer than ``radius``, a sphere of ``radius``
+    behind every vertex, its centre ``radius - sag`` outside the wall along the vertex normal, with ``sag``
+    the dip between neighbouring spheres (about 0.18 ``radius``): the spheres' tops reach ``sag`` into the
+    container and the dips between them lie on the wall, so no grain crosses the wall surface and the holes
+    between spheres are far too small for a member sphere of ``radius`` to pass.
+
+    Parameters
+    ----------
+    wall_vertices, wall_faces : ndarray
+        The open walls, faces towards the grains (`grainforge.containers.Container.walls`).
+    radius : float
+        The wall spheres' radius (the deck uses the smallest member sphere's).
+
+    Returns
+    -------
+    ndarray, (k, 3)
+    """
+    import trimesh
+    from trimesh.remesh import subdivide_to_size
+
+    v, f = subdivide_to_size(np.asarray(wall_vertices, float), np.asarray(wall_faces), max_edge=radius, max_iter=60)
+    mesh = trimesh.Trimesh(v, f, process=True)  # merges the split faces' shared vertices
+    sag = radius * (1.0 - np.sqrt(1.0 - 1.0 / 3.0))  # at the centre of a triangle of edge ``radius``
+    return np.asarray(mesh.vertices) - np.asarray(mesh.vertex_normals) * (radius - sag)
 
 
 def write_deck(
@@ -190,7 +222,7 @@ def write_deck(
     bodies : BodySet
         At their final poses, pack units.
     container : Container
-        A box or a cylinder.
+        A box or a cylinder (a granular wall region), or a mesh (`wall_spheres`).
     material : Material
         Its ``young`` is the Hertz modulus (`grainforge.engines.physics.contact_young` with ``law='hertz'``).
     unit : float
@@ -210,9 +242,15 @@ def write_deck(
     check_pack(bodies, container, unit)
     si = scaled(bodies, unit)
     n = len(si)
-    wall_v, _ = open_walls(bodies, container)
+    wall_v, wall_f = open_walls(bodies, container)
     top = float(wall_v[:, 2].max())
-    region = _wall_region(container, unit, top)
+    contact = (
+        f"hertz/material {float(material.young)} {material.restitution} {material.poisson} tangential mindlin "
+        f"NULL 1.0 {material.friction} damping tsuji"
+    )
+    region = _wall_region(container, unit, top, contact)
+    r_wall = float(si.radii.min())
+    frozen = np.zeros((0, 3)) if region else wall_spheres(wall_v * unit, wall_f, r_wall)
     rb = float(bounding_radii(si).max())
     lo = np.minimum(wall_v.min(0) * unit, si.centers.min(0)) - 2 * rb
     hi = np.maximum(wall_v.max(0) * unit, si.centers.max(0)) + 2 * rb
@@ -230,11 +268,17 @@ def write_deck(
             c = si.centers[k]
             atoms.append(f"{k + 1} 1 {2 * si.radii[k]:.17g} {rho[j]:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g}")
             mols.append(f"{k + 1} {i + 1}")
+    for j, c in enumerate(frozen, start=si.radii.size + 1):  # wall spheres: type 2, no body, never moved
+        atoms.append(f"{j} 2 {2 * r_wall:.17g} {material.density:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g}")
+        mols.append(f"{j} 0")
+    if len(frozen):
+        lo = np.minimum(lo, frozen.min(0) - 2 * rb)
+        hi = np.maximum(hi, frozen.max(0) + 2 * rb)
     data = [
-        f"grainforge: {si.radii.size} member spheres of {n} rigid bodies (SI units)",
+        f"grainforge: {si.radii.size} member spheres of {n} rigid bodies, {len(frozen)} wall spheres (SI units)",
         "",
-        f"{si.radii.size} atoms",
-        "1 atom types",
+        f"{si.radii.size + len(frozen)} atoms",
+        "2 atom types",
         "",
         f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi",
         f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
@@ -300,7 +344,11 @@ def write_deck(
             mgd=float(mass.sum() * GRAVITY * mean_d),
             skin=skin,
             ghost=2 * rb + 2 * r_max + 2 * skin,
-            wall_region=region,
+            walls=region
+            or f"# the walls: {len(frozen)} frozen spheres (atom type 2, radius {r_wall:.6g} m) in data.pack",
+            wall_kind="a granular wall region, its top open"
+            if region
+            else f"{len(frozen)} frozen wall spheres (type 2) behind its faces, its top open",
             container=repr(container),
         )
     return folder
@@ -409,6 +457,48 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
     }
 
 
+_LOOP = re.compile(r"^Loop time of ([\d.eE+-]+) on (\d+) procs for (\d+) steps with (\d+) atoms", re.M)
+_SECTION = re.compile(r"^(Pair|Neigh|Comm|Output|Modify|Other)\s*\|[^|]*\|\s*([\d.eE+-]+)\s*\|", re.M)
+_PER_RANK = re.compile(r"^(Nlocal|Nghost):\s+([\d.eE+-]+) ave", re.M)
+
+
+def log_costs(text: str) -> dict:
+    """Where a LAMMPS run's time went, from its log: every ``run`` block's loop time and MPI task timing
+    breakdown, summed.
+
+    Parameters
+    ----------
+    text : str
+        A LAMMPS log.
+
+    Returns
+    -------
+    dict
+        ``loop_seconds``, ``steps``, ``ranks``, ``atoms``, ``sections`` (seconds per section: Pair, Neigh,
+        Comm, Output, Modify, Other; the average over ranks), ``comm_share`` (Comm over the loop time),
+        ``local_atoms`` and ``ghost_atoms`` (per rank, averaged over the ranks, of the last run). Empty
+        when the log holds no finished run.
+    """
+    loops = _LOOP.findall(text)
+    if not loops:
+        return {}
+    sections: dict[str, float] = {}
+    for name, avg in _SECTION.findall(text):
+        sections[name] = sections.get(name, 0.0) + float(avg)
+    loop = sum(float(t) for t, *_ in loops)
+    per_rank = dict(_PER_RANK.findall(text[text.rfind("Loop time of") :]))
+    return {
+        "loop_seconds": loop,
+        "steps": sum(int(k) for _, _, k, _ in loops),
+        "ranks": int(loops[-1][1]),
+        "atoms": int(loops[-1][3]),
+        "sections": sections,
+        "comm_share": sections.get("Comm", 0.0) / loop if loop > 0 else float("nan"),
+        "local_atoms": float(per_rank.get("Nlocal", "nan")),
+        "ghost_atoms": float(per_rank.get("Nghost", "nan")),
+    }
+
+
 # ----------------------------------------------------------------------------------------------
 # settling
 # ----------------------------------------------------------------------------------------------
@@ -462,7 +552,8 @@ def settle(
     Returns
     -------
     result : dict
-        ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres), ``ranks``.
+        ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres), ``ranks``, ``costs``
+        (`log_costs`).
     run : EngineRun
     """
     posed = moved(bodies, poses_init)
@@ -484,6 +575,7 @@ def settle(
     run = run_deck(deck, ranks=nranks, timeout=timeout, executable=executable, progress=bar, stall=stall)
     res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic)
     res["ranks"] = nranks
+    res["costs"] = log_costs(run.log_text())
     return res, run
 
 
