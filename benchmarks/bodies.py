@@ -275,6 +275,7 @@ def _plot_mesh_table(rows, counts, path):
         ax.set_title(g)
         ax.set_xlabel("spheres asked")
         ax.set_xscale("log")
+        ax.minorticks_off()
         ax.set_xticks(counts, [str(c) for c in counts])
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[0].set_ylabel("precision against the mesh (median)")

@@ -81,11 +81,19 @@ def test_free_fall_of_bodies_is_exact(loose, tmp_path):
     assert abs(drop.mean() / (0.5 * 9.81 * t * t) - 1) < 2 / 2000
     rot = np.array([np.abs(quat_to_matrix(q) - np.eye(3)).max() for q in res["poses"][:, 3:]])
     assert rot.max() < 1e-9
+    # the same poses on one rank: without contacts nothing depends on how the domain is cut
+    one = lammps.write_deck(tmp_path / "d1", lifted, tall, material=Material(young=1e7), unit=UNIT, dt=1e-5)
+    lammps.run_deck(one, ranks=1, variables={"steps": 2000, "every": 2000, "kinetic": 0})
+    poses_one = lammps.read_result(one, lifted, unit=UNIT)["poses"]
+    assert np.abs(poses_one[:, :3] - res["poses"][:, :3]).max() / UNIT < 1e-9 * 2 * lifted.equivalent_radius.min()
 
 
 def test_settle_then_run_on_stays_at_rest_and_ranks_agree(grains, tmp_path):
-    """Settled with LAMMPS into a cylinder: nothing lost, nothing outside, no deep overlap; the settled pack run
-    on with gravity barely moves; one rank and two ranks give the same poses."""
+    """Settled with LAMMPS into a cylinder on 2 ranks, the domain really cut (both ranks hold atoms and ghosts):
+    nothing lost, nothing outside, no deep overlap; the settled pack run on with gravity barely moves; one rank
+    settles the same grains to the same pack height (a pour is chaotic: the ranks' different summation order
+    moves single grains by a few thousandths of d_eq, so poses are compared exactly only without contacts,
+    in the free-fall test)."""
     from grainforge.check import check
 
     cyl = containers.cylinder(45.0, 150.0, centre=(45.0, 45.0))
@@ -104,7 +112,8 @@ def test_settle_then_run_on_stays_at_rest_and_ranks_agree(grains, tmp_path):
     one = settle(grains, cyl, workdir=tmp_path / "one", ranks=1, **kw)
     assert one.costs["ranks"] == 1
     deq = 2 * grains.equivalent_radius
-    assert np.max(np.linalg.norm(one.poses[:, :3] - res.poses[:, :3], axis=1) / deq) < 1e-3
+    assert one.settled and not len(one.escaped)
+    assert abs(one.poses[:, 2].mean() - res.poses[:, 2].mean()) / deq.mean() < 0.02
     deck = lammps.write_deck(tmp_path / "on", final, cyl, material=Material(young=5e6), unit=UNIT)
     lammps.run_deck(deck, ranks=2, variables={"steps": 2000, "every": 1000, "kinetic": 0})
     on = lammps.read_result(deck, final, unit=UNIT)
@@ -141,9 +150,11 @@ def test_a_mesh_container_is_walled_by_frozen_spheres(grains, tmp_path):
     assert final.centers[:, 2].min() - final.radii[final.centers[:, 2].argmin()] > -1e-6  # none through the floor
     data = (tmp_path / "m" / "deck" / "data.pack").read_text()
     n_wall = int(data.splitlines()[0].split(" wall spheres")[0].rsplit(" ", 1)[1])
-    walls_v, walls_f = mesh.walls()
+    from grainforge.engines.physics import open_walls
+
+    walls_v, walls_f = open_walls(moved(grains, res.start_poses), mesh)  # the deck's walls: up past the cloud
     area = trimesh.Trimesh(walls_v, walls_f).area
-    assert 0.5 < n_wall * (grains.radii.min() ** 2) / area < 3  # about one sphere per r_min^2 of wall
+    assert 1 < n_wall * (grains.radii.min() ** 2) / area < 5  # faces split to edges of 0.7 to 1.4 r_min
 
 
 def test_scene_settles_with_lammps_and_its_deck_runs_as_it_is(tmp_path, small_snow_npy):

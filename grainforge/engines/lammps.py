@@ -7,7 +7,7 @@ and inertia tensor), ``units.json`` and ``in.pack`` (from ``lammps_templates/pac
 ``hertz/material``, Mindlin tangential, Tsuji damping from the restitution coefficient), walls the container as a
 granular wall region (box: ``block``, cylinder: ``cylinder``, the top open). LAMMPS has no region that reads an
 STL, so a mesh container's walls are a layer of frozen spheres (atom type 2, never integrated) behind its
-faces (`wall_spheres`): about 1.2 A / r^2 of them for walls of area A and the smallest member radius r.
+faces (`wall_spheres`): 2 to 4 A / r^2 of them for walls of area A and the smallest member radius r.
 
 Gravity acts on the member atoms' masses, so the members' densities are set (`member_masses`) so that their
 masses sum to the body's and put its centre of mass where the body's is: then gravity's force and torque on
@@ -172,11 +172,10 @@ def _wall_region(container, unit: float, top: float, contact: str) -> str:
 
 def wall_spheres(wall_vertices, wall_faces, radius: float) -> np.ndarray:
     """Centres of the frozen spheres that stand for a mesh container's walls in LAMMPS (no LAMMPS region
-    reads an STL): the walls' faces split until no edge is longer than ``radius``, a sphere of ``radius``
-    behind every vertex, its centre ``radius - sag`` outside the wall along the vertex normal, with ``sag``
-    the dip between neighbouring spheres (about 0.18 ``radius``): the spheres' tops reach ``sag`` into the
-    container and the dips between them lie on the wall, so no grain crosses the wall surface and the holes
-    between spheres are far too small for a member sphere of ``radius`` to pass.
+    reads an STL): the walls' faces split until no edge is longer than 1.4 ``radius``, a sphere of
+    ``radius`` behind every vertex along its normal, as deep as a sphere of ``radius`` resting in the widest
+    hollow between three of them sinks (0.83 ``radius``): a member sphere at least that large never crosses
+    the wall surface, and stands at most 0.17 ``radius`` proud of it on a wall sphere's top.
 
     Parameters
     ----------
@@ -192,10 +191,12 @@ def wall_spheres(wall_vertices, wall_faces, radius: float) -> np.ndarray:
     import trimesh
     from trimesh.remesh import subdivide_to_size
 
-    v, f = subdivide_to_size(np.asarray(wall_vertices, float), np.asarray(wall_faces), max_edge=radius, max_iter=60)
+    edge = 1.4 * radius
+    v, f = subdivide_to_size(np.asarray(wall_vertices, float), np.asarray(wall_faces), max_edge=edge, max_iter=60)
     mesh = trimesh.Trimesh(v, f, process=True)  # merges the split faces' shared vertices
-    sag = radius * (1.0 - np.sqrt(1.0 - 1.0 / 3.0))  # at the centre of a triangle of edge ``radius``
-    return np.asarray(mesh.vertices) - np.asarray(mesh.vertex_normals) * (radius - sag)
+    # a sphere of ``radius`` on three wall spheres at the corners of a triangle of side ``edge``
+    depth = np.sqrt(4.0 * radius**2 - edge**2 / 3.0) - radius
+    return np.asarray(mesh.vertices) - np.asarray(mesh.vertex_normals) * depth
 
 
 def write_deck(
@@ -476,7 +477,8 @@ def log_costs(text: str) -> dict:
     dict
         ``loop_seconds``, ``steps``, ``ranks``, ``atoms``, ``sections`` (seconds per section: Pair, Neigh,
         Comm, Output, Modify, Other; the average over ranks), ``comm_share`` (Comm over the loop time),
-        ``local_atoms`` and ``ghost_atoms`` (per rank, averaged over the ranks, of the last run). Empty
+        ``local_atoms`` and ``ghost_atoms`` (per rank, averaged over the ranks, of the last run that printed
+        them). Empty
         when the log holds no finished run.
     """
     loops = _LOOP.findall(text)
@@ -486,7 +488,7 @@ def log_costs(text: str) -> dict:
     for name, avg in _SECTION.findall(text):
         sections[name] = sections.get(name, 0.0) + float(avg)
     loop = sum(float(t) for t, *_ in loops)
-    per_rank = dict(_PER_RANK.findall(text[text.rfind("Loop time of") :]))
+    per_rank = dict(_PER_RANK.findall(text))  # the last run that printed them
     return {
         "loop_seconds": loop,
         "steps": sum(int(k) for _, _, k, _ in loops),
