@@ -455,7 +455,7 @@ def settle(
     ranks : int, optional
         LAMMPS' MPI ranks (default: the cores this process may use).
     v0 : float
-        Initial downward speed of the cloud, m/s (a shorter pour; 0 drops it from rest; not LAMMPS).
+        Initial downward speed of the cloud, m/s (a shorter pour; 0 drops it from rest).
     timeout : float, optional
         Seconds before the engine is stopped (an `EngineError`).
     stall : float, optional

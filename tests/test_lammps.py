@@ -9,7 +9,7 @@ import pytest
 from grainforge import containers
 from grainforge.bodies import build_bodies, moved, scaled
 from grainforge.engines import Material, lammps
-from grainforge.errors import EngineError
+from grainforge.errors import EngineError, InputError
 from grainforge.geometry import quat_to_matrix
 from grainforge.settle import cloud, settle
 
@@ -86,6 +86,14 @@ def test_free_fall_of_bodies_is_exact(loose, tmp_path):
     lammps.run_deck(one, ranks=1, variables={"steps": 2000, "every": 2000, "kinetic": 0})
     poses_one = lammps.read_result(one, lifted, unit=UNIT)["poses"]
     assert np.abs(poses_one[:, :3] - res["poses"][:, :3]).max() / UNIT < 1e-9 * 2 * lifted.equivalent_radius.min()
+    # an initial downward speed: v0 t more
+    fast = lammps.write_deck(tmp_path / "v", lifted, tall, material=Material(young=1e7), unit=UNIT, dt=1e-5, v0=0.5)
+    lammps.run_deck(fast, ranks=2, variables={"steps": 2000, "every": 2000, "kinetic": 0})
+    drop_v = si.centroid[:, 2] - lammps.read_result(fast, lifted, unit=UNIT)["poses"][:, 2]
+    assert np.ptp(drop_v) < 1e-9 * drop_v.mean()
+    assert abs((drop_v.mean() - drop.mean()) / (0.5 * t) - 1) < 2 / 2000
+    with pytest.raises(InputError, match="v0"):
+        lammps.write_deck(tmp_path / "bad_v", lifted, tall, material=Material(young=1e7), unit=UNIT, v0=-1.0)
 
 
 def test_settle_then_run_on_stays_at_rest_and_ranks_agree(grains, tmp_path):

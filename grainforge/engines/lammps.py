@@ -213,6 +213,7 @@ def write_deck(
     every: int = 1000,
     kinetic: float = 1e-5,
     unsafe_dt: bool = False,
+    v0: float = 0.0,
 ) -> Path:
     """The LAMMPS deck folder (see the module). ``lmp -in FOLDER/in.pack`` runs it, under MPI too.
 
@@ -235,11 +236,15 @@ def write_deck(
     dt, dt_factor, unsafe_dt : see `grainforge.engines.physics.safe_timestep`
     kinetic : float
         Settled when the bodies' kinetic energy over (mass g mean d_eq) is below it.
+    v0 : float
+        Initial downward speed of every body, m/s (the centre-of-mass velocity of ``bodies.rigid``).
 
     Returns
     -------
     Path
     """
+    if not (np.isfinite(v0) and v0 >= 0):
+        raise InputError(f"v0 must be a downward speed of 0 or more m/s, got {v0!r}")
     check_pack(bodies, container, unit)
     si = scaled(bodies, unit)
     n = len(si)
@@ -302,7 +307,7 @@ def write_deck(
         c, t = si.centroid[i], material.density * si.inertia[i]
         rigid.append(
             f"{i + 1} {mass[i]:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {t[0, 0]:.17g} {t[1, 1]:.17g} "
-            f"{t[2, 2]:.17g} {t[0, 1]:.17g} {t[0, 2]:.17g} {t[1, 2]:.17g} 0 0 0 0 0 0 0 0 0"
+            f"{t[2, 2]:.17g} {t[0, 1]:.17g} {t[0, 2]:.17g} {t[1, 2]:.17g} 0 0 {-float(v0):.17g} 0 0 0 0 0 0"
         )
     r_max = float(si.radii.max())
     skin = 0.2 * float(si.radii.min())
@@ -522,13 +527,14 @@ def settle(
     executable=None,
     progress=False,
     stall=None,
+    v0=0.0,
     **_,
 ):
     """Settle ``bodies`` (pack units, ``unit`` metres each) from ``poses_init`` with LAMMPS in ``workdir``.
 
     The parameters are those of `grainforge.engines.yade.settle`, and ``ranks`` (MPI processes, default
     `default_ranks`); YADE's ``damping``, ``unbalanced`` and ``threads`` do not apply (LAMMPS dissipates by
-    restitution). An initial downward speed ``v0`` is not taken (the bodies start at rest).
+    restitution). ``v0`` starts every body falling at that speed.
 
     Parameters
     ----------
@@ -548,6 +554,8 @@ def settle(
     executable : path-like, optional
     progress : bool
     stall : float, optional
+    v0 : float
+        Initial downward speed, m/s.
     **_
         The other engines' options, ignored.
 
@@ -571,6 +579,7 @@ def settle(
         every=int(check_every),
         kinetic=kinetic,
         unsafe_dt=unsafe_dt,
+        v0=float(v0),
     )
     bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (lammps)") if progress else None
     nranks = default_ranks() if ranks is None else int(ranks)
