@@ -1053,6 +1053,21 @@ def _bounding_box(mask) -> tuple:
 FRICTION_MAX = 1.0
 
 
+def _next_friction(tries, target: float) -> float:
+    """The deposition friction to pour next, from the (mu_d, interior porosity) tries that lie on both sides of
+    ``target``: interpolated in the friction bracket (the highest friction that came out below the target, and
+    the lowest higher one above it: a small pack's porosity is noisy, not always monotone in mu_d), kept off
+    the bracket's ends, never a friction already poured."""
+    lo = max((t for t in tries if t[1] < target), key=lambda t: t[0])
+    higher = [t for t in tries if t[1] > target and t[0] > lo[0]]
+    hi = min(higher or [t for t in tries if t[1] > target], key=lambda t: t[0])
+    w = (target - lo[1]) / (hi[1] - lo[1]) if hi[1] > lo[1] and higher else 0.5
+    mu = lo[0] + min(max(w, 0.1), 0.9) * (hi[0] - lo[0])
+    if min(abs(mu - t[0]) for t in tries) < 1e-3 * FRICTION_MAX:
+        mu = 0.5 * (lo[0] + hi[0])
+    return float(mu)
+
+
 def settle_to_porosity(
     bodies,
     container,
@@ -1075,7 +1090,9 @@ def settle_to_porosity(
     a lower mu_d lets grains slide into a denser pack, a higher one holds a looser one (the densification by
     low friction during deposition of DEM sample preparation). mu_d is searched in [0, `FRICTION_MAX`]: the
     material's friction first, then the end of the range toward the target, then by interpolation between
-    the two tries that bracket it (the interior porosity of `measure_settled` grows with mu_d), until the
+    the two tries that bracket it in friction (the interior porosity of `measure_settled` grows with mu_d;
+    where a small pack's noise breaks that, the bracket is the highest friction below the target and the lowest
+    higher one above it, and no friction is poured twice), until the
     interior porosity is within ``tolerance`` of ``target`` or ``max_tries`` pours are done. A target beyond
     what mu_d = 0 or `FRICTION_MAX` reaches ends with a warning that names the porosity reached.
 
@@ -1139,13 +1156,7 @@ def settle_to_porosity(
         if (target < por_end - tolerance and end == 0.0) or (target > por_end + tolerance and end > 0):
             reachable = False
         while reachable and abs(tries[-1][1] - target) > tolerance and len(tries) < int(max_tries):
-            below = [t for t in tries if t[1] < target]
-            above = [t for t in tries if t[1] > target]
-            lo = max(below, key=lambda t: t[1])  # the closest tries on either side of the target
-            hi = min(above, key=lambda t: t[1])
-            w = (target - lo[1]) / (hi[1] - lo[1]) if hi[1] > lo[1] else 0.5
-            mu = lo[0] + min(max(w, 0.1), 0.9) * (hi[0] - lo[0])  # kept off the ends of the bracket
-            pour(mu)
+            pour(_next_friction([(t[0], t[1]) for t in tries], target))
     best = min(tries, key=lambda t: abs(t[1] - target))
     mu_d, por_d, packed = best
     # the material's own friction back, from where the chosen try came to rest

@@ -230,3 +230,19 @@ def test_a_chosen_porosity_is_reached_by_the_deposition_friction(small_pack, sno
     assert 2 <= len(m["porosity_tries"]) <= 6 and 0 <= m["deposition_friction"] <= 1.0
     assert sp.result.settled
     assert check(sp.bodies, cyl, tolerance=0.01).pairs_over_tolerance == 0
+
+
+def test_the_next_deposition_friction_brackets_in_friction_and_never_repeats():
+    """The tries of a small pack whose porosity is not monotone in mu_d (measured: 0.315 gave 0.4026, 0.286
+    gave 0.4066): the next pour lies between the highest friction below the target and the lowest higher one
+    above it, and is never one already poured."""
+    from grainforge.settle import _next_friction
+
+    tries = [(0.5, 0.4502), (0.0, 0.3046), (0.2589, 0.3586), (0.3152, 0.4026)]
+    mu = _next_friction(tries, 0.38)
+    assert 0.2589 < mu < 0.3152
+    tries.append((mu, 0.4066))  # above the target, and above the higher friction's porosity
+    nxt = _next_friction(tries, 0.38)
+    assert 0.2589 < nxt < mu and min(abs(nxt - t[0]) for t in tries) > 1e-3
+    narrow = [(0.0, 0.30), (0.5, 0.46), (0.45, 0.399), (0.455, 0.45)]  # the interpolation lands on a tried one
+    assert _next_friction(narrow, 0.40) == pytest.approx(0.4525)  # so the bracket's middle
