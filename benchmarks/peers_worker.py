@@ -21,17 +21,20 @@ import time
 import numpy as np
 
 
+def _load(inp):
+    """(the arrays, the sphere counts asked, the number of grains) of an IN file."""
+    data = np.load(inp)
+    return data, [int(n) for n in data["counts"]], int(data["n_grains"])
+
+
 def run(inp, outp):
     import trimesh
     from CLUMP.GenerateClump_Euclidean_3D import GenerateClump_Euclidean_3D
     from CLUMP.GenerateClump_Ferellec_McDowell import GenerateClump_Ferellec_McDowell
     from multisphere import VoxelGrid, multisphere_from_voxels
 
-    data = np.load(inp)
-    counts = [int(n) for n in data["counts"]]
-    n_grains = int(data["n_grains"])
-    out = {}
-    tmp = tempfile.mkdtemp()
+    data, counts, n_grains = _load(inp)
+    out, tmp = {}, tempfile.mkdtemp()
     for k in range(n_grains):
         mask = data[f"mask_{k}"]
         mesh = trimesh.Trimesh(data[f"verts_{k}"], data[f"faces_{k}"], process=False)
@@ -88,11 +91,8 @@ def run_meshes(inp, outp):
     from CLUMP.GenerateClump_Ferellec_McDowell import GenerateClump_Ferellec_McDowell
     from multisphere import multisphere_from_mesh
 
-    data = np.load(inp)
-    counts = [int(n) for n in data["counts"]]
-    n_grains = int(data["n_grains"])
-    out = {}
-    tmp = tempfile.mkdtemp()
+    data, counts, n_grains = _load(inp)
+    out, tmp = {}, tempfile.mkdtemp()
     for k in range(n_grains):
         mesh = trimesh.Trimesh(data[f"verts_{k}"], data[f"faces_{k}"], process=False)
         stl = os.path.join(tmp, f"g{k}.stl")
