@@ -743,7 +743,13 @@ def mesh_clump_errors(mesh, centers, radii, *, resolution: int = ERROR_RESOLUTIO
     r_eq = (3.0 * volume / (4.0 * np.pi)) ** (1.0 / 3.0)
     d_eq = 2.0 * r_eq
     pitch = d_eq / int(resolution)
-    pad = int(np.ceil(max(0.0, float((centers + radii[:, None]).max(axis=0).max() - mesh.bounds[1].min())) / pitch))
+    # spheres past the mesh's bounds on either side: the grid reaches them, so their outside voxels count
+    overhang = max(
+        0.0,
+        float(((centers + radii[:, None]) - mesh.bounds[1]).max()),
+        float((mesh.bounds[0] - (centers - radii[:, None])).max()),
+    )
+    pad = int(np.ceil(overhang / pitch))
     inside, lo = _fine_grid(mesh, pitch, 0.37)
     inside = np.pad(inside, pad)
     lo = lo - pad * pitch

@@ -250,7 +250,7 @@ def write_deck(
     n = len(si)
     wall_v, wall_f = open_walls(bodies, container)
     top = float(wall_v[:, 2].max())
-    contact = (
+    contact = (  # the grains' contacts and the walls' (pair_coeff, wall/gran/region)
         f"hertz/material {float(material.young)} {material.restitution} {material.poisson} tangential mindlin "
         f"NULL 1.0 {material.friction} damping tsuji"
     )
@@ -339,9 +339,7 @@ def write_deck(
             n=n,
             spheres=int(si.radii.size),
             young=float(material.young),
-            poisson=material.poisson,
-            restitution=material.restitution,
-            friction=material.friction,
+            contact=contact,
             steps=int(steps),
             every=int(every),
             kinetic=float(kinetic),
