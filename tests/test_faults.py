@@ -220,6 +220,41 @@ def test_a_signal_ends_grainforge_and_every_engine_process(tmp_path, sig, code, 
     assert not any(_alive(p) for p in pids)
 
 
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.parametrize("engine", ["one process", "mpirun"])
+def test_an_engine_ends_with_a_script_that_dies_without_unwinding(tmp_path, sig, engine):
+    """A user's script calls the library (no CLI, no signal handlers) and is killed: the engine goes too
+    (an engine that ends its own children on SIGTERM, as YADE and LIGGGHTS do; mpirun and its ranks)."""
+    import shutil
+
+    from grainforge.engines.process import mpi_command
+
+    pids = tmp_path / "pids"
+    if engine == "mpirun":
+        if shutil.which("mpirun") is None:
+            pytest.fail("mpirun is not installed (apt-get install openmpi-bin); CI installs it")
+        cmd = mpi_command(["bash", "-c", f"echo $$ >> {pids}; exec sleep 300"], 2)
+        expected = 2
+    else:
+        exe = tmp_path / "engine"
+        exe.write_text(f"#!/bin/bash\nsleep 300 &\ntrap 'kill $!; exit 143' TERM\necho \"$$ $!\" > {pids}\nwait\n")
+        exe.chmod(0o755)
+        cmd, expected = [str(exe)], 2
+    code = f"from grainforge.engines import run_engine; run_engine({cmd!r}, workdir={str(tmp_path / 'w')!r}, stall=600)"
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    t = time.monotonic()
+    while not pids.exists() or len(pids.read_text().split()) < expected:
+        assert time.monotonic() - t < 60, "the engine never started"
+        time.sleep(0.1)
+    alive = [int(v) for v in pids.read_text().split()]
+    proc.send_signal(sig)
+    proc.wait(timeout=30)
+    t = time.monotonic()
+    while any(_alive(p) for p in alive) and time.monotonic() - t < 15:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in alive)
+
+
 def test_workers_end_with_their_parent(tmp_path):
     code = textwrap.dedent(f"""
         import signal, sys

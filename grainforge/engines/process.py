@@ -102,7 +102,9 @@ def run_engine(
     """Run an engine command in ``workdir``, its stdout and stderr going to ``workdir/log_name``.
 
     The engine runs in a process group of its own; when grainforge stops (an error, Ctrl-C, SIGTERM or
-    SIGHUP through the CLI, a timeout, a stall) the whole group is ended, so no engine process is left.
+    SIGHUP through the CLI, a timeout, a stall) the whole group is ended, so no engine process is left; when
+    the calling process dies without unwinding (SIGKILL, or SIGTERM in a script without handlers) the kernel
+    ends the engine (`setpriv --pdeathsig`).
 
     Parameters
     ----------
@@ -142,7 +144,7 @@ def run_engine(
     with open(log_path, "wb") as fh:
         try:
             proc = subprocess.Popen(
-                cmd,
+                _with_parent_death(cmd),
                 cwd=workdir,
                 stdout=fh,
                 stderr=subprocess.STDOUT,
@@ -181,6 +183,17 @@ def run_engine(
 
 class _Stalled(Exception):
     pass
+
+
+def _with_parent_death(cmd: tuple) -> tuple:
+    """``cmd`` under util-linux's ``setpriv --pdeathsig TERM`` where there is one (Linux): the kernel sends the
+    engine SIGTERM when the process that started it dies, even by SIGKILL or from a script that installs no
+    signal handler, so no engine outlives its caller (``mpirun`` passes the signal on to its ranks)."""
+    import shutil
+    import sys
+
+    setpriv = shutil.which("setpriv") if sys.platform.startswith("linux") else None
+    return (setpriv, "--pdeathsig", "TERM", "--", *cmd) if setpriv else cmd
 
 
 def _end_group(proc):
