@@ -14,6 +14,8 @@ BENCHMARKS = [
     "settle.py",
     "settle_start.py",  # the demo's bodies: run `make demo` first
     "validate.py",
+    "tradeoffs.py",  # error against run time, every stage (about 25 minutes)
+    "settle_scale.py",  # about 34 000 grains with LAMMPS under MPI (about an hour)
 ]
 ARGS = {"validate.py": ["--n", "5"]}  # 5 realizations here (about 20 minutes); its own default is 50
 

@@ -78,6 +78,24 @@ class Context:
 NUM = (int, float)
 
 
+def _tradeoffs_file(scene) -> Path | None:
+    """The tradeoff curves the report places the run on: ``[report] tradeoffs``, or with ``"auto"`` the
+    checkout's ``benchmarks/results/tradeoffs.json`` when there is one."""
+    p = scene.params["report"]["tradeoffs"]
+    if p == "auto":
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "tradeoffs.json"
+        return path if path.is_file() else None
+    if not p:
+        return None
+    path = Path(p) if Path(p).is_absolute() else scene.scene_dir / p
+    if not path.is_file():
+        raise SceneError(
+            f"[report] tradeoffs = {p!r}: no such file ({path}); give the JSON benchmarks/tradeoffs.py wrote, "
+            "or '' for none"
+        )
+    return path
+
+
 def _scene_path(p: str, ctx: Context) -> Path:
     """A path from the scene file: relative ones are relative to the scene's folder."""
     path = Path(p)
@@ -242,6 +260,8 @@ def _run_generate(params, inputs, workdir, ctx):
             "template": list(pack.template),
             "overlap": list(pack.overlap),
             "simulation_seconds": sim_seconds,
+            "container_voxels": int(pack.mask.sum()),
+            "ndim": int(pack.labels.ndim),
             "metrics_seconds": _time.perf_counter() - t1,
         },
     }, pack
@@ -951,6 +971,12 @@ STAGES: dict[str, Stage] = {
                     "packs whose statistics the page shows as a band: the generate "
                     "stage's and realizations - 1 more with the next seeds (with a pack_figure)",
                 ),
+                "tradeoffs": Param(
+                    "auto",
+                    (str,),
+                    "benchmarks/tradeoffs.py's JSON, on whose curves the page places this run "
+                    "('auto': the checkout's benchmarks/results/tradeoffs.json when there is one; '' for none)",
+                ),
             },
             _run_report,
             None,
@@ -1223,7 +1249,10 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
     if not out.is_absolute():
         out = (path.parent if path else Path.cwd()) / out
     out = out.resolve()
-    return Scene(path=path, output=out, outputs=tuple(dict.fromkeys(outputs)), params=params)
+    scene = Scene(path=path, output=out, outputs=tuple(dict.fromkeys(outputs)), params=params)
+    if "report" in scene.outputs:
+        _tradeoffs_file(scene)  # a missing curves file is said now, not after the run
+    return scene
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1523,6 +1552,7 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
         page = write_report(
             scene.output,
             summary,
+            tradeoffs=_tradeoffs_file(scene),
             sample=get("segment") if "segment" in by_name else None,
             packs=packs,
             settled=get("settle") if "settle" in by_name else None,

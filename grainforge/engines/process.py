@@ -358,7 +358,9 @@ def mpi_command(command: Sequence[str], ranks: int) -> list[str]:
         raise EngineError(f"MPI ranks must be a whole number, at least 1, got {ranks!r}")
     if ranks == 1:
         return list(command)
-    return [find_engine("mpirun"), "--allow-run-as-root", "--oversubscribe", "-np", str(ranks), *command]
+    # every rank under the parent-death signal too: a rank whose mpirun (or remote daemon) dies goes with it
+    ranked = _with_parent_death(tuple(command))
+    return [find_engine("mpirun"), "--allow-run-as-root", "--oversubscribe", "-np", str(ranks), *ranked]
 
 
 def resource(folder: str, name: str) -> Path:
