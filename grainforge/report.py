@@ -755,7 +755,10 @@ def write_report(
                 )
             except (RuntimeError, OSError, MissingDependencyError) as exc:  # no off-screen OpenGL, or no pyvista
                 figs.append(("The settled pack", "", f"not rendered: {type(exc).__name__}: {exc}"))
-        time_lines = _tradeoff_section(summary, tradeoffs, tmp)
+        gen = summary.get("generate", {})
+        if packs and "container_voxels" not in gen:  # a generate stage cached without it: its pack says it
+            gen = {**gen, "container_voxels": int(packs[0].mask.sum()), "ndim": int(packs[0].labels.ndim)}
+        time_lines = _tradeoff_section({**summary, "generate": gen} if gen else summary, tradeoffs, tmp)
     lines = [
         f"# grainforge report: {Path(summary.get('scene') or 'scene').name}",
         "",

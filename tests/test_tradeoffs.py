@@ -121,6 +121,13 @@ def test_report_places_the_run_on_the_curves(tmp_path, quick):
     page = write_report(tmp_path, summary, tradeoffs=data).read_text()
     assert "## Error against run time" in page and "report/tradeoffs.png" in page
     assert (tmp_path / "report" / "tradeoffs.png").stat().st_size > 5000
+    # a generate stage cached without its container's size: the pack given to the page says it
+    from types import SimpleNamespace
+
+    cached = {**summary, "generate": {"seconds": 12.0, "simulation_seconds": 10.0}}
+    pack = SimpleNamespace(mask=np.ones((100, 100, 100), bool), labels=np.zeros((100, 100, 100), np.int32))
+    page = write_report(tmp_path / "cached", cached, packs=[pack], tradeoffs=data).read_text()
+    assert "| generate | 10 | 10 seconds per million container voxels |" in page
     # without curves the section still gives the seconds and errors, and says where the curves come from
     (tmp_path / "none").mkdir()
     page = write_report(tmp_path / "none", summary).read_text()
