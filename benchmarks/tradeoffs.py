@@ -198,18 +198,17 @@ class Bench:
             t0 = time.perf_counter()
             b = build_bodies(labels, spacing=pack.spacing, spheres=s, mesh_faces=300)
             seconds = time.perf_counter() - t0
-            prec = b.errors["precision"]
-            per_grain = b.radii.size / len(b)
-            rmin = float(np.min([b[i].radii.min() / b[i].equivalent_radius for i in range(len(b))]))
+            summ = b.summary()
+            rmin = summ["rmin_over_req_min"]
             t_r = rayleigh_time(float(b.radii.min()) * 1e-3, Material())
             errors = {
-                "imprecision_median": 1 - float(np.median(prec)),
-                "imprecision_p05": 1 - float(np.percentile(prec, 5)),
+                "imprecision_median": 1 - summ["precision_median"],
+                "imprecision_p05": 1 - summ["precision_p05"],
                 "inertia_error_median": float(np.median(b.errors["inertia_error"])),
                 "inertia_error_p95": float(np.percentile(b.errors["inertia_error"], 95)),
-                "spheres_per_grain": per_grain,
+                "spheres_per_grain": summ["spheres_mean"],
                 "rmin_over_req": rmin,
-                "dem_cost": per_grain / rmin,
+                "dem_cost": summ["spheres_mean"] / rmin,
                 "rayleigh_time_s": t_r,
             }
             return seconds, seconds / len(b), errors

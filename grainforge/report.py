@@ -877,31 +877,23 @@ def scene_tradeoffs(summary: dict) -> dict:
     dict
         ``{stage: {"cost": float, "error": float, "seconds": float}}`` for the stages whose figures are present.
     """
+
+    def point(seconds, work, error):
+        return {"cost": seconds / work, "error": error, "seconds": seconds}
+
     out = {}
     gen, pack = summary.get("generate", {}), summary.get("pack", {})
     if gen.get("container_voxels") and "s2_max_abs_error" in pack and "simulation_seconds" in gen:
         name = "generate_2d" if gen.get("ndim") == 2 else "generate"
-        out[name] = {
-            "cost": gen["simulation_seconds"] / (gen["container_voxels"] / 1e6),
-            "error": pack["s2_max_abs_error"],
-            "seconds": gen["simulation_seconds"],
-        }
+        out[name] = point(gen["simulation_seconds"], gen["container_voxels"] / 1e6, pack["s2_max_abs_error"])
     ref = summary.get("refine", {})
     if ref.get("grains_before") and "defective_after" in ref and "refine_seconds" in ref:
-        out["refine"] = {
-            "cost": ref["refine_seconds"] / ref["grains_before"],
-            "error": ref["defective_after"],
-            "seconds": ref["refine_seconds"],
-        }
+        out["refine"] = point(ref["refine_seconds"], ref["grains_before"], ref["defective_after"])
     bod = summary.get("bodies", {})
     if bod.get("count") and "precision_median" in bod and "seconds" in bod:
-        out["bodies"] = {
-            "cost": bod["seconds"] / bod["count"],
-            "error": 1.0 - bod["precision_median"],
-            "seconds": bod["seconds"],
-        }
+        out["bodies"] = point(bod["seconds"], bod["count"], 1.0 - bod["precision_median"])
     st, ck = summary.get("settle", {}), summary.get("check", {})
-    if "steps" in st and "max_penetration_over_deq" in ck:
+    if "steps" in st and "max_penetration_over_deq" in ck:  # the cost is the steps themselves
         out["settle"] = {
             "cost": float(st["steps"]),
             "error": ck["max_penetration_over_deq"],
