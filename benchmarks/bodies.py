@@ -4,7 +4,8 @@ The same grains for everyone: 50 real grains of the snow scan (evenly spread ove
 of at least 300 voxels) plus a voxelised ellipsoid (12:8:6), a cube (20 voxels) and a needle (30:3:3).
 The peers run in their own environment (``benchmarks/.venv-peers``, created on first use with pip) from
 the grain's smoothed surface (CLUMP needs an STL) or its voxels (MSS). Every clump is then measured by
-grainforge on the grain's voxels: precision 1 - |grain xor clump| / |grain|, Dice, r_min / r_eq. Each
+grainforge on the grain's voxels: precision 1 - |grain xor clump| / |grain|, Dice, r_min / r_eq. grainforge's
+clump is `build_bodies`' (the greedy cover, then `optimise_clump`); the cover alone is listed beside it. Each
 method's clump is first shifted by the best of 27 offsets of 0 or +-0.5 voxel, so that a peer's own
 coordinate convention (voxel centres or corners) never costs it precision; grainforge gets the same search.
 
@@ -299,16 +300,19 @@ def main(argv=None):
     counts = [10, 30] if args.quick else args.counts
     gs = grains(8 if args.quick else args.real)
 
-    from grainforge.bodies import clump
+    from grainforge.bodies import clump, optimise_clump
     from grainforge.descriptors import grain_mesh
 
-    # grainforge
+    # grainforge: the greedy cover, then the fit (build_bodies' default); the cover alone beside it
     rows = {}
     for k, (name, m) in enumerate(gs):
         for n in counts:
             t0 = time.perf_counter()
             c = clump(m, spheres=n)
-            rows[("grainforge", k, n)] = (c.centers, c.radii, time.perf_counter() - t0)
+            t1 = time.perf_counter()
+            f = optimise_clump(c, m)
+            rows[("grainforge", k, n)] = (f.centers, f.radii, time.perf_counter() - t0)
+            rows[("greedy", k, n)] = (c.centers, c.radii, t1 - t0)
     # peers, in their own environment
     import tempfile
 
@@ -334,6 +338,7 @@ def main(argv=None):
     table = []
     names = {
         "grainforge": "grainforge",
+        "greedy": "greedy cover only",
         "euclid": "CLUMP Euclidean",
         "fm": "CLUMP Ferellec-McDowell",
         "mss": "multisphere (MSS)",
@@ -373,14 +378,14 @@ def main(argv=None):
         )
 
     # precision against DEM cost: grainforge's precision mode gives the cheapest clump for a target
-    print("\nPrecision target -> cheapest grainforge clump (snow grains, medians):")
+    print("\nPrecision target -> cheapest grainforge clump, fitted (snow grains, medians):")
     print("| target | reached | spheres | r_min/r_eq | DEM cost |")
     print("|---|---|---|---|---|")
     from grainforge.bodies import clump_errors
 
     snow = [m for name, m in gs if name.startswith("snow")]
     for target in (0.6, 0.7, 0.8, 0.85, 0.9):
-        es = [clump_errors(m, clump(m, spheres=100, precision=target)) for m in snow]
+        es = [clump_errors(m, optimise_clump(clump(m, spheres=100, precision=target), m)) for m in snow]
         print(
             f"| {target:.2f} | {statistics.median(e.precision for e in es):.3f} | "
             f"{statistics.median(e.spheres for e in es):.0f} | {statistics.median(e.rmin_over_req for e in es):.3f} | "
@@ -388,7 +393,7 @@ def main(argv=None):
         )
     print(
         f"\n{np.mean([e.precision >= 0.9 for e in es]):.2f} of the grains reach 0.9 "
-        "(a grain reaches it or stops at 100 spheres)"
+        "(the cover reaches it or stops at 100 spheres; then the fit)"
     )
 
     # throughput: every grain of a generated pack, in parallel

@@ -9,7 +9,7 @@ and python-fcl's check (`grainforge.settle.settle_pack`, `grainforge.check.check
 With ``--porosity``: each interior porosity reached from the pour by `grainforge.settle.settle_to_porosity`.
 
 Run:  python benchmarks/settle_start.py [OUT] [--engine yade] [--starts pour generated] [--friction 0.5 0.9]
-      [--porosity 0.37 0.40]
+      [--porosity 0.37 0.40] [--bodies BODIES.npz]
 (OUT: the demo's output folder, ``out/snow`` by default.)
 """
 
@@ -36,6 +36,7 @@ def main(argv=None):
     p.add_argument("--friction", nargs="+", type=float, default=[0.5])
     p.add_argument("--max-steps", type=int, default=150000)
     p.add_argument("--porosity", nargs="+", type=float, default=[], help="interior porosities to reach (pour start)")
+    p.add_argument("--bodies", default=None, help="a saved BodySet of the refined pack, not the demo's")
     args = p.parse_args(argv)
 
     from grainforge import containers
@@ -47,7 +48,7 @@ def main(argv=None):
     from grainforge.settle import settle_pack, settle_to_porosity
 
     out = Path(args.out)
-    bodies = BodySet.load(_cached(out, "bodies", "bodies.npz"))
+    bodies = BodySet.load(args.bodies or _cached(out, "bodies", "bodies.npz"))
     labels = read_image(_cached(out, "refine", "refined_labels.tif")).data
     scan = Sample.load(_cached(out, "segment", "sample.npz"))
     nz, ny, nx = labels.shape

@@ -341,6 +341,9 @@ def clump_errors(mask, body: Clump, *, spacing=None) -> ClumpErrors:
 #: marching cubes on the voxels, Taubin-smoothed (see descriptors.grain_mesh), then quadric decimation
 MESH_FACES = 600
 
+#: L-BFGS-B iterations per round of `optimise_clump` on every clump `build_bodies` and `body_from_mesh` make
+FIT_ITERATIONS = 50
+
 
 def _to_xyz(v: np.ndarray) -> np.ndarray:
     """(z, y, x) rows -> (x, y, z) rows: the same points written in the engines' axis order."""
@@ -451,10 +454,13 @@ class Body:
         )
 
 
-def _body_from_mask(label, mask, spacing, offset, *, spheres, precision, min_radius, mesh_faces, errors=True) -> Body:
+def _body_from_mask(
+    label, mask, spacing, offset, *, spheres, precision, min_radius, mesh_faces, iterations=FIT_ITERATIONS, errors=True
+) -> Body:
     sp = np.asarray(spacing, float)
     off = np.asarray(offset, float)
     c = clump(mask, spacing=sp, spheres=spheres, precision=precision, min_radius=min_radius)
+    c = optimise_clump(c, mask, spacing=sp, min_radius=min_radius, iterations=iterations)
     err = clump_errors(mask, c, spacing=sp).__dict__.copy() if errors else {}
     if mesh_faces is not None:
         mesh = grain_body_mesh(mask, spacing=sp, faces=mesh_faces, offset=off)
@@ -486,6 +492,7 @@ def body_from_mask(
     precision: float | None = None,
     min_radius: float = 0.3,
     mesh_faces: int | None = MESH_FACES,
+    iterations: int | None = None,
 ) -> Body:
     """One grain's voxel mask -> `Body` (clump, mesh, exact mass properties, errors).
 
@@ -508,6 +515,9 @@ def body_from_mask(
         Smallest member radius over the grain's equivalent radius.
     mesh_faces : int, optional
         Target face count of the body's mesh; None for no mesh.
+    iterations : int, optional
+        L-BFGS-B iterations per round of `optimise_clump` fitting the greedy cover to the grain (0: the greedy
+        cover alone; default `FIT_ITERATIONS`).
 
     Returns
     -------
@@ -515,8 +525,17 @@ def body_from_mask(
     """
     m = _check_mask(mask)
     sp = np.asarray(check_spacing(spacing, 3))
+    iterations = _check_iterations(FIT_ITERATIONS if iterations is None else iterations)
     return _body_from_mask(
-        label, m, sp, offset, spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces
+        label,
+        m,
+        sp,
+        offset,
+        spheres=spheres,
+        precision=precision,
+        min_radius=min_radius,
+        mesh_faces=mesh_faces,
+        iterations=iterations,
     )
 
 
@@ -635,6 +654,7 @@ def optimise_clump(
     from scipy.optimize import minimize
 
     from .kernels import near_spheres, union_loss
+    from .parallel import one_blas_thread
 
     m = _check_mask(mask)
     sp = np.asarray(check_spacing(spacing, 3))
@@ -661,15 +681,16 @@ def optimise_clump(
     x = np.clip(x, [b[0] for b in bounds], [b[1] for b in bounds])
     near, loss = near_spheres(), union_loss()
     grad = np.zeros(4 * n)
-    for tau in (h, 0.5 * h):
-        for chunk in range(0, int(iterations), 25):  # the near lists follow the spheres every 25 steps
-            ptr, idx = near(pts, x, n, 3.0 * h)
+    with one_blas_thread():
+        for tau in (h, 0.5 * h):
+            for chunk in range(0, int(iterations), 25):  # the near lists follow the spheres every 25 steps
+                ptr, idx = near(pts, x, n, 3.0 * h)
 
-            def f(v, tau=tau, ptr=ptr, idx=idx):
-                return loss(v, pts, y, w, tau, n, ptr, idx, grad), grad.copy()
+                def f(v, tau=tau, ptr=ptr, idx=idx):
+                    return loss(v, pts, y, w, tau, n, ptr, idx, grad), grad.copy()
 
-            steps = min(25, int(iterations) - chunk)
-            x = minimize(f, x, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": steps}).x
+                steps = min(25, int(iterations) - chunk)
+                x = minimize(f, x, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": steps}).x
     fitted = Clump(centers=x[: 3 * n].reshape(n, 3), radii=x[3 * n :], mass=c.mass)
 
     def wrong(cl):  # voxels of the mask the clump gets wrong, counted exactly
@@ -795,7 +816,7 @@ def body_from_mesh(
     precision: float | None = None,
     min_radius: float = 0.3,
     resolution: int | str = 40,
-    iterations: int = 50,
+    iterations: int = FIT_ITERATIONS,
     label: int = 1,
 ) -> Body:
     """A user's grain mesh (an STL of a scanned grain, say) -> `Body`, its errors measured against the mesh.
@@ -1055,6 +1076,12 @@ def _grain_task(args):
     return _body_from_mask(label, crop, spacing, offset, **kw)
 
 
+def _check_iterations(iterations) -> int:
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+        raise InputError(f"iterations must be a whole number, 0 or more (0: the greedy cover), got {iterations!r}")
+    return int(iterations)
+
+
 def _check_options(*, min_radius=0.3, mesh_faces=None, min_voxels=1):
     """`InputError` for options outside their range: a smallest sphere over the equivalent radius in
     (0, 1], a face count and a grain size that are whole and not negative."""
@@ -1078,6 +1105,7 @@ def build_bodies(
     min_radius: float = 0.3,
     mesh_faces: int | None = MESH_FACES,
     min_voxels: int = 1,
+    iterations: int | None = None,
     workers: int | None = None,
     progress: bool = False,
     meta=None,
@@ -1093,6 +1121,9 @@ def build_bodies(
         Target faces per mesh (0 keeps all, None makes no meshes).
     min_voxels : int
         Grains smaller than this are left out (and counted in ``meta['skipped']``).
+    iterations : int, optional
+        L-BFGS-B iterations per round of `optimise_clump` on each clump (0: the greedy cover alone; default
+        `FIT_ITERATIONS`).
     workers : int, optional
         Processes (default: the CPUs available, at most 8); 1 runs in this process.
     progress : bool
@@ -1112,9 +1143,10 @@ def build_bodies(
         raise InputError(f"labels must be integers, got dtype {lab.dtype}")
     sp = np.asarray(check_spacing(spacing, 3))
     _check_options(min_radius=min_radius, mesh_faces=mesh_faces, min_voxels=min_voxels)
+    iterations = _check_iterations(FIT_ITERATIONS if iterations is None else iterations)
     objects = ndi.find_objects(lab)
     sizes = np.bincount(lab.ravel())
-    kw = dict(spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces)
+    kw = dict(spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces, iterations=iterations)
     tasks, skipped = [], 0
     for i, sl in enumerate(objects):
         if sl is None:
@@ -1131,7 +1163,13 @@ def build_bodies(
 
     out = pmap(_grain_task, tasks, workers=workers, progress=progress, desc="bodies")
     meta = dict(
-        meta or {}, skipped=skipped, spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces
+        meta or {},
+        skipped=skipped,
+        spheres=spheres,
+        precision=precision,
+        min_radius=min_radius,
+        mesh_faces=mesh_faces,
+        iterations=iterations,
     )
     return BodySet.from_bodies(out, spacing=sp, meta=meta)
 

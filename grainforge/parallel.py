@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["available_cpus", "pmap"]
+__all__ = ["available_cpus", "one_blas_thread", "pmap"]
 
 
 def available_cpus() -> int:
@@ -17,6 +17,24 @@ def available_cpus() -> int:
     int
     """
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def one_blas_thread():
+    """A context in which the BLAS libraries numpy and scipy loaded run on one thread (threadpoolctl).
+
+    For small dense work done many times, such as L-BFGS-B on a clump's few hundred variables: there a second
+    OpenBLAS thread costs more than it gives, and while another process holds a core it spins against it
+    (one grain's clump fit, 30 spheres: 2.7 times slower with OpenBLAS' two threads than with one beside a
+    busy process, `docs/benchmarks.md`).
+
+    Returns
+    -------
+    threadpoolctl.threadpool_limits
+        A context manager; the libraries' thread counts are restored when it exits.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 #: light tasks (a grain's descriptors, its waist) below this many run in this process: a pool's start

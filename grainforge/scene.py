@@ -391,6 +391,7 @@ def _run_bodies(params, inputs, workdir, ctx):
         min_radius=params["min_radius"],
         mesh_faces=params["mesh_faces"],
         min_voxels=params["min_voxels"],
+        iterations=params["iterations"],
         workers=params["workers"],
         progress=ctx.progress,
         meta={"source": what},
@@ -770,6 +771,9 @@ STAGES: dict[str, Stage] = {
                 "min_radius": Param(0.3, NUM, "smallest member sphere over the equivalent radius (sets the timestep)"),
                 "mesh_faces": Param(600, (int,), "target faces per mesh (0: no decimation)"),
                 "min_voxels": Param(8, (int,), "grains smaller than this get no body"),
+                "iterations": Param(
+                    50, (int,), "L-BFGS-B iterations fitting each clump to its grain after the greedy cover (0: none)"
+                ),
                 "density": Param(2650.0, NUM, "kg/m^3, for the LIGGGHTS templates' mass and inertia"),
                 "workers": Param(None, (int,), "processes (default: the CPUs available)"),
             },
@@ -1094,6 +1098,7 @@ RANGES = {
     ("bodies", "min_radius"): _SHARE,
     ("bodies", "mesh_faces"): _between(0, None, whole=True),
     ("bodies", "min_voxels"): _COUNT,
+    ("bodies", "iterations"): _between(0, None, whole=True),
     ("bodies", "density"): _POS,
     ("bodies", "workers"): _COUNT,
     ("settle", "radius"): _POS,

@@ -254,6 +254,8 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
     """
     from scipy.optimize import minimize
 
+    from .parallel import one_blas_thread
+
     t0 = time.perf_counter()
     n = len(bodies)
     sb = bodies.sphere_body
@@ -334,9 +336,10 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
         # each coordinate within skin / (2 sqrt 3) of the round's start: no pair off the list can meet
         box = skin / (2.0 * np.sqrt(3.0))
         bounds = list(zip((t_ref - box).ravel(), (t_ref + box).ravel()))
-        out = minimize(
-            energy, t.ravel(), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": 500, "gtol": 1e-14}
-        )
+        with one_blas_thread():
+            out = minimize(
+                energy, t.ravel(), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": 500, "gtol": 1e-14}
+            )
         t = out.x.reshape(n, 3)
         moved_by = float(np.max(np.linalg.norm(t - t_ref, axis=1)))
         log.debug("relax round %d: energy %.3g, %d iterations, moved %.3g", rounds, out.fun, out.nit, moved_by)

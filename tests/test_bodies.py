@@ -217,6 +217,26 @@ def test_build_bodies_is_the_same_in_parallel_and_round_trips(tmp_path):
     assert s["count"] == 2 and s["rmin_over_req_min"] >= 0.3 - 1e-9 and 0.5 < s["precision_median"] <= 1
 
 
+def test_build_bodies_fits_every_clump_and_never_makes_one_worse():
+    """The fitted clumps (the default) against the greedy covers of the same grains (iterations = 0), on the
+    snow scan's grains: none less precise on its own voxels, the median clearly more."""
+    import grainforge.data
+    from grainforge.segment import segment
+
+    lab = segment(grainforge.data.snow().data[:40, :40, :40]).labels
+    sizes = np.bincount(lab.ravel())
+    lab = np.where(sizes[lab] >= 200, lab, 0)
+    fitted = build_bodies(lab, spheres=10, mesh_faces=None, workers=1)
+    greedy = build_bodies(lab, spheres=10, mesh_faces=None, workers=1, iterations=0)
+    assert len(fitted) == len(greedy) >= 5 and fitted.meta["iterations"] == 50
+    pf, pg = np.asarray(fitted.errors["precision"]), np.asarray(greedy.errors["precision"])
+    assert np.all(pf >= pg - 1e-12)
+    assert np.median(pf) > np.median(pg) + 0.02
+    assert np.all(fitted.radii.reshape(-1) >= 0.3 * fitted.equivalent_radius[fitted.sphere_body] - 1e-9)
+    with pytest.raises(InputError, match="iterations"):
+        build_bodies(lab, iterations=-1)
+
+
 def test_build_bodies_bad_input():
     with pytest.raises(InputError, match="3D"):
         build_bodies(np.zeros((5, 5), int))
