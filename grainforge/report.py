@@ -790,7 +790,8 @@ def write_report(
         rows = [
             ("porosity, interior", "porosity_interior", "porosity_interior_generated"),
             ("porosity, wall zone (one d_eq)", "porosity_wall", "porosity_wall_generated"),
-            ("coordination number, interior", "coordination", "coordination_generated"),
+            ("coordination number, interior (voxel faces)", "coordination_voxel_faces", "coordination_generated"),
+            ("coordination number, interior (sphere overlaps)", "coordination", None),
             ("fabric anisotropy, interior", "fabric_anisotropy", "fabric_anisotropy_generated"),
         ]
         lines += [
@@ -799,8 +800,8 @@ def write_report(
             "",
             f"Settled from the {st.get('start', '?')} start in {st.get('steps')} steps "
             f"({'settled' if st.get('settled') else 'NOT settled'}); the interior is the largest box inside the "
-            "container, one mean d_eq above the floor to one below the pack's top; contacts of the settled pack are "
-            "overlapping member spheres, of the generated pack shared voxel faces.",
+            "container, one mean d_eq above the floor to one below the pack's top; contacts: grains sharing a voxel "
+            "face (both packs as voxels), or bodies whose member spheres overlap (the engine's contacts).",
             "",
             "| measure | settled | as generated |",
             "|---|---|---|",

@@ -494,10 +494,14 @@ def _material(params, bodies, container, scene_params, engine=None):
 
 
 def _settle_start(params, scene_params) -> str:
-    """[settle] start: 'pour' or 'generated' (bodies from a generated pack only)."""
+    """[settle] start: 'pour' or 'generated' (bodies from a generated pack only); 'auto' is 'generated' for
+    bodies of a generated pack settled in its own container (container = 'auto'), else 'pour'."""
     start = params["start"]
-    if start not in ("generated", "pour"):
-        raise SceneError(f"[settle] start must be 'pour' or 'generated', got {start!r}")
+    if start not in ("generated", "pour", "auto"):
+        raise SceneError(f"[settle] start must be 'auto', 'pour' or 'generated', got {start!r}")
+    if start == "auto":
+        generated = BODY_SOURCES.get(scene_params["bodies"]["source"]) is not None
+        return "generated" if generated and params["container"] == "auto" else "pour"
     if start == "generated" and BODY_SOURCES.get(scene_params["bodies"]["source"]) is None:
         raise SceneError("[settle] start = 'generated' needs bodies from a generated pack ([bodies] source)")
     return start
@@ -829,10 +833,11 @@ STAGES: dict[str, Stage] = {
                 "stall": Param(1800.0, NUM, "seconds without output from the engine before it is stopped as hung"),
                 "seed": Param(0, (int,), "orientations of the loose cloud"),
                 "start": Param(
-                    "pour",
+                    "auto",
                     (str,),
-                    "'pour' (a loose cloud poured in) or 'generated' (the bodies where their grains are in the "
-                    "generated pack, overlaps removed, then gravity)",
+                    "'pour' (a loose cloud poured in), 'generated' (the bodies where their grains are in the "
+                    "generated pack, overlaps removed, then gravity) or 'auto': generated when the bodies come "
+                    "from a generated pack and settle into its own container (container = 'auto'), else pour",
                 ),
                 "porosity": Param(
                     None,

@@ -983,6 +983,10 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
     interior_xyz = _in_zone(final.centroid, zs["interior"], sp, container)
     pairs, deepest = _touching(final)
     m["coordination"], m["fabric_anisotropy"] = contact_fabric(pairs, final.centroid, interior_xyz)
+    # the settled grains as voxels sharing a face: the contact definition of the generated pack's measure
+    m["coordination_voxel_faces"], _ = contact_fabric(
+        grain_contacts(vox, np.arange(1, len(bodies) + 1)), final.centroid, interior_xyz
+    )
     deq = 2.0 * final.equivalent_radius
     m["final_penetration_over_deq"] = deepest
     if m["final_penetration_over_deq"] > tolerance:

@@ -221,6 +221,36 @@ def test_liggghts_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
     assert (final.centers[:, 2] - final.radii).min() == pytest.approx(0.0, abs=0.2)
 
 
+def test_liggghts_pours_every_scan_grain_into_the_cylinder_and_loses_none(snow_segmentation, tmp_path):
+    """The demo's settle in LIGGGHTS on the scan's own grains: every grain of the snow scan (8-sphere fitted
+    clumps, as the demo's), poured from rest into the scan's inscribed cylinder with the demo's material
+    (friction 0.5, E from `contact_young` for Hertz contacts, 1 mm voxels), 100 000 steps. At rest (the kinetic
+    energy a thousandth of its peak; LIGGGHTS' settled test, which damps by restitution alone, is not always met
+    here within the steps) and every body inside the container by the exact inside test and python-fcl's wall
+    check: none escaped through the faceted wall."""
+    require_engine("liggghts")
+    lab = snow_segmentation.labels
+    bodies = build_bodies(lab, spacing=1.0, spheres=8, mesh_faces=None, min_voxels=8)
+    r = lab.shape[2] / 2.0
+    cyl = containers.cylinder(r, float(lab.shape[0]), centre=(r, r))
+    young = contact_young(bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law="hertz")
+    res = settle(
+        bodies,
+        cyl,
+        workdir=tmp_path,
+        engine="liggghts",
+        unit=1e-3,
+        material=Material(young=young, friction=0.5),
+        max_steps=100000,
+        check_every=2000,
+        rng=7,
+    )
+    assert len(bodies) > 250
+    ke = np.asarray(res.history["kinetic"], float)
+    assert ke[-1] < 1e-3 * ke.max(), ke[-5:]
+    _assert_stable(res, bodies, cyl)
+
+
 @pytest.mark.parametrize("case", ["stiff_70GPa", "tiny_spheres"])
 def test_liggghts_stability(case, snow_bodies, tmp_path):
     require_engine("liggghts")

@@ -43,6 +43,26 @@ def test_build_poses_put_every_grain_back_on_its_voxels(small_pack):
     assert np.array_equal(vox[:, :ny, :nx], lut[pack.labels])
 
 
+def test_the_settled_voxel_face_contacts_are_the_generated_ones_at_the_build_poses(small_pack):
+    """`measure_settled` on a "run" that left every body at its grain's place: the settled pack as voxels is the
+    generated pack, so its voxel-face contacts are the generated pack's pair for pair (one definition for both
+    coordination numbers), and it reports them; the sphere-overlap contacts are another definition."""
+    from grainforge.settle import SettleResult, measure_settled, touching_bodies
+
+    pack, bodies, cyl = small_pack
+    poses = build_poses(bodies, pack.spacing)
+    vox = voxelize(pack.labels, pack.spacing, bodies, poses, cyl, top=48.0)
+    settled = {tuple(p) for p in np.sort(grain_contacts(vox, np.arange(1, len(bodies) + 1)), axis=1).tolist()}
+    generated = {tuple(p) for p in np.sort(grain_contacts(pack.labels, bodies.labels), axis=1).tolist()}
+    assert settled == generated and len(generated) > 2 * len(bodies)
+    spheres = {tuple(p) for p in touching_bodies(moved(bodies, poses)).tolist()}
+    assert spheres != generated
+    res = SettleResult("none", poses, True, 0, 0.0, 0.0, np.zeros(0, int), start="generated")
+    m = measure_settled(res, bodies, cyl, pack.labels, pack.spacing).measures
+    assert m["coordination_voxel_faces"] > 3 and np.isfinite(m["coordination_generated"])
+    assert m["displacement_median_over_deq"] == pytest.approx(0.0, abs=1e-12)
+
+
 def test_relax_removes_the_overlaps_and_raises_no_pair(small_pack):
     pack, bodies, cyl = small_pack
     start = build_poses(bodies, pack.spacing)
@@ -179,11 +199,22 @@ def test_scene_refuses_a_porosity_outside_0_1(tmp_path):
             parse_scene(scene)
     from grainforge.scene import plan
 
-    with pytest.raises(SceneError, match="start must be 'pour' or 'generated'"):
+    with pytest.raises(SceneError, match="start must be 'auto', 'pour' or 'generated'"):
         plan(parse_scene({**scene, "settle": {"start": "drop"}}))  # the plan stops, before any stage runs
     with pytest.raises(SceneError, match="needs bodies from a generated pack"):
         plan(parse_scene({**scene, "settle": {"start": "generated"}, "bodies": {"source": "scan"}}))
     assert not any(tmp_path.iterdir())
+
+
+def test_the_auto_start_is_generated_only_for_a_generated_pack_in_its_own_container():
+    from grainforge.scene import _settle_start
+
+    def start(container, source):
+        return _settle_start({"start": "auto", "container": container}, {"bodies": {"source": source}})
+
+    assert start("auto", "refined") == "generated" and start("auto", "pack") == "generated"
+    assert start("cylinder", "refined") == "pour" and start("mesh", "pack") == "pour"
+    assert start("cylinder", "scan") == "pour"
 
 
 @pytest.mark.engine
