@@ -23,9 +23,13 @@ from grainforge.settle import (
 
 @pytest.fixture(scope="module")
 def small_pack(snow_sample):
-    """A generated pack in a cylinder (48 x 56 x 56 voxels), its 8-sphere clumps and its container."""
+    """A generated pack in a cylinder (48 x 56 x 56 voxels), its 8-sphere greedy covers and its container.
+
+    The covers (``iterations = 0``), which bulge least past the voxels: fitted clumps overlap their neighbours
+    more at the build poses, and on a pack this low the relaxation lifts the column by those overlaps (median
+    move 0.42 d_eq fitted against 0.20 for the covers, docs/benchmarks.md)."""
     pack = generate(snow_sample, cylinder_mask((48, 56, 56)), rng=2, template=24, overlap=6)
-    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=8, mesh_faces=None, workers=1)
+    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=8, mesh_faces=None, workers=1, iterations=0)
     r = 28.0
     return pack, bodies, containers.cylinder(r, 48.0, centre=(r, r))
 
