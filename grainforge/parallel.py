@@ -23,9 +23,9 @@ def one_blas_thread():
     """A context in which the BLAS libraries numpy and scipy loaded run on one thread (threadpoolctl).
 
     For small dense work done many times, such as L-BFGS-B on a clump's few hundred variables: there a second
-    OpenBLAS thread costs more than it gives, and while another process holds a core it spins against it
-    (one grain's clump fit, 30 spheres: 2.7 times slower with OpenBLAS' two threads than with one beside a
-    busy process, `docs/benchmarks.md`).
+    OpenBLAS thread gives nothing, and while another process holds a core it spins against it (one grain's
+    clump, 30 spheres: 0.44 s with one thread; with OpenBLAS' two, 0.65 s beside a busy loop and 1.15 s
+    beside a LIGGGHTS run, `docs/benchmarks.md`).
 
     Returns
     -------

@@ -666,7 +666,7 @@ def write_report(
     sample : Sample, optional
     packs : sequence of Pack
     settled : tuple, optional
-        (bodies, container) at rest.
+        (bodies, container, ...) at rest: the settle stage's value.
     flow : dict, optional
     defects : Defects, optional
     refined : Pack, optional
@@ -743,7 +743,7 @@ def write_report(
                         )
                     )
         if settled is not None:
-            bodies, container = settled
+            bodies, container = settled[:2]
             try:
                 render_settled(bodies, container, tmp / "settled_3d.png")
                 figs.append(
@@ -838,6 +838,15 @@ def write_report(
                 f"| {a} | {flow['k_scan'][a]:.3g} | {flow['k_pack'][a]:.3g} | "
                 f"{_fmt(flow['k_rel_error'][a])} | {'' if cv is None else f'{cv:.3f}'} |"
             )
+        if flow.get("k_settled"):
+            k, rel = flow["k_settled"], flow["k_settled_rel_error"]
+            lines += [
+                "",
+                f"The settled pack's interior ({' x '.join(map(str, flow['settled_box']))} voxels, porosity "
+                f"{_fmt(flow.get('porosity_settled'))}): k "
+                + ", ".join(f"{a} {k[a]:.3g} m^2 ({_fmt(rel[a])} against the scan)" for a in ("z", "y", "x") if a in k)
+                + ".",
+            ]
     lines += time_lines
     for title, name, caption in figs:
         lines += ["", f"## {title}", ""]

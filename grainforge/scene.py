@@ -353,9 +353,33 @@ def _run_flow(params, inputs, workdir, ctx):
         "source": source,
         **compare(inputs["segment"], pack, unit=float(params["unit"]), subvolume=params["subvolume"]),
     }
+    if "settle" in inputs:  # the settled pack's interior beside the scan and the pack it was built from
+        out.update(_settled_flow(inputs["settle"], out, float(params["unit"])))
     write_json(workdir / "flow.json", out)
     summary = {k: v for k, v in out.items() if k != "k_scan_subvolumes"}
     return {"flow": summary}, out
+
+
+def _settled_flow(settled, compared, unit) -> dict:
+    """Permeability of the settled pack's interior (`grainforge.settle.interior_pores`) against the scan's."""
+    import numpy as np
+
+    from .flow import permeability
+    from .settle import interior_pores
+
+    final, container, voxels, spacing = settled
+    pore = interior_pores(voxels, container, spacing, final)
+    if min(pore.shape) < 8:
+        return {"k_settled": None, "k_settled_rel_error": None, "settled_box": list(pore.shape)}
+    k = permeability(pore, spacing=np.asarray(spacing, float) * unit)
+    scan = compared["k_scan"]
+    return {
+        "k_settled": k.k,
+        "k_settled_rel_error": {a: (k.k[a] / scan[a] - 1) if scan[a] > 0 else None for a in scan},
+        "porosity_settled": k.porosity,
+        "settled_box": list(pore.shape),
+        "pores_settled": k.pores,
+    }
 
 
 def _flow_source_name(scene_params) -> str:
@@ -415,6 +439,9 @@ def _load_bodies(workdir, params, ctx):
 
 
 BODY_SOURCES = {"pack": "generate", "refined": "refine", "scan": None}
+
+#: outputs that make a scene settle (the settle stage's own, and the check of the settled pack)
+SETTLE_OUTPUTS = ("settled", "settled_pack", "settled_figure", "wall_profile", "settle_log", "settled_clumps", "check")
 
 
 def _bodies_source(params):
@@ -564,7 +591,8 @@ def _run_settle(params, inputs, workdir, ctx):
         f"{'settled' if res.settled else 'NOT settled'})",
     )
     plot_wall_profile(pack.profile, workdir / "wall_profile.png")
-    return {"settle": {**pack.summary(), "young": float(material.young)}}, (pack.bodies, container)
+    summary = {**pack.summary(), "young": float(material.young)}
+    return {"settle": summary}, (pack.bodies, container, pack.voxels, pack.spacing)
 
 
 def _load_settle(workdir, params, ctx):
@@ -572,16 +600,18 @@ def _load_settle(workdir, params, ctx):
 
     from .bodies import BodySet
     from .containers import Container
+    from .io.images import read_image
 
     with np.load(workdir / "container.npz") as z:
         c = Container(str(z["kind"]), z["vertices"], z["faces"], tuple(z["size"].tolist()), z["origin"])
-    return BodySet.load(workdir / "settled.npz"), c
+    voxels = read_image(workdir / "settled_labels.tif")
+    return BodySet.load(workdir / "settled.npz"), c, voxels.data, tuple(float(v) for v in voxels.spacing)
 
 
 def _run_check(params, inputs, workdir, ctx):
     from .check import check
 
-    final, container = inputs["settle"]
+    final, container = inputs["settle"][:2]
     res = check(final, container, tolerance=params["tolerance"])
     rows = {
         "pairs": res.pairs.tolist(),
@@ -613,7 +643,7 @@ def _run_export(params, inputs, workdir, ctx):
 
     sp = ctx.params["settle"]
     if params["source"] == "settled":
-        bodies, container = inputs["settle"]
+        bodies, container = inputs["settle"][:2]
     else:
         bodies = inputs["bodies"]
         container = _container(sp, ctx.params, ctx)
@@ -965,8 +995,10 @@ STAGES: dict[str, Stage] = {
             },
             _run_flow,
             None,
+            # a scene that settles also gets the settled interior's permeability (never a settle for flow alone)
+            optional={o: "settle" for o in SETTLE_OUTPUTS},
             needs_from=_flow_source,
-            version="2",
+            version="3",
             files={"flow": "flow.json"},
         ),
         Stage(

@@ -49,6 +49,7 @@ __all__ = [
     "settled_porosity",
     "zones",
     "zone_porosity",
+    "interior_pores",
     "wall_profile",
     "contact_fabric",
     "touching_bodies",
@@ -963,7 +964,7 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
     d_mean = float(2 * final.equivalent_radius.mean())
     floor = float(container.bounds[0, 2])
     tops = res.poses[:, 2] + final.equivalent_radius
-    level = float(np.percentile(tops, 90) - floor) - d_mean
+    mask, solid, zs, level = _settled_zones(vox, container, sp, final)
     m = dict(
         grains=len(bodies),
         porosity=settled_porosity(vox, container, sp, below=max(level, sp[0])),
@@ -971,11 +972,6 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
         pack_height=float(np.max(tops) - floor),
         container=repr(container),
     )
-    mask = container.voxel_mask(sp)
-    nz = min(mask.shape[0], vox.shape[0])
-    solid = np.zeros(mask.shape, bool)
-    solid[:nz] = vox[:nz, : mask.shape[1], : mask.shape[2]] > 0
-    zs = zones(mask, sp, d_mean, (d_mean, level - d_mean))
     m["porosity_interior"] = zone_porosity(solid, zs["interior"])
     m["porosity_wall"] = zone_porosity(solid, zs["wall"])
     centres, por = wall_profile(solid, mask, zs["distance"], zs["z"], d_mean)
@@ -1035,6 +1031,45 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
         )
         m["s2_max_lag"] = max_lag
     return SettledPack(res, final, container, vox, sp, m, profile)
+
+
+def _settled_zones(voxels, container, spacing, final):
+    """(container mask, solid on its grid, `zones`, pack level) of a settled pack: the interior from one mean
+    d_eq above the floor to one below the level under which 90 % of the grains' tops lie, less one d_eq."""
+    sp = tuple(float(v) for v in spacing)
+    d_mean = float(2 * final.equivalent_radius.mean())
+    floor = float(container.bounds[0, 2])
+    tops = final.centroid[:, 2] + final.equivalent_radius
+    level = float(np.percentile(tops, 90) - floor) - d_mean
+    mask = container.voxel_mask(sp)
+    nz = min(mask.shape[0], voxels.shape[0])
+    solid = np.zeros(mask.shape, bool)
+    solid[:nz] = voxels[:nz, : mask.shape[1], : mask.shape[2]] > 0
+    return mask, solid, zones(mask, sp, d_mean, (d_mean, level - d_mean)), level
+
+
+def interior_pores(voxels, container, spacing, bodies) -> np.ndarray:
+    """The pore space of a settled pack's interior: the bounding box of the interior zone (`zones`; the
+    interior of `measure_settled`), True where no grain is.
+
+    Parameters
+    ----------
+    voxels : ndarray of int, (z, y, x)
+        The settled pack as labels on the container's grid (`voxelize`, ``settled_labels.tif``).
+    container : Container
+    spacing : sequence of 3 float
+    bodies : BodySet
+        At their settled poses.
+
+    Returns
+    -------
+    ndarray of bool
+        Empty when the pack has no interior (lower than two mean d_eq).
+    """
+    _, solid, zs, _ = _settled_zones(np.asarray(voxels), container, spacing, bodies)
+    if not zs["interior"].any():
+        return np.zeros((0, 0, 0), bool)
+    return ~solid[_bounding_box(zs["interior"])]
 
 
 def _in_zone(points, zone, spacing, container) -> np.ndarray:

@@ -284,3 +284,27 @@ def test_the_next_deposition_friction_brackets_in_friction_and_never_repeats():
     assert 0.2589 < nxt < mu and min(abs(nxt - t[0]) for t in tries) > 1e-3
     narrow = [(0.0, 0.30), (0.5, 0.46), (0.45, 0.399), (0.455, 0.45)]  # the interpolation lands on a tried one
     assert _next_friction(narrow, 0.40) == pytest.approx(0.4525)  # so the bracket's middle
+
+
+def test_the_settled_interiors_permeability_is_the_packs_at_the_build_poses(small_pack):
+    """The flow stage's measure of a settled pack (`interior_pores`, then the pore network) on bodies left at
+    their grains' places: the pore space is the generated pack's own over the interior's box, voxel for voxel,
+    so k is the generated pack's k on that box, computed here straight from the pack's labels."""
+    from grainforge.flow import permeability
+    from grainforge.scene import _settled_flow
+    from grainforge.settle import _bounding_box, _settled_zones, interior_pores
+
+    pack, bodies, cyl = small_pack
+    poses = build_poses(bodies, pack.spacing)
+    final = moved(bodies, poses)
+    vox = voxelize(pack.labels, pack.spacing, bodies, poses, cyl)
+    pore = interior_pores(vox, cyl, pack.spacing, final)
+    _, _, zs, _ = _settled_zones(vox, cyl, pack.spacing, final)
+    box = _bounding_box(zs["interior"])
+    own = pack.labels[box] == 0  # the generated pack on the same box, not through voxelize
+    assert pore.shape == own.shape and min(pore.shape) >= 8 and np.array_equal(pore, own)
+    k_pack = permeability(own, spacing=np.asarray(pack.spacing) * 1e-3)
+    out = _settled_flow((final, cyl, vox, pack.spacing), {"k_scan": {"z": 2 * k_pack.k["z"], "y": 0.0}}, 1e-3)
+    assert out["k_settled"]["z"] == pytest.approx(k_pack.k["z"], rel=1e-12) and k_pack.k["z"] > 0
+    assert out["k_settled_rel_error"]["z"] == pytest.approx(-0.5, rel=1e-9) and out["k_settled_rel_error"]["y"] is None
+    assert out["settled_box"] == list(own.shape)
