@@ -28,6 +28,7 @@ the errors) and ``results/tradeoffs_<stage>.png`` (error against seconds, each p
 the default ringed); prints one table per stage. ``--quick``: tiny grids and few settings (for the tests).
 
 Run:  python benchmarks/tradeoffs.py [--quick] [--seeds 3] [--stages generate generate_2d refine bodies settle flow]
+      [--update]  (with --stages: the other stages of the JSON kept, each with the date it was measured)
       [--out DIR]
 """
 
@@ -216,7 +217,10 @@ class Bench:
         settings = [5, 10] if self.quick else [5, 8, 10, 20, 30, 60]
         grains = int(keep[1:].sum())
         default = _scene_default("bodies", "spheres") if not self.quick else 5
-        return {"grains": grains, "demo": 8, "knobs": _sweep([("spheres", default, settings)], run)}
+        import tomllib
+
+        demo = tomllib.loads((HERE.parent / "examples" / "snow.toml").read_text())["bodies"]["spheres"]
+        return {"grains": grains, "demo": demo, "knobs": _sweep([("spheres", default, settings)], run)}
 
     # ------------------------------------------------------------------------------------------
     def settle(self):
@@ -358,6 +362,7 @@ def main(argv=None):
     p.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
     p.add_argument("--out", type=Path, default=HERE / "results")
     p.add_argument("--seeds", type=int, default=3, help="seeds of generate and settle (medians over them)")
+    p.add_argument("--update", action="store_true", help="keep the other stages of the JSON already in --out")
     args = p.parse_args(argv)
 
     from grainforge.report import plot_tradeoffs
@@ -373,7 +378,12 @@ def main(argv=None):
         "stages": {},
     }
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.update and (args.out / "tradeoffs.json").is_file():  # each stage keeps the date it was measured
+        old = json.loads((args.out / "tradeoffs.json").read_text())
+        out["stages"] = old["stages"]
+        out["dates"] = old.get("dates", {name: old["date"] for name in old["stages"]})
     for stage in [s for s in STAGES if s in args.stages]:
+        out.setdefault("dates", {})[stage] = out["date"]
         t0 = time.perf_counter()
         res = getattr(bench, stage)()
         res["seconds"] = time.perf_counter() - t0
