@@ -208,9 +208,18 @@ def test_an_engine_that_prints_nothing_is_stopped_as_hung(tmp_path):
     "sig,code,word", [(signal.SIGTERM, 128 + signal.SIGTERM, "stopped by SIGTERM"), (signal.SIGINT, 130, "interrupted")]
 )
 def test_a_signal_ends_grainforge_and_every_engine_process(tmp_path, sig, code, word):
+    """grainforge started as from a terminal: SIGINT at its default. A shell's background job (a CI runner's
+    ``cmd &``) starts with SIGINT ignored, which grainforge, like every program, keeps ignoring."""
     _fake_yade(tmp_path)
     env = dict(os.environ, PATH=f"{tmp_path / 'bin'}:{os.environ['PATH']}")
-    proc = subprocess.Popen(CLI + ["doctor"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        CLI + ["doctor"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     pids = _wait_for(tmp_path / "pids")
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
