@@ -291,8 +291,8 @@ def test_settle_check_and_yade_deck_scene_then_a_yade_user_script_loads_the_pack
         small_snow_npy,
         ["settled_clumps", "settled_figure", "settled_pack", "check", "yade_deck", "summary"],
         '[bodies]\nsource = "scan"\nspheres = 8\nmesh_faces = 200\n'
-        '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nunit = 1e-3\nmax_steps = 60000\n'
-        "check_every = 2500\n",
+        '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nunit = 1e-3\nmax_steps = 150000\n'
+        "check_every = 2500\n",  # the demo's step limit: fitted clumps interlock and can need more than 60 000
     )
     code = textwrap.dedent(f"""
         import json, sys
