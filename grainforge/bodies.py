@@ -856,8 +856,7 @@ def body_from_mesh(
     auto = resolution == "auto"
     if not auto and (isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 8):
         raise InputError(f"resolution must be an integer of at least 8 or 'auto', got {resolution!r}")
-    if int(iterations) < 0:
-        raise InputError(f"iterations must be 0 or more, got {iterations!r}")
+    iterations = _check_iterations(iterations)
     d_eq = 2.0 * (3.0 * mesh.volume / (4.0 * np.pi)) ** (1.0 / 3.0)
     thin = float(mesh.extents.min())
 
