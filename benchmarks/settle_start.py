@@ -6,10 +6,13 @@ steps, seconds, settled, the porosity of the interior and of the wall zone besid
 interior's S2 error against the scan, coordination and fabric anisotropy, the move from the generated pose,
 and python-fcl's check (`grainforge.settle.settle_pack`, `grainforge.check.check`).
 
-With ``--porosity``: each interior porosity reached from the pour by `grainforge.settle.settle_to_porosity`.
+With ``--porosity``: each interior porosity reached from the pour by `grainforge.settle.settle_to_porosity`;
+with ``--porosity-levels``: the range the material reaches (pours at its own friction and frictionless, by
+`grainforge.settle.deposit`), then a loose, a medium and a dense target at 85, 50 and 15 % of it, the two pours
+shared by the three searches. A row's pours and steps count the shared ones.
 
 Run:  python benchmarks/settle_start.py [OUT] [--engine yade] [--starts pour generated] [--friction 0.5 0.9]
-      [--porosity 0.37 0.40] [--bodies BODIES.npz]
+      [--porosity 0.37 0.40] [--porosity-levels] [--bodies BODIES.npz]
 (OUT: the demo's output folder, ``out/snow`` by default.)
 """
 
@@ -35,7 +38,14 @@ def main(argv=None):
     p.add_argument("--starts", nargs="*", default=["pour", "generated"], choices=["pour", "generated"])
     p.add_argument("--friction", nargs="+", type=float, default=[0.5])
     p.add_argument("--max-steps", type=int, default=150000)
+    p.add_argument("--damping", type=float, default=0.4, help="YADE's numerical damping")
     p.add_argument("--porosity", nargs="+", type=float, default=[], help="interior porosities to reach (pour start)")
+    p.add_argument(
+        "--porosity-levels",
+        action="store_true",
+        help="pour at the material's friction and frictionless (the range), then reach a loose, a medium and a "
+        "dense target inside it, reusing those two pours",
+    )
     p.add_argument("--bodies", default=None, help="a saved BodySet of the refined pack, not the demo's")
     args = p.parse_args(argv)
 
@@ -83,6 +93,7 @@ def main(argv=None):
                     max_steps=args.max_steps,
                     check_every=2000,
                     threads=2,
+                    damping=args.damping,
                     rng=0,
                 )
             m, res = sp.measures, sp.result
@@ -101,13 +112,37 @@ def main(argv=None):
                 f"{chk.walls_over_tolerance} |",
                 flush=True,
             )
-    if args.porosity:
+    pours = []
+    targets = list(args.porosity)
+    if args.porosity_levels:
+        from grainforge.settle import deposit
+
+        print("\n| deposition friction | interior porosity | steps | seconds | settled |")
+        print("|" + "---|" * 5)
+        for mu in (args.friction[0], 0.0):
+            t0 = time.perf_counter()
+            with tempfile.TemporaryDirectory() as tmp:
+                packed = deposit(
+                    bodies, cyl, labels, (1.0, 1.0, 1.0), mu, scan=scan, workdir=tmp, engine=args.engine, unit=1e-3,
+                    material=Material(young=young, friction=args.friction[0]), max_steps=args.max_steps,
+                    check_every=2000, threads=2, rng=0,
+                )  # fmt: skip
+            pours.append((mu, packed))
+            print(
+                f"| {mu} | {packed.measures['porosity_interior']:.4f} | {packed.result.steps} | "
+                f"{time.perf_counter() - t0:.0f} | {packed.result.settled} |",
+                flush=True,
+            )
+        hi, lo = (float(p.measures["porosity_interior"]) for _, p in pours)
+        targets += [round(lo + f * (hi - lo), 3) for f in (0.85, 0.5, 0.15)]
+        print(f"\nrange {lo:.4f} to {hi:.4f}: targets (loose, medium, dense) {targets[-3:]}")
+    if targets:
         print(
             "\n| target | reached | deposition friction | pours | steps in all | seconds | settled | "
             "tries (friction: porosity) |"
         )
         print("|" + "---|" * 8)
-    for target in args.porosity:
+    for target in targets:
         t0 = time.perf_counter()
         with tempfile.TemporaryDirectory() as tmp:
             sp = settle_to_porosity(
@@ -125,6 +160,7 @@ def main(argv=None):
                 check_every=2000,
                 threads=2,
                 rng=0,
+                pours=pours,
             )
         m = sp.measures
         tries = ", ".join(f"{mu:.2f}: {q:.3f}" for mu, q in m["porosity_tries"])

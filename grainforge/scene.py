@@ -534,6 +534,17 @@ def _settle_start(params, scene_params) -> str:
     return start
 
 
+def _settle_porosity(params, scan=None) -> float | None:
+    """[settle] porosity: None, a number, or 'scan': the porosity of ``scan`` (1 - its solid fraction in its
+    region). Without ``scan`` (the plan) only the value is checked."""
+    v = params["porosity"]
+    if isinstance(v, str):
+        if v != "scan":
+            raise SceneError(f"[settle] porosity must be a number in (0, 1) or 'scan', got {v!r}")
+        return None if scan is None else 1.0 - float(scan.solid_fraction)
+    return v
+
+
 def _run_settle(params, inputs, workdir, ctx):
     from .report import plot_settled, plot_wall_profile
     from .settle import settle_pack, settle_to_porosity
@@ -544,16 +555,17 @@ def _run_settle(params, inputs, workdir, ctx):
     material = _material(params, bodies, container, scene_params)
     labels, spacing = _labels_of(inputs, scene_params["bodies"]["source"])
     tol = scene_params.get("check", {}).get("tolerance", 0.01)
-    if params["porosity"] is None:
+    target = _settle_porosity(params, inputs["segment"])
+    if target is None:
         how = dict(tolerance=tol)
     else:
         how = dict(
-            target=params["porosity"],
+            target=target,
             tolerance=params["porosity_tolerance"],
             max_tries=params["porosity_tries"],
             check_tolerance=tol,
         )
-    pack = (settle_pack if params["porosity"] is None else settle_to_porosity)(
+    pack = (settle_pack if target is None else settle_to_porosity)(
         bodies,
         container,
         labels,
@@ -871,9 +883,9 @@ STAGES: dict[str, Stage] = {
                 ),
                 "porosity": Param(
                     None,
-                    NUM,
-                    "an interior porosity to reach, in (0, 1), by the friction during deposition (none: what the "
-                    "start gives)",
+                    NUM + (str,),
+                    "an interior porosity to reach, in (0, 1), or 'scan' (the segmented scan's porosity in its "
+                    "region), by the friction during deposition (none: what the start gives)",
                 ),
                 "porosity_tolerance": Param(0.01, NUM, "how close the interior porosity must come"),
                 "porosity_tries": Param(6, (int,), "pours at most in the search for the porosity"),
@@ -1366,6 +1378,7 @@ def plan(scene: Scene) -> list[Step]:
         }
         if name == "settle":
             _settle_start(scene.params["settle"], scene.params)  # a bad start stops the plan, before any work
+            _settle_porosity(scene.params["settle"])
         if name == "input":
             src = _resolve_input(scene.params["input"], ctx)
             if not src.exists():

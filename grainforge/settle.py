@@ -44,6 +44,7 @@ __all__ = [
     "settle_pack",
     "measure_settled",
     "settle_to_porosity",
+    "deposit",
     "FRICTION_MAX",
     "voxelize",
     "settled_porosity",
@@ -1110,6 +1111,48 @@ def _next_friction(tries, target: float) -> float:
     return float(mu)
 
 
+def deposit(
+    bodies,
+    container,
+    labels,
+    spacing,
+    friction: float,
+    *,
+    material: Material = Material(),
+    scan=None,
+    check_tolerance: float = 0.01,
+    workdir,
+    **options,
+) -> SettledPack:
+    """One try of `settle_to_porosity`: settle with the deposition friction ``friction`` in place of the
+    material's, and measure the pack at rest (`measure_settled`), its friction not yet restored.
+
+    Parameters
+    ----------
+    bodies, container, labels, spacing, material, scan, check_tolerance, workdir, **options
+        As in `settle_to_porosity`.
+    friction : float
+        The deposition friction mu_d, at least 0.
+
+    Returns
+    -------
+    SettledPack
+        Its measures add ``deposition_friction``.
+    """
+    from dataclasses import replace
+
+    if not (isinstance(friction, (int, float)) and math.isfinite(friction) and friction >= 0):
+        raise InputError(f"the deposition friction must be a number >= 0, got {friction!r}")
+    sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
+    res = settle(
+        bodies, container, workdir=workdir, material=replace(material, friction=float(friction)), spacing=sp,
+        **options,
+    )  # fmt: skip
+    packed = measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=check_tolerance)
+    packed.measures["deposition_friction"] = float(friction)
+    return packed
+
+
 def settle_to_porosity(
     bodies,
     container,
@@ -1122,6 +1165,7 @@ def settle_to_porosity(
     max_tries: int = 6,
     scan=None,
     check_tolerance: float = 0.01,
+    pours: list | None = None,
     workdir,
     **options,
 ) -> SettledPack:
@@ -1152,9 +1196,14 @@ def settle_to_porosity(
     tolerance : float
         How close the interior porosity must come.
     max_tries : int
-        Pours at most.
+        New pours at most (those in ``pours`` not counted).
     scan : Sample, optional
     check_tolerance : float
+    pours : list of (float, SettledPack), optional
+        Pours of the same bodies into the same container from the same start already made, each with its
+        deposition friction (before the material's friction is restored): read as tries, never poured again,
+        and this call's pours are appended to the list. A study of several targets shares one list, so the
+        range's ends are poured once.
     workdir : path-like
         One folder per try and one for the restore run are made in it.
     **options
@@ -1176,28 +1225,34 @@ def settle_to_porosity(
         raise InputError(f"max_tries must be at least 2, got {max_tries!r}")
     workdir = Path(workdir)
     sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
-    tries = []  # (mu_d, porosity, SettledPack)
+    shared = [] if pours is None else pours
+    tries = [(float(mu), float(p.measures["porosity_interior"]), p) for mu, p in shared]  # (mu_d, porosity, pack)
 
     def pour(mu):
-        k = len(tries)
-        res = settle(
-            bodies, container, workdir=workdir / f"try{k}", material=replace(material, friction=mu), spacing=sp,
-            **options,
+        for t in tries:
+            if abs(t[0] - mu) < 1e-9:
+                return t[1]
+        packed = deposit(
+            bodies, container, labels, sp, mu, material=material, scan=scan, check_tolerance=check_tolerance,
+            workdir=workdir / f"try{len(tries)}", **options,
         )  # fmt: skip
-        packed = measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=check_tolerance)
         por = float(packed.measures["porosity_interior"])
         log.info("deposition friction %.3g: interior porosity %.4f (target %.4f)", mu, por, target)
         tries.append((mu, por, packed))
+        shared.append((mu, packed))
         return por
 
+    n0 = len(tries)
     por = pour(float(material.friction))
     reachable = True
-    if abs(por - target) > tolerance:
+    if abs(por - target) > tolerance and not any(abs(t[1] - target) <= tolerance for t in tries):
         end = 0.0 if target < por else FRICTION_MAX
         por_end = pour(end)
         if (target < por_end - tolerance and end == 0.0) or (target > por_end + tolerance and end > 0):
             reachable = False
-        while reachable and abs(tries[-1][1] - target) > tolerance and len(tries) < int(max_tries):
+        while (
+            reachable and not any(abs(t[1] - target) <= tolerance for t in tries) and len(tries) - n0 < int(max_tries)
+        ):
             pour(_next_friction([(t[0], t[1]) for t in tries], target))
     best = min(tries, key=lambda t: abs(t[1] - target))
     mu_d, por_d, packed = best

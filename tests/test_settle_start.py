@@ -210,6 +210,27 @@ def test_scene_refuses_a_porosity_outside_0_1(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+def test_a_porosity_of_scan_is_the_scans_and_no_other_word_is_taken(snow_sample, tmp_path):
+    """``[settle] porosity = "scan"``: the segmented scan's porosity in its region (1 - its solid fraction); any
+    other word stops the plan before a stage runs. A negative deposition friction is refused before a pour."""
+    from grainforge.errors import SceneError
+    from grainforge.scene import _settle_porosity, parse_scene, plan
+    from grainforge.settle import deposit
+
+    scene = {"output": str(tmp_path / "out"), "outputs": ["settled_pack"], "input": {"path": "grainforge:snow"}}
+    scene["generate"] = {"shape": [40, 48, 48]}
+    assert _settle_porosity({"porosity": "scan"}, snow_sample) == pytest.approx(1 - snow_sample.solid_fraction)
+    assert 0.3 < _settle_porosity({"porosity": "scan"}, snow_sample) < 0.5  # the snow's 0.407
+    assert _settle_porosity({"porosity": 0.4}, snow_sample) == 0.4 and _settle_porosity({"porosity": None}) is None
+    assert len(plan(parse_scene({**scene, "settle": {"porosity": "scan"}}))) > 3
+    with pytest.raises(SceneError, match="porosity must be a number in \\(0, 1\\) or 'scan', got 'dense'"):
+        plan(parse_scene({**scene, "settle": {"porosity": "dense"}}))
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(InputError, match="deposition friction must be a number >= 0"):
+        deposit(None, None, None, (1, 1, 1), -0.1, workdir=tmp_path / "try")
+    assert not (tmp_path / "try").exists()
+
+
 def test_the_auto_start_is_generated_only_for_a_generated_pack_in_its_own_container():
     from grainforge.scene import _settle_start
 
@@ -237,7 +258,8 @@ def test_a_chosen_porosity_is_reached_by_the_deposition_friction(small_pack, sno
     porosity jumps by 0.1 between deposition frictions 0.40 and 0.43, so six pours do not find 0.43 +- 0.01.
     YADE's cases are `slow`: its interior porosity here rose from 0.361 to 0.391 between deposition frictions
     0.274 and 0.284, so that six pours find 0.38 +- 0.01 in some runs and not in others, with one thread or two;
-    YADE's porosity target is measured on the demo's 721 bodies in docs/benchmarks.md.)"""
+    YADE's porosity target is measured on the demo's 721 bodies in docs/benchmarks.md.) A second search for the
+    same target with the first one's pours shared pours nothing again."""
     from grainforge.engines import Material, contact_young, engine_module
     from grainforge.settle import settle_to_porosity
 
@@ -246,6 +268,7 @@ def test_a_chosen_porosity_is_reached_by_the_deposition_friction(small_pack, sno
     require_engine(engine)
     pack, bodies, cyl = small_pack
     young = contact_young(bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law=engine_module(engine).CONTACT_LAW)
+    pours = []
     sp = settle_to_porosity(
         bodies,
         cyl,
@@ -261,6 +284,7 @@ def test_a_chosen_porosity_is_reached_by_the_deposition_friction(small_pack, sno
         check_every=1000,
         threads=2,
         rng=0,
+        pours=pours,
     )
     m = sp.measures
     assert m["porosity_reachable"], m["porosity_tries"]
@@ -268,6 +292,14 @@ def test_a_chosen_porosity_is_reached_by_the_deposition_friction(small_pack, sno
     assert 2 <= len(m["porosity_tries"]) <= 6 and 0 <= m["deposition_friction"] <= 1.0
     assert sp.result.settled
     assert check(sp.bodies, cyl, tolerance=0.01).pairs_over_tolerance == 0
+    assert len(pours) == len(m["porosity_tries"])  # every pour of the search is in the shared list
+    again = settle_to_porosity(
+        bodies, cyl, pack.labels, pack.spacing, target, material=Material(young=young, friction=0.5), scan=snow_sample,
+        workdir=tmp_path / "again", engine=engine, unit=1e-3, max_steps=60000, threads=2, pours=pours,
+    )  # fmt: skip
+    # the try that met the target is read from the list, not poured again: only the restore run is new
+    assert again.measures["porosity_tries"] == m["porosity_tries"] and len(pours) == len(m["porosity_tries"])
+    assert sorted(p.name for p in (tmp_path / "again").iterdir()) == ["restore"]
 
 
 def test_the_next_deposition_friction_brackets_in_friction_and_never_repeats():
