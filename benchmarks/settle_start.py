@@ -12,7 +12,7 @@ with ``--porosity-levels``: the range the material reaches (pours at its own fri
 shared by the three searches. A row's pours and steps count the shared ones.
 
 Run:  python benchmarks/settle_start.py [OUT] [--engine yade] [--starts pour generated] [--friction 0.5 0.9]
-      [--porosity 0.37 0.40] [--porosity-levels] [--bodies BODIES.npz]
+      [--porosity 0.37 0.40] [--porosity-levels] [--bodies BODIES.npz | --spheres N] [--damping 0.4]
 (OUT: the demo's output folder, ``out/snow`` by default.)
 """
 
@@ -47,6 +47,7 @@ def main(argv=None):
         "dense target inside it, reusing those two pours",
     )
     p.add_argument("--bodies", default=None, help="a saved BodySet of the refined pack, not the demo's")
+    p.add_argument("--spheres", type=int, default=None, help="build fitted clumps of N spheres of the refined pack")
     args = p.parse_args(argv)
 
     from grainforge import containers
@@ -58,8 +59,13 @@ def main(argv=None):
     from grainforge.settle import settle_pack, settle_to_porosity
 
     out = Path(args.out)
-    bodies = BodySet.load(args.bodies or _cached(out, "bodies", "bodies.npz"))
     labels = read_image(_cached(out, "refine", "refined_labels.tif")).data
+    if args.spheres:
+        from grainforge.bodies import build_bodies
+
+        bodies = build_bodies(labels, spacing=(1.0, 1.0, 1.0), spheres=args.spheres, mesh_faces=None, workers=1)
+    else:
+        bodies = BodySet.load(args.bodies or _cached(out, "bodies", "bodies.npz"))
     scan = Sample.load(_cached(out, "segment", "sample.npz"))
     nz, ny, nx = labels.shape
     r = nx / 2.0

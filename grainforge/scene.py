@@ -367,8 +367,8 @@ def _settled_flow(settled, compared, unit) -> dict:
     from .flow import permeability
     from .settle import interior_pores
 
-    final, container, voxels, spacing = settled
-    pore = interior_pores(voxels, container, spacing, final)
+    spacing = settled.spacing
+    pore = interior_pores(settled.voxels, settled.container, spacing, settled.bodies)
     if min(pore.shape) < 8:
         return {"k_settled": None, "k_settled_rel_error": None, "settled_box": list(pore.shape)}
     k = permeability(pore, spacing=np.asarray(spacing, float) * unit)
@@ -440,8 +440,44 @@ def _load_bodies(workdir, params, ctx):
 
 BODY_SOURCES = {"pack": "generate", "refined": "refine", "scan": None}
 
+#: output name -> (stage, file name in OUTPUT)
+OUTPUTS: dict[str, tuple[str, str]] = {
+    "labels": ("segment", "labels.tif"),
+    "binary": ("segment", "binary.tif"),
+    "descriptors": ("segment", "grains.csv"),
+    "sample": ("segment", "sample.npz"),
+    "figure": ("report", "sample.png"),
+    "pack": ("generate", "pack_labels.tif"),
+    "pack_data": ("generate", "pack.npz"),
+    "seams": ("generate", "seams.tif"),
+    "pack_figure": ("report", "pack.png"),
+    "bodies": ("bodies", "bodies.npz"),
+    "clumps": ("bodies", "yade"),
+    "templates": ("bodies", "liggghts"),
+    "meshes": ("bodies", "meshes"),
+    "body_errors": ("bodies", "body_errors.csv"),
+    "settled": ("settle", "settled.npz"),
+    "settled_pack": ("settle", "settled_labels.tif"),
+    "settled_figure": ("settle", "settled.png"),
+    "wall_profile": ("settle", "wall_profile.png"),
+    "settle_log": ("settle", "settle.log"),
+    "settled_clumps": ("settle", "yade_settled"),
+    "check": ("check", "check.json"),
+    "flow": ("flow", "flow.json"),
+    "defects": ("mismatch", "defects.csv"),
+    "error_map": ("mismatch", "error_map.tif"),
+    "refined_pack": ("refine", "refined_labels.tif"),
+    "repairs": ("refine", "repairs.json"),
+    "yade_deck": ("export", "yade_deck"),
+    "liggghts_deck": ("export", "liggghts_deck"),
+    "lammps_deck": ("export", "lammps_deck"),
+    "vtk": ("export", "vtk"),
+    "summary": ("", "summary.json"),
+    "report": ("", "report.md"),  # the page, written after every stage (with report/ of its pictures)
+}
+
 #: outputs that make a scene settle (the settle stage's own, and the check of the settled pack)
-SETTLE_OUTPUTS = ("settled", "settled_pack", "settled_figure", "wall_profile", "settle_log", "settled_clumps", "check")
+SETTLE_OUTPUTS = tuple(o for o, (stage, _) in OUTPUTS.items() if stage in ("settle", "check"))
 
 
 def _bodies_source(params):
@@ -604,7 +640,33 @@ def _run_settle(params, inputs, workdir, ctx):
     )
     plot_wall_profile(pack.profile, workdir / "wall_profile.png")
     summary = {**pack.summary(), "young": float(material.young)}
-    return {"settle": summary}, (pack.bodies, container, pack.voxels, pack.spacing)
+    return {"settle": summary}, Settled(pack.bodies, container, pack.voxels, pack.spacing)
+
+
+class Settled:
+    """The settle stage's value: ``bodies`` at rest in their ``container``, and the settled pack as voxels
+    (``voxels``, ``spacing``), read from ``settled_labels.tif`` on first use when the stage came from its cache
+    (only the flow stage reads them)."""
+
+    def __init__(self, bodies, container, voxels=None, spacing=None, *, path=None):
+        self.bodies, self.container, self._voxels, self._spacing, self._path = bodies, container, voxels, spacing, path
+
+    def _read(self):
+        if self._voxels is None:
+            from .io.images import read_image
+
+            img = read_image(self._path)
+            self._voxels, self._spacing = img.data, tuple(float(v) for v in img.spacing)
+
+    @property
+    def voxels(self):
+        self._read()
+        return self._voxels
+
+    @property
+    def spacing(self) -> tuple:
+        self._read()
+        return self._spacing
 
 
 def _load_settle(workdir, params, ctx):
@@ -612,19 +674,16 @@ def _load_settle(workdir, params, ctx):
 
     from .bodies import BodySet
     from .containers import Container
-    from .io.images import read_image
 
     with np.load(workdir / "container.npz") as z:
         c = Container(str(z["kind"]), z["vertices"], z["faces"], tuple(z["size"].tolist()), z["origin"])
-    voxels = read_image(workdir / "settled_labels.tif")
-    return BodySet.load(workdir / "settled.npz"), c, voxels.data, tuple(float(v) for v in voxels.spacing)
+    return Settled(BodySet.load(workdir / "settled.npz"), c, path=workdir / "settled_labels.tif")
 
 
 def _run_check(params, inputs, workdir, ctx):
     from .check import check
 
-    final, container = inputs["settle"][:2]
-    res = check(final, container, tolerance=params["tolerance"])
+    res = check(inputs["settle"].bodies, inputs["settle"].container, tolerance=params["tolerance"])
     rows = {
         "pairs": res.pairs.tolist(),
         "depth_over_deq": res.depth_over_deq.tolist(),
@@ -655,7 +714,7 @@ def _run_export(params, inputs, workdir, ctx):
 
     sp = ctx.params["settle"]
     if params["source"] == "settled":
-        bodies, container = inputs["settle"][:2]
+        bodies, container = inputs["settle"].bodies, inputs["settle"].container
     else:
         bodies = inputs["bodies"]
         container = _container(sp, ctx.params, ctx)
@@ -1038,42 +1097,6 @@ STAGES: dict[str, Stage] = {
             optional={"pack_figure": "generate"},
         ),
     ]
-}
-
-#: output name -> (stage, file name in OUTPUT)
-OUTPUTS: dict[str, tuple[str, str]] = {
-    "labels": ("segment", "labels.tif"),
-    "binary": ("segment", "binary.tif"),
-    "descriptors": ("segment", "grains.csv"),
-    "sample": ("segment", "sample.npz"),
-    "figure": ("report", "sample.png"),
-    "pack": ("generate", "pack_labels.tif"),
-    "pack_data": ("generate", "pack.npz"),
-    "seams": ("generate", "seams.tif"),
-    "pack_figure": ("report", "pack.png"),
-    "bodies": ("bodies", "bodies.npz"),
-    "clumps": ("bodies", "yade"),
-    "templates": ("bodies", "liggghts"),
-    "meshes": ("bodies", "meshes"),
-    "body_errors": ("bodies", "body_errors.csv"),
-    "settled": ("settle", "settled.npz"),
-    "settled_pack": ("settle", "settled_labels.tif"),
-    "settled_figure": ("settle", "settled.png"),
-    "wall_profile": ("settle", "wall_profile.png"),
-    "settle_log": ("settle", "settle.log"),
-    "settled_clumps": ("settle", "yade_settled"),
-    "check": ("check", "check.json"),
-    "flow": ("flow", "flow.json"),
-    "defects": ("mismatch", "defects.csv"),
-    "error_map": ("mismatch", "error_map.tif"),
-    "refined_pack": ("refine", "refined_labels.tif"),
-    "repairs": ("refine", "repairs.json"),
-    "yade_deck": ("export", "yade_deck"),
-    "liggghts_deck": ("export", "liggghts_deck"),
-    "lammps_deck": ("export", "lammps_deck"),
-    "vtk": ("export", "vtk"),
-    "summary": ("", "summary.json"),
-    "report": ("", "report.md"),  # the page, written after every stage (with report/ of its pictures)
 }
 
 #: stages named by the design that later versions add; a scene naming them gets a clear error

@@ -318,12 +318,14 @@ def test_the_next_deposition_friction_brackets_in_friction_and_never_repeats():
     assert _next_friction(narrow, 0.40) == pytest.approx(0.4525)  # so the bracket's middle
 
 
-def test_the_settled_interiors_permeability_is_the_packs_at_the_build_poses(small_pack):
+def test_the_settled_interiors_permeability_is_the_packs_at_the_build_poses(small_pack, tmp_path):
     """The flow stage's measure of a settled pack (`interior_pores`, then the pore network) on bodies left at
     their grains' places: the pore space is the generated pack's own over the interior's box, voxel for voxel,
-    so k is the generated pack's k on that box, computed here straight from the pack's labels."""
+    so k is the generated pack's k on that box, computed here straight from the pack's labels. The same from
+    the stage's cached value, whose voxels are read from ``settled_labels.tif`` only when flow asks."""
     from grainforge.flow import permeability
-    from grainforge.scene import _settled_flow
+    from grainforge.io.images import write_tiff
+    from grainforge.scene import Settled, _settled_flow
     from grainforge.settle import _bounding_box, _settled_zones, interior_pores
 
     pack, bodies, cyl = small_pack
@@ -336,7 +338,11 @@ def test_the_settled_interiors_permeability_is_the_packs_at_the_build_poses(smal
     own = pack.labels[box] == 0  # the generated pack on the same box, not through voxelize
     assert pore.shape == own.shape and min(pore.shape) >= 8 and np.array_equal(pore, own)
     k_pack = permeability(own, spacing=np.asarray(pack.spacing) * 1e-3)
-    out = _settled_flow((final, cyl, vox, pack.spacing), {"k_scan": {"z": 2 * k_pack.k["z"], "y": 0.0}}, 1e-3)
+    scan_k = {"k_scan": {"z": 2 * k_pack.k["z"], "y": 0.0}}
+    out = _settled_flow(Settled(final, cyl, vox, pack.spacing), scan_k, 1e-3)
     assert out["k_settled"]["z"] == pytest.approx(k_pack.k["z"], rel=1e-12) and k_pack.k["z"] > 0
     assert out["k_settled_rel_error"]["z"] == pytest.approx(-0.5, rel=1e-9) and out["k_settled_rel_error"]["y"] is None
     assert out["settled_box"] == list(own.shape)
+    cached = Settled(final, cyl, path=write_tiff(tmp_path / "settled_labels.tif", vox, spacing=pack.spacing))
+    assert cached._voxels is None  # nothing read until flow asks
+    assert _settled_flow(cached, scan_k, 1e-3)["k_settled"]["z"] == pytest.approx(k_pack.k["z"], rel=1e-12)
