@@ -629,13 +629,19 @@ def render_settled(bodies, container, path, *, window=(900, 900)) -> Path:
 
 
 def _warnings(summary: dict) -> list[str]:
-    """What the page must say first: a run that did not settle, bodies outside, the segment stage's warnings."""
+    """What the page must say first: a run that did not settle, bodies outside, a porosity target missed, the
+    segment stage's warnings."""
     out = list(summary.get("sample", {}).get("warnings", []))
     st = summary.get("settle", {})
     if st and not st.get("settled", True):
         out.append(f"the pack did NOT settle: {st.get('steps')} steps reached [settle] max_steps")
     if st and st.get("escaped"):
         out.append(f"{st['escaped']} bodies ended outside the container")
+    if st and st.get("porosity_target") is not None and not st.get("porosity_reachable", True):
+        out.append(
+            f"the porosity target {st['porosity_target']:.4f} was not reached: the interior stands at "
+            f"{st.get('porosity_reached', float('nan')):.4f}"
+        )
     ck = summary.get("check", {})
     if ck and ck.get("pairs_over_tolerance"):
         out.append(f"{ck['pairs_over_tolerance']} body pairs overlap by more than the check's tolerance")
@@ -666,7 +672,7 @@ def write_report(
     sample : Sample, optional
     packs : sequence of Pack
     settled : tuple, optional
-        (bodies, container, ...) at rest: the settle stage's value.
+        (bodies, container): the bodies at rest and their container.
     flow : dict, optional
     defects : Defects, optional
     refined : Pack, optional
@@ -743,7 +749,7 @@ def write_report(
                         )
                     )
         if settled is not None:
-            bodies, container = settled[:2]
+            bodies, container = settled
             try:
                 render_settled(bodies, container, tmp / "settled_3d.png")
                 figs.append(
@@ -818,6 +824,15 @@ def write_report(
             f"| deepest overlap / d_eq (at the start, settled) | {f('initial_penetration_over_deq')}, "
             f"{f('final_penetration_over_deq')} | |",
         ]
+        if st.get("porosity_target") is not None:
+            lines += [
+                "",
+                f"Porosity target {st['porosity_target']:.4f}: the interior reached {st['porosity_reached']:.4f} "
+                f"({'within' if st.get('porosity_reachable') else 'NOT within'} the tolerance) with deposition "
+                f"friction {st['deposition_friction']:.3g}, the material's restored after; pours (deposition "
+                "friction: interior porosity): "
+                + ", ".join(f"{mu:.3g}: {q:.4f}" for mu, q in st.get("porosity_tries", [])),
+            ]
     if flow is not None:
         which = {"refined": "refined ", "pack": "generated "}.get(flow.get("source"), "")
         lines += [

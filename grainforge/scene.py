@@ -1633,7 +1633,7 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
             tradeoffs=_tradeoffs_file(scene),
             sample=get("segment") if "segment" in by_name else None,
             packs=packs,
-            settled=get("settle") if "settle" in by_name else None,
+            settled=(get("settle").bodies, get("settle").container) if "settle" in by_name else None,
             flow=flow,
             defects=get("mismatch") if "mismatch" in by_name else None,
             refined=refined,

@@ -231,6 +231,21 @@ def test_a_porosity_of_scan_is_the_scans_and_no_other_word_is_taken(snow_sample,
     assert not (tmp_path / "try").exists()
 
 
+def test_the_report_says_a_porosity_target_and_warns_when_it_was_missed(tmp_path):
+    from grainforge.report import write_report
+
+    st = {"start": "pour", "steps": 4000, "settled": True, "porosity_interior": 0.4301, "porosity_target": 0.47}
+    st.update(porosity_reached=0.4301, porosity_reachable=False, deposition_friction=1.0)
+    st["porosity_tries"] = [[0.5, 0.4012], [1.0, 0.4477]]
+    page = write_report(tmp_path / "missed", {"plan": ["settle"], "settle": st}).read_text()
+    assert "the porosity target 0.4700 was not reached: the interior stands at 0.4301" in page.split("## Every")[0]
+    assert "Porosity target 0.4700: the interior reached 0.4301 (NOT within the tolerance)" in page
+    assert "0.5: 0.4012, 1: 0.4477" in page
+    st.update(porosity_target=0.43, porosity_reachable=True)
+    page = write_report(tmp_path / "met", {"plan": ["settle"], "settle": st}).read_text()
+    assert "## Warnings" not in page and "Porosity target 0.4300: the interior reached 0.4301 (within" in page
+
+
 def test_the_auto_start_is_generated_only_for_a_generated_pack_in_its_own_container():
     from grainforge.scene import _settle_start
 
