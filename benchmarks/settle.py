@@ -8,7 +8,8 @@ Each engine from each ``--starts`` (the pour, or the generated arrangement with 
 Reported: steps, seconds, sphere-steps per second (and per core: YADE's 2 threads, LIGGGHTS' one process,
 LAMMPS' ranks), settled, escaped, the porosity of the interior and of the
 wall zone beside the generated pack's, the interior's S2 error against the scan, coordination and fabric
-anisotropy beside the generated pack's, the move from the generated pose (`grainforge.settle.settle_pack`);
+anisotropy beside the generated pack's, the move from the generated pose (`grainforge.settle.settle_pack`;
+the seconds are the engine's, the generated start's relaxation before it printed after the table);
 then grainforge's check (fcl, spheres) of the
 settled pack, and for the mesh bodies fcl's manager against ``trimesh.collision.CollisionManager`` on the
 same meshes at the same poses, timed in the same run (the ratio is the number that holds on a noisy machine).
@@ -125,6 +126,7 @@ def main(argv=None):
     )
     print("|" + "---|" * 21)
     costs = []
+    relaxations = []  # (engine, seconds of the overlap removal before it: not in the table's seconds)
     final_for_meshes = None
     for spec, start in [(e, s) for e in args.engines for s in args.starts]:
         engine, _, ranks = spec.partition(":")
@@ -154,6 +156,8 @@ def main(argv=None):
                 print(f"| {spec} | {start} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
                 continue
         res, m, final = sp.result, sp.measures, sp.bodies
+        if res.relaxation is not None:
+            relaxations.append((spec, res.relaxation.seconds))
         chk = check(final, cyl)
         sps = bodies.radii.size * res.steps / res.seconds
         cores = {"yade": 2, "liggghts": 1}.get(engine) or int(ranks or 1)
@@ -187,6 +191,8 @@ def main(argv=None):
                 flush=True,
             )
 
+    for spec, sec in relaxations:
+        print(f"\n{spec}: the generated start's overlap removal (relax) took {sec:.0f} s before the engine ran")
     if costs:
         print("\nLAMMPS' own timing breakdown (seconds averaged over ranks, summed over the run's blocks):")
         print(
