@@ -38,7 +38,7 @@ def main(argv=None):
     p.add_argument("--starts", nargs="*", default=["pour", "generated"], choices=["pour", "generated"])
     p.add_argument("--friction", nargs="+", type=float, default=[0.5])
     p.add_argument("--max-steps", type=int, default=150000)
-    p.add_argument("--damping", type=float, default=0.4, help="YADE's numerical damping")
+    p.add_argument("--damping", type=float, default=0.4, help="YADE's numerical damping (every run)")
     p.add_argument("--porosity", nargs="+", type=float, default=[], help="interior porosities to reach (pour start)")
     p.add_argument(
         "--porosity-levels",
@@ -131,7 +131,7 @@ def main(argv=None):
                 packed = deposit(
                     bodies, cyl, labels, (1.0, 1.0, 1.0), mu, scan=scan, workdir=tmp, engine=args.engine, unit=1e-3,
                     material=Material(young=young, friction=args.friction[0]), max_steps=args.max_steps,
-                    check_every=2000, threads=2, rng=0,
+                    check_every=2000, threads=2, damping=args.damping, rng=0,
                 )  # fmt: skip
             pours.append((mu, packed))
             print(
@@ -165,6 +165,7 @@ def main(argv=None):
                 max_steps=args.max_steps,
                 check_every=2000,
                 threads=2,
+                damping=args.damping,
                 rng=0,
                 pours=pours,
             )

@@ -1143,12 +1143,11 @@ def deposit(
 
     if not (isinstance(friction, (int, float)) and math.isfinite(friction) and friction >= 0):
         raise InputError(f"the deposition friction must be a number >= 0, got {friction!r}")
-    sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
     res = settle(
-        bodies, container, workdir=workdir, material=replace(material, friction=float(friction)), spacing=sp,
+        bodies, container, workdir=workdir, material=replace(material, friction=float(friction)), spacing=spacing,
         **options,
     )  # fmt: skip
-    packed = measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=check_tolerance)
+    packed = measure_settled(res, bodies, container, labels, spacing, scan=scan, tolerance=check_tolerance)
     packed.measures["deposition_friction"] = float(friction)
     return packed
 
@@ -1242,17 +1241,18 @@ def settle_to_porosity(
         shared.append((mu, packed))
         return por
 
+    def met():
+        return any(abs(t[1] - target) <= tolerance for t in tries)
+
     n0 = len(tries)
     por = pour(float(material.friction))
     reachable = True
-    if abs(por - target) > tolerance and not any(abs(t[1] - target) <= tolerance for t in tries):
+    if not met():
         end = 0.0 if target < por else FRICTION_MAX
         por_end = pour(end)
         if (target < por_end - tolerance and end == 0.0) or (target > por_end + tolerance and end > 0):
             reachable = False
-        while (
-            reachable and not any(abs(t[1] - target) <= tolerance for t in tries) and len(tries) - n0 < int(max_tries)
-        ):
+        while reachable and not met() and len(tries) - n0 < int(max_tries):
             pour(_next_friction([(t[0], t[1]) for t in tries], target))
     best = min(tries, key=lambda t: abs(t[1] - target))
     mu_d, por_d, packed = best
