@@ -38,6 +38,8 @@ CUT_REACH = 2
 CONTRAST = 0.35
 #: auto: the inside must cover a disk this well (intersection over union) to be a cylinder
 DISK_IOU = 0.9
+#: auto: a texture ratio up to this is background too where the inside fits a disk this well
+CONTRAST_DISK, DISK_IOU_WEAK = 0.6, 0.97
 
 
 @dataclass(frozen=True, repr=False, eq=False)
@@ -273,6 +275,15 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
     # 2D: a window's texture is noisy (pores are flat too): the outside is found on a smoothed copy
     outside, ratio = _outside_low(tex if g.ndim == 3 else ndi.gaussian_filter(tex, 2.0))
     share = float(outside.mean())
+    if CONTRAST < ratio <= CONTRAST_DISK and share >= 0.005:
+        # a weaker contrast is accepted where the inside is a disk to within a few per cent (a tube: flat
+        # grain and pore interiors lower the inside's texture in 2D; an uncontained sample's edge pores do
+        # not make a disk)
+        disk_in = _largest(ndi.binary_fill_holes(~outside))
+        cy0, cx0 = ndi.center_of_mass(disk_in)
+        d0 = disk_mask(tex.shape, (cy0, cx0), float(np.sqrt(disk_in.sum() / np.pi)))
+        if (disk_in & d0).sum() / max((disk_in | d0).sum(), 1) >= DISK_IOU_WEAK:
+            ratio = min(ratio, CONTRAST)
     if share < 0.005 or ratio > CONTRAST:
         if zcut:
             return zbox(f"flat slices outside {zfull[0]}..{zfull[1] - 1} along axis 0")
@@ -284,12 +295,7 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
                 f"{share:.1%} of the cross-section)"
             ),
         )
-    inside = ndi.binary_fill_holes(~outside)
-    lab, n = ndi.label(inside)
-    if n > 1:
-        sizes = np.bincount(lab.ravel())
-        sizes[0] = 0
-        inside = lab == sizes.argmax()
+    inside = _largest(ndi.binary_fill_holes(~outside))
     # a frame of flat background: whole rows and columns of the cross-section outside
     rows = outside.mean(axis=1) > 0.95
     cols = outside.mean(axis=0) > 0.95
@@ -317,6 +323,7 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
     disk0 = disk_mask(tex.shape, (cy, cx), r0)
     iou = float((inside & disk0).sum() / max((inside | disk0).sum(), 1))
     if iou >= DISK_IOU and (~disk0).mean() > 0.01:
+        cy, cx = _outer_centre(g, (cy, cx), r0)
         wall = _wall(g, (cy, cx), r0)
         if wall is not None:
             r = wall[0]
@@ -335,7 +342,11 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
             f"voxels{zinfo} (flat background outside, texture ratio {ratio:.2f}; disk fit {iou:.3f})"
         )
         if wall is not None:
-            how += f"; a bright wall from radius {wall[0]:.1f} to {wall[1]:.1f} left out"
+            how += (
+                f"; a container wall ({_wall_word(g, (cy - off[-2], cx - off[-1]), r0, wall[2])}) from radius "
+                f"{wall[0]:.1f} to {wall[1]:.1f} left out"
+            )
+            wall = wall[:2]
         return "cylinder", {"centre": (cy, cx), "radius": r, "z": zfull, "wall": wall}, how
     if zcut:
         return zbox(f"flat slices outside {zfull[0]}..{zfull[1] - 1} along axis 0")
@@ -349,6 +360,53 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
     )
 
 
+def _outer_centre(g: np.ndarray, centre, r0: float):
+    """The axis from the outer edge of what stands out of the background (a wall's outer edge, a clean
+    circle), or ``centre`` as it is when that is not a disk.
+
+    The texture's inside has a ragged edge where pores meet the rim (more so in 3D, where a column of pore
+    is as flat as the wall), which moves its centroid by a voxel or so; a wall's radial bins are flat only
+    about the true axis. The background is read in the image's corners beyond the search's reach."""
+    img = g.mean(axis=0) if g.ndim == 3 else g
+    yy, xx = np.indices(img.shape)
+    d = np.hypot(yy - centre[0], xx - centre[1])
+    far = d > 1.25 * r0 + 8
+    if far.sum() < 0.01 * img.size:
+        return centre
+    back, noise = float(np.median(img[far])), float(np.std(img[far]))
+    obj = _largest(ndi.binary_fill_holes(np.abs(img - back) > 4 * max(noise, 1e-12)))
+    obj = ndi.binary_opening(obj, iterations=1)
+    if not obj.any():
+        return centre
+    c = ndi.center_of_mass(obj)
+    disk = disk_mask(img.shape, c, float(np.sqrt(obj.sum() / np.pi)))
+    if (obj & disk).sum() / max((obj | disk).sum(), 1) < DISK_IOU_WEAK or np.hypot(*np.subtract(c, centre)) > 0.1 * r0:
+        return centre
+    return float(c[0]), float(c[1])
+
+
+def _wall_word(g, centre, r0, level) -> str:
+    """How a wall's grey value stands against the sample's (its 2nd and 98th percentiles well inside)."""
+    yy, xx = np.indices(g.shape[-2:])
+    core = np.hypot(yy - centre[0], xx - centre[1]) <= 0.7 * r0
+    lo, hi = np.percentile(g[..., core], [2, 98])
+    if level > hi:
+        return "brighter than the grains"
+    if level < lo:
+        return "darker than the pores"
+    return "grey, between the sample's phases"
+
+
+def _largest(mask: np.ndarray) -> np.ndarray:
+    """The largest connected part of a mask."""
+    lab, n = ndi.label(mask)
+    if n <= 1:
+        return mask
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    return lab == sizes.argmax()
+
+
 def _radial_profile(img: np.ndarray, centre) -> np.ndarray:
     """Mean of ``img`` over unit bins of distance from ``centre`` (bin k: distances k - 0.5 .. k + 0.5)."""
     yy, xx = np.indices(img.shape)
@@ -356,32 +414,102 @@ def _radial_profile(img: np.ndarray, centre) -> np.ndarray:
     return np.bincount(k.ravel(), img.ravel()) / np.maximum(np.bincount(k.ravel()), 1)
 
 
-def _wall(g: np.ndarray, centre, r0: float):
-    """(inner, outer) radius of a bright ring (a container wall) near radius ``r0``, or None.
+#: wall: a radial bin whose grey values vary around the circle by less than this share of the sample's
+#: variation (above the noise) is flat, as a wall, a gap or the background is
+WALL_FLAT = 0.3
+#: wall: a flat bin whose median grey differs from the background's by this many noise levels is wall
+WALL_CONTRAST = 2.0
+#: wall: the region ends this many voxels inside the wall's inner edge, so no voxel of the wall's partial
+#: volume is sample (the grains there are cut by the region either way)
+WALL_MARGIN = 0.5
 
-    A ring is a run of radial bins, from 8 voxels inside ``r0`` to 4 outside, whose mean grey stands
-    above the 90th percentile of the grey values well inside; its inner radius is where the radial
-    mean crosses halfway between the inside's mean and the ring's, interpolated between bin centres."""
-    img = g.mean(axis=0) if g.ndim == 3 else g
-    yy, xx = np.indices(img.shape)
+
+def _wall(g: np.ndarray, centre, r0: float):
+    """(inner, outer) radius and grey level of a container wall near radius ``r0``, or None.
+
+    A wall, and any gap in it, is the same grey value all around the axis up to noise; inside the
+    sample grains and pores alternate. Each voxel's grey value is compared with the radial median profile
+    at its own distance from the axis (bins of a quarter voxel; all slices in 3D), and per unit radial bin
+    the root mean square residual measures how much the grey value varies around the circle (a few grains
+    in a bin of pore near the wall raise it). Searched from
+    4 voxels outside ``r0`` inwards (down to a fifth of the radius inside it), the run of flat bins (below
+    `WALL_FLAT` of the way from the noise to the sample's variation, through steps of one or two bins
+    that are not: the edges of the wall and its gaps) is the wall with its gaps and the
+    background beyond (the search reaches a quarter of the radius past ``r0``: walls up to a fifth of the
+    radius thick); it holds a wall when some of its bins' median grey stands `WALL_CONTRAST` noise levels
+    from the background's (the run's outermost bins), whatever the sign (brighter or darker than the grains, or between the
+    phases). The inner edge lies in the last bin that is not flat, at the sample's share of that bin (from
+    its residual variance between the noise's and the sample's in the three bins inside it); the region is the inside of a radius
+    `WALL_MARGIN` less.
+
+    Returns
+    -------
+    None, or (inner, outer, level): radii in voxels and the wall's median grey value.
+    """
+    cross = g.shape[-2:]
+    yy, xx = np.indices(cross)
     d = np.hypot(yy - centre[0], xx - centre[1])
-    core = d <= 0.8 * r0
-    hi = float(np.percentile(img[core], 90))
-    prof = _radial_profile(img, centre)
-    lo_bin, hi_bin = max(int(r0 - 8), 1), min(int(r0 + 4), len(prof) - 1)
-    bright = [q for q in range(lo_bin, hi_bin + 1) if prof[q] > hi]
-    if not bright:
+    lo_r = max(0.8 * r0 - 6, 0.3 * r0)
+    hi_r = min(1.25 * r0 + 8, float(d.max()) - 1)
+    ann = (d >= 0.35 * r0) & (d <= hi_r)
+    dd = d[ann]
+    vals = g[..., ann].reshape(-1, dd.size) if g.ndim == 3 else g[ann][None]
+    fine = np.broadcast_to(np.floor(dd * 4).astype(np.int64), vals.shape).ravel()
+    v = vals.astype(np.float64).ravel()
+    idx = np.unique(fine)
+    med = np.asarray(ndi.median(v, fine, idx))
+    profile = np.zeros(idx.max() + 1)
+    profile[idx] = med
+    res = v - profile[fine]
+    unit = np.broadcast_to(np.rint(dd).astype(np.int64), vals.shape).ravel()
+    bins = np.arange(int(np.ceil(0.35 * r0)), int(hi_r) + 1)
+    spread = np.sqrt(np.asarray(ndi.mean(res * res, unit, bins)))
+    level = np.asarray(ndi.median(v, unit, bins))
+    where = {int(b): i for i, b in enumerate(bins)}
+    core = [where[b] for b in bins if 0.4 * r0 <= b <= 0.7 * r0]
+    if not core:
         return None
-    q0 = q1 = bright[0]
-    while q1 + 1 < len(prof) and prof[q1 + 1] > hi:
-        q1 += 1
-    half = 0.5 * (float(img[core].mean()) + float(prof[q0 : q1 + 1].max()))
-    q = q0
-    while q < q1 and prof[q] < half:
-        q += 1
-    frac = (half - prof[q - 1]) / max(prof[q] - prof[q - 1], 1e-300)
-    inner = float(q - 1 + min(max(frac, 0.0), 1.0))
-    return inner, q1 + 0.5
+    s_in = float(np.median(spread[core]))
+    search = [b for b in bins if lo_r <= b <= hi_r]
+    if len(search) < 3:
+        return None
+    noise = float(min(spread[where[b]] for b in search))
+    if s_in < 4 * noise:
+        return None  # the sample's grey varies no more than the noise: no wall can be told from it
+    cut = noise + WALL_FLAT * (s_in - noise)
+    flat = [spread[where[b]] <= cut for b in search]
+    if not flat[-1]:
+        return None
+    k = len(search) - 1
+    while k > 0:
+        j = k - 1
+        while j >= 0 and not flat[j]:
+            j -= 1
+        # a step between two flat levels (the wall's edges, a gap's) leaves a bin or two that are not flat
+        # about an axis known to a fraction of a voxel; inside the sample no bin all round is flat
+        if j >= 0 and k - 1 - j <= 2:
+            k = j
+            continue
+        break
+    run = search[k:]
+    if len(run) < 2:
+        return None
+    # the background: the outermost flat bins, beyond the wall
+    back = float(np.median(level[[where[b] for b in run[-3:]]]))
+    walls = [b for b in run if abs(level[where[b]] - back) > WALL_CONTRAST * max(noise, 1e-12)]
+    if not walls:
+        return None
+    # the last bin that is not flat holds the edge: its residual variance is the sample's share of it times
+    # the sample's variance plus the rest times the noise's (bin k spans k - 0.5 .. k + 0.5)
+    last = run[0] - 1
+    var = spread[where[last]] ** 2 if last in where else s_in**2
+    # the sample's variance next to the wall (often more porous than the core: the wall effect)
+    rim = [spread[where[b]] ** 2 for b in range(last - 3, last) if b in where]
+    s_rim2 = float(np.median(rim)) if rim else s_in**2
+    share = (var - noise**2) / max(s_rim2 - noise**2, 1e-300)
+    inner = float(last - 0.5 + min(max(share, 0.0), 1.0)) - WALL_MARGIN
+    wall_level = float(max((level[where[b]] for b in walls), key=lambda v: abs(v - back)))
+    return inner, float(walls[-1] + 0.5), wall_level
 
 
 # ----------------------------------------------------------------------------------------------

@@ -20,6 +20,8 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from .errors import InputError
+from .grey import Trend, fit_trend, thresholds
+from .grey import flatten as divide_trend
 from .io.images import Image, check_image, check_spacing, is_binary
 from .region import Region, cut_flags, make_region
 
@@ -30,6 +32,10 @@ __all__ = [
     "clean",
     "h_maxima",
     "split_grains",
+    "grain_cores",
+    "split_scale",
+    "reopen_shared_holes",
+    "denoised",
     "border_flags",
     "problems",
     "check_granular",
@@ -63,6 +69,10 @@ class Segmentation:
         Phases the grey values were split into.
     grain_phase : int
         Which of them (0 the darkest) is grain.
+    trend : Trend or None
+        The intensity trend fitted (and divided out when ``trend.applied``); None when not fitted.
+    split : dict or None
+        How touching grains were split: ``h``, ``sigma`` and the grain half-width they were scaled from.
     """
 
     binary: np.ndarray
@@ -73,6 +83,8 @@ class Segmentation:
     region: Region | None = None
     phases: int = 2
     grain_phase: int = 1
+    trend: Trend | None = None
+    split: dict | None = None
 
     @property
     def n_grains(self) -> int:
@@ -117,7 +129,7 @@ def _check_phases(threshold, phases, grain_phase, invert, where):
         if phases in (None, 2) and len(threshold) > 1:
             phases = len(threshold) + 1
         if not all(isinstance(t, (int, float)) and not isinstance(t, bool) and np.isfinite(t) for t in threshold):
-            raise InputError(f"{where}threshold must be 'otsu', a number, or a list of numbers, got {threshold!r}")
+            raise InputError(f"{where}threshold must be 'auto', 'otsu', 'mixture', a number, or a list of numbers, got {threshold!r}")
         if len(threshold) != (phases or 2) - 1 or any(b <= a for a, b in zip(threshold, threshold[1:])):
             raise InputError(
                 f"{where}thresholds {threshold!r} must be {phases - 1} increasing grey values for phases = {phases}"
@@ -140,77 +152,32 @@ def _check_phases(threshold, phases, grain_phase, invert, where):
     return int(phases), int(grain_phase)
 
 
-def _safe_range(values: np.ndarray):
-    """Grey values Otsu can take, and the map of a threshold back to the image's values.
-
-    Integers spanning more than 2^16 values (skimage bins an integer image per value: a uint64 image can
-    ask for petabytes) and floats of extreme magnitude (Otsu's moments overflow past about 1e150) are
-    mapped linearly onto [0, 1] in float64, halving before subtracting so that nothing overflows."""
-    lo, hi = values.min(), values.max()
-    if np.issubdtype(values.dtype, np.integer):
-        extreme = int(hi) - int(lo) > 2**16
-    else:
-        big = max(abs(float(lo)), abs(float(hi)))
-        extreme = big > 1e100 or 0 < big < 1e-100
-    if not extreme:
-        return values, float
-    lo_h, hi_h = float(lo) / 2, float(hi) / 2
-    span_h = hi_h - lo_h
-    scaled = (values.astype(np.float64) / 2 - lo_h) / span_h
-    return scaled, lambda t: float(2 * (lo_h + t * span_h))
-
-
-def thresholds(grey, *, threshold="otsu", phases: int = 2, inside=None, source=None) -> list[float]:
-    """The grey values between phases: Otsu (``phases`` = 2), multi-level Otsu (more), or given.
+def denoised(data: np.ndarray, denoise, where: str = "") -> np.ndarray:
+    """The scan after a median filter of size ``denoise`` (None or 0: as it is; float16 is filtered as float32).
 
     Parameters
     ----------
-    grey : ndarray
-        Grey values.
-    threshold : "otsu", float or list of float
-        "otsu", one value (two phases) or ``phases - 1`` increasing values.
-    phases : int
-        Phases to split into.
-    inside : ndarray of bool, optional
-        Only these voxels are used (the sample's region).
-    source : str, optional
-        The image's name, for messages.
+    data : ndarray
+    denoise : int or None
+    where : str
+        The image's name and a colon, for messages.
 
     Returns
     -------
-    list of float, ``phases - 1`` increasing grey values.
+    ndarray
     """
-    where = f"{source}: " if source else ""
-    if isinstance(threshold, (list, tuple)):
-        return [float(t) for t in threshold]
-    if not isinstance(threshold, str):
-        t = float(threshold)
-        if not np.isfinite(t):
-            raise InputError(f"{where}threshold must be finite, got {threshold!r}")
-        return [t]
-    if threshold != "otsu":
-        raise InputError(f"{where}threshold must be 'otsu' or a number, got {threshold!r}")
-    values = grey[inside] if inside is not None else grey
-    if values.min() == values.max():
-        raise InputError(f"{where}image holds a single grey value ({values.min()}) in the sample: nothing to threshold")
-    values, back = _safe_range(values)
-    if phases == 2:
-        from skimage.filters import threshold_otsu
-
-        return [back(float(threshold_otsu(values)))]
-    from skimage.filters import threshold_multiotsu
-
-    # a 256-bin histogram over the values' range: skimage would bin an integer image per grey value, and
-    # its search grows as the bins to the power of the phases
-    counts, edges = np.histogram(values, bins=256)
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    try:
-        return [back(float(t)) for t in threshold_multiotsu(classes=phases, hist=(counts, centres))]
-    except ValueError as exc:
+    if denoise is not None and not (
+        isinstance(denoise, (int, np.integer))
+        and not isinstance(denoise, bool)
+        and 0 <= denoise <= max(1, min(data.shape) // 2)
+    ):
         raise InputError(
-            f"{where}the image's grey values cannot be split into {phases} phases ({exc}): give "
-            f"fewer phases or the thresholds"
-        ) from exc
+            f"{where}denoise (the median filter's size) must be a whole number from 0 (none) to "
+            f"{max(1, min(data.shape) // 2)} for this image, got {denoise!r}"
+        )
+    if data.dtype == np.float16:
+        data = data.astype(np.float32)
+    return ndi.median_filter(data, size=int(denoise)) if denoise else data
 
 
 def binarize(
@@ -222,6 +189,7 @@ def binarize(
     phases: int = 2,
     grain_phase: int | None = None,
     region=None,
+    trend: Trend | None = None,
     source=None,
 ):
     """Grey image -> boolean grain phase.
@@ -230,9 +198,9 @@ def binarize(
     ----------
     image : ndarray, 2D or 3D
         Grey or binary values. A binary image (bool, or only 0 and 1) is returned as it is.
-    threshold : "otsu", float or list of float
+    threshold : "auto", "otsu", "mixture", float or list of float
         Two phases: voxels brighter than this are grain (darker, with ``invert``). More: the thresholds
-        between the phases (``"otsu"``: multi-level Otsu).
+        between the phases. The words: `grainforge.grey.thresholds`.
     denoise : int or None
         Size of a median filter applied before thresholding; None or 0 for none.
     invert : bool
@@ -245,6 +213,8 @@ def binarize(
         it forms at every boundary between a darker and a brighter phase.
     region : ndarray of bool, optional
         The sample's part: thresholds are computed there, and nothing outside is grain.
+    trend : Trend, optional
+        An intensity trend (`grainforge.grey.fit_trend`) divided out after denoising, when applied.
     source : str, optional
         The image's name, for messages.
 
@@ -264,16 +234,9 @@ def binarize(
         b = data.astype(bool)
         b = b if grain_phase == 1 else ~b
         return (b & inside if inside is not None else b), None
-    if denoise is not None and not (
-        isinstance(denoise, (int, np.integer))
-        and not isinstance(denoise, bool)
-        and 0 <= denoise <= max(1, min(data.shape) // 2)
-    ):
-        raise InputError(
-            f"{where}denoise (the median filter's size) must be a whole number from 0 (none) to "
-            f"{max(1, min(data.shape) // 2)} for this image, got {denoise!r}"
-        )
-    grey = ndi.median_filter(data, size=int(denoise)) if denoise else data
+    grey = denoised(data, denoise, where)
+    if trend is not None:
+        grey = divide_trend(grey, trend)
     ts = thresholds(grey, threshold=threshold, phases=phases, inside=inside, source=source)
     phase = np.digitize(grey, ts, right=True)  # 0 at or below the first threshold, ...
     b = phase == grain_phase
@@ -308,6 +271,37 @@ def clean(binary: np.ndarray, *, fill_pores: bool = True, min_size: int = 32) ->
             small[0] = False
             b[small[lab]] = False
     return b
+
+
+def reopen_shared_holes(labels: np.ndarray, holes: np.ndarray) -> np.ndarray:
+    """Give back to the pores each filled hole that the split shared among several grains.
+
+    `clean` fills every pore the solid encloses, so a pore inside a grain does not split it; but a pore
+    enclosed by a ring of touching grains (common in 2D, where pores rarely connect) is pore space, and the
+    watershed shares it among the grains around it. A hole whose voxels went to two or more grains is made
+    pore again; a hole inside one grain stays filled.
+
+    Parameters
+    ----------
+    labels : ndarray of int
+        The split grains (modified in place).
+    holes : ndarray of bool
+        The voxels filling added.
+
+    Returns
+    -------
+    ndarray of int, ``labels``.
+    """
+    hole_lab, n = ndi.label(holes)
+    if not n:
+        return labels
+    at = hole_lab > 0
+    pairs = np.unique(np.stack([hole_lab[at], labels[at]]), axis=1)
+    pairs = pairs[:, pairs[1] > 0]
+    owners = np.bincount(pairs[0], minlength=n + 1)
+    shared = owners >= 2
+    labels[shared[hole_lab] & at] = 0
+    return labels
 
 
 def _merge_small(labels: np.ndarray, min_size: int) -> np.ndarray:
@@ -390,9 +384,23 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
 
 
 def split_grains(
-    binary: np.ndarray, *, h: float = 0.5, sigma: float = 1.0, min_size: int = 32, block: int | None = None
+    binary: np.ndarray,
+    *,
+    h: float = 0.5,
+    sigma: float = 1.0,
+    min_size: int = 32,
+    block: int | None = None,
+    core: np.ndarray | None = None,
+    grey: np.ndarray | None = None,
 ) -> np.ndarray:
     """Split touching grains by a marker watershed on the distance transform.
+
+    Without ``core``: seeds are the h-maxima of the grain phase's (smoothed) distance transform, and the
+    watershed of its negative grows them. With ``core`` (`grain_cores`: the grain voxels clearly brighter
+    than the threshold, which the darker partial-volume line of a contact parts): seeds are the h-maxima of
+    the core's distance transform, the core is flooded first on its distance transform, then the rest of
+    the grain phase from the brightest voxels down (``grey``), so touching grains part where their contact
+    is darkest, however wide the contact (long grains side by side).
 
     Parameters
     ----------
@@ -407,29 +415,125 @@ def split_grains(
     block : int, optional
         Work in blocks of this many voxels a side (`_split_blockwise`); by default images over
         ``BLOCK_VOXELS`` voxels are, in blocks of ``BLOCK``.
+    core : ndarray of bool, optional
+        The grains' cores (within ``binary``).
+    grey : ndarray, optional
+        The grey values the rest of the grain phase is flooded on, with ``core``.
 
     Returns
     -------
     labels : ndarray of int32, 0 for void and 1..n for grains, numbered in raster order.
     """
-    from skimage.segmentation import relabel_sequential, watershed
+    from skimage.segmentation import relabel_sequential
 
     if h <= 0 or not np.isfinite(h):
         raise InputError(f"h must be finite and positive, got {h!r}")
     if not (np.isfinite(sigma) and sigma >= 0):
         raise InputError(f"sigma (the distance transform's smoothing, voxels) must be 0 or more, got {sigma!r}")
+    if (core is None) != (grey is None):
+        raise InputError("split_grains: give core and grey together")
     if block is None and binary.size > BLOCK_VOXELS:
         block = BLOCK
     if block:
-        return _split_blockwise(binary, h=h, sigma=sigma, min_size=min_size, block=int(block))
-    edt = ndi.distance_transform_edt(binary)
-    if sigma:
-        edt = ndi.gaussian_filter(edt, sigma)
-    markers, _ = ndi.label(h_maxima(edt, h) & binary)
-    labels = watershed(-edt, markers, mask=binary).astype(np.int32)
+        return _split_blockwise(binary, h=h, sigma=sigma, min_size=min_size, block=int(block), core=core, grey=grey)
+    relief, seeds = _relief_and_seeds(binary, h, sigma, core, grey)
+    labels = _flood(relief, seeds, binary)
     labels = _merge_small(labels, min_size)
     labels, _, _ = relabel_sequential(labels)
     return labels.astype(np.int32)
+
+
+def _relief_and_seeds(binary, h, sigma, core, grey):
+    """The relief a watershed floods (float32) and its seeds (bool), for `split_grains`."""
+    source = binary if core is None else core
+    edt = ndi.distance_transform_edt(source)
+    if sigma:
+        edt = ndi.gaussian_filter(edt, sigma)
+    seeds = h_maxima(edt, h).astype(bool) & source
+    if core is None:
+        return (-edt).astype(np.float32), seeds
+    g = np.asarray(grey, np.float32)
+    inside = g[binary]
+    hi, lo = (float(inside.max()), float(inside.min())) if inside.size else (1.0, 0.0)
+    # the core first (relief <= 0, deepest at the core's centre), then the rest from its brightest voxel down
+    band = 1.0 + (hi - g) / max(hi - lo, 1e-12)
+    return np.where(core, -edt, band).astype(np.float32), seeds
+
+
+def _flood(relief, seeds, mask):
+    from skimage.segmentation import watershed
+
+    markers, _ = ndi.label(seeds)
+    return watershed(relief, markers, mask=mask).astype(np.int32)
+
+
+#: `grain_cores`: a core voxel's grey value lies this share of the way from the threshold to the grain
+#: phase's median (a contact's partial-volume line lies below it)
+CORE_LEVEL = 0.8
+#: `split_scale`: h and sigma per voxel of the grains' half-width
+H_PER_WIDTH, SIGMA_PER_WIDTH = 0.1, 0.2
+
+
+def grain_cores(grey: np.ndarray, binary: np.ndarray, ts, grain_phase: int, width: float = 5.0) -> np.ndarray:
+    """The grain phase's voxels clearly inside its grey range: `CORE_LEVEL` of the way from each threshold
+    that bounds the phase to the phase's median, opened by the unit cross once per 5 voxels of the grains'
+    half-width (noise on the core's edge would seed grains of its own) and with holes filled.
+
+    Parameters
+    ----------
+    grey : ndarray
+        The (denoised, flattened) scan.
+    binary : ndarray of bool
+        The grain phase.
+    ts : list of float
+        The thresholds between the phases.
+    grain_phase : int
+    width : float
+        The grains' half-width, voxels (`split_scale`).
+
+    Returns
+    -------
+    ndarray of bool
+    """
+    g = np.asarray(grey)
+    med = float(np.median(g[binary])) if binary.any() else 0.0
+    core = binary.copy()
+    if grain_phase > 0:
+        t = ts[grain_phase - 1]
+        core &= g > t + CORE_LEVEL * (med - t)
+    if grain_phase < len(ts):
+        t = ts[grain_phase]
+        core &= g < t - CORE_LEVEL * (t - med)
+    core = ndi.binary_opening(core, ndi.generate_binary_structure(g.ndim, 1), iterations=max(1, round(width / 5)))
+    return ndi.binary_fill_holes(core) & binary
+
+
+def split_scale(binary: np.ndarray) -> float:
+    """The grains' typical half-width, voxels: the median over the seeds of a split (each connected seed
+    once, at its largest distance-transform value) (local maxima of the distance to the pores, each a grain's half-width however long the grain; seeds a
+    split adds along a long grain sit at its half-width too), the split's h and sigma following the
+    estimate (`H_PER_WIDTH`, `SIGMA_PER_WIDTH`) from a half-width of 5 voxels until it changes by less
+    than 5 % (at most three splits: seeds at too small an h sit lower than a grain's half-width).
+
+    Parameters
+    ----------
+    binary : ndarray of bool
+
+    Returns
+    -------
+    float
+    """
+    edt = ndi.distance_transform_edt(binary)
+    width = 5.0  # h = 0.5, sigma = 1 voxel: the fixed values the first estimate is made at
+    for _ in range(3):
+        seeds, n = ndi.label(h_maxima(ndi.gaussian_filter(edt, SIGMA_PER_WIDTH * width), H_PER_WIDTH * width) & binary)
+        if not n:
+            break
+        new = float(np.median(ndi.maximum(edt, seeds, np.arange(1, n + 1))))
+        if abs(new - width) < 0.05 * width:
+            return new
+        width = new
+    return width
 
 
 #: images above this many voxels are split block by block (`split_grains`)
@@ -454,41 +558,48 @@ def _around(core, margin, shape):
     return read, inner
 
 
-def _split_blockwise(binary, *, h, sigma, min_size, block):
+def _split_blockwise(binary, *, h, sigma, min_size, block, core=None, grey=None):
     """`split_grains` in overlapping blocks, for images too large for whole-image h-maxima (skimage's
-    reconstruction holds several float64 and int64 copies of the image): the distance transform, its
-    smoothing and the h-maxima of each block with a margin of `MARGIN` voxels (a block whose distances
-    reach the margin is redone with a wider one, so the distance transform is exact), the seeds labelled
-    once over the whole image, then the watershed of each block from those global seeds, so a grain that
-    crosses blocks keeps one label. Peak memory is the image's labels and its float32 relief plus one
-    block's working set, against about 40 bytes per voxel for the whole-image path."""
+    reconstruction holds several float64 and int64 copies of the image): the relief and seeds of each
+    block with a margin of `MARGIN` voxels (a block whose distances reach the margin is redone with a wider
+    one, so the distance transform is exact), the seeds labelled once over the whole image, then the
+    watershed of each block from those global seeds, so a grain that crosses blocks keeps one label. Peak
+    memory is the image's labels and its float32 relief plus one block's working set, against about 40
+    bytes per voxel for the whole-image path."""
     from skimage.segmentation import relabel_sequential, watershed
 
     binary = np.asarray(binary, bool)
+    source = binary if core is None else np.asarray(core, bool)
     relief = np.zeros(binary.shape, np.float32)
     seeds = np.zeros(binary.shape, bool)
-    for core in _blocks(binary.shape, block):
+    for core_sl in _blocks(binary.shape, block):
         margin = MARGIN
         while True:
-            read, inner = _around(core, margin, binary.shape)
-            sub = binary[read]
-            edt = ndi.distance_transform_edt(sub)
+            read, inner = _around(core_sl, margin, binary.shape)
+            depth = ndi.distance_transform_edt(source[read])
             whole = all(r.start == 0 and r.stop == n for r, n in zip(read, binary.shape))
-            if whole or edt[inner].max(initial=0) + 4 * sigma + 2 < margin:
+            if whole or depth[inner].max(initial=0) + 4 * sigma + 2 < margin:
                 break
             margin *= 2  # a distance as deep as the margin may come from beyond it
-        if sigma:
-            edt = ndi.gaussian_filter(edt, sigma)
-        relief[core] = edt[inner]
-        seeds[core] = (h_maxima(edt, h).astype(bool) & sub)[inner]
+        r, sd = _relief_and_seeds(
+            binary[read], h, sigma, None if core is None else source[read], None if grey is None else grey[read]
+        )
+        relief[core_sl] = r[inner]
+        seeds[core_sl] = sd[inner]
+    if core is not None:
+        # the band's relief from the whole image's grey range, so blocks agree where they meet
+        g = np.asarray(grey, np.float32)
+        inside = g[binary]
+        hi, lo = float(inside.max()), float(inside.min())
+        relief = np.where(source, relief, 1.0 + (hi - g) / max(hi - lo, 1e-12)).astype(np.float32)
     markers, _ = ndi.label(seeds)
     del seeds
     markers = markers.astype(np.int32)
     labels = np.zeros(binary.shape, np.int32)
-    for core in _blocks(binary.shape, block):
-        read, inner = _around(core, MARGIN, binary.shape)
-        ws = watershed(-relief[read], markers[read], mask=binary[read])
-        labels[core] = ws[inner]
+    for core_sl in _blocks(binary.shape, block):
+        read, inner = _around(core_sl, MARGIN, binary.shape)
+        ws = watershed(relief[read], markers[read], mask=binary[read])
+        labels[core_sl] = ws[inner]
     del markers, relief
     labels = _merge_small(labels, min_size)
     labels, _, _ = relabel_sequential(labels)
@@ -511,6 +622,9 @@ def border_flags(labels: np.ndarray, region=None) -> np.ndarray:
     return cut_flags(labels, region)
 
 
+#: `segment`'s flatten and split words
+FLATTEN = ("auto", "none", "always")
+SPLIT_BY = ("auto", "distance")
 #: `check_granular`: fewer whole grains than this cannot make a shape distribution
 MIN_WHOLE_GRAINS = 30
 #: ... a grain larger than this share of the region is not a grain of a granular sample
@@ -592,16 +706,18 @@ def segment(
     image,
     *,
     spacing=None,
-    threshold="otsu",
+    threshold="auto",
     denoise: int | None = 3,
     invert: bool = False,
     phases: int = 2,
     grain_phase: int | None = None,
     region="all",
+    flatten: str = "auto",
     fill_pores: bool = True,
     min_size: int = 32,
-    h: float = 0.5,
-    sigma: float = 1.0,
+    h="auto",
+    sigma="auto",
+    split_by: str = "auto",
 ) -> Segmentation:
     """Segment a grey or binary CT image into labelled grains.
 
@@ -616,10 +732,19 @@ def segment(
     region : "all", "auto", Region, ndarray of bool, or a specification
         The sample's part of the image (`grainforge.region.make_region`): thresholds are computed there,
         nothing outside is grain, and grains near its boundary are flagged as cut.
+    flatten : {"auto", "none", "always"}
+        The scan's smooth intensity trend (`grainforge.grey.fit_trend`) is fitted and divided out before
+        thresholding: ``auto`` when its grey range matters against the gaps between the phases
+        (`grainforge.grey.TREND_MIN`).
     fill_pores, min_size
         See `clean`; ``min_size`` (voxels) is also the smallest grain kept after splitting.
-    h, sigma
-        See `split_grains`.
+    h, sigma : float or "auto"
+        See `split_grains`; ``auto``: `H_PER_WIDTH` and `SIGMA_PER_WIDTH` times the grains' half-width
+        (`split_scale`), so the split follows the grain size (0.5 and 1 voxel on the bundled snow).
+    split_by : {"auto", "distance"}
+        ``auto``: a grey scan's grains are seeded from their cores and part along the darkest line of each
+        contact (`grain_cores`, `split_grains`); a binary one by the distance transform alone. ``distance``:
+        the distance transform alone.
 
     Returns
     -------
@@ -636,16 +761,38 @@ def segment(
         raise InputError(f"min_size must be a whole number of voxels, at least 1, got {min_size!r}")
     reg = make_region(region, data)
     phases_n, gp = _check_phases(threshold, phases, grain_phase, invert, where)
+    if split_by not in SPLIT_BY:
+        raise InputError(f"{where}split must be one of {', '.join(SPLIT_BY)}, got {split_by!r}")
+    for name, v in (("h", h), ("sigma", sigma)):
+        if isinstance(v, str) and v != "auto":
+            raise InputError(f"{where}{name} must be 'auto' or a number of voxels, got {v!r}")
+    if flatten not in FLATTEN:
+        raise InputError(f"{where}flatten must be one of {', '.join(FLATTEN)}, got {flatten!r}")
+    grey = data if is_binary(data) else denoised(data, denoise, where)
+    trend = None
+    if flatten != "none" and not is_binary(data):
+        axis = reg.params if reg.kind == "cylinder" else {}
+        trend = fit_trend(
+            grey,
+            None if reg.is_all else reg.mask,
+            phases=phases_n,
+            centre=axis.get("centre"),
+            radius=axis.get("radius"),
+            apply=flatten,
+        )
+        log.info("intensity trend: range %.3f over the region, %s", trend.amplitude, "divided out" if trend.applied else "left")
+    grey_used = grey if trend is None else divide_trend(grey, trend)
     binary, t = binarize(
-        data,
+        grey_used,
         threshold=threshold,
-        denoise=denoise,
+        denoise=0,
         invert=False,
         phases=phases_n,
         grain_phase=gp,
         region=None if reg.is_all else reg.mask,
         source=src,
     )
+    ts_all = None if t is None else [t] if phases_n == 2 else list(t)
     hint = "" if phases_n == 2 else f" (grain_phase {gp} of {phases_n} phases: check phases and grain_phase)"
     if not reg.is_all:
         hint += f"; the sample's region is {reg.how}: check [input] region"
@@ -656,10 +803,29 @@ def segment(
             f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
             f"grains cannot be told apart without pore space{hint}"
         )
-    binary = clean(binary, fill_pores=fill_pores, min_size=int(min_size))
+    solid = binary
+    binary = clean(solid, fill_pores=fill_pores, min_size=int(min_size))
     if not binary.any():
         raise InputError(f"{where}no grain of at least min_size={min_size} voxels in the image{hint}")
-    labels = split_grains(binary, h=h, sigma=sigma, min_size=int(min_size))
+    split = {"method": "contacts" if split_by == "auto" and t is not None else "distance"}
+    if h == "auto" or sigma == "auto":
+        split["half_width"] = split_scale(binary)
+    split["h"] = H_PER_WIDTH * split["half_width"] if h == "auto" else float(h)
+    split["sigma"] = SIGMA_PER_WIDTH * split["half_width"] if sigma == "auto" else float(sigma)
+    core = None
+    if split["method"] == "contacts":
+        core = grain_cores(grey_used, binary, ts_all, gp, split.get("half_width", 5.0))
+    labels = split_grains(
+        binary,
+        h=split["h"],
+        sigma=split["sigma"],
+        min_size=int(min_size),
+        core=core,
+        grey=None if core is None else grey_used,
+    )
+    log.info("touching grains split by %s", split)
+    if fill_pores:
+        labels = reopen_shared_holes(labels, binary & ~solid)
     binary = labels > 0
     seg = Segmentation(
         binary=binary,
@@ -670,6 +836,8 @@ def segment(
         region=None if reg.is_all else reg,
         phases=phases_n,
         grain_phase=gp,
+        trend=trend,
+        split=split,
     )
     log.info("segmented %s", seg)
     return seg

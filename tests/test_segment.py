@@ -130,7 +130,7 @@ def test_only_specks_is_an_error():
 
 def test_bad_parameters():
     img = np.pad(ball(5), 2)
-    with pytest.raises(InputError, match="threshold must be 'otsu'"):
+    with pytest.raises(InputError, match="threshold must be one of auto, otsu, mixture"):
         segment(img.astype(float) * 7 + 1, threshold="mean")
     with pytest.raises(InputError, match="h must be finite and positive"):
         segment(img, h=0)
