@@ -1099,11 +1099,12 @@ def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float
 
 
 def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
-    """A cylinder along axis 0 inscribed in ``shape`` (z, y, x), or of ``radius`` voxels, centred.
+    """A cylinder along axis 0 inscribed in ``shape`` (z, y, x), or of ``radius`` voxels, centred; in 2D
+    (``shape`` (y, x)) its cross-section, a disk.
 
     Parameters
     ----------
-    shape : sequence of 3 int
+    shape : sequence of 2 or 3 int
     radius : float, optional
         Voxels; the inscribed radius by default.
 
@@ -1112,13 +1113,14 @@ def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
     ndarray of bool
     """
     shape = tuple(int(v) for v in shape)
-    if len(shape) != 3:
-        raise InputError(f"a cylinder needs a 3D shape, got {shape}")
-    r = min(shape[1], shape[2]) / 2.0 if radius is None else float(radius)
-    if not (np.isfinite(r) and r > 0) or 2 * r > min(shape[1], shape[2]) + 1e-9:
+    if len(shape) not in (2, 3):
+        raise InputError(f"a cylinder needs a 3D shape (z, y, x), or a 2D one (y, x) for a disk, got {shape}")
+    ny, nx = shape[-2:]
+    r = min(ny, nx) / 2.0 if radius is None else float(radius)
+    if not (np.isfinite(r) and r > 0) or 2 * r > min(ny, nx) + 1e-9:
         raise InputError(f"cylinder radius {radius!r} must be positive and fit the grid {shape}")
-    y = np.arange(shape[1]) - (shape[1] - 1) / 2.0
-    x = np.arange(shape[2]) - (shape[2] - 1) / 2.0
+    y = np.arange(ny) - (ny - 1) / 2.0
+    x = np.arange(nx) - (nx - 1) / 2.0
     disc = y[:, None] ** 2 + x[None, :] ** 2 <= r * r
     return np.broadcast_to(disc, shape).copy()
 
@@ -1374,8 +1376,11 @@ def _problem(training, grid, opts: GenerateOptions, hard, spacing) -> _Problem:
         raise InputError(f"template {T} is larger than the training image {ti_labels.shape}")
     split = opts.split
     if split is None:
-        used = getattr(training, "meta", {}).get("params", {}) or {}
-        split = {k: used[k] for k in ("h", "sigma", "min_size") if k in used}
+        # the scan's split as it was run: "auto" h and sigma resolved to the voxels the scan's grains gave
+        meta = getattr(training, "meta", {}) or {}
+        used = dict(meta.get("params", {}) or {})
+        used.update({k: v for k, v in (meta.get("split") or {}).items() if k in ("h", "sigma")})
+        split = {k: used[k] for k in ("h", "sigma", "min_size") if k in used and not isinstance(used[k], str)}
     factor = 2 ** (levels - 1)
     if any(t // factor < 2 for t in T):
         raise InputError(f"levels={levels} coarsens the template {T} below 2 voxels")

@@ -3,17 +3,19 @@
 Lab CT of a core or a tube is rarely flat: beam hardening and the cone beam leave a smooth trend, darker or
 brighter toward the rim and along the axis, of a few to twenty per cent. `fit_trend` models it the way a
 bias field is modelled in medical imaging: every phase's grey value times one smooth factor,
-``grey = level[phase] * (1 + B c)``, with ``B`` a low-order basis in the distance from the sample's axis
+``grey = level[phase] * exp(B c)``, with ``B`` a low-order basis in the distance from the sample's axis
 (r^2, r^4, normalised to the region's radius) and along each axis (linear; quadratic along axis 0 in 3D),
-each zero at the region's centre, so the corrected scan keeps the grey values of its centre. The levels and
-``c`` are fitted by alternating least squares on the voxels well inside each phase (their phase's
-neighbours all round, so partial volume at boundaries does not pull the fit), the phases being re-found on
-the corrected values once. `thresholds` then separates the phases: Otsu (multi-level with more than two),
-the field's default, where the histogram shows one peak per phase; where two neighbouring phases' peaks
-overlap (Ashman's D below `SEPARATED` between the two Gaussians of a mixture fitted to the histogram) the
-grey value where the mixture's weighted Gaussians cross, which Otsu's between-class variance does not find
-on a skewed or merged peak; and where the mixture cannot tell the phases apart at all (D below `MERGED`),
-an error saying what was seen and what to give.
+each zero at the region's centre, so the corrected scan keeps the grey values of its centre. In logarithms
+the model is linear in the levels and ``c`` together, fitted by one least-squares solve on the voxels well
+inside each phase (their phase's neighbours all round, so partial volume at boundaries does not pull the
+fit), the phases being re-found on the corrected values and the fit made once more.
+
+`thresholds` then separates the phases: Otsu (multi-level with more than two), the field's default, where
+each of its thresholds lies in a valley of the histogram; where one does not (overlapping peaks with a
+shallow valley, or a small phase beside a broad one, where Otsu's between-class variance puts a threshold
+on a peak's flank), the grey values where the weighted Gaussians of a mixture fitted to the histogram
+cross; and where the histogram does not show the phases at all (a mixture of one phase fewer describes it
+as well, by the Bayesian information criterion), an error saying what was seen and what to give.
 """
 
 from __future__ import annotations
@@ -32,10 +34,6 @@ __all__ = ["Trend", "fit_trend", "thresholds", "mixture", "THRESHOLD_METHODS"]
 
 #: what ``[segment] threshold`` accepts as a word
 THRESHOLD_METHODS = ("auto", "otsu", "mixture")
-#: Ashman's D of two neighbouring phases at or above which their peaks are separate (Otsu serves)
-SEPARATED = 2.0
-#: ... below which a mixture cannot tell them apart
-MERGED = 0.8
 #: flatten = "auto" corrects a trend whose grey range over the region is at least this share of the smallest
 #: gap between two phases' grey levels (a smaller one moves no voxel across a threshold that matters)
 TREND_MIN = 0.1
@@ -48,7 +46,7 @@ FIT_VOXELS = 400_000
 # ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Trend:
-    """A smooth multiplicative intensity trend, ``factor = 1 + B c``.
+    """A smooth multiplicative intensity trend, ``factor = exp(B c)``.
 
     Attributes
     ----------
@@ -84,10 +82,10 @@ class Trend:
     def factor(self, shape, index=None) -> np.ndarray:
         """The factor on an image of ``shape`` (or on its slice ``index`` along axis 0), float32."""
         basis = _basis(shape, self.centre, self.radius, index=index)
-        f = np.ones(basis[0].shape, np.float32) if basis else None
+        f = np.zeros(basis[0].shape, np.float32)
         for b, c in zip(basis, self.coef):
             f += np.float32(c) * b
-        return f
+        return np.exp(f)
 
     def summary(self) -> dict:
         """JSON-ready: amplitude, rim, applied and the fit."""
@@ -195,32 +193,33 @@ def fit_trend(grey, inside, *, phases: int = 2, centre=None, radius=None, apply:
         idx = np.flatnonzero(use)[::step]
         if idx.size < 10 * len(names):
             break
-        y = g.ravel()[idx].astype(np.float64)
+        y = np.log(np.maximum(g.ravel()[idx].astype(np.float64), 1.0))
         p = phase.ravel()[idx]
         B = np.stack([b.ravel()[idx] for b in basis], axis=1).astype(np.float64)
-        for _ in range(4):
-            f = 1.0 + B @ coef
-            level = np.array([np.median(y[p == k] / f[p == k]) if np.any(p == k) else 0.0 for k in range(phases)])
-            mu = level[p]
-            coef, *_ = np.linalg.lstsq(B * mu[:, None], y - mu, rcond=None)
-        f_all = 1.0 + sum(c * b for c, b in zip(coef, basis))
-        corrected = g / np.maximum(f_all, 1e-6)
+        # log grey = log level[phase] + B c: one linear least-squares problem in the levels and c together
+        onehot = (p[:, None] == np.arange(phases)[None]).astype(np.float64)
+        present = onehot.any(axis=0)
+        sol, *_ = np.linalg.lstsq(np.hstack([onehot[:, present], B]), y, rcond=None)
+        coef = sol[int(present.sum()) :]
+        level = np.zeros(phases)
+        level[present] = np.exp(sol[: int(present.sum())])
+        f_all = np.exp(sum(c * b for c, b in zip(coef, basis)))
+        corrected = g / f_all
         ts = _otsu(corrected[inside], phases)
         phase = np.digitize(corrected, ts, right=True)
-    f_in = (1.0 + sum(c * b for c, b in zip(coef, basis)))[inside]
+    f_in = np.exp(sum(c * b for c, b in zip(coef, basis)))[inside]
     amplitude = float(f_in.max() - f_in.min())
     mid = shape[0] // 2 if g.ndim == 3 else None
     rim_basis = _basis(shape, centre, radius, index=mid)
     ys, xs = int(round(centre[0])), int(round(centre[1] + radius))
     xs = min(max(xs, 0), shape[-1] - 1)
     ys = min(max(ys, 0), shape[-2] - 1)
-    rim = float(sum(c * b[ys, xs] for c, b in zip(coef[:2], rim_basis[:2])))
+    rim = float(np.exp(sum(c * b[ys, xs] for c, b in zip(coef[:2], rim_basis[:2]))) - 1.0)
     gap = float(np.min(np.diff(np.sort(level)))) if len(level) > 1 else 0.0
     share = float(amplitude * np.max(level) / gap) if gap > 0 else 0.0
     applied = {"auto": share >= TREND_MIN, "none": False, "always": True}[apply]
-    return Trend(
-        names, tuple(float(c) for c in coef), tuple(float(v) for v in centre), float(radius), amplitude, rim, share, applied
-    )
+    coef = tuple(float(c) for c in coef)
+    return Trend(names, coef, tuple(float(v) for v in centre), float(radius), amplitude, rim, share, applied)
 
 
 def flatten(grey, trend: Trend) -> np.ndarray:
@@ -285,6 +284,12 @@ class Mixture:
     weight: np.ndarray
     mean: np.ndarray
     std: np.ndarray
+    loglik: float = 0.0
+    n: float = 0.0
+
+    def bic(self) -> float:
+        """Bayesian information criterion of the fit (lower is better): 3 parameters per phase less one."""
+        return float((3 * len(self.mean) - 1) * np.log(max(self.n, 1.0)) - 2 * self.loglik)
 
     def separation(self) -> np.ndarray:
         """Ashman's D of each pair of neighbouring phases: sqrt(2) |m1 - m2| / sqrt(s1^2 + s2^2)."""
@@ -302,9 +307,28 @@ class Mixture:
         return out
 
 
+def _em(x, counts, w, m, s, width, iterations):
+    """Expectation-maximisation of a 1D Gaussian mixture on a histogram: (weights, means, stds, log-likelihood)."""
+    for _ in range(iterations):
+        dens = w[:, None] * np.exp(-0.5 * ((x[None] - m[:, None]) / s[:, None]) ** 2) / s[:, None]
+        resp = dens / np.maximum(dens.sum(0, keepdims=True), 1e-300)
+        rc = resp * counts[None]
+        nk = rc.sum(1) + 1e-12
+        m_new = (rc * x[None]).sum(1) / nk
+        s = np.maximum(np.sqrt((rc * (x[None] - m_new[:, None]) ** 2).sum(1) / nk), width)
+        w = nk / nk.sum()
+        done = np.allclose(m_new, m, atol=1e-4 * width)
+        m = m_new
+        if done:
+            break
+    dens = w[:, None] * np.exp(-0.5 * ((x[None] - m[:, None]) / s[:, None]) ** 2) / (s[:, None] * np.sqrt(2 * np.pi))
+    return w, m, s, float((counts * np.log(np.maximum(dens.sum(0), 1e-300))).sum())
+
+
 def mixture(values, phases: int, *, iterations: int = 200) -> Mixture:
     """A ``phases``-component Gaussian mixture fitted by expectation-maximisation to the values' 256-bin
-    histogram, started from multi-level Otsu's classes.
+    histogram, started from multi-level Otsu's classes and from equal shares of the voxels (the better
+    likelihood kept).
 
     Written here rather than taken from scikit-learn (not a dependency): on a 1D histogram, EM is a few
     array lines and costs 256 bins, not the voxels.
@@ -323,32 +347,58 @@ def mixture(values, phases: int, *, iterations: int = 200) -> Mixture:
     counts, x = _histogram(v)
     counts = counts.astype(np.float64)
     width = x[1] - x[0] if x.size > 1 else 1.0
-    ts = _otsu(v, phases)
-    cls = np.digitize(x, ts, right=True)
-    w = np.array([counts[cls == k].sum() for k in range(phases)]) + 1e-12
-    m = np.array([np.average(x[cls == k], weights=counts[cls == k] + 1e-12) if np.any(cls == k) else ts[min(k, len(ts) - 1)] for k in range(phases)])
-    s = np.array(
-        [np.sqrt(np.average((x[cls == k] - m[k]) ** 2, weights=counts[cls == k] + 1e-12)) if np.any(cls == k) else width for k in range(phases)]
-    )
-    s = np.maximum(s, width)
-    w /= w.sum()
-    for _ in range(iterations):
-        dens = w[:, None] * np.exp(-0.5 * ((x[None] - m[:, None]) / s[:, None]) ** 2) / s[:, None]
-        resp = dens / np.maximum(dens.sum(0, keepdims=True), 1e-300)
-        rc = resp * counts[None]
-        nk = rc.sum(1) + 1e-12
-        m_new = (rc * x[None]).sum(1) / nk
-        s = np.maximum(np.sqrt((rc * (x[None] - m_new[:, None]) ** 2).sum(1) / nk), width)
-        w = nk / nk.sum()
-        done = np.allclose(m_new, m, atol=1e-4 * width)
-        m = m_new
-        if done:
-            break
+    best = None
+    # two starts, the better likelihood kept: multi-level Otsu's classes, and equal shares of the voxels
+    cdf = np.cumsum(counts) / counts.sum()
+    starts = [[float(np.interp(q, cdf, x)) for q in np.arange(1, phases) / phases]]
+    if phases >= 2:
+        starts.insert(0, _otsu(v, phases))
+    for cuts in starts:
+        cls = np.digitize(x, cuts, right=True)
+        w, m, sd = np.zeros(phases), np.zeros(phases), np.full(phases, width)
+        for k in range(phases):
+            c = counts[cls == k]
+            w[k] = c.sum() + 1e-12
+            m[k] = np.average(x[cls == k], weights=c + 1e-12) if c.size else cuts[min(k, len(cuts) - 1)]
+            if c.size:
+                sd[k] = np.sqrt(np.average((x[cls == k] - m[k]) ** 2, weights=c + 1e-12))
+        fit = _em(x, counts, w / w.sum(), m, np.maximum(sd, width), width, iterations)
+        if best is None or fit[3] > best[3]:
+            best = fit
+    w, m, s, ll = best
     order = np.argsort(m)
+    n = float(counts.sum())
     if back is float:
-        return Mixture(w[order], m[order], s[order])
+        return Mixture(w[order], m[order], s[order], ll, n)
     scale = back(1.0) - back(0.0)
-    return Mixture(w[order], np.array([back(t) for t in m[order]]), s[order] * scale)
+    return Mixture(w[order], np.array([back(t) for t in m[order]]), s[order] * scale, ll, n)
+
+
+#: `thresholds`: Otsu's threshold is in a valley when the smoothed histogram there is within this share of
+#: the way from the valley's floor to the lower of the two peaks beside it
+VALLEY = 0.6
+
+
+def _in_valley(values, ts) -> list[bool]:
+    """Per threshold, whether it lies in a valley of the values' smoothed 256-bin histogram: between the
+    highest bins on either side of it (up to the next threshold), within `VALLEY` of the way from the
+    floor between them up to the lower of the two."""
+    counts, x = _histogram(values)
+    h = ndi.gaussian_filter1d(counts.astype(np.float64), 2.0)
+    edges = [-np.inf, *ts, np.inf]
+    out = []
+    for k, t in enumerate(ts):
+        left = (x > edges[k]) & (x < t)
+        right = (x > t) & (x < edges[k + 2])
+        if not left.any() or not right.any():
+            out.append(False)
+            continue
+        il = np.flatnonzero(left)[np.argmax(h[left])]
+        ir = np.flatnonzero(right)[np.argmax(h[right])]
+        floor = float(h[il : ir + 1].min())
+        peak = float(min(h[il], h[ir]))
+        out.append(peak > floor and np.interp(t, x, h) <= floor + VALLEY * (peak - floor))
+    return out
 
 
 def thresholds(grey, *, threshold="auto", phases: int = 2, inside=None, source=None) -> list[float]:
@@ -388,7 +438,9 @@ def thresholds(grey, *, threshold="auto", phases: int = 2, inside=None, source=N
             raise InputError(f"{where}threshold must be finite, got {threshold!r}")
         return [t]
     if threshold not in THRESHOLD_METHODS:
-        raise InputError(f"{where}threshold must be one of {', '.join(THRESHOLD_METHODS)} or grey values, got {threshold!r}")
+        raise InputError(
+            f"{where}threshold must be one of {', '.join(THRESHOLD_METHODS)} or grey values, got {threshold!r}"
+        )
     values = grey[inside] if inside is not None else grey
     values = np.asarray(values).ravel()
     if values.min() == values.max():
@@ -396,7 +448,8 @@ def thresholds(grey, *, threshold="auto", phases: int = 2, inside=None, source=N
     otsu = _otsu(values, phases, where)
     if threshold == "otsu":
         return otsu
-    mix = mixture(values[:: max(1, values.size // 4_000_000)], phases)
+    sub = values[:: max(1, values.size // 4_000_000)]
+    mix = mixture(sub, phases)
     d = mix.separation()
     log.info(
         "grey mixture: means %s, std %s, weights %s, Ashman's D %s",
@@ -405,17 +458,20 @@ def thresholds(grey, *, threshold="auto", phases: int = 2, inside=None, source=N
         np.round(mix.weight, 3).tolist(),
         np.round(d, 2).tolist(),
     )
-    if np.any(d < MERGED):
+    fewer = mixture(sub, phases - 1)
+    if fewer.bic() <= mix.bic():
         raise InputError(
-            f"{where}the grey values in the sample do not show {phases} phases: a {phases}-Gaussian mixture "
-            f"fitted to their histogram has means {np.round(mix.mean, 4).tolist()} (std "
-            f"{np.round(mix.std, 4).tolist()}, shares {np.round(mix.weight, 3).tolist()}), neighbours only "
-            f"{np.round(d, 2).tolist()} widths apart (Ashman's D; {MERGED} at least tells phases apart). "
-            f"Look at the histogram in the sample figure and give [segment] threshold = the grey value(s) "
-            f"between the phases, or fewer phases; Otsu would put them at {np.round(otsu, 4).tolist()}"
+            f"{where}the grey values in the sample do not show {phases} phases: {phases - 1} Gaussian(s) "
+            f"describe their histogram as well as {phases} (Bayesian information criterion {fewer.bic():.4g} "
+            f"against {mix.bic():.4g}); the {phases}-phase fit has means {np.round(mix.mean, 4).tolist()} "
+            f"(std {np.round(mix.std, 4).tolist()}, shares {np.round(mix.weight, 3).tolist()}, neighbours "
+            f"{np.round(d, 2).tolist()} widths apart). Look at the histogram in the sample figure and give "
+            f"[segment] threshold = the grey value(s) between the phases, or fewer phases; Otsu would put "
+            f"them at {np.round(otsu, 4).tolist()}"
         )
     if threshold == "mixture":
         return mix.crossings()
-    # each threshold by its own pair: Otsu's between separate peaks, the mixture's between overlapping ones
-    out = [c if dk < SEPARATED else o for c, o, dk in zip(mix.crossings(), otsu, d)]
-    return out if all(b > a for a, b in zip(out, out[1:])) else mix.crossings()
+    # Otsu's where each of its thresholds lies in a valley of the histogram, else the mixture's crossings
+    # (overlapping peaks, or a small phase beside a broad one, where Otsu's between-class variance puts a
+    # threshold on a peak's flank); the thresholds of a set hang together, so one method gives them all
+    return otsu if all(_in_valley(values, otsu)) else mix.crossings()

@@ -437,10 +437,10 @@ def _wall(g: np.ndarray, centre, r0: float):
     that are not: the edges of the wall and its gaps) is the wall with its gaps and the
     background beyond (the search reaches a quarter of the radius past ``r0``: walls up to a fifth of the
     radius thick); it holds a wall when some of its bins' median grey stands `WALL_CONTRAST` noise levels
-    from the background's (the run's outermost bins), whatever the sign (brighter or darker than the grains, or between the
-    phases). The inner edge lies in the last bin that is not flat, at the sample's share of that bin (from
-    its residual variance between the noise's and the sample's in the three bins inside it); the region is the inside of a radius
-    `WALL_MARGIN` less.
+    from the background's (the run's outermost bins), whatever the sign (brighter or darker than the
+    grains, or between the phases). The inner edge lies in the last bin that is not flat, at the sample's
+    share of that bin (from its residual variance between the noise's and the sample's in the three bins
+    inside it); the region is the inside of a radius `WALL_MARGIN` less.
 
     Returns
     -------

@@ -111,6 +111,7 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
         how = sample.meta.get("region", {}).get("how", "")
         ax.set_title(f"scan, {where}" + (f"\nregion: {how[:90]}" if region_sl is not None else ""), fontsize=9)
         _outline(ax, region_sl, sp)
+        _wall_and_trend(ax, sample.meta, labels.shape, index if labels.ndim == 3 else None, sp)
         ax.set_xlabel("x")
         ax.set_ylabel("y")
         ax = fig.add_subplot(grid[0, half:])
@@ -128,14 +129,23 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     if show_hist:
         ax = fig.add_subplot(grid[1, 0])
         g = np.asarray(getattr(image, "data", image))
-        inside = g[region] if region is not None else g.ravel()
-        inside = inside[:: max(1, inside.size // 2_000_000)]
-        ax.hist(inside, bins=128, color="#777777", log=True)
+        trend = _applied_trend(sample.meta)
+        step = max(1, (int(region.sum()) if region is not None else g.size) // 2_000_000)
+        inside = (g[region] if region is not None else g.ravel())[::step]
+        if trend is not None:
+            factor = trend.factor(g.shape)
+            corrected = (g / factor)[region] if region is not None else (g / factor).ravel()
+            ax.hist(inside, bins=128, color="#cccccc", log=True, label="as scanned")
+            ax.hist(corrected[::step], bins=128, histtype="step", color="#333333", log=True, label="trend removed")
+            ax.legend(fontsize=7, frameon=False)
+        else:
+            ax.hist(inside, bins=128, color="#777777", log=True)
         for t in thresholds:
             ax.axvline(t, color="#c0392b", lw=1.2)
         ax.set_title(
             f"grey values in the sample\nthreshold{'s' if len(thresholds) > 1 else ''} "
-            + ", ".join(f"{t:.4g}" for t in thresholds),
+            + ", ".join(f"{t:.4g}" for t in thresholds)
+            + (f"; trend {trend.amplitude:.0%} removed" if trend is not None else ""),
             fontsize=9,
         )
         ax.tick_params(labelsize=8)
@@ -151,6 +161,47 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
         fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     return Path(path)
+
+
+def _applied_trend(meta: dict):
+    """The intensity trend a sample's segmentation divided out (`grainforge.grey.Trend`), or None."""
+    d = meta.get("trend")
+    if not d or not d.get("applied"):
+        return None
+    from .grey import Trend
+
+    return Trend.from_summary(d)
+
+
+def _wall_and_trend(ax, meta: dict, shape, index, spacing):
+    """On the scan's panel: the container wall's outer edge (cyan, the region's outline is its inner edge)
+    and the removed intensity trend as labelled contours of its factor."""
+    region = meta.get("region", {})
+    wall = region.get("wall")
+    if wall:
+        from matplotlib.patches import Circle
+
+        cy, cx = region["centre"]
+        ax.add_patch(
+            Circle(
+                ((cx + 0.5) * spacing[1], (cy + 0.5) * spacing[0]),
+                wall[1] * spacing[1],
+                fill=False,
+                color="#00bcd4",
+                lw=1.0,
+                ls="--",
+            )
+        )
+    trend = _applied_trend(meta)
+    if trend is not None:
+        f = trend.factor(shape, index=index).astype(float)
+        ny, nx = f.shape
+        yy, xx = np.indices(f.shape)
+        f[np.hypot(yy - trend.centre[0], xx - trend.centre[1]) > trend.radius] = np.nan  # the fit's domain only
+        x = (np.arange(nx) + 0.5) * spacing[1]
+        y = (np.arange(ny) + 0.5) * spacing[0]
+        cs = ax.contour(x, y, f, levels=6, colors="#e67e22", linewidths=0.7)
+        ax.clabel(cs, fmt="%.2f", fontsize=6)
 
 
 def _outline(ax, mask2d, spacing):

@@ -282,6 +282,11 @@ def from_segmentation(seg, *, include_border: bool = False, progress: bool = Fal
     region = getattr(seg, "region", None)
     if region is not None:
         info["region"] = region.summary()
+    trend = getattr(seg, "trend", None)
+    if trend is not None:
+        info["trend"] = trend.summary()
+    if getattr(seg, "split", None):
+        info["split"] = dict(seg.split)
     info.update(meta or {})
     return Sample(
         labels=seg.labels,

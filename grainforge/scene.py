@@ -155,8 +155,8 @@ def _run_segment(params, inputs, workdir, ctx):
     image = inputs["input"]
     region = make_region(ctx.params.get("input", {}).get("region", "all"), image.data, base=ctx.scene_dir)
     log.info("sample region: %s", region.how)
-    kw = {k: v for k, v in params.items() if k not in ("include_border", "allow_few_grains")}
-    seg = segment(image, region=region, **kw)
+    kw = {k: v for k, v in params.items() if k not in ("include_border", "allow_few_grains", "split")}
+    seg = segment(image, region=region, split_by=params["split"], **kw)
     warnings = check_granular(seg, allow_few_grains=params["allow_few_grains"], source=image.source)
     sample = from_segmentation(
         seg,
@@ -176,7 +176,10 @@ def _run_segment(params, inputs, workdir, ctx):
         "grain_phase": seg.grain_phase,
         "distribution_grains": int(sample.distribution_rows.sum()),
         "region": region.summary(),
+        "split": seg.split,
     }
+    if seg.trend is not None:
+        out["trend"] = seg.trend.summary()
     if warnings:
         out["warnings"] = warnings
     return {"sample": out}, sample
@@ -570,6 +573,20 @@ def _settle_start(params, scene_params) -> str:
     return start
 
 
+def _segment_words(params) -> None:
+    """[segment]'s words (threshold, flatten, split, h, sigma), checked when the plan is made."""
+    from .grey import THRESHOLD_METHODS
+    from .segment import FLATTEN, SPLIT_BY
+
+    allowed = {"threshold": THRESHOLD_METHODS, "flatten": FLATTEN, "split": SPLIT_BY}
+    allowed.update(h=("auto",), sigma=("auto",))
+    for key, words in allowed.items():
+        v = params.get(key)
+        if isinstance(v, str) and v not in words:
+            more = " or a number" if key in ("threshold", "h", "sigma") else ""
+            raise SceneError(f"[segment] {key} = {v!r}: must be {' / '.join(map(repr, words))}{more}")
+
+
 def _settle_porosity(params, scan=None) -> float | None:
     """[settle] porosity: None, a number, or 'scan': the porosity of ``scan`` (1 - its solid fraction in its
     region). Without ``scan`` (the plan) only the value is checked."""
@@ -784,9 +801,16 @@ STAGES: dict[str, Stage] = {
             ("input",),
             {
                 "threshold": Param(
-                    "otsu",
+                    "auto",
                     (str, int, float, list),
-                    "'otsu' (multi-level with phases > 2), a grey value, or the grey values between the phases",
+                    "'auto' (Otsu where the phases' peaks are separate, a Gaussian mixture where they overlap), "
+                    "'otsu', 'mixture', a grey value, or the grey values between the phases",
+                ),
+                "flatten": Param(
+                    "auto",
+                    (str,),
+                    "the scan's smooth intensity trend (radial, along the axes) divided out before thresholding: "
+                    "'auto' (where it matters against the gaps between the phases), 'none', 'always'",
                 ),
                 "denoise": Param(3, (int,), "median filter size before thresholding, 0 for none"),
                 "invert": Param(False, (bool,), "solid is the dark phase (two phases)"),
@@ -800,13 +824,29 @@ STAGES: dict[str, Stage] = {
                 ),
                 "fill_pores": Param(True, (bool,), "fill pores enclosed in the solid"),
                 "min_size": Param(32, (int,), "smallest speck and grain kept, in voxels"),
-                "h": Param(0.5, NUM, "watershed seed depth in voxels: lower splits more, higher merges more"),
-                "sigma": Param(1.0, NUM, "smoothing of the distance transform before seeding, voxels"),
+                "h": Param(
+                    "auto",
+                    (str, int, float),
+                    "watershed seed depth in voxels: lower splits more, higher merges more; 'auto': a tenth of "
+                    "the grains' half-width",
+                ),
+                "sigma": Param(
+                    "auto",
+                    (str, int, float),
+                    "smoothing of the distance transform before seeding, voxels; 'auto': a fifth of the grains' "
+                    "half-width",
+                ),
+                "split": Param(
+                    "auto",
+                    (str,),
+                    "'auto': touching grains part along the darker line of their contact (seeds from the grains' "
+                    "cores); 'distance': by the distance transform alone",
+                ),
                 "include_border": Param(False, (bool,), "let border-cut grains into the distributions"),
             },
             _run_segment,
             _load_segment,
-            version="3",
+            version="4",
             files={"labels": "labels.tif", "binary": "binary.tif", "descriptors": "sample.csv", "sample": "sample.npz"},
         ),
         Stage(
@@ -1399,6 +1439,8 @@ def plan(scene: Scene) -> list[Step]:
             "params": scene.params[name],
             "needs": {d: keys[d] for d in _needs(name, scene.outputs, scene.params)},
         }
+        if name == "segment":
+            _segment_words(scene.params["segment"])  # a misspelt word stops the plan, before the scan is read
         if name == "settle":
             _settle_start(scene.params["settle"], scene.params)  # a bad start stops the plan, before any work
             _settle_porosity(scene.params["settle"])

@@ -129,7 +129,9 @@ def _check_phases(threshold, phases, grain_phase, invert, where):
         if phases in (None, 2) and len(threshold) > 1:
             phases = len(threshold) + 1
         if not all(isinstance(t, (int, float)) and not isinstance(t, bool) and np.isfinite(t) for t in threshold):
-            raise InputError(f"{where}threshold must be 'auto', 'otsu', 'mixture', a number, or a list of numbers, got {threshold!r}")
+            raise InputError(
+                f"{where}threshold must be 'auto', 'otsu', 'mixture', a number, or a list of numbers, got {threshold!r}"
+            )
         if len(threshold) != (phases or 2) - 1 or any(b <= a for a, b in zip(threshold, threshold[1:])):
             raise InputError(
                 f"{where}thresholds {threshold!r} must be {phases - 1} increasing grey values for phases = {phases}"
@@ -509,10 +511,11 @@ def grain_cores(grey: np.ndarray, binary: np.ndarray, ts, grain_phase: int, widt
 
 
 def split_scale(binary: np.ndarray) -> float:
-    """The grains' typical half-width, voxels: the median over the seeds of a split (each connected seed
-    once, at its largest distance-transform value) (local maxima of the distance to the pores, each a grain's half-width however long the grain; seeds a
-    split adds along a long grain sit at its half-width too), the split's h and sigma following the
-    estimate (`H_PER_WIDTH`, `SIGMA_PER_WIDTH`) from a half-width of 5 voxels until it changes by less
+    """The grains' typical half-width, voxels: the median over the seeds of a split, each connected seed
+    once at its largest distance-transform value (local maxima of the distance to the pores: a grain's
+    half-width however long the grain, and seeds a split adds along a long grain sit at it too). The
+    split's h and sigma follow the estimate (`H_PER_WIDTH`, `SIGMA_PER_WIDTH`) from a half-width of 5
+    voxels until it changes by less
     than 5 % (at most three splits: seeds at too small an h sit lower than a grain's half-width).
 
     Parameters
@@ -780,7 +783,8 @@ def segment(
             radius=axis.get("radius"),
             apply=flatten,
         )
-        log.info("intensity trend: range %.3f over the region, %s", trend.amplitude, "divided out" if trend.applied else "left")
+        done = "divided out" if trend.applied else "left"
+        log.info("intensity trend: range %.3f over the region, %s", trend.amplitude, done)
     grey_used = grey if trend is None else divide_trend(grey, trend)
     binary, t = binarize(
         grey_used,
