@@ -4,6 +4,7 @@ grains twice the size (2D and 3D). Prints four tables and writes ``benchmarks/re
     python benchmarks/real_inputs.py            # about 10 minutes on 2 cores
     python benchmarks/real_inputs.py --quick    # the 2x case in 2D only
     python benchmarks/real_inputs.py --seams    # blend and smoothing in voxels or scaled, on the 2x scan
+    python benchmarks/real_inputs.py --phantoms # tube phantoms with their true labels (about 6 minutes)
 
 1. ``auto`` region on synthetic cylinders (the snow scan mirrored out, a dark noisy background, a bright
    noisy wall): centre and radius error in voxels.
@@ -30,6 +31,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
+
+from phantoms import match_scores, tube_scan  # noqa: E402
 
 import grainforge.data  # noqa: E402
 from grainforge.generate import generate  # noqa: E402
@@ -218,11 +221,131 @@ def seam_widths(snow):
     return rows
 
 
+#: the phantoms: (D, aspect ratio, wall grey, radial trend, tube_scan keywords)
+PHANTOMS = [
+    (2, 1.0, "between", 0.2, {}),
+    (2, 2.0, "between", 0.2, {}),
+    (2, 3.0, "between", 0.2, {}),
+    (2, 4.0, "between", 0.2, {}),
+    (2, 3.0, "bright", 0.2, {}),
+    (2, 3.0, "dark", -0.15, {}),
+    (2, 3.0, "between", 0.2, {"noise": 0.1, "blur": 1.2}),
+    (3, 1.0, "between", 0.2, {}),
+    (3, 3.0, "between", 0.2, {}),
+    (3, 4.0, "dark", 0.2, {}),
+]
+
+
+def phantoms():
+    """Tube phantoms (`tests/phantoms.py`) segmented with the defaults and by hand (the true cylinder, no
+    trend correction, the distance-transform split at h = 0.5, sigma = 1: the settings that served the
+    snow): grains against the truth, matched one to one (IoU >= 0.5), merged, split, region radius error,
+    solid fraction error, seconds."""
+    rows = []
+    for ndim, aspect, wall, trend, kw in PHANTOMS:
+        size = dict(size=320, semi=4) if ndim == 2 else dict(size=128, height=64, semi=4)
+        ph = tube_scan(ndim=ndim, aspect=aspect, wall_grey=wall, trend=trend, **size, **kw)
+        min_size = 8 if ndim == 2 else 32
+        hand = {"region": ph.inside, "flatten": "none", "split_by": "distance", "h": 0.5, "sigma": 1.0}
+        for name, settings in (("defaults", {"region": "auto"}), ("old settings, true region", hand)):
+            t = time.perf_counter()
+            seg = segment(ph.image, min_size=min_size, **settings)
+            sec = time.perf_counter() - t
+            m = match_scores(seg.labels, ph.labels, ph.inside)
+            radius = seg.region.params.get("radius") if seg.region is not None else None
+            rows.append(
+                [
+                    ndim,
+                    aspect,
+                    wall,
+                    trend,
+                    ",".join(f"{k}={v}" for k, v in kw.items()) or "-",
+                    name,
+                    m["true"],
+                    m["found"],
+                    m["matched"],
+                    m["merged"],
+                    m["split"],
+                    (radius - ph.radius) if radius is not None and seg.region.kind == "cylinder" else "-",
+                    seg.solid_fraction - ph.solid_fraction,
+                    sec,
+                ]
+            )
+    table(
+        "tube phantoms: grains found against the truth (wall 6 voxels with a dark gap, blur 0.8, noise 0.04)",
+        [
+            "D",
+            "aspect",
+            "wall",
+            "trend",
+            "other",
+            "settings",
+            "true grains",
+            "found",
+            "matched 1:1",
+            "merged",
+            "split",
+            "radius error (vox)",
+            "solid fraction error",
+            "seconds",
+        ],
+        rows,
+    )
+    # the snow at twice and half its voxel size (linear interpolation of the grey scan)
+    from scipy import ndimage as ndi
+
+    snow = grainforge.data.snow().data
+    base = segment(snow)
+    srows = [["1x", base.n_grains, 1.0, base.split["half_width"], base.split["h"], base.split["sigma"]]]
+    for f, ms in ((2, 256), (0.5, 4)):
+        s = segment(ndi.zoom(snow.astype(np.float32), f, order=1), min_size=ms)
+        srows.append(
+            [f"{f}x", s.n_grains, s.n_grains / base.n_grains, s.split["half_width"], s.split["h"], s.split["sigma"]]
+        )
+    table(
+        "the snow resampled: grains against its own size (defaults, min_size scaled)",
+        ["scale", "grains", "against 1x", "half-width (vox)", "h", "sigma"],
+        srows,
+    )
+    return {"phantoms": rows, "snow_scales": srows}
+
+
+def long_packs():
+    """2D packs generated from the long-grain phantoms (aspect 3), defaults: KS of each shape descriptor
+    between the pack's whole grains and the phantom's whole grains (means over seeds)."""
+    rows = []
+    for aspect in (1.0, 3.0):
+        ph = tube_scan(ndim=2, aspect=aspect, size=320, semi=4)
+        sample = from_segmentation(segment(ph.image, region="auto", min_size=8))
+        got = []
+        for seed in SEEDS:
+            t = time.perf_counter()
+            pack = generate(sample, (400, 400), rng=seed)
+            err = pack_errors(sample, pack)
+            got.append([*[err["ks"][n] for n in sample.shape_names], time.perf_counter() - t])
+        m = np.mean(got, axis=0)
+        rows.append([aspect, pack.template[0], *[float(v) for v in m]])
+    table(
+        f"2D packs from tube phantoms, defaults (means over seeds {SEEDS})",
+        ["aspect", "template", *[f"KS {n}" for n in sample.shape_names], "seconds"],
+        rows,
+    )
+    return rows
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="the 2x case in 2D only")
     ap.add_argument("--seams", action="store_true", help="only the seam widths on the 2x scan (about 5 minutes)")
+    ap.add_argument("--phantoms", action="store_true", help="only the tube phantoms (about 6 minutes)")
     args = ap.parse_args()
+    if args.phantoms:
+        print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py --phantoms")
+        res = {"date": date.today().isoformat(), **phantoms(), "long_packs": long_packs()}
+        out = HERE / "results" / "real_phantoms.json"
+        out.write_text(json.dumps(res, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+        print(f"\nwrote {out}")
+        sys.exit(0)
     if args.seams:
         print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py --seams")
         seam_widths(grainforge.data.snow().data)

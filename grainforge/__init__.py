@@ -25,6 +25,7 @@ _SUBMODULES = {
     "flow",
     "generate",
     "geometry",
+    "grey",
     "io",
     "kernels",
     "mesh",

@@ -448,7 +448,10 @@ def thresholds(grey, *, threshold="auto", phases: int = 2, inside=None, source=N
     otsu = _otsu(values, phases, where)
     if threshold == "otsu":
         return otsu
-    sub = values[:: max(1, values.size // 4_000_000)]
+    # the mixture and the valleys on values Otsu can take (extreme ranges mapped onto [0, 1]), mapped back
+    v, back = _safe_range(values)
+    fwd = (lambda t: t) if back is float else (lambda t: (t - back(0.0)) / (back(1.0) - back(0.0)))
+    sub = v[:: max(1, v.size // 4_000_000)]
     mix = mixture(sub, phases)
     d = mix.separation()
     log.info(
@@ -463,15 +466,17 @@ def thresholds(grey, *, threshold="auto", phases: int = 2, inside=None, source=N
         raise InputError(
             f"{where}the grey values in the sample do not show {phases} phases: {phases - 1} Gaussian(s) "
             f"describe their histogram as well as {phases} (Bayesian information criterion {fewer.bic():.4g} "
-            f"against {mix.bic():.4g}); the {phases}-phase fit has means {np.round(mix.mean, 4).tolist()} "
-            f"(std {np.round(mix.std, 4).tolist()}, shares {np.round(mix.weight, 3).tolist()}, neighbours "
+            f"against {mix.bic():.4g}); the {phases}-phase fit has means {[round(back(m), 4) for m in mix.mean]} "
+            f"(std {np.round(mix.std * (back(1.0) - back(0.0)), 4).tolist()}, "
+            f"shares {np.round(mix.weight, 3).tolist()}, neighbours "
             f"{np.round(d, 2).tolist()} widths apart). Look at the histogram in the sample figure and give "
             f"[segment] threshold = the grey value(s) between the phases, or fewer phases; Otsu would put "
             f"them at {np.round(otsu, 4).tolist()}"
         )
+    crossings = [float(back(c)) for c in mix.crossings()]
     if threshold == "mixture":
-        return mix.crossings()
+        return crossings
     # Otsu's where each of its thresholds lies in a valley of the histogram, else the mixture's crossings
     # (overlapping peaks, or a small phase beside a broad one, where Otsu's between-class variance puts a
     # threshold on a peak's flank); the thresholds of a set hang together, so one method gives them all
-    return otsu if all(_in_valley(values, otsu)) else mix.crossings()
+    return otsu if all(_in_valley(v, [fwd(t) for t in otsu])) else crossings

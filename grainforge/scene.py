@@ -574,7 +574,7 @@ def _settle_start(params, scene_params) -> str:
 
 
 def _segment_words(params) -> None:
-    """[segment]'s words (threshold, flatten, split, h, sigma), checked when the plan is made."""
+    """[segment]'s words (threshold, flatten, split, h, sigma), checked when the scene is read."""
     from .grey import THRESHOLD_METHODS
     from .segment import FLATTEN, SPLIT_BY
 
@@ -1327,6 +1327,7 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
             _check_type(name, key, value, stage.params[key])
             _check_range(name, key, value, stage.params[key])
         params[name] = {k: table.get(k, p.default) for k, p in stage.params.items()}
+    _segment_words(params["segment"])
     fmts = params["export"]["formats"]
     asked = [EXPORT_OUTPUTS[o] for o in outputs if o in EXPORT_OUTPUTS]
     if fmts == "auto":
@@ -1439,8 +1440,6 @@ def plan(scene: Scene) -> list[Step]:
             "params": scene.params[name],
             "needs": {d: keys[d] for d in _needs(name, scene.outputs, scene.params)},
         }
-        if name == "segment":
-            _segment_words(scene.params["segment"])  # a misspelt word stops the plan, before the scan is read
         if name == "settle":
             _settle_start(scene.params["settle"], scene.params)  # a bad start stops the plan, before any work
             _settle_porosity(scene.params["settle"])

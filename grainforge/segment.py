@@ -454,12 +454,17 @@ def _relief_and_seeds(binary, h, sigma, core, grey):
     seeds = h_maxima(edt, h).astype(bool) & source
     if core is None:
         return (-edt).astype(np.float32), seeds
-    g = np.asarray(grey, np.float32)
+    # the core first (relief <= 0, deepest at the core's centre), then the rest from its brightest voxel down
+    band = _band(grey, binary)
+    return np.where(core, -edt, band).astype(np.float32), seeds
+
+
+def _band(grey, binary) -> np.ndarray:
+    """1 at the grain phase's brightest voxel to 2 at its darkest (float64: any grey range), for the flood."""
+    g = np.asarray(grey, np.float64)
     inside = g[binary]
     hi, lo = (float(inside.max()), float(inside.min())) if inside.size else (1.0, 0.0)
-    # the core first (relief <= 0, deepest at the core's centre), then the rest from its brightest voxel down
-    band = 1.0 + (hi - g) / max(hi - lo, 1e-12)
-    return np.where(core, -edt, band).astype(np.float32), seeds
+    return 1.0 + (hi / 2 - g / 2) / max(hi / 2 - lo / 2, 1e-300)
 
 
 def _flood(relief, seeds, mask):
@@ -591,10 +596,7 @@ def _split_blockwise(binary, *, h, sigma, min_size, block, core=None, grey=None)
         seeds[core_sl] = sd[inner]
     if core is not None:
         # the band's relief from the whole image's grey range, so blocks agree where they meet
-        g = np.asarray(grey, np.float32)
-        inside = g[binary]
-        hi, lo = float(inside.max()), float(inside.min())
-        relief = np.where(source, relief, 1.0 + (hi - g) / max(hi - lo, 1e-12)).astype(np.float32)
+        relief = np.where(source, relief, _band(grey, binary)).astype(np.float32)
     markers, _ = ndi.label(seeds)
     del seeds
     markers = markers.astype(np.int32)

@@ -17,9 +17,12 @@ UNIT = 1e-3  # metres per voxel: grains about 14 mm across
 
 
 @pytest.fixture(scope="module")
-def grains(snow_segmentation):
-    """The 16 largest snow grains, 10-sphere clumps, voxel lengths."""
-    lab = snow_segmentation.labels
+def grains(snow):
+    """The 16 largest snow grains (split by the distance transform, as this file's bounds were measured on),
+    10-sphere clumps, voxel lengths."""
+    from grainforge.segment import segment
+
+    lab = segment(snow, split_by="distance").labels
     keep = np.argsort(np.bincount(lab.ravel())[1:])[-16:] + 1
     return build_bodies(np.where(np.isin(lab, keep), lab, 0), spacing=1.0, spheres=10, mesh_faces=None, workers=1)
 

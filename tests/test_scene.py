@@ -111,7 +111,7 @@ def test_failed_stage_leaves_no_cache_entry_and_no_outputs(tmp_path, small_snow_
         ('output = "o"\noutputs = ["lables"]\n[input]\npath = "x.npy"', r"unknown output 'lables'; allowed: labels"),
         (
             'output = "o"\n[input]\npath = "x.npy"\n[segment]\nh = "high"',
-            r"\[segment\] h = 'high': expected int or float",
+            r"\[segment\] h = 'high': must be 'auto' or a number",
         ),
         (
             'output = "o"\n[input]\npath = "x.npy"\n[segment]\ndenoise = true',
