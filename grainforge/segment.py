@@ -463,8 +463,10 @@ def _band(grey, binary) -> np.ndarray:
     """1 at the grain phase's brightest voxel to 2 at its darkest (float64: any grey range), for the flood."""
     g = np.asarray(grey, np.float64)
     inside = g[binary]
-    hi, lo = (float(inside.max()), float(inside.min())) if inside.size else (1.0, 0.0)
-    return 1.0 + (hi / 2 - g / 2) / max(hi / 2 - lo / 2, 1e-300)
+    hi, lo = (float(inside.max()), float(inside.min())) if inside.size else (1.0, 1.0)
+    if not hi > lo:
+        return np.ones(g.shape)
+    return np.clip(1.0 + (hi / 2 - g / 2) / (hi / 2 - lo / 2), 1.0, 2.0)
 
 
 def _flood(relief, seeds, mask):

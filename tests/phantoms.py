@@ -122,6 +122,8 @@ def tube_scan(
     noise: float = 0.04,
     blur: float = 0.8,
     contact: bool = True,
+    matrix: float | None = None,
+    grain_grey: float = 30000.0,
     seed: int = 0,
 ) -> Phantom:
     """A tube of grains, scanned.
@@ -157,6 +159,11 @@ def tube_scan(
     contact : bool
         Draw a half-voxel line of pore grey where two grains touch (the partial volume of a contact); without
         it touching grains are one grey body.
+    matrix : float, optional
+        A third phase of this grey value filling the space between the grains (mortar around aggregates),
+        with pores in it at the pore grey.
+    grain_grey : float
+        The grains' grey value (the pores' is 9000).
     seed : int
 
     Returns
@@ -184,11 +191,18 @@ def tube_scan(
 
         labels_f = expand_labels(labels_f, distance=f * grow)
     labels_f[~_disk(fine, fcentre, f * r_in)] = 0
-    grain, pore, background = 30000.0, 9000.0, 3000.0
+    grain, pore, background = float(grain_grey), 9000.0, 3000.0
     wall_level = {"between": 20000.0, "bright": 42000.0, "dark": 6000.0}[wall_grey]
     yy, xx = np.indices(fine[-2:])
     d = np.hypot(yy - fcentre[0], xx - fcentre[1]) / f
     g = np.where(labels_f > 0, grain, pore)
+    if matrix is not None:
+        # a matrix (mortar) between the grains, holding pores: smooth random blobs, a voxel clear of grains
+        blobs = ndi.gaussian_filter(rng.standard_normal(fine), 3.0 * f) > 0.6 * ndi.gaussian_filter(
+            rng.standard_normal(fine), 3.0 * f
+        ).std()
+        blobs &= ~ndi.binary_dilation(labels_f > 0, iterations=f)
+        g = np.where(labels_f > 0, grain, np.where(blobs, pore, matrix))
     if contact:
         # where two grains touch, a line of one fine voxel (half a voxel) at the pore's grey: the contact's
         # partial volume, as between two real grains pressed together

@@ -436,7 +436,7 @@ def test_a_run_that_did_not_settle_is_said_in_the_last_lines(tmp_path, snow):
         ["settled_pack"],
         # the distance-transform split: its grains of this crop fit the 40-voxel box (the contact split
         # leaves one of 47 voxels across, an error of its own)
-        extra='[segment]\nsplit = "distance"\n[bodies]\nsource = "scan"\nspheres = 4\nmesh_faces = 100\n'
+        extra='split = "distance"\n[bodies]\nsource = "scan"\nspheres = 4\nmesh_faces = 100\n'
         '[settle]\ncontainer = "box"\nsize = [40.0, 40.0, 80.0]\n'
         "unit = 1e-3\nmax_steps = 200\ncheck_every = 100\n",
     )
