@@ -447,6 +447,8 @@ def split_grains(
 
 def _relief_and_seeds(binary, h, sigma, core, grey):
     """The relief a watershed floods (float32) and its seeds (bool), for `split_grains`."""
+    if core is not None and not core.any():
+        core = grey = None  # no core (a grain phase as dim as its threshold): the distance transform alone
     source = binary if core is None else core
     edt = ndi.distance_transform_edt(source)
     if sigma:
@@ -834,6 +836,11 @@ def segment(
     log.info("touching grains split by %s", split)
     if fill_pores:
         labels = reopen_shared_holes(labels, binary & ~solid)
+    if not labels.any():
+        raise InputError(
+            f"{where}no grain left after splitting the grain phase ({int(binary.sum())} voxels; h {split['h']:.3g}, "
+            f"sigma {split['sigma']:.3g} voxels): give [segment] h and sigma smaller, or split = 'distance'{hint}"
+        )
     binary = labels > 0
     seg = Segmentation(
         binary=binary,

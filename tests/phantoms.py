@@ -198,9 +198,10 @@ def tube_scan(
     g = np.where(labels_f > 0, grain, pore)
     if matrix is not None:
         # a matrix (mortar) between the grains, holding pores: smooth random blobs, a voxel clear of grains
-        blobs = ndi.gaussian_filter(rng.standard_normal(fine), 3.0 * f) > 0.6 * ndi.gaussian_filter(
-            rng.standard_normal(fine), 3.0 * f
-        ).std()
+        blobs = (
+            ndi.gaussian_filter(rng.standard_normal(fine), 3.0 * f)
+            > 0.6 * ndi.gaussian_filter(rng.standard_normal(fine), 3.0 * f).std()
+        )
         blobs &= ~ndi.binary_dilation(labels_f > 0, iterations=f)
         g = np.where(labels_f > 0, grain, np.where(blobs, pore, matrix))
     if contact:
