@@ -230,6 +230,7 @@ PHANTOMS = [
     (2, 3.0, "bright", 0.2, {}),
     (2, 3.0, "dark", -0.15, {}),
     (2, 3.0, "between", 0.2, {"noise": 0.1, "blur": 1.2}),
+    (2, 3.0, "between", 0.2, {"noise": 0.2, "blur": 1.0}),
     (3, 1.0, "between", 0.2, {}),
     (3, 3.0, "between", 0.2, {}),
     (3, 4.0, "dark", 0.2, {}),
@@ -268,6 +269,7 @@ def phantoms():
                     m["split"],
                     (radius - ph.radius) if radius is not None and seg.region.kind == "cylinder" else "-",
                     seg.solid_fraction - ph.solid_fraction,
+                    seg.solid_fraction - float(np.count_nonzero(ph.labels[seg.mask]) / np.count_nonzero(seg.mask)),
                     sec,
                 ]
             )
@@ -287,6 +289,7 @@ def phantoms():
             "split",
             "radius error (vox)",
             "solid fraction error",
+            "in the found region",
             "seconds",
         ],
         rows,

@@ -129,17 +129,46 @@ def _box(shape, lo, hi, how="") -> Region:
 # ----------------------------------------------------------------------------------------------
 # auto
 # ----------------------------------------------------------------------------------------------
-def texture(image: np.ndarray) -> np.ndarray:
+def texture(image: np.ndarray, window: int = 3) -> np.ndarray:
     """The texture map the region is found on, float64 of the image's last two axes.
 
-    3D: the standard deviation of each column along axis 0; 2D: the standard deviation in a 3 x 3 window.
+    3D: the standard deviation of each column along axis 0; 2D: the standard deviation in a square window.
+
+    Parameters
+    ----------
+    image : ndarray, 2D or 3D
+    window : int
+        2D: the window's side, pixels.
+
+    Returns
+    -------
+    ndarray of float64
     """
     g = np.asarray(image, np.float64)
     if g.ndim == 3:
         return g.std(axis=0)
-    m = ndi.uniform_filter(g, 3, mode="reflect")
-    m2 = ndi.uniform_filter(g * g, 3, mode="reflect")
+    m = ndi.uniform_filter(g, window, mode="reflect")
+    m2 = ndi.uniform_filter(g * g, window, mode="reflect")
     return np.sqrt(np.maximum(m2 - m * m, 0.0))
+
+
+def _chord(g: np.ndarray) -> int:
+    """The mean chord of the image's Otsu phases along its rows and columns, pixels (odd, 5 to 31)."""
+    from skimage.filters import threshold_otsu
+
+    b = g > threshold_otsu(g)
+    runs = [b.size / max(np.count_nonzero(np.diff(a.astype(np.int8), axis=1)), 1) for a in (b, b.T)]
+    return int(min(max(2 * (int(np.mean(runs)) // 2) + 1, 5), 31))
+
+
+def _disk_like(outside: np.ndarray) -> bool:
+    """Whether the inside of ``outside`` (holes filled, largest part) is a disk to `DISK_IOU_WEAK`."""
+    inside = _largest(ndi.binary_fill_holes(~outside))
+    if not inside.any():
+        return False
+    c = ndi.center_of_mass(inside)
+    d0 = disk_mask(inside.shape, c, float(np.sqrt(inside.sum() / np.pi)))
+    return bool((inside & d0).sum() / max((inside | d0).sum(), 1) >= DISK_IOU_WEAK)
 
 
 def _outside_low(tex: np.ndarray) -> tuple[np.ndarray, float]:
@@ -275,15 +304,18 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
     # 2D: a window's texture is noisy (pores are flat too): the outside is found on a smoothed copy
     outside, ratio = _outside_low(tex if g.ndim == 3 else ndi.gaussian_filter(tex, 2.0))
     share = float(outside.mean())
-    if CONTRAST < ratio <= CONTRAST_DISK and share >= 0.005:
+    if CONTRAST < ratio <= CONTRAST_DISK and share >= 0.005 and _disk_like(outside):
         # a weaker contrast is accepted where the inside is a disk to within a few per cent (a tube: flat
         # grain and pore interiors lower the inside's texture in 2D; an uncontained sample's edge pores do
         # not make a disk)
-        disk_in = _largest(ndi.binary_fill_holes(~outside))
-        cy0, cx0 = ndi.center_of_mass(disk_in)
-        d0 = disk_mask(tex.shape, (cy0, cx0), float(np.sqrt(disk_in.sum() / np.pi)))
-        if (disk_in & d0).sum() / max((disk_in | d0).sum(), 1) >= DISK_IOU_WEAK:
-            ratio = min(ratio, CONTRAST)
+        ratio = min(ratio, CONTRAST)
+    if g.ndim == 2 and ratio > CONTRAST:
+        # a noisy 2D scan: the 3 x 3 texture of the background's noise rivals the grains' interiors; the
+        # standard deviation over a window a grain's chord wide sees grains and pores inside, noise outside
+        wide = texture(g, window=_chord(g))
+        out2, ratio2 = _outside_low(wide)
+        if ratio2 <= CONTRAST and out2.mean() >= 0.005:
+            outside, ratio, share = out2, ratio2, float(out2.mean())
     if share < 0.005 or ratio > CONTRAST:
         if zcut:
             return zbox(f"flat slices outside {zfull[0]}..{zfull[1] - 1} along axis 0")

@@ -169,3 +169,14 @@ def test_a_2d_cylinder_is_a_disk():
     assert disk.sum() == pytest.approx(np.pi * 20**2, rel=0.05)
     with pytest.raises(InputError, match="2D one"):
         cylinder_mask((4, 4, 4, 4))
+
+
+def test_a_core_whose_aggregate_and_mortar_cannot_be_told_apart_stops_loudly():
+    """Aggregates (25000) in a mortar (21000) with pores, noise 0.15 of the contrast: the defaults do not read
+    it, and the run stops saying what was found and what to set, never a pack of one grain in silence."""
+    from grainforge.segment import check_granular
+
+    ph = tube_scan(ndim=2, aspect=1.5, size=320, semi=5, matrix=21000.0, grain_grey=25000.0, noise=0.15, fill=0.3)
+    seg = segment(ph.image, region="auto", phases=3, grain_phase=2, min_size=8)
+    with pytest.raises(InputError, match=r"does not look like a granular sample.*threshold"):
+        check_granular(seg)
