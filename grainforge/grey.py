@@ -37,6 +37,8 @@ THRESHOLD_METHODS = ("auto", "otsu", "mixture")
 #: flatten = "auto" corrects a trend whose grey range over the region is at least this share of the smallest
 #: gap between two phases' grey levels (a smaller one moves no voxel across a threshold that matters)
 TREND_MIN = 0.1
+#: ... and whose range (the factor's max - min over the region) is at most this
+TREND_MAX = 0.6
 #: voxels the trend is fitted on (a regular subsample above this)
 FIT_VOXELS = 400_000
 
@@ -165,7 +167,8 @@ def fit_trend(grey, inside, *, phases: int = 2, centre=None, radius=None, apply:
         The axis (y, x) and radius of a cylindrical region, voxels; the cross-section's centre and
         half-diagonal by default.
     apply : {"auto", "none", "always"}
-        Whether the returned trend is marked applied: ``auto`` when its share is at least `TREND_MIN`.
+        Whether the returned trend is marked applied: ``auto`` when its share is at least `TREND_MIN` and
+        its amplitude at most `TREND_MAX`.
 
     Returns
     -------
@@ -217,7 +220,16 @@ def fit_trend(grey, inside, *, phases: int = 2, centre=None, radius=None, apply:
     rim = float(np.exp(sum(c * b[ys, xs] for c, b in zip(coef[:2], rim_basis[:2]))) - 1.0)
     gap = float(np.min(np.diff(np.sort(level)))) if len(level) > 1 else 0.0
     share = float(amplitude * np.max(level) / gap) if gap > 0 else 0.0
-    applied = {"auto": share >= TREND_MIN, "none": False, "always": True}[apply]
+    # a fitted range past TREND_MAX is no scanner's trend but phases the fit could not tell apart (a wall or
+    # background inside the region): auto leaves it, and says so
+    applied = {"auto": TREND_MIN <= share and amplitude <= TREND_MAX, "none": False, "always": True}[apply]
+    if apply == "auto" and amplitude > TREND_MAX:
+        log.warning(
+            "the grey values' fitted trend ranges over %.0f%% of their level in the region, more than a scan's "
+            "trend does (%.0f%%): left as it is; check the region ([input] region) or set [segment] flatten",
+            100 * amplitude,
+            100 * TREND_MAX,
+        )
     coef = tuple(float(c) for c in coef)
     return Trend(names, coef, tuple(float(v) for v in centre), float(radius), amplitude, rim, share, applied)
 
