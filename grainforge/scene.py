@@ -177,6 +177,7 @@ def _run_segment(params, inputs, workdir, ctx):
         "distribution_grains": int(sample.distribution_rows.sum()),
         "region": region.summary(),
         "split": seg.split,
+        "denoise": seg.denoise,
     }
     if seg.trend is not None:
         out["trend"] = seg.trend.summary()
@@ -579,11 +580,11 @@ def _segment_words(params) -> None:
     from .segment import FLATTEN, SPLIT_BY
 
     allowed = {"threshold": THRESHOLD_METHODS, "flatten": FLATTEN, "split": SPLIT_BY}
-    allowed.update(h=("auto",), sigma=("auto",))
+    allowed.update(h=("auto",), sigma=("auto",), denoise=("auto",))
     for key, words in allowed.items():
         v = params.get(key)
         if isinstance(v, str) and v not in words:
-            more = " or a number" if key in ("threshold", "h", "sigma") else ""
+            more = " or a number" if key in ("threshold", "h", "sigma", "denoise") else ""
             raise SceneError(f"[segment] {key} = {v!r}: must be {' / '.join(map(repr, words))}{more}")
 
 
@@ -812,7 +813,12 @@ STAGES: dict[str, Stage] = {
                     "the scan's smooth intensity trend (radial, along the axes) divided out before thresholding: "
                     "'auto' (where it matters against the gaps between the phases), 'none', 'always'",
                 ),
-                "denoise": Param(3, (int,), "median filter size before thresholding, 0 for none"),
+                "denoise": Param(
+                    "auto",
+                    (str, int),
+                    "median filter size before thresholding, 0 for none; 'auto': 3, none for grains under 4 voxels "
+                    "in half-width",
+                ),
                 "invert": Param(False, (bool,), "solid is the dark phase (two phases)"),
                 "phases": Param(2, (int,), "grey phases of the scan: 2 (grain, pore), 3 (grain, matrix, pore), ..."),
                 "grain_phase": Param(None, (int,), "which phase is grain, 0 the darkest (default: the brightest)"),

@@ -73,6 +73,8 @@ class Segmentation:
         The intensity trend fitted (and divided out when ``trend.applied``); None when not fitted.
     split : dict or None
         How touching grains were split: ``h``, ``sigma`` and the grain half-width they were scaled from.
+    denoise : int or None
+        The median filter's size used.
     """
 
     binary: np.ndarray
@@ -85,6 +87,7 @@ class Segmentation:
     grain_phase: int = 1
     trend: Trend | None = None
     split: dict | None = None
+    denoise: int | None = None
 
     @property
     def n_grains(self) -> int:
@@ -631,6 +634,9 @@ def border_flags(labels: np.ndarray, region=None) -> np.ndarray:
     return cut_flags(labels, region)
 
 
+#: `segment`'s denoise = "auto": a median filter of this size, none where the grains' half-width (after it)
+#: is under `DENOISE_MIN_WIDTH` voxels
+DENOISE, DENOISE_MIN_WIDTH = 3, 4.0
 #: `segment`'s flatten and split words
 FLATTEN = ("auto", "none", "always")
 SPLIT_BY = ("auto", "distance")
@@ -716,7 +722,7 @@ def segment(
     *,
     spacing=None,
     threshold="auto",
-    denoise: int | None = 3,
+    denoise="auto",
     invert: bool = False,
     phases: int = 2,
     grain_phase: int | None = None,
@@ -736,8 +742,11 @@ def segment(
         The scan. An `Image` carries its spacing; for a bare array give ``spacing``.
     spacing : float or sequence of float, optional
         Voxel size per axis; overrides the image's own.
-    threshold, denoise, invert, phases, grain_phase
+    threshold, invert, phases, grain_phase
         See `binarize`.
+    denoise : int, None or "auto"
+        The median filter's size (`denoised`); ``auto``: `DENOISE`, or none where the grains' half-width
+        after it is under `DENOISE_MIN_WIDTH` voxels (grains a few voxels across).
     region : "all", "auto", Region, ndarray of bool, or a specification
         The sample's part of the image (`grainforge.region.make_region`): thresholds are computed there,
         nothing outside is grain, and grains near its boundary are flagged as cut.
@@ -777,44 +786,58 @@ def segment(
             raise InputError(f"{where}{name} must be 'auto' or a number of voxels, got {v!r}")
     if flatten not in FLATTEN:
         raise InputError(f"{where}flatten must be one of {', '.join(FLATTEN)}, got {flatten!r}")
-    grey = data if is_binary(data) else denoised(data, denoise, where)
-    trend = None
-    if flatten != "none" and not is_binary(data):
-        axis = reg.params if reg.kind == "cylinder" else {}
-        trend = fit_trend(
-            grey,
-            None if reg.is_all else reg.mask,
-            phases=phases_n,
-            centre=axis.get("centre"),
-            radius=axis.get("radius"),
-            apply=flatten,
-        )
-        done = "divided out" if trend.applied else "left"
-        log.info("intensity trend: range %.3f over the region, %s", trend.amplitude, done)
-    grey_used = grey if trend is None else divide_trend(grey, trend)
-    binary, t = binarize(
-        grey_used,
-        threshold=threshold,
-        denoise=0,
-        invert=False,
-        phases=phases_n,
-        grain_phase=gp,
-        region=None if reg.is_all else reg.mask,
-        source=src,
-    )
-    ts_all = None if t is None else [t] if phases_n == 2 else list(t)
     hint = "" if phases_n == 2 else f" (grain_phase {gp} of {phases_n} phases: check phases and grain_phase)"
     if not reg.is_all:
         hint += f"; the sample's region is {reg.how}: check [input] region"
-    if not binary.any():
-        raise InputError(f"{where}image is empty: no solid voxel after thresholding (threshold {t}){hint}")
-    if (binary | ~reg.mask).all():
-        raise InputError(
-            f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
-            f"grains cannot be told apart without pore space{hint}"
+
+    def phase(size):
+        """The grain phase after a median filter of ``size``: (flattened grey, trend, threshold(s), solid,
+        cleaned solid)."""
+        grey = data if is_binary(data) else denoised(data, size, where)
+        trend = None
+        if flatten != "none" and not is_binary(data):
+            axis = reg.params if reg.kind == "cylinder" else {}
+            trend = fit_trend(
+                grey,
+                None if reg.is_all else reg.mask,
+                phases=phases_n,
+                centre=axis.get("centre"),
+                radius=axis.get("radius"),
+                apply=flatten,
+            )
+            done = "divided out" if trend.applied else "left"
+            log.info("intensity trend: range %.3f over the region, %s", trend.amplitude, done)
+        grey = grey if trend is None else divide_trend(grey, trend)
+        solid, t = binarize(
+            grey,
+            threshold=threshold,
+            denoise=0,
+            invert=False,
+            phases=phases_n,
+            grain_phase=gp,
+            region=None if reg.is_all else reg.mask,
+            source=src,
         )
-    solid = binary
-    binary = clean(solid, fill_pores=fill_pores, min_size=int(min_size))
+        if not solid.any():
+            raise InputError(f"{where}image is empty: no solid voxel after thresholding (threshold {t}){hint}")
+        if (solid | ~reg.mask).all():
+            raise InputError(
+                f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
+                f"grains cannot be told apart without pore space{hint}"
+            )
+        return grey, trend, t, solid, clean(solid, fill_pores=fill_pores, min_size=int(min_size))
+
+    if denoise == "auto":
+        size = DENOISE
+        grey_used, trend, t, solid, binary = phase(size)
+        if not is_binary(data) and binary.any() and split_scale(binary) < DENOISE_MIN_WIDTH:
+            # grains a few voxels across: the median filter would take their details and their small ones
+            size = 0
+            grey_used, trend, t, solid, binary = phase(size)
+    else:
+        size = denoise
+        grey_used, trend, t, solid, binary = phase(size)
+    ts_all = None if t is None else [t] if phases_n == 2 else list(t)
     if not binary.any():
         raise InputError(f"{where}no grain of at least min_size={min_size} voxels in the image{hint}")
     split = {"method": "contacts" if split_by == "auto" and t is not None else "distance"}
@@ -853,6 +876,7 @@ def segment(
         grain_phase=gp,
         trend=trend,
         split=split,
+        denoise=size,
     )
     log.info("segmented %s", seg)
     return seg

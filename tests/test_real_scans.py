@@ -119,6 +119,10 @@ def test_h_and_sigma_follow_the_grain_size(snow):
     big = segment(fine, min_size=256)
     assert big.split["half_width"] == pytest.approx(2 * seg.split["half_width"], rel=0.15)
     assert abs(big.n_grains / seg.n_grains - 1) <= 0.10
+    # at twice its voxel size (grains some 7 voxels across) the median filter is left out
+    coarse = segment(ndi.zoom(snow.data.astype(np.float32), 0.5, order=1), min_size=4)
+    assert coarse.denoise == 0 and seg.denoise == 3
+    assert abs(coarse.n_grains / seg.n_grains - 1) <= 0.10
 
 
 # ---------------------------------------------------------------------------------------------- phases

@@ -115,7 +115,7 @@ def test_failed_stage_leaves_no_cache_entry_and_no_outputs(tmp_path, small_snow_
         ),
         (
             'output = "o"\n[input]\npath = "x.npy"\n[segment]\ndenoise = true',
-            r"\[segment\] denoise = True: expected int",
+            r"\[segment\] denoise = True: expected str or int",
         ),
         ('output = "o"\n[input]\nspacing = 1.0', r"\[input\] path is required"),
         ('[input]\npath = "x.npy"', r"output \(the output folder\) is required"),
