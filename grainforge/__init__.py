@@ -39,6 +39,7 @@ _SUBMODULES = {
     "scene",
     "segment",
     "settle",
+    "split",
 }
 
 __all__ = sorted(_SUBMODULES | {"__version__"})

@@ -1612,7 +1612,7 @@ def _relabel(pb: _Problem, pz: _Pasted, opts: GenerateOptions):
             final, hard_mismatch = _enforce_hard(final, hard, mask)
     else:
         # the pack's solid phase split into grains exactly as the scan's was
-        from .segment import split_grains
+        from .split import split_grains
 
         solid = labels > 0
         if hard is not None:

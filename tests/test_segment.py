@@ -156,7 +156,7 @@ def test_blockwise_split_matches_the_whole_image_split(snow_segmentation):
 
 
 def test_merging_small_regions_keeps_the_smallest_first_rule():
-    from grainforge.segment import _merge_small
+    from grainforge.split import _merge_small
 
     lab = np.zeros((1, 1, 12), np.int32)
     lab[0, 0, :] = [1, 1, 1, 1, 1, 2, 3, 3, 4, 4, 4, 4]  # 2 (one voxel) joins 1 or 3: 3 shares as many faces
