@@ -161,14 +161,18 @@ def _chord(g: np.ndarray) -> int:
     return int(min(max(2 * (int(np.mean(runs)) // 2) + 1, 5), 31))
 
 
+def _disk_fit(mask: np.ndarray):
+    """The disk of a 2D mask's area about its centroid: (centre, radius, disk, intersection over union)."""
+    c = ndi.center_of_mass(mask)
+    r = float(np.sqrt(mask.sum() / np.pi))
+    disk = disk_mask(mask.shape, c, r)
+    return c, r, disk, float((mask & disk).sum() / max((mask | disk).sum(), 1))
+
+
 def _disk_like(outside: np.ndarray) -> bool:
     """Whether the inside of ``outside`` (holes filled, largest part) is a disk to `DISK_IOU_WEAK`."""
     inside = _largest(ndi.binary_fill_holes(~outside))
-    if not inside.any():
-        return False
-    c = ndi.center_of_mass(inside)
-    d0 = disk_mask(inside.shape, c, float(np.sqrt(inside.sum() / np.pi)))
-    return bool((inside & d0).sum() / max((inside | d0).sum(), 1) >= DISK_IOU_WEAK)
+    return bool(inside.any()) and _disk_fit(inside)[3] >= DISK_IOU_WEAK
 
 
 def _outside_low(tex: np.ndarray) -> tuple[np.ndarray, float]:
@@ -350,10 +354,7 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
             ),
         )
     # a cylindrical field of view
-    cy, cx = ndi.center_of_mass(inside)
-    r0 = float(np.sqrt(inside.sum() / np.pi))
-    disk0 = disk_mask(tex.shape, (cy, cx), r0)
-    iou = float((inside & disk0).sum() / max((inside | disk0).sum(), 1))
+    (cy, cx), r0, disk0, iou = _disk_fit(inside)
     if iou >= DISK_IOU and (~disk0).mean() > 0.01:
         cy, cx = _outer_centre(g, (cy, cx), r0)
         wall = _wall(g, (cy, cx), r0)
@@ -410,9 +411,8 @@ def _outer_centre(g: np.ndarray, centre, r0: float):
     obj = ndi.binary_opening(obj, iterations=1)
     if not obj.any():
         return centre
-    c = ndi.center_of_mass(obj)
-    disk = disk_mask(img.shape, c, float(np.sqrt(obj.sum() / np.pi)))
-    if (obj & disk).sum() / max((obj | disk).sum(), 1) < DISK_IOU_WEAK or np.hypot(*np.subtract(c, centre)) > 0.1 * r0:
+    c, _, _, iou = _disk_fit(obj)
+    if iou < DISK_IOU_WEAK or np.hypot(*np.subtract(c, centre)) > 0.1 * r0:
         return centre
     return float(c[0]), float(c[1])
 
@@ -463,8 +463,8 @@ def _wall(g: np.ndarray, centre, r0: float):
     sample grains and pores alternate. Each voxel's grey value is compared with the radial median profile
     at its own distance from the axis (bins of a quarter voxel; all slices in 3D), and per unit radial bin
     the root mean square residual measures how much the grey value varies around the circle (a few grains
-    in a bin of pore near the wall raise it). Searched from
-    4 voxels outside ``r0`` inwards (down to a fifth of the radius inside it), the run of flat bins (below
+    in a bin of pore near the wall raise it). Searched from outside inwards (down to a fifth of the radius
+    inside ``r0``), the run of flat bins (below
     `WALL_FLAT` of the way from the noise to the sample's variation, through steps of one or two bins
     that are not: the edges of the wall and its gaps) is the wall with its gaps and the
     background beyond (the search reaches a quarter of the radius past ``r0``: walls up to a fifth of the

@@ -192,7 +192,6 @@ def binarize(
     phases: int = 2,
     grain_phase: int | None = None,
     region=None,
-    trend: Trend | None = None,
     source=None,
 ):
     """Grey image -> boolean grain phase.
@@ -216,8 +215,6 @@ def binarize(
         it forms at every boundary between a darker and a brighter phase.
     region : ndarray of bool, optional
         The sample's part: thresholds are computed there, and nothing outside is grain.
-    trend : Trend, optional
-        An intensity trend (`grainforge.grey.fit_trend`) divided out after denoising, when applied.
     source : str, optional
         The image's name, for messages.
 
@@ -238,8 +235,6 @@ def binarize(
         b = b if grain_phase == 1 else ~b
         return (b & inside if inside is not None else b), None
     grey = denoised(data, denoise, where)
-    if trend is not None:
-        grey = divide_trend(grey, trend)
     ts = thresholds(grey, threshold=threshold, phases=phases, inside=inside, source=source)
     phase = np.digitize(grey, ts, right=True)  # 0 at or below the first threshold, ...
     b = phase == grain_phase

@@ -198,27 +198,35 @@ def split_grains(
     return labels.astype(np.int32)
 
 
-def _relief_and_seeds(binary, h, sigma, core, grey):
-    """The relief a watershed floods (float32) and its seeds (bool), for `split_grains`."""
+def _relief_and_seeds(binary, h, sigma, core, grey, span=None, depth=None):
+    """The relief a watershed floods (float32) and its seeds (bool), for `split_grains`: ``span`` the grain
+    phase's grey range (`_grey_range`; of ``binary`` when not given), ``depth`` the distance transform of
+    the seeds' source when already computed."""
     if core is not None and not core.any():
-        core = grey = None  # no core (a grain phase as dim as its threshold): the distance transform alone
+        # no core (a grain phase as dim as its threshold): the distance transform alone
+        core = grey = depth = None
     source = binary if core is None else core
-    edt = ndi.distance_transform_edt(source)
+    edt = ndi.distance_transform_edt(source) if depth is None else depth
     if sigma:
         edt = ndi.gaussian_filter(edt, sigma)
     seeds = h_maxima(edt, h).astype(bool) & source
     if core is None:
         return (-edt).astype(np.float32), seeds
     # the core first (relief <= 0, deepest at the core's centre), then the rest from its brightest voxel down
-    band = _band(grey, binary)
+    band = _band(grey, *(span if span is not None else _grey_range(grey, binary)))
     return np.where(core, -edt, band).astype(np.float32), seeds
 
 
-def _band(grey, binary) -> np.ndarray:
-    """1 at the grain phase's brightest voxel to 2 at its darkest (float64: any grey range), for the flood."""
+def _grey_range(grey, binary) -> tuple[float, float]:
+    """The brightest and darkest grey value of the grain phase."""
+    inside = np.asarray(grey, np.float64)[binary]
+    return (float(inside.max()), float(inside.min())) if inside.size else (1.0, 1.0)
+
+
+def _band(grey, hi: float, lo: float) -> np.ndarray:
+    """1 at the grain phase's brightest voxel (``hi``) to 2 at its darkest (``lo``), float64 (any grey
+    range), for the flood."""
     g = np.asarray(grey, np.float64)
-    inside = g[binary]
-    hi, lo = (float(inside.max()), float(inside.min())) if inside.size else (1.0, 1.0)
     if not hi > lo:
         return np.ones(g.shape)
     return np.clip(1.0 + (hi / 2 - g / 2) / (hi / 2 - lo / 2), 1.0, 2.0)
@@ -337,6 +345,7 @@ def _split_blockwise(binary, *, h, sigma, min_size, block, core=None, grey=None)
     source = binary if core is None else np.asarray(core, bool)
     relief = np.zeros(binary.shape, np.float32)
     seeds = np.zeros(binary.shape, bool)
+    span = None if core is None else _grey_range(grey, binary)  # the whole image's, so blocks agree
     for core_sl in _blocks(binary.shape, block):
         margin = MARGIN
         while True:
@@ -347,13 +356,18 @@ def _split_blockwise(binary, *, h, sigma, min_size, block, core=None, grey=None)
                 break
             margin *= 2  # a distance as deep as the margin may come from beyond it
         r, sd = _relief_and_seeds(
-            binary[read], h, sigma, None if core is None else source[read], None if grey is None else grey[read]
+            binary[read],
+            h,
+            sigma,
+            None if core is None else source[read],
+            None if grey is None else grey[read],
+            span,
+            depth,
         )
+        if core is not None and not source[read].any():
+            r = _band(grey[read], *span)  # a block without core is flooded on the grey, as its neighbours' rims
         relief[core_sl] = r[inner]
         seeds[core_sl] = sd[inner]
-    if core is not None:
-        # the band's relief from the whole image's grey range, so blocks agree where they meet
-        relief = np.where(source, relief, _band(grey, binary)).astype(np.float32)
     markers, _ = ndi.label(seeds)
     del seeds
     markers = markers.astype(np.int32)
