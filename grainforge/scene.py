@@ -1555,21 +1555,68 @@ def _destinations(scene: Scene) -> list[str]:
 
 
 def _guard_outputs(scene: Scene):
-    """Before any work: no output may overwrite an input, and no file grainforge did not write may be
-    replaced (the output folder's manifest lists what it wrote). Returns the manifest."""
-    from .io.guard import Manifest, check_outputs_clear_of_inputs
+    """Before any work: no output may overwrite an input, no file grainforge did not write may be replaced
+    (the output folder's manifest lists what it wrote; in a deck folder such files are the deck runs'
+    results, kept), and no file it wrote that the user has changed since. Returns the manifest."""
+    from .io.guard import DECK_SUFFIX, Manifest, check_outputs_clear_of_inputs
 
     names = _destinations(scene)
     check_outputs_clear_of_inputs([scene.output / n for n in names] + [scene.output / ".cache"], _input_files(scene))
     manifest = Manifest(scene.output)
-    foreign = [f for n in names for f in manifest.foreign(n)]
+
+    def shown(files):
+        return ", ".join(str(scene.output / f) for f in files[:5]) + (" ..." if len(files) > 5 else "")
+
+    foreign = [f for n in names if not n.endswith(DECK_SUFFIX) for f in manifest.foreign(n)]
     if foreign:
-        shown = ", ".join(str(scene.output / f) for f in foreign[:5]) + (" ..." if len(foreign) > 5 else "")
         raise InputError(
             f"{len(foreign)} file(s) in the way of this run's outputs were not written by grainforge: "
-            f"{shown}. Move them away or give another output folder; nothing was run or replaced"
+            f"{shown(foreign)}. Move them away or give another output folder; nothing was run or replaced"
+        )
+    changed = [f for n in names if n != "summary.json" for f in manifest.changed(n)]
+    if changed:
+        raise InputError(
+            f"{len(changed)} file(s) grainforge wrote have been changed since: {shown(changed)}. This run "
+            f"would replace them: move (or rename) them to keep your edit, or delete them to have them "
+            f"written again; nothing was run or replaced"
         )
     return manifest
+
+
+def _publish(manifest, name: str, src: Path, digests: dict, folder: bool) -> bool:
+    """Copy a stage's output ``src`` to output ``name`` unless it holds that already; in a deck folder the
+    deck runs' results are moved to ``deck_runs/`` first (said). Returns whether anything was written."""
+    from .io.guard import DECK_SUFFIX
+
+    if manifest.holds(name, digests):
+        return False
+    dest = manifest.folder / name
+    if folder:
+        if name.endswith(DECK_SUFFIX):
+            moved = manifest.move_deck_runs(name)
+            if moved is not None:
+                log.warning("%s changed: the results of running the earlier deck are in %s", dest, moved)
+        _copy_tree_atomic(src, dest)
+    else:
+        _copy_atomic(src, dest)
+    manifest.record(name)
+    return True
+
+
+def _digests(done: dict, rel: str, src: Path, folder: bool) -> dict:
+    """What publishing ``src`` (``rel`` in its stage's folder) writes: ``{path under the output: [size,
+    sha256]}``, from the stage's record where it has one."""
+    from .io.guard import digest_folder
+
+    files = done.get("files") or {}
+    if folder:
+        out = {k[len(rel) + 1 :]: v for k, v in files.items() if k.startswith(rel + "/")}
+        return out or digest_folder(src)
+    if rel in files:
+        return {"": files[rel]}
+    from .io.guard import _sha256
+
+    return {"": [src.stat().st_size, _sha256(src)]}
 
 
 def _run_locked(scene: Scene, progress: bool) -> dict:
@@ -1585,6 +1632,7 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
         "plan": [s.stage for s in steps],
     }
     by_name = {s.stage: s for s in steps}
+    dones: dict[str, dict] = {}
 
     def get(name):
         if name not in artefacts:
@@ -1629,6 +1677,7 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
                 os.replace(tmpdir, step.workdir)  # the whole stage appears at once, or not at all
                 artefacts[step.stage] = value  # in memory: a later stage need not read it back
                 log.info("%s: %.2f s", step.stage, seconds)
+            dones[step.stage] = done
             summary[step.stage] = {"seconds": done["seconds"], "cached": step.cached, "key": step.key[:16]}
             for group, values in done["metrics"].items():
                 summary.setdefault(group, {}).update(values)
@@ -1638,21 +1687,26 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
         if bar is not None:
             bar.close()
 
-    written = []
+    written, published = [], []
     for name in scene.outputs:
         stage_name, filename = OUTPUTS[name]
         if not stage_name:
             continue
         stage = STAGES[stage_name]
         src = by_name[stage_name].workdir / stage.files[name]
-        if name in stage.folders:
-            _copy_tree_atomic(src, scene.output / filename)
-            written.append(filename + "/")
-        else:
-            _copy_atomic(src, scene.output / filename)
-            written.append(filename)
-        manifest.record(filename)
-    if "report" in scene.outputs:
+        folder = name in stage.folders
+        digests = _digests(dones[stage_name], stage.files[name], src, folder)
+        if _publish(manifest, filename, src, digests, folder):
+            published.append(filename)
+        written.append(filename + "/" if folder else filename)
+    report_current = (
+        all(s.cached for s in steps)
+        and not published
+        and all((scene.output / n).exists() and not manifest.foreign(n) for n in ("report.md", "report"))
+    )
+    if "report" in scene.outputs and report_current:
+        written += ["report.md", "report/"]
+    elif "report" in scene.outputs:
         from .report import write_report
 
         t0 = time.perf_counter()
@@ -1689,6 +1743,8 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
         written += ["report.md", "report/"]
         manifest.record("report.md")
         manifest.record("report")
+        published += ["report.md", "report/"]
+    summary["published"] = published
     summary["files"] = written + ["summary.json"]
     write_json(scene.output / "summary.json", summary)
     manifest.record("summary.json")

@@ -101,6 +101,49 @@ def test_grainforge_replaces_what_it_wrote(tmp_path, crop):
     assert manifest.foreign("grains.csv") == []
 
 
+def test_a_rerun_with_nothing_changed_publishes_nothing(tmp_path, crop):
+    scene = _scene(tmp_path, ["descriptors", "labels"])
+    first = run(scene)
+    assert sorted(first["published"]) == ["grains.csv", "labels.tif"]
+    out = tmp_path / "out"
+    stamps = {f: (out / f).stat().st_mtime_ns for f in ("grains.csv", "labels.tif")}
+    again = run(scene)
+    assert again["published"] == []
+    assert {f: (out / f).stat().st_mtime_ns for f in stamps} == stamps
+
+
+def test_an_output_the_user_changed_stops_the_run_that_would_replace_it(tmp_path, crop):
+    from grainforge.io.images import read_image, write_tiff
+
+    scene = _scene(tmp_path, ["labels"])
+    run(scene)
+    out = tmp_path / "out"
+    labels = read_image(out / "labels.tif").data.copy()
+    labels[labels == 1] = 0  # the user's own edit: grain 1 taken out
+    write_tiff(out / "labels.tif", labels)
+    edited = _sha(out / "labels.tif")
+    scene.write_text(scene.read_text() + "h = 1.0\n")
+    with pytest.raises(InputError, match=r"changed since: .*labels\.tif.*move \(or rename\) them to keep your edit"):
+        run(scene)
+    assert _sha(out / "labels.tif") == edited and not list((out / ".cache").glob("segment-*.partial"))
+    (out / "labels.tif").rename(tmp_path / "my_labels.tif")
+    assert run(scene)["published"] == ["labels.tif"]
+
+
+def test_deck_results_are_never_in_the_way_and_move_aside_when_the_deck_changes(tmp_path):
+    out = tmp_path / "out"
+    (out / "yade_deck").mkdir(parents=True)
+    (out / "yade_deck" / "run.py").write_text("deck 1\n")
+    manifest = Manifest(out)
+    manifest.record("yade_deck")
+    (out / "yade_deck" / "poses.csv").write_text("1,0,0,0\n")  # what running the deck wrote
+    assert manifest.foreign("yade_deck") == ["yade_deck/poses.csv"] and manifest.changed("yade_deck") == []
+    assert manifest.holds("yade_deck", {"run.py": [7, _sha(out / "yade_deck" / "run.py")]})
+    moved = manifest.move_deck_runs("yade_deck")
+    assert moved.parent == out / "deck_runs" and (moved / "poses.csv").read_text() == "1,0,0,0\n"
+    assert sorted(p.name for p in (out / "yade_deck").iterdir()) == ["run.py"]
+
+
 # ---------------------------------------------------------------------------------------------- one run at a time
 def test_a_second_run_into_a_folder_in_use_is_refused(tmp_path, crop):
     sleeper = subprocess.Popen(["sleep", "60"])

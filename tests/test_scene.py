@@ -329,6 +329,21 @@ def test_settle_check_and_yade_deck_scene_then_a_yade_user_script_loads_the_pack
     )
     assert run_deck.returncode == 0, run_deck.stdout[-2000:] + run_deck.stderr[-2000:]
     assert "grainforge deck: done at step 200" in run_deck.stdout
+    # the README's sequence: run the scene, run its deck, run the scene again: nothing changed, nothing
+    # published, the deck's results left where the deck wrote them
+    results = {f: (out / "yade_deck" / f).read_bytes() for f in ("poses.csv", "result.json")}
+    again = run(scene)
+    assert again["published"] == [] and all(again[st]["cached"] for st in again["plan"])
+    assert {f: (out / "yade_deck" / f).read_bytes() for f in results} == results
+    # a changed deck: the earlier deck's results move to deck_runs/, said
+    scene.write_text(scene.read_text() + "[export]\nsteps = 300\n")
+    changed = run(scene)
+    assert changed["published"] == ["yade_deck"]
+    assert json.loads((out / "yade_deck" / "deck.json").read_text())["steps"] == 300
+    assert not (out / "yade_deck" / "poses.csv").exists()
+    (kept,) = (out / "deck_runs").iterdir()
+    assert kept.name.startswith("yade_deck-")
+    assert {f: (kept / f).read_bytes() for f in results} == results
     # a user's YADE script pulls the settled pack in with one call
     res = subprocess.run(
         ["yade", "-n", "-x", str(ROOT / "examples" / "yade_load_pack.py"), str(out / "yade_settled"), "200"],

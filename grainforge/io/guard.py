@@ -5,8 +5,11 @@ overwrite an input or a file grainforge did not write, and a cache that verifies
   into the same folder stops with an error naming the first, and a lock left by a process that no longer
   runs is taken over with a warning.
 - `Manifest`: ``OUT/.grainforge-outputs.json`` lists every file grainforge wrote into ``OUT`` (also inside
-  its output folders). An output is replaced only when the file or folder already there is one it wrote;
-  a foreign file, or a file the user put into one of its folders, stops the run before any work.
+  its output folders) with its size and SHA-256. An output is replaced only when the file or folder already
+  there is one it wrote, unchanged since; a foreign file, a file the user put into one of its folders, or
+  one of its files the user changed stops the run before any work. An output already holding what a run
+  would write is left as it is. Files in a deck folder that grainforge did not write are the results of
+  running the deck: never in the way, moved to ``OUT/deck_runs/`` when the deck itself changes.
 - `digest_folder` / `verify_folder`: the size and SHA-256 of every artefact of a cached stage, recorded
   when the stage ends and checked before it is reused.
 """
@@ -120,8 +123,19 @@ def _files_under(folder: Path, sub: Path) -> list[str]:
     return [str(f.relative_to(folder)) for f in sorted(sub.rglob("*")) if f.is_file()]
 
 
+#: output folders a user runs: files in them grainforge did not write are the runs' results (kept)
+DECK_SUFFIX = "_deck"
+
+#: where the results of an earlier deck go when its deck is replaced by a changed one
+DECK_RUNS = "deck_runs"
+
+
 class Manifest:
-    """The files grainforge wrote into an output folder.
+    """The files grainforge wrote into an output folder, each with its size, modification time and SHA-256.
+
+    A file grainforge did not write is *foreign*; a file it wrote that has another size or content now is
+    *changed* (a user's edit). Inside a deck folder (``*_deck``) foreign files are the results of running
+    the deck; they are kept (`move_deck_runs`), never in the way.
 
     Parameters
     ----------
@@ -132,14 +146,24 @@ class Manifest:
     def __init__(self, folder):
         self.folder = Path(folder)
         self.path = self.folder / MANIFEST
-        self.files: set[str] = set()
+        #: relative path -> [size, mtime_ns, sha256], or None where only the name is known
+        self.records: dict[str, list | None] = {}
         if self.path.is_file():
             try:
-                self.files = set(json.loads(self.path.read_text()).get("files", []))
-            except (OSError, ValueError):
-                self.files = set()
+                listed = json.loads(self.path.read_text()).get("files", [])
+            except (OSError, ValueError, AttributeError):
+                listed = []
+            if isinstance(listed, dict):
+                self.records = {str(k): (v if isinstance(v, list) and len(v) == 3 else None) for k, v in listed.items()}
+            elif isinstance(listed, list):
+                self.records = {str(k): None for k in listed}
         else:
-            self.files = self._from_summary()
+            self.records = dict.fromkeys(self._from_summary())
+
+    @property
+    def files(self) -> set[str]:
+        """The names of every file grainforge wrote here."""
+        return set(self.records)
 
     def _from_summary(self) -> set[str]:
         """An output folder written before it had a manifest: the files its summary.json lists."""
@@ -157,30 +181,98 @@ class Manifest:
                 out.add(name.rstrip("/"))
         return out
 
+    def _under(self, name: str) -> list[str]:
+        p = self.folder / name
+        return _files_under(self.folder, p) if p.is_dir() else ([name] if p.exists() else [])
+
     def foreign(self, name: str) -> list[str]:
         """Files at output ``name`` (a file or a folder under the output folder) that grainforge did not write."""
+        return [f for f in self._under(name) if f not in self.records]
+
+    def changed(self, name: str) -> list[str]:
+        """Files at output ``name`` grainforge wrote that differ now from what it wrote (a user's edit)."""
+        out = []
+        for f in self._under(name):
+            rec = self.records.get(f)
+            if rec is None:
+                continue
+            st = (self.folder / f).stat()
+            if st.st_size != rec[0] or (st.st_mtime_ns != rec[1] and _sha256(self.folder / f) != rec[2]):
+                out.append(f)
+        return out
+
+    def holds(self, name: str, digests: dict) -> bool:
+        """Whether output ``name`` is, as written by grainforge and unchanged, exactly ``digests``.
+
+        Parameters
+        ----------
+        name : str
+            A file or folder under the output folder.
+        digests : dict
+            ``{path relative to name ('' for a file): [size, sha256]}`` of what would be written.
+
+        Returns
+        -------
+        bool
+        """
         p = self.folder / name
         if p.is_dir():
-            return [f for f in _files_under(self.folder, p) if f not in self.files]
-        if p.exists() and name not in self.files:
-            return [name]
-        return []
+            mine = {f for f in self._under(name) if f in self.records}
+            want = {f"{name}/{k}" for k in digests}
+        else:
+            mine, want = ({name} if p.is_file() and name in self.records else set()), {name}
+        if mine != want or self.changed(name):
+            return False
+        for k, (size, digest) in digests.items():
+            rec = self.records.get(f"{name}/{k}" if p.is_dir() else name)
+            if rec is None or rec[0] != size or rec[2] != digest:
+                return False
+        return True
 
     def record(self, name: str):
-        """Note output ``name`` (a file, or a folder and everything in it) as written by grainforge."""
+        """Note output ``name`` (a file, or a folder and what grainforge wrote in it) as written by grainforge.
+
+        In a deck folder, files not in the folder's previous record and not just written are the deck runs'
+        results and stay foreign; call it right after writing.
+        """
         p = self.folder / name
         prefix = name.rstrip("/") + "/"
-        self.files = {f for f in self.files if not f.startswith(prefix)}
-        if p.is_dir():
-            self.files.update(_files_under(self.folder, p))
-        else:
-            self.files.add(name)
+        self.records = {f: r for f, r in self.records.items() if not f.startswith(prefix) and f != name}
+        for f in _files_under(self.folder, p) if p.is_dir() else [name]:
+            st = (self.folder / f).stat()
+            self.records[f] = [st.st_size, st.st_mtime_ns, _sha256(self.folder / f)]
+
+    def move_deck_runs(self, name: str) -> Path | None:
+        """Move the foreign files of deck folder ``name`` (a run's results) to ``deck_runs/NAME-TIME/``.
+
+        Parameters
+        ----------
+        name : str
+
+        Returns
+        -------
+        Path or None
+            Where they went; None when there were none.
+        """
+        runs = self.foreign(name)
+        if not runs:
+            return None
+        dest = self.folder / DECK_RUNS / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        n = 1
+        while dest.exists():
+            n += 1
+            dest = dest.with_name(f"{name}-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
+        for f in runs:
+            target = dest / Path(f).relative_to(name)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(self.folder / f, target)
+        return dest
 
     def save(self):
         """Write the manifest into its folder, atomically."""
         from .atomic import write_text
 
-        write_text(self.path, json.dumps({"files": sorted(self.files)}, indent=0) + "\n")
+        write_text(self.path, json.dumps({"files": dict(sorted(self.records.items()))}, indent=0) + "\n")
 
 
 def check_outputs_clear_of_inputs(destinations, inputs):
