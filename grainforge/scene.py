@@ -640,6 +640,7 @@ def _run_settle(params, inputs, workdir, ctx):
         kinetic=params["kinetic"],
         threads=params["threads"],
         ranks=None if params["ranks"] == "auto" else params["ranks"],
+        oversubscribe=params["oversubscribe"],
         rng=params["seed"],
         progress=ctx.progress,
         timeout=params["timeout"],
@@ -977,7 +978,15 @@ STAGES: dict[str, Stage] = {
                     "auto", (int, str), "LAMMPS MPI ranks (mpirun -np), or 'auto': the cores this process may use"
                 ),
                 "timeout": Param(None, NUM, "seconds before the engine is stopped (an error); none by default"),
-                "stall": Param(1800.0, NUM, "seconds without output from the engine before it is stopped as hung"),
+                "stall": Param(
+                    600.0,
+                    NUM,
+                    "seconds without output from the engine before it is stopped as hung (an upper bound: a "
+                    "silence of 10 times its longest interval between outputs, at least 120 s, is one too)",
+                ),
+                "oversubscribe": Param(
+                    False, (bool,), "keep threads and ranks above the CPUs this process may use (else lowered)"
+                ),
                 "seed": Param(0, (int,), "orientations of the loose cloud"),
                 "start": Param(
                     "auto",

@@ -386,6 +386,7 @@ class SettleResult:
     start_poses: np.ndarray | None = None  # where the dynamics began (after `relax` for "generated")
     relaxation: Relaxation | None = None
     costs: dict = field(default_factory=dict)  # where the engine's time went, when it says (LAMMPS)
+    processes: dict = field(default_factory=dict)  # the engine's "threads" (YADE) or MPI "ranks" (LAMMPS)
 
     def summary(self) -> dict:
         """The run's figures: start, engine, settled, steps, timestep, bodies lost or escaped, seconds."""
@@ -404,6 +405,7 @@ class SettleResult:
             out.update(self.relaxation.summary())
         if self.costs:
             out["engine_costs"] = self.costs
+        out.update(self.processes)
         return out
 
 
@@ -425,6 +427,7 @@ def settle(
     kinetic: float = 1e-5,
     threads: int = 1,
     ranks: int | None = None,
+    oversubscribe: bool = False,
     v0: float = 0.0,
     rng=None,
     timeout: float | None = None,
@@ -459,6 +462,9 @@ def settle(
         YADE's OpenMP threads.
     ranks : int, optional
         LAMMPS' MPI ranks (default: the cores this process may use).
+    oversubscribe : bool
+        Keep ``threads`` and ``ranks`` above the CPUs this process may use (otherwise lowered to them, with
+        a warning).
     v0 : float
         Initial downward speed of the cloud, m/s (a shorter pour; 0 drops it from rest).
     timeout : float, optional
@@ -537,6 +543,7 @@ def settle(
         damping=damping,
         threads=threads,
         ranks=ranks,
+        oversubscribe=oversubscribe,
         v0=v0,
         top=top,
         unsafe_dt=unsafe_dt,
@@ -571,6 +578,7 @@ def settle(
         start_poses=np.array(poses0, float),
         relaxation=relaxation,
         costs=res.get("costs", {}),
+        processes={k: int(res[k]) for k in ("threads", "ranks") if k in res},
     )
 
 

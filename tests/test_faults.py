@@ -528,3 +528,105 @@ def test_a_needle_mesh_gets_a_clear_error_or_a_clump(tmp_path):
     )
     assert "Traceback" not in r.stderr
     assert r.returncode == 0 or (r.returncode == 2 and "grainforge: error:" in r.stderr)
+
+
+# ---------------------------------------------------------------------------------------------- engines sized to the machine
+def test_more_ranks_or_threads_than_cpus_are_lowered_unless_asked(caplog):
+    from grainforge.engines.process import mpi_command
+    from grainforge.engines.yade import yade_threads
+    from grainforge.parallel import available_cpus
+
+    cpus = available_cpus()
+    cmd = mpi_command(["lmp"], 1000)
+    assert "--oversubscribe" not in cmd and cmd[cmd.index("-np") + 1] == str(cpus)
+    assert f"[settle] ranks = 1000 is more than the {cpus} CPU(s)" in caplog.text
+    assert yade_threads(1000) == cpus and "[settle] threads = 1000" in caplog.text
+    asked = mpi_command(["lmp"], 1000, oversubscribe=True)
+    assert "--oversubscribe" in asked and asked[asked.index("-np") + 1] == "1000"
+    assert yade_threads(1000, oversubscribe=True) == 1000
+
+
+def test_a_scene_with_too_many_ranks_runs_lammps_on_the_cpus(tmp_path, crop, caplog):
+    """[settle] ranks = 1000 on this machine: LAMMPS runs on as many ranks as there are CPUs, said."""
+    from grainforge.parallel import available_cpus
+
+    scene = _scene(
+        tmp_path,
+        ["settled"],
+        extra='[bodies]\nsource = "scan"\nspheres = 4\nmesh_faces = 100\n'
+        '[settle]\nengine = "lammps"\nranks = 1000\nmax_steps = 2000\ncheck_every = 1000\nunit = 1e-3\n'
+        'container = "box"\nsize = [70.0, 70.0, 120.0]\nstart = "pour"\n',
+    )
+    s = run(scene)
+    assert s["settle"]["ranks"] == available_cpus() and "lowered to" in caplog.text
+
+
+def _procs(word):
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if word in (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode():
+                    found.append(int(entry.name))
+            except OSError:
+                pass
+    return [p for p in found if _alive(p)]
+
+
+def test_mpirun_killed_while_it_starts_its_ranks_leaves_nothing(tmp_path):
+    """The caller dies without unwinding (SIGABRT) while mpirun starts 24 ranks: mpirun and every rank go."""
+    import shutil
+
+    from grainforge.engines.process import mpi_command
+
+    if shutil.which("mpirun") is None:
+        pytest.fail("mpirun is not installed (apt-get install openmpi-bin); CI installs it")
+    mark = f"grainforge-rank-{os.getpid()}"
+    cmd = mpi_command(["bash", "-c", f"exec -a {mark} sleep 300"], 24, oversubscribe=True)
+    code = f"from grainforge.engines import run_engine; run_engine({cmd!r}, workdir={str(tmp_path / 'w')!r})"
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    t = time.monotonic()
+    while not _procs("mpirun --allow-run-as-root"):
+        assert time.monotonic() - t < 60, "mpirun never started"
+        time.sleep(0.02)
+    time.sleep(0.3)  # mpirun is starting its ranks
+    proc.send_signal(signal.SIGABRT)
+    proc.wait(timeout=30)
+    t = time.monotonic()
+    while (_procs(mark) or _procs(str(tmp_path / "w"))) and time.monotonic() - t < 20:
+        time.sleep(0.2)
+    assert not _procs(mark), "ranks outlived their caller"
+
+
+# ---------------------------------------------------------------------------------------------- a hung engine
+def test_a_silent_engine_is_stopped_by_its_own_rhythm(tmp_path, monkeypatch):
+    from grainforge.engines import process
+
+    monkeypatch.setattr(process, "STALL_FLOOR", 2.0)
+    beats = "for i in 1 2 3 4 5; do echo step $i; sleep 1; done; exec sleep 300"
+    t = time.monotonic()
+    with pytest.raises(EngineError, match=r"wrote nothing to its log for \d+ s \(10 times the longest interval"):
+        process.run_engine(["bash", "-c", beats], workdir=tmp_path, stall=600)
+    assert time.monotonic() - t < 60
+
+
+def test_a_hung_yade_is_stopped_within_its_rhythm(tmp_path, monkeypatch):
+    """A real YADE that prints a few progress lines, then hangs: stopped after 10 of its intervals (floor
+    lowered for the test), not after [settle] stall."""
+    from conftest import require_engine
+
+    from grainforge.engines import process
+    from grainforge.engines.yade import run_yade
+
+    require_engine("yade")
+    monkeypatch.setattr(process, "STALL_FLOOR", 3.0)
+    script = tmp_path / "hang.py"
+    script.write_text(
+        "import time\nfor i in range(5):\n    print('grainforge: step %d' % i, flush=True)\n    time.sleep(1.0)\n"
+        "time.sleep(1000)\n"
+    )
+    t = time.monotonic()
+    with pytest.raises(EngineError, match="stopped as hung"):
+        run_yade(script, workdir=tmp_path / "w", stall=600)
+    assert time.monotonic() - t < 120
+    assert not _procs(str(script))

@@ -29,6 +29,7 @@ from yade.wrapper import (  # noqa: E402
     Ip2_FrictMat_FrictMat_FrictPhys,
     Law2_ScGeom_FrictPhys_CundallStrack,
     NewtonIntegrator,
+    PyRunner,
 )
 
 cfg = json.load(open(sys.argv[1]))
@@ -53,6 +54,9 @@ O.engines = [
         [Law2_ScGeom_FrictPhys_CundallStrack()],
     ),
     NewtonIntegrator(gravity=(0, 0, -cfg["gravity"]), damping=cfg["damping"]),
+    # a heartbeat every 10 s of wall time: grainforge's watchdog learns this rhythm and stops a run that
+    # falls silent for many of its beats
+    PyRunner(command="print('grainforge: step %d (running)' % O.iter, flush=True)", realPeriod=10),
 ]
 O.dt = cfg["dt"]
 print(

@@ -71,7 +71,9 @@ def default_ranks() -> int:
     return available_cpus()
 
 
-def run_lammps(deck: str | os.PathLike, *, workdir, ranks: int = 1, executable=None, variables=None, **kw) -> EngineRun:
+def run_lammps(
+    deck: str | os.PathLike, *, workdir, ranks: int = 1, oversubscribe=False, executable=None, variables=None, **kw
+) -> EngineRun:
     """``lmp -in DECK`` in ``workdir``, under ``mpirun -np RANKS`` for more than one rank.
 
     Parameters
@@ -79,7 +81,8 @@ def run_lammps(deck: str | os.PathLike, *, workdir, ranks: int = 1, executable=N
     deck : path-like
     workdir : path-like
     ranks : int
-        MPI processes.
+        MPI processes (at most the CPUs, unless ``oversubscribe``: `mpi_command`).
+    oversubscribe : bool
     executable : path-like, optional
         The ``lmp`` to run (default: on PATH).
     variables : dict, optional
@@ -95,7 +98,7 @@ def run_lammps(deck: str | os.PathLike, *, workdir, ranks: int = 1, executable=N
     cmd = [exe, "-in", str(Path(deck).resolve()), "-log", "none", "-echo", "none"]
     for k, v in (variables or {}).items():
         cmd += ["-var", str(k), str(v)]
-    cmd = line_buffered(mpi_command(cmd, int(ranks)))
+    cmd = line_buffered(mpi_command(cmd, int(ranks), oversubscribe=oversubscribe))
     return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "lammps.log"), **kw)
 
 
@@ -362,6 +365,7 @@ def run_deck(
     deck,
     *,
     ranks: int | None = None,
+    oversubscribe: bool = False,
     variables: dict | None = None,
     timeout: float | None = None,
     executable=None,
@@ -375,6 +379,8 @@ def run_deck(
     deck : path-like
     ranks : int, optional
         MPI ranks (default `default_ranks`).
+    oversubscribe : bool
+        More ranks than CPUs allowed.
     variables : dict, optional
         Deck variables to override (``steps``, ``gravity``, ``every``, ``kinetic``).
     timeout, stall : float, optional
@@ -392,6 +398,7 @@ def run_deck(
         deck / "in.pack",
         workdir=deck,
         ranks=default_ranks() if ranks is None else ranks,
+        oversubscribe=oversubscribe,
         executable=executable,
         variables=variables,
         log_name="lammps_deck.log",
@@ -520,6 +527,7 @@ def settle(
     check_every,
     kinetic,
     ranks=None,
+    oversubscribe=False,
     unsafe_dt=False,
     timeout=None,
     executable=None,
@@ -547,6 +555,8 @@ def settle(
     max_steps, check_every : int
     kinetic : float
     ranks : int, optional
+    oversubscribe : bool
+        More ranks than CPUs allowed.
     unsafe_dt : bool
     timeout : float, optional
     executable : path-like, optional
@@ -581,9 +591,17 @@ def settle(
     )
     bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (lammps)") if progress else None
     nranks = default_ranks() if ranks is None else int(ranks)
-    run = run_deck(deck, ranks=nranks, timeout=timeout, executable=executable, progress=bar, stall=stall)
+    run = run_deck(
+        deck,
+        ranks=nranks,
+        oversubscribe=oversubscribe,
+        timeout=timeout,
+        executable=executable,
+        progress=bar,
+        stall=stall,
+    )
     res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic)
-    res["ranks"] = nranks
+    res["ranks"] = nranks if oversubscribe else min(nranks, available_cpus())
     res["costs"] = log_costs(run.log_text())
     return res, run
 

@@ -22,11 +22,14 @@ from ..errors import EngineError
 __all__ = [
     "INSTALL",
     "STALL",
+    "STALL_BEATS",
+    "STALL_FLOOR",
     "EngineRun",
     "find_engine",
     "run_engine",
     "read_engine_json",
     "free_cores",
+    "cap_to_cores",
     "line_buffered",
     "mpi_command",
     "resource",
@@ -44,8 +47,13 @@ INSTALL = {
 }
 
 
-#: `run_engine`: seconds of silence in the log after which an engine is taken as hung
-STALL = 1800.0
+#: `run_engine`: seconds of silence in the log after which an engine is always taken as hung
+STALL = 600.0
+
+#: once an engine has written to its log a few times, a silence this many times the longest interval
+#: between its writes so far (and at least `STALL_FLOOR` seconds) is a hang
+STALL_BEATS = 10.0
+STALL_FLOOR = 120.0
 
 
 @dataclass(frozen=True)
@@ -118,7 +126,9 @@ def run_engine(
         A progress bar fed by the last match of ``regex`` (one integer group, e.g. the step) in the log.
     stall : float, optional
         Seconds without a byte written to the log before the engine is taken as hung and killed (an
-        error); `STALL` by default. The engines print at every settling check.
+        error); `STALL` by default. Once the engine has written three times, a silence of `STALL_BEATS`
+        times the longest interval between its writes so far (at least `STALL_FLOOR`, at most ``stall``)
+        is a hang too: the settle scripts print at every check and YADE's every 10 s.
     workdir : path-like
     log_name : str
     env : dict, optional
@@ -144,7 +154,7 @@ def run_engine(
     with open(log_path, "wb") as fh:
         try:
             proc = subprocess.Popen(
-                _with_parent_death(cmd),
+                _with_parent_death(cmd, "KILL" if any(Path(c).name == "mpirun" for c in cmd) else "TERM"),
                 cwd=workdir,
                 stdout=fh,
                 stderr=subprocess.STDOUT,
@@ -159,8 +169,8 @@ def run_engine(
         except _Stalled as exc:
             _end_group(proc)
             raise EngineError(
-                f"{' '.join(cmd)} wrote nothing to its log for {stall:.0f} s and was stopped as hung "
-                f"(a larger [settle] stall allows longer silences); log: {log_path}"
+                f"{' '.join(cmd)} wrote nothing to its log for {exc.args[0]:.0f} s ({exc.args[1]}) and was "
+                f"stopped as hung; log: {log_path}"
             ) from exc
         except subprocess.TimeoutExpired as exc:
             _end_group(proc)
@@ -185,22 +195,49 @@ class _Stalled(Exception):
     pass
 
 
-def _with_parent_death(cmd: tuple) -> tuple:
-    """``cmd`` under util-linux's ``setpriv --pdeathsig TERM`` where there is one (Linux): the kernel sends the
-    engine SIGTERM when the process that started it dies, even by SIGKILL or from a script that installs no
-    signal handler, so no engine outlives its caller (``mpirun`` passes the signal on to its ranks)."""
+def _with_parent_death(cmd: tuple, signal: str = "TERM") -> tuple:
+    """``cmd`` under util-linux's ``setpriv --pdeathsig SIGNAL`` where there is one (Linux): the kernel sends
+    the engine ``signal`` when the process that started it dies, even by SIGKILL or from a script that
+    installs no signal handler, so no engine outlives its caller. ``mpirun`` gets KILL (while it starts its
+    ranks it ignores TERM); its ranks get TERM from their own wrapper when it dies."""
     import shutil
     import sys
 
     setpriv = shutil.which("setpriv") if sys.platform.startswith("linux") else None
-    return (setpriv, "--pdeathsig", "TERM", "--", *cmd) if setpriv else cmd
+    return (setpriv, "--pdeathsig", signal, "--", *cmd) if setpriv else cmd
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` now (from ``/proc``): MPI ranks sit in process groups of their own."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
 
 
 def _end_group(proc):
-    """End ``proc`` and every process of its group: SIGTERM, then SIGKILL after 5 s."""
+    """End ``proc``, its process group and every process below it: SIGTERM, then SIGKILL after 5 s."""
     import signal
 
+    below = _descendants(proc.pid) if Path("/proc").is_dir() else []
     for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0)):
+        for pid in below:
+            try:
+                os.kill(pid, sig)
+            except (ProcessLookupError, PermissionError):
+                pass
         try:
             os.killpg(proc.pid, sig)
         except (ProcessLookupError, PermissionError):
@@ -214,11 +251,16 @@ def _end_group(proc):
         os.killpg(proc.pid, signal.SIGKILL)
     except (ProcessLookupError, PermissionError):
         pass
+    for pid in below:  # ranks in groups of their own that outlive mpirun
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
 
 
 def _wait(proc, log_path, t0, timeout, progress, stall):
-    """Wait for ``proc``, polling once a second: the timeout, the log's silence (``stall``), and with
-    ``progress`` a tqdm bar moved by the log."""
+    """Wait for ``proc``, polling once a second: the timeout, the log's silence (``stall``, and the rhythm
+    of the log's writes), and with ``progress`` a tqdm bar moved by the log."""
     import re
     import time
 
@@ -230,6 +272,7 @@ def _wait(proc, log_path, t0, timeout, progress, stall):
         rx = re.compile(pattern.encode())
         bar = tqdm(total=total, desc=desc, unit="step", unit_scale=True)
     size, quiet_since = -1, time.monotonic()
+    writes, longest = 0, 0.0
     try:
         while True:
             try:
@@ -242,10 +285,21 @@ def _wait(proc, log_path, t0, timeout, progress, stall):
                 now = log_path.stat().st_size
             except OSError:
                 now = size
+            t = time.monotonic()
             if now != size:
-                size, quiet_since = now, time.monotonic()
-            elif time.monotonic() - quiet_since > stall:
-                raise _Stalled()
+                if writes:
+                    longest = max(longest, t - quiet_since)
+                writes += 1
+                size, quiet_since = now, t
+            else:
+                limit, why = stall, "the [settle] stall limit"
+                if writes >= 3:
+                    learned = max(STALL_FLOOR, STALL_BEATS * longest)
+                    if learned < stall:
+                        limit = learned
+                        why = f"{STALL_BEATS:.0f} times the longest interval between its writes so far, {longest:.0f} s"
+                if t - quiet_since > limit:
+                    raise _Stalled(t - quiet_since, why)
             if bar is None:
                 continue
             try:
@@ -340,15 +394,49 @@ def line_buffered(command: Sequence[str]) -> list[str]:
     return [stdbuf, "-oL", "-eL", *command] if stdbuf else list(command)
 
 
-def mpi_command(command: Sequence[str], ranks: int) -> list[str]:
-    """``command`` under ``mpirun -np RANKS`` (OpenMPI; root allowed, ranks may outnumber cores), or as it is
-    for one rank.
+def cap_to_cores(n: int, what: str, *, oversubscribe: bool = False) -> int:
+    """``n`` processes or threads, lowered with a warning to the CPUs this process may use (more than one
+    per core makes every one of them wait for the others), unless ``oversubscribe``.
+
+    Parameters
+    ----------
+    n : int
+    what : str
+        What they are, for the warning (``"[settle] ranks"``).
+    oversubscribe : bool
+        Keep ``n`` as given.
+
+    Returns
+    -------
+    int
+    """
+    from ..parallel import available_cpus
+
+    cpus = available_cpus()
+    if n > cpus and not oversubscribe:
+        log.warning(
+            "%s = %d is more than the %d CPU(s) this process may use: lowered to %d "
+            "([settle] oversubscribe = true keeps it)",
+            what,
+            n,
+            cpus,
+            cpus,
+        )
+        return cpus
+    return n
+
+
+def mpi_command(command: Sequence[str], ranks: int, *, oversubscribe: bool = False) -> list[str]:
+    """``command`` under ``mpirun -np RANKS`` (OpenMPI; root allowed, a slot per hardware thread), or as it
+    is for one rank. More ranks than CPUs are lowered to the CPUs (`cap_to_cores`) unless ``oversubscribe``,
+    which passes ``--oversubscribe``.
 
     Parameters
     ----------
     command : sequence of str
     ranks : int
         MPI processes; 1 runs the command without ``mpirun``.
+    oversubscribe : bool
 
     Returns
     -------
@@ -356,11 +444,13 @@ def mpi_command(command: Sequence[str], ranks: int) -> list[str]:
     """
     if isinstance(ranks, bool) or not isinstance(ranks, int) or ranks < 1:
         raise EngineError(f"MPI ranks must be a whole number, at least 1, got {ranks!r}")
+    ranks = cap_to_cores(ranks, "[settle] ranks", oversubscribe=oversubscribe)
     if ranks == 1:
         return list(command)
     # every rank under the parent-death signal too: a rank whose mpirun (or remote daemon) dies goes with it
     ranked = _with_parent_death(tuple(command))
-    return [find_engine("mpirun"), "--allow-run-as-root", "--oversubscribe", "-np", str(ranks), *ranked]
+    slots = ["--oversubscribe"] if oversubscribe else ["--use-hwthread-cpus"]
+    return [find_engine("mpirun"), "--allow-run-as-root", *slots, "-np", str(ranks), *ranked]
 
 
 def resource(folder: str, name: str) -> Path:

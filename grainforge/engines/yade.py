@@ -38,7 +38,7 @@ from .physics import (
     tensor_error,
     write_poses,
 )
-from .process import EngineRun, find_engine, free_cores, read_engine_json, resource, run_engine
+from .process import EngineRun, cap_to_cores, find_engine, free_cores, read_engine_json, resource, run_engine
 
 __all__ = [
     "CONTACT_LAW",
@@ -63,12 +63,14 @@ CONTACT_LAW = "linear"
 STUDIES = ("settle", "compression")
 
 
-def yade_threads(threads) -> int:
-    """OpenMP threads for a YADE run: a number as given, or ``"auto"``: `free_cores`.
+def yade_threads(threads, *, oversubscribe: bool = False) -> int:
+    """OpenMP threads for a YADE run: a number as given (at most the CPUs this process may use, unless
+    ``oversubscribe``: `cap_to_cores`), or ``"auto"``: `free_cores`.
 
     Parameters
     ----------
     threads : int or "auto"
+    oversubscribe : bool
 
     Returns
     -------
@@ -78,10 +80,12 @@ def yade_threads(threads) -> int:
         return free_cores()
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise EngineError(f"threads must be a whole number, at least 1, or 'auto', got {threads!r}")
-    return threads
+    return cap_to_cores(threads, "[settle] threads", oversubscribe=oversubscribe)
 
 
-def run_yade(script: str | os.PathLike, *args, workdir, threads=1, executable=None, env=None, **kw) -> EngineRun:
+def run_yade(
+    script: str | os.PathLike, *args, workdir, threads=1, oversubscribe=False, executable=None, env=None, **kw
+) -> EngineRun:
     """``yade -jN -n -x SCRIPT ARGS`` in ``workdir``.
 
     OpenMP's threads wait passively (``OMP_WAIT_POLICY=PASSIVE``, unless the environment sets it): spinning
@@ -95,6 +99,8 @@ def run_yade(script: str | os.PathLike, *args, workdir, threads=1, executable=No
     workdir : path-like
     threads : int or "auto"
         OpenMP threads (`yade_threads`).
+    oversubscribe : bool
+        More threads than CPUs allowed.
     executable : path-like, optional
         The ``yade`` to run (default: on PATH).
     env : dict, optional
@@ -107,7 +113,7 @@ def run_yade(script: str | os.PathLike, *args, workdir, threads=1, executable=No
     EngineRun
     """
     exe = find_engine("yade", executable)
-    n = yade_threads(threads)
+    n = yade_threads(threads, oversubscribe=oversubscribe)
     run_env = dict(os.environ if env is None else env)
     run_env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     cmd = [exe, f"-j{n}", "-n", "-x", str(Path(script).resolve()), *map(str, args)]
@@ -129,6 +135,7 @@ def settle(
     unbalanced=0.01,
     damping=0.4,
     threads=1,
+    oversubscribe=False,
     v0=0.0,
     top=None,
     timeout=None,
@@ -159,6 +166,8 @@ def settle(
     damping : float
         YADE's non-viscous damping.
     threads : int or "auto"
+    oversubscribe : bool
+        More threads than CPUs allowed.
     v0 : float
         Initial downward speed, m/s.
     top : float, optional
@@ -208,6 +217,7 @@ def settle(
         "config.json",
         workdir=workdir,
         threads=threads,
+        oversubscribe=oversubscribe,
         expect=["result.json"],
         timeout=timeout,
         executable=executable,
@@ -228,6 +238,7 @@ def settle(
         "lost": res.get("lost", []),
         "history": res.get("history", {}),
         "poses": poses,
+        "threads": int(next(c[2:] for c in run.command if c.startswith("-j"))),
     }, run
 
 
