@@ -565,20 +565,25 @@ def load_mesh(source):
         try:
             mesh = trimesh.load(source, force="mesh")
         except Exception as exc:  # noqa: BLE001 - trimesh raises many types for bad files
-            raise InputError(f"{name}: cannot be read as a triangle mesh ({exc})") from exc
+            mesh = _ply_with_plain_header(source)
+            if mesh is None:
+                raise InputError(f"{name}: cannot be read as a triangle mesh ({exc})") from exc
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputError(f"{name}: holds no triangles")
     mesh.merge_vertices()
-    if not mesh.is_watertight:
-        from collections import Counter
-
-        edges = Counter(map(tuple, np.sort(mesh.edges, axis=1).tolist()))
-        open_edges = sum(1 for v in edges.values() if v != 2)
-        raise InputError(
-            f"{name}: not watertight ({open_edges} edges not shared by exactly two faces); "
-            "a grain's volume and inertia need a closed surface"
-        )
     repaired = []
+    if not mesh.is_watertight:
+        open_edges = _open_edges(mesh)
+        if open_edges <= SMALL_HOLE_EDGES:
+            trimesh.repair.fill_holes(mesh)
+            if mesh.is_watertight:
+                repaired.append(f"{open_edges} open edges closed (trimesh.repair.fill_holes)")
+        if not mesh.is_watertight:
+            raise InputError(
+                f"{name}: not watertight ({open_edges} edges not shared by exactly two faces; holes of up to "
+                f"{SMALL_HOLE_EDGES} edges are closed); a grain's volume and inertia need a closed surface: "
+                f"close it in a mesh tool (e.g. MeshLab's 'Close Holes')"
+            )
     if not mesh.is_winding_consistent:
         mesh.fix_normals()
         repaired.append("faces turned to one winding")
@@ -590,6 +595,43 @@ def load_mesh(source):
     if repaired:
         mesh.metadata["grainforge_repaired"] = "; ".join(repaired)
         log.warning("%s: %s", name, "; ".join(repaired))
+    return mesh
+
+
+#: `load_mesh`: a mesh with at most this many open edges is closed by trimesh's hole filling (with a warning)
+SMALL_HOLE_EDGES = 12
+
+
+def _open_edges(mesh) -> int:
+    from collections import Counter
+
+    edges = Counter(map(tuple, np.sort(mesh.edges, axis=1).tolist()))
+    return sum(1 for v in edges.values() if v != 2)
+
+
+def _ply_with_plain_header(path):
+    """A PLY file whose header lines end in bare carriage returns (some scanners' and old tools' export),
+    read by trimesh after its header is rewritten with newlines (the binary body untouched); None when the
+    file is no such PLY or still does not read."""
+    import io
+
+    import trimesh
+
+    try:
+        raw = Path(path).read_bytes()
+    except OSError:
+        return None
+    if not raw.startswith(b"ply") or b"end_header" not in raw[:65536]:
+        return None
+    at = raw.index(b"end_header")
+    rest = raw[at + len(b"end_header") :]
+    body = rest[2:] if rest.startswith(b"\r\n") else rest[1:]
+    lines = raw[:at].replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    try:
+        mesh = trimesh.load(io.BytesIO(lines + b"end_header\n" + body), file_type="ply", force="mesh")
+    except Exception:  # noqa: BLE001 - still not a PLY trimesh reads
+        return None
+    log.warning("%s: a PLY header with bare carriage returns, read with its line ends made newlines", path)
     return mesh
 
 

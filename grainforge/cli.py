@@ -12,6 +12,8 @@ from .errors import GrainforgeError
 
 __all__ = ["build_parser", "Stopped", "main"]
 
+log = logging.getLogger("grainforge")
+
 
 def _cmd_run(args) -> int:
     from .scene import parse_scene, plan, run
@@ -100,19 +102,24 @@ def _cmd_info(args) -> int:
         "spacing": list(img.spacing),
         "min": float(d.min()),
         "max": float(d.max()),
-        "mean": float(d.mean()),
+        "mean": float(np.mean(d, dtype=np.float64)),
         "binary": img.is_binary,
     }
-    if not img.is_binary and d.min() < d.max():
-        from skimage.filters import threshold_otsu
-
-        t = float(threshold_otsu(d))
-        info["otsu_threshold"] = t
-        info["otsu_solid_fraction"] = float(np.mean(d > t))
     from .region import find_region
 
     reg = find_region(d)
     info["region"] = {"kind": reg.kind, "how": reg.how, **reg.summary()}
+    if not img.is_binary and d.min() < d.max():
+        from .grey import thresholds
+
+        grey = np.asarray(d, np.float64)  # uint64 and float16 grey values as run reads them
+        try:
+            t = thresholds(grey, threshold="auto", inside=reg.mask, source=img.source)[0]
+        except GrainforgeError as exc:
+            info["threshold_error"] = str(exc)
+        else:
+            info["threshold"] = float(t)
+            info["solid_fraction"] = float(np.mean(grey[reg.mask] > t))
     print(json.dumps(info, indent=2))
     return 0
 
@@ -147,6 +154,35 @@ def _cmd_doctor(args) -> int:
     return 1 if failed else 0
 
 
+#: ``grainforge clump``: a clump less precise than this is said to be a poor copy of its grain
+POOR_PRECISION = 0.5
+
+#: ``grainforge clump``: the fewest voxels a grain's mask may have (3 across)
+MIN_MASK_VOXELS = 27
+
+
+def _one_grain_mask(src, data):
+    """Raise `InputError` unless ``data`` holds one grain: one connected piece of at least `MIN_MASK_VOXELS`."""
+    import numpy as np
+    from scipy import ndimage as ndi
+
+    from .errors import InputError
+
+    solid = np.asarray(data) > 0
+    n = int(ndi.label(solid, structure=np.ones((3,) * solid.ndim))[1])
+    if n > 1:
+        raise InputError(
+            f"{src}: the mask holds {n} separate pieces, and a clump is one rigid grain: give one grain per "
+            f"mask (the labels of a scan, one label at a time), or join the pieces first"
+        )
+    count = int(solid.sum())
+    if count < MIN_MASK_VOXELS:
+        raise InputError(
+            f"{src}: the grain is {count} voxel(s), too few to hold its shape (at least {MIN_MASK_VOXELS}, "
+            f"3 across): give the grain at a finer voxel size"
+        )
+
+
 def _cmd_clump(args) -> int:
     from pathlib import Path
 
@@ -168,6 +204,7 @@ def _cmd_clump(args) -> int:
         from .io.images import is_binary, read_image
 
         img = read_image(src, spacing=args.spacing, ndim=3)
+        _one_grain_mask(src, img.data)
         if not is_binary(img.data):
             from scipy import ndimage as ndi
 
@@ -205,6 +242,16 @@ def _cmd_clump(args) -> int:
     )
     if "repaired" in e:
         print(f"{src.name}: repaired before clumping: {e['repaired']}")
+    if e["precision"] < POOR_PRECISION:
+        log.warning(
+            "%s: the clump is a poor copy of the grain: only %.1f %% of its volume lies inside it (precision "
+            "%.4f). The grain is thinner than its smallest sphere may be (--min-radius %.2f of the equivalent "
+            "radius): give a smaller --min-radius (the timestep shrinks with it) or more --spheres",
+            src.name,
+            100 * e["precision"],
+            e["precision"],
+            args.min_radius,
+        )
     print(
         f"wrote {out}/clumps.txt (YADE), bodies.csv (exact mass properties)"
         + (", liggghts/ (template)" if liggghts else " (no LIGGGHTS template: it needs 2 spheres or more)")

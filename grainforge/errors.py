@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["GrainforgeError", "InputError", "SceneError", "EngineError", "MissingDependencyError", "require"]
+__all__ = [
+    "GrainforgeError",
+    "InputError",
+    "DiskFullError",
+    "SceneError",
+    "EngineError",
+    "MissingDependencyError",
+    "require",
+]
 
 
 class GrainforgeError(Exception):
@@ -13,6 +21,10 @@ class GrainforgeError(Exception):
 
 class InputError(GrainforgeError, ValueError):
     """Bad input: a file, an array, a spacing or a parameter that cannot be used as given."""
+
+
+class DiskFullError(InputError):
+    """A write that ran out of disk space (the message names the file and the space left)."""
 
 
 class SceneError(GrainforgeError, ValueError):

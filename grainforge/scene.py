@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from . import __version__
-from .errors import InputError, SceneError
+from .errors import DiskFullError, InputError, SceneError
 from .io.atomic import atomic_path, write_json
 
 __all__ = ["Param", "Stage", "Context", "Scene", "parse_scene", "Step", "plan", "run"]
@@ -1365,6 +1365,21 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
         raise SceneError(f"{where}[flow] unit must be a number (metres) or 'settle', got {params['flow']['unit']!r}")
     if params["export"]["study"] not in ("settle", "compression"):
         raise SceneError(f"{where}[export] study must be 'settle' or 'compression', got {params['export']['study']!r}")
+    needed = _needed(outputs, params)
+    if "settle" in needed:
+        from .settle import check_steps
+
+        check_steps(params["settle"]["max_steps"], params["settle"]["check_every"], where)
+    if params["bodies"]["spheres"] == 1:
+        multi = [o for o in ("templates", "liggghts_deck", "lammps_deck") if o in outputs]
+        if "settle" in needed and params["settle"]["engine"] in ("liggghts", "lammps"):
+            multi.append(f"[settle] engine = {params['settle']['engine']!r}")
+        if multi:
+            raise SceneError(
+                f"{where}[bodies] spheres = 1 with {', '.join(multi)}: LIGGGHTS' multisphere templates and "
+                f"LAMMPS' rigid bodies need at least 2 spheres per body; give spheres = 2 or more, or leave "
+                f"them out (YADE takes one-sphere bodies)"
+            )
     for key in ("threads", "ranks"):
         if isinstance(params["settle"][key], str) and params["settle"][key] != "auto":
             raise SceneError(f"{where}[settle] {key} must be a number or 'auto', got {params['settle'][key]!r}")
@@ -1378,6 +1393,12 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
     out = output if output is not None else raw.get("output")
     if not isinstance(out, (str, os.PathLike)):
         raise SceneError(f"{where}output (the output folder) is required, got {out!r}")
+    if not str(out).strip():
+        raise SceneError(
+            f"{where}the output folder is an empty name ({out!r}), which would write into "
+            f"{'the scene file' + chr(39) + 's folder' if path else 'the current folder'}: give a folder "
+            f"(or '.' for that one)"
+        )
     out = Path(out)
     if not out.is_absolute():
         out = (path.parent if path else Path.cwd()) / out
@@ -1668,7 +1689,18 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
                 shutil.rmtree(tmpdir, ignore_errors=True)
                 tmpdir.mkdir(parents=True)
                 t0 = time.perf_counter()
-                metrics, value = stage.run(scene.params[step.stage], inputs, tmpdir, ctx)
+                try:
+                    metrics, value = stage.run(scene.params[step.stage], inputs, tmpdir, ctx)
+                except (OSError, DiskFullError) as exc:
+                    from .io.atomic import disk_full
+
+                    full = exc if isinstance(exc, DiskFullError) else disk_full(exc, exc.filename or tmpdir)
+                    if full is None:
+                        raise
+                    shutil.rmtree(tmpdir, ignore_errors=True)  # the space it took back
+                    if full is exc:
+                        raise
+                    raise full from exc
                 seconds = time.perf_counter() - t0
                 done = {
                     "stage": step.stage,

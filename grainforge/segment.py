@@ -11,6 +11,7 @@ size; grains in a solid matrix are separated by the matrix, which is not grain).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -437,6 +438,13 @@ def segment(
     for name, v in (("h", h), ("sigma", sigma)):
         if isinstance(v, str) and v != "auto":
             raise InputError(f"{where}{name} must be 'auto' or a number of voxels, got {v!r}")
+        if not isinstance(v, str) and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise InputError(f"{where}{name} must be 'auto' or a number of voxels, at least 0, got {v!r}")
+    if not isinstance(sigma, str) and sigma > max(data.shape) / 4:
+        raise InputError(
+            f"{where}sigma = {sigma!r} voxels smooths over more than a quarter of the image ({data.shape}): "
+            f"give a sigma of the order of a grain's half-width (a fifth of it by default: 'auto')"
+        )
     if flatten not in FLATTEN:
         raise InputError(f"{where}flatten must be one of {', '.join(FLATTEN)}, got {flatten!r}")
     hint = "" if phases_n == 2 else f" (grain_phase {gp} of {phases_n} phases: check phases and grain_phase)"

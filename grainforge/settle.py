@@ -40,6 +40,7 @@ __all__ = [
     "cloud",
     "build_poses",
     "relax",
+    "check_steps",
     "settle",
     "settle_pack",
     "measure_settled",
@@ -409,6 +410,27 @@ class SettleResult:
         return out
 
 
+def check_steps(max_steps: int, check_every: int, where: str = "") -> None:
+    """Raise `InputError` unless the settled test can be met within ``max_steps``: two calm checks in a row,
+    ``check_every`` steps apart, need ``max_steps >= 2 * check_every``.
+
+    Parameters
+    ----------
+    max_steps, check_every : int
+    where : str
+        A prefix for the message (the scene file).
+    """
+    for name, v in (("max_steps", max_steps), ("check_every", check_every)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise InputError(f"{where}[settle] {name} must be a whole number of steps, at least 1, got {v!r}")
+    if max_steps < 2 * check_every:
+        raise InputError(
+            f"{where}[settle] max_steps = {max_steps} is less than two checks of check_every = {check_every} "
+            f"steps: a run settles at two calm checks in a row, so it could never be found settled; give "
+            f"check_every at most {max(1, max_steps // 2)} or max_steps at least {2 * check_every}"
+        )
+
+
 def settle(
     bodies,
     container,
@@ -507,6 +529,7 @@ def settle(
             raise InputError(f"{name} must be a positive number of seconds, got {v!r}")
     if start not in START:
         raise InputError(f"start must be one of {', '.join(START)}, got {start!r}")
+    check_steps(max_steps, check_every)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     relaxation = None

@@ -240,7 +240,7 @@ def test_an_engine_that_prints_nothing_is_stopped_as_hung(tmp_path):
 
     exe = _fake_yade(tmp_path)
     t0 = time.monotonic()
-    with pytest.raises(EngineError, match="wrote nothing to its log for 2 s and was stopped as hung"):
+    with pytest.raises(EngineError, match=r"wrote nothing to its log for 2 s \(the \[settle\] stall limit\) and was stopped as hung"):
         run_engine([str(exe)], workdir=tmp_path / "w", stall=2.0)
     assert time.monotonic() - t0 < 20
     pids = _wait_for(tmp_path / "pids")
@@ -630,3 +630,188 @@ def test_a_hung_yade_is_stopped_within_its_rhythm(tmp_path, monkeypatch):
         run_yade(script, workdir=tmp_path / "w", stall=600)
     assert time.monotonic() - t < 120
     assert not _procs(str(script))
+
+
+# ---------------------------------------------------------------------------------------------- clear errors, not tracebacks
+def test_one_sphere_bodies_for_liggghts_or_lammps_are_refused_at_parse(tmp_path, crop):
+    from grainforge.errors import SceneError
+
+    for outputs, extra in (
+        (["templates"], ""),
+        (["liggghts_deck"], ""),
+        (["settled"], '[settle]\nengine = "lammps"\n'),
+    ):
+        scene = _scene(tmp_path, outputs, extra='[bodies]\nsource = "scan"\nspheres = 1\n' + extra)
+        with pytest.raises(SceneError, match=r"spheres = 1 with .*need at least 2 spheres per body; give spheres = 2"):
+            plan(parse_scene(scene))
+    plan(parse_scene(_scene(tmp_path, ["clumps"], extra='[bodies]\nsource = "scan"\nspheres = 1\n')))  # YADE: fine
+
+
+def test_a_huge_sigma_is_refused_before_it_smooths_for_hours(tmp_path, crop):
+    with pytest.raises(InputError, match=r"sigma = 1000000.0 voxels smooths over more than a quarter of the image"):
+        run(_scene(tmp_path, ["labels"], extra="sigma = 1e6\n"))
+    from grainforge.segment import segment
+
+    with pytest.raises(InputError, match="h must be 'auto' or a number of voxels, at least 0"):
+        segment(np.load(crop), h=-1.0)
+
+
+@pytest.mark.parametrize("spacing", [1e200, 1e-200, 1e-320])
+def test_a_spacing_that_would_overflow_or_vanish_is_refused(tmp_path, crop, spacing):
+    scene = tmp_path / "scene.toml"
+    scene.write_text(
+        f'output = "out"\noutputs = ["descriptors"]\n[input]\npath = "crop.npy"\nspacing = {spacing!r}\n'
+        "[segment]\nallow_few_grains = true\n"
+    )
+    with pytest.raises(InputError, match=r"lies outside 1e-09 to 1e\+09: a grain's volume and inertia"):
+        run(scene)
+
+
+def test_a_spacing_at_either_end_of_the_range_measures_grains(snow):
+    from grainforge.descriptors import describe
+    from grainforge.segment import segment
+
+    labels = segment(snow.data[:40, :40, :40], threshold="otsu").labels
+    base = describe(labels, spacing=1.0)
+    for s in (1e-9, 1e9):
+        d = describe(labels, spacing=s)
+        assert np.allclose(d["volume"], base["volume"] * s**3, rtol=1e-6)
+        assert np.allclose(d["sphericity"], base["sphericity"], rtol=1e-6)
+
+
+@pytest.mark.parametrize(("max_steps", "check_every"), [(3000, 100000), (1, 2000)])
+def test_a_step_limit_that_no_check_fits_in_is_refused_at_parse(tmp_path, crop, max_steps, check_every):
+    scene = _scene(
+        tmp_path,
+        ["settled"],
+        extra=f'[bodies]\nsource = "scan"\n[settle]\nmax_steps = {max_steps}\ncheck_every = {check_every}\n',
+    )
+    with pytest.raises(InputError, match=rf"max_steps = {max_steps} is less than two checks of check_every"):
+        plan(parse_scene(scene))
+
+
+def test_an_empty_output_name_is_refused(tmp_path, crop):
+    from grainforge.errors import SceneError
+
+    with pytest.raises(SceneError, match="the output folder is an empty name"):
+        parse_scene(_scene(tmp_path, ["labels"]), output="")
+    with pytest.raises(SceneError, match="the output folder is an empty name"):
+        parse_scene(_scene(tmp_path, ["labels"], output=""))
+
+
+# ---------------------------------------------------------------------------------------------- silent wrong results
+def test_clump_refuses_a_mask_of_two_grains_and_one_of_a_voxel(tmp_path, capsys):
+    from grainforge.cli import main
+
+    z, y, x = np.mgrid[:40, :40, :40]
+    two = ((z - 12) ** 2 + (y - 12) ** 2 + (x - 12) ** 2 < 36) | ((z - 28) ** 2 + (y - 28) ** 2 + (x - 28) ** 2 < 36)
+    np.save(tmp_path / "two.npy", two.astype(np.uint8))
+    one = np.zeros((5, 5, 5), np.uint8)
+    one[2, 2, 2] = 1
+    np.save(tmp_path / "one.npy", one)
+    assert main(["clump", str(tmp_path / "two.npy"), "-o", str(tmp_path / "c2")]) == 2
+    assert "the mask holds 2 separate pieces, and a clump is one rigid grain" in capsys.readouterr().err
+    assert main(["clump", str(tmp_path / "one.npy"), "-o", str(tmp_path / "c1")]) == 2
+    assert "the grain is 1 voxel(s), too few to hold its shape" in capsys.readouterr().err
+    assert not (tmp_path / "c1").exists() and not (tmp_path / "c2").exists()
+
+
+def test_clump_of_a_thin_plate_warns_that_it_is_a_poor_copy(tmp_path, caplog):
+    import trimesh
+
+    from grainforge.cli import main
+
+    trimesh.creation.box((1.0, 1.0, 0.1)).export(tmp_path / "plate.stl")
+    assert main(["clump", str(tmp_path / "plate.stl"), "-o", str(tmp_path / "c")]) == 0
+    assert "the clump is a poor copy of the grain" in caplog.text and "--min-radius" in caplog.text
+
+
+@pytest.mark.parametrize("kind", ["uint64", "float16"])
+def test_info_on_wide_and_half_float_scans_gives_the_threshold_run_uses(tmp_path, snow, capsys, kind):
+    import tifffile
+
+    from grainforge.cli import main
+
+    d = snow.data[:60, :60, :60]
+    data = d.astype(np.uint64) * np.uint64(2**48) if kind == "uint64" else d.astype(np.float16)
+    tifffile.imwrite(tmp_path / "scan.tif", data)
+    assert main(["info", str(tmp_path / "scan.tif")]) == 0
+    info = json.loads(capsys.readouterr().out)
+    scale = 2.0**48 if kind == "uint64" else 1.0
+    assert float(d.min()) * scale < info["threshold"] < float(d.max()) * scale
+    assert 0.5 < info["solid_fraction"] < 0.7  # the snow's grains: 0.60
+
+
+def test_a_folder_of_slices_with_one_missing_is_refused(tmp_path, snow):
+    import tifffile
+
+    from grainforge.io.images import read_image
+
+    folder = tmp_path / "slices"
+    folder.mkdir()
+    for i in range(20):
+        if i != 7:
+            tifffile.imwrite(folder / f"scan_{i:04d}.tif", snow.data[i, :40, :40])
+    with pytest.raises(InputError, match=r"1 slice\(s\) missing from the numbering 0 to 19 \(number\(s\) 7\)"):
+        read_image(folder)
+    tifffile.imwrite(folder / "scan_0007.tif", snow.data[7, :40, :40])
+    assert read_image(folder).data.shape == (20, 40, 40)
+
+
+def test_a_byte_swapped_raw_file_is_said(tmp_path, snow):
+    from grainforge.io.images import read_image
+
+    d = snow.data[:30, :50, :50]
+    d.astype(">u2").tofile(tmp_path / "scan.raw")
+    with pytest.raises(InputError, match=r"looks byte-swapped. Give \[input\] byte_order = 'big'"):
+        read_image(tmp_path / "scan.raw", shape=[30, 50, 50], dtype="uint16")
+    back = read_image(tmp_path / "scan.raw", shape=[30, 50, 50], dtype="uint16", byte_order="big")
+    assert np.array_equal(back.data, d)
+
+
+# ---------------------------------------------------------------------------------------------- meshes other tools read
+def test_a_grain_mesh_with_a_small_hole_is_closed_and_said(tmp_path, caplog):
+    import trimesh
+
+    from grainforge.bodies import load_mesh
+
+    ball = trimesh.creation.icosphere(2)
+    trimesh.Trimesh(ball.vertices, ball.faces[1:]).export(tmp_path / "holed.stl")  # one face missing: 3 open edges
+    mesh = load_mesh(tmp_path / "holed.stl")
+    assert mesh.is_watertight and abs(mesh.volume / ball.volume - 1) < 1e-6  # STL holds float32
+    assert "3 open edges closed" in caplog.text
+    keep = np.ones(len(ball.faces), bool)
+    keep[:40] = False  # a hole of 40 faces: not a small one
+    trimesh.Trimesh(ball.vertices, ball.faces[keep]).export(tmp_path / "open.stl")
+    with pytest.raises(InputError, match="not watertight"):
+        load_mesh(tmp_path / "open.stl")
+
+
+def test_a_binary_ply_with_carriage_return_line_ends_is_read(tmp_path):
+    import trimesh
+
+    from grainforge.bodies import load_mesh
+
+    ball = trimesh.creation.icosphere(2)
+    head, body = ball.export(file_type="ply", encoding="binary").split(b"end_header\n", 1)
+    (tmp_path / "cr.ply").write_bytes(head.replace(b"\n", b"\r") + b"end_header\r" + body)
+    mesh = load_mesh(tmp_path / "cr.ply")
+    assert len(mesh.faces) == len(ball.faces) and abs(mesh.volume / ball.volume - 1) < 1e-6  # PLY: float32
+
+
+# ---------------------------------------------------------------------------------------------- a full disk
+def test_a_full_disk_names_the_file_and_the_space(tmp_path, crop):
+    from grainforge.errors import DiskFullError
+
+    if os.geteuid() != 0:
+        pytest.skip("a small tmpfs for a full disk needs root (CI runs as root)")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(disk)], check=True)
+    try:
+        scene = _scene(tmp_path, ["labels"], output=str(disk / "out"))
+        with pytest.raises(DiskFullError, match=r"labels\.tif: the disk is full \(0\.\d MB left on the file system"):
+            run(scene)
+        assert not list((disk / "out" / ".cache").glob("*.partial"))
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)

@@ -151,7 +151,7 @@ def test_cli_plan_run_and_errors(tmp_path, descriptors_scene, small_snow_npy):
     assert e.returncode == 2 and "unknown key 'hh' in [segment]" in e.stderr
     i = subprocess.run(exe + ["info", str(small_snow_npy)], capture_output=True, text=True)
     info = json.loads(i.stdout)
-    assert info["shape"] == [60, 60, 60] and 0.4 < info["otsu_solid_fraction"] < 0.8
+    assert info["shape"] == [60, 60, 60] and 0.4 < info["solid_fraction"] < 0.8
 
 
 def test_example_scene_is_valid():

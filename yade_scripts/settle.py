@@ -75,7 +75,7 @@ def kinetic():
 history = {"step": [], "unbalanced": [], "kinetic": []}
 settled, calm = False, 0
 while O.iter < cfg["max_steps"]:
-    O.run(cfg["check_every"], True)
+    O.run(min(cfg["check_every"], cfg["max_steps"] - O.iter), True)  # never past max_steps
     ub, ke = utils.unbalancedForce(), kinetic() / scale  # ub is NaN while nothing touches
     history["step"].append(O.iter)
     history["unbalanced"].append(ub if math.isfinite(ub) else None)

@@ -9,13 +9,49 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_path", "atomic_dir", "write_text", "write_json", "write_csv"]
+__all__ = ["atomic_path", "atomic_dir", "write_text", "write_json", "write_csv", "disk_full"]
 
 
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def disk_full(exc: BaseException, path: str | os.PathLike):
+    """A `grainforge.errors.DiskFullError` naming ``path`` and the space left when ``exc`` is a write that ran out of disk space
+    (ENOSPC or EDQUOT, or numpy's "N requested and M written"), else None.
+
+    Parameters
+    ----------
+    exc : BaseException
+    path : path-like
+        What was being written.
+
+    Returns
+    -------
+    DiskFullError or None
+    """
+    import errno
+    import shutil
+
+    from ..errors import DiskFullError
+
+    if not isinstance(exc, OSError):
+        return None
+    short = "requested and" in str(exc) and "written" in str(exc)
+    if exc.errno not in (errno.ENOSPC, errno.EDQUOT) and not short:
+        return None
+    path = Path(path)
+    folder = next((p for p in (path, *path.parents) if p.exists()), Path("/"))
+    try:
+        free = f"{shutil.disk_usage(folder).free / 1e6:.1f} MB left"
+    except OSError:
+        free = "no space left"
+    return DiskFullError(
+        f"{path}: the disk is full ({free} on the file system of {folder}): free some space there or give "
+        f"an output folder on another disk, then run again (what was complete is kept)"
+    )
 
 
 @contextlib.contextmanager
@@ -43,9 +79,12 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual mode
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+        full = disk_full(exc, path)
+        if full is not None:
+            raise full from exc
         raise
 
 
@@ -164,6 +203,9 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        full = disk_full(exc, path)
+        if full is not None:
+            raise full from exc
         raise

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import EngineError
+from ..errors import EngineError, InputError
 from .atomic import atomic_dir, atomic_path, write_text
 
 __all__ = [
@@ -218,7 +218,10 @@ def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, command
         for i in range(len(bodies)):
             s = bodies.sphere_body == i
             if s.sum() < 2:
-                raise ValueError(f"body {i} has {int(s.sum())} sphere(s); a LIGGGHTS template needs at least 2")
+                raise InputError(
+                    f"body {i} has {int(s.sum())} sphere(s); a LIGGGHTS multisphere template needs at least 2: "
+                    f"build the bodies with more spheres ([bodies] spheres)"
+                )
             rel = bodies.centers[s] - bodies.centroid[i]
             text = "\n".join(f"{_g(x)} {_g(y)} {_g(z)} {_g(r)}" for (x, y, z), r in zip(rel, bodies.radii[s]))
             (tmp / template_name(i)).write_text(text + "\n")

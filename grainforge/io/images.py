@@ -116,7 +116,18 @@ def check_spacing(spacing, ndim: int, *, name: str = "spacing") -> tuple[float, 
     bad = [float(v) for v in values if not (math.isfinite(v) and v > 0)]
     if bad:
         raise InputError(f"{name} must be finite and positive along every axis, got {tuple(values.tolist())}")
+    lo, hi = SPACING_RANGE
+    if any(not lo <= v <= hi for v in values):
+        raise InputError(
+            f"{name} = {tuple(values.tolist())} lies outside {lo:g} to {hi:g}: a grain's volume and inertia "
+            f"(spacing^3 to spacing^5) would overflow or vanish; give the voxel size in a unit near it "
+            f"(micrometres or millimetres, say, and [settle] unit for the metres)"
+        )
     return tuple(float(v) for v in values)
+
+
+#: voxel sizes ``check_spacing`` accepts, in any length unit
+SPACING_RANGE = (1e-9, 1e9)
 
 
 def check_image(data, *, source: str | None = None, ndim: int | None = None) -> np.ndarray:
@@ -180,10 +191,61 @@ def _read_tiff(path: Path, rgb: str = "error") -> np.ndarray:
     return data
 
 
+def _check_numbering(folder: Path, files: list) -> None:
+    """Raise `InputError` when the slices' numbers (the last number in each name) skip some: a missing
+    slice would shift every grain above it."""
+    nums = []
+    for f in files:
+        found = re.findall(r"\d+", f.stem)
+        if not found:
+            return
+        nums.append(int(found[-1]))
+    if len(nums) < 3 or len(set(nums)) != len(nums):
+        return
+    steps = np.diff(nums)
+    step = int(np.min(steps))
+    if step < 1 or np.all(steps == step):
+        return
+    have = set(nums)
+    missing = [n for n in range(nums[0], nums[-1] + 1, step) if n not in have]
+    shown = ", ".join(map(str, missing[:8])) + (" ..." if len(missing) > 8 else "")
+    raise InputError(
+        f"{folder}: {len(missing)} slice(s) missing from the numbering {nums[0]} to {nums[-1]} (number(s) "
+        f"{shown}): the stack would close the gap and shift every grain above it. Restore the missing "
+        f"slices, or renumber the files if the gap is meant"
+    )
+
+
+def _byteswap_hint(path: Path, data: np.ndarray, byte_order: str) -> None:
+    """Raise `InputError` when a multi-byte ``.raw`` read with ``byte_order`` looks byte-swapped: its grey
+    values jump between neighbouring voxels far more than those of the other byte order."""
+    if data.dtype.itemsize < 2 or data.dtype.kind not in "uif":
+        return
+    flat = data.reshape(-1)[: 1 << 21]
+    sample = flat.reshape(-1, data.shape[-1]) if flat.size % data.shape[-1] == 0 else flat[None, :]
+
+    def roughness(a):
+        a = np.asarray(a, np.float64)
+        a = a[np.isfinite(a).all(axis=1)] if a.ndim == 2 else a
+        spread = float(np.std(a)) if a.size else 0.0
+        return float(np.mean(np.abs(np.diff(a, axis=-1)))) / spread if spread > 0 else np.inf
+
+    with np.errstate(all="ignore"):
+        own, other = roughness(sample), roughness(sample.byteswap())
+    if other < 0.3 * own:
+        flip = "big" if byte_order in ("little", "<", "native", "=") else "little"
+        raise InputError(
+            f"{path}: read as {byte_order}-endian the grey values look like noise (neighbouring voxels differ "
+            f"by {own:.2f} of their spread, {other:.2f} with the other byte order): the file looks "
+            f"byte-swapped. Give [input] byte_order = {flip!r} (the scanner's export says which)"
+        )
+
+
 def _read_slices(folder: Path) -> np.ndarray:
     files = sorted((p for p in folder.iterdir() if p.suffix.lower() in TIFF_SUFFIXES), key=_natural_key)
     if not files:
         raise InputError(f"{folder}: folder holds no TIFF slices (*.tif, *.tiff)")
+    _check_numbering(folder, files)
     first = _read_tiff(files[0])
     if first.ndim != 2:
         raise InputError(f"{files[0]}: a slice must be 2D, got shape {first.shape}")
@@ -228,7 +290,9 @@ def _read_raw(path: Path, shape, dtype, byte_order: str, offset: int) -> np.ndar
             f"of {dt.name} needs {expected}"
         )
     data = np.fromfile(path, dtype=dt, offset=int(offset)).reshape(shape)
-    return data.astype(data.dtype.newbyteorder("="), copy=False)
+    data = data.astype(data.dtype.newbyteorder("="), copy=False)
+    _byteswap_hint(path, data, byte_order)
+    return data
 
 
 def read_image(
