@@ -1644,9 +1644,9 @@ def _digests(done: dict, rel: str, src: Path, folder: bool) -> dict:
         return out or digest_folder(src)
     if rel in files:
         return {"": files[rel]}
-    from .io.guard import _sha256
+    from .io.guard import digest_file
 
-    return {"": [src.stat().st_size, _sha256(src)]}
+    return {"": digest_file(src)}
 
 
 def _run_locked(scene: Scene, progress: bool) -> dict:

@@ -387,7 +387,7 @@ class SettleResult:
     start_poses: np.ndarray | None = None  # where the dynamics began (after `relax` for "generated")
     relaxation: Relaxation | None = None
     costs: dict = field(default_factory=dict)  # where the engine's time went, when it says (LAMMPS)
-    processes: dict = field(default_factory=dict)  # the engine's "threads" (YADE) or MPI "ranks" (LAMMPS)
+    pace: dict = field(default_factory=dict)  # "threads" (YADE) or MPI "ranks" (LAMMPS), "sphere_steps_per_second"
 
     def summary(self) -> dict:
         """The run's figures: start, engine, settled, steps, timestep, bodies lost or escaped, seconds."""
@@ -406,7 +406,7 @@ class SettleResult:
             out.update(self.relaxation.summary())
         if self.costs:
             out["engine_costs"] = self.costs
-        out.update(self.processes)
+        out.update(self.pace)
         return out
 
 
@@ -584,6 +584,15 @@ def settle(
         outside = ~container.contains(np.nan_to_num(poses[:, :3], nan=np.inf), top=np.inf)
     escaped = np.array(sorted(lost | set(np.flatnonzero(outside).tolist())), int)
     write_poses(workdir / "poses.csv", poses)
+    log.info(
+        "settle: %d steps of %d spheres in %.1f s with %s (%s): %.3g sphere-steps per second",
+        int(res["steps"]),
+        len(bodies.radii),
+        seconds,
+        engine,
+        ", ".join(f"{res[k]} {k}" for k in ("threads", "ranks") if k in res) or "one process",
+        float(res["steps"]) * len(bodies.radii) / max(seconds, 1e-9),
+    )
     return SettleResult(
         engine=engine,
         poses=poses,
@@ -601,7 +610,10 @@ def settle(
         start_poses=np.array(poses0, float),
         relaxation=relaxation,
         costs=res.get("costs", {}),
-        processes={k: int(res[k]) for k in ("threads", "ranks") if k in res},
+        pace={
+            **{k: int(res[k]) for k in ("threads", "ranks") if k in res},
+            "sphere_steps_per_second": float(res["steps"]) * len(bodies.radii) / max(seconds, 1e-9),
+        },
     )
 
 

@@ -1,5 +1,7 @@
 """The real DEM engines: they run, integrate gravity as expected, and their failures are reported."""
 
+import os
+
 import pytest
 
 from grainforge.engines import check_liggghts, check_yade, fill_template, find_engine, run_liggghts, run_yade
@@ -61,3 +63,47 @@ def test_template_needs_every_value(tmp_path):
     with pytest.raises(EngineError, match="needs a value for 'zmax'"):
         fill_template("freefall.in", tmp_path / "x.in", dt=1e-4, steps=10, z0=0.5)
     assert not (tmp_path / "x.in").exists()
+
+
+def test_free_cores_counts_this_process_own_work_as_free_and_another_process_as_busy():
+    """Right after this process's own work (a thread still spinning, as BLAS or numba threads do after a
+    relaxation) an idle machine has every core free; a busy loop in another process takes one."""
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from grainforge.engines.process import free_cores
+    from grainforge.parallel import available_cpus
+
+    cpus = available_cpus()
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            sum(range(1000))
+
+    mine = threading.Thread(target=spin)
+    mine.start()
+    try:
+        time.sleep(0.2)
+        assert free_cores(sample=1.0) == cpus
+    finally:
+        stop.set()
+        mine.join()
+    if cpus < 2:
+        return
+    # another process (not below this one: its parent exits at once)
+    pid = int(
+        subprocess.run(
+            ["bash", "-c", f"{sys.executable} -c 'while True: pass' >/dev/null 2>&1 & echo $!"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )
+    try:
+        time.sleep(0.5)
+        assert free_cores(sample=1.0) == cpus - 1
+    finally:
+        os.kill(pid, 9)

@@ -144,6 +144,82 @@ def test_deck_results_are_never_in_the_way_and_move_aside_when_the_deck_changes(
     assert sorted(p.name for p in (out / "yade_deck").iterdir()) == ["run.py"]
 
 
+@pytest.mark.engine
+def test_the_readme_sequence_run_the_scene_run_its_yade_deck_run_the_scene_again(tmp_path, crop):
+    """The README's steps on a small crop: settle, check and export only the YADE deck (no other format
+    written, pyvista never imported); the deck runs as it is, a user's YADE script loads the settled pack
+    with one call, and the scene runs again."""
+    from conftest import ROOT, require_engine
+
+    require_engine("yade")
+    scene = _scene(
+        tmp_path,
+        ["settled_clumps", "settled_figure", "settled_pack", "check", "yade_deck", "summary"],
+        extra='[bodies]\nsource = "scan"\nspheres = 8\nmesh_faces = 200\n'
+        '[settle]\ncontainer = "cylinder"\nradius = 35.0\nheight = 40.0\nunit = 1e-3\nmax_steps = 150000\n'
+        "check_every = 2500\n",  # the demo's step limit: fitted clumps interlock and can need more than 60 000
+    )
+    code = textwrap.dedent(f"""
+        import json, sys
+        from grainforge.scene import run
+        s = run({str(scene)!r})
+        print(json.dumps({{"summary": s, "pyvista": "pyvista" in sys.modules}}))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    s = res["summary"]
+    assert not res["pyvista"]
+    assert s["plan"] == ["input", "segment", "bodies", "settle", "check", "export"]
+    st, ck, ex = s["settle"], s["check"], s["export"]
+    for key in ("engine", "grains", "settled", "escaped", "porosity", "seconds", "steps", "young"):
+        assert key in st
+    for key in ("pairs_over_tolerance", "max_penetration_over_deq", "outside_container", "seconds"):
+        assert key in ck
+    assert st["engine"] == "yade" and st["settled"] and st["escaped"] == 0
+    assert 0.3 < st["porosity"] < 0.8
+    assert ck["pairs_over_tolerance"] == 0 and ck["outside_container"] == 0
+    assert ex["formats"] == ["yade"] and ex["files"] == 6 and ex["seconds"] > 0 and ex["bodies"] == st["grains"]
+    out = tmp_path / "out"
+    assert (out / "settled.png").stat().st_size > 10_000
+    assert not (out / "liggghts_deck").exists() and not (out / "vtk").exists()
+    stage = next(out.glob(".cache/export-*"))
+    assert sorted(p.name for p in stage.iterdir()) == ["done.json", "yade_deck"]
+    # the deck runs as it is
+    run_deck = subprocess.run(
+        ["yade", "-n", "-x", str(out / "yade_deck" / "run.py"), "steps=200"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run_deck.returncode == 0, run_deck.stdout[-2000:] + run_deck.stderr[-2000:]
+    assert "grainforge deck: done at step 200" in run_deck.stdout
+    # the README's sequence: run the scene, run its deck, run the scene again: nothing changed, nothing
+    # published, the deck's results left where the deck wrote them
+    results = {f: (out / "yade_deck" / f).read_bytes() for f in ("poses.csv", "result.json")}
+    again = run(scene)
+    assert again["published"] == [] and all(again[st]["cached"] for st in again["plan"])
+    assert {f: (out / "yade_deck" / f).read_bytes() for f in results} == results
+    # a changed deck: the earlier deck's results move to deck_runs/, said
+    scene.write_text(scene.read_text() + "[export]\nsteps = 300\n")
+    changed = run(scene)
+    assert changed["published"] == ["yade_deck"]
+    assert json.loads((out / "yade_deck" / "deck.json").read_text())["steps"] == 300
+    assert not (out / "yade_deck" / "poses.csv").exists()
+    (kept,) = (out / "deck_runs").iterdir()
+    assert kept.name.startswith("yade_deck-")
+    assert {f: (kept / f).read_bytes() for f in results} == results
+    # a user's YADE script pulls the settled pack in with one call
+    res = subprocess.run(
+        ["yade", "-n", "-x", str(ROOT / "examples" / "yade_load_pack.py"), str(out / "yade_settled"), "200"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    assert f"loaded {st['grains']} clumps" in res.stdout
+
+
 # ---------------------------------------------------------------------------------------------- one run at a time
 def test_a_second_run_into_a_folder_in_use_is_refused(tmp_path, crop):
     sleeper = subprocess.Popen(["sleep", "60"])
@@ -240,7 +316,9 @@ def test_an_engine_that_prints_nothing_is_stopped_as_hung(tmp_path):
 
     exe = _fake_yade(tmp_path)
     t0 = time.monotonic()
-    with pytest.raises(EngineError, match=r"wrote nothing to its log for 2 s \(the \[settle\] stall limit\) and was stopped as hung"):
+    with pytest.raises(
+        EngineError, match=r"wrote nothing to its log for 2 s \(the \[settle\] stall limit\) and was stopped as hung"
+    ):
         run_engine([str(exe)], workdir=tmp_path / "w", stall=2.0)
     assert time.monotonic() - t0 < 20
     pids = _wait_for(tmp_path / "pids")
@@ -530,7 +608,7 @@ def test_a_needle_mesh_gets_a_clear_error_or_a_clump(tmp_path):
     assert r.returncode == 0 or (r.returncode == 2 and "grainforge: error:" in r.stderr)
 
 
-# ---------------------------------------------------------------------------------------------- engines sized to the machine
+# ------------------------------------------------------------------------------------- engines sized to the machine
 def test_more_ranks_or_threads_than_cpus_are_lowered_unless_asked(caplog):
     from grainforge.engines.process import mpi_command
     from grainforge.engines.yade import yade_threads
@@ -613,10 +691,10 @@ def test_a_silent_engine_is_stopped_by_its_own_rhythm(tmp_path, monkeypatch):
 def test_a_hung_yade_is_stopped_within_its_rhythm(tmp_path, monkeypatch):
     """A real YADE that prints a few progress lines, then hangs: stopped after 10 of its intervals (floor
     lowered for the test), not after [settle] stall."""
-    from conftest import require_engine
-
     from grainforge.engines import process
     from grainforge.engines.yade import run_yade
+
+    from conftest import require_engine
 
     require_engine("yade")
     monkeypatch.setattr(process, "STALL_FLOOR", 3.0)
@@ -632,7 +710,7 @@ def test_a_hung_yade_is_stopped_within_its_rhythm(tmp_path, monkeypatch):
     assert not _procs(str(script))
 
 
-# ---------------------------------------------------------------------------------------------- clear errors, not tracebacks
+# ------------------------------------------------------------------------------------- clear errors, not tracebacks
 def test_one_sphere_bodies_for_liggghts_or_lammps_are_refused_at_parse(tmp_path, crop):
     from grainforge.errors import SceneError
 

@@ -343,9 +343,23 @@ def read_engine_json(path, log_path) -> dict:
     return out
 
 
+def _own_ticks() -> int:
+    """CPU clock ticks (user + system) spent by this process and every process below it, all threads."""
+    total = 0
+    for pid in (os.getpid(), *_descendants(os.getpid())):
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total
+
+
 def free_cores(sample: float = 0.5) -> int:
     """Cores no other process keeps busy now: the CPUs available less the busy share of ``/proc/stat`` over
-    ``sample`` seconds (this process waits meanwhile, so it does not count itself). At least 1.
+    ``sample`` seconds, less what this process and its children spent meanwhile (its own BLAS or numba
+    threads winding down after a relaxation are not another process's load). At least 1.
 
     Parameters
     ----------
@@ -364,17 +378,19 @@ def free_cores(sample: float = 0.5) -> int:
         with open("/proc/stat") as fh:
             v = [int(x) for x in fh.readline().split()[1:]]
         idle = v[3] + (v[4] if len(v) > 4 else 0)
-        return sum(v), idle
+        return sum(v), idle, _own_ticks()
 
     cpus = available_cpus()
     try:
-        t0, i0 = times()
+        t0, i0, o0 = times()
         time.sleep(sample)
-        t1, i1 = times()
+        t1, i1, o1 = times()
     except OSError:
         return cpus
-    busy = 1.0 - (i1 - i0) / max(t1 - t0, 1)
     total = os.cpu_count() or cpus
+    # /proc/stat's first line sums every CPU's ticks; a process's own ticks count once per CPU-tick
+    others = max(0, (t1 - t0) - (i1 - i0) - (o1 - o0))
+    busy = others / max(t1 - t0, 1)
     return max(1, min(cpus, cpus - int(round(busy * total))))
 
 

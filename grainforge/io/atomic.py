@@ -19,8 +19,8 @@ def _umask() -> int:
 
 
 def disk_full(exc: BaseException, path: str | os.PathLike):
-    """A `grainforge.errors.DiskFullError` naming ``path`` and the space left when ``exc`` is a write that ran out of disk space
-    (ENOSPC or EDQUOT, or numpy's "N requested and M written"), else None.
+    """A `grainforge.errors.DiskFullError` naming ``path`` and the space left when ``exc`` is a write that
+    ran out of disk space (ENOSPC or EDQUOT, or numpy's "N requested and M written"), else None.
 
     Parameters
     ----------

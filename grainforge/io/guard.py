@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "OutputLock",
     "Manifest",
+    "digest_file",
     "digest_folder",
     "verify_folder",
     "check_outputs_clear_of_inputs",
@@ -302,6 +303,21 @@ def _sha256(path: Path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def digest_file(path) -> list:
+    """``[size, sha256]`` of a file.
+
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    list
+    """
+    path = Path(path)
+    return [path.stat().st_size, _sha256(path)]
 
 
 def digest_folder(folder, *, skip=("done.json",)) -> dict:
