@@ -681,16 +681,17 @@ def test_a_silent_engine_is_stopped_by_its_own_rhythm(tmp_path, monkeypatch):
     from grainforge.engines import process
 
     monkeypatch.setattr(process, "STALL_FLOOR", 2.0)
+    monkeypatch.setattr(process, "STALL_BEATS", 3.0)
     beats = "for i in 1 2 3 4 5; do echo step $i; sleep 1; done; exec sleep 300"
     t = time.monotonic()
-    with pytest.raises(EngineError, match=r"wrote nothing to its log for \d+ s \(10 times the longest interval"):
+    with pytest.raises(EngineError, match=r"wrote nothing to its log for \d+ s \(3 times the longest interval"):
         process.run_engine(["bash", "-c", beats], workdir=tmp_path, stall=600)
     assert time.monotonic() - t < 60
 
 
 def test_a_hung_yade_is_stopped_within_its_rhythm(tmp_path, monkeypatch):
-    """A real YADE that prints a few progress lines, then hangs: stopped after 10 of its intervals (floor
-    lowered for the test), not after [settle] stall."""
+    """A real YADE that prints a few progress lines, then hangs: stopped after a few of its intervals (beats
+    and floor lowered for the test), not after [settle] stall."""
     from grainforge.engines import process
     from grainforge.engines.yade import run_yade
 
@@ -698,6 +699,7 @@ def test_a_hung_yade_is_stopped_within_its_rhythm(tmp_path, monkeypatch):
 
     require_engine("yade")
     monkeypatch.setattr(process, "STALL_FLOOR", 3.0)
+    monkeypatch.setattr(process, "STALL_BEATS", 3.0)
     script = tmp_path / "hang.py"
     script.write_text(
         "import time\nfor i in range(5):\n    print('grainforge: step %d' % i, flush=True)\n    time.sleep(1.0)\n"

@@ -115,14 +115,19 @@ def test_long_grains_in_3d(long_3d):
 def test_h_and_sigma_follow_the_grain_size(snow):
     seg = segment(snow.data)
     assert seg.split["h"] == pytest.approx(0.5, abs=0.05) and seg.split["sigma"] == pytest.approx(1.0, abs=0.1)
-    fine = ndi.zoom(snow.data.astype(np.float32), 2, order=1)  # the snow at half its voxel size
-    big = segment(fine, min_size=256)
-    assert big.split["half_width"] == pytest.approx(2 * seg.split["half_width"], rel=0.15)
-    assert abs(big.n_grains / seg.n_grains - 1) <= 0.10
     # at twice its voxel size (grains some 7 voxels across) the median filter is left out
     coarse = segment(ndi.zoom(snow.data.astype(np.float32), 0.5, order=1), min_size=4)
     assert coarse.denoise == 0 and seg.denoise == 3
     assert abs(coarse.n_grains / seg.n_grains - 1) <= 0.10
+
+
+@pytest.mark.slow  # 35 s: a 200^3 segmentation
+def test_the_snow_at_half_its_voxel_size_gives_its_grains(snow):
+    seg = segment(snow.data)
+    fine = ndi.zoom(snow.data.astype(np.float32), 2, order=1)
+    big = segment(fine, min_size=256)
+    assert big.split["half_width"] == pytest.approx(2 * seg.split["half_width"], rel=0.15)
+    assert abs(big.n_grains / seg.n_grains - 1) <= 0.10
 
 
 # ---------------------------------------------------------------------------------------------- phases

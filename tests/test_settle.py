@@ -221,6 +221,7 @@ def test_liggghts_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
     assert (final.centers[:, 2] - final.radii).min() == pytest.approx(0.0, abs=0.2)
 
 
+@pytest.mark.slow  # 76 s; LIGGGHTS settles in the default run in test_settle_start and test_lammps' decks
 def test_liggghts_pours_every_scan_grain_into_the_cylinder_and_loses_none(snow_segmentation, tmp_path):
     """The demo's settle in LIGGGHTS on the scan's own grains: every grain of the snow scan (8-sphere fitted
     clumps, as the demo's), poured from rest into the scan's inscribed cylinder with the demo's material
