@@ -59,6 +59,10 @@ O.engines = [
     PyRunner(command="print('grainforge: step %d (running)' % O.iter, flush=True)", realPeriod=10),
 ]
 O.dt = cfg["dt"]
+for b in O.bodies:  # the clumps' ghost members touch nothing; "ghost_bounds": false leaves them out of the collider
+    if b.groupMask == 0 and not cfg.get("ghost_bounds", True):
+        b.bounded = False
+O.timingEnabled = bool(cfg.get("timing", False))  # per-engine seconds into result.json ("timing")
 print(
     "grainforge: %d clumps, %d facets, dt %.4g s (PWaveTimeStep %.4g s)"
     % (len(clumps), len(walls), O.dt, utils.PWaveTimeStep()),
@@ -97,5 +101,7 @@ for i, c in enumerate(clumps):
         out["lost"].append(i)
         p1, R1 = [float("nan")] * 3, np.full((3, 3), float("nan"))
     out["clumps"].append({"id": i, "p0": frames0[i][0], "R0": frames0[i][1], "p1": p1, "R1": R1.tolist()})
+if O.timingEnabled:
+    out["timing"] = {"%s:%s" % (i, type(e).__name__): e.execTime * 1e-9 for i, e in enumerate(O.engines)}
 with open(cfg["out"], "w") as f:
     json.dump(out, f)  # NaN is written as NaN, which Python's json reads back
