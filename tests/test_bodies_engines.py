@@ -54,7 +54,7 @@ def test_yade_balanced_members_are_predicted_and_exact_for_a_large_grain(snow_bo
     assert res[-1]["inertia_error"] < 0.01 and res[-1]["centre_offset_over_deq"] < 0.01
 
 
-@pytest.mark.parametrize("spheres", [8, 20])
+@pytest.mark.parametrize("spheres", [8, pytest.param(20, marks=pytest.mark.slow)])
 def test_yade_frame_is_the_grains_for_every_snow_grain(snow_segmentation, spheres):
     """The prediction over every snow grain: with ghost members every clump's frame is the grain's; the
     density balance alone leaves an error where members cluster in a grain's thick part."""

@@ -8,6 +8,7 @@ import trimesh
 from grainforge import mesh
 
 
+@pytest.mark.slow  # 29 s: the winding number at every voxel
 def test_rasterize_matches_the_exact_inside_test():
     from grainforge.mesh import winding_number
 

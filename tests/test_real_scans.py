@@ -78,6 +78,7 @@ def test_a_trend_too_small_to_matter_is_left_and_said(snow):
     assert not seg.trend.applied and 0 < seg.trend.share < 0.1
 
 
+@pytest.mark.slow  # 10 s; radial trends (2D) stay in the default run
 def test_an_axial_gradient_in_3d_is_removed(long_3d):
     ph = tube_scan(ndim=3, aspect=1.5, size=96, height=40, semi=3.5, trend=0.0, axial=0.25, seed=2)
     t = fit_trend(ph.image, ph.inside, phases=2, centre=ph.centre, radius=ph.radius)

@@ -65,6 +65,7 @@ def test_auto_finds_a_blank_frame(snow, ndim):
 
 
 # ---------------------------------------------------------------------------------------------- segmenting in it
+@pytest.mark.slow  # 25 s
 def test_cylinder_scan_matches_the_same_grains_without_background(cyl):
     img, clean, disk = cyl
     truth = np.broadcast_to(disk, img.shape)
@@ -255,6 +256,7 @@ def test_the_cli_stops_a_one_grain_scene_without_a_traceback(tmp_path, cyl):
     assert not (tmp_path / "out" / "labels.tif").exists()
 
 
+@pytest.mark.slow  # 11 s; test_generation_from_a_cylinder_scan runs a cylinder scene
 def test_a_scene_with_a_cylinder_region_says_what_it_found(tmp_path, cyl):
     img, _, _ = cyl
     np.save(tmp_path / "cyl.npy", img)

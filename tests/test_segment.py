@@ -39,6 +39,7 @@ def test_border_flags_match_a_brute_force_check(snow_segmentation):
     assert 0 < snow_segmentation.border.sum() < snow_segmentation.n_grains
 
 
+@pytest.mark.slow  # 8 s
 def test_h_trades_over_against_under_segmentation(snow):
     counts = [segment(snow, h=h).n_grains for h in (0.3, 0.5, 1.0, 2.0)]
     assert counts == sorted(counts, reverse=True) and counts[0] > counts[-1] * 1.5
@@ -169,6 +170,7 @@ def test_merging_small_regions_keeps_the_smallest_first_rule():
     assert _merge_small(iso, 2).max() == 0
 
 
+@pytest.mark.slow  # 13 s
 def test_h_maxima_is_skimages_voxel_for_voxel(snow_segmentation):
     """grainforge's flood h-maxima against skimage's reconstruction: the snow scan's smoothed distance
     transform (the real use), and images made of exact ties and plateaus, 2D and 3D, where rounding

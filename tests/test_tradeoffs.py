@@ -56,6 +56,7 @@ def quick(tmp_path_factory):
     return out, json.loads((out / "tradeoffs.json").read_text()), proc.stdout
 
 
+@pytest.mark.slow  # the quick benchmark run: 26 s
 def test_quick_run_writes_measured_points_and_figures(quick):
     out, data, stdout = quick
     _check_shape(data, min_settings=2)
@@ -72,6 +73,7 @@ def test_quick_run_writes_measured_points_and_figures(quick):
     assert r[1]["errors"]["defective_after"] < r[0]["errors"]["defective_after"]
 
 
+@pytest.mark.slow  # the quick benchmark run
 def test_quick_generate_point_is_the_pack_the_stage_makes(quick):
     """The default point's errors are those of the pack `generate` makes with those settings (same seed, same
     pack bit for bit), measured here independently of the benchmark."""

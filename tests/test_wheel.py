@@ -16,6 +16,7 @@ from conftest import ROOT, require_engine
 
 
 @pytest.mark.engine
+@pytest.mark.slow  # 33 s: a fresh virtual environment
 def test_a_wheel_in_a_fresh_environment_settles_and_exports(tmp_path, snow):
     require_engine("yade")
     wheels = tmp_path / "wheels"
