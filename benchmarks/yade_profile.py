@@ -55,6 +55,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--engine-dir", default=None)
     ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--repeat", type=int, default=1, help="runs per setting; the table gives the median")
     args = ap.parse_args(argv)
     found = [args.engine_dir] if args.engine_dir else sorted(glob.glob("out/snow/.cache/settle-*/engine"))
     if not found or not Path(found[-1], "config.json").is_file():
@@ -62,7 +63,13 @@ def main(argv=None):
     src = Path(found[-1])
     n_clumps = len(json.loads((src / "result.json").read_text())["clumps"]) if (src / "result.json").exists() else None
     spheres = sum(1 for line in (src / "clumps.txt").read_text().splitlines() if line and not line.startswith("#"))
-    rows = [one(src, args.steps, t, g) for t in (1, 2) for g in (True, False)]
+    rows = []
+    for t in (1, 2):
+        for g in (True, False):
+            runs = [one(src, args.steps, t, g) for _ in range(args.repeat)]
+            best = sorted(runs, key=lambda r: r["steps_per_second"])[len(runs) // 2]
+            best["all_steps_per_second"] = [r["steps_per_second"] for r in runs]
+            rows.append(best)
     d_eq = json.loads((src / "config.json").read_text())["mean_diameter"]
     base = {r["threads"]: np.array(r["end"]) for r in rows if r["ghost_bounds"]}
     print(f"YADE, {n_clumps} clumps, {spheres} member spheres (ghosts not counted), {args.steps} steps, {date.today()}")
