@@ -33,7 +33,7 @@ from typing import Any, Callable
 
 from . import __version__
 from .errors import DiskFullError, InputError, SceneError
-from .io.atomic import atomic_path, write_json
+from .io.atomic import atomic_path, disk_full, write_json
 
 __all__ = ["Param", "Stage", "Context", "Scene", "parse_scene", "Step", "plan", "run"]
 
@@ -1636,17 +1636,13 @@ def _publish(manifest, name: str, src: Path, digests: dict, folder: bool) -> boo
 def _digests(done: dict, rel: str, src: Path, folder: bool) -> dict:
     """What publishing ``src`` (``rel`` in its stage's folder) writes: ``{path under the output: [size,
     sha256]}``, from the stage's record where it has one."""
-    from .io.guard import digest_folder
+    from .io.guard import digest_file, digest_folder
 
     files = done.get("files") or {}
     if folder:
         out = {k[len(rel) + 1 :]: v for k, v in files.items() if k.startswith(rel + "/")}
         return out or digest_folder(src)
-    if rel in files:
-        return {"": files[rel]}
-    from .io.guard import digest_file
-
-    return {"": digest_file(src)}
+    return {"": files[rel] if rel in files else digest_file(src)}
 
 
 def _run_locked(scene: Scene, progress: bool) -> dict:
@@ -1691,15 +1687,14 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
                 t0 = time.perf_counter()
                 try:
                     metrics, value = stage.run(scene.params[step.stage], inputs, tmpdir, ctx)
-                except (OSError, DiskFullError) as exc:
-                    from .io.atomic import disk_full
-
-                    full = exc if isinstance(exc, DiskFullError) else disk_full(exc, exc.filename or tmpdir)
+                except DiskFullError:
+                    shutil.rmtree(tmpdir, ignore_errors=True)  # the space it took back
+                    raise
+                except OSError as exc:
+                    full = disk_full(exc, exc.filename or tmpdir)
                     if full is None:
                         raise
-                    shutil.rmtree(tmpdir, ignore_errors=True)  # the space it took back
-                    if full is exc:
-                        raise
+                    shutil.rmtree(tmpdir, ignore_errors=True)
                     raise full from exc
                 seconds = time.perf_counter() - t0
                 done = {

@@ -584,6 +584,7 @@ def settle(
         outside = ~container.contains(np.nan_to_num(poses[:, :3], nan=np.inf), top=np.inf)
     escaped = np.array(sorted(lost | set(np.flatnonzero(outside).tolist())), int)
     write_poses(workdir / "poses.csv", poses)
+    rate = float(res["steps"]) * len(bodies.radii) / max(seconds, 1e-9)  # sphere-steps per second
     log.info(
         "settle: %d steps of %d spheres in %.1f s with %s (%s): %.3g sphere-steps per second",
         int(res["steps"]),
@@ -591,7 +592,7 @@ def settle(
         seconds,
         engine,
         ", ".join(f"{res[k]} {k}" for k in ("threads", "ranks") if k in res) or "one process",
-        float(res["steps"]) * len(bodies.radii) / max(seconds, 1e-9),
+        rate,
     )
     return SettleResult(
         engine=engine,
@@ -612,7 +613,7 @@ def settle(
         costs=res.get("costs", {}),
         pace={
             **{k: int(res[k]) for k in ("threads", "ranks") if k in res},
-            "sphere_steps_per_second": float(res["steps"]) * len(bodies.radii) / max(seconds, 1e-9),
+            "sphere_steps_per_second": rate,
         },
     )
 

@@ -40,7 +40,7 @@ from .physics import (
     open_walls,
     settled_from_start,
 )
-from .process import EngineRun, fill_template, find_engine, line_buffered, mpi_command, run_engine
+from .process import EngineRun, cap_to_cores, fill_template, find_engine, line_buffered, mpi_command, run_engine
 
 __all__ = [
     "CONTACT_LAW",
@@ -591,6 +591,7 @@ def settle(
     )
     bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (lammps)") if progress else None
     nranks = default_ranks() if ranks is None else int(ranks)
+    nranks = cap_to_cores(nranks, "[settle] ranks", oversubscribe=oversubscribe)
     run = run_deck(
         deck,
         ranks=nranks,
@@ -601,7 +602,7 @@ def settle(
         stall=stall,
     )
     res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic)
-    res["ranks"] = nranks if oversubscribe else min(nranks, available_cpus())
+    res["ranks"] = nranks
     res["costs"] = log_costs(run.log_text())
     return res, run
 

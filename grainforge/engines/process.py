@@ -207,18 +207,23 @@ def _with_parent_death(cmd: tuple, signal: str = "TERM") -> tuple:
     return (setpriv, "--pdeathsig", signal, "--", *cmd) if setpriv else cmd
 
 
+def _stat_fields(pid) -> list[str] | None:
+    """The fields of ``/proc/PID/stat`` after the command name (index 0: the state, 1: the parent), or None
+    when the process is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat[stat.rindex(")") + 2 :].split()
+
+
 def _descendants(pid: int) -> list[int]:
     """Every process below ``pid`` now (from ``/proc``): MPI ranks sit in process groups of their own."""
     children: dict[int, list[int]] = {}
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
-        children.setdefault(ppid, []).append(int(entry.name))
+        fields = _stat_fields(entry.name) if entry.name.isdigit() else None
+        if fields is not None:
+            children.setdefault(int(fields[1]), []).append(int(entry.name))
     out, todo = [], [pid]
     while todo:
         for c in children.get(todo.pop(), []):
@@ -231,13 +236,16 @@ def _end_group(proc):
     """End ``proc``, its process group and every process below it: SIGTERM, then SIGKILL after 5 s."""
     import signal
 
-    below = _descendants(proc.pid) if Path("/proc").is_dir() else []
-    for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0)):
-        for pid in below:
+    def kill_each(pids, sig):
+        for pid in pids:
             try:
                 os.kill(pid, sig)
             except (ProcessLookupError, PermissionError):
                 pass
+
+    below = _descendants(proc.pid) if Path("/proc").is_dir() else []
+    for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0)):
+        kill_each(below, sig)
         try:
             os.killpg(proc.pid, sig)
         except (ProcessLookupError, PermissionError):
@@ -251,11 +259,7 @@ def _end_group(proc):
         os.killpg(proc.pid, signal.SIGKILL)
     except (ProcessLookupError, PermissionError):
         pass
-    for pid in below:  # ranks in groups of their own that outlive mpirun
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
+    kill_each(below, signal.SIGKILL)  # ranks in groups of their own that outlive mpirun
 
 
 def _wait(proc, log_path, t0, timeout, progress, stall):
@@ -347,12 +351,9 @@ def _own_ticks() -> int:
     """CPU clock ticks (user + system) spent by this process and every process below it, all threads."""
     total = 0
     for pid in (os.getpid(), *_descendants(os.getpid())):
-        try:
-            stat = Path(f"/proc/{pid}/stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2 :].split()
-        total += int(fields[11]) + int(fields[12])  # utime, stime
+        fields = _stat_fields(pid)
+        if fields is not None:
+            total += int(fields[11]) + int(fields[12])  # utime, stime
     return total
 
 

@@ -212,11 +212,12 @@ def settle(
     write_body_table(workdir / "bodies.csv", si)
     (workdir / "config.json").write_text(json.dumps(config, indent=1))
     bar = (r"grainforge: step (\d+)", int(max_steps), "settle (yade)") if progress else None
+    n_threads = yade_threads(threads, oversubscribe=oversubscribe)
     run = run_yade(
         resource("yade_scripts", "settle.py"),
         "config.json",
         workdir=workdir,
-        threads=threads,
+        threads=n_threads,
         oversubscribe=oversubscribe,
         expect=["result.json"],
         timeout=timeout,
@@ -238,7 +239,7 @@ def settle(
         "lost": res.get("lost", []),
         "history": res.get("history", {}),
         "poses": poses,
-        "threads": int(next(c[2:] for c in run.command if c.startswith("-j"))),
+        "threads": n_threads,
     }, run
 
 
