@@ -11,7 +11,12 @@ with ``--porosity-levels``: the range the material reaches (pours at its own fri
 `grainforge.settle.deposit`), then a loose, a medium and a dense target at 85, 50 and 15 % of it, the two pours
 shared by the three searches. A row's pours and steps count the shared ones.
 
+With ``--relax turn translate``: the generated start's overlaps removed by moves and turns (`relax`'s default)
+and by translations alone (``turns=False``), one row each, with the relaxation's seconds and how far it lifted
+the pack's top.
+
 Run:  python benchmarks/settle_start.py [OUT] [--engine yade] [--starts pour generated] [--friction 0.5 0.9]
+      [--relax turn translate]
       [--porosity 0.37 0.40] [--porosity-levels] [--bodies BODIES.npz | --spheres N] [--damping 0.4]
 (OUT: the demo's output folder, ``out/snow`` by default.)
 """
@@ -39,6 +44,13 @@ def main(argv=None):
     p.add_argument("--friction", nargs="+", type=float, default=[0.5])
     p.add_argument("--max-steps", type=int, default=150000)
     p.add_argument("--damping", type=float, default=0.4, help="YADE's numerical damping (every run)")
+    p.add_argument(
+        "--relax",
+        nargs="+",
+        default=["turn"],
+        choices=["turn", "translate"],
+        help="the generated start's relaxation: moves and turns (the default), translations alone, or both",
+    )
     p.add_argument("--porosity", nargs="+", type=float, default=[], help="interior porosities to reach (pour start)")
     p.add_argument(
         "--porosity-levels",
@@ -56,7 +68,7 @@ def main(argv=None):
     from grainforge.engines import Material, contact_young, engine_module
     from grainforge.io.images import read_image
     from grainforge.sample import Sample
-    from grainforge.settle import settle_pack, settle_to_porosity
+    from grainforge.settle import build_poses, relax, settle_pack, settle_to_porosity
 
     out = Path(args.out)
     labels = read_image(_cached(out, "refine", "refined_labels.tif")).data
@@ -76,14 +88,18 @@ def main(argv=None):
     print(f"{len(bodies)} bodies, {bodies.radii.size} spheres, E = {young:.3g} Pa, {args.engine}\n")
     if args.starts:
         print(
-            "| start | friction | steps | seconds | settled | porosity interior (generated) | wall zone (generated) | "
-            "S2 error interior | coordination (generated) | fabric anisotropy (generated) | move / d_eq median, p95 | "
-            "pairs > 1 % | walls > 1 % |"
+            "| start | friction | relax s | relax rise / d_eq | steps | seconds | settled | porosity interior "
+            "(generated) | wall zone (generated) | S2 error interior | coordination (generated) | fabric anisotropy "
+            "(generated) | move / d_eq median, p95 | pairs > 1 % | walls > 1 % |"
         )
-        print("|" + "---|" * 13)
+        print("|" + "---|" * 15)
+    runs = [(start, kind) for start in args.starts for kind in (args.relax if start == "generated" else [""])]
     for mu in args.friction:
-        for start in args.starts:
+        for start, kind in runs:
             t0 = time.perf_counter()
+            rel = None
+            if kind == "translate":  # relaxed here, handed to the settle as its start poses
+                rel = relax(bodies, cyl, build_poses(bodies, (1.0, 1.0, 1.0)), turns=False)
             with tempfile.TemporaryDirectory() as tmp:
                 sp = settle_pack(
                     bodies,
@@ -101,8 +117,11 @@ def main(argv=None):
                     threads=2,
                     damping=args.damping,
                     rng=0,
+                    poses=None if rel is None else rel.poses,
                 )
             m, res = sp.measures, sp.result
+            rel = rel or res.relaxation
+            relaxed = f"{rel.seconds:.0f} | {rel.rise_over_deq:.2f}" if rel is not None else " | "
             chk = check(sp.bodies, cyl)
             move = (
                 f"{m['displacement_median_over_deq']:.2f}, {m['displacement_p95_over_deq']:.2f}"
@@ -110,7 +129,8 @@ def main(argv=None):
                 else ""
             )
             print(
-                f"| {start} | {mu} | {res.steps} | {time.perf_counter() - t0:.0f} | {res.settled} | "
+                f"| {start}{f' ({kind})' if kind else ''} | {mu} | {relaxed} | {res.steps} | "
+                f"{time.perf_counter() - t0:.0f} | {res.settled} | "
                 f"{m['porosity_interior']:.3f} ({m['porosity_interior_generated']:.3f}) | {m['porosity_wall']:.3f} "
                 f"({m['porosity_wall_generated']:.3f}) | {m['s2_max_abs_error']:.3f} | {m['coordination']:.2f} "
                 f"({m['coordination_generated']:.2f}) | {m['fabric_anisotropy']:.3f} "

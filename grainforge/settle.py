@@ -188,7 +188,8 @@ def build_poses(bodies, spacing) -> np.ndarray:
 @dataclass
 class Relaxation:
     """`relax`'s outcome: the ``poses``, the ``iterations`` taken, the largest body-pair penetration and wall
-    reach over d_eq before and after, and each body's ``displacement`` (length units)."""
+    reach over d_eq before and after, each body's ``displacement`` (length units) and ``turn`` (degrees), and
+    how far the top of the pack rose (``rise``, length units: the highest body centroid after over before)."""
 
     poses: np.ndarray
     iterations: int
@@ -198,9 +199,12 @@ class Relaxation:
     final_wall_over_deq: float
     displacement: np.ndarray
     seconds: float
+    turn: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rise_over_deq: float = 0.0
 
     def summary(self) -> dict:
-        """The relaxation's figures: rounds, penetration and wall reach before and after, seconds, bodies moved."""
+        """The relaxation's figures: rounds, penetration and wall reach before and after, seconds, bodies moved,
+        the median turn (degrees) and the rise of the pack's top over the median d_eq."""
         return {
             "relax_rounds": self.iterations,
             "initial_penetration_over_deq": self.initial_max_over_deq,
@@ -209,6 +213,8 @@ class Relaxation:
             "relaxed_wall_over_deq": self.final_wall_over_deq,
             "relax_seconds": self.seconds,
             "relax_moved_bodies": int(np.count_nonzero(self.displacement > 0)),
+            "relax_turn_median_deg": float(np.median(self.turn)) if len(self.turn) else 0.0,
+            "relax_rise_over_deq": self.rise_over_deq,
         }
 
 
@@ -226,18 +232,61 @@ def _candidates(pos, radii, sb, skin):
     return a[gap > 0], b[gap > 0]
 
 
-def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 400) -> Relaxation:
-    """Separate overlapping bodies by the smallest translations that do it (their turns kept), until no
-    body pair penetrates more than ``target`` of the smaller equivalent diameter and no body reaches
-    through the container's walls or floor more than ``target`` of its own.
+def _per_body(sb, values, n):
+    """Sum rows of ``values`` (one per sphere, 3 columns) over each sphere's body: shape (n, 3)."""
+    return np.stack([np.bincount(sb, values[:, k], minlength=n) for k in range(3)], axis=1)
 
-    The translations minimise the sum of squared overlaps of the member spheres of different bodies and
-    of the spheres through the walls (each overlap measured past a gap of half the target), by L-BFGS
-    (scipy) from the start poses: the minimiser walks downhill from the arrangement it is given, so
-    bodies move only as far as their overlaps need and nothing is thrown apart (no dynamics, no
-    velocities). The sphere pairs are listed within a skin of half the smallest member radius; each
-    minimisation (a round) keeps every body within half the skin of where it began, so no pair off the
-    list can meet, and the next round lists them again. Written here because no packing library removes
+
+def _overlap_energy(a, b, gap, walls, container, radii, h):
+    """The sum of squared overlaps of sphere pairs ``a``-``b`` (past ``gap``) and of spheres ``walls`` through
+    the container (past their own gap, ``walls = (indices, gaps)``), and its gradient per sphere, as a function
+    of the sphere centres."""
+    w, wall_gap = walls
+
+    def energy(P):
+        e = 0.0
+        grad = np.zeros_like(P)
+        if len(a):
+            d = P[a] - P[b]
+            dist = np.maximum(np.linalg.norm(d, axis=1), 1e-300)
+            over = np.maximum(radii[a] + radii[b] + gap - dist, 0.0)
+            e += float(over @ over)
+            g = (-2.0 * over / dist)[:, None] * d  # d energy / d P[a]
+            grad += _per_body(a, g, len(P)) - _per_body(b, g, len(P))
+        if len(w):
+            pw, rw = P[w], radii[w] + wall_gap
+            pen = container.penetration(pw, rw)
+            e += float(pen @ pen)
+            hit = pen > 0
+            if hit.any():  # the container's penetration has no gradient of its own: central differences
+                gw = np.zeros((int(hit.sum()), 3))
+                for k in range(3):
+                    step = np.zeros(3)
+                    step[k] = h
+                    gw[:, k] = (
+                        container.penetration(pw[hit] + step, rw[hit]) - container.penetration(pw[hit] - step, rw[hit])
+                    ) / (2 * h)
+                grad[w[hit]] += 2.0 * pen[hit][:, None] * gw
+        return e, grad
+
+    return energy
+
+
+def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 400, turns: bool = True) -> Relaxation:
+    """Separate overlapping bodies by the smallest moves that do it, until no body pair penetrates more than
+    ``target`` of the smaller equivalent diameter and no body reaches through the container's walls or floor
+    more than ``target`` of its own.
+
+    The moves (a translation and, with ``turns``, a small turn of each body) minimise the sum of squared
+    overlaps of the member spheres of different bodies and of the spheres through the walls (each overlap
+    measured past a gap of half the target), by L-BFGS (scipy) from the start poses: the minimiser walks
+    downhill from the arrangement it is given, so bodies move only as far as their overlaps need and nothing is
+    thrown apart (no dynamics, no velocities). The sphere pairs are listed within a skin of the smallest member
+    radius; each minimisation (a round) keeps every member sphere within half the skin of where it began,
+    so no pair off the list can meet, and the next round lists them again. A round turns a body by the rotation
+    vector it finds (linear in the round, applied exactly after it). Turning lets neighbours slide past one
+    another where translations alone push the whole column up: on the demo's bodies the pack's top rises by
+    0.09 d_eq with turns and 0.86 without (docs/benchmarks.md). Written here because no packing library removes
     the overlaps of clumps of spheres inside a container.
 
     Parameters
@@ -245,17 +294,22 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
     bodies : BodySet
         As built; ``poses`` place them.
     container : Container
+        The walls and floor the bodies must stay inside.
     poses : ndarray, shape (n, 7)
+        Start poses (x, y, z, qw, qx, qy, qz), the pack's length unit.
     target : float
         Largest penetration left, over d_eq (the check's tolerance is 0.01).
     max_rounds : int
         Pair lists (minimisations); an `InputError` when the overlaps are not removed in this many.
+    turns : bool
+        Let the bodies turn as well as move (``False``: translations only, their orientations kept).
 
     Returns
     -------
     Relaxation
     """
     from scipy.optimize import minimize
+    from scipy.spatial.transform import Rotation
 
     from .parallel import one_blas_thread
 
@@ -265,13 +319,13 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
     radii = bodies.radii
     deq = 2.0 * bodies.equivalent_radius
     rots = np.stack([quat_to_matrix(q) for q in poses[:, 3:]])
-    offsets = np.einsum("kij,kj->ki", rots[sb], bodies.centers - bodies.centroid[sb])
+    local = bodies.centers - bodies.centroid[sb]
     start = np.array(poses[:, :3], float)
-    skin = 0.5 * float(radii.min())
+    skin = float(radii.min())
     h = 0.01 * float(radii.min())
     wall_gap = 0.5 * target * deq[sb]  # per sphere: the wall gap aimed at
 
-    def worst(t):
+    def worst(offsets, t):
         pos = offsets + t[sb]
         a, b = _candidates(pos, radii, sb, 0.0)
         rel = 0.0
@@ -281,11 +335,13 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
         wall = float(np.max(container.penetration(pos, radii) / deq[sb], initial=0.0))
         return rel, wall
 
-    first = worst(start)
     t = start.copy()
+    offsets = np.einsum("kij,kj->ki", rots[sb], local)
+    first = worst(offsets, t)
     rounds = 0
     while True:
-        now = worst(t)
+        offsets = np.einsum("kij,kj->ki", rots[sb], local)
+        now = worst(offsets, t)
         if now[0] <= target and now[1] <= target:
             break
         if rounds >= max_rounds:
@@ -297,58 +353,52 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
         rounds += 1
         pos = offsets + t[sb]
         a, b = _candidates(pos, radii, sb, skin)
-        gap = 0.5 * target * np.minimum(deq[sb[a]], deq[sb[b]])
-        reach_a, reach_b = sb[a], sb[b]
         w = np.flatnonzero(container.penetration(pos, radii + skin) > 0)
-        t_ref = t.copy()
+        energy_of = _overlap_energy(
+            a, b, 0.5 * target * np.minimum(deq[sb[a]], deq[sb[b]]), (w, wall_gap[w]), container, radii, h
+        )
 
         def energy(x):
-            T = x.reshape(n, 3)
-            P = offsets + T[sb]
-            grad = np.zeros((n, 3))
-            e = 0.0
-            if len(a):
-                d = P[a] - P[b]
-                dist = np.maximum(np.linalg.norm(d, axis=1), 1e-300)
-                over = np.maximum(radii[a] + radii[b] + gap - dist, 0.0)
-                e += float(over @ over)
-                g = (-2.0 * over / dist)[:, None] * d  # d energy / d P[a]
-                for k in range(3):
-                    grad[:, k] += np.bincount(reach_a, g[:, k], minlength=n) - np.bincount(
-                        reach_b, g[:, k], minlength=n
-                    )
-            if len(w):
-                pw, rw = P[w], radii[w] + wall_gap[w]
-                pen = container.penetration(pw, rw)
-                e += float(pen @ pen)
-                hit = pen > 0
-                if hit.any():
-                    gw = np.zeros((len(w), 3))
-                    for k in range(3):
-                        step = np.zeros(3)
-                        step[k] = h
-                        gw[hit, k] = (
-                            container.penetration(pw[hit] + step, rw[hit])
-                            - container.penetration(pw[hit] - step, rw[hit])
-                        ) / (2 * h)
-                    g = 2.0 * pen[:, None] * gw
-                    for k in range(3):
-                        grad[:, k] += np.bincount(sb[w], g[:, k], minlength=n)
-            return e, grad.ravel()
+            move = x.reshape(n, 6)
+            e, g = energy_of(offsets + np.cross(move[sb, 3:], offsets) + move[sb, :3])
+            return e, np.concatenate([_per_body(sb, g, n), _per_body(sb, np.cross(offsets, g), n)], axis=1).ravel()
 
-        # each coordinate within skin / (2 sqrt 3) of the round's start: no pair off the list can meet
-        box = skin / (2.0 * np.sqrt(3.0))
-        bounds = list(zip((t_ref - box).ravel(), (t_ref + box).ravel()))
+        # every member within half the skin of where the round began (a translation within skin / (4 sqrt 3)
+        # per axis, a turn whose arc at the farthest member is as long), so no pair off the list can meet
+        reach = np.zeros(n)
+        np.maximum.at(reach, sb, np.linalg.norm(offsets, axis=1))
+        box = skin / (4.0 * np.sqrt(3.0)) * (1.0 if turns else 2.0)
+        spin = np.where(reach > 0, box / np.maximum(reach, 1e-300), 0.0) if turns else np.zeros(n)
+        lo = np.concatenate([t - box, -np.repeat(spin[:, None], 3, 1)], axis=1).ravel()
+        hi = np.concatenate([t + box, np.repeat(spin[:, None], 3, 1)], axis=1).ravel()
+        x0 = np.concatenate([t, np.zeros((n, 3))], axis=1).ravel()
         with one_blas_thread():
             out = minimize(
-                energy, t.ravel(), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": 500, "gtol": 1e-14}
+                energy,
+                x0,
+                jac=True,
+                method="L-BFGS-B",
+                bounds=list(zip(lo, hi)),
+                options={"maxiter": 500, "gtol": 1e-14},
             )
-        t = out.x.reshape(n, 3)
-        moved_by = float(np.max(np.linalg.norm(t - t_ref, axis=1)))
-        log.debug("relax round %d: energy %.3g, %d iterations, moved %.3g", rounds, out.fun, out.nit, moved_by)
-    end = worst(t)
+        move = out.x.reshape(n, 6)
+        t_ref, t = t, move[:, :3].copy()
+        if turns:
+            rots = np.einsum("kij,kjl->kil", Rotation.from_rotvec(move[:, 3:]).as_matrix(), rots)
+        log.debug(
+            "relax round %d: energy %.3g, %d iterations, moved %.3g",
+            rounds,
+            out.fun,
+            out.nit,
+            float(np.max(np.linalg.norm(t - t_ref, axis=1))),
+        )
+    end = worst(np.einsum("kij,kj->ki", rots[sb], local), t)
     out_poses = np.array(poses, float)
     out_poses[:, :3] = t
+    if turns:
+        out_poses[:, 3:] = np.stack([matrix_to_quat(r) for r in rots])
+    start_rots = np.stack([quat_to_matrix(q) for q in poses[:, 3:]])
+    cos = np.clip((np.einsum("kij,kij->k", rots, start_rots) - 1.0) / 2.0, -1.0, 1.0)  # trace(R R0^T) = 1 + 2 cos
     return Relaxation(
         poses=out_poses,
         iterations=rounds,
@@ -358,6 +408,8 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
         final_wall_over_deq=end[1],
         displacement=np.linalg.norm(t - start, axis=1),
         seconds=time.perf_counter() - t0,
+        turn=np.degrees(np.arccos(cos)),
+        rise_over_deq=float((t[:, 2].max() - start[:, 2].max()) / np.median(deq)),
     )
 
 

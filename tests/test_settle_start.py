@@ -26,8 +26,8 @@ def small_pack(snow_sample):
     """A generated pack in a cylinder (48 x 56 x 56 voxels), its 8-sphere greedy covers and its container.
 
     The covers (``iterations = 0``), which bulge least past the voxels: fitted clumps overlap their neighbours
-    more at the build poses, and on a pack this low the relaxation lifts the column by those overlaps (median
-    move 0.42 d_eq fitted against 0.20 for the covers, docs/benchmarks.md)."""
+    more at the build poses, and on a pack this low a relaxation by translations alone lifts the column by those
+    overlaps (median move 0.42 d_eq fitted against 0.20 for the covers, docs/benchmarks.md)."""
     pack = generate(snow_sample, cylinder_mask((48, 56, 56)), rng=2, template=24, overlap=6)
     bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=8, mesh_faces=None, workers=1, iterations=0)
     r = 28.0
@@ -79,10 +79,26 @@ def test_relax_removes_the_overlaps_and_raises_no_pair(small_pack):
     was = {tuple(p): d for p, d in zip(before.pairs.tolist(), before.depth_over_deq)}
     for p, d in zip(after.pairs.tolist(), after.depth_over_deq):
         assert d <= max(was.get(tuple(p), 0.0), 0.004) + 1e-9, f"pair {p} went from {was.get(tuple(p))} to {d}"
-    assert np.allclose(rx.poses[:, 3:], start[:, 3:])  # turns kept
+    assert np.allclose(np.linalg.norm(rx.poses[:, 3:], axis=1), 1.0)  # turned by rotations
     deq = 2 * bodies.equivalent_radius
     assert np.median(rx.displacement / deq) < 0.2  # moved locally, not blown apart
     assert rx.initial_max_over_deq == pytest.approx(before.max_penetration_over_deq)
+    assert rx.summary()["relax_rise_over_deq"] == pytest.approx(rx.rise_over_deq)
+
+
+def test_relax_turning_the_bodies_lifts_the_pack_less_than_moving_them(small_pack):
+    """Translations alone remove a column's overlaps by pushing it up; turns let neighbours slide past one
+    another. Both leave no pair over the target; translations alone keep every orientation."""
+    pack, bodies, cyl = small_pack
+    start = build_poses(bodies, pack.spacing)
+    turned = relax(bodies, cyl, start, target=0.004)
+    moved_only = relax(bodies, cyl, start, target=0.004, turns=False)
+    for rx in (turned, moved_only):
+        assert check(moved(bodies, rx.poses), cyl, tolerance=0.01).max_penetration_over_deq <= 0.004 + 1e-9
+    assert np.allclose(moved_only.poses[:, 3:], start[:, 3:]) and np.all(moved_only.turn < 1e-6)
+    assert np.median(turned.turn) > 0.1  # degrees: the bodies did turn
+    assert turned.rise_over_deq < moved_only.rise_over_deq
+    assert np.median(turned.displacement) < np.median(moved_only.displacement)
 
 
 def test_relax_says_when_the_overlaps_cannot_go(small_pack):
