@@ -151,7 +151,39 @@ def _cmd_doctor(args) -> int:
                 f"{name:<9} {r['version']:<22} free fall over {r['t']:.3f} s: drop error "
                 f"{r['drop_rel_error']:.1e} {'ok' if ok else 'WRONG'} ({r['seconds']:.1f} s)"
             )
+        if getattr(args, "rates", False) and not failed:
+            _measure_rates(tmp)
     return 1 if failed else 0
+
+
+def _measure_rates(tmp) -> None:
+    """``doctor --rates``: every engine on the reference pack (`grainforge.settle.reference_rate`) on one and on
+    every CPU this process may use (LIGGGHTS: one), kept by `grainforge.engines.rates.record_rate`."""
+    from .engines.process import free_cores
+    from .engines.rates import record_rate
+    from .parallel import available_cpus
+    from .settle import reference_rate
+
+    cpus = available_cpus()
+    free = free_cores()
+    if free < cpus - 0.5:
+        print(
+            f"warning: {cpus - free:.1f} of {cpus} cores are busy with other work: the rates measured now are not "
+            "this machine's alone (run `grainforge doctor --rates` again on a quiet machine)"
+        )
+    print("\nrates alone on the reference pack (the snow scan's grains, 8-sphere clumps, at their places, 2 x 2 x 2):")
+    for engine in ("yade", "liggghts", "lammps"):
+        for n in sorted({1, cpus}) if engine != "liggghts" else [1]:
+            r = reference_rate(engine, f"{tmp}/rate-{engine}-{n}", parallel=n)
+            path = record_rate(engine, n, r["sphere_steps_per_second"], spheres=r["spheres"])
+            print(
+                f"{engine:<9} {n} {'thread' if engine == 'yade' else 'rank' if engine == 'lammps' else 'process'}"
+                f"{'s' if n > 1 else ''}: {r['sphere_steps_per_second']:.3g} sphere-steps/s ({r['steps']} steps of "
+                f"{r['spheres']} spheres in {r['seconds']:.1f} s, "
+                f"{r['pace'].get('cpu_share', float('nan')):.0%} of its cores busy, other processes "
+                f"{r['pace'].get('others_cores', float('nan')):.1f} cores)"
+            )
+    print(f"kept in {path}")
 
 
 #: ``grainforge clump``: a clump less precise than this is said to be a poor copy of its grain
@@ -304,7 +336,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--density", type=float, default=2650.0, help="for the LIGGGHTS template's mass")
     c.add_argument("-o", "--output", help="output folder (default: GRAIN_clump beside the grain)")
     c.set_defaults(func=_cmd_clump)
-    d = sub.add_parser("doctor", help="check that YADE and LIGGGHTS are installed and integrate correctly")
+    d = sub.add_parser("doctor", help="check that YADE, LIGGGHTS and LAMMPS are installed and integrate correctly")
+    d.add_argument(
+        "--rates",
+        action="store_true",
+        help="also measure each engine's sphere-steps per second on a reference pack, alone (run it on a quiet "
+        "machine: a settle then says how fast it ran against these)",
+    )
     d.set_defaults(func=_cmd_doctor)
     return p
 

@@ -17,6 +17,7 @@ to where the engine left it: a point p of the grain goes to R(q) (p - centroid_i
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import math
@@ -45,6 +46,7 @@ __all__ = [
     "settle_pack",
     "measure_settled",
     "settle_to_porosity",
+    "reference_rate",
     "deposit",
     "FRICTION_MAX",
     "voxelize",
@@ -629,6 +631,7 @@ def settle(
     )
     poses = np.asarray(res["poses"], float)
     seconds = time.perf_counter() - t0
+    pace = _pace(engine, res, run, len(bodies.radii), seconds)
     lost = set(res.get("lost", [])) | set(np.flatnonzero(~np.all(np.isfinite(poses), axis=1)).tolist())
     poses[sorted(lost)] = np.nan
     poses[:, :3] /= unit
@@ -636,16 +639,6 @@ def settle(
         outside = ~container.contains(np.nan_to_num(poses[:, :3], nan=np.inf), top=np.inf)
     escaped = np.array(sorted(lost | set(np.flatnonzero(outside).tolist())), int)
     write_poses(workdir / "poses.csv", poses)
-    rate = float(res["steps"]) * len(bodies.radii) / max(seconds, 1e-9)  # sphere-steps per second
-    log.info(
-        "settle: %d steps of %d spheres in %.1f s with %s (%s): %.3g sphere-steps per second",
-        int(res["steps"]),
-        len(bodies.radii),
-        seconds,
-        engine,
-        ", ".join(f"{res[k]} {k}" for k in ("threads", "ranks") if k in res) or "one process",
-        rate,
-    )
     return SettleResult(
         engine=engine,
         poses=poses,
@@ -663,11 +656,133 @@ def settle(
         start_poses=np.array(poses0, float),
         relaxation=relaxation,
         costs=res.get("costs", {}),
-        pace={
-            **{k: int(res[k]) for k in ("threads", "ranks") if k in res},
-            "sphere_steps_per_second": rate,
-        },
+        pace=pace,
     )
+
+
+def _pace(engine: str, res: dict, run, spheres: int, seconds: float) -> dict:
+    """How fast a settle ran: its threads or ranks, sphere-steps per second, the share of those cores the
+    engine's processes used (CPU over wall time), the cores other processes kept busy meanwhile (a warning
+    over half a core), and its rate over this machine's alone (`rates.rate_alone`) where ``grainforge doctor
+    --rates`` measured one; said in the log."""
+    from .engines.rates import rate_alone
+
+    parallel = {k: int(res[k]) for k in ("threads", "ranks") if k in res}
+    n = next(iter(parallel.values()), 1)
+    rate = float(res["steps"]) * spheres / max(seconds, 1e-9)
+    out = {**parallel, "sphere_steps_per_second": rate}
+    cpu = float(getattr(run, "cpu_seconds", float("nan")))
+    if math.isfinite(cpu) and run.seconds > 0:
+        out["cpu_share"] = cpu / (run.seconds * n)
+    alone = rate_alone(engine, n)
+    said = ""
+    if alone is not None:
+        out["sphere_steps_per_second_alone"] = float(alone["sphere_steps_per_second"])
+        out["rate_vs_alone"] = rate / out["sphere_steps_per_second_alone"]
+        said = f", {out['rate_vs_alone']:.2f} of this machine's rate alone (grainforge doctor, {alone['measured']})"
+    log.info(
+        "settle: %d steps of %d spheres in %.1f s with %s (%s): %.3g sphere-steps per second, %s of its cores busy%s",
+        int(res["steps"]),
+        spheres,
+        seconds,
+        engine,
+        ", ".join(f"{v} {k}" for k, v in parallel.items()) or "one process",
+        rate,
+        f"{out['cpu_share']:.0%}" if "cpu_share" in out else "an unknown share",
+        said,
+    )
+    others = float(getattr(run, "others_cores", float("nan")))
+    if math.isfinite(others):
+        out["others_cores"] = others
+        if others > 0.5:
+            log.warning(
+                "other processes kept %.1f cores busy on average while %s settled on %d: it ran slower than "
+                "alone (a quieter machine, or fewer [settle] threads or ranks beside that work)",
+                others,
+                engine,
+                n,
+            )
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _reference_pack():
+    """`reference_rate`'s bodies, box and start (made once a process): the snow scan's grains relaxed in a
+    box of the scan, laid 2 x 2 x 2 (about 21 000 spheres: enough for threads and ranks to share work)."""
+    from . import containers
+    from .bodies import BodySet, build_bodies
+    from .data import snow
+    from .segment import segment
+
+    labels = segment(snow()).labels
+    one = build_bodies(labels, spacing=(1.0, 1.0, 1.0), spheres=8, mesh_faces=None, workers=1, iterations=0)
+    nz, ny, nx = labels.shape
+    poses = relax(one, containers.box(float(nx), float(ny), float(nz)), build_poses(one, (1.0, 1.0, 1.0))).poses
+    tiles = [np.array([i * nx, j * ny, k * nz], float) for k in range(2) for j in range(2) for i in range(2)]
+    bodies = BodySet.from_bodies(list(one) * len(tiles))
+    start = np.concatenate([np.hstack([poses[:, :3] + shift, poses[:, 3:]]) for shift in tiles])
+    return bodies, containers.box(2.0 * nx, 2.0 * ny, 2.0 * nz), start
+
+
+def reference_rate(engine: str, workdir, *, parallel: int = 1, steps: int = 1000) -> dict:
+    """This machine's settle rate for ``engine``: the bundled snow scan's grains as 8-sphere clumps at their
+    places, their overlaps removed (`relax`), the scan's box laid 2 x 2 x 2, under gravity.
+
+    Two runs, of a tenth of ``steps`` and of ``steps``: the rate is the sphere-steps of the difference over its
+    seconds, so the engine's start-up and the files it reads and writes are not in it (a settle's own rate,
+    over its whole run, is that plus its start-up). The pack is dense from the first step, as a generated
+    start is, so its sphere-steps per second are those of a settle's contacts. ``grainforge doctor --rates``
+    runs it for every engine and keeps the rates (`grainforge.engines.rates.record_rate`).
+
+    Parameters
+    ----------
+    engine : str
+        "yade", "liggghts" or "lammps".
+    workdir : path-like
+        The runs' folder.
+    parallel : int
+        YADE's threads or LAMMPS' ranks (LIGGGHTS runs one process).
+    steps : int
+        Steps of the longer run (neither is expected to settle).
+
+    Returns
+    -------
+    dict
+        ``sphere_steps_per_second``, ``spheres``, ``steps`` and ``seconds`` of the difference, and the longer
+        run's ``pace``.
+    """
+    from .engines import contact_young
+
+    bodies, box, start = _reference_pack()
+    law = engine_module(engine).CONTACT_LAW
+    young = contact_young(bodies, box, density=2650.0, unit=1e-3, law=law)
+    runs = []
+    for n in (max(1, steps // 10), steps):
+        runs.append(
+            settle(
+                bodies,
+                box,
+                workdir=Path(workdir) / f"steps-{n}",
+                engine=engine,
+                unit=1e-3,
+                material=Material(young=young),
+                max_steps=n,
+                check_every=max(1, n // 2),
+                threads=parallel,
+                ranks=parallel,
+                poses=start,
+                start="generated",
+            )
+        )
+    short, long = runs
+    d_steps, d_seconds = long.steps - short.steps, long.seconds - short.seconds
+    return {
+        "sphere_steps_per_second": d_steps * len(bodies.radii) / max(d_seconds, 1e-9),
+        "spheres": int(len(bodies.radii)),
+        "steps": int(d_steps),
+        "seconds": float(d_seconds),
+        "pace": long.pace,
+    }
 
 
 # ----------------------------------------------------------------------------------------------

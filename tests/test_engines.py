@@ -107,3 +107,60 @@ def test_free_cores_counts_this_process_own_work_as_free_and_another_process_as_
         assert free_cores(sample=1.0) == cpus - 1
     finally:
         os.kill(pid, 9)
+
+
+def test_an_engine_run_counts_the_cpu_its_processes_used(tmp_path):
+    """`EngineRun.cpu_seconds`: a child that computes for a second used about a second of CPU (its own
+    child's included); one that sleeps for a second used almost none."""
+    import sys
+
+    from grainforge.engines import run_engine
+
+    busy = (
+        f"{sys.executable} -c 'import time; t = time.process_time(); "
+        'exec("while time.process_time() - t < 0.5: pass")\' & '
+        f"{sys.executable} -c 'import time; t = time.process_time(); "
+        'exec("while time.process_time() - t < 0.5: pass")\'; wait'
+    )
+    run = run_engine(["bash", "-c", busy], workdir=tmp_path / "busy")
+    assert 0.9 <= run.cpu_seconds <= 1.0 + 0.5  # two half-second children (and bash's own start-up)
+    idle = run_engine(["sleep", "1"], workdir=tmp_path / "idle")
+    assert idle.seconds >= 1.0 and idle.cpu_seconds < 0.2
+
+
+def test_rates_alone_are_kept_per_engine_and_cores_and_a_broken_file_is_said(tmp_path, monkeypatch, caplog):
+    from grainforge.engines.rates import rate_alone, rates_file, record_rate
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert rates_file() == tmp_path / "grainforge" / "rates.json"
+    assert rate_alone("yade", 2) is None
+    record_rate("yade", 2, 1.5e6, spheres=2500)
+    record_rate("yade", 1, 8.0e5, spheres=2500)
+    record_rate("lammps", 2, 7.0e6, spheres=2500)
+    assert rate_alone("yade", 2)["sphere_steps_per_second"] == 1.5e6
+    assert rate_alone("yade", 1)["sphere_steps_per_second"] == 8.0e5
+    assert rate_alone("lammps", 1) is None and rate_alone("liggghts", 1) is None
+    rates_file().write_text("{ not json")
+    assert rate_alone("yade", 2) is None
+    assert "cannot be read" in caplog.text and "doctor --rates" in caplog.text
+
+
+@pytest.mark.slow  # 100 s: four YADE runs of 21 000 spheres (the doctor's own path)
+def test_the_reference_rate_is_what_a_settle_is_measured_against(tmp_path, monkeypatch):
+    """The doctor's reference settle in YADE (one thread) runs; kept as this machine's rate, the next
+    settle on one thread reports its rate over it, the share of its core it used and how it ran."""
+    require_engine("yade")
+    from grainforge.engines.rates import record_rate
+    from grainforge.settle import reference_rate
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    first = reference_rate("yade", tmp_path / "a", parallel=1, steps=400)
+    assert first["steps"] == 400 - 40 and first["spheres"] > 20000  # the two runs' difference
+    assert "rate_vs_alone" not in first["pace"] and first["pace"]["threads"] == 1
+    assert 0.2 < first["pace"]["cpu_share"] <= 1.2  # one thread, YADE's start-up included
+    record_rate("yade", 1, first["sphere_steps_per_second"], spheres=first["spheres"])
+    second = reference_rate("yade", tmp_path / "b", parallel=1, steps=400)
+    pace = second["pace"]  # the longer run's, its start-up included
+    assert pace["sphere_steps_per_second"] < second["sphere_steps_per_second"]
+    assert pace["sphere_steps_per_second_alone"] == first["sphere_steps_per_second"]
+    assert pace["rate_vs_alone"] == pytest.approx(pace["sphere_steps_per_second"] / first["sphere_steps_per_second"])

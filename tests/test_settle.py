@@ -221,6 +221,52 @@ def test_liggghts_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
     assert (final.centers[:, 2] - final.radii).min() == pytest.approx(0.0, abs=0.2)
 
 
+def test_a_settle_says_how_fast_it_ran_against_the_machine_alone(snow_bodies, tmp_path, monkeypatch):
+    """The settle's pace: its threads, sphere-steps per second (its steps x spheres over its seconds), the share
+    of its core YADE used, the cores others kept busy, and the rate over the one `grainforge doctor --rates`
+    kept for this engine and thread count (none for another count)."""
+    from grainforge.engines.rates import record_rate
+
+    require_engine("yade")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    record_rate("yade", 1, 2.0e5, spheres=20000)
+    record_rate("yade", 2, 4.0e5, spheres=20000)
+    cyl = containers.cylinder(45.0, 60.0)
+    res = settle(snow_bodies, cyl, workdir=tmp_path / "run", unit=1e-4, material=Material(young=5e6),
+                 max_steps=200, check_every=100, threads=1, rng=1)  # fmt: skip
+    pace = res.pace
+    assert pace["threads"] == 1
+    assert pace["sphere_steps_per_second"] == pytest.approx(res.steps * snow_bodies.radii.size / res.seconds)
+    assert 0.05 < pace["cpu_share"] <= 1.1 and 0 <= pace["others_cores"] <= 2.0
+    assert pace["sphere_steps_per_second_alone"] == 2.0e5
+    assert pace["rate_vs_alone"] == pytest.approx(pace["sphere_steps_per_second"] / 2.0e5)
+    assert res.summary()["rate_vs_alone"] == pace["rate_vs_alone"]
+
+
+def test_liggghts_checks_sooner_than_its_bodies_are_placed(snow_bodies, tmp_path):
+    """LIGGGHTS places the bodies 50 at a time, one step a batch: with more batches than ``check_every``
+    steps the first check lies behind the step already reached, and the deck runs on to the next step
+    (``run N upto`` behind the current step is an error in LIGGGHTS)."""
+    from grainforge.bodies import BodySet
+
+    require_engine("liggghts")
+    doubled = BodySet.from_bodies(list(snow_bodies) * 2)  # 80 bodies: two batches, two placing steps
+    res = settle(
+        doubled,
+        containers.cylinder(45.0, 60.0),
+        workdir=tmp_path,
+        engine="liggghts",
+        unit=1e-4,
+        material=Material(young=5e6),
+        max_steps=4,
+        check_every=1,
+        rng=1,
+    )
+    # the bodies start at rest: a check before they have fallen is calm, and one calm check is not settled
+    assert not res.settled and 2 <= res.steps <= 4 and len(res.lost) == 0
+    assert len(res.history["kinetic"]) >= 2 and res.history["kinetic"][0] < 1e-5
+
+
 @pytest.mark.slow  # 76 s; LIGGGHTS settles in the default run in test_settle_start and test_lammps' decks
 def test_liggghts_pours_every_scan_grain_into_the_cylinder_and_loses_none(snow_segmentation, tmp_path):
     """The demo's settle in LIGGGHTS on the scan's own grains: every grain of the snow scan (8-sphere fitted

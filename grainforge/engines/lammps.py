@@ -36,6 +36,7 @@ from .physics import (
     check_history,
     check_pack,
     deck_timestep,
+    first_calm_step,
     freefall_result,
     open_walls,
     settled_from_start,
@@ -315,6 +316,7 @@ def write_deck(
     r_max = float(si.radii.max())
     skin = 0.2 * float(si.radii.min())
     mean_d = float(2 * si.equivalent_radius.mean())
+    step_dt = deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt)  # s
     folder = Path(folder)
     with atomic_dir(folder) as tmp:
         write_text(tmp / "data.pack", "\n".join(data) + "\n")
@@ -347,7 +349,8 @@ def write_deck(
             every=int(every),
             kinetic=float(kinetic),
             gravity=float(gravity),
-            dt=deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt),
+            dt=step_dt,
+            calm_after=first_calm_step(kinetic, mean_d, step_dt),
             mgd=float(mass.sum() * GRAVITY * mean_d),
             skin=skin,
             ghost=2 * rb + 2 * r_max + 2 * skin,
@@ -601,7 +604,8 @@ def settle(
         progress=bar,
         stall=stall,
     )
-    res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic)
+    calm_after = first_calm_step(kinetic, float(2 * posed.equivalent_radius.mean()) * unit, dt)
+    res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic, calm_after)
     res["ranks"] = nranks
     res["costs"] = log_costs(run.log_text())
     return res, run

@@ -36,6 +36,7 @@ from .physics import (
     check_history,
     check_pack,
     deck_timestep,
+    first_calm_step,
     freefall_result,
     open_walls,
     settled_from_start,
@@ -157,7 +158,8 @@ def settle(
     )
     bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (liggghts)") if progress else None
     run = run_deck(deck, timeout=timeout, executable=executable, progress=bar, stall=stall)
-    res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic)
+    calm_after = first_calm_step(kinetic, float(2 * posed.equivalent_radius.mean()) * unit, dt)
+    res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic, calm_after)
     return res, run
 
 
@@ -246,6 +248,7 @@ def write_deck(
         lines += [f"unfix {kind}{i}" for kind in ("in", "pd", "tmpl") for i in batch]
     si_volume = float(bodies.volume.sum()) * unit**3
     mean_d = float(2 * bodies.equivalent_radius.mean()) * unit
+    step_dt = deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt)  # s
     rb = float(bounding_radii(um).max())
     lo = np.minimum(wall_v.min(0), um.centers.min(0)) - 2 * rb
     hi = np.maximum(wall_v.max(0), um.centers.max(0)) + 2 * rb
@@ -282,7 +285,8 @@ def write_deck(
             poisson=material.poisson,
             restitution=material.restitution,
             friction=material.friction,
-            dt=deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt) * u.time,
+            dt=step_dt * u.time,
+            calm_after=first_calm_step(kinetic, mean_d, step_dt),
             # LIGGGHTS checks E against 5e6 .. 1e9 in the deck's own units (its SI window)
             soft=(
                 "soft_particles yes"

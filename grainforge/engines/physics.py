@@ -444,10 +444,32 @@ def check_history(text: str) -> dict:
     }
 
 
-def settled_from_start(result: dict, poses_init, kinetic: float) -> dict:
+def first_calm_step(kinetic: float, mean_diameter: float, dt: float) -> int:
+    """The first step at which a calm check may count toward settled: a body falling freely from rest has
+    gained 100 times the ``kinetic`` threshold by then (its kinetic energy over m g d grows as g t^2 / 2d), so
+    bodies that start at rest do not pass the test before they have had the time to move.
+
+    Parameters
+    ----------
+    kinetic : float
+        The settled test's kinetic energy over (mass x g x mean equivalent diameter).
+    mean_diameter : float
+        The bodies' mean equivalent diameter, m.
+    dt : float
+        The timestep, s.
+
+    Returns
+    -------
+    int
+    """
+    return int(math.ceil(10.0 * math.sqrt(2.0 * kinetic * mean_diameter / GRAVITY) / dt))
+
+
+def settled_from_start(result: dict, poses_init, kinetic: float, calm_after: int = 0) -> dict:
     """A deck run on the bodies placed at ``poses_init`` as the settle stage's result: each body's pose from
     where `grainforge.bodies` built it (the start turn, then the engine's), NaN for the lost; settled when the
-    last check's kinetic ratio is below ``kinetic``.
+    last two checks' kinetic ratios are below ``kinetic`` and the last is at step ``calm_after`` or later (as the
+    decks stop: two calm checks in a row, from `first_calm_step`).
 
     Parameters
     ----------
@@ -456,6 +478,9 @@ def settled_from_start(result: dict, poses_init, kinetic: float) -> dict:
         ``steps``, ``history``.
     poses_init : ndarray, shape (n, 7)
     kinetic : float
+        The settled test's kinetic energy over (mass x g x mean equivalent diameter).
+    calm_after : int
+        The first step whose check may count (`first_calm_step`).
 
     Returns
     -------
@@ -473,7 +498,11 @@ def settled_from_start(result: dict, poses_init, kinetic: float) -> dict:
     ke = result["history"]["kinetic"]
     return {
         "steps": result["steps"],
-        "settled": bool(ke and ke[-1] < kinetic),
+        "settled": bool(
+            len(ke) >= 2
+            and result["history"]["step"][-1] >= calm_after
+            and all(k is not None and k < kinetic for k in ke[-2:])
+        ),
         "lost": result["lost"],
         "history": result["history"],
         "poses": poses,

@@ -58,13 +58,18 @@ STALL_FLOOR = 120.0
 
 @dataclass(frozen=True)
 class EngineRun:
-    """What an engine run left behind."""
+    """What an engine run left behind: its command, return code, log and folder, its wall ``seconds`` and the
+    CPU seconds (user and system) of the engine and every process below it that it waited for
+    (``cpu_seconds``; MPI ranks included), and the cores other processes kept busy meanwhile, on average
+    (``others_cores``, from ``/proc/stat``)."""
 
     command: tuple[str, ...]
     returncode: int
     log: Path
     workdir: Path
     seconds: float
+    cpu_seconds: float = float("nan")
+    others_cores: float = float("nan")
 
     def log_text(self) -> str:
         """The engine's log as text (empty when it is not there)."""
@@ -150,6 +155,8 @@ def run_engine(
         run_env.pop(var, None)
     log.info("running %s in %s", " ".join(cmd), workdir)
     stall = STALL if stall is None else float(stall)
+    cpu0 = _children_cpu()
+    load0 = _load_reading()
     t0 = time.perf_counter()
     with open(log_path, "wb") as fh:
         try:
@@ -179,7 +186,9 @@ def run_engine(
             _end_group(proc)  # Ctrl-C, a signal or an error here must not leave the engine running
             raise
     seconds = time.perf_counter() - t0
-    result = EngineRun(cmd, proc.returncode, log_path, workdir, seconds)
+    result = EngineRun(
+        cmd, proc.returncode, log_path, workdir, seconds, _children_cpu() - cpu0, _others_cores(load0, seconds)
+    )
     if proc.returncode != 0:
         tail = "\n".join(result.log_text().strip().splitlines()[-15:])
         raise EngineError(
@@ -193,6 +202,35 @@ def run_engine(
 
 class _Stalled(Exception):
     pass
+
+
+def _load_reading():
+    """``(machine ticks, own ticks)`` now, or None where ``/proc`` cannot be read."""
+    try:
+        return _machine_ticks(), _own_ticks()
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _others_cores(before, seconds: float) -> float:
+    """Cores other processes kept busy on average since the reading ``before``, over ``seconds`` (NaN when
+    ``/proc`` cannot be read)."""
+    after = _load_reading()
+    if before is None or after is None or seconds <= 0:
+        return float("nan")
+    elapsed = after[0][0] - before[0][0]  # ticks of every CPU
+    if elapsed <= 0:
+        return float("nan")
+    return _others_ticks(before, after) / elapsed * (os.cpu_count() or 1)
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user and system) of this process's children that have ended and been waited for, and of
+    theirs: the engine's share of the machine is the difference across its run."""
+    import resource
+
+    use = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return float(use.ru_utime + use.ru_stime)
 
 
 def _with_parent_death(cmd: tuple, signal: str = "TERM") -> tuple:
@@ -348,13 +386,30 @@ def read_engine_json(path, log_path) -> dict:
 
 
 def _own_ticks() -> int:
-    """CPU clock ticks (user + system) spent by this process and every process below it, all threads."""
+    """CPU clock ticks (user + system) spent by this process, every process below it (all threads) and the
+    children it has waited for (``cutime``, ``cstime``: an engine that has ended)."""
     total = 0
     for pid in (os.getpid(), *_descendants(os.getpid())):
         fields = _stat_fields(pid)
         if fields is not None:
             total += int(fields[11]) + int(fields[12])  # utime, stime
+            if pid == os.getpid():
+                total += int(fields[13]) + int(fields[14])  # cutime, cstime
     return total
+
+
+def _machine_ticks() -> tuple[int, int]:
+    """``/proc/stat``'s first line: every CPU's ticks summed, and the idle ones among them."""
+    with open("/proc/stat") as fh:
+        v = [int(x) for x in fh.readline().split()[1:]]
+    return sum(v), v[3] + (v[4] if len(v) > 4 else 0)
+
+
+def _others_ticks(before, after) -> int:
+    """Busy ticks of other processes between two ``(machine ticks, own ticks)`` readings."""
+    (t0, i0), o0 = before
+    (t1, i1), o1 = after
+    return max(0, (t1 - t0) - (i1 - i0) - (o1 - o0))
 
 
 def free_cores(sample: float = 0.5) -> int:
@@ -375,23 +430,16 @@ def free_cores(sample: float = 0.5) -> int:
 
     from ..parallel import available_cpus
 
-    def times():
-        with open("/proc/stat") as fh:
-            v = [int(x) for x in fh.readline().split()[1:]]
-        idle = v[3] + (v[4] if len(v) > 4 else 0)
-        return sum(v), idle, _own_ticks()
-
     cpus = available_cpus()
     try:
-        t0, i0, o0 = times()
+        before = _machine_ticks(), _own_ticks()
         time.sleep(sample)
-        t1, i1, o1 = times()
+        after = _machine_ticks(), _own_ticks()
     except OSError:
         return cpus
     total = os.cpu_count() or cpus
     # /proc/stat's first line sums every CPU's ticks; a process's own ticks count once per CPU-tick
-    others = max(0, (t1 - t0) - (i1 - i0) - (o1 - o0))
-    busy = others / max(t1 - t0, 1)
+    busy = _others_ticks(before, after) / max(after[0][0] - before[0][0], 1)
     return max(1, min(cpus, cpus - int(round(busy * total))))
 
 
