@@ -340,8 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument(
         "--rates",
         action="store_true",
-        help="also measure each engine's sphere-steps per second on a reference pack, alone (run it on a quiet "
-        "machine: a settle then says how fast it ran against these)",
+        help="also measure each engine's sphere-steps per second on a reference pack, alone (about 5 minutes; "
+        "run it on a quiet machine: a settle then says how fast it ran against these)",
     )
     d.set_defaults(func=_cmd_doctor)
     return p
