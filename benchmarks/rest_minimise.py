@@ -19,13 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-
-def _cached(out: Path, stage: str, name: str) -> Path:
-    found = sorted((out / ".cache").glob(f"{stage}-*/{name}"))
-    if not found:
-        raise SystemExit(f"no {stage} stage in {out}/.cache: run `make demo` first")
-    return found[-1]
+from settle_start import _cached  # a finished demo's cached files
 
 
 def main(argv=None):
