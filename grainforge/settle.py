@@ -320,7 +320,8 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
     sb = bodies.sphere_body
     radii = bodies.radii
     deq = 2.0 * bodies.equivalent_radius
-    rots = np.stack([quat_to_matrix(q) for q in poses[:, 3:]])
+    start_rots = np.stack([quat_to_matrix(q) for q in poses[:, 3:]])
+    rots = start_rots
     local = bodies.centers - bodies.centroid[sb]
     start = np.array(poses[:, :3], float)
     skin = float(radii.min())
@@ -399,7 +400,6 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
     out_poses[:, :3] = t
     if turns:
         out_poses[:, 3:] = np.stack([matrix_to_quat(r) for r in rots])
-    start_rots = np.stack([quat_to_matrix(q) for q in poses[:, 3:]])
     cos = np.clip((np.einsum("kij,kij->k", rots, start_rots) - 1.0) / 2.0, -1.0, 1.0)  # trace(R R0^T) = 1 + 2 cos
     return Relaxation(
         poses=out_poses,
@@ -671,9 +671,8 @@ def _pace(engine: str, res: dict, run, spheres: int, seconds: float) -> dict:
     n = next(iter(parallel.values()), 1)
     rate = float(res["steps"]) * spheres / max(seconds, 1e-9)
     out = {**parallel, "sphere_steps_per_second": rate}
-    cpu = float(getattr(run, "cpu_seconds", float("nan")))
-    if math.isfinite(cpu) and run.seconds > 0:
-        out["cpu_share"] = cpu / (run.seconds * n)
+    if math.isfinite(run.cpu_seconds) and run.seconds > 0:
+        out["cpu_share"] = run.cpu_seconds / (run.seconds * n)
     alone = rate_alone(engine, n)
     said = ""
     if alone is not None:
@@ -691,7 +690,7 @@ def _pace(engine: str, res: dict, run, spheres: int, seconds: float) -> dict:
         f"{out['cpu_share']:.0%}" if "cpu_share" in out else "an unknown share",
         said,
     )
-    others = float(getattr(run, "others_cores", float("nan")))
+    others = run.others_cores
     if math.isfinite(others):
         out["others_cores"] = others
         if others > 0.5:
