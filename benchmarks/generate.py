@@ -89,14 +89,15 @@ def sweep(sample, grid, floor, configs):
 
 
 def brute_force_ratio():
-    from grainforge.generate import _Level, ssd_brute_force
+    from grainforge.generate import ssd_brute_force
+    from grainforge.generate.search import SearchLevel
 
     rng = np.random.default_rng(0)
     ti = (rng.random((32, 32, 32)) < 0.6).astype(float)
     t = (10, 10, 10)
     w = (rng.random(t) < 0.5).astype(float)
     d = (rng.random(t) < 0.5).astype(float)
-    lev = _Level(ti, t)
+    lev = SearchLevel(ti, t)
     t0 = time.perf_counter()
     slow = ssd_brute_force(ti, w, d)
     t_slow = time.perf_counter() - t0

@@ -3,7 +3,8 @@ import pytest
 from scipy import ndimage as ndi
 
 from grainforge.errors import InputError
-from grainforge.generate import _Level, contacts, generate, min_cut, ssd_brute_force, transforms
+from grainforge.generate import contacts, generate, min_cut, ssd_brute_force, transforms
+from grainforge.generate.search import SearchLevel
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,7 @@ def test_fft_ssd_equals_brute_force_and_is_never_negative(ndim):
     weight = (rng.random(t) < 0.6).astype(float)
     weight[rng.random(t) < 0.2] = 10.0  # hard-data weights
     data = (rng.random(t) < 0.5).astype(float)
-    lev = _Level(ti, t)
+    lev = SearchLevel(ti, t)
     fast = lev.ssd(weight, data)
     slow = ssd_brute_force(ti, weight, data)
     np.testing.assert_allclose(fast, slow, atol=1e-8)
@@ -218,7 +219,9 @@ def test_bad_training_images():
 def test_resimulated_grains_are_whole_training_grains_and_neighbours_stay(snow_segmentation):
     """The re-simulation pastes whole training grains (at most RESIM_CLIP of one lost to its neighbours or
     the container), in the mask, never changes a grain it does not replace, and clears the seam on them."""
-    from grainforge.generate import RESIM_CLIP, _block_mean, _Pool, _resimulate, cylinder_mask, transforms
+    from grainforge.generate import cylinder_mask, transforms
+    from grainforge.generate.resimulate import RESIM_CLIP, _Pool, _resimulate
+    from grainforge.generate.search import block_mean
 
     ti = snow_segmentation.labels
     mask = cylinder_mask((64, 80, 80))
@@ -226,7 +229,7 @@ def test_resimulated_grains_are_whole_training_grains_and_neighbours_stay(snow_s
     labels, seam = pack.labels.copy(), pack.seam.copy()
     pool_labels = [np.ascontiguousarray(f(ti)) for f in transforms(3, "flips")]
     solid = [(lab > 0).astype(float) for lab in pool_labels]
-    pool = _Pool(pool_labels, solid, 2, [_Level(_block_mean(s, 2), (12, 12, 12)) for s in solid])
+    pool = _Pool(pool_labels, solid, 2, [SearchLevel(block_mean(s, 2), (12, 12, 12)) for s in solid])
     out, flags, replaced, placements = _resimulate(labels, mask, seam, pool, (24, 24, 24), 8, np.random.default_rng(0))
     assert replaced > 5 and len(placements) >= replaced
     assert not out[~mask].any()

@@ -273,7 +273,8 @@ def test_refine_scene_and_bodies_from_the_refined_pack(tmp_path, small_snow_npy)
 
 
 def test_settle_container_auto_is_the_grid_for_refined_bodies(tmp_path):
-    from grainforge.scene import Context, _container, parse_scene
+    from grainforge.scene import Context, parse_scene
+    from grainforge.scene.stages.settle import settle_container
 
     scene = parse_scene(
         {
@@ -284,7 +285,7 @@ def test_settle_container_auto_is_the_grid_for_refined_bodies(tmp_path):
             "bodies": {"source": "refined"},
         }
     )
-    c = _container(scene.params["settle"], scene.params, Context(tmp_path))
+    c = settle_container(scene.params["settle"], scene.params, Context(tmp_path))
     assert c.kind == "cylinder" and tuple(c.size) == (25.0, 40.0)
 
 

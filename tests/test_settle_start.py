@@ -230,14 +230,18 @@ def test_a_porosity_of_scan_is_the_scans_and_no_other_word_is_taken(snow_sample,
     """``[settle] porosity = "scan"``: the segmented scan's porosity in its region (1 - its solid fraction); any
     other word stops the plan before a stage runs. A negative deposition friction is refused before a pour."""
     from grainforge.errors import SceneError
-    from grainforge.scene import _settle_porosity, parse_scene, plan
+    from grainforge.scene import parse_scene, plan
+    from grainforge.scene.stages.settle import settle_porosity_target
     from grainforge.settle import deposit
 
     scene = {"output": str(tmp_path / "out"), "outputs": ["settled_pack"], "input": {"path": "grainforge:snow"}}
     scene["generate"] = {"shape": [40, 48, 48]}
-    assert _settle_porosity({"porosity": "scan"}, snow_sample) == pytest.approx(1 - snow_sample.solid_fraction)
-    assert 0.3 < _settle_porosity({"porosity": "scan"}, snow_sample) < 0.5  # the snow's 0.407
-    assert _settle_porosity({"porosity": 0.4}, snow_sample) == 0.4 and _settle_porosity({"porosity": None}) is None
+    assert settle_porosity_target({"porosity": "scan"}, snow_sample) == pytest.approx(1 - snow_sample.solid_fraction)
+    assert 0.3 < settle_porosity_target({"porosity": "scan"}, snow_sample) < 0.5  # the snow's 0.407
+    assert (
+        settle_porosity_target({"porosity": 0.4}, snow_sample) == 0.4
+        and settle_porosity_target({"porosity": None}) is None
+    )
     assert len(plan(parse_scene({**scene, "settle": {"porosity": "scan"}}))) > 3
     with pytest.raises(SceneError, match="porosity must be a number in \\(0, 1\\) or 'scan', got 'dense'"):
         plan(parse_scene({**scene, "settle": {"porosity": "dense"}}))
@@ -263,10 +267,10 @@ def test_the_report_says_a_porosity_target_and_warns_when_it_was_missed(tmp_path
 
 
 def test_the_auto_start_is_generated_only_for_a_generated_pack_in_its_own_container():
-    from grainforge.scene import _settle_start
+    from grainforge.scene.stages.settle import settle_start
 
     def start(container, source):
-        return _settle_start({"start": "auto", "container": container}, {"bodies": {"source": source}})
+        return settle_start({"start": "auto", "container": container}, {"bodies": {"source": source}})
 
     assert start("auto", "refined") == "generated" and start("auto", "pack") == "generated"
     assert start("cylinder", "refined") == "pour" and start("mesh", "pack") == "pour"
@@ -356,7 +360,8 @@ def test_the_settled_interiors_permeability_is_the_packs_at_the_build_poses(smal
     the stage's cached value, whose voxels are read from ``settled_labels.tif`` only when flow asks."""
     from grainforge.flow import permeability
     from grainforge.io.images import write_tiff
-    from grainforge.scene import Settled, _settled_flow
+    from grainforge.scene.stages.flow import settled_flow
+    from grainforge.scene.stages.settle import Settled
     from grainforge.settle import _bounding_box, _settled_zones, interior_pores
 
     pack, bodies, cyl = small_pack
@@ -370,10 +375,10 @@ def test_the_settled_interiors_permeability_is_the_packs_at_the_build_poses(smal
     assert pore.shape == own.shape and min(pore.shape) >= 8 and np.array_equal(pore, own)
     k_pack = permeability(own, spacing=np.asarray(pack.spacing) * 1e-3)
     scan_k = {"k_scan": {"z": 2 * k_pack.k["z"], "y": 0.0}}
-    out = _settled_flow(Settled(final, cyl, vox, pack.spacing), scan_k, 1e-3)
+    out = settled_flow(Settled(final, cyl, vox, pack.spacing), scan_k, 1e-3)
     assert out["k_settled"]["z"] == pytest.approx(k_pack.k["z"], rel=1e-12) and k_pack.k["z"] > 0
     assert out["k_settled_rel_error"]["z"] == pytest.approx(-0.5, rel=1e-9) and out["k_settled_rel_error"]["y"] is None
     assert out["settled_box"] == list(own.shape)
     cached = Settled(final, cyl, path=write_tiff(tmp_path / "settled_labels.tif", vox, spacing=pack.spacing))
     assert cached._voxels is None  # nothing read until flow asks
-    assert _settled_flow(cached, scan_k, 1e-3)["k_settled"]["z"] == pytest.approx(k_pack.k["z"], rel=1e-12)
+    assert settled_flow(cached, scan_k, 1e-3)["k_settled"]["z"] == pytest.approx(k_pack.k["z"], rel=1e-12)

@@ -1,0 +1,289 @@
+"""Re-simulation: each grain a seam crosses searched for again, alone, and replaced by whole training grains."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from .cut import seam_flags
+from .grains import one_piece_per_label
+from .options import GenerateOptions
+from .paste import Pasted, Problem
+from .search import coarse_candidates, coarse_ok, window_clear
+from .smooth import fill_notches
+from .wall import enforce_hard, wall_flags
+
+__all__ = []
+
+#: re-simulation of the grains seams cross (`_resimulate`): the whole training grains pasted in place of a
+#: grain overlap it by at least this IoU (without the fill rule below, 0.3 / 0.4 / 0.5 gave porosity 0.429 /
+#: 0.419 / 0.413 and sphericity KS 0.113 / 0.128 / 0.138 on a 3000-grain pack; scan 0.407)
+RESIM_IOU = 0.4
+#: ... and lose at most this fraction of their voxels to neighbours or the container (neighbours stay)
+RESIM_CLIP = 0.1
+#: the re-simulation window holds the grain's box plus this margin (voxels) on each side, at least the template
+RESIM_MARGIN = 6
+#: weight of the grain's own voxels (soft solid data) in the re-simulation search; 1 for the rest
+RESIM_SOFT = 0.3
+#: ... and put back at least this fraction of its solid, unless the pack keeps the training image's porosity
+#: (0 / 0.7 on the demo's pack: porosity 0.420 / 0.411 against the scan's 0.407, largest S2 difference 0.026 / 0.015)
+RESIM_FILL = 0.7
+#: ``generate(refill=True)``: the re-simulation's IoU floor and clip, no solid rule; then `fill_notches`
+REFILL_IOU = 0.3
+REFILL_CLIP = 0.15
+
+
+class _Pool:
+    """The training grains a re-simulation may paste: per transform, each grain's box, size and whether it
+    is whole (clear of the training image's faces, since a grain the scan's faces cut is not a grain's
+    shape, and in one piece)."""
+
+    def __init__(self, pool_labels, pool_solid, factor, levels, outside=None, cut=None, template=None, clear=None):
+        self.labels, self.solid, self.factor = pool_labels, pool_solid, factor
+        self._base = levels  # the patches' coarse levels: their spectra serve every window size
+        self.outside = outside  # per transform: the voxels outside the sample's region, or None
+        self.boxes = [ndi.find_objects(lab) for lab in pool_labels]
+        self.sizes = [np.bincount(lab.ravel()) for lab in pool_labels]
+        self.whole = []
+        for lab, boxes in zip(pool_labels, self.boxes):
+            w = np.zeros(len(boxes) + 1, bool)
+            for i, sl in enumerate(boxes, start=1):
+                w[i] = (
+                    sl is not None
+                    and all(s.start > 0 and s.stop < n for s, n in zip(sl, lab.shape))
+                    and ndi.label(lab[sl] == i)[1] == 1
+                )  # a 2D section of a grain may be in pieces
+            if cut is not None:  # grains the region's boundary cuts (the sample's flags, label - 1)
+                n = min(len(cut), len(w) - 1)
+                w[1 : n + 1] &= ~np.asarray(cut[:n], bool)
+            self.whole.append(w)
+        # the patches' own window (``template``): its levels and clear origins are already at hand
+        self._levels = {} if template is None else {tuple(template): levels}
+        self._clear = {} if template is None or clear is None else {tuple(template): clear}
+
+    def levels(self, window):
+        """The coarse search levels for a window of this size (full-resolution voxels)."""
+        if window not in self._levels:
+            w = tuple(t // self.factor for t in window)
+            self._levels[window] = [
+                lev.for_template(
+                    w,
+                    None
+                    if self.outside is None
+                    else coarse_ok(self.clear(window)[j], self.factor, tuple(s - t + 1 for s, t in zip(lev.shape, w))),
+                )
+                for j, lev in enumerate(self._base)
+            ]
+        return self._levels[window]
+
+    def clear(self, window):
+        """Per transform, the full-resolution origins whose window of this size is inside the region
+        (None without a region)."""
+        if self.outside is None:
+            return None
+        if window not in self._clear:
+            self._clear[window] = [window_clear(o, window) for o in self.outside]
+        return self._clear[window]
+
+
+def _window(sl, template, margin, factor, grid, pool: _Pool):
+    """The re-simulation window around the box ``sl`` on a grid of shape ``grid``: (origin, size), the size
+    the template or the box plus ``margin`` a side, a multiple of ``factor``; None when it does not fit the
+    grid or a training image of the pool (rotations swap axes)."""
+    W = tuple(int(-(-max(t, s.stop - s.start + 2 * margin) // factor) * factor) for t, s in zip(template, sl))
+    if any(w > n for shape in (grid, *(lab.shape for lab in pool.labels)) for w, n in zip(W, shape)):
+        return None
+    o = tuple(int(np.clip((s.start + s.stop) // 2 - w // 2, 0, n - w)) for s, w, n in zip(sl, W, grid))
+    return o, W
+
+
+def _matches(labels, mask, pool: _Pool, o, W, R, soft, n_cand, k):
+    """The ``k`` best training positions (transform, origin) for the window of size ``W`` at ``o``: every voxel
+    of it known (the pack's phase) but ``R``, soft solid data of weight ``soft``; the coarse FFT search, then
+    the ``n_cand`` best re-ranked at full resolution."""
+    ndim = labels.ndim
+    f = pool.factor
+    win = tuple(slice(a, a + w) for a, w in zip(o, W))
+    data = (labels[win] > 0).astype(np.float64)
+    data[R] = 1.0
+    weight = mask[win].astype(np.float64)
+    weight[R] = soft
+    coarse = coarse_candidates(pool.levels(W), weight, data, f, n_cand)
+    # full resolution at the f^d offsets of the best: the SSD of a binary window is a . window + const
+    a = weight * (1.0 - 2.0 * data)
+    scored = set()
+    span = tuple(w + f - 1 for w in W)
+    subscripts = "abcdefgh"[:ndim] + "," + "abcdefgh"[:ndim] + "->"
+    clear = pool.clear(W)
+    for _, j, pc in coarse:
+        ti = pool.solid[j]
+        lim = tuple(s - w for s, w in zip(ti.shape, W))
+        start = tuple(min(c * f, m) for c, m in zip(pc, lim))
+        block = ti[tuple(slice(q, q + s) for q, s in zip(start, span))]
+        for off in np.ndindex(*([f] * ndim)):
+            p = tuple(min(q + d, m) for q, d, m in zip(start, off, lim))
+            if clear is not None and not clear[j][p]:
+                continue
+            sub = block[tuple(slice(q - q0, q - q0 + w) for q, q0, w in zip(p, start, W))]
+            scored.add((float(np.einsum(subscripts, a, sub)), j, p))  # einsum: no copy of the view
+    return [(j, p) for _, j, p in sorted(scored)[: int(k)]]
+
+
+def _resimulate(
+    labels,
+    mask,
+    seam,
+    pool: _Pool,
+    template,
+    k,
+    rng,
+    *,
+    iou=RESIM_IOU,
+    max_clip=RESIM_CLIP,
+    fill=RESIM_FILL,
+    margin=RESIM_MARGIN,
+    soft=RESIM_SOFT,
+    n_cand=8,
+    porosity=None,
+):
+    """Re-simulate every grain a seam crosses (not touching the wall) as whole training grains.
+
+    For each such grain, in random order: a window around it (the template, or the grain's box plus
+    ``margin`` voxels on each side if larger) is searched for in the training image like a patch (the
+    coarse FFT search, then the ``n_cand`` best re-ranked at full resolution), every voxel of the window
+    known except the grain's own, which count as soft solid data (weight ``soft``). At each of the ``k``
+    best places, the whole training grains lying at least half inside the grain's voxels (or else the one
+    overlapping it best: the grain is part of a training grain) are a candidate set. A set replaces the
+    grain when
+
+    - it overlaps the grain by an IoU of at least ``iou``,
+    - none of its grains loses more than ``max_clip`` of its voxels to other grains or the container
+      (neighbours are never changed: the pasted grains are clipped, not them), and
+    - it puts back at least ``fill`` of the grain's solid, unless the pack then still has no more pore
+      space than ``porosity`` (the training image's, by default): replacing a grain two half-grains
+      fused into by one real grain leaves a hole, and holes may only spend the pack's excess solid;
+
+    of the sets that pass, the best overlap wins. The seam map is cleared on the pasted grains' voxels.
+    ``labels`` and ``seam`` are changed in place.
+
+    Returns the labels (pieces smaller than the training image's smallest grain, split off a clipped grain,
+    become void), the per-label flags of pasted grains, how many grains were replaced, and the placements
+    (label, transform, training label, shift with pack index = training index + shift).
+    """
+    f = pool.factor
+    T = tuple(template)
+    flagged = np.flatnonzero(seam_flags(labels, seam, fraction=0.0, min_voxels=1) & ~wall_flags(labels, mask)) + 1
+    boxes = ndi.find_objects(labels)
+    nxt = int(labels.max()) + 1
+    pasted_ids, placements = [], []  # placements: (label, transform, training grain, shift)
+    replaced = 0
+    min_size = min(int(s[1:][s[1:] > 0].min()) for s in pool.sizes)
+    solid = int(np.count_nonzero(labels))
+    if porosity is None:
+        porosity = float(np.mean(pool.labels[0] == 0))
+    solid_floor = (1.0 - porosity) * np.count_nonzero(mask)
+    for g in rng.permutation(flagged):
+        sl = boxes[g - 1]
+        placed = _window(sl, T, margin, f, labels.shape, pool)
+        if placed is None:
+            continue
+        o, W = placed
+        win = tuple(slice(a, a + w) for a, w in zip(o, W))
+        lw = labels[win]
+        R = lw == g
+        n_r = int(np.count_nonzero(R))
+        best = None  # (overlap, plan, transform, shift, solid put back)
+        for j, p in _matches(labels, mask, pool, o, W, R, soft, n_cand, k):
+            lab = pool.labels[j]
+            under = lab[tuple(slice(q, q + w) for q, w in zip(p, W))][R]
+            cnt = np.bincount(under, minlength=pool.sizes[j].size)
+            cnt[0] = 0
+            ids = np.flatnonzero(cnt)
+            if ids.size == 0:
+                continue
+            size = pool.sizes[j]
+            sel = ids[cnt[ids] >= 0.5 * size[ids]]
+            if sel.size == 0:
+                sel = ids[[int(np.argmax(cnt[ids] / (size[ids] + n_r - cnt[ids])))]]
+            if not pool.whole[j][sel].all():
+                continue
+            inter = int(cnt[sel].sum())
+            total = int(size[sel].sum())
+            overlap = inter / (total + n_r - inter)
+            if overlap < iou or (best is not None and overlap <= best[0]):
+                continue
+            plan, put_total = [], 0
+            for t in sel:
+                tsl = pool.boxes[j][t - 1]
+                psl = tuple(slice(b.start - q + c, b.stop - q + c) for b, q, c in zip(tsl, p, o))
+                if any(b.start < 0 or b.stop > n for b, n in zip(psl, labels.shape)):
+                    break
+                grain = lab[tsl] == t
+                there = labels[psl]
+                put = grain & ((there == 0) | (there == g)) & mask[psl]
+                n_put = int(np.count_nonzero(put))
+                if size[t] - n_put > max_clip * size[t]:
+                    break
+                put_total += n_put
+                plan.append((psl, put, t))
+            else:
+                if put_total >= fill * n_r or solid - n_r + put_total >= solid_floor:
+                    best = (overlap, plan, j, tuple(c - q for c, q in zip(o, p)), put_total)
+        if best is None:
+            continue
+        _, plan, j, shift, put_total = best
+        view = labels[sl]
+        view[view == g] = 0
+        solid += put_total - n_r
+        for i, (psl, put, t) in enumerate(plan):
+            gid = g if i == 0 else nxt
+            nxt += i > 0
+            labels[psl][put] = gid
+            seam[psl][put] = 0.0
+            pasted_ids.append(gid)
+            placements.append((gid, j, int(t), shift))
+        replaced += 1
+    # a clipped grain may fall into pieces: specks smaller than any training grain go to void
+    pasted = set(pasted_ids)
+    for g, sl in enumerate(ndi.find_objects(labels), start=1):
+        if sl is None or g not in pasted:
+            continue
+        pieces, n = ndi.label(labels[sl] == g)
+        if n > 1:
+            sizes = np.bincount(pieces.ravel())
+            small = sizes < min_size
+            small[0] = False
+            small[int(np.argmax(sizes[1:])) + 1] = False
+            labels[sl][small[pieces]] = 0
+    flags = np.zeros(int(labels.max()) + 1, bool)
+    flags[pasted_ids] = True
+    return labels, flags, replaced, placements
+
+
+def resimulate_seam_grains(pb: Problem, pz: Pasted, opts: GenerateOptions, final, cut, rng):
+    """Re-simulate the grains a seam crosses as whole training grains (`_resimulate`); with ``refill``,
+    the freed solid back into the grains (`fill_notches`). Returns (labels, seam_cut, re-simulated count)."""
+    from skimage.segmentation import relabel_sequential
+
+    hard, mask = pb.hard, pb.mask
+    pool = _Pool(
+        pb.pool_labels, pb.pool_solid, pb.factor, pb.coarse, outside=pb.pool_outside, cut=pb.ti_cut,
+        template=pb.template, clear=pb.clear,
+    )  # fmt: skip
+    rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if opts.refill else {}
+    final, pasted_whole, resimulated, _ = _resimulate(
+        final, mask, pz.seam, pool, pb.template, max(int(opts.k), 8), rng, porosity=pb.ti_porosity, **rules
+    )
+    if opts.refill:
+        fill_notches(final, mask, pb.ti_porosity)
+    flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
+    flags[1 : cut.size + 1] = cut
+    flags &= ~pasted_whole  # a whole training grain: no seam runs through it
+    if hard is not None:
+        final, _ = enforce_hard(final, hard, mask)
+    final, fw, _ = relabel_sequential(final)
+    cut = np.zeros(int(final.max()), bool)
+    new_ids = np.asarray(fw[np.arange(flags.size)])
+    cut[new_ids[new_ids > 0] - 1] = flags[new_ids > 0]
+    final, cut = one_piece_per_label(final, cut)
+    return final, cut, resimulated

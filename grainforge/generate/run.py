@@ -1,0 +1,138 @@
+"""`generate`: the steps in order; `measure`: a pack against the scan."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..errors import InputError
+from .options import GenerateOptions
+from .pack import Pack
+from .paste import make_problem, paste_patches
+from .relabel import name_grains
+from .resimulate import resimulate_seam_grains
+from .smooth import smooth_seams
+from .wall import wall_rule
+
+__all__ = ["generate", "measure"]
+
+log = logging.getLogger(__name__)
+
+
+def generate(
+    training,
+    grid,
+    options: GenerateOptions | None = None,
+    *,
+    hard=None,
+    spacing=None,
+    rng=None,
+    progress: bool = False,
+    **kwargs,
+) -> Pack:
+    """Simulate a new labelled pack from a training image on a grid of any shape.
+
+    The steps, in order: search and paste the patches (`paste_patches`), name the grains (`name_grains`),
+    re-simulate the grains seams cross (`resimulate_seam_grains`), smooth the seams (`smooth_seams`), the
+    wall rule (`wall_rule`).
+
+    Parameters
+    ----------
+    training : Sample or ndarray of int
+        The segmented scan: grain labels, 0 for void. Its spacing is the pack's unless given.
+    grid : tuple of int or ndarray of bool
+        The grid's shape (a full box), or a boolean mask of the container (True: inside).
+    options : GenerateOptions, optional
+        The simulation's options; keywords of `GenerateOptions` given here override its fields.
+    hard : ndarray of int8, optional
+        Hard data on the grid: 1 solid, 0 void, -1 unknown. Matched with ``hard_weight`` per voxel.
+    spacing : float or sequence of float, optional
+        Voxel size of the pack; the training Sample's by default.
+    rng : None, int or numpy.random.Generator
+        Same seed, same pack, bit for bit.
+    progress : bool
+        A progress bar over the patches.
+    **kwargs
+        Fields of `GenerateOptions` (``template``, ``overlap``, ``k``, ...).
+
+    Returns
+    -------
+    Pack
+    """
+    from dataclasses import replace
+
+    t_start = time.perf_counter()
+    opts = GenerateOptions(**kwargs) if options is None else replace(options, **kwargs)
+    rng = np.random.default_rng(rng)
+    pb = make_problem(training, grid, opts, hard, spacing)
+    pz = paste_patches(pb, opts, rng, progress)
+    final, cut, hard_mismatch = name_grains(pb, pz, opts)
+    resimulated = 0
+    if opts.resimulate and final.any():
+        final, cut, resimulated = resimulate_seam_grains(pb, pz, opts, final, cut, rng)
+    smoothed = 0
+    if opts.smooth > 0 and cut.any():
+        fixed = pb.hard >= 0 if pb.hard is not None else None
+        smoothed = smooth_seams(final, pb.mask, pz.seam, np.flatnonzero(cut) + 1, sigma=opts.smooth, fixed=fixed)
+    final, cut, wall_cut = wall_rule(final, pb.mask, cut, opts.wall)
+    if not final.any():
+        raise InputError(
+            f"the pack holds no grain: its container holds {int(pb.mask.sum())} voxels and no scan grain of "
+            f"at least the segmentation's min_size fits in it whole; give a larger container (grid shape "
+            f"or mask)"
+        )
+    pack = Pack(
+        labels=final.astype(np.int32),
+        mask=pb.mask,
+        spacing=pb.spacing,
+        seam=pz.seam,
+        disagreement=pz.disagreement,
+        seam_cut=cut,
+        wall_cut=wall_cut,
+        patches=pz.patches,
+        hard_mismatch=hard_mismatch,
+        resimulated=resimulated,
+        smoothed=smoothed,
+        template=pb.template,
+        overlap=pb.overlap,
+    )
+    log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
+    return pack
+
+
+def measure(sample, pack: Pack, *, progress: bool = False) -> tuple[Pack, dict]:
+    """A generated pack's grains measured and its error against the scan.
+
+    Parameters
+    ----------
+    sample : Sample
+        The scan the pack was generated from.
+    pack : Pack
+    progress : bool
+        A progress bar over the pack's grains.
+
+    Returns
+    -------
+    pack : Pack
+        With its descriptor table (``pack.table``), which the mismatch stage reads.
+    summary : dict
+        `grainforge.metrics.pack_errors`, the scan's own halves' KS distances, the grains, and the grains
+        cut by seams and by the wall.
+    """
+    from dataclasses import replace
+
+    from .. import metrics
+    from ..descriptors import describe
+
+    pack = replace(pack, table=describe(pack.labels, spacing=pack.spacing, progress=progress))
+    summary = {
+        "grains": pack.n_grains,
+        **metrics.pack_errors(sample, pack, table=pack.table),
+        "ks_scan_halves": metrics.ks_between_halves(sample.table, sample.shape_names, rows=sample.distribution_rows),
+        "seam_cut": int(pack.seam_cut.sum()),
+        "wall_cut": int(pack.wall_cut.sum()),
+        "hard_mismatch": pack.hard_mismatch,
+    }
+    return pack, summary
