@@ -22,13 +22,15 @@ import itertools
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 
 import numpy as np
 
 from .bodies import bounding_radii, moved
-from .engines import ENGINES, engine_module
+from .engines import engine_module
+from .engines.options import START, SettleOptions, check_steps, with_fields
 from .engines.physics import GRAVITY, Material, safe_timestep, write_poses
 from .errors import InputError
 from .geometry import matrix_to_quat, quat_to_matrix, random_rotations
@@ -48,6 +50,8 @@ __all__ = [
     "settle_to_porosity",
     "reference_rate",
     "deposit",
+    "PorosityTarget",
+    "settle_options",
     "FRICTION_MAX",
     "voxelize",
     "settled_porosity",
@@ -161,7 +165,6 @@ def cloud(bodies, container, *, gap: float = 0.05, tries: int = 24, rng=None) ->
 # ----------------------------------------------------------------------------------------------
 # the generated arrangement as the start
 # ----------------------------------------------------------------------------------------------
-START = ("generated", "pour")
 
 
 def build_poses(bodies, spacing) -> np.ndarray:
@@ -464,174 +467,70 @@ class SettleResult:
         return out
 
 
-def check_steps(max_steps: int, check_every: int, where: str = "") -> None:
-    """Raise `InputError` unless the settled test can be met within ``max_steps``: two calm checks in a row,
-    ``check_every`` steps apart, need ``max_steps >= 2 * check_every``.
-
-    Parameters
-    ----------
-    max_steps, check_every : int
-    where : str
-        A prefix for the message (the scene file).
-    """
-    for name, v in (("max_steps", max_steps), ("check_every", check_every)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise InputError(f"{where}[settle] {name} must be a whole number of steps, at least 1, got {v!r}")
-    if max_steps < 2 * check_every:
-        raise InputError(
-            f"{where}[settle] max_steps = {max_steps} is less than two checks of check_every = {check_every} "
-            f"steps: a run settles at two calm checks in a row, so it could never be found settled; give "
-            f"check_every at most {max(1, max_steps // 2)} or max_steps at least {2 * check_every}"
-        )
+def _start(bodies, container, start: str, *, spacing, poses, rng):
+    """The engine's start poses, the walls' top and the relaxation (the generated start's), or an InputError."""
+    if poses is not None:
+        poses0 = np.array(poses, float)
+        if poses0.shape != (len(bodies), 7) or not np.all(np.isfinite(poses0)):
+            raise InputError(f"poses must be ({len(bodies)}, 7) finite values, got shape {poses0.shape}")
+        return poses0, float((moved(bodies, poses0).centers[:, 2] + bodies.radii).max()), None
+    if start == "pour":
+        poses0, top = cloud(bodies, container, rng=rng)
+        return poses0, top, None
+    if spacing is None:
+        raise InputError("start = 'generated' needs the spacing of the image the bodies were built from")
+    relaxation = relax(bodies, container, build_poses(bodies, spacing))
+    poses0 = relaxation.poses
+    return poses0, float((moved(bodies, poses0).centers[:, 2] + bodies.radii).max()), relaxation
 
 
 def settle(
-    bodies,
-    container,
-    *,
-    workdir,
-    engine: str = "yade",
-    unit: float = 1.0,
-    material: Material = Material(),
-    damping: float = 0.4,
-    dt_factor: float = 0.2,
-    dt: float | None = None,
-    unsafe_dt: bool = False,
-    max_steps: int = 200000,
-    check_every: int = 1000,
-    unbalanced: float = 0.01,
-    kinetic: float = 1e-5,
-    threads: int = 1,
-    ranks: int | None = None,
-    oversubscribe: bool = False,
-    v0: float = 0.0,
-    rng=None,
-    timeout: float | None = None,
-    stall: float | None = None,
-    executable=None,
-    progress: bool = False,
-    start: str = "pour",
-    spacing=None,
-    poses=None,
+    bodies, container, *, workdir, options: SettleOptions | None = None, spacing=None, poses=None, rng=None, **fields
 ) -> SettleResult:
     """Settle ``bodies`` into ``container`` with a real DEM engine.
 
     Parameters
     ----------
     bodies : BodySet
-        In the pack's length unit; ``unit`` metres per length unit (the engine runs in SI).
+        In the pack's length unit (``options.unit`` metres per length unit; the engine runs in SI).
     container : Container
         In the same unit.
-    start : {"pour", "generated"}
-        ``"pour"``: from a loose cloud (`cloud`) above the container. ``"generated"``: every body at its
-        grain's place in the image it was built from (`build_poses`; that image's ``spacing`` needed),
-        the overlaps of neighbouring clumps removed first (`relax`), then gravity to rest.
-    engine : 'yade', 'liggghts' or 'lammps'
-    damping : float
-        YADE's numerical (non-viscous) damping; LIGGGHTS and LAMMPS use the restitution coefficient instead.
-    unbalanced, kinetic : float
-        Settled when YADE's unbalanced force ratio is below ``unbalanced`` and the kinetic energy over
-        (total mass x g x mean equivalent diameter) below ``kinetic``, at two checks in a row.
-    max_steps : int
-        A run that reaches it is reported as not settled (``settled = False``), never an error.
-    threads : int or 'auto'
-        YADE's OpenMP threads.
-    ranks : int, optional
-        LAMMPS' MPI ranks (default: the cores this process may use).
-    oversubscribe : bool
-        Keep ``threads`` and ``ranks`` above the CPUs this process may use (otherwise lowered to them, with
-        a warning).
-    v0 : float
-        Initial downward speed of the cloud, m/s (a shorter pour; 0 drops it from rest).
-    timeout : float, optional
-        Seconds before the engine is stopped (an `EngineError`).
-    stall : float, optional
-        Seconds without output from the engine before it is stopped as hung (default
-        `grainforge.engines.STALL`).
-
-    Bodies the engine loses (non-finite state) get NaN poses and are listed in ``escaped`` with those
-    that left the container; `SettleResult.lost` names the first kind.
     workdir : path-like
         The engine's folder (its deck, log and poses).
-    material : Material
-    dt_factor : float
-        Timestep over the Rayleigh time of the smallest member sphere.
-    dt : float, optional
-        A fixed timestep, s (capped unless ``unsafe_dt``).
-    unsafe_dt : bool
-    check_every : int
-        Steps between settled checks.
+    options : SettleOptions, optional
+        The engine, the start, the material, the settled test and the run's limits; default `SettleOptions()`.
+        ``start = "pour"``: from a loose cloud (`cloud`) above the container; ``"generated"``: every body at its
+        grain's place in the image it was built from (`build_poses`; that image's ``spacing`` needed), the
+        overlaps of neighbouring clumps removed first (`relax`), then gravity to rest.
+    spacing : sequence of 3 float, optional
+        The voxel size of the image the bodies were built from (the generated start).
+    poses : ndarray, shape (n, 7), optional
+        Start from these poses instead (a pack already at rest, without overlaps); ``options.start`` names
+        how they were first made.
     rng : None, int or numpy.random.Generator
         The cloud's order and orientations.
-    executable : path-like, optional
-    progress : bool
-    spacing : sequence of 3 float, optional
-    poses : ndarray, shape (n, 7), optional
-        Start from these poses instead (a pack already at rest, without overlaps); ``start`` names how they
-        were first made.
+    **fields
+        `SettleOptions` fields to replace (``engine="lammps"``, ``unit=1e-3``, ``material=...``, ...).
 
     Returns
     -------
     SettleResult
+        The poses at rest; bodies the engine lost (non-finite state) get NaN poses and are listed in
+        ``escaped`` with those that left the container (`SettleResult.lost` names the first kind).
     """
-    if engine not in ENGINES:
-        raise InputError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
-    if not (isinstance(unit, (int, float)) and math.isfinite(unit) and unit > 0):
-        raise InputError(f"unit (metres per length unit) must be a positive number, got {unit!r}")
-    for name, v in (("timeout", timeout), ("stall", stall)):
-        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise InputError(f"{name} must be a positive number of seconds, got {v!r}")
-    if start not in START:
-        raise InputError(f"start must be one of {', '.join(START)}, got {start!r}")
-    check_steps(max_steps, check_every)
+    o = with_fields(SettleOptions, options, fields)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    relaxation = None
-    if poses is not None:
-        poses0 = np.array(poses, float)
-        if poses0.shape != (len(bodies), 7) or not np.all(np.isfinite(poses0)):
-            raise InputError(f"poses must be ({len(bodies)}, 7) finite values, got shape {poses0.shape}")
-        top = float((moved(bodies, poses0).centers[:, 2] + bodies.radii).max())
-    elif start == "pour":
-        poses0, top = cloud(bodies, container, rng=rng)
-    else:
-        if spacing is None:
-            raise InputError("start = 'generated' needs the spacing of the image the bodies were built from")
-        relaxation = relax(bodies, container, build_poses(bodies, spacing))
-        poses0 = relaxation.poses
-        top = float((moved(bodies, poses0).centers[:, 2] + bodies.radii).max())
+    poses0, top, relaxation = _start(bodies, container, o.start, spacing=spacing, poses=poses, rng=rng)
+    unit = o.unit
     r_min = float(bodies.radii.min()) * unit
-    step, msg = safe_timestep(r_min, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
+    step, msg = safe_timestep(r_min, o.material, dt_factor=o.dt_factor, dt=o.dt, unsafe_dt=o.unsafe_dt)
     messages = [msg] if msg else []
     t0 = time.perf_counter()
-    module = engine_module(engine)
-    res, run = module.settle(
-        bodies,
-        container,
-        poses0,
-        unit,
-        workdir,
-        material=material,
-        dt=step,
-        max_steps=max_steps,
-        check_every=check_every,
-        kinetic=kinetic,
-        unbalanced=unbalanced,
-        damping=damping,
-        threads=threads,
-        ranks=ranks,
-        oversubscribe=oversubscribe,
-        v0=v0,
-        top=top,
-        unsafe_dt=unsafe_dt,
-        timeout=timeout,
-        executable=executable,
-        progress=progress,
-        stall=stall,
-    )
+    res, run = engine_module(o.engine).settle(bodies, container, poses0, workdir, o, dt=step, top=top)
     poses = np.asarray(res["poses"], float)
     seconds = time.perf_counter() - t0
-    pace = _pace(engine, res, run, len(bodies.radii), seconds)
+    pace = _pace(o.engine, res, run, len(bodies.radii), seconds)
     lost = set(res.get("lost", [])) | set(np.flatnonzero(~np.all(np.isfinite(poses), axis=1)).tolist())
     poses[sorted(lost)] = np.nan
     poses[:, :3] /= unit
@@ -640,7 +539,7 @@ def settle(
     escaped = np.array(sorted(lost | set(np.flatnonzero(outside).tolist())), int)
     write_poses(workdir / "poses.csv", poses)
     return SettleResult(
-        engine=engine,
+        engine=o.engine,
         poses=poses,
         settled=bool(res["settled"]) and not lost,
         steps=int(res["steps"]),
@@ -652,7 +551,7 @@ def settle(
         log=str(run.log),
         unit=unit,
         lost=np.array(sorted(lost), int),
-        start=start,
+        start=o.start,
         start_poses=np.array(poses0, float),
         relaxation=relaxation,
         costs=res.get("costs", {}),
@@ -1321,25 +1220,37 @@ def _next_friction(tries, target: float) -> float:
     return float(mu)
 
 
+def settle_options(settle_args: dict) -> tuple[SettleOptions, dict]:
+    """Split keywords of `settle` into its options and the rest.
+
+    Parameters
+    ----------
+    settle_args : dict
+        Keywords of `settle`: ``options``, `SettleOptions` fields, and the others (``rng``, ``poses``, ...).
+
+    Returns
+    -------
+    options : SettleOptions
+        ``options`` (or the defaults) with the fields given replaced, checked.
+    rest : dict
+        The keywords that are not options.
+    """
+    names = {f.name for f in dataclass_fields(SettleOptions)}
+    rest = {k: v for k, v in settle_args.items() if k not in names and k != "options"}
+    given = {k: v for k, v in settle_args.items() if k in names}
+    return with_fields(SettleOptions, settle_args.get("options"), given), rest
+
+
 def deposit(
-    bodies,
-    container,
-    labels,
-    spacing,
-    friction: float,
-    *,
-    material: Material = Material(),
-    scan=None,
-    check_tolerance: float = 0.01,
-    workdir,
-    **options,
-) -> SettledPack:
+    bodies, container, labels, spacing, friction: float, *, workdir, scan=None, check_tolerance: float = 0.01,
+    **settle_args,
+) -> SettledPack:  # fmt: skip
     """One try of `settle_to_porosity`: settle with the deposition friction ``friction`` in place of the
     material's, and measure the pack at rest (`measure_settled`), its friction not yet restored.
 
     Parameters
     ----------
-    bodies, container, labels, spacing, material, scan, check_tolerance, workdir, **options
+    bodies, container, labels, spacing, workdir, scan, check_tolerance, **settle_args
         As in `settle_to_porosity`.
     friction : float
         The deposition friction mu_d, at least 0.
@@ -1349,74 +1260,131 @@ def deposit(
     SettledPack
         Its measures add ``deposition_friction``.
     """
-    from dataclasses import replace
-
     if not (isinstance(friction, (int, float)) and math.isfinite(friction) and friction >= 0):
         raise InputError(f"the deposition friction must be a number >= 0, got {friction!r}")
-    res = settle(
-        bodies, container, workdir=workdir, material=replace(material, friction=float(friction)), spacing=spacing,
-        **options,
-    )  # fmt: skip
+    o, rest = settle_options(settle_args)
+    o = replace(o, material=replace(o.material, friction=float(friction)))
+    res = settle(bodies, container, workdir=workdir, options=o, spacing=spacing, **rest)
     packed = measure_settled(res, bodies, container, labels, spacing, scan=scan, tolerance=check_tolerance)
     packed.measures["deposition_friction"] = float(friction)
     return packed
 
 
+@dataclass(frozen=True)
+class PorosityTarget:
+    """An interior porosity to reach by the deposition friction, checked when made.
+
+    Parameters
+    ----------
+    porosity : float
+        The interior porosity wanted, in (0, 1).
+    tolerance : float
+        How close the interior porosity must come, in (0, 0.5).
+    max_tries : int
+        New pours at most, at least 2.
+    """
+
+    porosity: float
+    tolerance: float = 0.01
+    max_tries: int = 6
+
+    def __post_init__(self):
+        v = self.porosity
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and 0 < v < 1):
+            raise InputError(f"porosity must be a number in (0, 1), got {v!r}")
+        t = self.tolerance
+        if not (isinstance(t, (int, float)) and math.isfinite(t) and 0 < t < 0.5):
+            raise InputError(f"porosity_tolerance must be a positive number below 0.5, got {t!r}")
+        if int(self.max_tries) < 2:
+            raise InputError(f"max_tries must be at least 2, got {self.max_tries!r}")
+
+
+def _search_friction(pour, goal: PorosityTarget, friction: float) -> bool:
+    """Pour until a try meets ``goal``: the material's ``friction``, then the end of [0, `FRICTION_MAX`] toward
+    the target, then `_next_friction` in the bracket. ``pour(mu)`` returns the interior porosity and keeps
+    the try in ``pour.tries``. Returns whether the target lies within what the range reaches."""
+    target, tolerance = goal.porosity, goal.tolerance
+
+    def met():
+        return any(abs(t[1] - target) <= tolerance for t in pour.tries)
+
+    n0 = len(pour.tries)
+    por = pour(float(friction))
+    if met():
+        return True
+    end = 0.0 if target < por else FRICTION_MAX
+    por_end = pour(end)
+    if (target < por_end - tolerance and end == 0.0) or (target > por_end + tolerance and end > 0):
+        return False
+    while not met() and len(pour.tries) - n0 < int(goal.max_tries):
+        pour(_next_friction([(t[0], t[1]) for t in pour.tries], target))
+    return True
+
+
+def _warn_unmet(goal: PorosityTarget, reached: float, best, tries, reachable: bool, friction: float) -> None:
+    """The warning of a search whose restored pack is not within the tolerance, naming why."""
+    mu_d, por_d, _ = best
+    if abs(por_d - goal.porosity) <= goal.tolerance:
+        why = (
+            f"a pour with deposition friction {mu_d:g} reached {por_d:.4f}, and restoring the material's friction "
+            f"{friction:g} moved the interior to {reached:.4f} (the pack does not hold that porosity at "
+            "its own friction)"
+        )
+    elif not reachable:
+        why = "the target lies beyond what deposition frictions 0 to 1 give"
+    else:
+        why = f"not reached in {len(tries)} pours"
+    low, high = min(tries, key=lambda t: t[1]), max(tries, key=lambda t: t[1])
+    log.warning(
+        "porosity target %.4f: the interior reached %.4f: %s; the pours reached %.4f (deposition friction %.3g) "
+        "to %.4f (%.3g)",
+        goal.porosity, reached, why, low[1], low[0], high[1], high[0],
+    )  # fmt: skip
+
+
 def settle_to_porosity(
-    bodies,
-    container,
-    labels,
-    spacing,
-    target: float,
-    *,
-    material: Material = Material(),
-    tolerance: float = 0.01,
-    max_tries: int = 6,
-    scan=None,
-    check_tolerance: float = 0.01,
-    pours: list | None = None,
-    workdir,
-    **options,
-) -> SettledPack:
+    bodies, container, labels, spacing, target, *, workdir, scan=None, check_tolerance: float = 0.01, pours=None,
+    **settle_args,
+) -> SettledPack:  # fmt: skip
     """Settle to a chosen interior porosity by the friction during deposition.
 
-    The bodies are settled (`settle`, from ``options["start"]``) with a deposition friction mu_d in place of
+    The bodies are settled (`settle`, from the options' ``start``) with a deposition friction mu_d in place of
     the material's, then, from where they came to rest, settled again with the material's own friction:
     a lower mu_d lets grains slide into a denser pack, a higher one holds a looser one (the densification by
     low friction during deposition of DEM sample preparation). mu_d is searched in [0, `FRICTION_MAX`]: the
     material's friction first, then the end of the range toward the target, then by interpolation between
     the two tries that bracket it in friction (the interior porosity of `measure_settled` grows with mu_d;
     where a small pack's noise breaks that, the bracket is the highest friction below the target and the lowest
-    higher one above it, and no friction is poured twice), until the
-    interior porosity is within ``tolerance`` of ``target`` or ``max_tries`` pours are done. A target beyond
-    what mu_d = 0 or `FRICTION_MAX` reaches ends with a warning that names the porosity reached.
+    higher one above it, and no friction is poured twice), until the interior porosity is within the target's
+    tolerance or its ``max_tries`` pours are done. A target beyond what mu_d = 0 or `FRICTION_MAX` reaches ends
+    with a warning that names the porosity reached.
 
     Parameters
     ----------
     bodies : BodySet
+        In the pack's length unit.
     container : Container
+        In the same unit.
     labels : ndarray of int, (z, y, x)
         The image the bodies were built from.
     spacing : sequence of 3 float
-    target : float
-        The interior porosity wanted, in (0, 1).
-    material : Material
-        Its friction is the one restored after deposition.
-    tolerance : float
-        How close the interior porosity must come.
-    max_tries : int
-        New pours at most (those in ``pours`` not counted).
+        Its voxel size.
+    target : float or PorosityTarget
+        The interior porosity wanted, in (0, 1) (a float: tolerance 0.01, at most 6 new pours).
+    workdir : path-like
+        One folder per try and one for the restore run are made in it.
     scan : Sample, optional
+        The scan, for the settled pack's statistics against it.
     check_tolerance : float
+        The overlap check's tolerance (over the smaller equivalent diameter).
     pours : list of (float, SettledPack), optional
         Pours of the same bodies into the same container from the same start already made, each with its
         deposition friction (before the material's friction is restored): read as tries, never poured again,
         and this call's pours are appended to the list. A study of several targets shares one list, so the
         range's ends are poured once.
-    workdir : path-like
-        One folder per try and one for the restore run are made in it.
-    **options
-        Keywords of `settle` (``engine``, ``start``, ``unit``, ``max_steps``, ...).
+    **settle_args
+        Keywords of `settle`: ``options`` and `SettleOptions` fields (``engine``, ``start``, ``unit``,
+        ``material`` (its friction is the one restored after deposition), ``max_steps``, ...), ``rng``.
 
     Returns
     -------
@@ -1424,88 +1392,46 @@ def settle_to_porosity(
         Its measures add ``porosity_target``, ``porosity_reached`` (the interior's), ``deposition_friction``,
         ``porosity_tries`` (each try's mu_d and interior porosity) and ``porosity_reachable``.
     """
-    from dataclasses import replace
-
-    if not (isinstance(target, (int, float)) and math.isfinite(target) and 0 < target < 1):
-        raise InputError(f"porosity must be a number in (0, 1), got {target!r}")
-    if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance > 0):
-        raise InputError(f"porosity_tolerance must be a positive number, got {tolerance!r}")
-    if int(max_tries) < 2:
-        raise InputError(f"max_tries must be at least 2, got {max_tries!r}")
+    goal = target if isinstance(target, PorosityTarget) else PorosityTarget(target)
+    o, rest = settle_options(settle_args)
     workdir = Path(workdir)
     sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
     shared = [] if pours is None else pours
-    tries = [(float(mu), float(p.measures["porosity_interior"]), p) for mu, p in shared]  # (mu_d, porosity, pack)
 
     def pour(mu):
-        for t in tries:
+        for t in pour.tries:
             if abs(t[0] - mu) < 1e-9:
                 return t[1]
         packed = deposit(
-            bodies, container, labels, sp, mu, material=material, scan=scan, check_tolerance=check_tolerance,
-            workdir=workdir / f"try{len(tries)}", **options,
+            bodies, container, labels, sp, mu, scan=scan, check_tolerance=check_tolerance,
+            workdir=workdir / f"try{len(pour.tries)}", options=o, **rest,
         )  # fmt: skip
         por = float(packed.measures["porosity_interior"])
-        log.info("deposition friction %.3g: interior porosity %.4f (target %.4f)", mu, por, target)
-        tries.append((mu, por, packed))
+        log.info("deposition friction %.3g: interior porosity %.4f (target %.4f)", mu, por, goal.porosity)
+        pour.tries.append((mu, por, packed))
         shared.append((mu, packed))
         return por
 
-    def met():
-        return any(abs(t[1] - target) <= tolerance for t in tries)
-
-    n0 = len(tries)
-    por = pour(float(material.friction))
-    reachable = True
-    if not met():
-        end = 0.0 if target < por else FRICTION_MAX
-        por_end = pour(end)
-        if (target < por_end - tolerance and end == 0.0) or (target > por_end + tolerance and end > 0):
-            reachable = False
-        while reachable and not met() and len(tries) - n0 < int(max_tries):
-            pour(_next_friction([(t[0], t[1]) for t in tries], target))
-    best = min(tries, key=lambda t: abs(t[1] - target))
-    mu_d, por_d, packed = best
+    pour.tries = [(float(mu), float(p.measures["porosity_interior"]), p) for mu, p in shared]  # (mu_d, porosity, pack)
+    reachable = _search_friction(pour, goal, o.material.friction)
+    tries = pour.tries
+    best = min(tries, key=lambda t: abs(t[1] - goal.porosity))
+    packed = best[2]
     # the material's own friction back, from where the chosen try came to rest
-    res = settle(
-        bodies, container, workdir=workdir / "restore", material=material, spacing=sp,
-        poses=packed.result.poses, **{k: v for k, v in options.items() if k != "rng"},
-    )  # fmt: skip
+    res = settle(bodies, container, workdir=workdir / "restore", options=o, spacing=sp, poses=packed.result.poses)
     res = replace(
         res, start=packed.result.start, start_poses=packed.result.start_poses, relaxation=packed.result.relaxation
     )
     final = measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=check_tolerance)
     reached = float(final.measures["porosity_interior"])
-    if abs(reached - target) > tolerance:
-        if abs(por_d - target) <= tolerance:
-            why = (
-                f"a pour with deposition friction {mu_d:g} reached {por_d:.4f}, and restoring the material's friction "
-                f"{material.friction:g} moved the interior to {reached:.4f} (the pack does not hold that porosity at "
-                "its own friction)"
-            )
-        elif not reachable:
-            why = "the target lies beyond what deposition frictions 0 to 1 give"
-        else:
-            why = f"not reached in {len(tries)} pours"
-        low = min(tries, key=lambda t: t[1])
-        high = max(tries, key=lambda t: t[1])
-        log.warning(
-            "porosity target %.4f: the interior reached %.4f: %s; the pours reached %.4f (deposition friction %.3g) "
-            "to %.4f (%.3g)",
-            target,
-            reached,
-            why,
-            low[1],
-            low[0],
-            high[1],
-            high[0],
-        )
+    if abs(reached - goal.porosity) > goal.tolerance:
+        _warn_unmet(goal, reached, best, tries, reachable, o.material.friction)
     final.measures.update(
-        porosity_target=float(target),
+        porosity_target=float(goal.porosity),
         porosity_reached=reached,
-        deposition_friction=float(mu_d),
+        deposition_friction=float(best[0]),
         porosity_tries=[[float(m), float(q)] for m, q, _ in tries],
-        porosity_reachable=bool(reachable and abs(reached - target) <= tolerance),
+        porosity_reachable=bool(reachable and abs(reached - goal.porosity) <= goal.tolerance),
         steps_total=int(sum(t[2].result.steps for t in tries) + res.steps),
     )
     return final

@@ -4,6 +4,8 @@
   timeout and a stall watchdog; the shipped scripts and deck templates.
 - `grainforge.engines.physics`: gravity, the contact `Material`, the timestep rule, contact stiffness,
   LAMMPS-style unit systems, pose files, the checks a pack passes before a deck is written.
+- `grainforge.engines.options`: `SettleOptions` and `DeckOptions`, what a settle run and a deck are asked to
+  do, checked when made.
 - `grainforge.engines.yade`, `grainforge.engines.liggghts`, `grainforge.engines.lammps` (MPI): each
   engine's runner, ``settle``
   (bodies from start poses into a container, poses back), ``write_deck`` / ``run_deck`` / ``read_result``
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import importlib
 
+from .options import ENGINES, START, DeckOptions, SettleOptions, check_steps
 from .physics import (
     GRAVITY,
     MAX_DT_FACTOR,
@@ -40,11 +43,12 @@ from .process import (
     run_engine,
 )
 
-#: the engines that settle packs and take decks
-ENGINES = ("yade", "liggghts", "lammps")
-
 __all__ = [
     "ENGINES",
+    "START",
+    "SettleOptions",
+    "DeckOptions",
+    "check_steps",
     "engine_module",
     "GRAVITY",
     "MAX_DT_FACTOR",

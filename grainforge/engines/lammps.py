@@ -21,16 +21,18 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from ..bodies import bounding_radii, moved, scaled
+from ..bodies import bounding_radii, scaled
 from ..errors import EngineError, InputError
 from ..geometry import kabsch, matrix_to_quat, quat_to_matrix
 from ..io.atomic import atomic_dir, write_text
 from ..io.dem import read_dump_last
 from ..parallel import available_cpus
+from .options import DeckOptions, with_fields
 from .physics import (
     GRAVITY,
     check_history,
@@ -39,7 +41,7 @@ from .physics import (
     first_calm_step,
     freefall_result,
     open_walls,
-    settled_from_start,
+    settle_by_deck,
 )
 from .process import EngineRun, cap_to_cores, fill_template, find_engine, line_buffered, mpi_command, run_engine
 
@@ -203,22 +205,7 @@ def wall_spheres(wall_vertices, wall_faces, radius: float) -> np.ndarray:
     return np.asarray(mesh.vertices) - np.asarray(mesh.vertex_normals) * depth
 
 
-def write_deck(
-    folder,
-    bodies,
-    container,
-    *,
-    material,
-    unit: float = 1.0,
-    gravity: float = GRAVITY,
-    steps: int = 100000,
-    dt: float | None = None,
-    dt_factor: float = 0.2,
-    every: int = 1000,
-    kinetic: float = 1e-5,
-    unsafe_dt: bool = False,
-    v0: float = 0.0,
-) -> Path:
+def write_deck(folder, bodies, container, options: DeckOptions | None = None, **fields) -> Path:
     """The LAMMPS deck folder (see the module). ``lmp -in FOLDER/in.pack`` runs it, under MPI too.
 
     Parameters
@@ -229,26 +216,20 @@ def write_deck(
         At their final poses, pack units.
     container : Container
         A box or a cylinder (a granular wall region), or a mesh (`wall_spheres`).
-    material : Material
-        Its ``young`` is the Hertz modulus (`grainforge.engines.physics.contact_young` with ``law='hertz'``).
-    unit : float
-        Metres per pack length unit.
-    gravity : float
-        m/s^2.
-    steps, every : int
-        The run's steps and the settled check's interval.
-    dt, dt_factor, unsafe_dt : see `grainforge.engines.physics.safe_timestep`
-    kinetic : float
-        Settled when the bodies' kinetic energy over (mass g mean d_eq) is below it.
-    v0 : float
-        Initial downward speed of every body, m/s (the centre-of-mass velocity of ``bodies.rigid``).
+    options : DeckOptions, optional
+        The material (its ``young`` the Hertz modulus: `grainforge.engines.physics.contact_young` with
+        ``law='hertz'``), unit, gravity, steps, timestep, settled test and ``v0`` (the centre-of-mass velocity
+        of ``bodies.rigid``); default `DeckOptions()` (LAMMPS settles: the study is not read).
+    **fields
+        `DeckOptions` fields to replace.
 
     Returns
     -------
     Path
+        The deck folder.
     """
-    if not (np.isfinite(v0) and v0 >= 0):
-        raise InputError(f"v0 must be a downward speed of 0 or more m/s, got {v0!r}")
+    o = with_fields(DeckOptions, options, fields)
+    unit, material, kinetic, v0 = o.unit, o.material, o.kinetic, o.v0
     check_pack(bodies, container, unit)
     si = scaled(bodies, unit)
     n = len(si)
@@ -316,7 +297,7 @@ def write_deck(
     r_max = float(si.radii.max())
     skin = 0.2 * float(si.radii.min())
     mean_d = float(2 * si.equivalent_radius.mean())
-    step_dt = deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt)  # s
+    step_dt = deck_timestep(bodies, material, unit, o.dt, o.dt_factor, o.unsafe_dt)  # s
     folder = Path(folder)
     with atomic_dir(folder) as tmp:
         write_text(tmp / "data.pack", "\n".join(data) + "\n")
@@ -345,10 +326,10 @@ def write_deck(
             spheres=int(si.radii.size),
             young=float(material.young),
             contact=contact,
-            steps=int(steps),
-            every=int(every),
+            steps=int(o.steps),
+            every=int(o.check_every),
             kinetic=float(kinetic),
-            gravity=float(gravity),
+            gravity=float(o.gravity),
             dt=step_dt,
             calm_after=first_calm_step(kinetic, mean_d, step_dt),
             mgd=float(mass.sum() * GRAVITY * mean_d),
@@ -517,58 +498,25 @@ def log_costs(text: str) -> dict:
 # ----------------------------------------------------------------------------------------------
 # settling
 # ----------------------------------------------------------------------------------------------
-def settle(
-    bodies,
-    container,
-    poses_init,
-    unit,
-    workdir,
-    *,
-    material,
-    dt,
-    max_steps,
-    check_every,
-    kinetic,
-    ranks=None,
-    oversubscribe=False,
-    unsafe_dt=False,
-    timeout=None,
-    executable=None,
-    progress=False,
-    stall=None,
-    v0=0.0,
-    **_,
-):
-    """Settle ``bodies`` (pack units, ``unit`` metres each) from ``poses_init`` with LAMMPS in ``workdir``.
-
-    The parameters are those of `grainforge.engines.yade.settle`, and ``ranks`` (MPI processes, default
-    `default_ranks`); YADE's ``damping``, ``unbalanced`` and ``threads`` do not apply (LAMMPS dissipates by
-    restitution). ``v0`` starts every body falling at that speed.
+def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: float | None = None):
+    """Settle ``bodies`` from ``poses_init`` with LAMMPS under MPI in ``workdir`` (a deck written and run there).
 
     Parameters
     ----------
     bodies : BodySet
+        As built, pack units.
     container : Container
+        In pack units.
     poses_init : ndarray, shape (n, 7)
-    unit : float
+        Start poses, pack units.
     workdir : path-like
-    material : Material
+        The run's folder (the deck in ``deck/``).
+    options : SettleOptions
+        The material, unit, settled test, limits, ``ranks`` and ``oversubscribe``.
     dt : float
         Timestep, s.
-    max_steps, check_every : int
-    kinetic : float
-    ranks : int, optional
-    oversubscribe : bool
-        More ranks than CPUs allowed.
-    unsafe_dt : bool
-    timeout : float, optional
-    executable : path-like, optional
-    progress : bool
-    stall : float, optional
-    v0 : float
-        Initial downward speed, m/s.
-    **_
-        The other engines' options, ignored.
+    top : float, optional
+        Unused (the deck's walls reach above the bodies).
 
     Returns
     -------
@@ -576,36 +524,14 @@ def settle(
         ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres), ``ranks``, ``costs``
         (`log_costs`).
     run : EngineRun
+        The finished process.
     """
-    posed = moved(bodies, poses_init)
-    deck = write_deck(
-        Path(workdir) / "deck",
-        posed,
-        container,
-        material=material,
-        unit=unit,
-        gravity=GRAVITY,
-        steps=int(max_steps),
-        dt=dt,
-        every=int(check_every),
-        kinetic=kinetic,
-        unsafe_dt=unsafe_dt,
-        v0=float(v0),
+    nranks = default_ranks() if options.ranks is None else int(options.ranks)
+    nranks = cap_to_cores(nranks, "[settle] ranks", oversubscribe=options.oversubscribe)
+    here = sys.modules[__name__]
+    res, run = settle_by_deck(
+        here, bodies, container, poses_init, workdir, options, dt=dt, ranks=nranks, oversubscribe=options.oversubscribe
     )
-    bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (lammps)") if progress else None
-    nranks = default_ranks() if ranks is None else int(ranks)
-    nranks = cap_to_cores(nranks, "[settle] ranks", oversubscribe=oversubscribe)
-    run = run_deck(
-        deck,
-        ranks=nranks,
-        oversubscribe=oversubscribe,
-        timeout=timeout,
-        executable=executable,
-        progress=bar,
-        stall=stall,
-    )
-    calm_after = first_calm_step(kinetic, float(2 * posed.equivalent_radius.mean()) * unit, dt)
-    res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic, calm_after)
     res["ranks"] = nranks
     res["costs"] = log_costs(run.log_text())
     return res, run

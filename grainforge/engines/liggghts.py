@@ -20,16 +20,18 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from ..bodies import bounding_radii, moved, scaled
+from ..bodies import bounding_radii, scaled
 from ..errors import EngineError, InputError
 from ..geometry import kabsch, matrix_to_quat
 from ..io.atomic import atomic_dir, write_text
 from ..io.dem import liggghts_template_line, primes_above, read_dump_last, write_liggghts_templates
 from ..io.stl import write_stl
+from .options import DeckOptions, with_fields
 from .physics import (
     GRAVITY,
     Units,
@@ -39,7 +41,7 @@ from .physics import (
     first_calm_step,
     freefall_result,
     open_walls,
-    settled_from_start,
+    settle_by_deck,
     tensor_error,
 )
 from .process import EngineRun, fill_template, find_engine, line_buffered, mpi_command, run_engine
@@ -88,98 +90,48 @@ def run_liggghts(deck: str | os.PathLike, *, workdir, mpi_ranks: int = 1, execut
     return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "liggghts.log"), **kw)
 
 
-def settle(
-    bodies,
-    container,
-    poses_init,
-    unit,
-    workdir,
-    *,
-    material,
-    dt,
-    max_steps,
-    check_every,
-    kinetic,
-    v0=0.0,
-    unsafe_dt=False,
-    timeout=None,
-    executable=None,
-    progress=False,
-    stall=None,
-    **_,
-):
-    """Settle ``bodies`` (pack units, ``unit`` metres each) from ``poses_init`` with LIGGGHTS in ``workdir``.
+def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: float | None = None):
+    """Settle ``bodies`` from ``poses_init`` with LIGGGHTS in ``workdir`` (a deck written and run there).
 
-    The parameters are those of `grainforge.engines.yade.settle`; YADE's ``damping``, ``unbalanced``,
-    ``threads`` and ``top`` do not apply (LIGGGHTS dissipates by restitution; multisphere runs serial).
+    YADE's ``damping``, ``unbalanced``, ``threads`` and ``top`` do not apply (LIGGGHTS dissipates by
+    restitution; multisphere runs serial).
 
     Parameters
     ----------
     bodies : BodySet
+        As built, pack units.
     container : Container
+        In pack units.
     poses_init : ndarray, shape (n, 7)
-    unit : float
+        Start poses, pack units.
     workdir : path-like
-    material : Material
+        The run's folder (the deck in ``deck/``).
+    options : SettleOptions
+        The material, unit, settled test, limits.
     dt : float
         Timestep, s.
-    max_steps, check_every : int
-    kinetic : float
-    v0 : float
-        Initial downward speed, m/s.
-    unsafe_dt : bool
-    timeout : float, optional
-    executable : path-like, optional
-    progress : bool
-    stall : float, optional
-    **_
-        The other engines' options, ignored.
+    top : float, optional
+        Unused (the deck's walls reach above the bodies).
 
     Returns
     -------
     result : dict
         ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres).
     run : EngineRun
+        The finished process.
     """
-    posed = moved(bodies, poses_init)
-    deck = write_deck(
-        Path(workdir) / "deck",
-        posed,
-        container,
-        material=material,
-        unit=unit,
-        gravity=GRAVITY,
-        steps=int(max_steps),
-        dt=dt,
-        every=int(check_every),
-        kinetic=kinetic,
-        v0=v0,
-        unsafe_dt=unsafe_dt,
-    )
-    bar = (r"grainforge-check step=(\d+)", int(max_steps), "settle (liggghts)") if progress else None
-    run = run_deck(deck, timeout=timeout, executable=executable, progress=bar, stall=stall)
-    calm_after = first_calm_step(kinetic, float(2 * posed.equivalent_radius.mean()) * unit, dt)
-    res = settled_from_start(read_result(deck, posed, unit=unit), poses_init, kinetic, calm_after)
-    return res, run
+    return settle_by_deck(sys.modules[__name__], bodies, container, poses_init, workdir, options, dt=dt)
 
 
 def write_deck(
     folder,
     bodies,
     container,
+    options: DeckOptions | None = None,
     *,
-    material,
-    unit: float = 1.0,
-    gravity: float = GRAVITY,
-    steps: int = 100000,
-    dt: float | None = None,
-    dt_factor: float = 0.2,
-    every: int = 1000,
-    kinetic: float = 1e-5,
-    v0: float = 0.0,
-    unsafe_dt: bool = False,
     units: str = "auto",
     insert_batch: int = INSERT_BATCH,
+    **fields,
 ) -> Path:
     """The LIGGGHTS deck folder (see the module). ``liggghts -in FOLDER/in.pack`` runs it.
 
@@ -190,26 +142,24 @@ def write_deck(
     bodies : BodySet
         At their final poses, pack units.
     container : Container
-    material : Material
-    unit : float
-        Metres per pack length unit.
-    gravity : float
-        m/s^2.
-    steps, every : int
-        The run's steps and the settled check's interval.
-    dt, dt_factor, unsafe_dt : see `grainforge.engines.physics.safe_timestep`
-    kinetic : float
-        Settled when the kinetic energy over (mass g mean d_eq) is below it.
-    v0 : float
-        Initial downward speed, m/s.
+        In pack units.
+    options : DeckOptions, optional
+        The material, unit, gravity, steps, timestep, settled test (``kinetic``, ``check_every``) and ``v0``;
+        default `DeckOptions()` (LIGGGHTS settles: the study is not read).
     units : {"auto", "micro", "cgs", "si"}
+        The deck's unit system (`Units`; "auto" from the pack's extent).
     insert_batch : int
         Bodies inserted per step (`INSERT_BATCH`).
+    **fields
+        `DeckOptions` fields to replace.
 
     Returns
     -------
     Path
+        The deck folder.
     """
+    o = with_fields(DeckOptions, options, fields)
+    unit, material, kinetic = o.unit, o.material, o.kinetic
     check_pack(bodies, container, unit)
     if int(insert_batch) < 1:
         raise InputError(f"insert_batch must be at least 1, got {insert_batch}")
@@ -241,14 +191,14 @@ def write_deck(
             lines.append(
                 f"fix in{i} all insert/pack seed {seeds[2 * i + 1]} distributiontemplate pd{i} "
                 f"insert_every once overlapcheck no all_in no orientation constant 1.0 0.0 0.0 0.0 "
-                f"vel constant 0.0 0.0 {-float(v0) * u.velocity:.17g} region r{i} "
+                f"vel constant 0.0 0.0 {-float(o.v0) * u.velocity:.17g} region r{i} "
                 f"particles_in_region 1 ntry_mc 10000"
             )
         lines.append(f"run 1  # inserts bodies {b0} to {batch[-1]}")
         lines += [f"unfix {kind}{i}" for kind in ("in", "pd", "tmpl") for i in batch]
     si_volume = float(bodies.volume.sum()) * unit**3
     mean_d = float(2 * bodies.equivalent_radius.mean()) * unit
-    step_dt = deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt)  # s
+    step_dt = deck_timestep(bodies, material, unit, o.dt, o.dt_factor, o.unsafe_dt)  # s
     rb = float(bounding_radii(um).max())
     lo = np.minimum(wall_v.min(0), um.centers.min(0)) - 2 * rb
     hi = np.maximum(wall_v.max(0), um.centers.max(0)) + 2 * rb
@@ -266,14 +216,14 @@ def write_deck(
             tmp / "in.pack",
             n=n,
             young_pa=f"{material.young:.6g}",
-            steps=int(steps),
+            steps=int(o.steps),
             kinetic=float(kinetic),
             mgd=float(material.density * si_volume * GRAVITY * mean_d) * u.energy,
             units=u.name,
             conversions=u.describe(),
             region=f"{u.region:g}",
-            gravity=float(gravity) * u.accel,
-            every=int(every),
+            gravity=float(o.gravity) * u.accel,
+            every=int(o.check_every),
             xlo=lo[0],
             xhi=hi[0],
             ylo=lo[1],

@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -41,6 +42,7 @@ __all__ = [
     "tensor_error",
     "check_history",
     "settled_from_start",
+    "settle_by_deck",
 ]
 
 log = logging.getLogger(__name__)
@@ -507,3 +509,51 @@ def settled_from_start(result: dict, poses_init, kinetic: float, calm_after: int
         "history": result["history"],
         "poses": poses,
     }
+
+
+def settle_by_deck(module, bodies, container, poses_init, workdir, options, *, dt: float, **run) -> tuple:
+    """Settle by a deck: what the LIGGGHTS and LAMMPS ``settle`` share.
+
+    The bodies are placed at ``poses_init``, the engine's deck written in ``workdir/deck`` for a settle run
+    (`SettleOptions.deck`), run with a progress bar read from its checks, and read back as poses from where
+    `grainforge.bodies` built each body (`settled_from_start`), no calm check counting before
+    `first_calm_step`.
+
+    Parameters
+    ----------
+    module : module
+        The engine's module: its ``write_deck``, ``run_deck`` and ``read_result``.
+    bodies : BodySet
+        As built, pack units.
+    container : Container
+        In pack units.
+    poses_init : ndarray, shape (n, 7)
+        Start poses, pack units.
+    workdir : path-like
+        The run's folder.
+    options : SettleOptions
+        The settle's options (material, unit, settled test, limits, progress, timeout, stall, executable).
+    dt : float
+        Timestep, s.
+    **run
+        The engine's own ``run_deck`` keywords (LAMMPS' ``ranks``, ``oversubscribe``).
+
+    Returns
+    -------
+    result : dict
+        ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres).
+    run : EngineRun
+        The finished process.
+    """
+    from ..bodies import moved
+
+    name = module.__name__.rpartition(".")[2]
+    posed = moved(bodies, poses_init)
+    deck = module.write_deck(Path(workdir) / "deck", posed, container, options.deck(dt))
+    bar = (r"grainforge-check step=(\d+)", int(options.max_steps), f"settle ({name})") if options.progress else None
+    done = module.run_deck(
+        deck, timeout=options.timeout, executable=options.executable, progress=bar, stall=options.stall, **run
+    )
+    calm_after = first_calm_step(options.kinetic, float(2 * posed.equivalent_radius.mean()) * options.unit, dt)
+    result = module.read_result(deck, posed, unit=options.unit)
+    return settled_from_start(result, poses_init, options.kinetic, calm_after), done

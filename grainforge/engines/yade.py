@@ -28,6 +28,7 @@ from ..geometry import matrix_to_quat, quat_to_matrix
 from ..io.atomic import atomic_dir
 from ..io.dem import write_body_table, write_yade_clumps
 from ..io.stl import write_stl
+from .options import STUDIES, DeckOptions, with_fields
 from .physics import (
     GRAVITY,
     check_pack,
@@ -60,7 +61,6 @@ __all__ = [
 CONTACT_LAW = "linear"
 
 #: the studies a YADE deck runs
-STUDIES = ("settle", "compression")
 
 
 def yade_threads(threads, *, oversubscribe: bool = False) -> int:
@@ -120,70 +120,35 @@ def run_yade(
     return run_engine(cmd, workdir=workdir, log_name=kw.pop("log_name", "yade.log"), env=run_env, **kw)
 
 
-def settle(
-    bodies,
-    container,
-    poses_init,
-    unit,
-    workdir,
-    *,
-    material,
-    dt,
-    max_steps,
-    check_every,
-    kinetic,
-    unbalanced=0.01,
-    damping=0.4,
-    threads=1,
-    oversubscribe=False,
-    v0=0.0,
-    top=None,
-    timeout=None,
-    executable=None,
-    progress=False,
-    stall=None,
-    **_,
-):
-    """Settle ``bodies`` (pack units, ``unit`` metres each) from ``poses_init`` with YADE in ``workdir``.
+def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: float | None = None):
+    """Settle ``bodies`` from ``poses_init`` with YADE in ``workdir``.
 
     Parameters
     ----------
     bodies : BodySet
-        As built (`grainforge.bodies`); ``poses_init`` places them.
+        As built (`grainforge.bodies`), pack units; ``poses_init`` places them.
     container : Container
         In pack units.
     poses_init : ndarray, shape (n, 7)
         Start poses, pack units.
-    unit : float
-        Metres per pack length unit.
     workdir : path-like
-    material : Material
+        The run's folder: its config, bodies, walls, log and result.
+    options : SettleOptions
+        The material, the settled test, damping, threads, limits (``unit`` metres per pack length unit).
     dt : float
         Timestep, s.
-    max_steps, check_every : int
-    kinetic, unbalanced : float
-        The settled test (see `grainforge.settle.settle`).
-    damping : float
-        YADE's non-viscous damping.
-    threads : int or "auto"
-    oversubscribe : bool
-        More threads than CPUs allowed.
-    v0 : float
-        Initial downward speed, m/s.
     top : float, optional
         Height (pack units) the walls reach; default: the container's.
-    timeout, stall : float, optional
-    executable : path-like, optional
-    progress : bool
-    **_
-        The other engines' options, ignored.
 
     Returns
     -------
     result : dict
-        ``steps``, ``settled``, ``lost`` (body indices), ``history``, ``poses`` (n, 7, metres).
+        ``steps``, ``settled``, ``lost`` (body indices), ``history``, ``poses`` (n, 7, metres), ``threads``.
     run : EngineRun
+        The finished process (its log, seconds, CPU).
     """
+    o = options
+    unit = o.unit
     workdir = Path(workdir)
     si = scaled(bodies, unit)
     rim = float(container.bounds[1, 2]) if top is None else float(top)
@@ -193,37 +158,37 @@ def settle(
     poses_si[:, :3] *= unit
     write_poses(workdir / "poses_init.csv", poses_si)
     config = {
-        "material": material.__dict__,
+        "material": o.material.__dict__,
         "gravity": GRAVITY,
         "dt": dt,
-        "damping": damping,
-        "max_steps": int(max_steps),
-        "check_every": int(check_every),
-        "unbalanced": unbalanced,
-        "kinetic": kinetic,
+        "damping": o.damping,
+        "max_steps": int(o.max_steps),
+        "check_every": int(o.check_every),
+        "unbalanced": o.unbalanced,
+        "kinetic": o.kinetic,
         "mean_diameter": float(2 * si.equivalent_radius.mean()),
         "floor": float(container.bounds[0, 2] * unit),
         "poses_init": "poses_init.csv",
         "walls": "walls.stl",
         "out": "result.json",
-        "v0": float(v0),
+        "v0": float(o.v0),
     }
     write_yade_clumps(workdir / "clumps.txt", si)
     write_body_table(workdir / "bodies.csv", si)
     (workdir / "config.json").write_text(json.dumps(config, indent=1))
-    bar = (r"grainforge: step (\d+)", int(max_steps), "settle (yade)") if progress else None
-    n_threads = yade_threads(threads, oversubscribe=oversubscribe)
+    bar = (r"grainforge: step (\d+)", int(o.max_steps), "settle (yade)") if o.progress else None
+    n_threads = yade_threads(o.threads, oversubscribe=o.oversubscribe)
     run = run_yade(
         resource("yade_scripts", "settle.py"),
         "config.json",
         workdir=workdir,
         threads=n_threads,
-        oversubscribe=oversubscribe,
+        oversubscribe=o.oversubscribe,
         expect=["result.json"],
-        timeout=timeout,
-        executable=executable,
+        timeout=o.timeout,
+        executable=o.executable,
         progress=bar,
-        stall=stall,
+        stall=o.stall,
     )
     res = read_engine_json(workdir / "result.json", run.log)
     try:
@@ -262,25 +227,7 @@ def _compose(res, poses_init) -> np.ndarray:
     return out
 
 
-def write_deck(
-    folder,
-    bodies,
-    container,
-    *,
-    material,
-    unit: float = 1.0,
-    study: str = "settle",
-    gravity: float = GRAVITY,
-    steps: int = 200000,
-    dt: float | None = None,
-    dt_factor: float = 0.2,
-    damping: float = 0.4,
-    check_every: int = 1000,
-    unbalanced: float = 0.01,
-    kinetic: float = 1e-5,
-    strain: float = 0.02,
-    strain_rate: float = 0.5,
-) -> Path:
+def write_deck(folder, bodies, container, options: DeckOptions | None = None, **fields) -> Path:
     """The YADE deck folder (see the module). ``yade -n -x FOLDER/run.py`` runs it.
 
     Parameters
@@ -290,38 +237,38 @@ def write_deck(
     bodies : BodySet
         At their final poses, pack units.
     container : Container
-    material : Material
-    unit : float
-        Metres per pack length unit.
-    study : {"settle", "compression"}
-    gravity, steps, dt, dt_factor, damping, check_every, unbalanced, kinetic : see `settle`
-    strain, strain_rate : float
-        The compression study's axial strain and rate (1/s).
+        In pack units.
+    options : DeckOptions, optional
+        The material, unit, study (``"settle"`` or ``"compression"``), gravity, steps, timestep, damping and
+        settled test; default `DeckOptions()`.
+    **fields
+        `DeckOptions` fields to replace (``material=``, ``unit=``, ``study=``, ...).
 
     Returns
     -------
     Path
+        The deck folder.
     """
+    o = with_fields(DeckOptions, options, fields)
+    unit = o.unit
     check_pack(bodies, container, unit)
-    if study not in STUDIES:
-        raise InputError(f"study must be one of {', '.join(STUDIES)}, got {study!r}")
     si = scaled(bodies, unit)
     wall_v, wall_f = open_walls(bodies, container)
     cfg = {
-        "study": study,
-        "material": dict(material.__dict__),
-        "gravity": float(gravity),
-        "dt": deck_timestep(bodies, material, unit, dt, dt_factor),
-        "damping": float(damping),
-        "steps": int(steps),
-        "check_every": int(check_every),
-        "unbalanced": float(unbalanced),
-        "kinetic": float(kinetic),
+        "study": o.study,
+        "material": dict(o.material.__dict__),
+        "gravity": float(o.gravity),
+        "dt": deck_timestep(bodies, o.material, unit, o.dt, o.dt_factor, o.unsafe_dt),
+        "damping": float(o.damping),
+        "steps": int(o.steps),
+        "check_every": int(o.check_every),
+        "unbalanced": float(o.unbalanced),
+        "kinetic": float(o.kinetic),
         "mean_diameter": float(2 * si.equivalent_radius.mean()),
         "floor": float(container.bounds[0, 2] * unit),
         "area": float(container.volume / container.height) * unit**2,
-        "strain": float(strain),
-        "strain_rate": float(strain_rate),
+        "strain": float(o.strain),
+        "strain_rate": float(o.strain_rate),
         "out": None,
     }
     folder = Path(folder)

@@ -6,7 +6,15 @@ from ...errors import SceneError
 from ..table import COUNT, NONNEGATIVE, NUM, POSITIVE, Context, Param, Stage, between, scene_path
 from .bodies import BODY_SOURCES, bodies_source, labels_of
 
-__all__ = ["settle_container", "settle_material", "settle_start", "settle_porosity_target", "Settled", "SETTLE_STAGE"]
+__all__ = [
+    "settle_container",
+    "settle_material",
+    "settle_start",
+    "settle_porosity_target",
+    "Settled",
+    "settle_options_of",
+    "SETTLE_STAGE",
+]
 
 
 def settle_container(params, scene_params, ctx: Context):
@@ -156,36 +164,30 @@ def settle_porosity_target(params, scan=None) -> float | None:
     return v
 
 
-def _run_settle(params, inputs, workdir, ctx):
-    from ...report import plot_settled, plot_wall_profile
-    from ...settle import settle_pack, settle_to_porosity
+def settle_options_of(params, material, start: str, progress: bool):
+    """The `SettleOptions` of a scene's ``[settle]``.
 
-    bodies = inputs["bodies"]
-    scene_params = ctx.params
-    container = settle_container(params, scene_params, ctx)
-    material = settle_material(params, bodies, container, scene_params)
-    labels, spacing = labels_of(inputs, scene_params["bodies"]["source"])
-    tol = scene_params.get("check", {}).get("tolerance", 0.01)
-    target = settle_porosity_target(params, inputs["segment"])
-    if target is None:
-        how = dict(tolerance=tol)
-    else:
-        how = dict(
-            target=target,
-            tolerance=params["porosity_tolerance"],
-            max_tries=params["porosity_tries"],
-            check_tolerance=tol,
-        )
-    pack = (settle_pack if target is None else settle_to_porosity)(
-        bodies,
-        container,
-        labels,
-        spacing,
-        scan=inputs["segment"],
-        **how,
-        start=settle_start(params, scene_params),
-        workdir=workdir / "engine",
+    Parameters
+    ----------
+    params : dict
+        The [settle] parameters.
+    material : Material
+        `settle_material`'s.
+    start : str
+        `settle_start`'s.
+    progress : bool
+        A progress bar over the engine's steps.
+
+    Returns
+    -------
+    SettleOptions
+        Checked when made.
+    """
+    from ...engines import SettleOptions
+
+    return SettleOptions(
         engine=params["engine"],
+        start=start,
         unit=params["unit"],
         material=material,
         damping=params["damping"],
@@ -198,11 +200,30 @@ def _run_settle(params, inputs, workdir, ctx):
         threads=params["threads"],
         ranks=None if params["ranks"] == "auto" else params["ranks"],
         oversubscribe=params["oversubscribe"],
-        rng=params["seed"],
-        progress=ctx.progress,
         timeout=params["timeout"],
         stall=params["stall"],
+        progress=progress,
     )
+
+
+def _run_settle(params, inputs, workdir, ctx):
+    from ...report import plot_settled, plot_wall_profile
+    from ...settle import PorosityTarget, settle_pack, settle_to_porosity
+
+    bodies = inputs["bodies"]
+    scene_params = ctx.params
+    container = settle_container(params, scene_params, ctx)
+    material = settle_material(params, bodies, container, scene_params)
+    labels, spacing = labels_of(inputs, scene_params["bodies"]["source"])
+    tol = scene_params.get("check", {}).get("tolerance", 0.01)
+    target = settle_porosity_target(params, inputs["segment"])
+    options = settle_options_of(params, material, settle_start(params, scene_params), ctx.progress)
+    run = dict(workdir=workdir / "engine", scan=inputs["segment"], options=options, rng=params["seed"])
+    if target is None:
+        pack = settle_pack(bodies, container, labels, spacing, tolerance=tol, **run)
+    else:
+        goal = PorosityTarget(target, params["porosity_tolerance"], params["porosity_tries"])
+        pack = settle_to_porosity(bodies, container, labels, spacing, goal, check_tolerance=tol, **run)
     pack.save(workdir)
     res = pack.result
     plot_settled(
