@@ -37,7 +37,8 @@ def main(argv=None):
     from grainforge.engines import contact_young
     from grainforge.geometry import quat_to_matrix
     from grainforge.io.images import read_image
-    from grainforge.settle import _candidates, _per_body, build_poses, relax
+    from grainforge.settle import build_poses, relax
+    from grainforge.settle.start import _candidates, _per_body
 
     out = Path(args.out)
     labels = read_image(_cached(out, "refine", "refined_labels.tif")).data

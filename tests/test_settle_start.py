@@ -341,7 +341,7 @@ def test_the_next_deposition_friction_brackets_in_friction_and_never_repeats():
     """The tries of a small pack whose porosity is not monotone in mu_d (measured: 0.315 gave 0.4026, 0.286
     gave 0.4066): the next pour lies between the highest friction below the target and the lowest higher one
     above it, and is never one already poured."""
-    from grainforge.settle import _next_friction
+    from grainforge.settle.porosity import _next_friction
 
     tries = [(0.5, 0.4502), (0.0, 0.3046), (0.2589, 0.3586), (0.3152, 0.4026)]
     mu = _next_friction(tries, 0.38)
@@ -362,7 +362,8 @@ def test_the_settled_interiors_permeability_is_the_packs_at_the_build_poses(smal
     from grainforge.io.images import write_tiff
     from grainforge.scene.stages.flow import settled_flow
     from grainforge.scene.stages.settle import Settled
-    from grainforge.settle import _bounding_box, _settled_zones, interior_pores
+    from grainforge.settle import interior_pores
+    from grainforge.settle.measure import _bounding_box, _settled_zones
 
     pack, bodies, cyl = small_pack
     poses = build_poses(bodies, pack.spacing)
