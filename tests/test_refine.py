@@ -10,7 +10,8 @@ from grainforge.generate import Pack, cylinder_mask, generate, with_labels
 from grainforge.mesh import descriptors as mesh_descriptors
 from grainforge.mesh import rasterize, volume
 from grainforge.mismatch import find_defects
-from grainforge.refine import _fits, evolve, fit_sphere_mesh, refine
+from grainforge.refine import evolve, fit_sphere_mesh, refine
+from grainforge.refine.repair import _fits
 
 from shapes import ellipsoid
 
@@ -50,7 +51,7 @@ def test_a_bent_grain_is_repaired_or_left_exactly_as_it_is(snow_sample):
     mask = _bent()
     c = np.argwhere(mask).mean(0).round().astype(int)
     assert not mask[tuple(c)]
-    from grainforge.refine import BALLOON_DICE, FIT_DICE
+    from grainforge.refine.repair import BALLOON_DICE, FIT_DICE
 
     fits = []
     for s, floor in (("outside", FIT_DICE), ("inside", BALLOON_DICE)):
@@ -83,7 +84,8 @@ def test_a_bent_grain_is_repaired_or_left_exactly_as_it_is(snow_sample):
 def test_place_fits_a_grain_cut_by_a_wall_into_the_free_space():
     """A ball of radius 6 whose centre is 2 voxels from a wall (a third of it beyond): placed, it loses at
     most 3 % of its volume, holds only free voxels, and is moved (not only shrunk) off the wall."""
-    from grainforge.refine import PLACE_LOSS, place
+    from grainforge.refine import place
+    from grainforge.refine.repair import PLACE_LOSS
 
     shape = (30, 30, 30)
     free = np.ones(shape, bool)
@@ -317,18 +319,17 @@ def test_refine_keeps_every_grain_box_as_find_objects_would(snow_sample, generat
     grid again: before every pass they equal scipy's find_objects of the labels."""
     from scipy import ndimage as ndi
 
-    import grainforge.refine as R
+    import grainforge.refine.passes as R
 
     pack, defects = generated
     seen = []
     real = R._one_pass
 
-    def checked(sample, pack_, labels, defects_, *args, **kwargs):
-        objs = args[-1]
-        truth = ndi.find_objects(labels)
-        assert objs[: len(truth)] == truth and all(o is None for o in objs[len(truth) :])
+    def checked(state, defects_):
+        truth = ndi.find_objects(state.labels)
+        assert state.objs[: len(truth)] == truth and all(o is None for o in state.objs[len(truth) :])
         seen.append(len(truth))
-        return real(sample, pack_, labels, defects_, *args, **kwargs)
+        return real(state, defects_)
 
     monkeypatch.setattr(R, "_one_pass", checked)
     res = R.refine(snow_sample, pack, defects, rng=3, workers=1, passes=3)
@@ -353,12 +354,12 @@ def test_a_split_trims_a_lobe_smaller_than_any_grain():
     would fuse the grain again (measured: the fused count went up and down pass after pass)."""
     from scipy import ndimage as ndi
 
-    from grainforge.refine import _split
+    from grainforge.refine.repair import split_fused_grain
 
     for r2, smallest, want in ((6.0, 229, (1, 0)), (3.0, 229, (0, 1))):
         m = _dumbbell(7.0, r2)
         labels = m.astype(np.int64)
-        made, trimmed = _split(labels, 1, ndi.find_objects(labels)[0], 2, smallest)
+        made, trimmed = split_fused_grain(labels, 1, ndi.find_objects(labels)[0], 2, smallest)
         assert (made, trimmed) == want
         sizes = np.bincount(labels.ravel())
         assert sizes[1] > 1000  # the larger lobe keeps the label
@@ -419,7 +420,7 @@ def test_targets_are_drawn_inside_the_scan_typical_set(snow_sample):
     the repaired grain an outlier): drawn as the sampler draws, some would not (3.4 % of a 3000-grain
     pack's repair targets were, measured)."""
     from grainforge.mismatch import shape_threshold
-    from grainforge.refine import _target
+    from grainforge.refine.passes import _target
 
     rng = np.random.default_rng(5)
     thr = shape_threshold(snow_sample)
@@ -435,7 +436,7 @@ def test_targets_are_drawn_inside_the_scan_typical_set(snow_sample):
 
 def test_judging_a_pass_flags_seams_and_walls_as_with_labels_does(generated):
     from grainforge.generate import seam_flags, wall_flags
-    from grainforge.refine import _Grid
+    from grainforge.refine.passes import _Grid
 
     pack, before = generated
     from scipy import ndimage as ndi
