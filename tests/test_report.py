@@ -73,7 +73,7 @@ def test_render_settled_pack_in_3d(snow_segmentation, tmp_path):
 def test_report_band_over_further_realizations(tmp_path, small_snow_npy, monkeypatch):
     """[report] realizations = 3: the report stage generates two more packs with the [generate] settings and
     the next seeds, and the page's statistics are drawn over all three (a band); 0 is refused before any work."""
-    import grainforge.report as R
+    import grainforge.report.page as R
     from grainforge.errors import SceneError
     from grainforge.generate import Pack
     from grainforge.scene import parse_scene
