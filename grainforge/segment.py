@@ -26,6 +26,7 @@ from .split import H_PER_WIDTH, SIGMA_PER_WIDTH, grain_cores, h_maxima, reopen_s
 
 __all__ = [
     "Segmentation",
+    "SegmentOptions",
     "thresholds",
     "binarize",
     "clean",
@@ -371,23 +372,80 @@ def check_granular(seg: "Segmentation", *, allow_few_grains: bool = False, sourc
     raise InputError(msg)
 
 
-def segment(
-    image,
-    *,
-    spacing=None,
-    threshold="auto",
-    denoise="auto",
-    invert: bool = False,
-    phases: int = 2,
-    grain_phase: int | None = None,
-    region="all",
-    flatten: str = "auto",
-    fill_pores: bool = True,
-    min_size: int = 32,
-    h="auto",
-    sigma="auto",
-    split_by: str = "auto",
-) -> Segmentation:
+@dataclass(frozen=True)
+class SegmentOptions:
+    """How `segment` reads a scan, checked when made.
+
+    Parameters
+    ----------
+    threshold : "auto", "otsu", "mixture", float or list of float
+        The grain phase's threshold(s) (`binarize`): a method, or grey values (one per boundary of phases).
+    denoise : int, None or "auto"
+        The median filter's size (`denoised`); ``auto``: `DENOISE`, or none where the grains' half-width
+        after it is under `DENOISE_MIN_WIDTH` voxels (grains a few voxels across).
+    invert : bool
+        The grains are the dark phase (two phases).
+    phases : int
+        Grey phases of the scan, 2 to 5 (grain and pore: 2; grain, matrix and pore: 3).
+    grain_phase : int, optional
+        Which phase is grain, 0 the darkest (default: the brightest, or the darkest with ``invert``).
+    flatten : {"auto", "none", "always"}
+        The scan's smooth intensity trend (`grainforge.grey.fit_trend`) is fitted and divided out before
+        thresholding: ``auto`` when its grey range matters against the gaps between the phases
+        (`grainforge.grey.TREND_MIN`).
+    fill_pores : bool
+        Fill pores the solid encloses (`clean`).
+    min_size : int
+        The smallest speck and the smallest grain kept after splitting, voxels.
+    h, sigma : float or "auto"
+        The watershed's seed depth and the smoothing of the distance transform, voxels (`split_grains`);
+        ``auto``: `H_PER_WIDTH` and `SIGMA_PER_WIDTH` times the grains' half-width (`split_scale`).
+    split_by : {"auto", "distance"}
+        ``auto``: a grey scan's grains are seeded from their cores and part along the darkest line of each
+        contact (`grain_cores`, `split_grains`); a binary one by the distance transform alone. ``distance``:
+        the distance transform alone.
+    """
+
+    threshold: object = "auto"
+    denoise: object = "auto"
+    invert: bool = False
+    phases: int = 2
+    grain_phase: int | None = None
+    flatten: str = "auto"
+    fill_pores: bool = True
+    min_size: int = 32
+    h: object = "auto"
+    sigma: object = "auto"
+    split_by: str = "auto"
+
+    def __post_init__(self):
+        min_size = self.min_size
+        if isinstance(min_size, bool) or not isinstance(min_size, (int, np.integer)) or int(min_size) < 1:
+            raise InputError(f"min_size must be a whole number of voxels, at least 1, got {min_size!r}")
+        _check_phases(self.threshold, self.phases, self.grain_phase, self.invert, "")
+        if self.split_by not in SPLIT_BY:
+            raise InputError(f"split must be one of {', '.join(SPLIT_BY)}, got {self.split_by!r}")
+        for name in ("h", "sigma"):
+            v = getattr(self, name)
+            if isinstance(v, str) and v != "auto":
+                raise InputError(f"{name} must be 'auto' or a number of voxels, got {v!r}")
+            if not isinstance(v, str) and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise InputError(f"{name} must be 'auto' or a number of voxels, at least 0, got {v!r}")
+        if self.flatten not in FLATTEN:
+            raise InputError(f"flatten must be one of {', '.join(FLATTEN)}, got {self.flatten!r}")
+
+
+def _split_params(o: SegmentOptions, binary, t) -> dict:
+    """How touching grains are split: the method, the grains' half-width, h and sigma in voxels."""
+    split = {"method": "contacts" if o.split_by == "auto" and t is not None else "distance"}
+    if o.h == "auto" or o.sigma == "auto":
+        split["half_width"] = split_scale(binary)
+    split["h"] = H_PER_WIDTH * split["half_width"] if o.h == "auto" else float(o.h)
+    split["sigma"] = SIGMA_PER_WIDTH * split["half_width"] if o.sigma == "auto" else float(o.sigma)
+    return split
+
+
+def segment(image, *, spacing=None, region="all", options: SegmentOptions | None = None, **fields) -> Segmentation:
     """Segment a grey or binary CT image into labelled grains.
 
     Parameters
@@ -396,57 +454,41 @@ def segment(
         The scan. An `Image` carries its spacing; for a bare array give ``spacing``.
     spacing : float or sequence of float, optional
         Voxel size per axis; overrides the image's own.
-    threshold, invert, phases, grain_phase
-        See `binarize`.
-    denoise : int, None or "auto"
-        The median filter's size (`denoised`); ``auto``: `DENOISE`, or none where the grains' half-width
-        after it is under `DENOISE_MIN_WIDTH` voxels (grains a few voxels across).
     region : "all", "auto", Region, ndarray of bool, or a specification
         The sample's part of the image (`grainforge.region.make_region`): thresholds are computed there,
         nothing outside is grain, and grains near its boundary are flagged as cut.
-    flatten : {"auto", "none", "always"}
-        The scan's smooth intensity trend (`grainforge.grey.fit_trend`) is fitted and divided out before
-        thresholding: ``auto`` when its grey range matters against the gaps between the phases
-        (`grainforge.grey.TREND_MIN`).
-    fill_pores, min_size
-        See `clean`; ``min_size`` (voxels) is also the smallest grain kept after splitting.
-    h, sigma : float or "auto"
-        See `split_grains`; ``auto``: `H_PER_WIDTH` and `SIGMA_PER_WIDTH` times the grains' half-width
-        (`split_scale`), so the split follows the grain size (0.5 and 1 voxel on the bundled snow).
-    split_by : {"auto", "distance"}
-        ``auto``: a grey scan's grains are seeded from their cores and part along the darkest line of each
-        contact (`grain_cores`, `split_grains`); a binary one by the distance transform alone. ``distance``:
-        the distance transform alone.
+    options : SegmentOptions, optional
+        Thresholds, phases, denoising, the trend, cleaning and the split; default `SegmentOptions()`.
+    **fields
+        `SegmentOptions` fields to replace (``threshold="otsu"``, ``h=0.5``, ...).
 
     Returns
     -------
     Segmentation
+        Labels, the grain phase, its thresholds, region and trend, the split's parameters.
 
     Raises
     ------
     InputError
         The image is empty (no solid) or full (no void) after thresholding, or has one grey value.
     """
+    from dataclasses import fields as dataclass_fields
+    from dataclasses import replace
+
+    unknown = sorted(set(fields) - {f.name for f in dataclass_fields(SegmentOptions)})
+    if unknown:
+        raise InputError(f"segment has no option {', '.join(unknown)}")
+    o = replace(options or SegmentOptions(), **fields)
+    threshold, flatten, min_size = o.threshold, o.flatten, o.min_size
     data, sp, src = _as_array_and_spacing(image, spacing)
     where = f"{src}: " if src else ""
-    if isinstance(min_size, bool) or not isinstance(min_size, (int, np.integer)) or int(min_size) < 1:
-        raise InputError(f"min_size must be a whole number of voxels, at least 1, got {min_size!r}")
     reg = make_region(region, data)
-    phases_n, gp = _check_phases(threshold, phases, grain_phase, invert, where)
-    if split_by not in SPLIT_BY:
-        raise InputError(f"{where}split must be one of {', '.join(SPLIT_BY)}, got {split_by!r}")
-    for name, v in (("h", h), ("sigma", sigma)):
-        if isinstance(v, str) and v != "auto":
-            raise InputError(f"{where}{name} must be 'auto' or a number of voxels, got {v!r}")
-        if not isinstance(v, str) and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-            raise InputError(f"{where}{name} must be 'auto' or a number of voxels, at least 0, got {v!r}")
-    if not isinstance(sigma, str) and sigma > max(data.shape) / 4:
+    phases_n, gp = _check_phases(threshold, o.phases, o.grain_phase, o.invert, where)
+    if not isinstance(o.sigma, str) and o.sigma > max(data.shape) / 4:
         raise InputError(
-            f"{where}sigma = {sigma!r} voxels smooths over more than a quarter of the image ({data.shape}): "
+            f"{where}sigma = {o.sigma!r} voxels smooths over more than a quarter of the image ({data.shape}): "
             f"give a sigma of the order of a grain's half-width (a fifth of it by default: 'auto')"
         )
-    if flatten not in FLATTEN:
-        raise InputError(f"{where}flatten must be one of {', '.join(FLATTEN)}, got {flatten!r}")
     hint = "" if phases_n == 2 else f" (grain_phase {gp} of {phases_n} phases: check phases and grain_phase)"
     if not reg.is_all:
         hint += f"; the sample's region is {reg.how}: check [input] region"
@@ -486,9 +528,9 @@ def segment(
                 f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
                 f"grains cannot be told apart without pore space{hint}"
             )
-        return grey, trend, t, solid, clean(solid, fill_pores=fill_pores, min_size=int(min_size))
+        return grey, trend, t, solid, clean(solid, fill_pores=o.fill_pores, min_size=int(min_size))
 
-    if denoise == "auto":
+    if o.denoise == "auto":
         size = DENOISE
         grey_used, trend, t, solid, binary = phase(size)
         if not is_binary(data) and binary.any() and split_scale(binary) < DENOISE_MIN_WIDTH:
@@ -496,16 +538,12 @@ def segment(
             size = 0
             grey_used, trend, t, solid, binary = phase(size)
     else:
-        size = denoise
+        size = o.denoise
         grey_used, trend, t, solid, binary = phase(size)
     ts_all = None if t is None else [t] if phases_n == 2 else list(t)
     if not binary.any():
         raise InputError(f"{where}no grain of at least min_size={min_size} voxels in the image{hint}")
-    split = {"method": "contacts" if split_by == "auto" and t is not None else "distance"}
-    if h == "auto" or sigma == "auto":
-        split["half_width"] = split_scale(binary)
-    split["h"] = H_PER_WIDTH * split["half_width"] if h == "auto" else float(h)
-    split["sigma"] = SIGMA_PER_WIDTH * split["half_width"] if sigma == "auto" else float(sigma)
+    split = _split_params(o, binary, t)
     core = None
     if split["method"] == "contacts":
         core = grain_cores(grey_used, binary, ts_all, gp, split.get("half_width", 5.0))
@@ -518,7 +556,7 @@ def segment(
         grey=None if core is None else grey_used,
     )
     log.info("touching grains split by %s", split)
-    if fill_pores:
+    if o.fill_pores:
         labels = reopen_shared_holes(labels, binary & ~solid)
     if not labels.any():
         raise InputError(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage as ndi
 
@@ -129,121 +131,99 @@ def _matches(labels, mask, pool: _Pool, o, W, R, soft, n_cand, k):
     return [(j, p) for _, j, p in sorted(scored)[: int(k)]]
 
 
-def _resimulate(
-    labels,
-    mask,
-    seam,
-    pool: _Pool,
-    template,
-    k,
-    rng,
-    *,
-    iou=RESIM_IOU,
-    max_clip=RESIM_CLIP,
-    fill=RESIM_FILL,
-    margin=RESIM_MARGIN,
-    soft=RESIM_SOFT,
-    n_cand=8,
-    porosity=None,
-):
-    """Re-simulate every grain a seam crosses (not touching the wall) as whole training grains.
+@dataclass(frozen=True)
+class ResimRules:
+    """When a set of whole training grains replaces a grain a seam crosses (see `_resimulate`).
 
-    For each such grain, in random order: a window around it (the template, or the grain's box plus
-    ``margin`` voxels on each side if larger) is searched for in the training image like a patch (the
-    coarse FFT search, then the ``n_cand`` best re-ranked at full resolution), every voxel of the window
-    known except the grain's own, which count as soft solid data (weight ``soft``). At each of the ``k``
-    best places, the whole training grains lying at least half inside the grain's voxels (or else the one
-    overlapping it best: the grain is part of a training grain) are a candidate set. A set replaces the
-    grain when
-
-    - it overlaps the grain by an IoU of at least ``iou``,
-    - none of its grains loses more than ``max_clip`` of its voxels to other grains or the container
-      (neighbours are never changed: the pasted grains are clipped, not them), and
-    - it puts back at least ``fill`` of the grain's solid, unless the pack then still has no more pore
-      space than ``porosity`` (the training image's, by default): replacing a grain two half-grains
-      fused into by one real grain leaves a hole, and holes may only spend the pack's excess solid;
-
-    of the sets that pass, the best overlap wins. The seam map is cleared on the pasted grains' voxels.
-    ``labels`` and ``seam`` are changed in place.
-
-    Returns the labels (pieces smaller than the training image's smallest grain, split off a clipped grain,
-    become void), the per-label flags of pasted grains, how many grains were replaced, and the placements
-    (label, transform, training label, shift with pack index = training index + shift).
+    Parameters
+    ----------
+    iou : float
+        The set overlaps the grain by at least this IoU.
+    max_clip : float
+        None of its grains loses more than this share of its voxels to other grains or the container.
+    fill : float
+        It puts back at least this share of the grain's solid (unless the pack keeps its pore space anyway).
+    margin : int
+        Voxels on each side of the grain's box in the search window (when that is larger than the template).
+    soft : float
+        The weight of the grain's own voxels as solid data in the search.
+    n_cand : int
+        Coarse candidates re-ranked at full resolution.
     """
-    f = pool.factor
-    T = tuple(template)
-    flagged = np.flatnonzero(seam_flags(labels, seam, fraction=0.0, min_voxels=1) & ~wall_flags(labels, mask)) + 1
-    boxes = ndi.find_objects(labels)
-    nxt = int(labels.max()) + 1
-    pasted_ids, placements = [], []  # placements: (label, transform, training grain, shift)
-    replaced = 0
-    min_size = min(int(s[1:][s[1:] > 0].min()) for s in pool.sizes)
-    solid = int(np.count_nonzero(labels))
-    if porosity is None:
-        porosity = float(np.mean(pool.labels[0] == 0))
-    solid_floor = (1.0 - porosity) * np.count_nonzero(mask)
-    for g in rng.permutation(flagged):
-        sl = boxes[g - 1]
-        placed = _window(sl, T, margin, f, labels.shape, pool)
-        if placed is None:
+
+    iou: float = RESIM_IOU
+    max_clip: float = RESIM_CLIP
+    fill: float = RESIM_FILL
+    margin: int = RESIM_MARGIN
+    soft: float = RESIM_SOFT
+    n_cand: int = 8
+
+
+def _candidate_set(pool: _Pool, j: int, under, n_r: int):
+    """The whole training grains of transform ``j`` that would replace the grain (``under``: the training
+    labels under its ``n_r`` voxels): those lying at least half inside it, or else the one overlapping it best.
+    Returns (their labels, IoU with the grain), or None when one is not whole."""
+    size = pool.sizes[j]
+    cnt = np.bincount(under, minlength=size.size)
+    cnt[0] = 0
+    ids = np.flatnonzero(cnt)
+    if ids.size == 0:
+        return None
+    sel = ids[cnt[ids] >= 0.5 * size[ids]]
+    if sel.size == 0:
+        sel = ids[[int(np.argmax(cnt[ids] / (size[ids] + n_r - cnt[ids])))]]
+    if not pool.whole[j][sel].all():
+        return None
+    inter, total = int(cnt[sel].sum()), int(size[sel].sum())
+    return sel, inter / (total + n_r - inter)
+
+
+def _plan(labels, mask, pool: _Pool, j: int, p, o, g: int, sel, max_clip: float):
+    """Where each grain of ``sel`` (transform ``j`` at training corner ``p``, window corner ``o``) goes in the
+    pack: (pack box, voxels put, training label) each, and the voxels put in all; None when one leaves the
+    grid or loses more than ``max_clip`` of itself (neighbours are never changed: the pasted grains are
+    clipped, not them)."""
+    lab, size = pool.labels[j], pool.sizes[j]
+    plan, put_total = [], 0
+    for t in sel:
+        tsl = pool.boxes[j][t - 1]
+        psl = tuple(slice(b.start - q + c, b.stop - q + c) for b, q, c in zip(tsl, p, o))
+        if any(b.start < 0 or b.stop > n for b, n in zip(psl, labels.shape)):
+            return None
+        there = labels[psl]
+        put = (lab[tsl] == t) & ((there == 0) | (there == g)) & mask[psl]
+        n_put = int(np.count_nonzero(put))
+        if size[t] - n_put > max_clip * size[t]:
+            return None
+        put_total += n_put
+        plan.append((psl, put, t))
+    return plan, put_total
+
+
+def _best_replacement(labels, mask, pool: _Pool, g: int, placed, k: int, rules: ResimRules, room):
+    """The best set of whole training grains for grain ``g`` in the window ``placed`` (origin, size): the
+    highest IoU among the ``k`` best matches that pass ``rules``; ``room(n_r, put)`` says whether the pack's
+    solid allows a set that puts back less than ``rules.fill``. Returns (IoU, plan, transform, shift, solid
+    put back, n_r) or None."""
+    o, size = placed
+    R = labels[tuple(slice(a, a + w) for a, w in zip(o, size))] == g
+    n_r = int(np.count_nonzero(R))
+    best = None
+    for j, p in _matches(labels, mask, pool, o, size, R, rules.soft, rules.n_cand, k):
+        found = _candidate_set(pool, j, pool.labels[j][tuple(slice(q, q + w) for q, w in zip(p, size))][R], n_r)
+        if found is None or found[1] < rules.iou or (best is not None and found[1] <= best[0]):
             continue
-        o, W = placed
-        win = tuple(slice(a, a + w) for a, w in zip(o, W))
-        lw = labels[win]
-        R = lw == g
-        n_r = int(np.count_nonzero(R))
-        best = None  # (overlap, plan, transform, shift, solid put back)
-        for j, p in _matches(labels, mask, pool, o, W, R, soft, n_cand, k):
-            lab = pool.labels[j]
-            under = lab[tuple(slice(q, q + w) for q, w in zip(p, W))][R]
-            cnt = np.bincount(under, minlength=pool.sizes[j].size)
-            cnt[0] = 0
-            ids = np.flatnonzero(cnt)
-            if ids.size == 0:
-                continue
-            size = pool.sizes[j]
-            sel = ids[cnt[ids] >= 0.5 * size[ids]]
-            if sel.size == 0:
-                sel = ids[[int(np.argmax(cnt[ids] / (size[ids] + n_r - cnt[ids])))]]
-            if not pool.whole[j][sel].all():
-                continue
-            inter = int(cnt[sel].sum())
-            total = int(size[sel].sum())
-            overlap = inter / (total + n_r - inter)
-            if overlap < iou or (best is not None and overlap <= best[0]):
-                continue
-            plan, put_total = [], 0
-            for t in sel:
-                tsl = pool.boxes[j][t - 1]
-                psl = tuple(slice(b.start - q + c, b.stop - q + c) for b, q, c in zip(tsl, p, o))
-                if any(b.start < 0 or b.stop > n for b, n in zip(psl, labels.shape)):
-                    break
-                grain = lab[tsl] == t
-                there = labels[psl]
-                put = grain & ((there == 0) | (there == g)) & mask[psl]
-                n_put = int(np.count_nonzero(put))
-                if size[t] - n_put > max_clip * size[t]:
-                    break
-                put_total += n_put
-                plan.append((psl, put, t))
-            else:
-                if put_total >= fill * n_r or solid - n_r + put_total >= solid_floor:
-                    best = (overlap, plan, j, tuple(c - q for c, q in zip(o, p)), put_total)
-        if best is None:
+        planned = _plan(labels, mask, pool, j, p, o, g, found[0], rules.max_clip)
+        if planned is None:
             continue
-        _, plan, j, shift, put_total = best
-        view = labels[sl]
-        view[view == g] = 0
-        solid += put_total - n_r
-        for i, (psl, put, t) in enumerate(plan):
-            gid = g if i == 0 else nxt
-            nxt += i > 0
-            labels[psl][put] = gid
-            seam[psl][put] = 0.0
-            pasted_ids.append(gid)
-            placements.append((gid, j, int(t), shift))
-        replaced += 1
-    # a clipped grain may fall into pieces: specks smaller than any training grain go to void
+        plan, put_total = planned
+        if put_total >= rules.fill * n_r or room(n_r, put_total):
+            best = (found[1], plan, j, tuple(c - q for c, q in zip(o, p)), put_total, n_r)
+    return best
+
+
+def _drop_specks(labels, pasted_ids, min_size: int) -> None:
+    """A clipped grain may fall into pieces: its specks smaller than any training grain go to void."""
     pasted = set(pasted_ids)
     for g, sl in enumerate(ndi.find_objects(labels), start=1):
         if sl is None or g not in pasted:
@@ -255,27 +235,89 @@ def _resimulate(
             small[0] = False
             small[int(np.argmax(sizes[1:])) + 1] = False
             labels[sl][small[pieces]] = 0
+
+
+def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=ResimRules(), porosity=None):
+    """Re-simulate every grain a seam crosses (not touching the wall) as whole training grains.
+
+    For each such grain, in random order: a window around it (the template, or the grain's box plus
+    ``rules.margin`` voxels on each side if larger) is searched for in the training image like a patch (the
+    coarse FFT search, then the ``rules.n_cand`` best re-ranked at full resolution), every voxel of the window
+    known except the grain's own, which count as soft solid data (weight ``rules.soft``). At each of the ``k``
+    best places, the whole training grains lying at least half inside the grain's voxels (or else the one
+    overlapping it best: the grain is part of a training grain) are a candidate set. A set replaces the
+    grain when
+
+    - it overlaps the grain by an IoU of at least ``rules.iou``,
+    - none of its grains loses more than ``rules.max_clip`` of its voxels to other grains or the container
+      (neighbours are never changed: the pasted grains are clipped, not them), and
+    - it puts back at least ``rules.fill`` of the grain's solid, unless the pack then still has no more pore
+      space than ``porosity`` (the training image's, by default): replacing a grain two half-grains
+      fused into by one real grain leaves a hole, and holes may only spend the pack's excess solid;
+
+    of the sets that pass, the best overlap wins. The seam map is cleared on the pasted grains' voxels.
+    ``labels`` and ``seam`` are changed in place.
+
+    Returns the labels (pieces smaller than the training image's smallest grain, split off a clipped grain,
+    become void), the per-label flags of pasted grains, how many grains were replaced, and the placements
+    (label, transform, training label, shift with pack index = training index + shift).
+    """
+    template = tuple(template)
+    flagged = np.flatnonzero(seam_flags(labels, seam, fraction=0.0, min_voxels=1) & ~wall_flags(labels, mask)) + 1
+    boxes = ndi.find_objects(labels)
+    nxt = int(labels.max()) + 1
+    pasted_ids, placements = [], []  # placements: (label, transform, training grain, shift)
+    replaced = 0
+    min_size = min(int(s[1:][s[1:] > 0].min()) for s in pool.sizes)
+    solid = [int(np.count_nonzero(labels))]
+    if porosity is None:
+        porosity = float(np.mean(pool.labels[0] == 0))
+    solid_floor = (1.0 - porosity) * np.count_nonzero(mask)
+
+    def room(n_r, put_total):
+        return solid[0] - n_r + put_total >= solid_floor
+
+    for g in rng.permutation(flagged):
+        sl = boxes[g - 1]
+        placed = _window(sl, template, rules.margin, pool.factor, labels.shape, pool)
+        best = None if placed is None else _best_replacement(labels, mask, pool, g, placed, k, rules, room)
+        if best is None:
+            continue
+        _, plan, j, shift, put_total, n_r = best
+        view = labels[sl]
+        view[view == g] = 0
+        solid[0] += put_total - n_r
+        for i, (psl, put, t) in enumerate(plan):
+            gid = g if i == 0 else nxt
+            nxt += i > 0
+            labels[psl][put] = gid
+            seam[psl][put] = 0.0
+            pasted_ids.append(gid)
+            placements.append((gid, j, int(t), shift))
+        replaced += 1
+    _drop_specks(labels, pasted_ids, min_size)
     flags = np.zeros(int(labels.max()) + 1, bool)
     flags[pasted_ids] = True
     return labels, flags, replaced, placements
 
 
-def resimulate_seam_grains(pb: Problem, pz: Pasted, opts: GenerateOptions, final, cut, rng):
+def resimulate_seam_grains(problem: Problem, canvas: Pasted, opts: GenerateOptions, final, cut, rng):
     """Re-simulate the grains a seam crosses as whole training grains (`_resimulate`); with ``refill``,
     the freed solid back into the grains (`fill_notches`). Returns (labels, seam_cut, re-simulated count)."""
     from skimage.segmentation import relabel_sequential
 
-    hard, mask = pb.hard, pb.mask
+    hard, mask = problem.hard, problem.mask
     pool = _Pool(
-        pb.pool_labels, pb.pool_solid, pb.factor, pb.coarse, outside=pb.pool_outside, cut=pb.ti_cut,
-        template=pb.template, clear=pb.clear,
+        problem.pool_labels, problem.pool_solid, problem.factor, problem.coarse, outside=problem.pool_outside,
+        cut=problem.ti_cut, template=problem.template, clear=problem.clear,
     )  # fmt: skip
-    rules = dict(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if opts.refill else {}
+    rules = ResimRules(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if opts.refill else ResimRules()
     final, pasted_whole, resimulated, _ = _resimulate(
-        final, mask, pz.seam, pool, pb.template, max(int(opts.k), 8), rng, porosity=pb.ti_porosity, **rules
-    )
+        final, mask, canvas.seam, pool, problem.template, max(int(opts.k), 8), rng, rules=rules,
+        porosity=problem.ti_porosity,
+    )  # fmt: skip
     if opts.refill:
-        fill_notches(final, mask, pb.ti_porosity)
+        fill_notches(final, mask, problem.ti_porosity)
     flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
     flags[1 : cut.size + 1] = cut
     flags &= ~pasted_whole  # a whole training grain: no seam runs through it

@@ -66,37 +66,39 @@ def generate(
     t_start = time.perf_counter()
     opts = GenerateOptions(**kwargs) if options is None else replace(options, **kwargs)
     rng = np.random.default_rng(rng)
-    pb = make_problem(training, grid, opts, hard, spacing)
-    pz = paste_patches(pb, opts, rng, progress)
-    final, cut, hard_mismatch = name_grains(pb, pz, opts)
+    problem = make_problem(training, grid, opts, hard, spacing)
+    canvas = paste_patches(problem, opts, rng, progress)
+    final, cut, hard_mismatch = name_grains(problem, canvas, opts)
     resimulated = 0
     if opts.resimulate and final.any():
-        final, cut, resimulated = resimulate_seam_grains(pb, pz, opts, final, cut, rng)
+        final, cut, resimulated = resimulate_seam_grains(problem, canvas, opts, final, cut, rng)
     smoothed = 0
     if opts.smooth > 0 and cut.any():
-        fixed = pb.hard >= 0 if pb.hard is not None else None
-        smoothed = smooth_seams(final, pb.mask, pz.seam, np.flatnonzero(cut) + 1, sigma=opts.smooth, fixed=fixed)
-    final, cut, wall_cut = wall_rule(final, pb.mask, cut, opts.wall)
+        fixed = problem.hard >= 0 if problem.hard is not None else None
+        smoothed = smooth_seams(
+            final, problem.mask, canvas.seam, np.flatnonzero(cut) + 1, sigma=opts.smooth, fixed=fixed
+        )
+    final, cut, wall_cut = wall_rule(final, problem.mask, cut, opts.wall)
     if not final.any():
         raise InputError(
-            f"the pack holds no grain: its container holds {int(pb.mask.sum())} voxels and no scan grain of "
+            f"the pack holds no grain: its container holds {int(problem.mask.sum())} voxels and no scan grain of "
             f"at least the segmentation's min_size fits in it whole; give a larger container (grid shape "
             f"or mask)"
         )
     pack = Pack(
         labels=final.astype(np.int32),
-        mask=pb.mask,
-        spacing=pb.spacing,
-        seam=pz.seam,
-        disagreement=pz.disagreement,
+        mask=problem.mask,
+        spacing=problem.spacing,
+        seam=canvas.seam,
+        disagreement=canvas.disagreement,
         seam_cut=cut,
         wall_cut=wall_cut,
-        patches=pz.patches,
+        patches=canvas.patches,
         hard_mismatch=hard_mismatch,
         resimulated=resimulated,
         smoothed=smoothed,
-        template=pb.template,
-        overlap=pb.overlap,
+        template=problem.template,
+        overlap=problem.overlap,
     )
     log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
     return pack

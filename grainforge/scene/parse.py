@@ -11,9 +11,7 @@ from .. import __version__
 from ..errors import SceneError
 from .outputs import OUTPUTS
 from .stages import PLANNED, STAGES, TOP_KEYS, needed_stages
-from .stages.export import EXPORT_OUTPUTS
 from .stages.report import tradeoffs_file
-from .stages.segment import check_segment_words
 from .table import Param
 
 __all__ = ["Scene", "parse_scene"]
@@ -107,54 +105,10 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
             check_type(name, key, value, stage.params[key])
             check_range(name, key, value, stage.params[key])
         params[name] = {k: table.get(k, p.default) for k, p in stage.params.items()}
-    check_segment_words(params["segment"])
-    fmts = params["export"]["formats"]
-    asked = [EXPORT_OUTPUTS[o] for o in outputs if o in EXPORT_OUTPUTS]
-    if fmts == "auto":
-        params["export"]["formats"] = asked or ["yade", "liggghts", "vtk"]
-    else:
-        from ..export import FORMATS
-
-        if isinstance(fmts, str) or not fmts or any(f not in FORMATS for f in fmts):
-            raise SceneError(f"{where}[export] formats must be 'auto' or a list of {', '.join(FORMATS)}, got {fmts!r}")
-        missing = [
-            f"{o} (format {EXPORT_OUTPUTS[o]!r})"
-            for o in outputs
-            if o in EXPORT_OUTPUTS and EXPORT_OUTPUTS[o] not in fmts
-        ]
-        if missing:
-            raise SceneError(f"{where}outputs ask for {', '.join(missing)} that [export] formats = {fmts!r} leaves out")
-    if params["flow"]["unit"] == "settle":
-        params["flow"]["unit"] = params["settle"]["unit"]
-    elif isinstance(params["flow"]["unit"], str):
-        raise SceneError(f"{where}[flow] unit must be a number (metres) or 'settle', got {params['flow']['unit']!r}")
-    if params["export"]["study"] not in ("settle", "compression"):
-        raise SceneError(f"{where}[export] study must be 'settle' or 'compression', got {params['export']['study']!r}")
     needed = needed_stages(outputs, params)
-    if "settle" in needed:
-        from ..settle import check_steps
-
-        check_steps(params["settle"]["max_steps"], params["settle"]["check_every"], where)
-    if params["bodies"]["spheres"] == 1:
-        multi = [o for o in ("templates", "liggghts_deck", "lammps_deck") if o in outputs]
-        if "settle" in needed and params["settle"]["engine"] in ("liggghts", "lammps"):
-            multi.append(f"[settle] engine = {params['settle']['engine']!r}")
-        if multi:
-            raise SceneError(
-                f"{where}[bodies] spheres = 1 with {', '.join(multi)}: LIGGGHTS' multisphere templates and "
-                f"LAMMPS' rigid bodies need at least 2 spheres per body; give spheres = 2 or more, or leave "
-                f"them out (YADE takes one-sphere bodies)"
-            )
-    for key in ("threads", "ranks"):
-        if isinstance(params["settle"][key], str) and params["settle"][key] != "auto":
-            raise SceneError(f"{where}[settle] {key} must be a number or 'auto', got {params['settle'][key]!r}")
-    if params["report"]["realizations"] < 1:
-        raise SceneError(
-            f"{where}[report] realizations must be at least 1 (the generate stage's pack), "
-            f"got {params['report']['realizations']!r}"
-        )
-    if params["input"]["path"] is None:
-        raise SceneError(f"{where}[input] path is required (a file, a folder, or 'grainforge:snow')")
+    for stage in STAGES.values():
+        if stage.check is not None:
+            stage.check(params, outputs, needed, where)
     out = output if output is not None else raw.get("output")
     if not isinstance(out, (str, os.PathLike)):
         raise SceneError(f"{where}output (the output folder) is required, got {out!r}")

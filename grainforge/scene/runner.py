@@ -141,75 +141,82 @@ def _digests(done: dict, rel: str, src: Path, folder: bool) -> dict:
     return {"": files[rel] if rel in files else digest_file(src)}
 
 
-def _run_locked(scene: Scene, progress: bool) -> dict:
-    steps = plan(scene)
-    ctx = Context(scene.scene_dir, progress=progress, params=scene.params)
-    scene.output.mkdir(parents=True, exist_ok=True)
-    manifest = _guard_outputs(scene)
-    artefacts: dict[str, Any] = {}
-    summary: dict[str, Any] = {
+class _Run:
+    """One run of a scene's plan: its steps by stage, the stages' artefacts (in memory once made or loaded)
+    and their done records."""
+
+    def __init__(self, scene: Scene, steps, ctx: Context):
+        self.scene, self.steps, self.ctx = scene, steps, ctx
+        self.by_name = {s.stage: s for s in steps}
+        self.artefacts: dict[str, Any] = {}
+        self.dones: dict[str, dict] = {}
+
+    def get(self, name: str):
+        """The artefact of stage ``name``, loaded from its cache when this run did not make it."""
+        if name not in self.artefacts:
+            self.artefacts[name] = STAGES[name].load(self.by_name[name].workdir, self.scene.params[name], self.ctx)
+        return self.artefacts[name]
+
+    def ran(self, name: str):
+        """Stage ``name``'s artefact when the plan has it, else None."""
+        return self.get(name) if name in self.by_name else None
+
+
+def _run_stage(run: _Run, step) -> dict:
+    """Run one stage into ``WORKDIR.partial`` and move it into place whole; its done record."""
+    scene, stage = run.scene, STAGES[step.stage]
+    inputs = {d: run.get(d) for d in stage_needs(step.stage, scene.outputs, scene.params)}
+    tmpdir = step.workdir.with_name(step.workdir.name + ".partial")
+    shutil.rmtree(tmpdir, ignore_errors=True)
+    tmpdir.mkdir(parents=True)
+    t0 = time.perf_counter()
+    try:
+        metrics, value = stage.run(scene.params[step.stage], inputs, tmpdir, run.ctx)
+    except DiskFullError:
+        shutil.rmtree(tmpdir, ignore_errors=True)  # the space it took back
+        raise
+    except OSError as exc:
+        full = disk_full(exc, exc.filename or tmpdir)
+        if full is None:
+            raise
+        shutil.rmtree(tmpdir, ignore_errors=True)
+        raise full from exc
+    seconds = time.perf_counter() - t0
+    from ..io.guard import digest_folder
+
+    done = {
+        "stage": step.stage,
+        "key": step.key,
+        "seconds": seconds,
+        "metrics": metrics,
+        "params": scene.params[step.stage],
         "grainforge": __version__,
-        "scene": str(scene.path.resolve()) if scene.path else None,
-        "output": str(scene.output),
-        "plan": [s.stage for s in steps],
     }
-    by_name = {s.stage: s for s in steps}
-    dones: dict[str, dict] = {}
+    done["files"] = digest_folder(tmpdir)
+    write_json(tmpdir / "done.json", done)
+    shutil.rmtree(step.workdir, ignore_errors=True)
+    os.replace(tmpdir, step.workdir)  # the whole stage appears at once, or not at all
+    run.artefacts[step.stage] = value  # in memory: a later stage need not read it back
+    log.info("%s: %.2f s", step.stage, seconds)
+    return done
 
-    def get(name):
-        if name not in artefacts:
-            step = by_name[name]
-            stage = STAGES[name]
-            artefacts[name] = stage.load(step.workdir, scene.params[name], ctx)
-        return artefacts[name]
 
+def _run_steps(run: _Run, summary: dict, progress: bool) -> None:
+    """Every step of the plan in order, cached ones read; each stage's seconds and metrics into ``summary``."""
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(steps), desc="grainforge", unit="stage")
+        bar = tqdm(total=len(run.steps), desc="grainforge", unit="stage")
     try:
-        for step in steps:
-            stage = STAGES[step.stage]
+        for step in run.steps:
             if bar is not None:
                 bar.set_postfix_str(f"{step.stage} ({'cached' if step.cached else 'running'})")
             if step.cached:
                 done = json.loads((step.workdir / "done.json").read_text())
             else:
-                inputs = {d: get(d) for d in stage_needs(step.stage, scene.outputs, scene.params)}
-                tmpdir = step.workdir.with_name(step.workdir.name + ".partial")
-                shutil.rmtree(tmpdir, ignore_errors=True)
-                tmpdir.mkdir(parents=True)
-                t0 = time.perf_counter()
-                try:
-                    metrics, value = stage.run(scene.params[step.stage], inputs, tmpdir, ctx)
-                except DiskFullError:
-                    shutil.rmtree(tmpdir, ignore_errors=True)  # the space it took back
-                    raise
-                except OSError as exc:
-                    full = disk_full(exc, exc.filename or tmpdir)
-                    if full is None:
-                        raise
-                    shutil.rmtree(tmpdir, ignore_errors=True)
-                    raise full from exc
-                seconds = time.perf_counter() - t0
-                done = {
-                    "stage": step.stage,
-                    "key": step.key,
-                    "seconds": seconds,
-                    "metrics": metrics,
-                    "params": scene.params[step.stage],
-                    "grainforge": __version__,
-                }
-                from ..io.guard import digest_folder
-
-                done["files"] = digest_folder(tmpdir)
-                write_json(tmpdir / "done.json", done)
-                shutil.rmtree(step.workdir, ignore_errors=True)
-                os.replace(tmpdir, step.workdir)  # the whole stage appears at once, or not at all
-                artefacts[step.stage] = value  # in memory: a later stage need not read it back
-                log.info("%s: %.2f s", step.stage, seconds)
-            dones[step.stage] = done
+                done = _run_stage(run, step)
+            run.dones[step.stage] = done
             summary[step.stage] = {"seconds": done["seconds"], "cached": step.cached, "key": step.key[:16]}
             for group, values in done["metrics"].items():
                 summary.setdefault(group, {}).update(values)
@@ -219,18 +226,76 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
         if bar is not None:
             bar.close()
 
+
+def _publish_outputs(run: _Run, manifest) -> tuple[list, list]:
+    """Copy the scene's outputs from the cache into the output folder: (names written, names changed)."""
     written, published = [], []
-    for name in scene.outputs:
+    for name in run.scene.outputs:
         stage_name, filename = OUTPUTS[name]
         if not stage_name:
             continue
         stage = STAGES[stage_name]
-        src = by_name[stage_name].workdir / stage.files[name]
+        src = run.by_name[stage_name].workdir / stage.files[name]
         folder = name in stage.folders
-        digests = _digests(dones[stage_name], stage.files[name], src, folder)
+        digests = _digests(run.dones[stage_name], stage.files[name], src, folder)
         if _publish(manifest, filename, src, digests, folder):
             published.append(filename)
         written.append(filename + "/" if folder else filename)
+    return written, published
+
+
+def _write_page(run: _Run, summary: dict) -> Path:
+    """The report page from what the run has: the pack and its realizations, the settled pack, flow, defects."""
+    from ..report import write_report
+
+    by_name, scene = run.by_name, run.scene
+    flow = None
+    if "flow" in by_name:
+        flow = run.artefacts.get("flow") or json.loads((by_name["flow"].workdir / "flow.json").read_text())
+    refined = None
+    if "refine" in by_name:
+        from ..mismatch import Defects
+
+        refined = (run.get("refine"), Defects.load(by_name["refine"].workdir / "defects_after.npz"))
+    packs = [run.get("generate")] if "generate" in by_name else []
+    if packs and "report" in by_name:  # the report stage's further realizations, if it made any
+        from ..generate import Pack
+
+        extra = by_name["report"].workdir
+        packs += [
+            Pack.load(extra / f"pack_{i}.npz")
+            for i in range(1, scene.params["report"]["realizations"])
+            if (extra / f"pack_{i}.npz").exists()
+        ]
+    settled = run.ran("settle")
+    return write_report(
+        scene.output,
+        summary,
+        tradeoffs=tradeoffs_file(scene),
+        sample=run.ran("segment"),
+        packs=packs,
+        settled=(settled.bodies, settled.container) if settled is not None else None,
+        flow=flow,
+        defects=run.ran("mismatch"),
+        refined=refined,
+    )
+
+
+def _run_locked(scene: Scene, progress: bool) -> dict:
+    """The run under the output lock: the plan, its stages, the outputs published, the page, the summary."""
+    steps = plan(scene)
+    ctx = Context(scene.scene_dir, progress=progress, params=scene.params)
+    scene.output.mkdir(parents=True, exist_ok=True)
+    manifest = _guard_outputs(scene)
+    summary: dict[str, Any] = {
+        "grainforge": __version__,
+        "scene": str(scene.path.resolve()) if scene.path else None,
+        "output": str(scene.output),
+        "plan": [s.stage for s in steps],
+    }
+    run = _Run(scene, steps, ctx)
+    _run_steps(run, summary, progress)
+    written, published = _publish_outputs(run, manifest)
     report_current = (
         all(s.cached for s in steps)
         and not published
@@ -239,38 +304,8 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
     if "report" in scene.outputs and report_current:
         written += ["report.md", "report/"]
     elif "report" in scene.outputs:
-        from ..report import write_report
-
         t0 = time.perf_counter()
-        flow = None
-        if "flow" in by_name:
-            flow = artefacts.get("flow") or json.loads((by_name["flow"].workdir / "flow.json").read_text())
-        refined = None
-        if "refine" in by_name:
-            from ..mismatch import Defects
-
-            refined = (get("refine"), Defects.load(by_name["refine"].workdir / "defects_after.npz"))
-        packs = [get("generate")] if "generate" in by_name else []
-        if packs and "report" in by_name:  # the report stage's further realizations, if it made any
-            from ..generate import Pack
-
-            extra = by_name["report"].workdir
-            packs += [
-                Pack.load(extra / f"pack_{i}.npz")
-                for i in range(1, scene.params["report"]["realizations"])
-                if (extra / f"pack_{i}.npz").exists()
-            ]
-        page = write_report(
-            scene.output,
-            summary,
-            tradeoffs=tradeoffs_file(scene),
-            sample=get("segment") if "segment" in by_name else None,
-            packs=packs,
-            settled=(get("settle").bodies, get("settle").container) if "settle" in by_name else None,
-            flow=flow,
-            defects=get("mismatch") if "mismatch" in by_name else None,
-            refined=refined,
-        )
+        page = _write_page(run, summary)
         summary.setdefault("report", {}).update({"path": str(page), "page_seconds": time.perf_counter() - t0})
         written += ["report.md", "report/"]
         manifest.record("report.md")

@@ -50,6 +50,9 @@ class Stage:
     optional: dict[str, str] = field(default_factory=dict)  # output name -> extra stage it needs
     needs_from: Callable | None = None  # (scene params) -> extra stages chosen by parameters
     folders: tuple[str, ...] = ()  # outputs that are folders
+    # (params of every stage, outputs, stages needed, message prefix) -> None: the checks across keys, made
+    # when the scene is read; it may resolve its own table's words ('auto' formats, a unit of another stage)
+    check: Callable | None = None
 
 
 @dataclass(frozen=True)

@@ -101,6 +101,21 @@ def labels_of(inputs, source):
     return inputs["segment"].labels, inputs["segment"].spacing
 
 
+def _check_bodies(params, outputs, needed, where) -> None:
+    """One-sphere bodies only where YADE takes them (LIGGGHTS' templates and LAMMPS' rigid bodies need two)."""
+    if params["bodies"]["spheres"] != 1:
+        return
+    multi = [o for o in ("templates", "liggghts_deck", "lammps_deck") if o in outputs]
+    if "settle" in needed and params["settle"]["engine"] in ("liggghts", "lammps"):
+        multi.append(f"[settle] engine = {params['settle']['engine']!r}")
+    if multi:
+        raise SceneError(
+            f"{where}[bodies] spheres = 1 with {', '.join(multi)}: LIGGGHTS' multisphere templates and "
+            f"LAMMPS' rigid bodies need at least 2 spheres per body; give spheres = 2 or more, or leave "
+            f"them out (YADE takes one-sphere bodies)"
+        )
+
+
 BODIES_STAGE = Stage(
     "bodies",
     ("segment",),
@@ -140,4 +155,5 @@ BODIES_STAGE = Stage(
         "body_errors": "body_errors.csv",
     },
     folders=("clumps", "templates", "meshes"),
+    check=_check_bodies,
 )

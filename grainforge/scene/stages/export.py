@@ -83,6 +83,28 @@ def _run_export(params, inputs, workdir, ctx):
     }, written
 
 
+def _check_export(params, outputs, needed, where) -> None:
+    """The formats the outputs ask for ('auto': those, or YADE, LIGGGHTS and VTK), and the YADE deck's study."""
+    fmts = params["export"]["formats"]
+    asked = [EXPORT_OUTPUTS[o] for o in outputs if o in EXPORT_OUTPUTS]
+    if fmts == "auto":
+        params["export"]["formats"] = asked or ["yade", "liggghts", "vtk"]
+    else:
+        from ...export import FORMATS
+
+        if isinstance(fmts, str) or not fmts or any(f not in FORMATS for f in fmts):
+            raise SceneError(f"{where}[export] formats must be 'auto' or a list of {', '.join(FORMATS)}, got {fmts!r}")
+        missing = [
+            f"{o} (format {EXPORT_OUTPUTS[o]!r})"
+            for o in outputs
+            if o in EXPORT_OUTPUTS and EXPORT_OUTPUTS[o] not in fmts
+        ]
+        if missing:
+            raise SceneError(f"{where}outputs ask for {', '.join(missing)} that [export] formats = {fmts!r} leaves out")
+    if params["export"]["study"] not in ("settle", "compression"):
+        raise SceneError(f"{where}[export] study must be 'settle' or 'compression', got {params['export']['study']!r}")
+
+
 EXPORT_STAGE = Stage(
     "export",
     ("bodies",),
@@ -112,4 +134,5 @@ EXPORT_STAGE = Stage(
         "vtk": "vtk",
     },
     folders=("yade_deck", "liggghts_deck", "lammps_deck", "vtk"),
+    check=_check_export,
 )

@@ -104,6 +104,14 @@ def flow_needs(params):
     return (BODY_SOURCES[flow_source_name(params)],)
 
 
+def _check_flow(params, outputs, needed, where) -> None:
+    """[flow] unit: a number, or 'settle' (resolved to the [settle] unit)."""
+    if params["flow"]["unit"] == "settle":
+        params["flow"]["unit"] = params["settle"]["unit"]
+    elif isinstance(params["flow"]["unit"], str):
+        raise SceneError(f"{where}[flow] unit must be a number (metres) or 'settle', got {params['flow']['unit']!r}")
+
+
 FLOW_STAGE = Stage(
     "flow",
     ("segment",),
@@ -132,4 +140,5 @@ FLOW_STAGE = Stage(
     needs_from=flow_needs,
     version="3",
     files={"flow": "flow.json"},
+    check=_check_flow,
 )

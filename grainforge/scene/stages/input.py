@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+from ...errors import SceneError
 from ..table import BUNDLED, Context, Param, Stage, between, scene_path
 
 __all__ = ["resolve_input", "file_digest", "read_input", "INPUT_STAGE"]
@@ -94,6 +95,11 @@ def _load_input(workdir, params, ctx):
     return read_input(params, ctx)  # the cache keeps only the content hash, not a copy of the scan
 
 
+def _check_input(params, outputs, needed, where) -> None:
+    if params["input"]["path"] is None:
+        raise SceneError(f"{where}[input] path is required (a file, a folder, or 'grainforge:snow')")
+
+
 INPUT_STAGE = Stage(
     "input",
     (),
@@ -118,4 +124,5 @@ INPUT_STAGE = Stage(
     },
     _run_input,
     _load_input,
+    check=_check_input,
 )

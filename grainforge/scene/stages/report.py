@@ -60,6 +60,14 @@ def _run_report(params, inputs, workdir, ctx):
     return out, path
 
 
+def _check_report(params, outputs, needed, where) -> None:
+    if params["report"]["realizations"] < 1:
+        raise SceneError(
+            f"{where}[report] realizations must be at least 1 (the generate stage's pack), "
+            f"got {params['report']['realizations']!r}"
+        )
+
+
 REPORT_STAGE = Stage(
     "report",
     ("input", "segment"),
@@ -89,4 +97,5 @@ REPORT_STAGE = Stage(
     version="2",
     files={"figure": "sample.png", "pack_figure": "pack.png"},
     optional={"pack_figure": "generate"},
+    check=_check_report,
 )

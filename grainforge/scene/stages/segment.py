@@ -83,6 +83,10 @@ def check_segment_words(params) -> None:
             raise SceneError(f"[segment] {key} = {v!r}: must be {' / '.join(map(repr, words))}{more}")
 
 
+def _check_segment(params, outputs, needed, where) -> None:
+    check_segment_words(params["segment"])
+
+
 SEGMENT_STAGE = Stage(
     "segment",
     ("input",),
@@ -152,4 +156,5 @@ SEGMENT_STAGE = Stage(
     _load_segment,
     version="4",
     files={"labels": "labels.tif", "binary": "binary.tif", "descriptors": "sample.csv", "sample": "sample.npz"},
+    check=_check_segment,
 )

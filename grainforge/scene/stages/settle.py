@@ -277,6 +277,17 @@ def _load_settle(workdir, params, ctx):
     return Settled(BodySet.load(workdir / "settled.npz"), c, path=workdir / "settled_labels.tif")
 
 
+def _check_settle(params, outputs, needed, where) -> None:
+    """Two calm checks fit in max_steps (when the scene settles); threads and ranks a number or 'auto'."""
+    if "settle" in needed:
+        from ...engines import check_steps
+
+        check_steps(params["settle"]["max_steps"], params["settle"]["check_every"], where)
+    for key in ("threads", "ranks"):
+        if isinstance(params["settle"][key], str) and params["settle"][key] != "auto":
+            raise SceneError(f"{where}[settle] {key} must be a number or 'auto', got {params['settle'][key]!r}")
+
+
 SETTLE_STAGE = Stage(
     "settle",
     ("bodies", "segment"),
@@ -365,4 +376,5 @@ SETTLE_STAGE = Stage(
         "settled_clumps": "yade_settled",
     },
     folders=("settled_clumps",),
+    check=_check_settle,
 )
