@@ -204,9 +204,10 @@ def _trilinear(phi, c0, c1, c2):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _sphere_fit_kernel(
-    v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, phi, sp, lo, hi, smooth, steps, share, stop
-):  # pragma: no cover - compiled
+def _sphere_fit_kernel(v, faces, edges, incidence, umbrella, phi, sp, rule):  # pragma: no cover - compiled
+    inc_ptr, inc_idx = incidence
+    w_ptr, w_idx, w_dat = umbrella
+    lo, hi, smooth, steps, share, stop = rule
     nv, nf = v.shape[0], faces.shape[0]
     fn = np.empty((nf, 3))
     step = np.empty((nv, 3))
@@ -479,8 +480,8 @@ def waist_sweep():
 
 
 def sphere_fit():
-    """kernel(v, faces, inc_ptr, inc_idx, w_ptr, w_idx, w_dat, edges, phi, sp, lo, hi, smooth, steps, share,
-    stop) -> steps taken, moving ``v`` in place: the level-set steps of `grainforge.refine.fit_sphere_mesh`
+    """kernel(v, faces, edges, (inc_ptr, inc_idx), (w_ptr, w_idx, w_dat), phi, sp, (lo, hi, smooth, steps, share,
+    stop)) -> steps taken, moving ``v`` in place: the level-set steps of `grainforge.refine.fit_sphere_mesh`
     (each vertex along its area-weighted normal by -clip(phi, lo, hi), phi trilinear with edge values
     repeated, plus ``smooth`` times the umbrella Laplacian; each displacement capped at ``share`` of the
     shortest edge), until the mean |phi| at the vertices is below ``stop``. The same steps as the numpy

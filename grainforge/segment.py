@@ -445,6 +445,47 @@ def _split_params(o: SegmentOptions, binary, t) -> dict:
     return split
 
 
+def _grain_phase(data, size, o: SegmentOptions, reg, phases: tuple, src, hint: str):
+    """The grain phase after a median filter of ``size``: (flattened grey, trend, threshold(s), solid, cleaned
+    solid). ``phases``: (number of phases, the grain phase's index); an `InputError` when it is empty or full."""
+    phases_n, gp = phases
+    where = f"{src}: " if src else ""
+    threshold, flatten = o.threshold, o.flatten
+    grey = data if is_binary(data) else denoised(data, size, where)
+    trend = None
+    if flatten != "none" and not is_binary(data):
+        axis = reg.params if reg.kind == "cylinder" else {}
+        trend = fit_trend(
+            grey,
+            None if reg.is_all else reg.mask,
+            phases=phases_n,
+            centre=axis.get("centre"),
+            radius=axis.get("radius"),
+            apply=flatten,
+        )
+        done = "divided out" if trend.applied else "left"
+        log.info("intensity trend: range %.3f over the region, %s", trend.amplitude, done)
+    grey = grey if trend is None else divide_trend(grey, trend)
+    solid, t = binarize(
+        grey,
+        threshold=threshold,
+        denoise=0,
+        invert=False,
+        phases=phases_n,
+        grain_phase=gp,
+        region=None if reg.is_all else reg.mask,
+        source=src,
+    )
+    if not solid.any():
+        raise InputError(f"{where}image is empty: no solid voxel after thresholding (threshold {t}){hint}")
+    if (solid | ~reg.mask).all():
+        raise InputError(
+            f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
+            f"grains cannot be told apart without pore space{hint}"
+        )
+    return grey, trend, t, solid, clean(solid, fill_pores=o.fill_pores, min_size=int(o.min_size))
+
+
 def segment(image, *, spacing=None, region="all", options: SegmentOptions | None = None, **fields) -> Segmentation:
     """Segment a grey or binary CT image into labelled grains.
 
@@ -479,7 +520,7 @@ def segment(image, *, spacing=None, region="all", options: SegmentOptions | None
     if unknown:
         raise InputError(f"segment has no option {', '.join(unknown)}")
     o = replace(options or SegmentOptions(), **fields)
-    threshold, flatten, min_size = o.threshold, o.flatten, o.min_size
+    threshold, min_size = o.threshold, o.min_size
     data, sp, src = _as_array_and_spacing(image, spacing)
     where = f"{src}: " if src else ""
     reg = make_region(region, data)
@@ -493,53 +534,16 @@ def segment(image, *, spacing=None, region="all", options: SegmentOptions | None
     if not reg.is_all:
         hint += f"; the sample's region is {reg.how}: check [input] region"
 
-    def phase(size):
-        """The grain phase after a median filter of ``size``: (flattened grey, trend, threshold(s), solid,
-        cleaned solid)."""
-        grey = data if is_binary(data) else denoised(data, size, where)
-        trend = None
-        if flatten != "none" and not is_binary(data):
-            axis = reg.params if reg.kind == "cylinder" else {}
-            trend = fit_trend(
-                grey,
-                None if reg.is_all else reg.mask,
-                phases=phases_n,
-                centre=axis.get("centre"),
-                radius=axis.get("radius"),
-                apply=flatten,
-            )
-            done = "divided out" if trend.applied else "left"
-            log.info("intensity trend: range %.3f over the region, %s", trend.amplitude, done)
-        grey = grey if trend is None else divide_trend(grey, trend)
-        solid, t = binarize(
-            grey,
-            threshold=threshold,
-            denoise=0,
-            invert=False,
-            phases=phases_n,
-            grain_phase=gp,
-            region=None if reg.is_all else reg.mask,
-            source=src,
-        )
-        if not solid.any():
-            raise InputError(f"{where}image is empty: no solid voxel after thresholding (threshold {t}){hint}")
-        if (solid | ~reg.mask).all():
-            raise InputError(
-                f"{where}image is full: every voxel is solid in the sample after thresholding (threshold {t}); "
-                f"grains cannot be told apart without pore space{hint}"
-            )
-        return grey, trend, t, solid, clean(solid, fill_pores=o.fill_pores, min_size=int(min_size))
-
     if o.denoise == "auto":
         size = DENOISE
-        grey_used, trend, t, solid, binary = phase(size)
+        grey_used, trend, t, solid, binary = _grain_phase(data, size, o, reg, (phases_n, gp), src, hint)
         if not is_binary(data) and binary.any() and split_scale(binary) < DENOISE_MIN_WIDTH:
             # grains a few voxels across: the median filter would take their details and their small ones
             size = 0
-            grey_used, trend, t, solid, binary = phase(size)
+            grey_used, trend, t, solid, binary = _grain_phase(data, size, o, reg, (phases_n, gp), src, hint)
     else:
         size = o.denoise
-        grey_used, trend, t, solid, binary = phase(size)
+        grey_used, trend, t, solid, binary = _grain_phase(data, size, o, reg, (phases_n, gp), src, hint)
     ts_all = None if t is None else [t] if phases_n == 2 else list(t)
     if not binary.any():
         raise InputError(f"{where}no grain of at least min_size={min_size} voxels in the image{hint}")

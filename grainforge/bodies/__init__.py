@@ -23,9 +23,10 @@ from .clumps import Clump, ClumpErrors, clump, clump_errors
 from .fit import optimise_clump
 from .mass import MassProperties, mass_properties
 from .meshes import Body, body_from_mask, body_from_mesh, grain_body_mesh, load_mesh, mesh_clump_errors
-from .sets import BodySet, bounding_radii, build_bodies, moved, scaled, write_bodies
+from .sets import BodyOptions, BodySet, bounding_radii, build_bodies, moved, scaled, write_bodies
 
 __all__ = [
+    "BodyOptions",
     "MassProperties",
     "mass_properties",
     "Clump",

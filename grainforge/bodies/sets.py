@@ -14,7 +14,7 @@ from .fit import FIT_ITERATIONS
 from .mass import check_clump_options, check_iterations
 from .meshes import MESH_FACES, Body, one_body_from_mask
 
-__all__ = ["BodySet", "build_bodies", "write_bodies", "moved", "scaled", "bounding_radii"]
+__all__ = ["BodyOptions", "BodySet", "build_bodies", "write_bodies", "moved", "scaled", "bounding_radii"]
 
 # ----------------------------------------------------------------------------------------------
 # all grains of a labelled image
@@ -176,27 +176,18 @@ def _grain_task(args):
     return one_body_from_mask(label, crop, spacing, offset, **kw)
 
 
-def build_bodies(
-    labels,
-    *,
-    spacing=None,
-    spheres: int = 20,
-    precision: float | None = None,
-    min_radius: float = 0.3,
-    mesh_faces: int | None = MESH_FACES,
-    min_voxels: int = 1,
-    iterations: int | None = None,
-    workers: int | None = None,
-    progress: bool = False,
-    meta=None,
-) -> BodySet:
-    """Every grain of a labelled 3D image -> `BodySet`.
+@dataclass(frozen=True)
+class BodyOptions:
+    """How `build_bodies` makes each grain's body, checked when made.
 
     Parameters
     ----------
-    labels : ndarray of int, 3D (0 is void)
-    spacing : float or sequence of 3 float
-    spheres, precision, min_radius : see `clump`
+    spheres : int
+        Member spheres per clump, at most (`clump`).
+    precision : float, optional
+        Stop each clump at this voxel precision: the cheapest clump for it (`clump`).
+    min_radius : float
+        The smallest member sphere over the grain's equivalent radius, in (0, 1] (it sets the timestep).
     mesh_faces : int or None
         Target faces per mesh (0 keeps all, None makes no meshes).
     min_voxels : int
@@ -204,26 +195,64 @@ def build_bodies(
     iterations : int, optional
         L-BFGS-B iterations per round of `optimise_clump` on each clump (0: the greedy cover alone; default
         `FIT_ITERATIONS`).
+    """
+
+    spheres: int = 20
+    precision: float | None = None
+    min_radius: float = 0.3
+    mesh_faces: int | None = MESH_FACES
+    min_voxels: int = 1
+    iterations: int | None = None
+
+    def __post_init__(self):
+        check_clump_options(min_radius=self.min_radius, mesh_faces=self.mesh_faces, min_voxels=self.min_voxels)
+        check_iterations(FIT_ITERATIONS if self.iterations is None else self.iterations)
+
+
+def build_bodies(
+    labels, *, spacing=None, options: BodyOptions | None = None, workers=None, progress=False, meta=None, **fields
+) -> BodySet:
+    """Every grain of a labelled 3D image -> `BodySet`.
+
+    Parameters
+    ----------
+    labels : ndarray of int, 3D (0 is void)
+        The grains.
+    spacing : float or sequence of 3 float
+        Voxel size per axis.
+    options : BodyOptions, optional
+        Spheres, precision, smallest sphere, mesh faces, smallest grain, fit iterations; default `BodyOptions()`.
     workers : int, optional
         Processes (default: the CPUs available, at most 8); 1 runs in this process.
     progress : bool
         A progress bar over the grains.
     meta : dict, optional
         Stored with the body set (``BodySet.meta``).
+    **fields
+        `BodyOptions` fields to replace (``spheres=24``, ``mesh_faces=None``, ...).
 
     Returns
     -------
     BodySet
         One body per grain of at least ``min_voxels`` voxels, in label order.
     """
+    from dataclasses import fields as dataclass_fields
+    from dataclasses import replace
+
+    unknown = sorted(set(fields) - {f.name for f in dataclass_fields(BodyOptions)})
+    if unknown:
+        raise InputError(f"build_bodies has no option {', '.join(unknown)}")
     lab = np.asarray(labels)
     if lab.ndim != 3:
         raise InputError(f"bodies need a 3D labelled image, got {lab.ndim}D")
     if not np.issubdtype(lab.dtype, np.integer):
         raise InputError(f"labels must be integers, got dtype {lab.dtype}")
+    o = replace(options or BodyOptions(), **fields)
     sp = np.asarray(check_spacing(spacing, 3))
-    check_clump_options(min_radius=min_radius, mesh_faces=mesh_faces, min_voxels=min_voxels)
-    iterations = check_iterations(FIT_ITERATIONS if iterations is None else iterations)
+    spheres, precision, min_radius, mesh_faces, min_voxels = (
+        o.spheres, o.precision, o.min_radius, o.mesh_faces, o.min_voxels
+    )  # fmt: skip
+    iterations = check_iterations(FIT_ITERATIONS if o.iterations is None else o.iterations)
     objects = ndi.find_objects(lab)
     sizes = np.bincount(lab.ravel())
     kw = dict(spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces, iterations=iterations)

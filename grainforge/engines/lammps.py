@@ -205,6 +205,68 @@ def wall_spheres(wall_vertices, wall_faces, radius: float) -> np.ndarray:
     return np.asarray(mesh.vertices) - np.asarray(mesh.vertex_normals) * depth
 
 
+def _members(si, mass, material, frozen, r_wall):
+    """The data file's atoms (member spheres, type 1, densities balanced so each body's members' centre of
+    mass is its centroid; wall spheres, type 2, no body) and molecules, and each body's remaining offset of the
+    members' centre of mass over d_eq."""
+    n = len(si)
+    atoms, mols = [], []
+    offset = np.zeros(n)
+    for i in range(n):
+        s = np.flatnonzero(si.sphere_body == i)
+        m = member_masses(si.centers[s], si.radii[s], mass[i], si.centroid[i])
+        com = (m[:, None] * si.centers[s]).sum(0) / m.sum()
+        offset[i] = np.linalg.norm(com - si.centroid[i]) / (2 * si.equivalent_radius[i])
+        rho = m / (4.0 / 3.0 * np.pi * si.radii[s] ** 3)
+        for j, k in enumerate(s):
+            c = si.centers[k]
+            atoms.append(f"{k + 1} 1 {2 * si.radii[k]:.17g} {rho[j]:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g}")
+            mols.append(f"{k + 1} {i + 1}")
+    for j, c in enumerate(frozen, start=si.radii.size + 1):  # wall spheres: type 2, no body, never moved
+        atoms.append(f"{j} 2 {2 * r_wall:.17g} {material.density:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g}")
+        mols.append(f"{j} 0")
+    return atoms, mols, offset
+
+
+def _data_file(si, frozen, lo, hi, atoms, mols) -> list:
+    """The lines of ``data.pack``: the box, the atoms (sphere style) and their molecules."""
+    return [
+        f"grainforge: {si.radii.size} member spheres of {len(si)} rigid bodies, {len(frozen)} wall spheres (SI units)",
+        "",
+        f"{si.radii.size + len(frozen)} atoms",
+        "2 atom types",
+        "",
+        f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi",
+        f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
+        f"{lo[2]:.17g} {hi[2]:.17g} zlo zhi",
+        "",
+        "Atoms # sphere",
+        "",
+        *atoms,
+        "",
+        "Molecules",
+        "",
+        *mols,
+    ]
+
+
+def _rigid_file(si, mass, material, v0: float) -> list:
+    """The lines of ``bodies.rigid``: each body's exact mass, centroid, inertia and initial velocity."""
+    n = len(si)
+    rigid = [
+        f"# grainforge: {n} bodies; id mass xcm ycm zcm ixx iyy izz ixy ixz iyz vx vy vz lx ly lz "
+        "ixcm iycm izcm (SI, about the centre of mass)",
+        str(n),
+    ]
+    for i in range(n):
+        c, t = si.centroid[i], material.density * si.inertia[i]
+        rigid.append(
+            f"{i + 1} {mass[i]:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {t[0, 0]:.17g} {t[1, 1]:.17g} "
+            f"{t[2, 2]:.17g} {t[0, 1]:.17g} {t[0, 2]:.17g} {t[1, 2]:.17g} 0 0 {-float(v0):.17g} 0 0 0 0 0 0"
+        )
+    return rigid
+
+
 def write_deck(folder, bodies, container, options: DeckOptions | None = None, **fields) -> Path:
     """The LAMMPS deck folder (see the module). ``lmp -in FOLDER/in.pack`` runs it, under MPI too.
 
@@ -247,53 +309,12 @@ def write_deck(folder, bodies, container, options: DeckOptions | None = None, **
     hi = np.maximum(wall_v.max(0) * unit, si.centers.max(0)) + 2 * rb
     hi[2] += 4 * rb  # room above the rim: a body that jumps out is reported, not lost at the box
     mass = material.density * si.volume
-    atoms, mols = [], []
-    offset = np.zeros(n)
-    for i in range(n):
-        s = np.flatnonzero(si.sphere_body == i)
-        m = member_masses(si.centers[s], si.radii[s], mass[i], si.centroid[i])
-        com = (m[:, None] * si.centers[s]).sum(0) / m.sum()
-        offset[i] = np.linalg.norm(com - si.centroid[i]) / (2 * si.equivalent_radius[i])
-        rho = m / (4.0 / 3.0 * np.pi * si.radii[s] ** 3)
-        for j, k in enumerate(s):
-            c = si.centers[k]
-            atoms.append(f"{k + 1} 1 {2 * si.radii[k]:.17g} {rho[j]:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g}")
-            mols.append(f"{k + 1} {i + 1}")
-    for j, c in enumerate(frozen, start=si.radii.size + 1):  # wall spheres: type 2, no body, never moved
-        atoms.append(f"{j} 2 {2 * r_wall:.17g} {material.density:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g}")
-        mols.append(f"{j} 0")
+    atoms, mols, offset = _members(si, mass, material, frozen, r_wall)
     if len(frozen):
         lo = np.minimum(lo, frozen.min(0) - 2 * rb)
         hi = np.maximum(hi, frozen.max(0) + 2 * rb)
-    data = [
-        f"grainforge: {si.radii.size} member spheres of {n} rigid bodies, {len(frozen)} wall spheres (SI units)",
-        "",
-        f"{si.radii.size + len(frozen)} atoms",
-        "2 atom types",
-        "",
-        f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi",
-        f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
-        f"{lo[2]:.17g} {hi[2]:.17g} zlo zhi",
-        "",
-        "Atoms # sphere",
-        "",
-        *atoms,
-        "",
-        "Molecules",
-        "",
-        *mols,
-    ]
-    rigid = [
-        f"# grainforge: {n} bodies; id mass xcm ycm zcm ixx iyy izz ixy ixz iyz vx vy vz lx ly lz "
-        "ixcm iycm izcm (SI, about the centre of mass)",
-        str(n),
-    ]
-    for i in range(n):
-        c, t = si.centroid[i], material.density * si.inertia[i]
-        rigid.append(
-            f"{i + 1} {mass[i]:.17g} {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {t[0, 0]:.17g} {t[1, 1]:.17g} "
-            f"{t[2, 2]:.17g} {t[0, 1]:.17g} {t[0, 2]:.17g} {t[1, 2]:.17g} 0 0 {-float(v0):.17g} 0 0 0 0 0 0"
-        )
+    data = _data_file(si, frozen, lo, hi, atoms, mols)
+    rigid = _rigid_file(si, mass, material, v0)
     r_max = float(si.radii.max())
     skin = 0.2 * float(si.radii.min())
     mean_d = float(2 * si.equivalent_radius.mean())

@@ -123,6 +123,39 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
     return settle_by_deck(sys.modules[__name__], bodies, container, poses_init, workdir, options, dt=dt)
 
 
+def _placing(um, u, insert_batch: int, v0: float, rho: float) -> list:
+    """The lines of ``place.in``: every body at its exported centroid, its template's orientation, inserted
+    ``insert_batch`` at a time (each batch's templates defined, inserted in one step and removed again), the
+    templates of density ``rho`` in the deck's units."""
+    n = len(um)
+    seeds = primes_above(20_000_000, 2 * n)
+    tseeds = primes_above(10_000, n)
+    lines = [
+        f"# grainforge: every body at its exported centroid (a region of {u.region:g} length units), template",
+        f"# orientation, inserted {insert_batch} at a time: each batch's templates are defined, inserted in one",
+        "# step (the run's first steps) and removed again: LIGGGHTS 3.8 re-initialises every template present at each",
+        "# run, at a cost growing with the cube of their number.",
+    ]
+    for b0 in range(0, n, insert_batch):
+        batch = range(b0, min(n, b0 + insert_batch))
+        lines += [
+            liggghts_template_line(um, i, density=rho, seed=tseeds[i], folder="templates", body_type=i - b0 + 1)
+            for i in batch
+        ]
+        for i, c in zip(batch, um.centroid[b0 : b0 + len(batch)]):
+            lines.append(f"region r{i} sphere {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {u.region:g} units box")
+            lines.append(f"fix pd{i} all particledistribution/discrete {seeds[2 * i]} 1 tmpl{i} 1.0")
+            lines.append(
+                f"fix in{i} all insert/pack seed {seeds[2 * i + 1]} distributiontemplate pd{i} "
+                f"insert_every once overlapcheck no all_in no orientation constant 1.0 0.0 0.0 0.0 "
+                f"vel constant 0.0 0.0 {-v0 * u.velocity:.17g} region r{i} "
+                f"particles_in_region 1 ntry_mc 10000"
+            )
+        lines.append(f"run 1  # inserts bodies {b0} to {batch[-1]}")
+        lines += [f"unfix {kind}{i}" for kind in ("in", "pd", "tmpl") for i in batch]
+    return lines
+
+
 def write_deck(
     folder,
     bodies,
@@ -170,32 +203,8 @@ def write_deck(
     wall_v = wall_v * unit * u.length
     rho = material.density * u.density
     young = material.young * u.pressure
+    lines = _placing(um, u, int(insert_batch), float(o.v0), rho)
     n = len(um)
-    seeds = primes_above(20_000_000, 2 * n)
-    tseeds = primes_above(10_000, n)
-    lines = [
-        f"# grainforge: every body at its exported centroid (a region of {u.region:g} length units), template",
-        f"# orientation, inserted {insert_batch} at a time: each batch's templates are defined, inserted in one",
-        "# step (the run's first steps) and removed again: LIGGGHTS 3.8 re-initialises every template present at each",
-        "# run, at a cost growing with the cube of their number.",
-    ]
-    for b0 in range(0, n, int(insert_batch)):
-        batch = range(b0, min(n, b0 + int(insert_batch)))
-        lines += [
-            liggghts_template_line(um, i, density=rho, seed=tseeds[i], folder="templates", body_type=i - b0 + 1)
-            for i in batch
-        ]
-        for i, c in zip(batch, um.centroid[b0 : b0 + len(batch)]):
-            lines.append(f"region r{i} sphere {c[0]:.17g} {c[1]:.17g} {c[2]:.17g} {u.region:g} units box")
-            lines.append(f"fix pd{i} all particledistribution/discrete {seeds[2 * i]} 1 tmpl{i} 1.0")
-            lines.append(
-                f"fix in{i} all insert/pack seed {seeds[2 * i + 1]} distributiontemplate pd{i} "
-                f"insert_every once overlapcheck no all_in no orientation constant 1.0 0.0 0.0 0.0 "
-                f"vel constant 0.0 0.0 {-float(o.v0) * u.velocity:.17g} region r{i} "
-                f"particles_in_region 1 ntry_mc 10000"
-            )
-        lines.append(f"run 1  # inserts bodies {b0} to {batch[-1]}")
-        lines += [f"unfix {kind}{i}" for kind in ("in", "pd", "tmpl") for i in batch]
     si_volume = float(bodies.volume.sum()) * unit**3
     mean_d = float(2 * bodies.equivalent_radius.mean()) * unit
     step_dt = deck_timestep(bodies, material, unit, o.dt, o.dt_factor, o.unsafe_dt)  # s

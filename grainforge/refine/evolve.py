@@ -41,25 +41,12 @@ def _fit_steps(v, topo, phi, sp, clip, smooth, steps, share, stop):
         inc, w = topo.incidence.tocsr(), topo.umbrella.tocsr()
         arrays = topo._fit_arrays = (
             np.ascontiguousarray(topo.faces, np.int64),
-            inc.indptr.astype(np.int64),
-            inc.indices.astype(np.int64),
-            w.indptr.astype(np.int64),
-            w.indices.astype(np.int64),
-            np.asarray(w.data, np.float64),
             np.ascontiguousarray(topo.edges, np.int64),
+            (inc.indptr.astype(np.int64), inc.indices.astype(np.int64)),
+            (w.indptr.astype(np.int64), w.indices.astype(np.int64), np.asarray(w.data, np.float64)),
         )
-    sphere_fit()(
-        v,
-        *arrays,
-        np.ascontiguousarray(phi, np.float64),
-        np.asarray(sp, np.float64),
-        float(clip[0]),
-        float(clip[1]),
-        float(smooth),
-        int(steps),
-        float(share),
-        float(stop),
-    )
+    rule = (float(clip[0]), float(clip[1]), float(smooth), int(steps), float(share), float(stop))
+    sphere_fit()(v, *arrays, np.ascontiguousarray(phi, np.float64), np.asarray(sp, np.float64), rule)
     return v
 
 

@@ -262,41 +262,18 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
     -------
     Relaxation
     """
-    from scipy.optimize import minimize
-    from scipy.spatial.transform import Rotation
-
-    from ..parallel import one_blas_thread
-
     t0 = time.perf_counter()
-    n = len(bodies)
-    sb = bodies.sphere_body
-    radii = bodies.radii
-    deq = 2.0 * bodies.equivalent_radius
+    sep = _Separation(bodies, container, target)
+    sb, local = sep.sb, sep.local
     start_rots = np.stack([quat_to_matrix(q) for q in poses[:, 3:]])
     rots = start_rots
-    local = bodies.centers - bodies.centroid[sb]
     start = np.array(poses[:, :3], float)
-    skin = float(radii.min())
-    h = 0.01 * float(radii.min())
-    wall_gap = 0.5 * target * deq[sb]  # per sphere: the wall gap aimed at
-
-    def worst(offsets, t):
-        pos = offsets + t[sb]
-        a, b = _candidates(pos, radii, sb, 0.0)
-        rel = 0.0
-        if len(a):
-            depth = radii[a] + radii[b] - np.linalg.norm(pos[a] - pos[b], axis=1)
-            rel = float(np.max(depth / np.minimum(deq[sb[a]], deq[sb[b]]), initial=0.0))
-        wall = float(np.max(container.penetration(pos, radii) / deq[sb], initial=0.0))
-        return rel, wall
-
     t = start.copy()
-    offsets = np.einsum("kij,kj->ki", rots[sb], local)
-    first = worst(offsets, t)
+    first = sep.worst(np.einsum("kij,kj->ki", rots[sb], local), t)
     rounds = 0
     while True:
         offsets = np.einsum("kij,kj->ki", rots[sb], local)
-        now = worst(offsets, t)
+        now = sep.worst(offsets, t)
         if now[0] <= target and now[1] <= target:
             break
         if rounds >= max_rounds:
@@ -306,12 +283,65 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
                 "for these clumps; [settle] start = 'pour', or clumps closer to the grains (more spheres)"
             )
         rounds += 1
+        t, rots = sep.round(offsets, t, rots, turns, rounds)
+    end = sep.worst(np.einsum("kij,kj->ki", rots[sb], local), t)
+    out_poses = np.array(poses, float)
+    out_poses[:, :3] = t
+    if turns:
+        out_poses[:, 3:] = np.stack([matrix_to_quat(r) for r in rots])
+    cos = np.clip((np.einsum("kij,kij->k", rots, start_rots) - 1.0) / 2.0, -1.0, 1.0)  # trace(R R0^T) = 1 + 2 cos
+    return Relaxation(
+        poses=out_poses,
+        iterations=rounds,
+        initial_max_over_deq=first[0],
+        final_max_over_deq=end[0],
+        initial_wall_over_deq=first[1],
+        final_wall_over_deq=end[1],
+        displacement=np.linalg.norm(t - start, axis=1),
+        seconds=time.perf_counter() - t0,
+        turn=np.degrees(np.arccos(cos)),
+        rise_over_deq=float((t[:, 2].max() - start[:, 2].max()) / np.median(sep.deq)),
+    )
+
+
+class _Separation:
+    """What `relax`'s rounds share: the bodies' spheres in their own frames, the container, the target."""
+
+    def __init__(self, bodies, container, target: float):
+        self.n = len(bodies)
+        self.sb, self.radii = bodies.sphere_body, bodies.radii
+        self.deq = 2.0 * bodies.equivalent_radius
+        self.local = bodies.centers - bodies.centroid[self.sb]
+        self.container, self.target = container, target
+        self.skin = float(self.radii.min())
+        self.h = 0.01 * float(self.radii.min())
+        self.wall_gap = 0.5 * target * self.deq[self.sb]  # per sphere: the wall gap aimed at
+
+    def worst(self, offsets, t) -> tuple[float, float]:
+        """The deepest penetration of two bodies and of a body through the walls, over d_eq."""
+        sb, radii, deq = self.sb, self.radii, self.deq
+        pos = offsets + t[sb]
+        a, b = _candidates(pos, radii, sb, 0.0)
+        rel = 0.0
+        if len(a):
+            depth = radii[a] + radii[b] - np.linalg.norm(pos[a] - pos[b], axis=1)
+            rel = float(np.max(depth / np.minimum(deq[sb[a]], deq[sb[b]]), initial=0.0))
+        wall = float(np.max(self.container.penetration(pos, radii) / deq[sb], initial=0.0))
+        return rel, wall
+
+    def round(self, offsets, t, rots, turns: bool, rounds: int):
+        """One pair list's minimisation: the bodies' new positions and rotations."""
+        from scipy.optimize import minimize
+        from scipy.spatial.transform import Rotation
+
+        from ..parallel import one_blas_thread
+
+        n, sb, radii, deq, skin = self.n, self.sb, self.radii, self.deq, self.skin
         pos = offsets + t[sb]
         a, b = _candidates(pos, radii, sb, skin)
-        w = np.flatnonzero(container.penetration(pos, radii + skin) > 0)
-        energy_of = _overlap_energy(
-            a, b, 0.5 * target * np.minimum(deq[sb[a]], deq[sb[b]]), (w, wall_gap[w]), container, radii, h
-        )
+        w = np.flatnonzero(self.container.penetration(pos, radii + skin) > 0)
+        gaps = 0.5 * self.target * np.minimum(deq[sb[a]], deq[sb[b]])
+        energy_of = _overlap_energy(a, b, gaps, (w, self.wall_gap[w]), self.container, radii, self.h)
 
         def energy(x):
             move = x.reshape(n, 6)
@@ -329,42 +359,16 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
         x0 = np.concatenate([t, np.zeros((n, 3))], axis=1).ravel()
         with one_blas_thread():
             out = minimize(
-                energy,
-                x0,
-                jac=True,
-                method="L-BFGS-B",
-                bounds=list(zip(lo, hi)),
+                energy, x0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
                 options={"maxiter": 500, "gtol": 1e-14},
-            )
+            )  # fmt: skip
         move = out.x.reshape(n, 6)
-        t_ref, t = t, move[:, :3].copy()
+        t_new = move[:, :3].copy()
         if turns:
             rots = np.einsum("kij,kjl->kil", Rotation.from_rotvec(move[:, 3:]).as_matrix(), rots)
-        log.debug(
-            "relax round %d: energy %.3g, %d iterations, moved %.3g",
-            rounds,
-            out.fun,
-            out.nit,
-            float(np.max(np.linalg.norm(t - t_ref, axis=1))),
-        )
-    end = worst(np.einsum("kij,kj->ki", rots[sb], local), t)
-    out_poses = np.array(poses, float)
-    out_poses[:, :3] = t
-    if turns:
-        out_poses[:, 3:] = np.stack([matrix_to_quat(r) for r in rots])
-    cos = np.clip((np.einsum("kij,kij->k", rots, start_rots) - 1.0) / 2.0, -1.0, 1.0)  # trace(R R0^T) = 1 + 2 cos
-    return Relaxation(
-        poses=out_poses,
-        iterations=rounds,
-        initial_max_over_deq=first[0],
-        final_max_over_deq=end[0],
-        initial_wall_over_deq=first[1],
-        final_wall_over_deq=end[1],
-        displacement=np.linalg.norm(t - start, axis=1),
-        seconds=time.perf_counter() - t0,
-        turn=np.degrees(np.arccos(cos)),
-        rise_over_deq=float((t[:, 2].max() - start[:, 2].max()) / np.median(deq)),
-    )
+        moved_most = float(np.max(np.linalg.norm(t_new - t, axis=1)))
+        log.debug("relax round %d: energy %.3g, %d iterations, moved %.3g", rounds, out.fun, out.nit, moved_most)
+        return t_new, rots
 
 
 def start_poses(bodies, container, start: str, *, spacing, poses, rng):
