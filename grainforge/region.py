@@ -281,6 +281,41 @@ def find_region(image) -> Region:
     return _cylinder(shape, params["centre"], params["radius"], params.get("z"), how, params.get("wall"))
 
 
+def _find_cylinder(g, inside, tex, off, z: tuple, ratio: float):
+    """A cylindrical field of view along axis 0 in the block ``g`` (its inside a disk), with the container
+    wall left out where there is one: (kind, parameters in image voxels, how), or None when the inside is not
+    a disk. ``z``: the slices' range in the image and the words saying it."""
+    zfull, zinfo = z
+    (cy, cx), r0, disk0, iou = _disk_fit(inside)
+    if iou < DISK_IOU or (~disk0).mean() <= 0.01:
+        return None
+    cy, cx = _outer_centre(g, (cy, cx), r0)
+    wall = _wall(g, (cy, cx), r0)
+    if wall is not None:
+        r = wall[0]
+    elif g.ndim == 3:
+        r = _radial_radius(tex, (cy, cx), r0)
+    else:
+        # 2D: a window's texture spills a voxel past the edge; the share of bright (grain) pixels
+        # per radius does not (grains inside, background outside)
+        from skimage.filters import threshold_otsu
+
+        bright = (g > threshold_otsu(g[inside])).astype(np.float64)
+        r = _radial_radius(bright, (cy, cx), r0)
+    cy, cx = cy + off[-2], cx + off[-1]
+    how = (
+        f"a cylindrical field of view along axis 0: centre (y, x) = ({cy:.1f}, {cx:.1f}), radius {r:.1f} "
+        f"voxels{zinfo} (flat background outside, texture ratio {ratio:.2f}; disk fit {iou:.3f})"
+    )
+    if wall is not None:
+        how += (
+            f"; a container wall ({_wall_word(g, (cy - off[-2], cx - off[-1]), r0, wall[2])}) from radius "
+            f"{wall[0]:.1f} to {wall[1]:.1f} left out"
+        )
+        wall = wall[:2]
+    return "cylinder", {"centre": (cy, cx), "radius": r, "z": zfull, "wall": wall}, how
+
+
 def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
     """`find_region` on a block with no blank frame whose first voxel is ``offset`` in the image:
     (kind, parameters in image voxels, how)."""
@@ -353,34 +388,9 @@ def _find(g: np.ndarray, offset) -> tuple[str, dict, str]:
                 f"{ratio:.2f})"
             ),
         )
-    # a cylindrical field of view
-    (cy, cx), r0, disk0, iou = _disk_fit(inside)
-    if iou >= DISK_IOU and (~disk0).mean() > 0.01:
-        cy, cx = _outer_centre(g, (cy, cx), r0)
-        wall = _wall(g, (cy, cx), r0)
-        if wall is not None:
-            r = wall[0]
-        elif g.ndim == 3:
-            r = _radial_radius(tex, (cy, cx), r0)
-        else:
-            # 2D: a window's texture spills a voxel past the edge; the share of bright (grain) pixels
-            # per radius does not (grains inside, background outside)
-            from skimage.filters import threshold_otsu
-
-            bright = (g > threshold_otsu(g[inside])).astype(np.float64)
-            r = _radial_radius(bright, (cy, cx), r0)
-        cy, cx = cy + off[-2], cx + off[-1]
-        how = (
-            f"a cylindrical field of view along axis 0: centre (y, x) = ({cy:.1f}, {cx:.1f}), radius {r:.1f} "
-            f"voxels{zinfo} (flat background outside, texture ratio {ratio:.2f}; disk fit {iou:.3f})"
-        )
-        if wall is not None:
-            how += (
-                f"; a container wall ({_wall_word(g, (cy - off[-2], cx - off[-1]), r0, wall[2])}) from radius "
-                f"{wall[0]:.1f} to {wall[1]:.1f} left out"
-            )
-            wall = wall[:2]
-        return "cylinder", {"centre": (cy, cx), "radius": r, "z": zfull, "wall": wall}, how
+    found = _find_cylinder(g, inside, tex, off, (zfull, zinfo), ratio)
+    if found is not None:
+        return found
     if zcut:
         return zbox(f"flat slices outside {zfull[0]}..{zfull[1] - 1} along axis 0")
     return (

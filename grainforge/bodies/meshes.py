@@ -424,6 +424,34 @@ def mesh_clump_errors(mesh, centers, radii, *, resolution: int = ERROR_RESOLUTIO
     return out
 
 
+def _mesh_grid(mesh, name: str, pitch: float, shift: float):
+    """The mesh's inside on a grid of ``pitch`` (voxel centres shifted by ``shift`` voxels): (mask, corner,
+    pitch), or an `InputError` when the grid would be too large or holds no voxel."""
+    cells = float(np.prod(np.ceil(mesh.extents / pitch) + 5))
+    if cells > MAX_MESH_VOXELS:
+        raise InputError(
+            f"{name}: voxelising this mesh at a pitch of {pitch:.3g} (its thinnest extent over 6) takes "
+            f"{cells:.3g} voxels (more than {MAX_MESH_VOXELS:.0e}): a mesh this elongated needs a lower "
+            f"--resolution or remeshing"
+        )
+    mask, lo = fine_grid(mesh, pitch, shift)
+    if not mask.any():
+        raise InputError(f"{name}: no voxel centre of a grid of pitch {pitch:.3g} lies inside the mesh")
+    return mask, lo, pitch
+
+
+def _check_crossing(mesh, name: str, fine, pitch: float) -> None:
+    """An `InputError` when the voxel centres inside the surface hold a volume far from the one its faces
+    enclose (a surface that crosses itself)."""
+    held = np.count_nonzero(fine) * pitch**3 / mesh.volume - 1.0
+    if abs(held) > SELF_CROSSING:
+        raise InputError(
+            f"{name}: the voxel centres inside the surface hold {held:+.1%} of the volume its faces enclose: "
+            "the surface crosses itself (or parts of it overlap); a grain needs one closed surface that does "
+            "not intersect itself (repair it, e.g. with a boolean union of its parts)"
+        )
+
+
 def body_from_mesh(
     source,
     *,
@@ -476,18 +504,7 @@ def body_from_mesh(
     thin = float(mesh.extents.min())
 
     def grid(res, shift=0.0):
-        pitch = min(d_eq / res, thin / 6.0)
-        cells = float(np.prod(np.ceil(mesh.extents / pitch) + 5))
-        if cells > MAX_MESH_VOXELS:
-            raise InputError(
-                f"{name}: voxelising this mesh at a pitch of {pitch:.3g} (its thinnest extent over 6) takes "
-                f"{cells:.3g} voxels (more than {MAX_MESH_VOXELS:.0e}): a mesh this elongated needs a lower "
-                f"--resolution or remeshing"
-            )
-        mask, lo = fine_grid(mesh, pitch, shift)
-        if not mask.any():
-            raise InputError(f"{name}: no voxel centre of a grid of pitch {pitch:.3g} lies inside the mesh")
-        return mask, lo, pitch
+        return _mesh_grid(mesh, name, min(d_eq / res, thin / 6.0), shift)
 
     coarse, lo_c, pitch_c = grid(GREEDY_RESOLUTION, 0.5)
     c = clump(coarse, spacing=pitch_c, spheres=spheres, precision=precision, min_radius=min_radius, max_candidates=800)
@@ -495,13 +512,7 @@ def body_from_mesh(
     res = 40 if auto else int(resolution)
     while True:
         fine, lo_f, pitch_f = grid(res, 0.5)
-        held = np.count_nonzero(fine) * pitch_f**3 / mesh.volume - 1.0
-        if abs(held) > SELF_CROSSING:
-            raise InputError(
-                f"{name}: the voxel centres inside the surface hold {held:+.1%} of the volume its faces enclose: "
-                "the surface crosses itself (or parts of it overlap); a grain needs one closed surface that does "
-                "not intersect itself (repair it, e.g. with a boolean union of its parts)"
-            )
+        _check_crossing(mesh, name, fine, pitch_f)
         fitted = optimise_clump(c, fine, spacing=pitch_f, min_radius=min_radius, iterations=iterations, origin=lo_f)
         err = mesh_clump_errors(mesh, fitted.centers, fitted.radii)
         surface = 0.5 * 3**0.5 * pitch_f / d_eq  # the fit voxels' boundary lies within this of the mesh

@@ -25,6 +25,32 @@ def label_colours(n: int, rng=0) -> np.ndarray:
     return colours
 
 
+def _grey_histogram(ax, sample, image, thresholds) -> None:
+    """The grey values in the sample's region, as scanned and with the trend divided out, and the thresholds."""
+    region = getattr(sample, "region", None)
+    g = np.asarray(getattr(image, "data", image))
+    trend = _applied_trend(sample.meta)
+    step = max(1, (int(region.sum()) if region is not None else g.size) // 2_000_000)
+    inside = (g[region] if region is not None else g.ravel())[::step]
+    if trend is not None:
+        factor = trend.factor(g.shape)
+        corrected = (g / factor)[region] if region is not None else (g / factor).ravel()
+        ax.hist(inside, bins=128, color="#cccccc", log=True, label="as scanned")
+        ax.hist(corrected[::step], bins=128, histtype="step", color="#333333", log=True, label="trend removed")
+        ax.legend(fontsize=7, frameon=False)
+    else:
+        ax.hist(inside, bins=128, color="#777777", log=True)
+    for t in thresholds:
+        ax.axvline(t, color="#c0392b", lw=1.2)
+    ax.set_title(
+        f"grey values in the sample\nthreshold{'s' if len(thresholds) > 1 else ''} "
+        + ", ".join(f"{t:.4g}" for t in thresholds)
+        + (f"; trend {trend.amplitude:.0%} removed" if trend is not None else ""),
+        fontsize=9,
+    )
+    ax.tick_params(labelsize=8)
+
+
 def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | None = None, dpi: int = 110) -> Path:
     """Write a PNG: a slice (axis 0) of the scan and of its labels, and histograms of grain shape.
 
@@ -105,30 +131,9 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     )
     ax.set_xlabel("x")
     _outline(ax, region_sl, sp)
-    rows = sample.distribution_rows
     if show_hist:
-        ax = fig.add_subplot(grid[1, 0])
-        g = np.asarray(getattr(image, "data", image))
-        trend = _applied_trend(sample.meta)
-        step = max(1, (int(region.sum()) if region is not None else g.size) // 2_000_000)
-        inside = (g[region] if region is not None else g.ravel())[::step]
-        if trend is not None:
-            factor = trend.factor(g.shape)
-            corrected = (g / factor)[region] if region is not None else (g / factor).ravel()
-            ax.hist(inside, bins=128, color="#cccccc", log=True, label="as scanned")
-            ax.hist(corrected[::step], bins=128, histtype="step", color="#333333", log=True, label="trend removed")
-            ax.legend(fontsize=7, frameon=False)
-        else:
-            ax.hist(inside, bins=128, color="#777777", log=True)
-        for t in thresholds:
-            ax.axvline(t, color="#c0392b", lw=1.2)
-        ax.set_title(
-            f"grey values in the sample\nthreshold{'s' if len(thresholds) > 1 else ''} "
-            + ", ".join(f"{t:.4g}" for t in thresholds)
-            + (f"; trend {trend.amplitude:.0%} removed" if trend is not None else ""),
-            fontsize=9,
-        )
-        ax.tick_params(labelsize=8)
+        _grey_histogram(fig.add_subplot(grid[1, 0]), sample, image, thresholds)
+    rows = sample.distribution_rows
     for j, name in enumerate(panels):
         ax = fig.add_subplot(grid[1, j + show_hist])
         v = np.asarray(sample.table[name], float)[rows]

@@ -388,6 +388,57 @@ def settle_pack(bodies, container, labels, spacing, *, scan=None, tolerance: flo
     return measure_settled(res, bodies, container, labels, sp, scan=scan, tolerance=tolerance)
 
 
+def _measure_generated(m, profile, res, bodies, labels, sp, mask, container, centres) -> None:
+    """The pack the bodies were built from, measured the same way on its own grid (the container's box):
+    its interior and wall-zone porosity, wall profile, coordination and fabric, and each body's move from its
+    generated pose; into ``m`` and ``profile``."""
+    d_mean = float(2 * bodies.equivalent_radius.mean())
+    deq = 2.0 * bodies.equivalent_radius
+    lab = np.asarray(labels)
+    if lab.shape != mask.shape:
+        return
+    gen_solid = lab > 0
+    g_top = lab.shape[0] * sp[0]
+    gz = zones(mask, sp, d_mean, (d_mean, g_top - d_mean))
+    m["porosity_interior_generated"] = zone_porosity(gen_solid, gz["interior"])
+    m["porosity_wall_generated"] = zone_porosity(gen_solid, gz["wall"])
+    profile["porosity_generated"] = wall_profile(gen_solid, mask, gz["distance"], gz["z"], d_mean)[1][: len(centres)]
+    if len(profile["porosity_generated"]) < len(centres):
+        profile["porosity_generated"] = np.pad(
+            profile["porosity_generated"], (0, len(centres) - len(profile["porosity_generated"])),
+            constant_values=np.nan,
+        )  # fmt: skip
+    built = build_poses(bodies, sp)[:, :3]
+    g_members = _in_zone(built, gz["interior"], sp, container)
+    m["coordination_generated"], m["fabric_anisotropy_generated"] = contact_fabric(
+        grain_contacts(lab, bodies.labels), built, g_members
+    )
+    if res.start == "generated":
+        disp = np.linalg.norm(res.poses[:, :3] - built, axis=1) / deq
+        m["displacement_median_over_deq"] = float(np.median(disp))
+        m["displacement_p95_over_deq"] = float(np.percentile(disp, 95))
+
+
+def _interior_s2(scan, solid, interior) -> dict:
+    """The S2 error of the settled interior against the scan, up to three median grain diameters."""
+    from .. import metrics
+
+    m = {}
+    box = _bounding_box(interior)
+    d_med = float(np.median(scan.values("equivalent_diameter")))
+    max_lag = int(np.ceil(3 * d_med / min(scan.spacing)))
+    max_lag = min(max_lag, min(s.stop - s.start for s in box) - 1)
+    m["s2_max_abs_error"] = metrics.s2_max_abs_error(
+        scan.labels > 0,
+        solid[box],
+        max_lag=max_lag,
+        mask_a=getattr(scan, "region", None),
+        mask_b=interior[box],
+    )
+    m["s2_max_lag"] = max_lag
+    return m
+
+
 def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, scan=None, tolerance: float = 0.01):
     """The measures of `settle_pack` for a settling run already made.
 
@@ -407,7 +458,6 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
     -------
     SettledPack
     """
-    from .. import metrics
 
     sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
     if len(res.lost):
@@ -442,7 +492,6 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
     m["coordination_voxel_faces"], _ = contact_fabric(
         grain_contacts(vox, np.arange(1, len(bodies) + 1)), final.centroid, interior_xyz
     )
-    deq = 2.0 * final.equivalent_radius
     m["final_penetration_over_deq"] = deepest
     if m["final_penetration_over_deq"] > tolerance:
         log.warning(
@@ -451,44 +500,9 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
             m["final_penetration_over_deq"],
             tolerance,
         )
-    # the pack the bodies were built from, measured the same way (its own grid: the container's box)
-    lab = np.asarray(labels)
-    if lab.shape == mask.shape:
-        gen_solid = lab > 0
-        g_top = lab.shape[0] * sp[0]
-        gz = zones(mask, sp, d_mean, (d_mean, g_top - d_mean))
-        m["porosity_interior_generated"] = zone_porosity(gen_solid, gz["interior"])
-        m["porosity_wall_generated"] = zone_porosity(gen_solid, gz["wall"])
-        profile["porosity_generated"] = wall_profile(gen_solid, mask, gz["distance"], gz["z"], d_mean)[1][
-            : len(centres)
-        ]
-        if len(profile["porosity_generated"]) < len(centres):
-            profile["porosity_generated"] = np.pad(
-                profile["porosity_generated"], (0, len(centres) - len(profile["porosity_generated"])),
-                constant_values=np.nan,
-            )  # fmt: skip
-        built = build_poses(bodies, sp)[:, :3]
-        g_members = _in_zone(built, gz["interior"], sp, container)
-        m["coordination_generated"], m["fabric_anisotropy_generated"] = contact_fabric(
-            grain_contacts(lab, bodies.labels), built, g_members
-        )
-        if res.start == "generated":
-            disp = np.linalg.norm(res.poses[:, :3] - built, axis=1) / deq
-            m["displacement_median_over_deq"] = float(np.median(disp))
-            m["displacement_p95_over_deq"] = float(np.percentile(disp, 95))
+    _measure_generated(m, profile, res, bodies, labels, sp, mask, container, centres)
     if scan is not None and zs["interior"].any():
-        box = _bounding_box(zs["interior"])
-        d_med = float(np.median(scan.values("equivalent_diameter")))
-        max_lag = int(np.ceil(3 * d_med / min(scan.spacing)))
-        max_lag = min(max_lag, min(s.stop - s.start for s in box) - 1)
-        m["s2_max_abs_error"] = metrics.s2_max_abs_error(
-            scan.labels > 0,
-            solid[box],
-            max_lag=max_lag,
-            mask_a=getattr(scan, "region", None),
-            mask_b=zs["interior"][box],
-        )
-        m["s2_max_lag"] = max_lag
+        m.update(_interior_s2(scan, solid, zs["interior"]))
     return SettledPack(res, final, container, vox, sp, m, profile)
 
 
