@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..bodies import bounding_radii, scaled
-from ..errors import EngineError, InputError
+from ..errors import EngineError
 from ..geometry import kabsch, matrix_to_quat, quat_to_matrix
 from ..io.atomic import atomic_dir, write_text
 from ..io.dem import read_dump_last
@@ -37,9 +37,10 @@ from .physics import (
     GRAVITY,
     check_history,
     check_pack,
+    deck_folder,
     deck_timestep,
     first_calm_step,
-    freefall_result,
+    freefall_from_log,
     open_walls,
     settle_by_deck,
 )
@@ -396,9 +397,7 @@ def run_deck(
     -------
     EngineRun
     """
-    deck = Path(deck)
-    if not (deck / "in.pack").is_file():
-        raise InputError(f"{deck}: not a grainforge LAMMPS deck (no in.pack)")
+    deck = deck_folder(deck, "LAMMPS", "in.pack")
     run = run_lammps(
         deck / "in.pack",
         workdir=deck,
@@ -582,17 +581,4 @@ def check_lammps(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=Non
         "freefall.in", workdir / "freefall.in", folder="lammps_templates", dt=dt, steps=steps, z0=z0, zmax=1.0
     )
     run = run_lammps(deck, workdir=workdir, executable=executable, ranks=ranks, timeout=300)
-    text = run.log_text()
-    m = re.search(r"grainforge-result z=(\S+) t=(\S+)", text)
-    if m is None:
-        raise EngineError(f"LAMMPS printed no result line; log: {run.log}")
-    version = re.search(r"LAMMPS \(([^)]+)\)", text)
-    return freefall_result(
-        "lammps",
-        z0,
-        float(m.group(1)),
-        float(m.group(2)),
-        run,
-        version=version.group(1) if version else "unknown",
-        steps=steps,
-    )
+    return freefall_from_log("lammps", z0, run, r"LAMMPS \(([^)]+)\)", steps)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 from pathlib import Path
 
@@ -37,9 +36,10 @@ from .physics import (
     Units,
     check_history,
     check_pack,
+    deck_folder,
     deck_timestep,
     first_calm_step,
-    freefall_result,
+    freefall_from_log,
     open_walls,
     settle_by_deck,
     tensor_error,
@@ -284,9 +284,7 @@ def run_deck(
     -------
     EngineRun
     """
-    deck = Path(deck)
-    if not (deck / "in.pack").is_file():
-        raise InputError(f"{deck}: not a grainforge LIGGGHTS deck (no in.pack)")
+    deck = deck_folder(deck, "LIGGGHTS", "in.pack")
     cmd = [find_engine("liggghts", executable), "-in", "in.pack", "-log", "none"]
     for k, v in (variables or {}).items():
         cmd += ["-var", str(k), str(v)]
@@ -390,20 +388,7 @@ def check_liggghts(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=N
     z0 = 0.5
     deck = fill_template("freefall.in", workdir / "freefall.in", dt=dt, steps=steps, z0=z0, zmax=1.0)
     run = run_liggghts(deck, workdir=workdir, executable=executable, mpi_ranks=mpi_ranks, timeout=300)
-    text = run.log_text()
-    m = re.search(r"grainforge-result z=(\S+) t=(\S+)", text)
-    if m is None:
-        raise EngineError(f"LIGGGHTS printed no result line; log: {run.log}")
-    version = re.search(r"LIGGGHTS \(Version ([^,)]+)", text)
-    return freefall_result(
-        "liggghts",
-        z0,
-        float(m.group(1)),
-        float(m.group(2)),
-        run,
-        version=version.group(1) if version else "unknown",
-        steps=steps,
-    )
+    return freefall_from_log("liggghts", z0, run, r"LIGGGHTS \(Version ([^,)]+)", steps)
 
 
 def liggghts_body_check(bodies, workdir, *, density: float = 2650.0, steps: int = 10, executable=None) -> list[dict]:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import EngineError, InputError
 
 __all__ = [
     "GRAVITY",
@@ -43,6 +43,8 @@ __all__ = [
     "check_history",
     "settled_from_start",
     "settle_by_deck",
+    "freefall_from_log",
+    "deck_folder",
 ]
 
 log = logging.getLogger(__name__)
@@ -408,6 +410,61 @@ def freefall_result(engine, z0, z, t, run, *, version, steps) -> dict:
         "seconds": run.seconds,
         "log": str(run.log),
     }
+
+
+def freefall_from_log(engine: str, z0: float, run, version_pattern: str, steps: int) -> dict:
+    """`freefall_result` of a free-fall deck whose log prints ``grainforge-result z=... t=...``.
+
+    Parameters
+    ----------
+    engine : str
+        The engine's name (for the message and the result).
+    z0 : float
+        The start height, m.
+    run : EngineRun
+        The finished run (its log is read).
+    version_pattern : str
+        A regular expression whose first group is the engine's version in its log.
+    steps : int
+        The steps run.
+
+    Returns
+    -------
+    dict
+        As `freefall_result`; an `EngineError` naming the log when it printed no result.
+    """
+    import re
+
+    text = run.log_text()
+    m = re.search(r"grainforge-result z=(\S+) t=(\S+)", text)
+    if m is None:
+        raise EngineError(f"{engine.upper()} printed no result line; log: {run.log}")
+    version = re.search(version_pattern, text)
+    z, t = float(m.group(1)), float(m.group(2))
+    return freefall_result(engine, z0, z, t, run, version=version.group(1) if version else "unknown", steps=steps)
+
+
+def deck_folder(deck, engine: str, entry: str) -> Path:
+    """The folder of a grainforge deck, checked to hold its entry file.
+
+    Parameters
+    ----------
+    deck : path-like
+        The deck folder.
+    engine : str
+        The engine's name as users write it (YADE, LIGGGHTS, LAMMPS), for the message.
+    entry : str
+        The file the engine runs (``run.py``, ``in.pack``).
+
+    Returns
+    -------
+    Path
+        The folder; an `InputError` when the entry file is not there.
+    """
+    deck = Path(deck)
+    if not (deck / entry).is_file():
+        raise InputError(f"{deck}: not a grainforge {engine} deck (no {entry})")
+    return deck
 
 
 def tensor_error(a, b) -> float:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..bodies import bounding_radii, scaled
-from ..errors import EngineError, InputError
+from ..errors import EngineError
 from ..geometry import matrix_to_quat, quat_to_matrix
 from ..io.atomic import atomic_dir
 from ..io.dem import write_body_table, write_yade_clumps
@@ -32,6 +32,7 @@ from .options import STUDIES, DeckOptions, with_fields
 from .physics import (
     GRAVITY,
     check_pack,
+    deck_folder,
     deck_timestep,
     freefall_result,
     open_walls,
@@ -298,9 +299,7 @@ def run_deck(deck, *overrides: str, threads: int = 1, timeout: float | None = No
     -------
     EngineRun
     """
-    deck = Path(deck)
-    if not (deck / "run.py").is_file():
-        raise InputError(f"{deck}: not a grainforge YADE deck (no run.py)")
+    deck = deck_folder(deck, "YADE", "run.py")
     return run_yade(
         deck / "run.py",
         *overrides,

@@ -7,9 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import require
-from ..io.atomic import atomic_path
 from ..io.images import is_binary
+from .figure import pyplot, save_png
 
 __all__ = ["plot_sample", "plot_pack"]
 
@@ -72,11 +71,7 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     -------
     Path
     """
-    require("matplotlib", "render")
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     labels = sample.labels
     grey = None if image is None else np.asarray(getattr(image, "data", image))
@@ -142,10 +137,7 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
         ax.axvline(np.median(v), color="#c0392b", lw=1)
         ax.set_title(f"{name.replace('_', ' ')}\nmedian {np.median(v):.3g}, n={len(v)}", fontsize=9)
         ax.tick_params(labelsize=8)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path, dpi)
 
 
 def _applied_trend(meta: dict):
@@ -214,11 +206,7 @@ def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
     -------
     Path
     """
-    require("matplotlib", "render")
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from skimage.segmentation import find_boundaries
 
     scan, lab = sample.labels, pack.labels
@@ -254,7 +242,4 @@ def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
         for ax in a:
             ax.set_xticks([])
             ax.set_yticks([])
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path, dpi)

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import require
 from ..io.atomic import atomic_path
+from .figure import pyplot, save_png
 from .scan import label_colours
 
 __all__ = ["plot_wall_profile", "plot_settled", "render_settled"]
@@ -29,11 +30,7 @@ def plot_wall_profile(profile: dict, path: str | os.PathLike, *, dpi: int = 110)
     -------
     Path
     """
-    require("matplotlib", "render")
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
     x = np.asarray(profile["distance_over_deq"])
@@ -47,10 +44,7 @@ def plot_wall_profile(profile: dict, path: str | os.PathLike, *, dpi: int = 110)
     ax.set_title("porosity against distance from the wall (left of the grey line: the wall zone)", fontsize=10)
     ax.legend()
     path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi)
 
 
 def plot_settled(
@@ -75,11 +69,7 @@ def plot_settled(
     -------
     Path
     """
-    require("matplotlib", "render")
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     sp = np.broadcast_to(np.asarray(spacing, float), (3,))
     lo = container.bounds[0]
@@ -126,10 +116,7 @@ def plot_settled(
         ax[2].legend(fontsize=9)
     if title:
         fig.suptitle(title, fontsize=11)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path, dpi)
 
 
 def render_settled(bodies, container, path, *, window=(900, 900)) -> Path:

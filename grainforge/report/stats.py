@@ -6,8 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import require
-from ..io.atomic import atomic_path
+from .figure import pyplot, save_png
 
 __all__ = ["plot_statistics", "plot_grains", "plot_defects"]
 
@@ -88,11 +87,7 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
     -------
     Path
     """
-    require("matplotlib", "render")
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from ..metrics import chord_lengths, lineal_path, two_point
 
@@ -135,10 +130,7 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
         ax[k].set_xlabel("chord length, voxels")
         ax[k].set_title(f"chord lengths, {phase}", fontsize=10)
         ax[k].legend(fontsize=8)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path, dpi)
 
 
 def plot_grains(sample, packs, path, *, refined=None, tables=None, dpi: int = 100) -> Path:
@@ -161,11 +153,7 @@ def plot_grains(sample, packs, path, *, refined=None, tables=None, dpi: int = 10
     -------
     Path
     """
-    require("matplotlib", "render")
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from ..descriptors import describe
 
@@ -202,10 +190,7 @@ def plot_grains(sample, packs, path, *, refined=None, tables=None, dpi: int = 10
             a.hist(v, bins=bins, density=True, histtype="step", color="C2", lw=1.5, label=f"refined ({v.size})")
         a.set_title(name, fontsize=10)
         a.legend(fontsize=8)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path, dpi)
 
 
 def plot_defects(pack, defects, path, *, dpi: int = 100) -> Path:
@@ -223,11 +208,7 @@ def plot_defects(pack, defects, path, *, dpi: int = 100) -> Path:
     -------
     Path
     """
-    require("matplotlib", "render")
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     lab = pack.labels
     colour = np.full((int(lab.max()) + 1, 3), 0.72)
@@ -252,7 +233,4 @@ def plot_defects(pack, defects, path, *, dpi: int = 100) -> Path:
             a.set_xticks([])
             a.set_yticks([])
     fig.colorbar(im, ax=ax[:, 1], shrink=0.6)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path, dpi)

@@ -6,8 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import require
-from ..io.atomic import atomic_path
+from .figure import pyplot, save_png
 from .stats import format_value
 
 __all__ = ["scene_tradeoffs", "plot_tradeoffs", "TRADEOFF_AXES", "TRADEOFF_LABELS"]
@@ -151,11 +150,7 @@ def plot_tradeoffs(
     -------
     Path
     """
-    require("matplotlib", "render")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     all_stages = curves.get("stages", {})
     names = [s for s in (stages or all_stages) if s in all_stages and all_stages[s].get("knobs")]
@@ -191,7 +186,4 @@ def plot_tradeoffs(
         ax.legend(fontsize=7)
     fig.suptitle("error against run time (ringed: the default)", fontsize=10)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
-    return Path(path)
+    return save_png(fig, path, dpi)
