@@ -39,6 +39,7 @@ from .physics import (
     check_pack,
     deck_folder,
     deck_timestep,
+    finished_deck,
     first_calm_step,
     freefall_from_log,
     open_walls,
@@ -411,9 +412,7 @@ def run_deck(
         progress=progress,
         stall=stall,
     )
-    if "grainforge-deck-done" not in run.log_text():
-        raise EngineError(f"LAMMPS did not reach the end of {deck / 'in.pack'}; log: {run.log}")
-    return run
+    return finished_deck(run, "LAMMPS", deck)
 
 
 def read_result(deck, bodies, unit: float = 1.0) -> dict:

@@ -45,6 +45,7 @@ __all__ = [
     "settle_by_deck",
     "freefall_from_log",
     "deck_folder",
+    "finished_deck",
 ]
 
 log = logging.getLogger(__name__)
@@ -442,6 +443,28 @@ def freefall_from_log(engine: str, z0: float, run, version_pattern: str, steps: 
     version = re.search(version_pattern, text)
     z, t = float(m.group(1)), float(m.group(2))
     return freefall_result(engine, z0, z, t, run, version=version.group(1) if version else "unknown", steps=steps)
+
+
+def finished_deck(run, engine: str, deck):
+    """A deck run that printed its last line (``grainforge-deck-done``).
+
+    Parameters
+    ----------
+    run : EngineRun
+        The finished run.
+    engine : str
+        The engine's name as users write it, for the message.
+    deck : path-like
+        The deck folder (its ``in.pack`` named in the message).
+
+    Returns
+    -------
+    EngineRun
+        ``run``; an `EngineError` naming the log when the deck did not reach its end.
+    """
+    if "grainforge-deck-done" not in run.log_text():
+        raise EngineError(f"{engine} did not reach the end of {Path(deck) / 'in.pack'}; log: {run.log}")
+    return run
 
 
 def deck_folder(deck, engine: str, entry: str) -> Path:
