@@ -66,7 +66,9 @@ def sphere_pairs(centers, radii, groups, *, slack: float = 0.0):
     Parameters
     ----------
     centers : ndarray, (n, 3)
+        Sphere centres.
     radii : ndarray, (n,)
+        Sphere radii.
     groups : ndarray of int, (n,)
         The body of each sphere; spheres of one group are never paired.
     slack : float
@@ -127,6 +129,7 @@ def check(bodies, container=None, *, tolerance: float = 0.01) -> CheckResult:
     bodies : BodySet
         At their final poses (`grainforge.bodies.moved`).
     container : Container, optional
+        The container.
     tolerance : float
         Allowed penetration over the (smaller) equivalent diameter.
 

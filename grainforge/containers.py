@@ -193,6 +193,7 @@ def cylinder(radius: float, height: float, *, centre=(0.0, 0.0), bottom: float =
     Parameters
     ----------
     radius, height : float
+        The cylinder's inner radius and its height, in the pack's length unit.
     centre : sequence of 2 float
         The axis' (x, y).
     bottom : float

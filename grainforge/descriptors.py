@@ -188,6 +188,7 @@ def grain_mesh(mask: np.ndarray, spacing, *, smooth: bool = True) -> tuple[np.nd
     mask : ndarray of bool, 3D
         The grain (a crop of it is enough).
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     smooth : bool
         Taubin smoothing of the marching-cubes surface.
 

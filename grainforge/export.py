@@ -31,7 +31,9 @@ def write_vtk_deck(folder, bodies, container) -> Path:
     folder : path-like
         Written atomically.
     bodies : BodySet
+        The DEM bodies.
     container : Container
+        The container.
 
     Returns
     -------
@@ -62,7 +64,9 @@ def export(
     bodies : BodySet
         At their final poses, pack units.
     container : Container
+        The container.
     folder : path-like
+        The folder written (replaced only when the new one is complete).
     formats : sequence of str
         Some of `FORMATS`.
     material : Material

@@ -176,6 +176,7 @@ def inscribed_box(mask) -> tuple[slice, ...]:
     Parameters
     ----------
     mask : ndarray of bool
+        True where the voxel belongs (the grain, the container or the region).
 
     Returns
     -------
@@ -229,6 +230,7 @@ def scan_box(sample) -> tuple[slice, ...]:
     Parameters
     ----------
     sample : grainforge.sample.Sample
+        The scan's grains and their joint shape distribution.
 
     Returns
     -------
@@ -248,12 +250,15 @@ def subvolume_spread(pore, size, *, spacing=1.0, axes=(0, 1, 2), count: int = 8)
     Parameters
     ----------
     pore : ndarray of bool, (z, y, x)
+        The pore space of the scan.
     size : int
         Sub-volume side, voxels.
     spacing : float or sequence of 3 float
         Voxel size, metres.
     axes : sequence of int
+        The flow directions measured.
     count : int
+        Sub-volumes measured (corners first).
 
     Returns
     -------
@@ -291,7 +296,9 @@ def compare(sample, pack, *, unit: float, subvolume: int = 0) -> dict:
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     pack : Pack
+        The generated pack.
     unit : float
         Metres per voxel-spacing unit.
     subvolume : int

@@ -14,6 +14,7 @@ def quat_to_matrix(q) -> np.ndarray:
     Parameters
     ----------
     q : array-like, shape (4,)
+        The quaternion (w, x, y, z).
 
     Returns
     -------
@@ -35,6 +36,7 @@ def matrix_to_quat(r) -> np.ndarray:
     Parameters
     ----------
     r : array-like, shape (3, 3)
+        The rotation matrix.
 
     Returns
     -------
@@ -53,7 +55,9 @@ def random_rotations(n: int, rng) -> np.ndarray:
     Parameters
     ----------
     n : int
+        Rotations drawn.
     rng : numpy Generator or seed
+        The random draws: a seed, a generator, or None (fresh entropy).
 
     Returns
     -------

@@ -348,8 +348,11 @@ def mixture(values, phases: int, *, iterations: int = 200) -> Mixture:
     Parameters
     ----------
     values : ndarray
+        Grey values of the scan (its region).
     phases : int
+        Components: one per phase.
     iterations : int
+        Expectation-maximisation steps at most.
 
     Returns
     -------

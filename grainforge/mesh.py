@@ -56,7 +56,9 @@ def voxel_surface(mask: np.ndarray, spacing) -> tuple[np.ndarray, np.ndarray]:
     Parameters
     ----------
     mask : ndarray of bool, 3D
+        True where the voxel belongs (the grain, the container or the region).
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
 
     Returns
     -------
@@ -80,7 +82,9 @@ def umbrella(n_vertices: int, faces: np.ndarray) -> sparse.csr_matrix:
     Parameters
     ----------
     n_vertices : int
+        Vertices the mesh is decimated to, about.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -105,10 +109,13 @@ def taubin(verts: np.ndarray, faces: np.ndarray, *, lamb: float = 0.5, nu: float
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     lamb, nu : float
         The shrink and inflate factors.
     iterations : int or sequence of int
+        Shrink-inflate iterations (one count per mesh, or one for all).
 
     Returns
     -------
@@ -135,6 +142,7 @@ def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     a, b : ndarray, (n, 3)
+        The two sets of vectors, row by row.
 
     Returns
     -------
@@ -153,7 +161,9 @@ def area(verts: np.ndarray, faces: np.ndarray) -> float:
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -172,7 +182,9 @@ def signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -188,6 +200,7 @@ def hull_volume(points: np.ndarray) -> float:
     Parameters
     ----------
     points : ndarray, (n, 3)
+        Query points.
 
     Returns
     -------
@@ -227,7 +240,9 @@ def topology(n_vertices: int, faces: np.ndarray) -> Topology:
     Parameters
     ----------
     n_vertices : int
+        Vertices the mesh is decimated to, about.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -247,7 +262,9 @@ def face_cross(verts, faces):
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -265,7 +282,9 @@ def volume(verts, faces) -> float:
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -283,7 +302,9 @@ def offset_volume(verts, normals, faces):
     Parameters
     ----------
     verts, normals : ndarray, (V, 3)
+        The vertices and the directions they move along.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -310,7 +331,9 @@ def oriented(verts, faces):
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -332,7 +355,9 @@ def mass(verts, faces):
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -356,7 +381,9 @@ def mass_numpy(verts, faces):
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
 
     Returns
     -------
@@ -385,10 +412,13 @@ def descriptors(verts, faces, *, convexity: bool = True, axes: bool = False) -> 
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     convexity : bool
         Compute the convexity (a convex hull).
     axes : bool
+        Also return the principal axes.
 
     Returns
     -------
@@ -420,7 +450,9 @@ def vertex_normals(verts, topo: Topology):
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     topo : Topology
+        The mesh's connectivity (edges, incidence, umbrella Laplacian).
 
     Returns
     -------
@@ -438,7 +470,9 @@ def edge_lengths(verts, topo: Topology):
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     topo : Topology
+        The mesh's connectivity (edges, incidence, umbrella Laplacian).
 
     Returns
     -------
@@ -455,8 +489,11 @@ def bounded_step(step, verts, topo: Topology, share=0.5):
     Parameters
     ----------
     step, verts : ndarray, (V, 3)
+        Each vertex's displacement, and the vertices.
     topo : Topology
+        The mesh's connectivity (edges, incidence, umbrella Laplacian).
     share : float
+        The largest displacement, over the shortest edge.
 
     Returns
     -------
@@ -476,6 +513,7 @@ def icosphere(subdivisions: int):
     Parameters
     ----------
     subdivisions : int
+        Icosphere subdivisions (3: 642 vertices).
 
     Returns
     -------
@@ -506,8 +544,11 @@ def rasterize(verts, faces, shape, *, spacing=(1.0, 1.0, 1.0)) -> np.ndarray:
     verts : ndarray, (V, 3)
         Physical (z, y, x).
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     shape : sequence of 3 int
+        The voxel box, (z, y, x).
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
 
     Returns
     -------
@@ -553,8 +594,11 @@ def winding_number(v, f, points, chunk: int = 2048) -> np.ndarray:
     Parameters
     ----------
     v : ndarray, (V, 3)
+        Vertex coordinates.
     f : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     points : ndarray, (P, 3)
+        Query points.
     chunk : int
         Points per vectorised block.
 
@@ -585,8 +629,11 @@ def distance_to_surface(v, f, points, chunk: int = 1024) -> np.ndarray:
     Parameters
     ----------
     v : ndarray, (V, 3)
+        Vertex coordinates.
     f : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     points : ndarray, (P, 3)
+        Query points.
     chunk : int
         Points per vectorised block.
 
@@ -633,7 +680,9 @@ def to_trimesh(vertices, faces, process=True):
     Parameters
     ----------
     vertices : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     process : bool
         trimesh's vertex merging.
 
@@ -659,6 +708,7 @@ def decimate(mesh, faces: int):
     Parameters
     ----------
     mesh : trimesh.Trimesh
+        A closed mesh.
     faces : int
         Target face count; 0 or more than the mesh has keeps it.
 

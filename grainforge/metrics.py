@@ -52,6 +52,7 @@ def porosity(binary, mask=None) -> float:
     binary : ndarray of bool
         True for solid.
     mask : ndarray of bool, optional
+        True where the voxel belongs (the grain, the container or the region).
 
     Returns
     -------
@@ -70,10 +71,13 @@ def two_point(binary, *, axis: int, max_lag: int, mask=None, phase: bool = True)
     Parameters
     ----------
     binary : ndarray of bool
+        The solid phase, True for grain.
     axis : int
+        The direction of the lags.
     max_lag : int
         Voxels.
     mask : ndarray of bool, optional
+        True where the voxel belongs (the grain, the container or the region).
     phase : bool
         The phase whose S2 is measured (True: solid).
 
@@ -123,9 +127,13 @@ def chord_lengths(binary, *, axis: int, phase: bool = True, mask=None) -> np.nda
     Parameters
     ----------
     binary : ndarray of bool
+        The solid phase, True for grain.
     axis : int
+        The direction of the chords.
     phase : bool
+        True for the solid's chords, False for the void's.
     mask : ndarray of bool, optional
+        True where the voxel belongs (the grain, the container or the region).
 
     Returns
     -------
@@ -146,11 +154,15 @@ def lineal_path(binary, *, axis: int, max_length: int, phase: bool = False, mask
     Parameters
     ----------
     binary : ndarray of bool
+        The solid phase, True for grain.
     axis : int
+        The direction of the paths.
     max_length : int
         Voxels.
     phase : bool
+        True for the solid, False for the void.
     mask : ndarray of bool, optional
+        True where the voxel belongs (the grain, the container or the region).
 
     Returns
     -------
@@ -181,6 +193,7 @@ def ks_test(a, b) -> tuple[float, float]:
     Parameters
     ----------
     a, b : array-like
+        The two sets of values.
 
     Returns
     -------
@@ -203,6 +216,7 @@ def ks_distance(a, b) -> float:
     Parameters
     ----------
     a, b : array-like
+        The two sets of values.
 
     Returns
     -------
@@ -217,9 +231,13 @@ def s2_max_abs_error(a, b, *, max_lag: int, mask_a=None, mask_b=None, phase: boo
     Parameters
     ----------
     a, b : ndarray of bool
+        The two images' solid phase.
     max_lag : int
+        The longest lag, voxels.
     mask_a, mask_b : ndarray of bool, optional
+        Each image's region: pairs with an end outside are not counted.
     phase : bool
+        True for the solid's S2, False for the void's.
 
     Returns
     -------
@@ -244,6 +262,7 @@ def ks_between_halves(table, names, *, rows=None) -> dict:
     Parameters
     ----------
     table : GrainTable
+        The per-grain shape table.
     names : sequence of str
         The descriptors.
     rows : ndarray of bool, optional
@@ -274,6 +293,7 @@ def shape_ks_tests(sample, table, inner) -> dict:
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     table : GrainTable
         The pack's grains.
     inner : ndarray of bool
@@ -293,8 +313,11 @@ def shape_ks(sample, table, inner) -> dict:
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     table : GrainTable
+        The per-grain shape table.
     inner : ndarray of bool
+        The pack's grains counted (those away from the wall).
 
     Returns
     -------
@@ -311,7 +334,9 @@ def pack_errors(sample, pack, *, progress: bool = False, table=None) -> dict:
     Parameters
     ----------
     sample : grainforge.sample.Sample
+        The scan's grains and their joint shape distribution.
     pack : grainforge.generate.Pack
+        The generated pack.
     table : GrainTable, optional
         The pack's descriptors if already measured (`grainforge.descriptors.describe`).
     progress : bool

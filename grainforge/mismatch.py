@@ -150,7 +150,9 @@ def shape_threshold(sample, quantile: float = 0.05) -> float:
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     quantile : float
+        The false-alarm rate on the scan's own grains.
 
     Returns
     -------
@@ -243,6 +245,7 @@ def waist_depth(mask) -> float:
     Parameters
     ----------
     mask : ndarray of bool
+        True where the voxel belongs (the grain, the container or the region).
 
     Returns
     -------
@@ -260,6 +263,7 @@ def lobes(mask) -> np.ndarray:
     Parameters
     ----------
     mask : ndarray of bool
+        True where the voxel belongs (the grain, the container or the region).
 
     Returns
     -------
@@ -281,6 +285,7 @@ def error_map(pack) -> np.ndarray:
     Parameters
     ----------
     pack : Pack
+        The generated pack.
 
     Returns
     -------
@@ -303,6 +308,7 @@ def fragment_size(sample) -> float:
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
 
     Returns
     -------
@@ -314,12 +320,14 @@ def fragment_size(sample) -> float:
 def waist_threshold(sample, quantile: float = 0.05) -> float:
     """The ``1 - quantile`` quantile of the scan's distribution grains' `waist_depth`: a pack grain with a
     deeper waist than all but ``quantile`` of the real grains is taken for two grains fused (real grains
-    have waists too: 12 % of the snow scan's have a second maximum at a third of the inscribed radius).
+    have waists too).
 
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     quantile : float
+        The false-alarm rate on the scan's own grains.
 
     Returns
     -------
@@ -359,12 +367,15 @@ def find_defects(
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     pack : Pack
+        The generated pack.
     quantile : float
         False-alarm rate of the shape and fusion tests on the scan's own grains.
     table : GrainTable, optional
         The pack's descriptors, if measured.
     workers : int, optional
+        Processes (default: the CPUs available); the result does not depend on it.
     known : Defects, optional
         A previous result whose unchanged grains are not judged again.
     errors : ndarray, optional

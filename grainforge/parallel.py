@@ -70,12 +70,17 @@ def pmap(
     Parameters
     ----------
     fn : callable
+        A picklable function of one task.
     tasks : sequence
+        Its arguments.
     workers : int, optional
+        Processes (default: the CPUs available); the result does not depend on it.
     progress : bool
+        A progress bar.
     desc, unit : str
         The progress bar's label and unit.
     max_workers : int
+        Processes at most when ``workers`` is None.
     parallel_from : int
         Fewer tasks than this run in this process.
 

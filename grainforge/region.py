@@ -137,6 +137,7 @@ def texture(image: np.ndarray, window: int = 3) -> np.ndarray:
     Parameters
     ----------
     image : ndarray, 2D or 3D
+        The scan.
     window : int
         2D: the window's side, pixels.
 
@@ -674,6 +675,7 @@ def cut_flags(labels: np.ndarray, region: Region | np.ndarray | None) -> np.ndar
     Parameters
     ----------
     labels : ndarray of int
+        Grain labels, 0 for void.
     region : Region, ndarray of bool or None
         None is the whole image.
 

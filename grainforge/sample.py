@@ -165,6 +165,7 @@ class Sample:
         Parameters
         ----------
         values : GrainTable or ndarray, shape (m, len(shape_names))
+            Descriptor rows.
         """
         X = values.matrix(self.shape_names) if isinstance(values, GrainTable) else np.atleast_2d(values)
         return self._kde().logpdf(_forward(np.asarray(X, float), self.shape_names).T)
@@ -175,10 +176,12 @@ class Sample:
         Parameters
         ----------
         n : int
+            Sets drawn.
         size : float or array of shape (n,), optional
             Condition on this volume (3D) or area (2D): the other descriptors are drawn from the
             kernel density's exact conditional given the size.
         rng : None, int or numpy.random.Generator
+            The random draws: a seed, a generator, or None (fresh entropy).
 
         Returns
         -------
@@ -262,6 +265,7 @@ def from_segmentation(seg, *, include_border: bool = False, progress: bool = Fal
     Parameters
     ----------
     seg : grainforge.segment.Segmentation
+        The segmentation of the scan.
     include_border : bool
         Let grains cut by the image's faces or the region's boundary into the distribution.
     progress : bool

@@ -163,7 +163,9 @@ def denoised(data: np.ndarray, denoise, where: str = "") -> np.ndarray:
     Parameters
     ----------
     data : ndarray
+        The scan's grey values.
     denoise : int or None
+        The median filter's size, voxels.
     where : str
         The image's name and a colon, for messages.
 
@@ -255,8 +257,11 @@ def clean(binary: np.ndarray, *, fill_pores: bool = True, min_size: int = 32) ->
     Parameters
     ----------
     binary : ndarray of bool
+        The solid phase, True for grain.
     fill_pores : bool
+        Fill the pores the solid encloses.
     min_size : int
+        Smallest speck kept, voxels.
 
     Returns
     -------
@@ -280,7 +285,9 @@ def border_flags(labels: np.ndarray, region=None) -> np.ndarray:
     Parameters
     ----------
     labels : ndarray of int
+        Grain labels, 0 for void.
     region : Region or ndarray of bool, optional
+        The sample's region: grains near its boundary count as cut too.
 
     Returns
     -------
@@ -312,6 +319,7 @@ def problems(seg: "Segmentation") -> list[str]:
     Parameters
     ----------
     seg : Segmentation
+        The segmentation of the scan.
 
     Returns
     -------
@@ -345,6 +353,7 @@ def check_granular(seg: "Segmentation", *, allow_few_grains: bool = False, sourc
     Parameters
     ----------
     seg : Segmentation
+        The segmentation of the scan.
     allow_few_grains : bool
         Log the problems as warnings instead of raising.
     source : str, optional

@@ -97,11 +97,10 @@ def _merge_small(labels: np.ndarray, min_size: int) -> np.ndarray:
 
 def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     """The h-maxima of a float64 image, full connectivity: ``skimage.morphology.h_maxima(image, h)``,
-    voxel for voxel (tested); on the smoothed distance transform of a 3000-grain cylinder (16 million
-    voxels) 4.6 s against skimage's 29 s (``benchmarks/generate.py --parts split``).
+    voxel for voxel (tested), in a fraction of its time (``benchmarks/generate.py --parts split``).
 
     skimage computes it as a grey reconstruction by dilation of ``image - h`` under ``image`` over the
-    whole image (a sort of every voxel and several copies: 34 s of a 3000-grain pack's generation). A voxel x is an
+    whole image (a sort of every voxel and several copies). A voxel x is an
     h-maximum when no voxel reachable from it through voxels above
     ``image[x] - h`` rises above it; only voxels that no neighbour rises above can be, so each of those
     floods its neighbourhood above that level and stops at the first voxel higher than itself. The
@@ -111,7 +110,9 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     Parameters
     ----------
     image : ndarray of float64
+        The scan.
     h : float
+        The depth a maximum must stand above its surroundings.
 
     Returns
     -------
@@ -160,6 +161,7 @@ def split_grains(
     Parameters
     ----------
     binary : ndarray of bool
+        The solid phase, True for grain.
     h : float
         Minimum height (voxels) of a distance-transform maximum over its surroundings to seed a grain:
         lower splits more (towards over-segmentation), higher merges more (under-segmentation).
@@ -260,6 +262,7 @@ def grain_cores(grey: np.ndarray, binary: np.ndarray, ts, grain_phase: int, widt
     ts : list of float
         The thresholds between the phases.
     grain_phase : int
+        Which phase is grain, 0 the darkest.
     width : float
         The grains' half-width, voxels (`split_scale`).
 
@@ -291,6 +294,7 @@ def split_scale(binary: np.ndarray) -> float:
     Parameters
     ----------
     binary : ndarray of bool
+        The solid phase, True for grain.
 
     Returns
     -------

@@ -77,7 +77,9 @@ def clump(
     Parameters
     ----------
     mask : ndarray of bool, 3D
+        True where the voxel belongs (the grain, the container or the region).
     spacing : float or sequence of 3 float
+        Voxel size per axis (z, y, x).
     spheres : int
         Number of member spheres (at least 1; LIGGGHTS templates need 2, and the greedy cover takes at
         least 2 when 2 or more are asked).
@@ -182,6 +184,7 @@ def clump_errors(mask, body: Clump, *, spacing=None) -> ClumpErrors:
     body : Clump
         Its clump, in the mask's frame.
     spacing : float or sequence of 3 float, optional
+        Voxel size per axis (z, y, x).
 
     Returns
     -------

@@ -42,6 +42,7 @@ def optimise_clump(
     mask : ndarray of bool, 3D
         The grain, voxel i centred at ``origin + i * spacing``.
     spacing : float or sequence of 3 float, optional
+        Voxel size per axis (z, y, x).
     min_radius : float
         Smallest member radius over the grain's equivalent radius.
     iterations : int

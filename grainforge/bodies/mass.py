@@ -69,7 +69,9 @@ def mass_properties(mask, *, spacing=None) -> MassProperties:
     Parameters
     ----------
     mask : ndarray of bool, 3D
+        True where the voxel belongs (the grain, the container or the region).
     spacing : float or sequence of 3 float
+        Voxel size per axis (z, y, x).
 
     Returns
     -------

@@ -37,7 +37,9 @@ def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0,
     Parameters
     ----------
     mask : ndarray of bool, 3D, indexed (z, y, x)
+        True where the voxel belongs (the grain, the container or the region).
     spacing : float or sequence of 3 float
+        Voxel size per axis (z, y, x).
     faces : int
         Target face count; 0 keeps every face.
     offset : sequence of 3 float
@@ -177,6 +179,7 @@ def body_from_mask(
     mask : ndarray of bool, 3D
         One grain's voxels, (z, y, x).
     spacing : float or sequence of 3 float, optional
+        Voxel size per axis (z, y, x).
     label : int
         The body's label.
     offset : sequence of 3 float
@@ -219,6 +222,7 @@ def load_mesh(source):
     Parameters
     ----------
     source : path-like or trimesh.Trimesh
+        A grain mesh: a mesh file (STL, PLY, OBJ) or a trimesh.Trimesh.
 
     Returns
     -------
@@ -489,6 +493,7 @@ def body_from_mesh(
     iterations : int
         L-BFGS-B iterations per round of `optimise_clump` (0: the greedy cover alone).
     label : int
+        The body's label (the grain it stands for).
 
     Returns
     -------

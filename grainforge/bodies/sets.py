@@ -294,7 +294,9 @@ def write_bodies(bodies: BodySet, folder, *, density: float = 2650.0, meshes: bo
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     folder : path-like
+        The folder written (replaced only when the new one is complete).
     density : float
         kg/m^3, written into the LIGGGHTS templates.
     meshes : bool
@@ -327,6 +329,7 @@ def moved(bodies: BodySet, poses) -> BodySet:
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     poses : array-like, shape (n, 7)
         ``(x, y, z, qw, qx, qy, qz)`` per body: a point p of body i goes to R(q) (p - centroid_i) + (x, y, z).
 
@@ -358,7 +361,9 @@ def scaled(bodies: BodySet, unit: float) -> BodySet:
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     unit : float
+        Metres per length unit of the pack.
 
     Returns
     -------
@@ -383,6 +388,7 @@ def bounding_radii(bodies: BodySet) -> np.ndarray:
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
 
     Returns
     -------

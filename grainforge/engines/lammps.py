@@ -84,10 +84,13 @@ def run_lammps(
     Parameters
     ----------
     deck : path-like
+        The deck folder.
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     ranks : int
         MPI processes (at most the CPUs, unless ``oversubscribe``: `mpi_command`).
     oversubscribe : bool
+        Allow more threads or ranks than the CPUs this process may use.
     executable : path-like, optional
         The ``lmp`` to run (default: on PATH).
     variables : dict, optional
@@ -124,9 +127,13 @@ def member_masses(centers, radii, mass: float, centroid) -> np.ndarray:
     Parameters
     ----------
     centers : ndarray, shape (k, 3)
+        The body's member sphere centres.
     radii : ndarray, shape (k,)
+        Their radii.
     mass : float
+        The body's exact mass, which the members' masses sum to.
     centroid : array-like, shape (3,)
+        The body's exact centre of mass, where the members' should be.
 
     Returns
     -------
@@ -384,6 +391,7 @@ def run_deck(
     Parameters
     ----------
     deck : path-like
+        The deck folder.
     ranks : int, optional
         MPI ranks (default `default_ranks`).
     oversubscribe : bool
@@ -391,8 +399,11 @@ def run_deck(
     variables : dict, optional
         Deck variables to override (``steps``, ``gravity``, ``every``, ``kinetic``).
     timeout, stall : float, optional
+        Seconds before the engine is stopped, and seconds without output before it is stopped as hung.
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
     progress : (regex, total, description), optional
+        A progress bar.
 
     Returns
     -------
@@ -421,9 +432,11 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
     Parameters
     ----------
     deck : path-like
+        The deck folder.
     bodies : BodySet
         As exported.
     unit : float
+        Metres per length unit of the pack.
 
     Returns
     -------
@@ -565,10 +578,15 @@ def check_lammps(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=Non
     Parameters
     ----------
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     steps : int
+        Steps to run.
     dt : float
+        The timestep, s.
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
     ranks : int
+        MPI ranks.
 
     Returns
     -------

@@ -64,8 +64,7 @@ __all__ = [
 CONTACT_LAW = "hertz"
 
 #: bodies a LIGGGHTS deck inserts per batch (templates live only for their batch: LIGGGHTS 3.8's per-run template
-#: set-up grows with the cube of the templates present; measured 50: 0.8 s, 200: 10 s, 708: about 40 min at once;
-#: 708 in batches of 50: 10 s with 2000 steps)
+#: set-up grows with the cube of the templates present; docs/benchmarks.md, "The measurements behind the constants")
 INSERT_BATCH = 50
 
 
@@ -75,8 +74,11 @@ def run_liggghts(deck: str | os.PathLike, *, workdir, mpi_ranks: int = 1, execut
     Parameters
     ----------
     deck : path-like
+        The deck folder.
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     mpi_ranks : int
+        MPI ranks (1: a plain serial run).
     executable : path-like, optional
         The ``liggghts`` to run (default: on PATH).
     **kw
@@ -273,13 +275,17 @@ def run_deck(
     Parameters
     ----------
     deck : path-like
+        The deck folder.
     variables : dict, optional
         ``-var`` values.
     timeout : float, optional
+        Seconds before the engine is stopped (an `EngineError`); none by default.
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
     progress : tuple, optional
         (total steps, description) for a progress bar read from the log.
     stall : float, optional
+        Seconds without output from the engine before it is stopped as hung.
 
     Returns
     -------
@@ -310,8 +316,11 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
     Parameters
     ----------
     deck : path-like
+        The deck folder.
     bodies : BodySet
+        The DEM bodies.
     unit : float
+        Metres per length unit of the pack.
 
     Returns
     -------
@@ -374,10 +383,15 @@ def check_liggghts(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=N
     Parameters
     ----------
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     steps : int
+        Steps to run.
     dt : float
+        The timestep, s.
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
     mpi_ranks : int
+        MPI ranks (1: a plain serial run).
 
     Returns
     -------
@@ -397,10 +411,15 @@ def liggghts_body_check(bodies, workdir, *, density: float = 2650.0, steps: int 
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     density : float
+        Grain density, kg/m^3.
     steps : int
+        Steps to run.
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
 
     Returns
     -------

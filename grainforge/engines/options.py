@@ -163,7 +163,10 @@ class DeckOptions:
             raise InputError(f"damping must be in [0, 1), got {self.damping!r}")
         if not 0 < self.strain < 1:
             raise InputError(f"strain must be in (0, 1), got {self.strain!r}")
-        check_steps(self.steps, self.check_every)
+        for name in ("steps", "check_every"):  # a deck may run fewer steps than two checks (a short trial run)
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise InputError(f"{name} must be a whole number of steps, at least 1, got {v!r}")
 
     def summary(self) -> dict:
         """The options as plain values (the material as a dict), for a deck's config or a log."""

@@ -85,6 +85,7 @@ def rayleigh_time(radius: float, material: Material) -> float:
     radius : float
         Metres.
     material : Material
+        The contact material.
 
     Returns
     -------
@@ -105,6 +106,7 @@ def safe_timestep(
     r_min : float
         The smallest member radius, metres.
     material : Material
+        The contact material.
     dt_factor : float
         Timestep over the Rayleigh time.
     dt : float, optional
@@ -133,9 +135,8 @@ def safe_timestep(
     return float(dt), None
 
 
-#: measured: the deepest body-pair overlap over d_eq at rest is about OVERLAP_COEFF * rho g H / E
-#: (linear contacts of grainforge clumps; 0.0088 at E = 5 MPa, H = 0.14 m and 0.0224 at H = 0.24 m,
-#: 700 and 3000 snow grains, density 2650)
+#: the deepest body-pair overlap over d_eq at rest is about OVERLAP_COEFF * rho g H / E for linear contacts of
+#: grainforge clumps (docs/benchmarks.md, "The measurements behind the constants")
 OVERLAP_COEFF = 18.0
 
 
@@ -160,12 +161,14 @@ def contact_young(
     ``law`` is the engine's contact (its module's ``CONTACT_LAW``): ``"linear"`` (YADE's, k_n = E r) or
     ``"hertz"`` (LIGGGHTS' and LAMMPS'): the Hertz
     modulus `hertz_young` whose contacts carry the same force at that overlap (Hertz contacts are much
-    softer at small overlaps: the same E in LIGGGHTS compacted the demo's YADE-settled pack by 17 % of d_eq).
+    softer at small overlaps than linear ones of the same E).
 
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     container : Container
+        The container.
     density : float
         kg/m^3.
     unit : float
@@ -173,10 +176,13 @@ def contact_young(
     tolerance : float
         The check's tolerance, over d_eq.
     safety : float
+        The deepest overlap is kept below ``tolerance / safety`` of d_eq.
     floor : float
         The smallest modulus returned, Pa.
     law : {"linear", "hertz"}
+        The engine's contact law (its module's ``CONTACT_LAW``).
     poisson : float
+        Poisson's ratio.
 
     Returns
     -------
@@ -206,8 +212,11 @@ def hertz_young(young: float, bodies, *, overlap: float = 0.005, poisson: float 
     young : float
         The linear contact's modulus, Pa.
     bodies : BodySet
+        The DEM bodies.
     overlap : float
+        The overlap, over the sphere radius, at which the two laws' forces match.
     poisson : float
+        Poisson's ratio.
 
     Returns
     -------
@@ -222,7 +231,7 @@ def hertz_young(young: float, bodies, *, overlap: float = 0.005, poisson: float 
 
 
 #: the largest coordinate (in the deck's units) a LIGGGHTS deck is given: LIGGGHTS' mesh-wall contact
-#: test misfires beyond (measured: micro units at 4e7 um put walls in contact 9 cm away, cgs at 8e3 cm not)
+#: test misfires beyond (docs/benchmarks.md, "The measurements behind the constants")
 MAX_COORDINATE = 1e6
 #: LAMMPS unit systems a deck may use: units per metre, per kilogram, per second
 UNIT_SYSTEMS = {"micro": (1e6, 1e15, 1e6), "cgs": (1e2, 1e3, 1.0), "si": (1.0, 1.0, 1.0)}
@@ -275,7 +284,9 @@ def write_poses(path, poses):
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     poses : ndarray, (n, 7)
+        Poses (x, y, z, qw, qx, qy, qz) of the bodies, pack units.
 
     Returns
     -------
@@ -293,6 +304,7 @@ def read_poses(path) -> np.ndarray:
     Parameters
     ----------
     path : path-like
+        The file read.
 
     Returns
     -------
@@ -309,8 +321,11 @@ def check_pack(bodies, container, unit):
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     container : Container
+        The container.
     unit : float
+        Metres per length unit of the pack.
     """
     if len(bodies) == 0:
         raise InputError("nothing to export: the body set is empty")
@@ -342,7 +357,9 @@ def open_walls(bodies, container):
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     container : Container
+        The container.
 
     Returns
     -------
@@ -361,11 +378,17 @@ def deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt=False) -> flo
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     material : Material
+        The contact material.
     unit : float
+        Metres per length unit of the pack.
     dt : float or None
+        The timestep, s.
     dt_factor : float
+        The timestep over the Rayleigh time when ``dt`` is not given.
     unsafe_dt : bool
+        Keep a timestep above the stable cap.
 
     Returns
     -------
@@ -383,11 +406,15 @@ def freefall_result(engine, z0, z, t, run, *, version, steps) -> dict:
     Parameters
     ----------
     engine : str
+        The engine's name: 'yade', 'liggghts' or 'lammps'.
     z0, z, t : float
         Start and end height (m) and the time fallen (s).
     run : EngineRun
+        The engine's finished run.
     version : str
+        The engine's version as its log prints it.
     steps : int
+        Steps to run.
 
     Returns
     -------
@@ -496,6 +523,7 @@ def tensor_error(a, b) -> float:
     Parameters
     ----------
     a, b : array-like, shape (3, 3)
+        The tensor and the reference it is compared with.
 
     Returns
     -------
@@ -559,6 +587,7 @@ def settled_from_start(result: dict, poses_init, kinetic: float, calm_after: int
         An engine's ``read_result`` for the bodies at their start poses: ``poses`` (metres), ``lost``,
         ``steps``, ``history``.
     poses_init : ndarray, shape (n, 7)
+        The start poses the deck placed the bodies at, pack units.
     kinetic : float
         The settled test's kinetic energy over (mass x g x mean equivalent diameter).
     calm_after : int

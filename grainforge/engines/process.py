@@ -82,7 +82,9 @@ def find_engine(name: str, executable: str | os.PathLike | None = None) -> str:
     Parameters
     ----------
     name : str
+        The name shown in messages.
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
 
     Returns
     -------
@@ -135,7 +137,9 @@ def run_engine(
         times the longest interval between its writes so far (at least `STALL_FLOOR`, at most ``stall``)
         is a hang too: the settle scripts print at every check and YADE's every 10 s.
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     log_name : str
+        The log's file name in ``workdir``.
     env : dict, optional
         Environment variables added to this process's.
 
@@ -450,6 +454,7 @@ def line_buffered(command: Sequence[str]) -> list[str]:
     Parameters
     ----------
     command : sequence of str
+        The program and its arguments.
 
     Returns
     -------
@@ -466,6 +471,7 @@ def cap_to_cores(n: int, what: str, *, oversubscribe: bool = False) -> int:
     Parameters
     ----------
     n : int
+        The processes or threads asked for.
     what : str
         What they are, for the warning (``"[settle] ranks"``).
     oversubscribe : bool
@@ -499,9 +505,11 @@ def mpi_command(command: Sequence[str], ranks: int, *, oversubscribe: bool = Fal
     Parameters
     ----------
     command : sequence of str
+        The program and its arguments.
     ranks : int
         MPI processes; 1 runs the command without ``mpirun``.
     oversubscribe : bool
+        Allow more threads or ranks than the CPUs this process may use.
 
     Returns
     -------
@@ -526,6 +534,7 @@ def resource(folder: str, name: str) -> Path:
     Parameters
     ----------
     folder : {"yade_scripts", "liggghts_templates", "lammps_templates"}
+        The shipped folder: 'yade_scripts', 'liggghts_templates' or 'lammps_templates'.
     name : str
         The file's name.
 
@@ -553,6 +562,7 @@ def fill_template(name: str, dest: str | os.PathLike, *, folder: str = "liggghts
     dest : path-like
         Where the filled deck goes.
     folder : {"liggghts_templates", "lammps_templates"}
+        The shipped folder the template is read from.
     **values
         One value per placeholder (floats written to round-trip).
 

@@ -85,7 +85,9 @@ def rate_alone(engine: str, parallel: int, *, path=None) -> dict | None:
     Parameters
     ----------
     engine : str
+        The engine's name: 'yade', 'liggghts' or 'lammps'.
     parallel : int
+        Threads (YADE) or ranks (LAMMPS) of the run.
     path : path-like, optional
         The rates file (default `rates_file`).
 

@@ -71,7 +71,9 @@ def yade_threads(threads, *, oversubscribe: bool = False) -> int:
     Parameters
     ----------
     threads : int or "auto"
+        OpenMP threads.
     oversubscribe : bool
+        Allow more threads or ranks than the CPUs this process may use.
 
     Returns
     -------
@@ -95,9 +97,11 @@ def run_yade(
     Parameters
     ----------
     script : path-like
+        The YADE script run (``yade -x``).
     *args
         The script's arguments.
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     threads : int or "auto"
         OpenMP threads (`yade_threads`).
     oversubscribe : bool
@@ -105,6 +109,7 @@ def run_yade(
     executable : path-like, optional
         The ``yade`` to run (default: on PATH).
     env : dict, optional
+        Environment variables added to the run's.
     **kw
         `grainforge.engines.process.run_engine` keywords (``expect``, ``timeout``, ``progress``, ``stall``,
         ``log_name``).
@@ -289,11 +294,15 @@ def run_deck(deck, *overrides: str, threads: int = 1, timeout: float | None = No
     Parameters
     ----------
     deck : path-like
+        The deck folder.
     *overrides : str
         ``key=value`` arguments of ``run.py``.
     threads : int
+        OpenMP threads.
     timeout : float, optional
+        Seconds before the engine is stopped (an `EngineError`); none by default.
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
 
     Returns
     -------
@@ -319,6 +328,7 @@ def read_result(deck) -> dict:
     Parameters
     ----------
     deck : path-like
+        The deck folder.
 
     Returns
     -------
@@ -345,9 +355,13 @@ def check_yade(workdir, *, steps: int = 1000, dt: float = 1e-4, executable=None)
     Parameters
     ----------
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     steps : int
+        Steps to run.
     dt : float
+        The timestep, s.
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
 
     Returns
     -------
@@ -377,11 +391,17 @@ def yade_body_check(
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     workdir : path-like
+        The folder the run works in (its inputs, log and results).
     density : float
+        Grain density, kg/m^3.
     steps : int
+        Steps to run.
     frame : {"exact", "balance", "spheres"}
+        The YADE loader's frame option: ghost members ('exact'), member densities ('balance'), or neither ('spheres').
     executable : path-like, optional
+        The engine's program instead of the one found on PATH.
 
     Returns
     -------
@@ -426,7 +446,9 @@ def yade_frame_errors(bodies, frame: str = "exact") -> dict:
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     frame : {"exact", "balance", "spheres"}
+        The YADE loader's frame option: ghost members ('exact'), member densities ('balance'), or neither ('spheres').
 
     Returns
     -------
@@ -466,6 +488,7 @@ def yade_frame_report(bodies, frame: str = "exact") -> tuple[dict, dict]:
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     frame : {"exact", "balance", "spheres"}
         The YADE loader's frame option.
 

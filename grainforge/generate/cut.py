@@ -98,7 +98,9 @@ def seam_cut(on_seam, sizes, *, fraction: float = 0.05, min_voxels: int = 3):
     on_seam, sizes : ndarray of int
         Per grain: voxels on a disagreeing seam, and all its voxels.
     fraction : float
+        A grain is cut when more than this share of its voxels lies on a seam.
     min_voxels : int
+        Grains smaller than this many voxels are left out.
 
     Returns
     -------
@@ -110,16 +112,19 @@ def seam_cut(on_seam, sizes, *, fraction: float = 0.05, min_voxels: int = 3):
 
 def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = 0.05, min_voxels: int = 3) -> np.ndarray:
     """Per grain: True when a seam through disagreeing content (cost >= 1) runs through at least
-    ``fraction`` of its voxels (and ``min_voxels``). On the snow demo the median grain has 4 % of its
-    voxels on such a seam: the flag marks the grains most touched, for the mismatch stage to judge.
+    ``fraction`` of its voxels (and ``min_voxels``): the flag marks the grains most touched, for the mismatch
+    stage to judge.
 
     Parameters
     ----------
     labels : ndarray of int
+        Grain labels, 0 for void.
     seam : ndarray of float
         The seam cost map.
     fraction : float
+        A grain is cut when more than this share of its voxels lies on a seam.
     min_voxels : int
+        Grains smaller than this many voxels are left out.
 
     Returns
     -------

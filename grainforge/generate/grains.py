@@ -17,6 +17,7 @@ def contacts(labels: np.ndarray):
     Parameters
     ----------
     labels : ndarray of int
+        Grain labels, 0 for void.
 
     Returns
     -------
@@ -44,7 +45,9 @@ def contact_limit(labels: np.ndarray, *, quantile: float = 0.95) -> float:
     Parameters
     ----------
     labels : ndarray of int
+        Grain labels, 0 for void.
     quantile : float
+        The false-alarm rate on the scan's own grains.
 
     Returns
     -------

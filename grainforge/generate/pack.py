@@ -142,6 +142,7 @@ def with_labels(pack, labels) -> "Pack":
     Parameters
     ----------
     pack : Pack
+        The generated pack.
     labels : ndarray of int
         On the pack's grid.
 

@@ -18,8 +18,7 @@ from .wall import enforce_hard, wall_flags
 __all__ = []
 
 #: re-simulation of the grains seams cross (`_resimulate`): the whole training grains pasted in place of a
-#: grain overlap it by at least this IoU (without the fill rule below, 0.3 / 0.4 / 0.5 gave porosity 0.429 /
-#: 0.419 / 0.413 and sphericity KS 0.113 / 0.128 / 0.138 on a 3000-grain pack; scan 0.407)
+#: grain overlap it by at least this IoU (docs/benchmarks.md, "The measurements behind the constants")
 RESIM_IOU = 0.4
 #: ... and lose at most this fraction of their voxels to neighbours or the container (neighbours stay)
 RESIM_CLIP = 0.1
@@ -28,7 +27,7 @@ RESIM_MARGIN = 6
 #: weight of the grain's own voxels (soft solid data) in the re-simulation search; 1 for the rest
 RESIM_SOFT = 0.3
 #: ... and put back at least this fraction of its solid, unless the pack keeps the training image's porosity
-#: (0 / 0.7 on the demo's pack: porosity 0.420 / 0.411 against the scan's 0.407, largest S2 difference 0.026 / 0.015)
+#: (docs/benchmarks.md, "The measurements behind the constants")
 RESIM_FILL = 0.7
 #: ``generate(refill=True)``: the re-simulation's IoU floor and clip, no solid rule; then `fill_notches`
 REFILL_IOU = 0.3

@@ -112,6 +112,7 @@ def measure(sample, pack: Pack, *, progress: bool = False) -> tuple[Pack, dict]:
     sample : Sample
         The scan the pack was generated from.
     pack : Pack
+        The generated pack.
     progress : bool
         A progress bar over the pack's grains.
 

@@ -26,7 +26,9 @@ def transforms(ndim: int, symmetry: str):
     Parameters
     ----------
     ndim : int
+        The image's dimension, 2 or 3.
     symmetry : {"none", "flips", "rotations"}
+        The training image's transforms used: none, its flips, or its flips and axis swaps.
 
     Returns
     -------
@@ -64,6 +66,7 @@ def window_clear(outside: np.ndarray, window) -> np.ndarray:
     Parameters
     ----------
     outside : ndarray of bool
+        True outside the training image's region.
     window : sequence of int
         The window's shape.
 

@@ -7,9 +7,8 @@ from scipy import ndimage as ndi
 
 __all__ = ["fill_notches", "blur_order", "smooth_seams"]
 
-#: `smooth_seams`: voxels within this distance of a seam may change (seed 1's 3000-grain pack, sigma 1.5, refined
-#: with `grainforge.refine`: reach 2 / 3 gave a sphericity KS of 0.068 / 0.048 and refined permeability +10 / +12 /
-#: +10 % and +11 / +15 / +11 % along z / y / x; without smoothing 0.143 and +6 / +9 / +6 %)
+#: `smooth_seams`: voxels within this distance of a seam may change
+#: (docs/benchmarks.md, "The measurements behind the constants")
 SMOOTH_REACH = 2.0
 
 
@@ -41,9 +40,11 @@ def fill_notches(labels, mask, porosity: float, *, layers: int = 2, sigma: float
     labels : ndarray of int
         Changed in place.
     mask : ndarray of bool
+        True where the voxel belongs (the grain, the container or the region).
     porosity : float
         The porosity to reach.
     layers : int
+        Layers of void voxels grown at most.
     sigma : float
         Gaussian of the enclosure measure, voxels.
 
@@ -90,7 +91,9 @@ def blur_order(voxels: np.ndarray, candidates: np.ndarray, sigma: float, *, floo
     Parameters
     ----------
     voxels, candidates : ndarray of bool
+        The solid, and the voxels to order.
     sigma : float
+        The Gaussian's width, voxels.
     floor : float, optional
         Candidates blurred below it are left out.
 
@@ -122,10 +125,13 @@ def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float
     labels : ndarray of int
         Changed in place.
     mask : ndarray of bool
+        True where the voxel belongs (the grain, the container or the region).
     seam : ndarray of float
+        The seam cost map of the pack (where patches disagreed).
     grains : sequence of int
         The labels to smooth.
     sigma : float
+        The Gaussian's width, voxels.
     reach : float
         Voxels within this distance of a seam may change.
     fixed : ndarray of bool, optional

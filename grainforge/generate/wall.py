@@ -34,6 +34,7 @@ def near_wall(mask: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     mask : ndarray of bool
+        True where the voxel belongs (the grain, the container or the region).
 
     Returns
     -------
@@ -49,6 +50,7 @@ def wall_flags(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     labels : ndarray of int
+        Grain labels, 0 for void.
     mask : ndarray of bool
         The container.
 
@@ -69,6 +71,7 @@ def cylinder_mask(shape, *, radius: float | None = None) -> np.ndarray:
     Parameters
     ----------
     shape : sequence of 2 or 3 int
+        The grid, voxels (z, y, x); in 2D a disk.
     radius : float, optional
         Voxels; the inscribed radius by default.
 

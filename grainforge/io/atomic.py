@@ -25,6 +25,7 @@ def disk_full(exc: BaseException, path: str | os.PathLike):
     Parameters
     ----------
     exc : BaseException
+        The error a write raised.
     path : path-like
         What was being written.
 
@@ -65,6 +66,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
 
     Yields
     ------
@@ -94,7 +96,9 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     text : str
+        The log's text.
 
     Returns
     -------
@@ -111,7 +115,9 @@ def write_csv(path: str | os.PathLike, columns: dict) -> Path:
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     columns : dict of str to sequence of numbers
+        Column name -> values, all of one length.
 
     Returns
     -------
@@ -165,7 +171,9 @@ def write_json(path: str | os.PathLike, obj) -> Path:
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     obj : object
+        What is written (numbers, strings, lists and dicts of them).
 
     Returns
     -------
@@ -182,6 +190,7 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
 
     Yields
     ------

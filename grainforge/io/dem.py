@@ -50,7 +50,9 @@ def write_yade_clumps(path, bodies) -> Path:
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     bodies : BodySet
+        The DEM bodies.
 
     Returns
     -------
@@ -72,7 +74,9 @@ def write_body_table(path, bodies) -> Path:
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     bodies : BodySet
+        The DEM bodies.
 
     Returns
     -------
@@ -92,6 +96,7 @@ def primes_above(start: int, n: int) -> list[int]:
     Parameters
     ----------
     start, n : int
+        The value the primes exceed, and how many.
 
     Returns
     -------
@@ -123,13 +128,21 @@ def liggghts_template_line(
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     i : int
+        The body's index.
     density : float
+        Grain density, kg/m^3.
     seed : int
+        The random seed.
     folder : str
+        How the deck names the templates' folder (relative to where the engine runs).
     body_type : int, optional
+        The template's type id in the deck (default ``i + 1``).
     atom_type : int
+        The LAMMPS atom type of the wall spheres.
     ntry : int
+        LIGGGHTS' Monte Carlo points for the template's volume check.
 
     Returns
     -------
@@ -152,17 +165,23 @@ def liggghts_template_commands(
     """``fix particletemplate/multisphere`` lines for every body (`liggghts_template_line`), and one
     ``particledistribution/discrete`` ``pdd`` over them with equal weights. ``folder`` is how the deck
     reaches the template files. LIGGGHTS 3.8 re-initialises every template at each ``run`` at a cost that
-    grows with the cube of the number of templates (measured: 200 templates 10 s, 708 about 40 minutes), so
+    grows with the cube of the number of templates (docs/benchmarks.md), so
     for hundreds of bodies insert them in batches (`grainforge.export` does) rather than include all of these.
 
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     density : float
+        Grain density, kg/m^3.
     folder : str
+        How the deck names the templates' folder (relative to where the engine runs).
     atom_type : int
+        The LAMMPS atom type of the wall spheres.
     ntry : int
+        LIGGGHTS' Monte Carlo points for each template's volume check.
     seed : int
+        The random seed.
 
     Returns
     -------
@@ -188,6 +207,7 @@ def template_name(i: int) -> str:
     Parameters
     ----------
     i : int
+        The body's index.
 
     Returns
     -------
@@ -203,9 +223,13 @@ def write_liggghts_templates(folder, bodies, *, density: float = 2650.0, command
     Parameters
     ----------
     folder : path-like
+        The folder written (replaced only when the new one is complete).
     bodies : BodySet
+        The DEM bodies.
     density : float
+        Grain density, kg/m^3.
     commands : bool
+        Also write ``templates.in`` with the template commands.
     **kw
         Keywords of `liggghts_template_commands`.
 
@@ -240,7 +264,9 @@ def write_stl_meshes(folder, bodies) -> Path:
     Parameters
     ----------
     folder : path-like
+        The folder written (replaced only when the new one is complete).
     bodies : BodySet
+        The DEM bodies.
 
     Returns
     -------
@@ -263,7 +289,9 @@ def write_vtk(folder, bodies) -> list[Path]:
     Parameters
     ----------
     folder : path-like
+        The folder written (replaced only when the new one is complete).
     bodies : BodySet
+        The DEM bodies.
 
     Returns
     -------
@@ -299,6 +327,7 @@ def read_dump_last(path, ncols: int) -> np.ndarray:
     Parameters
     ----------
     path : path-like
+        The file read.
     ncols : int
         Columns per row.
 

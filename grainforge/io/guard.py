@@ -249,6 +249,7 @@ class Manifest:
         Parameters
         ----------
         name : str
+            The name shown in messages.
 
         Returns
         -------
@@ -311,6 +312,7 @@ def digest_file(path) -> list:
     Parameters
     ----------
     path : path-like
+        The file read.
 
     Returns
     -------
@@ -326,7 +328,9 @@ def digest_folder(folder, *, skip=("done.json",)) -> dict:
     Parameters
     ----------
     folder : path-like
+        The folder whose files are hashed.
     skip : sequence of str
+        File names left out.
 
     Returns
     -------
@@ -346,6 +350,7 @@ def verify_folder(folder, recorded: dict) -> str | None:
     Parameters
     ----------
     folder : path-like
+        The folder checked against its record.
     recorded : dict
         `digest_folder`'s record.
 

@@ -72,6 +72,7 @@ def is_binary(data: np.ndarray) -> bool:
     Parameters
     ----------
     data : ndarray
+        The image.
 
     Returns
     -------
@@ -95,7 +96,9 @@ def check_spacing(spacing, ndim: int, *, name: str = "spacing") -> tuple[float, 
     Parameters
     ----------
     spacing : float or sequence of float
+        Voxel size per axis (z, y, x).
     ndim : int
+        The image's dimension, 2 or 3.
     name : str
         For messages.
 
@@ -139,9 +142,11 @@ def check_image(data, *, source: str | None = None, ndim: int | None = None) -> 
     Parameters
     ----------
     data : array-like
+        The image.
     source : str, optional
         The image's name, for messages.
     ndim : int, optional
+        The image's dimension, 2 or 3.
 
     Returns
     -------
@@ -368,8 +373,11 @@ def write_tiff(path: str | os.PathLike, data: np.ndarray, *, spacing: Sequence[f
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     data : ndarray
+        The image, (z, y, x) or (y, x).
     spacing : sequence of float, optional
+        Voxel size per axis (z, y, x).
 
     Returns
     -------

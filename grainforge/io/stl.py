@@ -16,8 +16,11 @@ def write_stl(path, vertices, faces, *, name: str = "grainforge", ascii: bool = 
     Parameters
     ----------
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     vertices : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     name : str
         The solid's name.
     ascii : bool

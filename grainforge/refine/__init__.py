@@ -31,8 +31,8 @@
    smaller grain); then written into the voxels that are void or the grain's own and inside the container,
    as its largest face-connected piece: neighbours keep every voxel, nothing leaves the mask. What placing cost
    it (the steps, the shrinking, the voxels a neighbour holds) it grows back into the void around it, to its
-   voxel count (`regrow`, ``keep_volume``): else the repairs of a 3000-grain pack lose 13 % of their voxels on
-   average and the pack's porosity rises by 0.005. A repair that
+   voxel count (`regrow`, ``keep_volume``): else the repairs lose voxels and the pack's porosity rises
+   (docs/benchmarks.md). A repair that
    would leave the grain under half its voxels is refused (the grain is kept), unless the container cut the
    grain (a slab under a flat end holds no whole grain of its volume): then the smaller whole grain stays
    when it is at least the scan's smallest grain (``shrunk``), else the piece is removed (``dropped``).

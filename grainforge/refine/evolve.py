@@ -68,7 +68,9 @@ def fit_sphere_mesh(
     Parameters
     ----------
     mask : ndarray of bool, 3D
+        True where the voxel belongs (the grain, the container or the region).
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     subdivisions : int
         Of the icosphere.
     steps : int
@@ -76,7 +78,9 @@ def fit_sphere_mesh(
     smooth : float
         Umbrella-Laplacian rate.
     start : {"outside", "inside"}
+        Shrink from the bounding sphere, or blow up from the deepest point.
     numpy_steps : bool
+        The steps in numpy instead of the compiled loop (the same steps; for tests).
 
     Returns
     -------
@@ -147,12 +151,17 @@ def evolve(verts, faces, target: dict, *, tol: float = 0.03, max_steps: int = 30
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     target : dict
         ``volume``, ``sphericity``, ``elongation``, ``flatness``.
     tol : float
+        Done when sphericity, elongation and flatness are this close to the target's.
     max_steps : int
+        Evolution steps at most.
     rate : float
+        The step size, over the shortest edge.
 
     Returns
     -------

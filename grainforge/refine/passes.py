@@ -294,9 +294,7 @@ def refine(
     """Repair a generated ``pack``'s ``defects`` (`grainforge.mismatch.find_defects`); see the module.
 
     After the first pass, the grains a pass made or changed (split halves, grains a fragment joined, repaired
-    grains) are judged again and repaired in turn; a grain whose fit failed is not tried again. Without
-    ``keep_volume`` the repairs of a 3000-grain pack lose about 13 % of their voxels on average and the pack's
-    porosity rises by 0.005.
+    grains) are judged again and repaired in turn; a grain whose fit failed is not tried again.
 
     Parameters
     ----------
@@ -382,7 +380,9 @@ def refine_pack(sample, pack, defects, *, quantile: float = 0.05, **options):
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     pack : Pack
+        The generated pack.
     defects : Defects
         The pack's (`grainforge.mismatch.find_defects`).
     quantile : float

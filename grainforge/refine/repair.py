@@ -155,12 +155,17 @@ def place(verts, faces, free, *, spacing=(1.0, 1.0, 1.0), loss: float = PLACE_LO
     Parameters
     ----------
     verts : ndarray, (V, 3)
+        Vertex coordinates.
     faces : ndarray of int, (F, 3)
+        Triangles, as indices into the vertices.
     free : ndarray of bool
         Voxels the grain may take.
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     loss : float
+        The share of the grain's volume it may leave on taken voxels.
     tries : int
+        Steps or shrinks at most.
 
     Returns
     -------
@@ -247,9 +252,11 @@ def regrow(voxels: np.ndarray, free: np.ndarray, want: int, *, sigma: float = RE
     Parameters
     ----------
     voxels, free : ndarray of bool
+        The placed grain, and the voxels it may grow into.
     want : int
         Voxel count to reach.
     sigma : float
+        The Gaussian's width, voxels, that orders the voxels grown (most solid around first).
 
     Returns
     -------

@@ -252,15 +252,21 @@ def write_report(
     Parameters
     ----------
     folder : path-like
+        The folder written (replaced only when the new one is complete).
     summary : dict
         The run's summary.
     sample : Sample, optional
+        The scan's grains and their joint shape distribution.
     packs : sequence of Pack
+        Generated packs (realisations of the same scene).
     settled : tuple, optional
         (bodies, container): the bodies at rest and their container.
     flow : dict, optional
+        The flow stage's results (permeability of scan, pack and settled interior).
     defects : Defects, optional
+        The generated pack's defects.
     refined : Pack, optional
+        The refined pack, when the refine stage ran.
     tradeoffs : path-like or dict, optional
         ``benchmarks/tradeoffs.py``'s JSON: the section "Error against run time" places this run on its curves.
 

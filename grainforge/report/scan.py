@@ -59,6 +59,7 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     Parameters
     ----------
     sample : grainforge.sample.Sample
+        The scan's grains and their joint shape distribution.
     path : path-like
         Where the PNG goes (written atomically).
     image : grainforge.io.Image or ndarray, optional
@@ -66,6 +67,7 @@ def plot_sample(sample, path: str | os.PathLike, *, image=None, index: int | Non
     index : int, optional
         Slice along axis 0 for 3D samples; the middle one by default.
     dpi : int
+        The PNG's resolution, dots per inch.
 
     Returns
     -------
@@ -198,9 +200,13 @@ def plot_pack(sample, pack, path: str | os.PathLike, *, dpi: int = 110) -> Path:
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     pack : Pack
+        The generated pack.
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     dpi : int
+        The PNG's resolution, dots per inch.
 
     Returns
     -------

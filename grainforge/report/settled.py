@@ -24,7 +24,9 @@ def plot_wall_profile(profile: dict, path: str | os.PathLike, *, dpi: int = 110)
     profile : dict
         ``distance_over_deq``, ``porosity_settled`` and optionally ``porosity_generated`` arrays.
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     dpi : int
+        The PNG's resolution, dots per inch.
 
     Returns
     -------
@@ -57,13 +59,19 @@ def plot_settled(
     Parameters
     ----------
     voxels : ndarray of int, (z, y, x)
+        The settled pack as labels on the container's box.
     container : Container
+        The container.
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     history : dict, optional
         The engine's settled-test history.
     title : str
+        The figure's title.
     dpi : int
+        The PNG's resolution, dots per inch.
 
     Returns
     -------
@@ -126,8 +134,11 @@ def render_settled(bodies, container, path, *, window=(900, 900)) -> Path:
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     container : Container
+        The container.
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     window : (int, int)
         Pixels.
 

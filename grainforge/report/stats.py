@@ -79,9 +79,13 @@ def plot_statistics(sample, packs, path, *, dpi: int = 100) -> Path:
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     packs : sequence of Pack
+        Generated packs (realisations of the same scene).
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     dpi : int
+        The PNG's resolution, dots per inch.
 
     Returns
     -------
@@ -142,12 +146,17 @@ def plot_grains(sample, packs, path, *, refined=None, tables=None, dpi: int = 10
     Parameters
     ----------
     sample : Sample
+        The scan's grains and their joint shape distribution.
     packs : sequence of Pack
+        Generated packs (realisations of the same scene).
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     refined : Pack, optional
+        The refined pack, when the refine stage ran.
     tables : sequence of GrainTable, optional
         The packs' descriptors, if measured.
     dpi : int
+        The PNG's resolution, dots per inch.
 
     Returns
     -------
@@ -200,9 +209,13 @@ def plot_defects(pack, defects, path, *, dpi: int = 100) -> Path:
     Parameters
     ----------
     pack : Pack
+        The generated pack.
     defects : Defects
+        The pack's defective grains and error map.
     path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
     dpi : int
+        The PNG's resolution, dots per inch.
 
     Returns
     -------

@@ -145,6 +145,7 @@ def plot_tradeoffs(
     x : {"seconds", "cost"}
         The horizontal axis: the benchmark's seconds, or the cost normalised by the stage's work.
     dpi : int
+        The PNG's resolution, dots per inch.
 
     Returns
     -------

@@ -54,6 +54,7 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
     Parameters
     ----------
     source : path-like or dict
+        A scene file (TOML), or its table already parsed.
     output : path-like, optional
         Overrides the scene's ``output``.
 

@@ -40,6 +40,7 @@ def plan(scene: Scene) -> list[Step]:
     Parameters
     ----------
     scene : Scene
+        A parsed scene.
 
     Returns
     -------

@@ -46,11 +46,15 @@ def voxelize(labels, spacing, bodies, poses, container, *, top: float | None = N
     labels : ndarray of int, (z, y, x)
         The image the bodies were built from.
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     bodies : BodySet
         As built.
     poses : ndarray, (n, 7)
+        Poses (x, y, z, qw, qx, qy, qz) of the bodies, pack units.
     container : Container
+        The container.
     top : float, optional
+        Height the box reaches (default: the container's).
 
     Returns
     -------
@@ -109,7 +113,9 @@ def settled_porosity(voxels, container, spacing, *, below: float) -> float:
     voxels : ndarray of int, (z, y, x)
         `voxelize`'s image.
     container : Container
+        The container.
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     below : float
         Height above the floor, length units.
 
@@ -136,6 +142,7 @@ def zones(mask, spacing, d_eq: float, z_range) -> dict:
     mask : ndarray of bool, (z, y, x)
         The container's voxels.
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     d_eq : float
         The grains' mean equivalent diameter: the wall zone's thickness.
     z_range : (float, float)
@@ -177,6 +184,7 @@ def zone_porosity(solid, zone) -> float:
     Parameters
     ----------
     solid, zone : ndarray of bool, the same shape
+        The solid, and the voxels measured.
 
     Returns
     -------
@@ -192,11 +200,15 @@ def wall_profile(solid, mask, distance, z: slice, d_eq: float, *, bins: float = 
     Parameters
     ----------
     solid, mask : ndarray of bool, (z, y, x)
+        The solid, and the container's inside.
     distance : ndarray of float
         Each voxel's distance from the wall (`zones`).
     z : slice
+        The rows measured (away from the floor and the top).
     d_eq : float
+        The mean equivalent diameter, the distance's unit.
     bins : float
+        The bins' width, over d_eq.
 
     Returns
     -------
@@ -227,6 +239,7 @@ def contact_fabric(pairs, centroids, members) -> tuple[float, float]:
     pairs : ndarray of int, (k, 2)
         Body index pairs in contact.
     centroids : ndarray, (n, 3)
+        The bodies' centroids.
     members : ndarray of bool, (n,)
         The bodies counted (those of the interior).
 
@@ -286,6 +299,7 @@ def grain_contacts(labels, body_labels) -> np.ndarray:
     Parameters
     ----------
     labels : ndarray of int
+        Grain labels, 0 for void.
     body_labels : ndarray of int
         The label of each body.
 
@@ -326,6 +340,7 @@ class SettledPack:
         Parameters
         ----------
         folder : path-like
+            The folder written (replaced only when the new one is complete).
         """
         import shutil
 
@@ -362,6 +377,7 @@ def settle_pack(bodies, container, labels, spacing, *, scan=None, tolerance: flo
     bodies : BodySet
         Built from ``labels``.
     container : Container
+        The container.
     labels : ndarray of int, (z, y, x)
         The image the bodies were built from (a generated pack, or the scan).
     spacing : sequence of 3 float
@@ -445,14 +461,19 @@ def measure_settled(res: SettleResult, bodies, container, labels, spacing, *, sc
     Parameters
     ----------
     res : SettleResult
+        The settling run.
     bodies : BodySet
         As built.
     container : Container
+        The container.
     labels : ndarray of int, (z, y, x)
         The image the bodies were built from.
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     scan : Sample, optional
+        The scan, for the interior's S2 against it.
     tolerance : float
+        Allowed penetration over the smaller equivalent diameter.
 
     Returns
     -------
@@ -530,7 +551,9 @@ def interior_pores(voxels, container, spacing, bodies) -> np.ndarray:
     voxels : ndarray of int, (z, y, x)
         The settled pack as labels on the container's grid (`voxelize`, ``settled_labels.tif``).
     container : Container
+        The container.
     spacing : sequence of 3 float
+        Voxel size per axis (z, y, x).
     bodies : BodySet
         At their settled poses.
 

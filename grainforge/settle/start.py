@@ -29,12 +29,15 @@ def cloud(bodies, container, *, gap: float = 0.05, tries: int = 24, rng=None) ->
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     container : Container
+        The container.
     gap : float
         Clearance between bodies, over the smallest member radius.
     tries : int
         Spots tried per body.
     rng : None, int or numpy.random.Generator
+        The random draws: a seed, a generator, or None (fresh entropy).
 
     Returns
     -------
@@ -124,6 +127,7 @@ def build_poses(bodies, spacing) -> np.ndarray:
     Parameters
     ----------
     bodies : BodySet
+        The DEM bodies.
     spacing : float or sequence of 3 float
         The image's voxel size, (z, y, x).
 
@@ -239,8 +243,8 @@ def relax(bodies, container, poses, *, target: float = 0.004, max_rounds: int = 
     radius; each minimisation (a round) keeps every member sphere within half the skin of where it began,
     so no pair off the list can meet, and the next round lists them again. A round turns a body by the rotation
     vector it finds (linear in the round, applied exactly after it). Turning lets neighbours slide past one
-    another where translations alone push the whole column up: on the demo's bodies the pack's top rises by
-    0.09 d_eq with turns and 0.86 without (docs/benchmarks.md). Written here because no packing library removes
+    another where translations alone push the whole column up (docs/benchmarks.md, "The generated start").
+    Written here because no packing library removes
     the overlaps of clumps of spheres inside a container.
 
     Parameters
