@@ -186,3 +186,33 @@ def test_lazy_table_lists_every_user_module():
 
     top = {n.split(".")[0] for n in _package_modules() if n != "grainforge"}
     assert top <= set(grainforge.__all__), f"grainforge.__all__ lacks {sorted(top - set(grainforge.__all__))}"
+
+
+def test_every_package_ships_in_the_wheel():
+    """Every folder of grainforge/ with an __init__.py is listed in pyproject.toml's packages (setuptools
+    leaves out a package it is not told of, and the wheel would fail on its first import)."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(ROOT).parts) for p in PKG.rglob("__init__.py")}
+    assert found <= listed, f"pyproject.toml's packages lack {sorted(found - listed)}"
+
+
+def test_rooms_stay_small():
+    """No module over 800 lines, no function over 100 lines, none over 10 parameters (an options object
+    instead): the house's size limits, measured on the source."""
+    big, long_, wide = [], [], []
+    for path in sorted(PKG.rglob("*.py")):
+        text = path.read_text()
+        rel = path.relative_to(ROOT)
+        if text.count("\n") > 800:
+            big.append(f"{rel}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                a = node.args
+                named = [x.arg for x in a.posonlyargs + a.args + a.kwonlyargs if x.arg not in ("self", "cls")]
+                if node.end_lineno - node.lineno + 1 > 100:
+                    long_.append(f"{rel}:{node.lineno} {node.name}: {node.end_lineno - node.lineno + 1} lines")
+                if len(named) > 10:
+                    wide.append(f"{rel}:{node.lineno} {node.name}: {len(named)} parameters")
+    assert not (big or long_ or wide), "\n".join(big + long_ + wide)

@@ -20,12 +20,34 @@ The package: `mass` (mass properties), `clumps` (greedy cover, errors, `optimise
 from __future__ import annotations
 
 from .clumps import Clump, ClumpErrors, clump, clump_errors
-from .fit import optimise_clump
+from .fit import FIT_ITERATIONS, GREEDY_RESOLUTION, optimise_clump
 from .mass import MassProperties, mass_properties
-from .meshes import Body, body_from_mask, body_from_mesh, grain_body_mesh, load_mesh, mesh_clump_errors
-from .sets import BodyOptions, BodySet, bounding_radii, build_bodies, moved, scaled, write_bodies
+from .meshes import (
+    ERROR_RESOLUTION,
+    MAX_MESH_VOXELS,
+    MESH_FACES,
+    SELF_CROSSING,
+    SMALL_HOLE_EDGES,
+    SURFACE_SHARE,
+    Body,
+    body_from_mask,
+    body_from_mesh,
+    grain_body_mesh,
+    load_mesh,
+    mesh_clump_errors,
+)
+from .sets import ERROR_COLUMNS, BodyOptions, BodySet, bounding_radii, build_bodies, moved, scaled, write_bodies
 
 __all__ = [
+    "ERROR_COLUMNS",
+    "ERROR_RESOLUTION",
+    "FIT_ITERATIONS",
+    "GREEDY_RESOLUTION",
+    "MAX_MESH_VOXELS",
+    "MESH_FACES",
+    "SELF_CROSSING",
+    "SMALL_HOLE_EDGES",
+    "SURFACE_SHARE",
     "BodyOptions",
     "MassProperties",
     "mass_properties",

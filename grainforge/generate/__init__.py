@@ -30,16 +30,29 @@ The package: `options`, `search`, `cut`, `grains`, `wall`, `smooth`, `resimulate
 
 from __future__ import annotations
 
-from .cut import min_cut, seam_cut, seam_flags
+from .cut import CUT_FRACTION, CUT_SOLID_COST, MERGE_FRACTION, min_cut, seam_cut, seam_flags
 from .grains import contact_limit, contacts
-from .options import GenerateOptions, auto_sizes
+from .options import TEMPLATE_OVER_D90, GenerateOptions, auto_sizes
 from .pack import Pack, with_labels
+from .resimulate import REFILL_CLIP, REFILL_IOU, RESIM_CLIP, RESIM_FILL, RESIM_IOU, RESIM_MARGIN, RESIM_SOFT
 from .run import generate, measure
 from .search import ssd_brute_force, transforms, window_clear
-from .smooth import blur_order, fill_notches, smooth_seams
+from .smooth import SMOOTH_REACH, blur_order, fill_notches, smooth_seams
 from .wall import cylinder_mask, near_wall, wall_flags
 
 __all__ = [
+    "CUT_FRACTION",
+    "CUT_SOLID_COST",
+    "MERGE_FRACTION",
+    "REFILL_CLIP",
+    "REFILL_IOU",
+    "RESIM_CLIP",
+    "RESIM_FILL",
+    "RESIM_IOU",
+    "RESIM_MARGIN",
+    "RESIM_SOFT",
+    "SMOOTH_REACH",
+    "TEMPLATE_OVER_D90",
     "Pack",
     "transforms",
     "window_clear",

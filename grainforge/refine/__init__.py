@@ -46,11 +46,18 @@ absorbing, placing and regrowing one grain), `passes` (`refine`: the passes over
 
 from __future__ import annotations
 
-from .evolve import Evolution, evolve, fit_sphere_mesh
-from .passes import RefineOptions, refine, refine_pack
-from .repair import Refined, place, regrow
+from .evolve import SHAPE_TARGETS, Evolution, evolve, fit_sphere_mesh
+from .passes import TARGET_TRIES, RefineOptions, refine, refine_pack
+from .repair import BALLOON_DICE, FIT_DICE, MARGIN, PLACE_LOSS, REGROW_SIGMA, Refined, place, regrow
 
 __all__ = [
+    "BALLOON_DICE",
+    "FIT_DICE",
+    "MARGIN",
+    "PLACE_LOSS",
+    "REGROW_SIGMA",
+    "SHAPE_TARGETS",
+    "TARGET_TRIES",
     "fit_sphere_mesh",
     "Evolution",
     "evolve",

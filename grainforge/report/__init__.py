@@ -14,10 +14,11 @@ from __future__ import annotations
 from .page import write_report
 from .scan import plot_pack, plot_sample
 from .settled import plot_settled, plot_wall_profile, render_settled
-from .stats import plot_defects, plot_grains, plot_statistics
+from .stats import STAGE_ERRORS, plot_defects, plot_grains, plot_statistics
 from .tradeoffs import TRADEOFF_AXES, TRADEOFF_LABELS, plot_tradeoffs, scene_tradeoffs
 
 __all__ = [
+    "STAGE_ERRORS",
     "plot_sample",
     "plot_pack",
     "plot_wall_profile",

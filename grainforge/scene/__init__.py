@@ -23,11 +23,34 @@ The package: `table` (what a stage and a parameter are, the range checks), `outp
 
 from __future__ import annotations
 
-from .outputs import OUTPUTS
+from .outputs import OUTPUTS, SETTLE_OUTPUTS
 from .parse import Scene, parse_scene
 from .plan import Step, plan
 from .runner import run
-from .stages import STAGES
-from .table import Context, Param, Stage
+from .stages import PLANNED, RANGES, STAGES, TOP_KEYS
+from .stages.bodies import BODY_SOURCES
+from .stages.export import EXPORT_OUTPUTS
+from .stages.settle import Settled
+from .table import BUNDLED, NUM, Context, Param, Stage
 
-__all__ = ["STAGES", "OUTPUTS", "Param", "Stage", "Context", "Scene", "parse_scene", "Step", "plan", "run"]
+__all__ = [
+    "SETTLE_OUTPUTS",
+    "PLANNED",
+    "TOP_KEYS",
+    "RANGES",
+    "BODY_SOURCES",
+    "EXPORT_OUTPUTS",
+    "Settled",
+    "BUNDLED",
+    "NUM",
+    "STAGES",
+    "OUTPUTS",
+    "Param",
+    "Stage",
+    "Context",
+    "Scene",
+    "parse_scene",
+    "Step",
+    "plan",
+    "run",
+]

@@ -16,7 +16,7 @@ from .report import REPORT_STAGE
 from .segment import SEGMENT_STAGE
 from .settle import SETTLE_STAGE
 
-__all__ = ["STAGES", "PLANNED", "TOP_KEYS", "stage_needs", "needed_stages"]
+__all__ = ["STAGES", "RANGES", "PLANNED", "TOP_KEYS", "stage_needs", "needed_stages"]
 
 STAGES: dict[str, Stage] = {
     s.name: s
@@ -34,6 +34,9 @@ STAGES: dict[str, Stage] = {
         REPORT_STAGE,
     ]
 }
+
+#: the range check of every numeric scene key, (stage, key) -> check (each stage's row holds its own)
+RANGES = {(s.name, k): p.check for s in STAGES.values() for k, p in s.params.items() if p.check is not None}
 
 #: stages named by the design that later versions add; a scene naming them gets a clear error
 PLANNED: tuple[str, ...] = ()
