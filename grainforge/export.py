@@ -66,7 +66,7 @@ def export(
     container : Container
         The container.
     folder : path-like
-        The folder written (replaced only when the new one is complete).
+        The folder the decks go into (each deck folder replaced only when the new one is complete).
     formats : sequence of str
         Some of `FORMATS`.
     material : Material

@@ -176,7 +176,7 @@ def inscribed_box(mask) -> tuple[slice, ...]:
     Parameters
     ----------
     mask : ndarray of bool
-        True where the voxel belongs (the grain, the container or the region).
+        The container or region whose largest inscribed box is sought.
 
     Returns
     -------

@@ -56,7 +56,7 @@ def voxel_surface(mask: np.ndarray, spacing) -> tuple[np.ndarray, np.ndarray]:
     Parameters
     ----------
     mask : ndarray of bool, 3D
-        True where the voxel belongs (the grain, the container or the region).
+        The grain's voxels.
     spacing : sequence of 3 float
         Voxel size per axis (z, y, x).
 
@@ -200,7 +200,7 @@ def hull_volume(points: np.ndarray) -> float:
     Parameters
     ----------
     points : ndarray, (n, 3)
-        Query points.
+        The points whose convex hull is measured.
 
     Returns
     -------

@@ -52,7 +52,7 @@ def porosity(binary, mask=None) -> float:
     binary : ndarray of bool
         True for solid.
     mask : ndarray of bool, optional
-        True where the voxel belongs (the grain, the container or the region).
+        The region measured (None: the whole image).
 
     Returns
     -------
@@ -77,7 +77,7 @@ def two_point(binary, *, axis: int, max_lag: int, mask=None, phase: bool = True)
     max_lag : int
         Voxels.
     mask : ndarray of bool, optional
-        True where the voxel belongs (the grain, the container or the region).
+        The region measured (None: the whole image).
     phase : bool
         The phase whose S2 is measured (True: solid).
 
@@ -133,7 +133,7 @@ def chord_lengths(binary, *, axis: int, phase: bool = True, mask=None) -> np.nda
     phase : bool
         True for the solid's chords, False for the void's.
     mask : ndarray of bool, optional
-        True where the voxel belongs (the grain, the container or the region).
+        The region measured (None: the whole image).
 
     Returns
     -------
@@ -162,7 +162,7 @@ def lineal_path(binary, *, axis: int, max_length: int, phase: bool = False, mask
     phase : bool
         True for the solid, False for the void.
     mask : ndarray of bool, optional
-        True where the voxel belongs (the grain, the container or the region).
+        The region measured (None: the whole image).
 
     Returns
     -------

@@ -245,7 +245,7 @@ def waist_depth(mask) -> float:
     Parameters
     ----------
     mask : ndarray of bool
-        True where the voxel belongs (the grain, the container or the region).
+        The grain's voxels.
 
     Returns
     -------
@@ -263,7 +263,7 @@ def lobes(mask) -> np.ndarray:
     Parameters
     ----------
     mask : ndarray of bool
-        True where the voxel belongs (the grain, the container or the region).
+        The grain's voxels.
 
     Returns
     -------

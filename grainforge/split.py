@@ -110,7 +110,7 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     Parameters
     ----------
     image : ndarray of float64
-        The scan.
+        The image whose maxima are sought (the smoothed distance transform of the grain phase).
     h : float
         The depth a maximum must stand above its surroundings.
 

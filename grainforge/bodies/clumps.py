@@ -77,7 +77,7 @@ def clump(
     Parameters
     ----------
     mask : ndarray of bool, 3D
-        True where the voxel belongs (the grain, the container or the region).
+        The grain's voxels.
     spacing : float or sequence of 3 float
         Voxel size per axis (z, y, x).
     spheres : int

@@ -37,7 +37,7 @@ def grain_body_mesh(mask, *, spacing=None, faces: int = MESH_FACES, offset=(0.0,
     Parameters
     ----------
     mask : ndarray of bool, 3D, indexed (z, y, x)
-        True where the voxel belongs (the grain, the container or the region).
+        The grain's voxels.
     spacing : float or sequence of 3 float
         Voxel size per axis (z, y, x).
     faces : int

@@ -296,7 +296,7 @@ def write_bodies(bodies: BodySet, folder, *, density: float = 2650.0, meshes: bo
     bodies : BodySet
         The DEM bodies.
     folder : path-like
-        The folder written (replaced only when the new one is complete).
+        The folder the body files go into (each file written atomically).
     density : float
         kg/m^3, written into the LIGGGHTS templates.
     meshes : bool

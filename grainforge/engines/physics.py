@@ -414,7 +414,7 @@ def freefall_result(engine, z0, z, t, run, *, version, steps) -> dict:
     version : str
         The engine's version as its log prints it.
     steps : int
-        Steps to run.
+        The steps run.
 
     Returns
     -------

@@ -100,7 +100,7 @@ def seam_cut(on_seam, sizes, *, fraction: float = 0.05, min_voxels: int = 3):
     fraction : float
         A grain is cut when more than this share of its voxels lies on a seam.
     min_voxels : int
-        Grains smaller than this many voxels are left out.
+        A grain is cut only when at least this many of its voxels lie on the seam.
 
     Returns
     -------
@@ -124,7 +124,7 @@ def seam_flags(labels: np.ndarray, seam: np.ndarray, *, fraction: float = 0.05, 
     fraction : float
         A grain is cut when more than this share of its voxels lies on a seam.
     min_voxels : int
-        Grains smaller than this many voxels are left out.
+        A grain is cut only when at least this many of its voxels lie on the seam.
 
     Returns
     -------

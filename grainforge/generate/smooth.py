@@ -40,7 +40,7 @@ def fill_notches(labels, mask, porosity: float, *, layers: int = 2, sigma: float
     labels : ndarray of int
         Changed in place.
     mask : ndarray of bool
-        True where the voxel belongs (the grain, the container or the region).
+        The container: where the pack is.
     porosity : float
         The porosity to reach.
     layers : int
@@ -125,7 +125,7 @@ def smooth_seams(labels, mask, seam, grains, *, sigma: float = 1.5, reach: float
     labels : ndarray of int
         Changed in place.
     mask : ndarray of bool
-        True where the voxel belongs (the grain, the container or the region).
+        The container: where the pack is.
     seam : ndarray of float
         The seam cost map of the pack (where patches disagreed).
     grains : sequence of int

@@ -34,7 +34,7 @@ def near_wall(mask: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     mask : ndarray of bool
-        True where the voxel belongs (the grain, the container or the region).
+        The container: where the pack is.
 
     Returns
     -------

@@ -66,7 +66,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     Parameters
     ----------
     path : path-like
-        Where the file is written (the old one stays whole until the new one is complete).
+        The file written (replaced only when the block succeeds).
 
     Yields
     ------
@@ -190,7 +190,7 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     Parameters
     ----------
     path : path-like
-        Where the file is written (the old one stays whole until the new one is complete).
+        The folder written (replaced only when the block succeeds).
 
     Yields
     ------

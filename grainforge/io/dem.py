@@ -134,7 +134,7 @@ def liggghts_template_line(
     density : float
         Grain density, kg/m^3.
     seed : int
-        The random seed.
+        LIGGGHTS' prime seed of the template (above 10000).
     folder : str
         How the deck names the templates' folder (relative to where the engine runs).
     body_type : int, optional
@@ -181,7 +181,7 @@ def liggghts_template_commands(
     ntry : int
         LIGGGHTS' Monte Carlo points for each template's volume check.
     seed : int
-        The random seed.
+        The first of the templates' prime seeds (above 10000).
 
     Returns
     -------

@@ -68,7 +68,7 @@ def fit_sphere_mesh(
     Parameters
     ----------
     mask : ndarray of bool, 3D
-        True where the voxel belongs (the grain, the container or the region).
+        The grain's voxels.
     spacing : sequence of 3 float
         Voxel size per axis (z, y, x).
     subdivisions : int
