@@ -164,3 +164,30 @@ def test_the_reference_rate_is_what_a_settle_is_measured_against(tmp_path, monke
     assert pace["sphere_steps_per_second"] < second["sphere_steps_per_second"]
     assert pace["sphere_steps_per_second_alone"] == first["sphere_steps_per_second"]
     assert pace["rate_vs_alone"] == pytest.approx(pace["sphere_steps_per_second"] / first["sphere_steps_per_second"])
+
+
+def test_log_costs_reads_both_logs_timing_breakdowns():
+    """LAMMPS' ``Section | min | avg | ...`` table and LIGGGHTS 3.8's ``Pair  time (%) = ...`` lines give the same
+    layout: loop seconds and steps summed over the runs, seconds per part."""
+    from grainforge.engines.process import log_costs
+
+    lammps = (
+        "Loop time of 2.5 on 2 procs for 1000 steps with 5000 atoms\n\n"
+        "Section |  min time  |  avg time  |  max time  |%varavg| %total\n"
+        "---------------------------------------------------------------\n"
+        "Pair    | 1.0        | 1.2        | 1.4        |   3.0 | 48.00\n"
+        "Modify  | 0.5        | 0.8        | 1.0        |   2.0 | 32.00\n"
+        "Nlocal:    2500 ave 2600 max 2400 min\nNghost:    700 ave 720 max 680 min\n"
+    )
+    liggghts = (
+        "Loop time of 0.5 on 1 procs for 200 steps with 400 atoms, finish time Mon Dec 21 02:38:52 2026\n"
+        "Pair  time (%) = 0.1 (20.0)\nNeigh time (%) = 0.05 (10.0)\nOther time (%) = 0.3 (60.0)\n"
+        "Loop time of 1.5 on 1 procs for 600 steps with 400 atoms, finish time Mon Dec 21 02:38:53 2026\n"
+        "Pair  time (%) = 0.3 (20.0)\nNeigh time (%) = 0.15 (10.0)\nOther time (%) = 0.9 (60.0)\n"
+    )
+    a, b = log_costs(lammps), log_costs(liggghts)
+    assert a["loop_seconds"] == 2.5 and a["steps"] == 1000 and a["ranks"] == 2 and a["local_atoms"] == 2500
+    assert a["sections"] == {"Pair": 1.2, "Modify": 0.8}
+    assert b["loop_seconds"] == 2.0 and b["steps"] == 800 and b["atoms"] == 400
+    assert b["sections"] == pytest.approx({"Pair": 0.4, "Neigh": 0.2, "Other": 1.2})
+    assert log_costs("no run here") == {}

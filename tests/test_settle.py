@@ -104,9 +104,14 @@ def test_yade_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
         max_steps=60000,
         check_every=2000,
         rng=1,
+        profile=True,
     )
     assert res.settled, res.history
     _assert_stable(res, snow_bodies, cyl)
+    # with profile, YADE's engines' seconds: the contacts and the integrator among them, over the run's steps
+    costs = res.costs
+    assert costs["steps"] == res.steps and {"InteractionLoop", "NewtonIntegrator"} <= set(costs["sections"])
+    assert 0 < costs["loop_seconds"] <= res.seconds and costs["sections"]["InteractionLoop"] > 0
     # at rest on the floor: the lowest grain's spheres reach down to it
     final = moved(snow_bodies, res.poses)
     assert (final.centers[:, 2] - final.radii).min() == pytest.approx(0.0, abs=0.2)
@@ -217,6 +222,7 @@ def test_liggghts_settles_snow_grains_in_a_cylinder(snow_bodies, tmp_path):
     )
     assert res.settled, res.history
     _assert_stable(res, snow_bodies, cyl)
+    assert res.costs["steps"] >= res.steps and res.costs["sections"]["Pair"] > 0  # the log's timing breakdown
     final = moved(snow_bodies, res.poses)
     assert (final.centers[:, 2] - final.radii).min() == pytest.approx(0.0, abs=0.2)
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 from pathlib import Path
 
@@ -45,7 +44,16 @@ from .physics import (
     open_walls,
     settle_by_deck,
 )
-from .process import EngineRun, cap_to_cores, fill_template, find_engine, line_buffered, mpi_command, run_engine
+from .process import (
+    EngineRun,
+    cap_to_cores,
+    fill_template,
+    find_engine,
+    line_buffered,
+    log_costs,
+    mpi_command,
+    run_engine,
+)
 
 __all__ = [
     "CONTACT_LAW",
@@ -481,49 +489,6 @@ def read_result(deck, bodies, unit: float = 1.0) -> dict:
         "mass": mass,
         "inertia": inertia,
         **check_history(text),
-    }
-
-
-_LOOP = re.compile(r"^Loop time of ([\d.eE+-]+) on (\d+) procs for (\d+) steps with (\d+) atoms", re.M)
-_SECTION = re.compile(r"^(Pair|Neigh|Comm|Output|Modify|Other)\s*\|[^|]*\|\s*([\d.eE+-]+)\s*\|", re.M)
-_PER_RANK = re.compile(r"^(Nlocal|Nghost):\s+([\d.eE+-]+) ave", re.M)
-
-
-def log_costs(text: str) -> dict:
-    """Where a LAMMPS run's time went, from its log: every ``run`` block's loop time and MPI task timing
-    breakdown, summed.
-
-    Parameters
-    ----------
-    text : str
-        A LAMMPS log.
-
-    Returns
-    -------
-    dict
-        ``loop_seconds``, ``steps``, ``ranks``, ``atoms``, ``sections`` (seconds per section: Pair, Neigh,
-        Comm, Output, Modify, Other; the average over ranks), ``comm_share`` (Comm over the loop time),
-        ``local_atoms`` and ``ghost_atoms`` (per rank, averaged over the ranks, of the last run that printed
-        them). Empty
-        when the log holds no finished run.
-    """
-    loops = _LOOP.findall(text)
-    if not loops:
-        return {}
-    sections: dict[str, float] = {}
-    for name, avg in _SECTION.findall(text):
-        sections[name] = sections.get(name, 0.0) + float(avg)
-    loop = sum(float(t) for t, *_ in loops)
-    per_rank = dict(_PER_RANK.findall(text))  # the last run that printed them
-    return {
-        "loop_seconds": loop,
-        "steps": sum(int(k) for _, _, k, _ in loops),
-        "ranks": int(loops[-1][1]),
-        "atoms": int(loops[-1][3]),
-        "sections": sections,
-        "comm_share": sections.get("Comm", 0.0) / loop if loop > 0 else float("nan"),
-        "local_atoms": float(per_rank.get("Nlocal", "nan")),
-        "ghost_atoms": float(per_rank.get("Nghost", "nan")),
     }
 
 

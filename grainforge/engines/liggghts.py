@@ -45,7 +45,7 @@ from .physics import (
     settle_by_deck,
     tensor_error,
 )
-from .process import EngineRun, fill_template, find_engine, line_buffered, mpi_command, run_engine
+from .process import EngineRun, fill_template, find_engine, line_buffered, log_costs, mpi_command, run_engine
 
 __all__ = [
     "CONTACT_LAW",
@@ -119,11 +119,14 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
     Returns
     -------
     result : dict
-        ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres).
+        ``steps``, ``settled``, ``lost``, ``history``, ``poses`` (n, 7, metres), ``costs`` (the log's timing
+        breakdown, `grainforge.engines.process.log_costs`).
     run : EngineRun
         The finished process.
     """
-    return settle_by_deck(sys.modules[__name__], bodies, container, poses_init, workdir, options, dt=dt)
+    res, run = settle_by_deck(sys.modules[__name__], bodies, container, poses_init, workdir, options, dt=dt)
+    res["costs"] = log_costs(run.log_text())
+    return res, run
 
 
 def _placing(um, u, insert_batch: int, v0: float, rho: float) -> list:

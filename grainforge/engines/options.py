@@ -220,6 +220,9 @@ class SettleOptions:
         The engine's program instead of the one found on PATH.
     progress : bool
         A progress bar over the engine's steps.
+    profile : bool
+        YADE's per-engine timing into the result's ``costs`` (LIGGGHTS and LAMMPS always give their log's
+        breakdown).
     """
 
     engine: str = "yade"
@@ -242,6 +245,7 @@ class SettleOptions:
     stall: float | None = None
     executable: str | None = None
     progress: bool = False
+    profile: bool = False
 
     def __post_init__(self):
         if self.engine not in ENGINES:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 import subprocess
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ from typing import Sequence
 from ..errors import EngineError
 
 __all__ = [
+    "log_costs",
     "INSTALL",
     "STALL",
     "STALL_BEATS",
@@ -586,3 +588,48 @@ class _Template(__import__("string").Template):
 
 def _num(v) -> str:
     return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+_LOOP = re.compile(r"^Loop time of ([\d.eE+-]+) on (\d+) procs for (\d+) steps with (\d+) atoms", re.M)
+_SECTION = re.compile(r"^(Pair|Neigh|Comm|Output|Modify|Other)\s*\|[^|]*\|\s*([\d.eE+-]+)\s*\|", re.M)
+#: LIGGGHTS-PUBLIC 3.8 (the older LAMMPS log): ``Pair  time (%) = 0.0127 (8.14)``; its Other holds the fixes
+_SECTION_OLD = re.compile(r"^(Pair|Neigh|Comm|Outpt|Other)\s+time \(%\) = ([\d.eE+-]+)", re.M)
+_PER_RANK = re.compile(r"^(Nlocal|Nghost):\s+([\d.eE+-]+) ave", re.M)
+
+
+def log_costs(text: str) -> dict:
+    """Where a LAMMPS run's time went, from its log: every ``run`` block's loop time and MPI task timing
+    breakdown, summed.
+
+    Parameters
+    ----------
+    text : str
+        A LAMMPS log.
+
+    Returns
+    -------
+    dict
+        ``loop_seconds``, ``steps``, ``ranks``, ``atoms``, ``sections`` (seconds per section: Pair, Neigh,
+        Comm, Output, Modify, Other; the average over ranks), ``comm_share`` (Comm over the loop time),
+        ``local_atoms`` and ``ghost_atoms`` (per rank, averaged over the ranks, of the last run that printed
+        them). Empty
+        when the log holds no finished run.
+    """
+    loops = _LOOP.findall(text)
+    if not loops:
+        return {}
+    sections: dict[str, float] = {}
+    for name, avg in _SECTION.findall(text) + _SECTION_OLD.findall(text):
+        sections[name] = sections.get(name, 0.0) + float(avg)
+    loop = sum(float(t) for t, *_ in loops)
+    per_rank = dict(_PER_RANK.findall(text))  # the last run that printed them
+    return {
+        "loop_seconds": loop,
+        "steps": sum(int(k) for _, _, k, _ in loops),
+        "ranks": int(loops[-1][1]),
+        "atoms": int(loops[-1][3]),
+        "sections": sections,
+        "comm_share": sections.get("Comm", 0.0) / loop if loop > 0 else float("nan"),
+        "local_atoms": float(per_rank.get("Nlocal", "nan")),
+        "ghost_atoms": float(per_rank.get("Nghost", "nan")),
+    }

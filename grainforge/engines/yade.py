@@ -178,6 +178,7 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
         "walls": "walls.stl",
         "out": "result.json",
         "v0": float(o.v0),
+        "timing": bool(o.profile),
     }
     write_yade_clumps(workdir / "clumps.txt", si)
     write_body_table(workdir / "bodies.csv", si)
@@ -211,7 +212,21 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
         "history": res.get("history", {}),
         "poses": poses,
         "threads": n_threads,
+        "costs": _yade_costs(res, int(res["steps"])),
     }, run
+
+
+def _yade_costs(res: dict, steps: int) -> dict:
+    """Where a YADE settle's time went (with ``profile``): seconds per engine class, summed over its instances,
+    in the `grainforge.engines.process.log_costs` layout; empty without timing."""
+    timing = res.get("timing") or {}
+    if not timing:
+        return {}
+    sections: dict[str, float] = {}
+    for key, seconds in timing.items():
+        name = key.split(":", 1)[-1]
+        sections[name] = sections.get(name, 0.0) + float(seconds)
+    return {"loop_seconds": sum(sections.values()), "steps": steps, "sections": sections}
 
 
 def _compose(res, poses_init) -> np.ndarray:

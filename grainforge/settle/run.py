@@ -30,7 +30,7 @@ class SettleResult:
     """A settling run: the final ``poses`` (pack units; NaN for bodies the engine lost), whether it
     ``settled``, its ``steps``, engine ``seconds`` and timestep ``dt`` (s), the bodies ``escaped`` (lost or
     out of the container), the settled test's ``history``, warnings (``messages``), the engine's ``log`` and,
-    where the engine's log says, where its time went (``costs``: `grainforge.engines.lammps.log_costs`)."""
+    where the engine's log says, where its time went (``costs``: `grainforge.engines.process.log_costs`, YADE's with ``profile``)."""
 
     engine: str
     poses: np.ndarray
@@ -158,6 +158,7 @@ def _pace(engine: str, res: dict, run, spheres: int, seconds: float) -> dict:
     rate = float(res["steps"]) * spheres / max(seconds, 1e-9)
     out = {**parallel, "sphere_steps_per_second": rate}
     if math.isfinite(run.cpu_seconds) and run.seconds > 0:
+        out["cpu_seconds"] = run.cpu_seconds
         out["cpu_share"] = run.cpu_seconds / (run.seconds * n)
     alone = rate_alone(engine, n)
     said = ""
