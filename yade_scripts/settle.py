@@ -47,7 +47,9 @@ frames0 = [(list(O.bodies[c].state.pos), gy.matrix(O.bodies[c].state.ori.toRotat
 walls = O.bodies.append(ymport.stl(cfg["walls"], material=mat, fixed=True))  # stl() returns bodies, not ids
 O.engines = [
     ForceResetter(),
-    InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb()]),
+    # the bounds' margin, over the smallest member radius (YADE's verletDist; its default is 0.5): the collider
+    # runs again when a body could have crossed it
+    InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb()], verletDist=-float(cfg.get("verlet", 0.5))),
     InteractionLoop(
         [Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom()],
         [Ip2_FrictMat_FrictMat_FrictPhys()],
