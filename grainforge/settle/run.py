@@ -30,7 +30,8 @@ class SettleResult:
     """A settling run: the final ``poses`` (pack units; NaN for bodies the engine lost), whether it
     ``settled``, its ``steps``, engine ``seconds`` and timestep ``dt`` (s), the bodies ``escaped`` (lost or
     out of the container), the settled test's ``history``, warnings (``messages``), the engine's ``log`` and,
-    where the engine's log says, where its time went (``costs``: `grainforge.engines.process.log_costs`, YADE's with ``profile``)."""
+    where the engine says, where its time went (``costs``: `grainforge.engines.process.log_costs`; YADE's
+    with ``profile``)."""
 
     engine: str
     poses: np.ndarray
