@@ -10,7 +10,8 @@ settled interior's porosity, S2 error and fabric against the generated pack (`gr
 Each run alone: run it on an idle machine.
 
 Run:  python benchmarks/settle_speed.py [OUT] [--engines yade:2 liggghts lammps:1 lammps:2] [--pour lammps:2]
-      [--max-steps 150000] [--markdown benchmarks/results/settle_speed.md]
+      [--body-damping 0.04 0.01] [--max-steps 150000] [--markdown benchmarks/results/settle_speed.md]
+(``--body-damping``: LAMMPS on one rank again with a drag on the bodies, `DeckOptions.body_damping`.)
 (OUT: the demo's output folder, ``out/snow`` by default.)
 """
 
@@ -72,6 +73,13 @@ def main(argv=None):
     p.add_argument("--engines", nargs="+", default=["yade:2", "liggghts", "lammps:1", "lammps:2"])
     p.add_argument("--pour", default="lammps:2", help="the engine that pours once (none: '')")
     p.add_argument("--max-steps", type=int, default=150000)
+    p.add_argument(
+        "--body-damping",
+        nargs="*",
+        type=float,
+        default=[],
+        help="also settle in LAMMPS on one rank with a drag on the bodies of these time constants, s",
+    )
     p.add_argument("--markdown", default=str(HERE / "results" / "settle_speed.md"))
     args = p.parse_args(argv)
 
@@ -96,9 +104,11 @@ def main(argv=None):
     rel = relax(bodies, cyl, build_poses(bodies, spacing))
     relax_seconds = time.perf_counter() - t0
     print(f"{len(bodies)} bodies, {spheres} spheres; relax {relax_seconds:.1f} s, rise {rel.rise_over_deq:.2f} d_eq\n")
-    runs = [(spec, "generated") for spec in args.engines] + ([(args.pour, "pour")] if args.pour else [])
+    runs = [(spec, "generated", None) for spec in args.engines]
+    runs += [("lammps:1", "generated", tau) for tau in args.body_damping]
+    runs += [(args.pour, "pour", None)] if args.pour else []
     rows = []
-    for spec, start in runs:
+    for spec, start, tau in runs:
         engine, n = _spec(spec)
         law = engine_module(engine).CONTACT_LAW
         young = contact_young(bodies, cyl, density=2650.0, unit=1e-3, tolerance=0.01, law=law)
@@ -107,11 +117,11 @@ def main(argv=None):
             res = settle(
                 bodies, cyl, workdir=tmp, engine=engine, start=start, unit=1e-3, material=Material(young=young),
                 max_steps=args.max_steps, check_every=2000, threads=n, ranks=n, profile=True, rng=0,
-                spacing=spacing, poses=rel.poses if start == "generated" else None,
+                spacing=spacing, poses=rel.poses if start == "generated" else None, body_damping=tau,
             )  # fmt: skip
             wall = time.perf_counter() - t1
         packed = measure_settled(res, bodies, cyl, labels, spacing, scan=scan)
-        row = _row(spec, res, packed, spheres, wall)
+        row = _row(spec if tau is None else f"{spec}, body drag {tau:g} s", res, packed, spheres, wall)
         rows.append(row)
         print(json.dumps(row), flush=True)
     pour = next((r for r in rows if r["start"] == "pour"), None)

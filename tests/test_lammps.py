@@ -201,3 +201,20 @@ def test_scene_settles_with_lammps_and_its_deck_runs_as_it_is(tmp_path, small_sn
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "grainforge-deck-done" in proc.stdout
+
+
+def test_a_drag_on_the_bodies_is_fix_rigid_smalls_langevin_at_zero_temperature(loose, tmp_path):
+    """``body_damping`` (s) puts a zero-temperature Langevin drag on the rigid bodies in the deck; without it the
+    deck has none; a time that is not positive is refused before anything is written."""
+    from grainforge.engines import DeckOptions
+
+    bodies, box = loose
+    plain = lammps.write_deck(tmp_path / "plain", bodies, box, material=Material(young=1e7), unit=UNIT)
+    damped = lammps.write_deck(
+        tmp_path / "damped", bodies, box, material=Material(young=1e7), unit=UNIT, body_damping=0.04
+    )
+    line = [x for x in (damped / "in.pack").read_text().splitlines() if x.startswith("fix bodies")]
+    assert line == ["fix bodies grains rigid/small molecule infile bodies.rigid langevin 0.0 0.0 0.04 48271"]
+    assert "langevin" not in (plain / "in.pack").read_text()
+    with pytest.raises(InputError, match="body_damping"):
+        DeckOptions(body_damping=-1.0)

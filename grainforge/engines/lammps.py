@@ -360,6 +360,7 @@ def write_deck(folder, bodies, container, options: DeckOptions | None = None, **
             "pack.in",
             tmp / "in.pack",
             folder="lammps_templates",
+            langevin="" if o.body_damping is None else f"langevin 0.0 0.0 {float(o.body_damping):.6g} 48271",
             n=n,
             spheres=int(si.radii.size),
             young=float(material.young),

@@ -128,6 +128,9 @@ class DeckOptions:
         Initial downward speed of every body, m/s, at least 0.
     strain, strain_rate : float
         The compression study's axial strain, in (0, 1), and rate (the plate's speed over the pack's height, 1/s).
+    body_damping : float, optional
+        LAMMPS: the bodies' velocities damped with this time constant, s (``fix rigid/small``'s Langevin
+        drag at zero temperature, m / t on every body); None: none (the contacts' damping alone).
     """
 
     material: Material = field(default_factory=Material)
@@ -145,6 +148,7 @@ class DeckOptions:
     v0: float = 0.0
     strain: float = 0.02
     strain_rate: float = 0.5
+    body_damping: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.material, Material):
@@ -155,6 +159,7 @@ class DeckOptions:
         _positive("gravity", self.gravity, zero=True)
         _positive("v0 (a downward speed, m/s)", self.v0, zero=True)
         _positive("dt", self.dt, optional=True)
+        _positive("body_damping (a time, s)", self.body_damping, optional=True)
         for name in ("unbalanced", "kinetic", "strain_rate"):
             _positive(name, getattr(self, name))
         if not 0 < self.dt_factor < 1:
@@ -223,6 +228,8 @@ class SettleOptions:
     profile : bool
         YADE's per-engine timing into the result's ``costs`` (LIGGGHTS and LAMMPS always give their log's
         breakdown).
+    body_damping : float, optional
+        LAMMPS: a drag on the bodies with this time constant, s, while they settle (`DeckOptions`); None: none.
     """
 
     engine: str = "yade"
@@ -246,6 +253,7 @@ class SettleOptions:
     executable: str | None = None
     progress: bool = False
     profile: bool = False
+    body_damping: float | None = None
 
     def __post_init__(self):
         if self.engine not in ENGINES:
@@ -287,4 +295,5 @@ class SettleOptions:
             unbalanced=self.unbalanced,
             kinetic=self.kinetic,
             v0=self.v0,
+            body_damping=self.body_damping,
         )
