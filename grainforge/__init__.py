@@ -21,6 +21,7 @@ _SUBMODULES = {
     "descriptors",
     "engines",
     "errors",
+    "options",
     "export",
     "flow",
     "generate",

@@ -21,6 +21,7 @@ from .errors import InputError
 from .grey import Trend, fit_trend, thresholds
 from .grey import flatten as divide_trend
 from .io.images import Image, check_image, check_spacing, is_binary
+from .options import with_fields
 from .region import Region, cut_flags, make_region
 from .split import H_PER_WIDTH, SIGMA_PER_WIDTH, grain_cores, h_maxima, reopen_shared_holes, split_grains, split_scale
 
@@ -522,13 +523,7 @@ def segment(image, *, spacing=None, region="all", options: SegmentOptions | None
     InputError
         The image is empty (no solid) or full (no void) after thresholding, or has one grey value.
     """
-    from dataclasses import fields as dataclass_fields
-    from dataclasses import replace
-
-    unknown = sorted(set(fields) - {f.name for f in dataclass_fields(SegmentOptions)})
-    if unknown:
-        raise InputError(f"segment has no option {', '.join(unknown)}")
-    o = replace(options or SegmentOptions(), **fields)
+    o = with_fields(SegmentOptions, options, fields, owner="segment")
     threshold, min_size = o.threshold, o.min_size
     data, sp, src = _as_array_and_spacing(image, spacing)
     where = f"{src}: " if src else ""

@@ -10,6 +10,7 @@ from scipy import ndimage as ndi
 
 from ..errors import InputError
 from ..io.images import check_spacing
+from ..options import with_fields
 from .fit import FIT_ITERATIONS
 from .mass import check_clump_options, check_iterations
 from .meshes import MESH_FACES, Body, one_body_from_mask
@@ -236,18 +237,12 @@ def build_bodies(
     BodySet
         One body per grain of at least ``min_voxels`` voxels, in label order.
     """
-    from dataclasses import fields as dataclass_fields
-    from dataclasses import replace
-
-    unknown = sorted(set(fields) - {f.name for f in dataclass_fields(BodyOptions)})
-    if unknown:
-        raise InputError(f"build_bodies has no option {', '.join(unknown)}")
     lab = np.asarray(labels)
     if lab.ndim != 3:
         raise InputError(f"bodies need a 3D labelled image, got {lab.ndim}D")
     if not np.issubdtype(lab.dtype, np.integer):
         raise InputError(f"labels must be integers, got dtype {lab.dtype}")
-    o = replace(options or BodyOptions(), **fields)
+    o = with_fields(BodyOptions, options, fields, owner="build_bodies")
     sp = np.asarray(check_spacing(spacing, 3))
     spheres, precision, min_radius, mesh_faces, min_voxels = (
         o.spheres, o.precision, o.min_radius, o.mesh_faces, o.min_voxels

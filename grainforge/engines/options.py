@@ -9,11 +9,12 @@ work.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from ..errors import InputError
+from ..options import with_fields
 from .physics import GRAVITY, Material
 
 __all__ = ["ENGINES", "START", "STUDIES", "SettleOptions", "DeckOptions", "check_steps", "with_fields"]
@@ -63,33 +64,6 @@ def _positive(name: str, v, *, optional: bool = False, zero: bool = False) -> No
     if not ok or v < 0 or (v == 0 and not zero):
         what = "at least 0" if zero else "more than 0"
         raise InputError(f"{name} must be a finite number {what}, got {v!r}")
-
-
-def with_fields(cls, options, fields_: dict):
-    """An options object with some fields replaced.
-
-    Parameters
-    ----------
-    cls : type
-        `SettleOptions` or `DeckOptions`.
-    options : cls or None
-        The options to start from (None: the defaults).
-    fields_ : dict
-        Field name -> value; a name the class lacks is an `InputError` naming the fields it has.
-
-    Returns
-    -------
-    cls
-        Checked when made.
-    """
-    names = {f.name for f in fields(cls)}
-    unknown = sorted(set(fields_) - names)
-    if unknown:
-        raise InputError(f"{cls.__name__} has no {', '.join(unknown)}; its fields: {', '.join(sorted(names))}")
-    base = cls() if options is None else options
-    if not isinstance(base, cls):
-        raise InputError(f"options must be a {cls.__name__}, got {type(base).__name__}")
-    return replace(base, **fields_) if fields_ else base
 
 
 @dataclass(frozen=True)

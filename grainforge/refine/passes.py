@@ -11,6 +11,7 @@ from scipy import ndimage as ndi
 
 from .. import mesh
 from ..errors import InputError
+from ..options import with_fields
 from .evolve import SHAPE_TARGETS, evolve, fit_sphere_mesh
 from .repair import MARGIN, Refined, absorb_fragment, largest_piece, regrow, repair_grain, split_fused_grain
 
@@ -321,15 +322,9 @@ def refine(
         The refined labels (relabelled 1..n) with a record of every change (a grain repaired in two passes
         has two records).
     """
-    from dataclasses import fields as dataclass_fields
-    from dataclasses import replace
-
     from ..mismatch import shape_threshold
 
-    unknown = sorted(set(fields) - {f.name for f in dataclass_fields(RefineOptions)})
-    if unknown:
-        raise InputError(f"refine has no option {', '.join(unknown)}")
-    o = replace(options or RefineOptions(), **fields)
+    o = with_fields(RefineOptions, options, fields, owner="refine")
     t0 = time.perf_counter()
     if pack.labels.ndim != 3:
         raise InputError("refine works on 3D packs")

@@ -98,16 +98,16 @@ class PorosityTarget:
             raise InputError(f"max_tries must be at least 2, got {self.max_tries!r}")
 
 
-def _search_friction(pour, goal: PorosityTarget, friction: float) -> bool:
+def _search_friction(pour, tries: list, goal: PorosityTarget, friction: float) -> bool:
     """Pour until a try meets ``goal``: the material's ``friction``, then the end of [0, `FRICTION_MAX`] toward
-    the target, then `_next_friction` in the bracket. ``pour(mu)`` returns the interior porosity and keeps
-    the try in ``pour.tries``. Returns whether the target lies within what the range reaches."""
+    the target, then `_next_friction` in the bracket. ``pour(mu)`` returns the interior porosity and appends
+    the try to ``tries`` (mu_d, porosity, pack). Returns whether the target lies within what the range reaches."""
     target, tolerance = goal.porosity, goal.tolerance
 
     def met():
-        return any(abs(t[1] - target) <= tolerance for t in pour.tries)
+        return any(abs(t[1] - target) <= tolerance for t in tries)
 
-    n0 = len(pour.tries)
+    n0 = len(tries)
     por = pour(float(friction))
     if met():
         return True
@@ -115,8 +115,8 @@ def _search_friction(pour, goal: PorosityTarget, friction: float) -> bool:
     por_end = pour(end)
     if (target < por_end - tolerance and end == 0.0) or (target > por_end + tolerance and end > 0):
         return False
-    while not met() and len(pour.tries) - n0 < int(goal.max_tries):
-        pour(_next_friction([(t[0], t[1]) for t in pour.tries], target))
+    while not met() and len(tries) - n0 < int(goal.max_tries):
+        pour(_next_friction([(t[0], t[1]) for t in tries], target))
     return True
 
 
@@ -197,23 +197,23 @@ def settle_to_porosity(
     sp = tuple(float(v) for v in np.broadcast_to(np.asarray(spacing, float), (3,)))
     shared = [] if pours is None else pours
 
+    tries = [(float(mu), float(p.measures["porosity_interior"]), p) for mu, p in shared]  # (mu_d, porosity, pack)
+
     def pour(mu):
-        for t in pour.tries:
+        for t in tries:
             if abs(t[0] - mu) < 1e-9:
                 return t[1]
         packed = deposit(
             bodies, container, labels, sp, mu, scan=scan, check_tolerance=check_tolerance,
-            workdir=workdir / f"try{len(pour.tries)}", options=o, **rest,
+            workdir=workdir / f"try{len(tries)}", options=o, **rest,
         )  # fmt: skip
         por = float(packed.measures["porosity_interior"])
         log.info("deposition friction %.3g: interior porosity %.4f (target %.4f)", mu, por, goal.porosity)
-        pour.tries.append((mu, por, packed))
+        tries.append((mu, por, packed))
         shared.append((mu, packed))
         return por
 
-    pour.tries = [(float(mu), float(p.measures["porosity_interior"]), p) for mu, p in shared]  # (mu_d, porosity, pack)
-    reachable = _search_friction(pour, goal, o.material.friction)
-    tries = pour.tries
+    reachable = _search_friction(pour, tries, goal, o.material.friction)
     best = min(tries, key=lambda t: abs(t[1] - goal.porosity))
     packed = best[2]
     # the material's own friction back, from where the chosen try came to rest
