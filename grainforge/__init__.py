@@ -41,6 +41,7 @@ _SUBMODULES = {
     "segment",
     "settle",
     "split",
+    "study",
 }
 
 __all__ = sorted(_SUBMODULES | {"__version__"})

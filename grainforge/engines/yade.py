@@ -52,6 +52,7 @@ __all__ = [
     "run_deck",
     "read_result",
     "check_yade",
+    "study",
     "yade_body_check",
     "yade_frame_errors",
     "yade_frame_report",
@@ -214,6 +215,57 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
         "threads": n_threads,
         "costs": _yade_costs(res, int(res["steps"])),
     }, run
+
+
+def study(bodies, box, config: dict, workdir, *, threads="auto", timeout=None, executable=None, progress=None):
+    """Run ``yade_scripts/study.py``: the bodies in a cuboid cell of six servo-controlled walls.
+
+    Parameters
+    ----------
+    bodies : BodySet
+        At their cell poses, in metres.
+    box : tuple of ndarray (3,)
+        The walls' inner faces at the start (lower and upper corners), metres.
+    config : dict
+        The study script's keys (see its docstring) but ``box`` and ``out``.
+    workdir : path-like
+        The run's folder: its config, bodies, log and result.
+    threads : int or "auto"
+        OpenMP threads (`yade_threads`).
+    timeout : float, optional
+        Seconds before the engine is stopped.
+    executable : path-like, optional
+        The engine's program instead of the one found on PATH.
+    progress : tuple, optional
+        ``(total steps, label)`` for a progress bar over the steps.
+
+    Returns
+    -------
+    result : dict
+        The script's ``study.json``: ``records``, ``stages``, ``steps``, ``dt``, ``finished``, ``blown``,
+        ``solid_volume``, ``mass``, ``clumps``.
+    run : EngineRun
+        The finished process.
+    """
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    write_yade_clumps(workdir / "clumps.txt", bodies)
+    write_body_table(workdir / "bodies.csv", bodies)
+    cfg = dict(config, box=[[float(v) for v in box[0]], [float(v) for v in box[1]]], out="study.json")
+    (workdir / "config.json").write_text(json.dumps(cfg, indent=1))
+    bar = None if progress is None else (r"grainforge: step (\d+)", int(progress[0]), progress[1])
+    run = run_yade(
+        resource("yade_scripts", "study.py"),
+        "config.json",
+        workdir=workdir,
+        threads=threads,
+        expect=["study.json"],
+        timeout=timeout,
+        executable=executable,
+        progress=bar,
+        log_name="study.log",
+    )
+    return read_engine_json(workdir / "study.json", run.log), run
 
 
 def _yade_costs(res: dict, steps: int) -> dict:

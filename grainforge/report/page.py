@@ -27,6 +27,7 @@ def _warnings(summary: dict) -> list[str]:
             f"the porosity target {st['porosity_target']:.4f} was not reached: the interior stands at "
             f"{st.get('porosity_reached', float('nan')):.4f}"
         )
+    out += [f"study: {f}" for f in summary.get("study", {}).get("flags", [])]
     ck = summary.get("check", {})
     if ck and ck.get("pairs_over_tolerance"):
         out.append(f"{ck['pairs_over_tolerance']} body pairs overlap by more than the check's tolerance")
@@ -116,6 +117,34 @@ def _settled_figure(settled, tmp: Path) -> list:
         except (RuntimeError, OSError, MissingDependencyError) as exc:  # no off-screen OpenGL, or no pyvista
             figs.append(("The settled pack", "", f"not rendered: {type(exc).__name__}: {exc}"))
     return figs
+
+
+def _study_lines(study: dict, figure, tmp: Path) -> list:
+    """The "Mechanics" section: what the test gave, its flags, its figure (copied into the report's folder)."""
+    import shutil
+
+    lines = ["", "## Mechanics", ""]
+    q, m = study["quantities"], study["meta"]
+    lines.append(
+        f"A {m['test']} of {m['bodies']} bodies ({m['spheres']} spheres) cut from the settled pack's interior, "
+        f"in a cell of six servo-controlled walls (YADE, {m['law']} contacts, E {m['young']:.3g} Pa, friction "
+        f"{m['friction']:g}); {m['steps']} steps of {m['dt']:.3g} s, strain rate {m['strain_rate']:.3g} /s for an "
+        f"inertial number of {m['target_inertial_number']:g}, {m['seconds']:.0f} s."
+    )
+    lines += ["", "| quantity | value |", "|---|---|"]
+    units = {"e50": "Pa", "constrained_modulus": "Pa"}
+    for k, v in q.items():
+        if not isinstance(v, list):
+            lines.append(f"| {k.replace('_', ' ')} | {format_value(v)} {units.get(k, '')} |")
+    flags = study.get("flags", [])
+    lines += [
+        "",
+        "Flags: " + ("; ".join(f"**{f}**" for f in flags) if flags else "none (quasi-static, at its target stresses)."),
+    ]
+    if figure is not None and Path(figure).is_file():
+        shutil.copyfile(figure, tmp / "study.png")
+        lines += ["", "![Mechanics](report/study.png)"]
+    return lines
 
 
 def _stage_lines(summary: dict) -> list:
@@ -244,6 +273,7 @@ def write_report(
     defects=None,
     refined=None,
     tradeoffs=None,
+    study=None,
 ) -> Path:
     """Write ``folder/report.md`` and its pictures in ``folder/report/``: what the scene ran, every stage's
     error and seconds, statistics and grain shapes of scan and packs, the error map, permeability, the
@@ -269,6 +299,8 @@ def write_report(
         The refined pack, when the refine stage ran.
     tradeoffs : path-like or dict, optional
         ``benchmarks/tradeoffs.py``'s JSON: the section "Error against run time" places this run on its curves.
+    study : tuple, optional
+        (``study.json`` as a dict, the study figure's path): the section "Mechanics".
 
     Returns
     -------
@@ -283,9 +315,10 @@ def write_report(
         if packs and "container_voxels" not in gen:  # a generate stage cached without it: its pack says it
             gen = {**gen, "container_voxels": int(packs[0].mask.sum()), "ndim": int(packs[0].labels.ndim)}
         time_lines = tradeoff_section({**summary, "generate": gen} if gen else summary, tradeoffs, tmp)
+        study_lines = _study_lines(study[0], study[1], tmp) if study is not None else []
     lines = _stage_lines(summary) + _sample_lines(summary.get("settle", {}))
     lines += _flow_lines(flow) if flow is not None else []
-    lines += time_lines
+    lines += study_lines + time_lines
     for title, name, caption in figs:
         lines += ["", f"## {title}", ""]
         if name:

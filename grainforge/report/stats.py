@@ -35,6 +35,14 @@ STAGE_ERRORS = {
         ("check", "pairs_over_tolerance", "pairs over tolerance"),
         ("check", "max_penetration_over_deq", "deepest overlap / d_eq"),
     ],
+    "study": [
+        ("study", "test", "test"),
+        ("study", "friction_angle_peak", "peak friction angle (deg)"),
+        ("study", "friction_angle_critical", "critical (deg)"),
+        ("study", "e50", "E50 (Pa)"),
+        ("study", "compression_index", "Cc"),
+        ("study", "inertial_number", "largest I"),
+    ],
     "mismatch": [
         ("mismatch", "defective", "defective share"),
         ("mismatch", "shape", "shape"),

@@ -36,6 +36,10 @@ OUTPUTS: dict[str, tuple[str, str]] = {
     "liggghts_deck": ("export", "liggghts_deck"),
     "lammps_deck": ("export", "lammps_deck"),
     "vtk": ("export", "vtk"),
+    "study": ("study", "study.json"),
+    "study_curve": ("study", "study.csv"),
+    "study_figure": ("study", "study.png"),
+    "study_deck": ("study", "study_deck"),
     "summary": ("", "summary.json"),
     "report": ("", "report.md"),  # the page, written after every stage (with report/ of its pictures)
 }

@@ -268,6 +268,10 @@ def _write_page(run: _Run, summary: dict) -> Path:
             if (extra / f"pack_{i}.npz").exists()
         ]
     settled = run.ran("settle")
+    study = None
+    if "study" in by_name:
+        folder = by_name["study"].workdir
+        study = (json.loads((folder / "study.json").read_text()), folder / "study.png")
     return write_report(
         scene.output,
         summary,
@@ -278,6 +282,7 @@ def _write_page(run: _Run, summary: dict) -> Path:
         flow=flow,
         defects=run.ran("mismatch"),
         refined=refined,
+        study=study,
     )
 
 

@@ -15,6 +15,7 @@ from .refine import REFINE_STAGE
 from .report import REPORT_STAGE
 from .segment import SEGMENT_STAGE
 from .settle import SETTLE_STAGE
+from .study import STUDY_STAGE
 
 __all__ = ["STAGES", "RANGES", "PLANNED", "TOP_KEYS", "stage_needs", "needed_stages"]
 
@@ -27,6 +28,7 @@ STAGES: dict[str, Stage] = {
         BODIES_STAGE,
         SETTLE_STAGE,
         CHECK_STAGE,
+        STUDY_STAGE,
         EXPORT_STAGE,
         MISMATCH_STAGE,
         REFINE_STAGE,

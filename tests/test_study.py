@@ -1,0 +1,267 @@
+"""The study stage: what a test's curve gives (exact, on synthetic curves), the cell of six servo walls in YADE
+against Hertz's law on regular sphere arrays, a random pack's strength against its friction, and bad [study]
+values refused before any engine starts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from grainforge.bodies.sets import Body, BodySet
+from grainforge.errors import InputError, SceneError
+from grainforge.study import (
+    StudyOptions,
+    compression_quantities,
+    curve,
+    cut_cell,
+    friction_angle,
+    interior_cube,
+    run_study,
+    triaxial_quantities,
+)
+
+from conftest import require_engine
+
+
+def _spheres(centres, radii) -> BodySet:
+    out = []
+    for k, (c, r) in enumerate(zip(np.asarray(centres, float), np.broadcast_to(radii, (len(centres),)))):
+        v = 4 / 3 * np.pi * r**3
+        out.append(
+            Body(
+                label=k + 1,
+                centers=c[None],
+                radii=np.array([r]),
+                volume=v,
+                centroid=c,
+                inertia=np.eye(3) * 0.4 * v * r * r,
+                vertices=np.zeros((0, 3)),
+                faces=np.zeros((0, 3), int),
+                errors={},
+            )
+        )
+    return BodySet.from_bodies(out)
+
+
+def _cubic(n=4, r=1.0) -> BodySet:
+    g = r + 2 * r * np.arange(n)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    return _spheres(np.column_stack([x.ravel(), y.ravel(), z.ravel()]), r)
+
+
+def _hertz_stress(strain, *, n, r, young, poisson):
+    """The wall stress of a simple cubic array of n^3 equal Hertz spheres (radius r, metres) between rigid walls
+    at a strain along the axis: n - 1 sphere contacts and 2 wall contacts (YADE's box contacts take the
+    sphere's radius for both sides, as between two spheres) share the shortening, each carrying
+    F = 4/3 E* sqrt(r/2) d^1.5 with E* = E / (2 (1 - nu^2)); the stress is n^2 F over the wall's area."""
+    delta = 2 * r * n * np.asarray(strain) / (n + 1)
+    force = 4 / 3 * young / (2 * (1 - poisson**2)) * np.sqrt(r / 2) * delta**1.5
+    return force
+
+
+# ------------------------------------------------------------------------------ derived quantities, exact
+def _synthetic_shear(e_peak=0.01, p0=1e5, phi_peak=40.0, phi_cs=30.0, slope=-0.5):
+    """A shear curve whose quantities are known: the deviator rises linearly to the peak friction angle at
+    e_peak axial strain, falls linearly to the critical one by 10 % strain and stays there; the volume contracts, then
+    dilates at d(ev)/d(ea) = slope."""
+    ea = np.linspace(0.0, 0.2, 2001)
+    k_peak = (1 + np.sin(np.radians(phi_peak))) / (1 - np.sin(np.radians(phi_peak)))
+    k_cs = (1 + np.sin(np.radians(phi_cs))) / (1 - np.sin(np.radians(phi_cs)))
+    q_peak, q_cs = p0 * (k_peak - 1), p0 * (k_cs - 1)
+    e_mod = q_peak / e_peak
+    q = np.where(ea <= e_peak, e_mod * ea, np.interp(ea, [e_peak, 0.1, 0.2], [q_peak, q_cs, q_cs]))
+    ev = np.where(ea <= 0.02, 0.2 * ea, 0.004 + slope * (ea - 0.02))
+    s3 = np.full_like(ea, p0)
+    s1 = s3 + q
+    return {
+        "axial_strain": ea,
+        "volumetric_strain": ev,
+        "sigma_x": s3,
+        "sigma_y": s3,
+        "sigma_z": s1,
+        "p": (s1 + 2 * s3) / 3,
+        "q": q,
+        "inertial_number": np.full_like(ea, 5e-4),
+    }
+
+
+def test_triaxial_quantities_of_a_known_curve_are_exact():
+    c = _synthetic_shear()
+    got = triaxial_quantities(c, confining=1e5)
+    assert got["friction_angle_peak"] == pytest.approx(40.0, abs=1e-9)
+    assert got["friction_angle_critical"] == pytest.approx(30.0, abs=1e-9)
+    assert got["critical_drift"] == pytest.approx(0.0, abs=1e-9)
+    assert got["critical_window"] == pytest.approx(0.05)
+    # d(ev)/d(ea) = -0.5: sin(psi) = 0.5 / 2.5
+    assert got["dilatancy_angle"] == pytest.approx(np.degrees(np.arcsin(0.2)), abs=1e-6)
+    k_peak = (1 + np.sin(np.radians(40.0))) / (1 - np.sin(np.radians(40.0)))
+    assert got["e50"] == pytest.approx(1e5 * (k_peak - 1) / 0.01, rel=1e-9)
+    assert got["peak_strain"] == pytest.approx(0.01)
+    assert got["lateral_error"] == pytest.approx(0.0, abs=1e-12)
+    assert got["inertial_number"] == pytest.approx(5e-4)
+    # a test still hardening at its end has a drift
+    rising = _synthetic_shear(phi_cs=40.0)
+    rising["sigma_z"] = rising["sigma_z"] * (1 + rising["axial_strain"])
+    assert triaxial_quantities(rising, confining=1e5)["critical_drift"] > 0.5
+
+
+def test_friction_angle_is_mohr_coulomb():
+    assert friction_angle(3.0, 1.0) == pytest.approx(30.0)
+    assert friction_angle(1.0, 1.0) == pytest.approx(0.0)
+
+
+def test_compression_quantities_of_a_known_path_are_exact():
+    s = np.array([25e3, 50e3, 100e3, 200e3, 400e3, 200e3, 100e3])
+    e = np.concatenate([0.7 - 0.1 * np.log10(s[:5] / 25e3), 0.7 - 0.4 + 0.02 * np.log10(400e3 / s[5:]) - 0.1 * 0.0])
+    e[5:] = e[4] + 0.02 * np.log10(400e3 / s[5:])
+    m = 5e7
+    eps = np.concatenate([s[:5] / m, s[4] / m - (s[4] - s[5:]) / (3 * m)])
+    loading = [True] * 5 + [False] * 2
+    got = compression_quantities(s, eps, e, loading)
+    assert got["compression_index"] == pytest.approx(0.1, rel=1e-9)
+    assert got["swelling_index"] == pytest.approx(0.02, rel=1e-9)
+    assert got["constrained_modulus"] == pytest.approx(m, rel=1e-9)
+    assert len(got["modulus"]) == 4
+
+
+def test_the_curve_from_walls():
+    """Six walls of a 2 x 3 x 4 cell, pressed: stresses, strains, porosity and coordination from their records."""
+    rec = []
+    for k, s in enumerate((0.0, 0.01)):
+        lz = 4.0 * (1 - s)
+        faces = [0.0, 2.0, 0.0, 3.0, 0.0, lz]
+        forces = [1.0 * 3 * lz, 1.0 * 3 * lz, 2.0 * 2 * lz, 2.0 * 2 * lz, 3.0 * 6, 3.0 * 6]
+        rec.append({"step": k, "time": k * 1.0, "stage": "x", "faces": faces, "forces": forces, "contacts": 30 + k})
+    c = curve(rec, solid_volume=12.0, bodies=20, d50=0.5, density=1000.0)
+    assert c["sigma_x"] == pytest.approx([1.0, 1.0])
+    assert c["sigma_y"] == pytest.approx([2.0, 2.0])
+    assert c["sigma_z"] == pytest.approx([3.0, 3.0])
+    assert c["p"] == pytest.approx([2.0, 2.0])
+    assert c["q"] == pytest.approx([np.sqrt(3.0), np.sqrt(3.0)])
+    assert c["axial_strain"] == pytest.approx([0.0, 0.01])
+    assert c["volumetric_strain"] == pytest.approx([0.0, 0.01])
+    assert c["porosity"] == pytest.approx([0.5, 1 - 12.0 / (24 * 0.99)])
+    assert c["coordination"] == pytest.approx([3.0, 3.1])
+    assert c["inertial_number"][1] == pytest.approx(0.01 * 0.5 * np.sqrt(1000.0 / 2.0))
+
+
+# ------------------------------------------------------------------------------ bad values, before any engine
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        ({"confining": -1e5}, "confining must be a positive number"),
+        ({"strain": 1.5}, r"strain must be in \(0, 1\)"),
+        ({"test": "shear box"}, "test must be one of triaxial, oedometer, isotropic"),
+        ({"stresses": (2e5, 1e5)}, "stresses must increase"),
+        ({"stresses": (-1.0,)}, "stresses must be a positive number"),
+        ({"law": "jkr"}, "law must be one of hertz, linear"),
+        ({"size": 1}, "size must be at least 2 grain diameters"),
+    ],
+)
+def test_bad_study_options_are_clear_errors(fields, message):
+    with pytest.raises(InputError, match=message):
+        StudyOptions(**fields)
+
+
+def test_bad_study_values_in_a_scene_stop_at_parse(tmp_path):
+    from grainforge.scene import parse_scene, plan
+
+    for extra, message in (
+        ("confining = -5.0\n", r"\[study\] confining = -5.0: must be more than 0"),
+        ("strain = 2.0\n", r"\[study\] strain = 2.0: must be more than 0 and less than 1"),
+        ('test = "direct shear"\n', "test must be one of triaxial, oedometer, isotropic"),
+        ("stresses = [1e5, 5e4]\n", "stresses must increase"),
+    ):
+        scene = tmp_path / "s.toml"
+        scene.write_text('output = "out"\noutputs = ["study"]\n[input]\npath = "grainforge:snow"\n[study]\n' + extra)
+        with pytest.raises(SceneError, match=message):
+            plan(parse_scene(scene))
+
+
+def test_a_study_needs_a_settled_interior_and_bodies():
+    from grainforge import containers
+
+    pack = _cubic(n=3, r=1.0)
+    with pytest.raises(InputError, match="no interior to cut a study's cell from"):
+        interior_cube(pack, containers.box(6.0, 6.0, 6.0))
+    few = _cubic(n=2, r=1.0)
+    with pytest.raises(InputError, match="holds 8 bodies, fewer than 20"):
+        cut_cell(few, np.zeros(3), np.full(3, 6.0))
+    with pytest.raises(InputError, match="at least 20 bodies in its cell, got 8"):
+        run_study(few, workdir="unused")
+
+
+def test_the_interior_cube_of_a_cylinder_keeps_off_its_walls():
+    from grainforge import containers
+
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-9, 9, 4000), rng.uniform(-9, 9, 4000), rng.uniform(0, 30, 4000)])
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < 9]
+    pack = _spheres(pts, 0.5)
+    cyl = containers.cylinder(10.0, 40.0)
+    lo, hi = interior_cube(pack, cyl)
+    side = hi[0] - lo[0]
+    assert hi - lo == pytest.approx([side] * 3)
+    corner = np.hypot(*(hi[:2] - cyl.origin[:2]))
+    assert corner == pytest.approx(10.0 - 1.0, abs=0.05)  # one d50 (1.0) from the wall
+    assert lo[2] == pytest.approx(1.0)
+    cell = cut_cell(pack, lo, hi)
+    assert np.all((cell.centroid >= lo) & (cell.centroid <= hi))
+    with pytest.raises(InputError, match="does not fit the settled pack's interior"):
+        interior_cube(pack, cyl, size=50)
+
+
+# ------------------------------------------------------------------------------ in YADE
+def test_a_cubic_array_of_hertz_spheres_follows_hertz_isotropically_and_oedometrically(tmp_path):
+    """Frictionless equal spheres on a simple cubic lattice: the wall stress at every held stage against the
+    stress Hertz's law gives at the measured strain, within 2 %."""
+    require_engine("yade")
+    n, r_mm = 4, 1.0
+    pack = _cubic(n=n, r=r_mm)
+    young, nu = 1e8, 0.3
+    kw = dict(young=young, poisson=nu, friction=0.0, law="hertz", stresses=(2e4, 5e4, 1e5), tolerance=0.004)
+    for test in ("isotropic", "oedometer"):
+        res = run_study(pack, workdir=tmp_path / test, unit=1e-3, test=test, unload=False, threads=1, **kw)
+        assert res.meta["finished"], res.flags
+        c = res.curve
+        ends = [max(i for i, s in enumerate(c["stage"]) if s == st["name"]) for st in res.meta["stages"]]
+        assert len(ends) == (3 if test == "isotropic" else 4)
+        r = r_mm * 1e-3
+        # the lateral sides' product over the start's: (1 - ev) / (1 - ea), x and y alike by symmetry
+        lateral = (1 - c["volumetric_strain"]) / (1 - c["axial_strain"])
+        for i in ends:
+            force = _hertz_stress(c["axial_strain"][i], n=n, r=r, young=young, poisson=nu)
+            want = n * n * force / ((2 * r * n) ** 2 * lateral[i])
+            assert c["sigma_z"][i] == pytest.approx(want, rel=0.02), (test, c["stage"][i])
+        assert res.quantities["stress_error"] < 0.01
+        if test == "oedometer":  # the lateral walls stand still after the set-up
+            assert np.ptp(lateral[ends[1:]]) < 1e-6
+            assert res.quantities["constrained_modulus"] > 0
+
+
+def _random_pack(n=160, seed=0):
+    """Spheres of radius 1 mm +- 20 % at random, without overlaps, in a 22 mm box (a loose cloud)."""
+    rng = np.random.default_rng(seed)
+    centres, radii = [], []
+    while len(centres) < n:
+        r = rng.uniform(0.8, 1.2)
+        c = rng.uniform(r, 22.0 - r, 3)
+        if all(np.linalg.norm(c - o) >= r + q for o, q in zip(centres, radii)):
+            centres.append(c)
+            radii.append(r)
+    return _spheres(np.array(centres), np.array(radii))
+
+
+def test_a_random_packs_peak_friction_angle_rises_with_its_friction(tmp_path):
+    require_engine("yade")
+    pack = _random_pack()
+    got = {}
+    for mu in (0.1, 0.5):
+        res = run_study(
+            pack, workdir=tmp_path / f"mu{mu}", unit=1e-3, test="triaxial", confining=1e5, young=1e8,
+            friction=mu, strain=0.08, threads=1,
+        )  # fmt: skip
+        assert res.meta["finished"], res.flags
+        assert res.quantities["lateral_error"] < 0.02  # the servo walls hold the confining stress
+        got[mu] = res.quantities["friction_angle_peak"]
+    assert got[0.5] > got[0.1] + 3.0, got
