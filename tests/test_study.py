@@ -265,3 +265,51 @@ def test_a_random_packs_peak_friction_angle_rises_with_its_friction(tmp_path):
         assert res.quantities["lateral_error"] < 0.02  # the servo walls hold the confining stress
         got[mu] = res.quantities["friction_angle_peak"]
     assert got[0.5] > got[0.1] + 3.0, got
+
+
+def test_the_study_stage_writes_its_curve_quantities_figure_report_and_a_deck_that_runs(tmp_path):
+    """The stage's adapter on a settled pack of spheres in a box: the cube cut from its interior tested in
+    YADE; study.csv, study.json, the figure, the report's "Mechanics" section, and the deck run as it is."""
+    import json
+    import subprocess
+
+    from grainforge import containers
+    from grainforge.report import write_report
+    from grainforge.scene.stages.settle import Settled
+    from grainforge.scene.stages.study import STUDY_STAGE
+    from grainforge.scene.table import Context
+
+    require_engine("yade")
+    rng = np.random.default_rng(1)
+    g = 1.0 + 2.0 * np.arange(12)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    centres = np.column_stack([x.ravel(), y.ravel(), z.ravel()]) + rng.uniform(-0.05, 0.05, (g.size**3, 3))
+    pack = _spheres(centres, rng.uniform(0.85, 0.95, g.size**3))
+    settled = Settled(pack, containers.box(24.0, 24.0, 24.0))
+    params = {k: p.default for k, p in STUDY_STAGE.params.items()}
+    params.update(young=1e8, strain=0.05, size=5.0, threads=1)
+    scene_params = {"settle": {"unit": 1e-3, "friction": 0.5, "poisson": 0.3, "density": 2650.0}}
+    ctx = Context(tmp_path, params=scene_params)
+    metrics, res = STUDY_STAGE.run(params, {"settle": settled}, tmp_path, ctx)
+    s = metrics["study"]
+    assert s["test"] == "triaxial" and s["finished"] and 20 <= s["bodies"] <= 216
+    assert 0 < s["friction_angle_peak"] < 60 and s["e50"] > 0
+    rows = (tmp_path / "study.csv").read_text().splitlines()
+    assert rows[0].split(",")[:4] == ["step", "time", "stage", "axial_strain"]
+    assert len(rows) - 1 == len(res.curve["step"]) and any(",shear," in r for r in rows)
+    saved = json.loads((tmp_path / "study.json").read_text())
+    assert saved["quantities"]["friction_angle_peak"] == pytest.approx(s["friction_angle_peak"])
+    assert (tmp_path / "study.png").stat().st_size > 20_000
+    page = write_report(tmp_path / "page", {"plan": ["study"], "study": s}, study=(saved, tmp_path / "study.png"))
+    text = page.read_text()
+    assert "## Mechanics" in text and "friction angle peak" in text and (tmp_path / "page/report/study.png").exists()
+    deck = tmp_path / "study_deck"
+    assert sorted(p.name for p in deck.iterdir()) >= ["bodies.csv", "clumps.txt", "config.json", "grainforge_yade.py"]
+    cfg = json.loads((deck / "config.json").read_text())
+    cfg.update(max_steps=300, out="again.json")
+    (deck / "config.json").write_text(json.dumps(cfg))
+    ran = subprocess.run(
+        ["yade", "-j1", "-n", "-x", "study.py", "config.json"], cwd=deck, capture_output=True, text=True, timeout=600
+    )
+    assert ran.returncode == 0, ran.stdout[-2000:] + ran.stderr[-2000:]
+    assert json.loads((deck / "again.json").read_text())["steps"] == 300

@@ -132,7 +132,8 @@ def _study_lines(study: dict, figure, tmp: Path) -> list:
         f"inertial number of {m['target_inertial_number']:g}, {m['seconds']:.0f} s."
     )
     lines += ["", "| quantity | value |", "|---|---|"]
-    units = {"e50": "Pa", "constrained_modulus": "Pa"}
+    units = {"e50": "Pa", "constrained_modulus": "Pa", "critical_drift": "deg", "dilatancy_angle": "deg"}
+    units.update({k: "deg" for k in ("friction_angle_peak", "friction_angle_critical")})
     for k, v in q.items():
         if not isinstance(v, list):
             lines.append(f"| {k.replace('_', ' ')} | {format_value(v)} {units.get(k, '')} |")

@@ -37,7 +37,7 @@ def plot_study(result: StudyResult, path: str | os.PathLike, *, dpi: int = 110) 
     if m["test"] == "triaxial":
         shear = np.array([s == "shear" for s in c["stage"]])
         ea = 100 * c["axial_strain"][shear]
-        axes[0].plot(ea, (c["q"] / c["p"])[shear], "k-")
+        axes[0].plot(ea, c["q"][shear] / c["p"][shear], "k-")
         axes[0].set(xlabel="axial strain (%)", ylabel="q / p", title="stress ratio")
         sphi = np.sin(np.radians(q["friction_angle_peak"]))
         axes[0].axhline(

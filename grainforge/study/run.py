@@ -149,6 +149,14 @@ def _config(o: StudyOptions, si: BodySet, dt: float, rate: float, size: float) -
     }
 
 
+def _expected_steps(o: StudyOptions, cfg: dict) -> int:
+    """The steps a progress bar expects: the shear's and a quarter more for the consolidation (triaxial), or
+    20 000 per held stage."""
+    if o.test == "triaxial":
+        return int(1.25 * o.strain / (cfg["strain_rate"] * cfg["dt"]))
+    return 20_000 * (len(o.stresses) * (2 if o.test == "oedometer" and o.unload else 1) + 1)
+
+
 def run_study(
     bodies: BodySet,
     options: StudyOptions | None = None,
@@ -198,7 +206,7 @@ def run_study(
     t0 = time.perf_counter()
     raw, run = yade.study(
         si, (lo, hi), cfg, workdir, threads=o.threads, timeout=o.timeout, executable=executable,
-        progress=(cfg["max_steps"], f"study ({o.test}, yade)") if progress else None,
+        progress=(_expected_steps(o, cfg), f"study ({o.test}, yade)") if progress else None,
     )  # fmt: skip
     seconds = time.perf_counter() - t0
     if raw.get("blown"):

@@ -1,0 +1,174 @@
+"""Does a generated pack behave like the scan? The same drained triaxial on the scan's own grains and on packs
+generated from it, and what the test's settings and the clumps' spheres change.
+
+The reference: the snow scan's grains as bodies (24-sphere clumps) at their scanned positions; the cube of
+``--size`` median grain diameters in the middle of the scan (the grains whose centroids lie in it); their
+overlaps removed by `grainforge.settle.relax`; the triaxial of `grainforge.study` (isotropic consolidation to
+100 kPa, drained compression along z to 20 % at an inertial number of 1e-3, Hertz-Mindlin, friction 0.5,
+E = 2e8 Pa). The generated packs: ``--packs`` packs of the scan's size from `grainforge.generate` (seeds 1, 2,
+...), each treated the same. Then, on the reference: the triaxial at half the strain rate, and the clumps of
+1, 4, 8, 16 and 40 spheres. One row per run: bodies, the cell's porosity after consolidation, the peak and
+critical-state friction angles, the largest dilatancy angle, E50, the largest inertial number, steps, seconds.
+Each run alone: run it on an idle machine (about 30 minutes here).
+
+Run:  python benchmarks/mechanics.py [--packs 5] [--size 5] [--spheres 1 4 8 16 40] [--quick]
+      [--json benchmarks/results/mechanics.json] [--markdown benchmarks/results/mechanics.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+import grainforge.data  # noqa: E402
+from grainforge import containers  # noqa: E402
+from grainforge.bodies import build_bodies, moved  # noqa: E402
+from grainforge.generate import generate  # noqa: E402
+from grainforge.sample import from_segmentation  # noqa: E402
+from grainforge.segment import segment  # noqa: E402
+from grainforge.settle.start import build_poses, relax  # noqa: E402
+from grainforge.study import cut_cell, run_study  # noqa: E402
+
+#: the demo's test: E 2000 times the confining stress
+TEST = dict(test="triaxial", confining=1e5, strain=0.2, inertial_number=1e-3, young=2e8, friction=0.5, threads=2)
+UNIT = 1e-3  # metres per voxel, as the demo
+
+
+def cell_of(labels, size: float, spheres: int, workdir: Path):
+    """The cube of ``size`` d50 in the middle of a labelled image as relaxed bodies; (bodies, relax seconds)."""
+    bodies = build_bodies(labels, spacing=1.0, spheres=spheres, mesh_faces=None, progress=False)
+    bodies = moved(bodies, build_poses(bodies, 1.0))
+    d50 = float(np.median(2 * bodies.equivalent_radius))
+    mid = np.array(labels.shape[::-1], float) / 2
+    lo, hi = mid - 0.5 * size * d50, mid + 0.5 * size * d50
+    cell = cut_cell(bodies, lo, hi)
+    pad = float(d50)
+    a = (cell.centers - cell.radii[:, None]).min(0) - pad
+    b = (cell.centers + cell.radii[:, None]).max(0) + pad
+    box = containers.box(*(b - a), origin=a)
+    t = time.perf_counter()
+    r = relax(cell, box, build_poses_identity(cell))
+    return moved(cell, r.poses), time.perf_counter() - t
+
+
+def build_poses_identity(bodies):
+    poses = np.zeros((len(bodies), 7))
+    poses[:, :3] = bodies.centroid
+    poses[:, 3] = 1.0
+    return poses
+
+
+def triaxial(label: str, cell, workdir: Path, **over) -> dict:
+    t = time.perf_counter()
+    res = run_study(cell, workdir=workdir / label.replace(" ", "_"), unit=UNIT, **{**TEST, **over})
+    q, c = res.quantities, res.curve
+    shear = next(i for i, s in enumerate(c["stage"]) if s == "shear")
+    row = {
+        "run": label,
+        "bodies": len(cell),
+        "spheres": int(cell.radii.size),
+        "porosity": float(c["porosity"][shear]),
+        "phi_peak": q["friction_angle_peak"],
+        "phi_critical": q["friction_angle_critical"],
+        "drift": q["critical_drift"],
+        "psi_max": q["dilatancy_angle"],
+        "e50_mpa": q["e50"] / 1e6,
+        "q_p_peak": q["stress_ratio_peak"],
+        "inertial": q["inertial_number"],
+        "steps": res.meta["steps"],
+        "seconds": round(time.perf_counter() - t, 1),
+        "flags": "; ".join(res.flags),
+    }
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def _table(title, rows, keys) -> str:
+    out = [f"### {title}", "", "| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    for r in rows:
+        out.append("| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")
+    return "\n".join(out)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--packs", type=int, default=5)
+    ap.add_argument("--size", type=float, default=5.0)
+    ap.add_argument("--spheres", type=int, nargs="*", default=[1, 4, 8, 16, 40])
+    ap.add_argument("--quick", action="store_true", help="one pack, strain 0.05, no sweeps")
+    ap.add_argument("--json", default=str(HERE / "results" / "mechanics.json"))
+    ap.add_argument("--markdown", default=str(HERE / "results" / "mechanics.md"))
+    a = ap.parse_args()
+    if a.quick:
+        TEST["strain"] = 0.05
+        a.packs, a.spheres = 1, []
+    snow = grainforge.data.snow().data
+    seg = segment(snow, denoise=3, min_size=32, h=0.5, sigma=1.0, split="distance")
+    sample = from_segmentation(seg)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        ref, ref_relax = cell_of(seg.labels, a.size, 24, work)
+        rows.append(triaxial("scan", ref, work))
+        for seed in range(1, a.packs + 1):
+            pack = generate(sample, snow.shape, template=32, overlap=8, k=4, levels=2, rng=seed)
+            cell, _ = cell_of(pack.labels, a.size, 24, work)
+            rows.append(triaxial(f"generated {seed}", cell, work))
+        settings = []
+        if not a.quick:
+            settings.append(triaxial("scan, half the strain rate", ref, work, inertial_number=5e-4))
+            for n in a.spheres:
+                cell, _ = cell_of(seg.labels, a.size, n, work)
+                settings.append(triaxial(f"scan, {n} spheres", cell, work))
+    gen = [r for r in rows if r["run"].startswith("generated")]
+    keys = ["phi_peak", "phi_critical", "psi_max", "e50_mpa", "porosity"]
+    spread = {
+        k: {
+            "mean": float(np.mean([r[k] for r in gen])),
+            "std": float(np.std([r[k] for r in gen], ddof=1)) if len(gen) > 1 else 0.0,
+        }
+        for k in keys
+    }
+    cols = [
+        "run",
+        "bodies",
+        "spheres",
+        "porosity",
+        "phi_peak",
+        "phi_critical",
+        "drift",
+        "psi_max",
+        "e50_mpa",
+        "q_p_peak",
+        "inertial",
+        "steps",
+        "seconds",
+        "flags",
+    ]
+    md = [f"*Measured {date.today().isoformat()}; reproduce with `python benchmarks/mechanics.py`*", ""]
+    md.append(_table("the scan's grains and packs generated from it, the same triaxial", rows, cols))
+    md += ["", "| quantity | scan | generated: mean | std | (scan - mean) / std |", "|---|---|---|---|---|"]
+    for k in keys:
+        s, m = rows[0][k], spread[k]
+        z = (s - m["mean"]) / m["std"] if m["std"] > 0 else float("nan")
+        md.append(f"| {k} | {s:.4g} | {m['mean']:.4g} | {m['std']:.3g} | {z:.2f} |")
+    if settings:
+        md += ["", _table("the reference's test settings and clump spheres", [rows[0], *settings], cols)]
+    text = "\n".join(md) + "\n"
+    print(text)
+    Path(a.markdown).write_text(text)
+    Path(a.json).write_text(json.dumps({"rows": rows, "settings": settings, "spread": spread, "test": TEST}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
