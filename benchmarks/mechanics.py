@@ -13,6 +13,8 @@ Each run alone: run it on an idle machine (about 30 minutes here).
 
 Run:  python benchmarks/mechanics.py [--packs 5] [--size 5] [--spheres 1 4 8 16 40] [--quick]
       [--json benchmarks/results/mechanics.json] [--markdown benchmarks/results/mechanics.md]
+      [--tradeoffs benchmarks/results/tradeoffs.json] [--from-json JSON]
+(the clump sweep becomes the "study" curve of the report's error-against-run-time page, in tradeoffs.json)
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from grainforge.study import cut_cell, run_study  # noqa: E402
 #: the demo's test: E 2000 times the confining stress
 TEST = dict(test="triaxial", confining=1e5, strain=0.2, inertial_number=1e-3, young=2e8, friction=0.5, threads=2)
 UNIT = 1e-3  # metres per voxel, as the demo
+CURVES = HERE / "results" / "mechanics"  # each run's study.csv
 
 
 def cell_of(labels, size: float, spheres: int, workdir: Path):
@@ -70,7 +73,11 @@ def build_poses_identity(bodies):
 
 def triaxial(label: str, cell, workdir: Path, **over) -> dict:
     t = time.perf_counter()
-    res = run_study(cell, workdir=workdir / label.replace(" ", "_"), unit=UNIT, **{**TEST, **over})
+    name = label.replace(" ", "_").replace(",", "")
+    res = run_study(cell, workdir=workdir / name, unit=UNIT, **{**TEST, **over})
+    CURVES.mkdir(parents=True, exist_ok=True)
+    res.save(workdir / name)
+    (CURVES / f"{name}.csv").write_bytes((workdir / name / "study.csv").read_bytes())
     q, c = res.quantities, res.curve
     shear = next(i for i, s in enumerate(c["stage"]) if s == "shear")
     row = {
@@ -93,6 +100,41 @@ def triaxial(label: str, cell, workdir: Path, **over) -> dict:
     return row
 
 
+def tradeoff_curve(rows, settings) -> dict:
+    """The study's curve for the report's "Error against run time" (``tradeoffs.json``'s ``stages.study``): the
+    scan's triaxial per clump spheres, its errors against the finest clumps', its seconds per body."""
+    sweep = {24: rows[0]}
+    for r in settings:
+        if r["run"].endswith(" spheres"):
+            sweep[int(r["run"].split(",")[1].split()[0])] = r
+    finest = sweep[max(sweep)]
+    points = []
+    for n, r in sorted(sweep.items()):
+        points.append(
+            {
+                "setting": n,
+                "seconds": r["seconds"],
+                "cost": r["seconds"] / r["bodies"],
+                "default": n == 24,
+                "errors": {
+                    "phi_peak_error": abs(r["phi_peak"] - finest["phi_peak"]),
+                    "phi_critical_error": abs(r["phi_critical"] - finest["phi_critical"]),
+                    "e50_error": abs(r["e50_mpa"] / finest["e50_mpa"] - 1.0),
+                    "steps": r["steps"],
+                },
+            }
+        )
+    return {"grains": rows[0]["bodies"], "demo": 24, "knobs": [{"knob": "spheres", "default": 24, "points": points}]}
+
+
+def update_tradeoffs(path: Path, curve: dict) -> None:
+    """Put the study's curve into benchmarks/tradeoffs.py's JSON (its other stages left as they are)."""
+    data = json.loads(path.read_text()) if path.is_file() else {"stages": {}}
+    data.setdefault("stages", {})["study"] = curve
+    data.setdefault("dates", {})["study"] = date.today().isoformat()
+    path.write_text(json.dumps(data, indent=1))
+
+
 def _table(title, rows, keys) -> str:
     out = [f"### {title}", "", "| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     for r in rows:
@@ -108,12 +150,18 @@ def main():
     ap.add_argument("--quick", action="store_true", help="one pack, strain 0.05, no sweeps")
     ap.add_argument("--json", default=str(HERE / "results" / "mechanics.json"))
     ap.add_argument("--markdown", default=str(HERE / "results" / "mechanics.md"))
+    ap.add_argument("--tradeoffs", default=str(HERE / "results" / "tradeoffs.json"), help="'' for none")
+    ap.add_argument("--from-json", help="no runs: the tables and the tradeoff curve from this JSON of an earlier run")
     a = ap.parse_args()
+    if a.from_json:
+        old = json.loads(Path(a.from_json).read_text())
+        report(old["rows"], old["settings"], a)
+        return
     if a.quick:
         TEST["strain"] = 0.05
         a.packs, a.spheres = 1, []
     snow = grainforge.data.snow().data
-    seg = segment(snow, denoise=3, min_size=32, h=0.5, sigma=1.0, split="distance")
+    seg = segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
     sample = from_segmentation(seg)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -130,31 +178,20 @@ def main():
             for n in a.spheres:
                 cell, _ = cell_of(seg.labels, a.size, n, work)
                 settings.append(triaxial(f"scan, {n} spheres", cell, work))
+    report(rows, settings, a)
+
+
+def report(rows, settings, a) -> None:
+    """The tables (markdown), the JSON and the tradeoff curve of the runs."""
     gen = [r for r in rows if r["run"].startswith("generated")]
     keys = ["phi_peak", "phi_critical", "psi_max", "e50_mpa", "porosity"]
-    spread = {
-        k: {
-            "mean": float(np.mean([r[k] for r in gen])),
-            "std": float(np.std([r[k] for r in gen], ddof=1)) if len(gen) > 1 else 0.0,
-        }
-        for k in keys
-    }
-    cols = [
-        "run",
-        "bodies",
-        "spheres",
-        "porosity",
-        "phi_peak",
-        "phi_critical",
-        "drift",
-        "psi_max",
-        "e50_mpa",
-        "q_p_peak",
-        "inertial",
-        "steps",
-        "seconds",
-        "flags",
-    ]
+
+    def sd(k):
+        return float(np.std([r[k] for r in gen], ddof=1)) if len(gen) > 1 else 0.0
+
+    spread = {k: {"mean": float(np.mean([r[k] for r in gen])), "std": sd(k)} for k in keys}
+    cols = ["run", "bodies", "spheres", "porosity", "phi_peak", "phi_critical", "drift", "psi_max", "e50_mpa"]
+    cols += ["q_p_peak", "inertial", "steps", "seconds", "flags"]
     md = [f"*Measured {date.today().isoformat()}; reproduce with `python benchmarks/mechanics.py`*", ""]
     md.append(_table("the scan's grains and packs generated from it, the same triaxial", rows, cols))
     md += ["", "| quantity | scan | generated: mean | std | (scan - mean) / std |", "|---|---|---|---|---|"]
@@ -168,6 +205,8 @@ def main():
     print(text)
     Path(a.markdown).write_text(text)
     Path(a.json).write_text(json.dumps({"rows": rows, "settings": settings, "spread": spread, "test": TEST}, indent=1))
+    if a.tradeoffs and any(r["run"].endswith(" spheres") for r in settings):
+        update_tradeoffs(Path(a.tradeoffs), tradeoff_curve(rows, settings))
 
 
 if __name__ == "__main__":

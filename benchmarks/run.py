@@ -15,6 +15,7 @@ BENCHMARKS = [
     "settle_start.py",  # the demo's bodies: run `make demo` first
     "validate.py",
     "tradeoffs.py",  # error against run time, every stage (about 25 minutes)
+    "mechanics.py",  # the scan against generated packs in the same triaxial (about 30 minutes)
     "settle_scale.py",  # about 34 000 grains with LAMMPS under MPI (about an hour)
 ]
 ARGS = {"validate.py": ["--n", "5"]}  # 5 realizations here (about 20 minutes); its own default is 50

@@ -382,6 +382,12 @@ def main(argv=None):
         old = json.loads((args.out / "tradeoffs.json").read_text())
         out["stages"] = old["stages"]
         out["dates"] = old.get("dates", {name: old["date"] for name in old["stages"]})
+    if (args.out / "tradeoffs.json").is_file():  # curves other scripts measure (mechanics.py's "study") stay
+        old = json.loads((args.out / "tradeoffs.json").read_text())
+        for name, curve in old.get("stages", {}).items():
+            if name not in STAGES:
+                out["stages"][name] = curve
+                out.setdefault("dates", {})[name] = old.get("dates", {}).get(name, old.get("date"))
     for stage in [s for s in STAGES if s in args.stages]:
         out.setdefault("dates", {})[stage] = out["date"]
         t0 = time.perf_counter()

@@ -178,6 +178,15 @@ def test_bad_study_values_in_a_scene_stop_at_parse(tmp_path):
             plan(parse_scene(scene))
 
 
+def test_a_young_modulus_too_soft_for_the_stress_is_refused_before_the_engine():
+    with pytest.raises(InputError, match=r"young = 1e\+06 Pa is 10 times the test's largest stress"):
+        run_study(_cubic(n=3), workdir="unused", young=1e6, confining=1e5)
+    lost = _cubic(n=3)
+    lost.centers[0, 0] = np.nan
+    with pytest.raises(InputError, match="poses that are not finite"):
+        run_study(lost, workdir="unused", young=1e8)
+
+
 def test_a_study_needs_a_settled_interior_and_bodies():
     from grainforge import containers
 
@@ -212,15 +221,25 @@ def test_the_interior_cube_of_a_cylinder_keeps_off_its_walls():
 
 
 # ------------------------------------------------------------------------------ in YADE
-def test_a_cubic_array_of_hertz_spheres_follows_hertz_isotropically_and_oedometrically(tmp_path):
+@pytest.mark.parametrize(
+    "young, stresses, tests",
+    [
+        (1e8, (2e4, 5e4, 1e5), ("isotropic", "oedometer")),
+        (1e6, (2.5e3, 5e3, 1e4), ("isotropic",)),  # soft: overlaps of 7 % of the diameter
+        (7e10, (2e4, 5e4, 1e5), ("isotropic",)),  # quartz-stiff
+    ],
+)
+def test_a_cubic_array_of_hertz_spheres_follows_hertz_isotropically_and_oedometrically(
+    tmp_path, young, stresses, tests
+):
     """Frictionless equal spheres on a simple cubic lattice: the wall stress at every held stage against the
-    stress Hertz's law gives at the measured strain, within 2 %."""
+    stress Hertz's law gives at the measured strain, within 2 %, for Young's moduli from 1e6 to 7e10 Pa."""
     require_engine("yade")
     n, r_mm = 4, 1.0
     pack = _cubic(n=n, r=r_mm)
-    young, nu = 1e8, 0.3
-    kw = dict(young=young, poisson=nu, friction=0.0, law="hertz", stresses=(2e4, 5e4, 1e5), tolerance=0.004)
-    for test in ("isotropic", "oedometer"):
+    nu = 0.3
+    kw = dict(young=young, poisson=nu, friction=0.0, law="hertz", stresses=stresses, tolerance=0.004)
+    for test in tests:
         res = run_study(pack, workdir=tmp_path / test, unit=1e-3, test=test, unload=False, threads=1, **kw)
         assert res.meta["finished"], res.flags
         c = res.curve
@@ -253,10 +272,11 @@ def _random_pack(n=160, seed=0):
 
 
 def test_a_random_packs_peak_friction_angle_rises_with_its_friction(tmp_path):
+    """Friction 0 to 1: each test stays in its cell and the peak friction angle rises with the friction."""
     require_engine("yade")
     pack = _random_pack()
     got = {}
-    for mu in (0.1, 0.5):
+    for mu in (0.0, 0.5, 1.0):
         res = run_study(
             pack, workdir=tmp_path / f"mu{mu}", unit=1e-3, test="triaxial", confining=1e5, young=1e8,
             friction=mu, strain=0.08, threads=1,
@@ -264,7 +284,7 @@ def test_a_random_packs_peak_friction_angle_rises_with_its_friction(tmp_path):
         assert res.meta["finished"], res.flags
         assert res.quantities["lateral_error"] < 0.02  # the servo walls hold the confining stress
         got[mu] = res.quantities["friction_angle_peak"]
-    assert got[0.5] > got[0.1] + 3.0, got
+    assert got[0.0] + 3.0 < got[0.5] < got[1.0], got
 
 
 def test_the_study_stage_writes_its_curve_quantities_figure_report_and_a_deck_that_runs(tmp_path):
@@ -313,3 +333,34 @@ def test_the_study_stage_writes_its_curve_quantities_figure_report_and_a_deck_th
     )
     assert ran.returncode == 0, ran.stdout[-2000:] + ran.stderr[-2000:]
     assert json.loads((deck / "again.json").read_text())["steps"] == 300
+
+
+def test_clumps_with_members_a_tenth_of_their_largest_stay_in_the_cell(tmp_path):
+    """Each body a sphere with a ten times smaller one on its surface: the triaxial stays in its cell."""
+    require_engine("yade")
+    rng = np.random.default_rng(2)
+    g = 1.2 + 2.6 * np.arange(3)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    centres = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+    out = []
+    for k, c in enumerate(centres):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        v = 4 / 3 * np.pi
+        out.append(
+            Body(
+                label=k + 1,
+                centers=np.array([c, c + 0.95 * d]),
+                radii=np.array([1.0, 0.1]),
+                volume=v,
+                centroid=c,
+                inertia=np.eye(3) * 0.4 * v,
+                vertices=np.zeros((0, 3)),
+                faces=np.zeros((0, 3), int),
+                errors={},
+            )
+        )
+    bodies = BodySet.from_bodies(out)
+    res = run_study(bodies, workdir=tmp_path, unit=1e-3, young=1e8, strain=0.03, friction=1.0, threads=1)
+    assert res.meta["finished"], res.flags
+    assert np.all(np.isfinite(res.curve["sigma_z"])) and res.quantities["friction_angle_peak"] > 0

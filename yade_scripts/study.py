@@ -18,7 +18,8 @@ target and the unbalanced force is below ``unbalanced``.
 
 OUT (JSON): records (step, time, stage, the six walls' inner-face positions and normal forces (N, > 0
 compressive), clump-clump contacts, kinetic energy, unbalanced force), stages (name, target, step at its
-end, held), steps, the timestep, the clumps' total solid volume and mass.
+end, held), steps, the timestep, the clumps' total solid volume and mass, the clumps whose centre ended
+outside the walls (escaped), the largest kinetic energy recorded.
 """
 
 import json
@@ -248,8 +249,16 @@ elif test == "oedometer":
 else:
     raise SystemExit("grainforge study: unknown test %r" % test)
 
+x = faces()
+escaped = []
+for i, c in enumerate(clumps):
+    pos = O.bodies[c].state.pos
+    if not all(math.isfinite(v) for v in pos) or any(pos[a] < x[2 * a] or pos[a] > x[2 * a + 1] for a in range(3)):
+        escaped.append(i)
 out = {
     "steps": O.iter,
+    "escaped": escaped,
+    "kinetic_max": max((r["kinetic"] for r in records), default=0.0),
     "dt": O.dt,
     "finished": bool(ok),
     "blown": blown(),

@@ -24,6 +24,7 @@ TRADEOFF_AXES = {
     "bodies": ("imprecision_median", "1 - clump precision (median)", "seconds per grain"),
     "settle": ("max_penetration_over_deq", "deepest overlap / d_eq", "steps"),
     "flow": ("k_error", "|k / k(finest) - 1| or k spread (cv)", "seconds"),
+    "study": ("phi_peak_error", "|peak friction angle - finest clumps'| (deg)", "seconds per body"),
 }
 
 
@@ -78,6 +79,8 @@ TRADEOFF_LABELS = {
     "dem_cost": "DEM cost: spheres per grain / (r_min / r_eq)",
     "porosity_change": "|porosity - the most careful setting's|",
     "steps": "steps",
+    "phi_critical_error": "|critical friction angle - finest clumps'| (deg)",
+    "e50_error": "|E50 / E50(finest clumps) - 1|",
 }
 
 
@@ -105,7 +108,9 @@ def tradeoff_section(summary: dict, tradeoffs, folder: Path) -> list[str]:
     curves = tradeoffs
     if curves is not None and not isinstance(curves, dict):
         curves = json.loads(Path(curves).read_text())
-    drawn = [s for s in here if curves and curves.get("stages", {}).get(s, {}).get("knobs")]
+    # the study's curve (its clumps' spheres) is drawn without this run on it: no finer run to measure it by
+    ran = [*here, *(["study"] if "study" in summary else [])]
+    drawn = [s for s in ran if curves and curves.get("stages", {}).get(s, {}).get("knobs")]
     if not drawn:
         lines += ["", "No benchmark curves to place this run on: run `python benchmarks/tradeoffs.py` in a checkout."]
         return lines

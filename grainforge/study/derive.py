@@ -163,6 +163,8 @@ def triaxial_quantities(c: dict, *, confining: float, window: float = CRITICAL_W
     psi = []
     for k in range(ea.size):
         near = np.abs(ea - ea[k]) <= 0.5 * smooth
+        if np.count_nonzero(near) < 5 or np.ptp(ea[near]) < 0.5 * smooth:
+            continue  # the test's ends, or a jump: too little strain for a slope
         d = _slope(ea[near], ev[near])
         if np.isfinite(d):
             psi.append(np.degrees(np.arcsin(np.clip(-d / (2.0 - d), -1.0, 1.0))))

@@ -24,6 +24,9 @@ log = logging.getLogger(__name__)
 DT_FACTOR = 0.2
 #: records over a triaxial's shear
 SHEAR_RECORDS = 200
+#: young must be at least this many times the largest stress: Hertz overlaps d / D ~ (p / E*)^(2/3) stay
+#: under about a tenth of the diameter
+MIN_YOUNG_OVER_STRESS = 100.0
 #: the critical state is reached when the friction angle moves less than this (degrees) over its window
 CRITICAL_DRIFT = 1.0
 #: a held stage's stress may depart this much (relative) from its target before the result is marked
@@ -197,6 +200,16 @@ def run_study(
         raise InputError(f"a study needs at least {MIN_BODIES} bodies in its cell, got {len(bodies)}")
     if not (isinstance(unit, (int, float)) and np.isfinite(unit) and unit > 0):
         raise InputError(f"unit must be a positive number of metres per pack length unit, got {unit!r}")
+    ratio = o.young_modulus() / o.largest_stress
+    if ratio < MIN_YOUNG_OVER_STRESS:
+        raise InputError(
+            f"[study] young = {o.young_modulus():.3g} Pa is {ratio:.3g} times the test's largest stress "
+            f"({o.largest_stress:.3g} Pa): contacts would overlap by more than a tenth of a grain; give young at "
+            f"least {MIN_YOUNG_OVER_STRESS:g} times the stress ({MIN_YOUNG_OVER_STRESS * o.largest_stress:.3g} Pa) "
+            f"or a lower stress"
+        )
+    if not np.all(np.isfinite(bodies.centers)):
+        raise InputError("the study's bodies have poses that are not finite (lost by an engine): settle them again")
     si = scaled(bodies, unit)
     lo, hi = cell_box(si)
     d50 = float(np.median(2.0 * si.equivalent_radius))
@@ -209,6 +222,12 @@ def run_study(
         progress=(_expected_steps(o, cfg), f"study ({o.test}, yade)") if progress else None,
     )  # fmt: skip
     seconds = time.perf_counter() - t0
+    if raw.get("escaped"):
+        raise EngineError(
+            f"{len(raw['escaped'])} of {len(si)} bodies left the {o.test}'s cell in YADE (dt {dt:.3g} s, E "
+            f"{o.young_modulus():.3g} Pa): the contacts were too stiff for the timestep or the walls too fast; give "
+            f"a smaller inertial_number or a softer young; log: {run.log}"
+        )
     if raw.get("blown"):
         raise EngineError(
             f"the {o.test} blew up in YADE (kinetic energy not finite after {raw['steps']} steps, dt {dt:.3g} s): "
