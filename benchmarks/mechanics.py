@@ -100,6 +100,30 @@ def triaxial(label: str, cell, workdir: Path, **over) -> dict:
     return row
 
 
+def rederive(row: dict) -> dict:
+    """A run's quantities derived again from its saved curve (``results/mechanics/NAME.csv``), by this checkout's
+    `grainforge.study.triaxial_quantities`."""
+    import csv
+
+    from grainforge.study import triaxial_quantities
+
+    path = CURVES / f"{row['run'].replace(' ', '_').replace(',', '')}.csv"
+    if not path.is_file():
+        return row
+    shear = [r for r in csv.DictReader(path.open()) if r["stage"] == "shear"]
+    keys = ("axial_strain", "volumetric_strain", "sigma_x", "sigma_y", "sigma_z", "p", "q", "inertial_number")
+    q = triaxial_quantities({k: np.array([float(r[k]) for r in shear]) for k in keys}, confining=TEST["confining"])
+    return {
+        **row,
+        "phi_peak": q["friction_angle_peak"],
+        "phi_critical": q["friction_angle_critical"],
+        "drift": q["critical_drift"],
+        "psi_max": q["dilatancy_angle"],
+        "e50_mpa": q["e50"] / 1e6,
+        "q_p_peak": q["stress_ratio_peak"],
+    }
+
+
 def tradeoff_curve(rows, settings) -> dict:
     """The study's curve for the report's "Error against run time" (``tradeoffs.json``'s ``stages.study``): the
     scan's triaxial per clump spheres, its errors against the finest clumps', its seconds per body."""
@@ -155,7 +179,7 @@ def main():
     a = ap.parse_args()
     if a.from_json:
         old = json.loads(Path(a.from_json).read_text())
-        report(old["rows"], old["settings"], a)
+        report([rederive(r) for r in old["rows"]], [rederive(r) for r in old["settings"]], a)
         return
     if a.quick:
         TEST["strain"] = 0.05

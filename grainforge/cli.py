@@ -74,7 +74,7 @@ def _cmd_report(args) -> int:
             f"{out}: stages {', '.join(stale)} are not cached (the scene or grainforge changed since); "
             "pass --rerun to run them, or `grainforge run` the scene"
         )
-    summary = run(scene, progress=not args.quiet)
+    summary = run(scene, progress=not args.quiet, page=True)
     print(f"wrote {summary['report']['path']}")
     return 0
 

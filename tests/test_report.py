@@ -49,6 +49,10 @@ def test_report_page_from_a_scene_and_rebuilt_from_the_cache(tmp_path, small_sno
     assert main(["report", str(out), "-q"]) == 0
     assert page.read_text() == text.replace("| False |", "| True |")
     assert json.loads((out / "summary.json").read_text())["generate"]["cached"]
+    # and again with the page there and every stage cached: the page is written again, not skipped
+    assert main(["report", str(out), "-q"]) == 0
+    assert page.read_text() == text.replace("| False |", "| True |")
+    assert "![error against run time](report/tradeoffs.png)" in text  # the checkout's curves found
 
 
 def test_report_of_a_folder_that_is_not_an_output(tmp_path, capsys):

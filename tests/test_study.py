@@ -272,14 +272,15 @@ def _random_pack(n=160, seed=0):
 
 
 def test_a_random_packs_peak_friction_angle_rises_with_its_friction(tmp_path):
-    """Friction 0 to 1: each test stays in its cell and the peak friction angle rises with the friction."""
+    """A dense random sphere pack (consolidated without friction), sheared at friction 0 to 1: each test stays
+    in its cell and the peak friction angle rises with the friction."""
     require_engine("yade")
     pack = _random_pack()
     got = {}
     for mu in (0.0, 0.5, 1.0):
         res = run_study(
             pack, workdir=tmp_path / f"mu{mu}", unit=1e-3, test="triaxial", confining=1e5, young=1e8,
-            friction=mu, strain=0.08, threads=1,
+            friction=mu, consolidation_friction=0.0, strain=0.08, threads=1,
         )  # fmt: skip
         assert res.meta["finished"], res.flags
         assert res.quantities["lateral_error"] < 0.02  # the servo walls hold the confining stress
@@ -364,3 +365,39 @@ def test_clumps_with_members_a_tenth_of_their_largest_stay_in_the_cell(tmp_path)
     res = run_study(bodies, workdir=tmp_path, unit=1e-3, young=1e8, strain=0.03, friction=1.0, threads=1)
     assert res.meta["finished"], res.flags
     assert np.all(np.isfinite(res.curve["sigma_z"])) and res.quantities["friction_angle_peak"] > 0
+
+
+def test_the_linear_law_on_a_cubic_array_follows_k_n_equal_e_r(tmp_path):
+    """YADE's linear law (k_n = E r between equal spheres, and at the walls): the wall stress at each held stage
+    against n^2 E r d / A, within 2 %."""
+    require_engine("yade")
+    n, r = 4, 1e-3
+    young = 1e7
+    res = run_study(
+        _cubic(n=n, r=1.0), workdir=tmp_path, unit=1e-3, test="isotropic", stresses=(1e4, 2e4), law="linear",
+        young=young, friction=0.0, tolerance=0.004, threads=1,
+    )  # fmt: skip
+    c = res.curve
+    lateral = (1 - c["volumetric_strain"]) / (1 - c["axial_strain"])
+    for st in res.meta["stages"]:
+        i = max(k for k, s in enumerate(c["stage"]) if s == st["name"])
+        delta = 2 * r * n * c["axial_strain"][i] / (n + 1)
+        want = n * n * young * r * delta / ((2 * r * n) ** 2 * lateral[i])
+        assert c["sigma_z"][i] == pytest.approx(want, rel=0.02), st["name"]
+
+
+def test_the_report_finds_the_checkouts_tradeoff_curves_with_the_study(tmp_path):
+    """tradeoffs = "auto" is this checkout's benchmarks/results/tradeoffs.json, which holds the study's curve."""
+    import json
+
+    from grainforge.scene import parse_scene
+    from grainforge.scene.stages.report import tradeoffs_file
+
+    from conftest import ROOT
+
+    scene = tmp_path / "s.toml"
+    scene.write_text('output = "out"\noutputs = ["figure"]\n[input]\npath = "grainforge:snow"\n')
+    path = tradeoffs_file(parse_scene(scene))
+    assert path == ROOT / "benchmarks" / "results" / "tradeoffs.json"
+    study = json.loads(path.read_text())["stages"]["study"]
+    assert [p["setting"] for p in study["knobs"][0]["points"]] == [1, 4, 8, 16, 24, 40]

@@ -2,7 +2,8 @@
 
 Usage: yade -n -x study.py CONFIG.json   (run in the folder that holds the files CONFIG names)
 
-CONFIG (SI units): material {young, poisson, density, friction, restitution}, law ("hertz":
+CONFIG (SI units): material {young, poisson, density, friction, restitution}, consolidation_friction (the
+grains' friction until the consolidation is held, null: their own), law ("hertz":
 Hertz-Mindlin with Coulomb friction, ``Law2_ScGeom_MindlinPhys_Mindlin``; "linear": k_n = E r,
 ``Law2_ScGeom_FrictPhys_CundallStrack``), wall_friction, box [[x0, y0, z0], [x1, y1, z1]] (the walls'
 inner faces at the start), test ("triaxial", "oedometer" or "isotropic"), confining (Pa), stresses (Pa,
@@ -56,8 +57,11 @@ thick = 0.1 * min(size)
 wall_mat = O.materials.append(
     FrictMat(young=m["young"], poisson=m["poisson"], density=0.0, frictionAngle=math.atan(cfg["wall_friction"]))
 )
+# the grains consolidate at consolidation_friction (0: a dense sample), then shear at their friction
+mu_setup = cfg.get("consolidation_friction")
+mu_setup = m["friction"] if mu_setup is None else float(mu_setup)
 grain_mat = O.materials.append(
-    FrictMat(young=m["young"], poisson=m["poisson"], density=m["density"], frictionAngle=math.atan(m["friction"]))
+    FrictMat(young=m["young"], poisson=m["poisson"], density=m["density"], frictionAngle=math.atan(mu_setup))
 )
 # the six walls first (ids 0-5: x-, x+, y-, y+, z-, z+), each overlapping its neighbours' edges
 walls = []
@@ -173,6 +177,14 @@ stages = []
 budget = int(cfg["max_steps"])
 
 
+def set_friction(mu):
+    """The grains' friction from now on, on the material and on every contact between two grains."""
+    O.materials[grain_mat].frictionAngle = math.atan(mu)
+    for i in O.interactions:
+        if i.isReal and i.id1 in member_of and i.id2 in member_of:
+            i.phys.tangensOfFrictionAngle = mu
+
+
 def blown():
     ke = gy.kinetic_energy(clumps)
     return not math.isfinite(ke)
@@ -206,6 +218,9 @@ record()  # the cell as cut: the strains' origin
 if test == "triaxial":
     p0 = float(cfg["confining"])
     ok = hold("consolidate", [p0, p0, p0], 7)
+    if ok and mu_setup != m["friction"]:
+        set_friction(m["friction"])
+        ok = hold("friction %g" % m["friction"], [p0, p0, p0], 7)
     if ok:
         stage["name"] = "shear"
         triax.stressMask = 3
@@ -229,6 +244,8 @@ if test == "triaxial":
         stages.append({"name": "shear", "target": [p0, p0, None], "step": O.iter, "held": reached})
         ok = reached
 elif test == "isotropic":
+    if mu_setup != m["friction"]:
+        set_friction(m["friction"])
     for p in cfg["stresses"]:
         ok = hold("p=%g" % p, [p, p, p], 7)
         if not ok:
@@ -237,6 +254,9 @@ elif test == "oedometer":
     p0 = float(cfg["stresses"][0])
     # the sample is set up at the first stress isotropically, then the lateral walls stop
     ok = hold("set-up", [p0, p0, p0], 7)
+    if ok and mu_setup != m["friction"]:
+        set_friction(m["friction"])
+        ok = hold("friction %g" % m["friction"], [p0, p0, p0], 7)
     triax.strainDamping = 0.0  # the lateral walls stop at once
     path = list(cfg["stresses"])
     if cfg.get("unload", True):

@@ -27,7 +27,7 @@ __all__ = ["run"]
 log = logging.getLogger(__name__)
 
 
-def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None) -> dict:
+def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None, page: bool = False) -> dict:
     """Run the stages a scene needs (cached ones are loaded, not rerun) and write its outputs.
 
     One run per output folder at a time (`grainforge.io.guard.OutputLock`); before any work, outputs that
@@ -42,6 +42,8 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
         Progress bars.
     output : path-like, optional
         The output folder instead of the scene's.
+    page : bool
+        Write the report page even when every stage was cached and the page is there (``grainforge report``).
 
     Returns
     -------
@@ -53,7 +55,7 @@ def run(scene: Scene | str | os.PathLike, *, progress: bool = False, output=None
     if not isinstance(scene, Scene):
         scene = parse_scene(scene, output=output)
     with OutputLock(scene.output):
-        return _run_locked(scene, progress)
+        return _run_locked(scene, progress, page)
 
 
 def _input_files(scene: Scene) -> list[Path]:
@@ -286,7 +288,7 @@ def _write_page(run: _Run, summary: dict) -> Path:
     )
 
 
-def _run_locked(scene: Scene, progress: bool) -> dict:
+def _run_locked(scene: Scene, progress: bool, page: bool = False) -> dict:
     """The run under the output lock: the plan, its stages, the outputs published, the page, the summary."""
     steps = plan(scene)
     ctx = Context(scene.scene_dir, progress=progress, params=scene.params)
@@ -302,7 +304,8 @@ def _run_locked(scene: Scene, progress: bool) -> dict:
     _run_steps(run, summary, progress)
     written, published = _publish_outputs(run, manifest)
     report_current = (
-        all(s.cached for s in steps)
+        not page
+        and all(s.cached for s in steps)
         and not published
         and all((scene.output / n).exists() and not manifest.foreign(n) for n in ("report.md", "report"))
     )

@@ -166,8 +166,8 @@ def triaxial_quantities(c: dict, *, confining: float, window: float = CRITICAL_W
         if np.count_nonzero(near) < 5 or np.ptp(ea[near]) < 0.5 * smooth:
             continue  # the test's ends, or a jump: too little strain for a slope
         d = _slope(ea[near], ev[near])
-        if np.isfinite(d):
-            psi.append(np.degrees(np.arcsin(np.clip(-d / (2.0 - d), -1.0, 1.0))))
+        if np.isfinite(d) and d <= 1.0:  # past 1 the sides shrink as well: no angle (|sin psi| > 1)
+            psi.append(np.degrees(np.arcsin(-d / (2.0 - d))))
     dq = (s1 - s3) - (s1[0] - s3[0])
     half = 0.5 * float(dq.max())
     k = int(np.argmax(dq >= half))

@@ -51,6 +51,9 @@ class StudyOptions:
         The grains' Poisson's ratio, friction coefficient, density (kg/m^3) and restitution.
     wall_friction : float
         The friction coefficient of the cell's walls.
+    consolidation_friction : float or None
+        The grains' friction while they consolidate (0: as dense as they pack; None: their own ``friction``);
+        the shear (or the oedometer's loading) is at ``friction``.
     damping : float
         YADE's local (non-viscous) damping of the grains' motion.
     size : float or "auto"
@@ -83,6 +86,7 @@ class StudyOptions:
     density: float = 2650.0
     restitution: float = 0.5
     wall_friction: float = 0.0
+    consolidation_friction: float | None = None
     damping: float = 0.2
     size: float | str = "auto"
     tolerance: float = 0.01
@@ -123,6 +127,11 @@ class StudyOptions:
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                 raise InputError(f"[study] {k} must be a number >= 0, got {v!r}")
+        c = self.consolidation_friction
+        if c is not None and (
+            isinstance(c, bool) or not isinstance(c, (int, float)) or not (math.isfinite(c) and c >= 0)
+        ):
+            raise InputError(f"[study] consolidation_friction must be a number >= 0 or none, got {c!r}")
         if not 0 < self.restitution <= 1:
             raise InputError(f"[study] restitution must be in (0, 1], got {self.restitution!r}")
         if not 0 <= self.damping < 1:

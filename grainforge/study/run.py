@@ -136,6 +136,7 @@ def _config(o: StudyOptions, si: BodySet, dt: float, rate: float, size: float) -
         },
         "law": o.law,
         "wall_friction": o.wall_friction,
+        "consolidation_friction": o.consolidation_friction,
         "test": o.test,
         "confining": o.confining,
         "stresses": list(o.stresses),
@@ -287,6 +288,11 @@ def _result(o, raw, si, d50, dt, rate, seconds, lo, hi, unit) -> StudyResult:
         )
         if quantities["stress_error"] > STRESS_TOLERANCE:
             flags.append(f"not at the target stress: a step departed {quantities['stress_error']:.1%} from its target")
+    if np.nanmin(c["porosity"]) < 0:
+        flags.append(
+            "porosity below 0: the clumps' spheres hold less than their grains' volume (the porosity is the "
+            "grains'); give more spheres per clump"
+        )
     meta = {
         "test": o.test,
         "law": o.law,
@@ -295,6 +301,7 @@ def _result(o, raw, si, d50, dt, rate, seconds, lo, hi, unit) -> StudyResult:
         "strain": o.strain,
         "young": o.young_modulus(),
         "friction": o.friction,
+        "consolidation_friction": o.consolidation_friction,
         "poisson": o.poisson,
         "density": o.density,
         "dt": dt,

@@ -27,7 +27,7 @@ def tradeoffs_file(scene) -> Path | None:
     """
     p = scene.params["report"]["tradeoffs"]
     if p == "auto":
-        path = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "tradeoffs.json"
+        path = Path(__file__).resolve().parents[3] / "benchmarks" / "results" / "tradeoffs.json"
         return path if path.is_file() else None
     if not p:
         return None

@@ -35,6 +35,8 @@ def study_options_of(params, scene_params):
         if kw[k] == "settle":
             kw[k] = scene_params["settle"][k]
     kw["stresses"] = tuple(kw["stresses"]) if isinstance(kw["stresses"], list) else kw["stresses"]
+    if kw["consolidation_friction"] == "same":
+        kw["consolidation_friction"] = None
     return StudyOptions(**kw)
 
 
@@ -87,6 +89,12 @@ STUDY_STAGE = Stage(
         "friction": Param("settle", (str, int, float), "grain friction coefficient ('settle': [settle] friction)"),
         "density": Param("settle", (str, int, float), "kg/m^3 ('settle': [settle] density)", check=POSITIVE),
         "wall_friction": Param(0.0, NUM, "friction coefficient of the cell's walls", check=between(0, None)),
+        "consolidation_friction": Param(
+            "same",
+            (str, int, float),
+            "the grains' friction while they consolidate ('same': friction; 0: dense)",
+            check=between(0, None),
+        ),
         "damping": Param(0.2, NUM, "YADE's local damping", check=between(0, 1, hi_open=True)),
         "size": Param(
             "auto",
