@@ -172,8 +172,10 @@ def test_example_scene_is_valid():
         "check",
         "export",
         "flow",
+        "study",
     ]
     assert {"yade_deck", "liggghts_deck", "vtk", "flow", "defects", "refined_pack", "report"} <= set(scene.outputs)
+    assert {"study", "study_curve", "study_figure", "study_deck"} <= set(scene.outputs)  # the demo's triaxial
     assert scene.params["bodies"]["source"] == "refined"  # the demo's DEM bodies are the repaired grains
     only = parse_scene(Path(__file__).parent.parent / "examples" / "describe_only.toml")
     assert [st.stage for st in plan(only)] == ["input", "segment"]
