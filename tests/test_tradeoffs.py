@@ -100,10 +100,11 @@ def test_quick_generate_point_is_the_pack_the_stage_makes(quick):
 
 def test_committed_curves_cover_every_stage():
     """benchmarks/results/tradeoffs.json, which docs/benchmarks.md shows: every stage, four settings or more on
-    a knob of each (the 2D generate and flow included), all finite, the default marked once per knob."""
+    a knob of each (the 2D generate and flow included, and benchmarks/mechanics.py's study), all finite, the
+    default marked once per knob."""
     data = json.loads(RESULTS.read_text())
     assert not data["quick"]
-    assert set(data["stages"]) == set(STAGES)
+    assert set(data["stages"]) == set(STAGES) | {"study"}
     _check_shape(data, min_settings=4)
 
 
