@@ -313,24 +313,36 @@ def phantoms():
     return {"phantoms": rows, "snow_scales": srows}
 
 
+#: the settings the long-grain packs are generated with: the defaults, then the pack's grains named by the
+#: pasted ids (not the scan's watershed on the binary pack) with larger templates
+LONG_SETTINGS = (("resegment", "auto"), ("pasted", "auto"), ("pasted", 64), ("pasted", 96), ("pasted", 128))
+
+
 def long_packs():
-    """2D packs generated from the long-grain phantoms (aspect 3), defaults: KS of each shape descriptor
-    between the pack's whole grains and the phantom's whole grains (means over seeds)."""
+    """2D packs (400 x 400) generated from the tube phantoms (aspect 1 and 3), the defaults and `LONG_SETTINGS`:
+    KS of each shape descriptor between the pack's grains and the phantom's whole grains, the porosity error
+    (means over seeds)."""
     rows = []
     for aspect in (1.0, 3.0):
         ph = tube_scan(ndim=2, aspect=aspect, size=320, semi=4)
         sample = from_segmentation(segment(ph.image, region="auto", min_size=8))
-        got = []
-        for seed in SEEDS:
-            t = time.perf_counter()
-            pack = generate(sample, (400, 400), rng=seed)
-            err = pack_errors(sample, pack)
-            got.append([*[err["ks"][n] for n in sample.shape_names], time.perf_counter() - t])
-        m = np.mean(got, axis=0)
-        rows.append([aspect, pack.template[0], *[float(v) for v in m]])
+        for relabel, template in LONG_SETTINGS:
+            kw = {"relabel": relabel}
+            if template != "auto":
+                kw.update(template=template, overlap=template // 4)
+            got = []
+            for seed in SEEDS:
+                t = time.perf_counter()
+                pack = generate(sample, (400, 400), rng=seed, **kw)
+                err = pack_errors(sample, pack)
+                ks = [err["ks"][n] for n in sample.shape_names]
+                got.append([*ks, err["porosity"] - err["scan_porosity"], time.perf_counter() - t])
+            m = np.mean(got, axis=0)
+            rows.append([aspect, relabel, pack.template[0], *[float(v) for v in m]])
+            print(rows[-1], flush=True)
     table(
-        f"2D packs from tube phantoms, defaults (means over seeds {SEEDS})",
-        ["aspect", "template", *[f"KS {n}" for n in sample.shape_names], "seconds"],
+        f"2D packs from tube phantoms (means over seeds {SEEDS})",
+        ["aspect", "relabel", "template", *[f"KS {n}" for n in sample.shape_names], "porosity error", "seconds"],
         rows,
     )
     return rows
@@ -340,8 +352,13 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="the 2x case in 2D only")
     ap.add_argument("--seams", action="store_true", help="only the seam widths on the 2x scan (about 5 minutes)")
-    ap.add_argument("--phantoms", action="store_true", help="only the tube phantoms (about 6 minutes)")
+    ap.add_argument("--phantoms", action="store_true", help="only the tube phantoms (about 8 minutes)")
+    ap.add_argument("--long-packs", action="store_true", help="only the packs from the phantoms (about 3 minutes)")
     args = ap.parse_args()
+    if args.long_packs:
+        print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py --long-packs")
+        long_packs()
+        sys.exit(0)
     if args.phantoms:
         print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py --phantoms")
         res = {"date": date.today().isoformat(), **phantoms(), "long_packs": long_packs()}
