@@ -259,12 +259,12 @@ def test_a_cubic_array_of_hertz_spheres_follows_hertz_isotropically_and_oedometr
 
 
 def _random_pack(n=160, seed=0):
-    """Spheres of radius 1 mm +- 20 % at random, without overlaps, in a 22 mm box (a loose cloud)."""
+    """Spheres of radius 1 mm +- 20 % at random, without overlaps, in a 14 mm box (solid fraction 0.25)."""
     rng = np.random.default_rng(seed)
     centres, radii = [], []
     while len(centres) < n:
         r = rng.uniform(0.8, 1.2)
-        c = rng.uniform(r, 22.0 - r, 3)
+        c = rng.uniform(r, 14.0 - r, 3)
         if all(np.linalg.norm(c - o) >= r + q for o, q in zip(centres, radii)):
             centres.append(c)
             radii.append(r)
@@ -280,7 +280,7 @@ def test_a_random_packs_peak_friction_angle_rises_with_its_friction(tmp_path):
     for mu in (0.0, 0.5, 1.0):
         res = run_study(
             pack, workdir=tmp_path / f"mu{mu}", unit=1e-3, test="triaxial", confining=1e5, young=1e8,
-            friction=mu, consolidation_friction=0.0, strain=0.08, threads=1,
+            friction=mu, consolidation_friction=0.0, strain=0.05, threads=1,
         )  # fmt: skip
         assert res.meta["finished"], res.flags
         assert res.quantities["lateral_error"] < 0.02  # the servo walls hold the confining stress
