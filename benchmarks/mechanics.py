@@ -71,6 +71,18 @@ def build_poses_identity(bodies):
     return poses
 
 
+def _quantities(q: dict) -> dict:
+    """A row's columns from `grainforge.study.triaxial_quantities`."""
+    return {
+        "phi_peak": q["friction_angle_peak"],
+        "phi_critical": q["friction_angle_critical"],
+        "drift": q["critical_drift"],
+        "psi_max": q["dilatancy_angle"],
+        "e50_mpa": q["e50"] / 1e6,
+        "q_p_peak": q["stress_ratio_peak"],
+    }
+
+
 def triaxial(label: str, cell, workdir: Path, **over) -> dict:
     t = time.perf_counter()
     name = label.replace(" ", "_").replace(",", "")
@@ -85,12 +97,7 @@ def triaxial(label: str, cell, workdir: Path, **over) -> dict:
         "bodies": len(cell),
         "spheres": int(cell.radii.size),
         "porosity": float(c["porosity"][shear]),
-        "phi_peak": q["friction_angle_peak"],
-        "phi_critical": q["friction_angle_critical"],
-        "drift": q["critical_drift"],
-        "psi_max": q["dilatancy_angle"],
-        "e50_mpa": q["e50"] / 1e6,
-        "q_p_peak": q["stress_ratio_peak"],
+        **_quantities(q),
         "inertial": q["inertial_number"],
         "steps": res.meta["steps"],
         "seconds": round(time.perf_counter() - t, 1),
@@ -113,15 +120,7 @@ def rederive(row: dict) -> dict:
     shear = [r for r in csv.DictReader(path.open()) if r["stage"] == "shear"]
     keys = ("axial_strain", "volumetric_strain", "sigma_x", "sigma_y", "sigma_z", "p", "q", "inertial_number")
     q = triaxial_quantities({k: np.array([float(r[k]) for r in shear]) for k in keys}, confining=TEST["confining"])
-    return {
-        **row,
-        "phi_peak": q["friction_angle_peak"],
-        "phi_critical": q["friction_angle_critical"],
-        "drift": q["critical_drift"],
-        "psi_max": q["dilatancy_angle"],
-        "e50_mpa": q["e50"] / 1e6,
-        "q_p_peak": q["stress_ratio_peak"],
-    }
+    return {**row, **_quantities(q)}
 
 
 def tradeoff_curve(rows, settings) -> dict:
