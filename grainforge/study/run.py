@@ -69,7 +69,7 @@ class StudyResult:
             "bodies": self.meta["bodies"],
             "steps": self.meta["steps"],
             "finished": self.meta["finished"],
-            "quasi_static": "not quasi-static" not in " ".join(self.flags),
+            "quasi_static": self.quantities.get("inertial_number", 0.0) <= QUASI_STATIC_I,
             "flags": list(self.flags),
         }
 
@@ -120,12 +120,21 @@ def study_timestep(bodies: BodySet, young: float, poisson: float, density: float
     return DT_FACTOR * rayleigh_time(float(bodies.radii.min()), mat)
 
 
-def _config(o: StudyOptions, si: BodySet, dt: float, rate: float, size: float) -> dict:
+def _held_stages(o: StudyOptions) -> int:
+    """The stress-controlled stages after the first: one for a triaxial, one per stress (and back) otherwise."""
+    return 1 if o.test == "triaxial" else len(o.stresses) * (2 if o.test == "oedometer" and o.unload else 1)
+
+
+def _shear_steps(o: StudyOptions, dt: float, rate: float) -> int:
+    """The steps a triaxial's shear takes at its strain rate (0 for the other tests)."""
+    return int(np.ceil(o.strain / (rate * dt))) if o.test == "triaxial" else 0
+
+
+def _config(o: StudyOptions, dt: float, rate: float, size: float) -> dict:
     """The study script's configuration (everything but the box)."""
-    shear_steps = int(np.ceil(o.strain / (rate * dt))) if o.test == "triaxial" else 0
+    shear_steps = _shear_steps(o, dt, rate)
     record_every = max(1, shear_steps // SHEAR_RECORDS) if shear_steps else 500
-    stages = 1 if o.test == "triaxial" else len(o.stresses) * (2 if o.test == "oedometer" and o.unload else 1)
-    max_steps = (4 * shear_steps + 200_000 + 50_000 * stages) if o.max_steps == "auto" else int(o.max_steps)
+    max_steps = (4 * shear_steps + 200_000 + 50_000 * _held_stages(o)) if o.max_steps == "auto" else int(o.max_steps)
     return {
         "material": {
             "young": o.young_modulus(),
@@ -153,12 +162,12 @@ def _config(o: StudyOptions, si: BodySet, dt: float, rate: float, size: float) -
     }
 
 
-def _expected_steps(o: StudyOptions, cfg: dict) -> int:
+def _expected_steps(o: StudyOptions, dt: float, rate: float) -> int:
     """The steps a progress bar expects: the shear's and a quarter more for the consolidation (triaxial), or
     20 000 per held stage."""
     if o.test == "triaxial":
-        return int(1.25 * o.strain / (cfg["strain_rate"] * cfg["dt"]))
-    return 20_000 * (len(o.stresses) * (2 if o.test == "oedometer" and o.unload else 1) + 1)
+        return int(1.25 * _shear_steps(o, dt, rate))
+    return 20_000 * (_held_stages(o) + 1)
 
 
 def run_study(
@@ -216,11 +225,11 @@ def run_study(
     d50 = float(np.median(2.0 * si.equivalent_radius))
     dt = study_timestep(si, o.young_modulus(), o.poisson, o.density)
     rate = o.strain_rate(d50)
-    cfg = _config(o, si, dt, rate, float(np.min(hi - lo)))
+    cfg = _config(o, dt, rate, float(np.min(hi - lo)))
     t0 = time.perf_counter()
     raw, run = yade.study(
         si, (lo, hi), cfg, workdir, threads=o.threads, timeout=o.timeout, executable=executable,
-        progress=(_expected_steps(o, cfg), f"study ({o.test}, yade)") if progress else None,
+        progress=(_expected_steps(o, dt, rate), f"study ({o.test}, yade)") if progress else None,
     )  # fmt: skip
     seconds = time.perf_counter() - t0
     if raw.get("escaped"):
@@ -234,11 +243,12 @@ def run_study(
             f"the {o.test} blew up in YADE (kinetic energy not finite after {raw['steps']} steps, dt {dt:.3g} s): "
             f"lower the timestep's share or give a softer young (now {o.young_modulus():.3g} Pa); log: {run.log}"
         )
-    return _result(o, raw, si, d50, dt, rate, seconds, lo, hi, unit)
+    cell = [list(map(float, lo / unit)), list(map(float, hi / unit))]
+    return _result(o, raw, si, d50, dt, rate, seconds, cell, run.log)
 
 
-def _result(o, raw, si, d50, dt, rate, seconds, lo, hi, unit) -> StudyResult:
-    """The curve, the derived quantities and the flags of a finished run."""
+def _result(o, raw, si, d50, dt, rate, seconds, cell, log_path) -> StudyResult:
+    """The curve, the derived quantities and the flags of a finished run (``cell``: its corners, pack units)."""
     records = raw["records"]
     stages = raw["stages"]
     kw = dict(solid_volume=float(raw["solid_volume"]), bodies=len(si), d50=d50, density=o.density)
@@ -252,7 +262,7 @@ def _result(o, raw, si, d50, dt, rate, seconds, lo, hi, unit) -> StudyResult:
         if start is None:
             raise EngineError(
                 f"the triaxial's consolidation to {o.confining:g} Pa was not held in {raw['steps']} steps (max_steps); "
-                f"give more max_steps or a larger tolerance; log: {Path(raw.get('log', ''))}"
+                f"give more max_steps or a larger tolerance; log: {log_path}"
             )
         c = curve(records, origin=start, **kw)
         shear = {k: v[start:] for k, v in c.items()}
@@ -313,7 +323,7 @@ def _result(o, raw, si, d50, dt, rate, seconds, lo, hi, unit) -> StudyResult:
         "steps": int(raw["steps"]),
         "finished": bool(raw["finished"]),
         "seconds": seconds,
-        "cell": [list(map(float, lo / unit)), list(map(float, hi / unit))],
+        "cell": cell,
         "stages": stages,
     }
     for f in flags:

@@ -30,7 +30,7 @@ def study_options_of(params, scene_params):
     """
     from ...study import StudyOptions
 
-    kw = {k: v for k, v in params.items() if k not in ("source",)}
+    kw = dict(params)
     for k in FROM_SETTLE:
         if kw[k] == "settle":
             kw[k] = scene_params["settle"][k]
