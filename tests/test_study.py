@@ -1,8 +1,11 @@
 """The study stage: what a test's curve gives (exact, on synthetic curves), the cell of six servo walls in YADE
-against Hertz's law on regular sphere arrays, a random pack's strength against its friction, and bad [study]
-values refused before any engine starts."""
+and in LAMMPS against Hertz's law on regular sphere arrays, a random pack's strength against its friction in
+both engines, and bad [study] values refused before any engine starts."""
 
 from __future__ import annotations
+
+import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -49,14 +52,16 @@ def _cubic(n=4, r=1.0) -> BodySet:
     return _spheres(np.column_stack([x.ravel(), y.ravel(), z.ravel()]), r)
 
 
-def _hertz_stress(strain, *, n, r, young, poisson):
-    """The wall stress of a simple cubic array of n^3 equal Hertz spheres (radius r, metres) between rigid walls
-    at a strain along the axis: n - 1 sphere contacts and 2 wall contacts (YADE's box contacts take the
-    sphere's radius for both sides, as between two spheres) share the shortening, each carrying
-    F = 4/3 E* sqrt(r/2) d^1.5 with E* = E / (2 (1 - nu^2)); the stress is n^2 F over the wall's area."""
-    delta = 2 * r * n * np.asarray(strain) / (n + 1)
-    force = 4 / 3 * young / (2 * (1 - poisson**2)) * np.sqrt(r / 2) * delta**1.5
-    return force
+def _hertz_stress(strain, *, n, r, young, poisson, engine="yade"):
+    """The contact force along a simple cubic array's axis of n equal Hertz spheres (radius r, metres) between
+    rigid walls at a strain along it: n - 1 sphere contacts, each F = 4/3 E* sqrt(r/2) d^1.5 with
+    E* = E / (2 (1 - nu^2)), and 2 wall contacts in series share the shortening. YADE's box contacts take the
+    sphere's radius for both sides, as between two spheres; LAMMPS' fix wall/gran (29 Sep 2021) takes the
+    sphere's radius against a flat wall (sqrt(r), not sqrt(r/2)) and E / (2 (1 - nu)) for E*: a wall contact
+    sqrt(2) (1 + nu) times stiffer than a sphere contact."""
+    stiffer = 1.0 if engine == "yade" else np.sqrt(2.0) * (1.0 + poisson)
+    delta = 2 * r * n * np.asarray(strain) / (n - 1 + 2 * stiffer ** (-2.0 / 3.0))
+    return 4 / 3 * young / (2 * (1 - poisson**2)) * np.sqrt(r / 2) * delta**1.5
 
 
 # ------------------------------------------------------------------------------ derived quantities, exact
@@ -156,6 +161,8 @@ def test_the_curve_from_walls():
         ({"stresses": (-1.0,)}, "stresses must be a positive number"),
         ({"law": "jkr"}, "law must be one of hertz, linear"),
         ({"size": 1}, "size must be at least 2 grain diameters"),
+        ({"engine": "liggghts"}, "engine must be one of yade, lammps"),
+        ({"engine": "lammps", "law": "linear"}, "runs in YADE only"),
     ],
 )
 def test_bad_study_options_are_clear_errors(fields, message):
@@ -222,26 +229,30 @@ def test_the_interior_cube_of_a_cylinder_keeps_off_its_walls():
 
 # ------------------------------------------------------------------------------ in YADE
 @pytest.mark.parametrize(
-    "young, stresses, tests",
+    "engine, young, stresses, tests",
     [
-        (1e8, (2e4, 5e4, 1e5), ("isotropic", "oedometer")),
-        (1e6, (2.5e3, 5e3, 1e4), ("isotropic",)),  # soft: overlaps of 7 % of the diameter
-        (7e10, (2e4, 5e4, 1e5), ("isotropic",)),  # quartz-stiff
+        ("yade", 1e8, (2e4, 5e4, 1e5), ("isotropic", "oedometer")),
+        ("yade", 1e6, (2.5e3, 5e3, 1e4), ("isotropic",)),  # soft: overlaps of 7 % of the diameter
+        ("yade", 7e10, (2e4, 5e4, 1e5), ("isotropic",)),  # quartz-stiff
+        ("lammps", 1e8, (2e4, 5e4, 1e5), ("isotropic", "oedometer")),
+        ("lammps", 7e10, (2e4, 5e4, 1e5), ("isotropic",)),
     ],
 )
 def test_a_cubic_array_of_hertz_spheres_follows_hertz_isotropically_and_oedometrically(
-    tmp_path, young, stresses, tests
+    tmp_path, engine, young, stresses, tests
 ):
     """Frictionless equal spheres on a simple cubic lattice: the wall stress at every held stage against the
-    stress Hertz's law gives at the measured strain, within 2 %, for Young's moduli from 1e6 to 7e10 Pa."""
-    require_engine("yade")
+    stress Hertz's law gives at the measured strain, within 2 %, for Young's moduli from 1e6 to 7e10 Pa, in
+    YADE and in LAMMPS."""
+    require_engine("yade" if engine == "yade" else "lmp")
     n, r_mm = 4, 1.0
     pack = _cubic(n=n, r=r_mm)
     nu = 0.3
-    kw = dict(young=young, poisson=nu, friction=0.0, law="hertz", stresses=stresses, tolerance=0.004)
+    kw = dict(young=young, poisson=nu, friction=0.0, law="hertz", stresses=stresses, tolerance=0.004, engine=engine)
     for test in tests:
         res = run_study(pack, workdir=tmp_path / test, unit=1e-3, test=test, unload=False, threads=1, **kw)
         assert res.meta["finished"], res.flags
+        assert res.meta["engine"] == engine
         c = res.curve
         ends = [max(i for i, s in enumerate(c["stage"]) if s == st["name"]) for st in res.meta["stages"]]
         assert len(ends) == (3 if test == "isotropic" else 4)
@@ -249,10 +260,11 @@ def test_a_cubic_array_of_hertz_spheres_follows_hertz_isotropically_and_oedometr
         # the lateral sides' product over the start's: (1 - ev) / (1 - ea), x and y alike by symmetry
         lateral = (1 - c["volumetric_strain"]) / (1 - c["axial_strain"])
         for i in ends:
-            force = _hertz_stress(c["axial_strain"][i], n=n, r=r, young=young, poisson=nu)
+            force = _hertz_stress(c["axial_strain"][i], n=n, r=r, young=young, poisson=nu, engine=engine)
             want = n * n * force / ((2 * r * n) ** 2 * lateral[i])
             assert c["sigma_z"][i] == pytest.approx(want, rel=0.02), (test, c["stage"][i])
         assert res.quantities["stress_error"] < 0.01
+        assert np.all(c["coordination"][ends] == pytest.approx(2 * 3 * n * n * (n - 1) / n**3))  # 144 pairs
         if test == "oedometer":  # the lateral walls stand still after the set-up
             assert np.ptp(lateral[ends[1:]]) < 1e-6
             assert res.quantities["constrained_modulus"] > 0
@@ -286,6 +298,34 @@ def test_a_random_packs_peak_friction_angle_rises_with_its_friction(tmp_path):
         assert res.quantities["lateral_error"] < 0.02  # the servo walls hold the confining stress
         got[mu] = res.quantities["friction_angle_peak"]
     assert got[0.0] + 3.0 < got[0.5] < got[1.0], got
+
+
+def test_lammps_and_yade_agree_on_a_random_pack_and_the_lammps_deck_runs_as_it_is(tmp_path):
+    """The same dense random sphere pack sheared in LAMMPS (servoed wall planes) and in YADE (its triaxial
+    stress controller), Hertz-Mindlin in both: LAMMPS' walls hold the confining stress within 2 %, its peak
+    friction angle rises with the friction, and at friction 0.5 the two engines' peak friction angles are within
+    2 degrees and their E50 within 15 %. The LAMMPS deck, run again by hand (lmp -in study.in), gives the same
+    records."""
+    exe = require_engine("lmp")
+    require_engine("yade")
+    pack = _random_pack()
+    kw = dict(unit=1e-3, test="triaxial", confining=1e5, young=1e8, consolidation_friction=0.0, strain=0.05, threads=1)
+    got = {}
+    for mu in (0.5, 1.0):
+        res = run_study(pack, workdir=tmp_path / f"lammps{mu}", friction=mu, engine="lammps", **kw)
+        assert res.meta["finished"], res.flags
+        assert res.quantities["lateral_error"] < 0.02
+        assert res.quantities["inertial_number"] <= 1.05e-3
+        got[mu] = res.quantities
+    assert got[0.5]["friction_angle_peak"] + 3.0 < got[1.0]["friction_angle_peak"]
+    yade = run_study(pack, workdir=tmp_path / "yade", friction=0.5, engine="yade", **kw).quantities
+    assert abs(got[0.5]["friction_angle_peak"] - yade["friction_angle_peak"]) < 2.0, (got[0.5], yade)
+    assert got[0.5]["e50"] == pytest.approx(yade["e50"], rel=0.15)
+    deck = tmp_path / "lammps0.5"
+    again = tmp_path / "again"
+    shutil.copytree(deck, again, ignore=shutil.ignore_patterns("records.txt", "stages.txt", "*.dump", "*.log"))
+    subprocess.run([exe, "-in", "study.in", "-log", "none"], cwd=again, check=True, capture_output=True, timeout=600)
+    assert (again / "records.txt").read_text() == (deck / "records.txt").read_text()
 
 
 def test_the_study_stage_writes_its_curve_quantities_figure_report_and_a_deck_that_runs(tmp_path):

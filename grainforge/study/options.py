@@ -7,12 +7,14 @@ from dataclasses import dataclass
 
 from ..errors import InputError
 
-__all__ = ["TESTS", "LAWS", "StudyOptions", "YOUNG_OVER_STRESS"]
+__all__ = ["TESTS", "LAWS", "ENGINES", "StudyOptions", "YOUNG_OVER_STRESS"]
 
 #: the mechanical tests a study runs
 TESTS = ("triaxial", "oedometer", "isotropic")
 #: the contact laws: Hertz-Mindlin with Coulomb friction (the law every engine shares), YADE's linear law
 LAWS = ("hertz", "linear")
+#: the engines that run a study: YADE (its triaxial stress controller) and LAMMPS (servoed granular wall planes)
+ENGINES = ("yade", "lammps")
 #: young = "auto": this many times the test's largest stress; the Hertz stiffness number
 #: kappa = (E / ((1 - nu^2) 2 p))^(2/3) is then about 300: overlaps of about 0.3 % of the diameter
 YOUNG_OVER_STRESS = 1e4
@@ -55,7 +57,7 @@ class StudyOptions:
         The grains' friction while they consolidate (0: as dense as they pack; None: their own ``friction``);
         the shear (or the oedometer's loading) is at ``friction``.
     damping : float
-        YADE's local (non-viscous) damping of the grains' motion.
+        YADE's local (non-viscous) damping of the grains' motion (LAMMPS damps through its contacts).
     size : float or "auto"
         The cell's side in median grain diameters (a cube cut from the settled pack's interior); "auto":
         the largest cube at least one diameter from the container's walls, floor and the pack's top.
@@ -66,11 +68,12 @@ class StudyOptions:
     max_steps : int or "auto"
         The step limit; "auto": four times the steps the test needs at its strain rate, plus 200 000.
     threads : int or "auto"
-        The engine's threads.
+        The engine's threads (YADE) or MPI ranks (LAMMPS).
     timeout : float or None
         Seconds before the engine is stopped.
-    engine : {"yade"}
-        The engine that runs the test.
+    engine : {"yade", "lammps"}
+        The engine that runs the test: YADE (``TriaxialStressController``, local damping ``damping``) or LAMMPS
+        (servoed granular wall planes, Tsuji viscous damping from ``restitution``; Hertz-Mindlin only).
     """
 
     test: str = "triaxial"
@@ -101,8 +104,13 @@ class StudyOptions:
             raise InputError(f"[study] test must be one of {', '.join(TESTS)}, got {self.test!r}")
         if self.law not in LAWS:
             raise InputError(f"[study] law must be one of {', '.join(LAWS)}, got {self.law!r}")
-        if self.engine != "yade":
-            raise InputError(f"[study] engine must be 'yade' (the study runs in YADE), got {self.engine!r}")
+        if self.engine not in ENGINES:
+            raise InputError(f"[study] engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.engine == "lammps" and self.law != "hertz":
+            raise InputError(
+                f"[study] law = {self.law!r} runs in YADE only (LAMMPS has no pair style for k_n = E r): give "
+                "law = 'hertz' with engine = 'lammps'"
+            )
         _positive("confining", self.confining)
         stresses = tuple(self.stresses) if isinstance(self.stresses, (list, tuple)) else None
         if not stresses:

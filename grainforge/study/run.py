@@ -203,8 +203,6 @@ def run_study(
     -------
     StudyResult
     """
-    from ..engines import yade
-
     o = with_fields(StudyOptions, options, fields, owner="run_study")
     if len(bodies) < MIN_BODIES:
         raise InputError(f"a study needs at least {MIN_BODIES} bodies in its cell, got {len(bodies)}")
@@ -227,20 +225,30 @@ def run_study(
     rate = o.strain_rate(d50)
     cfg = _config(o, dt, rate, float(np.min(hi - lo)))
     t0 = time.perf_counter()
-    raw, run = yade.study(
-        si, (lo, hi), cfg, workdir, threads=o.threads, timeout=o.timeout, executable=executable,
-        progress=(_expected_steps(o, dt, rate), f"study ({o.test}, yade)") if progress else None,
-    )  # fmt: skip
+    bar = (_expected_steps(o, dt, rate), f"study ({o.test}, {o.engine})") if progress else None
+    if o.engine == "lammps":
+        from ..engines import lammps_study
+
+        raw, run = lammps_study.study(
+            si, (lo, hi), cfg, workdir, ranks=o.threads, timeout=o.timeout, executable=executable, progress=bar
+        )
+    else:
+        from ..engines import yade
+
+        raw, run = yade.study(
+            si, (lo, hi), cfg, workdir, threads=o.threads, timeout=o.timeout, executable=executable, progress=bar
+        )
     seconds = time.perf_counter() - t0
+    name = "LAMMPS" if o.engine == "lammps" else "YADE"
     if raw.get("escaped"):
         raise EngineError(
-            f"{len(raw['escaped'])} of {len(si)} bodies left the {o.test}'s cell in YADE (dt {dt:.3g} s, E "
+            f"{len(raw['escaped'])} of {len(si)} bodies left the {o.test}'s cell in {name} (dt {dt:.3g} s, E "
             f"{o.young_modulus():.3g} Pa): the contacts were too stiff for the timestep or the walls too fast; give "
             f"a smaller inertial_number or a softer young; log: {run.log}"
         )
     if raw.get("blown"):
         raise EngineError(
-            f"the {o.test} blew up in YADE (kinetic energy not finite after {raw['steps']} steps, dt {dt:.3g} s): "
+            f"the {o.test} blew up in {name} (kinetic energy not finite after {raw['steps']} steps, dt {dt:.3g} s): "
             f"lower the timestep's share or give a softer young (now {o.young_modulus():.3g} Pa); log: {run.log}"
         )
     cell = [list(map(float, lo / unit)), list(map(float, hi / unit))]
@@ -305,6 +313,7 @@ def _result(o, raw, si, d50, dt, rate, seconds, cell, log_path) -> StudyResult:
         )
     meta = {
         "test": o.test,
+        "engine": o.engine,
         "law": o.law,
         "confining": o.confining,
         "stresses": list(o.stresses),

@@ -50,11 +50,13 @@ def _run_study(params, inputs, workdir, ctx):
     cell = cut_cell(settled.bodies, lo, hi)
     deck = workdir / "study_deck"
     res = run_study(cell, options, workdir=deck, unit=float(ctx.params["settle"]["unit"]), progress=ctx.progress)
-    # the deck runs as it is: its scripts beside its bodies (yade -n -x study.py config.json)
-    from ...engines.process import resource
+    if options.engine == "yade":
+        # the deck runs as it is: its scripts beside its bodies (yade -n -x study.py config.json); LAMMPS'
+        # is its own deck (lmp -in study.in)
+        from ...engines.process import resource
 
-    for name in ("study.py", "grainforge_yade.py"):
-        shutil.copyfile(resource("yade_scripts", name), deck / name)
+        for name in ("study.py", "grainforge_yade.py"):
+            shutil.copyfile(resource("yade_scripts", name), deck / name)
     res.save(workdir)
     plot_study(res, workdir / "study.png")
     write_json(workdir / "study_summary.json", res.summary())
@@ -105,7 +107,8 @@ STUDY_STAGE = Stage(
         "tolerance": Param(0.01, NUM, "a held stage's relative stress error", check=between(0, 1, lo_open=True)),
         "unbalanced": Param(0.01, NUM, "a held stage's unbalanced force", check=between(0, 1, lo_open=True)),
         "max_steps": Param("auto", (str, int), "step limit ('auto': four times the test's)", check=COUNT),
-        "threads": Param("auto", (str, int), "YADE's threads", check=COUNT),
+        "engine": Param("yade", (str,), "'yade' or 'lammps' (Hertz-Mindlin only)"),
+        "threads": Param("auto", (str, int), "YADE's threads or LAMMPS' MPI ranks", check=COUNT),
         "timeout": Param(None, NUM, "seconds before the engine is stopped", check=POSITIVE),
     },
     _run_study,
