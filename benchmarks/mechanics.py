@@ -11,9 +11,14 @@ E = 2e8 Pa). The generated packs: ``--packs`` packs of the scan's size from `gra
 critical-state friction angles, the largest dilatancy angle, E50, the largest inertial number, steps, seconds.
 Each run alone: run it on an idle machine (about 30 minutes here).
 
+With ``--engines``: the reference and ``--packs`` generated packs (default 2) each in YADE (2 threads) and in
+LAMMPS (1 rank), the same bodies and the same Hertz-Mindlin law; the table puts the two side by side
+(benchmarks/results/mechanics_engines.md and .json).
+
 Run:  python benchmarks/mechanics.py [--packs 5] [--size 5] [--spheres 1 4 8 16 40] [--quick]
       [--json benchmarks/results/mechanics.json] [--markdown benchmarks/results/mechanics.md]
       [--tradeoffs benchmarks/results/tradeoffs.json] [--from-json JSON]
+      python benchmarks/mechanics.py --engines [--packs 2]
 (the clump sweep becomes the "study" curve of the report's error-against-run-time page, in tradeoffs.json)
 """
 
@@ -175,7 +180,11 @@ def main():
     ap.add_argument("--markdown", default=str(HERE / "results" / "mechanics.md"))
     ap.add_argument("--tradeoffs", default=str(HERE / "results" / "tradeoffs.json"), help="'' for none")
     ap.add_argument("--from-json", help="no runs: the tables and the tradeoff curve from this JSON of an earlier run")
+    ap.add_argument("--engines", action="store_true", help="YADE against LAMMPS on the same cells")
     a = ap.parse_args()
+    if a.engines:
+        engines(a)
+        return
     if a.from_json:
         old = json.loads(Path(a.from_json).read_text())
         report([rederive(r) for r in old["rows"]], [rederive(r) for r in old["settings"]], a)
@@ -202,6 +211,45 @@ def main():
                 cell, _ = cell_of(seg.labels, a.size, n, work)
                 settings.append(triaxial(f"scan, {n} spheres", cell, work))
     report(rows, settings, a)
+
+
+def engines(a) -> None:
+    """The scan's cell and generated packs' cells, each in YADE and in LAMMPS: the engines side by side."""
+    packs = a.packs if "--packs" in sys.argv else 2
+    snow = grainforge.data.snow().data
+    seg = segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
+    sample = from_segmentation(seg)
+    pairs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        cells = [("scan", cell_of(seg.labels, a.size, 24, work)[0])]
+        for seed in range(1, packs + 1):
+            pack = generate(sample, snow.shape, template=32, overlap=8, k=4, levels=2, rng=seed)
+            cells.append((f"generated {seed}", cell_of(pack.labels, a.size, 24, work)[0]))
+        for name, cell in cells:
+            y = triaxial(f"{name} yade", cell, work, engine="yade", threads=2)
+            lmp = triaxial(f"{name} lammps", cell, work, engine="lammps", threads=1)
+            pairs.append((name, y, lmp))
+    keys = ["porosity", "phi_peak", "phi_critical", "psi_max", "e50_mpa", "steps", "seconds"]
+    md = [
+        f"*Measured {date.today().isoformat()}; reproduce with `python benchmarks/mechanics.py --engines`*",
+        "",
+        "| cell | bodies | " + " | ".join(f"{k} YADE | {k} LAMMPS" for k in keys) + " | disagree |",
+        "|---|---|" + "---|---|" * len(keys) + "---|",
+    ]
+    for name, y, lmp in pairs:
+        off = []
+        if abs(y["phi_peak"] - lmp["phi_peak"]) > 2.0:
+            off.append(f"phi_peak by {lmp['phi_peak'] - y['phi_peak']:+.1f} deg")
+        if abs(lmp["e50_mpa"] / y["e50_mpa"] - 1.0) > 0.15:
+            off.append(f"E50 by {lmp['e50_mpa'] / y['e50_mpa'] - 1.0:+.0%}")
+        cells_md = " | ".join(f"{y[k]:.4g} | {lmp[k]:.4g}" for k in keys)
+        md.append(f"| {name} | {y['bodies']} | {cells_md} | {'; '.join(off) or 'no'} |")
+    text = "\n".join(md) + "\n"
+    print(text)
+    (HERE / "results" / "mechanics_engines.md").write_text(text)
+    out = [{"cell": n, "yade": y, "lammps": lmp} for n, y, lmp in pairs]
+    (HERE / "results" / "mechanics_engines.json").write_text(json.dumps({"pairs": out, "test": TEST}, indent=1))
 
 
 def report(rows, settings, a) -> None:

@@ -27,11 +27,13 @@ from .process import cap_to_cores, fill_template, resource
 __all__ = ["study", "write_study", "read_study", "CHUNK"]
 
 #: steps between two servo updates of the walls (a record's steps are a multiple of it)
-CHUNK = 5
+CHUNK = 10
 #: a wall moves over a chunk this share of its stress error's force over the stiffness of the contacts on it (below
 #: 1: the contacts alone would overshoot the target; 2.5 makes the walls swing between their largest speeds)
-GAIN = 0.5
-#: the servo's integral part gains this share of the proportional part at every update
+GAIN = 0.2
+#: the servo's integral part gains this share of the proportional part at every update, in the triaxial's shear
+#: only (the lateral walls follow the dilating sample); the held stages are proportional (with the integral part,
+#: a dense cell's walls swing by 1.5 % about their targets)
 INTEGRAL = 0.1
 #: the static parts of the deck, copied beside study.in
 _PARTS = ("study_servo.in", "study_hold.in", "study_shear.in", "study_record.in", "study_pairs.in")
@@ -76,25 +78,27 @@ def _walls_block(lo, hi, wall_contact: str) -> str:
 
 
 def _servo_block() -> str:
-    """Each wall's inward speed for the next chunk. On a stress-controlled axis: a proportional part, ``gain`` of its
-    stress error's force over the stiffness of the contacts on it per chunk (vmax inward when nothing touches it),
-    and an integral part (i: ``integral`` of the proportional part, added at every update) that carries a wall
-    which must keep moving (a dilating sample's lateral walls) without a lag; both at most vmax. On a
-    strain-controlled axis: g."""
+    """Each axis' inward speed of its two walls for the next chunk (both walls alike: a pack between them cannot
+    drift with them). On a stress-controlled axis: a proportional part, ``gain`` of the axis' stress error's force
+    over the mean stiffness of the contacts on its walls per chunk (vmax inward when nothing touches them), and an
+    integral part (i: ``integral`` of the proportional part, added at every update) that carries walls which must
+    keep moving (a dilating sample's lateral walls) without a lag; both at most vmax. On a strain-controlled
+    axis: g."""
     out = []
     areas = ("v_Ax", "v_Ay", "v_Az")
-    for k, (axis, _) in enumerate(_WALLS, start=1):
-        a = axis + 1
+    for axis in range(3):
+        a, lo, hi = axis + 1, 2 * axis + 1, 2 * axis + 2
         out += [
-            f"variable i{k} equal 0",
-            f"variable K{k} equal c_K[{k}]",
-            f"variable c{k} equal (v_K{k}>0)*v_gain*(v_t{a}*{areas[axis]}-v_F{k})/(v_K{k}+(v_K{k}<=0))/(v_N*dt)"
-            f"+(v_K{k}<=0)*v_vmax",
-            f"variable j{k} equal v_m{a}*(v_i{k}+v_integral*v_c{k})",
-            f"variable ji{k} equal v_j{k}*(abs(v_j{k})<=v_vmax)+v_vmax*(v_j{k}>v_vmax)-v_vmax*(v_j{k}<-v_vmax)",
-            f"variable e{k} equal v_c{k}+v_i{k}",
-            f"variable s{k} equal v_e{k}*(abs(v_e{k})<=v_vmax)+v_vmax*(v_e{k}>v_vmax)-v_vmax*(v_e{k}<-v_vmax)",
-            f"variable n{k}w equal v_m{a}*v_s{k}+(1-v_m{a})*v_g{a}",
+            f"variable i{a} equal 0",
+            f"variable Fm{a} equal 0.5*(v_F{lo}+v_F{hi})",
+            f"variable K{a} equal 0.5*(c_K[{lo}]+c_K[{hi}])",
+            f"variable c{a} equal (v_K{a}>0)*v_gain*(v_t{a}*{areas[axis]}-v_Fm{a})/(v_K{a}+(v_K{a}<=0))/(v_N*dt)"
+            f"+(v_K{a}<=0)*v_vmax",
+            f"variable j{a} equal v_m{a}*(v_i{a}+v_integral*v_c{a})",
+            f"variable ji{a} equal v_j{a}*(abs(v_j{a})<=v_vmax)+v_vmax*(v_j{a}>v_vmax)-v_vmax*(v_j{a}<-v_vmax)",
+            f"variable e{a} equal v_c{a}+v_i{a}",
+            f"variable s{a} equal v_e{a}*(abs(v_e{a})<=v_vmax)+v_vmax*(v_e{a}>v_vmax)-v_vmax*(v_e{a}<-v_vmax)",
+            f"variable n{a}w equal v_m{a}*v_s{a}+(1-v_m{a})*v_g{a}",
         ]
     return "\n".join(out)
 
@@ -170,6 +174,7 @@ def _stages_block(cfg: dict) -> tuple[str, list]:
         stages.append({"name": "shear", "target": [p0, p0, None]})
         lines += [
             "variable tag string shear",
+            f"variable integral equal {INTEGRAL!r}",
             "variable m3 equal 0",
             "variable g3 equal 0.5*v_rate*v_Lz",
             "include study_shear.in",
@@ -265,7 +270,6 @@ def write_study(folder, bodies, box, config: dict) -> tuple[Path, list]:
             dt=float(config["dt"]),
             chunk=chunk,
             gain=GAIN,
-            integral=INTEGRAL,
             record_every=record_every,
             max_steps=int(config["max_steps"]),
             tolerance=float(config["tolerance"]),
