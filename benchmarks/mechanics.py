@@ -11,6 +11,10 @@ E = 2e8 Pa). The generated packs: ``--packs`` packs of the scan's size from `gra
 critical-state friction angles, the largest dilatancy angle, E50, the largest inertial number, steps, seconds.
 Each run alone: run it on an idle machine (about 30 minutes here).
 
+With ``--subvolumes``: the same triaxial on four cubes of the scan's own grains against alternate corners of the
+scan (each a d50 in from its faces; they overlap: their spread is a lower bound of the scan's own), the yardstick
+of the scan-against-generated differences (benchmarks/results/mechanics_subvolumes.md and .json).
+
 With ``--engines``: the reference and ``--packs`` generated packs (default 2) each in YADE (2 threads) and in
 LAMMPS (1 rank), the same bodies and the same Hertz-Mindlin law; the table puts the two side by side
 (benchmarks/results/mechanics_engines.md and .json).
@@ -19,6 +23,7 @@ Run:  python benchmarks/mechanics.py [--packs 5] [--size 5] [--spheres 1 4 8 16 
       [--json benchmarks/results/mechanics.json] [--markdown benchmarks/results/mechanics.md]
       [--tradeoffs benchmarks/results/tradeoffs.json] [--from-json JSON]
       python benchmarks/mechanics.py --engines [--packs 2]
+      python benchmarks/mechanics.py --subvolumes
 (the clump sweep becomes the "study" curve of the report's error-against-run-time page, in tradeoffs.json)
 """
 
@@ -52,12 +57,17 @@ UNIT = 1e-3  # metres per voxel, as the demo
 CURVES = HERE / "results" / "mechanics"  # each run's study.csv
 
 
-def cell_of(labels, size: float, spheres: int, workdir: Path):
-    """The cube of ``size`` d50 in the middle of a labelled image as relaxed bodies; (bodies, relax seconds)."""
+def cell_of(labels, size: float, spheres: int, workdir: Path, corner=None):
+    """The cube of ``size`` d50 in the middle of a labelled image (or against its ``corner``: a 0/1 per axis x, y, z,
+    one d50 in from the image's faces) as relaxed bodies; (bodies, relax seconds)."""
     bodies = build_bodies(labels, spacing=1.0, spheres=spheres, mesh_faces=None, progress=False)
     bodies = moved(bodies, build_poses(bodies, 1.0))
     d50 = float(np.median(2 * bodies.equivalent_radius))
-    mid = np.array(labels.shape[::-1], float) / 2
+    extent = np.array(labels.shape[::-1], float)
+    mid = extent / 2
+    if corner is not None:
+        half = 0.5 * size * d50 + d50  # the cube's half side and a d50 from the image's faces
+        mid = np.where(np.asarray(corner) > 0, extent - half, half)
     lo, hi = mid - 0.5 * size * d50, mid + 0.5 * size * d50
     cell = cut_cell(bodies, lo, hi)
     pad = float(d50)
@@ -181,9 +191,13 @@ def main():
     ap.add_argument("--tradeoffs", default=str(HERE / "results" / "tradeoffs.json"), help="'' for none")
     ap.add_argument("--from-json", help="no runs: the tables and the tradeoff curve from this JSON of an earlier run")
     ap.add_argument("--engines", action="store_true", help="YADE against LAMMPS on the same cells")
+    ap.add_argument("--subvolumes", action="store_true", help="the scan's corner cubes: its own spread")
     a = ap.parse_args()
     if a.engines:
         engines(a)
+        return
+    if a.subvolumes:
+        subvolumes(a)
         return
     if a.from_json:
         old = json.loads(Path(a.from_json).read_text())
@@ -211,6 +225,39 @@ def main():
                 cell, _ = cell_of(seg.labels, a.size, n, work)
                 settings.append(triaxial(f"scan, {n} spheres", cell, work))
     report(rows, settings, a)
+
+
+#: the corner cubes of --subvolumes: alternate corners (x, y, z), no two on one face's diagonal
+CORNERS = ((0, 0, 0), (1, 1, 0), (1, 0, 1), (0, 1, 1))
+
+
+def subvolumes(a) -> None:
+    """The scan's corner cubes in the same triaxial as the reference: the scan's own spread."""
+    snow = grainforge.data.snow().data
+    seg = segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        ids = []
+        for corner in CORNERS:
+            cell, _ = cell_of(seg.labels, a.size, 24, work, corner=corner)
+            ids.append(set(cell.labels.tolist()))
+            rows.append(triaxial("scan corner " + "".join(map(str, corner)), cell, work))
+    shared = [len(ids[i] & ids[j]) / min(len(ids[i]), len(ids[j])) for i in range(4) for j in range(i + 1, 4)]
+    keys = ["phi_peak", "phi_critical", "psi_max", "e50_mpa", "porosity"]
+    spread = {k: {"mean": float(np.mean([r[k] for r in rows])), "std": float(np.std([r[k] for r in rows], ddof=1))}
+              for k in keys}  # fmt: skip
+    cols = ["run", "bodies", "porosity", "phi_peak", "phi_critical", "drift", "psi_max", "e50_mpa", "steps", "seconds"]
+    md = [f"*Measured {date.today().isoformat()}; reproduce with `python benchmarks/mechanics.py --subvolumes`*", ""]
+    md.append(_table("the scan's corner cubes, the same triaxial", rows, cols))
+    md += ["", f"The cubes share {min(shared):.0%} to {max(shared):.0%} of their grains pairwise.", ""]
+    md += ["| quantity | mean | std |", "|---|---|---|"]
+    md += [f"| {k} | {spread[k]['mean']:.4g} | {spread[k]['std']:.3g} |" for k in keys]
+    text = "\n".join(md) + "\n"
+    print(text)
+    (HERE / "results" / "mechanics_subvolumes.md").write_text(text)
+    out = {"rows": rows, "spread": spread, "shared": shared, "test": TEST}
+    (HERE / "results" / "mechanics_subvolumes.json").write_text(json.dumps(out, indent=1))
 
 
 def engines(a) -> None:

@@ -52,15 +52,12 @@ def _cubic(n=4, r=1.0) -> BodySet:
     return _spheres(np.column_stack([x.ravel(), y.ravel(), z.ravel()]), r)
 
 
-def _hertz_stress(strain, *, n, r, young, poisson, engine="yade"):
+def _hertz_stress(strain, *, n, r, young, poisson):
     """The contact force along a simple cubic array's axis of n equal Hertz spheres (radius r, metres) between
-    rigid walls at a strain along it: n - 1 sphere contacts, each F = 4/3 E* sqrt(r/2) d^1.5 with
-    E* = E / (2 (1 - nu^2)), and 2 wall contacts in series share the shortening. YADE's box contacts take the
-    sphere's radius for both sides, as between two spheres; LAMMPS' fix wall/gran (29 Sep 2021) takes the
-    sphere's radius against a flat wall (sqrt(r), not sqrt(r/2)) and E / (2 (1 - nu)) for E*: a wall contact
-    sqrt(2) (1 + nu) times stiffer than a sphere contact."""
-    stiffer = 1.0 if engine == "yade" else np.sqrt(2.0) * (1.0 + poisson)
-    delta = 2 * r * n * np.asarray(strain) / (n - 1 + 2 * stiffer ** (-2.0 / 3.0))
+    rigid walls at a strain along it: n - 1 sphere contacts and 2 wall contacts (YADE's box contacts, and LAMMPS'
+    walls of `wall_young`, act as sphere-sphere contacts of the same radius) share the shortening, each carrying
+    F = 4/3 E* sqrt(r/2) d^1.5 with E* = E / (2 (1 - nu^2))."""
+    delta = 2 * r * n * np.asarray(strain) / (n + 1)
     return 4 / 3 * young / (2 * (1 - poisson**2)) * np.sqrt(r / 2) * delta**1.5
 
 
@@ -260,7 +257,7 @@ def test_a_cubic_array_of_hertz_spheres_follows_hertz_isotropically_and_oedometr
         # the lateral sides' product over the start's: (1 - ev) / (1 - ea), x and y alike by symmetry
         lateral = (1 - c["volumetric_strain"]) / (1 - c["axial_strain"])
         for i in ends:
-            force = _hertz_stress(c["axial_strain"][i], n=n, r=r, young=young, poisson=nu, engine=engine)
+            force = _hertz_stress(c["axial_strain"][i], n=n, r=r, young=young, poisson=nu)
             want = n * n * force / ((2 * r * n) ** 2 * lateral[i])
             assert c["sigma_z"][i] == pytest.approx(want, rel=0.02), (test, c["stage"][i])
         assert res.quantities["stress_error"] < 0.01

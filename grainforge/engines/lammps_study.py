@@ -24,7 +24,7 @@ from .lammps import _data_file, _members, _rigid_file, default_ranks, run_lammps
 from .physics import Material
 from .process import cap_to_cores, fill_template, resource
 
-__all__ = ["study", "write_study", "read_study", "CHUNK"]
+__all__ = ["study", "write_study", "read_study", "wall_young", "CHUNK"]
 
 #: steps between two servo updates of the walls (a record's steps are a multiple of it)
 CHUNK = 10
@@ -35,10 +35,37 @@ GAIN = 0.2
 #: only (the lateral walls follow the dilating sample); the held stages are proportional (with the integral part,
 #: a dense cell's walls swing by 1.5 % about their targets)
 INTEGRAL = 0.1
+#: the walls' speed limit over the study's max_vel: YADE's TriaxialStressController caps a wall's step at max_vel dt
+#: and carries (1 - wallDamping) of it plus 0.8 of its step before, so a wall in steady motion runs at
+#: (1 - 0.25) / (1 - 0.8) = 3.75 max_vel
+SPEED_LIMIT = 3.75
 #: the static parts of the deck, copied beside study.in
 _PARTS = ("study_servo.in", "study_hold.in", "study_shear.in", "study_record.in", "study_pairs.in")
 #: the walls in order: (axis, side) for x-, x+, y-, y+, z-, z+
 _WALLS = [(a, s) for a in range(3) for s in (0, 1)]
+
+
+def wall_young(young: float, poisson: float) -> float:
+    """The walls' Young's modulus that gives LAMMPS' wall contacts YADE's box contacts.
+
+    fix wall/gran (LAMMPS 29 Sep 2021) takes E* = E / (2 (1 - nu)) and the sphere's radius against a flat wall;
+    YADE's box contact takes the sphere's pair E* = E / (2 (1 - nu^2)) and half its radius, as against a sphere
+    of its own size. Equal Hertz stiffness: E_wall = E / (sqrt(2) (1 + nu)). The wall contacts' compliance is
+    part of the strain the walls measure, so the engines' E50 compare only with equal walls.
+
+    Parameters
+    ----------
+    young : float
+        The grains' Young's modulus, Pa.
+    poisson : float
+        Their Poisson's ratio.
+
+    Returns
+    -------
+    float
+        Pa.
+    """
+    return float(young) / (np.sqrt(2.0) * (1.0 + float(poisson)))
 
 
 def _contact(young, restitution, poisson, friction) -> str:
@@ -251,6 +278,7 @@ def write_study(folder, bodies, box, config: dict) -> tuple[Path, list]:
     stages_text, stages = _stages_block(config)
     skin = 0.2 * float(bodies.radii.min())
     r_max = float(bodies.radii.max())
+    young_wall = wall_young(m["young"], m["poisson"])
     folder = Path(folder)
     with atomic_dir(folder) as tmp:
         write_text(tmp / "data.study", "\n".join(data) + "\n")
@@ -274,11 +302,11 @@ def write_study(folder, bodies, box, config: dict) -> tuple[Path, list]:
             max_steps=int(config["max_steps"]),
             tolerance=float(config["tolerance"]),
             unbalanced=float(config["unbalanced"]),
-            max_vel=float(config["max_vel"]),
+            max_vel=SPEED_LIMIT * float(config["max_vel"]),
             strain_rate=float(config["strain_rate"]),
             # the wall contacts' E* as fix wall/gran (29 Sep 2021) takes it: E / (2 (1 - nu)), against a flat wall
-            e_star=float(m["young"]) / (2.0 * (1.0 - float(m["poisson"]))),
-            walls=_walls_block(lo, hi, _contact(m["young"], m["restitution"], m["poisson"], config["wall_friction"])),
+            e_star=young_wall / (2.0 * (1.0 - float(m["poisson"]))),
+            walls=_walls_block(lo, hi, _contact(young_wall, m["restitution"], m["poisson"], config["wall_friction"])),
             servo=_servo_block(),
             lz0=float(size[2]),
             strain=float(config["strain"]),
