@@ -15,6 +15,10 @@ With ``--subvolumes``: the same triaxial on four cubes of the scan's own grains 
 scan (each a d50 in from its faces; they overlap: their spread is a lower bound of the scan's own), the yardstick
 of the scan-against-generated differences (benchmarks/results/mechanics_subvolumes.md and .json).
 
+With ``--large``: ``--packs`` (default 2) generated packs of about 3000 grains (240 x 260 x 260 voxels), the cube of
+``--large-size`` d50 (default 10) in the middle of each, the same triaxial in LAMMPS on 2 ranks (YADE would take
+hours); beside them the scan's 5-d50 cell in LAMMPS (benchmarks/results/mechanics_large.md and .json).
+
 With ``--engines``: the reference and ``--packs`` generated packs (default 2) each in YADE (2 threads) and in
 LAMMPS (1 rank), the same bodies and the same Hertz-Mindlin law; the table puts the two side by side
 (benchmarks/results/mechanics_engines.md and .json).
@@ -24,6 +28,7 @@ Run:  python benchmarks/mechanics.py [--packs 5] [--size 5] [--spheres 1 4 8 16 
       [--tradeoffs benchmarks/results/tradeoffs.json] [--from-json JSON]
       python benchmarks/mechanics.py --engines [--packs 2]
       python benchmarks/mechanics.py --subvolumes
+      python benchmarks/mechanics.py --large [--packs 2] [--large-size 10]
 (the clump sweep becomes the "study" curve of the report's error-against-run-time page, in tradeoffs.json)
 """
 
@@ -192,7 +197,12 @@ def main():
     ap.add_argument("--from-json", help="no runs: the tables and the tradeoff curve from this JSON of an earlier run")
     ap.add_argument("--engines", action="store_true", help="YADE against LAMMPS on the same cells")
     ap.add_argument("--subvolumes", action="store_true", help="the scan's corner cubes: its own spread")
+    ap.add_argument("--large", action="store_true", help="3000-grain packs' larger cells in LAMMPS")
+    ap.add_argument("--large-size", type=float, default=10.0)
     a = ap.parse_args()
+    if a.large:
+        large(a)
+        return
     if a.engines:
         engines(a)
         return
@@ -225,6 +235,56 @@ def main():
                 cell, _ = cell_of(seg.labels, a.size, n, work)
                 settings.append(triaxial(f"scan, {n} spheres", cell, work))
     report(rows, settings, a)
+
+
+def middle_crop(labels, size: float):
+    """The labels of the grains whose voxels' centroid lies in the middle cube of ``size`` d50 (d50 from the label
+    volumes), cropped to that cube and one d50 around it: bodies are built for those grains only."""
+    from scipy import ndimage
+
+    ids = np.unique(labels)
+    ids = ids[ids > 0]
+    vol = ndimage.sum_labels(np.ones_like(labels, np.int8), labels, ids)
+    d50 = float(np.median((6.0 * vol / np.pi) ** (1.0 / 3.0)))
+    cz = np.array(ndimage.center_of_mass(np.ones_like(labels, np.int8), labels, ids))  # (z, y, x)
+    mid = np.array(labels.shape, float) / 2
+    inside = np.all(np.abs(cz - mid) <= 0.5 * size * d50, axis=1)
+    lo = np.maximum((mid - (0.5 * size + 1.5) * d50).astype(int), 0)
+    hi = np.minimum((mid + (0.5 * size + 1.5) * d50).astype(int) + 1, labels.shape)
+    crop = labels[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]].copy()
+    crop[~np.isin(crop, ids[inside])] = 0
+    return crop, int(inside.sum()), d50
+
+
+def large(a) -> None:
+    """Packs of about 3000 grains, a cube of ``--large-size`` d50 from each, in LAMMPS on 2 ranks."""
+    packs = a.packs if "--packs" in sys.argv else 2
+    snow = grainforge.data.snow().data
+    seg = segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
+    sample = from_segmentation(seg)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        ref, _ = cell_of(seg.labels, a.size, 24, work)
+        rows.append(triaxial("scan lammps", ref, work, engine="lammps", threads=2))
+        for seed in range(1, packs + 1):
+            t = time.perf_counter()
+            pack = generate(sample, (240, 260, 260), template=32, overlap=8, k=4, levels=2, rng=seed)
+            grains = int(len(np.unique(pack.labels)) - 1)
+            crop, _, _ = middle_crop(pack.labels, a.large_size)
+            cell, _ = cell_of(crop, a.large_size, 24, work)
+            print(f"pack {seed}: {grains} grains, generated and cut in {time.perf_counter() - t:.0f} s", flush=True)
+            row = triaxial(f"generated {seed} ({grains} grains) lammps", cell, work, engine="lammps", threads=2)
+            rows.append({**row, "pack_grains": grains})
+    cols = ["run", "bodies", "spheres", "porosity", "phi_peak", "phi_critical", "drift", "psi_max", "e50_mpa"]
+    cols += ["inertial", "steps", "seconds", "flags"]
+    md = [f"*Measured {date.today().isoformat()}; reproduce with `python benchmarks/mechanics.py --large`*", ""]
+    md.append(_table(f"cubes of {a.large_size:g} d50 from 3000-grain packs, LAMMPS on 2 ranks", rows, cols))
+    text = "\n".join(md) + "\n"
+    print(text)
+    (HERE / "results" / "mechanics_large.md").write_text(text)
+    out = {"rows": rows, "test": TEST, "size": a.large_size}
+    (HERE / "results" / "mechanics_large.json").write_text(json.dumps(out, indent=1))
 
 
 #: the corner cubes of --subvolumes: alternate corners (x, y, z), no two on one face's diagonal

@@ -127,7 +127,8 @@ def _study_lines(study: dict, figure, tmp: Path) -> list:
     q, m = study["quantities"], study["meta"]
     lines.append(
         f"A {m['test']} of {m['bodies']} bodies ({m['spheres']} spheres) cut from the settled pack's interior, "
-        f"in a cell of six servo-controlled walls (YADE, {m['law']} contacts, E {m['young']:.3g} Pa, friction "
+        f"in a cell of six servo-controlled walls ({m.get('engine', 'yade').upper()}, {m['law']} contacts, "
+        f"E {m['young']:.3g} Pa, friction "
         f"{m['friction']:g}); {m['steps']} steps of {m['dt']:.3g} s, strain rate {m['strain_rate']:.3g} /s for an "
         f"inertial number of {m['target_inertial_number']:g}, {m['seconds']:.0f} s."
     )

@@ -82,7 +82,8 @@ def plot_study(result: StudyResult, path: str | os.PathLike, *, dpi: int = 110) 
         axes[2].set(xlabel=label, ylabel="contacts per body", title="coordination")
     flags = "; ".join(result.flags) if result.flags else "quasi-static, at its target stresses"
     fig.suptitle(
-        f"{m['test']} of {m['bodies']} bodies ({m['law']}, E {m['young']:.3g} Pa, friction {m['friction']:g}), "
+        f"{m['test']} of {m['bodies']} bodies ({m.get('engine', 'yade').upper()}, {m['law']}, E {m['young']:.3g} Pa, "
+        f"friction {m['friction']:g}), "
         f"{m['steps']} steps: {flags}",
         fontsize=10,
     )
