@@ -62,6 +62,12 @@ UNIT = 1e-3  # metres per voxel, as the demo
 CURVES = HERE / "results" / "mechanics"  # each run's study.csv
 
 
+def scan_segmentation():
+    """The snow scan and its segmentation (the demo's settings): (image, Segmentation)."""
+    snow = grainforge.data.snow().data
+    return snow, segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
+
+
 def cell_of(labels, size: float, spheres: int, workdir: Path, corner=None):
     """The cube of ``size`` d50 in the middle of a labelled image (or against its ``corner``: a 0/1 per axis x, y, z,
     one d50 in from the image's faces) as relaxed bodies; (bodies, relax seconds)."""
@@ -216,8 +222,7 @@ def main():
     if a.quick:
         TEST["strain"] = 0.05
         a.packs, a.spheres = 1, []
-    snow = grainforge.data.snow().data
-    seg = segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
+    snow, seg = scan_segmentation()
     sample = from_segmentation(seg)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -259,8 +264,7 @@ def middle_crop(labels, size: float):
 def large(a) -> None:
     """Packs of about 3000 grains, a cube of ``--large-size`` d50 from each, in LAMMPS on 2 ranks."""
     packs = a.packs if "--packs" in sys.argv else 2
-    snow = grainforge.data.snow().data
-    seg = segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
+    snow, seg = scan_segmentation()
     sample = from_segmentation(seg)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -293,8 +297,7 @@ CORNERS = ((0, 0, 0), (1, 1, 0), (1, 0, 1), (0, 1, 1))
 
 def subvolumes(a) -> None:
     """The scan's corner cubes in the same triaxial as the reference: the scan's own spread."""
-    snow = grainforge.data.snow().data
-    seg = segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
+    snow, seg = scan_segmentation()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -323,8 +326,7 @@ def subvolumes(a) -> None:
 def engines(a) -> None:
     """The scan's cell and generated packs' cells, each in YADE and in LAMMPS: the engines side by side."""
     packs = a.packs if "--packs" in sys.argv else 2
-    snow = grainforge.data.snow().data
-    seg = segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
+    snow, seg = scan_segmentation()
     sample = from_segmentation(seg)
     pairs = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -476,7 +476,8 @@ def study(bodies, box, config: dict, workdir, *, ranks="auto", timeout=None, exe
     n = default_ranks() if ranks == "auto" else int(ranks)
     n = cap_to_cores(n, "[study] threads (LAMMPS ranks)")
     folder, stages = write_study(workdir, bodies, box, config)
-    bar = None if progress is None else (r"^\s*(\d+)\s", int(progress[0]), progress[1])
+    # the thermo lines (one per chunk) begin with the step
+    bar = None if progress is None else (r"(?m)^\s+(\d+)\s+\d", int(progress[0]), progress[1])
     run = run_lammps(
         folder / "study.in",
         workdir=folder,
