@@ -67,6 +67,9 @@ __all__ = [
     "check_lammps",
     "log_costs",
     "wall_spheres",
+    "member_atoms",
+    "data_file_lines",
+    "rigid_file_lines",
 ]
 
 #: the normal contact law of its decks (pair_style granular hertz/material),
@@ -222,10 +225,30 @@ def wall_spheres(wall_vertices, wall_faces, radius: float) -> np.ndarray:
     return np.asarray(mesh.vertices) - np.asarray(mesh.vertex_normals) * depth
 
 
-def _members(si, mass, material, frozen, r_wall):
+def member_atoms(si, mass, material, frozen, r_wall):
     """The data file's atoms (member spheres, type 1, densities balanced so each body's members' centre of
     mass is its centroid; wall spheres, type 2, no body) and molecules, and each body's remaining offset of the
-    members' centre of mass over d_eq."""
+    members' centre of mass over d_eq.
+
+    Parameters
+    ----------
+    si : BodySet
+        The bodies, metres.
+    mass : ndarray, shape (n,)
+        Each body's mass, kg.
+    material : Material
+        Its density is the wall spheres'.
+    frozen : ndarray, shape (m, 3)
+        Wall sphere centres, metres.
+    r_wall : float
+        Their radius, metres.
+
+    Returns
+    -------
+    atoms, molecules : list of str
+        The ``Atoms # sphere`` and ``Molecules`` lines.
+    offset : ndarray, shape (n,)
+    """
     n = len(si)
     atoms, mols = [], []
     offset = np.zeros(n)
@@ -245,8 +268,24 @@ def _members(si, mass, material, frozen, r_wall):
     return atoms, mols, offset
 
 
-def _data_file(si, frozen, lo, hi, atoms, mols) -> list:
-    """The lines of ``data.pack``: the box, the atoms (sphere style) and their molecules."""
+def data_file_lines(si, frozen, lo, hi, atoms, mols) -> list:
+    """The lines of a LAMMPS data file: the box, the atoms (sphere style) and their molecules.
+
+    Parameters
+    ----------
+    si : BodySet
+        The bodies, metres.
+    frozen : ndarray, shape (m, 3)
+        Wall sphere centres.
+    lo, hi : array-like, shape (3,)
+        The box's corners, metres.
+    atoms, mols : list of str
+        `member_atoms`' lines.
+
+    Returns
+    -------
+    list of str
+    """
     return [
         f"grainforge: {si.radii.size} member spheres of {len(si)} rigid bodies, {len(frozen)} wall spheres (SI units)",
         "",
@@ -267,8 +306,26 @@ def _data_file(si, frozen, lo, hi, atoms, mols) -> list:
     ]
 
 
-def _rigid_file(si, mass, material, v0: float) -> list:
-    """The lines of ``bodies.rigid``: each body's exact mass, centroid, inertia and initial velocity."""
+def rigid_file_lines(si, mass, material, v0: float) -> list:
+    """The lines of ``bodies.rigid`` (``fix rigid/small ... infile``): each body's exact mass, centroid, inertia and
+    initial velocity.
+
+    Parameters
+    ----------
+    si : BodySet
+        The bodies, metres.
+    mass : ndarray, shape (n,)
+        Each body's mass, kg.
+    material : Material
+        Its density scales the bodies' unit-density inertia.
+    v0 : float
+        The bodies' downward speed, m/s.
+
+    Returns
+    -------
+    list of str
+        A comment, the count, one line per body.
+    """
     n = len(si)
     rigid = [
         f"# grainforge: {n} bodies; id mass xcm ycm zcm ixx iyy izz ixy ixz iyz vx vy vz lx ly lz "
@@ -326,12 +383,12 @@ def write_deck(folder, bodies, container, options: DeckOptions | None = None, **
     hi = np.maximum(wall_v.max(0) * unit, si.centers.max(0)) + 2 * rb
     hi[2] += 4 * rb  # room above the rim: a body that jumps out is reported, not lost at the box
     mass = material.density * si.volume
-    atoms, mols, offset = _members(si, mass, material, frozen, r_wall)
+    atoms, mols, offset = member_atoms(si, mass, material, frozen, r_wall)
     if len(frozen):
         lo = np.minimum(lo, frozen.min(0) - 2 * rb)
         hi = np.maximum(hi, frozen.max(0) + 2 * rb)
-    data = _data_file(si, frozen, lo, hi, atoms, mols)
-    rigid = _rigid_file(si, mass, material, v0)
+    data = data_file_lines(si, frozen, lo, hi, atoms, mols)
+    rigid = rigid_file_lines(si, mass, material, v0)
     r_max = float(si.radii.max())
     skin = 0.2 * float(si.radii.min())
     mean_d = float(2 * si.equivalent_radius.mean())

@@ -20,7 +20,7 @@ import numpy as np
 from ..bodies import bounding_radii
 from ..errors import EngineError, InputError
 from ..io.atomic import atomic_dir, write_text
-from .lammps import _data_file, _members, _rigid_file, default_ranks, run_lammps
+from .lammps import data_file_lines, default_ranks, member_atoms, rigid_file_lines, run_lammps
 from .physics import Material
 from .process import cap_to_cores, fill_template, resource
 
@@ -263,13 +263,13 @@ def write_study(folder, bodies, box, config: dict) -> tuple[Path, list]:
     size = hi - lo
     rb = float(bounding_radii(bodies).max())
     mass = material.density * bodies.volume
-    atoms, mols, _ = _members(bodies, mass, material, np.zeros((0, 3)), float(bodies.radii.min()))
+    atoms, mols, _ = member_atoms(bodies, mass, material, np.zeros((0, 3)), float(bodies.radii.min()))
     members = np.bincount(bodies.sphere_body, minlength=len(bodies))
     lone = members[bodies.sphere_body] == 1  # per atom: its body is one sphere (type 2)
     atoms = [f"{a.split(' ', 2)[0]} 2 {a.split(' ', 2)[2]}" if one else a for a, one in zip(atoms, lone)]
     # the domain: room for the cell to widen by a half on every side (a dilating sample) before atoms are lost
-    data = _data_file(bodies, np.zeros((0, 3)), lo - 0.5 * size - 2 * rb, hi + 0.5 * size + 2 * rb, atoms, mols)
-    rigid = _rigid_file(bodies, mass, material, 0.0)
+    data = data_file_lines(bodies, np.zeros((0, 3)), lo - 0.5 * size - 2 * rb, hi + 0.5 * size + 2 * rb, atoms, mols)
+    rigid = rigid_file_lines(bodies, mass, material, 0.0)
     multi = [line for line, k in zip(rigid[2:], members) if k > 1]
     rigid = [rigid[0], str(len(multi)), *multi]
     mu_setup = m["friction"] if config.get("consolidation_friction") is None else config["consolidation_friction"]
