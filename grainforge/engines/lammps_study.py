@@ -342,7 +342,7 @@ def _pair_counts(path: Path, body_of_atom: np.ndarray) -> dict:
     return out
 
 
-def read_study(folder, bodies, box, stages: list, log_path=None) -> dict:
+def read_study(folder, bodies, stages: list, log_path=None) -> dict:
     """What a LAMMPS study deck left, in the layout of `grainforge.engines.yade.study`'s result.
 
     Parameters
@@ -351,8 +351,6 @@ def read_study(folder, bodies, box, stages: list, log_path=None) -> dict:
         The deck folder after its run.
     bodies : BodySet
         The deck's bodies (metres).
-    box : tuple of ndarray (3,)
-        The walls' inner faces at the start.
     stages : list of dict
         `write_study`'s stages.
     log_path : path-like, optional
@@ -488,4 +486,4 @@ def study(bodies, box, config: dict, workdir, *, ranks="auto", timeout=None, exe
         timeout=timeout,
         progress=bar,
     )
-    return read_study(folder, bodies, box, stages, run.log), run
+    return read_study(folder, bodies, stages, run.log), run
