@@ -68,6 +68,11 @@ def scan_segmentation():
     return snow, segment(snow, threshold="otsu", denoise=3, min_size=32, h=0.5, sigma=1.0, split_by="distance")
 
 
+def generated(sample, shape, seed: int):
+    """A pack generated from ``sample`` in a box of ``shape`` with the demo's generation settings."""
+    return generate(sample, shape, template=32, overlap=8, k=4, levels=2, rng=seed)
+
+
 def cell_of(labels, size: float, spheres: int, workdir: Path, corner=None):
     """The cube of ``size`` d50 in the middle of a labelled image (or against its ``corner``: a 0/1 per axis x, y, z,
     one d50 in from the image's faces) as relaxed bodies; (bodies, relax seconds)."""
@@ -230,7 +235,7 @@ def main():
         ref, ref_relax = cell_of(seg.labels, a.size, 24, work)
         rows.append(triaxial("scan", ref, work))
         for seed in range(1, a.packs + 1):
-            pack = generate(sample, snow.shape, template=32, overlap=8, k=4, levels=2, rng=seed)
+            pack = generated(sample, snow.shape, seed)
             cell, _ = cell_of(pack.labels, a.size, 24, work)
             rows.append(triaxial(f"generated {seed}", cell, work))
         settings = []
@@ -273,7 +278,7 @@ def large(a) -> None:
         rows.append(triaxial("scan lammps", ref, work, engine="lammps", threads=2))
         for seed in range(1, packs + 1):
             t = time.perf_counter()
-            pack = generate(sample, (240, 260, 260), template=32, overlap=8, k=4, levels=2, rng=seed)
+            pack = generated(sample, (240, 260, 260), seed)
             grains = int(len(np.unique(pack.labels)) - 1)
             crop, _, _ = middle_crop(pack.labels, a.large_size)
             cell, _ = cell_of(crop, a.large_size, 24, work)
@@ -333,7 +338,7 @@ def engines(a) -> None:
         work = Path(tmp)
         cells = [("scan", cell_of(seg.labels, a.size, 24, work)[0])]
         for seed in range(1, packs + 1):
-            pack = generate(sample, snow.shape, template=32, overlap=8, k=4, levels=2, rng=seed)
+            pack = generated(sample, snow.shape, seed)
             cells.append((f"generated {seed}", cell_of(pack.labels, a.size, 24, work)[0]))
         for name, cell in cells:
             y = triaxial(f"{name} yade", cell, work, engine="yade", threads=2)
