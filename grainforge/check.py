@@ -8,6 +8,11 @@ r1 + r2 - |c1 - c2|, so a sphere wholly inside another is found with its true de
 penetration is the largest over its sphere pairs, reported over the smaller body's equivalent diameter.
 Against the container each sphere's reach through the walls is exact for boxes and cylinders and a
 point-triangle distance for meshes (`grainforge.containers.Container.penetration`).
+
+Level-set bodies (``kind = "levelset"``) are what YADE simulates then: their bounding spheres are paired by fcl
+as above, and a pair's penetration is measured as LS-DEM measures it, by the level sets' own distance: the
+deepest point of each body's zero surface (its marching-cubes vertices, finer than YADE's surface nodes) inside
+the other body's level set. Against the container: those vertices' reach through the walls.
 """
 
 from __future__ import annotations
@@ -138,6 +143,8 @@ def check(bodies, container=None, *, tolerance: float = 0.01) -> CheckResult:
     CheckResult
     """
     t0 = time.perf_counter()
+    if bodies.has_level_sets:
+        return _check_level_sets(bodies, container, tolerance, t0)
     sb = bodies.sphere_body
     i, j, depth = sphere_pairs(bodies.centers, bodies.radii, sb)
     deq = 2.0 * bodies.equivalent_radius
@@ -167,4 +174,42 @@ def check(bodies, container=None, *, tolerance: float = 0.01) -> CheckResult:
         tolerance=float(tolerance),
         seconds=time.perf_counter() - t0,
         candidates=int(len(i)),
+    )
+
+
+def _check_level_sets(bodies, container, tolerance: float, t0: float) -> CheckResult:
+    """`check` of level-set bodies (see the module)."""
+    from .bodies import bounding_radii, level_set_mesh
+
+    n = len(bodies)
+    sets = [bodies.level_set(k) for k in range(n)]
+    surfaces = [level_set_mesh(ls)[0] for ls in sets]  # (x, y, z), where each body is now
+    reach = np.array([np.linalg.norm(v - ls.centroid, axis=1).max() for v, ls in zip(surfaces, sets)])
+    reach = np.maximum(reach, bounding_radii(bodies))
+    i, j, _ = sphere_pairs(bodies.centroid, reach, np.arange(n))
+    deq = 2.0 * bodies.equivalent_radius
+    depth = np.array(
+        [max(0.0, -float(sets[b].distance(surfaces[a]).min()), -float(sets[a].distance(surfaces[b]).min()))
+         for a, b in zip(i, j)]
+    )  # fmt: skip
+    touching = depth > 0
+    pairs = np.column_stack([i, j])[touching] if len(i) else np.zeros((0, 2), int)
+    best = depth[touching] if len(i) else np.zeros(0)
+    rel = best / np.minimum(deq[pairs[:, 0]], deq[pairs[:, 1]]) if len(best) else np.zeros(0)
+    wall = np.zeros(n)
+    outside = np.zeros(0, int)
+    if container is not None:
+        for k, v in enumerate(surfaces):
+            wall[k] = float(container.penetration(v, np.zeros(len(v)), top=None).max()) / deq[k]
+        outside = np.flatnonzero(~container.contains(bodies.centroid, top=np.inf))
+    return CheckResult(
+        pairs=pairs,
+        depth=best,
+        depth_over_deq=rel,
+        wall_over_deq=wall,
+        outside=outside,
+        tolerance=float(tolerance),
+        seconds=time.perf_counter() - t0,
+        candidates=int(len(i)),
+        extra={"measure": "level sets", "surface_points": int(sum(len(v) for v in surfaces))},
     )

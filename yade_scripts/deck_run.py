@@ -4,7 +4,9 @@
 
 Everything the run needs is in DECK: clumps.txt (member spheres, metres), bodies.csv (each grain's exact
 volume, centroid and inertia tensor), container.stl (the walls), deck.json (material, gravity, timestep
-and the study), grainforge_yade.py (the loader). ``key=value`` arguments override deck.json's top-level
+and the study), grainforge_yade.py (the loader). A deck of level-set bodies (LS-DEM) also holds
+levelsets.npz (each grain's signed distance on its grid) and deck.json's "levelsets", "box" (the five walls
+its bodies touch) and "kn" (the contacts' normal stiffness, N/m). ``key=value`` arguments override deck.json's top-level
 keys for this run, e.g. ``steps=300 gravity=0`` or ``study=compression strain=0.05``.
 
 Studies:
@@ -68,24 +70,39 @@ m = cfg["material"]
 mat = O.materials.append(
     FrictMat(young=m["young"], poisson=m["poisson"], density=m["density"], frictionAngle=math.atan(m["friction"]))
 )
-added = gy.add_bodies(HERE, material=mat)
-clumps = [cid for cid, _, _, _ in added]
+levelsets = cfg.get("levelsets")
+if levelsets:  # level-set bodies (LS-DEM) in a box of five walls
+    clumps = gy.add_level_sets(HERE, material=mat, levelsets=levelsets)
+    walls = gy.box_walls(cfg["box"], mat)
+    collide = gy.level_set_engines(cfg["kn"], m["poisson"])
+else:
+    clumps = [cid for cid, _, _, _ in gy.add_bodies(HERE, material=mat)]
+    walls = O.bodies.append(ymport.stl(os.path.join(HERE, "container.stl"), material=mat, fixed=True))
+    collide = [
+        InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb(), Bo1_Wall_Aabb()]),
+        InteractionLoop(
+            [Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom(), Ig2_Wall_Sphere_ScGeom()],
+            [Ip2_FrictMat_FrictMat_FrictPhys()],
+            [Law2_ScGeom_FrictPhys_CundallStrack()],
+        ),
+    ]
 frames0 = [(list(O.bodies[c].state.pos), gy.matrix(O.bodies[c].state.ori.toRotationMatrix())) for c in clumps]
-walls = O.bodies.append(ymport.stl(os.path.join(HERE, "container.stl"), material=mat, fixed=True))
 O.engines = [
     ForceResetter(),
-    InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Facet_Aabb(), Bo1_Wall_Aabb()]),
-    InteractionLoop(
-        [Ig2_Sphere_Sphere_ScGeom(), Ig2_Facet_Sphere_ScGeom(), Ig2_Wall_Sphere_ScGeom()],
-        [Ip2_FrictMat_FrictMat_FrictPhys()],
-        [Law2_ScGeom_FrictPhys_CundallStrack()],
-    ),
+    *collide,
     NewtonIntegrator(gravity=(0, 0, -float(cfg["gravity"])), damping=cfg["damping"]),
 ]
 O.dt = cfg["dt"]
 print(
-    "grainforge deck: %d clumps, %d facets, study %s, dt %.4g s (PWaveTimeStep %.4g s)"
-    % (len(clumps), len(walls), cfg["study"], O.dt, utils.PWaveTimeStep()),
+    "grainforge deck: %d %s, %d %s, study %s, dt %.4g s"
+    % (
+        len(clumps),
+        "level-set bodies" if levelsets else "clumps",
+        len(walls),
+        "walls" if levelsets else "facets",
+        cfg["study"],
+        O.dt,
+    ),
     flush=True,
 )
 mass = sum(O.bodies[c].state.mass for c in clumps)
@@ -103,8 +120,16 @@ every = max(1, int(cfg["check_every"]))
 if cfg["study"] == "settle":
     calm = 0
     while O.iter < int(cfg["steps"]):
-        O.run(min(every, int(cfg["steps"]) - O.iter), True)
-        ub, ke = utils.unbalancedForce(), kinetic()  # ub is NaN while nothing touches
+        window = min(every, int(cfg["steps"]) - O.iter)
+        if levelsets:  # averaged over the window's last steps: a level set's deepest node flickers at rest
+            average = min(window, 100)
+            if window > average:  # (O.run(0) would not return)
+                O.run(window - average, True)
+            ub = gy.averaged_unbalanced(clumps, average, (0, 0, -float(cfg["gravity"])))
+        else:
+            O.run(window, True)
+            ub = utils.unbalancedForce()  # NaN while nothing touches
+        ke = kinetic()
         history["step"].append(O.iter)
         history["unbalanced"].append(ub if math.isfinite(ub) else None)
         history["kinetic"].append(ke)
@@ -116,12 +141,15 @@ if cfg["study"] == "settle":
             settled = True
             break
 elif cfg["study"] == "compression":
-    tops = [
-        O.bodies[b].state.pos[2] + O.bodies[b].shape.radius
-        for c in clumps
-        for b in O.bodies[c].shape.members.keys()
-        if O.bodies[b].groupMask != 0
-    ]  # not the loader's contact-free ghost members
+    if levelsets:
+        tops = [gy.level_set_top(c) for c in clumps]
+    else:
+        tops = [
+            O.bodies[b].state.pos[2] + O.bodies[b].shape.radius
+            for c in clumps
+            for b in O.bodies[c].shape.members.keys()
+            if O.bodies[b].groupMask != 0
+        ]  # not the loader's contact-free ghost members
     z0 = max(tops)
     plate = O.bodies.append(utils.wall(z0, axis=2, sense=-1, material=mat))
     h0 = z0 - cfg["floor"]

@@ -19,6 +19,9 @@ when you measure the spheres (their tops, a porosity). ``frame='balance'`` (memb
 members, close for most grains) and ``frame='spheres'`` (YADE's own frame) are kept for comparison.
 Member densities only enter YADE's clump sums and ``utils.PWaveTimeStep``; contacts do not use density.
 
+Level-set bodies (grainforge ``kind = "levelset"``): ``levelsets.npz`` beside ``bodies.csv``, loaded by
+`add_level_sets` as YADE ``LevelSet`` bodies (its LS-DEM) with the grains' exact mass and inertia.
+
 Usage in a YADE script::
 
     import sys; sys.path.insert(0, "/path/to/grainforge/yade_scripts")
@@ -294,6 +297,141 @@ def add_bodies(
         offset, dropped = set_exact_mass(cid, row["volume"], centroid, inertia, rho)
         out.append((cid, mids, offset, dropped))
     return out
+
+
+def read_level_sets(path):
+    """The arrays of ``levelsets.npz`` (see grainforge.io.dem.write_level_sets)."""
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def add_level_sets(folder, material=None, density=None, levelsets="levelsets.npz", bodies="bodies.csv", poses=None):
+    """Append every grainforge body in ``folder`` to ``O.bodies`` as a level-set body (YADE's LS-DEM) with its
+    grain's exact mass and principal inertia.
+
+    Each body's grid is in its grain's principal frame about its centroid (as ``LevelSet`` needs it); the body is
+    placed at the centroid, turned so that the grid's axes lie along ``rotation``.
+
+    Parameters
+    ----------
+    material : int or Material, optional
+        YADE material (its density is used unless ``density`` is given); default ``O.materials[-1]``.
+    poses : dict, optional
+        {body id: (t, q)}: the grain turned by q (a Quaternion or a 3x3 rotation matrix) about its centroid,
+        which goes to t.
+
+    Returns
+    -------
+    list of body ids, in the order of ``bodies.csv``
+    """
+    from yade import Quaternion, Vector3i
+    from yade.utils import levelSetBody
+    from yade.wrapper import RegularGrid
+
+    ls = read_level_sets(os.path.join(folder, levelsets))
+    rows = read_bodies(os.path.join(folder, bodies))
+    if material is None:
+        material = O.materials[-1]
+    if isinstance(material, int):
+        material = O.materials[material]
+    rho = float(density if density is not None else material.density)
+    ids = []
+    for row in rows:
+        i = row["id"]
+        nx, ny, nz = (int(v) for v in ls["shape"][i])
+        phi = ls["phi"][ls["start"][i] : ls["start"][i + 1]].reshape(nx, ny, nz)
+        grid = RegularGrid(
+            min=Vector3(*ls["origin"][i]), spacing=float(ls["spacing"][i]), nGP=Vector3i(nx, ny, nz)
+        )
+        rot = np.asarray(ls["rotation"][i], float)
+        centre = np.asarray(row["centroid"], float)
+        if poses is not None and i in poses:
+            t, q = poses[i]
+            Rq = np.asarray(q, float) if np.ndim(q) == 2 else matrix(q.toRotationMatrix())
+            rot = Rq.dot(rot)
+            centre = np.asarray(t, float)
+        w, x, y, z = quaternion_of(rot)
+        b = levelSetBody(
+            grid=grid,
+            distField=phi.tolist(),
+            nSurfNodes=int(ls["nodes"][i]),
+            nodesPath=2,
+            center=Vector3(*centre),
+            orientation=Quaternion(w, x, y, z),
+            material=material,
+            dynamic=True,
+        )
+        ids.append(O.bodies.append(b))
+        s = O.bodies[ids[-1]].state
+        s.mass = rho * row["volume"]
+        s.inertia = Vector3(*(rho * np.asarray(ls["principal"][i], float)))
+    return ids
+
+
+def box_walls(box, material):
+    """Five walls of the box ``[[x0, y0, z0], [x1, y1, z1]]`` (m): the floor and four sides, open above (YADE's
+    walls are infinite planes; level sets touch walls and boxes, not facets). Returns their ids."""
+    (x0, y0, z0), (x1, y1, z1) = box
+    planes = (((0, 0, z0), 2), ((x0, 0, 0), 0), ((x1, 0, 0), 0), ((0, y0, 0), 1), ((0, y1, 0), 1))
+    return [O.bodies.append(utils.wall(Vector3(*v), axis, material=material)) for v, axis in planes]
+
+
+def level_set_engines(kn, ratio):
+    """The collider and interaction loop of level-set bodies and walls: bounds that match the grids (no Verlet
+    margin: the collider runs every step) and a linear law of normal stiffness ``kn`` (N/m) and shear stiffness
+    ``ratio * kn`` for every contact (level sets carry no radius for YADE to take a stiffness from)."""
+    from yade.wrapper import (
+        Bo1_LevelSet_Aabb,
+        Bo1_Wall_Aabb,
+        Ig2_LevelSet_LevelSet_ScGeom,
+        Ig2_Wall_LevelSet_ScGeom,
+        InsertionSortCollider,
+        InteractionLoop,
+        Ip2_FrictMat_FrictMat_FrictPhys,
+        Law2_ScGeom_FrictPhys_CundallStrack,
+        MatchMaker,
+    )
+
+    stiff = MatchMaker(algo="val", val=float(kn))
+    shear = MatchMaker(algo="val", val=float(kn) * float(ratio))
+    return [
+        InsertionSortCollider([Bo1_LevelSet_Aabb(), Bo1_Wall_Aabb()], verletDist=0),
+        InteractionLoop(
+            [Ig2_LevelSet_LevelSet_ScGeom(), Ig2_Wall_LevelSet_ScGeom()],
+            [Ip2_FrictMat_FrictMat_FrictPhys(kn=stiff, ks=shear)],
+            [Law2_ScGeom_FrictPhys_CundallStrack(sphericalBodies=False)],
+        ),
+    ]
+
+
+def level_set_top(body_id):
+    """The highest surface node of a level-set body, m."""
+    b = O.bodies[body_id]
+    R = matrix(b.state.ori.toRotationMatrix())
+    nodes = np.array([list(n) for n in b.shape.surfNodes])
+    return float(b.state.pos[2] + (nodes.dot(R.T))[:, 2].max())
+
+
+def averaged_unbalanced(body_ids, steps, gravity):
+    """YADE's unbalanced force (the mean net force on the bodies over the mean contact force) with each body's
+    net force averaged over the next ``steps`` steps, which it runs one at a time. A level set touches another
+    body at its deepest surface node, and which node is deepest flickers under a body at rest: the
+    instantaneous net force flickers with it, its average is the force that moves the body."""
+    g = np.asarray(gravity, float)
+    total = np.zeros((len(body_ids), 3))
+    for _ in range(int(steps)):
+        O.run(1, True)
+        for k, b in enumerate(body_ids):
+            total[k] += np.array(O.forces.f(b))
+    net = total / max(1, int(steps)) + np.array([O.bodies[b].state.mass for b in body_ids])[:, None] * g
+    contact = [
+        (np.array(i.phys.normalForce) + np.array(i.phys.shearForce))
+        for i in O.interactions
+        if i.isReal and hasattr(i.phys, "normalForce")
+    ]
+    if not contact:
+        return float("nan")
+    return float(np.linalg.norm(net, axis=1).mean() / np.linalg.norm(np.array(contact), axis=1).mean())
 
 
 def kinetic_energy(clump_ids):

@@ -14,7 +14,8 @@ them into the engines' (x, y, z).
 
 The package: `mass` (mass properties), `clumps` (greedy cover, errors, `optimise_clump`), `meshes`
 (grain meshes, `Body`, bodies from masks and mesh files, a mesh's clump against the mesh), `sets`
-(`BodySet`, `build_bodies`, their files, moving and scaling).
+(`BodySet`, `build_bodies`, their files, moving and scaling), `levelset` (a grain's signed distance on a grid in
+its principal frame, for YADE's level-set bodies, and its errors).
 """
 
 from __future__ import annotations
@@ -36,10 +37,28 @@ from .meshes import (
     load_mesh,
     mesh_clump_errors,
 )
-from .sets import ERROR_COLUMNS, BodyOptions, BodySet, bounding_radii, build_bodies, moved, scaled, write_bodies
+from .levelset import LevelSet, level_set, level_set_errors, level_set_mesh
+from .sets import (
+    ERROR_COLUMNS,
+    KINDS,
+    LEVEL_SET_ENGINES,
+    BodyOptions,
+    BodySet,
+    bounding_radii,
+    build_bodies,
+    moved,
+    scaled,
+    write_bodies,
+)
 
 __all__ = [
     "ERROR_COLUMNS",
+    "KINDS",
+    "LEVEL_SET_ENGINES",
+    "LevelSet",
+    "level_set",
+    "level_set_errors",
+    "level_set_mesh",
     "ERROR_RESOLUTION",
     "FIT_ITERATIONS",
     "GREEDY_RESOLUTION",

@@ -92,7 +92,9 @@ class Body:
     vertices, faces : ndarray
         Watertight mesh (may be empty when meshes were not asked for).
     errors : dict
-        `ClumpErrors` fields and mesh errors.
+        `ClumpErrors` fields and mesh errors (``ls_`` ones for the level set).
+    level_set : LevelSet or None
+        The grain's level set (``kind = "levelset"``); its mesh is then the level set's zero surface.
     """
 
     label: int
@@ -104,6 +106,7 @@ class Body:
     vertices: np.ndarray
     faces: np.ndarray
     errors: dict
+    level_set: object = None
 
     @property
     def equivalent_radius(self) -> float:
@@ -131,14 +134,40 @@ class Body:
 
 
 def one_body_from_mask(
-    label, mask, spacing, offset, *, spheres, precision, min_radius, mesh_faces, iterations=FIT_ITERATIONS, errors=True
+    label,
+    mask,
+    spacing,
+    offset,
+    *,
+    spheres,
+    precision,
+    min_radius,
+    mesh_faces,
+    iterations=FIT_ITERATIONS,
+    errors=True,
+    level_set=None,
 ) -> Body:
+    """One grain's body; ``level_set``: `level_set` keywords (``grid_spacing``, ``grid_cells``, ``nodes``) to
+    give it a level set too, its mesh then the level set's zero surface."""
     sp = np.asarray(spacing, float)
     off = np.asarray(offset, float)
     c = clump(mask, spacing=sp, spheres=spheres, precision=precision, min_radius=min_radius)
     c = optimise_clump(c, mask, spacing=sp, min_radius=min_radius, iterations=iterations)
     err = clump_errors(mask, c, spacing=sp).__dict__.copy() if errors else {}
-    if mesh_faces is not None:
+    ls = None
+    if level_set is not None:
+        from .levelset import level_set as make_level_set
+        from .levelset import level_set_errors, level_set_mesh
+
+        ls = make_level_set(mask, spacing=sp, offset=off, mass=c.mass, **level_set)
+        if errors:
+            err.update({f"ls_{k}": v for k, v in level_set_errors(mask, ls, spacing=sp, offset=off).items()})
+    if ls is not None and mesh_faces is not None:
+        mesh = decimate(to_trimesh(*level_set_mesh(ls), process=True), mesh_faces)
+        verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+        err["mesh_faces"] = int(len(faces))
+        err["mesh_volume_error"] = float(abs(mesh.volume - c.mass.volume) / c.mass.volume)
+    elif mesh_faces is not None:
         mesh = grain_body_mesh(mask, spacing=sp, faces=mesh_faces, offset=off)
         verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
         err["mesh_faces"] = int(len(faces))
@@ -155,6 +184,7 @@ def one_body_from_mask(
         vertices=verts,
         faces=faces,
         errors=err,
+        level_set=ls,
     )
 
 

@@ -13,9 +13,10 @@ from ..io.images import check_spacing
 from ..options import with_fields
 from .fit import FIT_ITERATIONS
 from .mass import check_clump_options, check_iterations
+from .levelset import GRID_CELLS
 from .meshes import MESH_FACES, Body, one_body_from_mask
 
-__all__ = ["BodyOptions", "BodySet", "build_bodies", "write_bodies", "moved", "scaled", "bounding_radii"]
+__all__ = ["KINDS", "LEVEL_SET_ENGINES", "BodyOptions", "BodySet", "build_bodies", "write_bodies", "moved", "scaled", "bounding_radii"]
 
 # ----------------------------------------------------------------------------------------------
 # all grains of a labelled image
@@ -31,7 +32,19 @@ ERROR_COLUMNS = (
     "rmin_over_req",
     "mesh_faces",
     "mesh_volume_error",
+    "ls_precision",
+    "ls_dice",
+    "ls_volume_error",
+    "ls_hausdorff_over_deq",
+    "ls_grid_points",
+    "ls_grid_spacing",
+    "ls_nodes",
 )
+
+#: what `BodyOptions.kind` takes: multi-sphere clumps, or level sets (LS-DEM, YADE only) beside them
+KINDS = ("clump", "levelset")
+#: the engines that take level-set bodies
+LEVEL_SET_ENGINES = ("yade",)
 
 
 #: the arrays of a `BodySet` that `BodySet.save` writes and `BodySet.load` reads
@@ -48,6 +61,8 @@ _ARRAYS = (
     "face_start",
     "faces",
 )
+#: the level sets' arrays (empty for clumps): grid values of every body one after another
+_LS_ARRAYS = ("ls_start", "ls_phi", "ls_shape", "ls_origin", "ls_spacing", "ls_rotation", "ls_principal", "ls_nodes")
 
 
 @dataclass(repr=False)
@@ -56,7 +71,9 @@ class BodySet:
 
     Stored flat: sphere ``j`` belongs to body ``sphere_body[j]`` (an index into the arrays, not a label);
     mesh ``i`` is ``vertices[vert_start[i]:vert_start[i+1]]`` and ``faces[face_start[i]:face_start[i+1]]``
-    (face indices local to the body's vertices).
+    (face indices local to the body's vertices). Level sets (``kind = "levelset"``): body ``i``'s grid values are
+    ``ls_phi[ls_start[i]:ls_start[i+1]]`` in the shape ``ls_shape[i]``, its frame ``ls_rotation[i]`` (columns: the
+    local axes) about its centroid; every ``ls_`` array is empty for clumps alone.
     """
 
     labels: np.ndarray
@@ -73,6 +90,55 @@ class BodySet:
     errors: dict
     spacing: tuple
     meta: dict
+    ls_start: np.ndarray = None
+    ls_phi: np.ndarray = None
+    ls_shape: np.ndarray = None
+    ls_origin: np.ndarray = None
+    ls_spacing: np.ndarray = None
+    ls_rotation: np.ndarray = None
+    ls_principal: np.ndarray = None
+    ls_nodes: np.ndarray = None
+
+    def __post_init__(self):
+        empty = {
+            "ls_start": np.zeros(1, np.int64),
+            "ls_phi": np.zeros(0, np.float32),
+            "ls_shape": np.zeros((0, 3), np.int64),
+            "ls_origin": np.zeros((0, 3)),
+            "ls_spacing": np.zeros(0),
+            "ls_rotation": np.zeros((0, 3, 3)),
+            "ls_principal": np.zeros((0, 3)),
+            "ls_nodes": np.zeros(0, np.int64),
+        }
+        for k, v in empty.items():
+            if getattr(self, k) is None:
+                object.__setattr__(self, k, v)
+
+    @property
+    def has_level_sets(self) -> bool:
+        """Every body carries a level set (``kind = "levelset"``)."""
+        return len(self) > 0 and len(self.ls_nodes) == len(self)
+
+    @property
+    def kind(self) -> str:
+        return "levelset" if self.has_level_sets else "clump"
+
+    def level_set(self, i: int):
+        """Body ``i``'s `LevelSet` (an `InputError` for clumps)."""
+        from .levelset import LevelSet
+
+        if not self.has_level_sets:
+            raise InputError("these bodies are clumps: build them with [bodies] kind = 'levelset' for level sets")
+        return LevelSet(
+            phi=self.ls_phi[self.ls_start[i] : self.ls_start[i + 1]].reshape(tuple(self.ls_shape[i])),
+            origin=self.ls_origin[i],
+            spacing=float(self.ls_spacing[i]),
+            rotation=self.ls_rotation[i],
+            centroid=self.centroid[i],
+            principal=self.ls_principal[i],
+            volume=float(self.volume[i]),
+            nodes=int(self.ls_nodes[i]),
+        )
 
     def __len__(self) -> int:
         return int(self.labels.size)
@@ -91,13 +157,15 @@ class BodySet:
             vertices=self.vertices[v0:v1],
             faces=self.faces[f0:f1],
             errors={k: float(v[i]) for k, v in self.errors.items()},
+            level_set=self.level_set(i) if self.has_level_sets else None,
         )
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))
 
     def __repr__(self) -> str:
-        return f"BodySet({len(self)} bodies, {self.radii.size} spheres, {len(self.faces)} faces)"
+        ls = f", {len(self)} level sets" if self.has_level_sets else ""
+        return f"BodySet({len(self)} bodies, {self.radii.size} spheres, {len(self.faces)} faces{ls})"
 
     @property
     def equivalent_radius(self) -> np.ndarray:
@@ -111,6 +179,21 @@ class BodySet:
         nv = np.cumsum([0] + [len(b.vertices) for b in bodies])
         nf = np.cumsum([0] + [len(b.faces) for b in bodies])
         keys = [k for k in ERROR_COLUMNS if all(k in b.errors for b in bodies)]
+        sets = [b.level_set for b in bodies]
+        ls = {}
+        if all(x is not None for x in sets):
+            ls = dict(
+                ls_start=np.cumsum([0] + [x.phi.size for x in sets]).astype(np.int64),
+                ls_phi=np.concatenate([x.phi.ravel() for x in sets]).astype(np.float32),
+                ls_shape=np.array([x.shape for x in sets], np.int64),
+                ls_origin=np.array([x.origin for x in sets], float),
+                ls_spacing=np.array([x.spacing for x in sets], float),
+                ls_rotation=np.array([x.rotation for x in sets], float),
+                ls_principal=np.array([x.principal for x in sets], float),
+                ls_nodes=np.array([x.nodes for x in sets], np.int64),
+            )
+        elif any(x is not None for x in sets):
+            raise InputError("some bodies have level sets and some do not: a body set is one kind")
         return cls(
             labels=np.array([b.label for b in bodies], np.int64),
             volume=np.array([b.volume for b in bodies]),
@@ -126,6 +209,7 @@ class BodySet:
             errors={k: np.array([b.errors[k] for b in bodies], float) for k in keys},
             spacing=tuple(float(s) for s in spacing),
             meta=dict(meta or {}),
+            **ls,
         )
 
     def save(self, path) -> None:
@@ -134,7 +218,7 @@ class BodySet:
 
         from ..io.atomic import atomic_path
 
-        arrays = {k: getattr(self, k) for k in _ARRAYS}
+        arrays = {k: getattr(self, k) for k in _ARRAYS + _LS_ARRAYS}
         arrays.update({f"error_{k}": v for k, v in self.errors.items()})
         arrays["spacing"] = np.asarray(self.spacing)
         arrays["meta"] = np.array(json.dumps(self.meta, default=str))
@@ -151,6 +235,7 @@ class BodySet:
         errors = {k[6:]: d.pop(k) for k in list(d) if k.startswith("error_")}
         return cls(
             **{k: d[k] for k in _ARRAYS},
+            **{k: d[k] for k in _LS_ARRAYS if k in d},
             errors=errors,
             spacing=tuple(d["spacing"].tolist()),
             meta=json.loads(str(d["meta"])),
@@ -161,7 +246,7 @@ class BodySet:
         prec = self.errors.get("precision", np.array([np.nan]))
         counts = np.bincount(self.sphere_body, minlength=len(self))
         rmin = np.array([self.radii[self.sphere_body == i].min() for i in range(len(self))])
-        return {
+        out = {
             "count": len(self),
             "spheres_total": int(self.radii.size),
             "precision_median": float(np.median(prec)),
@@ -169,7 +254,20 @@ class BodySet:
             "spheres_mean": float(counts.mean()),
             "rmin_over_req_min": float((rmin / self.equivalent_radius).min()),
             "faces_mean": float(np.diff(self.face_start).mean()),
+            "kind": self.kind,
         }
+        if self.has_level_sets:
+            lp = self.errors.get("ls_precision", np.array([np.nan]))
+            lv = self.errors.get("ls_volume_error", np.array([np.nan]))
+            out.update(
+                levelset_precision_median=float(np.median(lp)),
+                levelset_precision_p05=float(np.percentile(lp, 5)),
+                levelset_volume_error_max=float(np.max(lv)),
+                levelset_grid_spacing_median=float(np.median(self.ls_spacing)),
+                levelset_grid_points_total=int(self.ls_phi.size),
+                levelset_nodes_mean=float(self.ls_nodes.mean()),
+            )
+        return out
 
 
 def _grain_task(args):
@@ -196,6 +294,16 @@ class BodyOptions:
     iterations : int, optional
         L-BFGS-B iterations per round of `optimise_clump` on each clump (0: the greedy cover alone; default
         `FIT_ITERATIONS`).
+    kind : {"clump", "levelset"}
+        ``"levelset"``: each body also gets its grain's level set (`grainforge.bodies.levelset.level_set`) and
+        its mesh is the level set's zero surface; YADE settles level sets (LS-DEM), the clumps stay for the
+        other engines' decks and the start's overlap removal.
+    grid_spacing : float, optional
+        Level-set grid spacing, pack units (default: the equivalent diameter over ``grid_cells``, at most a voxel).
+    grid_cells : float
+        Level-set grid cells per equivalent diameter when ``grid_spacing`` is not given.
+    nodes : int, optional
+        Surface nodes per level set (default: the surface area over the grid spacing squared).
     """
 
     spheres: int = 20
@@ -204,10 +312,27 @@ class BodyOptions:
     mesh_faces: int | None = MESH_FACES
     min_voxels: int = 1
     iterations: int | None = None
+    kind: str = "clump"
+    grid_spacing: float | None = None
+    grid_cells: float = GRID_CELLS
+    nodes: int | None = None
 
     def __post_init__(self):
         check_clump_options(min_radius=self.min_radius, mesh_faces=self.mesh_faces, min_voxels=self.min_voxels)
         check_iterations(FIT_ITERATIONS if self.iterations is None else self.iterations)
+        if self.kind not in KINDS:
+            raise InputError(f"kind must be one of {', '.join(map(repr, KINDS))}, got {self.kind!r}")
+        if self.grid_spacing is not None and not (
+            isinstance(self.grid_spacing, (int, float)) and np.isfinite(self.grid_spacing) and self.grid_spacing > 0
+        ):
+            raise InputError(f"grid_spacing must be a positive length, got {self.grid_spacing!r}")
+
+    @property
+    def level_set(self) -> dict | None:
+        """The `level_set` keywords of each grain (None for clumps alone)."""
+        if self.kind != "levelset":
+            return None
+        return {"grid_spacing": self.grid_spacing, "grid_cells": self.grid_cells, "nodes": self.nodes}
 
 
 def build_bodies(
@@ -250,7 +375,14 @@ def build_bodies(
     iterations = check_iterations(FIT_ITERATIONS if o.iterations is None else o.iterations)
     objects = ndi.find_objects(lab)
     sizes = np.bincount(lab.ravel())
-    kw = dict(spheres=spheres, precision=precision, min_radius=min_radius, mesh_faces=mesh_faces, iterations=iterations)
+    kw = dict(
+        spheres=spheres,
+        precision=precision,
+        min_radius=min_radius,
+        mesh_faces=mesh_faces,
+        iterations=iterations,
+        level_set=o.level_set,
+    )
     tasks, skipped = [], 0
     for i, sl in enumerate(objects):
         if sl is None:
@@ -274,7 +406,10 @@ def build_bodies(
         min_radius=min_radius,
         mesh_faces=mesh_faces,
         iterations=iterations,
+        kind=o.kind,
     )
+    if o.level_set is not None:
+        meta.update(grid_spacing=o.grid_spacing, grid_cells=o.grid_cells, nodes=o.nodes)
     return BodySet.from_bodies(out, spacing=sp, meta=meta)
 
 
@@ -346,7 +481,8 @@ def moved(bodies: BodySet, poses) -> BodySet:
     vb = np.repeat(np.arange(len(bodies)), np.diff(bodies.vert_start))
     verts = np.einsum("nij,nj->ni", rots[vb], bodies.vertices - c0[vb]) + poses[vb, :3] if len(vb) else bodies.vertices
     inertia = np.einsum("nij,njk,nlk->nil", rots, bodies.inertia, rots)
-    return replace(bodies, centroid=poses[:, :3].copy(), centers=centers, vertices=verts, inertia=inertia)
+    ls = {"ls_rotation": np.einsum("nij,njk->nik", rots, bodies.ls_rotation)} if bodies.has_level_sets else {}
+    return replace(bodies, centroid=poses[:, :3].copy(), centers=centers, vertices=verts, inertia=inertia, **ls)
 
 
 def scaled(bodies: BodySet, unit: float) -> BodySet:
@@ -374,6 +510,10 @@ def scaled(bodies: BodySet, unit: float) -> BodySet:
         vertices=bodies.vertices * unit,
         volume=bodies.volume * unit**3,
         inertia=bodies.inertia * unit**5,
+        ls_phi=(bodies.ls_phi * unit).astype(np.float32),
+        ls_origin=bodies.ls_origin * unit,
+        ls_spacing=bodies.ls_spacing * unit,
+        ls_principal=bodies.ls_principal * unit**5,
     )
 
 

@@ -27,6 +27,8 @@ __all__ = [
     "Material",
     "rayleigh_time",
     "safe_timestep",
+    "timestep_radius",
+    "check_level_set_engine",
     "OVERLAP_COEFF",
     "contact_young",
     "hertz_young",
@@ -372,8 +374,44 @@ def open_walls(bodies, container):
     return container.walls(top=top)
 
 
+def timestep_radius(bodies) -> float:
+    """The radius the timestep is set by (pack units): the smallest member sphere of clumps, the smallest
+    equivalent radius of level-set bodies (their contacts' stiffness is that of spheres of that size).
+
+    Parameters
+    ----------
+    bodies : BodySet
+        The DEM bodies.
+
+    Returns
+    -------
+    float
+    """
+    if bodies.has_level_sets:
+        return float(bodies.equivalent_radius.min())
+    return float(bodies.radii.min())
+
+
+def check_level_set_engine(bodies, engine: str) -> None:
+    """An `EngineError` when level-set bodies go to an engine that cannot take them (YADE alone can).
+
+    Parameters
+    ----------
+    bodies : BodySet
+        The DEM bodies.
+    engine : str
+        The engine asked for.
+    """
+    if bodies.has_level_sets and engine != "yade":
+        raise EngineError(
+            f"{engine} cannot take level-set bodies: only YADE has level sets (LS-DEM); settle with "
+            f"[settle] engine = 'yade', or build clumps ([bodies] kind = 'clump') for {engine}"
+        )
+
+
 def deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt=False) -> float:
-    """`safe_timestep` for the smallest member sphere of ``bodies`` (pack units, ``unit`` metres each).
+    """`safe_timestep` for the smallest member sphere of ``bodies`` (pack units, ``unit`` metres each); for
+    level-set bodies their smallest equivalent radius (`timestep_radius`).
 
     Parameters
     ----------
@@ -394,7 +432,7 @@ def deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt=False) -> flo
     -------
     float
     """
-    step, _ = safe_timestep(float(bodies.radii.min()) * unit, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
+    step, _ = safe_timestep(timestep_radius(bodies) * unit, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
     return step
 
 

@@ -44,6 +44,9 @@ from .process import EngineRun, cap_to_cores, find_engine, free_cores, read_engi
 
 __all__ = [
     "CONTACT_LAW",
+    "level_set_stiffness",
+    "check_level_set_container",
+    "level_set_config",
     "STUDIES",
     "yade_threads",
     "run_yade",
@@ -165,6 +168,7 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
     poses_si[:, :3] *= unit
     write_poses(workdir / "poses_init.csv", poses_si)
     config = {
+        **level_set_config(si, container, o.material, unit, workdir),
         "material": o.material.__dict__,
         "gravity": GRAVITY,
         "dt": dt,
@@ -215,6 +219,74 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
         "threads": n_threads,
         "costs": _yade_costs(res, int(res["steps"])),
     }, run
+
+
+def level_set_stiffness(bodies_si, material) -> float:
+    """The normal stiffness (N/m) of YADE's level-set contacts: the linear law's k_n = E r for two equal spheres
+    of the bodies' mean equivalent radius (level sets carry no radius for YADE to take it from).
+
+    Parameters
+    ----------
+    bodies_si : BodySet
+        In metres.
+    material : Material
+        The contact material (``young``, Pa).
+
+    Returns
+    -------
+    float
+    """
+    return float(material.young * bodies_si.equivalent_radius.mean())
+
+
+def check_level_set_container(container) -> None:
+    """An `EngineError` unless ``container`` is a box: YADE's level sets touch walls and boxes, not facets.
+
+    Parameters
+    ----------
+    container : Container
+        The container asked for.
+    """
+    if container.kind != "box":
+        raise EngineError(
+            f"level-set bodies settle in a box: YADE's level sets touch walls and boxes, not the facets a "
+            f"{container.kind} container becomes; give [settle] container = [lx, ly, lz] (a box), or build clumps "
+            f"([bodies] kind = 'clump') for this container"
+        )
+
+
+def level_set_config(bodies_si, container, material, unit: float, folder) -> dict:
+    """The level-set part of a settle or deck config (empty for clumps): ``levelsets.npz`` written into
+    ``folder``, the box's corners (m) and the contacts' stiffness.
+
+    Parameters
+    ----------
+    bodies_si : BodySet
+        In metres.
+    container : Container
+        In pack units (a box).
+    material : Material
+        The contact material.
+    unit : float
+        Metres per pack length unit.
+    folder : path-like
+        Where ``levelsets.npz`` goes.
+
+    Returns
+    -------
+    dict
+    """
+    if not bodies_si.has_level_sets:
+        return {}
+    from ..io.dem import write_level_sets
+
+    check_level_set_container(container)
+    write_level_sets(Path(folder) / "levelsets.npz", bodies_si)
+    return {
+        "levelsets": "levelsets.npz",
+        "box": (container.bounds * unit).tolist(),
+        "kn": level_set_stiffness(bodies_si, material),
+    }
 
 
 def study(bodies, box, config: dict, workdir, *, threads="auto", timeout=None, executable=None, progress=None):
@@ -346,6 +418,7 @@ def write_deck(folder, bodies, container, options: DeckOptions | None = None, **
     }
     folder = Path(folder)
     with atomic_dir(folder) as tmp:
+        cfg.update(level_set_config(si, container, o.material, unit, tmp))
         write_yade_clumps(tmp / "clumps.txt", si)
         write_body_table(tmp / "bodies.csv", si)
         write_stl(tmp / "container.stl", wall_v * unit, wall_f)

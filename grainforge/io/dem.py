@@ -90,6 +90,43 @@ def write_body_table(path, bodies) -> Path:
     return write_text(path, "\n".join(rows) + "\n")
 
 
+def write_level_sets(path, bodies) -> Path:
+    """``levelsets.npz``: every body's level set as YADE's ``levelSetBody`` takes it (``grainforge_yade.py``
+    reads it): ``phi`` (all grid values, body after body, x fastest last: index (i, j, k) of body ``b`` is
+    ``phi[start[b] + (i * ny + j) * nz + k]``), ``start``, ``shape`` (nx, ny, nz), ``origin`` (local coordinates
+    of grid point 0), ``spacing``, ``rotation`` (columns: the local axes in the pack frame), ``principal``
+    (principal inertia per unit density about the local axes), ``nodes`` (surface nodes).
+
+    Parameters
+    ----------
+    path : path-like
+        Where the file is written (the old one stays whole until the new one is complete).
+    bodies : BodySet
+        DEM bodies with level sets (``kind = "levelset"``).
+
+    Returns
+    -------
+    Path
+    """
+    if not bodies.has_level_sets:
+        raise InputError("these bodies have no level sets: build them with [bodies] kind = 'levelset'")
+    arrays = {
+        "phi": bodies.ls_phi.astype(np.float64),
+        "start": bodies.ls_start,
+        "shape": bodies.ls_shape,
+        "origin": bodies.ls_origin,
+        "spacing": bodies.ls_spacing,
+        "rotation": bodies.ls_rotation,
+        "principal": bodies.ls_principal,
+        "nodes": bodies.ls_nodes,
+    }
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+    return path
+
+
 def primes_above(start: int, n: int) -> list[int]:
     """The first ``n`` primes above ``start``: LIGGGHTS wants a prime seed above 10000 per fix.
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..engines import engine_module
 from ..engines.options import SettleOptions, with_fields
-from ..engines.physics import safe_timestep, write_poses
+from ..engines.physics import check_level_set_engine, safe_timestep, timestep_radius, write_poses
 from .start import Relaxation, start_poses
 
 __all__ = ["SettleResult", "settle", "settle_options"]
@@ -109,9 +109,10 @@ def settle(
     o = with_fields(SettleOptions, options, fields)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    check_level_set_engine(bodies, o.engine)
     poses0, top, relaxation = start_poses(bodies, container, o.start, spacing=spacing, poses=poses, rng=rng)
     unit = o.unit
-    r_min = float(bodies.radii.min()) * unit
+    r_min = timestep_radius(bodies) * unit
     step, msg = safe_timestep(r_min, o.material, dt_factor=o.dt_factor, dt=o.dt, unsafe_dt=o.unsafe_dt)
     messages = [msg] if msg else []
     t0 = time.perf_counter()

@@ -26,6 +26,10 @@ def _run_bodies(params, inputs, workdir, ctx):
         mesh_faces=params["mesh_faces"],
         min_voxels=params["min_voxels"],
         iterations=params["iterations"],
+        kind=params["kind"],
+        grid_spacing=params["grid_spacing"],
+        grid_cells=params["grid_cells"],
+        nodes=params["nodes"],
         workers=params["workers"],
         progress=ctx.progress,
         meta={"source": what},
@@ -102,7 +106,32 @@ def labels_of(inputs, source):
 
 
 def _check_bodies(params, outputs, needed, where) -> None:
-    """One-sphere bodies only where YADE takes them (LIGGGHTS' templates and LAMMPS' rigid bodies need two)."""
+    """One-sphere bodies only where YADE takes them (LIGGGHTS' templates and LAMMPS' rigid bodies need two);
+    level sets only for YADE, in a box."""
+    from ...bodies import KINDS, LEVEL_SET_ENGINES
+
+    kind = params["bodies"]["kind"]
+    if kind not in KINDS:
+        raise SceneError(f"{where}[bodies] kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
+    if kind == "levelset":
+        others = [o for o in ("templates", "liggghts_deck", "lammps_deck") if o in outputs]
+        if "settle" in needed and params["settle"]["engine"] not in LEVEL_SET_ENGINES:
+            others.append(f"[settle] engine = {params['settle']['engine']!r}")
+        if "study" in needed:
+            others.append("the study stage")
+        if others:
+            raise SceneError(
+                f"{where}[bodies] kind = 'levelset' with {', '.join(others)}: only YADE takes level-set bodies "
+                f"(LS-DEM; LIGGGHTS, LAMMPS and the study's cell take clumps); settle and export with YADE "
+                f"([settle] engine = 'yade', outputs yade_deck), or build clumps ([bodies] kind = 'clump')"
+            )
+        auto_cylinder = params["settle"]["container"] == "auto" and params["generate"]["container"] == "cylinder"
+        if "settle" in needed and (params["settle"]["container"] not in ("box", "auto") or auto_cylinder):
+            raise SceneError(
+                f"{where}[bodies] kind = 'levelset' with a {'cylinder' if auto_cylinder else params['settle']['container']} "
+                f"settle container: "
+                f"YADE's level sets touch walls and boxes, not facets; give [settle] container = 'box' with its size"
+            )
     if params["bodies"]["spheres"] != 1:
         return
     multi = [o for o in ("templates", "liggghts_deck", "lammps_deck") if o in outputs]
@@ -141,12 +170,18 @@ BODIES_STAGE = Stage(
             check=between(0, None, whole=True),
         ),
         "density": Param(2650.0, NUM, "kg/m^3, for the LIGGGHTS templates' mass and inertia", check=POSITIVE),
+        "kind": Param("clump", (str,), "'clump' (multi-sphere clumps) or 'levelset' (YADE's LS-DEM, beside the clumps)"),
+        "grid_spacing": Param(
+            None, NUM, "level-set grid spacing, the pack's length unit (default: d_eq / grid_cells)", check=POSITIVE
+        ),
+        "grid_cells": Param(16, NUM, "level-set grid cells per equivalent diameter", check=between(4, None)),
+        "nodes": Param(None, (int,), "surface nodes per level set (default: area / grid spacing^2)", check=COUNT),
         "workers": Param(None, (int,), "processes (default: the CPUs available)", check=COUNT),
     },
     _run_bodies,
     _load_bodies,
     needs_from=bodies_source,
-    version="2",
+    version="3",
     files={
         "bodies": "bodies.npz",
         "clumps": "yade",
