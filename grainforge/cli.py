@@ -258,8 +258,23 @@ def _cmd_clump(args) -> int:
         body = body_from_mesh(
             src, spheres=args.spheres, precision=args.precision, min_radius=args.min_radius, resolution=args.resolution
         )
-    out = Path(args.output) if args.output else src.with_name(src.stem + "_clump")
+    level = args.kind == "levelset"
+    if level:
+        from dataclasses import replace
+
+        from .bodies import level_set, level_set_errors
+        from .bodies.meshes import mesh_level_set
+
+        if src.suffix.lower() in (".npy", ".tif", ".tiff"):
+            ls = level_set(img.data > 0, spacing=img.spacing, grid_cells=args.grid_cells, nodes=args.nodes)
+            ls_err = level_set_errors(img.data > 0, ls, spacing=img.spacing)
+        else:
+            ls, ls_err = mesh_level_set(src, resolution=args.resolution, grid_cells=args.grid_cells, nodes=args.nodes)
+        body = replace(body, level_set=ls)
+    out = Path(args.output) if args.output else src.with_name(src.stem + ("_levelset" if level else "_clump"))
     bodies = BodySet.from_bodies([body], meta={"source": str(src)})
+    if level:
+        dem.write_level_sets(out / "levelsets.npz", bodies)
     dem.write_yade_clumps(out / "clumps.txt", bodies)
     dem.write_body_table(out / "bodies.csv", bodies)
     liggghts = body.n_spheres >= 2  # a LIGGGHTS multisphere template needs 2 spheres
@@ -284,8 +299,15 @@ def _cmd_clump(args) -> int:
             e["precision"],
             args.min_radius,
         )
+    if level:
+        print(
+            f"{src.name}: level set on a {'x'.join(map(str, ls.shape))} grid of spacing {ls.spacing:.4g}, "
+            f"{ls.nodes} surface nodes; against {against}: volume error {ls_err['volume_error']:.4f}, precision "
+            f"{ls_err['precision']:.4f}, Dice {ls_err['dice']:.4f}, Hausdorff/d_eq {ls_err['hausdorff_over_deq']:.4f}"
+        )
     print(
         f"wrote {out}/clumps.txt (YADE), bodies.csv (exact mass properties)"
+        + (", levelsets.npz (YADE's LS-DEM: grainforge_yade.add_level_sets)" if level else "")
         + (", liggghts/ (template)" if liggghts else " (no LIGGGHTS template: it needs 2 spheres or more)")
     )
     return 0
@@ -326,7 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--dtype", help=".raw only")
     i.add_argument("--byte-order", default="little", help=".raw only: little or big")
     i.set_defaults(func=_cmd_info)
-    c = sub.add_parser("clump", help="one grain (STL/OBJ/PLY mesh, or a .npy/.tif voxel mask) -> a multi-sphere clump")
+    c = sub.add_parser(
+        "clump", help="one grain (STL/OBJ/PLY mesh, or a .npy/.tif voxel mask) -> a multi-sphere clump (or a level set)"
+    )
     c.add_argument("grain")
     c.add_argument("--spheres", type=int, default=20, help="member spheres (the most, with --precision)")
     c.add_argument("--precision", type=float, help="stop at this voxel precision")
@@ -334,7 +358,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--resolution", type=int, default=40, help="mesh input: voxels across the equivalent diameter")
     c.add_argument("--spacing", type=float, nargs="+", help="voxel input: voxel size")
     c.add_argument("--density", type=float, default=2650.0, help="for the LIGGGHTS template's mass")
-    c.add_argument("-o", "--output", help="output folder (default: GRAIN_clump beside the grain)")
+    c.add_argument(
+        "--kind",
+        choices=("clump", "levelset"),
+        default="clump",
+        help="levelset: also the grain's level set for YADE's LS-DEM (levelsets.npz), with its errors",
+    )
+    c.add_argument("--grid-cells", type=float, default=16, help="level-set grid cells per equivalent diameter")
+    c.add_argument("--nodes", type=int, help="level-set surface nodes (default: one per (0.12 d_eq)^2)")
+    c.add_argument("-o", "--output", help="output folder (default: GRAIN_clump or GRAIN_levelset beside the grain)")
     c.set_defaults(func=_cmd_clump)
     d = sub.add_parser("doctor", help="check that YADE, LIGGGHTS and LAMMPS are installed and integrate correctly")
     d.add_argument(

@@ -4,13 +4,14 @@ import json
 
 import numpy as np
 import pytest
-from conftest import require_engine
-from shapes import ball, ellipsoid
 
 from grainforge.bodies import BodySet, build_bodies, level_set, level_set_errors, moved
 from grainforge.bodies.levelset import MAX_GRID_POINTS
 from grainforge.errors import EngineError, GrainforgeError, InputError
 from grainforge.geometry import random_rotations
+
+from conftest import require_engine
+from shapes import ball, ellipsoid
 
 
 def inside_samples(ls, step):
@@ -186,7 +187,9 @@ def test_level_sets_go_only_to_yade_and_into_a_box(two_grains, tmp_path):
     from grainforge.settle import settle
 
     with pytest.raises(EngineError, match="lammps cannot take level-set bodies: only YADE"):
-        settle(two_grains, box(30, 30, 60), workdir=tmp_path / "a", engine="lammps", start="generated", spacing=(1, 1, 1))
+        settle(
+            two_grains, box(30, 30, 60), workdir=tmp_path / "a", engine="lammps", start="generated", spacing=(1, 1, 1)
+        )
     with pytest.raises(EngineError, match="level-set bodies settle in a box.*cylinder"):
         settle(two_grains, cylinder(20, 60), workdir=tmp_path / "b", start="generated", spacing=(1, 1, 1))
 
@@ -201,3 +204,33 @@ def test_a_scene_asking_another_engine_for_level_sets_is_a_clear_error(tmp_path)
     )
     with pytest.raises(GrainforgeError, match="kind = 'levelset' with liggghts_deck: only YADE takes level-set"):
         plan(parse_scene(scene))
+
+
+def test_the_clump_command_makes_a_mesh_s_level_set_and_says_its_errors_against_the_mesh(tmp_path):
+    import subprocess
+    import sys
+
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(4, radius=5.0)
+    mesh.apply_scale([1.0, 1.5, 2.2])
+    mesh.apply_translation([3.0, -2.0, 7.0])
+    mesh.export(tmp_path / "grain.stl")
+    r = subprocess.run(
+        [sys.executable, "-m", "grainforge.cli", "clump", str(tmp_path / "grain.stl"), "--kind", "levelset"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    line = next(x for x in r.stdout.splitlines() if "level set on a" in x)
+    vol = float(line.split("volume error ")[1].split(",")[0])
+    prec = float(line.split("precision ")[1].split(",")[0])
+    assert vol < 0.01 and prec > 0.97
+    ls = np.load(tmp_path / "grain_levelset" / "levelsets.npz")
+    assert ls["phi"].size == np.prod(ls["shape"][0]) and ls["nodes"][0] > 27
+    # the grid's frame: the mesh's principal axes, the longest (the smallest moment) along the mesh's z
+    k = int(np.argmin(ls["principal"][0]))
+    assert abs(ls["rotation"][0][:, k] @ np.array([0.0, 0.0, 1.0])) > 0.999
+    rows = (tmp_path / "grain_levelset" / "bodies.csv").read_text().splitlines()
+    cx, cy, cz = (float(v) for v in rows[1].split(",")[3:6])
+    assert np.allclose([cx, cy, cz], mesh.center_mass)

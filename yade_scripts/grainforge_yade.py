@@ -340,9 +340,7 @@ def add_level_sets(folder, material=None, density=None, levelsets="levelsets.npz
         i = row["id"]
         nx, ny, nz = (int(v) for v in ls["shape"][i])
         phi = ls["phi"][ls["start"][i] : ls["start"][i + 1]].reshape(nx, ny, nz)
-        grid = RegularGrid(
-            min=Vector3(*ls["origin"][i]), spacing=float(ls["spacing"][i]), nGP=Vector3i(nx, ny, nz)
-        )
+        grid = RegularGrid(min=Vector3(*ls["origin"][i]), spacing=float(ls["spacing"][i]), nGP=Vector3i(nx, ny, nz))
         rot = np.asarray(ls["rotation"][i], float)
         centre = np.asarray(row["centroid"], float)
         if poses is not None and i in poses:

@@ -80,7 +80,9 @@ for b in O.bodies:  # the clumps' ghost members touch nothing; "ghost_bounds": f
 O.timingEnabled = bool(cfg.get("timing", False))  # per-engine seconds into result.json ("timing")
 if levelsets:
     nodes = sum(len(O.bodies[c].shape.surfNodes) for c in clumps)
-    print("grainforge: %d level-set bodies, %d surface nodes, 5 walls, dt %.4g s" % (len(clumps), nodes, O.dt), flush=True)
+    print(
+        "grainforge: %d level-set bodies, %d surface nodes, 5 walls, dt %.4g s" % (len(clumps), nodes, O.dt), flush=True
+    )
 else:
     print(
         "grainforge: %d clumps, %d facets, dt %.4g s (PWaveTimeStep %.4g s)"

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from .clumps import Clump, ClumpErrors, clump, clump_errors
 from .fit import FIT_ITERATIONS, GREEDY_RESOLUTION, optimise_clump
+from .levelset import LevelSet, level_set, level_set_errors, level_set_mesh
 from .mass import MassProperties, mass_properties
 from .meshes import (
     ERROR_RESOLUTION,
@@ -37,7 +38,6 @@ from .meshes import (
     load_mesh,
     mesh_clump_errors,
 )
-from .levelset import LevelSet, level_set, level_set_errors, level_set_mesh
 from .sets import (
     ERROR_COLUMNS,
     KINDS,

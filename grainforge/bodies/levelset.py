@@ -30,7 +30,7 @@ from .mass import MassProperties, check_mask, mass_properties, tensor_to_xyz, to
 __all__ = [
     "GRID_CELLS",
     "MAX_GRID_POINTS",
-    "NODES_PER_CELL",
+    "NODE_SPACING",
     "SMOOTH",
     "LevelSet",
     "level_set",
@@ -41,8 +41,10 @@ __all__ = [
 
 #: default grid spacing: the grain's equivalent diameter over this many cells (never coarser than a voxel)
 GRID_CELLS = 16
-#: default surface nodes: this many per grid cell face of the surface (area / spacing^2)
-NODES_PER_CELL = 1.0
+#: default surface nodes: one per (NODE_SPACING d_eq)^2 of surface. YADE finds a contact by the nodes of one
+#: body inside the other's level set; between nodes s apart two convex surfaces of radius d_eq / 2 can meet
+#: s^2 / (2 d_eq) deep unseen: 0.007 d_eq at 0.12, under the overlap check's default tolerance (0.01)
+NODE_SPACING = 0.12
 #: Gaussian smoothing of the voxels' signed distance, in voxels (0: none)
 SMOOTH = 0.0
 #: the most grid points one level set may have (8 bytes each in YADE, on every rank)
@@ -51,8 +53,8 @@ MAX_GRID_POINTS = 2_000_000
 MARGIN = 2
 #: sample points per grid cell and axis where the volume of the level set is counted
 SUBSAMPLE = 3
-#: sample points per voxel and axis where `level_set_errors` counts its volume
-VOLUME_SAMPLES = 4
+#: sample points per equivalent diameter along each axis where `level_set_errors` counts its volume
+VOLUME_SAMPLES = 40
 
 
 @dataclass(frozen=True, repr=False)
@@ -166,7 +168,7 @@ def level_set(
     grid_cells : float
         Grid cells per equivalent diameter when ``grid_spacing`` is not given.
     nodes : int, optional
-        Surface nodes; default: the surface's area over the grid spacing squared, times `NODES_PER_CELL`.
+        Surface nodes; default: one per (`NODE_SPACING` d_eq)^2 of the surface's area.
     smooth : float
         Gaussian smoothing of the voxels' signed distance, voxels (0: the voxel staircase kept).
     mass : MassProperties, optional
@@ -233,7 +235,7 @@ def level_set(
     phi = (phi - _volume_level(phi, h, mp.volume)).astype(np.float32)
     if nodes is None:
         area = _surface_area(phi, h)
-        nodes = int(max(27, round(NODES_PER_CELL * area / h**2)))
+        nodes = int(max(27, round(area / (NODE_SPACING * deq) ** 2)))
     elif isinstance(nodes, bool) or not isinstance(nodes, (int, np.integer)) or nodes < 6:
         raise InputError(f"nodes (surface nodes per level set) must be a whole number, at least 6, got {nodes!r}")
     inertia = tensor_to_xyz(mp.inertia)
@@ -261,11 +263,12 @@ def _volume_level(phi: np.ndarray, h: float, volume: float, sub: int = SUBSAMPLE
     for _ in range(2):  # two points per sub-cell
         pts = corner + rng.random(corner.shape) / sub
         values.append(ndi.map_coordinates(phi, pts, order=1))
-    values = np.sort(np.concatenate(values))
+    values = np.concatenate(values)
     k = int(round(2 * volume / (h / sub) ** 3))
-    if k >= values.size:
+    if not 0 < k < values.size:
         raise InputError("the level-set grid is smaller than its grain (a grid spacing or margin too small)")
-    return float(0.5 * (values[k - 1] + values[k])) if k > 0 else float(values[0])
+    part = np.partition(values, (k - 1, k))  # the k-th smallest and the next: no full sort
+    return float(0.5 * (part[k - 1] + part[k]))
 
 
 def _surface_area(phi: np.ndarray, h: float) -> float:
@@ -334,8 +337,9 @@ def level_set_errors(mask, ls: LevelSet, *, spacing=None, offset=(0.0, 0.0, 0.0)
     Returns
     -------
     dict
-        ``precision`` (1 - |grain xor level set| / |grain|), ``dice``, ``volume_error`` (the volume inside the level set,
-        counted on a turned lattice `VOLUME_SAMPLES` times finer than the voxels, against the grain's), ``hausdorff_over_deq`` (between the two sets' surface voxels),
+        ``precision`` (1 - |grain xor level set| / |grain|), ``dice``, ``volume_error`` (the volume inside the
+        level set, counted on a turned lattice of `VOLUME_SAMPLES` points per equivalent diameter, against the
+        grain's), ``hausdorff_over_deq`` (between the two sets' surface voxels),
         ``grid_points``, ``grid_spacing``, ``nodes``.
     """
     from scipy.spatial import cKDTree
@@ -348,7 +352,7 @@ def level_set_errors(mask, ls: LevelSet, *, spacing=None, offset=(0.0, 0.0, 0.0)
     zyx = (idx - pad) * sp + np.asarray(offset, float)
     inside = (ls.distance(to_xyz(zyx)) < 0).reshape(mp_.shape)
     n_g, n_l = np.count_nonzero(mp_), np.count_nonzero(inside)
-    volume = _sampled_volume(ls, float(sp.min()) / VOLUME_SAMPLES)
+    volume = _sampled_volume(ls, 2.0 * ls.equivalent_radius / VOLUME_SAMPLES)
     precision = 1.0 - np.count_nonzero(inside ^ mp_) / n_g
     dice = 2.0 * np.count_nonzero(inside & mp_) / (n_g + n_l)
     surf_g = np.argwhere(mp_ & ~ndi.binary_erosion(mp_)) * sp

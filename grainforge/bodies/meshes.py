@@ -17,7 +17,15 @@ from .clumps import Clump, clump, clump_errors, covered_voxels
 from .fit import FIT_ITERATIONS, GREEDY_RESOLUTION, fine_grid, optimise_clump
 from .mass import check_iterations, check_mask, mass_properties, mesh_name, principal_axes, tensor_to_xyz, to_xyz
 
-__all__ = ["grain_body_mesh", "Body", "body_from_mask", "load_mesh", "body_from_mesh", "mesh_clump_errors"]
+__all__ = [
+    "grain_body_mesh",
+    "Body",
+    "body_from_mask",
+    "load_mesh",
+    "body_from_mesh",
+    "mesh_clump_errors",
+    "mesh_level_set",
+]
 
 log = logging.getLogger(__name__)
 
@@ -574,3 +582,60 @@ def body_from_mesh(
         faces=np.asarray(mesh.faces),
         errors=err,
     )
+
+
+def mesh_level_set(source, *, resolution: int = 40, grid_cells: float | None = None, nodes: int | None = None):
+    """A user's grain mesh -> its `LevelSet` (LS-DEM), and its errors against the mesh.
+
+    The mesh's inside at the centres of a grid of ``resolution`` voxels across its equivalent diameter (at least
+    6 across its thinnest extent) is the grain the level set is built from (`level_set`), with the mesh's own
+    mass properties: the level set holds the mesh's volume, in the mesh's principal frame.
+
+    Parameters
+    ----------
+    source : path-like or trimesh.Trimesh
+        A watertight grain mesh.
+    resolution : int
+        Voxels across the equivalent diameter of the grid the mesh is voxelised on.
+    grid_cells : float, optional
+        Level-set grid cells per equivalent diameter (default `GRID_CELLS`).
+    nodes : int, optional
+        Surface nodes (default: `level_set`'s).
+
+    Returns
+    -------
+    level_set : LevelSet
+        In the mesh's frame.
+    errors : dict
+        `level_set_errors` against the mesh: ``volume_error`` against its exact volume, ``precision``,
+        ``dice`` and ``hausdorff_over_deq`` against its inside on a grid twice as fine.
+    """
+    from .levelset import GRID_CELLS, level_set, level_set_errors
+    from .mass import MassProperties
+
+    mesh = load_mesh(source)
+    name = mesh_name(source)
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 8:
+        raise InputError(f"resolution must be an integer of at least 8, got {resolution!r}")
+    d_eq = 2.0 * (3.0 * mesh.volume / (4.0 * np.pi)) ** (1.0 / 3.0)
+    fine, lo, pitch = _mesh_grid(mesh, name, min(d_eq / resolution, float(mesh.extents.min()) / 6.0), 0.5)
+    _check_crossing(mesh, name, fine, pitch)
+    mask = fine.transpose(2, 1, 0)  # the grid is (x, y, z); grainforge's masks are (z, y, x)
+    offset = np.asarray(lo, float)[::-1]
+    inertia = tensor_to_xyz(np.asarray(mesh.moment_inertia, float))  # reversing both axes: (x, y, z) <-> (z, y, x)
+    w, axes = principal_axes(inertia)
+    mp = MassProperties(
+        volume=float(mesh.volume),
+        centroid=np.asarray(mesh.center_mass, float)[::-1] - offset,
+        inertia=inertia,
+        principal=w,
+        axes=axes,
+    )
+    ls = level_set(
+        mask, spacing=pitch, offset=offset, mass=mp, grid_cells=GRID_CELLS if grid_cells is None else grid_cells,
+        nodes=nodes,
+    )  # fmt: skip
+    # judged on the mesh's inside at other points: a grid twice as fine
+    other, lo2, fine_pitch = _mesh_grid(mesh, name, pitch / 2.0, 0.0)
+    judged = level_set_errors(other.transpose(2, 1, 0), ls, spacing=fine_pitch, offset=np.asarray(lo2, float)[::-1])
+    return ls, judged

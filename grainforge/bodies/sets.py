@@ -12,11 +12,21 @@ from ..errors import InputError
 from ..io.images import check_spacing
 from ..options import with_fields
 from .fit import FIT_ITERATIONS
-from .mass import check_clump_options, check_iterations
 from .levelset import GRID_CELLS
+from .mass import check_clump_options, check_iterations
 from .meshes import MESH_FACES, Body, one_body_from_mask
 
-__all__ = ["KINDS", "LEVEL_SET_ENGINES", "BodyOptions", "BodySet", "build_bodies", "write_bodies", "moved", "scaled", "bounding_radii"]
+__all__ = [
+    "KINDS",
+    "LEVEL_SET_ENGINES",
+    "BodyOptions",
+    "BodySet",
+    "build_bodies",
+    "write_bodies",
+    "moved",
+    "scaled",
+    "bounding_radii",
+]
 
 # ----------------------------------------------------------------------------------------------
 # all grains of a labelled image

@@ -266,7 +266,7 @@ def contact_fabric(pairs, centroids, members) -> tuple[float, float]:
 
 
 def touching_bodies(bodies) -> np.ndarray:
-    """Body pairs whose member spheres overlap (a contact in the engines), as (k, 2) indices.
+    """Body pairs whose member spheres (or level sets) overlap (a contact in the engines), as (k, 2) indices.
 
     Parameters
     ----------
@@ -281,8 +281,13 @@ def touching_bodies(bodies) -> np.ndarray:
 
 
 def _touching(bodies) -> tuple[np.ndarray, float]:
-    """`touching_bodies` and the deepest penetration over the smaller d_eq, from one pass of the broad phase."""
-    from ..check import sphere_pairs
+    """`touching_bodies` and the deepest penetration over the smaller d_eq, from one pass of the broad phase
+    (level-set bodies: their own distance, as `grainforge.check.check` measures them)."""
+    from ..check import check, sphere_pairs
+
+    if bodies.has_level_sets:
+        c = check(bodies)
+        return np.unique(np.sort(c.pairs, axis=1), axis=0).reshape(-1, 2), c.max_penetration_over_deq
 
     i, j, depth = sphere_pairs(bodies.centers, bodies.radii, bodies.sphere_body)
     if not len(i):

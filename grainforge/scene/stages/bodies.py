@@ -127,9 +127,9 @@ def _check_bodies(params, outputs, needed, where) -> None:
             )
         auto_cylinder = params["settle"]["container"] == "auto" and params["generate"]["container"] == "cylinder"
         if "settle" in needed and (params["settle"]["container"] not in ("box", "auto") or auto_cylinder):
+            shape = "cylinder" if auto_cylinder else params["settle"]["container"]
             raise SceneError(
-                f"{where}[bodies] kind = 'levelset' with a {'cylinder' if auto_cylinder else params['settle']['container']} "
-                f"settle container: "
+                f"{where}[bodies] kind = 'levelset' with a {shape} settle container: "
                 f"YADE's level sets touch walls and boxes, not facets; give [settle] container = 'box' with its size"
             )
     if params["bodies"]["spheres"] != 1:
@@ -170,12 +170,12 @@ BODIES_STAGE = Stage(
             check=between(0, None, whole=True),
         ),
         "density": Param(2650.0, NUM, "kg/m^3, for the LIGGGHTS templates' mass and inertia", check=POSITIVE),
-        "kind": Param("clump", (str,), "'clump' (multi-sphere clumps) or 'levelset' (YADE's LS-DEM, beside the clumps)"),
+        "kind": Param("clump", (str,), "'clump' (multi-sphere clumps) or 'levelset' (YADE's LS-DEM, and clumps)"),
         "grid_spacing": Param(
             None, NUM, "level-set grid spacing, the pack's length unit (default: d_eq / grid_cells)", check=POSITIVE
         ),
         "grid_cells": Param(16, NUM, "level-set grid cells per equivalent diameter", check=between(4, None)),
-        "nodes": Param(None, (int,), "surface nodes per level set (default: area / grid spacing^2)", check=COUNT),
+        "nodes": Param(None, (int,), "surface nodes per level set (default: one per (0.12 d_eq)^2)", check=COUNT),
         "workers": Param(None, (int,), "processes (default: the CPUs available)", check=COUNT),
     },
     _run_bodies,
