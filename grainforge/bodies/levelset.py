@@ -121,7 +121,15 @@ class LevelSet:
 
 
 def check_grid_memory(points: int, what: str = "the grain") -> None:
-    """`InputError` when one level set's grid exceeds `MAX_GRID_POINTS` (memory in YADE, 8 bytes a point)."""
+    """`InputError` when one level set's grid exceeds `MAX_GRID_POINTS` (memory in YADE, 8 bytes a point).
+
+    Parameters
+    ----------
+    points : int
+        The grid's points.
+    what : str
+        The body named in the message.
+    """
     if points > MAX_GRID_POINTS:
         raise InputError(
             f"{what}'s level-set grid would hold {points:,} points ({points * 8 / 2**20:.0f} MiB in YADE), more than "
@@ -139,6 +147,52 @@ def _signed_distance(mask: np.ndarray, sp: np.ndarray, pad: int, smooth: float) 
     if smooth > 0:
         phi = ndi.gaussian_filter(phi, smooth, mode="nearest")
     return phi
+
+
+def _grid_spacing(m, sp, deq: float, grid_spacing, grid_cells: float) -> float:
+    """The grid spacing given, checked against the grain's thickness, or the default (see `level_set`)."""
+    # thickness: twice the deepest inside distance of the voxels, less a voxel (the surface on their faces)
+    thickness = 2.0 * float(ndi.distance_transform_edt(np.pad(m, 1), sampling=sp).max()) - float(sp.min())
+    if grid_spacing is None:
+        return float(min(deq / grid_cells, sp.min(), thickness / 2.0))
+    h = float(grid_spacing)
+    if not (np.isfinite(h) and h > 0):
+        raise InputError(f"grid_spacing must be a positive length, got {grid_spacing!r}")
+    if thickness < 2.0 * h:
+        raise InputError(
+            f"a grain of {int(m.sum())} voxels is {thickness:.3g} thick, less than two grid cells of {h:.3g}: "
+            f"the level set would lose it between grid points; give a finer [bodies] grid_spacing (at most "
+            f"{thickness / 2:.3g}, or leave it out: the default fits each grain), or leave such grains out "
+            f"([bodies] min_voxels)"
+        )
+    return h
+
+
+def _sampled_grid(m, sp, mp: MassProperties, h: float, smooth: float):
+    """(rotation, origin, phi): the grain's local frame and the voxels' signed distance sampled on its grid."""
+    # local frame: principal axes in (x, y, z), right-handed, origin at the centroid
+    rot = tensor_to_xyz(mp.axes)  # rows and columns from (z, y, x) to (x, y, z) order
+    if np.linalg.det(rot) < 0:
+        rot[:, 2] = -rot[:, 2]
+    # the voxels' corners in the local frame bound the grid
+    idx = np.argwhere(m)
+    corners = np.array([[a, b, c] for a in (-0.5, 0.5) for b in (-0.5, 0.5) for c in (-0.5, 0.5)])
+    hull = (idx[:, None, :] + corners[None]).reshape(-1, 3) * sp
+    local = to_xyz(hull - mp.centroid) @ rot
+    lo = local.min(axis=0) - MARGIN * h
+    hi = local.max(axis=0) + MARGIN * h
+    n = np.ceil((hi - lo) / h).astype(int) + 1
+    check_grid_memory(int(np.prod(n)))
+    origin = lo - 0.5 * ((n - 1) * h - (hi - lo))  # centred on the bounds
+    # the voxels' signed distance, padded so that the grid's margin lies inside it
+    pad = int(np.ceil((MARGIN + 2) * h / sp.min())) + 2
+    phi_v = _signed_distance(m, sp, pad, smooth)
+    axes = [origin[k] + h * np.arange(n[k]) for k in range(3)]
+    u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    zyx = (u @ rot.T)[:, ::-1] + mp.centroid  # local -> (z, y, x) of the mask
+    vox = zyx / sp + pad
+    phi = ndi.map_coordinates(phi_v, vox.T, order=1, mode="nearest").reshape(tuple(n))
+    return rot, origin, phi
 
 
 def level_set(
@@ -192,44 +246,9 @@ def level_set(
         raise InputError(f"smooth (voxels) must be in [0, 3], got {smooth!r}")
     mp = mass if mass is not None else mass_properties(m, spacing=sp)
     deq = 2.0 * mp.equivalent_radius
-    # thickness: twice the deepest inside distance of the voxels, less a voxel (the surface on their faces)
-    thickness = 2.0 * float(ndi.distance_transform_edt(np.pad(m, 1), sampling=sp).max()) - float(sp.min())
-    if grid_spacing is None:
-        h = float(min(deq / grid_cells, sp.min(), thickness / 2.0))
-    else:
-        h = float(grid_spacing)
-        if not (np.isfinite(h) and h > 0):
-            raise InputError(f"grid_spacing must be a positive length, got {grid_spacing!r}")
-        if thickness < 2.0 * h:
-            raise InputError(
-                f"a grain of {int(m.sum())} voxels is {thickness:.3g} thick, less than two grid cells of {h:.3g}: "
-                f"the level set would lose it between grid points; give a finer [bodies] grid_spacing (at most "
-                f"{thickness / 2:.3g}, or leave it out: the default fits each grain), or leave such grains out "
-                f"([bodies] min_voxels)"
-            )
-    # local frame: principal axes in (x, y, z), right-handed, origin at the centroid
-    rot = tensor_to_xyz(mp.axes)  # rows and columns from (z, y, x) to (x, y, z) order
-    if np.linalg.det(rot) < 0:
-        rot[:, 2] = -rot[:, 2]
+    h = _grid_spacing(m, sp, deq, grid_spacing, grid_cells)
+    rot, origin, phi = _sampled_grid(m, sp, mp, h, smooth)
     cxyz = to_xyz(mp.centroid + np.asarray(offset, float))
-    # the voxels' corners in the local frame bound the grid
-    idx = np.argwhere(m)
-    corners = np.array([[a, b, c] for a in (-0.5, 0.5) for b in (-0.5, 0.5) for c in (-0.5, 0.5)])
-    hull = (idx[:, None, :] + corners[None]).reshape(-1, 3) * sp
-    local = to_xyz(hull - mp.centroid) @ rot
-    lo = local.min(axis=0) - MARGIN * h
-    hi = local.max(axis=0) + MARGIN * h
-    n = np.ceil((hi - lo) / h).astype(int) + 1
-    check_grid_memory(int(np.prod(n)))
-    origin = lo - 0.5 * ((n - 1) * h - (hi - lo))  # centred on the bounds
-    # the voxels' signed distance, padded so that the grid's margin lies inside it
-    pad = int(np.ceil((MARGIN + 2) * h / sp.min())) + 2
-    phi_v = _signed_distance(m, sp, pad, smooth)
-    axes = [origin[k] + h * np.arange(n[k]) for k in range(3)]
-    u = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    zyx = (u @ rot.T)[:, ::-1] + mp.centroid  # local -> (z, y, x) of the mask
-    vox = zyx / sp + pad
-    phi = ndi.map_coordinates(phi_v, vox.T, order=1, mode="nearest").reshape(tuple(n))
     # trilinear interpolation cuts the voxels' corners (about 2 % of a grain's volume): the zero level is moved to
     # where the interpolated body holds the grain's volume exactly
     phi = (phi - _volume_level(phi, h, mp.volume)).astype(np.float32)

@@ -152,7 +152,6 @@ def one_body_from_mask(
     min_radius,
     mesh_faces,
     iterations=FIT_ITERATIONS,
-    errors=True,
     level_set=None,
 ) -> Body:
     """One grain's body; ``level_set``: `level_set` keywords (``grid_spacing``, ``grid_cells``, ``nodes``) to
@@ -161,15 +160,14 @@ def one_body_from_mask(
     off = np.asarray(offset, float)
     c = clump(mask, spacing=sp, spheres=spheres, precision=precision, min_radius=min_radius)
     c = optimise_clump(c, mask, spacing=sp, min_radius=min_radius, iterations=iterations)
-    err = clump_errors(mask, c, spacing=sp).__dict__.copy() if errors else {}
+    err = clump_errors(mask, c, spacing=sp).__dict__.copy()
     ls = None
     if level_set is not None:
         from .levelset import level_set as make_level_set
         from .levelset import level_set_errors, level_set_mesh
 
         ls = make_level_set(mask, spacing=sp, offset=off, mass=c.mass, **level_set)
-        if errors:
-            err.update({f"ls_{k}": v for k, v in level_set_errors(mask, ls, spacing=sp, offset=off).items()})
+        err.update({f"ls_{k}": v for k, v in level_set_errors(mask, ls, spacing=sp, offset=off).items()})
     if ls is not None and mesh_faces is not None:
         mesh = decimate(to_trimesh(*level_set_mesh(ls), process=True), mesh_faces)
         verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
