@@ -234,3 +234,15 @@ def test_the_clump_command_makes_a_mesh_s_level_set_and_says_its_errors_against_
     rows = (tmp_path / "grain_levelset" / "bodies.csv").read_text().splitlines()
     cx, cy, cz = (float(v) for v in rows[1].split(",")[3:6])
     assert np.allclose([cx, cy, cz], mesh.center_mass)
+
+
+def test_a_scene_settling_level_sets_in_a_cylinder_is_a_clear_error(tmp_path):
+    from grainforge.scene import parse_scene, plan
+
+    scene = tmp_path / "s.toml"
+    scene.write_text(
+        'output = "out"\noutputs = ["settled_pack"]\n[input]\npath = "grainforge:snow"\nspacing = 1.0\n'
+        '[generate]\nshape = [40, 40, 40]\ncontainer = "cylinder"\n[bodies]\nkind = "levelset"\n'
+    )
+    with pytest.raises(GrainforgeError, match="kind = 'levelset' with a cylinder settle container.*container = 'box'"):
+        plan(parse_scene(scene))
