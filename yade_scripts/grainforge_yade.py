@@ -324,7 +324,15 @@ def add_level_sets(folder, material=None, density=None, levelsets="levelsets.npz
     -------
     list of body ids, in the order of ``bodies.csv``
     """
+    import yade.config
     from yade import Quaternion, Vector3i
+
+    if "LS_DEM" not in yade.config.features:
+        raise SystemExit(
+            "grainforge: this YADE is built without LS_DEM (its features: %s): it cannot take level-set bodies; "
+            "use a YADE built with level sets (Debian's yade is), or clumps ([bodies] kind = 'clump')"
+            % ", ".join(yade.config.features)
+        )
     from yade.utils import levelSetBody
     from yade.wrapper import RegularGrid
 
