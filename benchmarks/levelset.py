@@ -4,14 +4,14 @@ Reads a finished demo (``make demo``: the refined pack its bodies are built from
 1. per grain of the demo's pack: the level set's volume error, voxel precision and Hausdorff distance over d_eq
    against the grain (`grainforge.bodies.level_set_errors`), beside its clumps of 8, 24 and 40 spheres
    (`clump_errors`), and the seconds each takes to build (one process);
-2. the demo's grains settled in YADE (2 threads) from their generated arrangement in a box of walls that holds
-   the demo's cylinder, as level sets and as the demo's 24-sphere clumps: steps, seconds per step, settled, the
-   deepest overlap the check finds, and the settled interior's porosity, S2 error and coordination against the
-   generated pack (`grainforge.settle.measure_settled`); ``--nodes`` settles the level sets again with other
-   surface node counts (what the default costs and what fewer nodes let through).
+2. ``examples/snow_levelset.toml`` (the demo's scan and settings, a pack generated in a box) run with the
+   demo's 24-sphere clumps and with level sets, settled by YADE (2 threads) from the generated arrangement:
+   steps, seconds per step, settled, the deepest overlap the check finds, and the settled interior's porosity,
+   S2 error and coordination against the generated pack (the scene's summary); ``--nodes`` runs the level sets
+   again with other surface node counts (what the default costs and what fewer nodes let through).
 Each run alone: run it on an idle machine.
 
-Run:  python benchmarks/levelset.py [OUT] [--grains 120] [--nodes 100 400] [--max-steps 150000]
+Run:  python benchmarks/levelset.py [OUT] [--grains 120] [--nodes 120] [--scene-out out/snow_levelset]
       [--markdown benchmarks/results/levelset.md]
 (OUT: the demo's output folder, ``out/snow`` by default; ``--grains 0`` skips part 1, ``--no-settle`` part 2.)
 """
@@ -23,7 +23,6 @@ import json
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from datetime import date
 from pathlib import Path
 
@@ -32,7 +31,6 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 SPHERES = (8, 24, 40)
-UNIT = 1e-3  # metres per voxel, as the demo
 
 
 def grain_errors(labels, n: int, rng) -> list[dict]:
@@ -91,38 +89,44 @@ def error_table(rows) -> str:
     return "\n".join(lines)
 
 
-def settle_row(label, bodies, box, labels, scan, max_steps, tmp) -> dict:
-    from grainforge.bodies import moved
-    from grainforge.check import check
-    from grainforge.engines import Material
-    from grainforge.settle import measure_settled, settle
+def scene_rows(out: Path, nodes) -> list[dict]:
+    """Part 2: ``examples/snow_levelset.toml`` run with clumps, with level sets, and with level sets of each node
+    count of ``nodes``, into one output folder (the stages before the bodies run once, the rest from each
+    variant's cache key); a row per run from its summary."""
+    from grainforge.scene import parse_scene, run
 
-    spacing = (1.0, 1.0, 1.0)
-    t0 = time.perf_counter()
-    res = settle(
-        bodies, box, workdir=tmp, engine="yade", start="generated", unit=UNIT, material=Material(young=1.3e7),
-        max_steps=max_steps, check_every=2000, threads=2, spacing=spacing, progress=True,
-    )  # fmt: skip
-    wall = time.perf_counter() - t0
-    packed = measure_settled(res, bodies, box, labels, spacing, scan=scan)
-    c = check(moved(bodies, np.nan_to_num(res.poses)), box, tolerance=0.01)
-    m = packed.measures
-    return {
-        "bodies": label,
-        "steps": int(res.steps),
-        "settled": bool(res.settled),
-        "seconds": round(wall, 1),
-        "engine_seconds": round(res.seconds, 1),
-        "ms_per_step": 1e3 * res.seconds / max(res.steps, 1),
-        "relax_seconds": (res.relaxation.seconds if res.relaxation is not None else 0.0),
-        "max_penetration_over_deq": c.max_penetration_over_deq,
-        "pairs_over_tolerance": c.pairs_over_tolerance,
-        "porosity": m["porosity_interior"],
-        "porosity_generated": m.get("porosity_interior_generated"),
-        "s2": m.get("s2_max_abs_error"),
-        "coordination": m.get("coordination"),
-        "coordination_generated": m.get("coordination_generated"),
-    }
+    text = (HERE.parent / "examples" / "snow_levelset.toml").read_text()
+    variants = [("clumps, 24 spheres", text.replace('kind = "levelset"', 'kind = "clump"')), ("level sets", text)]
+    variants += [(f"level sets, {n} nodes", text.replace("# nodes = 300", f"nodes = {n}")) for n in nodes]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="gf-levelset-") as tmp:
+        for name, scene_text in variants:
+            path = Path(tmp) / "scene.toml"
+            path.write_text(scene_text.replace('output = "../out/snow_levelset"', f'output = "{out}"'))
+            summary = run(parse_scene(path), progress=True)
+            s, b, c = summary["settle"], summary["bodies"], summary["check"]
+            rows.append(
+                {
+                    "bodies": name,
+                    "grains": b["count"],
+                    "nodes_mean": b.get("levelset_nodes_mean"),
+                    "build_seconds": b["seconds"],
+                    "steps": s["steps"],
+                    "settled": s["settled"],
+                    "dt": s["dt"],
+                    "engine_seconds": s["engine_seconds"],
+                    "ms_per_step": 1e3 * s["engine_seconds"] / max(1, s["steps"]),
+                    "max_penetration_over_deq": c["max_penetration_over_deq"],
+                    "pairs_over_tolerance": c["pairs_over_tolerance"],
+                    "porosity": s["porosity_interior"],
+                    "porosity_generated": s["porosity_interior_generated"],
+                    "s2": s["s2_max_abs_error"],
+                    "coordination": s["coordination"],
+                    "coordination_generated": s["coordination_generated"],
+                }
+            )
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
 
 
 def main(argv=None):
@@ -131,16 +135,13 @@ def main(argv=None):
     p.add_argument("--grains", type=int, default=120, help="grains measured in part 1 (0: none)")
     p.add_argument("--nodes", nargs="*", type=int, default=[], help="also settle level sets of these node counts")
     p.add_argument("--no-settle", action="store_true")
-    p.add_argument("--max-steps", type=int, default=150000)
+    p.add_argument("--scene-out", default="out/snow_levelset", help="the example scene's output folder")
     p.add_argument("--markdown", default=str(HERE / "results" / "levelset.md"))
     args = p.parse_args(argv)
 
     from settle_start import _cached
 
-    from grainforge import containers
-    from grainforge.bodies import BodySet, build_bodies
     from grainforge.io.images import read_image
-    from grainforge.sample import Sample
 
     out = Path(args.out)
     labels = read_image(_cached(out, "refine", "refined_labels.tif")).data
@@ -154,38 +155,23 @@ def main(argv=None):
         parts += [f"Per grain, {len(rows)} grains drawn at random (seed 0):\n", table, ""]
         result["grains"] = rows
     if not args.no_settle:
-        clumps = BodySet.load(_cached(out, "bodies", "bodies.npz"))
-        scan = Sample.load(_cached(out, "segment", "sample.npz"))
-        t0 = time.perf_counter()
-        ls = build_bodies(labels, spacing=1.0, kind="levelset", spheres=24, mesh_faces=300, min_voxels=8, progress=True)
-        build_seconds = time.perf_counter() - t0
-        nz, ny, nx = labels.shape
-        box = containers.box(float(nx), float(ny), float(nz))  # holds the demo's cylinder, its corners free
-        runs = [("clumps, 24 spheres (the demo's)", clumps), (f"level sets ({ls.ls_nodes.mean():.0f} nodes mean)", ls)]
-        for n in args.nodes:
-            runs.append((f"level sets ({n} nodes)", replace(ls, ls_nodes=np.full(len(ls), n))))
-        rows = []
-        for name, bodies in runs:
-            with tempfile.TemporaryDirectory(prefix="gf-levelset-") as tmp:
-                row = settle_row(name, bodies, box, labels, scan, args.max_steps, tmp)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+        rows = scene_rows(Path(args.scene_out).resolve(), args.nodes)
         lines = [
-            f"The demo's {len(ls)} grains in a {nx} x {ny} x {nz} box of walls, YADE on 2 threads from the generated "
-            f"arrangement (level sets built in {build_seconds:.0f} s on {2} processes, clumps included):\n",
-            "| bodies | steps | settled | seconds | ms per step | deepest overlap / d_eq | pairs over 0.01 | "
-            "porosity interior (generated) | S2 error | coordination (generated) |",
-            "|" + "---|" * 10,
+            f"`examples/snow_levelset.toml` ({rows[0]['grains']} grains generated in a box with the demo's settings, "
+            "settled by YADE on 2 threads from the generated arrangement), with clumps and with level sets:\n",
+            "| bodies | built in s | steps | settled | dt (s) | engine s | ms per step | deepest overlap / d_eq | "
+            "pairs over 0.01 | porosity interior (generated) | S2 error | coordination (generated) |",
+            "|" + "---|" * 12,
         ]
         for r in rows:
             lines.append(
-                f"| {r['bodies']} | {r['steps']} | {r['settled']} | {r['engine_seconds']} | {r['ms_per_step']:.2f} | "
-                f"{r['max_penetration_over_deq']:.4f} | {r['pairs_over_tolerance']} | {r['porosity']:.3f} "
-                f"({r['porosity_generated']:.3f}) | {r['s2']:.3f} | {r['coordination']:.2f} "
-                f"({r['coordination_generated']:.2f}) |"
+                f"| {r['bodies']} | {r['build_seconds']:.0f} | {r['steps']} | {r['settled']} | {r['dt']:.3g} | "
+                f"{r['engine_seconds']:.0f} | {r['ms_per_step']:.1f} | {r['max_penetration_over_deq']:.4f} | "
+                f"{r['pairs_over_tolerance']} | {r['porosity']:.3f} ({r['porosity_generated']:.3f}) | {r['s2']:.3f} | "
+                f"{r['coordination']:.2f} ({r['coordination_generated']:.2f}) |"
             )
         parts += lines
-        result["settle"] = {"rows": rows, "build_seconds": build_seconds}
+        result["settle"] = rows
     text = "\n".join(parts) + "\n"
     print("\n" + text)
     Path(args.markdown).write_text(text)
