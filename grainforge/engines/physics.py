@@ -27,7 +27,8 @@ __all__ = [
     "Material",
     "rayleigh_time",
     "safe_timestep",
-    "timestep_radius",
+    "level_set_stiffness",
+    "body_timestep",
     "check_level_set_engine",
     "OVERLAP_COEFF",
     "contact_young",
@@ -374,22 +375,71 @@ def open_walls(bodies, container):
     return container.walls(top=top)
 
 
-def timestep_radius(bodies) -> float:
-    """The radius the timestep is set by (pack units): the smallest member sphere of clumps, the smallest
-    equivalent radius of level-set bodies (their contacts' stiffness is that of spheres of that size).
+def level_set_stiffness(bodies_si, material) -> float:
+    """The normal stiffness (N/m) of level-set contacts: the linear law's k_n = E r for two equal spheres of the
+    bodies' mean equivalent radius (a level set carries no radius for YADE to take one from).
 
     Parameters
     ----------
-    bodies : BodySet
-        The DEM bodies.
+    bodies_si : BodySet
+        In metres.
+    material : Material
+        The contact material (``young``, Pa).
 
     Returns
     -------
     float
     """
-    if bodies.has_level_sets:
-        return float(bodies.equivalent_radius.min())
-    return float(bodies.radii.min())
+    return float(material.young * bodies_si.equivalent_radius.mean())
+
+
+def body_timestep(bodies, material, unit: float, *, dt=None, dt_factor: float = 0.2, unsafe_dt: bool = False):
+    """The timestep of a settle or a deck and a message when a requested one was capped.
+
+    Clumps: `safe_timestep` of the smallest member sphere. Level sets: ``dt_factor`` times sqrt(m / k_n) of the
+    lightest body against `level_set_stiffness` (one linear contact is stable below 2 sqrt(m / k_n); a body
+    held by several contacts, turned about its centroid by a contact far from it, needs a tenth of that: 0.6
+    sqrt(m / k_n) let the demo's grains gain energy at rest), capped at `MAX_DT_FACTOR` times it.
+
+    Parameters
+    ----------
+    bodies : BodySet
+        The DEM bodies, pack units.
+    material : Material
+        The contact material.
+    unit : float
+        Metres per pack length unit.
+    dt : float, optional
+        A requested timestep, s.
+    dt_factor : float
+        The timestep over the Rayleigh time (clumps) or over sqrt(m / k_n) (level sets).
+    unsafe_dt : bool
+        Keep a timestep above the stable cap.
+
+    Returns
+    -------
+    dt : float
+    message : str or None
+    """
+    if not bodies.has_level_sets:
+        return safe_timestep(
+            float(bodies.radii.min()) * unit, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt
+        )
+    r_eq = bodies.equivalent_radius * unit
+    kn = float(material.young * r_eq.mean())
+    t_c = float(np.sqrt(material.density * float(bodies.volume.min()) * unit**3 / kn))
+    if dt is None:
+        if not (0 < dt_factor <= MAX_DT_FACTOR) and not unsafe_dt:
+            raise InputError(f"dt_factor {dt_factor!r} must be in (0, {MAX_DT_FACTOR}] of sqrt(m / k_n)")
+        return dt_factor * t_c, None
+    if dt > MAX_DT_FACTOR * t_c and not unsafe_dt:
+        msg = (
+            f"requested dt {dt:.3g} s is {dt / t_c:.2f} of sqrt(m / k_n) of the lightest level-set body "
+            f"({t_c:.3g} s); capped to {MAX_DT_FACTOR} of it, {MAX_DT_FACTOR * t_c:.3g} s"
+        )
+        log.warning(msg)
+        return MAX_DT_FACTOR * t_c, msg
+    return float(dt), None
 
 
 def check_level_set_engine(bodies, engine: str) -> None:
@@ -410,8 +460,7 @@ def check_level_set_engine(bodies, engine: str) -> None:
 
 
 def deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt=False) -> float:
-    """`safe_timestep` for the smallest member sphere of ``bodies`` (pack units, ``unit`` metres each); for
-    level-set bodies their smallest equivalent radius (`timestep_radius`).
+    """`body_timestep` of ``bodies`` (pack units, ``unit`` metres each), without its message.
 
     Parameters
     ----------
@@ -432,8 +481,7 @@ def deck_timestep(bodies, material, unit, dt, dt_factor, unsafe_dt=False) -> flo
     -------
     float
     """
-    step, _ = safe_timestep(timestep_radius(bodies) * unit, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt)
-    return step
+    return body_timestep(bodies, material, unit, dt=dt, dt_factor=dt_factor, unsafe_dt=unsafe_dt)[0]
 
 
 def freefall_result(engine, z0, z, t, run, *, version, steps) -> dict:

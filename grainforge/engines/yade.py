@@ -35,6 +35,7 @@ from .physics import (
     deck_folder,
     deck_timestep,
     freefall_result,
+    level_set_stiffness,
     open_walls,
     read_poses,
     tensor_error,
@@ -44,7 +45,6 @@ from .process import EngineRun, cap_to_cores, find_engine, free_cores, read_engi
 
 __all__ = [
     "CONTACT_LAW",
-    "level_set_stiffness",
     "check_level_set_container",
     "level_set_config",
     "STUDIES",
@@ -219,24 +219,6 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
         "threads": n_threads,
         "costs": _yade_costs(res, int(res["steps"])),
     }, run
-
-
-def level_set_stiffness(bodies_si, material) -> float:
-    """The normal stiffness (N/m) of YADE's level-set contacts: the linear law's k_n = E r for two equal spheres
-    of the bodies' mean equivalent radius (level sets carry no radius for YADE to take it from).
-
-    Parameters
-    ----------
-    bodies_si : BodySet
-        In metres.
-    material : Material
-        The contact material (``young``, Pa).
-
-    Returns
-    -------
-    float
-    """
-    return float(material.young * bodies_si.equivalent_radius.mean())
 
 
 def check_level_set_container(container) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..engines import engine_module
 from ..engines.options import SettleOptions, with_fields
-from ..engines.physics import check_level_set_engine, safe_timestep, timestep_radius, write_poses
+from ..engines.physics import body_timestep, check_level_set_engine, write_poses
 from .start import Relaxation, start_poses
 
 __all__ = ["SettleResult", "settle", "settle_options"]
@@ -112,8 +112,7 @@ def settle(
     check_level_set_engine(bodies, o.engine)
     poses0, top, relaxation = start_poses(bodies, container, o.start, spacing=spacing, poses=poses, rng=rng)
     unit = o.unit
-    r_min = timestep_radius(bodies) * unit
-    step, msg = safe_timestep(r_min, o.material, dt_factor=o.dt_factor, dt=o.dt, unsafe_dt=o.unsafe_dt)
+    step, msg = body_timestep(bodies, o.material, unit, dt=o.dt, dt_factor=o.dt_factor, unsafe_dt=o.unsafe_dt)
     messages = [msg] if msg else []
     t0 = time.perf_counter()
     res, run = engine_module(o.engine).settle(bodies, container, poses0, workdir, o, dt=step, top=top)
