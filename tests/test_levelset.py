@@ -246,3 +246,17 @@ def test_a_scene_settling_level_sets_in_a_cylinder_is_a_clear_error(tmp_path):
     )
     with pytest.raises(GrainforgeError, match="kind = 'levelset' with a cylinder settle container.*container = 'box'"):
         plan(parse_scene(scene))
+
+
+def test_a_level_set_timestep_follows_the_lightest_body_against_its_contact_stiffness(two_grains):
+    from grainforge.engines.physics import MAX_DT_FACTOR, Material, body_timestep
+
+    mat = Material(young=1e7)
+    kn = 1e7 * two_grains.equivalent_radius.mean() * 1e-3
+    t_c = np.sqrt(2650.0 * two_grains.volume.min() * 1e-9 / kn)
+    dt, msg = body_timestep(two_grains, mat, 1e-3)
+    assert dt == pytest.approx(0.2 * t_c) and msg is None
+    capped, msg = body_timestep(two_grains, mat, 1e-3, dt=t_c)
+    assert capped == pytest.approx(MAX_DT_FACTOR * t_c) and "capped" in msg
+    # softer contacts, a longer step: dt grows as 1 / sqrt(E)
+    assert body_timestep(two_grains, Material(young=1e7 / 4), 1e-3)[0] == pytest.approx(2 * dt)
