@@ -97,6 +97,18 @@ def kinetic():
     return gy.kinetic_energy(clumps)
 
 
+if levelsets and cfg.get("separate_steps", 0):
+    # the start's overlaps were removed for the clumps, which lie inside their grains: the level sets overlap
+    # where the clumps do not. Pushed apart first without gravity, heavily damped, every body stopped every 100
+    # steps (a quench): the stiff contacts' energy goes, not into the pack
+    newton = [e for e in O.engines if type(e).__name__ == "NewtonIntegrator"][0]
+    newton.gravity, newton.damping = (0, 0, 0), 0.9
+    for _ in range(max(1, int(cfg["separate_steps"]) // 100)):
+        O.run(100, True)
+        for c in clumps:
+            O.bodies[c].state.vel, O.bodies[c].state.angVel = (0, 0, 0), (0, 0, 0)
+    newton.gravity, newton.damping = (0, 0, -cfg["gravity"]), cfg["damping"]
+    print("grainforge: level sets pushed apart in %d steps without gravity" % O.iter, flush=True)
 history = {"step": [], "unbalanced": [], "kinetic": []}
 settled, calm = False, 0
 while O.iter < cfg["max_steps"]:

@@ -65,6 +65,11 @@ __all__ = [
 #: the ``law`` of `grainforge.engines.physics.contact_young`
 CONTACT_LAW = "linear"
 
+#: steps a settle of level-set bodies first pushes them apart without gravity, damped and quenched every 100
+#: steps: the generated start removes the overlaps of the clumps, which lie inside their grains (on the demo's
+#: settings it left 847 level-set pairs overlapping by more than 0.01 d_eq, the deepest 0.15 d_eq)
+SEPARATE_STEPS = 2000
+
 #: the studies a YADE deck runs
 
 
@@ -169,6 +174,8 @@ def settle(bodies, container, poses_init, workdir, options, *, dt: float, top: f
     write_poses(workdir / "poses_init.csv", poses_si)
     config = {
         **level_set_config(si, container, o.material, unit, workdir),
+        # level sets: pushed apart without gravity first (the start removed the clumps' overlaps, not theirs)
+        **({"separate_steps": SEPARATE_STEPS} if si.has_level_sets else {}),
         "material": o.material.__dict__,
         "gravity": GRAVITY,
         "dt": dt,
