@@ -97,7 +97,7 @@ def scene_rows(out: Path, nodes) -> list[dict]:
 
     text = (HERE.parent / "examples" / "snow_levelset.toml").read_text()
     variants = [("clumps, 24 spheres", text.replace('kind = "levelset"', 'kind = "clump"')), ("level sets", text)]
-    variants += [(f"level sets, {n} nodes", text.replace("# nodes = 300", f"nodes = {n}")) for n in nodes]
+    variants += [(f"level sets, {n} nodes", text.replace("# nodes = 3000", f"nodes = {n}")) for n in nodes]
     rows = []
     with tempfile.TemporaryDirectory(prefix="gf-levelset-") as tmp:
         for name, scene_text in variants:

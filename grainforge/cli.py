@@ -365,7 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="levelset: also the grain's level set for YADE's LS-DEM (levelsets.npz), with its errors",
     )
     c.add_argument("--grid-cells", type=float, default=16, help="level-set grid cells per equivalent diameter")
-    c.add_argument("--nodes", type=int, help="level-set surface nodes (default: one per (0.12 d_eq)^2)")
+    c.add_argument("--nodes", type=int, help="level-set surface nodes (default: one per (0.037 d_eq)^2)")
     c.add_argument("-o", "--output", help="output folder (default: GRAIN_clump or GRAIN_levelset beside the grain)")
     c.set_defaults(func=_cmd_clump)
     d = sub.add_parser("doctor", help="check that YADE, LIGGGHTS and LAMMPS are installed and integrate correctly")

@@ -42,9 +42,10 @@ __all__ = [
 #: default grid spacing: the grain's equivalent diameter over this many cells (never coarser than a voxel)
 GRID_CELLS = 16
 #: default surface nodes: one per (NODE_SPACING d_eq)^2 of surface. YADE finds a contact by the nodes of one
-#: body inside the other's level set; between nodes s apart two convex surfaces of radius d_eq / 2 can meet
-#: s^2 / (2 d_eq) deep unseen: 0.007 d_eq at 0.12, under the overlap check's default tolerance (0.01)
-NODE_SPACING = 0.12
+#: body inside the other's level set and misses what lies between them: on 42 snow grains at rest (docs/benchmarks.md,
+#: "Level-set bodies") nodes 0.12 d_eq apart (279 a grain) left 50 of 62 pairs overlapping by more than the
+#: check's 0.01 d_eq, 0.037 apart (3000) left 3 of 45, at 4.7 times the cost per step
+NODE_SPACING = 0.037
 #: Gaussian smoothing of the voxels' signed distance, in voxels (0: none)
 SMOOTH = 0.0
 #: the most grid points one level set may have (8 bytes each in YADE, on every rank)

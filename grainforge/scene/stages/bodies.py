@@ -175,7 +175,7 @@ BODIES_STAGE = Stage(
             None, NUM, "level-set grid spacing, the pack's length unit (default: d_eq / grid_cells)", check=POSITIVE
         ),
         "grid_cells": Param(16, NUM, "level-set grid cells per equivalent diameter", check=between(4, None)),
-        "nodes": Param(None, (int,), "surface nodes per level set (default: one per (0.12 d_eq)^2)", check=COUNT),
+        "nodes": Param(None, (int,), "surface nodes per level set (default: one per (0.037 d_eq)^2)", check=COUNT),
         "workers": Param(None, (int,), "processes (default: the CPUs available)", check=COUNT),
     },
     _run_bodies,
