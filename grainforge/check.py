@@ -159,21 +159,28 @@ def check(bodies, container=None, *, tolerance: float = 0.01) -> CheckResult:
     else:
         pairs, best, rel = np.zeros((0, 2), int), np.zeros(0), np.zeros(0)
     wall = np.zeros(len(bodies))
-    outside = np.zeros(0, int)
     if container is not None:
         pen = container.penetration(bodies.centers, bodies.radii, top=None)
         np.maximum.at(wall, sb, pen)
         wall /= deq
+    return _result(bodies, container, pairs, best, rel, wall, tolerance, t0, len(i))
+
+
+def _result(bodies, container, pairs, depth, rel, wall, tolerance, t0, candidates, extra=None) -> CheckResult:
+    """The `CheckResult` of either kind of body: the pairs and walls measured, the centroids outside."""
+    outside = np.zeros(0, int)
+    if container is not None:
         outside = np.flatnonzero(~container.contains(bodies.centroid, top=np.inf))
     return CheckResult(
         pairs=pairs,
-        depth=best,
+        depth=depth,
         depth_over_deq=rel,
         wall_over_deq=wall,
         outside=outside,
         tolerance=float(tolerance),
         seconds=time.perf_counter() - t0,
-        candidates=int(len(i)),
+        candidates=int(candidates),
+        extra=dict(extra or {}),
     )
 
 
@@ -197,19 +204,8 @@ def _check_level_sets(bodies, container, tolerance: float, t0: float) -> CheckRe
     best = depth[touching] if len(i) else np.zeros(0)
     rel = best / np.minimum(deq[pairs[:, 0]], deq[pairs[:, 1]]) if len(best) else np.zeros(0)
     wall = np.zeros(n)
-    outside = np.zeros(0, int)
     if container is not None:
         for k, v in enumerate(surfaces):
             wall[k] = float(container.penetration(v, np.zeros(len(v)), top=None).max()) / deq[k]
-        outside = np.flatnonzero(~container.contains(bodies.centroid, top=np.inf))
-    return CheckResult(
-        pairs=pairs,
-        depth=best,
-        depth_over_deq=rel,
-        wall_over_deq=wall,
-        outside=outside,
-        tolerance=float(tolerance),
-        seconds=time.perf_counter() - t0,
-        candidates=int(len(i)),
-        extra={"measure": "level sets", "surface_points": int(sum(len(v) for v in surfaces))},
-    )
+    extra = {"measure": "level sets", "surface_points": int(sum(len(v) for v in surfaces))}
+    return _result(bodies, container, pairs, best, rel, wall, tolerance, t0, len(i), extra)

@@ -123,18 +123,31 @@ def safe_timestep(
     message : str or None
     """
     t_r = rayleigh_time(r_min, material)
-    if dt is None:
-        if not (0 < dt_factor <= MAX_DT_FACTOR) and not unsafe_dt:
-            raise InputError(f"dt_factor {dt_factor!r} must be in (0, {MAX_DT_FACTOR}] of the Rayleigh time")
-        return dt_factor * t_r, None
-    if dt > MAX_DT_FACTOR * t_r and not unsafe_dt:
-        msg = (
+    return _capped_timestep(
+        t_r,
+        dt,
+        dt_factor,
+        unsafe_dt,
+        "the Rayleigh time",
+        lambda: (
             f"requested dt {dt:.3g} s is {dt / t_r:.2f} of the Rayleigh time of the smallest member sphere "
             f"({t_r:.3g} s, r = {r_min:.3g} m); capped to {MAX_DT_FACTOR} t_R = {MAX_DT_FACTOR * t_r:.3g} s "
             "(a larger step lets spheres tunnel through walls and each other)"
-        )
+        ),
+    )
+
+
+def _capped_timestep(t_ref: float, dt, dt_factor: float, unsafe_dt: bool, of: str, message):
+    """``dt_factor * t_ref`` when no ``dt`` is asked for, else ``dt`` capped at `MAX_DT_FACTOR` ``t_ref`` (with
+    ``message()`` logged) unless ``unsafe_dt``: the rule `safe_timestep` and `body_timestep` share."""
+    if dt is None:
+        if not (0 < dt_factor <= MAX_DT_FACTOR) and not unsafe_dt:
+            raise InputError(f"dt_factor {dt_factor!r} must be in (0, {MAX_DT_FACTOR}] of {of}")
+        return dt_factor * t_ref, None
+    if dt > MAX_DT_FACTOR * t_ref and not unsafe_dt:
+        msg = message()
         log.warning(msg)
-        return MAX_DT_FACTOR * t_r, msg
+        return MAX_DT_FACTOR * t_ref, msg
     return float(dt), None
 
 
@@ -425,21 +438,19 @@ def body_timestep(bodies, material, unit: float, *, dt=None, dt_factor: float = 
         return safe_timestep(
             float(bodies.radii.min()) * unit, material, dt_factor=dt_factor, dt=dt, unsafe_dt=unsafe_dt
         )
-    r_eq = bodies.equivalent_radius * unit
-    kn = float(material.young * r_eq.mean())
+    kn = level_set_stiffness(bodies, material) * unit  # the bodies in pack units: E r_eq in metres
     t_c = float(np.sqrt(material.density * float(bodies.volume.min()) * unit**3 / kn))
-    if dt is None:
-        if not (0 < dt_factor <= MAX_DT_FACTOR) and not unsafe_dt:
-            raise InputError(f"dt_factor {dt_factor!r} must be in (0, {MAX_DT_FACTOR}] of sqrt(m / k_n)")
-        return dt_factor * t_c, None
-    if dt > MAX_DT_FACTOR * t_c and not unsafe_dt:
-        msg = (
+    return _capped_timestep(
+        t_c,
+        dt,
+        dt_factor,
+        unsafe_dt,
+        "sqrt(m / k_n)",
+        lambda: (
             f"requested dt {dt:.3g} s is {dt / t_c:.2f} of sqrt(m / k_n) of the lightest level-set body "
             f"({t_c:.3g} s); capped to {MAX_DT_FACTOR} of it, {MAX_DT_FACTOR * t_c:.3g} s"
-        )
-        log.warning(msg)
-        return MAX_DT_FACTOR * t_c, msg
-    return float(dt), None
+        ),
+    )
 
 
 def check_level_set_engine(bodies, engine: str) -> None:
