@@ -218,14 +218,15 @@ def test_bad_training_images():
 
 def test_resimulated_grains_are_whole_training_grains_and_neighbours_stay(snow_segmentation):
     """The re-simulation pastes whole training grains (at most RESIM_CLIP of one lost to its neighbours or
-    the container), in the mask, never changes a grain it does not replace, and clears the seam on them."""
+    the container), in the mask, never changes a grain it does not replace but for fragments smaller than any
+    whole training grain (which only lose voxels), and clears the seam on them."""
     from grainforge.generate import cylinder_mask, transforms
-    from grainforge.generate.resimulate import RESIM_CLIP, _Pool, _resimulate
+    from grainforge.generate.resimulate import RESIM_CLIP, _Pool, _resimulate, _smallest_whole
     from grainforge.generate.search import block_mean
 
     ti = snow_segmentation.labels
     mask = cylinder_mask((64, 80, 80))
-    pack = generate(ti, mask, template=24, overlap=6, rng=3, resimulate=False)
+    pack = generate(ti, mask, template=24, overlap=6, rng=3, resimulate=False, relabel="resegment")
     labels, seam = pack.labels.copy(), pack.seam.copy()
     pool_labels = [np.ascontiguousarray(f(ti)) for f in transforms(3, "flips")]
     solid = [(lab > 0).astype(float) for lab in pool_labels]
@@ -236,10 +237,16 @@ def test_resimulated_grains_are_whole_training_grains_and_neighbours_stay(snow_s
     pasted = {gid for gid, *_ in placements}
     assert set(np.flatnonzero(flags)) == pasted
     replaced_ids = pasted & set(range(1, int(pack.labels.max()) + 1))
-    # every grain not replaced keeps exactly its voxels
+    # every grain not replaced keeps exactly its voxels; a fragment may only lose some
+    size = np.bincount(pack.labels.ravel())
+    fragments = 0
     for g in range(1, int(pack.labels.max()) + 1):
         if g not in replaced_ids:
-            assert np.array_equal(out == g, pack.labels == g), g
+            if size[g] < _smallest_whole(pool):
+                assert not ((out == g) & (pack.labels != g)).any(), g
+                fragments += not np.array_equal(out == g, pack.labels == g)
+            else:
+                assert np.array_equal(out == g, pack.labels == g), g
     for gid, j, t, shift in placements:
         src = np.argwhere(pool_labels[j] == t) + np.asarray(shift)
         assert ((src >= 0) & (src < np.asarray(mask.shape))).all()
@@ -258,8 +265,8 @@ def test_resimulated_grains_are_whole_training_grains_and_neighbours_stay(snow_s
 
 def test_resimulation_replaces_seam_grains_in_2d_and_3d(ti2, ti3):
     for ti, grid, t, o in ((ti2, (120, 120), 24, 6), (ti3, (56, 56, 56), 20, 6)):
-        off = generate(ti, grid, template=t, overlap=o, rng=5, resimulate=False)
-        on = generate(ti, grid, template=t, overlap=o, rng=5)
+        off = generate(ti, grid, template=t, overlap=o, rng=5, resimulate=False, relabel="resegment")
+        on = generate(ti, grid, template=t, overlap=o, rng=5, relabel="resegment")
         assert off.resimulated == 0 and on.resimulated > 0
         assert on.seam_cut.sum() < off.seam_cut.sum()
         assert abs(on.porosity - off.porosity) < 0.05

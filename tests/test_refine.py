@@ -121,7 +121,8 @@ def test_evolution_reaches_its_targets_stably():
 
 @pytest.fixture(scope="module")
 def generated(snow_sample):
-    pack = generate(snow_sample, cylinder_mask((60, 80, 80)), rng=2)
+    # a 32-voxel template (1.5 d90, not the 4 grain lengths "auto" asks): a small pack with seams to repair
+    pack = generate(snow_sample, cylinder_mask((60, 80, 80)), rng=2, template=32, overlap=8)
     return pack, find_defects(snow_sample, pack)
 
 
@@ -469,6 +470,8 @@ def test_regrow_gives_a_placed_grain_its_voxels_back_in_the_free_space_only():
     # an offset of its surface, not a spike: within two voxels of it, nearly the layer it lost
     assert (ndi.distance_transform_edt(~small)[out] <= 2.0).all() and (out & grain).sum() >= 0.95 * grain.sum()
     assert np.array_equal(regrow(grain, free, int(grain.sum())), grain)  # nothing to give back
+    trimmed = regrow(grain, free, int(small.sum()) + 5)  # a repair that rounds up: its most exposed voxels go
+    assert trimmed.sum() == small.sum() + 5 and (trimmed >= small).all() and ndi.label(trimmed)[1] == 1
     assert regrow(small, free, int(small.sum()) + 10).sum() == small.sum() + 10
     # hemmed in: it takes what free space there is around it and no more
     tight = np.zeros(free.shape, bool)
@@ -484,12 +487,13 @@ def test_repaired_grains_keep_their_voxel_count(snow_sample, generated):
     kept = refine(snow_sample, pack, before, rng=1, passes=1)
     lossy = refine(snow_sample, pack, before, rng=1, passes=1, keep_volume=False)
 
-    def lost(res):
+    def lost(res, at_most: bool):
         written = [r for r in res.repairs if not r["kept"] and not r.get("shrunk") and not r.get("dropped")]
-        assert all(r["voxels"] <= r["voxels_before"] for r in written)
+        if at_most:  # without keep_volume a rasterised repair may round up past its count
+            assert all(r["voxels"] <= r["voxels_before"] for r in written)
         return sum(r["voxels_before"] - r["voxels"] for r in written), sum(r["voxels_before"] for r in written)
 
-    (a, n_a), (b, n_b) = lost(kept), lost(lossy)
+    (a, n_a), (b, n_b) = lost(kept, True), lost(lossy, False)
     assert b > 0.05 * n_b  # placing costs the repairs voxels ...
     assert a < 0.25 * b and a < 0.02 * n_a  # ... given back
     assert np.count_nonzero(kept.labels) > np.count_nonzero(lossy.labels)

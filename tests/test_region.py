@@ -304,20 +304,39 @@ def test_generation_from_a_cylinder_scan(cyl):
     img, _, _ = cyl
     sample = from_segmentation(segment(img, region="auto"))
     pack = generate(sample, (40, 60, 60), rng=1)
-    assert pack.template == (32, 32, 32) and pack.overlap == (8, 8, 8)
+    assert pack.template == (40, 40, 40) and pack.overlap == (10, 10, 10)  # 4 grain lengths, held to the grid
     assert abs(pack.porosity - (1 - sample.solid_fraction)) < 0.08
 
 
 # ---------------------------------------------------------------------------------------------- sizes
 def test_auto_template_follows_the_grain_size(snow_sample, snow_segmentation):
-    assert auto_sizes(snow_sample) == pytest.approx(
-        {"template": 32, "overlap": 8, "d90": auto_sizes(snow_sample)["d90"], "capped": False}
-    )
+    # the snow: 4 grain lengths (d90 33 voxels) would be 136; the 100^3 scan holds (t / 2)^3 windows up to 64
+    got = auto_sizes(snow_sample)
+    assert got["template"] == 64 and got["overlap"] == 16 and not got["capped"]
+    assert 30 < got["length90"] < 36 and got["d90"] < got["length90"]
     up = np.repeat(np.repeat(np.repeat(snow_segmentation.labels, 2, 0), 2, 1), 2, 2)
-    big = auto_sizes(up)
-    assert big["template"] == 64 and big["overlap"] == 16 and not big["capped"]
+    big = auto_sizes(up)  # twice the voxels: the length doubles, the larger scan allows 128
+    assert big["template"] == 128 and big["overlap"] == 32 and not big["capped"]
+    assert big["length90"] == pytest.approx(2 * got["length90"], rel=0.05)
+    # a small grid: the length rule gives way to it, the diameter rule (1.5 d90, here 32) stands
+    assert auto_sizes(snow_sample, grid=(40, 60, 60))["template"] == 40
+    assert auto_sizes(snow_sample, grid=(24, 60, 60))["template"] == 32
     flat = auto_sizes(np.repeat(np.repeat(snow_segmentation.labels[50], 2, 0), 2, 1))
     assert flat["template"] >= 48
+
+
+def test_auto_template_follows_the_grain_length():
+    """Long grains get a template of about 4 of their lengths, round grains of the same width a smaller one."""
+    from phantoms import tube_scan
+
+    got = {}
+    for aspect in (1.0, 3.0):
+        ph = tube_scan(ndim=2, aspect=aspect, size=480, semi=4)
+        got[aspect] = auto_sizes(ph.labels)
+        length = got[aspect]["length90"]
+        assert got[aspect]["template"] >= 4 * length and got[aspect]["template"] < 4 * length + 8
+    assert got[3.0]["length90"] > 2 * got[1.0]["length90"]
+    assert got[3.0]["template"] > 2 * got[1.0]["template"] - 8
 
 
 def test_a_scan_too_small_for_its_grains_is_said(caplog):

@@ -28,16 +28,21 @@ def per_axis(v, ndim, name):
     return t
 
 
-#: template = "auto": the smallest multiple of 8 voxels at least this many times the scan's d90 (the 90th
-#: percentile of its whole grains' equivalent diameters): a patch holds its largest grains with their contacts
+#: template = "auto": at least this many times the scan's d90 (the 90th percentile of its whole grains'
+#: equivalent diameters): a patch holds its largest grains with their contacts
 TEMPLATE_OVER_D90 = 1.5
+#: ... and, where the scan allows it, this many times the d90 of the grains' lengths (the major axis of each
+#: grain's inertia ellipse or ellipsoid): seams then cut few long grains (docs/benchmarks.md, "2D packs from
+#: tube phantoms")
+TEMPLATE_OVER_LENGTH = 4.0
 
 
-def auto_sizes(training, *, levels: int = 2) -> dict:
+def auto_sizes(training, *, levels: int = 2, grid=None) -> dict:
     """Template and overlap set from the scan's grains: ``template`` the smallest multiple of 8 voxels (and of
     the coarse factor) at least `TEMPLATE_OVER_D90` times the d90 of the whole grains' equivalent
-    diameters, lowered until the training region holds at least (template / 2)^d windows of it;
-    ``overlap`` a quarter of it.
+    diameters and `TEMPLATE_OVER_LENGTH` times the d90 of their lengths (the major axis of their inertia
+    ellipse or ellipsoid), lowered until the training region holds at least (template / 2)^d windows of it
+    (a warning when that is below the first) and to the grid; ``overlap`` a quarter of it.
 
     Parameters
     ----------
@@ -46,11 +51,14 @@ def auto_sizes(training, *, levels: int = 2) -> dict:
         the image's faces).
     levels : int
         Search levels of the generation (the template must coarsen evenly).
+    grid : sequence of int, optional
+        The shape of the grid to fill: the length rule never asks for more than its shortest side (the
+        diameter rule stands; a grid smaller than that is the generation's error).
 
     Returns
     -------
-    dict with ``template``, ``overlap`` (voxels), ``d90`` (voxels), ``capped`` (True when the scan is too
-    small for a template that holds its largest grains).
+    dict with ``template``, ``overlap`` (voxels), ``d90`` and ``length90`` (voxels), ``capped`` (True when
+    the scan is too small for a template that holds its largest grains).
     """
     labels = training_labels(training)
     sizes = np.bincount(labels.ravel())[1:].astype(float)
@@ -64,12 +72,19 @@ def auto_sizes(training, *, levels: int = 2) -> dict:
         keep = ~cut_flags(labels, None)
         if keep.sum() < 3:
             keep[:] = True
+    from skimage.measure import regionprops
+
+    lengths = np.array([r.axis_major_length for r in regionprops(labels) if keep[r.label - 1]])
+    length90 = float(np.percentile(lengths, 90)) if lengths.size else 0.0
     sizes = sizes[keep & (sizes > 0)]
     # equivalent diameter in voxels: of the sphere (3D) or disk (2D) of the grain's voxel count
     d = (6 * sizes / np.pi) ** (1 / 3) if labels.ndim == 3 else np.sqrt(4 * sizes / np.pi)
     d90 = float(np.percentile(d, 90)) if d.size else 0.0
     step = max(8, 2 ** (int(levels) - 1) * 2)
-    want = int(np.ceil(TEMPLATE_OVER_D90 * d90 / step) * step) if d90 > 0 else 32
+    need = int(np.ceil(TEMPLATE_OVER_D90 * d90 / step) * step) if d90 > 0 else 32
+    want = max(need, int(np.ceil(TEMPLATE_OVER_LENGTH * length90 / step) * step))
+    if grid is not None:
+        want = max(need, min(want, int(min(grid)) // step * step))
     region = getattr(training, "region", None)
     outside = None if region is None else ~np.asarray(region, bool)
 
@@ -86,16 +101,22 @@ def auto_sizes(training, *, levels: int = 2) -> dict:
     while cap > step and not fits(cap):
         cap -= step
     template = cap
-    if want > cap:
+    if need > cap:
         log.warning(
             "the scan is small for its grains: a template that holds its largest grains (d90 %.1f voxels) "
             "would be %d voxels, the training region allows %d; the pack may not hold grains as large as "
             "the scan's. A larger scan or region helps",
             d90,
-            want,
+            need,
             cap,
         )
-    return {"template": int(template), "overlap": max(int(template) // 4, 1), "d90": d90, "capped": want > cap}
+    return {
+        "template": int(template),
+        "overlap": max(int(template) // 4, 1),
+        "d90": d90,
+        "length90": length90,
+        "capped": need > cap,
+    }
 
 
 @dataclass(frozen=True)
@@ -134,11 +155,13 @@ class GenerateOptions:
     blend : float
         Width (voxels) over which old and new content are blended across the cut, as signed distance
         functions, so grain surfaces run on smoothly through a seam; 0 for a hard cut.
-    relabel : {"resegment", "pasted"}
+    relabel : {"auto", "pasted", "resegment"}
         How the pack's grains are named. ``"resegment"`` splits the pack's solid phase with the scan's own
-        watershed (``split``), so pack and scan grains are defined alike; seams through disagreeing content
-        flag the grains they cross. ``"pasted"`` keeps the training grains' labels, merging pieces that
-        coincide in an overlap or share a face wider than ``contact_quantile``.
+        watershed (``split``), so pack and scan grains are defined alike; but the pack has no grey values, and
+        where the scan's split used a darker contact line its watershed merges grains that touch over a face.
+        ``"pasted"`` keeps the training grains' labels, joining pieces that coincide in an overlap or share a
+        face wider than ``contact_quantile``. ``"auto"``: "resegment" when the scan's split run again on its
+        solid alone gives back its grains (`grainforge.generate.relabel.choose_relabel`), else "pasted".
     split : dict, optional
         Keywords of `grainforge.segment.split_grains` (h, sigma, min_size); by default those the training
         Sample was segmented with, else that function's defaults.
@@ -172,7 +195,7 @@ class GenerateOptions:
     wall: str = "keep"
     match: bool = True
     blend: float = 4.0
-    relabel: str = "resegment"
+    relabel: str = "auto"
     split: dict | None = None
     contact_quantile: float = 0.95
     resimulate: bool = True
@@ -190,8 +213,8 @@ class GenerateOptions:
             raise InputError(f"smooth must be finite and non-negative, got {self.smooth!r}")
         if not (np.isfinite(self.contact_quantile) and 0 < self.contact_quantile <= 1):
             raise InputError(f"contact_quantile must be in (0, 1], got {self.contact_quantile!r}")
-        if self.relabel not in ("resegment", "pasted"):
-            raise InputError(f"relabel must be 'resegment' or 'pasted', got {self.relabel!r}")
+        if self.relabel not in ("auto", "resegment", "pasted"):
+            raise InputError(f"relabel must be 'auto', 'resegment' or 'pasted', got {self.relabel!r}")
         if self.path not in ("raster", "random"):
             raise InputError(f"path must be 'raster' or 'random', got {self.path!r}")
         if self.wall not in ("keep", "remove"):

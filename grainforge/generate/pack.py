@@ -46,6 +46,8 @@ class Pack:
         drops it.
     template, overlap : tuple of int or None
         The patch size and overlap the pack was made with (voxels per axis).
+    relabel : str
+        How its grains were named ("pasted" or "resegment"; "" when not known).
     """
 
     labels: np.ndarray
@@ -62,6 +64,7 @@ class Pack:
     smoothed: int = 0
     template: tuple | None = None
     overlap: tuple | None = None
+    relabel: str = ""
 
     @property
     def n_grains(self) -> int:
@@ -96,6 +99,7 @@ class Pack:
                         else {}
                     ),
                     hard_mismatch=np.asarray(np.nan if self.hard_mismatch is None else self.hard_mismatch),
+                    relabel=np.asarray(self.relabel),
                     **({f"table_{k}": v for k, v in self.table.columns.items()} if self.table is not None else {}),
                 )
         return path
@@ -123,6 +127,7 @@ class Pack:
                     smoothed=int(z["smoothed"]) if "smoothed" in z.files else 0,
                     template=tuple(int(v) for v in z["template"]) if "template" in z.files else None,
                     overlap=tuple(int(v) for v in z["overlap"]) if "overlap" in z.files else None,
+                    relabel=str(z["relabel"]) if "relabel" in z.files else "",
                 )
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"{path}: not a grainforge pack file ({type(exc).__name__}: {exc})") from exc

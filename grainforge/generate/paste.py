@@ -81,7 +81,7 @@ def make_problem(training, grid, opts: GenerateOptions, hard, spacing) -> Proble
         raise InputError("grid mask has no true voxel: nothing to fill")
     asked_template, asked_overlap, levels = opts.template, opts.overlap, int(opts.levels)
     if asked_template == "auto":
-        asked_template = auto_sizes(training, levels=levels)["template"]
+        asked_template = auto_sizes(training, levels=levels, grid=mask.shape)["template"]
     if asked_overlap == "auto":
         asked_overlap = tuple(max(t // 4, 1) for t in per_axis(asked_template, ndim, "template"))
     template = per_axis(asked_template, ndim, "template")

@@ -177,11 +177,12 @@ def _candidate_set(pool: _Pool, j: int, under, n_r: int):
     return sel, inter / (total + n_r - inter)
 
 
-def _plan(labels, mask, pool: _Pool, j: int, p, o, g: int, sel, max_clip: float):
+def _plan(labels, mask, pool: _Pool, j: int, p, o, g: int, sel, max_clip: float, weak=None):
     """Where each grain of ``sel`` (transform ``j`` at training corner ``p``, window corner ``o``) goes in the
     pack: (pack box, voxels put, training label) each, and the voxels put in all; None when one leaves the
-    grid or loses more than ``max_clip`` of itself (neighbours are never changed: the pasted grains are
-    clipped, not them)."""
+    grid or loses more than ``max_clip`` of itself. Neighbours are never changed (the pasted grains are
+    clipped, not them) but those flagged in ``weak`` (per label: fragments a seam left, smaller than any whole
+    training grain), which give up their voxels."""
     lab, size = pool.labels[j], pool.sizes[j]
     plan, put_total = [], 0
     for t in sel:
@@ -190,7 +191,10 @@ def _plan(labels, mask, pool: _Pool, j: int, p, o, g: int, sel, max_clip: float)
         if any(b.start < 0 or b.stop > n for b, n in zip(psl, labels.shape)):
             return None
         there = labels[psl]
-        put = (lab[tsl] == t) & ((there == 0) | (there == g)) & mask[psl]
+        free = (there == 0) | (there == g)
+        if weak is not None:
+            free |= (there < weak.size) & weak[np.minimum(there, weak.size - 1)]
+        put = (lab[tsl] == t) & free & mask[psl]
         n_put = int(np.count_nonzero(put))
         if size[t] - n_put > max_clip * size[t]:
             return None
@@ -199,7 +203,7 @@ def _plan(labels, mask, pool: _Pool, j: int, p, o, g: int, sel, max_clip: float)
     return plan, put_total
 
 
-def _best_replacement(labels, mask, pool: _Pool, g: int, placed, k: int, rules: ResimRules, room):
+def _best_replacement(labels, mask, pool: _Pool, g: int, placed, k: int, rules: ResimRules, room, weak=None):
     """The best set of whole training grains for grain ``g`` in the window ``placed`` (origin, size): the
     highest IoU among the ``k`` best matches that pass ``rules``; ``room(n_r, put)`` says whether the pack's
     solid allows a set that puts back less than ``rules.fill``. Returns (IoU, plan, transform, shift, solid
@@ -212,7 +216,7 @@ def _best_replacement(labels, mask, pool: _Pool, g: int, placed, k: int, rules: 
         found = _candidate_set(pool, j, pool.labels[j][tuple(slice(q, q + w) for q, w in zip(p, size))][R], n_r)
         if found is None or found[1] < rules.iou or (best is not None and found[1] <= best[0]):
             continue
-        planned = _plan(labels, mask, pool, j, p, o, g, found[0], rules.max_clip)
+        planned = _plan(labels, mask, pool, j, p, o, g, found[0], rules.max_clip, weak)
         if planned is None:
             continue
         plan, put_total = planned
@@ -236,8 +240,9 @@ def _drop_specks(labels, pasted_ids, min_size: int) -> None:
             labels[sl][small[pieces]] = 0
 
 
-def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=ResimRules(), porosity=None):
-    """Re-simulate every grain a seam crosses (not touching the wall) as whole training grains.
+def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=ResimRules(), porosity=None, cut=None):
+    """Re-simulate every grain a seam crosses or the pasting cut (``cut``, per label - 1; not touching the wall)
+    as whole training grains.
 
     For each such grain, in random order: a window around it (the template, or the grain's box plus
     ``rules.margin`` voxels on each side if larger) is searched for in the training image like a patch (the
@@ -249,7 +254,8 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=Resi
 
     - it overlaps the grain by an IoU of at least ``rules.iou``,
     - none of its grains loses more than ``rules.max_clip`` of its voxels to other grains or the container
-      (neighbours are never changed: the pasted grains are clipped, not them), and
+      (neighbours are never changed: the pasted grains are clipped, not them; only fragments a seam left,
+      smaller than any whole training grain and waiting for their own turn, give way), and
     - it puts back at least ``rules.fill`` of the grain's solid, unless the pack then still has no more pore
       space than ``porosity`` (the training image's, by default): replacing a grain two half-grains
       fused into by one real grain leaves a hole, and holes may only spend the pack's excess solid;
@@ -262,7 +268,10 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=Resi
     (label, transform, training label, shift with pack index = training index + shift).
     """
     template = tuple(template)
-    flagged = np.flatnonzero(seam_flags(labels, seam, fraction=0.0, min_voxels=1) & ~wall_flags(labels, mask)) + 1
+    crossed = seam_flags(labels, seam, fraction=0.0, min_voxels=1)
+    if cut is not None:
+        crossed[: len(cut)] |= np.asarray(cut[: len(crossed)], bool)
+    flagged = np.flatnonzero(crossed & ~wall_flags(labels, mask)) + 1
     boxes = ndi.find_objects(labels)
     nxt = int(labels.max()) + 1
     pasted_ids, placements = [], []  # placements: (label, transform, training grain, shift)
@@ -276,10 +285,16 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=Resi
     def room(n_r, put_total):
         return solid[0] - n_r + put_total >= solid_floor
 
+    # the fragments a whole grain may take the place of: flagged and smaller than any whole training grain
+    smallest = _smallest_whole(pool)
+    weak = np.zeros(int(labels.max()) + 1, bool)
+    weak[flagged] = np.bincount(labels.ravel(), minlength=weak.size)[flagged] < smallest
     for g in rng.permutation(flagged):
         sl = boxes[g - 1]
+        if sl is None or not np.any(labels[sl] == g):  # gone: a whole grain took its place
+            continue
         placed = _window(sl, template, rules.margin, pool.factor, labels.shape, pool)
-        best = None if placed is None else _best_replacement(labels, mask, pool, g, placed, k, rules, room)
+        best = None if placed is None else _best_replacement(labels, mask, pool, g, placed, k, rules, room, weak)
         if best is None:
             continue
         _, plan, j, shift, put_total, n_r = best
@@ -294,15 +309,39 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=Resi
             pasted_ids.append(gid)
             placements.append((gid, j, int(t), shift))
         replaced += 1
+        weak[g] = False
     _drop_specks(labels, pasted_ids, min_size)
     flags = np.zeros(int(labels.max()) + 1, bool)
     flags[pasted_ids] = True
     return labels, flags, replaced, placements
 
 
+def _smallest_whole(pool: _Pool) -> int:
+    """Voxels of the training image's smallest whole grain (over the pool's transforms)."""
+    return min(int(size[whole & (size > 0)].min(initial=size.max())) for size, whole in zip(pool.sizes, pool.whole))
+
+
+def _drop_fragments(labels, mask, flags, pool: _Pool) -> int:
+    """The pieces seams left that no whole grain replaced and that are smaller than the training image's
+    smallest whole grain (not touching the container) become void: they are no grain of the material.
+    ``labels`` is changed in place; ``flags`` (per label) are the seam-cut grains. Returns how many went."""
+    smallest = _smallest_whole(pool)
+    n = int(labels.max()) + 1
+    size = np.bincount(labels.ravel(), minlength=n)
+    walled = np.zeros(n, bool)
+    walled[1:] = wall_flags(labels, mask)[: n - 1]
+    drop = np.zeros(n, bool)
+    k = min(n, flags.size)
+    drop[:k] = flags[:k] & (size[:k] > 0) & (size[:k] < smallest) & ~walled[:k]
+    drop[0] = False
+    labels[drop[labels]] = 0
+    return int(drop.sum())
+
+
 def resimulate_seam_grains(problem: Problem, canvas: Pasted, opts: GenerateOptions, final, cut, rng):
-    """Re-simulate the grains a seam crosses as whole training grains (`_resimulate`); with ``refill``,
-    the freed solid back into the grains (`fill_notches`). Returns (labels, seam_cut, re-simulated count)."""
+    """Re-simulate the grains a seam crosses or cut as whole training grains (`_resimulate`), the fragments
+    left smaller than any whole grain made void (`_drop_fragments`); with ``refill``, the freed solid back into
+    the grains (`fill_notches`). Returns (labels, seam_cut, re-simulated count)."""
     from skimage.segmentation import relabel_sequential
 
     hard, mask = problem.hard, problem.mask
@@ -313,13 +352,14 @@ def resimulate_seam_grains(problem: Problem, canvas: Pasted, opts: GenerateOptio
     rules = ResimRules(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if opts.refill else ResimRules()
     final, pasted_whole, resimulated, _ = _resimulate(
         final, mask, canvas.seam, pool, problem.template, max(int(opts.k), 8), rng, rules=rules,
-        porosity=problem.ti_porosity,
+        porosity=problem.ti_porosity, cut=cut,
     )  # fmt: skip
+    flags = np.zeros(max(pasted_whole.size, cut.size + 1), bool)  # per label, seam_cut as it was
+    flags[1 : cut.size + 1] = cut
+    flags[: pasted_whole.size] &= ~pasted_whole  # a whole training grain: no seam runs through it
+    _drop_fragments(final, mask, flags, pool)
     if opts.refill:
         fill_notches(final, mask, problem.ti_porosity)
-    flags = np.zeros(pasted_whole.size, bool)  # per label, seam_cut as it was
-    flags[1 : cut.size + 1] = cut
-    flags &= ~pasted_whole  # a whole training grain: no seam runs through it
     if hard is not None:
         final, _ = enforce_hard(final, hard, mask)
     final, fw, _ = relabel_sequential(final)

@@ -11,7 +11,7 @@ from ..errors import InputError
 from .options import GenerateOptions
 from .pack import Pack
 from .paste import make_problem, paste_patches
-from .relabel import name_grains
+from .relabel import choose_relabel, drop_specks, min_grain_size, name_grains
 from .resimulate import resimulate_seam_grains
 from .smooth import smooth_seams
 from .wall import wall_rule
@@ -35,8 +35,8 @@ def generate(
     """Simulate a new labelled pack from a training image on a grid of any shape.
 
     The steps, in order: search and paste the patches (`paste_patches`), name the grains (`name_grains`),
-    re-simulate the grains seams cross (`resimulate_seam_grains`), smooth the seams (`smooth_seams`), the
-    wall rule (`wall_rule`).
+    re-simulate the grains seams cross or cut (`resimulate_seam_grains`), smooth the seams (`smooth_seams`),
+    drop the specks smaller than the scan's smallest grain (`drop_specks`), the wall rule (`wall_rule`).
 
     Parameters
     ----------
@@ -68,7 +68,8 @@ def generate(
     rng = np.random.default_rng(rng)
     problem = make_problem(training, grid, opts, hard, spacing)
     canvas = paste_patches(problem, opts, rng, progress)
-    final, cut, hard_mismatch = name_grains(problem, canvas, opts)
+    relabel = choose_relabel(problem, opts)
+    final, cut, hard_mismatch = name_grains(problem, canvas, opts, relabel)
     resimulated = 0
     if opts.resimulate and final.any():
         final, cut, resimulated = resimulate_seam_grains(problem, canvas, opts, final, cut, rng)
@@ -78,6 +79,8 @@ def generate(
         smoothed = smooth_seams(
             final, problem.mask, canvas.seam, np.flatnonzero(cut) + 1, sigma=opts.smooth, fixed=fixed
         )
+    # pieces a cut or a clip split off a grain, smaller than the scan's smallest grain, are no grains
+    final, cut = drop_specks(final, cut, min_grain_size(problem), problem.hard)
     final, cut, wall_cut = wall_rule(final, problem.mask, cut, opts.wall)
     if not final.any():
         raise InputError(
@@ -99,6 +102,7 @@ def generate(
         smoothed=smoothed,
         template=problem.template,
         overlap=problem.overlap,
+        relabel=relabel,
     )
     log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
     return pack

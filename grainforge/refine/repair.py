@@ -243,11 +243,12 @@ def repair_grain(task):
 
 
 def regrow(voxels: np.ndarray, free: np.ndarray, want: int, *, sigma: float = REGROW_SIGMA) -> np.ndarray:
-    """A placed grain given back the voxels its placement cost, up to ``want``: the ``free`` voxels (void or
-    its own) where its indicator blurred by a Gaussian of ``sigma`` voxels is highest join it (an outward
-    offset of its surface, most where it is most enclosed by itself; a stable sort: the same input, the same
-    output), then its largest face-connected piece is kept. Never more than ``want`` voxels, never a voxel
-    outside ``free``.
+    """A placed grain brought to ``want`` voxels: given back the voxels its placement cost, the ``free`` voxels
+    (void or its own) where its indicator blurred by a Gaussian of ``sigma`` voxels is highest join it (an
+    outward offset of its surface, most where it is most enclosed by itself; a stable sort: the same input,
+    the same output); a grain with more than ``want`` (a rasterised repair rounds up) loses its voxels where
+    that blur is lowest. Then its largest face-connected piece is kept. Never more than ``want`` voxels, never
+    a voxel outside ``free``.
 
     Parameters
     ----------
@@ -265,9 +266,12 @@ def regrow(voxels: np.ndarray, free: np.ndarray, want: int, *, sigma: float = RE
     from ..generate import blur_order
 
     need = int(want) - int(np.count_nonzero(voxels))
-    if need <= 0:
+    if need == 0:
         return voxels
     out = voxels.copy()
+    if need < 0:  # the rasterised repair holds more than the grain: its most exposed voxels go
+        out.ravel()[blur_order(voxels, voxels, sigma)[need:]] = False
+        return largest_piece(out)
     # near the grain only (blurred over 0.05): a blur through a thin neighbour is no place to grow
     out.ravel()[blur_order(voxels, free & ~voxels, sigma, floor=0.05)[:need]] = True
     return largest_piece(out)

@@ -111,6 +111,7 @@ def _run_generate(params, inputs, workdir, ctx):
             "smoothed": pack.smoothed,
             "template": list(pack.template),
             "overlap": list(pack.overlap),
+            "relabel": pack.relabel,
             "simulation_seconds": sim_seconds,
             "container_voxels": int(pack.mask.sum()),
             "ndim": int(pack.labels.ndim),
@@ -154,7 +155,9 @@ GENERATE_STAGE = Stage(
         "blend": Param(
             4.0, NUM, "width (voxels) of the signed-distance blend across seams; 0: hard cut", check=NONNEGATIVE
         ),
-        "relabel": Param("resegment", (str,), "'resegment' (the scan's watershed) or 'pasted'"),
+        "relabel": Param(
+            "auto", (str,), "'auto', 'pasted' (the scan's grain ids, pieces joined) or 'resegment' (its watershed)"
+        ),
         "contact_quantile": Param(
             0.95,
             NUM,
