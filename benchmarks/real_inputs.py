@@ -313,38 +313,57 @@ def phantoms():
     return {"phantoms": rows, "snow_scales": srows}
 
 
-#: the settings the long-grain packs are generated with: the defaults, then the pack's grains named by the
-#: pasted ids (not the scan's watershed on the binary pack) with larger templates
-LONG_SETTINGS = (("resegment", "auto"), ("pasted", "auto"), ("pasted", 64), ("pasted", 96), ("pasted", 128))
+#: the settings the long-grain packs are generated with: the defaults (the pack's grains named by the pasted
+#: ids, the template of 4 grain lengths where the scan allows it), the scan's watershed on the binary pack
+#: instead, and the template of the diameters alone (1.5 d90)
+LONG_SETTINGS = (("pasted", "auto"), ("resegment", "auto"), ("pasted", "diameters"))
+#: the phantoms: (D, aspect, phantom keywords, pack grid, seeds)
+LONG_CASES = (
+    (2, 1.0, {"size": 640, "semi": 4}, (800, 800), SEEDS),
+    (2, 3.0, {"size": 640, "semi": 4}, (800, 800), SEEDS),
+    (3, 3.0, {"size": 192, "height": 96}, (96, 160, 160), (1, 2)),
+    (3, 1.0, {"size": 192, "height": 96}, (96, 160, 160), (1,)),
+)
 
 
-def long_packs():
-    """2D packs (400 x 400) generated from the tube phantoms (aspect 1 and 3), the defaults and `LONG_SETTINGS`:
-    KS of each shape descriptor between the pack's grains and the phantom's whole grains, the porosity error
-    (means over seeds)."""
+def long_packs(cases=None):
+    """Packs generated from the tube phantoms (`LONG_CASES`, or those of the indices ``cases``) with
+    `LONG_SETTINGS`: KS of each shape descriptor between the pack's grains and the phantom's whole grains, the
+    porosity error, the share of grains a seam cut (means over seeds; the largest KS over seeds as well)."""
+    from grainforge.generate import auto_sizes
+
     rows = []
-    for aspect in (1.0, 3.0):
-        ph = tube_scan(ndim=2, aspect=aspect, size=320, semi=4)
-        sample = from_segmentation(segment(ph.image, region="auto", min_size=8))
+    for ndim, aspect, kw_ph, grid, seeds in [c for i, c in enumerate(LONG_CASES) if cases is None or i in cases]:
+        ph = tube_scan(ndim=ndim, aspect=aspect, **kw_ph)
+        sample = from_segmentation(segment(ph.image, region="auto", min_size=8 if ndim == 2 else 64))
+        sizes = auto_sizes(sample, grid=grid)
         for relabel, template in LONG_SETTINGS:
             kw = {"relabel": relabel}
-            if template != "auto":
-                kw.update(template=template, overlap=template // 4)
+            if template == "diameters":
+                step = 8
+                t = max(step, int(np.ceil(1.5 * sizes["d90"] / step) * step))
+                kw.update(template=t, overlap=t // 4)
             got = []
-            for seed in SEEDS:
-                t = time.perf_counter()
-                pack = generate(sample, (400, 400), rng=seed, **kw)
+            for seed in seeds:
+                t0 = time.perf_counter()
+                pack = generate(sample, grid, rng=seed, **kw)
                 err = pack_errors(sample, pack)
                 ks = [err["ks"][n] for n in sample.shape_names]
-                got.append([*ks, err["porosity"] - err["scan_porosity"], time.perf_counter() - t])
+                porosity = err["porosity"] - err["scan_porosity"]
+                got.append([*ks, porosity, float(pack.seam_cut.mean()), time.perf_counter() - t0])
             m = np.mean(got, axis=0)
-            rows.append([aspect, relabel, pack.template[0], *[float(v) for v in m]])
+            worst = float(np.max(np.asarray(got)[:, : len(sample.shape_names)]))
+            rows.append(
+                [ndim, aspect, len(sample.values(sample.shape_names[0])), relabel, pack.template[0],
+                 "; ".join(f"{n} {v:.3f}" for n, v in zip(sample.shape_names, m)), worst, *[float(v) for v in m[-3:]]]
+            )  # fmt: skip
             print(rows[-1], flush=True)
     table(
-        f"2D packs from tube phantoms (means over seeds {SEEDS})",
-        ["aspect", "relabel", "template", *[f"KS {n}" for n in sample.shape_names], "porosity error", "seconds"],
+        "packs from tube phantoms (means over seeds; largest: the largest KS of any descriptor and seed)",
+        ["D", "aspect", "scan's whole grains", "relabel", "template", "KS (means)", "largest KS",
+         "porosity error", "seam-cut share", "seconds"],
         rows,
-    )
+    )  # fmt: skip
     return rows
 
 
@@ -353,11 +372,13 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true", help="the 2x case in 2D only")
     ap.add_argument("--seams", action="store_true", help="only the seam widths on the 2x scan (about 5 minutes)")
     ap.add_argument("--phantoms", action="store_true", help="only the tube phantoms (about 8 minutes)")
-    ap.add_argument("--long-packs", action="store_true", help="only the packs from the phantoms (about 3 minutes)")
+    ap.add_argument("--long-packs", action="store_true", help="only the packs from the phantoms (about 20 minutes)")
+    ap.add_argument("--cases", type=int, nargs="+", help="--long-packs: only these LONG_CASES (0, 1, ...)")
     args = ap.parse_args()
     if args.long_packs:
-        print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py --long-packs")
-        long_packs()
+        cases = f" --cases {' '.join(map(str, args.cases))}" if args.cases else ""
+        print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py --long-packs{cases}")
+        long_packs(args.cases)
         sys.exit(0)
     if args.phantoms:
         print(f"{date.today().isoformat()}: python benchmarks/real_inputs.py --phantoms")

@@ -16,7 +16,8 @@ same meshes at the same poses, timed in the same run (the ratio is the number th
 
 Run:  python benchmarks/settle.py [--quick] [--engines yade liggghts lammps:1 lammps:2] [--starts pour generated]
       [--spheres N]
-(``lammps:N``: LAMMPS under ``mpirun -np N``; its E is `contact_young`'s Hertz modulus, as the scene gives it;
+(``lammps:N``: LAMMPS under ``mpirun -np N``; ``ENGINE@STEPS``: that engine stopped at STEPS, over ``--max-steps``, for
+a profile of a run too long to finish; its E is `contact_young`'s Hertz modulus, as the scene gives it;
 LAMMPS' rows are followed by its own timing breakdown: Pair, Neigh, Comm, ..., atoms and ghost atoms per rank.)
 """
 
@@ -129,6 +130,7 @@ def main(argv=None):
     relaxations = []  # (engine, seconds of the overlap removal before it: not in the table's seconds)
     final_for_meshes = None
     for spec, start in [(e, s) for e in args.engines for s in args.starts]:
+        spec, _, cap = spec.partition("@")
         engine, _, ranks = spec.partition(":")
         law = engine_module(engine).CONTACT_LAW
         e_run = args.young or contact_young(bodies, cyl, density=2650.0, unit=1e-3, law=law)
@@ -145,12 +147,13 @@ def main(argv=None):
                     engine=engine,
                     unit=1e-3,
                     material=Material(young=e_run),
-                    max_steps=args.max_steps,
+                    max_steps=int(cap) if cap else args.max_steps,
                     check_every=2500,
                     threads=2,
                     ranks=int(ranks) if ranks else None,
                     rng=1,
                     timeout=4 * 3600,
+                    profile=True,
                 )
             except Exception as exc:  # noqa: BLE001 - a benchmark row says what failed
                 print(f"| {spec} | {start} | {len(bodies)} | failed: {str(exc).splitlines()[0][:120]} |")
@@ -194,13 +197,23 @@ def main(argv=None):
     for spec, sec in relaxations:
         print(f"\n{spec}: the generated start's overlap removal (relax) took {sec:.0f} s before the engine ran")
     if costs:
+        print("\nEach engine's own timing: its parts over its loop time (YADE: engine classes; LIGGGHTS, LAMMPS: log)")
+        print("| run | loop s | parts |")
+        print("|---|---|---|")
+        for spec, c in costs:
+            sec = c.get("sections") or {}
+            total = sum(sec.values()) or 1.0
+            parts = ", ".join(f"{k} {v / total:.2f}" for k, v in sorted(sec.items(), key=lambda kv: -kv[1])[:5])
+            print(f"| {spec} | {c.get('loop_seconds', total):.0f} | {parts} |")
+    lammps_costs = [(spec, c) for spec, c in costs if "comm_share" in c]
+    if lammps_costs:
         print("\nLAMMPS' own timing breakdown (seconds averaged over ranks, summed over the run's blocks):")
         print(
             "| run | ranks | loop s | Pair | Neigh | Comm | Modify | Other | Comm share | atoms per rank | "
             "ghosts per rank |"
         )
         print("|---|---|---|---|---|---|---|---|---|---|---|")
-        for spec, c in costs:
+        for spec, c in lammps_costs:
             sec = c["sections"]
             print(
                 f"| {spec} | {c['ranks']} | {c['loop_seconds']:.0f} | {sec.get('Pair', 0):.0f} | "

@@ -125,6 +125,27 @@ def settled(grains, tmp_path_factory):
     return moved(grains, res.poses), cyl
 
 
+@pytest.fixture(scope="module")
+def settled_liggghts(grains, tmp_path_factory):
+    """The grains settled by LIGGGHTS (its Hertz contacts) into the same cylinder, at their settled poses."""
+    require_engine("liggghts")
+    cyl = containers.cylinder(40.0, 60.0)
+    res = settle(
+        grains,
+        cyl,
+        workdir=tmp_path_factory.mktemp("settle_liggghts"),
+        engine="liggghts",
+        unit=UNIT,
+        material=Material(young=1e7),
+        max_steps=60000,
+        check_every=2000,
+        rng=1,
+        v0=0.3,
+    )
+    assert res.settled and len(res.escaped) == 0
+    return moved(grains, res.poses), cyl
+
+
 @pytest.mark.engine
 def test_settled_pack_stays_at_rest_in_yade(settled, tmp_path):
     bodies, cyl = settled
@@ -140,21 +161,15 @@ def test_settled_pack_stays_at_rest_in_yade(settled, tmp_path):
 
 
 @pytest.mark.engine
-def test_settled_pack_stays_at_rest_in_liggghts(settled, tmp_path):
-    require_engine("liggghts")
-    bodies, cyl = settled
+def test_settled_pack_stays_at_rest_in_liggghts(settled_liggghts, tmp_path):
+    bodies, cyl = settled_liggghts
     deck = liggghts.write_deck(tmp_path / "liggghts_deck", bodies, cyl, material=Material(young=1e7), unit=UNIT)
-    # all 6000 steps: the contacts re-seat for about 4500 of them (kinetic energy over M g d_eq: 1e-4 at first,
-    # below 1e-8 from step 4500, 5e-11 at 9000). 3000 were enough for the settled state of the environment of
-    # 2026-12-13; a fresh install (numpy 2.4.6, scipy 1.17.1, trimesh 5.2.5) lets YADE settle the same grains
-    # to another state, which needs the longer run
+    # all 6000 steps, the settled test off: the contacts' forces are rebuilt from the overlaps at the start
     run = liggghts.run_deck(deck, variables={"steps": 6000, "every": 500, "kinetic": 0})
     res = liggghts.read_result(deck, bodies, unit=UNIT)
     pos, _, _, _ = _errors(res, bodies, 2650.0)
     assert np.all(np.isfinite(res["poses"]))
-    # Hertz contacts (LIGGGHTS) on a pack YADE settled with linear ones: the contacts re-seat (measured:
-    # the spheres sink 0.2 mm on average, the most moved grain by 2.9 % of d_eq), then all is at rest
-    assert pos.max() < 0.05
+    assert pos.max() < 0.01  # no grain moved by 1 % of its size
     assert cyl.contains(res["poses"][:, :3] / UNIT, top=np.inf).all()
     # thermo: step, atoms, ke (the deck's units); every atom kept, the kinetic energy small against M g d_eq
     rows = [

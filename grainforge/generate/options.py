@@ -32,7 +32,7 @@ def per_axis(v, ndim, name):
 #: equivalent diameters): a patch holds its largest grains with their contacts
 TEMPLATE_OVER_D90 = 1.5
 #: ... and, where the scan allows it, this many times the d90 of the grains' lengths (the major axis of each
-#: grain's inertia ellipse or ellipsoid): seams then cut few long grains (docs/benchmarks.md, "2D packs from
+#: grain's inertia ellipse or ellipsoid): seams then cut few long grains (docs/benchmarks.md, "Packs from
 #: tube phantoms")
 TEMPLATE_OVER_LENGTH = 4.0
 

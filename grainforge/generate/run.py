@@ -67,9 +67,13 @@ def generate(
     opts = GenerateOptions(**kwargs) if options is None else replace(options, **kwargs)
     rng = np.random.default_rng(rng)
     problem = make_problem(training, grid, opts, hard, spacing)
-    canvas = paste_patches(problem, opts, rng, progress)
     relabel = choose_relabel(problem, opts)
+    opts = replace(opts, relabel=relabel)  # "auto" resolved before the pasting, which joins pieces for "pasted"
+    canvas = paste_patches(problem, opts, rng, progress)
     final, cut, hard_mismatch = name_grains(problem, canvas, opts, relabel)
+    # pieces a cut split off a grain, smaller than the scan's smallest grain, are no grains (before the
+    # re-simulation, whose refill restores the training image's porosity)
+    final, cut = drop_specks(final, cut, min_grain_size(problem), problem.hard)
     resimulated = 0
     if opts.resimulate and final.any():
         final, cut, resimulated = resimulate_seam_grains(problem, canvas, opts, final, cut, rng)
@@ -79,8 +83,6 @@ def generate(
         smoothed = smooth_seams(
             final, problem.mask, canvas.seam, np.flatnonzero(cut) + 1, sigma=opts.smooth, fixed=fixed
         )
-    # pieces a cut or a clip split off a grain, smaller than the scan's smallest grain, are no grains
-    final, cut = drop_specks(final, cut, min_grain_size(problem), problem.hard)
     final, cut, wall_cut = wall_rule(final, problem.mask, cut, opts.wall)
     if not final.any():
         raise InputError(
