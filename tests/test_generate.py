@@ -418,3 +418,22 @@ def test_options_object_gives_the_keyword_call_s_pack_and_is_checked_when_made(t
             GenerateOptions(**bad)
     with pytest.raises(TypeError):
         GenerateOptions(templat=20)
+
+
+def test_relabel_auto_keeps_the_naming_closer_to_the_scans_shapes():
+    """relabel "auto" with a Sample: the pack named both ways and judged by the largest shape KS against the
+    scan; the pack is the one the chosen naming gives when asked for, bit for bit. Smooth long grains touching
+    along their sides (a 2D tube phantom of aspect 3) are named as pasted: resegmented, the binary pack's
+    watershed merges them, and the final packs say so too."""
+    from phantoms import tube_scan
+
+    from grainforge.metrics import pack_errors
+    from grainforge.sample import from_segmentation
+    from grainforge.segment import segment
+
+    sample = from_segmentation(segment(tube_scan(ndim=2, aspect=3.0, size=320, semi=4).image, min_size=8))
+    auto = generate(sample, (400, 400), rng=1)
+    assert auto.relabel == "pasted"
+    assert np.array_equal(auto.labels, generate(sample, (400, 400), rng=1, relabel="pasted").labels)
+    resegmented = generate(sample, (400, 400), rng=1, relabel="resegment")
+    assert max(pack_errors(sample, auto)["ks"].values()) < max(pack_errors(sample, resegmented)["ks"].values())

@@ -160,8 +160,10 @@ class GenerateOptions:
         watershed (``split``), so pack and scan grains are defined alike; but the pack has no grey values, and
         where the scan's split used a darker contact line its watershed merges grains that touch over a face.
         ``"pasted"`` keeps the training grains' labels, joining pieces that coincide in an overlap or share a
-        face wider than ``contact_quantile``. ``"auto"``: "resegment" when the scan's split run again on its
-        solid alone gives back its grains (`grainforge.generate.relabel.choose_relabel`), else "pasted".
+        face wider than ``contact_quantile``. ``"auto"``: both, the one whose grains' shapes are closer to the
+        scan's kept (largest KS over the descriptors; `grainforge.generate.relabel.name_grains_auto`); for a scan
+        given as labels alone, "resegment" when its split run again on its solid gives back its grains
+        (`grainforge.generate.relabel.choose_relabel`), else "pasted".
     split : dict, optional
         Keywords of `grainforge.segment.split_grains` (h, sigma, min_size); by default those the training
         Sample was segmented with, else that function's defaults.

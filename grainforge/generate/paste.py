@@ -229,7 +229,7 @@ def _record_cut(canvas: Pasted, patch: dict, take_new, cost, new_solid) -> None:
 
 
 def _merge_across(canvas: Pasted, patch: dict, new_lab, new_solid, take) -> None:
-    """``relabel="pasted"``: old and new grains that occupy mostly the same overlap voxels are one grain
+    """``relabel="pasted"`` (or "auto"): old and new grains that occupy mostly the same overlap voxels are one grain
     (union-find); what the cut took from each grain is kept to judge it once the merges are known."""
     known, old_solid, old_lab = patch["known"], patch["old_solid"], canvas.labels[patch["win"]]
     ov = known & old_solid & new_solid
@@ -293,7 +293,7 @@ def _paste_one(problem: Problem, opts: GenerateOptions, canvas: Pasted, patch: d
     lut = np.zeros(int(cand.max()) + 1, np.int64)
     lut[cand_ids] = ids
     new_lab = lut[cand]
-    if known.any() and opts.relabel == "pasted":
+    if known.any() and opts.relabel in ("pasted", "auto"):  # "auto" may name the grains as pasted
         _merge_across(canvas, patch, new_lab, new_solid, take)
     _write(canvas, patch, new_lab, new_solid, take, take_new, opts.blend)
 

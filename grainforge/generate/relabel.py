@@ -17,12 +17,12 @@ from .wall import enforce_hard
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RESEGMENT_SHARE", "choose_relabel", "drop_specks", "min_grain_size", "split_share"]
+__all__ = ["RESEGMENT_SHARE", "choose_relabel", "drop_specks", "min_grain_size", "name_grains_auto", "split_share"]
 
 
-#: relabel = "auto": "resegment" when the scan's own solid, split by its watershed without the grey values,
-#: gives back at least this share of its grains (IoU >= 0.5), else "pasted" (docs/benchmarks.md, "Packs from
-#: tube phantoms": the snow 0.90, tubes of grains touching over faces 0.54 to 0.80)
+#: relabel = "auto" on a scan given as labels alone (no descriptors to judge by): "resegment" when the scan's
+#: own solid, split by its watershed without the grey values, gives back at least this share of its grains
+#: (IoU >= 0.5), else "pasted" (docs/benchmarks.md, "Generation")
 RESEGMENT_SHARE = 0.85
 
 #: the smallest grain of a scan whose segmentation's min_size is not known (`grainforge.split.split_grains`'s)
@@ -58,9 +58,10 @@ def split_share(labels: np.ndarray, split: dict) -> float:
 
 
 def choose_relabel(problem: Problem, opts: GenerateOptions) -> str:
-    """``opts.relabel``, with "auto" resolved: "resegment" when the scan's split, run again on its solid
-    alone, gives back at least `RESEGMENT_SHARE` of its grains (a pack has no grey values, so only then does its
-    watershed name grains as the scan's did), else "pasted".
+    """``opts.relabel``, with "auto" resolved for a scan given as labels alone: "resegment" when the scan's
+    split, run again on its solid alone, gives back at least `RESEGMENT_SHARE` of its grains (a pack has no grey
+    values, so only then does its watershed name grains as the scan's did), else "pasted". A scan given as a
+    Sample is judged by its shapes instead (`name_grains_auto`).
 
     Parameters
     ----------
@@ -80,6 +81,54 @@ def choose_relabel(problem: Problem, opts: GenerateOptions) -> str:
     chosen = "resegment" if share >= RESEGMENT_SHARE else "pasted"
     log.info("relabel auto: the scan's split on its solid alone gives back %.2f of its grains: %s", share, chosen)
     return chosen
+
+
+def name_grains_auto(problem: Problem, canvas: Pasted, opts: GenerateOptions, sample):
+    """``relabel = "auto"`` with the scan's Sample: the pack named both ways (`name_grains`), each judged by the
+    largest KS distance between the shape descriptors of its grains away from the wall and the scan's
+    distribution grains; the closer wins ("resegment" on a tie).
+
+    Parameters
+    ----------
+    problem : Problem
+        The generation's set-up.
+    canvas : Pasted
+        The pasted grid, with the pasted grains' joins recorded (`paste_patches` with relabel "auto").
+    opts : GenerateOptions
+        The options.
+    sample : grainforge.sample.Sample
+        The scan's grains and their shape distribution.
+
+    Returns
+    -------
+    relabel : str
+        "pasted" or "resegment".
+    named : tuple
+        `name_grains`' (labels, seam_cut per label, hard_mismatch) for it.
+    scores : dict
+        Per way, its largest KS distance.
+    """
+    from ..descriptors import describe
+    from ..metrics import shape_ks
+    from .wall import wall_flags
+
+    named, scores = {}, {}
+    for way in ("resegment", "pasted"):  # "pasted" joins canvas.grains in place: last
+        named[way] = name_grains(problem, canvas, opts, way)
+        labels = named[way][0]
+        if not labels.any():
+            scores[way] = np.inf
+            continue
+        table = describe(labels, spacing=problem.spacing)
+        inner = ~wall_flags(labels, problem.mask)[np.asarray(table["label"]) - 1]
+        scores[way] = max(shape_ks(sample, table, inner).values()) if inner.sum() > 1 else np.inf
+    chosen = min(named, key=lambda w: scores[w])
+    log.info(
+        "relabel auto: largest shape KS against the scan %s: %s",
+        ", ".join(f"{w} {scores[w]:.3f}" for w in named),
+        chosen,
+    )
+    return chosen, named[chosen], scores
 
 
 def name_grains(problem: Problem, canvas: Pasted, opts: GenerateOptions, relabel: str):

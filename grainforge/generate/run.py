@@ -11,7 +11,7 @@ from ..errors import InputError
 from .options import GenerateOptions
 from .pack import Pack
 from .paste import make_problem, paste_patches
-from .relabel import choose_relabel, drop_specks, min_grain_size, name_grains
+from .relabel import choose_relabel, drop_specks, min_grain_size, name_grains, name_grains_auto
 from .resimulate import resimulate_seam_grains
 from .smooth import smooth_seams
 from .wall import wall_rule
@@ -67,10 +67,15 @@ def generate(
     opts = GenerateOptions(**kwargs) if options is None else replace(options, **kwargs)
     rng = np.random.default_rng(rng)
     problem = make_problem(training, grid, opts, hard, spacing)
-    relabel = choose_relabel(problem, opts)
-    opts = replace(opts, relabel=relabel)  # "auto" resolved before the pasting, which joins pieces for "pasted"
+    judged = opts.relabel == "auto" and hasattr(training, "shape_names")  # a Sample: judged by its shapes
+    if not judged:  # resolved before the pasting, which records the pieces' joins for "pasted"
+        opts = replace(opts, relabel=choose_relabel(problem, opts))
     canvas = paste_patches(problem, opts, rng, progress)
-    final, cut, hard_mismatch = name_grains(problem, canvas, opts, relabel)
+    if judged:
+        relabel, (final, cut, hard_mismatch), _ = name_grains_auto(problem, canvas, opts, training)
+    else:
+        relabel = opts.relabel
+        final, cut, hard_mismatch = name_grains(problem, canvas, opts, relabel)
     # pieces a cut split off a grain, smaller than the scan's smallest grain, are no grains (before the
     # re-simulation, whose refill restores the training image's porosity)
     final, cut = drop_specks(final, cut, min_grain_size(problem), problem.hard)
