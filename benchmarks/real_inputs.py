@@ -316,7 +316,7 @@ def phantoms():
 #: the settings the long-grain packs are generated with: the defaults (the pack's grains named by the pasted
 #: ids, the template of 4 grain lengths where the scan allows it), the scan's watershed on the binary pack
 #: instead, and the template of the diameters alone (1.5 d90)
-LONG_SETTINGS = (("pasted", "auto"), ("resegment", "auto"), ("pasted", "diameters"))
+LONG_SETTINGS = (("auto", "auto"), ("resegment", "auto"), ("pasted", "diameters"))
 #: the phantoms: (D, aspect, phantom keywords, pack grid, seeds)
 LONG_CASES = (
     (2, 1.0, {"size": 640, "semi": 4}, (800, 800), SEEDS),
@@ -354,7 +354,8 @@ def long_packs(cases=None):
             m = np.mean(got, axis=0)
             worst = float(np.max(np.asarray(got)[:, : len(sample.shape_names)]))
             rows.append(
-                [ndim, aspect, len(sample.values(sample.shape_names[0])), relabel, pack.template[0],
+                [ndim, aspect, len(sample.values(sample.shape_names[0])),
+                 pack.relabel if relabel != "auto" else f"auto: {pack.relabel}", pack.template[0],
                  "; ".join(f"{n} {v:.3f}" for n, v in zip(sample.shape_names, m)), worst, *[float(v) for v in m[-3:]]]
             )  # fmt: skip
             print(rows[-1], flush=True)
