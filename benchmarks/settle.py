@@ -205,7 +205,7 @@ def main(argv=None):
             total = sum(sec.values()) or 1.0
             parts = ", ".join(f"{k} {v / total:.2f}" for k, v in sorted(sec.items(), key=lambda kv: -kv[1])[:5])
             print(f"| {spec} | {c.get('loop_seconds', total):.0f} | {parts} |")
-    lammps_costs = [(spec, c) for spec, c in costs if "comm_share" in c]
+    lammps_costs = [(spec, c) for spec, c in costs if spec.startswith("lammps")]
     if lammps_costs:
         print("\nLAMMPS' own timing breakdown (seconds averaged over ranks, summed over the run's blocks):")
         print(

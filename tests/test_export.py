@@ -105,15 +105,15 @@ def test_liggghts_deck_round_trip_without_gravity(loose, tmp_path, batch):
     assert np.abs(res["body_centre"] - si.centroid).max() / (2 * si.equivalent_radius.min()) < 1e-6
 
 
-@pytest.fixture(scope="module")
-def settled(grains, tmp_path_factory):
-    """The grains settled by YADE into a cylinder (E = 1e7 Pa), at their settled poses."""
-    require_engine("yade")
+def _settled_in(engine, grains, workdir):
+    """The grains settled by ``engine`` into a cylinder (E = 1e7 Pa), at their settled poses."""
+    require_engine(engine)
     cyl = containers.cylinder(40.0, 60.0)
     res = settle(
         grains,
         cyl,
-        workdir=tmp_path_factory.mktemp("settle"),
+        workdir=workdir,
+        engine=engine,
         unit=UNIT,
         material=Material(young=1e7),
         max_steps=60000,
@@ -123,27 +123,18 @@ def settled(grains, tmp_path_factory):
     )
     assert res.settled and len(res.escaped) == 0
     return moved(grains, res.poses), cyl
+
+
+@pytest.fixture(scope="module")
+def settled(grains, tmp_path_factory):
+    """The grains settled by YADE (its linear contacts)."""
+    return _settled_in("yade", grains, tmp_path_factory.mktemp("settle"))
 
 
 @pytest.fixture(scope="module")
 def settled_liggghts(grains, tmp_path_factory):
-    """The grains settled by LIGGGHTS (its Hertz contacts) into the same cylinder, at their settled poses."""
-    require_engine("liggghts")
-    cyl = containers.cylinder(40.0, 60.0)
-    res = settle(
-        grains,
-        cyl,
-        workdir=tmp_path_factory.mktemp("settle_liggghts"),
-        engine="liggghts",
-        unit=UNIT,
-        material=Material(young=1e7),
-        max_steps=60000,
-        check_every=2000,
-        rng=1,
-        v0=0.3,
-    )
-    assert res.settled and len(res.escaped) == 0
-    return moved(grains, res.poses), cyl
+    """The grains settled by LIGGGHTS (its Hertz contacts) into the same cylinder."""
+    return _settled_in("liggghts", grains, tmp_path_factory.mktemp("settle_liggghts"))
 
 
 @pytest.mark.engine
