@@ -28,7 +28,9 @@ def small_pack(snow_sample):
     The covers (``iterations = 0``), which bulge least past the voxels: fitted clumps overlap their neighbours
     more at the build poses, and on a pack this low a relaxation by translations alone lifts the column by those
     overlaps (median move 0.42 d_eq fitted against 0.20 for the covers, docs/benchmarks.md)."""
-    pack = generate(snow_sample, cylinder_mask((48, 56, 56)), rng=2, template=24, overlap=6)
+    # named by the scan's watershed: the pack these tests' porosities and moves were measured on ("auto" judges
+    # the namings by a KS over this pack's 45-odd grains, which a seed can tip either way)
+    pack = generate(snow_sample, cylinder_mask((48, 56, 56)), rng=2, template=24, overlap=6, relabel="resegment")
     bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=8, mesh_faces=None, workers=1, iterations=0)
     r = 28.0
     return pack, bodies, containers.cylinder(r, 48.0, centre=(r, r))
