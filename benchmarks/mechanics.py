@@ -28,7 +28,7 @@ Run:  python benchmarks/mechanics.py [--packs 5] [--size 5] [--spheres 1 4 8 16 
       [--tradeoffs benchmarks/results/tradeoffs.json] [--from-json JSON]
       python benchmarks/mechanics.py --engines [--packs 2]
       python benchmarks/mechanics.py --subvolumes
-      python benchmarks/mechanics.py --large [--packs 2] [--large-size 10]
+      python benchmarks/mechanics.py --large [--packs 2] [--large-size 10] [--seeds 2 --append]
 (the clump sweep becomes the "study" curve of the report's error-against-run-time page, in tradeoffs.json)
 """
 
@@ -210,6 +210,8 @@ def main():
     ap.add_argument("--subvolumes", action="store_true", help="the scan's corner cubes: its own spread")
     ap.add_argument("--large", action="store_true", help="3000-grain packs' larger cells in LAMMPS")
     ap.add_argument("--large-size", type=float, default=10.0)
+    ap.add_argument("--seeds", type=int, nargs="*", help="with --large: these packs' seeds (default 1 to --packs)")
+    ap.add_argument("--append", action="store_true", help="with --large: keep the saved rows of other seeds")
     a = ap.parse_args()
     if a.large:
         large(a)
@@ -269,14 +271,18 @@ def middle_crop(labels, size: float):
 def large(a) -> None:
     """Packs of about 3000 grains, a cube of ``--large-size`` d50 from each, in LAMMPS on 2 ranks."""
     packs = a.packs if "--packs" in sys.argv else 2
+    seeds = a.seeds or list(range(1, packs + 1))
+    json_path = HERE / "results" / "mechanics_large.json"
+    kept = json.loads(json_path.read_text())["rows"] if a.append and json_path.exists() else []
     snow, seg = scan_segmentation()
     sample = from_segmentation(seg)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        ref, _ = cell_of(seg.labels, a.size, 24, work)
-        rows.append(triaxial("scan lammps", ref, work, engine="lammps", threads=2))
-        for seed in range(1, packs + 1):
+        if not any(r["run"] == "scan lammps" for r in kept):
+            ref, _ = cell_of(seg.labels, a.size, 24, work)
+            rows.append(triaxial("scan lammps", ref, work, engine="lammps", threads=2))
+        for seed in seeds:
             t = time.perf_counter()
             pack = generated(sample, (240, 260, 260), seed)
             grains = int(len(np.unique(pack.labels)) - 1)
@@ -284,7 +290,10 @@ def large(a) -> None:
             cell, _ = cell_of(crop, a.large_size, 24, work)
             print(f"pack {seed}: {grains} grains, generated and cut in {time.perf_counter() - t:.0f} s", flush=True)
             row = triaxial(f"generated {seed} ({grains} grains) lammps", cell, work, engine="lammps", threads=2)
-            rows.append({**row, "pack_grains": grains})
+            rows.append({**row, "pack_grains": grains, "seed": seed})
+    new = {r.get("seed", r["run"]) for r in rows}
+    rows = [r for r in kept if r.get("seed", r["run"]) not in new] + rows
+    rows.sort(key=lambda r: (r["run"] != "scan lammps", r.get("seed", 0)))
     cols = ["run", "bodies", "spheres", "porosity", "phi_peak", "phi_critical", "drift", "psi_max", "e50_mpa"]
     cols += ["inertial", "steps", "seconds", "flags"]
     md = [f"*Measured {date.today().isoformat()}; reproduce with `python benchmarks/mechanics.py --large`*", ""]
@@ -293,7 +302,7 @@ def large(a) -> None:
     print(text)
     (HERE / "results" / "mechanics_large.md").write_text(text)
     out = {"rows": rows, "test": TEST, "size": a.large_size}
-    (HERE / "results" / "mechanics_large.json").write_text(json.dumps(out, indent=1))
+    json_path.write_text(json.dumps(out, indent=1))
 
 
 #: the corner cubes of --subvolumes: alternate corners (x, y, z), no two on one face's diagonal
