@@ -77,11 +77,15 @@ def test_render_settled_pack_in_3d(snow_segmentation, tmp_path):
 def test_report_band_over_further_realizations(tmp_path, small_snow_npy, monkeypatch):
     """[report] realizations = 3: the report stage generates two more packs with the [generate] settings and
     the next seeds, and the page's statistics are drawn over all three (a band); 0 is refused before any work."""
+    import grainforge.generate.run as G
     import grainforge.report.page as R
     from grainforge.errors import SceneError
     from grainforge.generate import Pack
     from grainforge.scene import parse_scene
 
+    judged = []  # relabel "auto": each pack named both ways and judged by its shapes
+    real_auto = G.name_grains_auto
+    monkeypatch.setattr(G, "name_grains_auto", lambda *a, **kw: (judged.append(1), real_auto(*a, **kw))[1])
     seen = []
     real = R.plot_statistics
     monkeypatch.setattr(
@@ -97,6 +101,9 @@ def test_report_band_over_further_realizations(tmp_path, small_snow_npy, monkeyp
     assert summary["report"]["realizations"] == 3 and summary["report"]["realizations_seconds"] > 0
     assert len(seen) == 1 and len(seen[0]) == 3
     main_pack, *more = seen[0]
+    # relabel = "auto": the generate stage judged the naming once; the further packs take the one it kept
+    assert len(judged) == 1 and main_pack.relabel in ("resegment", "pasted")
+    assert all(p.relabel == main_pack.relabel for p in more)
     assert all(p.labels.shape == main_pack.labels.shape for p in more)
     assert not np.array_equal(more[0].labels, main_pack.labels) and not np.array_equal(more[0].labels, more[1].labels)
     cache = next((tmp_path / "out" / ".cache").glob("report-*"))

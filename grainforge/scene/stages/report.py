@@ -47,13 +47,16 @@ def _run_report(params, inputs, workdir, ctx):
     out = {}
     if "generate" in inputs:
         plot_pack(inputs["segment"], inputs["generate"], workdir / "pack.png")
-        # more realizations for the page's statistics band: the [generate] settings, the next seeds
+        # more realizations for the page's statistics band: the [generate] settings, the next seeds, and the
+        # naming the generate stage's pack kept ("auto" judges it once: the band is one method's spread)
         n = int(params["realizations"])
         if n > 1:
             import time as _time
 
             t0 = _time.perf_counter()
-            gp = ctx.params["generate"]
+            gp = dict(ctx.params["generate"])
+            if gp["relabel"] == "auto" and inputs["generate"].relabel in ("resegment", "pasted"):
+                gp["relabel"] = inputs["generate"].relabel
             for i in range(1, n):
                 generated_pack(inputs["segment"], gp, ctx, gp["seed"] + i).save(workdir / f"pack_{i}.npz")
             out = {"report": {"realizations": n, "realizations_seconds": _time.perf_counter() - t0}}
