@@ -568,6 +568,25 @@ def test_a_run_that_did_not_settle_is_said_in_the_last_lines(tmp_path, snow):
     )
 
 
+def test_the_run_says_last_what_went_wrong_in_the_settle_and_the_check():
+    from grainforge.cli import run_warnings
+
+    ok = {"settle": {"settled": True, "escaped": 0}, "check": {"pairs_over_tolerance": 0, "walls_over_tolerance": 0}}
+    assert run_warnings(ok) == [] and run_warnings({}) == []
+    bad = {
+        "settle": {"settled": False, "steps": 200, "escaped": 2},
+        "check": {
+            "pairs_over_tolerance": 8,
+            "walls_over_tolerance": 0,
+            "tolerance": 0.01,
+            "max_penetration_over_deq": 0.019,
+        },
+    }
+    said = run_warnings(bad)
+    assert len(said) == 3 and "did NOT settle: 200 steps" in said[0] and "2 bodies ended outside" in said[1]
+    assert "8 body pairs" in said[2] and "tolerance = 0.01" in said[2] and "deepest 0.019" in said[2]
+
+
 def test_the_report_page_says_first_what_went_wrong(tmp_path):
     from grainforge.report import write_report
 
