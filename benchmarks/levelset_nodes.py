@@ -6,7 +6,7 @@ settles them in an 80 x 80 x 110 box from their generated arrangement (YADE, 2 t
 node count, and prints per run: milliseconds per step, the touching pairs, those over the check's 0.01 d_eq, the
 median and deepest overlap by the level sets' own distance (`grainforge.check.check`), and the kinetic energy.
 
-Run:  python benchmarks/levelset_nodes.py [OUT] [--nodes 279 1000 3000] [--max-steps 12000]
+Run:  python benchmarks/levelset_nodes.py [OUT] [--nodes 279 1000 3000] [--max-steps 12000] [--damping 0.4]
 (OUT: the scene's output folder, ``out/snow_levelset`` by default.)
 """
 
@@ -28,6 +28,7 @@ def main(argv=None):
     p.add_argument("out", nargs="?", default="out/snow_levelset")
     p.add_argument("--nodes", nargs="+", type=int, default=[279, 1000, 3000])
     p.add_argument("--max-steps", type=int, default=12000)
+    p.add_argument("--damping", type=float, nargs="+", default=[0.4], help="YADE's local damping, one run each")
     args = p.parse_args(argv)
 
     from grainforge.bodies import BodySet, moved
@@ -48,19 +49,21 @@ def main(argv=None):
     cont = box(80, 80, 110)
     print(f"{date.today().isoformat()}: {len(corner)} grains", flush=True)
     rows = []
-    for n in args.nodes:
+    for n, damping in [(n, d) for n in args.nodes for d in args.damping]:
         bodies = replace(corner, ls_nodes=np.full(len(corner), n))
         with tempfile.TemporaryDirectory(prefix="gf-nodes-") as tmp:
             t0 = time.perf_counter()
             res = settle(
                 bodies, cont, workdir=tmp, start="generated", spacing=(1, 1, 1), unit=1e-3,
                 material=Material(young=1.3e7), max_steps=args.max_steps, check_every=2000, threads=2,
+                damping=damping,
             )  # fmt: skip
             seconds = time.perf_counter() - t0
         ch = check(moved(bodies, np.nan_to_num(res.poses)), cont)
         rows.append(
             {
                 "nodes": n,
+                "damping": damping,
                 "settled": res.settled,
                 "steps": res.steps,
                 "seconds": round(seconds),
@@ -70,6 +73,8 @@ def main(argv=None):
                 "median_overlap": float(np.median(ch.depth_over_deq)) if len(ch.pairs) else 0.0,
                 "deepest": ch.max_penetration_over_deq,
                 "kinetic": res.history["kinetic"][-1],
+                "kinetic_history": res.history["kinetic"],
+                "unbalanced_history": res.history["unbalanced"],
             }
         )
         print(json.dumps(rows[-1]), flush=True)
