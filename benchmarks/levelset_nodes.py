@@ -6,7 +6,7 @@ settles them in an 80 x 80 x 110 box from their generated arrangement (YADE, 2 t
 node count, and prints per run: milliseconds per step, the touching pairs, those over the check's 0.01 d_eq, the
 median and deepest overlap by the level sets' own distance (`grainforge.check.check`), and the kinetic energy.
 
-Run:  python benchmarks/levelset_nodes.py [OUT] [--nodes 279 1000 3000] [--max-steps 12000] [--damping 0.4]
+Run:  python benchmarks/levelset_nodes.py [OUT] [--nodes 279 1000 3000] [--max-steps 12000] [--damping 0.4] [--clumps]
 (OUT: the scene's output folder, ``out/snow_levelset`` by default.)
 """
 
@@ -29,9 +29,11 @@ def main(argv=None):
     p.add_argument("--nodes", nargs="+", type=int, default=[279, 1000, 3000])
     p.add_argument("--max-steps", type=int, default=12000)
     p.add_argument("--damping", type=float, nargs="+", default=[0.4], help="YADE's local damping, one run each")
+    p.add_argument("--clumps", action="store_true", help="the same grains as their clumps instead (nodes: 0)")
     args = p.parse_args(argv)
 
     from grainforge.bodies import BodySet, moved
+    from grainforge.bodies.sets import _LS_ARRAYS as LS_ARRAYS
     from grainforge.check import check
     from grainforge.containers import box
     from grainforge.engines import Material
@@ -49,8 +51,11 @@ def main(argv=None):
     cont = box(80, 80, 110)
     print(f"{date.today().isoformat()}: {len(corner)} grains", flush=True)
     rows = []
+    if args.clumps:  # the same grains as their clumps: no level-set arrays
+        args.nodes = [0]
+        corner = replace(corner, **{k: None for k in LS_ARRAYS})
     for n, damping in [(n, d) for n in args.nodes for d in args.damping]:
-        bodies = replace(corner, ls_nodes=np.full(len(corner), n))
+        bodies = replace(corner, ls_nodes=np.full(len(corner), n)) if n else corner
         with tempfile.TemporaryDirectory(prefix="gf-nodes-") as tmp:
             t0 = time.perf_counter()
             res = settle(
