@@ -33,7 +33,6 @@ def main(argv=None):
     args = p.parse_args(argv)
 
     from grainforge.bodies import BodySet, moved
-    from grainforge.bodies.sets import _LS_ARRAYS as LS_ARRAYS
     from grainforge.check import check
     from grainforge.containers import box
     from grainforge.engines import Material
@@ -53,7 +52,7 @@ def main(argv=None):
     rows = []
     if args.clumps:  # the same grains as their clumps: no level-set arrays
         args.nodes = [0]
-        corner = replace(corner, **{k: None for k in LS_ARRAYS})
+        corner = corner.without_level_sets()
     for n, damping in [(n, d) for n in args.nodes for d in args.damping]:
         bodies = replace(corner, ls_nodes=np.full(len(corner), n)) if n else corner
         with tempfile.TemporaryDirectory(prefix="gf-nodes-") as tmp:

@@ -88,6 +88,8 @@ def test_every_grain_of_a_labelled_image_gets_a_level_set_that_moves_with_it(tmp
     bodies.save(tmp_path / "b.npz")
     back = BodySet.load(tmp_path / "b.npz")
     assert np.array_equal(back.ls_phi, bodies.ls_phi) and back.has_level_sets
+    clumps = bodies.without_level_sets()  # the same bodies, their clumps alone
+    assert clumps.kind == "clump" and len(clumps) == len(bodies) and np.array_equal(clumps.radii, bodies.radii)
     # a pose moves the level set with the body: a point's distance is the same before and after
     q = np.array([0.8, 0.2, -0.4, 0.4])
     q /= np.linalg.norm(q)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +128,15 @@ class BodySet:
     def has_level_sets(self) -> bool:
         """Every body carries a level set (``kind = "levelset"``)."""
         return len(self) > 0 and len(self.ls_nodes) == len(self)
+
+    def without_level_sets(self) -> "BodySet":
+        """The same bodies as their clumps alone (the level-set arrays dropped).
+
+        Returns
+        -------
+        BodySet
+        """
+        return replace(self, **{k: None for k in _LS_ARRAYS})
 
     @property
     def kind(self) -> str:
@@ -477,7 +486,6 @@ def moved(bodies: BodySet, poses) -> BodySet:
     -------
     BodySet
     """
-    from dataclasses import replace
 
     from ..geometry import quat_to_matrix
 
