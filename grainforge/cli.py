@@ -39,43 +39,11 @@ def _cmd_run(args) -> int:
             print(f"  region: {region['how']}")
         for w in smp.get("warnings", []):
             print(f"  WARNING: {w}")
-    for w in run_warnings(summary):
+    from .report.page import run_warnings
+
+    for w in run_warnings(summary, sample=False):  # the sample's warnings are printed with its line above
         print(f"WARNING: {w}", file=sys.stderr)
     return 0
-
-
-def run_warnings(summary: dict) -> list:
-    """What a finished run must say last: a pack that did not settle, bodies outside, overlaps the check found.
-
-    Parameters
-    ----------
-    summary : dict
-        The run's summary (`grainforge.scene.run`).
-
-    Returns
-    -------
-    list of str
-        One sentence each, with the setting to look at.
-    """
-    out = []
-    st = summary.get("settle", {})
-    if st and not st.get("settled", True):
-        out.append(
-            f"the pack did NOT settle: {st.get('steps')} steps reached [settle] max_steps "
-            f"({st.get('escaped', 0)} bodies outside); settled_labels.tif and the decks hold it as it was when it "
-            "stopped. Raise max_steps, or soften the contacts"
-        )
-    if st and st.get("escaped"):
-        out.append(f"{st['escaped']} bodies ended outside the container")
-    ck = summary.get("check", {})
-    if ck and (ck.get("pairs_over_tolerance") or ck.get("walls_over_tolerance")):
-        out.append(
-            f"the check found {ck.get('pairs_over_tolerance', 0)} body pairs and {ck.get('walls_over_tolerance', 0)} "
-            f"bodies against the walls overlapping by more than [check] tolerance = {ck.get('tolerance')} of d_eq "
-            f"(deepest {ck.get('max_penetration_over_deq', 0.0):.3g}; check.json lists them): stiffer contacts "
-            "([settle] young) or more level-set surface nodes ([bodies] nodes) overlap less"
-        )
-    return out
 
 
 def _cmd_report(args) -> int:

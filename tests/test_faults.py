@@ -569,7 +569,7 @@ def test_a_run_that_did_not_settle_is_said_in_the_last_lines(tmp_path, snow):
 
 
 def test_the_run_says_last_what_went_wrong_in_the_settle_and_the_check():
-    from grainforge.cli import run_warnings
+    from grainforge.report.page import run_warnings
 
     ok = {"settle": {"settled": True, "escaped": 0}, "check": {"pairs_over_tolerance": 0, "walls_over_tolerance": 0}}
     assert run_warnings(ok) == [] and run_warnings({}) == []

@@ -10,16 +10,33 @@ from .settled import render_settled
 from .stats import STAGE_ERRORS, format_value, plot_defects, plot_grains, plot_statistics
 from .tradeoffs import tradeoff_section
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "run_warnings"]
 
 
-def _warnings(summary: dict) -> list[str]:
-    """What the page must say first: a run that did not settle, bodies outside, a porosity target missed, the
-    segment stage's warnings."""
-    out = list(summary.get("sample", {}).get("warnings", []))
+def run_warnings(summary: dict, *, sample: bool = True) -> list[str]:
+    """What a run must say, on its page first and last on the command line: a pack that did not settle, bodies
+    outside, a porosity target missed, the study's flags, overlaps the check found, the segment stage's warnings.
+
+    Parameters
+    ----------
+    summary : dict
+        The run's summary (`grainforge.scene.run`).
+    sample : bool
+        Include the segment stage's warnings (the command line prints them with the sample's line).
+
+    Returns
+    -------
+    list of str
+        One sentence each, with the setting to look at.
+    """
+    out = list(summary.get("sample", {}).get("warnings", [])) if sample else []
     st = summary.get("settle", {})
     if st and not st.get("settled", True):
-        out.append(f"the pack did NOT settle: {st.get('steps')} steps reached [settle] max_steps")
+        out.append(
+            f"the pack did NOT settle: {st.get('steps')} steps reached [settle] max_steps "
+            f"({st.get('escaped', 0)} bodies outside); settled_labels.tif and the decks hold it as it was when it "
+            "stopped. Raise max_steps, or soften the contacts"
+        )
     if st and st.get("escaped"):
         out.append(f"{st['escaped']} bodies ended outside the container")
     if st and st.get("porosity_target") is not None and not st.get("porosity_reachable", True):
@@ -29,8 +46,13 @@ def _warnings(summary: dict) -> list[str]:
         )
     out += [f"study: {f}" for f in summary.get("study", {}).get("flags", [])]
     ck = summary.get("check", {})
-    if ck and ck.get("pairs_over_tolerance"):
-        out.append(f"{ck['pairs_over_tolerance']} body pairs overlap by more than the check's tolerance")
+    if ck and (ck.get("pairs_over_tolerance") or ck.get("walls_over_tolerance")):
+        out.append(
+            f"{ck.get('pairs_over_tolerance', 0)} body pairs overlap by more than the check's tolerance "
+            f"([check] tolerance = {ck.get('tolerance')} of d_eq; deepest {ck.get('max_penetration_over_deq', 0.0):.3g}"
+            f"), {ck.get('walls_over_tolerance', 0)} bodies reach as far through the walls; check.json lists them. "
+            "Stiffer contacts ([settle] young) or more level-set surface nodes ([bodies] nodes) overlap less"
+        )
     return out
 
 
@@ -157,7 +179,7 @@ def _stage_lines(summary: dict) -> list:
         f"grainforge {summary.get('grainforge')}; stages run: {', '.join(summary.get('plan', []))}.",
         "",
     ]
-    warnings = _warnings(summary)
+    warnings = run_warnings(summary)
     if warnings:
         lines += ["## Warnings", ""] + [f"- **{w}**" for w in warnings] + [""]
     region = summary.get("sample", {}).get("region")
