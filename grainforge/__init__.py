@@ -33,6 +33,7 @@ _SUBMODULES = {
     "metrics",
     "mismatch",
     "parallel",
+    "cluster",
     "refine",
     "region",
     "report",

@@ -6,7 +6,33 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["available_cpus", "one_blas_thread", "pmap"]
+__all__ = ["available_cpus", "one_blas_thread", "pmap", "one_process"]
+
+#: `one_process` in force: `pmap` starts no pool (a Dask worker, one of as many as the cores, runs its tasks alone)
+_ONE_PROCESS = [False]
+
+
+def one_process():
+    """A context in which `pmap` runs every task in this process: for work that is itself one of many run side
+    by side (a block of a blocked generation on a Dask worker), where a pool of its own would take the cores the
+    other workers run on.
+
+    Returns
+    -------
+    contextlib.AbstractContextManager
+    """
+    import contextlib
+
+    @contextlib.contextmanager
+    def ctx():
+        was = _ONE_PROCESS[0]
+        _ONE_PROCESS[0] = True
+        try:
+            yield
+        finally:
+            _ONE_PROCESS[0] = was
+
+    return ctx()
 
 
 def available_cpus() -> int:
@@ -95,7 +121,7 @@ def pmap(
         # a daemonic process (a multiprocessing.Pool worker, say) may not start processes of its own
         serial = multiprocessing.current_process().daemon or len(tasks) < parallel_from
         workers = 1 if serial else min(max_workers, available_cpus())
-    if multiprocessing.current_process().daemon:
+    if multiprocessing.current_process().daemon or _ONE_PROCESS[0]:
         workers = 1  # a pool's worker cannot start a pool of its own
     workers = max(1, min(int(workers), len(tasks)))
     bar = None

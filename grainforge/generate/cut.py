@@ -74,17 +74,20 @@ def min_cut(
     return (take, flow) if return_cost else take
 
 
-def overlap_cut(old_solid, new_solid, known, todo_neighbour, face, hard=None):
+def overlap_cut(old_solid, new_solid, known, todo_neighbour, face, hard=None, keep_old=None):
     """The minimum-error cut of a window's overlap (``known``) between the content there and a candidate:
     overlap voxels on the window's faces stay old (old content outside the window borders them), those
     next to the unfilled part (``todo_neighbour``) take the new; a hard voxel stays with the side that
-    agrees with it. Returns (overlap voxels that take the new content, per-voxel cost, the cut's cost)."""
+    agrees with it; ``keep_old`` voxels (a block's neighbours) stay old. Returns (overlap voxels that take the
+    new content, per-voxel cost, the cut's cost)."""
     cost = (old_solid != new_solid) + CUT_SOLID_COST * (old_solid | new_solid)
     old_tie, new_tie = known & face & ~todo_neighbour, todo_neighbour
     if hard is not None:
         agree_old = (hard >= 0) & known & (old_solid == (hard == 1)) & (new_solid != (hard == 1))
         agree_new = (hard >= 0) & known & (new_solid == (hard == 1)) & (old_solid != (hard == 1))
         old_tie, new_tie = (old_tie | agree_old) & ~agree_new, (new_tie & ~agree_old) | agree_new
+    if keep_old is not None:
+        old_tie, new_tie = old_tie | (keep_old & known), new_tie & ~keep_old
     take_new, flow = min_cut(known, old_tie, new_tie, cost, return_cost=True)
     return take_new, cost, flow
 

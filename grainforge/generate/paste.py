@@ -44,6 +44,10 @@ class Problem:
     ti_cut: np.ndarray | None
     hard: np.ndarray | None
     split: dict
+    #: a block of a blocked generation (`grainforge.generate.blocks`): the voxels its neighbours already hold,
+    #: which stay as they are (the cut keeps them, the re-simulation places nothing there), and their labels
+    frozen: np.ndarray | None = None
+    prefill: np.ndarray | None = None
 
 
 @dataclass
@@ -261,6 +265,8 @@ def _write(canvas: Pasted, patch: dict, new_lab, new_solid, take, take_new, blen
         lab_b = np.where(prefer_new, np.where(new_solid, new_lab, old_lab), np.where(old_solid, old_lab, new_lab))
         lab_b[mixed >= 0] = 0
         touched = inside & (alpha > 0)
+        if patch.get("frozen") is not None:
+            touched &= ~patch["frozen"]
         view[touched] = lab_b[touched]
     else:
         view[take] = new_lab[take]
@@ -273,9 +279,11 @@ def _paste_one(problem: Problem, opts: GenerateOptions, canvas: Pasted, patch: d
     hard_win = hard[patch["win"]] if hard is not None else None
     todo_neighbour = ndi.binary_dilation(patch["todo"]) & known  # the same for every candidate
 
+    frozen = problem.frozen[patch["win"]] if problem.frozen is not None else None
+
     def cut(j, p):
         new_solid = problem.pool_labels[j][_window_of(p, template)] > 0
-        return overlap_cut(old_solid, new_solid, known, todo_neighbour, face, hard_win)
+        return overlap_cut(old_solid, new_solid, known, todo_neighbour, face, hard_win, keep_old=frozen)
 
     which, pos, chosen = _search(problem, opts, patch, cut, rng)
     cand = problem.pool_labels[which][_window_of(pos, template)]
@@ -286,6 +294,8 @@ def _paste_one(problem: Problem, opts: GenerateOptions, canvas: Pasted, patch: d
     else:
         take_new = np.zeros(known.shape, bool)
     take = (take_new | patch["todo"]) & patch["inside"]
+    if frozen is not None:
+        take &= ~frozen
     # new ids for the candidate's grains
     cand_ids = np.unique(cand[new_solid])
     ids = canvas.grains.new(len(cand_ids))
@@ -313,6 +323,13 @@ def paste_patches(problem: Problem, opts: GenerateOptions, rng, progress: bool) 
         patches=0,
     )
     filled = np.zeros(mask.shape, bool)
+    if problem.prefill is not None:  # a block: its neighbours' grains, each a provisional grain of its own
+        kept, inverse = np.unique(problem.prefill, return_inverse=True)
+        new = np.asarray(canvas.grains.new(int(np.count_nonzero(kept))), np.int64)
+        ids = np.concatenate([[0], new]) if kept[0] == 0 else new
+        canvas.labels[...] = ids[inverse.reshape(mask.shape)]
+        canvas.patch_of.extend([-2] * new.size)
+        filled |= problem.frozen & mask
     # the window's faces: overlap voxels there border old content outside the window and stay old
     face = np.ones(template, bool)
     face[tuple(slice(1, -1) for _ in template)] = False
@@ -331,6 +348,8 @@ def paste_patches(problem: Problem, opts: GenerateOptions, rng, progress: bool) 
         if not todo.any():
             continue
         patch = dict(win=win, inside=inside, known=filled[win] & inside, todo=todo, face=face)
+        if problem.frozen is not None:
+            patch["frozen"] = problem.frozen[win]
         patch["old_solid"] = canvas.labels[win] > 0
         _paste_one(problem, opts, canvas, patch, rng)
         filled[win] |= inside

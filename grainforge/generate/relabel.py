@@ -148,6 +148,8 @@ def name_grains(problem: Problem, canvas: Pasted, opts: GenerateOptions, relabel
         # grains smaller than the scan's own smallest (its segmentation's min_size) are specks
         speck = np.bincount(joined.ravel()) < min_grain_size(problem)
         speck[0] = False
+        if problem.frozen is not None:  # a block's neighbours' grains lie mostly outside its window
+            speck[np.unique(joined[problem.frozen])] = False
         joined[speck[joined]] = 0
         final, fw, _ = relabel_sequential(joined)
         cut = np.zeros(int(final.max()), bool)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage as ndi
@@ -148,6 +148,8 @@ class ResimRules:
         The weight of the grain's own voxels as solid data in the search.
     n_cand : int
         Coarse candidates re-ranked at full resolution.
+    porosity : float, optional
+        The pore space the pack may keep when a set puts back less than ``fill`` (the training image's when None).
     """
 
     iou: float = RESIM_IOU
@@ -156,6 +158,7 @@ class ResimRules:
     margin: int = RESIM_MARGIN
     soft: float = RESIM_SOFT
     n_cand: int = 8
+    porosity: float | None = None
 
 
 def _candidate_set(pool: _Pool, j: int, under, n_r: int):
@@ -203,7 +206,9 @@ def _plan(labels, mask, pool: _Pool, j: int, p, o, g: int, sel, max_clip: float,
     return plan, put_total
 
 
-def _best_replacement(labels, mask, pool: _Pool, g: int, placed, k: int, rules: ResimRules, room, weak=None):
+def _best_replacement(
+    labels, mask, pool: _Pool, g: int, placed, k: int, rules: ResimRules, room, weak=None, place=None
+):
     """The best set of whole training grains for grain ``g`` in the window ``placed`` (origin, size): the
     highest IoU among the ``k`` best matches that pass ``rules``; ``room(n_r, put)`` says whether the pack's
     solid allows a set that puts back less than ``rules.fill``. Returns (IoU, plan, transform, shift, solid
@@ -216,7 +221,7 @@ def _best_replacement(labels, mask, pool: _Pool, g: int, placed, k: int, rules: 
         found = _candidate_set(pool, j, pool.labels[j][tuple(slice(q, q + w) for q, w in zip(p, size))][R], n_r)
         if found is None or found[1] < rules.iou or (best is not None and found[1] <= best[0]):
             continue
-        planned = _plan(labels, mask, pool, j, p, o, g, found[0], rules.max_clip, weak)
+        planned = _plan(labels, mask if place is None else place, pool, j, p, o, g, found[0], rules.max_clip, weak)
         if planned is None:
             continue
         plan, put_total = planned
@@ -240,7 +245,7 @@ def _drop_specks(labels, pasted_ids, min_size: int) -> None:
             labels[sl][small[pieces]] = 0
 
 
-def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=ResimRules(), porosity=None, cut=None):
+def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=ResimRules(), cut=None, place=None):
     """Re-simulate every grain a seam crosses or the pasting cut (``cut``, per label - 1; not touching the wall)
     as whole training grains.
 
@@ -257,11 +262,12 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=Resi
       (neighbours are never changed: the pasted grains are clipped, not them; only fragments a seam left,
       smaller than any whole training grain and waiting for their own turn, give way), and
     - it puts back at least ``rules.fill`` of the grain's solid, unless the pack then still has no more pore
-      space than ``porosity`` (the training image's, by default): replacing a grain two half-grains
+      space than ``rules.porosity`` (the training image's, by default): replacing a grain two half-grains
       fused into by one real grain leaves a hole, and holes may only spend the pack's excess solid;
 
     of the sets that pass, the best overlap wins. The seam map is cleared on the pasted grains' voxels.
-    ``labels`` and ``seam`` are changed in place.
+    ``labels`` and ``seam`` are changed in place. ``place`` (default ``mask``) is where pasted grains may go; a
+    grain holding a voxel of ``mask`` outside it is not re-simulated.
 
     Returns the labels (pieces smaller than the training image's smallest grain, split off a clipped grain,
     become void), the per-label flags of pasted grains, how many grains were replaced, and the placements
@@ -272,14 +278,17 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=Resi
     if cut is not None:
         crossed[: len(cut)] |= np.asarray(cut[: len(crossed)], bool)
     flagged = np.flatnonzero(crossed & ~wall_flags(labels, mask)) + 1
+    if place is not None:  # a block: grains holding its neighbours' voxels are theirs, not re-simulated here
+        theirs = np.zeros(crossed.size + 1, bool)
+        theirs[np.unique(labels[mask & ~place])] = True
+        flagged = flagged[~theirs[flagged]]
     boxes = ndi.find_objects(labels)
     nxt = int(labels.max()) + 1
     pasted_ids, placements = [], []  # placements: (label, transform, training grain, shift)
     replaced = 0
     min_size = min(int(s[1:][s[1:] > 0].min()) for s in pool.sizes)
     solid = [int(np.count_nonzero(labels))]
-    if porosity is None:
-        porosity = float(np.mean(pool.labels[0] == 0))
+    porosity = rules.porosity if rules.porosity is not None else float(np.mean(pool.labels[0] == 0))
     solid_floor = (1.0 - porosity) * np.count_nonzero(mask)
 
     def room(n_r, put_total):
@@ -294,7 +303,7 @@ def _resimulate(labels, mask, seam, pool: _Pool, template, k, rng, *, rules=Resi
         if sl is None or not np.any(labels[sl] == g):  # gone: a whole grain took its place
             continue
         placed = _window(sl, template, rules.margin, pool.factor, labels.shape, pool)
-        best = None if placed is None else _best_replacement(labels, mask, pool, g, placed, k, rules, room, weak)
+        best = None if placed is None else _best_replacement(labels, mask, pool, g, placed, k, rules, room, weak, place)
         if best is None:
             continue
         _, plan, j, shift, put_total, n_r = best
@@ -350,9 +359,10 @@ def resimulate_seam_grains(problem: Problem, canvas: Pasted, opts: GenerateOptio
         cut=problem.ti_cut, template=problem.template, clear=problem.clear,
     )  # fmt: skip
     rules = ResimRules(iou=REFILL_IOU, fill=0.0, max_clip=REFILL_CLIP) if opts.refill else ResimRules()
+    rules = replace(rules, porosity=problem.ti_porosity)
     final, pasted_whole, resimulated, _ = _resimulate(
         final, mask, canvas.seam, pool, problem.template, max(int(opts.k), 8), rng, rules=rules,
-        porosity=problem.ti_porosity, cut=cut,
+        cut=cut, place=None if problem.frozen is None else mask & ~problem.frozen,
     )  # fmt: skip
     flags = np.zeros(max(pasted_whole.size, cut.size + 1), bool)  # per label, seam_cut as it was
     flags[1 : cut.size + 1] = cut

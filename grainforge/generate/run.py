@@ -4,19 +4,20 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import InputError
 from .options import GenerateOptions
 from .pack import Pack
-from .paste import make_problem, paste_patches
+from .paste import Pasted, Problem, make_problem, paste_patches
 from .relabel import choose_relabel, drop_specks, min_grain_size, name_grains, name_grains_auto
 from .resimulate import resimulate_seam_grains
 from .smooth import smooth_seams
 from .wall import wall_rule
 
-__all__ = ["generate", "measure"]
+__all__ = ["generate", "measure", "simulate", "Simulated"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,70 @@ def generate(
     opts = GenerateOptions(**kwargs) if options is None else replace(options, **kwargs)
     rng = np.random.default_rng(rng)
     problem = make_problem(training, grid, opts, hard, spacing)
+    sim = simulate(problem, opts, training, rng, progress)
+    final, cut, wall_cut = wall_rule(sim.labels, problem.mask, sim.cut, opts.wall)
+    if not final.any():
+        raise InputError(
+            f"the pack holds no grain: its container holds {int(problem.mask.sum())} voxels and no scan grain of "
+            f"at least the segmentation's min_size fits in it whole; give a larger container (grid shape "
+            f"or mask)"
+        )
+    canvas = sim.canvas
+    pack = Pack(
+        labels=final.astype(np.int32),
+        mask=problem.mask,
+        spacing=problem.spacing,
+        seam=canvas.seam,
+        disagreement=canvas.disagreement,
+        seam_cut=cut,
+        wall_cut=wall_cut,
+        patches=canvas.patches,
+        hard_mismatch=sim.hard_mismatch,
+        resimulated=sim.resimulated,
+        smoothed=sim.smoothed,
+        template=problem.template,
+        overlap=problem.overlap,
+        relabel=sim.relabel,
+    )
+    log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
+    return pack
+
+
+@dataclass
+class Simulated:
+    """What `simulate` returns: the named grains and what the steps did."""
+
+    labels: np.ndarray
+    cut: np.ndarray
+    canvas: Pasted
+    relabel: str
+    hard_mismatch: float | None
+    resimulated: int
+    smoothed: int
+
+
+def simulate(problem: Problem, opts: GenerateOptions, training, rng, progress: bool = False) -> Simulated:
+    """The steps of `generate` between the set-up and the wall rule, on one grid (a whole pack, or a block of one).
+
+    Parameters
+    ----------
+    problem : Problem
+        `make_problem`'s set-up (a block's carries its neighbours' voxels, ``frozen`` and ``prefill``).
+    opts : GenerateOptions
+        The options.
+    training : Sample or ndarray of int
+        The scan (a Sample lets ``relabel = "auto"`` judge by its shapes).
+    rng : numpy.random.Generator
+        The random stream.
+    progress : bool
+        A progress bar over the patches.
+
+    Returns
+    -------
+    Simulated
+    """
+    from dataclasses import replace
+
     judged = opts.relabel == "auto" and hasattr(training, "shape_names")  # a Sample: judged by its shapes
     if not judged:  # resolved before the pasting, which records the pieces' joins for "pasted"
         opts = replace(opts, relabel=choose_relabel(problem, opts))
@@ -88,31 +153,7 @@ def generate(
         smoothed = smooth_seams(
             final, problem.mask, canvas.seam, np.flatnonzero(cut) + 1, sigma=opts.smooth, fixed=fixed
         )
-    final, cut, wall_cut = wall_rule(final, problem.mask, cut, opts.wall)
-    if not final.any():
-        raise InputError(
-            f"the pack holds no grain: its container holds {int(problem.mask.sum())} voxels and no scan grain of "
-            f"at least the segmentation's min_size fits in it whole; give a larger container (grid shape "
-            f"or mask)"
-        )
-    pack = Pack(
-        labels=final.astype(np.int32),
-        mask=problem.mask,
-        spacing=problem.spacing,
-        seam=canvas.seam,
-        disagreement=canvas.disagreement,
-        seam_cut=cut,
-        wall_cut=wall_cut,
-        patches=canvas.patches,
-        hard_mismatch=hard_mismatch,
-        resimulated=resimulated,
-        smoothed=smoothed,
-        template=problem.template,
-        overlap=problem.overlap,
-        relabel=relabel,
-    )
-    log.info("generated %s in %.1f s", pack, time.perf_counter() - t_start)
-    return pack
+    return Simulated(final, cut, canvas, relabel, hard_mismatch, resimulated, smoothed)
 
 
 def measure(sample, pack: Pack, *, progress: bool = False) -> tuple[Pack, dict]:

@@ -106,6 +106,9 @@ def parse_scene(source: str | os.PathLike | dict, *, output: str | os.PathLike |
             check_type(name, key, value, stage.params[key])
             check_range(name, key, value, stage.params[key])
         params[name] = {k: table.get(k, p.default) for k, p in stage.params.items()}
+    from ..cluster import check_parallel
+
+    params["parallel"] = check_parallel(raw.get("parallel", {}), where)
     needed = needed_stages(outputs, params)
     for stage in STAGES.values():
         if stage.check is not None:

@@ -60,6 +60,8 @@ def plan(scene: Scene) -> list[Step]:
             "params": scene.params[name],
             "needs": {d: keys[d] for d in stage_needs(name, scene.outputs, scene.params)},
         }
+        if name == "generate":  # the blocks shape the pack (the workers do not)
+            blob["block"] = scene.params["parallel"]["block"]
         if name == "settle":
             settle_start(scene.params["settle"], scene.params)  # a bad start stops the plan, before any work
             settle_porosity_target(scene.params["settle"])

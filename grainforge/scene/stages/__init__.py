@@ -43,7 +43,7 @@ RANGES = {(s.name, k): p.check for s in STAGES.values() for k, p in s.params.ite
 #: stages named by the design that later versions add; a scene naming them gets a clear error
 PLANNED: tuple[str, ...] = ()
 
-TOP_KEYS = {"output", "outputs", *STAGES}
+TOP_KEYS = {"output", "outputs", "parallel", *STAGES}
 
 
 def stage_needs(name: str, outputs, params=None) -> tuple[str, ...]:

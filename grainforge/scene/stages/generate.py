@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from pathlib import Path
+
 from ...errors import SceneError
 from ..table import COUNT, NONNEGATIVE, NUM, POSITIVE, SHARE, Context, Param, Stage, between, scene_path
 
@@ -53,8 +56,9 @@ def generate_grid(params, ctx: Context, ndim: int):
     raise SceneError(f"[generate] container must be 'box' or 'cylinder', got {params['container']!r}")
 
 
-def generated_pack(sample, params, ctx, seed):
-    """A pack generated from the scan's sample with the [generate] parameters.
+def generated_pack(sample, params, ctx, seed, *, store=None, info=None):
+    """A pack generated from the scan's sample with the [generate] parameters, in blocks on the ``[parallel]``
+    cluster when the grid is large enough for them (`grainforge.generate.blocks.plan_blocks`).
 
     Parameters
     ----------
@@ -63,21 +67,30 @@ def generated_pack(sample, params, ctx, seed):
     params : dict
         The [generate] parameters (every `GenerateOptions` field of the same name).
     ctx : Context
-        The scene's folder and parameters (grid, hard data file).
+        The scene's folder and parameters (grid, hard data file, ``[parallel]``).
     seed : int
         The random seed (the report's extra realisations take the next ones).
+    store : path-like, optional
+        The blocks' zarr store (a rerun reuses its finished blocks); a temporary folder when None.
+    info : dict, optional
+        Filled with ``blocks`` (1: one piece) and ``workers``.
 
     Returns
     -------
     Pack
         The generated pack.
     """
+    import tempfile
     from dataclasses import fields
 
     import numpy as np
 
+    from ...cluster import check_parallel, dask_client, worker_count
     from ...generate import GenerateOptions, generate
+    from ...generate.blocks import generate_blocked, plan_blocks
+    from ...generate.paste import make_problem
 
+    info = {} if info is None else info
     grid = generate_grid(params, ctx, sample.ndim)
     hard = None
     if params["hard"] is not None:
@@ -85,10 +98,27 @@ def generated_pack(sample, params, ctx, seed):
 
         hard = read_image(scene_path(params["hard"], ctx), ndim=sample.ndim).data.astype(np.int8)
     opts = GenerateOptions(**{f.name: params[f.name] for f in fields(GenerateOptions) if f.name in params})
-    return generate(sample, grid, opts, rng=seed, hard=hard, progress=ctx.progress)
+    parallel = ctx.params.get("parallel") or check_parallel({})
+    blocks = []
+    if hard is None and parallel["block"] != "none":  # hard data: one piece
+        problem = make_problem(sample, grid, opts, None, None)
+        blocks = plan_blocks(grid.shape, problem.template, problem.overlap, parallel["block"])
+    if not blocks:
+        info.update(blocks=1, workers=1)
+        return generate(sample, grid, opts, rng=seed, hard=hard, progress=ctx.progress)
+    with contextlib.ExitStack() as stack:
+        if store is None:
+            store = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="grainforge-blocks-"))) / "store"
+        client = stack.enter_context(dask_client(parallel))
+        workers = 1 if client is None else len(client.scheduler_info()["workers"])
+        info.update(blocks=len(blocks), workers=workers or worker_count(parallel))
+        return generate_blocked(
+            sample, grid, opts, blocks, seed=seed, store=store, client=client, progress=ctx.progress
+        )
 
 
 def _run_generate(params, inputs, workdir, ctx):
+    import shutil
     import time as _time
 
     from ...generate import measure
@@ -96,7 +126,12 @@ def _run_generate(params, inputs, workdir, ctx):
 
     sample = inputs["segment"]
     t0 = _time.perf_counter()
-    pack = generated_pack(sample, params, ctx, params["seed"])
+    # the blocks' store beside the stage's folder, which is made anew on each run: a run stopped part way keeps
+    # its finished blocks for the next
+    store = workdir.parent / (workdir.name.removesuffix(".partial") + ".blocks")
+    info = {}
+    pack = generated_pack(sample, params, ctx, params["seed"], store=store, info=info)
+    shutil.rmtree(store, ignore_errors=True)  # the pack holds it all
     sim_seconds = _time.perf_counter() - t0
     t1 = _time.perf_counter()
     pack, pack_summary = measure(sample, pack, progress=ctx.progress)
@@ -112,6 +147,8 @@ def _run_generate(params, inputs, workdir, ctx):
             "template": list(pack.template),
             "overlap": list(pack.overlap),
             "relabel": pack.relabel,
+            "blocks": info["blocks"],
+            "workers": info["workers"],
             "simulation_seconds": sim_seconds,
             "container_voxels": int(pack.mask.sum()),
             "ndim": int(pack.labels.ndim),
@@ -182,6 +219,6 @@ GENERATE_STAGE = Stage(
     },
     _run_generate,
     _load_generate,
-    version="4",
+    version="5",
     files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
 )

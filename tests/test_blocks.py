@@ -1,0 +1,181 @@
+"""Blocked generation (`grainforge.generate.blocks`) on a Dask LocalCluster: the blocks' plan, one pack whatever the
+workers, unique labels, no block structure, a worker killed mid-run, Ctrl-C, a rerun that reuses blocks."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from grainforge.generate import GenerateOptions, generate
+from grainforge.generate.blocks import STRIDE, generate_blocked, plan_blocks
+
+#: a small grid cut into 4 slabs of 32 (2 templates of 16): two phases of two blocks
+SHAPE = (128, 48, 48)
+OPTS = GenerateOptions(template=16, overlap=4)
+
+
+def _blocks():
+    return plan_blocks(SHAPE, (16,) * 3, (4,) * 3, "auto")
+
+
+def _blocked(sample, store, client=None, seed=3, info=None):
+    return generate_blocked(sample, np.ones(SHAPE, bool), OPTS, _blocks(), seed=seed, store=store, client=client,
+                            info=info)  # fmt: skip
+
+
+def test_the_blocks_tile_the_grid_and_a_phase_s_blocks_never_touch():
+    shape = (200, 300, 90)
+    blocks = plan_blocks(shape, (16, 16, 16), (4, 4, 4), [50, 60, 90])
+    cover = np.zeros(shape, np.int32)
+    for b in blocks:
+        cover[b.core_slices] += 1
+    assert (cover == 1).all()  # every voxel in one core
+    assert len({b.phase for b in blocks}) == 4  # z and y cut: four colours
+    done = np.zeros(shape, bool)
+    for phase in sorted({b.phase for b in blocks}):
+        mine = [b for b in blocks if b.phase == phase]
+        seen = np.zeros(shape, np.int32)
+        for b in mine:
+            seen[b.window_slices] += 1
+            outside = np.ones(shape, bool)
+            outside[b.core_slices] = False
+            window = np.zeros(shape, bool)
+            window[b.window_slices] = True
+            assert done[window & outside].all()  # a window reaches only into blocks already made
+        assert seen.max() == 1  # windows of one phase are disjoint: they run at the same time
+        for b in mine:
+            done[b.core_slices] = True
+    assert plan_blocks((60, 48, 48), (16,) * 3, (4,) * 3, "auto") == []  # too small: one piece
+    assert plan_blocks(shape, (16,) * 3, (4,) * 3, "none") == []
+
+
+def test_a_blocked_pack_is_one_pack_whatever_the_workers(snow_sample, tmp_path):
+    from distributed import Client, LocalCluster
+
+    alone = _blocked(snow_sample, tmp_path / "one")
+    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, Client(cluster) as c:
+        info = {}
+        two = _blocked(snow_sample, tmp_path / "two", client=c, info=info)
+        pids = {json.loads(p.read_text())["pid"] for p in (tmp_path / "two" / "done").glob("*.json")}
+    assert np.array_equal(alone.labels, two.labels)  # each block its own stream: the workers change nothing
+    assert len(pids) == 2 and os.getpid() not in pids  # both workers ran blocks
+    assert info["blocks"] == 4
+    labels = two.labels
+    n = int(labels.max())
+    assert n == two.n_grains and np.array_equal(np.unique(labels), np.arange(n + 1))  # 1..n, each used
+    assert labels.max() < STRIDE
+    from scipy import ndimage as ndi
+
+    pieces = sum(ndi.label(labels[sl] == g)[1] for g, sl in enumerate(ndi.find_objects(labels), 1))
+    assert pieces == n  # one label, one grain: no two blocks gave the same label to different grains
+
+
+def test_a_blocked_pack_shows_no_block_structure(snow_sample, tmp_path):
+    """Porosity within the overlap of the three block faces against the rest, and the pack's porosity, against
+    one-piece packs of the same grid."""
+    from grainforge.metrics import two_point
+
+    pack = _blocked(snow_sample, tmp_path / "b")
+    serial = [generate(snow_sample, SHAPE, OPTS, rng=s) for s in (3, 4)]
+    faces = np.zeros(SHAPE[0], bool)
+    for z in (32, 64, 96):
+        faces[z - 4 : z + 4] = True
+
+    def split(lab):
+        solid = lab > 0
+        return 1 - solid[faces].mean(), 1 - solid[~faces].mean()
+
+    near, away = split(pack.labels)
+    spread = [abs(a - b) for a, b in map(split, (p.labels for p in serial))]
+    assert abs(near - away) < max(spread) + 0.03, (near, away, spread)
+    porosities = [p.porosity for p in serial]
+    assert min(porosities) - 0.03 < pack.porosity < max(porosities) + 0.03
+    s2_b = two_point(pack.labels > 0, axis=0, max_lag=12)
+    s2_s = two_point(serial[0].labels > 0, axis=0, max_lag=12)
+    assert np.max(np.abs(s2_b - s2_s)) < 0.03
+
+    # grains continued across a block face keep one label: as many grains cross the faces as in one piece
+    def crossing(lab):
+        return sum(np.intersect1d(lab[z - 1][lab[z - 1] > 0], lab[z][lab[z] > 0]).size for z in (32, 64, 96))
+
+    assert crossing(pack.labels) > 0.6 * np.mean([crossing(p.labels) for p in serial])
+
+
+def test_a_killed_worker_s_block_runs_again_and_the_pack_completes(snow_sample, tmp_path):
+    from distributed import Client, LocalCluster
+
+    alone = _blocked(snow_sample, tmp_path / "one")
+    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, Client(cluster) as c:
+        pids = c.run(os.getpid)
+        out = {}
+        t = threading.Thread(target=lambda: out.update(pack=_blocked(snow_sample, tmp_path / "two", client=c)))
+        t.start()
+        deadline = time.time() + 120
+        while not any(c.processing().values()) and time.time() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)  # a block under way
+        victim = next(w for w, tasks in c.processing().items() if tasks)
+        os.kill(pids[victim], signal.SIGKILL)
+        t.join(timeout=600)
+        assert not t.is_alive()
+    assert np.array_equal(out["pack"].labels, alone.labels)
+
+
+def test_a_rerun_reuses_the_finished_blocks(snow_sample, tmp_path):
+    store = tmp_path / "store"
+    first = _blocked(snow_sample, store)
+    (store / "done" / "3.json").unlink()  # as if the run had stopped in the last block
+    info = {}
+    again = _blocked(snow_sample, store, info=info)
+    assert info["reused"] == 3
+    assert np.array_equal(first.labels, again.labels)
+    info = {}
+    _blocked(snow_sample, store, seed=4, info=info)  # another pack: nothing reused
+    assert info["reused"] == 0
+
+
+def _descendants(pid):
+    import psutil
+
+    try:
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + signal.SIGTERM)])
+def test_ctrl_c_ends_the_cluster_and_every_worker(tmp_path, sig, code):
+    scene = tmp_path / "scene.toml"
+    scene.write_text(
+        'output = "out"\noutputs = ["pack"]\n[input]\npath = "grainforge:snow"\n'
+        "[generate]\nshape = [256, 100, 100]\ntemplate = 32\noverlap = 8\n[parallel]\nworkers = 2\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "grainforge.cli", "run", str(scene)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline, kids, workers = time.time() + 300, [], []
+    while time.time() < deadline and proc.poll() is None:
+        kids = _descendants(proc.pid)
+        workers = [k for k in kids if "spawn_main" in " ".join(k.cmdline())]
+        if len(workers) >= 2 and any((tmp_path / "out" / ".cache").glob("*.blocks/done/*.json")):
+            break  # the two workers, and a block finished: the next under way
+        time.sleep(0.2)
+    assert proc.poll() is None and len(workers) >= 2, "the cluster never started"
+    time.sleep(1.0)
+    kids = _descendants(proc.pid)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err
+    assert "Traceback" not in err
+    time.sleep(1.0)
+    assert not [k.pid for k in kids if k.is_running() and k.status() != "zombie"]
