@@ -3,6 +3,7 @@ workers, unique labels, no block structure, a worker killed mid-run, Ctrl-C, a r
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -62,7 +63,7 @@ def test_a_blocked_pack_is_one_pack_whatever_the_workers(snow_sample, tmp_path):
     with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, Client(cluster) as c:
         info = {}
         two = _blocked(snow_sample, tmp_path / "two", client=c, info=info)
-        pids = {json.loads(p.read_text())["pid"] for p in (tmp_path / "two" / "done").glob("*.json")}
+        pids = {json.loads(p.read_text())["pid"] for p in (tmp_path / "two" / "records").glob("*.json")}
     assert np.array_equal(alone.labels, two.labels)  # each block its own stream: the workers change nothing
     assert len(pids) == 2 and os.getpid() not in pids  # both workers ran blocks
     assert info["blocks"] == 4
@@ -130,7 +131,7 @@ def test_a_killed_worker_s_block_runs_again_and_the_pack_completes(snow_sample, 
 def test_a_rerun_reuses_the_finished_blocks(snow_sample, tmp_path):
     store = tmp_path / "store"
     first = _blocked(snow_sample, store)
-    (store / "done" / "3.json").unlink()  # as if the run had stopped in the last block
+    (store / "records" / "3.json").unlink()  # as if the run had stopped in the last block
     info = {}
     again = _blocked(snow_sample, store, info=info)
     assert info["reused"] == 3
@@ -167,7 +168,7 @@ def test_ctrl_c_ends_the_cluster_and_every_worker(tmp_path, sig, code):
     while time.time() < deadline and proc.poll() is None:
         kids = _descendants(proc.pid)
         workers = [k for k in kids if "spawn_main" in " ".join(k.cmdline())]
-        if len(workers) >= 2 and any((tmp_path / "out" / ".cache").glob("*.blocks/done/*.json")):
+        if len(workers) >= 2 and any((tmp_path / "out" / ".cache").glob("*.blocks/records/*.json")):
             break  # the two workers, and a block finished: the next under way
         time.sleep(0.2)
     assert proc.poll() is None and len(workers) >= 2, "the cluster never started"
@@ -179,3 +180,55 @@ def test_ctrl_c_ends_the_cluster_and_every_worker(tmp_path, sig, code):
     assert "Traceback" not in err
     time.sleep(1.0)
     assert not [k.pid for k in kids if k.is_running() and k.status() != "zombie"]
+
+
+@pytest.mark.parametrize(
+    "table,words",
+    [
+        ("workers = 0", "workers = 0: must be 'auto' or a whole number"),
+        ("threads = 2", "unknown key 'threads' in [parallel]"),
+        ('block = "big"', "block = 'big': must be 'auto', 'none' or positive sizes"),
+        ('scheduler = "host:8786"', "give an address like 'tcp://host:8786'"),
+        ('jobqueue = "lsf"', "jobqueue = 'lsf': must be 'slurm' or 'pbs'"),
+    ],
+)
+def test_a_bad_parallel_table_is_said_when_the_scene_is_read(table, words):
+    import tomllib
+    from pathlib import Path
+
+    from grainforge.errors import SceneError
+    from grainforge.scene import parse_scene
+
+    raw = tomllib.loads(f'outputs = ["pack"]\n[input]\npath = "grainforge:snow"\n[parallel]\n{table}\n')
+    with pytest.raises(SceneError, match=re.escape(words)):
+        parse_scene(raw, output=Path("/nonexistent/out"))
+
+
+def test_the_blocks_are_part_of_the_pack_s_cache_key_and_the_workers_are_not():
+    import tomllib
+    from pathlib import Path
+
+    from grainforge.scene import parse_scene
+    from grainforge.scene.plan import plan
+
+    def key(parallel):
+        raw = tomllib.loads(f'outputs = ["pack"]\n[input]\npath = "grainforge:snow"\n[parallel]\n{parallel}\n')
+        steps = plan(parse_scene(raw, output=Path("/nonexistent/out")))
+        return next(s.key for s in steps if s.stage == "generate")
+
+    assert key("workers = 1") == key("workers = 2")  # each block its own stream: the same pack
+    assert key("workers = 1") != key('block = "none"')
+
+
+def test_a_grid_larger_than_memory_is_said_before_it_is_made(tmp_path):
+    from grainforge.errors import InputError
+    from grainforge.scene import run
+
+    scene = tmp_path / "scene.toml"
+    scene.write_text(
+        'output = "out"\noutputs = ["pack"]\n[input]\npath = "grainforge:snow"\n'
+        "[generate]\nshape = [4096, 4096, 4096]\n"
+    )  # 2 TiB once assembled
+    with pytest.raises(InputError, match="GiB available: give a smaller grid"):
+        run(scene)
+    assert not list((tmp_path / "out" / ".cache").glob("*.blocks"))

@@ -15,7 +15,7 @@ numbered 1..n again. Every block draws from its own stream (``numpy.random.SeedS
 pack does not depend on the number of workers or on the order they finish in.
 
 The labels, seams and disagreement counts live in a zarr store chunked by block (`open_store`), which the
-workers read and write themselves; a block's record (``done/<i>.json``) marks it finished, so a rerun of the same
+workers read and write themselves; a block's record (``records/<i>.json``) marks it finished, so a rerun of the same
 pack reuses the blocks it finds there.
 """
 
@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import GrainforgeError, InputError
 from .cut import CUT_FRACTION, MERGE_FRACTION
 from .options import GenerateOptions
 
-__all__ = ["Block", "STRIDE", "plan_blocks", "generate_blocked", "run_block", "open_store"]
+__all__ = ["Block", "STRIDE", "plan_blocks", "generate_blocked", "run_block", "open_store", "check_assembly_memory"]
 
 log = logging.getLogger(__name__)
 
@@ -49,17 +49,23 @@ AUTO_CUT_FROM = 16
 AUTO_SIDE = 8
 #: fewer blocks than this: the grid is generated in one piece (no cluster)
 MIN_BLOCKS = 4
+#: bytes a voxel of the assembled pack in one process: labels (int32) and their renumbering, seams (float32),
+#: disagreement counts, the container and the measurement after it (a 400^3 box in one piece peaks at 1.79 GiB,
+#: 30 bytes a voxel, docs/benchmarks.md)
+ASSEMBLED_BYTES_PER_VOXEL = 30
 
 
 @dataclass(frozen=True)
 class Block:
-    """One block of a blocked generation: its core (the voxels it writes) and its window (the core and the
-    neighbours' voxels it is conditioned on), as (start, stop) per axis, and its phase."""
+    """One block of a blocked generation, as (start, stop) per axis: its core (the voxels it makes) and its window
+    (the core and the overlap it reaches into the neighbours made before it, whose voxels condition it); its phase;
+    and the lattice's block size (``size``)."""
 
     index: int
     phase: int
     core: tuple
     window: tuple
+    size: tuple = ()
 
     @property
     def core_slices(self) -> tuple:
@@ -77,6 +83,11 @@ class Block:
 def plan_blocks(shape, template, overlap, block="auto") -> list[Block]:
     """The blocks of a grid, in phase order; an empty list when the grid is too small for blocks.
 
+    A block odd along an axis reaches ``overlap`` voxels into its two neighbours there (made before it), as a
+    patch reaches into the patches before it. (A reach of a whole template, or an even block leaving a layer at
+    its faces undone for the odd one to fill around its deeper grains, measured worse on the snow: more grains cut
+    and, for the layer, three times the small fragments; docs/benchmarks.md.)
+
     Parameters
     ----------
     shape : sequence of int
@@ -84,8 +95,8 @@ def plan_blocks(shape, template, overlap, block="auto") -> list[Block]:
     template, overlap : sequence of int
         The patch size and overlap (voxels per axis).
     block : "auto", "none" or sequence of int
-        The block size per axis; "auto": slabs along axis 0 of `AUTO_SLAB` templates (the other axes cut only
-        where longer than `AUTO_CUT_FROM` templates); "none": no blocks.
+        The block size per axis; "auto": slabs along axis 0 of `AUTO_SLAB` templates
+        (the other axes cut only where longer than `AUTO_CUT_FROM` templates); "none": no blocks.
 
     Returns
     -------
@@ -119,6 +130,7 @@ def plan_blocks(shape, template, overlap, block="auto") -> list[Block]:
     if total > MAX_BLOCKS:
         raise InputError(f"{total} blocks is more than {MAX_BLOCKS}: give larger blocks ([parallel] block)")
     cut_axes = [a for a in range(ndim) if counts[a] > 1]
+    reach = [o if c > 1 else 0 for o, c in zip(overlap, counts)]
     blocks = []
     for idx in itertools.product(*(range(c) for c in counts)):
         core = tuple(
@@ -127,22 +139,47 @@ def plan_blocks(shape, template, overlap, block="auto") -> list[Block]:
         odd = [idx[a] % 2 for a in range(ndim)]
         phase = sum(odd[a] << r for r, a in enumerate(cut_axes))
         window = tuple(
-            (max(0, a - o), min(n, b + o)) if odd[ax] else (a, b)
-            for ax, ((a, b), o, n) in enumerate(zip(core, overlap, shape))
+            (max(0, a - e), min(n, b + e)) if odd[ax] else (a, b)
+            for ax, ((a, b), e, n) in enumerate(zip(core, reach, shape))
         )
         blocks.append((phase, core, window))
     blocks.sort(key=lambda b: b[0])
-    return [Block(i, p, c, w) for i, (p, c, w) in enumerate(blocks)]
+    return [Block(i, p, c, w, tuple(size)) for i, (p, c, w) in enumerate(blocks)]
+
+
+def check_assembly_memory(shape) -> None:
+    """`InputError` when a pack on this grid would not fit this machine's available memory.
+
+    Blocks are made and stored by block, but the pack is read back whole for the stages after generate
+    (`ASSEMBLED_BYTES_PER_VOXEL`), as a pack made in one piece is: said before the grid is made.
+
+    Parameters
+    ----------
+    shape : sequence of int
+        The grid.
+    """
+    import psutil
+
+    need = float(np.prod([int(v) for v in shape])) * ASSEMBLED_BYTES_PER_VOXEL
+    have = float(psutil.virtual_memory().available)
+    if need > 0.8 * have:
+        raise InputError(
+            f"the pack's grid {tuple(int(v) for v in shape)} needs about {need / 2**30:.1f} GiB in one process (its "
+            f"labels, seams and flags, read whole by the stages after generate, {ASSEMBLED_BYTES_PER_VOXEL} bytes a "
+            f"voxel), and this machine has {have / 2**30:.1f} GiB available: give a smaller grid, or run on a machine "
+            f"with more memory"
+        )
 
 
 def chunk_shape(blocks: list[Block], shape) -> tuple:
-    """The store's chunks: the blocks' regular size, so a block writes only chunks of its own."""
-    return tuple(min(n, max(b.core[a][1] - b.core[a][0] for b in blocks[:1])) for a, n in enumerate(shape))
+    """The store's chunks: the blocks' size (a block writes only its core, so no chunk is written by two)."""
+    return tuple(min(s, n) for s, n in zip(blocks[0].size, shape))
 
 
 def open_store(path, shape, chunks, key: str, mask):
     """The zarr group of a blocked pack: ``labels`` (int32), ``seam`` (float32), ``disagreement`` (uint8),
-    ``mask`` (bool), chunked by block; made anew (its finished blocks forgotten) when ``key`` differs.
+    ``done`` (bool: made), ``mask`` (bool), chunked by block; made anew (its finished blocks forgotten) when
+    ``key`` differs.
 
     Parameters
     ----------
@@ -173,10 +210,11 @@ def open_store(path, shape, chunks, key: str, mask):
             pass
         shutil.rmtree(path)
     root = zarr.open_group(str(path), mode="w")
-    for name, dtype in (("labels", "int32"), ("seam", "float32"), ("disagreement", "uint8"), ("mask", "bool")):
+    arrays = (("labels", "int32"), ("seam", "float32"), ("disagreement", "uint8"), ("done", "bool"), ("mask", "bool"))
+    for name, dtype in arrays:
         root.create_array(name, shape=tuple(shape), chunks=tuple(chunks), dtype=dtype, fill_value=0)
     root["mask"][...] = mask
-    (path / "done").mkdir(exist_ok=True)
+    (path / "records").mkdir(exist_ok=True)
     root.attrs["key"] = key
     return root
 
@@ -194,7 +232,7 @@ def pack_key(training, mask, opts: GenerateOptions, seed: int, blocks: list[Bloc
 
 
 def _done_path(store, index: int) -> Path:
-    return Path(store) / "done" / f"{index}.json"
+    return Path(store) / "records" / f"{index}.json"
 
 
 def run_block(block: Block, training, opts: GenerateOptions, seed, store, spacing, min_size: int) -> dict:
@@ -233,14 +271,13 @@ def run_block(block: Block, training, opts: GenerateOptions, seed, store, spacin
 
     t0, c0 = time.perf_counter(), time.process_time()
     root = zarr.open_group(str(store), mode="r+")
-    win, core = block.window_slices, block.core_in_window
+    win = block.window_slices
     mask = np.asarray(root["mask"][win])
+    done = np.asarray(root["done"][win])
     prev = np.asarray(root["labels"][win]).astype(np.int64)
     record = dict(index=block.index, cut=[], patches=0, resimulated=0, smoothed=0, relabel="", grains=0)
-    if mask[core].any():
-        frozen = np.ones(mask.shape, bool)
-        frozen[core] = False
-        frozen &= mask
+    frozen, todo = done & mask, mask & ~done
+    if todo.any():
         hard = np.full(mask.shape, -1, np.int8)
         hard[frozen] = prev[frozen] > 0
         problem = make_problem(training, mask, opts, hard if frozen.any() else None, spacing)
@@ -250,45 +287,50 @@ def run_block(block: Block, training, opts: GenerateOptions, seed, store, spacin
 
         with one_process():  # beside the other workers: no pool of its own
             sim = simulate(problem, opts, training, np.random.default_rng(seed))
-        labels, cut_ids = _global_labels(block, sim.labels, sim.cut, prev, frozen, min_size)
-        root["labels"][block.core_slices] = labels.astype(np.int32)
-        root["seam"][block.core_slices] = sim.canvas.seam[core]
-        root["disagreement"][block.core_slices] = sim.canvas.disagreement[core]
-        news = np.unique(labels[labels >= (block.index + 1) * STRIDE])
+        out, keep, cut_ids = _global_labels(block, sim.labels, sim.cut, prev, frozen, todo, min_size)
+        core, sl = block.core_in_window, block.core_slices  # the window but the core was made before
+        root["labels"][sl] = np.where(keep, out, prev)[core].astype(np.int32)
+        root["done"][sl] = (done | keep)[core]
+        root["seam"][sl] = sim.canvas.seam[core]
+        root["disagreement"][sl] = sim.canvas.disagreement[core]
+        made = np.unique(out[keep])
         record.update(
             cut=sorted(int(v) for v in cut_ids),
             patches=int(sim.canvas.patches),
             resimulated=int(sim.resimulated),
             smoothed=int(sim.smoothed),
             relabel=sim.relabel,
-            grains=int(news.size),
+            grains=int(np.count_nonzero(made >= (block.index + 1) * STRIDE)),
         )
     from ..io.atomic import write_json
 
     record["seconds"] = time.perf_counter() - t0
     record["cpu_seconds"] = time.process_time() - c0
+    import resource
+
+    record["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # this process's, so far
     record["pid"] = os.getpid()
     write_json(_done_path(store, block.index), record)
     return record
 
 
-def _global_labels(block: Block, lab, cut, prev, frozen, min_size: int):
-    """A block's window labels (1..n) as pack-wide labels on its core, and the pack-wide labels a seam cut.
+def _global_labels(block: Block, lab, cut, prev, frozen, todo, min_size: int):
+    """A block's window labels (1..n) as pack-wide labels, the voxels it makes, and the pack-wide labels a seam cut.
 
-    A window grain whose voxels among the neighbours' are mostly one neighbour's grain, and hold most of that
-    grain's voxels there (`MERGE_FRACTION`, mutual), continues it and takes its label; the others are new. A new
-    grain that gave up at least `CUT_FRACTION` of itself to the neighbours' voxels (which stay as they were) is
-    cut, and so is a neighbour's grain whose face on the block's core meets other grains or void more than
-    itself (it ended at the block's face and was not continued)."""
-    core = block.core_in_window
+    It makes every voxel not made before (``todo``: its core). A window grain
+    whose voxels among the neighbours' are mostly one neighbour's grain, and hold most of that grain's voxels there
+    (`MERGE_FRACTION`, mutual), continues it and takes its label; the others are new. A new grain that gave up at
+    least `CUT_FRACTION` of itself to the neighbours' voxels (which stay as they were) is cut, and so is a
+    neighbour's grain whose face on the plane of the block's core meets other grains or void more than itself (it
+    ended at that plane and was not continued)."""
     n = int(lab.max())
     sizes = np.bincount(lab.ravel(), minlength=n + 1)
     both = frozen & (lab > 0) & (prev > 0)
     glob = np.zeros(n + 1, np.int64)
     cut_ids = set()
+    in_frozen = np.bincount(lab[frozen], minlength=n + 1)
     if both.any():
         pairs, counts = np.unique(np.stack([lab[both], prev[both]]), axis=1, return_counts=True)
-        in_frozen = np.bincount(lab[frozen], minlength=n + 1)
         g_ids, g_counts = np.unique(prev[frozen & (prev > 0)], return_counts=True)
         g_size = dict(zip(g_ids.tolist(), g_counts.tolist()))
         best = {}
@@ -300,36 +342,36 @@ def _global_labels(block: Block, lab, cut, prev, frozen, min_size: int):
                 glob[a] = g
                 if a - 1 < cut.size and cut[a - 1]:
                     cut_ids.add(g)
-    else:
-        in_frozen = np.zeros(n + 1, np.int64)
-    core_lab = lab[core]
-    in_core = np.bincount(core_lab.ravel(), minlength=n + 1)
-    fresh = np.flatnonzero((glob == 0) & (in_core > 0))
+    keep = todo
+    in_kept = np.bincount(lab[keep], minlength=n + 1)
+    fresh = np.flatnonzero((glob == 0) & (in_kept > 0))
     fresh = fresh[fresh > 0]
-    small = fresh[in_core[fresh] < min_size]  # a sliver of a grain that lies mostly among the neighbours'
-    fresh = fresh[in_core[fresh] >= min_size]
+    small = fresh[in_kept[fresh] < min_size]  # a sliver of a grain that lies mostly among the neighbours'
+    fresh = fresh[in_kept[fresh] >= min_size]
     glob[fresh] = (block.index + 1) * STRIDE + np.arange(1, fresh.size + 1)
     glob[small] = 0
     for a in fresh.tolist():
         lost = in_frozen[a] >= max(3, CUT_FRACTION * sizes[a])
         if lost or (a - 1 < cut.size and cut[a - 1]):
             cut_ids.add(int(glob[a]))
-    out = glob[core_lab]
-    # a neighbour's grain that ends at the block's face: its voxels there meet other grains or void
-    full = np.where(frozen, prev, 0)
-    full[core] = out
+    out = glob[lab]
+    # a neighbour's grain that ends at the plane of the block's core: its voxels there meet other grains or void
+    full = np.where(keep, out, np.where(frozen, prev, -1))
     shared = {}
+    core = block.core_in_window
     for axis in range(lab.ndim):
-        for lo, hi in ((slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1))):
-            a_sl = [slice(None)] * lab.ndim
-            b_sl = [slice(None)] * lab.ndim
-            a_sl[axis], b_sl[axis] = lo, hi
-            face = frozen[tuple(a_sl)] & ~frozen[tuple(b_sl)] & (prev[tuple(a_sl)] > 0)
+        c = core[axis]
+        for outside, inside in ((c.start - 1, c.start), (c.stop, c.stop - 1)):
+            if not (0 <= outside < lab.shape[axis]):
+                continue
+            a_sl, b_sl = list(core), list(core)
+            a_sl[axis], b_sl[axis] = outside, inside
+            a_sl, b_sl = tuple(a_sl), tuple(b_sl)
+            face = frozen[a_sl] & (prev[a_sl] > 0) & (full[b_sl] >= 0)
             if not face.any():
                 continue
-            mine = prev[tuple(a_sl)][face]
-            other = full[tuple(b_sl)][face]
-            for g, same in zip(mine.tolist(), (mine == other).tolist()):
+            mine = prev[a_sl][face]
+            for g, same in zip(mine.tolist(), (mine == full[b_sl][face]).tolist()):
                 s = shared.setdefault(g, [0, 0])
                 s[0 if same else 1] += 1
     g_in = np.unique(prev[frozen & (prev > 0)], return_counts=True)
@@ -337,7 +379,7 @@ def _global_labels(block: Block, lab, cut, prev, frozen, min_size: int):
     for g, (same, other) in shared.items():
         if other >= max(3, CUT_FRACTION * g_window.get(g, 0)) and other > same:
             cut_ids.add(int(g))
-    return out, cut_ids
+    return out, keep, cut_ids
 
 
 def generate_blocked(
@@ -378,6 +420,7 @@ def generate_blocked(
     from .paste import make_problem
     from .relabel import choose_relabel, min_grain_size
 
+    check_assembly_memory(mask.shape)
     problem = make_problem(training, mask, opts, None, spacing)
     opts = replace(opts, template=problem.template, overlap=problem.overlap)
     judged = opts.relabel == "auto" and hasattr(training, "shape_names")
@@ -467,6 +510,12 @@ def _assemble(store, mask, problem, opts, records, blocks, reused):
 
     root = zarr.open_group(str(store), mode="r")
     labels = np.asarray(root["labels"][...])
+    undone = int(np.count_nonzero(mask & ~np.asarray(root["done"][...])))
+    if undone:
+        raise GrainforgeError(
+            f"{undone} voxels of the pack were left undone by its blocks ({store}); this is a bug in grainforge: "
+            f'run with [parallel] block = "none" and report it'
+        )
     labels[~mask] = 0
     final, fw, _ = relabel_sequential(labels)
     cut = np.zeros(int(final.max()), bool)

@@ -87,10 +87,13 @@ def generated_pack(sample, params, ctx, seed, *, store=None, info=None):
 
     from ...cluster import check_parallel, dask_client, worker_count
     from ...generate import GenerateOptions, generate
-    from ...generate.blocks import generate_blocked, plan_blocks
+    from ...generate.blocks import check_assembly_memory, generate_blocked, plan_blocks
     from ...generate.paste import make_problem
 
     info = {} if info is None else info
+    shape = params["shape"]
+    if params["mask"] is None and isinstance(shape, list) and all(isinstance(v, int) and v > 0 for v in shape):
+        check_assembly_memory(shape)  # before the grid is made
     grid = generate_grid(params, ctx, sample.ndim)
     hard = None
     if params["hard"] is not None:
