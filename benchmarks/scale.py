@@ -73,6 +73,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="a 128 x 140 x 140 cylinder (slabs of 32)")
     ap.add_argument("--grains", type=int, help="one blocked pack of about this many grains, and its bodies")
     ap.add_argument("--workers", type=int, default=2, help="LocalCluster workers for --grains")
+    ap.add_argument("--no-bodies", action="store_true", help="--grains: the pack alone, no bodies")
     args = ap.parse_args()
     if args.grains:
         return large(args)
@@ -125,6 +126,22 @@ def main():
     report(rows, per_block, stream, shape, slab, args)
 
 
+def _central(pack):
+    """The pack's central box of half its size each way (an eighth of it) as a pack of its own: its grains cut by
+    the box's faces count as cut by its wall, so the shape statistics take the grains inside it whole."""
+    from skimage.segmentation import relabel_sequential
+
+    from grainforge.generate import Pack
+    from grainforge.generate.cut import seam_flags
+    from grainforge.generate.wall import wall_flags
+
+    box = tuple(slice(n // 4, n // 4 + n // 2) for n in pack.labels.shape)
+    labels, _, _ = relabel_sequential(pack.labels[box])
+    mask, seam = pack.mask[box], pack.seam[box]
+    return Pack(labels=labels, mask=mask, spacing=pack.spacing, seam=seam, disagreement=pack.disagreement[box],
+                seam_cut=seam_flags(labels, seam), wall_cut=wall_flags(labels, mask), patches=0)  # fmt: skip
+
+
 def large(args):
     """One blocked pack of about ``args.grains`` grains and its bodies: seconds, memory, statistics."""
     import resource
@@ -151,24 +168,33 @@ def large(args):
         recs = [json.loads(p.read_text()) for p in (tmp / "s" / "records").iterdir()]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    e = pack_errors(sample, pack)
     t0 = time.perf_counter()
-    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=10, mesh_faces=300, progress=True)
-    bodies_s = time.perf_counter() - t0
+    e = pack_errors(sample, _central(pack), progress=True)  # S2 by FFT over the whole grid would take ~60 bytes a voxel
+    errors_s = time.perf_counter() - t0
+    n_bodies = bodies_s = None
+    if not args.no_bodies:
+        t0 = time.perf_counter()
+        n_bodies = len(build_bodies(pack.labels, spacing=pack.spacing, spheres=10, mesh_faces=300, progress=True))
+        bodies_s = time.perf_counter() - t0
     worker_peak = {}
     for r in recs:
         worker_peak[r["pid"]] = max(worker_peak.get(r["pid"], 0.0), r["peak_rss_mb"])
     row = {
         "grid": list(shape), "blocks": len(blocks), "workers": args.workers, "grains": pack.n_grains,
-        "bodies": len(bodies), "generate_s": gen_s, "bodies_s": bodies_s,
+        "bodies": n_bodies, "generate_s": gen_s, "statistics_s": errors_s, "bodies_s": bodies_s,
+        "reused_blocks": info["reused"],
         "worker_peak_mb": sorted(worker_peak.values()),
         "this_process_peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "porosity_err": e["porosity"] - e["scan_porosity"], "s2_err": e["s2_max_abs_error"], "ks": e["ks"],
+        "porosity": pack.porosity, "scan_porosity": e["scan_porosity"],
+        "central_eighth": {"porosity_err": e["porosity"] - e["scan_porosity"], "s2_err": e["s2_max_abs_error"],
+                           "ks": e["ks"]},
     }  # fmt: skip
     date = datetime.date.today().isoformat()
     text = (
         f"*Measured {date}; reproduce with `python benchmarks/scale.py --grains {args.grains} --workers "
-        f"{args.workers}`, alone.*\n\n" + "\n".join(f"- {k}: {v}" for k, v in row.items()) + "\n"
+        f"{args.workers}{' --no-bodies' if args.no_bodies else ''}`, alone.*\n\n"
+        + "\n".join(f"- {k}: {v}" for k, v in row.items())
+        + "\n"
     )
     print(text)
     (HERE / "results" / "scale_large.md").write_text(text)

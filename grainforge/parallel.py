@@ -87,9 +87,10 @@ def pmap(
     unit: str = "grain",
     max_workers: int = 8,
     parallel_from: int = 2,
+    client=None,
 ):
     """``[fn(t) for t in tasks]`` in ``workers`` processes (None: the CPUs available, at most ``max_workers``,
-    and one when there are fewer than ``parallel_from`` tasks).
+    and one when there are fewer than ``parallel_from`` tasks), or on a Dask ``client``'s workers.
 
     ``fn`` must be a module-level function and the tasks picklable. Returns a list in task order.
 
@@ -109,6 +110,8 @@ def pmap(
         Processes at most when ``workers`` is None.
     parallel_from : int
         Fewer tasks than this run in this process.
+    client : distributed.Client, optional
+        Run the tasks on its cluster instead (in batches, results in task order); ``workers`` is then ignored.
 
     Returns
     -------
@@ -117,6 +120,8 @@ def pmap(
     import multiprocessing
 
     tasks = list(tasks)
+    if client is not None and len(tasks) >= parallel_from:
+        return _on_client(client, fn, tasks, progress, desc, unit)
     if workers is None:
         # a daemonic process (a multiprocessing.Pool worker, say) may not start processes of its own
         serial = multiprocessing.current_process().daemon or len(tasks) < parallel_from
@@ -156,3 +161,36 @@ def pmap(
         if bar is not None:
             bar.close()
     return out
+
+
+def _on_client(client, fn, tasks, progress: bool, desc: str, unit: str) -> list:
+    """`pmap` on a Dask client: the tasks in batches (a few per worker), results in task order."""
+    from distributed import as_completed
+
+    n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+    size = max(1, len(tasks) // (8 * n_workers))
+    batches = [tasks[i : i + size] for i in range(0, len(tasks), size)]
+    futures = client.map(_batch, [fn] * len(batches), batches, pure=False)
+    index = {f.key: i for i, f in enumerate(futures)}
+    out = [None] * len(batches)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(tasks), desc=desc, unit=unit)
+    try:
+        for fut in as_completed(futures):
+            i = index[fut.key]
+            out[i] = fut.result()
+            if bar is not None:
+                bar.update(len(batches[i]))
+    finally:
+        if bar is not None:
+            bar.close()
+        for fut in futures:
+            fut.cancel()
+    return [r for batch in out for r in batch]
+
+
+def _batch(fn, tasks):
+    return [fn(t) for t in tasks]

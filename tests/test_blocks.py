@@ -232,3 +232,45 @@ def test_a_grid_larger_than_memory_is_said_before_it_is_made(tmp_path):
     with pytest.raises(InputError, match="GiB available: give a smaller grid"):
         run(scene)
     assert not list((tmp_path / "out" / ".cache").glob("*.blocks"))
+
+
+def test_a_scene_pointed_at_an_existing_cluster_makes_its_blocks_and_bodies_there(tmp_path):
+    """A Dask scheduler and two workers started apart (as on a cluster); the scene names the scheduler."""
+    from distributed import Client
+
+    from grainforge.scene import run
+
+    bin_dir = os.path.dirname(sys.executable)
+    sfile = tmp_path / "scheduler.json"
+    procs = [
+        subprocess.Popen([os.path.join(bin_dir, "dask"), "scheduler", "--scheduler-file", str(sfile), "--port", "0",
+                          "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ]  # fmt: skip
+    try:
+        deadline = time.time() + 60
+        while not sfile.exists() and time.time() < deadline:
+            time.sleep(0.2)
+        address = json.loads(sfile.read_text())["address"]
+        procs.append(
+            subprocess.Popen([os.path.join(bin_dir, "dask"), "worker", "--scheduler-file", str(sfile), "--nworkers",
+                              "2", "--nthreads", "1", "--no-dashboard"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        )  # fmt: skip
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=60)
+            scene = tmp_path / "scene.toml"
+            scene.write_text(
+                'output = "out"\noutputs = ["pack", "clumps"]\n[input]\npath = "grainforge:snow"\n'
+                "[generate]\nshape = [128, 48, 48]\ntemplate = 16\noverlap = 4\n"
+                f'[bodies]\nspheres = 4\nmesh_faces = 100\n[parallel]\nscheduler = "{address}"\n'
+            )
+            summary = run(scene)
+            seen = c.run_on_scheduler(lambda dask_scheduler: sorted(dask_scheduler.task_prefixes))
+        assert summary["generate"]["blocks"] == 4 and summary["generate"]["workers"] == 2
+        assert summary["bodies"]["count"] > 20
+        assert "grainforge-block" in seen and "batch" in seen  # the blocks and the bodies ran on that cluster
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=60)

@@ -355,7 +355,15 @@ class BodyOptions:
 
 
 def build_bodies(
-    labels, *, spacing=None, options: BodyOptions | None = None, workers=None, progress=False, meta=None, **fields
+    labels,
+    *,
+    spacing=None,
+    options: BodyOptions | None = None,
+    workers=None,
+    progress=False,
+    meta=None,
+    client=None,
+    **fields,
 ) -> BodySet:
     """Every grain of a labelled 3D image -> `BodySet`.
 
@@ -373,6 +381,8 @@ def build_bodies(
         A progress bar over the grains.
     meta : dict, optional
         Stored with the body set (``BodySet.meta``).
+    client : distributed.Client, optional
+        Build the grains' bodies on this Dask cluster instead of this machine's processes.
     **fields
         `BodyOptions` fields to replace (``spheres=24``, ``mesh_faces=None``, ...).
 
@@ -416,7 +426,7 @@ def build_bodies(
         )
     from ..parallel import pmap
 
-    out = pmap(_grain_task, tasks, workers=workers, progress=progress, desc="bodies")
+    out = pmap(_grain_task, tasks, workers=workers, progress=progress, desc="bodies", client=client)
     meta = dict(
         meta or {},
         skipped=skipped,

@@ -86,7 +86,7 @@ def plan_blocks(shape, template, overlap, block="auto") -> list[Block]:
     A block odd along an axis reaches ``overlap`` voxels into its two neighbours there (made before it), as a
     patch reaches into the patches before it. (A reach of a whole template, or an even block leaving a layer at
     its faces undone for the odd one to fill around its deeper grains, measured worse on the snow: more grains cut
-    and, for the layer, three times the small fragments; docs/benchmarks.md.)
+    and, for the layer, ten times the small fragments; docs/benchmarks.md.)
 
     Parameters
     ----------
@@ -420,6 +420,8 @@ def generate_blocked(
     from .paste import make_problem
     from .relabel import choose_relabel, min_grain_size
 
+    if not blocks:
+        raise InputError("no blocks to generate: the grid is too small for blocks (plan_blocks); use generate")
     check_assembly_memory(mask.shape)
     problem = make_problem(training, mask, opts, None, spacing)
     opts = replace(opts, template=problem.template, overlap=problem.overlap)

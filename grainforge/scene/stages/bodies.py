@@ -8,16 +8,11 @@ from ..table import COUNT, NUM, POSITIVE, SHARE, Param, Stage, between
 __all__ = ["BODY_SOURCES", "bodies_source", "labels_of", "BODIES_STAGE"]
 
 
-def _run_bodies(params, inputs, workdir, ctx):
-    from ...bodies import build_bodies, write_bodies
-    from ...engines import yade_frame_report
-    from ...io.atomic import write_csv
+def _bodies(labels, spacing, params, ctx, what, client):
+    """The bodies of ``labels`` with the [bodies] parameters (on ``client``'s cluster when given)."""
+    from ...bodies import build_bodies
 
-    what = params["source"]
-    labels, spacing = labels_of(inputs, what)
-    if labels.ndim != 3:
-        raise SceneError(f"[bodies] DEM bodies need a 3D {what}, got a {labels.ndim}D one")
-    bodies = build_bodies(
+    return build_bodies(
         labels,
         spacing=spacing,
         spheres=params["spheres"],
@@ -33,7 +28,26 @@ def _run_bodies(params, inputs, workdir, ctx):
         workers=params["workers"],
         progress=ctx.progress,
         meta={"source": what},
+        client=client,
     )
+
+
+def _run_bodies(params, inputs, workdir, ctx):
+    import contextlib
+
+    from ...bodies import write_bodies
+    from ...cluster import check_parallel, dask_client
+    from ...engines import yade_frame_report
+    from ...io.atomic import write_csv
+
+    what = params["source"]
+    labels, spacing = labels_of(inputs, what)
+    if labels.ndim != 3:
+        raise SceneError(f"[bodies] DEM bodies need a 3D {what}, got a {labels.ndim}D one")
+    parallel = ctx.params.get("parallel") or check_parallel({})
+    remote = parallel["scheduler"] is not None or parallel["jobqueue"] is not None  # this machine: its own pool
+    with dask_client(parallel) if remote else contextlib.nullcontext() as client:
+        bodies = _bodies(labels, spacing, params, ctx, what, client)
     write_bodies(bodies, workdir, density=params["density"], meshes=params["mesh_faces"] is not None)
     frame_columns, frame_summary = yade_frame_report(bodies)
     write_csv(workdir / "body_errors.csv", {"label": bodies.labels, **bodies.errors, **frame_columns})
