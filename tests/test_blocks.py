@@ -150,7 +150,10 @@ def _descendants(pid):
         return []
 
 
-@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + signal.SIGTERM)])
+@pytest.mark.parametrize(
+    "sig,code",
+    [(signal.SIGINT, 130), pytest.param(signal.SIGTERM, 128 + signal.SIGTERM, marks=pytest.mark.slow)],
+)  # SIGTERM's path through the CLI is the engines' (tests/test_faults.py); here in `make test-all`
 def test_ctrl_c_ends_the_cluster_and_every_worker(tmp_path, sig, code):
     scene = tmp_path / "scene.toml"
     scene.write_text(
@@ -234,6 +237,7 @@ def test_a_grid_larger_than_memory_is_said_before_it_is_made(tmp_path):
     assert not list((tmp_path / "out" / ".cache").glob("*.blocks"))
 
 
+@pytest.mark.slow  # about 35 s: in `make test-all`
 def test_a_scene_pointed_at_an_existing_cluster_makes_its_blocks_and_bodies_there(tmp_path):
     """A Dask scheduler and two workers started apart (as on a cluster); the scene names the scheduler."""
     from distributed import Client
