@@ -56,6 +56,24 @@ def test_the_blocks_tile_the_grid_and_a_phase_s_blocks_never_touch():
     assert plan_blocks(shape, (16,) * 3, (4,) * 3, "none") == []
 
 
+def test_a_block_makes_again_the_grains_its_neighbours_ended_at_its_faces():
+    """The grains of a neighbour at the core's face that lie whole in the window are freed with the pore space
+    nearest them; a grain that reaches the window's edge (it may go on) and one off the face stay."""
+    from grainforge.generate.blocks import Block, _face_grains
+
+    block = Block(0, 1, ((10, 20), (0, 8), (0, 8)), ((4, 26), (0, 8), (0, 8)), (10, 8, 8))
+    prev = np.zeros((22, 8, 8), np.int64)  # window voxels; the core is window z 6..15
+    prev[2:6, 1:4, 1:4] = 5  # at the face (window z 5), whole inside the window
+    prev[0:6, 5:8, 5:8] = 7  # at the face, but on the window's lower edge (z 0, inside the grid)
+    prev[18:21, 2:6, 2:6] = 9  # below the upper face (window z 16), not touching it
+    frozen = np.ones(prev.shape, bool)
+    frozen[6:16] = False
+    freed = _face_grains(block, prev, frozen, (30, 8, 8))
+    assert freed[prev == 5].all() and not freed[(prev == 7) | (prev == 9)].any()
+    assert freed[2:6, 0, 1:4].all()  # the pores next to grain 5 go with it
+    assert not freed[20:, 2:6, 2:6].any() and not freed[6:16].any()  # grain 9's pores and the core (not frozen)
+
+
 def test_a_blocked_pack_is_one_pack_whatever_the_workers(snow_sample, tmp_path):
     from distributed import Client, LocalCluster
 
@@ -97,15 +115,33 @@ def test_a_blocked_pack_shows_no_block_structure(snow_sample, tmp_path):
     assert abs(near - away) < max(spread) + 0.03, (near, away, spread)
     porosities = [p.porosity for p in serial]
     assert min(porosities) - 0.03 < pack.porosity < max(porosities) + 0.03
-    s2_b = two_point(pack.labels > 0, axis=0, max_lag=12)
-    s2_s = two_point(serial[0].labels > 0, axis=0, max_lag=12)
-    assert np.max(np.abs(s2_b - s2_s)) < 0.03
+
+    # S2 across the faces (along z) against S2 along y and x of the same pack, which no face crosses: the porosity
+    # is the same on both sides of the comparison (between two one-piece packs of this grid S2 differs by up to
+    # 0.034, their porosities), and a structure at the faces shows as a z that differs from y and x
+    def anisotropy(lab):
+        z, y, x = (two_point(lab > 0, axis=a, max_lag=12) for a in range(3))
+        return np.max(np.abs(z - (y + x) / 2))
+
+    assert anisotropy(pack.labels) < max(anisotropy(p.labels) for p in serial) + 0.01
 
     # grains continued across a block face keep one label: as many grains cross the faces as in one piece
     def crossing(lab):
         return sum(np.intersect1d(lab[z - 1][lab[z - 1] > 0], lab[z][lab[z] > 0]).size for z in (32, 64, 96))
 
     assert crossing(pack.labels) > 0.6 * np.mean([crossing(p.labels) for p in serial])
+
+    # grains ending flat at a face (at least 10 voxels in the layer on one side, none on the other): as few as at
+    # the same planes in one piece, give or take two a face (the block after a face makes those grains again)
+    def flat_ends(lab):
+        n = 0
+        for z in (32, 64, 96):
+            for a, b in ((lab[z - 1], lab[z]), (lab[z], lab[z - 1])):
+                ids, counts = np.unique(a[a > 0], return_counts=True)
+                n += np.setdiff1d(ids[counts >= 10], b).size
+        return n
+
+    assert flat_ends(pack.labels) <= max(flat_ends(p.labels) for p in serial) + 2 * 3
 
 
 def test_a_killed_worker_s_block_runs_again_and_the_pack_completes(snow_sample, tmp_path):
@@ -131,7 +167,9 @@ def test_a_killed_worker_s_block_runs_again_and_the_pack_completes(snow_sample, 
 def test_a_rerun_reuses_the_finished_blocks(snow_sample, tmp_path):
     store = tmp_path / "store"
     first = _blocked(snow_sample, store)
-    (store / "records" / "3.json").unlink()  # as if the run had stopped in the last block
+    # as if the run had stopped in the last block's writes: its saved voxels are written again, not made again on
+    # what it half changed (a block stopped while it computes is made again: the killed worker's test)
+    (store / "records" / "3.json").unlink()
     info = {}
     again = _blocked(snow_sample, store, info=info)
     assert info["reused"] == 3

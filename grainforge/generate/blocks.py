@@ -3,11 +3,13 @@
 The grid is cut into a regular lattice of blocks (`plan_blocks`). Each block has a colour, its index's parity
 along every cut axis, and the colours are generated one after the other (a phase each): two blocks of one
 colour never touch, so a phase's blocks run in parallel. A block whose parity is odd along an axis comes after
-its two neighbours along it, and its window reaches ``overlap`` voxels into both: there it sees the grains they
-hold, as a patch sees the patches pasted before it (`simulate` with the neighbours' voxels ``frozen``): the
-search matches them, the cut keeps them, the grains pasted across are merged with theirs, the grains a seam
-cuts are re-simulated and smoothed. A block writes only its own core, once. Slabs along z are the default
-(``block = "auto"``): two phases, and for a cylinder every block of a phase the same size.
+its two neighbours along it, and its window reaches into both (up to a template, at most half a block). There it
+makes again the neighbours' grains that end at its faces and lie whole in the window, with the pore space nearest
+them (`_face_grains`): a block made first ends its grains flat at its faces, since it saw nothing beyond them. The
+other voxels of the neighbours condition it, as the patches pasted before a patch do (`simulate` with them
+``frozen``): the search matches them, the cut keeps them, the grains pasted across are merged with theirs, the
+grains a seam cuts are re-simulated and smoothed. Slabs along z are the default (``block = "auto"``): two phases,
+and for a cylinder every block of a phase the same size.
 
 Labels are unique across blocks without a coordinator: block ``i`` numbers its new grains from
 ``(i + 1) * STRIDE``, and a grain continued from a neighbour keeps the neighbour's label; the assembled pack is
@@ -58,8 +60,8 @@ ASSEMBLED_BYTES_PER_VOXEL = 30
 @dataclass(frozen=True)
 class Block:
     """One block of a blocked generation, as (start, stop) per axis: its core (the voxels it makes) and its window
-    (the core and the overlap it reaches into the neighbours made before it, whose voxels condition it); its phase;
-    and the lattice's block size (``size``)."""
+    (the core and the reach into the neighbours made before it, whose voxels condition it and whose grains at its
+    faces it makes again); its phase; and the lattice's block size (``size``)."""
 
     index: int
     phase: int
@@ -83,10 +85,11 @@ class Block:
 def plan_blocks(shape, template, overlap, block="auto") -> list[Block]:
     """The blocks of a grid, in phase order; an empty list when the grid is too small for blocks.
 
-    A block odd along an axis reaches ``overlap`` voxels into its two neighbours there (made before it), as a
-    patch reaches into the patches before it. (A reach of a whole template, or an even block leaving a layer at
-    its faces undone for the odd one to fill around its deeper grains, measured worse on the snow: more grains cut
-    and, for the layer, ten times the small fragments; docs/benchmarks.md.)
+    A block odd along an axis reaches into its two neighbours there (made before it) by a template, at most half
+    the block and at least the overlap, so that the grains they ended at its faces fit whole in its window (and
+    two windows of a phase never overlap). With the neighbours' grains frozen there instead, about a hundred grains
+    ended flat at each face of the snow's 3000-grain cylinder, against one or two at the same planes in one piece
+    (docs/benchmarks.md).
 
     Parameters
     ----------
@@ -130,7 +133,7 @@ def plan_blocks(shape, template, overlap, block="auto") -> list[Block]:
     if total > MAX_BLOCKS:
         raise InputError(f"{total} blocks is more than {MAX_BLOCKS}: give larger blocks ([parallel] block)")
     cut_axes = [a for a in range(ndim) if counts[a] > 1]
-    reach = [o if c > 1 else 0 for o, c in zip(overlap, counts)]
+    reach = [max(o, min(t, s // 2)) if c > 1 else 0 for o, t, s, c in zip(overlap, template, size, counts)]
     blocks = []
     for idx in itertools.product(*(range(c) for c in counts)):
         core = tuple(
@@ -172,7 +175,7 @@ def check_assembly_memory(shape) -> None:
 
 
 def chunk_shape(blocks: list[Block], shape) -> tuple:
-    """The store's chunks: the blocks' size (a block writes only its core, so no chunk is written by two)."""
+    """The store's chunks: the blocks' size (a block writes its window under a lock on a cluster, `_write_lock`)."""
     return tuple(min(s, n) for s, n in zip(blocks[0].size, shape))
 
 
@@ -236,8 +239,9 @@ def _done_path(store, index: int) -> Path:
 
 
 def run_block(block: Block, training, opts: GenerateOptions, seed, store, spacing, min_size: int) -> dict:
-    """Generate one block into the store: read its window, simulate it with its neighbours' voxels frozen, give
-    its grains their pack-wide labels, write its core and its record.
+    """Generate one block into the store: read its window, free the neighbours' grains at its faces
+    (`_face_grains`), simulate it with the neighbours' other voxels frozen, give its grains their pack-wide labels,
+    write its core, the freed voxels and its record.
 
     Parameters
     ----------
@@ -272,36 +276,42 @@ def run_block(block: Block, training, opts: GenerateOptions, seed, store, spacin
     t0, c0 = time.perf_counter(), time.process_time()
     root = zarr.open_group(str(store), mode="r+")
     win = block.window_slices
-    mask = np.asarray(root["mask"][win])
-    done = np.asarray(root["done"][win])
-    prev = np.asarray(root["labels"][win]).astype(np.int64)
-    record = dict(index=block.index, cut=[], patches=0, resimulated=0, smoothed=0, relabel="", grains=0)
-    frozen, todo = done & mask, mask & ~done
-    if todo.any():
-        hard = np.full(mask.shape, -1, np.int8)
-        hard[frozen] = prev[frozen] > 0
-        problem = make_problem(training, mask, opts, hard if frozen.any() else None, spacing)
-        if frozen.any():
-            problem = replace(problem, frozen=frozen, prefill=np.where(frozen, prev, 0))
-        from ..parallel import one_process
+    result = _result_path(store, block.index)
+    if result.exists():  # made, and stopped before its record: written again as it was made
+        record = _apply_result(root, win, result, store)
+    else:
+        record = dict(index=block.index, cut=[], patches=0, resimulated=0, smoothed=0, relabel="", grains=0)
+        mask = np.asarray(root["mask"][win])
+        done = np.asarray(root["done"][win])
+        prev = np.asarray(root["labels"][win]).astype(np.int64)
+        frozen, todo = done & mask, mask & ~done
+        freed = _face_grains(block, prev, frozen, root["labels"].shape)
+        frozen, todo = frozen & ~freed, todo | freed
+        prev = np.where(freed, 0, prev)
+        if todo.any():
+            hard = np.full(mask.shape, -1, np.int8)
+            hard[frozen] = prev[frozen] > 0
+            problem = make_problem(training, mask, opts, hard if frozen.any() else None, spacing)
+            if frozen.any():
+                problem = replace(problem, frozen=frozen, prefill=np.where(frozen, prev, 0))
+            from ..parallel import one_process
 
-        with one_process():  # beside the other workers: no pool of its own
-            sim = simulate(problem, opts, training, np.random.default_rng(seed))
-        out, keep, cut_ids = _global_labels(block, sim.labels, sim.cut, prev, frozen, todo, min_size)
-        core, sl = block.core_in_window, block.core_slices  # the window but the core was made before
-        root["labels"][sl] = np.where(keep, out, prev)[core].astype(np.int32)
-        root["done"][sl] = (done | keep)[core]
-        root["seam"][sl] = sim.canvas.seam[core]
-        root["disagreement"][sl] = sim.canvas.disagreement[core]
-        made = np.unique(out[keep])
-        record.update(
-            cut=sorted(int(v) for v in cut_ids),
-            patches=int(sim.canvas.patches),
-            resimulated=int(sim.resimulated),
-            smoothed=int(sim.smoothed),
-            relabel=sim.relabel,
-            grains=int(np.count_nonzero(made >= (block.index + 1) * STRIDE)),
-        )
+            with one_process():  # beside the other workers: no pool of its own
+                sim = simulate(problem, opts, training, np.random.default_rng(seed))
+            out, keep, cut_ids = _global_labels(block, sim.labels, sim.cut, prev, frozen, todo, min_size)
+            made = np.unique(out[keep])
+            record.update(
+                cut=sorted(int(v) for v in cut_ids),
+                patches=int(sim.canvas.patches),
+                resimulated=int(sim.resimulated),
+                smoothed=int(sim.smoothed),
+                relabel=sim.relabel,
+                grains=int(np.count_nonzero(made >= (block.index + 1) * STRIDE)),
+            )
+            # the block's voxels to a file of their own first, then into the arrays: a block stopped part way
+            # through its writes is written again from the file, not made again on what it half changed
+            _save_result(result, keep, out[keep], sim.canvas.seam[keep], sim.canvas.disagreement[keep], record)
+            record = _apply_result(root, win, result, store)
     from ..io.atomic import write_json
 
     record["seconds"] = time.perf_counter() - t0
@@ -314,10 +324,90 @@ def run_block(block: Block, training, opts: GenerateOptions, seed, store, spacin
     return record
 
 
+def _result_path(store, index: int) -> Path:
+    return Path(store) / "records" / f"{index}.npz"
+
+
+def _save_result(path: Path, keep, labels, seam, disagreement, record) -> None:
+    """A block's voxels (``keep`` in its window) and its record, written whole or not at all."""
+    from ..io.atomic import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, keep=np.packbits(keep.ravel()), shape=np.asarray(keep.shape), labels=labels,
+                            seam=seam, disagreement=disagreement, record=np.asarray(json.dumps(record)))  # fmt: skip
+
+
+def _apply_result(root, win, path: Path, store) -> dict:
+    """Write a block's saved voxels into the store's arrays; its record."""
+    with np.load(path) as z:
+        shape = tuple(int(v) for v in z["shape"])
+        keep = np.unpackbits(z["keep"], count=int(np.prod(shape))).reshape(shape).astype(bool)
+        with _write_lock(store):  # the window's voxels are this block's alone in its phase, but not their chunks
+            arrays = (("labels", z["labels"], np.int32), ("seam", z["seam"], np.float32),
+                      ("disagreement", z["disagreement"], np.uint8), ("done", True, bool))  # fmt: skip
+            for name, values, dtype in arrays:
+                arr = np.asarray(root[name][win])
+                arr[keep] = values
+                root[name][win] = arr.astype(dtype)
+        return json.loads(str(z["record"]))
+
+
+def _face_grains(block: Block, prev, frozen, grid):
+    """The voxels of the neighbours' grains at the block's core faces that lie whole inside its window: the block
+    makes them again (they ended at a face of the block that made them, which saw nothing beyond it), with the pore
+    voxels nearer them than any other grain.
+
+    A grain at a face has a voxel in the layer next to the core; it lies whole inside the window when it has no
+    voxel on a face of the window inside the grid (where it could go on)."""
+    ndim = prev.ndim
+    core = block.core_in_window
+    at_face, on_edge = [], []
+    for axis in range(ndim):
+        c = core[axis]
+        for outside in (c.start - 1, c.stop):
+            if 0 <= outside < prev.shape[axis]:
+                sl = list(core)
+                sl[axis] = outside
+                at_face.append(prev[tuple(sl)][frozen[tuple(sl)]])
+        wlo, whi = block.window[axis]
+        for edge, inside in ((0, wlo > 0), (-1, whi < grid[axis])):
+            if inside:
+                sl = [slice(None)] * ndim
+                sl[axis] = edge
+                on_edge.append(prev[tuple(sl)].ravel())
+    if not at_face:
+        return np.zeros(prev.shape, bool)
+    ids = np.unique(np.concatenate(at_face))
+    ids = np.setdiff1d(ids[ids > 0], np.concatenate(on_edge) if on_edge else [])
+    if ids.size == 0:
+        return np.zeros(prev.shape, bool)
+    # and the pore space nearest them: a grain's voxels alone, made again, could only hold less solid
+    from scipy import ndimage as ndi
+
+    nearest = np.empty((ndim, *prev.shape), np.int32)
+    ndi.distance_transform_edt(prev == 0, return_distances=False, return_indices=True, indices=nearest)
+    owner = prev[tuple(nearest)]
+    return frozen & np.isin(owner, ids)
+
+
+def _write_lock(store):
+    """A lock around a block's writes on a Dask worker (chunks that two blocks of a phase write parts of); none in
+    one process."""
+    import contextlib
+
+    try:
+        from distributed import Lock, get_worker
+
+        get_worker()
+    except (ImportError, ValueError):
+        return contextlib.nullcontext()
+    return Lock(f"grainforge-store-{Path(store).resolve()}")
+
+
 def _global_labels(block: Block, lab, cut, prev, frozen, todo, min_size: int):
     """A block's window labels (1..n) as pack-wide labels, the voxels it makes, and the pack-wide labels a seam cut.
 
-    It makes every voxel not made before (``todo``: its core). A window grain
+    It makes every voxel of ``todo`` (its core and the freed grains). A window grain
     whose voxels among the neighbours' are mostly one neighbour's grain, and hold most of that grain's voxels there
     (`MERGE_FRACTION`, mutual), continues it and takes its label; the others are new. A new grain that gave up at
     least `CUT_FRACTION` of itself to the neighbours' voxels (which stay as they were) is cut, and so is a
