@@ -1,12 +1,12 @@
 """One pack in blocks on a Dask LocalCluster against the same pack in one piece.
 
-The 3000-grain cylinder of the snow scan (240 x 260 x 260, the demo's template 32 and overlap 8): one piece over two
+The 3000-grain cylinder of the snow scan (240 x 260 x 260, the demo's template 32 and overlap 8): one piece over three
 seeds (the seed-to-seed spread), and the blocked pack (4 slabs of 60 along z: two phases of two blocks) in this
-process (one worker) and on a LocalCluster of two workers (as `[parallel] workers = 2` starts it). Per run: seconds,
-grains, porosity and S2 error, the KS distance of every shape descriptor against the scan, and the porosity within
-the overlap of the block faces against the rest (measured at the same planes in the one-piece packs: there, no face
-exists). Per block: seconds, CPU seconds and the worker's peak resident memory; Dask's task stream: compute against
-transfer.
+process (one worker) and on a LocalCluster of two workers (as `[parallel] workers = 2` starts it), and on the two
+workers with another seed. Per run: seconds, grains, porosity and S2 error, the KS distance of every shape
+descriptor against the scan, the porosity within the overlap of the block faces against the rest, and the grains
+ending flat at the faces (measured at the same planes in the one-piece packs: there, no face exists). Per block:
+seconds, CPU seconds and the worker's peak resident memory; Dask's task stream: compute against transfer.
 
 With ``--grains N``: one generated pack of about N grains (the 3000-grain cylinder scaled in every direction) in
 blocks (``block = "auto"``) on ``--workers`` workers, then its bodies (10-sphere clumps and meshes, a pool of this
@@ -48,6 +48,17 @@ def _faces_porosity(pack, faces, overlap):
     return float(1 - solid[near][m[near]].mean()), float(1 - solid[~near][m[~near]].mean())
 
 
+def _flat_ends(labels, faces, least=30):
+    """Grains ending flat at the planes ``faces``: at least ``least`` voxels in the layer on one side, none in the
+    layer on the other."""
+    n = 0
+    for z in faces:
+        for a, b in ((labels[z - 1], labels[z]), (labels[z], labels[z - 1])):
+            ids, counts = np.unique(a[a > 0], return_counts=True)
+            n += np.setdiff1d(ids[counts >= least], b).size
+    return n
+
+
 def _row(name, sample, pack, seconds, faces, overlap, extra=None):
     from grainforge.metrics import pack_errors
 
@@ -63,6 +74,7 @@ def _row(name, sample, pack, seconds, faces, overlap, extra=None):
         **{f"ks_{k}": v for k, v in e["ks"].items()},
         "porosity_faces": near,
         "porosity_away": away,
+        "flat_ends": _flat_ends(pack.labels, faces),
     }
     row.update(extra or {})
     return row
@@ -90,7 +102,7 @@ def main():
     blocks = plan_blocks(shape, (32,) * 3, (8,) * 3, [slab, shape[1], shape[2]])
     faces = sorted({b.core[0][0] for b in blocks} - {0})
     rows, per_block = [], []
-    for seed in (1, 2):
+    for seed in (1, 2, 3):
         t0 = time.perf_counter()
         pack = generate(sample, mask, opts, rng=seed)
         rows.append(_row(f"one piece, seed {seed}", sample, pack, time.perf_counter() - t0, faces, 8))
@@ -101,7 +113,9 @@ def main():
         t0 = time.perf_counter()
         alone = generate_blocked(sample, mask, opts, blocks, seed=1, store=tmp / "one", info=info)
         rows.append(_row("blocks, 1 worker (this process)", sample, alone, time.perf_counter() - t0, faces, 8))
-        per_block += [dict(workers=1, **json.loads(p.read_text())) for p in sorted((tmp / "one" / "records").iterdir())]
+        per_block += [
+            dict(workers=1, **json.loads(p.read_text())) for p in sorted((tmp / "one" / "records").glob("*.json"))
+        ]
         print(rows[-1], flush=True)
         with dask_client(check_parallel({"workers": 2})) as c:  # the cluster a scene's [parallel] workers = 2 starts
             c.run(lambda: None)
@@ -114,15 +128,22 @@ def main():
                 for ss in task["startstops"]:
                     kind = ss["action"] if ss["action"] in stream else "other"
                     stream[kind] += ss["stop"] - ss["start"]
-        rows.append(_row("blocks, 2 workers (LocalCluster)", sample, two, sec, faces, 8,
-                         {"same_pack_as_1_worker": bool(np.array_equal(alone.labels, two.labels))}))  # fmt: skip
-        per_block += [dict(workers=2, **json.loads(p.read_text())) for p in sorted((tmp / "two" / "records").iterdir())]
-        print(rows[-1], flush=True)
+            rows.append(_row("blocks, 2 workers (LocalCluster)", sample, two, sec, faces, 8,
+                             {"same_pack_as_1_worker": bool(np.array_equal(alone.labels, two.labels))}))  # fmt: skip
+            print(rows[-1], flush=True)
+            t0 = time.perf_counter()
+            other = generate_blocked(sample, mask, opts, blocks, seed=2, store=tmp / "seed2", client=c)
+            rows.append(_row("blocks, 2 workers, seed 2", sample, other, time.perf_counter() - t0, faces, 8))
+            print(rows[-1], flush=True)
+        per_block += [
+            dict(workers=2, **json.loads(p.read_text())) for p in sorted((tmp / "two" / "records").glob("*.json"))
+        ]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     serial = rows[0]["seconds"]
     for r in rows:
         r["speed_up"] = serial / r["seconds"]
+        r["speed_up_vs_1_worker"] = rows[3]["seconds"] / r["seconds"]
     report(rows, per_block, stream, shape, slab, args)
 
 
@@ -165,7 +186,7 @@ def large(args):
             pack = generate_blocked(sample, cylinder_mask(shape), opts, blocks, seed=1, store=tmp / "s", client=c,
                                     info=info, progress=True)  # fmt: skip
             gen_s = time.perf_counter() - t0
-        recs = [json.loads(p.read_text()) for p in (tmp / "s" / "records").iterdir()]
+        recs = [json.loads(p.read_text()) for p in (tmp / "s" / "records").glob("*.json")]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     t0 = time.perf_counter()
@@ -204,8 +225,8 @@ def large(args):
 def report(rows, per_block, stream, shape, slab, args):
     date = datetime.date.today().isoformat()
     ks_keys = [k for k in rows[0] if k.startswith("ks_")]
-    head = ["run", "seconds", "speed-up", "grains", "seam-cut", "porosity err", "S2 err", *ks_keys,
-            "porosity at faces / away"]  # fmt: skip
+    head = ["run", "seconds", "speed-up (one piece / blocks on 1)", "grains", "seam-cut", "porosity err", "S2 err",
+            *ks_keys, "porosity at faces / away", "flat ends at faces"]  # fmt: skip
     lines = [
         f"*Measured {date}; reproduce with `python benchmarks/scale.py{' --quick' if args.quick else ''}`, alone.* "
         f"Grid {shape[0]} x {shape[1]} x {shape[2]} (cylinder), template 32, overlap 8; blocks: slabs of {slab} "
@@ -215,9 +236,10 @@ def report(rows, per_block, stream, shape, slab, args):
         "|" + "---|" * len(head),
     ]
     for r in rows:
-        vals = [r["run"], f"{r['seconds']:.0f}", f"{r['speed_up']:.2f}", str(r["grains"]), str(r["seam_cut"]),
-                f"{r['porosity_err']:+.4f}", f"{r['s2_err']:.4f}", *(f"{r[k]:.3f}" for k in ks_keys),
-                f"{r['porosity_faces']:.3f} / {r['porosity_away']:.3f}"]  # fmt: skip
+        vals = [r["run"], f"{r['seconds']:.0f}", f"{r['speed_up']:.2f} / {r['speed_up_vs_1_worker']:.2f}",
+                str(r["grains"]), str(r["seam_cut"]), f"{r['porosity_err']:+.4f}", f"{r['s2_err']:.4f}",
+                *(f"{r[k]:.3f}" for k in ks_keys), f"{r['porosity_faces']:.3f} / {r['porosity_away']:.3f}",
+                str(r["flat_ends"])]  # fmt: skip
         lines.append("| " + " | ".join(vals) + " |")
     lines += [
         "",
@@ -228,6 +250,18 @@ def report(rows, per_block, stream, shape, slab, args):
         lines.append(
             f"| {b['workers']} | {b['index']} | {b['seconds']:.1f} | {b['cpu_seconds']:.1f} | {b['peak_rss_mb']:.0f} |"
         )
+    serial = [r for r in rows if r["run"].startswith("one piece")]
+    lines += [
+        "",
+        "Against the one-piece spread (min - max over its seeds); a blocked value at or below the max is in it:",
+        "",
+    ]
+    for k in ["porosity_err", "s2_err", *ks_keys, "flat_ends"]:
+        values = [abs(r[k]) if k == "porosity_err" else r[k] for r in rows]
+        lo, hi = min(values[: len(serial)]), max(values[: len(serial)])
+        blocked = values[len(serial) :]
+        lines.append(f"- {k}: one piece {lo:.3f} - {hi:.3f}; blocks " + ", ".join(
+            f"{v:.3f} ({'in' if v <= hi else 'OUT'})" for v in blocked))  # fmt: skip
     total = sum(stream.values())
     lines += [
         "",

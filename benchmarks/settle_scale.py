@@ -11,12 +11,18 @@ Reported: grains, spheres, steps, seconds, sphere-steps per second (and per rank
 over 1 % of d_eq, the deepest overlap over d_eq, bodies through the walls, the check's seconds, LAMMPS'
 own timing breakdown (its sections, atoms and ghost atoms per rank).
 
+With ``--generated N``: no tiles; one pack of about N grains generated in blocks (``[parallel] block = "auto"``)
+on a LocalCluster of 2 workers in a ``--depth`` x W x W box (W for N grains at the tile's grains per area), its
+grains clumped, relaxed and settled the same way: a generated arrangement, not a repeated one.
+
 Run:  python benchmarks/settle_scale.py [--tiles 5] [--depth 80] [--ranks 2] [--max-steps 100000] [--quick]
+      python benchmarks/settle_scale.py --generated 30000
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from dataclasses import replace
@@ -53,6 +59,47 @@ def tiled(bodies, poses, tiles: int, side: tuple[float, float]):
     return big, out
 
 
+def generated(sample, args):
+    """One pack of about ``args.generated`` grains generated in blocks on 2 workers, clumped and relaxed: the bodies,
+    their poses, the box, the seconds of generation and bodies, of the relaxation, its result, the grid."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from grainforge import containers
+    from grainforge.bodies import build_bodies
+    from grainforge.cluster import check_parallel, dask_client
+    from grainforge.generate import GenerateOptions
+    from grainforge.generate.blocks import generate_blocked, plan_blocks
+    from grainforge.settle import build_poses, relax
+
+    side = int(round(260 * (args.generated / 1474.0) ** 0.5))  # 1474 grains in the 80 x 260 x 260 tile
+    shape = (args.depth, side, side)
+    opts = GenerateOptions(template=32, overlap=8)
+    blocks = plan_blocks(shape, (32,) * 3, (8,) * 3, "auto")
+    tmp = Path(tempfile.mkdtemp(prefix="grainforge-settle-scale-"))
+    try:
+        t0 = time.perf_counter()
+        with dask_client(check_parallel({"workers": 2})) as c:
+            pack = generate_blocked(sample, np.ones(shape, bool), opts, blocks, seed=1, store=tmp / "s", client=c,
+                                    progress=True)  # fmt: skip
+        t_gen = time.perf_counter() - t0
+        peaks = [json.loads(p.read_text())["peak_rss_mb"] for p in (tmp / "s" / "records").glob("*.json")]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(f"generated {pack} in {len(blocks)} blocks in {t_gen:.0f} s (worker peak {max(peaks):.0f} MB)", flush=True)
+    t0 = time.perf_counter()
+    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=args.spheres, mesh_faces=0, progress=True)
+    t_bodies = time.perf_counter() - t0
+    print(f"{len(bodies)} bodies in {t_bodies:.0f} s", flush=True)
+    box = containers.box(shape[2], shape[1], shape[0])
+    t0 = time.perf_counter()
+    rel = relax(bodies, box, build_poses(bodies, pack.spacing))
+    t_relax = time.perf_counter() - t0
+    big, poses = tiled(bodies, rel.poses, 1, (0.0, 0.0))  # the bodies at their relaxed poses
+    return big, poses, box, t_gen + t_bodies, t_relax, rel, shape
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tiles", type=int, default=5, help="tiles along x and along y")
@@ -61,6 +108,7 @@ def main(argv=None):
     p.add_argument("--max-steps", type=int, default=100000)
     p.add_argument("--spheres", type=int, default=10)
     p.add_argument("--quick", action="store_true", help="a 60 x 80 x 80 tile, 2 x 2 (a smoke run)")
+    p.add_argument("--generated", type=int, help="one generated pack of about this many grains, in blocks, no tiles")
     args = p.parse_args(argv)
 
     import grainforge.data
@@ -77,16 +125,20 @@ def main(argv=None):
     if args.quick:
         args.tiles = 2
     sample = from_segmentation(segment(grainforge.data.snow()))
-    t0 = time.perf_counter()
-    pack = generate(sample, shape, rng=1)
-    bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=args.spheres, mesh_faces=0)
-    t_build = time.perf_counter() - t0
-    tile_box = containers.box(shape[2], shape[1], shape[0])
-    t0 = time.perf_counter()
-    rel = relax(bodies, tile_box, build_poses(bodies, pack.spacing))
-    t_relax = time.perf_counter() - t0
-    big, poses = tiled(bodies, rel.poses, args.tiles, (shape[2], shape[1]))
-    box = containers.box(args.tiles * shape[2], args.tiles * shape[1], shape[0])
+    if args.generated:
+        big, poses, box, t_build, t_relax, rel, shape = generated(sample, args)
+        bodies, args.tiles = big, 1
+    else:
+        t0 = time.perf_counter()
+        pack = generate(sample, shape, rng=1)
+        bodies = build_bodies(pack.labels, spacing=pack.spacing, spheres=args.spheres, mesh_faces=0)
+        t_build = time.perf_counter() - t0
+        tile_box = containers.box(shape[2], shape[1], shape[0])
+        t0 = time.perf_counter()
+        rel = relax(bodies, tile_box, build_poses(bodies, pack.spacing))
+        t_relax = time.perf_counter() - t0
+        big, poses = tiled(bodies, rel.poses, args.tiles, (shape[2], shape[1]))
+        box = containers.box(args.tiles * shape[2], args.tiles * shape[1], shape[0])
     pre = check(big, box)
     law = engine_module("lammps").CONTACT_LAW
     young = contact_young(big, box, density=2650.0, unit=1e-3, law=law)
@@ -99,6 +151,7 @@ def main(argv=None):
         flush=True,
     )
     with tempfile.TemporaryDirectory() as tmp:
+        tmp = os.environ.get("GRAINFORGE_KEEP", tmp)
         res = settle(
             big,
             box,

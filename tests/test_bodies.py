@@ -77,6 +77,21 @@ def test_small_and_thin_grains_give_valid_clumps(shape):
     assert clump_errors(m, c).dice > 0.5
 
 
+@pytest.mark.parametrize("voxels", [1, 2, 8, 27])
+def test_no_member_lies_inside_another_even_in_a_tiny_grain(voxels):
+    """A member inside another adds nothing to the clump and two at one place break LAMMPS' rigid/small: the
+    fitted clump of a grain of one to 27 voxels has at least two members, none inside another."""
+    from grainforge.bodies import body_from_mask
+
+    m = np.zeros((7, 7, 7), bool)
+    m.flat[np.ravel_multi_index(np.unravel_index(np.arange(voxels), (3, 3, 3)), (7, 7, 7)) + 2 * (49 + 7 + 1)] = True
+    b = body_from_mask(m, spheres=10, mesh_faces=None)
+    c, r = b.centers, b.radii
+    inside = np.linalg.norm(c[:, None] - c[None], axis=2) + r[:, None] <= r[None, :] + 1e-9
+    np.fill_diagonal(inside, False)
+    assert len(r) >= 2 and not inside.any()
+
+
 def test_bad_requests():
     m = ball(5)
     assert clump(m, spheres=1).n_spheres == 1
@@ -233,6 +248,12 @@ def test_build_bodies_fits_every_clump_and_never_makes_one_worse():
     assert np.all(pf >= pg - 1e-12)
     assert np.median(pf) > np.median(pg) + 0.02
     assert np.all(fitted.radii.reshape(-1) >= 0.3 * fitted.equivalent_radius[fitted.sphere_body] - 1e-9)
+    for i in range(len(fitted)):  # no member inside another (the fit's bounds can push two onto one place)
+        s = fitted.sphere_body == i
+        c, r = fitted.centers[s], fitted.radii[s]
+        inside = np.linalg.norm(c[:, None] - c[None], axis=2) + r[:, None] <= r[None, :] + 1e-9
+        np.fill_diagonal(inside, False)
+        assert not inside.any(), i
     with pytest.raises(InputError, match="iterations"):
         build_bodies(lab, iterations=-1)
 

@@ -12,7 +12,7 @@ from ..errors import InputError
 from ..io.images import check_spacing
 from .mass import MassProperties, check_clump_options, check_mask, mass_properties
 
-__all__ = ["Clump", "clump", "ClumpErrors", "clump_errors"]
+__all__ = ["Clump", "clump", "distinct_members", "ClumpErrors", "clump_errors"]
 
 
 @dataclass(frozen=True, repr=False)
@@ -159,6 +159,43 @@ def clump(
                 break
     centers, radii = c_pts[chosen], c_rad[chosen]
     return Clump(centers=centers, radii=radii, mass=mp)
+
+
+def distinct_members(body: Clump, mask, *, spacing=None) -> Clump:
+    """The clump without the members that lie inside another (a copy of one, or one pushed onto it by the fit's
+    bounds): they add nothing to its shape, and LAMMPS' ``fix rigid/small`` cannot build a body from atoms at one
+    place. A clump left with one sphere gets a second of its radius at the grain's voxel farthest from it (every deck
+    takes at least two).
+
+    Parameters
+    ----------
+    body : Clump
+        The clump, in the mask's frame.
+    mask : ndarray of bool, 3D
+        The grain's voxels.
+    spacing : float or sequence of 3 float, optional
+        Voxel size per axis.
+
+    Returns
+    -------
+    Clump
+    """
+    sp = np.asarray(check_spacing(spacing, 3))
+    c, r = np.asarray(body.centers, float), np.asarray(body.radii, float)
+    tol = 1e-9 * float(sp.min())
+    keep = []
+    for i in np.argsort(-r, kind="stable"):  # the larger first: a smaller one inside it goes
+        if all(np.linalg.norm(c[i] - c[j]) + r[i] > r[j] + tol for j in keep):
+            keep.append(int(i))
+    keep.sort()
+    c, r = c[keep], r[keep]
+    if len(keep) == 1:  # a second of the same radius (the clump's smallest stays), at the voxel farthest from it
+        pts = np.argwhere(check_mask(mask)) * sp
+        p2 = pts[int(np.argmax(np.linalg.norm(pts - c[0], axis=1)))]
+        if np.linalg.norm(p2 - c[0]) <= tol:  # one voxel: beside it
+            p2 = c[0] + np.array([0.0, 0.0, 0.5 * r[0]])
+        c, r = np.vstack([c, p2]), np.append(r, r[0])
+    return Clump(centers=c, radii=r, mass=body.mass)
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from scipy import ndimage as ndi
 from ..errors import InputError
 from ..io.images import check_spacing
 from ..mesh import decimate, to_trimesh
-from .clumps import Clump, clump, clump_errors, covered_voxels
+from .clumps import Clump, clump, clump_errors, covered_voxels, distinct_members
 from .fit import FIT_ITERATIONS, GREEDY_RESOLUTION, fine_grid, optimise_clump
 from .mass import check_iterations, check_mask, mass_properties, mesh_name, principal_axes, tensor_to_xyz, to_xyz
 
@@ -160,6 +160,7 @@ def one_body_from_mask(
     off = np.asarray(offset, float)
     c = clump(mask, spacing=sp, spheres=spheres, precision=precision, min_radius=min_radius)
     c = optimise_clump(c, mask, spacing=sp, min_radius=min_radius, iterations=iterations)
+    c = distinct_members(c, mask, spacing=sp)
     err = clump_errors(mask, c, spacing=sp).__dict__.copy()
     ls = None
     if level_set is not None:
