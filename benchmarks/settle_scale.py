@@ -22,7 +22,6 @@ Run:  python benchmarks/settle_scale.py [--tiles 5] [--depth 80] [--ranks 2] [--
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 import time
 from dataclasses import replace
@@ -109,6 +108,7 @@ def main(argv=None):
     p.add_argument("--spheres", type=int, default=10)
     p.add_argument("--quick", action="store_true", help="a 60 x 80 x 80 tile, 2 x 2 (a smoke run)")
     p.add_argument("--generated", type=int, help="one generated pack of about this many grains, in blocks, no tiles")
+    p.add_argument("--keep", help="run the settle in this folder and keep it (the deck, LAMMPS' log)")
     args = p.parse_args(argv)
 
     import grainforge.data
@@ -151,7 +151,7 @@ def main(argv=None):
         flush=True,
     )
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = os.environ.get("GRAINFORGE_KEEP", tmp)
+        tmp = args.keep or tmp
         res = settle(
             big,
             box,
