@@ -25,6 +25,13 @@ def _blocks():
     return plan_blocks(SHAPE, (16,) * 3, (4,) * 3, "auto")
 
 
+@pytest.fixture(scope="module")
+def alone(snow_sample, tmp_path_factory):
+    """The small grid's blocked pack made in this process, and its store (the reference the other runs match)."""
+    store = tmp_path_factory.mktemp("blocks") / "one"
+    return _blocked(snow_sample, store), store
+
+
 def _blocked(sample, store, client=None, seed=3, info=None):
     return generate_blocked(sample, np.ones(SHAPE, bool), OPTS, _blocks(), seed=seed, store=store, client=client,
                             info=info)  # fmt: skip
@@ -74,10 +81,10 @@ def test_a_block_makes_again_the_grains_its_neighbours_ended_at_its_faces():
     assert not freed[20:, 2:6, 2:6].any() and not freed[6:16].any()  # grain 9's pores and the core (not frozen)
 
 
-def test_a_blocked_pack_is_one_pack_whatever_the_workers(snow_sample, tmp_path):
+def test_a_blocked_pack_is_one_pack_whatever_the_workers(snow_sample, alone, tmp_path):
     from distributed import Client, LocalCluster
 
-    alone = _blocked(snow_sample, tmp_path / "one")
+    alone = alone[0]
     with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, Client(cluster) as c:
         info = {}
         two = _blocked(snow_sample, tmp_path / "two", client=c, info=info)
@@ -95,12 +102,12 @@ def test_a_blocked_pack_is_one_pack_whatever_the_workers(snow_sample, tmp_path):
     assert pieces == n  # one label, one grain: no two blocks gave the same label to different grains
 
 
-def test_a_blocked_pack_shows_no_block_structure(snow_sample, tmp_path):
+def test_a_blocked_pack_shows_no_block_structure(snow_sample, alone):
     """Porosity within the overlap of the three block faces against the rest, and the pack's porosity, against
     one-piece packs of the same grid."""
     from grainforge.metrics import two_point
 
-    pack = _blocked(snow_sample, tmp_path / "b")
+    pack = alone[0]
     serial = [generate(snow_sample, SHAPE, OPTS, rng=s) for s in (3, 4)]
     faces = np.zeros(SHAPE[0], bool)
     for z in (32, 64, 96):
@@ -144,10 +151,10 @@ def test_a_blocked_pack_shows_no_block_structure(snow_sample, tmp_path):
     assert flat_ends(pack.labels) <= max(flat_ends(p.labels) for p in serial) + 2 * 3
 
 
-def test_a_killed_worker_s_block_runs_again_and_the_pack_completes(snow_sample, tmp_path):
+def test_a_killed_worker_s_block_runs_again_and_the_pack_completes(snow_sample, alone, tmp_path):
     from distributed import Client, LocalCluster
 
-    alone = _blocked(snow_sample, tmp_path / "one")
+    alone = alone[0]
     with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster, Client(cluster) as c:
         pids = c.run(os.getpid)
         out = {}
@@ -164,9 +171,14 @@ def test_a_killed_worker_s_block_runs_again_and_the_pack_completes(snow_sample, 
     assert np.array_equal(out["pack"].labels, alone.labels)
 
 
-def test_a_rerun_reuses_the_finished_blocks(snow_sample, tmp_path):
+def test_a_rerun_reuses_the_finished_blocks(snow_sample, alone, tmp_path):
+    import shutil
+
+    from grainforge.generate.blocks import chunk_shape, open_store, pack_key
+
+    first, made = alone
     store = tmp_path / "store"
-    first = _blocked(snow_sample, store)
+    shutil.copytree(made, store)
     # as if the run had stopped in the last block's writes: its saved voxels are written again, not made again on
     # what it half changed (a block stopped while it computes is made again: the killed worker's test)
     (store / "records" / "3.json").unlink()
@@ -174,9 +186,15 @@ def test_a_rerun_reuses_the_finished_blocks(snow_sample, tmp_path):
     again = _blocked(snow_sample, store, info=info)
     assert info["reused"] == 3
     assert np.array_equal(first.labels, again.labels)
-    info = {}
-    _blocked(snow_sample, store, seed=4, info=info)  # another pack: nothing reused
-    assert info["reused"] == 0
+    # another pack (another seed): its key differs, and the store is made anew, its finished blocks forgotten
+    import zarr
+
+    mask = np.ones(SHAPE, bool)
+    assert pack_key(snow_sample, mask, OPTS, 3, _blocks()) != pack_key(snow_sample, mask, OPTS, 4, _blocks())
+    stored = zarr.open_group(str(store), mode="r").attrs["key"]
+    assert open_store(store, SHAPE, chunk_shape(_blocks(), SHAPE), stored, mask)["done"][...].all()  # kept
+    root = open_store(store, SHAPE, chunk_shape(_blocks(), SHAPE), "another pack", mask)
+    assert not any((store / "records").iterdir()) and not root["done"][...].any()
 
 
 def _descendants(pid):

@@ -222,6 +222,6 @@ GENERATE_STAGE = Stage(
     },
     _run_generate,
     _load_generate,
-    version="5",
+    version="6",
     files={"pack": "pack_labels.tif", "pack_data": "pack.npz", "seams": "seams.tif"},
 )
