@@ -11,7 +11,7 @@ seconds, CPU seconds and the worker's peak resident memory; Dask's task stream: 
 With ``--grains N``: one generated pack of about N grains (the 3000-grain cylinder scaled in every direction) in
 blocks (``block = "auto"``) on ``--workers`` workers, then its bodies (10-sphere clumps and meshes, a pool of this
 machine's cores): the seconds of both, every worker's peak resident memory, this process's, and the pack against the
-scan (writes benchmarks/results/scale_large.md and .json; about 100 000 grains: hours).
+scan (writes benchmarks/results/scale_large.md and .json, or ``--name``'s; about 100 000 grains: hours).
 
 Run:  python benchmarks/scale.py [--quick]     (writes benchmarks/results/scale.md and scale.json)
       python benchmarks/scale.py --grains 100000 [--workers 2]
@@ -86,6 +86,7 @@ def main():
     ap.add_argument("--grains", type=int, help="one blocked pack of about this many grains, and its bodies")
     ap.add_argument("--workers", type=int, default=2, help="LocalCluster workers for --grains")
     ap.add_argument("--no-bodies", action="store_true", help="--grains: the pack alone, no bodies")
+    ap.add_argument("--name", default="scale_large", help="--grains: the results' file name in benchmarks/results")
     args = ap.parse_args()
     if args.grains:
         return large(args)
@@ -213,13 +214,14 @@ def large(args):
     date = datetime.date.today().isoformat()
     text = (
         f"*Measured {date}; reproduce with `python benchmarks/scale.py --grains {args.grains} --workers "
-        f"{args.workers}{' --no-bodies' if args.no_bodies else ''}`, alone.*\n\n"
+        f"{args.workers}{' --no-bodies' if args.no_bodies else ''}"
+        f"{'' if args.name == 'scale_large' else ' --name ' + args.name}`, alone.*\n\n"
         + "\n".join(f"- {k}: {v}" for k, v in row.items())
         + "\n"
     )
     print(text)
-    (HERE / "results" / "scale_large.md").write_text(text)
-    (HERE / "results" / "scale_large.json").write_text(json.dumps({"date": date, **row}, indent=1, default=str))
+    (HERE / "results" / f"{args.name}.md").write_text(text)
+    (HERE / "results" / f"{args.name}.json").write_text(json.dumps({"date": date, **row}, indent=1, default=str))
 
 
 def report(rows, per_block, stream, shape, slab, args):
