@@ -87,7 +87,7 @@ def plan_blocks(shape, template, overlap, block="auto") -> list[Block]:
 
     A block odd along an axis reaches into its two neighbours there (made before it) by a template, at most half
     the block and at least the overlap, so that the grains they ended at its faces fit whole in its window (and
-    two windows of a phase never overlap). With the neighbours' grains frozen there instead, about a hundred grains
+    two windows of a phase never overlap). With the neighbours' grains frozen there instead, about 90 grains
     ended flat at each face of the snow's 3000-grain cylinder, against one or two at the same planes in one piece
     (docs/benchmarks.md).
 
